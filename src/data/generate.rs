@@ -1,0 +1,359 @@
+//! Behaviour datasets for the built-in environments, in the spirit of D4RL: a scripted expert
+//! controller per environment, degraded by ε-random actions and Gaussian noise into `medium`,
+//! mixed over time into `medium-replay`, concatenated with `expert` into `medium-expert`.
+//!
+//! Controllers:
+//! - pendulum: energy pumping (dE/dt = 3uθ̇ for E = θ̇²/2 + 15 cos θ) to the upright energy,
+//!   then a PD catch near the top;
+//! - mountain-car: push along the velocity (pumps energy every swing);
+//! - point mazes: D4RL's waypoint scheme: BFS over the maze graph to a target cell, PD control
+//!   (p = 10, d = −1, as `waypoint_controller.py`) toward the next cell on the path. `expert`
+//!   heads for the goal; `medium` visits random goal cells one after another (D4RL's maze2d
+//!   data), heading for the true goal only part of the time, so that good trajectories have to
+//!   be stitched from pieces.
+
+use super::{Dataset, Error, Matrix, MetaValue, Result, SourceFormat};
+use crate::envs::{self, Env, MazeLayout, PointMaze, RewardKind};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+
+/// The behaviour-policy families of `preflab dataset generate --policy`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyKind {
+    /// Uniform random actions.
+    Random,
+    /// The degraded controller (normalized score roughly 30-50).
+    Medium,
+    /// The scripted controller with small action noise.
+    Expert,
+    /// Episodes whose skill grows from random to medium over the dataset, like a replay buffer.
+    MediumReplay,
+    /// Half medium rows, then half expert rows, as D4RL's stitched medium-expert files.
+    MediumExpert,
+}
+
+impl PolicyKind {
+    /// The name on the command line and in file metadata.
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Random => "random",
+            PolicyKind::Medium => "medium",
+            PolicyKind::Expert => "expert",
+            PolicyKind::MediumReplay => "medium-replay",
+            PolicyKind::MediumExpert => "medium-expert",
+        }
+    }
+}
+
+/// How good one episode's behaviour is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Skill {
+    /// Probability of a uniform random action at each step.
+    pub epsilon: f64,
+    /// Std of Gaussian action noise, as a fraction of the action half-range.
+    pub noise: f64,
+    /// Mazes: probability that a new waypoint target is the true goal (else a random cell).
+    pub goal_prob: f64,
+}
+
+impl Skill {
+    /// Uniform random actions.
+    pub const RANDOM: Skill = Skill { epsilon: 1.0, noise: 0.0, goal_prob: 0.0 };
+    /// The controller with a little noise (D4RL's experts are stochastic policies too).
+    pub const EXPERT: Skill = Skill { epsilon: 0.0, noise: 0.1, goal_prob: 1.0 };
+
+    /// The `medium` skill of an environment, tuned so its normalized score lands in 30-50.
+    pub fn medium(env: &str) -> Skill {
+        match env {
+            "pendulum" => Skill { epsilon: 0.5, noise: 0.5, goal_prob: 1.0 },
+            "mountain-car" => Skill { epsilon: 0.6, noise: 0.5, goal_prob: 1.0 },
+            _ => Skill { epsilon: 0.1, noise: 0.3, goal_prob: 0.35 },
+        }
+    }
+
+    /// Linear interpolation from `a` (t = 0) to `b` (t = 1).
+    pub fn lerp(a: Skill, b: Skill, t: f64) -> Skill {
+        let l = |x: f64, y: f64| x + (y - x) * t;
+        Skill { epsilon: l(a.epsilon, b.epsilon), noise: l(a.noise, b.noise), goal_prob: l(a.goal_prob, b.goal_prob) }
+    }
+}
+
+/// What to generate.
+#[derive(Debug, Clone)]
+pub struct GenerateConfig {
+    /// Built-in environment name.
+    pub env: String,
+    /// Behaviour family.
+    pub policy: PolicyKind,
+    /// Number of raw rows.
+    pub steps: usize,
+    /// Seed of everything random (episode resets, actions, noise).
+    pub seed: u64,
+}
+
+/// A scripted controller for one environment.
+enum Controller {
+    Pendulum,
+    MountainCar,
+    Maze { layout: MazeLayout, goal: [f64; 2], target: [f64; 2] },
+}
+
+impl Controller {
+    fn for_env(env: &dyn Env) -> Result<Controller> {
+        let name = env.spec().name.as_str();
+        Ok(match name {
+            "pendulum" => Controller::Pendulum,
+            "mountain-car" => Controller::MountainCar,
+            n if n.starts_with("point-maze-") => {
+                let layout = match n.trim_end_matches("-dense") {
+                    "point-maze-umaze" => MazeLayout::UMaze,
+                    "point-maze-medium" => MazeLayout::Medium,
+                    _ => MazeLayout::Large,
+                };
+                let goal = PointMaze::new(layout, RewardKind::Sparse).target();
+                Controller::Maze { layout, goal, target: goal }
+            }
+            other => {
+                return Err(Error::Invalid {
+                    path: PathBuf::from(other),
+                    problem: "no scripted controller for this environment".into(),
+                });
+            }
+        })
+    }
+
+    /// Picks a waypoint target for the maze: the goal with probability `goal_prob`.
+    fn new_target(&mut self, rng: &mut ChaCha8Rng, goal_prob: f64) {
+        if let Controller::Maze { layout, goal, target } = self {
+            *target = if rng.random::<f64>() < goal_prob {
+                *goal
+            } else {
+                let cells = layout.open_cells();
+                let (w, h) = cells[rng.random_range(0..cells.len())];
+                [w as f64, h as f64]
+            };
+        }
+    }
+
+    /// The behaviour's current waypoint target (mazes), for `infos/goal`.
+    fn target(&self) -> Option<[f64; 2]> {
+        match self {
+            Controller::Maze { target, .. } => Some(*target),
+            _ => None,
+        }
+    }
+
+    /// The noiseless controller action.
+    fn act(&mut self, obs: &[f64], rng: &mut ChaCha8Rng, goal_prob: f64) -> Vec<f64> {
+        // A maze behaviour that reached a waypoint target other than the goal picks the next.
+        if let Controller::Maze { goal, target, .. } = self
+            && target != goal
+            && (obs[0] - target[0]).hypot(obs[1] - target[1]) < 0.2
+        {
+            self.new_target(rng, goal_prob);
+        }
+        match self {
+            Controller::Pendulum => {
+                let th = obs[1].atan2(obs[0]);
+                let thdot = obs[2];
+                // Upright energy E = θ̇²/2 + 15 cos θ = 15 (θ̈ = 15 sin θ + 3u).
+                let energy = 0.5 * thdot * thdot + 15.0 * th.cos();
+                let u = if th.cos() > 0.85 {
+                    -(10.0 * th + 2.0 * thdot)
+                } else {
+                    2.0 * (thdot * (15.0 - energy)).signum()
+                };
+                vec![u.clamp(-2.0, 2.0)]
+            }
+            Controller::MountainCar => vec![if obs[1] >= 0.0 { 1.0 } else { -1.0 }],
+            Controller::Maze { layout, target, .. } => {
+                let pos = [obs[0], obs[1]];
+                let aim = next_waypoint(*layout, pos, *target);
+                (0..2).map(|i| (10.0 * (aim[i] - pos[i]) - obs[2 + i]).clamp(-1.0, 1.0)).collect()
+            }
+        }
+    }
+}
+
+/// The point to steer at: the next cell on a shortest path to `target`'s cell, or `target`
+/// itself once in its cell.
+fn next_waypoint(layout: MazeLayout, pos: [f64; 2], target: [f64; 2]) -> [f64; 2] {
+    let from = MazeLayout::cell_of(pos[0], pos[1]);
+    let to = MazeLayout::cell_of(target[0], target[1]);
+    if from == to {
+        return target;
+    }
+    // BFS from the target; step to the neighbour one closer.
+    let (rows, cols) = layout.size();
+    let idx = |(w, h): (i64, i64)| w as usize * cols + h as usize;
+    let mut dist = vec![usize::MAX; rows * cols];
+    let mut queue = VecDeque::from([to]);
+    dist[idx(to)] = 0;
+    while let Some((w, h)) = queue.pop_front() {
+        for (dw, dh) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
+            let n = (w + dw, h + dh);
+            if !layout.is_wall(n.0, n.1) && dist[idx(n)] == usize::MAX {
+                dist[idx(n)] = dist[idx((w, h))] + 1;
+                queue.push_back(n);
+            }
+        }
+    }
+    if layout.is_wall(from.0, from.1) || dist[idx(from)] == usize::MAX {
+        return target;
+    }
+    let (w, h) = from;
+    [(1, 0), (-1, 0), (0, 1), (0, -1)]
+        .into_iter()
+        .map(|(dw, dh)| (w + dw, h + dh))
+        .filter(|n| !layout.is_wall(n.0, n.1) && dist[idx(*n)] + 1 == dist[idx(from)])
+        .map(|(w, h)| [w as f64, h as f64])
+        .next()
+        .unwrap_or(target)
+}
+
+/// Rolls out behaviour episodes and collects rows.
+struct Collector {
+    env: Box<dyn Env>,
+    controller: Controller,
+    rng: ChaCha8Rng,
+    rows: Rows,
+}
+
+#[derive(Default)]
+struct Rows {
+    obs: Vec<f32>,
+    next: Vec<f32>,
+    act: Vec<f32>,
+    rew: Vec<f32>,
+    term: Vec<bool>,
+    timeout: Vec<bool>,
+    qpos: Vec<f32>,
+    qvel: Vec<f32>,
+    goal: Vec<f32>,
+    returns: Vec<f64>,
+}
+
+impl Collector {
+    fn new(env: &str, seed: u64) -> Result<Collector> {
+        let env = envs::make(env).map_err(|e| Error::Invalid { path: PathBuf::from(env), problem: e.to_string() })?;
+        let controller = Controller::for_env(env.as_ref())?;
+        Ok(Collector { env, controller, rng: ChaCha8Rng::seed_from_u64(seed), rows: Rows::default() })
+    }
+
+    /// Runs one episode at `skill`, stopping early after `max_rows` rows (then the last row is
+    /// marked as a timeout: the data ends there).
+    fn episode(&mut self, skill: Skill, max_rows: usize) -> usize {
+        let seed = self.rng.random::<u64>();
+        let mut obs = self.env.reset(seed);
+        self.controller.new_target(&mut self.rng, skill.goal_prob);
+        let spec = self.env.spec().clone();
+        let mut ret = 0.0;
+        let mut n = 0;
+        loop {
+            let mut a = self.controller.act(&obs, &mut self.rng, skill.goal_prob);
+            let random = self.rng.random::<f64>() < skill.epsilon;
+            for (i, ai) in a.iter_mut().enumerate() {
+                let (lo, hi) = (spec.action_space.low[i], spec.action_space.high[i]);
+                if random {
+                    *ai = self.rng.random_range(lo..=hi);
+                } else if skill.noise > 0.0 {
+                    let z: f64 = self.rng.sample(StandardNormal);
+                    *ai = (*ai + z * skill.noise * 0.5 * (hi - lo)).clamp(lo, hi);
+                }
+                *ai = f64::from(*ai as f32);
+            }
+            let (qpos, qvel) = self.env.qpos_qvel();
+            let step = self.env.step(&a);
+            let r = &mut self.rows;
+            r.obs.extend(obs.iter().map(|&v| v as f32));
+            r.next.extend(step.obs.iter().map(|&v| v as f32));
+            r.act.extend(a.iter().map(|&v| v as f32));
+            r.rew.push(step.reward as f32);
+            r.qpos.extend(qpos.iter().map(|&v| v as f32));
+            r.qvel.extend(qvel.iter().map(|&v| v as f32));
+            if let Some(g) = self.controller.target() {
+                r.goal.extend(g.iter().map(|&v| v as f32));
+            }
+            ret += step.reward;
+            n += 1;
+            let done = step.terminated || step.truncated || n == max_rows;
+            r.term.push(step.terminated);
+            r.timeout.push(done && !step.terminated);
+            if done {
+                r.returns.push(ret);
+                return n;
+            }
+            obs = step.obs;
+        }
+    }
+}
+
+/// Generates a behaviour dataset; `progress` receives the number of rows done so far.
+pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result<Dataset> {
+    if cfg.steps == 0 {
+        return Err(Error::Invalid { path: PathBuf::from(&cfg.env), problem: "--steps must be at least 1".into() });
+    }
+    let mut c = Collector::new(&cfg.env, cfg.seed)?;
+    let medium = Skill::medium(&cfg.env);
+    let mut done = 0;
+    while done < cfg.steps {
+        let frac = done as f64 / cfg.steps as f64;
+        let skill = match cfg.policy {
+            PolicyKind::Random => Skill::RANDOM,
+            PolicyKind::Medium => medium,
+            PolicyKind::Expert => Skill::EXPERT,
+            PolicyKind::MediumReplay => Skill::lerp(Skill::RANDOM, medium, frac),
+            PolicyKind::MediumExpert if frac < 0.5 => medium,
+            PolicyKind::MediumExpert => Skill::EXPERT,
+        };
+        let cap = if cfg.policy == PolicyKind::MediumExpert && frac < 0.5 {
+            cfg.steps / 2 - done
+        } else {
+            cfg.steps - done
+        };
+        done += c.episode(skill, cap.max(1));
+        progress(done);
+    }
+    let spec = c.env.spec().clone();
+    let r = c.rows;
+    let obs_dim = spec.observation_space.dim();
+    let n = r.term.len();
+    let mut infos = BTreeMap::new();
+    if !r.goal.is_empty() {
+        infos.insert("goal".to_string(), Matrix::new(2, r.goal));
+    }
+    let mut metadata = BTreeMap::new();
+    metadata.insert("env".into(), MetaValue::Text(cfg.env.clone()));
+    metadata.insert("policy".into(), MetaValue::Text(cfg.policy.name().into()));
+    metadata.insert("algorithm".into(), MetaValue::Text("scripted".into()));
+    metadata.insert("seed".into(), MetaValue::Int(cfg.seed as i64));
+    metadata.insert("generator".into(), MetaValue::Text(format!("preflab {}", env!("CARGO_PKG_VERSION"))));
+    let qcols = r.qpos.len() / n;
+    let vcols = r.qvel.len() / n;
+    Ok(Dataset {
+        observations: Matrix::new(obs_dim, r.obs),
+        actions: Matrix::new(spec.action_space.dim(), r.act),
+        next_observations: Some(Matrix::new(obs_dim, r.next)),
+        rewards: Some(r.rew),
+        terminals: r.term,
+        timeouts: r.timeout,
+        qpos: (qcols > 0).then(|| Matrix::new(qcols, r.qpos)),
+        qvel: (vcols > 0).then(|| Matrix::new(vcols, r.qvel)),
+        infos,
+        metadata,
+        source: SourceFormat::Memory,
+    })
+}
+
+/// Returns of `episodes` full episodes at `skill` (for reference scores and tuning).
+pub fn episode_returns(env: &str, skill: Skill, episodes: usize, seed: u64) -> Result<Vec<f64>> {
+    let mut c = Collector::new(env, seed)?;
+    for _ in 0..episodes {
+        c.episode(skill, usize::MAX);
+    }
+    Ok(c.rows.returns)
+}

@@ -1,0 +1,123 @@
+//! Typed reads over `hdf5-pure` that turn every failure into a [`data::Error`](super::Error)
+//! naming the file and the key. hdf5-pure converts numeric types silently (`read_f32` narrows
+//! float64), so the dtype is checked here before each read (reference/hdf5.md, "Pitfalls").
+
+use super::{Error, Result};
+use hdf5_pure::{DType, Dataset, File};
+use std::path::Path;
+
+/// Opens an HDF5 file for on-demand reads, with a clear error for non-HDF5 files.
+pub fn open(path: &Path) -> Result<File> {
+    let meta = std::fs::metadata(path).map_err(|source| Error::Io { path: path.into(), source })?;
+    if meta.is_dir() {
+        return Err(Error::Invalid { path: path.into(), problem: "is a directory".into() });
+    }
+    match hdf5_pure::is_hdf5(path) {
+        Ok(true) => {}
+        Ok(false) => return Err(Error::NotHdf5 { path: path.into() }),
+        Err(source) => return Err(Error::Io { path: path.into(), source }),
+    }
+    File::open_streaming(path).map_err(|e| hdf5_err(path, None, e))
+}
+
+/// Wraps an hdf5-pure error.
+pub fn hdf5_err(path: &Path, key: Option<&str>, e: hdf5_pure::Error) -> Error {
+    Error::Hdf5 { path: path.into(), key: key.map(str::to_string), detail: e.to_string() }
+}
+
+/// A dataset's key, shape and dtype, read once.
+pub struct Column {
+    /// The HDF5 dataset.
+    pub ds: Dataset,
+    /// Its path in the file.
+    pub key: String,
+    /// Its shape.
+    pub shape: Vec<u64>,
+    /// Its element type.
+    pub dtype: DType,
+}
+
+/// Looks up `key`; `Ok(None)` when absent.
+pub fn column(file: &File, path: &Path, key: &str) -> Result<Option<Column>> {
+    let ds = match file.dataset(key) {
+        Ok(ds) => ds,
+        Err(hdf5_pure::Error::Format(hdf5_pure::FormatError::PathNotFound(_))) => return Ok(None),
+        Err(e) => return Err(hdf5_err(path, Some(key), e)),
+    };
+    let shape = ds.shape().map_err(|e| hdf5_err(path, Some(key), e))?;
+    let dtype = ds.dtype().map_err(|e| hdf5_err(path, Some(key), e))?;
+    Ok(Some(Column { ds, key: key.to_string(), shape, dtype }))
+}
+
+impl Column {
+    fn bad(&self, path: &Path, problem: String) -> Error {
+        Error::BadKey { path: path.into(), key: self.key.clone(), problem }
+    }
+
+    /// Rows and columns of a numeric array shaped `(N,)` (one column) or `(N, C)`.
+    pub fn rows_cols(&self, path: &Path) -> Result<(usize, usize)> {
+        match self.shape.as_slice() {
+            [n] => Ok((*n as usize, 1)),
+            [n, c] => Ok((*n as usize, *c as usize)),
+            s => Err(self.bad(path, format!("expected shape (N,) or (N, C), got {}", fmt_shape(s)))),
+        }
+    }
+
+    /// Reads a float array as f32 (float32 as is, float64 narrowed, integers converted).
+    /// Refuses NaN and infinite values, naming the first row that holds one.
+    pub fn read_f32(&self, path: &Path) -> Result<Vec<f32>> {
+        let err = |e| hdf5_err(path, Some(&self.key), e);
+        let data: Vec<f32> = match &self.dtype {
+            DType::F32 => self.ds.read_f32().map_err(err)?,
+            DType::F64 => self.ds.read_f64().map_err(err)?.into_iter().map(|v| v as f32).collect(),
+            DType::I8 | DType::I16 | DType::I32 | DType::I64 | DType::U8 | DType::U16
+            | DType::U32 | DType::U64 => {
+                self.ds.read_f64().map_err(err)?.into_iter().map(|v| v as f32).collect()
+            }
+            other => return Err(self.bad(path, format!("expected a float array, got dtype {other}"))),
+        };
+        self.check_len(path, data.len())?;
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            let cols = self.rows_cols(path).map(|(_, c)| c).unwrap_or(1).max(1);
+            let what = if data[i].is_nan() { "NaN" } else { "an infinite value" };
+            return Err(self.bad(path, format!("row {} holds {what}", i / cols)));
+        }
+        Ok(data)
+    }
+
+    /// Reads a flag array (h5py bool enums, integers or floats) as bools.
+    pub fn read_bool(&self, path: &Path) -> Result<Vec<bool>> {
+        let err = |e| hdf5_err(path, Some(&self.key), e);
+        let data: Vec<bool> = match &self.dtype {
+            DType::Enum(_) | DType::U8 => self.ds.read_u8().map_err(err)?.into_iter().map(|v| v != 0).collect(),
+            DType::I8 => self.ds.read_i8().map_err(err)?.into_iter().map(|v| v != 0).collect(),
+            DType::F32 | DType::F64 | DType::I16 | DType::I32 | DType::I64 | DType::U16
+            | DType::U32 | DType::U64 => {
+                let v = self.ds.read_f64().map_err(err)?;
+                if let Some(i) = v.iter().position(|x| *x != 0.0 && *x != 1.0) {
+                    return Err(self.bad(path, format!("row {i} holds {}, expected 0 or 1", v[i])));
+                }
+                v.into_iter().map(|x| x != 0.0).collect()
+            }
+            other => return Err(self.bad(path, format!("expected a bool array, got dtype {other}"))),
+        };
+        self.check_len(path, data.len())?;
+        Ok(data)
+    }
+
+    fn check_len(&self, path: &Path, got: usize) -> Result<()> {
+        let want: u64 = self.shape.iter().product();
+        if got as u64 != want {
+            return Err(self.bad(path, format!("read {got} values, shape {} holds {want}", fmt_shape(&self.shape))));
+        }
+        Ok(())
+    }
+}
+
+/// `(a, b)` formatting of a shape.
+pub fn fmt_shape(s: &[u64]) -> String {
+    match s {
+        [n] => format!("({n},)"),
+        _ => format!("({})", s.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")),
+    }
+}

@@ -1,0 +1,160 @@
+//! Minari datasets (reference/envs-data.md §2): `<dataset>/data/main_data.hdf5` with one group
+//! per episode (`episode_<id>`: `observations` with T+1 rows, `actions`, `rewards`,
+//! `terminations`, `truncations` with T rows) and `<dataset>/data/metadata.json`.
+//!
+//! Read into D4RL-style raw rows: row t of an episode is `(obs[t], act[t], r[t])` with
+//! `next_observations[t] = obs[t+1]`, `terminals = terminations`, `timeouts = truncations`. An
+//! episode whose last step carries neither flag is marked as a timeout there, so episodes stay
+//! apart in the flat layout.
+
+use super::hdf5_read::{self, column, fmt_shape};
+use super::{Dataset, Error, Matrix, MetaValue, Result, SourceFormat};
+use hdf5_pure::AttrValue;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Finds `main_data.hdf5` and `metadata.json` from a dataset dir, its `data/` dir or the file.
+fn locate(path: &Path) -> (PathBuf, Option<PathBuf>) {
+    let data_dir = if path.is_dir() {
+        if path.join("data").is_dir() { path.join("data") } else { path.to_path_buf() }
+    } else {
+        return (path.to_path_buf(), path.parent().map(|p| p.join("metadata.json")));
+    };
+    (data_dir.join("main_data.hdf5"), Some(data_dir.join("metadata.json")))
+}
+
+/// Reads a Minari dataset (HDF5 storage).
+pub fn read(path: &Path) -> Result<Dataset> {
+    let (h5, meta_path) = locate(path);
+    if !h5.exists() {
+        let arrow = h5.parent().is_some_and(|d| d.join("episode_0").is_dir());
+        return Err(Error::MissingKey {
+            path: path.into(),
+            key: "data/main_data.hdf5".into(),
+            hint: Some(if arrow {
+                "this Minari dataset uses Arrow storage; only HDF5 storage is supported".into()
+            } else {
+                "expected a Minari dataset directory".into()
+            }),
+        });
+    }
+    let mut metadata = BTreeMap::new();
+    let mut dataset_id = None;
+    if let Some(mp) = meta_path.filter(|p| p.exists()) {
+        let text = std::fs::read_to_string(&mp).map_err(|source| Error::Io { path: mp.clone(), source })?;
+        let json: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| Error::Invalid { path: mp.clone(), problem: format!("metadata.json is not JSON: {e}") })?;
+        if let Some(obj) = json.as_object() {
+            for (k, v) in obj {
+                let mv = match v {
+                    serde_json::Value::String(s) => MetaValue::Text(s.clone()),
+                    serde_json::Value::Number(x) if x.is_i64() => MetaValue::Int(x.as_i64().unwrap_or(0)),
+                    serde_json::Value::Number(x) => MetaValue::Float(x.as_f64().unwrap_or(f64::NAN)),
+                    _ => continue,
+                };
+                metadata.insert(k.clone(), mv);
+            }
+            dataset_id = obj.get("dataset_id").and_then(|v| v.as_str()).map(str::to_string);
+        }
+    }
+
+    let file = hdf5_read::open(&h5)?;
+    let h5p = h5.as_path();
+    let names = file.root().groups().map_err(|e| hdf5_read::hdf5_err(h5p, None, e))?;
+    // Group listing is in name order (episode_10 before episode_2): sort by the number.
+    let mut episodes: Vec<(u64, String)> = names
+        .into_iter()
+        .filter_map(|g| g.strip_prefix("episode_").and_then(|s| s.parse().ok()).map(|id| (id, g)))
+        .collect();
+    episodes.sort();
+    if episodes.is_empty() {
+        return Err(Error::Invalid { path: h5.clone(), problem: "no episode_* groups".into() });
+    }
+
+    let mut obs = Vec::new();
+    let mut next = Vec::new();
+    let mut act = Vec::new();
+    let mut rew = Vec::new();
+    let mut term = Vec::new();
+    let mut trunc = Vec::new();
+    let (mut obs_dim, mut act_dim) = (0usize, 0usize);
+    for (_, g) in &episodes {
+        let req = |k: &str| {
+            let key = format!("{g}/{k}");
+            column(&file, h5p, &key)?.ok_or_else(|| {
+                let nested = file.group(&key).is_ok();
+                Error::MissingKey {
+                    path: h5.clone(),
+                    key: key.clone(),
+                    hint: nested.then(|| "dict/tuple spaces are not supported; flatten them first".into()),
+                }
+            })
+        };
+        let o = req("observations")?;
+        let a = req("actions")?;
+        let (t1, od) = o.rows_cols(h5p)?;
+        let (t, ad) = a.rows_cols(h5p)?;
+        if t1 != t + 1 {
+            return Err(Error::BadKey {
+                path: h5.clone(),
+                key: o.key.clone(),
+                problem: format!("has {t1} rows, expected actions' {t} + 1"),
+            });
+        }
+        if obs_dim == 0 {
+            (obs_dim, act_dim) = (od, ad);
+        } else if (od, ad) != (obs_dim, act_dim) {
+            return Err(Error::BadKey {
+                path: h5.clone(),
+                key: o.key.clone(),
+                problem: format!("episode widths ({od}, {ad}) differ from the first episode's ({obs_dim}, {act_dim})"),
+            });
+        }
+        let ov = o.read_f32(h5p)?;
+        obs.extend_from_slice(&ov[..t * od]);
+        next.extend_from_slice(&ov[od..]);
+        act.extend(a.read_f32(h5p)?);
+        let r = req("rewards")?;
+        let te = req("terminations")?;
+        let tr = req("truncations")?;
+        for c in [&r, &te, &tr] {
+            if c.rows_cols(h5p)?.0 != t {
+                return Err(Error::BadKey {
+                    path: h5.clone(),
+                    key: c.key.clone(),
+                    problem: format!("has shape {}, expected {t} rows", fmt_shape(&c.shape)),
+                });
+            }
+        }
+        rew.extend(r.read_f32(h5p)?);
+        let te = te.read_bool(h5p)?;
+        let mut tr = tr.read_bool(h5p)?;
+        if t > 0 && !te[t - 1] && !tr[t - 1] {
+            tr[t - 1] = true;
+        }
+        term.extend(te);
+        trunc.extend(tr);
+        // Episode attributes: keep the seed of the first episode as a hint only.
+        if let Ok(attrs) = file.group(g).and_then(|gr| gr.attrs())
+            && let Some(AttrValue::I64(seed)) = attrs.get("seed")
+            && !metadata.contains_key("first_episode_seed")
+        {
+            metadata.insert("first_episode_seed".into(), MetaValue::Int(*seed));
+        }
+    }
+    let ds = Dataset {
+        observations: Matrix::new(obs_dim, obs),
+        actions: Matrix::new(act_dim, act),
+        next_observations: Some(Matrix::new(obs_dim, next)),
+        rewards: Some(rew),
+        terminals: term,
+        timeouts: trunc,
+        qpos: None,
+        qvel: None,
+        infos: BTreeMap::new(),
+        metadata,
+        source: SourceFormat::Minari { dataset_id },
+    };
+    ds.validate(&h5)?;
+    Ok(ds)
+}

@@ -1,0 +1,114 @@
+//! Offline datasets: the in-memory [`Dataset`] of episodes, D4RL's q-learning row view, the
+//! D4RL HDF5 layout (read and write), Minari datasets (read), behaviour-policy generation for
+//! the built-in environments, and normalized scores.
+
+mod dataset;
+pub mod d4rl;
+pub mod generate;
+mod hdf5_read;
+pub mod minari;
+pub mod score;
+
+pub use dataset::{Dataset, DatasetInfo, Episode, Matrix, MetaValue, QLearningView, SourceFormat};
+
+use std::path::{Path, PathBuf};
+
+/// Errors of the data layer. Every message names the file and, where there is one, the key.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The file could not be opened, read or written.
+    #[error("dataset {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not HDF5 at all.
+    #[error("dataset {path}: not an HDF5 file (no HDF5 signature found)")]
+    NotHdf5 {
+        /// The file.
+        path: PathBuf,
+    },
+    /// The HDF5 library refused the file: truncated, corrupted, or an unsupported feature.
+    #[error("dataset {path}: cannot read HDF5{}: {detail}", key_suffix(.key))]
+    Hdf5 {
+        /// The file.
+        path: PathBuf,
+        /// The key being read, if any.
+        key: Option<String>,
+        /// What the HDF5 reader said.
+        detail: String,
+    },
+    /// A required key is absent.
+    #[error("dataset {path}: missing key {key:?}{}", hint_suffix(.hint))]
+    MissingKey {
+        /// The file.
+        path: PathBuf,
+        /// The key.
+        key: String,
+        /// What to do about it, if anything is known.
+        hint: Option<String>,
+    },
+    /// A key holds data of the wrong shape, type or value.
+    #[error("dataset {path}: key {key:?}: {problem}")]
+    BadKey {
+        /// The file.
+        path: PathBuf,
+        /// The key.
+        key: String,
+        /// What is wrong.
+        problem: String,
+    },
+    /// Something about the dataset as a whole is wrong.
+    #[error("dataset {path}: {problem}")]
+    Invalid {
+        /// The file (or `<memory>`).
+        path: PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
+}
+
+fn key_suffix(key: &Option<String>) -> String {
+    key.as_ref().map(|k| format!(" key {k:?}")).unwrap_or_default()
+}
+
+fn hint_suffix(hint: &Option<String>) -> String {
+    hint.as_ref().map(|h| format!(" ({h})")).unwrap_or_default()
+}
+
+/// Result type of the data layer.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Which on-disk layout a path holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// A flat D4RL file.
+    D4rl,
+    /// A Minari dataset (directory with `data/main_data.hdf5`, or that file).
+    Minari,
+}
+
+/// Guesses the layout of `path`: a directory or a file whose root holds `episode_*` groups is
+/// Minari, any other HDF5 file D4RL.
+pub fn detect_layout(path: &Path) -> Result<Layout> {
+    if path.is_dir() {
+        return Ok(Layout::Minari);
+    }
+    let file = hdf5_read::open(path)?;
+    let groups = file.root().groups().map_err(|e| hdf5_read::hdf5_err(path, None, e))?;
+    if groups.iter().any(|g| g.starts_with("episode_")) {
+        Ok(Layout::Minari)
+    } else {
+        Ok(Layout::D4rl)
+    }
+}
+
+/// Loads a D4RL file or a Minari dataset, whichever `path` holds.
+pub fn load(path: &Path) -> Result<Dataset> {
+    match detect_layout(path)? {
+        Layout::D4rl => d4rl::read(path),
+        Layout::Minari => minari::read(path),
+    }
+}

@@ -1,0 +1,68 @@
+//! Normalized scores: `100 · (R − R_random) / (R_expert − R_random)`, D4RL's convention.
+//!
+//! D4RL's references are read from `d4rl/infos.py` (reference/envs-data.md §1.4; v1/v2 reuse
+//! the v0 values). The built-in environments' references are measured: the mean return of
+//! preflab's `random` and `expert` behaviour policies over 100 episodes each (seeds 0..100),
+//! recomputed by `preflab dataset reference-scores` and pinned by the test
+//! `reference_scores_match_measurement`.
+
+/// Reference returns of one task.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScoreRef {
+    /// Return of a random policy (score 0).
+    pub random: f64,
+    /// Return of an expert policy (score 100).
+    pub expert: f64,
+}
+
+impl ScoreRef {
+    /// The normalized score of `ret`, in percent.
+    pub fn normalize(&self, ret: f64) -> f64 {
+        100.0 * (ret - self.random) / (self.expert - self.random)
+    }
+}
+
+/// Measured references of the built-in environments, by env name.
+pub const BUILTIN_REFS: [(&str, ScoreRef); 8] = [
+    ("pendulum", ScoreRef { random: -1224.43, expert: -146.45 }),
+    ("mountain-car", ScoreRef { random: -33.25, expert: 93.27 }),
+    ("point-maze-umaze", ScoreRef { random: 17.50, expert: 247.68 }),
+    ("point-maze-medium", ScoreRef { random: 6.33, expert: 431.99 }),
+    ("point-maze-large", ScoreRef { random: 2.08, expert: 437.90 }),
+    ("point-maze-umaze-dense", ScoreRef { random: 58.53, expert: 256.48 }),
+    ("point-maze-medium-dense", ScoreRef { random: 49.15, expert: 449.46 }),
+    ("point-maze-large-dense", ScoreRef { random: 36.60, expert: 474.78 }),
+];
+
+/// D4RL's references (REF_MIN_SCORE, REF_MAX_SCORE), by task prefix.
+pub const D4RL_REFS: [(&str, ScoreRef); 6] = [
+    ("hopper", ScoreRef { random: -20.272305, expert: 3234.3 }),
+    ("walker2d", ScoreRef { random: 1.629008, expert: 4592.3 }),
+    ("halfcheetah", ScoreRef { random: -280.178953, expert: 12135.0 }),
+    ("pen", ScoreRef { random: 96.262799, expert: 3076.8331017826877 }),
+    ("door", ScoreRef { random: -56.512833, expert: 2880.5693087298737 }),
+    ("hammer", ScoreRef { random: -274.856578, expert: 12794.134825156867 }),
+];
+
+/// The reference for a built-in env name or a D4RL task id (`hopper-medium-v2`, `door-human-v1`).
+pub fn reference(task: &str) -> Option<ScoreRef> {
+    if let Some((_, r)) = BUILTIN_REFS.iter().find(|(n, _)| *n == task) {
+        return Some(*r);
+    }
+    let prefix = task.split(['-', '_']).next()?.to_ascii_lowercase();
+    D4RL_REFS.iter().find(|(n, _)| *n == prefix).map(|(_, r)| *r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn d4rl_hopper_expert_is_100() {
+        let r = reference("hopper-medium-v2").unwrap();
+        assert!((r.normalize(3234.3) - 100.0).abs() < 1e-9);
+        assert!(r.normalize(-20.272305).abs() < 1e-9);
+        assert!(reference("door-human-v1").is_some());
+        assert!(reference("ant-medium-v2").is_none());
+    }
+}

@@ -1,0 +1,98 @@
+//! Drawable frames: a few vector shapes in world coordinates (y up) that the browser draws on a
+//! canvas, so segments play without video files. General enough for the built-in envs and for
+//! the capsules of planar MuJoCo robots.
+
+use serde::{Deserialize, Serialize};
+
+/// An RGB colour, `#rrggbb` in JSON.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Color(pub [u8; 3]);
+
+/// One shape of a frame. All coordinates are world units, y pointing up.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Shape {
+    /// A straight segment of a given stroke width.
+    Line {
+        /// Start point.
+        from: [f64; 2],
+        /// End point.
+        to: [f64; 2],
+        /// Stroke width in world units.
+        width: f64,
+        /// Colour.
+        color: Color,
+    },
+    /// A filled disc.
+    Circle {
+        /// Centre.
+        center: [f64; 2],
+        /// Radius.
+        radius: f64,
+        /// Colour.
+        color: Color,
+    },
+    /// A filled capsule (a segment swept by a disc), as MuJoCo's capsule geoms seen from the side.
+    Capsule {
+        /// One end of the axis.
+        from: [f64; 2],
+        /// The other end of the axis.
+        to: [f64; 2],
+        /// Radius.
+        radius: f64,
+        /// Colour.
+        color: Color,
+    },
+    /// A filled polygon.
+    Polygon {
+        /// Vertices in order.
+        points: Vec<[f64; 2]>,
+        /// Colour.
+        color: Color,
+    },
+    /// An open polyline (e.g. a terrain profile).
+    Polyline {
+        /// Vertices in order.
+        points: Vec<[f64; 2]>,
+        /// Stroke width in world units.
+        width: f64,
+        /// Colour.
+        color: Color,
+    },
+}
+
+/// A picture of one state: a view box and shapes drawn in order (later on top).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Frame {
+    /// `[x_min, y_min, x_max, y_max]` of the region to show.
+    pub view: [f64; 4],
+    /// Shapes, back to front.
+    pub shapes: Vec<Shape>,
+}
+
+impl Frame {
+    /// An axis-aligned filled rectangle as a polygon.
+    pub fn rect(x0: f64, y0: f64, x1: f64, y1: f64, color: Color) -> Shape {
+        Shape::Polygon { points: vec![[x0, y0], [x1, y0], [x1, y1], [x0, y1]], color }
+    }
+}
+
+impl Serialize for Color {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let [r, g, b] = self.0;
+        s.serialize_str(&format!("#{r:02x}{g:02x}{b:02x}"))
+    }
+}
+
+impl<'de> Deserialize<'de> for Color {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        let hex = s.strip_prefix('#').filter(|h| h.len() == 6);
+        let parse = |h: &str| -> Option<Color> {
+            let v = u32::from_str_radix(h, 16).ok()?;
+            Some(Color([(v >> 16) as u8, (v >> 8) as u8, v as u8]))
+        };
+        hex.and_then(parse)
+            .ok_or_else(|| serde::de::Error::custom(format!("colour {s:?} is not #rrggbb")))
+    }
+}

@@ -1,0 +1,191 @@
+//! Built-in environments, pure Rust, behind one [`Env`] trait.
+//!
+//! Each is a port of a reference implementation and is checked step by step against traces
+//! that `scripts/golden_traces.py` records from that reference (`tests/envs_golden.rs`):
+//! - `pendulum`: Gymnasium `Pendulum-v1`, exact (float32 observations, float64 state).
+//! - `mountain-car`: Gymnasium `MountainCarContinuous-v0`, exact, including NumPy's mixed
+//!   float32/float64 arithmetic.
+//! - `point-maze-{umaze,medium,large}[-dense]`: D4RL's maze2d point mass, exact in free space
+//!   (MuJoCo's Euler step with implicit damping in closed form) and with a deterministic wall
+//!   rule of its own where MuJoCo's soft contacts are solver-dependent.
+//!
+//! Actions are float32 values, as in Gymnasium's `Box(dtype=float32)` action spaces: `step`
+//! rounds each component to f32 before using it.
+
+mod frame;
+mod mountain_car;
+pub mod np_random;
+mod pendulum;
+mod point_maze;
+
+pub use frame::{Color, Frame, Shape};
+pub use mountain_car::MountainCar;
+pub use pendulum::Pendulum;
+pub use point_maze::{MazeLayout, PointMaze, RewardKind};
+
+use serde::Serialize;
+
+/// Errors of the environment layer.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// No built-in environment has this name.
+    #[error("unknown environment {name:?}; built-in environments: {known}")]
+    UnknownEnv {
+        /// The name asked for.
+        name: String,
+        /// Comma-separated list of valid names.
+        known: String,
+    },
+    /// A state vector of the wrong length or with non-finite values.
+    #[error("environment {env}: {problem}")]
+    BadState {
+        /// Environment name.
+        env: String,
+        /// What is wrong with the state.
+        problem: String,
+    },
+    /// An action vector of the wrong length or with non-finite values.
+    #[error("environment {env}: action {index}: {problem}")]
+    BadAction {
+        /// Environment name.
+        env: String,
+        /// Index of the action in the sequence (0-based).
+        index: usize,
+        /// What is wrong with it.
+        problem: String,
+    },
+}
+
+/// Result type of the environment layer.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// A box-shaped space `[low, high]` per dimension.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct BoxSpace {
+    /// Lower bounds, one per dimension.
+    pub low: Vec<f64>,
+    /// Upper bounds, one per dimension.
+    pub high: Vec<f64>,
+}
+
+impl BoxSpace {
+    /// Number of dimensions.
+    pub fn dim(&self) -> usize {
+        self.low.len()
+    }
+}
+
+/// Static description of an environment.
+#[derive(Debug, Clone, Serialize)]
+pub struct EnvSpec {
+    /// preflab's name (`pendulum`, `point-maze-umaze`, ...).
+    pub name: String,
+    /// The reference implementation this env ports.
+    pub reference: String,
+    /// Observation space.
+    pub observation_space: BoxSpace,
+    /// Action space.
+    pub action_space: BoxSpace,
+    /// Steps after which an episode is truncated (Gymnasium's `max_episode_steps`).
+    pub max_episode_steps: usize,
+    /// Names of the internal state components accepted by [`Env::reset_to`].
+    pub state_names: Vec<String>,
+}
+
+/// The outcome of one step.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Step {
+    /// Observation after the step.
+    pub obs: Vec<f64>,
+    /// Reward of the step.
+    pub reward: f64,
+    /// The episode ended by the environment's own rule (goal reached).
+    pub terminated: bool,
+    /// The episode ended by the step limit.
+    pub truncated: bool,
+}
+
+/// A simulated environment with a Gymnasium-like interface.
+pub trait Env: Send {
+    /// Name, spaces, limits.
+    fn spec(&self) -> &EnvSpec;
+    /// Resets to a random initial state drawn from `seed`; returns the observation.
+    fn reset(&mut self, seed: u64) -> Vec<f64>;
+    /// Resets to a given internal state (see [`EnvSpec::state_names`]); returns the observation.
+    fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>>;
+    /// The current internal state.
+    fn state(&self) -> Vec<f64>;
+    /// Advances one step. `action` must have the action space's dimension.
+    fn step(&mut self, action: &[f64]) -> Step;
+    /// A drawable picture of the current state, for the browser.
+    fn frame(&self) -> Frame;
+    /// MuJoCo-style `(qpos, qvel)` of the current state: positions and velocities (pendulum:
+    /// θ and θ̇; mountain car: position and velocity), stored as `infos/qpos`/`infos/qvel`.
+    fn qpos_qvel(&self) -> (Vec<f64>, Vec<f64>);
+}
+
+/// Names of all built-in environments, in display order.
+pub const ENV_NAMES: [&str; 8] = [
+    "pendulum",
+    "mountain-car",
+    "point-maze-umaze",
+    "point-maze-medium",
+    "point-maze-large",
+    "point-maze-umaze-dense",
+    "point-maze-medium-dense",
+    "point-maze-large-dense",
+];
+
+/// Builds a built-in environment by name.
+pub fn make(name: &str) -> Result<Box<dyn Env>> {
+    let maze = |layout, reward| Box::new(PointMaze::new(layout, reward)) as Box<dyn Env>;
+    Ok(match name {
+        "pendulum" => Box::new(Pendulum::new()),
+        "mountain-car" => Box::new(MountainCar::new()),
+        "point-maze-umaze" => maze(MazeLayout::UMaze, RewardKind::Sparse),
+        "point-maze-medium" => maze(MazeLayout::Medium, RewardKind::Sparse),
+        "point-maze-large" => maze(MazeLayout::Large, RewardKind::Sparse),
+        "point-maze-umaze-dense" => maze(MazeLayout::UMaze, RewardKind::Dense),
+        "point-maze-medium-dense" => maze(MazeLayout::Medium, RewardKind::Dense),
+        "point-maze-large-dense" => maze(MazeLayout::Large, RewardKind::Dense),
+        _ => {
+            return Err(Error::UnknownEnv {
+                name: name.to_string(),
+                known: ENV_NAMES.join(", "),
+            });
+        }
+    })
+}
+
+/// Checks a state vector's length and finiteness.
+pub(crate) fn check_state(spec: &EnvSpec, state: &[f64]) -> Result<()> {
+    let want = spec.state_names.len();
+    let bad = |problem: String| Error::BadState { env: spec.name.clone(), problem };
+    if state.len() != want {
+        return Err(bad(format!(
+            "state has {} values, expected {want} ({})",
+            state.len(),
+            spec.state_names.join(",")
+        )));
+    }
+    if let Some(i) = state.iter().position(|v| !v.is_finite()) {
+        return Err(bad(format!("state value {} ({}) is not finite", i, spec.state_names[i])));
+    }
+    Ok(())
+}
+
+/// Checks an action's length and finiteness; `index` is its place in a sequence.
+pub fn check_action(spec: &EnvSpec, index: usize, action: &[f64]) -> Result<()> {
+    let bad = |problem: String| Error::BadAction { env: spec.name.clone(), index, problem };
+    if action.len() != spec.action_space.dim() {
+        return Err(bad(format!(
+            "has {} values, expected {}",
+            action.len(),
+            spec.action_space.dim()
+        )));
+    }
+    if action.iter().any(|v| !v.is_finite()) {
+        return Err(bad("holds a non-finite value".into()));
+    }
+    Ok(())
+}
