@@ -58,27 +58,38 @@ pub struct Skill {
     pub noise: f64,
     /// Mazes: probability that a new waypoint target is the true goal (else a random cell).
     pub goal_prob: f64,
+    /// Scale of the controller's action (a weaker push than the expert's when below 1).
+    pub gain: f64,
 }
 
 impl Skill {
     /// Uniform random actions.
-    pub const RANDOM: Skill = Skill { epsilon: 1.0, noise: 0.0, goal_prob: 0.0 };
+    pub const RANDOM: Skill = Skill { epsilon: 1.0, noise: 0.0, goal_prob: 0.0, gain: 1.0 };
     /// The controller with a little noise (D4RL's experts are stochastic policies too).
-    pub const EXPERT: Skill = Skill { epsilon: 0.0, noise: 0.1, goal_prob: 1.0 };
+    pub const EXPERT: Skill = Skill { epsilon: 0.0, noise: 0.1, goal_prob: 1.0, gain: 1.0 };
 
-    /// The `medium` skill of an environment, tuned so its normalized score lands in 30-50.
+    /// The `medium` skill of an environment, tuned so its normalized score lands in 30-50
+    /// (measured over 100 episodes: pendulum 41, mountain-car 37, mazes 30-48; the test
+    /// `medium_scores_between_30_and_50` keeps them there). Mountain car needs a weak push
+    /// (gain 0.12): ε-random actions barely slow the pumping controller, while a weak one
+    /// fails to reach the flag in about half the episodes.
     pub fn medium(env: &str) -> Skill {
         match env {
-            "pendulum" => Skill { epsilon: 0.5, noise: 0.5, goal_prob: 1.0 },
-            "mountain-car" => Skill { epsilon: 0.6, noise: 0.5, goal_prob: 1.0 },
-            _ => Skill { epsilon: 0.1, noise: 0.3, goal_prob: 0.35 },
+            "pendulum" => Skill { epsilon: 0.7, noise: 0.5, goal_prob: 1.0, gain: 1.0 },
+            "mountain-car" => Skill { epsilon: 0.3, noise: 0.5, goal_prob: 1.0, gain: 0.12 },
+            _ => Skill { epsilon: 0.1, noise: 0.3, goal_prob: 0.2, gain: 1.0 },
         }
     }
 
     /// Linear interpolation from `a` (t = 0) to `b` (t = 1).
     pub fn lerp(a: Skill, b: Skill, t: f64) -> Skill {
         let l = |x: f64, y: f64| x + (y - x) * t;
-        Skill { epsilon: l(a.epsilon, b.epsilon), noise: l(a.noise, b.noise), goal_prob: l(a.goal_prob, b.goal_prob) }
+        Skill {
+            epsilon: l(a.epsilon, b.epsilon),
+            noise: l(a.noise, b.noise),
+            goal_prob: l(a.goal_prob, b.goal_prob),
+            gain: l(a.gain, b.gain),
+        }
     }
 }
 
@@ -255,6 +266,7 @@ impl Collector {
         let mut n = 0;
         loop {
             let mut a = self.controller.act(&obs, &mut self.rng, skill.goal_prob);
+            a.iter_mut().for_each(|v| *v *= skill.gain);
             let random = self.rng.random::<f64>() < skill.epsilon;
             for (i, ai) in a.iter_mut().enumerate() {
                 let (lo, hi) = (spec.action_space.low[i], spec.action_space.high[i]);

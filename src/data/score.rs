@@ -24,14 +24,14 @@ impl ScoreRef {
 
 /// Measured references of the built-in environments, by env name.
 pub const BUILTIN_REFS: [(&str, ScoreRef); 8] = [
-    ("pendulum", ScoreRef { random: -1224.43, expert: -146.45 }),
-    ("mountain-car", ScoreRef { random: -33.25, expert: 93.27 }),
-    ("point-maze-umaze", ScoreRef { random: 17.50, expert: 247.68 }),
-    ("point-maze-medium", ScoreRef { random: 6.33, expert: 431.99 }),
-    ("point-maze-large", ScoreRef { random: 2.08, expert: 437.90 }),
-    ("point-maze-umaze-dense", ScoreRef { random: 58.53, expert: 256.48 }),
-    ("point-maze-medium-dense", ScoreRef { random: 49.15, expert: 449.46 }),
-    ("point-maze-large-dense", ScoreRef { random: 36.60, expert: 474.78 }),
+    ("pendulum", ScoreRef { random: -1306.49, expert: -163.72 }),
+    ("mountain-car", ScoreRef { random: -33.38, expert: 90.17 }),
+    ("point-maze-umaze", ScoreRef { random: 28.98, expert: 235.21 }),
+    ("point-maze-medium", ScoreRef { random: 14.91, expert: 486.20 }),
+    ("point-maze-large", ScoreRef { random: 11.23, expert: 625.19 }),
+    ("point-maze-umaze-dense", ScoreRef { random: 76.12, expert: 243.78 }),
+    ("point-maze-medium-dense", ScoreRef { random: 40.01, expert: 494.88 }),
+    ("point-maze-large-dense", ScoreRef { random: 43.10, expert: 638.04 }),
 ];
 
 /// D4RL's references (REF_MIN_SCORE, REF_MAX_SCORE), by task prefix.
