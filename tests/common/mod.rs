@@ -126,3 +126,43 @@ pub fn run_script(script: &str, args: &[&str]) -> String {
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
+
+/// Checks a dataset loaded by preflab against one entry of `make_fixtures.py`'s manifest.
+pub fn check_against_manifest(dir: &Path, entry: &serde_json::Value) {
+    let path = dir.join(entry["path"].as_str().unwrap());
+    let ds = preflab::data::load(&path).unwrap_or_else(|e| panic!("{e}"));
+    let info = ds.info();
+    let want = |k: &str| entry[k].as_u64().unwrap_or_else(|| panic!("manifest lacks {k}")) as usize;
+    let name = path.display().to_string();
+    assert_eq!(info.transitions, want("transitions"), "{name}: transitions");
+    assert_eq!(info.episodes, want("episodes"), "{name}: episodes");
+    assert_eq!(info.qlearning_rows, want("qlearning_rows"), "{name}: qlearning rows");
+    assert_eq!(info.obs_dim, want("obs_dim"), "{name}: obs_dim");
+    assert_eq!(info.act_dim, want("act_dim"), "{name}: act_dim");
+    for k in ["return_min", "return_mean", "return_max"] {
+        let got = match k {
+            "return_min" => info.return_min,
+            "return_mean" => info.return_mean,
+            _ => info.return_max,
+        }
+        .unwrap();
+        let w = entry[k].as_f64().unwrap();
+        assert!((got - w).abs() <= 1e-4 * w.abs().max(1.0), "{name}: {k} {got} vs {w}");
+    }
+    if let Some(t) = entry.get("terminal_episodes") {
+        assert_eq!(info.terminal_episodes as u64, t.as_u64().unwrap(), "{name}: terminal episodes");
+        assert_eq!(info.timeout_episodes as u64, entry["timeout_episodes"].as_u64().unwrap());
+    }
+    if let Some(f) = entry.get("float64") {
+        assert_eq!(info.float64, f.as_bool().unwrap(), "{name}: float64");
+        assert!(info.has_qpos, "{name}: infos/qpos and infos/qvel");
+    }
+    if let Some(first) = entry.get("first_obs") {
+        for (g, w) in ds.observations.row(0).iter().zip(first.as_array().unwrap()) {
+            assert!((f64::from(*g) - w.as_f64().unwrap()).abs() < 1e-6, "{name}: first observation");
+        }
+        let sum: f64 = ds.observations.data.iter().map(|v| f64::from(*v)).sum();
+        let w = entry["obs_sum"].as_f64().unwrap();
+        assert!((sum - w).abs() < 1e-3, "{name}: observation sum {sum} vs {w}");
+    }
+}

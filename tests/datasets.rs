@@ -1,0 +1,169 @@
+//! Dataset formats against real peers (committed files written by h5py and minari, see
+//! `scripts/make_fixtures.py`), D4RL write/read round trips, and bad input.
+
+mod common;
+
+use hdf5_pure::FileBuilder;
+use preflab::data::generate::{self, GenerateConfig, PolicyKind};
+use preflab::data::{self, MetaValue, d4rl};
+use std::path::{Path, PathBuf};
+
+fn manifest() -> (PathBuf, serde_json::Value) {
+    let dir = common::fixtures().join("datasets");
+    let text = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+    (dir, serde_json::from_str(&text).unwrap())
+}
+
+#[test]
+fn h5py_written_d4rl_float32_file_loads_with_the_right_counts() {
+    let (dir, m) = manifest();
+    common::check_against_manifest(&dir, &m["d4rl_f32"]);
+    let ds = data::load(&dir.join("d4rl_f32.hdf5")).unwrap();
+    assert_eq!(ds.metadata.get("algorithm"), Some(&MetaValue::Text("SAC".into())));
+    assert_eq!(ds.metadata.get("iteration"), Some(&MetaValue::Int(1_000_000)));
+    assert_eq!(ds.qpos.as_ref().unwrap().cols, 6);
+}
+
+#[test]
+fn h5py_written_d4rl_float64_file_with_2d_rewards_loads() {
+    let (dir, m) = manifest();
+    common::check_against_manifest(&dir, &m["d4rl_f64"]);
+    let a = data::load(&dir.join("d4rl_f32.hdf5")).unwrap();
+    let b = data::load(&dir.join("d4rl_f64.hdf5")).unwrap();
+    assert_eq!(a.rewards, b.rewards, "same data in both precisions");
+}
+
+#[test]
+fn minari_written_dataset_loads_with_the_right_counts() {
+    let (dir, m) = manifest();
+    common::check_against_manifest(&dir, &m["minari"]);
+    let ds = data::load(&dir.join("minari/test/pendulum/random-v0")).unwrap();
+    assert!(matches!(&ds.source, data::SourceFormat::Minari { dataset_id: Some(id) } if id == "test/pendulum/random-v0"));
+    // next_observations[t] is observations[t+1] inside an episode.
+    let nx = ds.next_observations.as_ref().unwrap();
+    assert_eq!(nx.row(0), ds.observations.row(1));
+}
+
+#[test]
+fn d4rl_write_then_read_is_lossless_in_both_precisions() {
+    let cfg = GenerateConfig { env: "point-maze-umaze".into(), policy: PolicyKind::Medium, steps: 1500, seed: 3 };
+    let ds = generate::generate(&cfg, &mut |_| {}).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    for (name, p) in [("f32.hdf5", d4rl::Precision::F32), ("f64.hdf5", d4rl::Precision::F64)] {
+        let path = dir.path().join(name);
+        d4rl::write(&ds, &path, p).unwrap();
+        let back = d4rl::read(&path).unwrap();
+        assert_eq!(back.observations, ds.observations);
+        assert_eq!(back.next_observations, ds.next_observations);
+        assert_eq!(back.actions, ds.actions);
+        assert_eq!(back.rewards, ds.rewards);
+        assert_eq!(back.terminals, ds.terminals);
+        assert_eq!(back.timeouts, ds.timeouts);
+        assert_eq!(back.qpos, ds.qpos);
+        assert_eq!(back.qvel, ds.qvel);
+        assert_eq!(back.infos, ds.infos);
+        assert_eq!(back.metadata, ds.metadata);
+        assert_eq!(back.info().float64, p == d4rl::Precision::F64);
+    }
+}
+
+// ---- bad input: one clear error naming the file, the key and the problem; never a panic ----
+
+fn err_of(path: &Path) -> String {
+    match data::load(path) {
+        Ok(_) => panic!("{} loaded but should not have", path.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+/// A D4RL-like file built with hdf5-pure, with one thing changed by `tweak`.
+fn write_variant(path: &Path, tweak: &str) {
+    let n = 10usize;
+    let mut obs: Vec<f32> = (0..n * 3).map(|i| i as f32).collect();
+    if tweak == "nan" {
+        obs[3 * 7 + 1] = f32::NAN;
+    }
+    let mut b = FileBuilder::new();
+    if tweak == "obs-1d" {
+        b.create_dataset("observations").with_f32_data(&obs[..n]).with_shape(&[n as u64]);
+    } else {
+        b.create_dataset("observations").with_f32_data(&obs).with_shape(&[n as u64, 3]);
+    }
+    let act_rows = if tweak == "short-actions" { n - 2 } else { n };
+    if tweak != "no-actions" {
+        b.create_dataset("actions").with_f32_data(&vec![0.5; act_rows * 2]).with_shape(&[act_rows as u64, 2]);
+    }
+    let rshape: Vec<u64> = if tweak == "rewards-2col" { vec![n as u64 / 2, 2] } else { vec![n as u64] };
+    b.create_dataset("rewards").with_f32_data(&vec![1.0; n]).with_shape(&rshape);
+    b.create_dataset("terminals").with_f32_data(&vec![0.0; n]).with_shape(&[n as u64]);
+    b.create_dataset("timeouts").with_f32_data(&vec![0.0; n]).with_shape(&[n as u64]);
+    b.write(path).unwrap();
+}
+
+#[test]
+fn well_formed_variant_loads() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("ok.hdf5");
+    write_variant(&p, "none");
+    assert_eq!(data::load(&p).unwrap().len(), 10);
+}
+
+#[test]
+fn nan_holding_file_is_refused_with_key_and_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("nan.hdf5");
+    write_variant(&p, "nan");
+    let e = err_of(&p);
+    assert!(e.contains("nan.hdf5") && e.contains("\"observations\"") && e.contains("row 7") && e.contains("NaN"), "{e}");
+}
+
+#[test]
+fn wrong_shaped_files_are_refused_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    for (tweak, key, words) in [
+        ("obs-1d", "observations", "expected shape (N, dim), got (10,)"),
+        ("short-actions", "actions", "has 8 rows, observations has 10"),
+        ("rewards-2col", "rewards", "expected shape (10,) or (10, 1), got (5, 2)"),
+        ("no-actions", "actions", "missing key"),
+    ] {
+        let p = dir.path().join(format!("{tweak}.hdf5"));
+        write_variant(&p, tweak);
+        let e = err_of(&p);
+        assert!(e.contains(&format!("{tweak}.hdf5")) && e.contains(key) && e.contains(words), "{tweak}: {e}");
+    }
+}
+
+#[test]
+fn truncated_file_is_refused() {
+    let (dir, _) = manifest();
+    let bytes = std::fs::read(dir.join("d4rl_f32.hdf5")).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    for frac in [0.5, 0.9, 0.1] {
+        let p = tmp.path().join(format!("cut{frac}.hdf5"));
+        std::fs::write(&p, &bytes[..(bytes.len() as f64 * frac) as usize]).unwrap();
+        let e = err_of(&p);
+        assert!(e.contains(&format!("cut{frac}.hdf5")), "{e}");
+    }
+    // Cut inside the superblock: not even the signature survives intact.
+    let p = tmp.path().join("cut4.hdf5");
+    std::fs::write(&p, &bytes[..4]).unwrap();
+    assert!(err_of(&p).contains("cut4.hdf5"));
+}
+
+#[test]
+fn non_hdf5_file_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("notes.hdf5");
+    std::fs::write(&p, "this is a text file, not HDF5\n").unwrap();
+    let e = err_of(&p);
+    assert!(e.contains("notes.hdf5") && e.contains("not an HDF5 file"), "{e}");
+    let e = err_of(&tmp.path().join("absent.hdf5"));
+    assert!(e.contains("absent.hdf5") && e.contains("No such file"), "{e}");
+}
+
+#[test]
+fn minari_directory_without_data_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let e = err_of(tmp.path());
+    assert!(e.contains("main_data.hdf5"), "{e}");
+}
