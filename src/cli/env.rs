@@ -113,9 +113,6 @@ fn rollout(name: &str, state: Option<Vec<f64>>, seed: Option<u64>, actions: &Pat
     let mut env = envs::make(name)?;
     let spec = env.spec().clone();
     let actions = read_actions(actions, spec.action_space.dim())?;
-    for (i, a) in actions.iter().enumerate() {
-        envs::check_action(&spec, i, a)?;
-    }
     match (state, seed) {
         (Some(s), _) => {
             env.reset_to(&s)?;
@@ -124,6 +121,9 @@ fn rollout(name: &str, state: Option<Vec<f64>>, seed: Option<u64>, actions: &Pat
             env.reset(seed);
         }
         (None, None) => bail!("give the start as --state {} or --seed S", spec.state_names.join(",")),
+    }
+    for (i, a) in actions.iter().enumerate() {
+        envs::check_action(&spec, i, a)?;
     }
     for (i, a) in actions.iter().enumerate() {
         let step = env.step(a);
