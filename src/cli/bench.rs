@@ -1,17 +1,260 @@
-//! `preflab bench`: speed against the Python reference, measured in the same run, printed as a
-//! ratio (issue 2: environment steps per second vs Gymnasium; dataset generation and load
-//! time for 1M transitions, D4RL file load vs h5py).
+//! `preflab bench`: speed against the Python reference, measured in the same run and printed
+//! as a ratio (issue 2: environment steps per second vs Gymnasium; dataset generation and load
+//! time for 1M transitions, and D4RL file load vs h5py).
+//!
+//! The references run `scripts/bench_ref.py` with `--python` (default `python3`), which needs
+//! gymnasium, gymnasium-robotics and h5py.
 
-use clap::Subcommand;
+use super::print_json;
+use crate::data::generate::{self, GenerateConfig, PolicyKind};
+use crate::data::{self, d4rl};
+use crate::envs::{self, ENV_NAMES};
+use anyhow::{Context, bail};
+use clap::{Args, Subcommand};
+use rand::{Rng, SeedableRng};
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
 
 /// `preflab bench ...`
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// Steps per second of each built-in environment vs its Gymnasium implementation.
-    Envs,
+    Envs {
+        /// Steps per environment in Rust.
+        #[arg(long, default_value_t = 1_000_000)]
+        steps: usize,
+        /// Steps per environment in Python.
+        #[arg(long, default_value_t = 20_000)]
+        python_steps: usize,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Generate, write and load a dataset of N transitions; load time vs h5py on the same file.
+    Dataset {
+        /// Environment to generate from.
+        #[arg(long, default_value = "point-maze-large")]
+        env: String,
+        /// Transitions.
+        #[arg(long, default_value_t = 1_000_000)]
+        steps: usize,
+        /// Repetitions of each load (best is reported).
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// Also time a file shaped like D4RL's hopper-medium-v2 (obs 11, act 3, qpos/qvel 6,
+        /// 1000-step episodes; smooth random-walk values so gzip compresses as on real data).
+        #[arg(long)]
+        hopper_shaped: bool,
+        #[command(flatten)]
+        common: Common,
+    },
+}
+
+/// Options every benchmark takes.
+#[derive(Debug, Args)]
+pub struct Common {
+    /// Python interpreter for the reference measurements.
+    #[arg(long, env = "PREFLAB_PYTHON", default_value = "python3")]
+    python: String,
+    /// Folder holding `bench_ref.py`.
+    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts"))]
+    scripts: PathBuf,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Runs a `bench` subcommand.
-pub fn run(_cmd: BenchCommand) -> anyhow::Result<()> {
-    anyhow::bail!("not yet")
+pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
+        BenchCommand::Dataset { env, steps, repeat, hopper_shaped, common } => {
+            bench_dataset(&env, steps, repeat, &common)?;
+            if hopper_shaped {
+                bench_hopper_shaped(steps, repeat, &common)?;
+            }
+            Ok(())
+        }
+    }
 }
+
+fn python_ref(common: &Common, args: &[&str]) -> anyhow::Result<serde_json::Value> {
+    let script = common.scripts.join("bench_ref.py");
+    let out = Command::new(&common.python)
+        .arg(&script)
+        .args(args)
+        .output()
+        .with_context(|| format!("running {} {}", common.python, script.display()))?;
+    if !out.status.success() {
+        bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+    }
+    serde_json::from_slice(&out.stdout).with_context(|| format!("{} printed no JSON", script.display()))
+}
+
+/// Rust steps/s of one env: random actions drawn beforehand, reset at episode end.
+fn rust_steps_per_s(name: &str, steps: usize) -> anyhow::Result<f64> {
+    let mut env = envs::make(name)?;
+    let spec = env.spec().clone();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let actions: Vec<Vec<f64>> = (0..1000)
+        .map(|_| (0..spec.action_space.dim()).map(|i| rng.random_range(spec.action_space.low[i]..=spec.action_space.high[i])).collect())
+        .collect();
+    env.reset(0);
+    let mut episodes = 0u64;
+    let t0 = Instant::now();
+    for t in 0..steps {
+        let s = env.step(&actions[t % 1000]);
+        if s.terminated || s.truncated {
+            episodes += 1;
+            env.reset(episodes);
+        }
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    std::hint::black_box(episodes);
+    Ok(steps as f64 / dt)
+}
+
+fn bench_envs(steps: usize, python_steps: usize, common: &Common) -> anyhow::Result<()> {
+    let py = python_ref(common, &["envs", "--steps", &python_steps.to_string()])?;
+    let mut rows = Vec::new();
+    for name in ENV_NAMES {
+        let rust = rust_steps_per_s(name, steps)?;
+        let gym = py[name]["steps_per_s"].as_f64().with_context(|| format!("no reference for {name}"))?;
+        rows.push(serde_json::json!({
+            "env": name, "reference": py[name]["gym_id"], "rust_steps_per_s": rust,
+            "python_steps_per_s": gym, "speedup": rust / gym,
+        }));
+    }
+    if common.json {
+        return print_json(&rows);
+    }
+    println!("{:<26} {:<26} {:>14} {:>14} {:>9}", "env", "Gymnasium", "preflab st/s", "python st/s", "ratio");
+    for r in &rows {
+        println!(
+            "{:<26} {:<26} {:>14.0} {:>14.0} {:>8.0}x",
+            r["env"].as_str().unwrap_or(""),
+            r["reference"].as_str().unwrap_or(""),
+            r["rust_steps_per_s"].as_f64().unwrap_or(0.0),
+            r["python_steps_per_s"].as_f64().unwrap_or(0.0),
+            r["speedup"].as_f64().unwrap_or(0.0)
+        );
+    }
+    Ok(())
+}
+
+fn best_of<T>(repeat: usize, mut f: impl FnMut() -> anyhow::Result<T>) -> anyhow::Result<(f64, T)> {
+    let mut best = f64::INFINITY;
+    let mut last = None;
+    for _ in 0..repeat.max(1) {
+        let t0 = Instant::now();
+        let v = f()?;
+        best = best.min(t0.elapsed().as_secs_f64());
+        last = Some(v);
+    }
+    Ok((best, last.expect("repeat is at least 1")))
+}
+
+fn bench_dataset(env: &str, steps: usize, repeat: usize, common: &Common) -> anyhow::Result<()> {
+    let dir = tempfile_dir()?;
+    let path = dir.join(format!("bench-{env}-{steps}.hdf5"));
+    let cfg = GenerateConfig { env: env.into(), policy: PolicyKind::MediumReplay, steps, seed: 0 };
+    let t0 = Instant::now();
+    let ds = generate::generate(&cfg, &mut |_| {})?;
+    let generate_s = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    d4rl::write(&ds, &path, d4rl::Precision::F32)?;
+    let write_s = t1.elapsed().as_secs_f64();
+    drop(ds);
+    let bytes = std::fs::metadata(&path)?.len();
+    let (load_s, loaded) = best_of(repeat, || Ok(data::load(&path)?))?;
+    let py = python_ref(common, &["h5py", path.to_str().context("temp path is UTF-8")?, "--repeat", &repeat.to_string()])?;
+    let h5py_s = py["load_s"].as_f64().context("h5py reference printed no load_s")?;
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = serde_json::json!({
+        "env": env, "transitions": loaded.len(), "file_bytes": bytes,
+        "generate_s": generate_s, "write_s": write_s, "load_s": load_s, "h5py_load_s": h5py_s,
+        "load_ratio_vs_h5py": load_s / h5py_s,
+    });
+    if common.json {
+        return print_json(&out);
+    }
+    println!("{} transitions of {env} ({:.1} MB, gzip)", loaded.len(), bytes as f64 / 1e6);
+    println!("  generate        {generate_s:>8.3} s");
+    println!("  write (D4RL)    {write_s:>8.3} s");
+    println!("  load preflab    {load_s:>8.3} s   (best of {repeat}, validation included)");
+    println!("  load h5py       {h5py_s:>8.3} s   (best of {repeat}, all datasets to numpy)");
+    println!("  ratio           {:>8.2}     (preflab time / h5py time; < 1 is faster)", load_s / h5py_s);
+    Ok(())
+}
+
+/// A dataset of `n` rows with hopper-medium-v2's widths: random walks, 1000-step episodes.
+fn hopper_shaped(n: usize) -> data::Dataset {
+    use data::{Matrix, SourceFormat};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut walk = |cols: usize| {
+        let mut x = vec![0f32; cols];
+        let mut out = Vec::with_capacity(n * cols);
+        for _ in 0..n {
+            for v in x.iter_mut() {
+                *v += rng.random_range(-0.05f32..0.05);
+            }
+            out.extend_from_slice(&x);
+        }
+        Matrix::new(cols, out)
+    };
+    let observations = walk(11);
+    let next_observations = Some(walk(11));
+    let actions = walk(3);
+    let qpos = Some(walk(6));
+    let qvel = Some(walk(6));
+    let rewards = Some(walk(1).data);
+    data::Dataset {
+        observations,
+        actions,
+        next_observations,
+        rewards,
+        terminals: vec![false; n],
+        timeouts: (0..n).map(|i| i % 1000 == 999).collect(),
+        qpos,
+        qvel,
+        infos: Default::default(),
+        metadata: Default::default(),
+        source: SourceFormat::Memory,
+    }
+}
+
+fn bench_hopper_shaped(steps: usize, repeat: usize, common: &Common) -> anyhow::Result<()> {
+    let dir = tempfile_dir()?;
+    let path = dir.join("hopper-shaped.hdf5");
+    let ds = hopper_shaped(steps);
+    let t1 = Instant::now();
+    d4rl::write(&ds, &path, d4rl::Precision::F32)?;
+    let write_s = t1.elapsed().as_secs_f64();
+    drop(ds);
+    let bytes = std::fs::metadata(&path)?.len();
+    let (load_s, loaded) = best_of(repeat, || Ok(data::load(&path)?))?;
+    let py = python_ref(common, &["h5py", path.to_str().context("temp path is UTF-8")?, "--repeat", &repeat.to_string()])?;
+    let h5py_s = py["load_s"].as_f64().context("h5py reference printed no load_s")?;
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = serde_json::json!({
+        "layout": "hopper-medium-v2 shaped", "transitions": loaded.len(), "file_bytes": bytes,
+        "write_s": write_s, "load_s": load_s, "h5py_load_s": h5py_s, "load_ratio_vs_h5py": load_s / h5py_s,
+    });
+    if common.json {
+        return print_json(&out);
+    }
+    println!("{} transitions shaped like hopper-medium-v2 ({:.1} MB, gzip)", loaded.len(), bytes as f64 / 1e6);
+    println!("  write (D4RL)    {write_s:>8.3} s");
+    println!("  load preflab    {load_s:>8.3} s   (best of {repeat})");
+    println!("  load h5py       {h5py_s:>8.3} s   (best of {repeat})");
+    println!("  ratio           {:>8.2}     (preflab time / h5py time; < 1 is faster)", load_s / h5py_s);
+    Ok(())
+}
+
+/// A fresh folder under the system temp dir, removed by the caller.
+fn tempfile_dir() -> anyhow::Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!("preflab-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(dir)
+}
+
