@@ -44,7 +44,11 @@ pub fn read(path: &Path) -> Result<Dataset> {
         Some(c) => {
             let m = read_matrix(&c, path, n)?;
             if m.cols != obs_dim {
-                return Err(bad(&c, path, format!("has {} columns, observations has {obs_dim}", m.cols)));
+                return Err(bad(
+                    &c,
+                    path,
+                    format!("has {} columns, observations has {obs_dim}", m.cols),
+                ));
             }
             Some(m)
         }
@@ -72,20 +76,32 @@ pub fn read(path: &Path) -> Result<Dataset> {
 }
 
 fn bad(c: &Column, path: &Path, problem: String) -> Error {
-    Error::BadKey { path: path.into(), key: c.key.clone(), problem }
+    Error::BadKey {
+        path: path.into(),
+        key: c.key.clone(),
+        problem,
+    }
 }
 
 fn matrix_shape(c: &Column, path: &Path) -> Result<(usize, usize)> {
     match c.shape.as_slice() {
         [n, d] if *d > 0 => Ok((*n as usize, *d as usize)),
-        s => Err(bad(c, path, format!("expected shape (N, dim), got {}", fmt_shape(s)))),
+        s => Err(bad(
+            c,
+            path,
+            format!("expected shape (N, dim), got {}", fmt_shape(s)),
+        )),
     }
 }
 
 fn read_matrix(c: &Column, path: &Path, n: usize) -> Result<Matrix> {
     let (rows, cols) = matrix_shape(c, path)?;
     if rows != n {
-        return Err(bad(c, path, format!("has {rows} rows, observations has {n}")));
+        return Err(bad(
+            c,
+            path,
+            format!("has {rows} rows, observations has {n}"),
+        ));
     }
     Ok(Matrix::new(cols, c.read_f32(path)?))
 }
@@ -97,7 +113,14 @@ fn read_rewards(c: &Column, path: &Path, n: usize) -> Result<Vec<f32>> {
         _ => false,
     };
     if !ok {
-        return Err(bad(c, path, format!("expected shape ({n},) or ({n}, 1), got {}", fmt_shape(&c.shape))));
+        return Err(bad(
+            c,
+            path,
+            format!(
+                "expected shape ({n},) or ({n}, 1), got {}",
+                fmt_shape(&c.shape)
+            ),
+        ));
     }
     c.read_f32(path)
 }
@@ -108,7 +131,11 @@ fn read_flags(c: &Column, path: &Path, n: usize) -> Result<Vec<bool>> {
         _ => false,
     };
     if !ok {
-        return Err(bad(c, path, format!("expected shape ({n},), got {}", fmt_shape(&c.shape))));
+        return Err(bad(
+            c,
+            path,
+            format!("expected shape ({n},), got {}", fmt_shape(&c.shape)),
+        ));
     }
     c.read_bool(path)
 }
@@ -117,17 +144,25 @@ fn read_flags(c: &Column, path: &Path, n: usize) -> Result<Vec<bool>> {
 fn read_infos(file: &File, path: &Path, n: usize) -> Result<BTreeMap<String, Matrix>> {
     let mut out = BTreeMap::new();
     let names = match file.group("infos") {
-        Ok(g) => g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some("infos"), e))?,
+        Ok(g) => g
+            .datasets()
+            .map_err(|e| hdf5_read::hdf5_err(path, Some("infos"), e))?,
         Err(_) => return Ok(out),
     };
     for name in names {
         let key = format!("infos/{name}");
-        let Some(c) = column(file, path, &key)? else { continue };
+        let Some(c) = column(file, path, &key)? else {
+            continue;
+        };
         let numeric = matches!(c.dtype, DType::F32 | DType::F64 | DType::I32 | DType::I64);
         let per_row = matches!(c.shape.as_slice(), [r] | [r, _] if *r as usize == n);
         if name == "qpos" || name == "qvel" {
             if !per_row {
-                return Err(bad(&c, path, format!("expected ({n}, dim) rows, got {}", fmt_shape(&c.shape))));
+                return Err(bad(
+                    &c,
+                    path,
+                    format!("expected ({n}, dim) rows, got {}", fmt_shape(&c.shape)),
+                ));
             }
         } else if !(numeric && per_row) {
             continue; // other infos (strings, per-episode data) are not needed
@@ -142,23 +177,47 @@ fn read_infos(file: &File, path: &Path, n: usize) -> Result<BTreeMap<String, Mat
 /// subgroups are skipped).
 fn read_metadata(file: &File, path: &Path) -> Result<BTreeMap<String, MetaValue>> {
     let mut out = BTreeMap::new();
-    let Ok(g) = file.group("metadata") else { return Ok(out) };
-    let names = g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some("metadata"), e))?;
+    let Ok(g) = file.group("metadata") else {
+        return Ok(out);
+    };
+    let names = g
+        .datasets()
+        .map_err(|e| hdf5_read::hdf5_err(path, Some("metadata"), e))?;
     for name in names {
         let key = format!("metadata/{name}");
-        let Some(c) = column(file, path, &key)? else { continue };
+        let Some(c) = column(file, path, &key)? else {
+            continue;
+        };
         if !c.shape.is_empty() && c.shape != [1] {
             continue;
         }
         let err = |e| hdf5_read::hdf5_err(path, Some(&key), e);
         let value = match c.dtype {
             DType::String | DType::VariableLengthString => {
-                c.ds.read_string().map_err(err)?.into_iter().next().map(MetaValue::Text)
+                c.ds.read_string()
+                    .map_err(err)?
+                    .into_iter()
+                    .next()
+                    .map(MetaValue::Text)
             }
-            DType::I8 | DType::I16 | DType::I32 | DType::I64 | DType::U8 | DType::U16 | DType::U32 => {
-                c.ds.read_i64().map_err(err)?.first().map(|v| MetaValue::Int(*v))
+            DType::I8
+            | DType::I16
+            | DType::I32
+            | DType::I64
+            | DType::U8
+            | DType::U16
+            | DType::U32 => {
+                c.ds.read_i64()
+                    .map_err(err)?
+                    .first()
+                    .map(|v| MetaValue::Int(*v))
             }
-            DType::F32 | DType::F64 => c.ds.read_f64().map_err(err)?.first().map(|v| MetaValue::Float(*v)),
+            DType::F32 | DType::F64 => {
+                c.ds.read_f64()
+                    .map_err(err)?
+                    .first()
+                    .map(|v| MetaValue::Float(*v))
+            }
             _ => None,
         };
         if let Some(v) = value {
@@ -203,14 +262,24 @@ pub fn write(ds: &Dataset, path: &Path, precision: Precision) -> Result<()> {
         };
         let mut chunks = shape.to_vec();
         chunks[0] = chunk;
-        b.with_shape(shape).with_chunks(&chunks).with_deflate(GZIP_LEVEL);
+        b.with_shape(shape)
+            .with_chunks(&chunks)
+            .with_deflate(GZIP_LEVEL);
     };
     let mat = |m: &Matrix| [n, m.cols as u64];
-    floats(b.create_dataset("observations"), &ds.observations.data, &mat(&ds.observations));
+    floats(
+        b.create_dataset("observations"),
+        &ds.observations.data,
+        &mat(&ds.observations),
+    );
     if let Some(m) = &ds.next_observations {
         floats(b.create_dataset("next_observations"), &m.data, &mat(m));
     }
-    floats(b.create_dataset("actions"), &ds.actions.data, &mat(&ds.actions));
+    floats(
+        b.create_dataset("actions"),
+        &ds.actions.data,
+        &mat(&ds.actions),
+    );
     if let Some(r) = &ds.rewards {
         floats(b.create_dataset("rewards"), r, &[n]);
     }
@@ -242,7 +311,9 @@ pub fn write(ds: &Dataset, path: &Path, precision: Precision) -> Result<()> {
             let d = g.create_dataset(name);
             match v {
                 MetaValue::Text(s) => {
-                    d.with_ascii_strings(&[s.as_str()]).map_err(fmt)?.with_shape(&[]);
+                    d.with_ascii_strings(&[s.as_str()])
+                        .map_err(fmt)?
+                        .with_shape(&[]);
                 }
                 MetaValue::Int(i) => {
                     d.with_i64_data(&[*i]).with_shape(&[]);
@@ -257,5 +328,8 @@ pub fn write(ds: &Dataset, path: &Path, precision: Precision) -> Result<()> {
 
     let tmp = path.with_extension("hdf5.partial");
     b.write(&tmp).map_err(hdf)?;
-    std::fs::rename(&tmp, path).map_err(|source| Error::Io { path: path.into(), source })
+    std::fs::rename(&tmp, path).map_err(|source| Error::Io {
+        path: path.into(),
+        source,
+    })
 }

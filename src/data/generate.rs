@@ -64,9 +64,19 @@ pub struct Skill {
 
 impl Skill {
     /// Uniform random actions.
-    pub const RANDOM: Skill = Skill { epsilon: 1.0, noise: 0.0, goal_prob: 0.0, gain: 1.0 };
+    pub const RANDOM: Skill = Skill {
+        epsilon: 1.0,
+        noise: 0.0,
+        goal_prob: 0.0,
+        gain: 1.0,
+    };
     /// The controller with a little noise (D4RL's experts are stochastic policies too).
-    pub const EXPERT: Skill = Skill { epsilon: 0.0, noise: 0.1, goal_prob: 1.0, gain: 1.0 };
+    pub const EXPERT: Skill = Skill {
+        epsilon: 0.0,
+        noise: 0.1,
+        goal_prob: 1.0,
+        gain: 1.0,
+    };
 
     /// The `medium` skill of an environment, tuned so its normalized score lands in 30-50
     /// (measured over 100 episodes: pendulum 41, mountain-car 37, mazes 30-48; the test
@@ -75,9 +85,24 @@ impl Skill {
     /// fails to reach the flag in about half the episodes.
     pub fn medium(env: &str) -> Skill {
         match env {
-            "pendulum" => Skill { epsilon: 0.7, noise: 0.5, goal_prob: 1.0, gain: 1.0 },
-            "mountain-car" => Skill { epsilon: 0.3, noise: 0.5, goal_prob: 1.0, gain: 0.12 },
-            _ => Skill { epsilon: 0.1, noise: 0.3, goal_prob: 0.2, gain: 1.0 },
+            "pendulum" => Skill {
+                epsilon: 0.7,
+                noise: 0.5,
+                goal_prob: 1.0,
+                gain: 1.0,
+            },
+            "mountain-car" => Skill {
+                epsilon: 0.3,
+                noise: 0.5,
+                goal_prob: 1.0,
+                gain: 0.12,
+            },
+            _ => Skill {
+                epsilon: 0.1,
+                noise: 0.3,
+                goal_prob: 0.2,
+                gain: 1.0,
+            },
         }
     }
 
@@ -110,7 +135,11 @@ pub struct GenerateConfig {
 enum Controller {
     Pendulum,
     MountainCar,
-    Maze { layout: MazeLayout, goal: [f64; 2], target: [f64; 2] },
+    Maze {
+        layout: MazeLayout,
+        goal: [f64; 2],
+        target: [f64; 2],
+    },
 }
 
 impl Controller {
@@ -126,7 +155,11 @@ impl Controller {
                     _ => MazeLayout::Large,
                 };
                 let goal = PointMaze::new(layout, RewardKind::Sparse).target();
-                Controller::Maze { layout, goal, target: goal }
+                Controller::Maze {
+                    layout,
+                    goal,
+                    target: goal,
+                }
             }
             other => {
                 return Err(Error::Invalid {
@@ -139,7 +172,12 @@ impl Controller {
 
     /// Picks a waypoint target for the maze: the goal with probability `goal_prob`.
     fn new_target(&mut self, rng: &mut ChaCha8Rng, goal_prob: f64) {
-        if let Controller::Maze { layout, goal, target } = self {
+        if let Controller::Maze {
+            layout,
+            goal,
+            target,
+        } = self
+        {
             *target = if rng.random::<f64>() < goal_prob {
                 *goal
             } else {
@@ -184,7 +222,9 @@ impl Controller {
             Controller::Maze { layout, target, .. } => {
                 let pos = [obs[0], obs[1]];
                 let aim = next_waypoint(*layout, pos, *target);
-                (0..2).map(|i| (10.0 * (aim[i] - pos[i]) - obs[2 + i]).clamp(-1.0, 1.0)).collect()
+                (0..2)
+                    .map(|i| (10.0 * (aim[i] - pos[i]) - obs[2 + i]).clamp(-1.0, 1.0))
+                    .collect()
             }
         }
     }
@@ -250,9 +290,17 @@ struct Rows {
 
 impl Collector {
     fn new(env: &str, seed: u64) -> Result<Collector> {
-        let env = envs::make(env).map_err(|e| Error::Invalid { path: PathBuf::from(env), problem: e.to_string() })?;
+        let env = envs::make(env).map_err(|e| Error::Invalid {
+            path: PathBuf::from(env),
+            problem: e.to_string(),
+        })?;
         let controller = Controller::for_env(env.as_ref())?;
-        Ok(Collector { env, controller, rng: ChaCha8Rng::seed_from_u64(seed), rows: Rows::default() })
+        Ok(Collector {
+            env,
+            controller,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            rows: Rows::default(),
+        })
     }
 
     /// Runs one episode at `skill`, stopping early after `max_rows` rows (then the last row is
@@ -307,7 +355,10 @@ impl Collector {
 /// Generates a behaviour dataset; `progress` receives the number of rows done so far.
 pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result<Dataset> {
     if cfg.steps == 0 {
-        return Err(Error::Invalid { path: PathBuf::from(&cfg.env), problem: "--steps must be at least 1".into() });
+        return Err(Error::Invalid {
+            path: PathBuf::from(&cfg.env),
+            problem: "--steps must be at least 1".into(),
+        });
     }
     let mut c = Collector::new(&cfg.env, cfg.seed)?;
     let medium = Skill::medium(&cfg.env);
@@ -343,7 +394,10 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
     metadata.insert("policy".into(), MetaValue::Text(cfg.policy.name().into()));
     metadata.insert("algorithm".into(), MetaValue::Text("scripted".into()));
     metadata.insert("seed".into(), MetaValue::Int(cfg.seed as i64));
-    metadata.insert("generator".into(), MetaValue::Text(format!("preflab {}", env!("CARGO_PKG_VERSION"))));
+    metadata.insert(
+        "generator".into(),
+        MetaValue::Text(format!("preflab {}", env!("CARGO_PKG_VERSION"))),
+    );
     let qcols = r.qpos.len() / n;
     let vcols = r.qvel.len() / n;
     Ok(Dataset {

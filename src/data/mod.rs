@@ -2,8 +2,8 @@
 //! D4RL HDF5 layout (read and write), Minari datasets (read), behaviour-policy generation for
 //! the built-in environments, and normalized scores.
 
-mod dataset;
 pub mod d4rl;
+mod dataset;
 pub mod generate;
 mod hdf5_read;
 pub mod minari;
@@ -71,7 +71,9 @@ pub enum Error {
 }
 
 fn key_suffix(key: &Option<String>) -> String {
-    key.as_ref().map(|k| format!(" key {k:?}")).unwrap_or_default()
+    key.as_ref()
+        .map(|k| format!(" key {k:?}"))
+        .unwrap_or_default()
 }
 
 fn hint_suffix(hint: &Option<String>) -> String {
@@ -97,7 +99,10 @@ pub fn detect_layout(path: &Path) -> Result<Layout> {
         return Ok(Layout::Minari);
     }
     let file = hdf5_read::open(path)?;
-    let groups = file.root().groups().map_err(|e| hdf5_read::hdf5_err(path, None, e))?;
+    let groups = file
+        .root()
+        .groups()
+        .map_err(|e| hdf5_read::hdf5_err(path, None, e))?;
     if groups.iter().any(|g| g.starts_with("episode_")) {
         Ok(Layout::Minari)
     } else {

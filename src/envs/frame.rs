@@ -73,7 +73,10 @@ pub struct Frame {
 impl Frame {
     /// An axis-aligned filled rectangle as a polygon.
     pub fn rect(x0: f64, y0: f64, x1: f64, y1: f64, color: Color) -> Shape {
-        Shape::Polygon { points: vec![[x0, y0], [x1, y0], [x1, y1], [x0, y1]], color }
+        Shape::Polygon {
+            points: vec![[x0, y0], [x1, y0], [x1, y1], [x0, y1]],
+            color,
+        }
     }
 }
 

@@ -50,7 +50,10 @@ impl MountainCar {
                     low: vec![MIN_POSITION, -MAX_SPEED],
                     high: vec![MAX_POSITION, MAX_SPEED],
                 },
-                action_space: BoxSpace { low: vec![-1.0], high: vec![1.0] },
+                action_space: BoxSpace {
+                    low: vec![-1.0],
+                    high: vec![1.0],
+                },
                 max_episode_steps: MAX_STEPS,
                 state_names: vec!["position".into(), "velocity".into()],
             },
@@ -159,8 +162,11 @@ impl Env for MountainCar {
 
     fn step(&mut self, action: &[f64]) -> Step {
         let a = action[0] as f32;
-        let (p, v, terminated) =
-            if self.state_is_f64 { self.step_f64(a) } else { self.step_f32(a) };
+        let (p, v, terminated) = if self.state_is_f64 {
+            self.step_f64(a)
+        } else {
+            self.step_f32(a)
+        };
         let mut reward = if terminated { 100.0 } else { 0.0 };
         reward -= f64::from(a).powi(2) * 0.1;
         // self.state = np.array([position, velocity], dtype=np.float32)
@@ -192,7 +198,11 @@ impl Env for MountainCar {
         Frame {
             view: [MIN_POSITION, -0.1, MAX_POSITION, 1.1],
             shapes: vec![
-                Shape::Polyline { points: hill, width: 0.01, color: Color([40, 40, 40]) },
+                Shape::Polyline {
+                    points: hill,
+                    width: 0.01,
+                    color: Color([40, 40, 40]),
+                },
                 Shape::Line {
                     from: flag,
                     to: [flag[0], flag[1] + 0.1],
@@ -207,7 +217,11 @@ impl Env for MountainCar {
                     ],
                     color: Color([204, 204, 0]),
                 },
-                Shape::Circle { center: [x, height(x) + 0.03], radius: 0.03, color: Color([60, 60, 200]) },
+                Shape::Circle {
+                    center: [x, height(x) + 0.03],
+                    radius: 0.03,
+                    color: Color([60, 60, 200]),
+                },
             ],
         }
     }

@@ -52,7 +52,10 @@ impl Pendulum {
                     low: vec![-1.0, -1.0, -MAX_SPEED],
                     high: vec![1.0, 1.0, MAX_SPEED],
                 },
-                action_space: BoxSpace { low: vec![-2.0], high: vec![2.0] },
+                action_space: BoxSpace {
+                    low: vec![-2.0],
+                    high: vec![2.0],
+                },
                 max_episode_steps: MAX_STEPS,
                 state_names: vec!["theta".into(), "theta_dot".into()],
             },
@@ -64,7 +67,10 @@ impl Pendulum {
     }
 
     fn obs(&self) -> Vec<f64> {
-        [self.th.cos(), self.th.sin(), self.thdot].iter().map(|v| *v as f32 as f64).collect()
+        [self.th.cos(), self.th.sin(), self.thdot]
+            .iter()
+            .map(|v| *v as f32 as f64)
+            .collect()
     }
 }
 
@@ -126,8 +132,17 @@ impl Env for Pendulum {
         Frame {
             view: [-1.3, -1.3, 1.3, 1.3],
             shapes: vec![
-                Shape::Capsule { from: [0.0, 0.0], to: tip, radius: 0.1, color: Color([204, 77, 77]) },
-                Shape::Circle { center: [0.0, 0.0], radius: 0.05, color: Color([30, 30, 30]) },
+                Shape::Capsule {
+                    from: [0.0, 0.0],
+                    to: tip,
+                    radius: 0.1,
+                    color: Color([204, 77, 77]),
+                },
+                Shape::Circle {
+                    center: [0.0, 0.0],
+                    radius: 0.05,
+                    color: Color([30, 30, 30]),
+                },
                 // The torque applied last, as an arc-free arrow along x (sign and size).
                 Shape::Line {
                     from: [0.0, -1.2],
@@ -156,9 +171,9 @@ mod tests {
         // gym.make("Pendulum-v1").reset(seed=0)[0], float32
         let mut env = Pendulum::new();
         let obs = env.reset(0);
-        let want = [0.652016282081604f32, 0.758204996585846, -0.46042656898498535];
+        let want: [f64; 3] = [0.652016282081604, 0.758204996585846, -0.46042656898498535];
         for (o, w) in obs.iter().zip(want) {
-            assert!((o - f64::from(w)).abs() < 1e-6, "{obs:?}");
+            assert_eq!(*o, w, "{obs:?}");
         }
     }
 }
