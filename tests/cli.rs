@@ -6,10 +6,7 @@ mod common;
 use std::process::{Command, Output};
 
 fn preflab(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_preflab"))
-        .args(args)
-        .output()
-        .expect("binary runs")
+    Command::new(env!("CARGO_BIN_EXE_preflab")).args(args).output().expect("binary runs")
 }
 
 fn stdout(o: &Output) -> String {
@@ -23,12 +20,7 @@ fn stderr(o: &Output) -> String {
 /// A failure must be exit 1 with an `error:` line, not a panic (exit 101).
 fn assert_clean_failure(o: &Output, words: &[&str]) {
     let err = stderr(o);
-    assert_eq!(
-        o.status.code(),
-        Some(1),
-        "expected exit 1, got {:?}: {err}",
-        o.status
-    );
+    assert_eq!(o.status.code(), Some(1), "expected exit 1, got {:?}: {err}", o.status);
     assert!(err.starts_with("error: "), "{err}");
     assert!(!err.contains("panicked"), "{err}");
     for w in words {
@@ -40,15 +32,10 @@ fn assert_clean_failure(o: &Output, words: &[&str]) {
 fn env_list_json_describes_every_builtin_env() {
     let o = preflab(&["env", "list", "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let specs: Vec<serde_json::Value> = stdout(&o)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let specs: Vec<serde_json::Value> =
+        stdout(&o).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(specs.len(), 8);
-    let maze = specs
-        .iter()
-        .find(|s| s["name"] == "point-maze-large")
-        .unwrap();
+    let maze = specs.iter().find(|s| s["name"] == "point-maze-large").unwrap();
     assert_eq!(maze["max_episode_steps"], 800);
     assert_eq!(maze["action_space"]["high"], serde_json::json!([1.0, 1.0]));
 }
@@ -61,13 +48,8 @@ fn env_rollout_reproduces_a_gymnasium_trace() {
         let dir = tempfile::tempdir().unwrap();
         let actions = dir.path().join("a.json");
         std::fs::write(&actions, case["actions"].to_string()).unwrap();
-        let state = case["state"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.to_string())
-            .collect::<Vec<_>>()
-            .join(",");
+        let state =
+            case["state"].as_array().unwrap().iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",");
         let o = preflab(&[
             "env",
             "rollout",
@@ -79,19 +61,12 @@ fn env_rollout_reproduces_a_gymnasium_trace() {
             actions.to_str().unwrap(),
         ]);
         assert!(o.status.success(), "{}", stderr(&o));
-        let lines: Vec<serde_json::Value> = stdout(&o)
-            .lines()
-            .map(|l| serde_json::from_str(l).unwrap())
-            .collect();
+        let lines: Vec<serde_json::Value> =
+            stdout(&o).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
         let want = case["steps"].as_array().unwrap();
         assert_eq!(lines.len(), want.len());
         for (g, w) in lines.iter().zip(want) {
-            for (a, b) in g["obs"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .zip(w["obs"].as_array().unwrap())
-            {
+            for (a, b) in g["obs"].as_array().unwrap().iter().zip(w["obs"].as_array().unwrap()) {
                 assert!((a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-5);
             }
             assert!((g["reward"].as_f64().unwrap() - w["reward"].as_f64().unwrap()).abs() < 1e-5);
@@ -119,10 +94,8 @@ fn env_rollout_with_seed_and_frames() {
         "--frames",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let lines: Vec<serde_json::Value> = stdout(&o)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines: Vec<serde_json::Value> =
+        stdout(&o).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.len(), 3);
     assert_eq!(lines[0]["obs"].as_array().unwrap().len(), 4);
     let shapes = lines[0]["frame"]["shapes"].as_array().unwrap();
@@ -150,55 +123,19 @@ fn env_rollout_bad_input_fails_clearly() {
     std::fs::write(&actions, "[[0.1], [0.2]]").unwrap();
     let a = actions.to_str().unwrap();
     assert_clean_failure(
-        &preflab(&[
-            "env",
-            "rollout",
-            "--env",
-            "cartpole",
-            "--seed",
-            "0",
-            "--actions",
-            a,
-        ]),
+        &preflab(&["env", "rollout", "--env", "cartpole", "--seed", "0", "--actions", a]),
         &["unknown environment \"cartpole\"", "pendulum"],
     );
     assert_clean_failure(
-        &preflab(&[
-            "env",
-            "rollout",
-            "--env",
-            "pendulum",
-            "--state",
-            "1,2,3",
-            "--actions",
-            a,
-        ]),
+        &preflab(&["env", "rollout", "--env", "pendulum", "--state", "1,2,3", "--actions", a]),
         &["state has 3 values, expected 2 (theta,theta_dot)"],
     );
     assert_clean_failure(
-        &preflab(&[
-            "env",
-            "rollout",
-            "--env",
-            "point-maze-umaze",
-            "--state",
-            "0,0,0,0",
-            "--actions",
-            a,
-        ]),
+        &preflab(&["env", "rollout", "--env", "point-maze-umaze", "--state", "0,0,0,0", "--actions", a]),
         &["overlaps a wall"],
     );
     assert_clean_failure(
-        &preflab(&[
-            "env",
-            "rollout",
-            "--env",
-            "point-maze-umaze",
-            "--state",
-            "1,1,0,0",
-            "--actions",
-            a,
-        ]),
+        &preflab(&["env", "rollout", "--env", "point-maze-umaze", "--state", "1,1,0,0", "--actions", a]),
         &["action 0: has 1 values, expected 2"],
     );
     assert_clean_failure(
@@ -207,30 +144,12 @@ fn env_rollout_bad_input_fails_clearly() {
     );
     std::fs::write(&actions, "[[0.1], [\"x\"]]").unwrap();
     assert_clean_failure(
-        &preflab(&[
-            "env",
-            "rollout",
-            "--env",
-            "pendulum",
-            "--seed",
-            "1",
-            "--actions",
-            a,
-        ]),
+        &preflab(&["env", "rollout", "--env", "pendulum", "--seed", "1", "--actions", a]),
         &["action 1 is not an array of 1 numbers"],
     );
     std::fs::write(&actions, "{oops").unwrap();
     assert_clean_failure(
-        &preflab(&[
-            "env",
-            "rollout",
-            "--env",
-            "pendulum",
-            "--seed",
-            "1",
-            "--actions",
-            a,
-        ]),
+        &preflab(&["env", "rollout", "--env", "pendulum", "--seed", "1", "--actions", a]),
         &["not valid JSON"],
     );
     let missing = dir.path().join("missing.json");
@@ -292,11 +211,7 @@ fn dataset_generate_then_info_reports_design_fields() {
     assert_eq!(info["obs_dim"], 4);
     assert_eq!(info["act_dim"], 2);
     assert_eq!(info["episodes"], 10, "3000 rows of 300-step episodes");
-    assert_eq!(
-        info["qlearning_rows"],
-        3000 - 10,
-        "timeout rows and the last row are dropped"
-    );
+    assert_eq!(info["qlearning_rows"], 3000 - 10, "timeout rows and the last row are dropped");
     assert_eq!(info["return_mean"], summary["return_mean"]);
 }
 
@@ -305,10 +220,7 @@ fn dataset_bad_input_fails_clearly() {
     let dir = tempfile::tempdir().unwrap();
     let junk = dir.path().join("junk.hdf5");
     std::fs::write(&junk, b"\x89HDF\r\n\x1a\n but then nothing").unwrap();
-    assert_clean_failure(
-        &preflab(&["dataset", "info", junk.to_str().unwrap()]),
-        &["junk.hdf5"],
-    );
+    assert_clean_failure(&preflab(&["dataset", "info", junk.to_str().unwrap()]), &["junk.hdf5"]);
     let text = dir.path().join("text.hdf5");
     std::fs::write(&text, "hello").unwrap();
     assert_clean_failure(
@@ -319,15 +231,13 @@ fn dataset_bad_input_fails_clearly() {
     let o = out.to_str().unwrap();
     assert_clean_failure(
         &preflab(&[
-            "dataset", "generate", "--env", "nope", "--policy", "random", "--steps", "10", "--out",
-            o,
+            "dataset", "generate", "--env", "nope", "--policy", "random", "--steps", "10", "--out", o,
         ]),
         &["unknown environment"],
     );
     assert_clean_failure(
         &preflab(&[
-            "dataset", "generate", "--env", "pendulum", "--policy", "random", "--steps", "0",
-            "--out", o,
+            "dataset", "generate", "--env", "pendulum", "--policy", "random", "--steps", "0", "--out", o,
         ]),
         &["--steps must be at least 1"],
     );

@@ -19,14 +19,8 @@ fn h5py_written_d4rl_float32_file_loads_with_the_right_counts() {
     let (dir, m) = manifest();
     common::check_against_manifest(&dir, &m["d4rl_f32"]);
     let ds = data::load(&dir.join("d4rl_f32.hdf5")).unwrap();
-    assert_eq!(
-        ds.metadata.get("algorithm"),
-        Some(&MetaValue::Text("SAC".into()))
-    );
-    assert_eq!(
-        ds.metadata.get("iteration"),
-        Some(&MetaValue::Int(1_000_000))
-    );
+    assert_eq!(ds.metadata.get("algorithm"), Some(&MetaValue::Text("SAC".into())));
+    assert_eq!(ds.metadata.get("iteration"), Some(&MetaValue::Int(1_000_000)));
     assert_eq!(ds.qpos.as_ref().unwrap().cols, 6);
 }
 
@@ -54,18 +48,11 @@ fn minari_written_dataset_loads_with_the_right_counts() {
 
 #[test]
 fn d4rl_write_then_read_is_lossless_in_both_precisions() {
-    let cfg = GenerateConfig {
-        env: "point-maze-umaze".into(),
-        policy: PolicyKind::Medium,
-        steps: 1500,
-        seed: 3,
-    };
+    let cfg =
+        GenerateConfig { env: "point-maze-umaze".into(), policy: PolicyKind::Medium, steps: 1500, seed: 3 };
     let ds = generate::generate(&cfg, &mut |_| {}).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    for (name, p) in [
-        ("f32.hdf5", d4rl::Precision::F32),
-        ("f64.hdf5", d4rl::Precision::F64),
-    ] {
+    for (name, p) in [("f32.hdf5", d4rl::Precision::F32), ("f64.hdf5", d4rl::Precision::F64)] {
         let path = dir.path().join(name);
         d4rl::write(&ds, &path, p).unwrap();
         let back = d4rl::read(&path).unwrap();
@@ -101,34 +88,18 @@ fn write_variant(path: &Path, tweak: &str) {
     }
     let mut b = FileBuilder::new();
     if tweak == "obs-1d" {
-        b.create_dataset("observations")
-            .with_f32_data(&obs[..n])
-            .with_shape(&[n as u64]);
+        b.create_dataset("observations").with_f32_data(&obs[..n]).with_shape(&[n as u64]);
     } else {
-        b.create_dataset("observations")
-            .with_f32_data(&obs)
-            .with_shape(&[n as u64, 3]);
+        b.create_dataset("observations").with_f32_data(&obs).with_shape(&[n as u64, 3]);
     }
     let act_rows = if tweak == "short-actions" { n - 2 } else { n };
     if tweak != "no-actions" {
-        b.create_dataset("actions")
-            .with_f32_data(&vec![0.5; act_rows * 2])
-            .with_shape(&[act_rows as u64, 2]);
+        b.create_dataset("actions").with_f32_data(&vec![0.5; act_rows * 2]).with_shape(&[act_rows as u64, 2]);
     }
-    let rshape: Vec<u64> = if tweak == "rewards-2col" {
-        vec![n as u64 / 2, 2]
-    } else {
-        vec![n as u64]
-    };
-    b.create_dataset("rewards")
-        .with_f32_data(&vec![1.0; n])
-        .with_shape(&rshape);
-    b.create_dataset("terminals")
-        .with_f32_data(&vec![0.0; n])
-        .with_shape(&[n as u64]);
-    b.create_dataset("timeouts")
-        .with_f32_data(&vec![0.0; n])
-        .with_shape(&[n as u64]);
+    let rshape: Vec<u64> = if tweak == "rewards-2col" { vec![n as u64 / 2, 2] } else { vec![n as u64] };
+    b.create_dataset("rewards").with_f32_data(&vec![1.0; n]).with_shape(&rshape);
+    b.create_dataset("terminals").with_f32_data(&vec![0.0; n]).with_shape(&[n as u64]);
+    b.create_dataset("timeouts").with_f32_data(&vec![0.0; n]).with_shape(&[n as u64]);
     b.write(path).unwrap();
 }
 
@@ -147,10 +118,7 @@ fn nan_holding_file_is_refused_with_key_and_row() {
     write_variant(&p, "nan");
     let e = err_of(&p);
     assert!(
-        e.contains("nan.hdf5")
-            && e.contains("\"observations\"")
-            && e.contains("row 7")
-            && e.contains("NaN"),
+        e.contains("nan.hdf5") && e.contains("\"observations\"") && e.contains("row 7") && e.contains("NaN"),
         "{e}"
     );
 }
@@ -159,30 +127,15 @@ fn nan_holding_file_is_refused_with_key_and_row() {
 fn wrong_shaped_files_are_refused_naming_the_key() {
     let dir = tempfile::tempdir().unwrap();
     for (tweak, key, words) in [
-        (
-            "obs-1d",
-            "observations",
-            "expected shape (N, dim), got (10,)",
-        ),
-        (
-            "short-actions",
-            "actions",
-            "has 8 rows, observations has 10",
-        ),
-        (
-            "rewards-2col",
-            "rewards",
-            "expected shape (10,) or (10, 1), got (5, 2)",
-        ),
+        ("obs-1d", "observations", "expected shape (N, dim), got (10,)"),
+        ("short-actions", "actions", "has 8 rows, observations has 10"),
+        ("rewards-2col", "rewards", "expected shape (10,) or (10, 1), got (5, 2)"),
         ("no-actions", "actions", "missing key"),
     ] {
         let p = dir.path().join(format!("{tweak}.hdf5"));
         write_variant(&p, tweak);
         let e = err_of(&p);
-        assert!(
-            e.contains(&format!("{tweak}.hdf5")) && e.contains(key) && e.contains(words),
-            "{tweak}: {e}"
-        );
+        assert!(e.contains(&format!("{tweak}.hdf5")) && e.contains(key) && e.contains(words), "{tweak}: {e}");
     }
 }
 
@@ -209,15 +162,9 @@ fn non_hdf5_file_is_refused() {
     let p = tmp.path().join("notes.hdf5");
     std::fs::write(&p, "this is a text file, not HDF5\n").unwrap();
     let e = err_of(&p);
-    assert!(
-        e.contains("notes.hdf5") && e.contains("not an HDF5 file"),
-        "{e}"
-    );
+    assert!(e.contains("notes.hdf5") && e.contains("not an HDF5 file"), "{e}");
     let e = err_of(&tmp.path().join("absent.hdf5"));
-    assert!(
-        e.contains("absent.hdf5") && e.contains("No such file"),
-        "{e}"
-    );
+    assert!(e.contains("absent.hdf5") && e.contains("No such file"), "{e}");
 }
 
 #[test]

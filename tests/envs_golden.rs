@@ -6,19 +6,10 @@ mod common;
 const TOL: f64 = 1e-5;
 
 fn check(name: &str, min_steps: usize) {
-    let path = common::fixtures()
-        .join("traces")
-        .join(format!("{name}.json"));
+    let path = common::fixtures().join("traces").join(format!("{name}.json"));
     let r = common::replay(&path, TOL);
-    eprintln!(
-        "{name}: {} steps compared, max error {:.3e}",
-        r.steps_compared, r.max_err
-    );
-    assert!(
-        r.steps_compared >= min_steps,
-        "{name}: only {} steps compared",
-        r.steps_compared
-    );
+    eprintln!("{name}: {} steps compared, max error {:.3e}", r.steps_compared, r.max_err);
+    assert!(r.steps_compared >= min_steps, "{name}: only {} steps compared", r.steps_compared);
 }
 
 #[test]
@@ -33,11 +24,7 @@ fn mountain_car_matches_gymnasium() {
 
 #[test]
 fn point_maze_matches_mujoco_in_free_space() {
-    for name in [
-        "point-maze-umaze",
-        "point-maze-medium-dense",
-        "point-maze-large",
-    ] {
+    for name in ["point-maze-umaze", "point-maze-medium-dense", "point-maze-large"] {
         check(name, 30);
     }
 }

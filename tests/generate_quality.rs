@@ -15,16 +15,8 @@ fn reference_scores_match_measurement() {
     for (env, r) in BUILTIN_REFS {
         let random = mean(&generate::episode_returns(env, Skill::RANDOM, 100, 0).unwrap());
         let expert = mean(&generate::episode_returns(env, Skill::EXPERT, 100, 0).unwrap());
-        assert!(
-            (random - r.random).abs() < 0.006,
-            "{env}: random {random} vs pinned {}",
-            r.random
-        );
-        assert!(
-            (expert - r.expert).abs() < 0.006,
-            "{env}: expert {expert} vs pinned {}",
-            r.expert
-        );
+        assert!((random - r.random).abs() < 0.006, "{env}: random {random} vs pinned {}", r.random);
+        assert!((expert - r.expert).abs() < 0.006, "{env}: expert {expert} vs pinned {}", r.expert);
     }
 }
 
@@ -34,10 +26,7 @@ fn medium_scores_between_30_and_50() {
         let r = score::reference(env).unwrap();
         let medium = mean(&generate::episode_returns(env, Skill::medium(env), 100, 0).unwrap());
         let s = r.normalize(medium);
-        assert!(
-            (30.0..=50.0).contains(&s),
-            "{env}: medium normalized score {s:.1}"
-        );
+        assert!((30.0..=50.0).contains(&s), "{env}: medium normalized score {s:.1}");
     }
 }
 
@@ -48,57 +37,29 @@ fn generated_datasets_order_random_medium_expert() {
         let means: Vec<f64> = [PolicyKind::Random, PolicyKind::Medium, PolicyKind::Expert]
             .into_iter()
             .map(|policy| {
-                let cfg = GenerateConfig {
-                    env: env.to_string(),
-                    policy,
-                    steps,
-                    seed: 7,
-                };
+                let cfg = GenerateConfig { env: env.to_string(), policy, steps, seed: 7 };
                 let ds = generate::generate(&cfg, &mut |_| {}).unwrap();
                 assert_eq!(ds.len(), steps);
                 ds.info().return_mean.unwrap()
             })
             .collect();
-        assert!(
-            means[0] < means[1] && means[1] < means[2],
-            "{env}: {means:?}"
-        );
+        assert!(means[0] < means[1] && means[1] < means[2], "{env}: {means:?}");
     }
 }
 
 #[test]
 fn medium_replay_improves_over_time_and_medium_expert_is_both() {
     let env = "pendulum";
-    let cfg = GenerateConfig {
-        env: env.into(),
-        policy: PolicyKind::MediumReplay,
-        steps: 40_000,
-        seed: 1,
-    };
+    let cfg = GenerateConfig { env: env.into(), policy: PolicyKind::MediumReplay, steps: 40_000, seed: 1 };
     let ds = generate::generate(&cfg, &mut |_| {}).unwrap();
     let r = ds.episode_returns().unwrap();
     let (first, last) = r.split_at(r.len() / 2);
-    assert!(
-        mean(first) < mean(last),
-        "replay: first half {} last half {}",
-        mean(first),
-        mean(last)
-    );
+    assert!(mean(first) < mean(last), "replay: first half {} last half {}", mean(first), mean(last));
 
-    let cfg = GenerateConfig {
-        env: env.into(),
-        policy: PolicyKind::MediumExpert,
-        steps: 40_000,
-        seed: 1,
-    };
+    let cfg = GenerateConfig { env: env.into(), policy: PolicyKind::MediumExpert, steps: 40_000, seed: 1 };
     let ds = generate::generate(&cfg, &mut |_| {}).unwrap();
     assert_eq!(ds.len(), 40_000);
     let r = ds.episode_returns().unwrap();
     let (medium, expert) = r.split_at(r.len() / 2);
-    assert!(
-        mean(medium) + 200.0 < mean(expert),
-        "medium {} expert {}",
-        mean(medium),
-        mean(expert)
-    );
+    assert!(mean(medium) + 200.0 < mean(expert), "medium {} expert {}", mean(medium), mean(expert));
 }

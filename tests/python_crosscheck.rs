@@ -10,59 +10,36 @@ use preflab::data::{Dataset, d4rl};
 use std::time::{SystemTime, UNIX_EPOCH};
 
 fn fresh_seed() -> u64 {
-    let s = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .unwrap()
-        .as_nanos() as u64
-        % 1_000_000;
+    let s = SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() as u64 % 1_000_000;
     eprintln!("fresh seed {s}");
     s
 }
 
 #[test]
 fn fresh_gymnasium_and_mujoco_traces_match() {
-    if !common::python_has(
-        &["gymnasium", "mujoco", "numpy"],
-        "fresh_gymnasium_and_mujoco_traces_match",
-    ) {
+    if !common::python_has(&["gymnasium", "mujoco", "numpy"], "fresh_gymnasium_and_mujoco_traces_match") {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
     let seed = fresh_seed().to_string();
-    common::run_script(
-        "golden_traces.py",
-        &["--out", dir.path().to_str().unwrap(), "--seed", &seed],
-    );
-    for name in [
-        "pendulum",
-        "mountain-car",
-        "point-maze-umaze",
-        "point-maze-medium-dense",
-        "point-maze-large",
-    ] {
+    common::run_script("golden_traces.py", &["--out", dir.path().to_str().unwrap(), "--seed", &seed]);
+    for name in
+        ["pendulum", "mountain-car", "point-maze-umaze", "point-maze-medium-dense", "point-maze-large"]
+    {
         let r = common::replay(&dir.path().join(format!("{name}.json")), 1e-5);
-        eprintln!(
-            "{name}: {} steps, max error {:.3e}",
-            r.steps_compared, r.max_err
-        );
+        eprintln!("{name}: {} steps, max error {:.3e}", r.steps_compared, r.max_err);
         assert!(r.steps_compared > 20, "{name}: too few steps compared");
     }
 }
 
 #[test]
 fn fresh_h5py_and_minari_files_load_with_the_right_counts() {
-    if !common::python_has(
-        &["gymnasium", "mujoco", "h5py", "minari"],
-        "fresh_h5py_and_minari_files_load",
-    ) {
+    if !common::python_has(&["gymnasium", "mujoco", "h5py", "minari"], "fresh_h5py_and_minari_files_load") {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
     let seed = fresh_seed().to_string();
-    common::run_script(
-        "make_fixtures.py",
-        &["--out", dir.path().to_str().unwrap(), "--seed", &seed],
-    );
+    common::run_script("make_fixtures.py", &["--out", dir.path().to_str().unwrap(), "--seed", &seed]);
     let text = std::fs::read_to_string(dir.path().join("manifest.json")).unwrap();
     let m: serde_json::Value = serde_json::from_str(&text).unwrap();
     for key in ["d4rl_f32", "d4rl_f64", "minari"] {
@@ -79,12 +56,7 @@ fn check_dump(ds: &Dataset, dump: &serde_json::Value, float_dtype: &str) {
     let check = |key: &str, cols: Option<usize>, s: f64| {
         let e = &dump[key];
         assert!(!e.is_null(), "h5py does not see {key}");
-        let shape: Vec<u64> = e["shape"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_u64().unwrap())
-            .collect();
+        let shape: Vec<u64> = e["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
         let want: Vec<u64> = match cols {
             Some(c) => vec![n, c as u64],
             None => vec![n],
@@ -92,30 +64,16 @@ fn check_dump(ds: &Dataset, dump: &serde_json::Value, float_dtype: &str) {
         assert_eq!(shape, want, "{key}: shape");
         assert_eq!(e["compression"], "gzip", "{key}: compression");
         let got = e["sum"].as_f64().unwrap();
-        assert!(
-            (got - s).abs() <= 1e-6 * s.abs().max(1.0),
-            "{key}: h5py sum {got} vs {s}"
-        );
+        assert!((got - s).abs() <= 1e-6 * s.abs().max(1.0), "{key}: h5py sum {got} vs {s}");
     };
-    check(
-        "observations",
-        Some(ds.obs_dim()),
-        sum(&ds.observations.data),
-    );
+    check("observations", Some(ds.obs_dim()), sum(&ds.observations.data));
     check("actions", Some(ds.act_dim()), sum(&ds.actions.data));
     check("rewards", None, sum(ds.rewards.as_ref().unwrap()));
-    check(
-        "infos/qpos",
-        Some(ds.qpos.as_ref().unwrap().cols),
-        sum(&ds.qpos.as_ref().unwrap().data),
-    );
+    check("infos/qpos", Some(ds.qpos.as_ref().unwrap().cols), sum(&ds.qpos.as_ref().unwrap().data));
     assert_eq!(dump["observations"]["dtype"], float_dtype);
     for (key, flags) in [("terminals", &ds.terminals), ("timeouts", &ds.timeouts)] {
         assert_eq!(dump[key]["dtype"], "bool", "{key} must read as h5py bool");
-        assert_eq!(
-            dump[key]["sum"].as_u64().unwrap(),
-            flags.iter().filter(|f| **f).count() as u64
-        );
+        assert_eq!(dump[key]["sum"].as_u64().unwrap(), flags.iter().filter(|f| **f).count() as u64);
     }
     assert_eq!(dump["metadata/env"]["value"], "point-maze-medium");
     assert_eq!(dump["metadata/seed"]["value"], 11);
@@ -134,10 +92,9 @@ fn preflab_written_files_read_in_h5py() {
     };
     let ds = generate::generate(&cfg, &mut |_| {}).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    for (name, p, dtype) in [
-        ("f32.hdf5", d4rl::Precision::F32, "float32"),
-        ("f64.hdf5", d4rl::Precision::F64, "float64"),
-    ] {
+    for (name, p, dtype) in
+        [("f32.hdf5", d4rl::Precision::F32, "float32"), ("f64.hdf5", d4rl::Precision::F64, "float64")]
+    {
         let path = dir.path().join(name);
         d4rl::write(&ds, &path, p).unwrap();
         let out = common::run_script("h5_dump.py", &[path.to_str().unwrap()]);

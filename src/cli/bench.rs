@@ -67,18 +67,8 @@ pub struct Common {
 /// Runs a `bench` subcommand.
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
-        BenchCommand::Envs {
-            steps,
-            python_steps,
-            common,
-        } => bench_envs(steps, python_steps, &common),
-        BenchCommand::Dataset {
-            env,
-            steps,
-            repeat,
-            hopper_shaped,
-            common,
-        } => {
+        BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
+        BenchCommand::Dataset { env, steps, repeat, hopper_shaped, common } => {
             bench_dataset(&env, steps, repeat, &common)?;
             if hopper_shaped {
                 bench_hopper_shaped(steps, repeat, &common)?;
@@ -96,14 +86,9 @@ fn python_ref(common: &Common, args: &[&str]) -> anyhow::Result<serde_json::Valu
         .output()
         .with_context(|| format!("running {} {}", common.python, script.display()))?;
     if !out.status.success() {
-        bail!(
-            "{} failed: {}",
-            script.display(),
-            String::from_utf8_lossy(&out.stderr)
-        );
+        bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
     }
-    serde_json::from_slice(&out.stdout)
-        .with_context(|| format!("{} printed no JSON", script.display()))
+    serde_json::from_slice(&out.stdout).with_context(|| format!("{} printed no JSON", script.display()))
 }
 
 /// Rust steps/s of one env: random actions drawn beforehand, reset at episode end.
@@ -138,9 +123,7 @@ fn bench_envs(steps: usize, python_steps: usize, common: &Common) -> anyhow::Res
     let mut rows = Vec::new();
     for name in ENV_NAMES {
         let rust = rust_steps_per_s(name, steps)?;
-        let gym = py[name]["steps_per_s"]
-            .as_f64()
-            .with_context(|| format!("no reference for {name}"))?;
+        let gym = py[name]["steps_per_s"].as_f64().with_context(|| format!("no reference for {name}"))?;
         rows.push(serde_json::json!({
             "env": name, "reference": py[name]["gym_id"], "rust_steps_per_s": rust,
             "python_steps_per_s": gym, "speedup": rust / gym,
@@ -149,10 +132,7 @@ fn bench_envs(steps: usize, python_steps: usize, common: &Common) -> anyhow::Res
     if common.json {
         return print_json(&rows);
     }
-    println!(
-        "{:<26} {:<26} {:>14} {:>14} {:>9}",
-        "env", "Gymnasium", "preflab st/s", "python st/s", "ratio"
-    );
+    println!("{:<26} {:<26} {:>14} {:>14} {:>9}", "env", "Gymnasium", "preflab st/s", "python st/s", "ratio");
     for r in &rows {
         println!(
             "{:<26} {:<26} {:>14.0} {:>14.0} {:>8.0}x",
@@ -181,12 +161,7 @@ fn best_of<T>(repeat: usize, mut f: impl FnMut() -> anyhow::Result<T>) -> anyhow
 fn bench_dataset(env: &str, steps: usize, repeat: usize, common: &Common) -> anyhow::Result<()> {
     let dir = tempfile_dir()?;
     let path = dir.join(format!("bench-{env}-{steps}.hdf5"));
-    let cfg = GenerateConfig {
-        env: env.into(),
-        policy: PolicyKind::MediumReplay,
-        steps,
-        seed: 0,
-    };
+    let cfg = GenerateConfig { env: env.into(), policy: PolicyKind::MediumReplay, steps, seed: 0 };
     let t0 = Instant::now();
     let ds = generate::generate(&cfg, &mut |_| {})?;
     let generate_s = t0.elapsed().as_secs_f64();
@@ -198,16 +173,9 @@ fn bench_dataset(env: &str, steps: usize, repeat: usize, common: &Common) -> any
     let (load_s, loaded) = best_of(repeat, || Ok(data::load(&path)?))?;
     let py = python_ref(
         common,
-        &[
-            "h5py",
-            path.to_str().context("temp path is UTF-8")?,
-            "--repeat",
-            &repeat.to_string(),
-        ],
+        &["h5py", path.to_str().context("temp path is UTF-8")?, "--repeat", &repeat.to_string()],
     )?;
-    let h5py_s = py["load_s"]
-        .as_f64()
-        .context("h5py reference printed no load_s")?;
+    let h5py_s = py["load_s"].as_f64().context("h5py reference printed no load_s")?;
     let _ = std::fs::remove_dir_all(&dir);
     let out = serde_json::json!({
         "env": env, "transitions": loaded.len(), "file_bytes": bytes,
@@ -217,19 +185,12 @@ fn bench_dataset(env: &str, steps: usize, repeat: usize, common: &Common) -> any
     if common.json {
         return print_json(&out);
     }
-    println!(
-        "{} transitions of {env} ({:.1} MB, gzip)",
-        loaded.len(),
-        bytes as f64 / 1e6
-    );
+    println!("{} transitions of {env} ({:.1} MB, gzip)", loaded.len(), bytes as f64 / 1e6);
     println!("  generate        {generate_s:>8.3} s");
     println!("  write (D4RL)    {write_s:>8.3} s");
     println!("  load preflab    {load_s:>8.3} s   (best of {repeat}, validation included)");
     println!("  load h5py       {h5py_s:>8.3} s   (best of {repeat}, all datasets to numpy)");
-    println!(
-        "  ratio           {:>8.2}     (preflab time / h5py time; < 1 is faster)",
-        load_s / h5py_s
-    );
+    println!("  ratio           {:>8.2}     (preflab time / h5py time; < 1 is faster)", load_s / h5py_s);
     Ok(())
 }
 
@@ -281,16 +242,9 @@ fn bench_hopper_shaped(steps: usize, repeat: usize, common: &Common) -> anyhow::
     let (load_s, loaded) = best_of(repeat, || Ok(data::load(&path)?))?;
     let py = python_ref(
         common,
-        &[
-            "h5py",
-            path.to_str().context("temp path is UTF-8")?,
-            "--repeat",
-            &repeat.to_string(),
-        ],
+        &["h5py", path.to_str().context("temp path is UTF-8")?, "--repeat", &repeat.to_string()],
     )?;
-    let h5py_s = py["load_s"]
-        .as_f64()
-        .context("h5py reference printed no load_s")?;
+    let h5py_s = py["load_s"].as_f64().context("h5py reference printed no load_s")?;
     let _ = std::fs::remove_dir_all(&dir);
     let out = serde_json::json!({
         "layout": "hopper-medium-v2 shaped", "transitions": loaded.len(), "file_bytes": bytes,
@@ -307,10 +261,7 @@ fn bench_hopper_shaped(steps: usize, repeat: usize, common: &Common) -> anyhow::
     println!("  write (D4RL)    {write_s:>8.3} s");
     println!("  load preflab    {load_s:>8.3} s   (best of {repeat})");
     println!("  load h5py       {h5py_s:>8.3} s   (best of {repeat})");
-    println!(
-        "  ratio           {:>8.2}     (preflab time / h5py time; < 1 is faster)",
-        load_s / h5py_s
-    );
+    println!("  ratio           {:>8.2}     (preflab time / h5py time; < 1 is faster)", load_s / h5py_s);
     Ok(())
 }
 

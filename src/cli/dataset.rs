@@ -59,38 +59,19 @@ pub enum DatasetCommand {
 /// Runs a `dataset` subcommand.
 pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
     match cmd {
-        DatasetCommand::Generate {
-            env,
-            policy,
-            steps,
-            seed,
-            out,
-            float64,
-            json,
-        } => {
-            let cfg = GenerateConfig {
-                env,
-                policy,
-                steps,
-                seed,
-            };
+        DatasetCommand::Generate { env, policy, steps, seed, out, float64, json } => {
+            let cfg = GenerateConfig { env, policy, steps, seed };
             let bar = progress_bar(steps as u64, "generating");
             let t0 = Instant::now();
             let ds = generate::generate(&cfg, &mut |n| bar.set_position(n as u64))?;
             bar.finish_and_clear();
             let gen_s = t0.elapsed().as_secs_f64();
-            let precision = if float64 {
-                d4rl::Precision::F64
-            } else {
-                d4rl::Precision::F32
-            };
+            let precision = if float64 { d4rl::Precision::F64 } else { d4rl::Precision::F32 };
             let t1 = Instant::now();
             d4rl::write(&ds, &out, precision)?;
             let write_s = t1.elapsed().as_secs_f64();
             let info = ds.info();
-            let normalized = score::reference(&cfg.env)
-                .zip(info.return_mean)
-                .map(|(r, m)| r.normalize(m));
+            let normalized = score::reference(&cfg.env).zip(info.return_mean).map(|(r, m)| r.normalize(m));
             let summary = serde_json::json!({
                 "out": out,
                 "env": cfg.env,
@@ -138,11 +119,8 @@ pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
                     let r = generate::episode_returns(env, skill, episodes, 0)?;
                     Ok(r.iter().sum::<f64>() / r.len() as f64)
                 };
-                let (random, expert, medium) = (
-                    mean(Skill::RANDOM)?,
-                    mean(Skill::EXPERT)?,
-                    mean(Skill::medium(env))?,
-                );
+                let (random, expert, medium) =
+                    (mean(Skill::RANDOM)?, mean(Skill::EXPERT)?, mean(Skill::medium(env))?);
                 let normalized_medium = 100.0 * (medium - random) / (expert - random);
                 if json {
                     serde_json::to_writer(

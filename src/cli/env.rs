@@ -25,12 +25,7 @@ pub enum EnvCommand {
         env: String,
         /// Internal state to start from, comma-separated (pendulum: theta,theta_dot;
         /// mountain-car: position,velocity; point-maze: x,y,vx,vy).
-        #[arg(
-            long,
-            value_delimiter = ',',
-            allow_hyphen_values = true,
-            conflicts_with = "seed"
-        )]
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true, conflicts_with = "seed")]
         state: Option<Vec<f64>>,
         /// Reset with this seed instead (Gymnasium-identical for pendulum and mountain-car).
         #[arg(long)]
@@ -48,24 +43,16 @@ pub enum EnvCommand {
 pub fn run(cmd: EnvCommand) -> anyhow::Result<()> {
     match cmd {
         EnvCommand::List { json } => list(json),
-        EnvCommand::Rollout {
-            env,
-            state,
-            seed,
-            actions,
-            frames,
-        } => rollout(&env, state, seed, &actions, frames),
+        EnvCommand::Rollout { env, state, seed, actions, frames } => {
+            rollout(&env, state, seed, &actions, frames)
+        }
     }
 }
 
 fn list(json: bool) -> anyhow::Result<()> {
     let mut out = std::io::stdout().lock();
     if !json {
-        writeln!(
-            out,
-            "{:<26} {:>4} {:>4} {:>6}  reference",
-            "name", "obs", "act", "limit"
-        )?;
+        writeln!(out, "{:<26} {:>4} {:>4} {:>6}  reference", "name", "obs", "act", "limit")?;
     }
     for name in ENV_NAMES {
         let env = envs::make(name)?;
@@ -90,15 +77,11 @@ fn list(json: bool) -> anyhow::Result<()> {
 
 /// Reads an actions file: `[[a0, a1], ...]`, or `[a, ...]` for one-dimensional actions.
 fn read_actions(path: &PathBuf, act_dim: usize) -> anyhow::Result<Vec<Vec<f64>>> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("actions file {}", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("actions file {}", path.display()))?;
     let value: serde_json::Value = serde_json::from_str(&text)
         .with_context(|| format!("actions file {}: not valid JSON", path.display()))?;
     let Some(items) = value.as_array() else {
-        bail!(
-            "actions file {}: expected a JSON array of actions",
-            path.display()
-        );
+        bail!("actions file {}: expected a JSON array of actions", path.display());
     };
     items
         .iter()
@@ -110,10 +93,7 @@ fn read_actions(path: &PathBuf, act_dim: usize) -> anyhow::Result<Vec<Vec<f64>>>
                 _ => None,
             };
             nums.with_context(|| {
-                format!(
-                    "actions file {}: action {i} is not an array of {act_dim} numbers",
-                    path.display()
-                )
+                format!("actions file {}: action {i} is not an array of {act_dim} numbers", path.display())
             })
         })
         .collect()
@@ -146,10 +126,7 @@ fn rollout(
         (None, Some(seed)) => {
             env.reset(seed);
         }
-        (None, None) => bail!(
-            "give the start as --state {} or --seed S",
-            spec.state_names.join(",")
-        ),
+        (None, None) => bail!("give the start as --state {} or --seed S", spec.state_names.join(",")),
     }
     for (i, a) in actions.iter().enumerate() {
         envs::check_action(&spec, i, a)?;

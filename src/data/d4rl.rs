@@ -44,11 +44,7 @@ pub fn read(path: &Path) -> Result<Dataset> {
         Some(c) => {
             let m = read_matrix(&c, path, n)?;
             if m.cols != obs_dim {
-                return Err(bad(
-                    &c,
-                    path,
-                    format!("has {} columns, observations has {obs_dim}", m.cols),
-                ));
+                return Err(bad(&c, path, format!("has {} columns, observations has {obs_dim}", m.cols)));
             }
             Some(m)
         }
@@ -76,32 +72,20 @@ pub fn read(path: &Path) -> Result<Dataset> {
 }
 
 fn bad(c: &Column, path: &Path, problem: String) -> Error {
-    Error::BadKey {
-        path: path.into(),
-        key: c.key.clone(),
-        problem,
-    }
+    Error::BadKey { path: path.into(), key: c.key.clone(), problem }
 }
 
 fn matrix_shape(c: &Column, path: &Path) -> Result<(usize, usize)> {
     match c.shape.as_slice() {
         [n, d] if *d > 0 => Ok((*n as usize, *d as usize)),
-        s => Err(bad(
-            c,
-            path,
-            format!("expected shape (N, dim), got {}", fmt_shape(s)),
-        )),
+        s => Err(bad(c, path, format!("expected shape (N, dim), got {}", fmt_shape(s)))),
     }
 }
 
 fn read_matrix(c: &Column, path: &Path, n: usize) -> Result<Matrix> {
     let (rows, cols) = matrix_shape(c, path)?;
     if rows != n {
-        return Err(bad(
-            c,
-            path,
-            format!("has {rows} rows, observations has {n}"),
-        ));
+        return Err(bad(c, path, format!("has {rows} rows, observations has {n}")));
     }
     Ok(Matrix::new(cols, c.read_f32(path)?))
 }
@@ -113,14 +97,7 @@ fn read_rewards(c: &Column, path: &Path, n: usize) -> Result<Vec<f32>> {
         _ => false,
     };
     if !ok {
-        return Err(bad(
-            c,
-            path,
-            format!(
-                "expected shape ({n},) or ({n}, 1), got {}",
-                fmt_shape(&c.shape)
-            ),
-        ));
+        return Err(bad(c, path, format!("expected shape ({n},) or ({n}, 1), got {}", fmt_shape(&c.shape))));
     }
     c.read_f32(path)
 }
@@ -131,11 +108,7 @@ fn read_flags(c: &Column, path: &Path, n: usize) -> Result<Vec<bool>> {
         _ => false,
     };
     if !ok {
-        return Err(bad(
-            c,
-            path,
-            format!("expected shape ({n},), got {}", fmt_shape(&c.shape)),
-        ));
+        return Err(bad(c, path, format!("expected shape ({n},), got {}", fmt_shape(&c.shape))));
     }
     c.read_bool(path)
 }
@@ -144,9 +117,7 @@ fn read_flags(c: &Column, path: &Path, n: usize) -> Result<Vec<bool>> {
 fn read_infos(file: &File, path: &Path, n: usize) -> Result<BTreeMap<String, Matrix>> {
     let mut out = BTreeMap::new();
     let names = match file.group("infos") {
-        Ok(g) => g
-            .datasets()
-            .map_err(|e| hdf5_read::hdf5_err(path, Some("infos"), e))?,
+        Ok(g) => g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some("infos"), e))?,
         Err(_) => return Ok(out),
     };
     for name in names {
@@ -158,11 +129,7 @@ fn read_infos(file: &File, path: &Path, n: usize) -> Result<BTreeMap<String, Mat
         let per_row = matches!(c.shape.as_slice(), [r] | [r, _] if *r as usize == n);
         if name == "qpos" || name == "qvel" {
             if !per_row {
-                return Err(bad(
-                    &c,
-                    path,
-                    format!("expected ({n}, dim) rows, got {}", fmt_shape(&c.shape)),
-                ));
+                return Err(bad(&c, path, format!("expected ({n}, dim) rows, got {}", fmt_shape(&c.shape))));
             }
         } else if !(numeric && per_row) {
             continue; // other infos (strings, per-episode data) are not needed
@@ -180,9 +147,7 @@ fn read_metadata(file: &File, path: &Path) -> Result<BTreeMap<String, MetaValue>
     let Ok(g) = file.group("metadata") else {
         return Ok(out);
     };
-    let names = g
-        .datasets()
-        .map_err(|e| hdf5_read::hdf5_err(path, Some("metadata"), e))?;
+    let names = g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some("metadata"), e))?;
     for name in names {
         let key = format!("metadata/{name}");
         let Some(c) = column(file, path, &key)? else {
@@ -194,30 +159,12 @@ fn read_metadata(file: &File, path: &Path) -> Result<BTreeMap<String, MetaValue>
         let err = |e| hdf5_read::hdf5_err(path, Some(&key), e);
         let value = match c.dtype {
             DType::String | DType::VariableLengthString => {
-                c.ds.read_string()
-                    .map_err(err)?
-                    .into_iter()
-                    .next()
-                    .map(MetaValue::Text)
+                c.ds.read_string().map_err(err)?.into_iter().next().map(MetaValue::Text)
             }
-            DType::I8
-            | DType::I16
-            | DType::I32
-            | DType::I64
-            | DType::U8
-            | DType::U16
-            | DType::U32 => {
-                c.ds.read_i64()
-                    .map_err(err)?
-                    .first()
-                    .map(|v| MetaValue::Int(*v))
+            DType::I8 | DType::I16 | DType::I32 | DType::I64 | DType::U8 | DType::U16 | DType::U32 => {
+                c.ds.read_i64().map_err(err)?.first().map(|v| MetaValue::Int(*v))
             }
-            DType::F32 | DType::F64 => {
-                c.ds.read_f64()
-                    .map_err(err)?
-                    .first()
-                    .map(|v| MetaValue::Float(*v))
-            }
+            DType::F32 | DType::F64 => c.ds.read_f64().map_err(err)?.first().map(|v| MetaValue::Float(*v)),
             _ => None,
         };
         if let Some(v) = value {
@@ -245,11 +192,8 @@ pub fn write(ds: &Dataset, path: &Path, precision: Precision) -> Result<()> {
     let hdf = |e: hdf5_pure::Error| hdf5_read::hdf5_err(path, None, e);
     let fmt = |e: hdf5_pure::FormatError| hdf5_read::hdf5_err(path, None, e.into());
     // h5py's bool: an int8 enum {FALSE: 0, TRUE: 1}.
-    let bool_type = EnumTypeBuilder::with_base(make_i8_type())
-        .value("FALSE", 0)
-        .value("TRUE", 1)
-        .build()
-        .map_err(fmt)?;
+    let bool_type =
+        EnumTypeBuilder::with_base(make_i8_type()).value("FALSE", 0).value("TRUE", 1).build().map_err(fmt)?;
 
     let mut b = FileBuilder::new();
     let floats = |b: &mut hdf5_pure::DatasetBuilder, data: &[f32], shape: &[u64]| {
@@ -262,24 +206,14 @@ pub fn write(ds: &Dataset, path: &Path, precision: Precision) -> Result<()> {
         };
         let mut chunks = shape.to_vec();
         chunks[0] = chunk;
-        b.with_shape(shape)
-            .with_chunks(&chunks)
-            .with_deflate(GZIP_LEVEL);
+        b.with_shape(shape).with_chunks(&chunks).with_deflate(GZIP_LEVEL);
     };
     let mat = |m: &Matrix| [n, m.cols as u64];
-    floats(
-        b.create_dataset("observations"),
-        &ds.observations.data,
-        &mat(&ds.observations),
-    );
+    floats(b.create_dataset("observations"), &ds.observations.data, &mat(&ds.observations));
     if let Some(m) = &ds.next_observations {
         floats(b.create_dataset("next_observations"), &m.data, &mat(m));
     }
-    floats(
-        b.create_dataset("actions"),
-        &ds.actions.data,
-        &mat(&ds.actions),
-    );
+    floats(b.create_dataset("actions"), &ds.actions.data, &mat(&ds.actions));
     if let Some(r) = &ds.rewards {
         floats(b.create_dataset("rewards"), r, &[n]);
     }
@@ -311,9 +245,7 @@ pub fn write(ds: &Dataset, path: &Path, precision: Precision) -> Result<()> {
             let d = g.create_dataset(name);
             match v {
                 MetaValue::Text(s) => {
-                    d.with_ascii_strings(&[s.as_str()])
-                        .map_err(fmt)?
-                        .with_shape(&[]);
+                    d.with_ascii_strings(&[s.as_str()]).map_err(fmt)?.with_shape(&[]);
                 }
                 MetaValue::Int(i) => {
                     d.with_i64_data(&[*i]).with_shape(&[]);
@@ -328,8 +260,5 @@ pub fn write(ds: &Dataset, path: &Path, precision: Precision) -> Result<()> {
 
     let tmp = path.with_extension("hdf5.partial");
     b.write(&tmp).map_err(hdf)?;
-    std::fs::rename(&tmp, path).map_err(|source| Error::Io {
-        path: path.into(),
-        source,
-    })
+    std::fs::rename(&tmp, path).map_err(|source| Error::Io { path: path.into(), source })
 }

@@ -218,12 +218,7 @@ impl Dataset {
             }
         }
         if start < self.len() {
-            out.push(Episode {
-                start,
-                len: self.len() - start,
-                terminal: false,
-                timeout: false,
-            });
+            out.push(Episode { start, len: self.len() - start, terminal: false, timeout: false });
         }
         out
     }
@@ -231,9 +226,7 @@ impl Dataset {
     /// D4RL's q-learning view (`terminate_on_end=False`, the default everyone uses).
     pub fn qlearning_view(&self) -> QLearningView {
         let n = self.len();
-        let raw_rows = (0..n.saturating_sub(1))
-            .filter(|&i| !self.timeouts[i])
-            .collect();
+        let raw_rows = (0..n.saturating_sub(1)).filter(|&i| !self.timeouts[i]).collect();
         QLearningView { raw_rows }
     }
 
@@ -241,10 +234,7 @@ impl Dataset {
     pub fn episode_returns(&self) -> Option<Vec<f64>> {
         let r = self.rewards.as_ref()?;
         Some(
-            self.episodes()
-                .iter()
-                .map(|e| r[e.start..e.end()].iter().map(|&v| f64::from(v)).sum())
-                .collect(),
+            self.episodes().iter().map(|e| r[e.start..e.end()].iter().map(|&v| f64::from(v)).sum()).collect(),
         )
     }
 
@@ -279,15 +269,9 @@ impl Dataset {
     /// call it; it names the first offending key.
     pub fn validate(&self, path: &Path) -> Result<()> {
         let n = self.len();
-        let bad = |key: &str, problem: String| Error::BadKey {
-            path: path.into(),
-            key: key.into(),
-            problem,
-        };
-        let mut mats: Vec<(&str, &Matrix)> = vec![
-            ("observations", &self.observations),
-            ("actions", &self.actions),
-        ];
+        let bad = |key: &str, problem: String| Error::BadKey { path: path.into(), key: key.into(), problem };
+        let mut mats: Vec<(&str, &Matrix)> =
+            vec![("observations", &self.observations), ("actions", &self.actions)];
         if let Some(m) = &self.next_observations {
             mats.push(("next_observations", m));
         }
@@ -299,16 +283,10 @@ impl Dataset {
         }
         for (key, m) in mats {
             if m.rows() != n {
-                return Err(bad(
-                    key,
-                    format!("has {} rows, but terminals has {n}", m.rows()),
-                ));
+                return Err(bad(key, format!("has {} rows, but terminals has {n}", m.rows())));
             }
             if let Some(i) = m.data.iter().position(|v| !v.is_finite()) {
-                return Err(bad(
-                    key,
-                    format!("row {} holds a non-finite value", i / m.cols),
-                ));
+                return Err(bad(key, format!("row {} holds a non-finite value", i / m.cols)));
             }
         }
         if let Some(nx) = &self.next_observations
@@ -316,35 +294,22 @@ impl Dataset {
         {
             return Err(bad(
                 "next_observations",
-                format!(
-                    "has {} columns, observations has {}",
-                    nx.cols,
-                    self.obs_dim()
-                ),
+                format!("has {} columns, observations has {}", nx.cols, self.obs_dim()),
             ));
         }
         if let Some(r) = &self.rewards {
             if r.len() != n {
-                return Err(bad(
-                    "rewards",
-                    format!("has {} rows, but terminals has {n}", r.len()),
-                ));
+                return Err(bad("rewards", format!("has {} rows, but terminals has {n}", r.len())));
             }
             if let Some(i) = r.iter().position(|v| !v.is_finite()) {
                 return Err(bad("rewards", format!("row {i} holds a non-finite value")));
             }
         }
         if self.timeouts.len() != n {
-            return Err(bad(
-                "timeouts",
-                format!("has {} rows, but terminals has {n}", self.timeouts.len()),
-            ));
+            return Err(bad("timeouts", format!("has {} rows, but terminals has {n}", self.timeouts.len())));
         }
         if n == 0 {
-            return Err(Error::Invalid {
-                path: path.into(),
-                problem: "holds no rows".into(),
-            });
+            return Err(Error::Invalid { path: path.into(), problem: "holds no rows".into() });
         }
         Ok(())
     }
@@ -391,10 +356,7 @@ mod tests {
         assert_eq!(e.len(), 3);
         assert_eq!((e[0].start, e[0].len, e[0].timeout), (0, 3, true));
         assert_eq!((e[1].start, e[1].len, e[1].terminal), (3, 2, true));
-        assert_eq!(
-            (e[2].start, e[2].len, e[2].terminal, e[2].timeout),
-            (5, 2, false, false)
-        );
+        assert_eq!((e[2].start, e[2].len, e[2].terminal, e[2].timeout), (5, 2, false, false));
         assert_eq!(d.episode_returns().unwrap(), vec![3.0, 2.0, 2.0]);
     }
 }

@@ -64,19 +64,9 @@ pub struct Skill {
 
 impl Skill {
     /// Uniform random actions.
-    pub const RANDOM: Skill = Skill {
-        epsilon: 1.0,
-        noise: 0.0,
-        goal_prob: 0.0,
-        gain: 1.0,
-    };
+    pub const RANDOM: Skill = Skill { epsilon: 1.0, noise: 0.0, goal_prob: 0.0, gain: 1.0 };
     /// The controller with a little noise (D4RL's experts are stochastic policies too).
-    pub const EXPERT: Skill = Skill {
-        epsilon: 0.0,
-        noise: 0.1,
-        goal_prob: 1.0,
-        gain: 1.0,
-    };
+    pub const EXPERT: Skill = Skill { epsilon: 0.0, noise: 0.1, goal_prob: 1.0, gain: 1.0 };
 
     /// The `medium` skill of an environment, tuned so its normalized score lands in 30-50
     /// (measured over 100 episodes: pendulum 41, mountain-car 37, mazes 30-48; the test
@@ -85,24 +75,9 @@ impl Skill {
     /// fails to reach the flag in about half the episodes.
     pub fn medium(env: &str) -> Skill {
         match env {
-            "pendulum" => Skill {
-                epsilon: 0.7,
-                noise: 0.5,
-                goal_prob: 1.0,
-                gain: 1.0,
-            },
-            "mountain-car" => Skill {
-                epsilon: 0.3,
-                noise: 0.5,
-                goal_prob: 1.0,
-                gain: 0.12,
-            },
-            _ => Skill {
-                epsilon: 0.1,
-                noise: 0.3,
-                goal_prob: 0.2,
-                gain: 1.0,
-            },
+            "pendulum" => Skill { epsilon: 0.7, noise: 0.5, goal_prob: 1.0, gain: 1.0 },
+            "mountain-car" => Skill { epsilon: 0.3, noise: 0.5, goal_prob: 1.0, gain: 0.12 },
+            _ => Skill { epsilon: 0.1, noise: 0.3, goal_prob: 0.2, gain: 1.0 },
         }
     }
 
@@ -135,11 +110,7 @@ pub struct GenerateConfig {
 enum Controller {
     Pendulum,
     MountainCar,
-    Maze {
-        layout: MazeLayout,
-        goal: [f64; 2],
-        target: [f64; 2],
-    },
+    Maze { waypoints: Box<Waypoints>, goal: [f64; 2], target: [f64; 2] },
 }
 
 impl Controller {
@@ -155,11 +126,7 @@ impl Controller {
                     _ => MazeLayout::Large,
                 };
                 let goal = PointMaze::new(layout, RewardKind::Sparse).target();
-                Controller::Maze {
-                    layout,
-                    goal,
-                    target: goal,
-                }
+                Controller::Maze { waypoints: Box::new(Waypoints::new(layout)), goal, target: goal }
             }
             other => {
                 return Err(Error::Invalid {
@@ -172,16 +139,11 @@ impl Controller {
 
     /// Picks a waypoint target for the maze: the goal with probability `goal_prob`.
     fn new_target(&mut self, rng: &mut ChaCha8Rng, goal_prob: f64) {
-        if let Controller::Maze {
-            layout,
-            goal,
-            target,
-        } = self
-        {
+        if let Controller::Maze { waypoints, goal, target } = self {
             *target = if rng.random::<f64>() < goal_prob {
                 *goal
             } else {
-                let cells = layout.open_cells();
+                let cells = waypoints.layout.open_cells();
                 let (w, h) = cells[rng.random_range(0..cells.len())];
                 [w as f64, h as f64]
             };
@@ -219,51 +181,75 @@ impl Controller {
                 vec![u.clamp(-2.0, 2.0)]
             }
             Controller::MountainCar => vec![if obs[1] >= 0.0 { 1.0 } else { -1.0 }],
-            Controller::Maze { layout, target, .. } => {
+            Controller::Maze { waypoints, target, .. } => {
                 let pos = [obs[0], obs[1]];
-                let aim = next_waypoint(*layout, pos, *target);
-                (0..2)
-                    .map(|i| (10.0 * (aim[i] - pos[i]) - obs[2 + i]).clamp(-1.0, 1.0))
-                    .collect()
+                let aim = waypoints.aim(pos, *target);
+                (0..2).map(|i| (10.0 * (aim[i] - pos[i]) - obs[2 + i]).clamp(-1.0, 1.0)).collect()
             }
         }
     }
 }
 
-/// The point to steer at: the next cell on a shortest path to `target`'s cell, or `target`
-/// itself once in its cell.
-fn next_waypoint(layout: MazeLayout, pos: [f64; 2], target: [f64; 2]) -> [f64; 2] {
-    let from = MazeLayout::cell_of(pos[0], pos[1]);
-    let to = MazeLayout::cell_of(target[0], target[1]);
-    if from == to {
-        return target;
-    }
-    // BFS from the target; step to the neighbour one closer.
-    let (rows, cols) = layout.size();
-    let idx = |(w, h): (i64, i64)| w as usize * cols + h as usize;
-    let mut dist = vec![usize::MAX; rows * cols];
-    let mut queue = VecDeque::from([to]);
-    dist[idx(to)] = 0;
-    while let Some((w, h)) = queue.pop_front() {
-        for (dw, dh) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
-            let n = (w + dw, h + dh);
-            if !layout.is_wall(n.0, n.1) && dist[idx(n)] == usize::MAX {
-                dist[idx(n)] = dist[idx((w, h))] + 1;
-                queue.push_back(n);
+/// Shortest-path next hops between all cells of a maze, computed once per controller (one
+/// BFS per target cell), so a step costs a table lookup.
+struct Waypoints {
+    layout: MazeLayout,
+    cols: usize,
+    /// `next[to * n + from]`: the neighbour of `from` one step closer to `to`.
+    next: Vec<Option<(i64, i64)>>,
+}
+
+impl Waypoints {
+    fn new(layout: MazeLayout) -> Self {
+        let (rows, cols) = layout.size();
+        let n = rows * cols;
+        let idx = |(w, h): (i64, i64)| w as usize * cols + h as usize;
+        let mut next = vec![None; n * n];
+        const STEPS: [(i64, i64); 4] = [(1, 0), (-1, 0), (0, 1), (0, -1)];
+        let open = layout.open_cells();
+        for &to in &open {
+            let mut dist = vec![usize::MAX; n];
+            let mut queue = VecDeque::from([to]);
+            dist[idx(to)] = 0;
+            while let Some((w, h)) = queue.pop_front() {
+                for (dw, dh) in STEPS {
+                    let nb = (w + dw, h + dh);
+                    if !layout.is_wall(nb.0, nb.1) && dist[idx(nb)] == usize::MAX {
+                        dist[idx(nb)] = dist[idx((w, h))] + 1;
+                        queue.push_back(nb);
+                    }
+                }
+            }
+            // Ties between equally short paths go to the first neighbour in STEPS order.
+            for &(w, h) in &open {
+                let d = dist[idx((w, h))];
+                if d == 0 || d == usize::MAX {
+                    continue;
+                }
+                next[idx(to) * n + idx((w, h))] = STEPS
+                    .iter()
+                    .map(|(dw, dh)| (w + dw, h + dh))
+                    .find(|nb| !layout.is_wall(nb.0, nb.1) && dist[idx(*nb)] + 1 == d);
             }
         }
+        Waypoints { layout, cols, next }
     }
-    if layout.is_wall(from.0, from.1) || dist[idx(from)] == usize::MAX {
-        return target;
+
+    /// The point to steer at: the next cell on a shortest path to `target`'s cell, or `target`
+    /// itself once in its cell.
+    fn aim(&self, pos: [f64; 2], target: [f64; 2]) -> [f64; 2] {
+        let from = MazeLayout::cell_of(pos[0], pos[1]);
+        let to = MazeLayout::cell_of(target[0], target[1]);
+        if from == to || self.layout.is_wall(from.0, from.1) || self.layout.is_wall(to.0, to.1) {
+            return target;
+        }
+        let idx = |(w, h): (i64, i64)| w as usize * self.cols + h as usize;
+        let n = self.next.len().isqrt();
+        match self.next[idx(to) * n + idx(from)] {
+            Some((w, h)) => [w as f64, h as f64],
+            None => target,
+        }
     }
-    let (w, h) = from;
-    [(1, 0), (-1, 0), (0, 1), (0, -1)]
-        .into_iter()
-        .map(|(dw, dh)| (w + dw, h + dh))
-        .filter(|n| !layout.is_wall(n.0, n.1) && dist[idx(*n)] + 1 == dist[idx(from)])
-        .map(|(w, h)| [w as f64, h as f64])
-        .next()
-        .unwrap_or(target)
 }
 
 /// Rolls out behaviour episodes and collects rows.
@@ -290,17 +276,10 @@ struct Rows {
 
 impl Collector {
     fn new(env: &str, seed: u64) -> Result<Collector> {
-        let env = envs::make(env).map_err(|e| Error::Invalid {
-            path: PathBuf::from(env),
-            problem: e.to_string(),
-        })?;
+        let env = envs::make(env)
+            .map_err(|e| Error::Invalid { path: PathBuf::from(env), problem: e.to_string() })?;
         let controller = Controller::for_env(env.as_ref())?;
-        Ok(Collector {
-            env,
-            controller,
-            rng: ChaCha8Rng::seed_from_u64(seed),
-            rows: Rows::default(),
-        })
+        Ok(Collector { env, controller, rng: ChaCha8Rng::seed_from_u64(seed), rows: Rows::default() })
     }
 
     /// Runs one episode at `skill`, stopping early after `max_rows` rows (then the last row is
@@ -394,10 +373,7 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
     metadata.insert("policy".into(), MetaValue::Text(cfg.policy.name().into()));
     metadata.insert("algorithm".into(), MetaValue::Text("scripted".into()));
     metadata.insert("seed".into(), MetaValue::Int(cfg.seed as i64));
-    metadata.insert(
-        "generator".into(),
-        MetaValue::Text(format!("preflab {}", env!("CARGO_PKG_VERSION"))),
-    );
+    metadata.insert("generator".into(), MetaValue::Text(format!("preflab {}", env!("CARGO_PKG_VERSION"))));
     let qcols = r.qpos.len() / n;
     let vcols = r.qvel.len() / n;
     Ok(Dataset {

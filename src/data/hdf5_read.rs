@@ -8,24 +8,15 @@ use std::path::Path;
 
 /// Opens an HDF5 file for on-demand reads, with a clear error for non-HDF5 files.
 pub fn open(path: &Path) -> Result<File> {
-    let meta = std::fs::metadata(path).map_err(|source| Error::Io {
-        path: path.into(),
-        source,
-    })?;
+    let meta = std::fs::metadata(path).map_err(|source| Error::Io { path: path.into(), source })?;
     if meta.is_dir() {
-        return Err(Error::Invalid {
-            path: path.into(),
-            problem: "is a directory".into(),
-        });
+        return Err(Error::Invalid { path: path.into(), problem: "is a directory".into() });
     }
     match hdf5_pure::is_hdf5(path) {
         Ok(true) => {}
         Ok(false) => return Err(Error::NotHdf5 { path: path.into() }),
         Err(source) => {
-            return Err(Error::Io {
-                path: path.into(),
-                source,
-            });
+            return Err(Error::Io { path: path.into(), source });
         }
     }
     File::open_streaming(path).map_err(|e| hdf5_err(path, None, e))
@@ -33,11 +24,7 @@ pub fn open(path: &Path) -> Result<File> {
 
 /// Wraps an hdf5-pure error.
 pub fn hdf5_err(path: &Path, key: Option<&str>, e: hdf5_pure::Error) -> Error {
-    Error::Hdf5 {
-        path: path.into(),
-        key: key.map(str::to_string),
-        detail: e.to_string(),
-    }
+    Error::Hdf5 { path: path.into(), key: key.map(str::to_string), detail: e.to_string() }
 }
 
 /// A dataset's key, shape and dtype, read once.
@@ -61,21 +48,12 @@ pub fn column(file: &File, path: &Path, key: &str) -> Result<Option<Column>> {
     };
     let shape = ds.shape().map_err(|e| hdf5_err(path, Some(key), e))?;
     let dtype = ds.dtype().map_err(|e| hdf5_err(path, Some(key), e))?;
-    Ok(Some(Column {
-        ds,
-        key: key.to_string(),
-        shape,
-        dtype,
-    }))
+    Ok(Some(Column { ds, key: key.to_string(), shape, dtype }))
 }
 
 impl Column {
     fn bad(&self, path: &Path, problem: String) -> Error {
-        Error::BadKey {
-            path: path.into(),
-            key: self.key.clone(),
-            problem,
-        }
+        Error::BadKey { path: path.into(), key: self.key.clone(), problem }
     }
 
     /// Rows and columns of a numeric array shaped `(N,)` (one column) or `(N, C)`.
@@ -83,10 +61,7 @@ impl Column {
         match self.shape.as_slice() {
             [n] => Ok((*n as usize, 1)),
             [n, c] => Ok((*n as usize, *c as usize)),
-            s => Err(self.bad(
-                path,
-                format!("expected shape (N,) or (N, C), got {}", fmt_shape(s)),
-            )),
+            s => Err(self.bad(path, format!("expected shape (N,) or (N, C), got {}", fmt_shape(s)))),
         }
     }
 
@@ -96,13 +71,7 @@ impl Column {
         let err = |e| hdf5_err(path, Some(&self.key), e);
         let data: Vec<f32> = match &self.dtype {
             DType::F32 => self.ds.read_f32().map_err(err)?,
-            DType::F64 => self
-                .ds
-                .read_f64()
-                .map_err(err)?
-                .into_iter()
-                .map(|v| v as f32)
-                .collect(),
+            DType::F64 => self.ds.read_f64().map_err(err)?.into_iter().map(|v| v as f32).collect(),
             DType::I8
             | DType::I16
             | DType::I32
@@ -110,13 +79,7 @@ impl Column {
             | DType::U8
             | DType::U16
             | DType::U32
-            | DType::U64 => self
-                .ds
-                .read_f64()
-                .map_err(err)?
-                .into_iter()
-                .map(|v| v as f32)
-                .collect(),
+            | DType::U64 => self.ds.read_f64().map_err(err)?.into_iter().map(|v| v as f32).collect(),
             other => {
                 return Err(self.bad(path, format!("expected a float array, got dtype {other}")));
             }
@@ -124,11 +87,7 @@ impl Column {
         self.check_len(path, data.len())?;
         if let Some(i) = data.iter().position(|v| !v.is_finite()) {
             let cols = self.rows_cols(path).map(|(_, c)| c).unwrap_or(1).max(1);
-            let what = if data[i].is_nan() {
-                "NaN"
-            } else {
-                "an infinite value"
-            };
+            let what = if data[i].is_nan() { "NaN" } else { "an infinite value" };
             return Err(self.bad(path, format!("row {} holds {what}", i / cols)));
         }
         Ok(data)
@@ -138,20 +97,10 @@ impl Column {
     pub fn read_bool(&self, path: &Path) -> Result<Vec<bool>> {
         let err = |e| hdf5_err(path, Some(&self.key), e);
         let data: Vec<bool> = match &self.dtype {
-            DType::Enum(_) | DType::U8 => self
-                .ds
-                .read_u8()
-                .map_err(err)?
-                .into_iter()
-                .map(|v| v != 0)
-                .collect(),
-            DType::I8 => self
-                .ds
-                .read_i8()
-                .map_err(err)?
-                .into_iter()
-                .map(|v| v != 0)
-                .collect(),
+            DType::Enum(_) | DType::U8 => {
+                self.ds.read_u8().map_err(err)?.into_iter().map(|v| v != 0).collect()
+            }
+            DType::I8 => self.ds.read_i8().map_err(err)?.into_iter().map(|v| v != 0).collect(),
             DType::F32
             | DType::F64
             | DType::I16
@@ -177,13 +126,9 @@ impl Column {
     fn check_len(&self, path: &Path, got: usize) -> Result<()> {
         let want: u64 = self.shape.iter().product();
         if got as u64 != want {
-            return Err(self.bad(
-                path,
-                format!(
-                    "read {got} values, shape {} holds {want}",
-                    fmt_shape(&self.shape)
-                ),
-            ));
+            return Err(
+                self.bad(path, format!("read {got} values, shape {} holds {want}", fmt_shape(&self.shape)))
+            );
         }
         Ok(())
     }
@@ -193,9 +138,6 @@ impl Column {
 pub fn fmt_shape(s: &[u64]) -> String {
     match s {
         [n] => format!("({n},)"),
-        _ => format!(
-            "({})",
-            s.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")
-        ),
+        _ => format!("({})", s.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")),
     }
 }

@@ -16,21 +16,11 @@ use std::path::{Path, PathBuf};
 /// Finds `main_data.hdf5` and `metadata.json` from a dataset dir, its `data/` dir or the file.
 fn locate(path: &Path) -> (PathBuf, Option<PathBuf>) {
     let data_dir = if path.is_dir() {
-        if path.join("data").is_dir() {
-            path.join("data")
-        } else {
-            path.to_path_buf()
-        }
+        if path.join("data").is_dir() { path.join("data") } else { path.to_path_buf() }
     } else {
-        return (
-            path.to_path_buf(),
-            path.parent().map(|p| p.join("metadata.json")),
-        );
+        return (path.to_path_buf(), path.parent().map(|p| p.join("metadata.json")));
     };
-    (
-        data_dir.join("main_data.hdf5"),
-        Some(data_dir.join("metadata.json")),
-    )
+    (data_dir.join("main_data.hdf5"), Some(data_dir.join("metadata.json")))
 }
 
 /// Reads a Minari dataset (HDF5 storage).
@@ -51,10 +41,7 @@ pub fn read(path: &Path) -> Result<Dataset> {
     let mut metadata = BTreeMap::new();
     let mut dataset_id = None;
     if let Some(mp) = meta_path.filter(|p| p.exists()) {
-        let text = std::fs::read_to_string(&mp).map_err(|source| Error::Io {
-            path: mp.clone(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(&mp).map_err(|source| Error::Io { path: mp.clone(), source })?;
         let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Invalid {
             path: mp.clone(),
             problem: format!("metadata.json is not JSON: {e}"),
@@ -63,44 +50,27 @@ pub fn read(path: &Path) -> Result<Dataset> {
             for (k, v) in obj {
                 let mv = match v {
                     serde_json::Value::String(s) => MetaValue::Text(s.clone()),
-                    serde_json::Value::Number(x) if x.is_i64() => {
-                        MetaValue::Int(x.as_i64().unwrap_or(0))
-                    }
-                    serde_json::Value::Number(x) => {
-                        MetaValue::Float(x.as_f64().unwrap_or(f64::NAN))
-                    }
+                    serde_json::Value::Number(x) if x.is_i64() => MetaValue::Int(x.as_i64().unwrap_or(0)),
+                    serde_json::Value::Number(x) => MetaValue::Float(x.as_f64().unwrap_or(f64::NAN)),
                     _ => continue,
                 };
                 metadata.insert(k.clone(), mv);
             }
-            dataset_id = obj
-                .get("dataset_id")
-                .and_then(|v| v.as_str())
-                .map(str::to_string);
+            dataset_id = obj.get("dataset_id").and_then(|v| v.as_str()).map(str::to_string);
         }
     }
 
     let file = hdf5_read::open(&h5)?;
     let h5p = h5.as_path();
-    let names = file
-        .root()
-        .groups()
-        .map_err(|e| hdf5_read::hdf5_err(h5p, None, e))?;
+    let names = file.root().groups().map_err(|e| hdf5_read::hdf5_err(h5p, None, e))?;
     // Group listing is in name order (episode_10 before episode_2): sort by the number.
     let mut episodes: Vec<(u64, String)> = names
         .into_iter()
-        .filter_map(|g| {
-            g.strip_prefix("episode_")
-                .and_then(|s| s.parse().ok())
-                .map(|id| (id, g))
-        })
+        .filter_map(|g| g.strip_prefix("episode_").and_then(|s| s.parse().ok()).map(|id| (id, g)))
         .collect();
     episodes.sort();
     if episodes.is_empty() {
-        return Err(Error::Invalid {
-            path: h5.clone(),
-            problem: "no episode_* groups".into(),
-        });
+        return Err(Error::Invalid { path: h5.clone(), problem: "no episode_* groups".into() });
     }
 
     let mut obs = Vec::new();
@@ -118,8 +88,7 @@ pub fn read(path: &Path) -> Result<Dataset> {
                 Error::MissingKey {
                     path: h5.clone(),
                     key: key.clone(),
-                    hint: nested
-                        .then(|| "dict/tuple spaces are not supported; flatten them first".into()),
+                    hint: nested.then(|| "dict/tuple spaces are not supported; flatten them first".into()),
                 }
             })
         };

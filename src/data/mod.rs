@@ -71,9 +71,7 @@ pub enum Error {
 }
 
 fn key_suffix(key: &Option<String>) -> String {
-    key.as_ref()
-        .map(|k| format!(" key {k:?}"))
-        .unwrap_or_default()
+    key.as_ref().map(|k| format!(" key {k:?}")).unwrap_or_default()
 }
 
 fn hint_suffix(hint: &Option<String>) -> String {
@@ -99,15 +97,8 @@ pub fn detect_layout(path: &Path) -> Result<Layout> {
         return Ok(Layout::Minari);
     }
     let file = hdf5_read::open(path)?;
-    let groups = file
-        .root()
-        .groups()
-        .map_err(|e| hdf5_read::hdf5_err(path, None, e))?;
-    if groups.iter().any(|g| g.starts_with("episode_")) {
-        Ok(Layout::Minari)
-    } else {
-        Ok(Layout::D4rl)
-    }
+    let groups = file.root().groups().map_err(|e| hdf5_read::hdf5_err(path, None, e))?;
+    if groups.iter().any(|g| g.starts_with("episode_")) { Ok(Layout::Minari) } else { Ok(Layout::D4rl) }
 }
 
 /// Loads a D4RL file or a Minari dataset, whichever `path` holds.

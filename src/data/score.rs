@@ -24,108 +24,24 @@ impl ScoreRef {
 
 /// Measured references of the built-in environments, by env name.
 pub const BUILTIN_REFS: [(&str, ScoreRef); 8] = [
-    (
-        "pendulum",
-        ScoreRef {
-            random: -1306.49,
-            expert: -163.72,
-        },
-    ),
-    (
-        "mountain-car",
-        ScoreRef {
-            random: -33.38,
-            expert: 90.17,
-        },
-    ),
-    (
-        "point-maze-umaze",
-        ScoreRef {
-            random: 28.98,
-            expert: 235.21,
-        },
-    ),
-    (
-        "point-maze-medium",
-        ScoreRef {
-            random: 14.91,
-            expert: 486.20,
-        },
-    ),
-    (
-        "point-maze-large",
-        ScoreRef {
-            random: 11.23,
-            expert: 625.19,
-        },
-    ),
-    (
-        "point-maze-umaze-dense",
-        ScoreRef {
-            random: 76.12,
-            expert: 243.78,
-        },
-    ),
-    (
-        "point-maze-medium-dense",
-        ScoreRef {
-            random: 40.01,
-            expert: 494.88,
-        },
-    ),
-    (
-        "point-maze-large-dense",
-        ScoreRef {
-            random: 43.10,
-            expert: 638.04,
-        },
-    ),
+    ("pendulum", ScoreRef { random: -1306.49, expert: -163.72 }),
+    ("mountain-car", ScoreRef { random: -33.38, expert: 90.17 }),
+    ("point-maze-umaze", ScoreRef { random: 28.98, expert: 235.21 }),
+    ("point-maze-medium", ScoreRef { random: 14.91, expert: 486.20 }),
+    ("point-maze-large", ScoreRef { random: 11.23, expert: 625.19 }),
+    ("point-maze-umaze-dense", ScoreRef { random: 76.12, expert: 243.78 }),
+    ("point-maze-medium-dense", ScoreRef { random: 40.01, expert: 494.88 }),
+    ("point-maze-large-dense", ScoreRef { random: 43.10, expert: 638.04 }),
 ];
 
 /// D4RL's references (REF_MIN_SCORE, REF_MAX_SCORE), by task prefix.
 pub const D4RL_REFS: [(&str, ScoreRef); 6] = [
-    (
-        "hopper",
-        ScoreRef {
-            random: -20.272305,
-            expert: 3234.3,
-        },
-    ),
-    (
-        "walker2d",
-        ScoreRef {
-            random: 1.629008,
-            expert: 4592.3,
-        },
-    ),
-    (
-        "halfcheetah",
-        ScoreRef {
-            random: -280.178953,
-            expert: 12135.0,
-        },
-    ),
-    (
-        "pen",
-        ScoreRef {
-            random: 96.262799,
-            expert: 3076.8331017826877,
-        },
-    ),
-    (
-        "door",
-        ScoreRef {
-            random: -56.512833,
-            expert: 2880.5693087298737,
-        },
-    ),
-    (
-        "hammer",
-        ScoreRef {
-            random: -274.856578,
-            expert: 12794.134825156867,
-        },
-    ),
+    ("hopper", ScoreRef { random: -20.272305, expert: 3234.3 }),
+    ("walker2d", ScoreRef { random: 1.629008, expert: 4592.3 }),
+    ("halfcheetah", ScoreRef { random: -280.178953, expert: 12135.0 }),
+    ("pen", ScoreRef { random: 96.262799, expert: 3076.8331017826877 }),
+    ("door", ScoreRef { random: -56.512833, expert: 2880.5693087298737 }),
+    ("hammer", ScoreRef { random: -274.856578, expert: 12794.134825156867 }),
 ];
 
 /// The reference for a built-in env name or a D4RL task id (`hopper-medium-v2`, `door-human-v1`).
@@ -134,10 +50,7 @@ pub fn reference(task: &str) -> Option<ScoreRef> {
         return Some(*r);
     }
     let prefix = task.split(['-', '_']).next()?.to_ascii_lowercase();
-    D4RL_REFS
-        .iter()
-        .find(|(n, _)| *n == prefix)
-        .map(|(_, r)| *r)
+    D4RL_REFS.iter().find(|(n, _)| *n == prefix).map(|(_, r)| *r)
 }
 
 #[cfg(test)]

@@ -73,10 +73,7 @@ pub struct Frame {
 impl Frame {
     /// An axis-aligned filled rectangle as a polygon.
     pub fn rect(x0: f64, y0: f64, x1: f64, y1: f64, color: Color) -> Shape {
-        Shape::Polygon {
-            points: vec![[x0, y0], [x1, y0], [x1, y1], [x0, y1]],
-            color,
-        }
+        Shape::Polygon { points: vec![[x0, y0], [x1, y0], [x1, y1], [x0, y1]], color }
     }
 }
 
@@ -95,7 +92,6 @@ impl<'de> Deserialize<'de> for Color {
             let v = u32::from_str_radix(h, 16).ok()?;
             Some(Color([(v >> 16) as u8, (v >> 8) as u8, v as u8]))
         };
-        hex.and_then(parse)
-            .ok_or_else(|| serde::de::Error::custom(format!("colour {s:?} is not #rrggbb")))
+        hex.and_then(parse).ok_or_else(|| serde::de::Error::custom(format!("colour {s:?} is not #rrggbb")))
     }
 }

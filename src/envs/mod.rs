@@ -149,10 +149,7 @@ pub fn make(name: &str) -> Result<Box<dyn Env>> {
         "point-maze-medium-dense" => maze(MazeLayout::Medium, RewardKind::Dense),
         "point-maze-large-dense" => maze(MazeLayout::Large, RewardKind::Dense),
         _ => {
-            return Err(Error::UnknownEnv {
-                name: name.to_string(),
-                known: ENV_NAMES.join(", "),
-            });
+            return Err(Error::UnknownEnv { name: name.to_string(), known: ENV_NAMES.join(", ") });
         }
     })
 }
@@ -160,10 +157,7 @@ pub fn make(name: &str) -> Result<Box<dyn Env>> {
 /// Checks a state vector's length and finiteness.
 pub(crate) fn check_state(spec: &EnvSpec, state: &[f64]) -> Result<()> {
     let want = spec.state_names.len();
-    let bad = |problem: String| Error::BadState {
-        env: spec.name.clone(),
-        problem,
-    };
+    let bad = |problem: String| Error::BadState { env: spec.name.clone(), problem };
     if state.len() != want {
         return Err(bad(format!(
             "state has {} values, expected {want} ({})",
@@ -172,27 +166,16 @@ pub(crate) fn check_state(spec: &EnvSpec, state: &[f64]) -> Result<()> {
         )));
     }
     if let Some(i) = state.iter().position(|v| !v.is_finite()) {
-        return Err(bad(format!(
-            "state value {} ({}) is not finite",
-            i, spec.state_names[i]
-        )));
+        return Err(bad(format!("state value {} ({}) is not finite", i, spec.state_names[i])));
     }
     Ok(())
 }
 
 /// Checks an action's length and finiteness; `index` is its place in a sequence.
 pub fn check_action(spec: &EnvSpec, index: usize, action: &[f64]) -> Result<()> {
-    let bad = |problem: String| Error::BadAction {
-        env: spec.name.clone(),
-        index,
-        problem,
-    };
+    let bad = |problem: String| Error::BadAction { env: spec.name.clone(), index, problem };
     if action.len() != spec.action_space.dim() {
-        return Err(bad(format!(
-            "has {} values, expected {}",
-            action.len(),
-            spec.action_space.dim()
-        )));
+        return Err(bad(format!("has {} values, expected {}", action.len(), spec.action_space.dim())));
     }
     if action.iter().any(|v| !v.is_finite()) {
         return Err(bad("holds a non-finite value".into()));

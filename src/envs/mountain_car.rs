@@ -50,10 +50,7 @@ impl MountainCar {
                     low: vec![MIN_POSITION, -MAX_SPEED],
                     high: vec![MAX_POSITION, MAX_SPEED],
                 },
-                action_space: BoxSpace {
-                    low: vec![-1.0],
-                    high: vec![1.0],
-                },
+                action_space: BoxSpace { low: vec![-1.0], high: vec![1.0] },
                 max_episode_steps: MAX_STEPS,
                 state_names: vec!["position".into(), "velocity".into()],
             },
@@ -162,11 +159,7 @@ impl Env for MountainCar {
 
     fn step(&mut self, action: &[f64]) -> Step {
         let a = action[0] as f32;
-        let (p, v, terminated) = if self.state_is_f64 {
-            self.step_f64(a)
-        } else {
-            self.step_f32(a)
-        };
+        let (p, v, terminated) = if self.state_is_f64 { self.step_f64(a) } else { self.step_f32(a) };
         let mut reward = if terminated { 100.0 } else { 0.0 };
         reward -= f64::from(a).powi(2) * 0.1;
         // self.state = np.array([position, velocity], dtype=np.float32)
@@ -174,12 +167,7 @@ impl Env for MountainCar {
         self.velocity = f64::from(v as f32);
         self.state_is_f64 = false;
         self.elapsed += 1;
-        Step {
-            obs: self.obs(),
-            reward,
-            terminated,
-            truncated: self.elapsed >= MAX_STEPS,
-        }
+        Step { obs: self.obs(), reward, terminated, truncated: self.elapsed >= MAX_STEPS }
     }
 
     fn qpos_qvel(&self) -> (Vec<f64>, Vec<f64>) {
@@ -198,11 +186,7 @@ impl Env for MountainCar {
         Frame {
             view: [MIN_POSITION, -0.1, MAX_POSITION, 1.1],
             shapes: vec![
-                Shape::Polyline {
-                    points: hill,
-                    width: 0.01,
-                    color: Color([40, 40, 40]),
-                },
+                Shape::Polyline { points: hill, width: 0.01, color: Color([40, 40, 40]) },
                 Shape::Line {
                     from: flag,
                     to: [flag[0], flag[1] + 0.1],
@@ -217,11 +201,7 @@ impl Env for MountainCar {
                     ],
                     color: Color([204, 204, 0]),
                 },
-                Shape::Circle {
-                    center: [x, height(x) + 0.03],
-                    radius: 0.03,
-                    color: Color([60, 60, 200]),
-                },
+                Shape::Circle { center: [x, height(x) + 0.03], radius: 0.03, color: Color([60, 60, 200]) },
             ],
         }
     }

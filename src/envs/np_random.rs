@@ -32,9 +32,7 @@ fn hashmix(value: u32, hash_const: &mut u32) -> u32 {
 }
 
 fn mix(x: u32, y: u32) -> u32 {
-    let r = MIX_MULT_L
-        .wrapping_mul(x)
-        .wrapping_sub(MIX_MULT_R.wrapping_mul(y));
+    let r = MIX_MULT_L.wrapping_mul(x).wrapping_sub(MIX_MULT_R.wrapping_mul(y));
     r ^ (r >> XSHIFT)
 }
 
@@ -84,10 +82,7 @@ impl NpRandom {
         let initstate = (u128::from(u(0)) << 64) | u128::from(u(1));
         let initseq = (u128::from(u(2)) << 64) | u128::from(u(3));
         // pcg_setseq_128_srandom_r
-        let mut rng = NpRandom {
-            state: 0,
-            inc: (initseq << 1) | 1,
-        };
+        let mut rng = NpRandom { state: 0, inc: (initseq << 1) | 1 };
         rng.step();
         rng.state = rng.state.wrapping_add(initstate);
         rng.step();
@@ -144,18 +139,9 @@ mod tests {
     #[test]
     fn matches_numpy_default_rng() {
         let cases: [(u64, [f64; 3]); 3] = [
-            (
-                0,
-                [0.6369616873214543, 0.2697867137638703, 0.04097352393619469],
-            ),
-            (
-                42,
-                [0.7739560485559633, 0.4388784397520523, 0.8585979199113825],
-            ),
-            (
-                12345678901,
-                [0.8361377783790088, 0.3167040550006629, 0.06486628578971165],
-            ),
+            (0, [0.6369616873214543, 0.2697867137638703, 0.04097352393619469]),
+            (42, [0.7739560485559633, 0.4388784397520523, 0.8585979199113825]),
+            (12345678901, [0.8361377783790088, 0.3167040550006629, 0.06486628578971165]),
         ];
         for (seed, want) in cases {
             let mut r = NpRandom::from_seed(seed);

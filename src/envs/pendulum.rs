@@ -52,10 +52,7 @@ impl Pendulum {
                     low: vec![-1.0, -1.0, -MAX_SPEED],
                     high: vec![1.0, 1.0, MAX_SPEED],
                 },
-                action_space: BoxSpace {
-                    low: vec![-2.0],
-                    high: vec![2.0],
-                },
+                action_space: BoxSpace { low: vec![-2.0], high: vec![2.0] },
                 max_episode_steps: MAX_STEPS,
                 state_names: vec!["theta".into(), "theta_dot".into()],
             },
@@ -67,10 +64,7 @@ impl Pendulum {
     }
 
     fn obs(&self) -> Vec<f64> {
-        [self.th.cos(), self.th.sin(), self.thdot]
-            .iter()
-            .map(|v| *v as f32 as f64)
-            .collect()
+        [self.th.cos(), self.th.sin(), self.thdot].iter().map(|v| *v as f32 as f64).collect()
     }
 }
 
@@ -103,23 +97,16 @@ impl Env for Pendulum {
 
     fn step(&mut self, action: &[f64]) -> Step {
         let u = (action[0] as f32).clamp(-MAX_TORQUE, MAX_TORQUE);
-        let costs = angle_normalize(self.th).powi(2)
-            + 0.1 * self.thdot * self.thdot
-            + f64::from(0.001f32 * (u * u));
+        let costs =
+            angle_normalize(self.th).powi(2) + 0.1 * self.thdot * self.thdot + f64::from(0.001f32 * (u * u));
         let newthdot = self.thdot
-            + (3.0 * G / (2.0 * L) * self.th.sin() + f64::from((3.0 / (M * L * L)) as f32 * u))
-                * DT;
+            + (3.0 * G / (2.0 * L) * self.th.sin() + f64::from((3.0 / (M * L * L)) as f32 * u)) * DT;
         let newthdot = newthdot.clamp(-MAX_SPEED, MAX_SPEED);
         self.th += newthdot * DT;
         self.thdot = newthdot;
         self.last_u = f64::from(u);
         self.elapsed += 1;
-        Step {
-            obs: self.obs(),
-            reward: -costs,
-            terminated: false,
-            truncated: self.elapsed >= MAX_STEPS,
-        }
+        Step { obs: self.obs(), reward: -costs, terminated: false, truncated: self.elapsed >= MAX_STEPS }
     }
 
     fn qpos_qvel(&self) -> (Vec<f64>, Vec<f64>) {
@@ -132,17 +119,8 @@ impl Env for Pendulum {
         Frame {
             view: [-1.3, -1.3, 1.3, 1.3],
             shapes: vec![
-                Shape::Capsule {
-                    from: [0.0, 0.0],
-                    to: tip,
-                    radius: 0.1,
-                    color: Color([204, 77, 77]),
-                },
-                Shape::Circle {
-                    center: [0.0, 0.0],
-                    radius: 0.05,
-                    color: Color([30, 30, 30]),
-                },
+                Shape::Capsule { from: [0.0, 0.0], to: tip, radius: 0.1, color: Color([204, 77, 77]) },
+                Shape::Circle { center: [0.0, 0.0], radius: 0.05, color: Color([30, 30, 30]) },
                 // The torque applied last, as an arc-free arrow along x (sign and size).
                 Shape::Line {
                     from: [0.0, -1.2],

@@ -162,20 +162,13 @@ impl PointMaze {
     /// A maze with the ball at the goal; call [`Env::reset`] before use.
     pub fn new(layout: MazeLayout, reward: RewardKind) -> Self {
         let (rows, cols) = layout.size();
-        let suffix = if reward == RewardKind::Dense {
-            "-dense"
-        } else {
-            ""
-        };
+        let suffix = if reward == RewardKind::Dense { "-dense" } else { "" };
         let (gw, gh) = layout.goal();
         let lo = -CELL_LO + RADIUS;
         PointMaze {
             spec: EnvSpec {
                 name: format!("point-maze-{}{suffix}", layout.slug()),
-                reference: format!(
-                    "D4RL maze2d-{}{suffix}-v1 (MuJoCo point mass)",
-                    layout.slug()
-                ),
+                reference: format!("D4RL maze2d-{}{suffix}-v1 (MuJoCo point mass)", layout.slug()),
                 observation_space: BoxSpace {
                     low: vec![lo, lo, -MAX_QVEL, -MAX_QVEL],
                     high: vec![
@@ -185,10 +178,7 @@ impl PointMaze {
                         MAX_QVEL,
                     ],
                 },
-                action_space: BoxSpace {
-                    low: vec![-1.0; 2],
-                    high: vec![1.0; 2],
-                },
+                action_space: BoxSpace { low: vec![-1.0; 2], high: vec![1.0; 2] },
                 max_episode_steps: layout.max_episode_steps(),
                 state_names: vec!["x".into(), "y".into(), "vx".into(), "vy".into()],
             },
@@ -242,11 +232,7 @@ impl PointMaze {
         // The leading edge entered a wall cell: put the edge on that cell's face.
         let edge = p[axis] + RADIUS * dq.signum();
         let cell = (edge + CELL_LO).floor();
-        p[axis] = if dq > 0.0 {
-            cell - CELL_LO - RADIUS
-        } else {
-            cell + CELL_HI + RADIUS
-        };
+        p[axis] = if dq > 0.0 { cell - CELL_LO - RADIUS } else { cell + CELL_HI + RADIUS };
         // Never move backwards past the starting point (a start exactly on a face).
         if (p[axis] - self.qpos[axis]) * dq < 0.0 {
             p[axis] = self.qpos[axis];
@@ -266,10 +252,7 @@ impl Env for PointMaze {
         let mut rng = NpRandom::from_seed(seed);
         let cells = self.layout.open_cells();
         let (w, h) = cells[rng.below(cells.len())];
-        self.qpos = [
-            w as f64 + rng.uniform(-0.1, 0.1),
-            h as f64 + rng.uniform(-0.1, 0.1),
-        ];
+        self.qpos = [w as f64 + rng.uniform(-0.1, 0.1), h as f64 + rng.uniform(-0.1, 0.1)];
         self.qvel = [rng.normal() * 0.1, rng.normal() * 0.1];
         self.elapsed = 0;
         self.obs()
@@ -334,40 +317,14 @@ impl Env for PointMaze {
             for h in 0..cols as i64 {
                 if self.layout.is_wall(w, h) {
                     let (x, y) = (w as f64, h as f64);
-                    shapes.push(Frame::rect(
-                        x - CELL_LO,
-                        y - CELL_LO,
-                        x + CELL_HI,
-                        y + CELL_HI,
-                        wall,
-                    ));
+                    shapes.push(Frame::rect(x - CELL_LO, y - CELL_LO, x + CELL_HI, y + CELL_HI, wall));
                 }
             }
         }
-        shapes.push(Shape::Circle {
-            center: self.target,
-            radius: 0.5,
-            color: Color([200, 235, 200]),
-        });
-        shapes.push(Shape::Circle {
-            center: self.target,
-            radius: 0.1,
-            color: Color([40, 160, 60]),
-        });
-        shapes.push(Shape::Circle {
-            center: self.qpos,
-            radius: RADIUS,
-            color: Color([40, 80, 220]),
-        });
-        Frame {
-            view: [
-                -CELL_LO,
-                -CELL_LO,
-                rows as f64 - CELL_LO,
-                cols as f64 - CELL_LO,
-            ],
-            shapes,
-        }
+        shapes.push(Shape::Circle { center: self.target, radius: 0.5, color: Color([200, 235, 200]) });
+        shapes.push(Shape::Circle { center: self.target, radius: 0.1, color: Color([40, 160, 60]) });
+        shapes.push(Shape::Circle { center: self.qpos, radius: RADIUS, color: Color([40, 80, 220]) });
+        Frame { view: [-CELL_LO, -CELL_LO, rows as f64 - CELL_LO, cols as f64 - CELL_LO], shapes }
     }
 
     fn qpos_qvel(&self) -> (Vec<f64>, Vec<f64>) {
@@ -396,17 +353,11 @@ mod tests {
                 let mut a = [1.0, 1.0];
                 for t in 0..2000 {
                     if t % 37 == 0 {
-                        a = [
-                            rng.uniform(-1.0, 1.0).signum(),
-                            rng.uniform(-1.0, 1.0).signum(),
-                        ];
+                        a = [rng.uniform(-1.0, 1.0).signum(), rng.uniform(-1.0, 1.0).signum()];
                     }
                     env.step(&a);
                     let [x, y] = env.qpos;
-                    assert!(
-                        !layout.square_hits_wall(x, y),
-                        "{layout:?} seed {seed} t {t}: ({x}, {y})"
-                    );
+                    assert!(!layout.square_hits_wall(x, y), "{layout:?} seed {seed} t {t}: ({x}, {y})");
                 }
             }
         }

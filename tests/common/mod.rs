@@ -50,8 +50,7 @@ pub struct Replay {
 /// Point-maze steps are compared until the reference ball first comes near a wall.
 pub fn replay(path: &Path, tol: f64) -> Replay {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let trace: Trace =
-        serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let trace: Trace = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut out = Replay::default();
     for (ci, case) in trace.cases.iter().enumerate() {
         let mut env = envs::make(&trace.env).unwrap();
@@ -75,23 +74,11 @@ pub fn replay(path: &Path, tol: f64) -> Replay {
             for (g, w) in got.obs.iter().zip(&want.obs) {
                 let e = (g - w).abs();
                 out.max_err = out.max_err.max(e);
-                assert!(
-                    e <= tol,
-                    "{}: obs {:?} vs reference {:?}",
-                    at(),
-                    got.obs,
-                    want.obs
-                );
+                assert!(e <= tol, "{}: obs {:?} vs reference {:?}", at(), got.obs, want.obs);
             }
             let e = (got.reward - want.reward).abs();
             out.max_err = out.max_err.max(e);
-            assert!(
-                e <= tol,
-                "{}: reward {} vs reference {}",
-                at(),
-                got.reward,
-                want.reward
-            );
+            assert!(e <= tol, "{}: reward {} vs reference {}", at(), got.reward, want.reward);
             assert_eq!(got.terminated, want.terminated, "{}: terminated", at());
             assert_eq!(got.truncated, want.truncated, "{}: truncated", at());
             out.steps_compared += 1;
@@ -119,34 +106,22 @@ pub fn python() -> String {
 /// of skipping it; elsewhere the test prints why it skipped and passes.
 pub fn python_has(modules: &[&str], test: &str) -> bool {
     let code = format!("import {}", modules.join(", "));
-    let ok = Command::new(python())
-        .args(["-c", &code])
-        .output()
-        .is_ok_and(|o| o.status.success());
+    let ok = Command::new(python()).args(["-c", &code]).output().is_ok_and(|o| o.status.success());
     if !ok {
         assert!(
             !under_ci(),
             "{test}: CI=true but `{} -c \"{code}\"` fails; .ci/run must install it",
             python()
         );
-        eprintln!(
-            "SKIPPED {test}: Python lacks one of {modules:?} (pip install {})",
-            modules.join(" ")
-        );
+        eprintln!("SKIPPED {test}: Python lacks one of {modules:?} (pip install {})", modules.join(" "));
     }
     ok
 }
 
 /// Runs a Python script from `scripts/`, panicking with its stderr on failure.
 pub fn run_script(script: &str, args: &[&str]) -> String {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("scripts")
-        .join(script);
-    let out = Command::new(python())
-        .arg(&path)
-        .args(args)
-        .output()
-        .expect("python runs");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts").join(script);
+    let out = Command::new(python()).arg(&path).args(args).output().expect("python runs");
     assert!(
         out.status.success(),
         "{script} {args:?} failed:\n{}\n{}",
@@ -161,19 +136,11 @@ pub fn check_against_manifest(dir: &Path, entry: &serde_json::Value) {
     let path = dir.join(entry["path"].as_str().unwrap());
     let ds = preflab::data::load(&path).unwrap_or_else(|e| panic!("{e}"));
     let info = ds.info();
-    let want = |k: &str| {
-        entry[k]
-            .as_u64()
-            .unwrap_or_else(|| panic!("manifest lacks {k}")) as usize
-    };
+    let want = |k: &str| entry[k].as_u64().unwrap_or_else(|| panic!("manifest lacks {k}")) as usize;
     let name = path.display().to_string();
     assert_eq!(info.transitions, want("transitions"), "{name}: transitions");
     assert_eq!(info.episodes, want("episodes"), "{name}: episodes");
-    assert_eq!(
-        info.qlearning_rows,
-        want("qlearning_rows"),
-        "{name}: qlearning rows"
-    );
+    assert_eq!(info.qlearning_rows, want("qlearning_rows"), "{name}: qlearning rows");
     assert_eq!(info.obs_dim, want("obs_dim"), "{name}: obs_dim");
     assert_eq!(info.act_dim, want("act_dim"), "{name}: act_dim");
     for k in ["return_min", "return_mean", "return_max"] {
@@ -184,21 +151,11 @@ pub fn check_against_manifest(dir: &Path, entry: &serde_json::Value) {
         }
         .unwrap();
         let w = entry[k].as_f64().unwrap();
-        assert!(
-            (got - w).abs() <= 1e-4 * w.abs().max(1.0),
-            "{name}: {k} {got} vs {w}"
-        );
+        assert!((got - w).abs() <= 1e-4 * w.abs().max(1.0), "{name}: {k} {got} vs {w}");
     }
     if let Some(t) = entry.get("terminal_episodes") {
-        assert_eq!(
-            info.terminal_episodes as u64,
-            t.as_u64().unwrap(),
-            "{name}: terminal episodes"
-        );
-        assert_eq!(
-            info.timeout_episodes as u64,
-            entry["timeout_episodes"].as_u64().unwrap()
-        );
+        assert_eq!(info.terminal_episodes as u64, t.as_u64().unwrap(), "{name}: terminal episodes");
+        assert_eq!(info.timeout_episodes as u64, entry["timeout_episodes"].as_u64().unwrap());
     }
     if let Some(f) = entry.get("float64") {
         assert_eq!(info.float64, f.as_bool().unwrap(), "{name}: float64");
@@ -206,16 +163,10 @@ pub fn check_against_manifest(dir: &Path, entry: &serde_json::Value) {
     }
     if let Some(first) = entry.get("first_obs") {
         for (g, w) in ds.observations.row(0).iter().zip(first.as_array().unwrap()) {
-            assert!(
-                (f64::from(*g) - w.as_f64().unwrap()).abs() < 1e-6,
-                "{name}: first observation"
-            );
+            assert!((f64::from(*g) - w.as_f64().unwrap()).abs() < 1e-6, "{name}: first observation");
         }
         let sum: f64 = ds.observations.data.iter().map(|v| f64::from(*v)).sum();
         let w = entry["obs_sum"].as_f64().unwrap();
-        assert!(
-            (sum - w).abs() < 1e-3,
-            "{name}: observation sum {sum} vs {w}"
-        );
+        assert!((sum - w).abs() < 1e-3, "{name}: observation sum {sum} vs {w}");
     }
 }
