@@ -5,7 +5,8 @@ correct reader must find in them.
   d4rl_f32.hdf5   hopper-medium-v2 layout from gymnasium Hopper-v4 (h5py, gzip): float32,
                   bool terminals/timeouts, infos/qpos, infos/qvel, metadata/* scalars
   d4rl_f64.hdf5   the medium-replay variant: float64 and rewards shaped (N, 1)
-  minari/         a Minari dataset written by minari.create_dataset_from_buffers (Pendulum-v1)
+  minari/         Minari datasets written by minari.create_dataset_from_buffers: Pendulum-v1,
+                  and gymnasium-robotics PointMaze_UMaze-v3 (a Dict observation space)
   manifest.json   counts (D4RL's episode split and qlearning_dataset rule), sums, first rows
 
 usage: make_fixtures.py --out DIR [--seed S]
@@ -110,6 +111,48 @@ def write_minari(root, rng, episodes):
             "return_mean": float(np.mean(rets)), "dataset_id": "test/pendulum/random-v0"}
 
 
+def write_minari_dict(root, rng, episodes):
+    """A Dict-observation dataset like Minari's D4RL/pointmaze ones."""
+    os.environ["MINARI_DATASETS_PATH"] = root
+    import gymnasium_robotics
+    import minari
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+    gym.register_envs(gymnasium_robotics)
+    env = gym.make("PointMaze_UMaze-v3", max_episode_steps=30)
+    bufs, lens, rets = [], [], []
+    for ep in range(episodes):
+        o, _ = env.reset(seed=ep)
+        O = {k: [v] for k, v in o.items()}
+        A, R, TE, TR = [], [], [], []
+        done = False
+        while not done:
+            a = rng.uniform(-1, 1, 2).astype(np.float32)
+            o, r, te, tr, _ = env.step(a)
+            for k, v in o.items():
+                O[k].append(v)
+            A.append(a); R.append(r); TE.append(te); TR.append(tr)
+            done = te or tr
+        obs = {k: np.array(v) for k, v in O.items()}
+        bufs.append(EpisodeBuffer(id=ep, seed=ep, observations=obs, actions=np.array(A),
+                                  rewards=R, terminations=TE, truncations=TR))
+        lens.append(len(A)); rets.append(float(np.sum(R)))
+        if ep == 0:
+            # gymnasium.spaces.flatten order: the Dict's (sorted) keys.
+            first = np.concatenate([obs[k][0] for k in sorted(obs)])
+    path = os.path.join(root, "test", "pointmaze", "umaze-v0")
+    if os.path.exists(path):
+        shutil.rmtree(path)
+    minari.create_dataset_from_buffers(
+        dataset_id="test/pointmaze/umaze-v0", buffer=bufs, env=env, algorithm_name="random",
+        author="preflab", author_email="preflab@example.org", code_permalink="none",
+        description="tiny dict-observation fixture", data_format="hdf5")
+    return {"path": "minari/test/pointmaze/umaze-v0", "episodes": episodes,
+            "transitions": int(sum(lens)), "qlearning_rows": int(sum(lens)) - episodes,
+            "obs_dim": 8, "act_dim": 2, "return_min": min(rets), "return_max": max(rets),
+            "return_mean": float(np.mean(rets)), "first_obs_flat": [float(x) for x in first],
+            "observation_keys": "achieved_goal,desired_goal,observation"}
+
+
 def main():
     warnings.simplefilter("ignore")
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -128,6 +171,7 @@ def main():
         "d4rl_f32": dict(exp, path="d4rl_f32.hdf5", float64=False),
         "d4rl_f64": dict(exp, path="d4rl_f64.hdf5", float64=True),
         "minari": write_minari(os.path.join(args.out, "minari"), rng, 5),
+        "minari_dict": write_minari_dict(os.path.join(args.out, "minari"), rng, 3),
     }
     with open(os.path.join(args.out, "manifest.json"), "w") as f:
         json.dump(manifest, f, indent=1)

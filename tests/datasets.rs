@@ -47,6 +47,21 @@ fn minari_written_dataset_loads_with_the_right_counts() {
 }
 
 #[test]
+fn minari_dict_observations_are_flattened_in_gymnasium_order() {
+    let (dir, m) = manifest();
+    let entry = &m["minari_dict"];
+    common::check_against_manifest(&dir, entry);
+    let ds = data::load(&dir.join(entry["path"].as_str().unwrap())).unwrap();
+    let want: Vec<f32> =
+        entry["first_obs_flat"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+    assert_eq!(ds.observations.row(0), want.as_slice());
+    assert_eq!(
+        ds.metadata.get("observation_keys"),
+        Some(&MetaValue::Text(entry["observation_keys"].as_str().unwrap().into()))
+    );
+}
+
+#[test]
 fn d4rl_write_then_read_is_lossless_in_both_precisions() {
     let cfg =
         GenerateConfig { env: "point-maze-umaze".into(), policy: PolicyKind::Medium, steps: 1500, seed: 3 };

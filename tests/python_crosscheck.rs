@@ -34,7 +34,10 @@ fn fresh_gymnasium_and_mujoco_traces_match() {
 
 #[test]
 fn fresh_h5py_and_minari_files_load_with_the_right_counts() {
-    if !common::python_has(&["gymnasium", "mujoco", "h5py", "minari"], "fresh_h5py_and_minari_files_load") {
+    if !common::python_has(
+        &["gymnasium", "gymnasium_robotics", "mujoco", "h5py", "minari"],
+        "fresh_h5py_and_minari_files_load",
+    ) {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -42,7 +45,7 @@ fn fresh_h5py_and_minari_files_load_with_the_right_counts() {
     common::run_script("make_fixtures.py", &["--out", dir.path().to_str().unwrap(), "--seed", &seed]);
     let text = std::fs::read_to_string(dir.path().join("manifest.json")).unwrap();
     let m: serde_json::Value = serde_json::from_str(&text).unwrap();
-    for key in ["d4rl_f32", "d4rl_f64", "minari"] {
+    for key in ["d4rl_f32", "d4rl_f64", "minari", "minari_dict"] {
         common::check_against_manifest(dir.path(), &m[key]);
     }
 }

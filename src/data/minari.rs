@@ -5,7 +5,8 @@
 //! Read into D4RL-style raw rows: row t of an episode is `(obs[t], act[t], r[t])` with
 //! `next_observations[t] = obs[t+1]`, `terminals = terminations`, `timeouts = truncations`. An
 //! episode whose last step carries neither flag is marked as a timeout there, so episodes stay
-//! apart in the flat layout.
+//! apart in the flat layout. Dict observation spaces (one array per key) are flattened in
+//! sorted key order, as Gymnasium's `flatten` does; `metadata["observation_keys"]` lists them.
 
 use super::hdf5_read::{self, column, fmt_shape};
 use super::{Dataset, Error, Matrix, MetaValue, Result, SourceFormat};
@@ -80,6 +81,7 @@ pub fn read(path: &Path) -> Result<Dataset> {
     let mut term = Vec::new();
     let mut trunc = Vec::new();
     let (mut obs_dim, mut act_dim) = (0usize, 0usize);
+    let dict_keys = dict_observation_keys(&file, h5p, &episodes[0].1)?;
     for (_, g) in &episodes {
         let req = |k: &str| {
             let key = format!("{g}/{k}");
@@ -88,33 +90,24 @@ pub fn read(path: &Path) -> Result<Dataset> {
                 Error::MissingKey {
                     path: h5.clone(),
                     key: key.clone(),
-                    hint: nested.then(|| "dict/tuple spaces are not supported; flatten them first".into()),
+                    hint: nested.then(|| "Dict/Tuple action spaces are not supported".into()),
                 }
             })
         };
-        let o = req("observations")?;
         let a = req("actions")?;
-        let (t1, od) = o.rows_cols(h5p)?;
         let (t, ad) = a.rows_cols(h5p)?;
-        if t1 != t + 1 {
-            return Err(Error::BadKey {
-                path: h5.clone(),
-                key: o.key.clone(),
-                problem: format!("has {t1} rows, expected actions' {t} + 1"),
-            });
-        }
+        let (ov, od) = read_observations(&file, h5p, g, t)?;
         if obs_dim == 0 {
             (obs_dim, act_dim) = (od, ad);
         } else if (od, ad) != (obs_dim, act_dim) {
             return Err(Error::BadKey {
                 path: h5.clone(),
-                key: o.key.clone(),
+                key: format!("{g}/observations"),
                 problem: format!(
                     "episode widths ({od}, {ad}) differ from the first episode's ({obs_dim}, {act_dim})"
                 ),
             });
         }
-        let ov = o.read_f32(h5p)?;
         obs.extend_from_slice(&ov[..t * od]);
         next.extend_from_slice(&ov[od..]);
         act.extend(a.read_f32(h5p)?);
@@ -146,6 +139,9 @@ pub fn read(path: &Path) -> Result<Dataset> {
             metadata.insert("first_episode_seed".into(), MetaValue::Int(*seed));
         }
     }
+    if let Some(keys) = dict_keys {
+        metadata.insert("observation_keys".into(), MetaValue::Text(keys));
+    }
     let ds = Dataset {
         observations: Matrix::new(obs_dim, obs),
         actions: Matrix::new(act_dim, act),
@@ -161,4 +157,68 @@ pub fn read(path: &Path) -> Result<Dataset> {
     };
     ds.validate(&h5)?;
     Ok(ds)
+}
+
+/// For Dict observation spaces (a group of arrays per episode, e.g. Minari's
+/// `D4RL/pointmaze`): the member names in the order they are concatenated, which is
+/// Gymnasium's `flatten` order (a `Dict` space sorts its keys). `None` for plain arrays.
+fn dict_observation_keys(file: &hdf5_pure::File, path: &Path, episode: &str) -> Result<Option<String>> {
+    let key = format!("{episode}/observations");
+    match file.group(&key) {
+        Ok(g) => {
+            let names = g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some(&key), e))?;
+            Ok(Some(names.join(",")))
+        }
+        Err(_) => Ok(None),
+    }
+}
+
+/// An episode's observations as `(values, width)` with `t + 1` rows: the array itself, or the
+/// members of a Dict space concatenated column-wise in sorted key order.
+fn read_observations(
+    file: &hdf5_pure::File,
+    path: &Path,
+    episode: &str,
+    t: usize,
+) -> Result<(Vec<f32>, usize)> {
+    let key = format!("{episode}/observations");
+    let bad = |key: &str, problem: String| Error::BadKey { path: path.into(), key: key.into(), problem };
+    let check_rows = |c: &hdf5_read::Column| -> Result<usize> {
+        let (rows, cols) = c.rows_cols(path)?;
+        if rows != t + 1 {
+            return Err(bad(&c.key, format!("has {rows} rows, expected actions' {t} + 1")));
+        }
+        Ok(cols)
+    };
+    let Ok(group) = file.group(&key) else {
+        let c = column(file, path, &key)?.ok_or_else(|| Error::MissingKey {
+            path: path.into(),
+            key: key.clone(),
+            hint: None,
+        })?;
+        let cols = check_rows(&c)?;
+        return Ok((c.read_f32(path)?, cols));
+    };
+    if !group.groups().map_err(|e| hdf5_read::hdf5_err(path, Some(&key), e))?.is_empty() {
+        return Err(bad(&key, "nested Dict/Tuple observation spaces are not supported".into()));
+    }
+    let names = group.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some(&key), e))?;
+    let mut parts = Vec::new();
+    for name in names {
+        let member = format!("{key}/{name}");
+        let c = column(file, path, &member)?.ok_or_else(|| bad(&member, "unreadable".into()))?;
+        let cols = check_rows(&c)?;
+        parts.push((c.read_f32(path)?, cols));
+    }
+    let width: usize = parts.iter().map(|(_, c)| c).sum();
+    if width == 0 {
+        return Err(bad(&key, "holds no arrays".into()));
+    }
+    let mut out = Vec::with_capacity((t + 1) * width);
+    for row in 0..=t {
+        for (data, cols) in &parts {
+            out.extend_from_slice(&data[row * cols..(row + 1) * cols]);
+        }
+    }
+    Ok((out, width))
 }
