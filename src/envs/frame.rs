@@ -95,3 +95,41 @@ impl<'de> Deserialize<'de> for Color {
         hex.and_then(parse).ok_or_else(|| serde::de::Error::custom(format!("colour {s:?} is not #rrggbb")))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shapes_serialize_with_kind_tags_and_hex_colours() {
+        let f = Frame {
+            view: [0.0, 0.0, 1.0, 1.0],
+            shapes: vec![Shape::Circle { center: [0.5, 0.25], radius: 0.1, color: Color([255, 8, 0]) }],
+        };
+        let json = serde_json::to_string(&f).unwrap();
+        assert_eq!(
+            json,
+            r##"{"view":[0.0,0.0,1.0,1.0],"shapes":[{"kind":"circle","center":[0.5,0.25],"radius":0.1,"color":"#ff0800"}]}"##
+        );
+        let back: Frame = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, f);
+        assert!(serde_json::from_str::<Color>("\"red\"").is_err());
+    }
+
+    #[test]
+    fn every_env_frame_shows_its_moving_part_inside_the_view() {
+        for name in crate::envs::ENV_NAMES {
+            let mut env = crate::envs::make(name).unwrap();
+            env.reset(1);
+            let f = env.frame();
+            let [x0, y0, x1, y1] = f.view;
+            let inside = |p: [f64; 2]| p[0] >= x0 && p[0] <= x1 && p[1] >= y0 && p[1] <= y1;
+            let moving = f.shapes.iter().rev().find_map(|s| match s {
+                Shape::Circle { center, .. } => Some(*center),
+                Shape::Capsule { to, .. } => Some(*to),
+                _ => None,
+            });
+            assert!(moving.is_some_and(inside), "{name}: {moving:?} outside {:?}", f.view);
+        }
+    }
+}
