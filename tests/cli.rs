@@ -66,10 +66,9 @@ fn env_rollout_reproduces_a_gymnasium_trace() {
         let want = case["steps"].as_array().unwrap();
         assert_eq!(lines.len(), want.len());
         for (g, w) in lines.iter().zip(want) {
-            for (a, b) in g["obs"].as_array().unwrap().iter().zip(w["obs"].as_array().unwrap()) {
-                assert!((a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-5);
-            }
-            assert!((g["reward"].as_f64().unwrap() - w["reward"].as_f64().unwrap()).abs() < 1e-5);
+            // The printed numbers round-trip: the float32 observations match exactly.
+            assert_eq!(g["obs"], w["obs"]);
+            assert!((g["reward"].as_f64().unwrap() - w["reward"].as_f64().unwrap()).abs() < 1e-12);
             assert_eq!(g["terminated"], w["terminated"]);
             assert_eq!(g["truncated"], w["truncated"]);
         }

@@ -26,7 +26,7 @@ fn fresh_gymnasium_and_mujoco_traces_match() {
     for name in
         ["pendulum", "mountain-car", "point-maze-umaze", "point-maze-medium-dense", "point-maze-large"]
     {
-        let r = common::replay(&dir.path().join(format!("{name}.json")), 1e-5);
+        let r = common::replay(&dir.path().join(format!("{name}.json")), 1e-12);
         eprintln!("{name}: {} steps, max error {:.3e}", r.steps_compared, r.max_err);
         assert!(r.steps_compared > 20, "{name}: too few steps compared");
     }

@@ -7,7 +7,7 @@
 //! cosine and the reward in f64 as Python's `math` module computes them. The reward uses the
 //! *unclipped* action (reference/envs-data.md §6).
 
-use super::{BoxSpace, Color, Env, EnvSpec, Frame, Shape, Step, check_state, np_random::NpRandom};
+use super::{BoxSpace, Color, Env, EnvSpec, Frame, Shape, Step, check_state, np_random::NpRandom, np_square};
 
 const MIN_POSITION: f64 = -1.2;
 const MAX_POSITION: f64 = 0.6;
@@ -161,7 +161,7 @@ impl Env for MountainCar {
         let a = action[0] as f32;
         let (p, v, terminated) = if self.state_is_f64 { self.step_f64(a) } else { self.step_f32(a) };
         let mut reward = if terminated { 100.0 } else { 0.0 };
-        reward -= f64::from(a).powi(2) * 0.1;
+        reward -= np_square(f64::from(a)) * 0.1; // math.pow(action[0], 2) * 0.1
         // self.state = np.array([position, velocity], dtype=np.float32)
         self.position = f64::from(p as f32);
         self.velocity = f64::from(v as f32);

@@ -4,7 +4,10 @@
 //! NumPy promotes the float32 torque `u` with Python scalars to float32 (NEP 50), so the terms
 //! `3/(m l²)·u` and `0.001·u²` are computed in f32 here as well, then widened.
 
-use super::{BoxSpace, Color, Env, EnvSpec, Frame, Shape, Step, check_state, np_random::NpRandom};
+use super::{
+    BoxSpace, Color, Env, EnvSpec, Frame, Shape, Step, check_state, np_random::NpRandom, np_square,
+    np_square_f32,
+};
 use std::f64::consts::PI;
 
 const MAX_SPEED: f64 = 8.0;
@@ -97,8 +100,10 @@ impl Env for Pendulum {
 
     fn step(&mut self, action: &[f64]) -> Step {
         let u = (action[0] as f32).clamp(-MAX_TORQUE, MAX_TORQUE);
-        let costs =
-            angle_normalize(self.th).powi(2) + 0.1 * self.thdot * self.thdot + f64::from(0.001f32 * (u * u));
+        // angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * (u**2), in NumPy's order and ops.
+        let costs = np_square(angle_normalize(self.th))
+            + 0.1 * np_square(self.thdot)
+            + f64::from(0.001f32 * np_square_f32(u));
         let newthdot = self.thdot
             + (3.0 * G / (2.0 * L) * self.th.sin() + f64::from((3.0 / (M * L * L)) as f32 * u)) * DT;
         let newthdot = newthdot.clamp(-MAX_SPEED, MAX_SPEED);

@@ -44,6 +44,8 @@ pub struct Trace {
 pub struct Replay {
     pub steps_compared: usize,
     pub max_err: f64,
+    /// Steps at which the reference reported `terminated`.
+    pub terminations: usize,
 }
 
 /// Replays every case of `path` in preflab's env; panics on the first mismatch beyond `tol`.
@@ -82,6 +84,7 @@ pub fn replay(path: &Path, tol: f64) -> Replay {
             assert_eq!(got.terminated, want.terminated, "{}: terminated", at());
             assert_eq!(got.truncated, want.truncated, "{}: truncated", at());
             out.steps_compared += 1;
+            out.terminations += usize::from(want.terminated);
         }
     }
     out
