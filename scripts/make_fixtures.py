@@ -84,8 +84,10 @@ def write_minari(root, rng, episodes):
     os.environ["MINARI_DATASETS_PATH"] = root
     import minari
     from minari.data_collector.episode_buffer import EpisodeBuffer
-    env = gym.make("Pendulum-v1", max_episode_steps=40)
-    bufs, lens, rets, terms, truncs = [], [], [], 0, 0
+    env = gym.make("Pendulum-v1", max_episode_steps=16)
+    bufs, lens, rets = [], [], []
+    flat = {k: [] for k in ("observations", "next_observations", "rewards", "terminals", "timeouts")}
+    firsts = []
     for ep in range(episodes):
         o, _ = env.reset(seed=ep)
         O, A, R, TE, TR = [o], [], [], [], []
@@ -97,7 +99,14 @@ def write_minari(root, rng, episodes):
             done = te or tr
         bufs.append(EpisodeBuffer(id=ep, seed=ep, observations=np.array(O), actions=np.array(A),
                                   rewards=R, terminations=TE, truncations=TR))
+        if ep == 0:
+            O0_last = O[-1]
+        firsts.append([float(x) for x in O[0]])
         lens.append(len(A)); rets.append(float(np.sum(R)))
+        flat["observations"].extend(O[:-1]); flat["next_observations"].extend(O[1:])
+        flat["rewards"].extend(R); flat["terminals"].extend(TE)
+        # preflab marks an episode end that has neither flag as a timeout.
+        flat["timeouts"].extend(TR[:-1] + [TR[-1] or not TE[-1]])
     path = os.path.join(root, "test", "pendulum", "random-v0")
     if os.path.exists(path):
         shutil.rmtree(path)
@@ -105,10 +114,12 @@ def write_minari(root, rng, episodes):
         dataset_id="test/pendulum/random-v0", buffer=bufs, env=env, algorithm_name="random",
         author="preflab", author_email="preflab@example.org", code_permalink="none",
         description="tiny fixture", data_format="hdf5")
-    return {"path": "minari/test/pendulum/random-v0", "episodes": episodes,
-            "transitions": int(sum(lens)), "qlearning_rows": int(sum(lens)) - episodes,
-            "obs_dim": 3, "act_dim": 1, "return_min": min(rets), "return_max": max(rets),
-            "return_mean": float(np.mean(rets)), "dataset_id": "test/pendulum/random-v0"}
+    flat["actions"] = [[0.0]] * len(flat["rewards"])
+    exp = expected(flat)
+    return dict(exp, path="minari/test/pendulum/random-v0", dataset_id="test/pendulum/random-v0",
+                next_obs_sum=float(np.sum(np.asarray(flat["next_observations"], np.float64))),
+                first_episode_len=lens[0], first_episode_last_next_obs=[float(x) for x in O0_last],
+                episode_first_obs=firsts)
 
 
 def write_minari_dict(root, rng, episodes):
@@ -118,7 +129,7 @@ def write_minari_dict(root, rng, episodes):
     import minari
     from minari.data_collector.episode_buffer import EpisodeBuffer
     gym.register_envs(gymnasium_robotics)
-    env = gym.make("PointMaze_UMaze-v3", max_episode_steps=30)
+    env = gym.make("PointMaze_UMazeDense-v3", max_episode_steps=30)
     bufs, lens, rets = [], [], []
     for ep in range(episodes):
         o, _ = env.reset(seed=ep)
@@ -170,7 +181,8 @@ def main():
         "seed": args.seed,
         "d4rl_f32": dict(exp, path="d4rl_f32.hdf5", float64=False),
         "d4rl_f64": dict(exp, path="d4rl_f64.hdf5", float64=True),
-        "minari": write_minari(os.path.join(args.out, "minari"), rng, 5),
+        # 12 episodes: episode_10 sorts before episode_2 by name, so order is tested too.
+        "minari": write_minari(os.path.join(args.out, "minari"), rng, 12),
         "minari_dict": write_minari_dict(os.path.join(args.out, "minari"), rng, 3),
     }
     with open(os.path.join(args.out, "manifest.json"), "w") as f:

@@ -41,9 +41,29 @@ fn minari_written_dataset_loads_with_the_right_counts() {
     assert!(
         matches!(&ds.source, data::SourceFormat::Minari { dataset_id: Some(id) } if id == "test/pendulum/random-v0")
     );
-    // next_observations[t] is observations[t+1] inside an episode.
+    let entry = &m["minari"];
+    // next_observations[t] is observations[t+1] inside an episode, and the episode's own final
+    // observation (Minari's T+1-th row) at its last step, not the next episode's first.
     let nx = ds.next_observations.as_ref().unwrap();
     assert_eq!(nx.row(0), ds.observations.row(1));
+    let last = entry["first_episode_len"].as_u64().unwrap() as usize - 1;
+    let want: Vec<f32> = entry["first_episode_last_next_obs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect();
+    assert_eq!(nx.row(last), want.as_slice());
+    assert_ne!(nx.row(last), ds.observations.row(last + 1));
+    // Episodes come in id order (episode_10 after episode_9, not after episode_1).
+    let firsts = entry["episode_first_obs"].as_array().unwrap();
+    assert_eq!(ds.episodes().len(), firsts.len());
+    for (e, want) in ds.episodes().iter().zip(firsts) {
+        let want: Vec<f32> = want.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+        assert_eq!(ds.observations.row(e.start), want.as_slice(), "episode starting at row {}", e.start);
+    }
+    let sum: f64 = nx.data.iter().map(|v| f64::from(*v)).sum();
+    assert!((sum - entry["next_obs_sum"].as_f64().unwrap()).abs() < 1e-3, "next_observations sum {sum}");
 }
 
 #[test]
@@ -180,6 +200,39 @@ fn non_hdf5_file_is_refused() {
     assert!(e.contains("notes.hdf5") && e.contains("not an HDF5 file"), "{e}");
     let e = err_of(&tmp.path().join("absent.hdf5"));
     assert!(e.contains("absent.hdf5") && e.contains("No such file"), "{e}");
+}
+
+/// A one-episode Minari-style file with `terminations` and `actions` shaped as given.
+fn write_minari_variant(dir: &Path, term_shape: &[u64], act_cols: u64) {
+    let data = dir.join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let t = 5u64;
+    let mut b = FileBuilder::new();
+    let mut g = b.create_group("episode_0");
+    g.create_dataset("observations").with_f64_data(&vec![0.5; 6 * 3]).with_shape(&[t + 1, 3]);
+    g.create_dataset("actions").with_f32_data(&vec![0.1; (t * act_cols) as usize]).with_shape(&[t, act_cols]);
+    g.create_dataset("rewards").with_f64_data(&[1.0; 5]).with_shape(&[t]);
+    let n: u64 = term_shape.iter().product();
+    g.create_dataset("terminations").with_f64_data(&vec![0.0; n as usize]).with_shape(term_shape);
+    g.create_dataset("truncations").with_f64_data(&[0.0; 5]).with_shape(&[t]);
+    b.add_group(g.finish());
+    b.write(data.join("main_data.hdf5")).unwrap();
+}
+
+#[test]
+fn malformed_minari_arrays_are_refused_not_panicked_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ok = tmp.path().join("ok");
+    write_minari_variant(&ok, &[5], 2);
+    assert_eq!(data::load(&ok).unwrap().len(), 5);
+    let zero_cols = tmp.path().join("flags");
+    write_minari_variant(&zero_cols, &[5, 0], 2);
+    let e = err_of(&zero_cols);
+    assert!(e.contains("episode_0/terminations") && e.contains("expected shape (5,), got (5, 0)"), "{e}");
+    let no_width = tmp.path().join("actions");
+    write_minari_variant(&no_width, &[5], 0);
+    let e = err_of(&no_width);
+    assert!(e.contains("episode_0/actions") && e.contains("zero width"), "{e}");
 }
 
 #[test]

@@ -80,7 +80,8 @@ pub fn read(path: &Path) -> Result<Dataset> {
     let mut rew = Vec::new();
     let mut term = Vec::new();
     let mut trunc = Vec::new();
-    let (mut obs_dim, mut act_dim) = (0usize, 0usize);
+    // Widths of the first episode; every later one must match.
+    let mut widths: Option<(usize, usize)> = None;
     let dict_keys = dict_observation_keys(&file, h5p, &episodes[0].1)?;
     for (_, g) in &episodes {
         let req = |k: &str| {
@@ -94,19 +95,22 @@ pub fn read(path: &Path) -> Result<Dataset> {
                 }
             })
         };
+        let bad = |key: String, problem: String| Error::BadKey { path: h5.clone(), key, problem };
         let a = req("actions")?;
         let (t, ad) = a.rows_cols(h5p)?;
+        if ad == 0 {
+            return Err(bad(a.key.clone(), format!("has zero width: shape {}", fmt_shape(&a.shape))));
+        }
         let (ov, od) = read_observations(&file, h5p, g, t)?;
-        if obs_dim == 0 {
-            (obs_dim, act_dim) = (od, ad);
-        } else if (od, ad) != (obs_dim, act_dim) {
-            return Err(Error::BadKey {
-                path: h5.clone(),
-                key: format!("{g}/observations"),
-                problem: format!(
-                    "episode widths ({od}, {ad}) differ from the first episode's ({obs_dim}, {act_dim})"
-                ),
-            });
+        match widths {
+            None => widths = Some((od, ad)),
+            Some(w) if w != (od, ad) => {
+                return Err(bad(
+                    format!("{g}/observations"),
+                    format!("episode widths ({od}, {ad}) differ from the first episode's {w:?}"),
+                ));
+            }
+            Some(_) => {}
         }
         obs.extend_from_slice(&ov[..t * od]);
         next.extend_from_slice(&ov[od..]);
@@ -115,12 +119,12 @@ pub fn read(path: &Path) -> Result<Dataset> {
         let te = req("terminations")?;
         let tr = req("truncations")?;
         for c in [&r, &te, &tr] {
-            if c.rows_cols(h5p)?.0 != t {
-                return Err(Error::BadKey {
-                    path: h5.clone(),
-                    key: c.key.clone(),
-                    problem: format!("has shape {}, expected {t} rows", fmt_shape(&c.shape)),
-                });
+            // (T,) or (T, 1), as D4RL's per-row arrays.
+            if !matches!(c.shape.as_slice(), [n] | [n, 1] if *n as usize == t) {
+                return Err(bad(
+                    c.key.clone(),
+                    format!("expected shape ({t},), got {}", fmt_shape(&c.shape)),
+                ));
             }
         }
         rew.extend(r.read_f32(h5p)?);
@@ -139,6 +143,7 @@ pub fn read(path: &Path) -> Result<Dataset> {
             metadata.insert("first_episode_seed".into(), MetaValue::Int(*seed));
         }
     }
+    let (obs_dim, act_dim) = widths.expect("episodes is not empty, so the first set the widths");
     if let Some(keys) = dict_keys {
         metadata.insert("observation_keys".into(), MetaValue::Text(keys));
     }
@@ -166,7 +171,8 @@ fn dict_observation_keys(file: &hdf5_pure::File, path: &Path, episode: &str) -> 
     let key = format!("{episode}/observations");
     match file.group(&key) {
         Ok(g) => {
-            let names = g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some(&key), e))?;
+            let mut names = g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some(&key), e))?;
+            names.sort(); // hdf5-pure lists links in storage order, not necessarily sorted
             Ok(Some(names.join(",")))
         }
         Err(_) => Ok(None),
@@ -188,6 +194,9 @@ fn read_observations(
         if rows != t + 1 {
             return Err(bad(&c.key, format!("has {rows} rows, expected actions' {t} + 1")));
         }
+        if cols == 0 {
+            return Err(bad(&c.key, format!("has zero width: shape {}", hdf5_read::fmt_shape(&c.shape))));
+        }
         Ok(cols)
     };
     let Ok(group) = file.group(&key) else {
@@ -202,7 +211,8 @@ fn read_observations(
     if !group.groups().map_err(|e| hdf5_read::hdf5_err(path, Some(&key), e))?.is_empty() {
         return Err(bad(&key, "nested Dict/Tuple observation spaces are not supported".into()));
     }
-    let names = group.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some(&key), e))?;
+    let mut names = group.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some(&key), e))?;
+    names.sort();
     let mut parts = Vec::new();
     for name in names {
         let member = format!("{key}/{name}");
