@@ -33,6 +33,16 @@ pub fn ball_mass() -> f64 {
     1000.0 * 4.0 / 3.0 * std::f64::consts::PI * RADIUS.powi(3)
 }
 
+/// How far a given start may overlap a wall and still be accepted (moved onto the face):
+/// MuJoCo's soft contacts let the ball sink about 3 mm when pushed and over 2 cm when it hits a
+/// wall fast (seen in the golden traces), so D4RL rows hold such states. Half the radius.
+pub const SINK: f64 = 0.05;
+
+/// The highest speed after a step: the pre-step clip to ±5, then one step of full thrust.
+fn max_speed_after_step() -> f64 {
+    MAX_QVEL + DT * (GEAR - DAMPING * MAX_QVEL) / (ball_mass() + DT * DAMPING)
+}
+
 /// The three D4RL maze2d maps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MazeLayout {
@@ -107,7 +117,8 @@ impl MazeLayout {
         rows[w as usize].as_bytes()[h as usize] == b'#'
     }
 
-    /// All open cells (`O` and `G`) in row-major order: D4RL's `empty_and_goal_locations`.
+    /// All open cells (`O` and `G`) in row-major order: the cells of D4RL's
+    /// `empty_and_goal_locations` (which lists the goal last).
     pub fn open_cells(self) -> Vec<(i64, i64)> {
         let mut cells = Vec::new();
         for (w, row) in self.rows().iter().enumerate() {
@@ -143,6 +154,34 @@ impl MazeLayout {
         let (w1, h1) = Self::cell_of(x + RADIUS - EPS, y + RADIUS - EPS);
         (w0..=w1).any(|w| (h0..=h1).any(|h| self.is_wall(w, h)))
     }
+
+    /// `(x, y)` if the ball is clear of the walls there; else the nearest clear position with
+    /// each coordinate moved by at most [`SINK`] onto a wall face; `None` if there is none.
+    pub fn settle(self, x: f64, y: f64) -> Option<[f64; 2]> {
+        if !self.square_hits_wall(x, y) {
+            return Some([x, y]);
+        }
+        // Per axis: stay, put the high edge on the low face of the cell it is in, or the low
+        // edge on the high face of its cell.
+        let candidates = |v: f64| {
+            [
+                v,
+                (v + RADIUS + CELL_LO).floor() - CELL_LO - RADIUS,
+                (v - RADIUS + CELL_LO).floor() + CELL_HI + RADIUS,
+            ]
+        };
+        let mut best: Option<(f64, [f64; 2])> = None;
+        for cx in candidates(x) {
+            for cy in candidates(y) {
+                let moved = (cx - x).abs() + (cy - y).abs();
+                let close = (cx - x).abs() <= SINK && (cy - y).abs() <= SINK;
+                if close && !self.square_hits_wall(cx, cy) && best.is_none_or(|(d, _)| moved < d) {
+                    best = Some((moved, [cx, cy]));
+                }
+            }
+        }
+        best.map(|(_, p)| p)
+    }
 }
 
 /// The maze2d point-mass environment.
@@ -170,12 +209,12 @@ impl PointMaze {
                 name: format!("point-maze-{}{suffix}", layout.slug()),
                 reference: format!("D4RL maze2d-{}{suffix}-v1 (MuJoCo point mass)", layout.slug()),
                 observation_space: BoxSpace {
-                    low: vec![lo, lo, -MAX_QVEL, -MAX_QVEL],
+                    low: vec![lo, lo, -max_speed_after_step(), -max_speed_after_step()],
                     high: vec![
                         rows as f64 - 1.0 + CELL_HI - RADIUS,
                         cols as f64 - 1.0 + CELL_HI - RADIUS,
-                        MAX_QVEL,
-                        MAX_QVEL,
+                        max_speed_after_step(),
+                        max_speed_after_step(),
                     ],
                 },
                 action_space: BoxSpace { low: vec![-1.0; 2], high: vec![1.0; 2] },
@@ -260,16 +299,17 @@ impl Env for PointMaze {
 
     fn reset_to(&mut self, state: &[f64]) -> super::Result<Vec<f64>> {
         check_state(&self.spec, state)?;
-        if self.layout.square_hits_wall(state[0], state[1]) {
+        // States from MuJoCo (D4RL rows) may have the ball sunk a few mm into a wall.
+        let Some(qpos) = self.layout.settle(state[0], state[1]) else {
             return Err(super::Error::BadState {
                 env: self.spec.name.clone(),
                 problem: format!(
-                    "the ball at ({}, {}) overlaps a wall (radius {RADIUS})",
+                    "the ball at ({}, {}) overlaps a wall by more than {SINK} (radius {RADIUS})",
                     state[0], state[1]
                 ),
             });
-        }
-        self.qpos = [state[0], state[1]];
+        };
+        self.qpos = qpos;
         self.qvel = [state[2], state[3]];
         self.elapsed = 0;
         Ok(self.obs())
@@ -361,6 +401,37 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn ball_pushed_diagonally_into_a_wall_slides_along_it() {
+        // U-maze row w = 1 is open for h = 1..=3 and has the wall row w = 0 below it in x:
+        // the face is at x = 0.3, so the ball touches it at x = 0.4.
+        let mut env = PointMaze::new(MazeLayout::UMaze, RewardKind::Sparse);
+        env.reset_to(&[0.4, 1.0, 0.0, 0.0]).unwrap();
+        for _ in 0..25 {
+            env.step(&[-1.0, 1.0]);
+        }
+        let [x, y] = env.qpos;
+        assert!((x - 0.4).abs() < 1e-12, "held at the face, x = {x}");
+        assert!(y > 1.5 && y < 3.2, "slid along the wall, y = {y}");
+        assert_eq!(env.qvel[0], 0.0, "normal velocity zeroed");
+        assert!(env.qvel[1] > 1.0);
+    }
+
+    #[test]
+    fn slightly_sunk_starts_are_settled_onto_the_face() {
+        let env = PointMaze::new(MazeLayout::UMaze, RewardKind::Sparse);
+        let layout = env.layout();
+        let p = layout.settle(0.397, 1.0).unwrap();
+        assert!((p[0] - 0.4).abs() < 1e-12 && p[1] == 1.0, "{p:?}");
+        // In a corner both axes move.
+        let p = layout.settle(0.395, 0.396).unwrap();
+        assert!(
+            !layout.square_hits_wall(p[0], p[1]) && (p[0] - 0.4).abs() < 1e-12 && (p[1] - 0.4).abs() < 1e-12
+        );
+        assert!(layout.settle(0.3, 1.0).is_none(), "10 cm deep is not a MuJoCo sink");
+        assert!(layout.settle(0.34, 1.0).is_none(), "6 cm is more than SINK");
     }
 
     #[test]
