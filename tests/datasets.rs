@@ -209,7 +209,7 @@ fn write_minari_variant(dir: &Path, term_shape: &[u64], act_cols: u64) {
     let t = 5u64;
     let mut b = FileBuilder::new();
     let mut g = b.create_group("episode_0");
-    g.create_dataset("observations").with_f64_data(&vec![0.5; 6 * 3]).with_shape(&[t + 1, 3]);
+    g.create_dataset("observations").with_f64_data(&[0.5; 6 * 3]).with_shape(&[t + 1, 3]);
     g.create_dataset("actions").with_f32_data(&vec![0.1; (t * act_cols) as usize]).with_shape(&[t, act_cols]);
     g.create_dataset("rewards").with_f64_data(&[1.0; 5]).with_shape(&[t]);
     let n: u64 = term_shape.iter().product();

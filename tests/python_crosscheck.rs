@@ -54,31 +54,49 @@ fn sum(v: &[f32]) -> f64 {
     v.iter().map(|x| f64::from(*x)).sum()
 }
 
+/// Every array preflab wrote, as h5py sees it: shape, gzip, row chunks, sum; flags as bools.
 fn check_dump(ds: &Dataset, dump: &serde_json::Value, float_dtype: &str) {
     let n = ds.len() as u64;
-    let check = |key: &str, cols: Option<usize>, s: f64| {
+    let check = |key: &str, cols: Option<usize>, s: Option<f64>| {
         let e = &dump[key];
         assert!(!e.is_null(), "h5py does not see {key}");
         let shape: Vec<u64> = e["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
-        let want: Vec<u64> = match cols {
-            Some(c) => vec![n, c as u64],
-            None => vec![n],
+        let (want, chunks): (Vec<u64>, Vec<u64>) = match cols {
+            Some(c) => (vec![n, c as u64], vec![n.min(8192), c as u64]),
+            None => (vec![n], vec![n.min(8192)]),
         };
         assert_eq!(shape, want, "{key}: shape");
         assert_eq!(e["compression"], "gzip", "{key}: compression");
-        let got = e["sum"].as_f64().unwrap();
-        assert!((got - s).abs() <= 1e-6 * s.abs().max(1.0), "{key}: h5py sum {got} vs {s}");
+        assert_eq!(e["chunks"], serde_json::json!(chunks), "{key}: chunks");
+        if let Some(s) = s {
+            let got = e["sum"].as_f64().unwrap();
+            assert!((got - s).abs() <= 1e-6 * s.abs().max(1.0), "{key}: h5py sum {got} vs {s}");
+        }
     };
-    check("observations", Some(ds.obs_dim()), sum(&ds.observations.data));
-    check("actions", Some(ds.act_dim()), sum(&ds.actions.data));
-    check("rewards", None, sum(ds.rewards.as_ref().unwrap()));
-    check("infos/qpos", Some(ds.qpos.as_ref().unwrap().cols), sum(&ds.qpos.as_ref().unwrap().data));
-    assert_eq!(dump["observations"]["dtype"], float_dtype);
+    let m = |x: &preflab::data::Matrix| (Some(x.cols), sum(&x.data));
+    let mut arrays = vec![
+        ("observations", m(&ds.observations)),
+        ("next_observations", m(ds.next_observations.as_ref().unwrap())),
+        ("actions", m(&ds.actions)),
+        ("rewards", (None, sum(ds.rewards.as_ref().unwrap()))),
+        ("infos/qpos", m(ds.qpos.as_ref().unwrap())),
+        ("infos/qvel", m(ds.qvel.as_ref().unwrap())),
+    ];
+    for (k, x) in &ds.infos {
+        arrays.push((Box::leak(format!("infos/{k}").into_boxed_str()), m(x)));
+    }
+    assert!(ds.infos.contains_key("goal"), "maze data carries infos/goal");
+    for (key, (cols, s)) in arrays {
+        check(key, cols, Some(s));
+        assert_eq!(dump[key]["dtype"], float_dtype, "{key}: dtype");
+    }
     for (key, flags) in [("terminals", &ds.terminals), ("timeouts", &ds.timeouts)] {
+        check(key, None, None);
         assert_eq!(dump[key]["dtype"], "bool", "{key} must read as h5py bool");
         assert_eq!(dump[key]["sum"].as_u64().unwrap(), flags.iter().filter(|f| **f).count() as u64);
     }
     assert_eq!(dump["metadata/env"]["value"], "point-maze-medium");
+    assert_eq!(dump["metadata/policy"]["value"], "medium-replay");
     assert_eq!(dump["metadata/seed"]["value"], 11);
 }
 

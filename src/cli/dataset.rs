@@ -18,8 +18,8 @@ pub enum DatasetCommand {
         /// Environment name (see `preflab env list`).
         #[arg(long)]
         env: String,
-        /// Behaviour policy.
-        #[arg(long, value_enum)]
+        /// Behaviour policy: random, medium, expert, medium-replay or medium-expert.
+        #[arg(long)]
         policy: PolicyKind,
         /// Number of transitions (raw rows).
         #[arg(long)]
@@ -48,8 +48,8 @@ pub enum DatasetCommand {
     /// Measure the random and expert reference returns of the built-in environments.
     ReferenceScores {
         /// Episodes per policy and environment.
-        #[arg(long, default_value_t = 100)]
-        episodes: usize,
+        #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
+        episodes: u64,
         /// Print JSON lines on stdout.
         #[arg(long)]
         json: bool,
@@ -116,7 +116,7 @@ pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
             let mut out = std::io::stdout().lock();
             for env in ENV_NAMES {
                 let mean = |skill| -> anyhow::Result<f64> {
-                    let r = generate::episode_returns(env, skill, episodes, 0)?;
+                    let r = generate::episode_returns(env, skill, episodes as usize, 0)?;
                     Ok(r.iter().sum::<f64>() / r.len() as f64)
                 };
                 let (random, expert, medium) =

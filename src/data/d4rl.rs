@@ -34,7 +34,13 @@ pub fn read(path: &Path) -> Result<Dataset> {
     let timeouts = match column(&file, path, "timeouts")? {
         Some(c) => read_flags(&c, path, n)?,
         // D4RL v0 files have no timeouts; episodes then only end at terminals.
-        None => vec![false; n],
+        None => {
+            tracing::warn!(
+                "{}: no \"timeouts\" key (a D4RL v0 file?): episodes end only at terminals",
+                path.display()
+            );
+            vec![false; n]
+        }
     };
     let rewards = match column(&file, path, "rewards")? {
         Some(c) => Some(read_rewards(&c, path, n)?),
@@ -53,7 +59,10 @@ pub fn read(path: &Path) -> Result<Dataset> {
     let mut infos = read_infos(&file, path, n)?;
     let qpos = infos.remove("qpos");
     let qvel = infos.remove("qvel");
-    let metadata = read_metadata(&file, path)?;
+    let mut metadata = read_metadata(&file, path)?;
+    if column(&file, path, "timeouts")?.is_none() {
+        metadata.insert(super::NO_TIMEOUTS.into(), MetaValue::Int(1));
+    }
     let ds = Dataset {
         observations,
         actions,
@@ -259,6 +268,12 @@ pub fn write(ds: &Dataset, path: &Path, precision: Precision) -> Result<()> {
     }
 
     let tmp = path.with_extension("hdf5.partial");
-    b.write(&tmp).map_err(hdf)?;
-    std::fs::rename(&tmp, path).map_err(|source| Error::Io { path: path.into(), source })
+    let written = b
+        .write(&tmp)
+        .map_err(hdf)
+        .and_then(|()| std::fs::rename(&tmp, path).map_err(|source| Error::Io { path: path.into(), source }));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }

@@ -6,6 +6,9 @@ use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 
+/// Metadata key set by loaders when the file had no `timeouts` array.
+pub const NO_TIMEOUTS: &str = "preflab_no_timeouts";
+
 /// A row-major `[rows, cols]` array of f32.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Matrix {
@@ -135,7 +138,7 @@ impl QLearningView {
     }
 
     /// The q-learning row of raw row `raw`, if it is in the view.
-    pub fn from_raw(&self, raw: usize) -> Option<usize> {
+    pub fn q_row_of(&self, raw: usize) -> Option<usize> {
         self.raw_rows.binary_search(&raw).ok()
     }
 
@@ -176,6 +179,9 @@ pub struct DatasetInfo {
     pub has_qpos: bool,
     /// Whether ground-truth rewards are present.
     pub has_rewards: bool,
+    /// Whether the file had `timeouts` (D4RL v0 files do not: their episodes then only end at
+    /// terminals, unlike D4RL's own split by `max_episode_steps`).
+    pub has_timeouts: bool,
     /// Scalars of `metadata/*`.
     pub metadata: BTreeMap<String, MetaValue>,
 }
@@ -261,6 +267,7 @@ impl Dataset {
             float64: matches!(self.source, SourceFormat::D4rl { float64: true }),
             has_qpos: self.qpos.is_some() && self.qvel.is_some(),
             has_rewards: self.rewards.is_some(),
+            has_timeouts: !self.metadata.contains_key(NO_TIMEOUTS),
             metadata: self.metadata.clone(),
         }
     }
@@ -305,6 +312,15 @@ impl Dataset {
                 return Err(bad("rewards", format!("row {i} holds a non-finite value")));
             }
         }
+        for (key, m) in &self.infos {
+            let key = format!("infos/{key}");
+            if m.rows() != n {
+                return Err(bad(&key, format!("has {} rows, but terminals has {n}", m.rows())));
+            }
+            if let Some(i) = m.data.iter().position(|v| !v.is_finite()) {
+                return Err(bad(&key, format!("row {} holds a non-finite value", i / m.cols)));
+            }
+        }
         if self.timeouts.len() != n {
             return Err(bad("timeouts", format!("has {} rows, but terminals has {n}", self.timeouts.len())));
         }
@@ -344,8 +360,8 @@ mod tests {
         let q = d.qlearning_view();
         assert_eq!(q.raw_rows(), &[0, 1, 3, 4, 5]);
         assert_eq!(q.to_raw(2), Some(3));
-        assert_eq!(q.from_raw(2), None);
-        assert_eq!(q.from_raw(5), Some(4));
+        assert_eq!(q.q_row_of(2), None);
+        assert_eq!(q.q_row_of(5), Some(4));
     }
 
     #[test]

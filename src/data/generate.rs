@@ -18,10 +18,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use std::collections::{BTreeMap, VecDeque};
-use std::path::PathBuf;
 
 /// The behaviour-policy families of `preflab dataset generate --policy`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum PolicyKind {
     /// Uniform random actions.
@@ -36,7 +35,27 @@ pub enum PolicyKind {
     MediumExpert,
 }
 
+impl std::str::FromStr for PolicyKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        PolicyKind::ALL.into_iter().find(|p| p.name() == s).ok_or_else(|| {
+            let names: Vec<_> = PolicyKind::ALL.iter().map(|p| p.name()).collect();
+            format!("unknown policy {s:?}; one of {}", names.join(", "))
+        })
+    }
+}
+
 impl PolicyKind {
+    /// Every family, in order of quality.
+    pub const ALL: [PolicyKind; 5] = [
+        PolicyKind::Random,
+        PolicyKind::MediumReplay,
+        PolicyKind::Medium,
+        PolicyKind::MediumExpert,
+        PolicyKind::Expert,
+    ];
+
     /// The name on the command line and in file metadata.
     pub fn name(self) -> &'static str {
         match self {
@@ -128,12 +147,7 @@ impl Controller {
                 let goal = PointMaze::new(layout, RewardKind::Sparse).target();
                 Controller::Maze { waypoints: Box::new(Waypoints::new(layout)), goal, target: goal }
             }
-            other => {
-                return Err(Error::Invalid {
-                    path: PathBuf::from(other),
-                    problem: "no scripted controller for this environment".into(),
-                });
-            }
+            other => return Err(Error::Config(format!("no scripted controller for environment {other:?}"))),
         })
     }
 
@@ -276,8 +290,7 @@ struct Rows {
 
 impl Collector {
     fn new(env: &str, seed: u64) -> Result<Collector> {
-        let env = envs::make(env)
-            .map_err(|e| Error::Invalid { path: PathBuf::from(env), problem: e.to_string() })?;
+        let env = envs::make(env)?;
         let controller = Controller::for_env(env.as_ref())?;
         Ok(Collector { env, controller, rng: ChaCha8Rng::seed_from_u64(seed), rows: Rows::default() })
     }
@@ -334,10 +347,7 @@ impl Collector {
 /// Generates a behaviour dataset; `progress` receives the number of rows done so far.
 pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result<Dataset> {
     if cfg.steps == 0 {
-        return Err(Error::Invalid {
-            path: PathBuf::from(&cfg.env),
-            problem: "--steps must be at least 1".into(),
-        });
+        return Err(Error::Config("--steps must be at least 1".into()));
     }
     let mut c = Collector::new(&cfg.env, cfg.seed)?;
     let medium = Skill::medium(&cfg.env);
@@ -372,7 +382,8 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
     metadata.insert("env".into(), MetaValue::Text(cfg.env.clone()));
     metadata.insert("policy".into(), MetaValue::Text(cfg.policy.name().into()));
     metadata.insert("algorithm".into(), MetaValue::Text("scripted".into()));
-    metadata.insert("seed".into(), MetaValue::Int(cfg.seed as i64));
+    let seed = i64::try_from(cfg.seed).map_or_else(|_| MetaValue::Text(cfg.seed.to_string()), MetaValue::Int);
+    metadata.insert("seed".into(), seed);
     metadata.insert("generator".into(), MetaValue::Text(format!("preflab {}", env!("CARGO_PKG_VERSION"))));
     let qcols = r.qpos.len() / n;
     let vcols = r.qvel.len() / n;

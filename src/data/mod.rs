@@ -9,7 +9,9 @@ mod hdf5_read;
 pub mod minari;
 pub mod score;
 
-pub use dataset::{Dataset, DatasetInfo, Episode, Matrix, MetaValue, QLearningView, SourceFormat};
+pub use dataset::{
+    Dataset, DatasetInfo, Episode, Matrix, MetaValue, NO_TIMEOUTS, QLearningView, SourceFormat,
+};
 
 use std::path::{Path, PathBuf};
 
@@ -60,6 +62,12 @@ pub enum Error {
         /// What is wrong.
         problem: String,
     },
+    /// An environment could not be made or stepped (unknown name, bad state).
+    #[error(transparent)]
+    Env(#[from] crate::envs::Error),
+    /// A generation or loading option is out of range.
+    #[error("{0}")]
+    Config(String),
     /// Something about the dataset as a whole is wrong.
     #[error("dataset {path}: {problem}")]
     Invalid {

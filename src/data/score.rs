@@ -34,23 +34,42 @@ pub const BUILTIN_REFS: [(&str, ScoreRef); 8] = [
     ("point-maze-large-dense", ScoreRef { random: 43.10, expert: 638.04 }),
 ];
 
-/// D4RL's references (REF_MIN_SCORE, REF_MAX_SCORE), by task prefix.
-pub const D4RL_REFS: [(&str, ScoreRef); 6] = [
+/// D4RL's references (REF_MIN_SCORE, REF_MAX_SCORE), by task prefix: `d4rl/infos.py` for
+/// the locomotion and Adroit tasks, `d4rl/pointmaze/__init__.py` for maze2d (v1).
+pub const D4RL_REFS: [(&str, ScoreRef); 13] = [
     ("hopper", ScoreRef { random: -20.272305, expert: 3234.3 }),
     ("walker2d", ScoreRef { random: 1.629008, expert: 4592.3 }),
     ("halfcheetah", ScoreRef { random: -280.178953, expert: 12135.0 }),
     ("pen", ScoreRef { random: 96.262799, expert: 3076.8331017826877 }),
     ("door", ScoreRef { random: -56.512833, expert: 2880.5693087298737 }),
     ("hammer", ScoreRef { random: -274.856578, expert: 12794.134825156867 }),
+    ("relocate", ScoreRef { random: -6.425911, expert: 4233.877797728884 }),
+    ("maze2d-umaze", ScoreRef { random: 23.85, expert: 161.86 }),
+    ("maze2d-medium", ScoreRef { random: 13.13, expert: 277.39 }),
+    ("maze2d-large", ScoreRef { random: 6.7, expert: 273.99 }),
+    ("maze2d-umaze-dense", ScoreRef { random: 68.537689, expert: 193.66285642381482 }),
+    ("maze2d-medium-dense", ScoreRef { random: 44.264742, expert: 297.4552547777125 }),
+    ("maze2d-large-dense", ScoreRef { random: 30.569041, expert: 303.4857382709002 }),
 ];
 
-/// The reference for a built-in env name or a D4RL task id (`hopper-medium-v2`, `door-human-v1`).
+/// The reference for a built-in env name or a D4RL task id (`hopper-medium-v2`,
+/// `door-human-v1`, `maze2d-large-dense-v1`): the longest D4RL prefix that matches whole
+/// words, so `maze2d-umaze-dense-v1` is not taken for `maze2d-umaze`.
 pub fn reference(task: &str) -> Option<ScoreRef> {
     if let Some((_, r)) = BUILTIN_REFS.iter().find(|(n, _)| *n == task) {
         return Some(*r);
     }
-    let prefix = task.split(['-', '_']).next()?.to_ascii_lowercase();
-    D4RL_REFS.iter().find(|(n, _)| *n == prefix).map(|(_, r)| *r)
+    let task = task.to_ascii_lowercase().replace('_', "-");
+    D4RL_REFS
+        .iter()
+        .filter(|(prefix, _)| {
+            task.strip_prefix(prefix).is_some_and(|rest| {
+                // "-v1", "-medium-v2", or the end: a whole word, but not "-dense" unless asked.
+                rest.is_empty() || (rest.starts_with('-') && !rest.starts_with("-dense"))
+            })
+        })
+        .max_by_key(|(prefix, _)| prefix.len())
+        .map(|(_, r)| *r)
 }
 
 #[cfg(test)]
@@ -64,5 +83,10 @@ mod tests {
         assert!(r.normalize(-20.272305).abs() < 1e-9);
         assert!(reference("door-human-v1").is_some());
         assert!(reference("ant-medium-v2").is_none());
+        assert!(reference("hopperx-medium").is_none());
+        assert_eq!(reference("maze2d-umaze-v1").unwrap().random, 23.85);
+        assert_eq!(reference("maze2d-umaze-dense-v1").unwrap().random, 68.537689);
+        assert_eq!(reference("maze2d-large-dense-v1").unwrap().expert, 303.4857382709002);
+        assert_eq!(reference("walker2d_medium_replay-v2").unwrap().random, 1.629008);
     }
 }
