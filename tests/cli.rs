@@ -212,6 +212,9 @@ fn dataset_generate_then_info_reports_design_fields() {
     assert_eq!(info["episodes"], 10, "3000 rows of 300-step episodes");
     assert_eq!(info["qlearning_rows"], 3000 - 10, "timeout rows and the last row are dropped");
     assert_eq!(info["return_mean"], summary["return_mean"]);
+    assert_eq!(info["score_task"], "point-maze-umaze");
+    assert_eq!(info["normalized_score_mean"], summary["normalized_score_mean"]);
+    assert!(info["normalized_score_mean"].as_f64().unwrap() > 10.0, "medium is well above random");
 }
 
 #[test]

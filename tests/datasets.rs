@@ -25,6 +25,24 @@ fn h5py_written_d4rl_float32_file_loads_with_the_right_counts() {
 }
 
 #[test]
+fn normalized_scores_follow_minari_metadata_or_the_task_name() {
+    let (dir, _) = manifest();
+    let mut ds = data::load(&dir.join("d4rl_f32.hdf5")).unwrap();
+    assert_eq!(ds.task.as_deref(), Some("d4rl_f32"), "a D4RL file's task is its file stem");
+    assert_eq!(ds.info().normalized_score_mean, None, "no reference for an unknown task");
+    ds.task = Some("hopper_medium-v2".into());
+    let r = ds.info().return_mean.unwrap();
+    let want = 100.0 * (r + 20.272305) / (3234.3 + 20.272305);
+    assert!((ds.info().normalized_score_mean.unwrap() - want).abs() < 1e-9);
+    ds.task = Some("D4RL/door/human-v2".into());
+    assert_eq!(ds.info().score_task.as_deref(), Some("D4RL/door/human-v2"));
+    assert!(ds.info().normalized_score_mean.is_some());
+    ds.metadata.insert("ref_min_score".into(), MetaValue::Float(0.0));
+    ds.metadata.insert("ref_max_score".into(), MetaValue::Float(2.0 * r));
+    assert!((ds.info().normalized_score_mean.unwrap() - 50.0).abs() < 1e-9, "Minari's own references win");
+}
+
+#[test]
 fn h5py_written_d4rl_float64_file_with_2d_rewards_loads() {
     let (dir, m) = manifest();
     common::check_against_manifest(&dir, &m["d4rl_f64"]);

@@ -227,6 +227,7 @@ fn hopper_shaped(n: usize) -> data::Dataset {
         infos: Default::default(),
         metadata: Default::default(),
         source: SourceFormat::Memory,
+        task: Some("hopper-medium-v2".into()),
     }
 }
 

@@ -63,6 +63,10 @@ pub fn read(path: &Path) -> Result<Dataset> {
     if column(&file, path, "timeouts")?.is_none() {
         metadata.insert(super::NO_TIMEOUTS.into(), MetaValue::Int(1));
     }
+    let metadata_env = match metadata.get("env") {
+        Some(MetaValue::Text(env)) => Some(env.clone()),
+        _ => None,
+    };
     let ds = Dataset {
         observations,
         actions,
@@ -75,6 +79,11 @@ pub fn read(path: &Path) -> Result<Dataset> {
         infos,
         metadata,
         source: SourceFormat::D4rl { float64 },
+        // Files written by preflab name their env; D4RL's own are named for their task.
+        task: match metadata_env {
+            Some(env) => Some(env),
+            None => path.file_stem().map(|s| s.to_string_lossy().into_owned()),
+        },
     };
     ds.validate(path)?;
     Ok(ds)

@@ -92,6 +92,10 @@ pub struct Dataset {
     pub metadata: BTreeMap<String, MetaValue>,
     /// The layout it was read from.
     pub source: SourceFormat,
+    /// The task it records, as far as the loader can tell (a built-in env name, a D4RL id
+    /// taken from the file name such as `hopper_medium-v2`, or a Minari `dataset_id`): picks
+    /// the normalized-score reference.
+    pub task: Option<String>,
 }
 
 /// One episode: raw rows `[start, start + len)`.
@@ -179,6 +183,10 @@ pub struct DatasetInfo {
     pub has_qpos: bool,
     /// Whether ground-truth rewards are present.
     pub has_rewards: bool,
+    /// The task whose reference returns normalize the scores, if known.
+    pub score_task: Option<String>,
+    /// Mean episode return on the normalized scale (0 random, 100 expert), if known.
+    pub normalized_score_mean: Option<f64>,
     /// Whether the file had `timeouts` (D4RL v0 files do not: their episodes then only end at
     /// terminals, unlike D4RL's own split by `max_episode_steps`).
     pub has_timeouts: bool,
@@ -249,6 +257,8 @@ impl Dataset {
         let episodes = self.episodes();
         let returns = self.episode_returns().filter(|r| !r.is_empty());
         let stat = |f: fn(&[f64]) -> f64| returns.as_deref().map(f);
+        let score = super::score::for_dataset(self);
+        let return_mean = stat(|r| r.iter().sum::<f64>() / r.len() as f64);
         DatasetInfo {
             format: match self.source {
                 SourceFormat::Minari { .. } => "minari".into(),
@@ -260,7 +270,7 @@ impl Dataset {
             obs_dim: self.obs_dim(),
             act_dim: self.act_dim(),
             return_min: stat(|r| r.iter().copied().fold(f64::INFINITY, f64::min)),
-            return_mean: stat(|r| r.iter().sum::<f64>() / r.len() as f64),
+            return_mean,
             return_max: stat(|r| r.iter().copied().fold(f64::NEG_INFINITY, f64::max)),
             terminal_episodes: episodes.iter().filter(|e| e.terminal).count(),
             timeout_episodes: episodes.iter().filter(|e| e.timeout).count(),
@@ -268,6 +278,8 @@ impl Dataset {
             has_qpos: self.qpos.is_some() && self.qvel.is_some(),
             has_rewards: self.rewards.is_some(),
             has_timeouts: !self.metadata.contains_key(NO_TIMEOUTS),
+            normalized_score_mean: score.as_ref().zip(return_mean).map(|((_, r), m)| r.normalize(m)),
+            score_task: score.map(|(task, _)| task),
             metadata: self.metadata.clone(),
         }
     }
@@ -349,6 +361,7 @@ mod tests {
             infos: BTreeMap::new(),
             metadata: BTreeMap::new(),
             source: SourceFormat::Memory,
+            task: None,
         }
     }
 

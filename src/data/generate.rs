@@ -399,6 +399,7 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
         infos,
         metadata,
         source: SourceFormat::Memory,
+        task: Some(cfg.env.clone()),
     })
 }
 

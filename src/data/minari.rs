@@ -158,6 +158,7 @@ pub fn read(path: &Path) -> Result<Dataset> {
         qvel: None,
         infos: BTreeMap::new(),
         metadata,
+        task: dataset_id.clone(),
         source: SourceFormat::Minari { dataset_id },
     };
     ds.validate(&h5)?;

@@ -72,6 +72,26 @@ pub fn reference(task: &str) -> Option<ScoreRef> {
         .map(|(_, r)| *r)
 }
 
+/// The reference for a dataset: Minari's own `ref_min_score`/`ref_max_score` metadata if
+/// present, else the task the loader recorded (a built-in env, a D4RL id, or a Minari id such
+/// as `D4RL/door/human-v2`, read as `door-human-v2`). Returns the task name used.
+pub fn for_dataset(ds: &super::Dataset) -> Option<(String, ScoreRef)> {
+    use super::MetaValue;
+    let num = |k: &str| match ds.metadata.get(k) {
+        Some(MetaValue::Float(x)) => Some(*x),
+        Some(MetaValue::Int(i)) => Some(*i as f64),
+        _ => None,
+    };
+    let task = ds.task.clone();
+    if let (Some(random), Some(expert)) = (num("ref_min_score"), num("ref_max_score")) {
+        return Some((task.unwrap_or_else(|| "minari metadata".into()), ScoreRef { random, expert }));
+    }
+    let task = task?;
+    let lookup =
+        task.strip_prefix("D4RL/").map(|rest| rest.replace('/', "-")).unwrap_or_else(|| task.clone());
+    reference(&lookup).map(|r| (task, r))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -88,5 +108,6 @@ mod tests {
         assert_eq!(reference("maze2d-umaze-dense-v1").unwrap().random, 68.537689);
         assert_eq!(reference("maze2d-large-dense-v1").unwrap().expert, 303.4857382709002);
         assert_eq!(reference("walker2d_medium_replay-v2").unwrap().random, 1.629008);
+        assert_eq!(reference("door-human-v2").unwrap().random, -56.512833);
     }
 }

@@ -16,6 +16,11 @@
 //! never overlaps a wall cell, moving along x then y and stopping (normal velocity zeroed) at the
 //! face it hits. Each step moves at most 0.05 (|v| ≤ 5 after the clip), far less than a cell, so
 //! the ball can never tunnel through a wall.
+//!
+//! Goal: always the map's `G` cell. D4RL registers `maze2d-medium-v1` with `reset_target=True`
+//! (a random goal cell at each reset, D4RL `pointmaze/__init__.py`) while the umaze and large
+//! tasks keep `G`; preflab keeps `G` for all three so that a dataset's rewards and its
+//! evaluation always refer to the same goal.
 
 use super::{BoxSpace, Color, Env, EnvSpec, Frame, Shape, Step, check_state, np_random::NpRandom};
 
