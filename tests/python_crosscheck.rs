@@ -123,3 +123,25 @@ fn preflab_written_files_read_in_h5py() {
         check_dump(&ds, &dump, dtype);
     }
 }
+
+/// The benchmarks stay runnable: tiny sizes, a ratio against the Python reference printed.
+#[test]
+fn bench_commands_print_ratios_against_python() {
+    if !common::python_has(&["gymnasium", "gymnasium_robotics", "h5py"], "bench_commands_print_ratios") {
+        return;
+    }
+    let bin = env!("CARGO_BIN_EXE_preflab");
+    let run = |args: &[&str]| -> serde_json::Value {
+        let o = std::process::Command::new(bin).args(args).output().unwrap();
+        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let rows = run(&["bench", "envs", "--steps", "2000", "--python-steps", "300", "--json"]);
+    assert_eq!(rows.as_array().unwrap().len(), 8);
+    for r in rows.as_array().unwrap() {
+        assert!(r["speedup"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    let d = run(&["bench", "dataset", "--steps", "3000", "--repeat", "1", "--json"]);
+    assert_eq!(d["transitions"], 3000);
+    assert!(d["load_ratio_vs_h5py"].as_f64().unwrap() > 0.0);
+}

@@ -158,40 +158,69 @@ fn best_of<T>(repeat: usize, mut f: impl FnMut() -> anyhow::Result<T>) -> anyhow
     Ok((best, last.expect("repeat is at least 1")))
 }
 
-fn bench_dataset(env: &str, steps: usize, repeat: usize, common: &Common) -> anyhow::Result<()> {
+/// Write, load and h5py-load timings of one dataset.
+struct FileTimes {
+    transitions: usize,
+    bytes: u64,
+    write_s: f64,
+    load_s: f64,
+    h5py_s: f64,
+}
+
+/// Writes `ds` to a temporary D4RL file, then times preflab's and h5py's loads of it.
+fn time_file(ds: data::Dataset, repeat: usize, common: &Common) -> anyhow::Result<FileTimes> {
     let dir = tempfile_dir()?;
-    let path = dir.join(format!("bench-{env}-{steps}.hdf5"));
-    let cfg = GenerateConfig { env: env.into(), policy: PolicyKind::MediumReplay, steps, seed: 0 };
+    let path = dir.join("bench.hdf5");
     let t0 = Instant::now();
-    let ds = generate::generate(&cfg, &mut |_| {})?;
-    let generate_s = t0.elapsed().as_secs_f64();
-    let t1 = Instant::now();
     d4rl::write(&ds, &path, d4rl::Precision::F32)?;
-    let write_s = t1.elapsed().as_secs_f64();
+    let write_s = t0.elapsed().as_secs_f64();
     drop(ds);
     let bytes = std::fs::metadata(&path)?.len();
     let (load_s, loaded) = best_of(repeat, || Ok(data::load(&path)?))?;
     let py = python_ref(
         common,
         &["h5py", path.to_str().context("temp path is UTF-8")?, "--repeat", &repeat.to_string()],
-    )?;
-    let h5py_s = py["load_s"].as_f64().context("h5py reference printed no load_s")?;
+    );
     let _ = std::fs::remove_dir_all(&dir);
-    let out = serde_json::json!({
-        "env": env, "transitions": loaded.len(), "file_bytes": bytes,
-        "generate_s": generate_s, "write_s": write_s, "load_s": load_s, "h5py_load_s": h5py_s,
-        "load_ratio_vs_h5py": load_s / h5py_s,
-    });
+    let h5py_s = py?["load_s"].as_f64().context("h5py reference printed no load_s")?;
+    Ok(FileTimes { transitions: loaded.len(), bytes, write_s, load_s, h5py_s })
+}
+
+fn report(
+    what: &str,
+    extra: Option<(&str, f64)>,
+    t: &FileTimes,
+    repeat: usize,
+    common: &Common,
+) -> anyhow::Result<()> {
     if common.json {
+        let mut out = serde_json::json!({
+            "dataset": what, "transitions": t.transitions, "file_bytes": t.bytes, "write_s": t.write_s,
+            "load_s": t.load_s, "h5py_load_s": t.h5py_s, "load_ratio_vs_h5py": t.load_s / t.h5py_s,
+        });
+        if let Some((k, v)) = extra {
+            out[k] = serde_json::json!(v);
+        }
         return print_json(&out);
     }
-    println!("{} transitions of {env} ({:.1} MB, gzip)", loaded.len(), bytes as f64 / 1e6);
-    println!("  generate        {generate_s:>8.3} s");
-    println!("  write (D4RL)    {write_s:>8.3} s");
-    println!("  load preflab    {load_s:>8.3} s   (best of {repeat}, validation included)");
-    println!("  load h5py       {h5py_s:>8.3} s   (best of {repeat}, all datasets to numpy)");
-    println!("  ratio           {:>8.2}     (preflab time / h5py time; < 1 is faster)", load_s / h5py_s);
+    println!("{} transitions {what} ({:.1} MB, gzip)", t.transitions, t.bytes as f64 / 1e6);
+    if let Some((k, v)) = extra {
+        println!("  {:<15} {v:>8.3} s", k.trim_end_matches("_s"));
+    }
+    println!("  write (D4RL)    {:>8.3} s", t.write_s);
+    println!("  load preflab    {:>8.3} s   (best of {repeat}, validation included)", t.load_s);
+    println!("  load h5py       {:>8.3} s   (best of {repeat}, all datasets to numpy)", t.h5py_s);
+    println!("  ratio           {:>8.2}     (preflab time / h5py time; < 1 is faster)", t.load_s / t.h5py_s);
     Ok(())
+}
+
+fn bench_dataset(env: &str, steps: usize, repeat: usize, common: &Common) -> anyhow::Result<()> {
+    let cfg = GenerateConfig { env: env.into(), policy: PolicyKind::MediumReplay, steps, seed: 0 };
+    let t0 = Instant::now();
+    let ds = generate::generate(&cfg, &mut |_| {})?;
+    let generate_s = t0.elapsed().as_secs_f64();
+    let t = time_file(ds, repeat, common)?;
+    report(&format!("of {env}"), Some(("generate_s", generate_s)), &t, repeat, common)
 }
 
 /// A dataset of `n` rows with hopper-medium-v2's widths: random walks, 1000-step episodes.
@@ -232,38 +261,8 @@ fn hopper_shaped(n: usize) -> data::Dataset {
 }
 
 fn bench_hopper_shaped(steps: usize, repeat: usize, common: &Common) -> anyhow::Result<()> {
-    let dir = tempfile_dir()?;
-    let path = dir.join("hopper-shaped.hdf5");
-    let ds = hopper_shaped(steps);
-    let t1 = Instant::now();
-    d4rl::write(&ds, &path, d4rl::Precision::F32)?;
-    let write_s = t1.elapsed().as_secs_f64();
-    drop(ds);
-    let bytes = std::fs::metadata(&path)?.len();
-    let (load_s, loaded) = best_of(repeat, || Ok(data::load(&path)?))?;
-    let py = python_ref(
-        common,
-        &["h5py", path.to_str().context("temp path is UTF-8")?, "--repeat", &repeat.to_string()],
-    )?;
-    let h5py_s = py["load_s"].as_f64().context("h5py reference printed no load_s")?;
-    let _ = std::fs::remove_dir_all(&dir);
-    let out = serde_json::json!({
-        "layout": "hopper-medium-v2 shaped", "transitions": loaded.len(), "file_bytes": bytes,
-        "write_s": write_s, "load_s": load_s, "h5py_load_s": h5py_s, "load_ratio_vs_h5py": load_s / h5py_s,
-    });
-    if common.json {
-        return print_json(&out);
-    }
-    println!(
-        "{} transitions shaped like hopper-medium-v2 ({:.1} MB, gzip)",
-        loaded.len(),
-        bytes as f64 / 1e6
-    );
-    println!("  write (D4RL)    {write_s:>8.3} s");
-    println!("  load preflab    {load_s:>8.3} s   (best of {repeat})");
-    println!("  load h5py       {h5py_s:>8.3} s   (best of {repeat})");
-    println!("  ratio           {:>8.2}     (preflab time / h5py time; < 1 is faster)", load_s / h5py_s);
-    Ok(())
+    let t = time_file(hopper_shaped(steps), repeat, common)?;
+    report("shaped like hopper-medium-v2", None, &t, repeat, common)
 }
 
 /// A fresh folder under the system temp dir, removed by the caller.
