@@ -6,7 +6,9 @@
 //! - [`envs`]: built-in environments (Pendulum, MountainCarContinuous, D4RL's point maze),
 //!   ported exactly and checked against Gymnasium/MuJoCo traces.
 //! - [`data`]: in-memory datasets of episodes, the D4RL q-learning view, D4RL HDF5 read and
-//!   write, Minari read, behaviour-policy generation, normalized scores.
+//!   write, Minari read, behaviour-policy generation, normalized scores, preference labels.
+//! - [`nn`]: burn modules and the run-time choice of device (flex, ndarray, wgpu, cuda).
+//! - [`learn`]: scripted teachers, query samplers, the reward ensemble, relabeling.
 //!
 //! Above the core:
 //! - [`cli`]: the `preflab` command line (clap), `--json` on stdout, progress on stderr.
@@ -15,3 +17,5 @@
 pub mod cli;
 pub mod data;
 pub mod envs;
+pub mod learn;
+pub mod nn;

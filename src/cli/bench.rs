@@ -48,6 +48,33 @@ pub enum BenchCommand {
         #[command(flatten)]
         common: Common,
     },
+    /// One reward-ensemble training epoch and relabeling N rows, per CPU backend, vs the
+    /// authors' model in PyTorch (`scripts/bench_reward_torch.py`, needs torch).
+    Reward {
+        /// Labeled pairs in the epoch.
+        #[arg(long, default_value_t = 2000)]
+        pairs: usize,
+        /// Segment length.
+        #[arg(long, default_value_t = 200)]
+        len: usize,
+        /// Rows to relabel.
+        #[arg(long, default_value_t = 1_000_000)]
+        rows: usize,
+        /// Observation width (hopper: 11).
+        #[arg(long, default_value_t = 11)]
+        obs_dim: usize,
+        /// Action width (hopper: 3).
+        #[arg(long, default_value_t = 3)]
+        act_dim: usize,
+        /// Backends to time.
+        #[arg(long, value_delimiter = ',', default_value = "flex,ndarray")]
+        backends: Vec<crate::nn::Backend>,
+        /// A Python with torch installed (kept out of the repo's requirements: ~5 GB).
+        #[arg(long, env = "PREFLAB_TORCH_PYTHON")]
+        torch_python: Option<String>,
+        #[command(flatten)]
+        common: Common,
+    },
 }
 
 /// Options every benchmark takes.
@@ -55,19 +82,32 @@ pub enum BenchCommand {
 pub struct Common {
     /// Python interpreter for the reference measurements.
     #[arg(long, env = "PREFLAB_PYTHON", default_value = "python3")]
-    python: String,
+    pub(crate) python: String,
     /// Folder holding `bench_ref.py`.
     #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts"))]
-    scripts: PathBuf,
+    pub(crate) scripts: PathBuf,
     /// Print one JSON object instead of a table.
     #[arg(long)]
-    json: bool,
+    pub(crate) json: bool,
 }
 
 /// Runs a `bench` subcommand.
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
+        BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {
+            super::bench_reward::run(&super::bench_reward::Args {
+                pairs,
+                len,
+                rows,
+                obs_dim,
+                act_dim,
+                backends,
+                torch_python,
+                scripts: common.scripts.clone(),
+                json: common.json,
+            })
+        }
         BenchCommand::Dataset { env, steps, repeat, hopper_shaped, common } => {
             bench_dataset(&env, steps, repeat, &common)?;
             if hopper_shaped {

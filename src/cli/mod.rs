@@ -2,8 +2,11 @@
 //! stdout (`--json`), progress bars and logs to stderr; errors exit non-zero with one message.
 
 mod bench;
+mod bench_reward;
 mod dataset;
 mod env;
+mod labels;
+mod reward;
 
 use clap::{Parser, Subcommand};
 use std::io::Write;
@@ -27,6 +30,14 @@ pub enum Command {
     /// Offline datasets: generate, inspect.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
+    /// Preference labels: teach with a scripted teacher, import, export.
+    #[command(subcommand)]
+    Labels(labels::LabelsCommand),
+    /// The reward ensemble: train, evaluate.
+    #[command(subcommand)]
+    Reward(reward::RewardCommand),
+    /// Write the dataset with the learned reward (ensemble-normalized by default).
+    Relabel(reward::RelabelArgs),
     /// Benchmarks against the Python reference implementations, measured in the same run.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -60,6 +71,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Env(c) => env::run(c),
         Command::Dataset(c) => dataset::run(c),
+        Command::Labels(c) => labels::run(c),
+        Command::Reward(c) => reward::run(c),
+        Command::Relabel(a) => reward::relabel(a),
         Command::Bench(c) => bench::run(c),
     }
 }

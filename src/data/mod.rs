@@ -1,13 +1,17 @@
 //! Offline datasets: the in-memory [`Dataset`] of episodes, D4RL's q-learning row view, the
 //! D4RL HDF5 layout (read and write), Minari datasets (read), behaviour-policy generation for
-//! the built-in environments, and normalized scores.
+//! the built-in environments, normalized scores, and preference labels (preflab's JSON Lines
+//! and Uni-RLHF's pickle triples).
 
 pub mod d4rl;
 mod dataset;
 pub mod generate;
 mod hdf5_read;
+pub mod labels;
 pub mod minari;
+pub mod pickle;
 pub mod score;
+pub mod uni_rlhf;
 
 pub use dataset::{
     Dataset, DatasetInfo, Episode, Matrix, MetaValue, NO_TIMEOUTS, QLearningView, SourceFormat,

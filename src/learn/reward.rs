@@ -1,0 +1,641 @@
+//! The reward ensemble of DTR's Phase I: paper §"Relabel Offline Data by Ensemble
+//! Normalization" and Appendix D2; the authors' code `reward_learning/rlhf/reward_model.py`
+//! (dtr-spec.md §§3-4, differences §14.2-3).
+//!
+//! Each member ψ_m maps one step (s, a) to r̂ ∈ (−1, 1) ([`RewardMlp`]). A segment's logit is its
+//! summed reward, and the preference follows Bradley-Terry,
+//!   Eq. (1): P_ψ(σ¹ ≻ σ⁰) = exp Σ_t r̂(s¹_t, a¹_t) / Σ_{i∈{0,1}} exp Σ_t r̂(sⁱ_t, aⁱ_t),
+//! trained with the soft-label cross-entropy (y = P(b ≻ a); ties y = 0.5 stay in the loss)
+//!   Eq. (2): L_CE = −E[(1 − y) log P_ψ(σ⁰ ≻ σ¹) + y log P_ψ(σ¹ ≻ σ⁰)].
+//! Members share nothing; each draws its own permutation of the pairs every epoch, and training
+//! stops once the epoch's training accuracy passes 0.968 (or after `max_epochs`).
+//!
+//! Dimension letters: `B` pairs in a batch, `L` steps per segment (the longest in the batch;
+//! shorter segments are masked), `I` = obs + action width, `M` members.
+
+use super::samplers::PreferenceModel;
+use crate::data::Dataset;
+use crate::data::labels::{Label, Segment};
+use crate::nn::{Backend, RewardMlp, RewardMlpConfig};
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::activation::log_softmax;
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Every hyperparameter of reward learning, with the authors' defaults and their source.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardConfig {
+    /// Ensemble size. Authors: `ensemble_size: 3` (dtr-spec §4).
+    pub members: usize,
+    /// Hidden width. Authors: 256.
+    pub hidden: usize,
+    /// Hidden layers. Authors: 3.
+    pub depth: usize,
+    /// LeakyReLU slope. Authors: 0.01 (paper: ReLU, dtr-spec §14.2).
+    pub negative_slope: f64,
+    /// Adam learning rate. Authors: 3e-4.
+    pub lr: f64,
+    /// Adam ε. Authors (PyTorch default): 1e-8, where burn's default is 1e-5.
+    pub adam_epsilon: f32,
+    /// Pairs per minibatch. Authors: 64.
+    pub batch_size: usize,
+    /// Epoch limit. Authors' code and README: 50 (paper: 100, dtr-spec §14.3).
+    pub max_epochs: usize,
+    /// Stop once an epoch's training accuracy exceeds this. Authors: 0.968.
+    pub stop_accuracy: f64,
+    /// A minibatch without any non-tie pair counts as this accuracy. Authors: 0.7.
+    pub no_tie_accuracy: f64,
+    /// Actions are clipped to ±this before the network sees them. Authors: 0.999.
+    pub action_clip: f32,
+    /// Share of the labels held out for validation accuracy. Authors: 0 (no split); preflab
+    /// reports held-out accuracy by default.
+    pub validation_fraction: f64,
+    /// Seed of initialization, permutations and the split. Authors' README: 999.
+    pub seed: u64,
+    /// Compute device.
+    pub device: Backend,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig {
+            members: 3,
+            hidden: 256,
+            depth: 3,
+            negative_slope: 0.01,
+            lr: 3e-4,
+            adam_epsilon: 1e-8,
+            batch_size: 64,
+            max_epochs: 50,
+            stop_accuracy: 0.968,
+            no_tie_accuracy: 0.7,
+            action_clip: 0.999,
+            validation_fraction: 0.1,
+            seed: 999,
+            device: Backend::Flex,
+        }
+    }
+}
+
+/// Errors of reward learning.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The labels or the dataset do not allow training.
+    #[error("{0}")]
+    Invalid(String),
+    /// The device could not be made.
+    #[error("device: {0}")]
+    Device(String),
+    /// Saving or loading a model failed.
+    #[error("reward model {path}: {problem}")]
+    Store {
+        /// The model folder.
+        path: String,
+        /// What failed.
+        problem: String,
+    },
+    /// The caller asked to stop.
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// Result type of reward learning.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// A label as training needs it: two segments and the target y = P(b ≻ a).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pair {
+    /// First segment.
+    pub a: Segment,
+    /// Second segment.
+    pub b: Segment,
+    /// Target.
+    pub y: f32,
+}
+
+/// The trainable pairs of a label set (skips left out).
+pub fn pairs_of(labels: &[Label]) -> Vec<Pair> {
+    labels.iter().filter_map(|l| l.y.map(|y| Pair { a: l.a, b: l.b, y: y as f32 })).collect()
+}
+
+/// The members, as one module so that one safetensors file holds them all.
+#[derive(Module, Debug)]
+pub struct Members {
+    members: Vec<RewardMlp>,
+}
+
+/// Progress of training, reported once per epoch (or per 100 fine-tuning steps).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Progress {
+    /// Epochs (or steps) done.
+    pub done: usize,
+    /// Epoch (or step) limit.
+    pub total: usize,
+    /// Mean cross-entropy over members and minibatches.
+    pub loss: f64,
+    /// Training accuracy as the authors compute it (pre-update, non-tie pairs).
+    pub accuracy: f64,
+}
+
+/// What a training run did.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainReport {
+    /// Epochs run (or fine-tuning steps, for [`RewardTrainer::fine_tune`]).
+    pub epochs: usize,
+    /// Whether the accuracy criterion stopped it early.
+    pub stopped_early: bool,
+    /// Last epoch's training accuracy.
+    pub train_accuracy: f64,
+    /// Last epoch's mean loss.
+    pub train_loss: f64,
+    /// Ensemble accuracy on the held-out pairs ([`accuracy`]'s rule), if any were held out.
+    pub validation_accuracy: Option<f64>,
+    /// Pairs trained on.
+    pub train_pairs: usize,
+    /// Pairs held out.
+    pub validation_pairs: usize,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+}
+
+/// Inputs of a batch of segments: rows of obs ⊕ clip(action), zero-padded to the longest, and
+/// the mask of real rows.
+fn gather(ds: &Dataset, segs: &[Segment], max_len: usize, clip: f32) -> (Vec<f32>, Vec<f32>) {
+    let (od, ad) = (ds.obs_dim(), ds.act_dim());
+    let width = od + ad;
+    let mut x = vec![0f32; segs.len() * max_len * width];
+    let mut mask = vec![0f32; segs.len() * max_len];
+    for (i, s) in segs.iter().enumerate() {
+        for t in 0..s.len {
+            let row = s.start + t;
+            let at = (i * max_len + t) * width;
+            x[at..at + od].copy_from_slice(ds.observations.row(row));
+            for (dst, a) in x[at + od..at + width].iter_mut().zip(ds.actions.row(row)) {
+                *dst = a.clamp(-clip, clip);
+            }
+            mask[i * max_len + t] = 1.0;
+        }
+    }
+    (x, mask)
+}
+
+/// Segment logits `[B, 2]` = (Σ_t r̂ over a, Σ_t r̂ over b) for one member.
+fn pair_logits(net: &RewardMlp, ds: &Dataset, batch: &[Pair], clip: f32, device: &Device) -> Tensor<2> {
+    let b = batch.len();
+    let l = batch.iter().map(|p| p.a.len.max(p.b.len)).max().unwrap_or(1);
+    let segs: Vec<Segment> = batch.iter().map(|p| p.a).chain(batch.iter().map(|p| p.b)).collect();
+    let (x, mask) = gather(ds, &segs, l, clip);
+    let width = ds.obs_dim() + ds.act_dim();
+    let x = Tensor::<2>::from_data(TensorData::new(x, [2 * b * l, width]), device); // [2BL, I]
+    let mask = Tensor::<3>::from_data(TensorData::new(mask, [2, b, l]), device); // [2, B, L]
+    let r = net.forward(x).reshape([2, b, l]) * mask; // [2, B, L]
+    r.sum_dim(2).reshape([2, b]).transpose() // [B, 2]
+}
+
+/// Eq. (2) with soft targets: −mean_b Σ_j y_bj log softmax(logits_b)_j, y_b = (1 − y, y).
+///
+/// # Shapes
+/// - `logits`: `[B, 2]`; `y`: `[B]` values of P(b ≻ a)
+pub fn bradley_terry_loss(logits: Tensor<2>, y: &[f32]) -> Tensor<1> {
+    let b = y.len();
+    let target: Vec<f32> = y.iter().flat_map(|y| [1.0 - y, *y]).collect();
+    let target = Tensor::<2>::from_data(TensorData::new(target, [b, 2]), &logits.device());
+    (log_softmax(logits, 1) * target).sum_dim(1).mean().neg()
+}
+
+/// The authors' minibatch accuracy: non-tie pairs (y ≠ 0.5) whose larger logit is the
+/// preferred segment's, or `no_tie` when the batch has no such pair.
+fn batch_accuracy(logits: &[f32], batch: &[Pair], no_tie: f64) -> f64 {
+    let (mut right, mut n) = (0usize, 0usize);
+    for (i, p) in batch.iter().enumerate() {
+        if p.y == 0.5 {
+            continue;
+        }
+        n += 1;
+        right += usize::from((logits[2 * i + 1] > logits[2 * i]) == (p.y > 0.5));
+    }
+    if n == 0 { no_tie } else { right as f64 / n as f64 }
+}
+
+/// The ensemble's accuracy on labeled pairs from its P(b ≻ a) (members averaged): a strict
+/// preference counts as right when P is on its side of 0.5, a tie (y = 0.5) when P is within
+/// 0.1 of 0.5.
+pub fn accuracy(p_b: &[f64], pairs: &[Pair]) -> f64 {
+    let right = p_b
+        .iter()
+        .zip(pairs)
+        .filter(
+            |(p, pair)| if pair.y == 0.5 { (**p - 0.5).abs() < 0.1 } else { (**p > 0.5) == (pair.y > 0.5) },
+        )
+        .count();
+    right as f64 / pairs.len().max(1) as f64
+}
+
+/// A trained ensemble for inference.
+#[derive(Debug)]
+pub struct RewardEnsemble {
+    /// The settings it was trained with.
+    pub config: RewardConfig,
+    /// Observation width it expects.
+    pub obs_dim: usize,
+    /// Action width it expects.
+    pub act_dim: usize,
+    members: Members,
+    device: Device,
+}
+
+/// What `config.json` of a saved model holds.
+#[derive(Debug, Serialize, Deserialize)]
+struct SavedConfig {
+    config: RewardConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    #[serde(default)]
+    report: Option<serde_json::Value>,
+}
+
+impl RewardEnsemble {
+    fn check_dims(&self, ds: &Dataset) -> Result<()> {
+        if (ds.obs_dim(), ds.act_dim()) != (self.obs_dim, self.act_dim) {
+            return Err(Error::Invalid(format!(
+                "the reward model expects obs {} + action {}, the dataset has {} + {}",
+                self.obs_dim,
+                self.act_dim,
+                ds.obs_dim(),
+                ds.act_dim()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Per-member P(b ≻ a) = σ(Σ r̂(b) − Σ r̂(a)) for `pairs`, as `[pairs][members]`.
+    pub fn member_probabilities(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Result<Vec<Vec<f64>>> {
+        self.check_dims(ds)?;
+        let batch: Vec<Pair> = pairs.iter().map(|(a, b)| Pair { a: *a, b: *b, y: 0.0 }).collect();
+        let mut out = vec![Vec::with_capacity(self.members.members.len()); pairs.len()];
+        for chunk_start in (0..batch.len()).step_by(256) {
+            let chunk = &batch[chunk_start..(chunk_start + 256).min(batch.len())];
+            for net in &self.members.members {
+                let logits = pair_logits(net, ds, chunk, self.config.action_clip, &self.device);
+                let l: Vec<f32> = logits.into_data().try_to_vec::<f32>().expect("f32 logits");
+                for i in 0..chunk.len() {
+                    let d = f64::from(l[2 * i + 1] - l[2 * i]);
+                    out[chunk_start + i].push(1.0 / (1.0 + (-d).exp()));
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The ensemble-mean P(b ≻ a) of labeled pairs.
+    pub fn predict(&self, ds: &Dataset, pairs: &[Pair]) -> Result<Vec<f64>> {
+        let pp: Vec<(Segment, Segment)> = pairs.iter().map(|p| (p.a, p.b)).collect();
+        Ok(self
+            .member_probabilities(ds, &pp)?
+            .iter()
+            .map(|m| m.iter().sum::<f64>() / m.len() as f64)
+            .collect())
+    }
+
+    /// Every member's reward for every raw row, `[M][N]`, in batches of `batch` rows.
+    pub fn rewards(&self, ds: &Dataset, batch: usize) -> Result<Vec<Vec<f32>>> {
+        self.check_dims(ds)?;
+        let width = self.obs_dim + self.act_dim;
+        let n = ds.len();
+        let mut out = vec![Vec::with_capacity(n); self.members.members.len()];
+        let mut x = Vec::with_capacity(batch * width);
+        for start in (0..n).step_by(batch.max(1)) {
+            let end = (start + batch).min(n);
+            x.clear();
+            for row in start..end {
+                x.extend_from_slice(ds.observations.row(row));
+                x.extend(
+                    ds.actions
+                        .row(row)
+                        .iter()
+                        .map(|a| a.clamp(-self.config.action_clip, self.config.action_clip)),
+                );
+            }
+            let t = Tensor::<2>::from_data(TensorData::new(x.clone(), [end - start, width]), &self.device);
+            for (m, net) in self.members.members.iter().enumerate() {
+                let r: Vec<f32> =
+                    net.forward(t.clone()).into_data().try_to_vec::<f32>().expect("f32 rewards");
+                out[m].extend(r);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Saves `config.json` and `members.safetensors` into `dir`.
+    pub fn save(&self, dir: &Path, report: Option<&TrainReport>) -> Result<()> {
+        let fail = |problem: String| Error::Store { path: dir.display().to_string(), problem };
+        std::fs::create_dir_all(dir).map_err(|e| fail(e.to_string()))?;
+        let saved = SavedConfig {
+            config: self.config.clone(),
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            report: report.map(|r| serde_json::to_value(r).expect("reports serialize")),
+        };
+        let json = serde_json::to_string_pretty(&saved).expect("configs serialize");
+        std::fs::write(dir.join("config.json"), json).map_err(|e| fail(e.to_string()))?;
+        let weights = dir.join("members.safetensors");
+        self.members
+            .save_into(&mut SafetensorsStore::from_file(&weights).overwrite(true))
+            .map_err(|e| fail(format!("writing {}: {e}", weights.display())))
+    }
+
+    /// Loads a model saved by [`RewardEnsemble::save`] onto `device` (`None`: its own).
+    pub fn load(dir: &Path, device: Option<Backend>) -> Result<RewardEnsemble> {
+        let fail = |problem: String| Error::Store { path: dir.display().to_string(), problem };
+        let text = std::fs::read_to_string(dir.join("config.json"))
+            .map_err(|e| fail(format!("config.json: {e}")))?;
+        let saved: SavedConfig =
+            serde_json::from_str(&text).map_err(|e| fail(format!("config.json: {e}")))?;
+        let mut config = saved.config;
+        if let Some(d) = device {
+            config.device = d;
+        }
+        let dev = config.device.device().map_err(Error::Device)?;
+        let mut members = new_members(&config, saved.obs_dim + saved.act_dim, &dev);
+        let weights = dir.join("members.safetensors");
+        let applied = members
+            .load_from(&mut SafetensorsStore::from_file(&weights))
+            .map_err(|e| fail(format!("{}: {e}", weights.display())))?;
+        if !applied.missing.is_empty() {
+            return Err(fail(format!(
+                "{} lacks {} tensors (another architecture?)",
+                weights.display(),
+                applied.missing.len()
+            )));
+        }
+        Ok(RewardEnsemble { config, obs_dim: saved.obs_dim, act_dim: saved.act_dim, members, device: dev })
+    }
+}
+
+impl PreferenceModel for RewardEnsemble {
+    fn member_probs(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Vec<Vec<f64>> {
+        self.member_probabilities(ds, pairs).unwrap_or_default()
+    }
+}
+
+fn new_members(config: &RewardConfig, input: usize, device: &Device) -> Members {
+    let net = RewardMlpConfig::new(input)
+        .with_hidden(config.hidden)
+        .with_depth(config.depth)
+        .with_negative_slope(config.negative_slope);
+    Members { members: (0..config.members).map(|_| net.init(device)).collect() }
+}
+
+/// The training state: members on an autodiff device, one Adam each, the RNG. Kept by the
+/// server between label batches so that retraining continues where it stopped.
+pub struct RewardTrainer {
+    config: RewardConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    nets: Vec<RewardMlp>,
+    optims: Vec<burn::optim::ModuleOptimizer>,
+    rng: ChaCha8Rng,
+    device: Device,
+}
+
+impl RewardTrainer {
+    /// Fresh members for `ds`'s widths.
+    pub fn new(config: RewardConfig, ds: &Dataset) -> Result<RewardTrainer> {
+        if config.members == 0 || config.batch_size == 0 {
+            return Err(Error::Invalid("members and batch_size must be at least 1".into()));
+        }
+        let device = config.device.device().map_err(Error::Device)?.autodiff();
+        device.seed(config.seed);
+        let nets = new_members(&config, ds.obs_dim() + ds.act_dim(), &device).members;
+        let optims =
+            nets.iter().map(|_| AdamConfig::new().with_epsilon(config.adam_epsilon).init()).collect();
+        let rng = ChaCha8Rng::seed_from_u64(config.seed);
+        Ok(RewardTrainer { obs_dim: ds.obs_dim(), act_dim: ds.act_dim(), config, nets, optims, rng, device })
+    }
+
+    /// One optimizer step of member `m` on `batch`; returns (loss, pre-update accuracy).
+    fn step(&mut self, m: usize, ds: &Dataset, batch: &[Pair]) -> (f64, f64) {
+        let logits = pair_logits(&self.nets[m], ds, batch, self.config.action_clip, &self.device);
+        let ys: Vec<f32> = batch.iter().map(|p| p.y).collect();
+        let loss = bradley_terry_loss(logits.clone(), &ys);
+        let logit_values: Vec<f32> = logits.inner().into_data().try_to_vec::<f32>().expect("f32 logits");
+        let loss_value = f64::from(loss.clone().into_scalar::<f32>());
+        let grads = GradientsParams::from_grads(loss.backward(), &self.nets[m]);
+        let net = self.nets[m].clone();
+        self.nets[m] = self.optims[m].step(self.config.lr, net, grads);
+        (loss_value, batch_accuracy(&logit_values, batch, self.config.no_tie_accuracy))
+    }
+
+    /// Trains from the current weights on `pairs` by epochs, as the authors do: each member
+    /// its own permutation each epoch, stop when the epoch accuracy passes `stop_accuracy`.
+    pub fn train_epochs(
+        &mut self,
+        ds: &Dataset,
+        pairs: &[Pair],
+        progress: &mut dyn FnMut(Progress),
+        cancel: &dyn Fn() -> bool,
+    ) -> Result<(usize, bool, f64, f64)> {
+        check_pairs(ds, pairs)?;
+        let n = pairs.len();
+        let bs = self.config.batch_size;
+        let batches = n.div_ceil(bs);
+        let mut last = (0, false, 0.0, 0.0);
+        for epoch in 0..self.config.max_epochs {
+            let perms: Vec<Vec<usize>> = (0..self.nets.len())
+                .map(|_| {
+                    let mut p: Vec<usize> = (0..n).collect();
+                    p.shuffle(&mut self.rng);
+                    p
+                })
+                .collect();
+            let (mut loss_sum, mut acc_sum, mut count) = (0.0, 0.0, 0usize);
+            for i in 0..batches {
+                if cancel() {
+                    return Err(Error::Cancelled);
+                }
+                for (m, perm) in perms.iter().enumerate() {
+                    let batch: Vec<Pair> =
+                        perm[i * bs..((i + 1) * bs).min(n)].iter().map(|&k| pairs[k]).collect();
+                    let (l, a) = self.step(m, ds, &batch);
+                    loss_sum += l;
+                    acc_sum += a;
+                    count += 1;
+                }
+            }
+            let (loss, acc) = (loss_sum / count as f64, acc_sum / count as f64);
+            progress(Progress { done: epoch + 1, total: self.config.max_epochs, loss, accuracy: acc });
+            last = (epoch + 1, false, acc, loss);
+            if acc > self.config.stop_accuracy {
+                last.1 = true;
+                break;
+            }
+        }
+        Ok(last)
+    }
+
+    /// Incremental retraining: `steps` minibatch steps per member, each batch drawn from the
+    /// new pairs and, for a `replay` share of it, from the old ones (so earlier labels are not
+    /// forgotten), continuing from the current weights and optimizer state.
+    pub fn fine_tune(
+        &mut self,
+        ds: &Dataset,
+        new: &[Pair],
+        old: &[Pair],
+        steps: usize,
+        replay: f64,
+        progress: &mut dyn FnMut(Progress),
+        cancel: &dyn Fn() -> bool,
+    ) -> Result<(f64, f64)> {
+        check_pairs(ds, new)?;
+        let bs = self.config.batch_size;
+        let n_old = if old.is_empty() { 0 } else { ((bs as f64) * replay.clamp(0.0, 1.0)).round() as usize };
+        let n_new = bs - n_old.min(bs);
+        let (mut loss, mut acc) = (0.0, 0.0);
+        use rand::Rng;
+        for s in 0..steps {
+            if cancel() {
+                return Err(Error::Cancelled);
+            }
+            let (mut ls, mut a_s) = (0.0, 0.0);
+            for m in 0..self.nets.len() {
+                let mut batch: Vec<Pair> = Vec::with_capacity(bs);
+                for _ in 0..n_new.max(1) {
+                    batch.push(new[self.rng.random_range(0..new.len())]);
+                }
+                for _ in 0..n_old {
+                    batch.push(old[self.rng.random_range(0..old.len())]);
+                }
+                let (l, a) = self.step(m, ds, &batch);
+                ls += l;
+                a_s += a;
+            }
+            loss = ls / self.nets.len() as f64;
+            acc = a_s / self.nets.len() as f64;
+            if (s + 1) % 100 == 0 || s + 1 == steps {
+                progress(Progress { done: s + 1, total: steps, loss, accuracy: acc });
+            }
+        }
+        Ok((loss, acc))
+    }
+
+    /// A copy for inference (no autodiff).
+    pub fn ensemble(&self) -> Result<RewardEnsemble> {
+        let device = self.config.device.device().map_err(Error::Device)?;
+        let members = Members { members: self.nets.iter().map(|n| n.valid()).collect() };
+        Ok(RewardEnsemble {
+            config: self.config.clone(),
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            members,
+            device,
+        })
+    }
+
+    /// Continues from a saved ensemble (fresh Adam moments: burn cannot restore them from the
+    /// inference copy).
+    pub fn from_ensemble(e: &RewardEnsemble, seed: u64) -> Result<RewardTrainer> {
+        let device = e.config.device.device().map_err(Error::Device)?.autodiff();
+        let nets: Vec<RewardMlp> = e.members.members.iter().map(|n| n.clone().fork(&device)).collect();
+        let optims =
+            nets.iter().map(|_| AdamConfig::new().with_epsilon(e.config.adam_epsilon).init()).collect();
+        Ok(RewardTrainer {
+            config: e.config.clone(),
+            obs_dim: e.obs_dim,
+            act_dim: e.act_dim,
+            nets,
+            optims,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            device,
+        })
+    }
+}
+
+fn check_pairs(ds: &Dataset, pairs: &[Pair]) -> Result<()> {
+    if pairs.is_empty() {
+        return Err(Error::Invalid("no labeled pairs to train on (skips do not count)".into()));
+    }
+    if let Some(p) =
+        pairs.iter().find(|p| p.a.end() > ds.len() || p.b.end() > ds.len() || p.a.len == 0 || p.b.len == 0)
+    {
+        return Err(Error::Invalid(format!(
+            "pair ({}+{}, {}+{}) runs past the dataset's {} rows",
+            p.a.start,
+            p.a.len,
+            p.b.start,
+            p.b.len,
+            ds.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Trains an ensemble from scratch on `labels` (skips left out), holding out
+/// `validation_fraction` of the pairs (seeded) to report accuracy on.
+pub fn train(
+    config: &RewardConfig,
+    ds: &Dataset,
+    labels: &[Label],
+    progress: &mut dyn FnMut(Progress),
+    cancel: &dyn Fn() -> bool,
+) -> Result<(RewardEnsemble, TrainReport)> {
+    let t0 = std::time::Instant::now();
+    let mut pairs = pairs_of(labels);
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x5eed);
+    pairs.shuffle(&mut rng);
+    let n_val = ((pairs.len() as f64) * config.validation_fraction.clamp(0.0, 0.9)).floor() as usize;
+    let (val, train_pairs) = pairs.split_at(n_val);
+    let mut trainer = RewardTrainer::new(config.clone(), ds)?;
+    let (epochs, stopped_early, train_accuracy, train_loss) =
+        trainer.train_epochs(ds, train_pairs, progress, cancel)?;
+    let ensemble = trainer.ensemble()?;
+    let validation_accuracy =
+        if val.is_empty() { None } else { Some(accuracy(&ensemble.predict(ds, val)?, val)) };
+    let report = TrainReport {
+        epochs,
+        stopped_early,
+        train_accuracy,
+        train_loss,
+        validation_accuracy,
+        train_pairs: train_pairs.len(),
+        validation_pairs: val.len(),
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    Ok((ensemble, report))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loss_matches_a_hand_computed_value() {
+        // logits (0, 1): log softmax = (−1.3132617, −0.3132617); y = 1 → 0.3132617.
+        // logits (2, 0): (−0.126928, −2.126928); y = 0.5 → (0.126928 + 2.126928)/2 = 1.126928.
+        // Mean: 0.7200949.
+        let dev = Device::flex();
+        let logits = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 2.0, 0.0], [2, 2]), &dev);
+        let loss: f32 = bradley_terry_loss(logits, &[1.0, 0.5]).into_scalar();
+        assert!((loss - 0.720_094_9).abs() < 1e-6, "{loss}");
+    }
+
+    #[test]
+    fn accuracy_rules() {
+        let seg = |s| Segment { start: s, len: 1 };
+        let pairs = [
+            Pair { a: seg(0), b: seg(1), y: 1.0 },
+            Pair { a: seg(0), b: seg(1), y: 0.0 },
+            Pair { a: seg(0), b: seg(1), y: 0.5 },
+            Pair { a: seg(0), b: seg(1), y: 0.5 },
+        ];
+        assert_eq!(accuracy(&[0.9, 0.2, 0.55, 0.7], &pairs), 0.75);
+        assert_eq!(batch_accuracy(&[0.0, 1.0, 1.0, 0.0, 5.0, 5.0, 0.0, 0.0], &pairs, 0.7), 1.0);
+        assert_eq!(batch_accuracy(&[0.0, 1.0], &pairs[2..3], 0.7), 0.7);
+    }
+}

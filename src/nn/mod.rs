@@ -1,0 +1,55 @@
+//! burn modules and the compute device. The device is chosen at run time (burn 0.22 has no
+//! backend type parameter, rust-stack.md §1.1): `flex` (pure-Rust CPU, the default: the faster
+//! of the two CPU backends here), `ndarray` (burn's older CPU backend, deprecated upstream), and
+//! `wgpu` / `cuda` when built with those cargo features.
+
+mod mlp;
+
+pub use mlp::{RewardMlp, RewardMlpConfig};
+
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+/// A compute backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backend {
+    /// burn-flex, pure-Rust CPU (SIMD + rayon).
+    #[default]
+    Flex,
+    /// burn-ndarray CPU.
+    Ndarray,
+    /// wgpu (Vulkan/Metal/DX12), with the `wgpu` feature.
+    Wgpu,
+    /// CUDA device 0, with the `cuda` feature.
+    Cuda,
+}
+
+impl std::str::FromStr for Backend {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(s.into()))
+            .map_err(|_| format!("unknown device {s:?}; one of flex, ndarray, wgpu, cuda"))
+    }
+}
+
+impl Backend {
+    /// The device, or why this build cannot make it.
+    pub fn device(self) -> Result<Device, String> {
+        match self {
+            Backend::Flex => Ok(Device::flex()),
+            // ndarray is deprecated in burn 0.22 but the project keeps it selectable, measured
+            // against flex (`preflab bench reward`).
+            #[allow(deprecated)]
+            Backend::Ndarray => Ok(Device::ndarray()),
+            #[cfg(feature = "wgpu")]
+            Backend::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+            #[cfg(not(feature = "wgpu"))]
+            Backend::Wgpu => Err("this build has no wgpu backend: rebuild with `--features wgpu`".into()),
+            #[cfg(feature = "cuda")]
+            Backend::Cuda => Ok(Device::cuda(0)),
+            #[cfg(not(feature = "cuda"))]
+            Backend::Cuda => Err("this build has no CUDA backend: rebuild with `--features cuda`".into()),
+        }
+    }
+}

@@ -1,0 +1,149 @@
+//! Reward learning learns: oracle labels on a generated maze become a reward model that ranks
+//! held-out pairs and correlates with the ground truth; training is deterministic under a
+//! seed; saved models load back; incremental retraining improves on new labels; samplers
+//! respect episodes and use the ensemble.
+
+use preflab::data::Dataset;
+use preflab::data::generate::{self, GenerateConfig, PolicyKind};
+use preflab::data::labels::{EpisodeIndex, Label};
+use preflab::learn::relabel::{self, Normalization};
+use preflab::learn::reward::{self, RewardConfig, RewardEnsemble, RewardTrainer};
+use preflab::learn::samplers::{self, SamplerConfig, SamplerKind};
+use preflab::learn::teachers::{self, TeacherConfig, TeacherKind};
+use rand::SeedableRng;
+
+fn maze(steps: usize) -> Dataset {
+    let cfg = GenerateConfig {
+        env: "point-maze-medium-dense".into(),
+        policy: PolicyKind::MediumReplay,
+        steps,
+        seed: 4,
+    };
+    generate::generate(&cfg, &mut |_| {}).unwrap()
+}
+
+fn oracle_labels(ds: &Dataset, n: usize, len: usize, seed: u64) -> Vec<Label> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let pairs = samplers::sample_pairs(ds, n, &SamplerConfig::uniform(len), None, &mut rng).unwrap();
+    let t = TeacherConfig::new(TeacherKind::Oracle, 0.0);
+    let r = ds.rewards.as_ref().unwrap();
+    pairs
+        .into_iter()
+        .map(|(a, b)| Label::by_teacher(a, b, teachers::label(&t, r, a, b, &mut rng), "oracle"))
+        .collect()
+}
+
+/// A smaller network than the authors' so the test takes seconds; the full size is measured by
+/// `preflab reward train` (see the README).
+fn small() -> RewardConfig {
+    RewardConfig {
+        hidden: 64,
+        depth: 2,
+        max_epochs: 30,
+        validation_fraction: 0.0,
+        seed: 7,
+        ..RewardConfig::default()
+    }
+}
+
+#[test]
+fn oracle_labels_train_a_reward_that_ranks_held_out_pairs_and_tracks_the_truth() {
+    let mut ds = maze(30_000);
+    let train_labels = oracle_labels(&ds, 500, 25, 1);
+    let test_labels = oracle_labels(&ds, 500, 25, 2);
+    let mut losses = Vec::new();
+    let (model, report) =
+        reward::train(&small(), &ds, &train_labels, &mut |p| losses.push(p.loss), &|| false).unwrap();
+    assert!(losses.last().unwrap() < &(losses[0] * 0.7), "loss falls: {losses:?}");
+    let test = reward::pairs_of(&test_labels);
+    let acc = reward::accuracy(&model.predict(&ds, &test).unwrap(), &test);
+    eprintln!("epochs {} train acc {:.3} held-out acc {acc:.3}", report.epochs, report.train_accuracy);
+    assert!(acc >= 0.85, "held-out accuracy {acc}");
+    let r = relabel::relabel(&mut ds, &model, Normalization::Ensemble).unwrap();
+    let rho = r.pearson_with_ground_truth.unwrap();
+    eprintln!("Pearson with ground truth {rho:.3}");
+    assert!(rho > 0.6, "Pearson {rho}");
+    assert!(ds.infos.contains_key("ground_truth_rewards") && ds.infos["reward_members"].cols == 3);
+    // Ensemble normalization: each member z-scored, so the mean reward is 0.
+    let mean: f64 = ds.rewards.as_ref().unwrap().iter().map(|v| f64::from(*v)).sum::<f64>() / ds.len() as f64;
+    assert!(mean.abs() < 1e-4, "{mean}");
+}
+
+#[test]
+fn training_is_deterministic_and_saved_models_load_back() {
+    let ds = maze(6_000);
+    let labels = oracle_labels(&ds, 120, 20, 3);
+    let cfg = RewardConfig { max_epochs: 3, ..small() };
+    let (m1, _) = reward::train(&cfg, &ds, &labels, &mut |_| {}, &|| false).unwrap();
+    let (m2, _) = reward::train(&cfg, &ds, &labels, &mut |_| {}, &|| false).unwrap();
+    let (r1, r2) = (m1.rewards(&ds, 1000).unwrap(), m2.rewards(&ds, 1000).unwrap());
+    assert_eq!(r1, r2, "same seed, same rewards");
+    let dir = tempfile::tempdir().unwrap();
+    m1.save(dir.path(), None).unwrap();
+    let back = RewardEnsemble::load(dir.path(), None).unwrap();
+    assert_eq!(back.rewards(&ds, 1000).unwrap(), r1);
+    let other = RewardConfig { seed: 8, ..cfg };
+    let (m3, _) = reward::train(&other, &ds, &labels, &mut |_| {}, &|| false).unwrap();
+    assert_ne!(m3.rewards(&ds, 1000).unwrap(), r1, "another seed, other weights");
+}
+
+#[test]
+fn incremental_retraining_learns_the_new_labels() {
+    let ds = maze(20_000);
+    let old = reward::pairs_of(&oracle_labels(&ds, 100, 25, 5));
+    let new = reward::pairs_of(&oracle_labels(&ds, 300, 25, 6));
+    let test = reward::pairs_of(&oracle_labels(&ds, 300, 25, 9));
+    let mut trainer = RewardTrainer::new(RewardConfig { max_epochs: 10, ..small() }, &ds).unwrap();
+    trainer.train_epochs(&ds, &old, &mut |_| {}, &|| false).unwrap();
+    let before = reward::accuracy(&trainer.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
+    trainer.fine_tune(&ds, &new, &old, 150, 0.5, &mut |_| {}, &|| false).unwrap();
+    let after = reward::accuracy(&trainer.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
+    eprintln!("held-out accuracy {before:.3} -> {after:.3}");
+    assert!(after > before, "{before} -> {after}");
+}
+
+#[test]
+fn samplers_keep_to_episodes_and_use_the_ensemble() {
+    let ds = maze(8_000);
+    let idx = EpisodeIndex::new(&ds);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    for kind in [SamplerKind::Uniform, SamplerKind::Kcenter] {
+        for comparable in [false, true] {
+            let cfg = SamplerConfig { kind, len: 40, pool_factor: 5, comparable };
+            let pairs = samplers::sample_pairs(&ds, 50, &cfg, None, &mut rng).unwrap();
+            assert_eq!(pairs.len(), 50);
+            for (a, b) in &pairs {
+                idx.check(*a).unwrap();
+                idx.check(*b).unwrap();
+            }
+        }
+    }
+    let too_long = SamplerConfig::uniform(10_000);
+    assert!(
+        samplers::sample_pairs(&ds, 5, &too_long, None, &mut rng)
+            .unwrap_err()
+            .contains("no episode has room")
+    );
+    let cfg = SamplerConfig { kind: SamplerKind::Disagreement, len: 20, pool_factor: 10, comparable: false };
+    assert!(
+        samplers::sample_pairs(&ds, 5, &cfg, None, &mut rng).unwrap_err().contains("needs a reward model")
+    );
+
+    let labels = oracle_labels(&ds, 60, 20, 4);
+    let (model, _) =
+        reward::train(&RewardConfig { max_epochs: 2, ..small() }, &ds, &labels, &mut |_| {}, &|| false)
+            .unwrap();
+    let picked = samplers::sample_pairs(&ds, 20, &cfg, Some(&model), &mut rng).unwrap();
+    let pool = samplers::sample_pairs(&ds, 200, &SamplerConfig::uniform(20), None, &mut rng).unwrap();
+    let var = |pairs: &[(preflab::data::labels::Segment, preflab::data::labels::Segment)]| {
+        let p = model.member_probabilities(&ds, pairs).unwrap();
+        p.iter()
+            .map(|m| {
+                let mu = m.iter().sum::<f64>() / m.len() as f64;
+                m.iter().map(|x| (x - mu).powi(2)).sum::<f64>() / m.len() as f64
+            })
+            .sum::<f64>()
+            / p.len() as f64
+    };
+    assert!(var(&picked) > var(&pool), "disagreement picks pairs the members disagree on");
+}
