@@ -26,7 +26,8 @@ fn read_i64(path: &Path) -> Vec<i64> {
 /// row, which the view drops, and a terminal, which it keeps) only where no labeled window
 /// `[s, s + len)` of `starts` spans them, about every `spacing` rows.
 fn dataset_for(starts: &[i64], len: usize, q_rows: usize, spacing: usize) -> (Dataset, usize) {
-    let mut forbidden = vec![0i32; q_rows + 2];
+    let reach = starts.iter().map(|s| *s as usize + len).max().unwrap_or(0);
+    let mut forbidden = vec![0i32; q_rows.max(reach) + 2];
     for &s in starts {
         let s = s as usize;
         forbidden[s + 1] += 1;
@@ -198,6 +199,8 @@ fn importer_refuses_bad_label_sets_naming_the_query() {
     std::fs::write(&files.labels, pickle::write_i64_array(&v)).unwrap();
     let e = uni_rlhf::import(&files, &ds).unwrap_err().to_string();
     assert!(e.contains("query 7: label 3 is not 0, 1 or -1"), "{e}");
+    v[7] = 1;
+    std::fs::write(&files.labels, pickle::write_i64_array(&v)).unwrap();
 
     // A damaged pickle and an unpickler trick.
     std::fs::write(&files.indices_1, b"\x80\x04garbage").unwrap();

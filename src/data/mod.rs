@@ -72,8 +72,8 @@ pub enum Error {
     /// A generation or loading option is out of range.
     #[error("{0}")]
     Config(String),
-    /// Something about the dataset as a whole is wrong.
-    #[error("dataset {path}: {problem}")]
+    /// Something about the file as a whole is wrong (a dataset, or a label file).
+    #[error("{path}: {problem}")]
     Invalid {
         /// The file (or `<memory>`).
         path: PathBuf,
