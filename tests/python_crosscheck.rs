@@ -145,3 +145,34 @@ fn bench_commands_print_ratios_against_python() {
     assert_eq!(d["transitions"], 3000);
     assert!(d["load_ratio_vs_h5py"].as_f64().unwrap() > 0.0);
 }
+
+/// preflab's exported Uni-RLHF pickles load in Python as the int64 arrays they hold, and a
+/// pickle NumPy 2 writes (`numpy._core.multiarray`) reads in preflab.
+#[test]
+fn uni_rlhf_pickles_cross_numpy_both_ways() {
+    if !common::python_has(&["numpy"], "uni_rlhf_pickles_cross_numpy_both_ways") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let values: Vec<i64> = (0..3000).map(|i| (i * 37 % 11) - 1).collect();
+    let ours = dir.path().join("ours.pkl");
+    std::fs::write(&ours, preflab::data::pickle::write_i64_array(&values)).unwrap();
+    let theirs = dir.path().join("theirs.pkl");
+    let code = format!(
+        "import pickle, numpy as np\n\
+         a = pickle.load(open({ours:?}, 'rb'))\n\
+         assert a.dtype == np.int64 and a.shape == (3000,), (a.dtype, a.shape)\n\
+         pickle.dump(np.asarray(a * 2, dtype=np.int64), open({theirs:?}, 'wb'), protocol=4)\n\
+         print(int(a.sum()))",
+        ours = ours.to_str().unwrap(),
+        theirs = theirs.to_str().unwrap()
+    );
+    let out = std::process::Command::new(common::python()).args(["-c", &code]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let sum: i64 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+    assert_eq!(sum, values.iter().sum::<i64>());
+    let bytes = std::fs::read(&theirs).unwrap();
+    assert!(bytes.windows(22).any(|w| w == b"numpy._core.multiarray"), "NumPy 2 writes numpy._core");
+    let back = preflab::data::pickle::read_ndarray(&bytes).unwrap().to_i64().unwrap();
+    assert_eq!(back, values.iter().map(|v| v * 2).collect::<Vec<_>>());
+}

@@ -48,6 +48,8 @@ pub enum BenchCommand {
         #[command(flatten)]
         common: Common,
     },
+    /// Held-out accuracy vs number of oracle labels, and incremental vs from-scratch retraining.
+    Labels(super::bench_labels::Args),
     /// One reward-ensemble training epoch and relabeling N rows, per CPU backend, vs the
     /// authors' model in PyTorch (`scripts/bench_reward_torch.py`, needs torch).
     Reward {
@@ -95,6 +97,7 @@ pub struct Common {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
+        BenchCommand::Labels(a) => super::bench_labels::run(a),
         BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {
             super::bench_reward::run(&super::bench_reward::Args {
                 pairs,

@@ -43,7 +43,7 @@ pub struct RewardConfig {
     /// Adam learning rate. Authors: 3e-4.
     pub lr: f64,
     /// Adam ε. Authors (PyTorch default): 1e-8, where burn's default is 1e-5.
-    pub adam_epsilon: f32,
+    pub adam_epsilon: f64,
     /// Pairs per minibatch. Authors: 64.
     pub batch_size: usize,
     /// Epoch limit. Authors' code and README: 50 (paper: 100, dtr-spec §14.3).
@@ -53,7 +53,7 @@ pub struct RewardConfig {
     /// A minibatch without any non-tie pair counts as this accuracy. Authors: 0.7.
     pub no_tie_accuracy: f64,
     /// Actions are clipped to ±this before the network sees them. Authors: 0.999.
-    pub action_clip: f32,
+    pub action_clip: f64,
     /// Share of the labels held out for validation accuracy. Authors: 0 (no split); preflab
     /// reports held-out accuracy by default.
     pub validation_fraction: f64,
@@ -283,7 +283,7 @@ impl RewardEnsemble {
         for chunk_start in (0..batch.len()).step_by(256) {
             let chunk = &batch[chunk_start..(chunk_start + 256).min(batch.len())];
             for net in &self.members.members {
-                let logits = pair_logits(net, ds, chunk, self.config.action_clip, &self.device);
+                let logits = pair_logits(net, ds, chunk, self.config.action_clip as f32, &self.device);
                 let l: Vec<f32> = logits.into_data().try_to_vec::<f32>().expect("f32 logits");
                 for i in 0..chunk.len() {
                     let d = f64::from(l[2 * i + 1] - l[2 * i]);
@@ -320,7 +320,7 @@ impl RewardEnsemble {
                     ds.actions
                         .row(row)
                         .iter()
-                        .map(|a| a.clamp(-self.config.action_clip, self.config.action_clip)),
+                        .map(|a| a.clamp(-(self.config.action_clip as f32), self.config.action_clip as f32)),
                 );
             }
             let t = Tensor::<2>::from_data(TensorData::new(x.clone(), [end - start, width]), &self.device);
@@ -415,14 +415,14 @@ impl RewardTrainer {
         device.seed(config.seed);
         let nets = new_members(&config, ds.obs_dim() + ds.act_dim(), &device).members;
         let optims =
-            nets.iter().map(|_| AdamConfig::new().with_epsilon(config.adam_epsilon).init()).collect();
+            nets.iter().map(|_| AdamConfig::new().with_epsilon(config.adam_epsilon as f32).init()).collect();
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
         Ok(RewardTrainer { obs_dim: ds.obs_dim(), act_dim: ds.act_dim(), config, nets, optims, rng, device })
     }
 
     /// One optimizer step of member `m` on `batch`; returns (loss, pre-update accuracy).
     fn step(&mut self, m: usize, ds: &Dataset, batch: &[Pair]) -> (f64, f64) {
-        let logits = pair_logits(&self.nets[m], ds, batch, self.config.action_clip, &self.device);
+        let logits = pair_logits(&self.nets[m], ds, batch, self.config.action_clip as f32, &self.device);
         let ys: Vec<f32> = batch.iter().map(|p| p.y).collect();
         let loss = bradley_terry_loss(logits.clone(), &ys);
         let logit_values: Vec<f32> = logits.inner().into_data().try_to_vec::<f32>().expect("f32 logits");
@@ -544,7 +544,7 @@ impl RewardTrainer {
         let device = e.config.device.device().map_err(Error::Device)?.autodiff();
         let nets: Vec<RewardMlp> = e.members.members.iter().map(|n| n.clone().fork(&device)).collect();
         let optims =
-            nets.iter().map(|_| AdamConfig::new().with_epsilon(e.config.adam_epsilon).init()).collect();
+            nets.iter().map(|_| AdamConfig::new().with_epsilon(e.config.adam_epsilon as f32).init()).collect();
         Ok(RewardTrainer {
             config: e.config.clone(),
             obs_dim: e.obs_dim,

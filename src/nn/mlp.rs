@@ -2,9 +2,9 @@
 //! authors' LeakyReLU(0.01) between layers (the paper says ReLU, §14.2) and tanh on the output,
 //! so each per-step reward lies in (−1, 1).
 
-use burn::nn::{LeakyRelu, LeakyReluConfig, Linear, LinearConfig};
+use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::tanh;
+use burn::tensor::activation::{relu, tanh};
 
 /// Shape of one reward network.
 #[derive(Config, Debug, PartialEq)]
@@ -27,7 +27,7 @@ pub struct RewardMlpConfig {
 pub struct RewardMlp {
     layers: Vec<Linear>,
     out: Linear,
-    act: LeakyRelu,
+    negative_slope: f64,
 }
 
 impl RewardMlpConfig {
@@ -43,7 +43,7 @@ impl RewardMlpConfig {
         RewardMlp {
             layers,
             out: LinearConfig::new(width, 1).init(device),
-            act: LeakyReluConfig::new().with_negative_slope(self.negative_slope).init(),
+            negative_slope: self.negative_slope,
         }
     }
 }
@@ -55,8 +55,19 @@ impl RewardMlp {
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let mut h = x;
         for layer in &self.layers {
-            h = self.act.forward(layer.forward(h));
+            h = leaky_relu(layer.forward(h), self.negative_slope);
         }
         tanh(self.out.forward(h))
     }
+}
+
+/// LeakyReLU as s·x + (1 − s)·relu(x): the same function, but built from ops that burn's
+/// autodiff runs fused (relu and its backward), where `burn::nn::LeakyRelu` decomposes into a
+/// compare + `mask_where` that took a fifth of a training step (perf, flex backend).
+/// Without autodiff (inference), burn's own fused op is the faster one.
+fn leaky_relu<const D: usize>(x: Tensor<D>, slope: f64) -> Tensor<D> {
+    if !x.device().is_autodiff() {
+        return burn::tensor::activation::leaky_relu(x, slope);
+    }
+    x.clone().mul_scalar(slope) + relu(x).mul_scalar(1.0 - slope)
 }
