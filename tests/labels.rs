@@ -35,8 +35,8 @@ fn dataset_for(starts: &[i64], len: usize, q_rows: usize, spacing: usize) -> (Da
     }
     let mut boundaries = Vec::new();
     let (mut run, mut last) = (0, 0);
-    for p in 1..q_rows {
-        run += forbidden[p];
+    for (p, f) in forbidden.iter().enumerate().take(q_rows).skip(1) {
+        run += f;
         if run == 0 && p - last >= spacing {
             boundaries.push(p);
             last = p;
@@ -176,7 +176,7 @@ fn importer_refuses_bad_label_sets_naming_the_query() {
     // A timeout row inside query 0's first segment.
     let (mut ds, _) = dataset_for(&starts, 50, max + 60, 10_000);
     let raw = ds.qlearning_view().to_raw(i1[0] as usize + 10).unwrap();
-    let mut insert = |ds: &mut Dataset, at: usize, timeout: bool| {
+    let insert = |ds: &mut Dataset, at: usize, timeout: bool| {
         ds.observations.data.insert(at, -1.0);
         ds.actions.data.insert(at, 0.0);
         ds.terminals.insert(at, !timeout);

@@ -96,7 +96,9 @@ fn incremental_retraining_learns_the_new_labels() {
     let mut trainer = RewardTrainer::new(RewardConfig { max_epochs: 10, ..small() }, &ds).unwrap();
     trainer.train_epochs(&ds, &old, &mut |_| {}, &|| false).unwrap();
     let before = reward::accuracy(&trainer.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
-    trainer.fine_tune(&ds, &new, &old, 150, 0.5, &mut |_| {}, &|| false).unwrap();
+    trainer
+        .fine_tune(&ds, &new, &old, reward::FineTune { steps: 150, replay: 0.5 }, &mut |_| {}, &|| false)
+        .unwrap();
     let after = reward::accuracy(&trainer.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
     eprintln!("held-out accuracy {before:.3} -> {after:.3}");
     assert!(after > before, "{before} -> {after}");

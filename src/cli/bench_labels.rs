@@ -45,10 +45,14 @@ pub struct Args {
 
 fn oracle(ds: &Dataset, n: usize, len: usize, seed: u64) -> anyhow::Result<Vec<Label>> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let pairs = samplers::sample_pairs(ds, n, &SamplerConfig::uniform(len), None, &mut rng).map_err(anyhow::Error::msg)?;
+    let pairs = samplers::sample_pairs(ds, n, &SamplerConfig::uniform(len), None, &mut rng)
+        .map_err(anyhow::Error::msg)?;
     let t = TeacherConfig::new(TeacherKind::Oracle, 0.0);
     let r = teachers::rewards_of(ds).map_err(anyhow::Error::msg)?;
-    Ok(pairs.into_iter().map(|(a, b)| Label::by_teacher(a, b, teachers::label(&t, r, a, b, &mut rng), "oracle")).collect())
+    Ok(pairs
+        .into_iter()
+        .map(|(a, b)| Label::by_teacher(a, b, teachers::label(&t, r, a, b, &mut rng), "oracle"))
+        .collect())
 }
 
 /// Runs the benchmark.
@@ -61,7 +65,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let pool = oracle(&ds, max, a.len, 11)?;
     let test = reward::pairs_of(&oracle(&ds, a.test, a.len, 12)?);
     let cfg = RewardConfig { max_epochs: a.max_epochs, validation_fraction: 0.0, ..RewardConfig::default() };
-    let held_out = |m: &reward::RewardEnsemble| -> anyhow::Result<f64> { Ok(reward::accuracy(&m.predict(&ds, &test)?, &test)) };
+    let held_out = |m: &reward::RewardEnsemble| -> anyhow::Result<f64> {
+        Ok(reward::accuracy(&m.predict(&ds, &test)?, &test))
+    };
     let mut curve = Vec::new();
     for &n in &a.counts {
         let t0 = Instant::now();
@@ -69,7 +75,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let row = serde_json::json!({"labels": n, "epochs": r.epochs, "seconds": t0.elapsed().as_secs_f64(),
                                      "train_accuracy": r.train_accuracy, "held_out_accuracy": held_out(&m)?});
         if !a.json {
-            println!("{n:>5} labels: held-out accuracy {:.3} ({} epochs, {:.1} s)", row["held_out_accuracy"].as_f64().unwrap_or(0.0), r.epochs, row["seconds"].as_f64().unwrap_or(0.0));
+            println!(
+                "{n:>5} labels: held-out accuracy {:.3} ({} epochs, {:.1} s)",
+                row["held_out_accuracy"].as_f64().unwrap_or(0.0),
+                r.epochs,
+                row["seconds"].as_f64().unwrap_or(0.0)
+            );
         }
         curve.push(row);
     }
@@ -79,7 +90,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     trainer.train_epochs(&ds, &reward::pairs_of(old), &mut |_| {}, &|| false)?;
     let base = held_out(&trainer.ensemble()?)?;
     let t0 = Instant::now();
-    trainer.fine_tune(&ds, &reward::pairs_of(new), &reward::pairs_of(old), a.fine_tune_steps, 0.5, &mut |_| {}, &|| false)?;
+    trainer.fine_tune(
+        &ds,
+        &reward::pairs_of(new),
+        &reward::pairs_of(old),
+        reward::FineTune { steps: a.fine_tune_steps, replay: 0.5 },
+        &mut |_| {},
+        &|| false,
+    )?;
     let inc_s = t0.elapsed().as_secs_f64();
     let inc_acc = held_out(&trainer.ensemble()?)?;
     let t1 = Instant::now();
@@ -93,7 +111,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "time_ratio_incremental_vs_scratch": inc_s / scratch_s,
     });
     if a.json {
-        return print_json(&serde_json::json!({"env": a.env, "len": a.len, "curve": curve, "retraining": incremental}));
+        return print_json(
+            &serde_json::json!({"env": a.env, "len": a.len, "curve": curve, "retraining": incremental}),
+        );
     }
     println!(
         "new labels ({} on top of 1000, base accuracy {base:.3}): incremental {:.1} s -> {inc_acc:.3}; from scratch {:.1} s -> {scratch_acc:.3}; time ratio {:.2}",

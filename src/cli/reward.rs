@@ -173,8 +173,7 @@ pub fn run(cmd: RewardCommand) -> anyhow::Result<()> {
                         &ds,
                         &new,
                         &old,
-                        steps,
-                        replay,
+                        reward::FineTune { steps, replay },
                         &mut |p| {
                             bar.set_position(p.done as u64);
                         },

@@ -174,9 +174,9 @@ impl LabelCounts {
         for l in labels {
             match l.y {
                 None => c.skips += 1,
-                Some(y) if y == 0.0 => c.y0 += 1,
-                Some(y) if y == 0.5 => c.y_half += 1,
-                Some(y) if y == 1.0 => c.y1 += 1,
+                Some(0.0) => c.y0 += 1,
+                Some(0.5) => c.y_half += 1,
+                Some(1.0) => c.y1 += 1,
                 Some(_) => c.y_soft += 1,
             }
         }

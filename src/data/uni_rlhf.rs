@@ -211,9 +211,9 @@ pub fn export(labels: &[Label], ds: &Dataset, dir: &Path, domain: &str, env: &st
         let line = i + 1;
         let y = l.y.expect("kept labels have y");
         v.push(match y {
-            y if y == 0.0 => 0,
-            y if y == 1.0 => 1,
-            y if y == 0.5 => -1,
+            0.0 => 0,
+            1.0 => 1,
+            0.5 => -1,
             y => {
                 return Err(bad(format!(
                     "label {line}: y = {y}; the Uni-RLHF format holds only 0, 0.5 and 1"

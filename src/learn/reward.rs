@@ -393,6 +393,15 @@ fn new_members(config: &RewardConfig, input: usize, device: &Device) -> Members 
     Members { members: (0..config.members).map(|_| net.init(device)).collect() }
 }
 
+/// How long incremental retraining runs and how much it replays.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FineTune {
+    /// Minibatch steps per member.
+    pub steps: usize,
+    /// Share of each minibatch drawn from the old labels.
+    pub replay: f64,
+}
+
 /// The training state: members on an autodiff device, one Adam each, the RNG. Kept by the
 /// server between label batches so that retraining continues where it stopped.
 pub struct RewardTrainer {
@@ -488,12 +497,12 @@ impl RewardTrainer {
         ds: &Dataset,
         new: &[Pair],
         old: &[Pair],
-        steps: usize,
-        replay: f64,
+        schedule: FineTune,
         progress: &mut dyn FnMut(Progress),
         cancel: &dyn Fn() -> bool,
     ) -> Result<(f64, f64)> {
         check_pairs(ds, new)?;
+        let FineTune { steps, replay } = schedule;
         let bs = self.config.batch_size;
         let n_old = if old.is_empty() { 0 } else { ((bs as f64) * replay.clamp(0.0, 1.0)).round() as usize };
         let n_new = bs - n_old.min(bs);
@@ -543,8 +552,10 @@ impl RewardTrainer {
     pub fn from_ensemble(e: &RewardEnsemble, seed: u64) -> Result<RewardTrainer> {
         let device = e.config.device.device().map_err(Error::Device)?.autodiff();
         let nets: Vec<RewardMlp> = e.members.members.iter().map(|n| n.clone().fork(&device)).collect();
-        let optims =
-            nets.iter().map(|_| AdamConfig::new().with_epsilon(e.config.adam_epsilon as f32).init()).collect();
+        let optims = nets
+            .iter()
+            .map(|_| AdamConfig::new().with_epsilon(e.config.adam_epsilon as f32).init())
+            .collect();
         Ok(RewardTrainer {
             config: e.config.clone(),
             obs_dim: e.obs_dim,

@@ -241,8 +241,8 @@ pub fn sample_pairs(
                     .max_by(|&i, &j| nearest[i].total_cmp(&nearest[j]))
                     .expect("pool is not empty");
                 chosen.push(far);
-                for i in 0..pool.len() {
-                    nearest[i] = nearest[i].min(d2(i, far));
+                for (i, d) in nearest.iter_mut().enumerate() {
+                    *d = d.min(d2(i, far));
                 }
             }
             Ok(chosen.into_iter().map(|i| pool[i]).collect())
