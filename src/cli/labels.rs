@@ -37,9 +37,12 @@ pub enum LabelsCommand {
         /// Seed of the sampler and the teacher.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// uniform or kcenter (disagreement and entropy need a reward model).
+        /// uniform, kcenter, or (with --reward) disagreement or entropy.
         #[arg(long, default_value = "uniform")]
         sampler: SamplerKind,
+        /// A saved reward ensemble for the disagreement and entropy samplers.
+        #[arg(long)]
+        reward: Option<PathBuf>,
         /// Pair only segments with nearby start states.
         #[arg(long)]
         comparable: bool,
@@ -142,6 +145,7 @@ pub fn run(cmd: LabelsCommand) -> anyhow::Result<()> {
             len,
             seed,
             sampler,
+            reward,
             comparable,
             equal_threshold,
             beta,
@@ -159,7 +163,10 @@ pub fn run(cmd: LabelsCommand) -> anyhow::Result<()> {
                 teachers::rewards_of(&ds).map_err(|e| anyhow::anyhow!("{}: {e}", dataset.display()))?;
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             let cfg = SamplerConfig { kind: sampler, len, pool_factor: 10, comparable };
-            let pairs = samplers::sample_pairs(&ds, queries, &cfg, None, &mut rng)
+            let model =
+                reward.map(|dir| crate::learn::reward::RewardEnsemble::load(&dir, None)).transpose()?;
+            let model_ref = model.as_ref().map(|m| m as &dyn samplers::PreferenceModel);
+            let pairs = samplers::sample_pairs(&ds, queries, &cfg, model_ref, &mut rng)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", dataset.display()))?;
             let returns: Vec<f64> = pairs
                 .iter()
