@@ -102,6 +102,19 @@ fn incremental_retraining_learns_the_new_labels() {
     let after = reward::accuracy(&trainer.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
     eprintln!("held-out accuracy {before:.3} -> {after:.3}");
     assert!(after > before, "{before} -> {after}");
+
+    // The same from a saved model (the CLI's `reward train --init`): weights load, gradients
+    // flow again, and the new labels are learned.
+    let mut first = RewardTrainer::new(RewardConfig { max_epochs: 10, ..small() }, &ds).unwrap();
+    first.train_epochs(&ds, &old, &mut |_| {}, &|| false).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    first.ensemble().unwrap().save(dir.path(), None).unwrap();
+    let saved = RewardEnsemble::load(dir.path(), None).unwrap();
+    let mut again = RewardTrainer::from_ensemble(&saved, 3).unwrap();
+    let fine = reward::FineTune { steps: 150, replay: 0.5 };
+    again.fine_tune(&ds, &new, &old, fine, &mut |_| {}, &|| false).unwrap();
+    let resumed = reward::accuracy(&again.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
+    assert!(resumed > before, "{before} -> {resumed}");
 }
 
 #[test]
@@ -148,4 +161,62 @@ fn samplers_keep_to_episodes_and_use_the_ensemble() {
             / p.len() as f64
     };
     assert!(var(&picked) > var(&pool), "disagreement picks pairs the members disagree on");
+}
+
+/// The CLI path end to end on a small network, and its refusals.
+#[test]
+fn cli_train_eval_relabel_and_bad_input() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().to_str().unwrap().to_string();
+    // Commands as one string each, `@` standing for the temporary folder.
+    let run = |cmd: &str| {
+        let args: Vec<String> = cmd.split_whitespace().map(|a| a.replace('@', &dir)).collect();
+        std::process::Command::new(env!("CARGO_BIN_EXE_preflab")).args(&args).output().unwrap()
+    };
+    let ok = |cmd: &str| -> serde_json::Value {
+        let o = run(cmd);
+        assert!(o.status.success(), "{cmd}: {}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap_or(serde_json::Value::Null)
+    };
+    let fails = |cmd: &str, words: &str| {
+        let o = run(cmd);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{cmd}: {err}");
+        assert!(err.contains(words) && !err.contains("panicked"), "{cmd}: {err}");
+    };
+    ok(
+        "dataset generate --env point-maze-medium-dense --policy medium-replay --steps 20000 --seed 4 --out @/d.hdf5",
+    );
+    ok("labels teach --dataset @/d.hdf5 --teacher oracle --queries 300 --len 25 --seed 1 --out @/l.jsonl");
+    let small = "--set hidden=64 --set depth=2 --set max_epochs=30 --set seed=7";
+    let t = ok(&format!("reward train --dataset @/d.hdf5 --labels @/l.jsonl --out @/rm --json {small}"));
+    assert_eq!(t["config"]["hidden"], 64);
+    assert!(t["report"]["validation_accuracy"].as_f64().unwrap() > 0.7, "{t}");
+    let e = ok("reward eval --reward @/rm --dataset @/d.hdf5 --labels @/l.jsonl --json");
+    assert!(e["accuracy"].as_f64().unwrap() > 0.85, "{e}");
+    let r = ok("relabel --dataset @/d.hdf5 --reward @/rm --out @/r.hdf5 --json");
+    assert!(r["report"]["pearson_with_ground_truth"].as_f64().unwrap() > 0.5, "{r}");
+    let info = ok("dataset info @/r.hdf5 --json");
+    assert_eq!(info["metadata"]["reward_normalization"], "ensemble");
+    ok("reward train --dataset @/d.hdf5 --labels @/l.jsonl --init @/rm --steps 5 --out @/rm2");
+
+    fails(
+        "reward train --dataset @/d.hdf5 --labels @/l.jsonl --out @/x --set hiden=3",
+        "--set hiden: no such field",
+    );
+    ok("dataset generate --env pendulum --policy random --steps 500 --out @/pend.hdf5");
+    fails("reward eval --reward @/rm --dataset @/pend.hdf5 --labels @/l.jsonl", "label 1: segment");
+    ok("labels teach --dataset @/pend.hdf5 --teacher oracle --queries 5 --len 10 --out @/pl.jsonl");
+    fails("reward eval --reward @/rm --dataset @/pend.hdf5 --labels @/pl.jsonl", "expects obs 4 + action 2");
+    fails("relabel --dataset @/pend.hdf5 --reward @/rm --out @/y.hdf5", "expects obs 4 + action 2");
+    fails("relabel --dataset @/d.hdf5 --reward @/missing --out @/y.hdf5", "config.json");
+    std::fs::write(
+        tmp.path().join("bad.jsonl"),
+        "{\"a\":{\"start\":0,\"len\":5},\"b\":{\"start\":9,\"len\":5},\"y\":2}\n",
+    )
+    .unwrap();
+    fails(
+        "reward train --dataset @/d.hdf5 --labels @/bad.jsonl --out @/x",
+        "line 1: y = 2 is outside [0, 1]",
+    );
 }

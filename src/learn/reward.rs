@@ -429,6 +429,19 @@ impl RewardTrainer {
         Ok(RewardTrainer { obs_dim: ds.obs_dim(), act_dim: ds.act_dim(), config, nets, optims, rng, device })
     }
 
+    fn check_dims(&self, ds: &Dataset) -> Result<()> {
+        if (ds.obs_dim(), ds.act_dim()) != (self.obs_dim, self.act_dim) {
+            return Err(Error::Invalid(format!(
+                "the reward model expects obs {} + action {}, the dataset has {} + {}",
+                self.obs_dim,
+                self.act_dim,
+                ds.obs_dim(),
+                ds.act_dim()
+            )));
+        }
+        Ok(())
+    }
+
     /// One optimizer step of member `m` on `batch`; returns (loss, pre-update accuracy).
     fn step(&mut self, m: usize, ds: &Dataset, batch: &[Pair]) -> (f64, f64) {
         let logits = pair_logits(&self.nets[m], ds, batch, self.config.action_clip as f32, &self.device);
@@ -451,6 +464,7 @@ impl RewardTrainer {
         progress: &mut dyn FnMut(Progress),
         cancel: &dyn Fn() -> bool,
     ) -> Result<(usize, bool, f64, f64)> {
+        self.check_dims(ds)?;
         check_pairs(ds, pairs)?;
         let n = pairs.len();
         let bs = self.config.batch_size;
@@ -501,6 +515,7 @@ impl RewardTrainer {
         progress: &mut dyn FnMut(Progress),
         cancel: &dyn Fn() -> bool,
     ) -> Result<(f64, f64)> {
+        self.check_dims(ds)?;
         check_pairs(ds, new)?;
         let FineTune { steps, replay } = schedule;
         let bs = self.config.batch_size;
@@ -551,7 +566,10 @@ impl RewardTrainer {
     /// inference copy).
     pub fn from_ensemble(e: &RewardEnsemble, seed: u64) -> Result<RewardTrainer> {
         let device = e.config.device.device().map_err(Error::Device)?.autodiff();
-        let nets: Vec<RewardMlp> = e.members.members.iter().map(|n| n.clone().fork(&device)).collect();
+        // fork moves the weights onto the autodiff device; train() turns gradient tracking back
+        // on (the inference copy has it off).
+        let nets: Vec<RewardMlp> =
+            e.members.members.iter().map(|n| n.clone().fork(&device).train()).collect();
         let optims = nets
             .iter()
             .map(|_| AdamConfig::new().with_epsilon(e.config.adam_epsilon as f32).init())
