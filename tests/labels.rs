@@ -8,8 +8,12 @@ use preflab::data::labels::{self, LabelCounts, Segment};
 use preflab::data::{Dataset, Matrix, SourceFormat, pickle, uni_rlhf};
 use std::path::{Path, PathBuf};
 
+/// The project's shared folder sits beside the checkout (as on CI); `PREFLAB_SHARED` overrides.
 fn real_labels() -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/uni-rlhf-labels");
+    let shared = std::env::var("PREFLAB_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));
+    let p = shared.join("data/uni-rlhf-labels");
     assert!(
         p.is_dir(),
         "{} is missing: the real Uni-RLHF labels ship in the project's shared folder",
