@@ -263,16 +263,7 @@ struct SavedConfig {
 
 impl RewardEnsemble {
     fn check_dims(&self, ds: &Dataset) -> Result<()> {
-        if (ds.obs_dim(), ds.act_dim()) != (self.obs_dim, self.act_dim) {
-            return Err(Error::Invalid(format!(
-                "the reward model expects obs {} + action {}, the dataset has {} + {}",
-                self.obs_dim,
-                self.act_dim,
-                ds.obs_dim(),
-                ds.act_dim()
-            )));
-        }
-        Ok(())
+        check_dims(self.obs_dim, self.act_dim, ds)
     }
 
     /// Per-member P(b ≻ a) = σ(Σ r̂(b) − Σ r̂(a)) for `pairs`, as `[pairs][members]`.
@@ -430,16 +421,7 @@ impl RewardTrainer {
     }
 
     fn check_dims(&self, ds: &Dataset) -> Result<()> {
-        if (ds.obs_dim(), ds.act_dim()) != (self.obs_dim, self.act_dim) {
-            return Err(Error::Invalid(format!(
-                "the reward model expects obs {} + action {}, the dataset has {} + {}",
-                self.obs_dim,
-                self.act_dim,
-                ds.obs_dim(),
-                ds.act_dim()
-            )));
-        }
-        Ok(())
+        check_dims(self.obs_dim, self.act_dim, ds)
     }
 
     /// One optimizer step of member `m` on `batch`; returns (loss, pre-update accuracy).
@@ -584,6 +566,18 @@ impl RewardTrainer {
             device,
         })
     }
+}
+
+/// The dataset has the widths the model was built for.
+fn check_dims(obs_dim: usize, act_dim: usize, ds: &Dataset) -> Result<()> {
+    if (ds.obs_dim(), ds.act_dim()) != (obs_dim, act_dim) {
+        return Err(Error::Invalid(format!(
+            "the reward model expects obs {obs_dim} + action {act_dim}, the dataset has {} + {}",
+            ds.obs_dim(),
+            ds.act_dim()
+        )));
+    }
+    Ok(())
 }
 
 fn check_pairs(ds: &Dataset, pairs: &[Pair]) -> Result<()> {
