@@ -122,6 +122,9 @@ enum V {
     Array(Option<NdArray>),
 }
 
+/// The largest memo index accepted (NumPy's own pickles use under 20).
+const MAX_MEMO: usize = 4096;
+
 /// The allow-listed callables.
 fn allowed(module: &str, name: &str) -> bool {
     matches!(
@@ -212,6 +215,11 @@ pub fn read_ndarray(bytes: &[u8]) -> Result<NdArray> {
             b'q' | b'r' => {
                 let idx = if op == b'q' { r.u8()? as usize } else { r.u32()? as usize };
                 let top = stack.last().cloned().ok_or_else(|| PickleError("PUT on empty stack".into()))?;
+                // A NumPy array pickle memoizes a few dozen values; refuse a far-off index
+                // rather than allocate for it.
+                if idx > MAX_MEMO {
+                    return err(format!("memo index {idx} is implausible for a NumPy array pickle"));
+                }
                 if memo.len() <= idx {
                     memo.resize(idx + 1, V::None);
                 }
@@ -357,12 +365,14 @@ fn build(target: V, state: V) -> Result<V> {
                     _ => err("shape holds a non-integer"),
                 })
                 .collect::<Result<_>>()?;
-            let n: usize = shape.iter().product();
-            if raw.len() != n * dtype.size() {
+            let needed = shape
+                .iter()
+                .try_fold(dtype.size(), |acc, d| acc.checked_mul(*d))
+                .ok_or_else(|| PickleError(format!("shape {shape:?} is too large")))?;
+            if raw.len() != needed {
                 return err(format!(
-                    "payload has {} bytes, shape {shape:?} of {dtype:?} needs {}",
-                    raw.len(),
-                    n * dtype.size()
+                    "payload has {} bytes, shape {shape:?} of {dtype:?} needs {needed}",
+                    raw.len()
                 ));
             }
             let word = |c: &[u8]| -> [u8; 8] {
@@ -458,5 +468,8 @@ mod tests {
         assert!(e.0.contains("refusing global os.system"), "{e}");
         assert!(read_ndarray(&write_i64_array(&v)[..60]).unwrap_err().0.contains("truncated"));
         assert!(read_ndarray(b"not a pickle").is_err());
+        // LONG_BINPUT at index 2^32 - 1 must not allocate a 4-billion-entry memo.
+        let huge_memo = b"\x80\x04K\x01r\xff\xff\xff\xff.";
+        assert!(read_ndarray(huge_memo).unwrap_err().0.contains("memo index"));
     }
 }
