@@ -125,6 +125,21 @@ enum V {
 /// The largest memo index accepted (NumPy's own pickles use under 20).
 const MAX_MEMO: usize = 4096;
 
+/// How many bytes the reader may copy into and out of the memo in all (256 MiB): memo references
+/// to tuples can double a value's size per opcode, so copies are budgeted.
+const COPY_BUDGET: usize = 1 << 28;
+
+/// Bytes a value occupies, for the copy budget.
+fn weight(v: &V) -> usize {
+    let node = std::mem::size_of::<V>();
+    match v {
+        V::Tuple(items) => node + items.iter().map(weight).sum::<usize>(),
+        V::Bytes(b) => node + b.len(),
+        V::Str(s) => node + s.len(),
+        _ => node,
+    }
+}
+
 /// The allow-listed callables.
 fn allowed(module: &str, name: &str) -> bool {
     matches!(
@@ -179,6 +194,11 @@ pub fn read_ndarray(bytes: &[u8]) -> Result<NdArray> {
     let mut r = Reader { b: bytes, pos: 0 };
     let mut stack: Vec<V> = Vec::new();
     let mut memo: Vec<V> = Vec::new();
+    let mut copied = 0usize;
+    let mut charge = |v: &V| -> Result<()> {
+        copied = copied.saturating_add(weight(v));
+        if copied > COPY_BUDGET { err("the pickle copies more data than a NumPy array holds") } else { Ok(()) }
+    };
     let pop = |stack: &mut Vec<V>| stack.pop().ok_or_else(|| PickleError("stack underflow".into()));
     let pop_mark = |stack: &mut Vec<V>| -> Result<Vec<V>> {
         let Some(m) = stack.iter().rposition(|v| matches!(v, V::Mark)) else { return err("no MARK") };
@@ -208,13 +228,18 @@ pub fn read_ndarray(bytes: &[u8]) -> Result<NdArray> {
                 stack.push(V::Str(r.string(n)?));
             }
             0x94 => {
-                let top =
-                    stack.last().cloned().ok_or_else(|| PickleError("MEMOIZE on empty stack".into()))?;
-                memo.push(top);
+                let top = stack.last().ok_or_else(|| PickleError("MEMOIZE on empty stack".into()))?;
+                if memo.len() > MAX_MEMO {
+                    return err("too many memoized values for a NumPy array pickle");
+                }
+                charge(top)?;
+                memo.push(top.clone());
             }
             b'q' | b'r' => {
                 let idx = if op == b'q' { r.u8()? as usize } else { r.u32()? as usize };
-                let top = stack.last().cloned().ok_or_else(|| PickleError("PUT on empty stack".into()))?;
+                let top = stack.last().ok_or_else(|| PickleError("PUT on empty stack".into()))?;
+                charge(top)?;
+                let top = top.clone();
                 // A NumPy array pickle memoizes a few dozen values; refuse a far-off index
                 // rather than allocate for it.
                 if idx > MAX_MEMO {
@@ -227,8 +252,9 @@ pub fn read_ndarray(bytes: &[u8]) -> Result<NdArray> {
             }
             b'h' | b'j' => {
                 let idx = if op == b'h' { r.u8()? as usize } else { r.u32()? as usize };
-                let v = memo.get(idx).cloned().ok_or_else(|| PickleError(format!("memo {idx} is unset")))?;
-                stack.push(v);
+                let v = memo.get(idx).ok_or_else(|| PickleError(format!("memo {idx} is unset")))?;
+                charge(v)?;
+                stack.push(v.clone());
             }
             0x93 => {
                 let name = pop(&mut stack)?;
@@ -471,5 +497,12 @@ mod tests {
         // LONG_BINPUT at index 2^32 - 1 must not allocate a 4-billion-entry memo.
         let huge_memo = b"\x80\x04K\x01r\xff\xff\xff\xff.";
         assert!(read_ndarray(huge_memo).unwrap_err().0.contains("memo index"));
+        // A tuple that doubles itself through the memo 60 times is stopped by the budget.
+        let mut bomb = b"\x80\x04K\x01\x94".to_vec();
+        for i in 0..60u8 {
+            bomb.extend_from_slice(&[b'h', i, b'h', i, 0x86, 0x94]);
+        }
+        let e = read_ndarray(&bomb).unwrap_err();
+        assert!(e.0.contains("copies more data"), "{e}");
     }
 }
