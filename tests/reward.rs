@@ -64,8 +64,11 @@ fn oracle_labels_train_a_reward_that_ranks_held_out_pairs_and_tracks_the_truth()
     eprintln!("Pearson with ground truth {rho:.3}");
     assert!(rho > 0.6, "Pearson {rho}");
     assert!(ds.infos.contains_key("ground_truth_rewards") && ds.infos["reward_members"].cols == 3);
-    // Ensemble normalization: each member z-scored, so the mean reward is 0.
-    let mean: f64 = ds.rewards.as_ref().unwrap().iter().map(|v| f64::from(*v)).sum::<f64>() / ds.len() as f64;
+    // Ensemble normalization: each member z-scored over the q-learning view's rows (as the
+    // authors relabel that view), so the mean reward over those rows is 0.
+    let rows = ds.qlearning_view().raw_rows().to_vec();
+    let r = ds.rewards.as_ref().unwrap();
+    let mean: f64 = rows.iter().map(|&i| f64::from(r[i])).sum::<f64>() / rows.len() as f64;
     assert!(mean.abs() < 1e-4, "{mean}");
 }
 
@@ -85,6 +88,21 @@ fn training_is_deterministic_and_saved_models_load_back() {
     let other = RewardConfig { seed: 8, ..cfg };
     let (m3, _) = reward::train(&other, &ds, &labels, &mut |_| {}, &|| false).unwrap();
     assert_ne!(m3.rewards(&ds, 1000).unwrap(), r1, "another seed, other weights");
+}
+
+#[test]
+fn early_stopping_ends_training_once_accuracy_passes_the_bar() {
+    let ds = maze(6_000);
+    let labels = oracle_labels(&ds, 100, 20, 3);
+    let cfg = RewardConfig { stop_accuracy: 0.0, ..small() };
+    let (_, report) = reward::train(&cfg, &ds, &labels, &mut |_| {}, &|| false).unwrap();
+    assert_eq!((report.epochs, report.stopped_early), (1, true));
+    let cfg = RewardConfig { stop_accuracy: 1.1, max_epochs: 3, ..small() };
+    let (_, report) = reward::train(&cfg, &ds, &labels, &mut |_| {}, &|| false).unwrap();
+    assert_eq!((report.epochs, report.stopped_early), (3, false));
+    let cfg = RewardConfig { action_clip: -1.0, ..small() };
+    let e = reward::train(&cfg, &ds, &labels, &mut |_| {}, &|| false).unwrap_err().to_string();
+    assert!(e.contains("action_clip must be positive"), "{e}");
 }
 
 #[test]
@@ -192,8 +210,9 @@ fn cli_train_eval_relabel_and_bad_input() {
     let t = ok(&format!("reward train --dataset @/d.hdf5 --labels @/l.jsonl --out @/rm --json {small}"));
     assert_eq!(t["config"]["hidden"], 64);
     assert!(t["report"]["validation_accuracy"].as_f64().unwrap() > 0.7, "{t}");
-    let e = ok("reward eval --reward @/rm --dataset @/d.hdf5 --labels @/l.jsonl --json");
-    assert!(e["accuracy"].as_f64().unwrap() > 0.85, "{e}");
+    ok("labels teach --dataset @/d.hdf5 --teacher oracle --queries 300 --len 25 --seed 2 --out @/test.jsonl");
+    let e = ok("reward eval --reward @/rm --dataset @/d.hdf5 --labels @/test.jsonl --json");
+    assert!(e["accuracy"].as_f64().unwrap() > 0.85, "held-out: {e}");
     let r = ok("relabel --dataset @/d.hdf5 --reward @/rm --out @/r.hdf5 --json");
     assert!(r["report"]["pearson_with_ground_truth"].as_f64().unwrap() > 0.5, "{r}");
     let info = ok("dataset info @/r.hdf5 --json");

@@ -58,9 +58,10 @@ pub enum LabelsCommand {
         /// ε of the mistake teacher.
         #[arg(long, default_value_t = 0.1)]
         mistake_rate: f64,
-        /// The skip teacher skips pairs whose better return is below this.
-        #[arg(long, default_value_t = f64::NEG_INFINITY, allow_hyphen_values = true)]
-        skip_threshold: f64,
+        /// The skip teacher skips pairs whose better return is below this (default: the lowest
+        /// sampled segment return + 10% of the spread).
+        #[arg(long, allow_hyphen_values = true)]
+        skip_threshold: Option<f64>,
         /// Output JSON Lines file.
         #[arg(long)]
         out: PathBuf,
@@ -182,7 +183,8 @@ pub fn run(cmd: LabelsCommand) -> anyhow::Result<()> {
             tcfg.beta = beta;
             tcfg.gamma = gamma;
             tcfg.mistake_rate = mistake_rate;
-            tcfg.skip_threshold = skip_threshold;
+            let lowest = returns.iter().copied().fold(f64::INFINITY, f64::min);
+            tcfg.skip_threshold = skip_threshold.unwrap_or(lowest + 0.1 * spread);
             let out_labels: Vec<Label> = pairs
                 .into_iter()
                 .map(|(a, b)| {
@@ -206,7 +208,10 @@ pub fn run(cmd: LabelsCommand) -> anyhow::Result<()> {
             let env = env.or_else(|| ds.task.clone()).unwrap_or_else(|| "dataset".into());
             let s = uni_rlhf::export(&all, &ds, &out, &domain, &env)?;
             if json {
-                return print_json(&s);
+                let c = LabelCounts::of(&all);
+                return print_json(&serde_json::json!({
+                    "files": s, "y0": c.y0, "y_half": c.y_half, "y1": c.y1, "skips": c.skips,
+                }));
             }
             eprintln!(
                 "wrote {} queries to {} ({} skips left out)",

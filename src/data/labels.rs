@@ -20,9 +20,9 @@ pub struct Segment {
 }
 
 impl Segment {
-    /// One past the last row.
+    /// One past the last row (saturating, so absurd values from a file stay checkable).
     pub fn end(&self) -> usize {
-        self.start + self.len
+        self.start.saturating_add(self.len)
     }
 }
 
@@ -127,15 +127,19 @@ impl EpisodeIndex {
         self.episode_of.len()
     }
 
-    /// Whether `seg` lies inside one episode and holds no timeout row (a timeout row's next
-    /// observation belongs to no row of the data, and D4RL's q-learning view drops it).
+    /// Whether `seg` lies inside one episode and holds no timeout row and not the final raw row
+    /// (D4RL's q-learning view drops both, so such a segment has no Uni-RLHF form).
     pub fn check(&self, seg: Segment) -> std::result::Result<(), String> {
         let n = self.rows();
         if seg.len == 0 {
             return Err("segment has length 0".into());
         }
-        if seg.end() > n {
-            return Err(format!("rows [{}, {}) run past the dataset's {n} rows", seg.start, seg.end()));
+        if seg.end() >= n {
+            return Err(format!(
+                "rows [{}, {}) run past the dataset's {n} rows (the final row is not usable: it has no successor)",
+                seg.start,
+                seg.end()
+            ));
         }
         if self.episode_of[seg.start] != self.episode_of[seg.end() - 1] {
             return Err(format!("rows [{}, {}) cross an episode end", seg.start, seg.end()));

@@ -197,7 +197,11 @@ pub fn read_ndarray(bytes: &[u8]) -> Result<NdArray> {
     let mut copied = 0usize;
     let mut charge = |v: &V| -> Result<()> {
         copied = copied.saturating_add(weight(v));
-        if copied > COPY_BUDGET { err("the pickle copies more data than a NumPy array holds") } else { Ok(()) }
+        if copied > COPY_BUDGET {
+            err("the pickle copies more data than a NumPy array holds")
+        } else {
+            Ok(())
+        }
     };
     let pop = |stack: &mut Vec<V>| stack.pop().ok_or_else(|| PickleError("stack underflow".into()));
     let pop_mark = |stack: &mut Vec<V>| -> Result<Vec<V>> {

@@ -40,7 +40,8 @@ fn parse_rest(rest: &str) -> Option<(String, String, usize, usize)> {
     let (env, rest) = rest.rsplit_once("_num_")?;
     let (num, rest) = rest.split_once("_len_")?;
     let (len, _uuid) = rest.split_once('_')?;
-    Some((domain.into(), env.into(), num.parse().ok()?, len.parse().ok()?))
+    let len: usize = len.parse().ok().filter(|l| *l > 0)?;
+    Some((domain.into(), env.into(), num.parse().ok()?, len))
 }
 
 /// Finds the one label triple in `dir` (or the one for `env` when several are there).
@@ -130,7 +131,18 @@ pub fn import(files: &TripleFiles, ds: &Dataset) -> Result<Vec<Label>> {
             })
             .collect::<Result<_>>()?,
         // COR's scripted labels: rows [P(first), P(second)].
-        [_, 2] => labels.to_f64().chunks_exact(2).map(|r| r[1]).collect(),
+        [_, 2] => labels
+            .to_f64()
+            .chunks_exact(2)
+            .enumerate()
+            .map(|(q, r)| {
+                if (0.0..=1.0).contains(&r[1]) {
+                    Ok(r[1])
+                } else {
+                    Err(bad(&files.labels, format!("query {q}: target {} is outside [0, 1]", r[1])))
+                }
+            })
+            .collect::<Result<_>>()?,
         s => return Err(bad(&files.labels, format!("expected shape (N,) or (N, 2), got {s:?}"))),
     };
     let i1 = read_array(&files.indices_1)?.to_i64().map_err(|e| bad(&files.indices_1, e.0))?;
@@ -147,7 +159,7 @@ pub fn import(files: &TripleFiles, ds: &Dataset) -> Result<Vec<Label>> {
     let to_raw = |q: usize, start: i64, path: &Path| -> Result<Segment> {
         let fail = |why: String| bad(path, format!("query {q}: start {start}: {why}"));
         let s = usize::try_from(start).map_err(|_| fail("is negative".into()))?;
-        if s + len > view.len() {
+        if s.saturating_add(len) > view.len() {
             return Err(fail(format!(
                 "rows [{s}, {}) run past the q-learning view's {} rows (is this the right dataset?)",
                 s + len,

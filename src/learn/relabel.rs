@@ -48,18 +48,36 @@ fn mean_std(x: &[f32]) -> (f64, f64) {
 /// Combines `[M][N]` member rewards into one reward per row. A member with zero spread
 /// contributes zeros under the z-scoring rules (the authors would divide by zero).
 pub fn combine(members: &[Vec<f32>], norm: Normalization) -> Vec<f32> {
+    combine_with_stats_over(members, norm, None)
+}
+
+/// [`combine`], with the normalization statistics (μ, σ, min, max) taken over `rows` only and
+/// applied to every row. The authors relabel D4RL's q-learning view, so their statistics leave
+/// out timeout rows and the final raw row; [`relabel`] passes those rows.
+pub fn combine_with_stats_over(
+    members: &[Vec<f32>],
+    norm: Normalization,
+    rows: Option<&[usize]>,
+) -> Vec<f32> {
+    let pick = |r: &[f32]| -> Vec<f32> {
+        match rows {
+            Some(rows) => rows.iter().map(|&i| r[i]).collect(),
+            None => r.to_vec(),
+        }
+    };
     let m = members.len() as f64;
     let n = members.first().map_or(0, Vec::len);
     let scaled: Vec<Vec<f64>> = members
         .iter()
         .map(|r| match norm {
             Normalization::Ensemble => {
-                let (mu, sigma) = mean_std(r);
+                let (mu, sigma) = mean_std(&pick(r));
                 r.iter().map(|v| if sigma > 0.0 { (f64::from(*v) - mu) / sigma } else { 0.0 }).collect()
             }
             Normalization::MinMax => {
-                let lo = r.iter().copied().fold(f32::INFINITY, f32::min);
-                let hi = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let sample = pick(r);
+                let lo = sample.iter().copied().fold(f32::INFINITY, f32::min);
+                let hi = sample.iter().copied().fold(f32::NEG_INFINITY, f32::max);
                 let span = f64::from(hi - lo);
                 r.iter().map(|v| if span > 0.0 { f64::from(v - lo) / span } else { 0.0 }).collect()
             }
@@ -71,7 +89,7 @@ pub fn combine(members: &[Vec<f32>], norm: Normalization) -> Vec<f32> {
     let mean: Vec<f64> = (0..n).map(|i| scaled.iter().map(|s| s[i]).sum::<f64>() / m).collect();
     if norm == Normalization::MeanThenNormalize {
         let as32: Vec<f32> = mean.iter().map(|v| *v as f32).collect();
-        let (mu, sigma) = mean_std(&as32);
+        let (mu, sigma) = mean_std(&pick(&as32));
         return mean.iter().map(|v| if sigma > 0.0 { ((v - mu) / sigma) as f32 } else { 0.0 }).collect();
     }
     mean.into_iter().map(|v| v as f32).collect()
@@ -99,7 +117,8 @@ pub struct RelabelReport {
     pub predict_seconds: f64,
 }
 
-/// Replaces `ds.rewards` with the learned reward. The ground truth, when known, moves to
+/// Replaces `ds.rewards` with the learned reward (statistics over the q-learning view's rows,
+/// as the authors'). The ground truth, when known, moves to
 /// `infos/ground_truth_rewards`; the members' raw rewards go to `infos/reward_members`.
 pub fn relabel(
     ds: &mut Dataset,
@@ -109,7 +128,8 @@ pub fn relabel(
     let t0 = std::time::Instant::now();
     let members = model.rewards(ds, 8192)?;
     let predict_seconds = t0.elapsed().as_secs_f64();
-    let learned = combine(&members, norm);
+    let view = ds.qlearning_view();
+    let learned = combine_with_stats_over(&members, norm, Some(view.raw_rows()));
     let n = ds.len();
     let pearson_with_ground_truth = ds.rewards.as_ref().map(|gt| pearson(&learned, gt));
     if let Some(gt) = ds.rewards.take() {

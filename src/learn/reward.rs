@@ -15,7 +15,7 @@
 
 use super::samplers::PreferenceModel;
 use crate::data::Dataset;
-use crate::data::labels::{Label, Segment};
+use crate::data::labels::{Aggregation, Label, Segment};
 use crate::nn::{Backend, RewardMlp, RewardMlpConfig};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
@@ -61,6 +61,26 @@ pub struct RewardConfig {
     pub seed: u64,
     /// Compute device.
     pub device: Backend,
+}
+
+impl RewardConfig {
+    /// Refuses settings that cannot train (zero sizes, a non-positive clip or rate).
+    pub fn validate(&self) -> Result<()> {
+        let bad = |what: &str| Err(Error::Invalid(format!("reward config: {what}")));
+        if self.members == 0 || self.hidden == 0 || self.batch_size == 0 {
+            return bad("members, hidden and batch_size must be at least 1");
+        }
+        if !(self.action_clip > 0.0) {
+            return bad("action_clip must be positive");
+        }
+        if !(self.lr > 0.0) || !(self.adam_epsilon > 0.0) {
+            return bad("lr and adam_epsilon must be positive");
+        }
+        if !(0.0..1.0).contains(&self.validation_fraction) {
+            return bad("validation_fraction must be in [0, 1)");
+        }
+        Ok(())
+    }
 }
 
 impl Default for RewardConfig {
@@ -120,9 +140,14 @@ pub struct Pair {
     pub y: f32,
 }
 
-/// The trainable pairs of a label set (skips left out).
+/// The trainable pairs of a label set: skips left out, and several labels of one pair (k
+/// annotators) merged into their mean y, so a pair counts once and cannot sit on both sides of
+/// the validation split.
 pub fn pairs_of(labels: &[Label]) -> Vec<Pair> {
-    labels.iter().filter_map(|l| l.y.map(|y| Pair { a: l.a, b: l.b, y: y as f32 })).collect()
+    crate::data::labels::aggregate(labels, Aggregation::Mean, &Default::default(), None)
+        .into_iter()
+        .map(|p| Pair { a: p.a, b: p.b, y: p.y as f32 })
+        .collect()
 }
 
 /// The members, as one module so that one safetensors file holds them all.
@@ -353,6 +378,7 @@ impl RewardEnsemble {
         if let Some(d) = device {
             config.device = d;
         }
+        config.validate().map_err(|e| fail(format!("config.json: {e}")))?;
         let dev = config.device.device().map_err(Error::Device)?;
         let mut members = new_members(&config, saved.obs_dim + saved.act_dim, &dev);
         let weights = dir.join("members.safetensors");
@@ -371,8 +397,8 @@ impl RewardEnsemble {
 }
 
 impl PreferenceModel for RewardEnsemble {
-    fn member_probs(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Vec<Vec<f64>> {
-        self.member_probabilities(ds, pairs).unwrap_or_default()
+    fn member_probs(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Result<Vec<Vec<f64>>, String> {
+        self.member_probabilities(ds, pairs).map_err(|e| e.to_string())
     }
 }
 
@@ -383,6 +409,9 @@ fn new_members(config: &RewardConfig, input: usize, device: &Device) -> Members 
         .with_negative_slope(config.negative_slope);
     Members { members: (0..config.members).map(|_| net.init(device)).collect() }
 }
+
+/// Serializes seeding + initialization (see [`RewardTrainer::new`]).
+static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// How long incremental retraining runs and how much it replays.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -408,12 +437,15 @@ pub struct RewardTrainer {
 impl RewardTrainer {
     /// Fresh members for `ds`'s widths.
     pub fn new(config: RewardConfig, ds: &Dataset) -> Result<RewardTrainer> {
-        if config.members == 0 || config.batch_size == 0 {
-            return Err(Error::Invalid("members and batch_size must be at least 1".into()));
-        }
+        config.validate()?;
         let device = config.device.device().map_err(Error::Device)?.autodiff();
-        device.seed(config.seed);
-        let nets = new_members(&config, ds.obs_dim() + ds.act_dim(), &device).members;
+        // burn-flex keeps its RNG in a process-wide static: hold a lock from seeding to the end
+        // of initialization so that concurrent trainers (tests, the server) stay reproducible.
+        let nets = {
+            let _guard = INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+            device.seed(config.seed);
+            new_members(&config, ds.obs_dim() + ds.act_dim(), &device).members
+        };
         let optims =
             nets.iter().map(|_| AdamConfig::new().with_epsilon(config.adam_epsilon as f32).init()).collect();
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
@@ -499,6 +531,9 @@ impl RewardTrainer {
     ) -> Result<(f64, f64)> {
         self.check_dims(ds)?;
         check_pairs(ds, new)?;
+        if !old.is_empty() {
+            check_pairs(ds, old)?;
+        }
         let FineTune { steps, replay } = schedule;
         let bs = self.config.batch_size;
         let n_old = if old.is_empty() { 0 } else { ((bs as f64) * replay.clamp(0.0, 1.0)).round() as usize };

@@ -18,8 +18,9 @@ use serde::{Deserialize, Serialize};
 
 /// Anything that gives each ensemble member's P(b ≻ a) for pairs; the reward ensemble does.
 pub trait PreferenceModel {
-    /// `out[i][m]`: member `m`'s probability that `pairs[i].1` is preferred to `pairs[i].0`.
-    fn member_probs(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Vec<Vec<f64>>;
+    /// `out[i][m]`: member `m`'s probability that `pairs[i].1` is preferred to `pairs[i].0`,
+    /// or why the model cannot score this dataset.
+    fn member_probs(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Result<Vec<Vec<f64>>, String>;
 }
 
 /// Which sampler.
@@ -80,9 +81,12 @@ impl Windows {
         let mut runs = Vec::new();
         let mut cumulative = Vec::new();
         let mut total = 0;
+        let n = ds.len();
         for e in ds.episodes() {
-            // A timeout row ends the usable part one row early.
-            let usable = e.len - usize::from(e.timeout);
+            // A timeout row (even one flagged terminal too) and the final raw row are not in
+            // D4RL's q-learning view: the usable part ends one row early.
+            let last = e.end() - 1;
+            let usable = e.len - usize::from(ds.timeouts[last] || last == n - 1);
             if len >= 1 && usable >= len {
                 let n = usable - len + 1;
                 runs.push((e.start, n));
@@ -197,6 +201,9 @@ pub fn sample_pairs(
     if cfg.kind == SamplerKind::Uniform {
         return Ok(uniform_pairs(ds, &w, n, cfg, rng));
     }
+    if n == 0 {
+        return Ok(Vec::new());
+    }
     let pool = uniform_pairs(ds, &w, n * cfg.pool_factor.max(1), cfg, rng);
     let pick_top = |scores: Vec<f64>| -> Vec<(Segment, Segment)> {
         let mut order: Vec<usize> = (0..pool.len()).collect();
@@ -207,7 +214,7 @@ pub fn sample_pairs(
         SamplerKind::Uniform => unreachable!("handled above"),
         SamplerKind::Disagreement | SamplerKind::Entropy => {
             let model = model.ok_or_else(|| format!("the {:?} sampler needs a reward model", cfg.kind))?;
-            let probs = model.member_probs(ds, &pool);
+            let probs = model.member_probs(ds, &pool)?;
             let scores = probs
                 .iter()
                 .map(|p| {
@@ -247,5 +254,48 @@ pub fn sample_pairs(
             }
             Ok(chosen.into_iter().map(|i| pool[i]).collect())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::labels::EpisodeIndex;
+    use crate::data::{Matrix, SourceFormat};
+    use rand::SeedableRng;
+
+    #[test]
+    fn windows_avoid_timeout_rows_even_when_also_terminal_and_the_final_row() {
+        // Episodes: rows 0..5 end in a row flagged terminal *and* timeout; rows 5..10 run to
+        // the end of the data.
+        let n = 10;
+        let mut ds = Dataset {
+            observations: Matrix::new(1, (0..n).map(|i| i as f32).collect()),
+            actions: Matrix::new(1, vec![0.0; n]),
+            next_observations: None,
+            rewards: None,
+            terminals: vec![false; n],
+            timeouts: vec![false; n],
+            qpos: None,
+            qvel: None,
+            infos: Default::default(),
+            metadata: Default::default(),
+            source: SourceFormat::Memory,
+            task: None,
+        };
+        ds.terminals[4] = true;
+        ds.timeouts[4] = true;
+        let w = Windows::new(&ds, 4).unwrap();
+        // Usable rows: 0..4 (one window) and 5..9 (one window).
+        assert_eq!(w.count(), 2);
+        let idx = EpisodeIndex::new(&ds);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        for _ in 0..50 {
+            let s = w.draw(&mut rng);
+            assert!(s == Segment { start: 0, len: 4 } || s == Segment { start: 5, len: 4 }, "{s:?}");
+            idx.check(s).unwrap();
+        }
+        assert!(idx.check(Segment { start: 6, len: 4 }).is_err(), "the final row is refused");
+        assert!(idx.check(Segment { start: 1, len: 4 }).is_err(), "the timeout row is refused");
     }
 }
