@@ -70,10 +70,12 @@ impl RewardConfig {
         if self.members == 0 || self.hidden == 0 || self.batch_size == 0 {
             return bad("members, hidden and batch_size must be at least 1");
         }
-        if !(self.action_clip > 0.0) {
+        // NaN fails these too.
+        let positive = |x: f64| x > 0.0 && x.is_finite();
+        if !positive(self.action_clip) {
             return bad("action_clip must be positive");
         }
-        if !(self.lr > 0.0) || !(self.adam_epsilon > 0.0) {
+        if !positive(self.lr) || !positive(self.adam_epsilon) {
             return bad("lr and adam_epsilon must be positive");
         }
         if !(0.0..1.0).contains(&self.validation_fraction) {
