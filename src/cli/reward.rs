@@ -29,7 +29,8 @@ pub enum RewardCommand {
         /// Override one config field, NAME=VALUE (repeatable), e.g. `--set max_epochs=100`.
         #[arg(long = "set", value_name = "NAME=VALUE")]
         sets: Vec<String>,
-        /// Continue from this saved model instead of fresh weights (incremental retraining).
+        /// Continue from this saved model instead of fresh weights (incremental retraining). The
+        /// saved model's config is kept; --config/--set then only choose the seed.
         #[arg(long)]
         init: Option<PathBuf>,
         /// With --init: minibatch steps per member (instead of epochs).
