@@ -5,7 +5,7 @@
 mod common;
 
 use preflab::data::labels::{self, LabelCounts, Segment};
-use preflab::data::{Dataset, Matrix, SourceFormat, pickle, uni_rlhf};
+use preflab::data::{Dataset, Matrix, pickle, uni_rlhf};
 use std::path::{Path, PathBuf};
 
 /// The project's shared folder sits beside the checkout (as on CI); `PREFLAB_SHARED` overrides.
@@ -71,18 +71,10 @@ fn dataset_for(starts: &[i64], len: usize, q_rows: usize, spacing: usize) -> (Da
     tout.push(true);
     let n = obs.len();
     let ds = Dataset {
-        observations: Matrix::new(1, obs),
-        actions: Matrix::new(1, vec![0.0; n]),
-        next_observations: None,
-        rewards: None,
         terminals: term,
         timeouts: tout,
-        qpos: None,
-        qvel: None,
-        infos: Default::default(),
-        metadata: Default::default(),
-        source: SourceFormat::Memory,
         task: Some("hopper-medium-replay-v2".into()),
+        ..Dataset::from_rows(Matrix::new(1, obs), Matrix::new(1, vec![0.0; n]))
     };
     assert_eq!(ds.qlearning_view().len(), q_rows);
     (ds, timeouts)

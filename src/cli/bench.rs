@@ -268,7 +268,7 @@ fn bench_dataset(env: &str, steps: usize, repeat: usize, common: &Common) -> any
 
 /// A dataset of `n` rows with hopper-medium-v2's widths: random walks, 1000-step episodes.
 fn hopper_shaped(n: usize) -> data::Dataset {
-    use data::{Matrix, SourceFormat};
+    use data::Matrix;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut walk = |cols: usize| {
         let mut x = vec![0f32; cols];
@@ -288,18 +288,13 @@ fn hopper_shaped(n: usize) -> data::Dataset {
     let qvel = Some(walk(6));
     let rewards = Some(walk(1).data);
     data::Dataset {
-        observations,
-        actions,
         next_observations,
         rewards,
-        terminals: vec![false; n],
         timeouts: (0..n).map(|i| i % 1000 == 999).collect(),
         qpos,
         qvel,
-        infos: Default::default(),
-        metadata: Default::default(),
-        source: SourceFormat::Memory,
         task: Some("hopper-medium-v2".into()),
+        ..data::Dataset::from_rows(observations, actions)
     }
 }
 

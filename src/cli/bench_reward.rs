@@ -4,7 +4,7 @@
 
 use super::print_json;
 use crate::data::labels::Segment;
-use crate::data::{Dataset, Matrix, SourceFormat};
+use crate::data::{Dataset, Matrix};
 use crate::learn::reward::{Pair, RewardConfig, RewardTrainer};
 use crate::nn::Backend;
 use anyhow::{Context, bail};
@@ -32,20 +32,7 @@ fn synthetic(rows: usize, obs_dim: usize, act_dim: usize) -> Dataset {
         |cols: usize| Matrix::new(cols, (0..rows * cols).map(|_| rng.random_range(-1.0f32..1.0)).collect());
     let observations = m(obs_dim);
     let actions = m(act_dim);
-    Dataset {
-        observations,
-        actions,
-        next_observations: None,
-        rewards: None,
-        terminals: vec![false; rows],
-        timeouts: vec![false; rows],
-        qpos: None,
-        qvel: None,
-        infos: Default::default(),
-        metadata: Default::default(),
-        source: SourceFormat::Memory,
-        task: None,
-    }
+    Dataset::from_rows(observations, actions)
 }
 
 /// GFLOP/s of a 1024³ matrix product on `device` (best of 5).
@@ -101,11 +88,10 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
         trainer.train_epochs(&ds, &pairs, &mut |_| {}, &|| false)?;
         let epoch_s = t0.elapsed().as_secs_f64();
         let model = trainer.ensemble()?;
-        let mut sub = synthetic(1, a.obs_dim, a.act_dim);
-        sub.observations = Matrix::new(a.obs_dim, ds.observations.data[..a.rows * a.obs_dim].to_vec());
-        sub.actions = Matrix::new(a.act_dim, ds.actions.data[..a.rows * a.act_dim].to_vec());
-        sub.terminals = vec![false; a.rows];
-        sub.timeouts = vec![false; a.rows];
+        let sub = Dataset::from_rows(
+            Matrix::new(a.obs_dim, ds.observations.data[..a.rows * a.obs_dim].to_vec()),
+            Matrix::new(a.act_dim, ds.actions.data[..a.rows * a.act_dim].to_vec()),
+        );
         let t1 = Instant::now();
         let r = model.rewards(&sub, 8192)?;
         let relabel_s = t1.elapsed().as_secs_f64();

@@ -195,6 +195,26 @@ pub struct DatasetInfo {
 }
 
 impl Dataset {
+    /// An in-memory dataset of `observations` and `actions` (same row count): one unfinished
+    /// episode (no terminals, no timeouts), no rewards or optional arrays.
+    pub fn from_rows(observations: Matrix, actions: Matrix) -> Dataset {
+        let n = observations.rows();
+        Dataset {
+            observations,
+            actions,
+            next_observations: None,
+            rewards: None,
+            terminals: vec![false; n],
+            timeouts: vec![false; n],
+            qpos: None,
+            qvel: None,
+            infos: BTreeMap::new(),
+            metadata: BTreeMap::new(),
+            source: SourceFormat::Memory,
+            task: None,
+        }
+    }
+
     /// Number of raw rows.
     pub fn len(&self) -> usize {
         self.terminals.len()
@@ -349,20 +369,14 @@ mod tests {
 
     fn tiny(terminals: &[bool], timeouts: &[bool]) -> Dataset {
         let n = terminals.len();
-        Dataset {
-            observations: Matrix::new(1, (0..n).map(|i| i as f32).collect()),
-            actions: Matrix::new(1, vec![0.0; n]),
-            next_observations: None,
-            rewards: Some(vec![1.0; n]),
-            terminals: terminals.to_vec(),
-            timeouts: timeouts.to_vec(),
-            qpos: None,
-            qvel: None,
-            infos: BTreeMap::new(),
-            metadata: BTreeMap::new(),
-            source: SourceFormat::Memory,
-            task: None,
-        }
+        let mut d = Dataset::from_rows(
+            Matrix::new(1, (0..n).map(|i| i as f32).collect()),
+            Matrix::new(1, vec![0.0; n]),
+        );
+        d.rewards = Some(vec![1.0; n]);
+        d.terminals = terminals.to_vec();
+        d.timeouts = timeouts.to_vec();
+        d
     }
 
     #[test]

@@ -260,8 +260,8 @@ pub fn sample_pairs(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::data::Matrix;
     use crate::data::labels::EpisodeIndex;
-    use crate::data::{Matrix, SourceFormat};
     use rand::SeedableRng;
 
     #[test]
@@ -269,20 +269,10 @@ mod tests {
         // Episodes: rows 0..5 end in a row flagged terminal *and* timeout; rows 5..10 run to
         // the end of the data.
         let n = 10;
-        let mut ds = Dataset {
-            observations: Matrix::new(1, (0..n).map(|i| i as f32).collect()),
-            actions: Matrix::new(1, vec![0.0; n]),
-            next_observations: None,
-            rewards: None,
-            terminals: vec![false; n],
-            timeouts: vec![false; n],
-            qpos: None,
-            qvel: None,
-            infos: Default::default(),
-            metadata: Default::default(),
-            source: SourceFormat::Memory,
-            task: None,
-        };
+        let mut ds = Dataset::from_rows(
+            Matrix::new(1, (0..n).map(|i| i as f32).collect()),
+            Matrix::new(1, vec![0.0; n]),
+        );
         ds.terminals[4] = true;
         ds.timeouts[4] = true;
         let w = Windows::new(&ds, 4).unwrap();
