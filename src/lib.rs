@@ -8,7 +8,9 @@
 //! - [`data`]: in-memory datasets of episodes, the D4RL q-learning view, D4RL HDF5 read and
 //!   write, Minari read, behaviour-policy generation, normalized scores, preference labels.
 //! - [`nn`]: burn modules and the run-time choice of device (flex, ndarray, wgpu, cuda).
-//! - [`learn`]: scripted teachers, query samplers, the reward ensemble, relabeling.
+//! - [`learn`]: scripted teachers, query samplers, the reward ensemble, relabeling, DTR and
+//!   its baselines, evaluation.
+//! - [`rollouts`]: evaluation rollouts as MCAP files.
 //!
 //! Above the core:
 //! - [`cli`]: the `preflab` command line (clap), `--json` on stdout, progress on stderr.
@@ -19,3 +21,4 @@ pub mod data;
 pub mod envs;
 pub mod learn;
 pub mod nn;
+pub mod rollouts;

@@ -8,6 +8,7 @@ mod dataset;
 mod env;
 mod labels;
 mod reward;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::io::Write;
@@ -39,6 +40,10 @@ pub enum Command {
     Reward(reward::RewardCommand),
     /// Write the dataset with the learned reward (ensemble-normalized by default).
     Relabel(reward::RelabelArgs),
+    /// Train a policy (DTR or Pb-DT) on a relabeled dataset; resumes an interrupted run.
+    Train(train::TrainArgs),
+    /// Evaluate a run or a policy bundle in an environment, optionally writing MCAP rollouts.
+    Eval(train::EvalArgs),
     /// Benchmarks against the Python reference implementations, measured in the same run.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -75,6 +80,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Labels(c) => labels::run(c),
         Command::Reward(c) => reward::run(c),
         Command::Relabel(a) => reward::relabel(a),
+        Command::Train(a) => train::train(a),
+        Command::Eval(a) => train::eval(a),
         Command::Bench(c) => bench::run(c),
     }
 }

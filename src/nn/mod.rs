@@ -3,6 +3,9 @@
 //! of the two CPU backends here), `ndarray` (burn's older CPU backend, deprecated upstream), and
 //! `wgpu` / `cuda` when built with those cargo features.
 
+pub mod critic;
+pub mod dropout;
+pub mod dt;
 mod mlp;
 
 pub use mlp::{RewardMlp, RewardMlpConfig};

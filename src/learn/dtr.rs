@@ -1,0 +1,974 @@
+//! DTR's Phases II and III: paper §"In-dataset Regularization: Training and Inference",
+//! Algorithm 1 and Appendix D3; the authors' `ql_trainer.py::Trainer.train_step` and
+//! `ql_DT.py::get_action` (dtr-spec.md §§7-11, paper-vs-code differences §14). Also Pb-DT, the
+//! same network trained on behaviour cloning alone (`critic = false`).
+//!
+//! One step on a batch of K-step windows (positions i = 0..T−1, T = K):
+//! - Critic, Eq. (7): the n-step target over the window, bootstrapped at its last position with
+//!   the target actor's action (§14.7),
+//!     y_i = Σ_{j=i}^{T−2} γ^{j−i} r̂_j + (1 − d_{T−1}) γ^{T−1−i} min_{k=1,2} Q'_k(s_{T−1}, â'_{T−1}),
+//!   L_Q = Σ_k mean_{i<T−1, real} (Q_k(s_i, a_i) − y_i)².
+//! - Actor, Eq. (8)-(9): behaviour cloning on in-dataset returns-to-go, plus the Q term under a
+//!   dynamic coefficient λ = η_max · step/max_step / E|Q|,
+//!     L_π = η₂ · mean_real ‖â_i − a_i‖² − η_max · (step/max_step) · mean Q_x(s, â) / mean |Q_y(s, â)|,
+//!   with (x, y) = (1, 2) or (2, 1) at random each step (§14.11).
+//! - Targets: Polyak critics (τ = 0.005 each step), the actor's EMA (0.995 every 5 steps after
+//!   step 1000, §14.6), Adam with coupled L2 on the actor, global-norm clipping, cosine LR.
+//! - Inference, Eq. (11): several return-to-go targets c·R_max, each decremented by
+//!   R0/max_timestep per step; the candidates' actions are scored by the target critic and the
+//!   best taken (argmax, the paper) or sampled from softmax(Q) over 50 noisy copies (the code).
+
+use super::checkpoint::{CheckpointReader, CheckpointWriter};
+use super::optim::{Adam, AdamSettings, soft_update, tensor_values};
+use super::trajectories::{Batch, Segmentation, Trajectories};
+use crate::nn::Backend;
+use crate::nn::critic::{Activation, TwinQ};
+use crate::nn::dropout::{Dropout, splitmix64};
+use crate::nn::dt::{DecisionTransformer, DtConfig, DtInput, attention_bias};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+/// How the Q term's scale is estimated (§14.11).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum QNormalization {
+    /// The other head's mean |Q| at the policy's actions, heads chosen at random (the code).
+    OtherHeadAtPolicy,
+    /// The same head's mean |Q(s, a)| at the dataset's actions (the paper's E|Q(s, a)|).
+    DatasetActions,
+}
+
+/// The network the critic bootstraps its action from (§14.6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActorTarget {
+    /// EMA with `ema_decay`, every `ema_every` steps, after `ema_start` (the code).
+    Ema,
+    /// Polyak θ' ← τθ + (1 − τ)θ' every step with the critics' τ (the paper).
+    Polyak,
+}
+
+/// How the coefficient of the Q term grows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EtaSchedule {
+    /// η = η_max · step / max_step (the paper's dynamic coefficient).
+    Linear,
+    /// η = η_max from the first step (the "constant η" ablation).
+    Constant,
+}
+
+/// How an action is chosen among the candidates (§11, §14.5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Selection {
+    /// One candidate per target, the max-Q one taken (the paper).
+    Argmax,
+    /// `copies` per target, N(0, σ²) on the current return-to-go token of all rows but the
+    /// first `targets`, one sampled from softmax(Q) (the code: 5 × 10 = 50).
+    Softmax,
+}
+
+/// Every hyperparameter of DTR and Pb-DT, with the authors' defaults (dtr-spec.md §13).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DtrConfig {
+    /// Train the twin critics and the Q term (DTR). `false`: Pb-DT, behaviour cloning only.
+    pub critic: bool,
+    /// Paths: the code's fixed `chunks` or real `episodes` (§6).
+    pub segmentation: Segmentation,
+    /// Rows per chunk under `chunks`. Code: 1000.
+    pub chunk_len: usize,
+    /// Actions are clipped to ±this (also the training targets, §14.17). Code: 0.999.
+    pub action_clip: f64,
+    /// Returns-to-go are divided by this. Code: 10 for MuJoCo (§14.12).
+    pub rtg_scale: f64,
+    /// Rows of the timestep table; timesteps are clipped below it. Code: 1000.
+    pub max_ep_len: usize,
+    /// Context length H (the authors' `K`). Paper Table D3: 20 (5 for halfcheetah-m/m-r).
+    pub context_len: usize,
+    /// Token width. Code: 256.
+    pub embed_dim: usize,
+    /// GPT blocks. Code: 4.
+    pub n_layer: usize,
+    /// Attention heads. Code: 4.
+    pub n_head: usize,
+    /// MLP inner width. Code: 4 · embed_dim.
+    pub n_inner: usize,
+    /// Dropout (embedding, attention, residual). Code: 0.1.
+    pub dropout: f64,
+    /// Add the paper's ‖ŝ_{t+1} − s_{t+1}‖² loss (§14.1; off in the code).
+    pub state_aux_loss: bool,
+    /// Critic hidden width. Code: 256.
+    pub critic_hidden: usize,
+    /// Critic hidden layers. Code: 3 (TD3+BC: 2, §14.10).
+    pub critic_depth: usize,
+    /// Critic nonlinearity. Code: Mish.
+    pub critic_activation: Activation,
+    /// Windows per batch. Code: 256.
+    pub batch_size: usize,
+    /// Gradient steps; also `max_step` of η's ramp. Code: 50 × 1000.
+    pub steps: usize,
+    /// Actor learning rate. Code: 3e-4.
+    pub lr: f64,
+    /// Critic learning rate. Code: 3e-4 (hard-coded).
+    pub critic_lr: f64,
+    /// Actor coupled L2 weight decay (torch Adam). Code: 1e-4.
+    pub weight_decay: f64,
+    /// Critic weight decay. Code: 0.
+    pub critic_weight_decay: f64,
+    /// Global gradient-norm clip of both networks. Code: 9.0 (§14.14).
+    pub grad_norm: f64,
+    /// Cosine LR decay to `lr_min` (`--lr_decay`).
+    pub lr_decay: bool,
+    /// The cosine schedule moves in this many stages over `steps` (the code steps it once per
+    /// 1000-step iteration: 50).
+    pub lr_stages: usize,
+    /// Final LR of the cosine. Code: 0.
+    pub lr_min: f64,
+    /// γ. Code: 0.99.
+    pub discount: f64,
+    /// Polyak rate of the critic targets. Code: 0.005.
+    pub tau: f64,
+    /// η_max (`--eta`). Paper Table D3: 1.0 for hopper-m, 3.0 for hopper-m-r, …
+    pub eta_max: f64,
+    /// BC weight η₂. Code: 1.0.
+    pub eta2: f64,
+    /// How η grows. Paper: linear.
+    pub eta_schedule: EtaSchedule,
+    /// Denominator of the Q term (§14.11).
+    pub q_normalization: QNormalization,
+    /// The bootstrap actor (§14.6).
+    pub actor_target: ActorTarget,
+    /// EMA decay β. Code: 0.995.
+    pub ema_decay: f64,
+    /// EMA every this many steps. Code: 5.
+    pub ema_every: usize,
+    /// EMA starts after this step. Code: 1000.
+    pub ema_start: usize,
+    /// The bootstrap actor runs with dropout on, as the code's never-`eval()`ed EMA copy.
+    pub ema_dropout: bool,
+    /// When the window's last row is terminal, drop its reward (the code, §14.8); `false`
+    /// adds it and stops the bootstrap there.
+    pub drop_last_reward_on_terminal: bool,
+    /// Inference targets as multiples of the largest path return. Code: 0.5, 0.75, 1, 1.5, 2.
+    pub rtg_multipliers: Vec<f64>,
+    /// Candidate selection.
+    pub selection: Selection,
+    /// Copies per target under `softmax`. Code: 10.
+    pub copies_per_target: usize,
+    /// σ of the return-to-go noise under `softmax`. Code: 0.1.
+    pub rtg_noise: f64,
+    /// Each step lowers a target by R0 / this. Code: 1000 (max_ep_len).
+    pub rtg_decrement_steps: usize,
+    /// Seed of initialization, batches, dropout and inference.
+    pub seed: u64,
+    /// Compute device.
+    pub device: Backend,
+}
+
+impl Default for DtrConfig {
+    fn default() -> Self {
+        DtrConfig {
+            critic: true,
+            segmentation: Segmentation::Chunks,
+            chunk_len: 1000,
+            action_clip: 0.999,
+            rtg_scale: 10.0,
+            max_ep_len: 1000,
+            context_len: 20,
+            embed_dim: 256,
+            n_layer: 4,
+            n_head: 4,
+            n_inner: 1024,
+            dropout: 0.1,
+            state_aux_loss: false,
+            critic_hidden: 256,
+            critic_depth: 3,
+            critic_activation: Activation::Mish,
+            batch_size: 256,
+            steps: 50_000,
+            lr: 3e-4,
+            critic_lr: 3e-4,
+            weight_decay: 1e-4,
+            critic_weight_decay: 0.0,
+            grad_norm: 9.0,
+            lr_decay: true,
+            lr_stages: 50,
+            lr_min: 0.0,
+            discount: 0.99,
+            tau: 0.005,
+            eta_max: 1.0,
+            eta2: 1.0,
+            eta_schedule: EtaSchedule::Linear,
+            q_normalization: QNormalization::OtherHeadAtPolicy,
+            actor_target: ActorTarget::Ema,
+            ema_decay: 0.995,
+            ema_every: 5,
+            ema_start: 1000,
+            ema_dropout: true,
+            drop_last_reward_on_terminal: true,
+            rtg_multipliers: vec![0.5, 0.75, 1.0, 1.5, 2.0],
+            selection: Selection::Softmax,
+            copies_per_target: 10,
+            rtg_noise: 0.1,
+            rtg_decrement_steps: 1000,
+            seed: 0,
+            device: Backend::Flex,
+        }
+    }
+}
+
+/// Named starting points for [`DtrConfig`].
+pub const PRESETS: [&str; 2] = ["d4rl-paper", "episodes"];
+
+impl DtrConfig {
+    /// `d4rl-paper`: the authors' settings as released (1000-row chunks, schedules over 50k
+    /// steps). `episodes`: real episode boundaries, the timestep table and the return-to-go
+    /// decrement sized to the environment's episode limit, every schedule scaled to `steps`
+    /// (the default for the built-in environments).
+    pub fn preset(name: &str, steps: usize, max_episode_steps: usize) -> Result<DtrConfig, String> {
+        let mut c = DtrConfig::default();
+        match name {
+            "d4rl-paper" => {}
+            "episodes" => {
+                c.segmentation = Segmentation::Episodes;
+                c.steps = steps;
+                c.max_ep_len = max_episode_steps.max(1);
+                c.rtg_decrement_steps = max_episode_steps.max(1);
+                // The code's EMA starts at 2% of training (1000 of 50k).
+                c.ema_start = steps / 50;
+            }
+            _ => return Err(format!("unknown preset {name:?}; one of {}", PRESETS.join(", "))),
+        }
+        Ok(c)
+    }
+
+    /// Pb-DT on top of a preset: no critic, one return-to-go target (the largest return).
+    pub fn as_plain_dt(mut self) -> DtrConfig {
+        self.critic = false;
+        self.rtg_multipliers = vec![1.0];
+        self.selection = Selection::Argmax;
+        self
+    }
+
+    /// Refuses settings that cannot train.
+    pub fn validate(&self) -> Result<(), String> {
+        self.dt_config(1, 1).validate()?;
+        let positive = |x: f64| x > 0.0 && x.is_finite();
+        if self.context_len == 0 || self.batch_size == 0 || self.steps == 0 {
+            return Err("context_len, batch_size and steps must be at least 1".into());
+        }
+        if !positive(self.rtg_scale) || !positive(self.action_clip) {
+            return Err("rtg_scale and action_clip must be positive".into());
+        }
+        if !positive(self.lr) || !positive(self.critic_lr) || !positive(self.grad_norm) {
+            return Err("lr, critic_lr and grad_norm must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&self.discount) || !(0.0..=1.0).contains(&self.tau) {
+            return Err("discount and tau must be in [0, 1]".into());
+        }
+        if !(0.0..=1.0).contains(&self.ema_decay) || self.ema_every == 0 {
+            return Err("ema_decay must be in [0, 1] and ema_every at least 1".into());
+        }
+        if self.rtg_multipliers.is_empty() || self.rtg_multipliers.iter().any(|m| !m.is_finite()) {
+            return Err("rtg_multipliers must hold at least one finite value".into());
+        }
+        if self.copies_per_target == 0 || self.rtg_decrement_steps == 0 || self.lr_stages == 0 {
+            return Err("copies_per_target, rtg_decrement_steps and lr_stages must be at least 1".into());
+        }
+        if !self.eta_max.is_finite() || !self.eta2.is_finite() || self.lr_min < 0.0 {
+            return Err("eta_max and eta2 must be finite, lr_min non-negative".into());
+        }
+        Ok(())
+    }
+
+    /// The policy network's shape.
+    pub fn dt_config(&self, obs_dim: usize, act_dim: usize) -> DtConfig {
+        DtConfig {
+            obs_dim,
+            act_dim,
+            embed_dim: self.embed_dim,
+            n_layer: self.n_layer,
+            n_head: self.n_head,
+            n_inner: self.n_inner,
+            max_ep_len: self.max_ep_len,
+            dropout: self.dropout,
+            layer_norm_eps: 1e-5,
+            state_head: self.state_aux_loss,
+        }
+    }
+
+    /// The learning rate at `step`: cosine annealing stepped `lr_stages` times over training,
+    /// lr_k = lr_min + (lr − lr_min)(1 + cos(πk/stages))/2 (torch's CosineAnnealingLR).
+    pub fn lr_at(&self, base: f64, step: usize) -> f64 {
+        if !self.lr_decay {
+            return base;
+        }
+        let per_stage = (self.steps / self.lr_stages).max(1);
+        let k = (step / per_stage) as f64;
+        self.lr_min
+            + (base - self.lr_min) * (1.0 + (std::f64::consts::PI * k / self.lr_stages as f64).cos()) / 2.0
+    }
+
+    /// η at `step` (before the step's increment).
+    pub fn eta_at(&self, step: usize) -> f64 {
+        match self.eta_schedule {
+            EtaSchedule::Linear => self.eta_max * step as f64 / self.steps as f64,
+            EtaSchedule::Constant => self.eta_max,
+        }
+    }
+}
+
+/// The losses of one step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct StepLosses {
+    /// The step these came from (0-based).
+    pub step: usize,
+    /// Behaviour-cloning MSE.
+    pub bc: f64,
+    /// The normalized Q term (before η); 0 without a critic.
+    pub q: f64,
+    /// The critic's TD loss; 0 without a critic.
+    pub critic: f64,
+    /// The auxiliary state loss, when on.
+    pub state: f64,
+    /// The actor's total loss.
+    pub actor: f64,
+    /// η · (schedule) this step.
+    pub eta: f64,
+    /// Actor gradient norm before clipping.
+    pub actor_grad_norm: f64,
+}
+
+/// Everything a run trains, on an autodiff device.
+pub struct DtrTrainer {
+    /// The resolved configuration.
+    pub config: DtrConfig,
+    /// The training data.
+    pub data: Trajectories,
+    /// The online actor.
+    pub actor: DecisionTransformer,
+    /// The bootstrap actor (EMA or Polyak copy), no autodiff.
+    pub actor_target: DecisionTransformer,
+    /// The online critics, when `config.critic`.
+    pub critic: Option<TwinQ>,
+    /// Their Polyak targets.
+    pub critic_target: Option<TwinQ>,
+    /// The actor's optimizer.
+    pub actor_optim: Adam,
+    /// The critics' optimizer.
+    pub critic_optim: Adam,
+    /// Steps taken.
+    pub step: usize,
+    device: Device,
+}
+
+/// A per-purpose stream of the run's randomness: everything a step draws depends only on
+/// (seed, step, purpose), which is what makes a resumed run continue exactly.
+fn stream(seed: u64, step: usize, purpose: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ purpose.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    rng.set_stream(step as u64);
+    rng
+}
+
+const BATCH: u64 = 1;
+const DROPOUT_ACTOR: u64 = 2;
+const DROPOUT_TARGET: u64 = 3;
+
+/// The code's coin flip for the Q term's head (u > 0.5 → Q1 over |Q2|), as a documented hash
+/// of (seed, step) so that a port (scripts/dtr_torch.py) can make the same draw.
+pub fn q_head_first(seed: u64, step: usize) -> bool {
+    let mut s = seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    splitmix64(&mut s) >> 63 == 1
+}
+
+/// burn-flex keeps its RNG in a process-wide static: hold this from seeding to the end of
+/// initialization so that concurrent trainers stay reproducible.
+static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+impl DtrTrainer {
+    /// Fresh networks for `data`.
+    pub fn new(config: DtrConfig, data: Trajectories) -> Result<DtrTrainer, String> {
+        config.validate()?;
+        let device = config.device.device()?.autodiff();
+        let (actor, critic) = {
+            let _guard = INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+            device.seed(config.seed);
+            let actor = config.dt_config(data.obs_dim, data.act_dim).init(&device);
+            let critic = config.critic.then(|| {
+                TwinQ::new(
+                    data.obs_dim,
+                    data.act_dim,
+                    config.critic_hidden,
+                    config.critic_depth,
+                    config.critic_activation,
+                    &device,
+                )
+            });
+            (actor, critic)
+        };
+        let actor_optim = Adam::new(AdamSettings {
+            weight_decay: config.weight_decay,
+            max_grad_norm: Some(config.grad_norm),
+            ..Default::default()
+        });
+        let critic_optim = Adam::new(AdamSettings {
+            weight_decay: config.critic_weight_decay,
+            max_grad_norm: Some(config.grad_norm),
+            ..Default::default()
+        });
+        Ok(DtrTrainer {
+            actor_target: actor.valid(),
+            critic_target: critic.as_ref().map(|c| c.valid()),
+            actor,
+            critic,
+            actor_optim,
+            critic_optim,
+            step: 0,
+            config,
+            data,
+            device,
+        })
+    }
+
+    /// The autodiff device the networks live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The batch of step `step` (a pure function of seed and step).
+    pub fn batch_for(&self, step: usize) -> Batch {
+        let c = &self.config;
+        let mut rng = stream(c.seed, step, BATCH);
+        self.data.sample(&mut rng, c.batch_size, c.context_len, c.rtg_scale as f32, c.max_ep_len)
+    }
+
+    /// One training step on the batch of the current step.
+    pub fn train_step(&mut self) -> StepLosses {
+        let batch = self.batch_for(self.step);
+        self.train_step_on(&batch)
+    }
+
+    /// One training step on a given batch (the parity test feeds a fixed one).
+    pub fn train_step_on(&mut self, batch: &Batch) -> StepLosses {
+        let c = self.config.clone();
+        let s = self.step;
+        let (b, k, o, a) = (batch.batch, batch.k, batch.obs_dim, batch.act_dim);
+        let base = self.device.clone().inner();
+        let input = dt_input(batch, &base);
+        let states = input.states.clone();
+        let mut out = StepLosses { step: s, eta: c.eta_at(s), ..Default::default() };
+
+        // Critic update (§10.1).
+        let mut denominator_data = None;
+        if let (Some(critic), Some(critic_target)) = (self.critic.take(), self.critic_target.as_ref()) {
+            let y = self.nstep_targets(batch, &input, critic_target);
+            let sa = Tensor::cat(vec![states.clone(), input.actions.clone()], 2).reshape([b * k, o + a]);
+            let (q1, q2) = critic.forward(Tensor::from_inner(sa));
+            let (q1, q2) = (q1.reshape([b, k]), q2.reshape([b, k]));
+            // Positions 0..T−2 that are real (the last position has no target of its own).
+            let mut cmask = batch.mask.clone();
+            for bi in 0..b {
+                cmask[bi * k + k - 1] = 0.0;
+            }
+            let count: f32 = cmask.iter().sum();
+            if count > 0.0 {
+                denominator_data = Some((q1.clone().inner(), q2.clone().inner()));
+                let m = Tensor::<2>::from_inner(t2(cmask, [b, k], &base));
+                let y = Tensor::<2>::from_inner(t2(y, [b, k], &base));
+                let l1 = ((q1 - y.clone()).square() * m.clone()).sum() / count as f64;
+                let l2 = ((q2 - y).square() * m).sum() / count as f64;
+                let loss = l1 + l2;
+                out.critic = scalar(&loss);
+                let (critic, _) = self.critic_optim.step(critic, loss, c.lr_at(c.critic_lr, s));
+                self.critic = Some(critic);
+            } else {
+                self.critic = Some(critic);
+            }
+        }
+
+        // Actor update (§10.2).
+        let mut drop = Dropout::new(c.dropout, stream(c.seed, s, DROPOUT_ACTOR).random());
+        let ad_input = DtInput {
+            returns_to_go: Tensor::from_inner(input.returns_to_go.clone()),
+            states: Tensor::from_inner(input.states.clone()),
+            actions: Tensor::from_inner(input.actions.clone()),
+            timesteps: Tensor::from_inner(input.timesteps.clone()),
+            bias: Tensor::from_inner(input.bias.clone()),
+        };
+        let pred = self.actor.forward(ad_input, &mut drop);
+        let real: f32 = batch.mask.iter().sum();
+        let mask3 = Tensor::<3>::from_inner(t3(batch.mask.clone(), [b, k, 1], &base));
+        let target = Tensor::<3>::from_inner(input.actions.clone());
+        let bc = ((pred.actions.clone() - target).square() * mask3.clone()).sum() / (real as f64 * a as f64);
+        out.bc = scalar(&bc);
+        let mut loss = bc.mul_scalar(c.eta2);
+        if let (true, Some(states_pred)) = (c.state_aux_loss, pred.states.clone()) {
+            // ŝ_i (from the action token) predicts s_{i+1}, for i ≤ T−2 with both steps real.
+            let mut m = vec![0f32; b * (k - 1)];
+            for bi in 0..b {
+                for i in 0..k - 1 {
+                    m[bi * (k - 1) + i] = batch.mask[bi * k + i] * batch.mask[bi * k + i + 1];
+                }
+            }
+            let n: f32 = m.iter().sum();
+            if n > 0.0 && k > 1 {
+                let next = Tensor::<3>::from_inner(states.clone().narrow(1, 1, k - 1));
+                let mt = Tensor::<3>::from_inner(t3(m, [b, k - 1, 1], &base));
+                let l =
+                    ((states_pred.narrow(1, 0, k - 1) - next).square() * mt).sum() / (n as f64 * o as f64);
+                out.state = scalar(&l);
+                loss = loss + l;
+            }
+        }
+        if let Some(critic) = self.critic.as_ref()
+            && out.eta != 0.0
+        {
+            let sa = Tensor::cat(vec![Tensor::from_inner(states.clone()), pred.actions.clone()], 2)
+                .reshape([b * k, o + a]);
+            let (q1, q2) = critic.forward(sa);
+            let m = Tensor::<2>::from_inner(t2(batch.mask.clone(), [b * k, 1], &base));
+            let mean = |q: Tensor<2>| (q * m.clone()).sum() / real as f64;
+            let first = q_head_first(c.seed, s);
+            let (qx, qy) = if first { (q1, q2) } else { (q2, q1) };
+            let denom = match (c.q_normalization, &denominator_data) {
+                (QNormalization::OtherHeadAtPolicy, _) | (QNormalization::DatasetActions, None) => {
+                    scalar(&mean(qy.abs()).detach())
+                }
+                (QNormalization::DatasetActions, Some((d1, d2))) => {
+                    let d = if first { d1.clone() } else { d2.clone() }.reshape([b * k, 1]);
+                    let mut cm = batch.mask.clone();
+                    for bi in 0..b {
+                        cm[bi * k + k - 1] = 0.0;
+                    }
+                    let cnt: f32 = cm.iter().sum();
+                    scalar(&((d.abs() * t2(cm, [b * k, 1], &base)).sum() / cnt as f64))
+                }
+            };
+            let q_loss = mean(qx).neg() / denom.max(1e-12);
+            out.q = scalar(&q_loss);
+            loss = loss + q_loss.mul_scalar(out.eta);
+        }
+        out.actor = scalar(&loss);
+        let actor = self.actor.clone();
+        let (actor, info) = self.actor_optim.step(actor, loss, c.lr_at(c.lr, s));
+        self.actor = actor;
+        out.actor_grad_norm = info.grad_norm;
+
+        // Targets (§10.3).
+        let target = self.actor_target.clone();
+        self.actor_target = match c.actor_target {
+            ActorTarget::Ema if s > c.ema_start && s.is_multiple_of(c.ema_every) => {
+                soft_update(target, &self.actor, 1.0 - c.ema_decay)
+            }
+            ActorTarget::Ema => target,
+            ActorTarget::Polyak => soft_update(target, &self.actor, c.tau),
+        };
+        if let (Some(critic), Some(ct)) = (self.critic.as_ref(), self.critic_target.take()) {
+            self.critic_target = Some(soft_update(ct, critic, c.tau));
+        }
+        self.step += 1;
+        out
+    }
+
+    /// The n-step targets y `[B × K]` of §10.1 (host values).
+    pub fn nstep_targets(&self, batch: &Batch, input: &DtInput, critic_target: &TwinQ) -> Vec<f32> {
+        let c = &self.config;
+        let (b, k, o, a) = (batch.batch, batch.k, batch.obs_dim, batch.act_dim);
+        let mut drop = if c.ema_dropout {
+            Dropout::new(c.dropout, stream(c.seed, self.step, DROPOUT_TARGET).random())
+        } else {
+            Dropout::off()
+        };
+        let boot = self.actor_target.forward(input.clone(), &mut drop);
+        let last_action = boot.actions.narrow(1, k - 1, 1).reshape([b, a]);
+        let last_state = input.states.clone().narrow(1, k - 1, 1).reshape([b, o]);
+        let q_next = tensor_values(&critic_target.min(Tensor::cat(vec![last_state, last_action], 1)));
+        nstep_values(batch, &q_next, c.discount, c.drop_last_reward_on_terminal)
+    }
+}
+
+/// What a checkpoint's `state.json` holds besides the tensors.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointState {
+    /// Steps taken when it was written.
+    pub step: usize,
+    /// The run's configuration.
+    pub config: DtrConfig,
+    /// Free-form facts the run loop keeps with it (scores, wall time).
+    #[serde(default)]
+    pub extra: serde_json::Value,
+}
+
+impl DtrTrainer {
+    /// Replaces the four networks with the ones in `dir` (`actor`, `actor_target`, `critic`,
+    /// `critic_target` `.safetensors`; the critics only when the run has them).
+    pub fn load_weights(&mut self, dir: &std::path::Path) -> Result<(), String> {
+        let r = CheckpointReader { dir: dir.to_path_buf() };
+        self.load_networks(&r)
+    }
+
+    fn load_networks(&mut self, r: &CheckpointReader) -> Result<(), String> {
+        self.actor = r.module("actor", self.actor.clone())?;
+        self.actor_target = r.module("actor_target", self.actor_target.clone())?;
+        if let (Some(c), Some(t)) = (self.critic.take(), self.critic_target.take()) {
+            self.critic = Some(r.module("critic", c)?);
+            self.critic_target = Some(r.module("critic_target", t)?);
+        }
+        Ok(())
+    }
+
+    /// Writes everything a resume needs into `dir`, atomically ([`CheckpointWriter`]).
+    pub fn save_checkpoint(&self, dir: &std::path::Path, extra: serde_json::Value) -> Result<(), String> {
+        let w = CheckpointWriter::begin(dir)?;
+        w.module("actor", &self.actor)?;
+        w.module("actor_target", &self.actor_target)?;
+        if let (Some(c), Some(t)) = (&self.critic, &self.critic_target) {
+            w.module("critic", c)?;
+            w.module("critic_target", t)?;
+        }
+        w.optim("actor_optim", &self.actor_optim)?;
+        w.optim("critic_optim", &self.critic_optim)?;
+        w.finish(&CheckpointState { step: self.step, config: self.config.clone(), extra })
+    }
+
+    /// Restores a checkpoint written by [`DtrTrainer::save_checkpoint`] into this trainer
+    /// (built from the same configuration and data); returns its state.
+    pub fn load_checkpoint(&mut self, dir: &std::path::Path) -> Result<CheckpointState, String> {
+        let r = CheckpointReader::open(dir)?;
+        let state: CheckpointState = r.state()?;
+        self.load_networks(&r)?;
+        let base = self.device.clone().inner();
+        self.actor_optim = r.optim("actor_optim", &self.actor_optim, &base)?;
+        self.critic_optim = r.optim("critic_optim", &self.critic_optim, &base)?;
+        self.step = state.step;
+        Ok(state)
+    }
+}
+
+/// y_i = Σ_{j=i}^{T−2} γ^{j−i} r_j + (1 − d_{T−1}) γ^{T−1−i} Q'_b (the code; with
+/// `drop_last_reward_on_terminal = false`, a terminal last row adds γ^{T−1−i} r_{T−1} instead).
+pub fn nstep_values(
+    batch: &Batch,
+    q_next: &[f32],
+    gamma: f64,
+    drop_last_reward_on_terminal: bool,
+) -> Vec<f32> {
+    let (b, k) = (batch.batch, batch.k);
+    let mut y = vec![0f32; b * k];
+    for bi in 0..b {
+        let r = &batch.rewards[bi * k..(bi + 1) * k];
+        let done = batch.dones[bi * k + k - 1] > 0.5;
+        let mut tail = if done { 0.0 } else { f64::from(q_next[bi]) };
+        if done && !drop_last_reward_on_terminal {
+            tail = f64::from(r[k - 1]);
+        }
+        // Backwards: acc_i = r_i + γ acc_{i+1}, acc_{T−1} = tail.
+        let mut acc = tail;
+        y[bi * k + k - 1] = acc as f32;
+        for i in (0..k - 1).rev() {
+            acc = f64::from(r[i]) + gamma * acc;
+            y[bi * k + i] = acc as f32;
+        }
+    }
+    y
+}
+
+fn scalar(t: &Tensor<1>) -> f64 {
+    f64::from(t.clone().into_scalar::<f32>())
+}
+
+fn t2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+fn t3(v: Vec<f32>, shape: [usize; 3], device: &Device) -> Tensor<3> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+/// The network input of a batch on `device` (the first K returns-to-go).
+pub fn dt_input(batch: &Batch, device: &Device) -> DtInput {
+    let (b, k, o, a) = (batch.batch, batch.k, batch.obs_dim, batch.act_dim);
+    let rtg: Vec<f32> =
+        (0..b).flat_map(|bi| batch.returns_to_go[bi * (k + 1)..bi * (k + 1) + k].to_vec()).collect();
+    DtInput {
+        returns_to_go: t3(rtg, [b, k, 1], device),
+        states: t3(batch.states.clone(), [b, k, o], device),
+        actions: t3(batch.actions.clone(), [b, k, a], device),
+        timesteps: Tensor::from_data(TensorData::new(batch.timesteps.clone(), [b, k]), device),
+        bias: attention_bias(&batch.mask, b, k, device),
+    }
+}
+
+/// What a policy needs at test time, saved in bundles.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InferenceSettings {
+    /// Per-dimension state mean.
+    pub state_mean: Vec<f32>,
+    /// Per-dimension state std.
+    pub state_std: Vec<f32>,
+    /// The largest path return (learned-reward units).
+    pub max_return: f64,
+    /// Returns-to-go are divided by this.
+    pub rtg_scale: f64,
+    /// Targets as multiples of `max_return`.
+    pub rtg_multipliers: Vec<f64>,
+    /// Candidate selection.
+    pub selection: Selection,
+    /// Copies per target under `softmax`.
+    pub copies_per_target: usize,
+    /// σ of the return-to-go noise under `softmax`.
+    pub rtg_noise: f64,
+    /// Each step lowers a target by R0 / this.
+    pub rtg_decrement_steps: usize,
+    /// Context length K.
+    pub context_len: usize,
+    /// Timesteps are clipped below this.
+    pub max_ep_len: usize,
+    /// The map back to the environment's action box.
+    pub action_scale: Option<super::trajectories::ActionScale>,
+}
+
+impl InferenceSettings {
+    /// The settings of a trained run.
+    pub fn of(config: &DtrConfig, data: &Trajectories) -> InferenceSettings {
+        InferenceSettings {
+            state_mean: data.state_mean.clone(),
+            state_std: data.state_std.clone(),
+            max_return: data.max_return(),
+            rtg_scale: config.rtg_scale,
+            rtg_multipliers: config.rtg_multipliers.clone(),
+            selection: if config.critic { config.selection } else { Selection::Argmax },
+            copies_per_target: config.copies_per_target,
+            rtg_noise: config.rtg_noise,
+            rtg_decrement_steps: config.rtg_decrement_steps,
+            context_len: config.context_len,
+            max_ep_len: config.max_ep_len,
+            action_scale: data.action_scale.clone(),
+        }
+    }
+}
+
+/// One chosen action with what chose it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    /// The action, in the environment's units.
+    pub action: Vec<f32>,
+    /// min(Q1', Q2') of the chosen candidate (`None` without a critic).
+    pub q: Option<f32>,
+    /// The (unscaled) return-to-go the chosen candidate was conditioned on (return-
+    /// conditioned policies only).
+    pub rtg: Option<f64>,
+    /// Candidates scored.
+    pub candidates: usize,
+}
+
+/// The return-conditioned policy at test time: the online actor with dropout off and the
+/// target critics (§11).
+pub struct DtrPolicy {
+    actor: DecisionTransformer,
+    critic: Option<TwinQ>,
+    settings: InferenceSettings,
+    obs_dim: usize,
+    act_dim: usize,
+    device: Device,
+    rng: ChaCha8Rng,
+    states: Vec<Vec<f32>>,
+    actions: Vec<Vec<f32>>,
+    /// Per target: its current return-to-go (scaled) history.
+    rtgs: Vec<Vec<f32>>,
+}
+
+impl DtrPolicy {
+    /// A policy from networks on a non-autodiff device.
+    pub fn new(
+        actor: DecisionTransformer,
+        critic: Option<TwinQ>,
+        settings: InferenceSettings,
+        obs_dim: usize,
+        act_dim: usize,
+        device: Device,
+    ) -> DtrPolicy {
+        DtrPolicy {
+            actor,
+            critic,
+            settings,
+            obs_dim,
+            act_dim,
+            device,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            states: Vec::new(),
+            actions: Vec::new(),
+            rtgs: Vec::new(),
+        }
+    }
+
+    /// The settings in use.
+    pub fn settings(&self) -> &InferenceSettings {
+        &self.settings
+    }
+
+    /// Starts an episode; `seed` drives the candidate noise and sampling.
+    pub fn reset(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self.states.clear();
+        self.actions.clear();
+        let s = &self.settings;
+        self.rtgs = s.rtg_multipliers.iter().map(|c| vec![(c * s.max_return / s.rtg_scale) as f32]).collect();
+    }
+
+    /// The action for observation `obs`, then the return-to-go decrement of §11.5.
+    pub fn act(&mut self, obs: &[f32]) -> Decision {
+        let s = self.settings.clone();
+        let mut norm = obs.to_vec();
+        for (d, v) in norm.iter_mut().enumerate() {
+            *v = (*v - s.state_mean[d]) / s.state_std[d];
+        }
+        self.states.push(norm);
+        self.actions.push(vec![0.0; self.act_dim]);
+        let t = self.states.len();
+        let k = s.context_len;
+        let n_targets = self.rtgs.len();
+        let copies =
+            if s.selection == Selection::Softmax && self.critic.is_some() { s.copies_per_target } else { 1 };
+        let rows = n_targets * copies;
+        let real = t.min(k);
+        let pad = k - real;
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let mut st = vec![0f32; k * o];
+        let mut ac = vec![0f32; k * a];
+        let mut ts = vec![0i64; k];
+        let mut mask = vec![0f32; k];
+        for j in 0..real {
+            let i = t - real + j;
+            st[(pad + j) * o..(pad + j + 1) * o].copy_from_slice(&self.states[i]);
+            ac[(pad + j) * a..(pad + j + 1) * a].copy_from_slice(&self.actions[i]);
+            ts[pad + j] = i.min(s.max_ep_len - 1) as i64;
+            mask[pad + j] = 1.0;
+        }
+        let mut rtg = vec![0f32; rows * k];
+        for target in 0..n_targets {
+            for c in 0..copies {
+                let r = target * copies + c;
+                let hist = &self.rtgs[target];
+                for j in 0..real {
+                    rtg[r * k + pad + j] = hist[hist.len() - real + j];
+                }
+                // The code's noise: every row past the first `n_targets` (its `bs`).
+                if copies > 1 && r >= n_targets {
+                    let z: f64 = self.rng.sample(StandardNormal);
+                    rtg[r * k + k - 1] += (z * s.rtg_noise) as f32;
+                }
+            }
+        }
+        let rep = |v: &[f32]| -> Vec<f32> { (0..rows).flat_map(|_| v.iter().copied()).collect() };
+        let input = DtInput {
+            returns_to_go: t3(rtg.clone(), [rows, k, 1], &self.device),
+            states: t3(rep(&st), [rows, k, o], &self.device),
+            actions: t3(rep(&ac), [rows, k, a], &self.device),
+            timesteps: Tensor::from_data(
+                TensorData::new((0..rows).flat_map(|_| ts.iter().copied()).collect::<Vec<_>>(), [rows, k]),
+                &self.device,
+            ),
+            bias: attention_bias(
+                &(0..rows).flat_map(|_| mask.iter().copied()).collect::<Vec<_>>(),
+                rows,
+                k,
+                &self.device,
+            ),
+        };
+        let out = self.actor.forward(input, &mut Dropout::off());
+        let cand = out.actions.narrow(1, k - 1, 1).reshape([rows, a]);
+        let values = tensor_values(&cand);
+        let (chosen, q) = match &self.critic {
+            None => (0, None),
+            Some(critic) => {
+                let cur = t2(rep(&self.states[t - 1]), [rows, o], &self.device);
+                let q = tensor_values(&critic.min(Tensor::cat(vec![cur, cand], 1)));
+                let pick = match s.selection {
+                    Selection::Argmax => argmax(&q),
+                    Selection::Softmax => sample_softmax(&q, &mut self.rng),
+                };
+                (pick, Some(q[pick]))
+            }
+        };
+        let unit = values[chosen * a..(chosen + 1) * a].to_vec();
+        *self.actions.last_mut().expect("pushed above") = unit.clone();
+        let mut action = unit;
+        if let Some(sc) = &s.action_scale {
+            sc.from_unit(&mut action);
+        }
+        let used_rtg = f64::from(rtg[chosen * k + k - 1]) * s.rtg_scale;
+        for (target, hist) in self.rtgs.iter_mut().enumerate() {
+            let r0 = s.rtg_multipliers[target] * s.max_return / s.rtg_scale;
+            let last = *hist.last().expect("non-empty");
+            hist.push(last - (r0 / s.rtg_decrement_steps as f64) as f32);
+        }
+        Decision { action, q, rtg: Some(used_rtg), candidates: rows }
+    }
+}
+
+fn argmax(q: &[f32]) -> usize {
+    q.iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |best, (i, v)| if *v > best.1 { (i, *v) } else { best })
+        .0
+}
+
+fn sample_softmax<R: Rng>(q: &[f32], rng: &mut R) -> usize {
+    let max = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let w: Vec<f64> = q.iter().map(|v| f64::from(v - max).exp()).collect();
+    let total: f64 = w.iter().sum();
+    let mut u = rng.random::<f64>() * total;
+    for (i, x) in w.iter().enumerate() {
+        if u < *x {
+            return i;
+        }
+        u -= x;
+    }
+    q.len() - 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nstep_targets_by_hand() {
+        // K = 3, γ = 0.5, rewards [1, 2, 4], Q' = 8, not terminal:
+        // y_2 = 8; y_1 = 2 + 0.5·8 = 6; y_0 = 1 + 0.5·6 = 4 (r_2 is dropped, §14.7).
+        let b = Batch {
+            batch: 1,
+            k: 3,
+            obs_dim: 1,
+            act_dim: 1,
+            states: vec![0.0; 3],
+            actions: vec![0.0; 3],
+            rewards: vec![1.0, 2.0, 4.0],
+            dones: vec![0.0, 0.0, 0.0],
+            returns_to_go: vec![0.0; 4],
+            timesteps: vec![0, 1, 2],
+            mask: vec![1.0; 3],
+        };
+        assert_eq!(nstep_values(&b, &[8.0], 0.5, true), vec![4.0, 6.0, 8.0]);
+        let done = Batch { dones: vec![0.0, 0.0, 1.0], ..b };
+        // Terminal: no bootstrap; the code also drops r_2 → [2, 2, 0]; the fix keeps it.
+        assert_eq!(nstep_values(&done, &[8.0], 0.5, true), vec![2.0, 2.0, 0.0]);
+        assert_eq!(nstep_values(&done, &[8.0], 0.5, false), vec![3.0, 4.0, 4.0]);
+    }
+
+    #[test]
+    fn cosine_schedule_matches_the_code() {
+        // §10.4: k = 0 → 3e-4, k = 25 → 1.5e-4, k = 49 → 2.96e-7 (stages of 1000 steps).
+        let c = DtrConfig::default();
+        assert!((c.lr_at(3e-4, 999) - 3e-4).abs() < 1e-12);
+        assert!((c.lr_at(3e-4, 25_000) - 1.5e-4).abs() < 1e-12);
+        assert!((c.lr_at(3e-4, 49_999) - 2.96e-7).abs() < 1e-9);
+        assert!((c.eta_at(25_000) - 0.5).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,284 @@
+//! Pb-IQL: Implicit Q-Learning (Kostrikov et al. 2022) on the learned reward, CORL's `iql.py`
+//! settings (the offline PbRL baseline of Uni-RLHF and of the DTR paper's Table 1).
+//!
+//! - Value, expectile regression: L_V = mean |τ − 1(u < 0)| u², u = min_k Q'_k(s, a) − V(s).
+//! - Critics: y = r + γ(1 − d) V(s'); L_Q = ½ Σ_k mean (Q_k(s, a) − y)²; Polyak Q'.
+//! - Actor, advantage-weighted regression: L_π = mean min(exp(β u), 100) · (−log π(a|s)), a
+//!   Gaussian with a tanh mean and a learned state-independent log σ (clamped to [−20, 2]);
+//!   the actor's LR follows a cosine over training. Evaluation takes the mean action.
+
+use super::checkpoint::{CheckpointReader, CheckpointWriter};
+use super::optim::{Adam, AdamSettings, soft_update};
+use super::td3bc::MlpPolicy;
+use super::transitions::{TransitionBatch, Transitions};
+use crate::nn::Backend;
+use crate::nn::critic::{Activation, Mlp, MlpConfig, TwinQ};
+use burn::module::Param;
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// IQL's hyperparameters; defaults: CORL `iql.py` (MuJoCo locomotion).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IqlConfig {
+    /// Gradient steps. CORL: 1e6.
+    pub steps: usize,
+    /// Transitions per batch. 256.
+    pub batch_size: usize,
+    /// γ. 0.99.
+    pub discount: f64,
+    /// Polyak rate of Q'. 0.005.
+    pub tau: f64,
+    /// Expectile τ. 0.7.
+    pub expectile: f64,
+    /// Inverse temperature β. 3.0.
+    pub beta: f64,
+    /// Clamp of exp(β u). 100.
+    pub exp_adv_max: f64,
+    /// Learning rates (value, critics, actor). 3e-4.
+    pub lr: f64,
+    /// Hidden width. 256.
+    pub hidden: usize,
+    /// Hidden layers. 2.
+    pub depth: usize,
+    /// Rescale rewards by 1000 / (max − min episode return) (CORL: on for locomotion).
+    pub normalize_reward: bool,
+    /// Actions are clipped to ±this.
+    pub action_clip: f64,
+    /// Seed.
+    pub seed: u64,
+    /// Device.
+    pub device: Backend,
+}
+
+impl Default for IqlConfig {
+    fn default() -> Self {
+        IqlConfig {
+            steps: 1_000_000,
+            batch_size: 256,
+            discount: 0.99,
+            tau: 0.005,
+            expectile: 0.7,
+            beta: 3.0,
+            exp_adv_max: 100.0,
+            lr: 3e-4,
+            hidden: 256,
+            depth: 2,
+            normalize_reward: true,
+            action_clip: 1.0,
+            seed: 0,
+            device: Backend::Flex,
+        }
+    }
+}
+
+impl IqlConfig {
+    /// Refuses settings that cannot train.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.steps == 0 || self.batch_size == 0 || self.hidden == 0 {
+            return Err("steps, batch_size and hidden must be at least 1".into());
+        }
+        if !(0.0..1.0).contains(&self.expectile) || self.expectile <= 0.0 {
+            return Err("expectile must be in (0, 1)".into());
+        }
+        if !(self.lr > 0.0) || !(0.0..=1.0).contains(&self.discount) {
+            return Err("lr must be positive and discount in [0, 1]".into());
+        }
+        Ok(())
+    }
+}
+
+/// The Gaussian actor: a tanh mean network and a learned log σ per action dimension.
+#[derive(Module, Debug)]
+pub struct GaussianActor {
+    /// The mean network.
+    pub mean: Mlp,
+    /// log σ.
+    pub log_std: Param<Tensor<1>>,
+}
+
+/// The losses of one step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct IqlLosses {
+    /// Step (0-based).
+    pub step: usize,
+    /// Expectile value loss.
+    pub value: f64,
+    /// Critic loss.
+    pub critic: f64,
+    /// Actor loss.
+    pub actor: f64,
+}
+
+/// IQL's networks and optimizers.
+pub struct Iql {
+    /// Configuration.
+    pub config: IqlConfig,
+    /// Data.
+    pub data: Transitions,
+    /// V.
+    pub value: Mlp,
+    /// Q1, Q2.
+    pub critic: TwinQ,
+    /// Q'.
+    pub critic_target: TwinQ,
+    /// π.
+    pub actor: GaussianActor,
+    value_optim: Adam,
+    critic_optim: Adam,
+    actor_optim: Adam,
+    /// Steps done.
+    pub step: usize,
+    device: Device,
+}
+
+static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+impl Iql {
+    /// Fresh networks.
+    pub fn new(config: IqlConfig, mut data: Transitions, episode_returns: &[f64]) -> Result<Iql, String> {
+        config.validate()?;
+        if config.normalize_reward {
+            data.scale_rewards(episode_returns);
+        }
+        let device = config.device.device()?.autodiff();
+        let (o, a) = (data.obs_dim, data.act_dim);
+        let mlp = |i: usize, out: usize, tanh_out: bool| MlpConfig {
+            input: i,
+            output: out,
+            hidden: config.hidden,
+            depth: config.depth,
+            activation: Activation::Relu,
+            tanh_out,
+        };
+        let (value, critic, actor) = {
+            let _g = INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+            device.seed(config.seed);
+            (
+                mlp(o, 1, false).init(&device),
+                TwinQ::new(o, a, config.hidden, config.depth, Activation::Relu, &device),
+                GaussianActor {
+                    mean: mlp(o, a, true).init(&device),
+                    log_std: Param::from_tensor(Tensor::zeros([a], &device)),
+                },
+            )
+        };
+        Ok(Iql {
+            critic_target: critic.valid(),
+            value,
+            critic,
+            actor,
+            value_optim: Adam::new(AdamSettings::default()),
+            critic_optim: Adam::new(AdamSettings::default()),
+            actor_optim: Adam::new(AdamSettings::default()),
+            step: 0,
+            config,
+            data,
+            device,
+        })
+    }
+
+    /// One step on the batch of the current step.
+    pub fn train_step(&mut self) -> IqlLosses {
+        let mut r = ChaCha8Rng::seed_from_u64(self.config.seed ^ 0x1A1);
+        r.set_stream(self.step as u64);
+        let batch = self.data.sample(&mut r, self.config.batch_size);
+        self.train_step_on(&batch)
+    }
+
+    /// One step on `batch`.
+    pub fn train_step_on(&mut self, batch: &TransitionBatch) -> IqlLosses {
+        let c = self.config.clone();
+        let (b, o, a) = (batch.batch, self.data.obs_dim, self.data.act_dim);
+        let base = self.device.clone().inner();
+        let m = |v: &[f32], w: usize| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [b, w]), &base);
+        let (s, act, rew, s2, done) = (
+            m(&batch.states, o),
+            m(&batch.actions, a),
+            m(&batch.rewards, 1),
+            m(&batch.next_states, o),
+            m(&batch.dones, 1),
+        );
+        let ad = Tensor::<2>::from_inner;
+        let target_q = self.critic_target.min(Tensor::cat(vec![s.clone(), act.clone()], 1));
+        // Value: expectile regression towards the target critics.
+        let v = self.value.forward(ad(s.clone()));
+        let adv = ad(target_q) - v;
+        let weight = adv.clone().inner().lower_elem(0.0).float().neg().add_scalar(c.expectile).abs();
+        let value_loss = (ad(weight) * adv.clone().square()).mean();
+        let value_value = f64::from(value_loss.clone().into_scalar::<f32>());
+        let adv_host = adv.inner();
+        let value = self.value.clone();
+        self.value = self.value_optim.step(value, value_loss, c.lr).0;
+        // Critics towards r + γ(1 − d) V(s') with the updated V.
+        let next_v = self.value.valid().forward(s2);
+        let y = ad(rew + (done.neg() + 1.0) * next_v.mul_scalar(c.discount));
+        let (q1, q2) = self.critic.forward(ad(Tensor::cat(vec![s.clone(), act.clone()], 1)));
+        let critic_loss = ((q1 - y.clone()).square().mean() + (q2 - y).square().mean()).div_scalar(2.0);
+        let critic_value = f64::from(critic_loss.clone().into_scalar::<f32>());
+        let critic = self.critic.clone();
+        self.critic = self.critic_optim.step(critic, critic_loss, c.lr).0;
+        self.critic_target = soft_update(self.critic_target.clone(), &self.critic, c.tau);
+        // Actor: advantage-weighted log-likelihood.
+        let exp_adv = adv_host.mul_scalar(c.beta).exp().clamp_max(c.exp_adv_max);
+        let mean = self.actor.mean.forward(ad(s));
+        let log_std = self.actor.log_std.val().clamp(-20.0, 2.0);
+        let inv_var = log_std.clone().mul_scalar(-2.0).exp().reshape([1, a]);
+        let log_prob = ((mean - ad(act)).square() * inv_var).mul_scalar(-0.5)
+            - log_std.reshape([1, a])
+            - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        let nll = log_prob.sum_dim(1).neg();
+        let actor_loss = (ad(exp_adv) * nll).mean();
+        let actor_value = f64::from(actor_loss.clone().into_scalar::<f32>());
+        // CORL: CosineAnnealingLR(T_max = steps) on the actor, stepped every step.
+        let lr = c.lr * (1.0 + (std::f64::consts::PI * self.step as f64 / c.steps as f64).cos()) / 2.0;
+        let actor = self.actor.clone();
+        self.actor = self.actor_optim.step(actor, actor_loss, lr).0;
+        let out = IqlLosses { step: self.step, value: value_value, critic: critic_value, actor: actor_value };
+        self.step += 1;
+        out
+    }
+
+    /// The mean-action policy.
+    pub fn policy(&self) -> MlpPolicy {
+        MlpPolicy {
+            actor: self.actor.mean.valid(),
+            critic: Some(self.critic_target.clone()),
+            norm: self.data.norm.clone(),
+            action_scale: self.data.action_scale.clone(),
+            device: self.device.clone().inner(),
+        }
+    }
+
+    /// Writes a resumable checkpoint.
+    pub fn save_checkpoint(&self, dir: &std::path::Path, extra: serde_json::Value) -> Result<(), String> {
+        let w = CheckpointWriter::begin(dir)?;
+        w.module("value", &self.value)?;
+        w.module("critic", &self.critic)?;
+        w.module("critic_target", &self.critic_target)?;
+        w.module("actor", &self.actor)?;
+        w.optim("value_optim", &self.value_optim)?;
+        w.optim("critic_optim", &self.critic_optim)?;
+        w.optim("actor_optim", &self.actor_optim)?;
+        w.finish(&serde_json::json!({ "step": self.step, "config": self.config, "extra": extra }))
+    }
+
+    /// Restores a checkpoint; returns its `extra`.
+    pub fn load_checkpoint(&mut self, dir: &std::path::Path) -> Result<serde_json::Value, String> {
+        let r = CheckpointReader::open(dir)?;
+        let state: serde_json::Value = r.state()?;
+        self.value = r.module("value", self.value.clone())?;
+        self.critic = r.module("critic", self.critic.clone())?;
+        self.critic_target = r.module("critic_target", self.critic_target.clone())?;
+        self.actor = r.module("actor", self.actor.clone())?;
+        let base = self.device.clone().inner();
+        self.value_optim = r.optim("value_optim", &self.value_optim, &base)?;
+        self.critic_optim = r.optim("critic_optim", &self.critic_optim, &base)?;
+        self.actor_optim = r.optim("actor_optim", &self.actor_optim, &base)?;
+        self.step = state["step"].as_u64().ok_or("checkpoint state has no step")? as usize;
+        Ok(state["extra"].clone())
+    }
+}

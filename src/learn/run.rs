@@ -1,0 +1,627 @@
+//! A training run on disk: the resolved configuration, a metrics log, periodic evaluation,
+//! checkpoints that resume exactly, and policy bundles (the last and the best apart).
+//!
+//! Run folder:
+//! - `run.json`: algorithm, resolved config, lineage, and the summary once finished;
+//! - `metrics.jsonl`: one line per logged step (`"kind": "train"`, the losses) and per
+//!   evaluation (`"kind": "eval"`);
+//! - `checkpoint/`: weights, optimizer moments and step of the last checkpoint
+//!   ([`DtrTrainer::save_checkpoint`]); a crash leaves the previous one whole;
+//! - `policy/`: the bundle of the last checkpoint (the paper reports the last);
+//! - `best-policy/`: the bundle of the best evaluation (the authors' code prints the best).
+//!
+//! A run resumes when started again on the same folder with the same configuration: weights,
+//! moments and step come from the checkpoint, and every random draw depends only on
+//! (seed, step), so the loss curve continues as if never interrupted.
+
+use super::checkpoint::{CheckpointReader, load_module, save_module};
+use super::dtr::{DtrPolicy, DtrTrainer, InferenceSettings};
+use super::evaluate::{self, EvalReport, Policy};
+use super::iql::Iql;
+use super::td3bc::{MlpPolicy, Td3Bc};
+use super::trajectories::ActionScale;
+use super::transitions::StateNorm;
+use crate::data::score::ScoreRef;
+use crate::nn::Backend;
+use crate::nn::critic::{Activation, MlpConfig, TwinQ};
+use crate::nn::dt::DtConfig;
+use burn::module::Module;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Where the data, labels and reward of a run came from.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Lineage {
+    /// The dataset file.
+    pub dataset: String,
+    /// SHA-256 of the dataset file.
+    pub dataset_sha256: String,
+    /// SHA-256 of the label file the reward was learned from, if known.
+    pub labels_sha256: Option<String>,
+    /// The reward model folder (or `ground-truth` for oracle runs), if known.
+    pub reward_model: Option<String>,
+}
+
+/// How the loop around the trainer behaves.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The run folder.
+    pub out: PathBuf,
+    /// Environment for periodic evaluation (`None`: no evaluation).
+    pub env: Option<String>,
+    /// Score reference of the environment.
+    pub score: Option<ScoreRef>,
+    /// Evaluate every this many steps (and at the end).
+    pub eval_every: usize,
+    /// Episodes per evaluation.
+    pub eval_episodes: usize,
+    /// First seed of each evaluation.
+    pub eval_seed: u64,
+    /// Checkpoint every this many steps (and at the end).
+    pub checkpoint_every: usize,
+    /// Log the losses every this many steps.
+    pub log_every: usize,
+    /// Provenance for the bundles.
+    pub lineage: Lineage,
+    /// Algorithm name recorded in the run and bundles (`dtr`, `dt`, …).
+    pub algo: String,
+}
+
+/// What the run loop needs of a learner (DTR/Pb-DT, Pb-TD3BC, Pb-IQL).
+pub trait Learner {
+    /// The resolved configuration, as recorded in `run.json`.
+    fn config_json(&self) -> serde_json::Value;
+    /// Steps to train.
+    fn total_steps(&self) -> usize;
+    /// Steps done.
+    fn steps_done(&self) -> usize;
+    /// One gradient step; its losses, with `step` (0-based).
+    fn step(&mut self) -> serde_json::Value;
+    /// The current evaluation policy.
+    fn policy(&self) -> Box<dyn Policy>;
+    /// Writes a resumable checkpoint carrying `extra`.
+    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<(), String>;
+    /// Restores a checkpoint; returns its `extra`.
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value, String>;
+    /// Writes the bundle's weight files into `dir`; returns the policy spec and file names.
+    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String>;
+}
+
+/// Progress of a run.
+#[derive(Debug, Clone)]
+pub enum RunEvent {
+    /// Resumed from a checkpoint at this step.
+    Resumed(usize),
+    /// A step finished: its losses.
+    Step(serde_json::Value),
+    /// An evaluation finished after `step` steps.
+    Eval {
+        /// Steps done.
+        step: usize,
+        /// The result.
+        report: EvalReport,
+    },
+}
+
+/// One evaluation as the summary keeps it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalPoint {
+    /// Steps done.
+    pub step: usize,
+    /// Mean return.
+    pub return_mean: f64,
+    /// Normalized score of the mean return.
+    pub normalized_score_mean: Option<f64>,
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSummary {
+    /// Algorithm.
+    pub algo: String,
+    /// Steps trained.
+    pub steps: usize,
+    /// The step a resume started from, if any.
+    pub resumed_from: Option<usize>,
+    /// Wall seconds of this invocation.
+    pub seconds: f64,
+    /// Training steps per second in this invocation.
+    pub steps_per_second: f64,
+    /// The last evaluation (the paper's number).
+    pub last: Option<EvalPoint>,
+    /// The best evaluation (the code's number).
+    pub best: Option<EvalPoint>,
+    /// The last losses.
+    pub final_losses: Option<serde_json::Value>,
+    /// The run folder.
+    pub out: String,
+}
+
+#[derive(Serialize, Deserialize)]
+struct RunFile {
+    algo: String,
+    config: serde_json::Value,
+    lineage: Lineage,
+    env: Option<String>,
+    #[serde(default)]
+    summary: Option<RunSummary>,
+}
+
+/// Trains (or resumes) a run to `config.steps`.
+pub fn run(
+    learner: &mut dyn Learner,
+    opts: &RunOptions,
+    progress: &mut dyn FnMut(&RunEvent),
+    cancel: &dyn Fn() -> bool,
+) -> Result<RunSummary, String> {
+    let io = |p: &Path, e: std::io::Error| format!("{}: {e}", p.display());
+    std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
+    let run_json = opts.out.join("run.json");
+    let config = learner.config_json();
+    let total = learner.total_steps();
+    if run_json.exists() {
+        let text = std::fs::read_to_string(&run_json).map_err(|e| io(&run_json, e))?;
+        let old: RunFile = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", run_json.display()))?;
+        if old.config != config || old.algo != opts.algo {
+            return Err(format!(
+                "{} holds a {} run with another configuration; resume it with the same settings or choose a new --out",
+                opts.out.display(),
+                old.algo
+            ));
+        }
+    }
+    let file = RunFile {
+        algo: opts.algo.clone(),
+        config: config.clone(),
+        lineage: opts.lineage.clone(),
+        env: opts.env.clone(),
+        summary: None,
+    };
+    write_atomic(&run_json, &serde_json::to_vec_pretty(&file).expect("serializes"))?;
+
+    let ckpt = opts.out.join("checkpoint");
+    let metrics_path = opts.out.join("metrics.jsonl");
+    let mut best: Option<EvalPoint> = None;
+    let mut last: Option<EvalPoint> = None;
+    let mut resumed_from = None;
+    if CheckpointReader::exists(&ckpt) {
+        let extra = learner.load_checkpoint(&ckpt)?;
+        let step = learner.steps_done();
+        best = serde_json::from_value(extra["best"].clone()).unwrap_or(None);
+        last = serde_json::from_value(extra["last"].clone()).unwrap_or(None);
+        resumed_from = Some(step);
+        truncate_metrics(&metrics_path, step)?;
+        progress(&RunEvent::Resumed(step));
+    } else if metrics_path.exists() {
+        std::fs::remove_file(&metrics_path).map_err(|e| io(&metrics_path, e))?;
+    }
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(|e| io(&metrics_path, e))?;
+    let t0 = std::time::Instant::now();
+    let first = learner.steps_done();
+    let mut final_losses = None;
+    while learner.steps_done() < total {
+        if cancel() {
+            return Err("cancelled".into());
+        }
+        let mut line = learner.step();
+        let done = learner.steps_done();
+        if done.is_multiple_of(opts.log_every.max(1)) || done == total {
+            line["kind"] = "train".into();
+            writeln!(metrics, "{line}").map_err(|e| io(&metrics_path, e))?;
+        }
+        progress(&RunEvent::Step(line.clone()));
+        final_losses = Some(line);
+        let eval_now = opts.env.is_some() && (done.is_multiple_of(opts.eval_every.max(1)) || done == total);
+        if eval_now {
+            let env = opts.env.as_deref().expect("checked");
+            let mut policy = learner.policy();
+            let report = evaluate::evaluate(
+                env,
+                policy.as_mut(),
+                opts.eval_episodes,
+                opts.eval_seed,
+                opts.score,
+                None,
+            )?;
+            let point = EvalPoint {
+                step: done,
+                return_mean: report.return_mean,
+                normalized_score_mean: report.normalized_score_mean,
+            };
+            let mut line = serde_json::to_value(&point).expect("serializes");
+            line["kind"] = "eval".into();
+            line["return_std"] = report.return_std.into();
+            writeln!(metrics, "{line}").map_err(|e| io(&metrics_path, e))?;
+            if best.as_ref().is_none_or(|b| point.return_mean > b.return_mean) {
+                write_bundle(learner, opts, &opts.out.join("best-policy"), done)?;
+                best = Some(point.clone());
+            }
+            last = Some(point);
+            progress(&RunEvent::Eval { step: done, report });
+        }
+        if done.is_multiple_of(opts.checkpoint_every.max(1)) || done == total {
+            metrics.flush().map_err(|e| io(&metrics_path, e))?;
+            metrics.sync_data().map_err(|e| io(&metrics_path, e))?;
+            let extra = serde_json::json!({ "best": best, "last": last });
+            learner.save_checkpoint(&ckpt, extra)?;
+            write_bundle(learner, opts, &opts.out.join("policy"), done)?;
+        }
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let summary = RunSummary {
+        algo: opts.algo.clone(),
+        steps: learner.steps_done(),
+        resumed_from,
+        seconds,
+        steps_per_second: (learner.steps_done() - first) as f64 / seconds.max(1e-9),
+        last,
+        best,
+        final_losses,
+        out: opts.out.display().to_string(),
+    };
+    let file = RunFile { summary: Some(summary.clone()), ..file };
+    write_atomic(&run_json, &serde_json::to_vec_pretty(&file).expect("serializes"))?;
+    Ok(summary)
+}
+
+/// Keeps the metric lines of steps ≤ `step` (what the checkpoint had seen).
+fn truncate_metrics(path: &Path, step: usize) -> Result<(), String> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap_or_default();
+            match (v["kind"].as_str(), v["step"].as_u64()) {
+                // A train line's `step` is the 0-based step it came from.
+                (Some("train"), Some(s)) => (s as usize) < step,
+                (Some("eval"), Some(s)) => (s as usize) <= step,
+                _ => false,
+            }
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    write_atomic(path, kept.as_bytes())
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// The evaluation policy of a DTR trainer: the online actor, dropout off, and the target
+/// critics (§11).
+pub fn trainer_policy(t: &DtrTrainer) -> DtrPolicy {
+    let device = t.device().clone().inner();
+    DtrPolicy::new(
+        t.actor.valid(),
+        t.critic_target.clone(),
+        InferenceSettings::of(&t.config, &t.data),
+        t.data.obs_dim,
+        t.data.act_dim,
+        device,
+    )
+}
+
+fn to_json<T: Serialize>(v: &T) -> serde_json::Value {
+    serde_json::to_value(v).expect("serializes")
+}
+
+impl Learner for DtrTrainer {
+    fn config_json(&self) -> serde_json::Value {
+        to_json(&self.config)
+    }
+    fn total_steps(&self) -> usize {
+        self.config.steps
+    }
+    fn steps_done(&self) -> usize {
+        self.step
+    }
+    fn step(&mut self) -> serde_json::Value {
+        to_json(&self.train_step())
+    }
+    fn policy(&self) -> Box<dyn Policy> {
+        Box::new(trainer_policy(self))
+    }
+    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<(), String> {
+        DtrTrainer::save_checkpoint(self, dir, extra)
+    }
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value, String> {
+        DtrTrainer::load_checkpoint(self, dir).map(|s| s.extra)
+    }
+    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String> {
+        save_module(&self.actor, &dir.join("actor.safetensors"))?;
+        if let Some(c) = &self.critic_target {
+            save_module(c, &dir.join("critic.safetensors"))?;
+        }
+        let c = &self.config;
+        let spec = PolicySpec::DecisionTransformer {
+            architecture: c.dt_config(self.data.obs_dim, self.data.act_dim),
+            critic: c.critic.then_some(CriticShape {
+                hidden: c.critic_hidden,
+                depth: c.critic_depth,
+                activation: c.critic_activation,
+            }),
+            inference: InferenceSettings::of(c, &self.data),
+        };
+        Ok((spec, BundleWeights::new(c.critic)))
+    }
+}
+
+impl Learner for Td3Bc {
+    fn config_json(&self) -> serde_json::Value {
+        to_json(&self.config)
+    }
+    fn total_steps(&self) -> usize {
+        self.config.steps
+    }
+    fn steps_done(&self) -> usize {
+        self.step
+    }
+    fn step(&mut self) -> serde_json::Value {
+        to_json(&self.train_step())
+    }
+    fn policy(&self) -> Box<dyn Policy> {
+        Box::new(Td3Bc::policy(self))
+    }
+    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<(), String> {
+        Td3Bc::save_checkpoint(self, dir, extra)
+    }
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value, String> {
+        Td3Bc::load_checkpoint(self, dir)
+    }
+    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String> {
+        save_module(&self.actor, &dir.join("actor.safetensors"))?;
+        save_module(&self.critic, &dir.join("critic.safetensors"))?;
+        let c = &self.config;
+        let (o, a) = (self.data.obs_dim, self.data.act_dim);
+        let spec = PolicySpec::Mlp {
+            actor: MlpConfig {
+                input: o,
+                output: a,
+                hidden: c.hidden,
+                depth: c.depth,
+                activation: Activation::Relu,
+                tanh_out: true,
+            },
+            critic: Some(CriticShape { hidden: c.hidden, depth: c.depth, activation: Activation::Relu }),
+            state_norm: self.data.norm.clone(),
+            action_scale: self.data.action_scale.clone(),
+        };
+        Ok((spec, BundleWeights::new(true)))
+    }
+}
+
+impl Learner for Iql {
+    fn config_json(&self) -> serde_json::Value {
+        to_json(&self.config)
+    }
+    fn total_steps(&self) -> usize {
+        self.config.steps
+    }
+    fn steps_done(&self) -> usize {
+        self.step
+    }
+    fn step(&mut self) -> serde_json::Value {
+        to_json(&self.train_step())
+    }
+    fn policy(&self) -> Box<dyn Policy> {
+        Box::new(Iql::policy(self))
+    }
+    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<(), String> {
+        Iql::save_checkpoint(self, dir, extra)
+    }
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value, String> {
+        Iql::load_checkpoint(self, dir)
+    }
+    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String> {
+        save_module(&self.actor.mean, &dir.join("actor.safetensors"))?;
+        save_module(&self.critic_target, &dir.join("critic.safetensors"))?;
+        let c = &self.config;
+        let (o, a) = (self.data.obs_dim, self.data.act_dim);
+        let spec = PolicySpec::Mlp {
+            actor: MlpConfig {
+                input: o,
+                output: a,
+                hidden: c.hidden,
+                depth: c.depth,
+                activation: Activation::Relu,
+                tanh_out: true,
+            },
+            critic: Some(CriticShape { hidden: c.hidden, depth: c.depth, activation: Activation::Relu }),
+            state_norm: self.data.norm.clone(),
+            action_scale: self.data.action_scale.clone(),
+        };
+        Ok((spec, BundleWeights::new(true)))
+    }
+}
+
+/// What a bundle's network is and how to run it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum PolicySpec {
+    /// DTR / Pb-DT: the Decision Transformer, optionally its critics for candidate scoring.
+    DecisionTransformer {
+        /// The network's shape.
+        architecture: DtConfig,
+        /// The critics' shape, when candidates are scored.
+        critic: Option<CriticShape>,
+        /// Everything inference needs besides the weights.
+        inference: InferenceSettings,
+    },
+    /// TD3+BC / IQL: a deterministic MLP actor on normalized states.
+    Mlp {
+        /// The actor's shape.
+        actor: MlpConfig,
+        /// The critics' shape (Q is reported per action).
+        critic: Option<CriticShape>,
+        /// State normalization.
+        state_norm: StateNorm,
+        /// Map back to the environment's action box.
+        action_scale: Option<ActionScale>,
+    },
+}
+
+/// A bundle's `policy.json`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct BundleFile {
+    /// Always `preflab-policy`.
+    pub format: String,
+    /// Format version.
+    pub version: u32,
+    /// Algorithm that trained it.
+    pub algo: String,
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// Steps trained.
+    pub steps: usize,
+    /// Provenance.
+    pub lineage: Lineage,
+    /// The network.
+    pub policy: PolicySpec,
+    /// The weight files.
+    pub weights: BundleWeights,
+}
+
+/// Shape of the critics in a bundle.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct CriticShape {
+    /// Hidden width.
+    pub hidden: usize,
+    /// Hidden layers.
+    pub depth: usize,
+    /// Nonlinearity.
+    pub activation: Activation,
+}
+
+/// The weight files of a bundle.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct BundleWeights {
+    /// The actor's safetensors file.
+    pub actor: String,
+    /// The critics' safetensors file (target critics for DTR and IQL).
+    pub critic: Option<String>,
+    /// The tensor layout, for readers outside preflab.
+    pub layout: String,
+}
+
+impl BundleWeights {
+    fn new(critic: bool) -> BundleWeights {
+        BundleWeights {
+            actor: "actor.safetensors".into(),
+            critic: critic.then(|| "critic.safetensors".into()),
+            layout: "burn module paths; Linear weights are [in, out] (y = x @ W + b); LayerNorm gamma/beta; \
+                     attention c_attn columns are q | k | v, each split into heads of embed_dim / n_head"
+                .into(),
+        }
+    }
+}
+
+/// Writes the policy bundle of `learner` into `dir` (replaced whole).
+pub fn write_bundle(
+    learner: &dyn Learner,
+    opts: &RunOptions,
+    dir: &Path,
+    steps: usize,
+) -> Result<(), String> {
+    let tmp = dir.with_extension("partial");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    let (policy, weights) = learner.write_weights(&tmp)?;
+    let (obs_dim, act_dim) = match &policy {
+        PolicySpec::DecisionTransformer { architecture, .. } => (architecture.obs_dim, architecture.act_dim),
+        PolicySpec::Mlp { actor, .. } => (actor.input, actor.output),
+    };
+    let file = BundleFile {
+        format: "preflab-policy".into(),
+        version: 1,
+        algo: opts.algo.clone(),
+        obs_dim,
+        act_dim,
+        steps,
+        lineage: opts.lineage.clone(),
+        policy,
+        weights,
+    };
+    std::fs::write(tmp.join("policy.json"), serde_json::to_vec_pretty(&file).expect("serializes"))
+        .map_err(|e| format!("{}: {e}", tmp.display()))?;
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| format!("{}: {e}", dir.display()))
+}
+
+/// Loads a bundle folder, or a run folder's `policy/` (or `best-policy/` with `best`).
+pub fn load_policy(
+    path: &Path,
+    best: bool,
+    device: Backend,
+) -> Result<(Box<dyn Policy>, BundleFile), String> {
+    let dir = if path.join("policy.json").exists() {
+        path.to_path_buf()
+    } else if path.join("run.json").exists() {
+        path.join(if best { "best-policy" } else { "policy" })
+    } else {
+        return Err(format!(
+            "{}: neither a policy bundle (policy.json) nor a run folder (run.json)",
+            path.display()
+        ));
+    };
+    let pj = dir.join("policy.json");
+    let text = std::fs::read_to_string(&pj).map_err(|e| format!("{}: {e}", pj.display()))?;
+    let file: BundleFile = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", pj.display()))?;
+    if file.format != "preflab-policy" {
+        return Err(format!("{}: format {:?} is not preflab-policy", pj.display(), file.format));
+    }
+    let dev = device.device()?;
+    let (o, a) = (file.obs_dim, file.act_dim);
+    let critic = |shape: &Option<CriticShape>| -> Result<Option<TwinQ>, String> {
+        match (shape, &file.weights.critic) {
+            (Some(s), Some(name)) => Ok(Some(load_module(
+                TwinQ::new(o, a, s.hidden, s.depth, s.activation, &dev),
+                &dir.join(name),
+            )?)),
+            _ => Ok(None),
+        }
+    };
+    let policy: Box<dyn Policy> = match &file.policy {
+        PolicySpec::DecisionTransformer { architecture, critic: shape, inference } => {
+            architecture.validate().map_err(|e| format!("{}: {e}", pj.display()))?;
+            if architecture.obs_dim != o
+                || architecture.act_dim != a
+                || inference.state_mean.len() != o
+                || inference.state_std.len() != o
+                || inference.context_len == 0
+                || inference.rtg_multipliers.is_empty()
+            {
+                return Err(format!("{}: inference settings do not fit the architecture", pj.display()));
+            }
+            let actor = load_module(architecture.init(&dev), &dir.join(&file.weights.actor))?;
+            Box::new(DtrPolicy::new(actor, critic(shape)?, inference.clone(), o, a, dev.clone()))
+        }
+        PolicySpec::Mlp { actor, critic: shape, state_norm, action_scale } => {
+            if actor.input != o || actor.output != a || state_norm.mean.len() != o {
+                return Err(format!("{}: the actor does not fit the declared dimensions", pj.display()));
+            }
+            let net = load_module(actor.init(&dev), &dir.join(&file.weights.actor))?;
+            Box::new(MlpPolicy {
+                actor: net,
+                critic: critic(shape)?,
+                norm: state_norm.clone(),
+                action_scale: action_scale.clone(),
+                device: dev.clone(),
+            })
+        }
+    };
+    Ok((policy, file))
+}
