@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Runs a preflab policy bundle outside preflab, with NumPy and the `safetensors` package
 only, and replays an evaluation episode written by `preflab eval --mcap`: for every logged
-step it rebuilds the policy's context from the logged observations, computes the action the
-bundle's networks choose, and compares it with the action preflab took.
+step it rebuilds the policy's context from the logged observations and actions, computes the
+action the bundle's networks choose, and compares it with the action preflab took.
 
 Supports the bundles `preflab train` writes: `decision-transformer` (DTR / Pb-DT, argmax
 candidate selection, so that the choice is deterministic) and `mlp` (TD3+BC / IQL).
@@ -84,6 +84,13 @@ def min_q(w, shape, sa):
     return np.minimum(q1, q2)[:, 0]
 
 
+def to_unit(scale, a):
+    if scale is None:
+        return a
+    lo, hi = np.array(scale["low"], np.float32), np.array(scale["high"], np.float32)
+    return 2 * (a - lo) / (hi - lo) - 1
+
+
 def from_unit(scale, u):
     if scale is None:
         return u
@@ -138,6 +145,11 @@ class DtPolicy:
             hist.append(np.float32(hist[-1] - np.float32(self.r0[i] / inf["rtg_decrement_steps"])))
         return from_unit(inf["action_scale"], unit)
 
+    def taken(self, action):
+        """Teacher forcing: the context holds the action preflab took, so each step checks
+        one decision instead of compounding float differences along the episode."""
+        self.actions[-1] = to_unit(self.inf["action_scale"], np.array(action, np.float32)).astype(np.float32)
+
 
 class MlpPolicy:
     def __init__(self, bundle, spec):
@@ -150,6 +162,9 @@ class MlpPolicy:
         a = self.spec["actor"]
         u = mlp_forward(self.w, "", s[None], a["depth"], a["activation"], a["tanh_out"])[0]
         return from_unit(self.spec["action_scale"], u)
+
+    def taken(self, action):
+        pass
 
 
 def main():
@@ -169,6 +184,7 @@ def main():
             theirs = np.array(step["action"], np.float64)
             # preflab clips to the action box before stepping.
             worst = max(worst, float(np.abs(ours - theirs).max()))
+            policy.taken(step["action"])
             steps += 1
     print(json.dumps({"steps": steps, "max_abs_diff": worst, "algo": bundle["algo"]}))
 

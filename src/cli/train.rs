@@ -82,7 +82,7 @@ pub struct TrainArgs {
     /// The reward model behind the reward, recorded in the lineage.
     #[arg(long)]
     reward_model: Option<String>,
-    /// Evaluate every this many steps (default: steps / 10).
+    /// Evaluate every this many steps (default: steps / 10; 0: never).
     #[arg(long)]
     eval_every: Option<usize>,
     /// Episodes per evaluation.
@@ -222,6 +222,9 @@ fn resolve_config(args: &TrainArgs, env: Option<&str>) -> anyhow::Result<DtrConf
 
 /// `preflab train`
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
+    if args.preset.is_some() && matches!(args.algo, Algo::Td3bc | Algo::Iql) {
+        bail!("--preset applies to dtr and dt; td3bc and iql take --config/--set");
+    }
     let ds = data::load(&args.dataset).with_context(|| format!("loading {}", args.dataset.display()))?;
     let env = env_for(&ds, args.env.clone())?;
     let scale = match &env {
@@ -280,9 +283,6 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             )
         }
     };
-    if args.preset.is_some() && matches!(args.algo, Algo::Td3bc | Algo::Iql) {
-        bail!("--preset applies to dtr and dt; td3bc and iql take --config/--set");
-    }
     let total = learner.total_steps();
     let lineage = Lineage {
         dataset: args.dataset.display().to_string(),
@@ -290,11 +290,11 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         labels_sha256: args.labels.as_deref().map(sha256_file).transpose()?,
         reward_model,
     };
-    let eval_every = args.eval_every.unwrap_or((total / 10).max(1));
+    let eval_every = args.eval_every.filter(|e| *e > 0).unwrap_or((total / 10).max(1));
     let opts = RunOptions {
         out: args.out.clone(),
         score: env.as_deref().and_then(score::reference),
-        env,
+        env: if args.eval_every == Some(0) { None } else { env },
         eval_every,
         eval_episodes: args.eval_episodes,
         eval_seed: args.eval_seed,
