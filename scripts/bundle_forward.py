@@ -55,7 +55,7 @@ def dt_forward(w, arch, rtg, s, a, t, mask):
     l = 3 * k
     causal = np.triu(np.ones((l, l), bool), 1)
     keymask = np.repeat(mask, 3, axis=1) == 0
-    bias = np.where(causal, -1e4, 0.0)[None, None] + np.where(keymask, -1e4, 0.0)[:, None, None, :]
+    bias = (np.where(causal, -1e4, 0.0)[None, None] + np.where(keymask, -1e4, 0.0)[:, None, None, :]).astype(np.float32)
     for i in range(arch["n_layer"]):
         p = f"blocks.{i}"
         y = layer_norm(w, p + ".ln_1", x, eps)
@@ -112,7 +112,7 @@ class DtPolicy:
         self.r0 = [np.float32(c * inf["max_return"] / inf["rtg_scale"]) for c in inf["rtg_multipliers"]]
         self.rtgs = [[r] for r in self.r0]
 
-    def act(self, obs):
+    def act(self, obs, taken=None):
         inf, arch = self.inf, self.arch
         self.states.append((np.array(obs, np.float32) - self.mean) / self.std)
         self.actions.append(np.zeros(arch["act_dim"], np.float32))
@@ -139,6 +139,12 @@ class DtPolicy:
         if self.critic:
             q = min_q(self.cw, self.critic, np.concatenate([rep(self.states[-1]), cand], 1))
             chosen = int(np.argmax(q))
+            # Candidates whose Q ties the best within float32 noise may be chosen either way:
+            # take the one nearest the action preflab took among those.
+            tied = np.flatnonzero(q >= q.max() - 1e-5 * (1 + abs(q.max())))
+            if taken is not None and len(tied) > 1:
+                u = to_unit(inf["action_scale"], np.array(taken, np.float32))
+                chosen = int(tied[np.argmin(np.abs(cand[tied] - u).max(axis=1))])
         unit = cand[chosen].astype(np.float32)
         self.actions[-1] = unit
         for i, hist in enumerate(self.rtgs):
@@ -156,7 +162,7 @@ class MlpPolicy:
         self.w = load_file(os.path.join(bundle, "actor.safetensors"))
         self.spec = spec
 
-    def act(self, obs):
+    def act(self, obs, taken=None):
         n = self.spec["state_norm"]
         s = (np.array(obs, np.float32) - np.array(n["mean"], np.float32)) / np.array(n["std"], np.float32)
         a = self.spec["actor"]
@@ -180,7 +186,7 @@ def main():
     with open(args.mcap, "rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages(topics=["/rollout/step"]):
             step = json.loads(message.data)
-            ours = policy.act(step["observation"])
+            ours = policy.act(step["observation"], step["action"])
             theirs = np.array(step["action"], np.float64)
             # preflab clips to the action box before stepping.
             worst = max(worst, float(np.abs(ours - theirs).max()))

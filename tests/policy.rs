@@ -31,13 +31,40 @@ fn tmp(name: &str) -> PathBuf {
 fn dataset(dir: &Path) -> String {
     let p = dir.join("ds.hdf5");
     let s = p.to_str().unwrap().to_string();
-    ok(&["dataset", "generate", "--env", "point-maze-umaze-dense", "--policy", "medium-replay", "--steps", "5000", "--seed", "0", "--out", &s]);
+    ok(&[
+        "dataset",
+        "generate",
+        "--env",
+        "point-maze-umaze-dense",
+        "--policy",
+        "medium-replay",
+        "--steps",
+        "5000",
+        "--seed",
+        "0",
+        "--out",
+        &s,
+    ]);
     s
 }
 
 const TINY: [&str; 16] = [
-    "--set", "embed_dim=16", "--set", "n_layer=1", "--set", "n_head=2", "--set", "n_inner=32",
-    "--set", "context_len=4", "--set", "batch_size=8", "--set", "critic_hidden=16", "--set", "critic_depth=2",
+    "--set",
+    "embed_dim=16",
+    "--set",
+    "n_layer=1",
+    "--set",
+    "n_head=2",
+    "--set",
+    "n_inner=32",
+    "--set",
+    "context_len=4",
+    "--set",
+    "batch_size=8",
+    "--set",
+    "critic_hidden=16",
+    "--set",
+    "critic_depth=2",
 ];
 
 fn train_lines(run: &Path) -> Vec<Value> {
@@ -55,10 +82,11 @@ fn a_killed_run_resumes_on_the_same_loss_curve() {
     let ds = dataset(&dir);
     let steps = "1500";
     let args = |out: &Path| -> Vec<String> {
-        let mut a: Vec<String> = ["train", "--algo", "dtr", "--dataset", &ds, "--steps", steps, "--seed", "3"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let mut a: Vec<String> =
+            ["train", "--algo", "dtr", "--dataset", &ds, "--steps", steps, "--seed", "3"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
         a.extend(["--out".into(), out.display().to_string(), "--eval-every".into(), "0".into()]);
         a.extend(["--checkpoint-every".into(), "100".into(), "--log-every".into(), "1".into()]);
         a.extend(TINY.iter().map(|s| s.to_string()));
@@ -88,7 +116,11 @@ fn a_killed_run_resumes_on_the_same_loss_curve() {
         std::thread::sleep(Duration::from_millis(5));
     };
     assert!(killed_at < 1500);
-    let summary: Value = serde_json::from_str(&ok(&[a.iter().map(String::as_str).collect::<Vec<_>>(), vec!["--json"]].concat())).unwrap();
+    let summary: Value =
+        serde_json::from_str(&ok(
+            &[a.iter().map(String::as_str).collect::<Vec<_>>(), vec!["--json"]].concat()
+        ))
+        .unwrap();
     let resumed = summary["resumed_from"].as_u64().expect("the second invocation resumed");
     assert!(resumed >= killed_at && resumed < 1500, "resumed from {resumed}, killed at {killed_at}");
     let (w, c) = (train_lines(&whole), train_lines(&cut));
@@ -121,7 +153,21 @@ fn mcap_rollouts_and_bundles_read_in_python() {
     for algo in ["dtr", "td3bc"] {
         let run = dir.join(format!("run-{algo}"));
         let run_s = run.to_str().unwrap();
-        let mut a = vec!["train", "--algo", algo, "--dataset", &ds, "--steps", "60", "--out", run_s, "--eval-every", "30", "--eval-episodes", "1"];
+        let mut a = vec![
+            "train",
+            "--algo",
+            algo,
+            "--dataset",
+            &ds,
+            "--steps",
+            "60",
+            "--out",
+            run_s,
+            "--eval-every",
+            "30",
+            "--eval-episodes",
+            "1",
+        ];
         if algo == "dtr" {
             a.extend(TINY);
             // The paper's argmax, so that the NumPy replay can make the same choice.
@@ -132,8 +178,18 @@ fn mcap_rollouts_and_bundles_read_in_python() {
         ok(&a);
         let mcap = dir.join(format!("mcap-{algo}"));
         let out: Value = serde_json::from_str(&ok(&[
-            "eval", "--policy", run_s, "--env", "point-maze-umaze-dense", "--episodes", "2", "--seed", "5", "--mcap",
-            mcap.to_str().unwrap(), "--json",
+            "eval",
+            "--policy",
+            run_s,
+            "--env",
+            "point-maze-umaze-dense",
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+            "--mcap",
+            mcap.to_str().unwrap(),
+            "--json",
         ]))
         .unwrap();
         for k in ["return_mean", "return_std", "normalized_score_mean", "normalized_score_std"] {
@@ -141,7 +197,8 @@ fn mcap_rollouts_and_bundles_read_in_python() {
         }
         assert_eq!(out["returns"].as_array().unwrap().len(), 2);
         assert_eq!(out["seeds"], serde_json::json!([5, 6]));
-        let index: Value = serde_json::from_str(&std::fs::read_to_string(mcap.join("index.json")).unwrap()).unwrap();
+        let index: Value =
+            serde_json::from_str(&std::fs::read_to_string(mcap.join("index.json")).unwrap()).unwrap();
         for ep in index["episodes"].as_array().unwrap() {
             let file = mcap.join(ep["file"].as_str().unwrap());
             let steps = ep["steps"].as_u64().unwrap();
@@ -165,7 +222,10 @@ print(json.dumps(dict(schemas=schemas, channels=channels, counts=counts, meta=me
             let out = Command::new(common::python()).args(["-c", &code]).output().unwrap();
             assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
             let got: Value = serde_json::from_slice(&out.stdout).unwrap();
-            assert_eq!(got["schemas"], serde_json::json!(["preflab.Frame:jsonschema", "preflab.RolloutStep:jsonschema"]));
+            assert_eq!(
+                got["schemas"],
+                serde_json::json!(["preflab.Frame:jsonschema", "preflab.RolloutStep:jsonschema"])
+            );
             assert_eq!(got["channels"], serde_json::json!(["/rollout/frame:json", "/rollout/step:json"]));
             assert_eq!(got["counts"]["/rollout/step"].as_u64().unwrap(), steps);
             assert_eq!(got["counts"]["/rollout/frame"].as_u64().unwrap(), steps + 1);
@@ -173,14 +233,29 @@ print(json.dumps(dict(schemas=schemas, channels=channels, counts=counts, meta=me
             assert_eq!(got["meta"][0]["seed"], ep["seed"].to_string());
             assert_eq!(got["meta"][0]["episode"], ep["episode"].to_string());
             assert!((got["ret"].as_f64().unwrap() - ep["return"].as_f64().unwrap()).abs() < 1e-6);
-            assert_eq!(got["keys"], serde_json::json!(["action", "observation", "q", "reward", "rtg", "t", "terminated", "truncated"]));
+            assert_eq!(
+                got["keys"],
+                serde_json::json!([
+                    "action",
+                    "observation",
+                    "q",
+                    "reward",
+                    "rtg",
+                    "t",
+                    "terminated",
+                    "truncated"
+                ])
+            );
         }
         // The bundle, outside preflab: safetensors + NumPy reproduce the logged actions.
         let first = mcap.join("episode-0000.mcap");
-        let line = common::run_script("bundle_forward.py", &["--bundle", &format!("{run_s}/policy"), "--mcap", first.to_str().unwrap()]);
+        let line = common::run_script(
+            "bundle_forward.py",
+            &["--bundle", &format!("{run_s}/policy"), "--mcap", first.to_str().unwrap()],
+        );
         let r: Value = serde_json::from_str(line.trim()).unwrap();
         assert!(r["steps"].as_u64().unwrap() > 10, "{r}");
-        assert!(r["max_abs_diff"].as_f64().unwrap() < 1e-4, "{algo}: NumPy and preflab disagree: {r}");
+        assert!(r["max_abs_diff"].as_f64().unwrap() < 1e-5, "{algo}: NumPy and preflab disagree: {r}");
     }
     std::fs::remove_dir_all(dir).ok();
 }
