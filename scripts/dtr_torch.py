@@ -18,6 +18,8 @@ choice of Q head (u > 0.5 in the code) is taken from preflab's documented hash
 `q_head_first(seed, step)` so that both sides make the same draw.
 
 Usage: python scripts/dtr_torch.py --out tests/fixtures/dtr_parity
+       python scripts/dtr_torch.py --bench --embed 256 --layers 4 --k 20 --batch 256 --steps 5
+       (times the same step with dropout 0.1 on 2 threads; `preflab bench dtr` runs it)
 """
 
 import argparse
@@ -60,9 +62,10 @@ class Conv1D(nn.Module):
 
 
 class Block(nn.Module):
-    def __init__(self, d, h, inner, eps):
+    def __init__(self, d, h, inner, eps, p=0.0):
         super().__init__()
         self.h = h
+        self.attn_drop, self.resid_drop, self.mlp_drop = nn.Dropout(p), nn.Dropout(p), nn.Dropout(p)
         self.ln_1 = nn.LayerNorm(d, eps=eps)
         self.c_attn = Conv1D(d, 3 * d)
         self.attn_proj = Conv1D(d, d)
@@ -81,23 +84,24 @@ class Block(nn.Module):
         # HF GPT-2: replace future scores by masked_bias = -1e4, then add the padding mask.
         w = torch.where(causal, w, torch.tensor(-1e4))
         w = w + attention_mask
-        w = F.softmax(w, dim=-1)
+        w = self.attn_drop(F.softmax(w, dim=-1))
         a = (w @ v).permute(0, 2, 1, 3).reshape(b, l, d)
-        x = x + self.attn_proj(a)
-        x = x + self.mlp_proj(F.relu(self.c_fc(self.ln_2(x))))
+        x = x + self.resid_drop(self.attn_proj(a))
+        x = x + self.mlp_drop(self.mlp_proj(F.relu(self.c_fc(self.ln_2(x)))))
         return x
 
 
 class DecisionTransformer(nn.Module):
-    def __init__(self, obs, act, d, layers, heads, inner, max_ep_len, eps=1e-5):
+    def __init__(self, obs, act, d, layers, heads, inner, max_ep_len, eps=1e-5, p=0.0):
         super().__init__()
         self.d = d
+        self.embd_drop = nn.Dropout(p)
         self.embed_timestep = nn.Embedding(max_ep_len, d)
         self.embed_return = nn.Linear(1, d)
         self.embed_state = nn.Linear(obs, d)
         self.embed_action = nn.Linear(act, d)
         self.embed_ln = nn.LayerNorm(d, eps=eps)
-        self.blocks = nn.ModuleList([Block(d, heads, inner, eps) for _ in range(layers)])
+        self.blocks = nn.ModuleList([Block(d, heads, inner, eps, p) for _ in range(layers)])
         self.ln_f = nn.LayerNorm(d, eps=eps)
         self.predict_action = nn.Linear(d, act)
 
@@ -108,7 +112,7 @@ class DecisionTransformer(nn.Module):
         a = self.embed_action(actions) + t
         r = self.embed_return(rtg) + t
         x = torch.stack((r, s, a), dim=1).permute(0, 2, 1, 3).reshape(b, 3 * k, self.d)
-        x = self.embed_ln(x)
+        x = self.embd_drop(self.embed_ln(x))
         m = torch.stack((mask, mask, mask), dim=1).permute(0, 2, 1).reshape(b, 3 * k)
         attention_mask = (1.0 - m[:, None, None, :]) * -10000.0
         for blk in self.blocks:
@@ -248,10 +252,100 @@ def cosine(base, lr_min, step, steps, stages):
     return lr_min + (base - lr_min) * (1 + math.cos(math.pi * k / stages)) / 2
 
 
+def bench(args):
+    """Times the authors' full training step (dropout on, EMA actor in train mode) on a random
+    batch; prints {"median_s", "steps", "peak_rss_mb", "threads"} as JSON."""
+    import resource
+    import time
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    O, A, MAXT = 17, 6, 1000
+    D, L, H, K, B = args.embed, args.layers, args.heads, args.k, args.batch
+    actor = DecisionTransformer(O, A, D, L, H, 4 * D, MAXT, p=0.1)
+    ema = DecisionTransformer(O, A, D, L, H, 4 * D, MAXT, p=0.1)
+    ema.load_state_dict(actor.state_dict())
+    critic, critic_t = Critic(O + A, D, 3), Critic(O + A, D, 3)
+    critic_t.load_state_dict(critic.state_dict())
+    for m in [ema, critic_t]:
+        for p in m.parameters():
+            p.requires_grad_(False)
+    a_opt = torch.optim.Adam(actor.parameters(), lr=3e-4, weight_decay=1e-4)
+    c_opt = torch.optim.Adam(critic.parameters(), lr=3e-4)
+    g = torch.Generator().manual_seed(0)
+    x = dict(
+        s=torch.randn(B, K, O, generator=g), a=torch.rand(B, K, A, generator=g) * 2 - 1, r=torch.randn(B, K, generator=g),
+        d=torch.zeros(B, K), rtg=torch.randn(B, K + 1, 1, generator=g), t=torch.randint(0, MAXT, (B, K), generator=g),
+        mask=torch.ones(B, K),
+    )
+    times = []
+    for i in range(args.steps + 1):
+        t0 = time.perf_counter()
+        one_step(actor, ema, critic, critic_t, a_opt, c_opt, x, 2000 + i, 50000, 0.99, 3.0, 9.0, 0.005, 0.995)
+        times.append(time.perf_counter() - t0)
+    times = sorted(times[1:])
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(dict(median_s=times[len(times) // 2], steps=args.steps, peak_rss_mb=rss, threads=args.threads, torch=torch.__version__)))
+
+
+def one_step(actor, ema, critic, critic_t, a_opt, c_opt, x, step, max_steps, gamma, eta_max, grad_norm, tau, ema_decay):
+    """The authors' train_step (dtr-spec §10), for timing."""
+    T = x["s"].shape[1]
+    sa = torch.cat([x["s"], x["a"]], -1)
+    q1, q2 = critic.q1(sa)[..., 0], critic.q2(sa)[..., 0]
+    with torch.no_grad():
+        a_boot = ema(x["s"], x["a"], x["rtg"][:, :T], x["t"], x["mask"])[:, T - 1]
+        s_last = x["s"][:, T - 1]
+        sl = torch.cat([s_last, a_boot], -1)
+        qn = torch.min(critic_t.q1(sl), critic_t.q2(sl))[:, 0]
+        nd = 1 - x["d"][:, T - 1]
+        r = x["r"].clone()
+        r[:, T - 1] = 0
+        disc = gamma ** torch.arange(T, dtype=torch.float32)
+        # y_i = sum_{j=i}^{T-2} g^{j-i} r_j + nd g^{T-1-i} Q'
+        y = torch.stack([(r[:, i:] * disc[: T - i]).sum(1) + nd * gamma ** (T - 1 - i) * qn for i in range(T)], 1)
+    cm = x["mask"][:, : T - 1] > 0
+    critic_loss = F.mse_loss(q1[:, : T - 1][cm], y[:, : T - 1][cm]) + F.mse_loss(q2[:, : T - 1][cm], y[:, : T - 1][cm])
+    c_opt.zero_grad()
+    critic_loss.backward()
+    torch.nn.utils.clip_grad_norm_(critic.parameters(), grad_norm)
+    c_opt.step()
+    pred = actor(x["s"], x["a"], x["rtg"][:, :T], x["t"], x["mask"])
+    m = x["mask"] > 0
+    bc = F.mse_loss(pred[m], x["a"][m])
+    sp = torch.cat([x["s"], pred], -1)
+    q1p, q2p = critic.q1(sp)[..., 0][m], critic.q2(sp)[..., 0][m]
+    q_loss = -q1p.mean() / q2p.abs().mean().detach()
+    loss = bc + eta_max * step / max_steps * q_loss
+    a_opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(actor.parameters(), grad_norm)
+    a_opt.step()
+    with torch.no_grad():
+        if step % 5 == 0:
+            for pe, pa in zip(ema.parameters(), actor.parameters()):
+                pe.mul_(ema_decay).add_(pa, alpha=1 - ema_decay)
+        for pt, pc in zip(critic_t.parameters(), critic.parameters()):
+            pt.mul_(1 - tau).add_(pc, alpha=tau)
+    return loss.item()
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out")
+    ap.add_argument("--bench", action="store_true", help="time the training step instead of writing fixtures")
+    ap.add_argument("--embed", type=int, default=256)
+    ap.add_argument("--layers", type=int, default=4)
+    ap.add_argument("--heads", type=int, default=4)
+    ap.add_argument("--k", type=int, default=20)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    if args.bench:
+        return bench(args)
+    if not args.out:
+        ap.error("--out is required to write fixtures")
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     O, A, D, LAYERS, HEADS, INNER, MAXT, K, B = 3, 2, 32, 2, 2, 64, 50, 5, 4

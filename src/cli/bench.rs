@@ -48,6 +48,9 @@ pub enum BenchCommand {
         #[command(flatten)]
         common: Common,
     },
+    /// One DTR training step (small and paper size) and inference latency, vs the same step in
+    /// PyTorch (`scripts/dtr_torch.py --bench`, needs torch).
+    Dtr(super::bench_dtr::Args),
     /// Held-out accuracy vs number of oracle labels, and incremental vs from-scratch retraining.
     Labels(super::bench_labels::Args),
     /// One reward-ensemble training epoch and relabeling N rows, per CPU backend, vs the
@@ -98,6 +101,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
         BenchCommand::Labels(a) => super::bench_labels::run(a),
+        BenchCommand::Dtr(a) => super::bench_dtr::run(a),
         BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {
             super::bench_reward::run(&super::bench_reward::Args {
                 pairs,

@@ -2,6 +2,7 @@
 //! stdout (`--json`), progress bars and logs to stderr; errors exit non-zero with one message.
 
 mod bench;
+mod bench_dtr;
 mod bench_labels;
 mod bench_reward;
 mod dataset;

@@ -5,7 +5,7 @@
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{mish, relu, tanh};
+use burn::tensor::activation::{relu, tanh};
 use serde::{Deserialize, Serialize};
 
 /// A hidden-layer nonlinearity.
@@ -17,6 +17,17 @@ pub enum Activation {
     Mish,
     /// max(x, 0): TD3+BC's and IQL's networks.
     Relu,
+}
+
+/// Mish, x · tanh(softplus(x)), through one exponential: with n = eˣ,
+/// tanh(ln(1 + n)) = (n² + 2n) / (n² + 2n + 2). burn's `mish` calls libm's expm1, log1p and
+/// tanh element by element, which took a fifth of a small DTR step (perf); this form costs one
+/// exp and a few vector ops, forward and backward. x is capped at 20 inside the exponential,
+/// where the ratio is 1 in f32 anyway.
+pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    let n = x.clone().clamp_max(20.0).exp();
+    let p = n.clone() * n.add_scalar(2.0);
+    x * p.clone() / p.add_scalar(2.0)
 }
 
 /// A plain MLP: `depth` hidden layers of `hidden` units, a linear output, optional tanh.
@@ -109,5 +120,23 @@ impl TwinQ {
     pub fn min(&self, sa: Tensor<2>) -> Tensor<2> {
         let (a, b) = self.forward(sa);
         a.min_pair(b)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::TensorData;
+
+    #[test]
+    fn mish_matches_the_definition() {
+        let xs: Vec<f32> = (-400..=400).map(|i| i as f32 * 0.1).collect();
+        let n = xs.len();
+        let t = Tensor::<1>::from_data(TensorData::new(xs.clone(), [n]), &Device::flex());
+        let got = mish(t).into_data().try_to_vec::<f32>().unwrap();
+        for (x, g) in xs.iter().zip(got) {
+            let want = f64::from(*x) * f64::from(*x).exp().ln_1p().tanh();
+            assert!((f64::from(g) - want).abs() < 1e-5 * (1.0 + want.abs()), "mish({x}) = {g}, want {want}");
+        }
     }
 }
