@@ -51,6 +51,9 @@ pub enum BenchCommand {
     /// One DTR training step (small and paper size) and inference latency, vs the same step in
     /// PyTorch (`scripts/dtr_torch.py --bench`, needs torch).
     Dtr(super::bench_dtr::Args),
+    /// The paper's Table 1 on built-in datasets: Pb-IQL, Pb-TD3BC, Pb-DT, DTR and ablations
+    /// over seeds, from oracle-teacher labels (resumable; `--quick` for a smoke test).
+    Paper(super::bench_paper::Args),
     /// Held-out accuracy vs number of oracle labels, and incremental vs from-scratch retraining.
     Labels(super::bench_labels::Args),
     /// One reward-ensemble training epoch and relabeling N rows, per CPU backend, vs the
@@ -102,6 +105,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
         BenchCommand::Labels(a) => super::bench_labels::run(a),
         BenchCommand::Dtr(a) => super::bench_dtr::run(a),
+        BenchCommand::Paper(a) => super::bench_paper::run(a),
         BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {
             super::bench_reward::run(&super::bench_reward::Args {
                 pairs,

@@ -84,8 +84,16 @@ fn peak_flops() -> (f64, String) {
         8.0
     };
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
-    let name = info.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).unwrap_or("").trim();
-    (cores * mhz * 1e6 * per_cycle, format!("{name}, {cores} cores at {mhz} MHz, {per_cycle} FLOP/cycle/core"))
+    let name = info
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split(':').nth(1))
+        .unwrap_or("")
+        .trim();
+    (
+        cores * mhz * 1e6 * per_cycle,
+        format!("{name}, {cores} cores at {mhz} MHz, {per_cycle} FLOP/cycle/core"),
+    )
 }
 
 /// Peak resident memory of this process so far (VmHWM), MiB.
@@ -135,7 +143,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let (peak, machine) = peak_flops();
     let mut rows = Vec::new();
     for name in &a.sizes {
-        let s = SIZES.iter().find(|s| s.name == name).with_context(|| format!("--sizes {name}: small or paper"))?;
+        let s = SIZES
+            .iter()
+            .find(|s| s.name == name)
+            .with_context(|| format!("--sizes {name}: small or paper"))?;
         let mut t = trainer(s)?;
         t.train_step();
         let times: Vec<f64> = (0..a.steps.max(1))
@@ -177,14 +188,22 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let out = std::process::Command::new(py)
                 .arg(&script)
                 .args(["--bench", "--steps", &a.steps.to_string(), "--threads", "2"])
-                .args(["--embed", &s.embed.to_string(), "--layers", &s.layers.to_string(), "--heads", &s.heads.to_string()])
+                .args([
+                    "--embed",
+                    &s.embed.to_string(),
+                    "--layers",
+                    &s.layers.to_string(),
+                    "--heads",
+                    &s.heads.to_string(),
+                ])
                 .args(["--k", &s.k.to_string(), "--batch", &s.batch.to_string()])
                 .output()
                 .with_context(|| format!("running {py} {}", script.display()))?;
             if !out.status.success() {
                 bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
             }
-            let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("the torch benchmark printed no JSON")?;
+            let v: serde_json::Value =
+                serde_json::from_slice(&out.stdout).context("the torch benchmark printed no JSON")?;
             let torch_s = v["median_s"].as_f64().unwrap_or(f64::NAN);
             row["torch_step_s"] = torch_s.into();
             row["torch_gflops"] = (flops / torch_s / 1e9).into();
@@ -198,7 +217,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         return print_json(&doc);
     }
     println!("machine: {machine}; nominal peak {:.0} GFLOP/s", peak / 1e9);
-    println!("{:<6} {:>9} {:>9} {:>7} {:>9} {:>8} {:>10} {:>12} {:>12}", "size", "step_s", "torch_s", "ratio", "GFLOP/s", "of peak", "rss_MB", "softmax_ms", "argmax_ms");
+    println!(
+        "{:<6} {:>9} {:>9} {:>7} {:>9} {:>8} {:>10} {:>12} {:>12}",
+        "size", "step_s", "torch_s", "ratio", "GFLOP/s", "of peak", "rss_MB", "softmax_ms", "argmax_ms"
+    );
     for r in &rows {
         let ms = |k: &str| r["inference"][k]["seconds_per_action"].as_f64().unwrap_or(f64::NAN) * 1e3;
         println!(

@@ -4,6 +4,7 @@
 mod bench;
 mod bench_dtr;
 mod bench_labels;
+mod bench_paper;
 mod bench_reward;
 mod dataset;
 mod env;
