@@ -6,11 +6,11 @@
 //! One step on a batch of K-step windows (positions i = 0..T−1, T = K):
 //! - Critic, Eq. (7): the n-step target over the window, bootstrapped at its last position with
 //!   the target actor's action (§14.7),
-//!     y_i = Σ_{j=i}^{T−2} γ^{j−i} r̂_j + (1 − d_{T−1}) γ^{T−1−i} min_{k=1,2} Q'_k(s_{T−1}, â'_{T−1}),
+//!   y_i = Σ_{j=i}^{T−2} γ^{j−i} r̂_j + (1 − d_{T−1}) γ^{T−1−i} min_{k=1,2} Q'_k(s_{T−1}, â'_{T−1}),
 //!   L_Q = Σ_k mean_{i<T−1, real} (Q_k(s_i, a_i) − y_i)².
 //! - Actor, Eq. (8)-(9): behaviour cloning on in-dataset returns-to-go, plus the Q term under a
 //!   dynamic coefficient λ = η_max · step/max_step / E|Q|,
-//!     L_π = η₂ · mean_real ‖â_i − a_i‖² − η_max · (step/max_step) · mean Q_x(s, â) / mean |Q_y(s, â)|,
+//!   L_π = η₂ · mean_real ‖â_i − a_i‖² − η_max · (step/max_step) · mean Q_x(s, â) / mean |Q_y(s, â)|,
 //!   with (x, y) = (1, 2) or (2, 1) at random each step (§14.11).
 //! - Targets: Polyak critics (τ = 0.005 each step), the actor's EMA (0.995 every 5 steps after
 //!   step 1000, §14.6), Adam with coupled L2 on the actor, global-norm clipping, cosine LR.

@@ -84,7 +84,7 @@ impl IqlConfig {
         if !(0.0..1.0).contains(&self.expectile) || self.expectile <= 0.0 {
             return Err("expectile must be in (0, 1)".into());
         }
-        if !(self.lr > 0.0) || !(0.0..=1.0).contains(&self.discount) {
+        if self.lr.is_nan() || self.lr <= 0.0 || !(0.0..=1.0).contains(&self.discount) {
             return Err("lr must be positive and discount in [0, 1]".into());
         }
         Ok(())

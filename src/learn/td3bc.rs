@@ -89,7 +89,7 @@ impl Td3BcConfig {
         if self.steps == 0 || self.batch_size == 0 || self.hidden == 0 || self.policy_freq == 0 {
             return Err("steps, batch_size, hidden and policy_freq must be at least 1".into());
         }
-        if !(self.actor_lr > 0.0 && self.critic_lr > 0.0) || !(0.0..=1.0).contains(&self.discount) {
+        if !(self.actor_lr > 0.0 && self.critic_lr > 0.0 && (0.0..=1.0).contains(&self.discount)) {
             return Err("learning rates must be positive and discount in [0, 1]".into());
         }
         Ok(())
