@@ -144,7 +144,14 @@ impl Budget {
 }
 
 fn preflab(args: &[String]) -> anyhow::Result<String> {
-    let exe = std::env::current_exe().context("locating the preflab binary")?;
+    let mut exe = std::env::current_exe().context("locating the preflab binary")?;
+    // Rebuilt while the bench runs: Linux reports the old inode as "PATH (deleted)"; the new
+    // binary at PATH takes over (the CLI it drives is the same).
+    if !exe.exists()
+        && let Some(live) = exe.to_str().and_then(|p| p.strip_suffix(" (deleted)"))
+    {
+        exe = PathBuf::from(live);
+    }
     let out = Command::new(&exe)
         .args(args)
         .output()
