@@ -464,35 +464,8 @@ impl DtrTrainer {
         let states = input.states.clone();
         let mut out = StepLosses { step: s, eta: c.eta_at(s), ..Default::default() };
 
-        // Critic update (§10.1).
-        let mut denominator_data = None;
-        if let (Some(critic), Some(critic_target)) = (self.critic.take(), self.critic_target.as_ref()) {
-            let y = self.nstep_targets(batch, &input, critic_target);
-            let sa = Tensor::cat(vec![states.clone(), input.actions.clone()], 2).reshape([b * k, o + a]);
-            let (q1, q2) = critic.forward(Tensor::from_inner(sa));
-            let (q1, q2) = (q1.reshape([b, k]), q2.reshape([b, k]));
-            // Positions 0..T−2 that are real (the last position has no target of its own).
-            let mut cmask = batch.mask.clone();
-            for bi in 0..b {
-                cmask[bi * k + k - 1] = 0.0;
-            }
-            let count: f32 = cmask.iter().sum();
-            if count > 0.0 {
-                denominator_data = Some((q1.clone().inner(), q2.clone().inner()));
-                let m = Tensor::<2>::from_inner(t2(cmask, [b, k], &base));
-                let y = Tensor::<2>::from_inner(t2(y, [b, k], &base));
-                let l1 = ((q1 - y.clone()).square() * m.clone()).sum() / count as f64;
-                let l2 = ((q2 - y).square() * m).sum() / count as f64;
-                let loss = l1 + l2;
-                out.critic = scalar(&loss);
-                let (critic, _) = self.critic_optim.step(critic, loss, c.lr_at(c.critic_lr, s));
-                self.critic = Some(critic);
-            } else {
-                self.critic = Some(critic);
-            }
-        }
-
-        // Actor update (§10.2).
+        // The critic update (§10.1) and the actor's forward pass do not depend on each other:
+        // run them on two threads (each op is too small to fill both cores by itself).
         let mut drop = Dropout::new(c.dropout, stream(c.seed, s, DROPOUT_ACTOR).random());
         let ad_input = DtInput {
             returns_to_go: Tensor::from_inner(input.returns_to_go.clone()),
@@ -501,7 +474,29 @@ impl DtrTrainer {
             timesteps: Tensor::from_inner(input.timesteps.clone()),
             bias: Tensor::from_inner(input.bias.clone()),
         };
-        let pred = self.actor.forward(ad_input, &mut drop);
+        let critic = self.critic.take();
+        let (critic_result, pred) = std::thread::scope(|scope| {
+            let handle = match (critic, self.critic_target.as_ref()) {
+                (Some(critic), Some(critic_target)) => {
+                    let (actor_target, optim, cfg, input, base) =
+                        (&self.actor_target, &mut self.critic_optim, &c, &input, &base);
+                    Some(scope.spawn(move || {
+                        critic_update(cfg, s, critic, critic_target, actor_target, optim, batch, input, base)
+                    }))
+                }
+                _ => None,
+            };
+            let pred = self.actor.forward(ad_input, &mut drop);
+            (handle.map(|h| h.join().expect("the critic thread does not panic")), pred)
+        });
+        let mut denominator_data = None;
+        if let Some((critic, loss, denominators)) = critic_result {
+            self.critic = Some(critic);
+            out.critic = loss;
+            denominator_data = denominators;
+        }
+
+        // Actor update (§10.2).
         let real: f32 = batch.mask.iter().sum();
         let mask3 = Tensor::<3>::from_inner(t3(batch.mask.clone(), [b, k, 1], &base));
         let target = Tensor::<3>::from_inner(input.actions.clone());
@@ -578,19 +573,71 @@ impl DtrTrainer {
 
     /// The n-step targets y `[B × K]` of §10.1 (host values).
     pub fn nstep_targets(&self, batch: &Batch, input: &DtInput, critic_target: &TwinQ) -> Vec<f32> {
-        let c = &self.config;
-        let (b, k, o, a) = (batch.batch, batch.k, batch.obs_dim, batch.act_dim);
-        let mut drop = if c.ema_dropout {
-            Dropout::new(c.dropout, stream(c.seed, self.step, DROPOUT_TARGET).random())
-        } else {
-            Dropout::off()
-        };
-        let boot = self.actor_target.forward(input.clone(), &mut drop);
-        let last_action = boot.actions.narrow(1, k - 1, 1).reshape([b, a]);
-        let last_state = input.states.clone().narrow(1, k - 1, 1).reshape([b, o]);
-        let q_next = tensor_values(&critic_target.min(Tensor::cat(vec![last_state, last_action], 1)));
-        nstep_values(batch, &q_next, c.discount, c.drop_last_reward_on_terminal)
+        nstep_targets(&self.config, self.step, &self.actor_target, critic_target, batch, input)
     }
+}
+
+/// The n-step targets y `[B × K]` of §10.1 at step `step`: the bootstrap actor's action at the
+/// last position (dropout on when `ema_dropout`), min of the target critics there.
+fn nstep_targets(
+    c: &DtrConfig,
+    step: usize,
+    actor_target: &DecisionTransformer,
+    critic_target: &TwinQ,
+    batch: &Batch,
+    input: &DtInput,
+) -> Vec<f32> {
+    let (b, k, o, a) = (batch.batch, batch.k, batch.obs_dim, batch.act_dim);
+    let mut drop = if c.ema_dropout {
+        Dropout::new(c.dropout, stream(c.seed, step, DROPOUT_TARGET).random())
+    } else {
+        Dropout::off()
+    };
+    let boot = actor_target.forward(input.clone(), &mut drop);
+    let last_action = boot.actions.narrow(1, k - 1, 1).reshape([b, a]);
+    let last_state = input.states.clone().narrow(1, k - 1, 1).reshape([b, o]);
+    let q_next = tensor_values(&critic_target.min(Tensor::cat(vec![last_state, last_action], 1)));
+    nstep_values(batch, &q_next, c.discount, c.drop_last_reward_on_terminal)
+}
+
+/// The critic update of §10.1: L_Q over the real positions before the last, one Adam step.
+/// Returns the new critics, the loss, and Q1, Q2 at the dataset actions (for the paper's
+/// E|Q(s, a)| normalization).
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn critic_update(
+    c: &DtrConfig,
+    s: usize,
+    critic: TwinQ,
+    critic_target: &TwinQ,
+    actor_target: &DecisionTransformer,
+    optim: &mut Adam,
+    batch: &Batch,
+    input: &DtInput,
+    base: &Device,
+) -> (TwinQ, f64, Option<(Tensor<2>, Tensor<2>)>) {
+    let (b, k, o, a) = (batch.batch, batch.k, batch.obs_dim, batch.act_dim);
+    let y = nstep_targets(c, s, actor_target, critic_target, batch, input);
+    let sa = Tensor::cat(vec![input.states.clone(), input.actions.clone()], 2).reshape([b * k, o + a]);
+    let (q1, q2) = critic.forward(Tensor::from_inner(sa));
+    let (q1, q2) = (q1.reshape([b, k]), q2.reshape([b, k]));
+    // Positions 0..T−2 that are real (the last position has no target of its own).
+    let mut cmask = batch.mask.clone();
+    for bi in 0..b {
+        cmask[bi * k + k - 1] = 0.0;
+    }
+    let count: f32 = cmask.iter().sum();
+    if count == 0.0 {
+        return (critic, 0.0, None);
+    }
+    let denominators = Some((q1.clone().inner(), q2.clone().inner()));
+    let m = Tensor::<2>::from_inner(t2(cmask, [b, k], base));
+    let y = Tensor::<2>::from_inner(t2(y, [b, k], base));
+    let l1 = ((q1 - y.clone()).square() * m.clone()).sum() / count as f64;
+    let l2 = ((q2 - y).square() * m).sum() / count as f64;
+    let loss = l1 + l2;
+    let value = scalar(&loss);
+    let (critic, _) = optim.step(critic, loss, c.lr_at(c.critic_lr, s));
+    (critic, value, denominators)
 }
 
 /// What a checkpoint's `state.json` holds besides the tensors.
