@@ -387,18 +387,12 @@ pub fn q_head_first(seed: u64, step: usize) -> bool {
     splitmix64(&mut s) >> 63 == 1
 }
 
-/// burn-flex keeps its RNG in a process-wide static: hold this from seeding to the end of
-/// initialization so that concurrent trainers stay reproducible.
-static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 impl DtrTrainer {
     /// Fresh networks for `data`.
     pub fn new(config: DtrConfig, data: Trajectories) -> Result<DtrTrainer, String> {
         config.validate()?;
         let device = config.device.device()?.autodiff();
-        let (actor, critic) = {
-            let _guard = INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-            device.seed(config.seed);
+        let (actor, critic) = crate::nn::seeded_init(&device, config.seed, || {
             let actor = config.dt_config(data.obs_dim, data.act_dim).init(&device);
             let critic = config.critic.then(|| {
                 TwinQ::new(
@@ -411,7 +405,7 @@ impl DtrTrainer {
                 )
             });
             (actor, critic)
-        };
+        });
         let actor_optim = Adam::new(AdamSettings {
             weight_decay: config.weight_decay,
             max_grad_norm: Some(config.grad_norm),

@@ -135,8 +135,6 @@ pub struct Iql {
     device: Device,
 }
 
-static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 impl Iql {
     /// Fresh networks.
     pub fn new(config: IqlConfig, mut data: Transitions, episode_returns: &[f64]) -> Result<Iql, String> {
@@ -154,9 +152,7 @@ impl Iql {
             activation: Activation::Relu,
             tanh_out,
         };
-        let (value, critic, actor) = {
-            let _g = INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-            device.seed(config.seed);
+        let (value, critic, actor) = crate::nn::seeded_init(&device, config.seed, || {
             (
                 mlp(o, 1, false).init(&device),
                 TwinQ::new(o, a, config.hidden, config.depth, Activation::Relu, &device),
@@ -165,7 +161,7 @@ impl Iql {
                     log_std: Param::from_tensor(Tensor::zeros([a], &device)),
                 },
             )
-        };
+        });
         Ok(Iql {
             critic_target: critic.valid(),
             value,

@@ -412,9 +412,6 @@ fn new_members(config: &RewardConfig, input: usize, device: &Device) -> Members 
     Members { members: (0..config.members).map(|_| net.init(device)).collect() }
 }
 
-/// Serializes seeding + initialization (see [`RewardTrainer::new`]).
-static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 /// How long incremental retraining runs and how much it replays.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FineTune {
@@ -441,13 +438,9 @@ impl RewardTrainer {
     pub fn new(config: RewardConfig, ds: &Dataset) -> Result<RewardTrainer> {
         config.validate()?;
         let device = config.device.device().map_err(Error::Device)?.autodiff();
-        // burn-flex keeps its RNG in a process-wide static: hold a lock from seeding to the end
-        // of initialization so that concurrent trainers (tests, the server) stay reproducible.
-        let nets = {
-            let _guard = INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-            device.seed(config.seed);
+        let nets = crate::nn::seeded_init(&device, config.seed, || {
             new_members(&config, ds.obs_dim() + ds.act_dim(), &device).members
-        };
+        });
         let optims =
             nets.iter().map(|_| AdamConfig::new().with_epsilon(config.adam_epsilon as f32).init()).collect();
         let rng = ChaCha8Rng::seed_from_u64(config.seed);

@@ -142,8 +142,6 @@ pub struct Td3Bc {
     device: Device,
 }
 
-static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 fn rng(seed: u64, step: usize) -> ChaCha8Rng {
     let mut r = ChaCha8Rng::seed_from_u64(seed ^ 0x7D3B_C000);
     r.set_stream(step as u64);
@@ -159,14 +157,12 @@ impl Td3Bc {
         }
         let device = config.device.device()?.autodiff();
         let (o, a) = (data.obs_dim, data.act_dim);
-        let (actor, critic) = {
-            let _g = INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-            device.seed(config.seed);
+        let (actor, critic) = crate::nn::seeded_init(&device, config.seed, || {
             (
                 config.actor_shape(o, a).init(&device),
                 TwinQ::new(o, a, config.hidden, config.depth, Activation::Relu, &device),
             )
-        };
+        });
         Ok(Td3Bc {
             actor_target: actor.valid(),
             critic_target: critic.valid(),

@@ -13,6 +13,17 @@ pub use mlp::{RewardMlp, RewardMlpConfig};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
+/// Seeds `device` and runs `init` while holding one process-wide lock. burn-flex keeps its
+/// RNG in a process-wide static, so two trainers initializing at once (tests, the server's
+/// jobs) would draw from each other's stream; one lock shared by every trainer keeps each
+/// initialization a function of its seed.
+pub fn seeded_init<T>(device: &Device, seed: u64, init: impl FnOnce() -> T) -> T {
+    static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    device.seed(seed);
+    init()
+}
+
 /// A compute backend.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
