@@ -74,8 +74,10 @@ fn the_paper_labels_agree_with_the_biased_reward() {
         let p_second = 1.0 / (1.0 + (ret(first) - ret(second)).exp());
         assert!((p_second - y).abs() < 0.5, "pair ({first}, {second}) contradicts its label");
     }
-    // The bias: the stitched path beats red under r̂.
-    assert!(1.0 + 3.0 > ret(red));
+    // The bias: the stitched path (yellow's first step s1→s4, green's second step s4→s5)
+    // beats red under r̂.
+    let stitched = TRAJECTORIES[yellow].3 + TRAJECTORIES[green].4;
+    assert!(stitched > ret(red), "stitched {stitched} vs red {}", ret(red));
 }
 
 #[test]

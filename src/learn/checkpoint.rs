@@ -1,4 +1,4 @@
-//! Checkpoint folders written atomically: modules (safetensors, burn's names), optimizer
+//! Checkpoint (and policy bundle) folders written atomically: modules (safetensors, burn's names), optimizer
 //! moments, and a JSON state. The folder is filled under a temporary name, every file synced,
 //! and then renamed over the previous checkpoint, so a crash or `kill -9` leaves the old or
 //! the new checkpoint whole, never half of one.
@@ -64,9 +64,19 @@ impl CheckpointWriter {
         a.save(&p).map_err(|e| io(&p, e))
     }
 
+    /// The folder being filled (for files written by other code, e.g. bundle weights).
+    pub fn path(&self) -> &Path {
+        &self.tmp
+    }
+
     /// Writes `state.json`, syncs everything and swaps the folder in.
     pub fn finish<T: serde::Serialize>(self, state: &T) -> Result<(), String> {
-        let state_path = self.tmp.join("state.json");
+        self.finish_as("state.json", state)
+    }
+
+    /// [`CheckpointWriter::finish`] with the JSON written under another name (`policy.json`).
+    pub fn finish_as<T: serde::Serialize>(self, name: &str, state: &T) -> Result<(), String> {
+        let state_path = self.tmp.join(name);
         std::fs::write(&state_path, serde_json::to_vec_pretty(state).expect("states serialize"))
             .map_err(|e| io(&state_path, e))?;
         for f in std::fs::read_dir(&self.tmp).map_err(|e| io(&self.tmp, e))? {

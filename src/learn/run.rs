@@ -14,16 +14,16 @@
 //! moments and step come from the checkpoint, and every random draw depends only on
 //! (seed, step), so the loss curve continues as if never interrupted.
 
-use super::checkpoint::{CheckpointReader, load_module, save_module};
+use super::checkpoint::{CheckpointReader, CheckpointWriter, load_module, save_module};
 use super::dtr::{DtrPolicy, DtrTrainer, InferenceSettings};
 use super::evaluate::{self, EvalReport, Policy};
 use super::iql::Iql;
 use super::td3bc::{MlpPolicy, Td3Bc};
 use super::trajectories::ActionScale;
-use super::transitions::StateNorm;
+use super::transitions::{StateNorm, Transitions};
 use crate::data::score::ScoreRef;
 use crate::nn::Backend;
-use crate::nn::critic::{Activation, MlpConfig, TwinQ};
+use crate::nn::critic::{Activation, Mlp, MlpConfig, TwinQ};
 use crate::nn::dt::DtConfig;
 use burn::module::Module;
 use serde::{Deserialize, Serialize};
@@ -377,24 +377,7 @@ impl Learner for Td3Bc {
         Td3Bc::load_checkpoint(self, dir)
     }
     fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String> {
-        save_module(&self.actor, &dir.join("actor.safetensors"))?;
-        save_module(&self.critic, &dir.join("critic.safetensors"))?;
-        let c = &self.config;
-        let (o, a) = (self.data.obs_dim, self.data.act_dim);
-        let spec = PolicySpec::Mlp {
-            actor: MlpConfig {
-                input: o,
-                output: a,
-                hidden: c.hidden,
-                depth: c.depth,
-                activation: Activation::Relu,
-                tanh_out: true,
-            },
-            critic: Some(CriticShape { hidden: c.hidden, depth: c.depth, activation: Activation::Relu }),
-            state_norm: self.data.norm.clone(),
-            action_scale: self.data.action_scale.clone(),
-        };
-        Ok((spec, BundleWeights::new(true)))
+        mlp_weights(dir, &self.actor, &self.critic, &self.data, self.config.hidden, self.config.depth)
     }
 }
 
@@ -421,25 +404,36 @@ impl Learner for Iql {
         Iql::load_checkpoint(self, dir)
     }
     fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String> {
-        save_module(&self.actor.mean, &dir.join("actor.safetensors"))?;
-        save_module(&self.critic_target, &dir.join("critic.safetensors"))?;
-        let c = &self.config;
-        let (o, a) = (self.data.obs_dim, self.data.act_dim);
-        let spec = PolicySpec::Mlp {
-            actor: MlpConfig {
-                input: o,
-                output: a,
-                hidden: c.hidden,
-                depth: c.depth,
-                activation: Activation::Relu,
-                tanh_out: true,
-            },
-            critic: Some(CriticShape { hidden: c.hidden, depth: c.depth, activation: Activation::Relu }),
-            state_norm: self.data.norm.clone(),
-            action_scale: self.data.action_scale.clone(),
-        };
-        Ok((spec, BundleWeights::new(true)))
+        mlp_weights(
+            dir,
+            &self.actor.mean,
+            &self.critic_target,
+            &self.data,
+            self.config.hidden,
+            self.config.depth,
+        )
     }
+}
+
+/// The bundle files of an MLP actor (TD3+BC's π, IQL's mean) and the critics it reports Q with.
+fn mlp_weights(
+    dir: &Path,
+    actor: &Mlp,
+    critic: &TwinQ,
+    data: &Transitions,
+    hidden: usize,
+    depth: usize,
+) -> Result<(PolicySpec, BundleWeights), String> {
+    save_module(actor, &dir.join("actor.safetensors"))?;
+    save_module(critic, &dir.join("critic.safetensors"))?;
+    let (input, output) = (data.obs_dim, data.act_dim);
+    let spec = PolicySpec::Mlp {
+        actor: MlpConfig { input, output, hidden, depth, activation: Activation::Relu, tanh_out: true },
+        critic: Some(CriticShape { hidden, depth, activation: Activation::Relu }),
+        state_norm: data.norm.clone(),
+        action_scale: data.action_scale.clone(),
+    };
+    Ok((spec, BundleWeights::new(true)))
 }
 
 /// What a bundle's network is and how to run it.
@@ -532,12 +526,8 @@ pub fn write_bundle(
     dir: &Path,
     steps: usize,
 ) -> Result<(), String> {
-    let tmp = dir.with_extension("partial");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    let (policy, weights) = learner.write_weights(&tmp)?;
+    let w = CheckpointWriter::begin(dir)?;
+    let (policy, weights) = learner.write_weights(w.path())?;
     let (obs_dim, act_dim) = match &policy {
         PolicySpec::DecisionTransformer { architecture, .. } => (architecture.obs_dim, architecture.act_dim),
         PolicySpec::Mlp { actor, .. } => (actor.input, actor.output),
@@ -553,12 +543,7 @@ pub fn write_bundle(
         policy,
         weights,
     };
-    std::fs::write(tmp.join("policy.json"), serde_json::to_vec_pretty(&file).expect("serializes"))
-        .map_err(|e| format!("{}: {e}", tmp.display()))?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
-    std::fs::rename(&tmp, dir).map_err(|e| format!("{}: {e}", dir.display()))
+    w.finish_as("policy.json", &file)
 }
 
 /// Loads a bundle folder, or a run folder's `policy/` (or `best-policy/` with `best`).

@@ -163,8 +163,3 @@ impl Transitions {
         b
     }
 }
-
-/// Episode returns of a dataset under its current `rewards`.
-pub fn episode_returns(ds: &Dataset) -> Vec<f64> {
-    ds.episode_returns().unwrap_or_default()
-}

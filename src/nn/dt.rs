@@ -110,7 +110,6 @@ impl DtConfig {
             ln_f: ln(),
             predict_action: LinearConfig::new(d, self.act_dim).init(device),
             predict_state: self.state_head.then(|| LinearConfig::new(d, self.obs_dim).init(device)),
-            dropout: self.dropout,
         }
     }
 }
@@ -183,7 +182,6 @@ pub struct DecisionTransformer {
     ln_f: LayerNorm,
     predict_action: Linear,
     predict_state: Option<Linear>,
-    dropout: f64,
 }
 
 /// One batch of contexts, already on the device.
@@ -212,11 +210,6 @@ pub struct DtOutput {
 }
 
 impl DecisionTransformer {
-    /// The dropout probability the model was built with.
-    pub fn dropout_p(&self) -> f64 {
-        self.dropout
-    }
-
     /// The forward pass; `drop` decides whether (and with which masks) dropout runs.
     pub fn forward(&self, input: DtInput, drop: &mut Dropout) -> DtOutput {
         let [b, k, _] = input.states.dims();
