@@ -16,9 +16,11 @@
 //! - [`cli`]: the `preflab` command line (clap), `--json` on stdout, progress on stderr.
 #![warn(missing_docs)]
 
+pub mod app;
 pub mod cli;
 pub mod data;
 pub mod envs;
 pub mod learn;
 pub mod nn;
 pub mod rollouts;
+pub mod store;

@@ -14,8 +14,6 @@ use crate::learn::trajectories::{ActionScale, Trajectories};
 use crate::learn::transitions::Transitions;
 use crate::nn::Backend;
 use anyhow::{Context, bail};
-use sha2::{Digest, Sha256};
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 /// Which learner.
@@ -136,17 +134,7 @@ pub struct EvalArgs {
 
 /// SHA-256 of a file, hex.
 pub fn sha256_file(path: &Path) -> anyhow::Result<String> {
-    let mut f = std::fs::File::open(path).with_context(|| format!("{}", path.display()))?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(format!("{:x}", h.finalize()))
+    crate::data::sha256_file(path).with_context(|| format!("{}", path.display()))
 }
 
 /// The dataset with the chosen reward in `rewards`.

@@ -120,3 +120,20 @@ pub fn load(path: &Path) -> Result<Dataset> {
         Layout::Minari => minari::read(path),
     }
 }
+
+/// SHA-256 of a file, hex (dataset hashes in lineage and in the app's dataset rows).
+pub fn sha256_file(path: &Path) -> std::io::Result<String> {
+    use sha2::{Digest, Sha256};
+    use std::io::Read;
+    let mut f = std::fs::File::open(path)?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(format!("{:x}", h.finalize()))
+}

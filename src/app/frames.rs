@@ -1,0 +1,68 @@
+//! What the annotator page draws: each segment's frames, computed from the dataset's recorded
+//! states (`infos/qpos` and `infos/qvel`) by the built-in environment's own drawing. Shapes
+//! that every frame of the segment shares (maze walls, the hill) are sent once as the
+//! background, so a frame carries only what moves.
+
+use super::{AppError, AppResult};
+use crate::data::Dataset;
+use crate::envs::{self, Shape};
+use serde::Serialize;
+
+/// One segment, ready to draw.
+#[derive(Debug, Clone, Serialize)]
+pub struct SegmentView {
+    /// `[x_min, y_min, x_max, y_max]`, world units (y up).
+    pub view: [f64; 4],
+    /// Shapes common to every frame, drawn first.
+    pub background: Vec<Shape>,
+    /// Per step, the shapes drawn on top of the background.
+    pub frames: Vec<Vec<Shape>>,
+}
+
+/// The frames of rows `[start, start + len)` of `ds`, drawn by environment `env`.
+pub fn segment_view(env: &str, ds: &Dataset, start: usize, len: usize) -> AppResult<SegmentView> {
+    let (Some(qpos), Some(qvel)) = (&ds.qpos, &ds.qvel) else {
+        return Err(AppError::Invalid(
+            "this dataset has no infos/qpos and infos/qvel, so its segments cannot be drawn".into(),
+        ));
+    };
+    if len == 0 || start + len > ds.len() {
+        return Err(AppError::Invalid(format!("rows {start}..{} are outside the dataset", start + len)));
+    }
+    let mut e = envs::make(env).map_err(|e| AppError::Invalid(e.to_string()))?;
+    let mut view = [0.0; 4];
+    let mut all: Vec<Vec<Shape>> = Vec::with_capacity(len);
+    for row in start..start + len {
+        let state: Vec<f64> = qpos.row(row).iter().chain(qvel.row(row)).map(|&v| f64::from(v)).collect();
+        e.reset_to(&state).map_err(|e| AppError::Invalid(format!("row {row}: {e}")))?;
+        let f = e.frame();
+        view = f.view;
+        all.push(f.shapes);
+    }
+    // The longest prefix of shapes equal in every frame.
+    let first = all[0].clone();
+    let common = all.iter().fold(first.len(), |n, f| {
+        first.iter().zip(f).take(n).take_while(|(a, b)| a == b).count()
+    });
+    let background = first[..common].to_vec();
+    let frames = all.into_iter().map(|f| f[common..].to_vec()).collect();
+    Ok(SegmentView { view, background, frames })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::generate::{GenerateConfig, PolicyKind, generate};
+
+    #[test]
+    fn maze_walls_go_to_the_background_and_the_ball_moves() {
+        let cfg = GenerateConfig { env: "point-maze-umaze".into(), policy: PolicyKind::Medium, steps: 300, seed: 3 };
+        let ds = generate(&cfg, &mut |_| {}).unwrap();
+        let v = segment_view("point-maze-umaze", &ds, 10, 40).unwrap();
+        assert_eq!(v.frames.len(), 40);
+        assert!(v.background.len() > 4, "walls are shared: {}", v.background.len());
+        assert!(v.frames.iter().all(|f| !f.is_empty() && f.len() < 4));
+        assert_ne!(v.frames[0], v.frames[39], "the ball moved");
+        assert!(segment_view("point-maze-umaze", &ds, 290, 40).is_err());
+    }
+}

@@ -1,0 +1,141 @@
+//! The application: projects, crowd work, jobs and exports, between the HTTP layer (which
+//! parses, authorizes and renders) and the store (SQL) and learning core (data, envs, learn).
+//! Nothing here knows HTTP.
+
+pub mod frames;
+pub mod jobs;
+pub mod projects;
+pub mod stats;
+pub mod work;
+
+use crate::data::Dataset;
+use crate::store::{Store, StoreError};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+/// What can go wrong in a request, by what the caller should be told.
+#[derive(Debug, thiserror::Error)]
+pub enum AppError {
+    /// No such thing, or not yours to see.
+    #[error("{0}")]
+    NotFound(String),
+    /// Signed in but not allowed.
+    #[error("{0}")]
+    Forbidden(String),
+    /// Bad input; the message names the problem.
+    #[error("{0}")]
+    Invalid(String),
+    /// Conflicts with the stored state.
+    #[error("{0}")]
+    Conflict(String),
+    /// Our fault; logged, shown as a generic message.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<StoreError> for AppError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::NotFound(m) => AppError::NotFound(format!("{m} not found")),
+            StoreError::Conflict(m) => AppError::Conflict(m),
+            StoreError::Invalid(m) => AppError::Invalid(m),
+            other => AppError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<crate::data::Error> for AppError {
+    fn from(e: crate::data::Error) -> Self {
+        AppError::Invalid(e.to_string())
+    }
+}
+
+/// Shorthand.
+pub type AppResult<T> = std::result::Result<T, AppError>;
+
+/// Settings of a running app.
+#[derive(Debug, Clone)]
+pub struct AppConfig {
+    /// Where datasets, uploads and the SQLite file live; no request reaches outside it.
+    pub data_dir: PathBuf,
+    /// How long an annotator may take back a label.
+    pub undo_window_ms: i64,
+    /// Query pairs added when a project's queue runs dry.
+    pub refill_pairs: usize,
+    /// The most query pairs a project grows to by refills.
+    pub max_query_pairs: usize,
+    /// Largest upload accepted.
+    pub max_upload_bytes: u64,
+}
+
+impl AppConfig {
+    /// Defaults for a data dir.
+    pub fn new(data_dir: &Path) -> AppConfig {
+        AppConfig {
+            data_dir: data_dir.to_path_buf(),
+            undo_window_ms: 30_000,
+            refill_pairs: 50,
+            max_query_pairs: 20_000,
+            max_upload_bytes: 2 << 30,
+        }
+    }
+}
+
+/// The app: shared by every request and the job worker.
+pub struct App {
+    /// The database.
+    pub store: Store,
+    /// Settings.
+    pub config: AppConfig,
+    /// Loaded datasets by dataset id (frames and samplers need the rows).
+    datasets: Mutex<HashMap<i64, Arc<Dataset>>>,
+    /// Serializes queue refills within this process.
+    refill: tokio::sync::Mutex<()>,
+}
+
+impl App {
+    /// An app over a connected store.
+    pub fn new(store: Store, config: AppConfig) -> App {
+        App { store, config, datasets: Mutex::new(HashMap::new()), refill: tokio::sync::Mutex::new(()) }
+    }
+
+    /// The rows of a recorded dataset, loaded once (off the async runtime).
+    pub async fn dataset(&self, dataset_id: i64) -> AppResult<Arc<Dataset>> {
+        if let Some(ds) = self.datasets.lock().expect("dataset cache").get(&dataset_id) {
+            return Ok(ds.clone());
+        }
+        let row = self.store.dataset(dataset_id).await?;
+        let path = self.data_path(&row.path)?;
+        let ds = tokio::task::spawn_blocking(move || crate::data::load(&path))
+            .await
+            .map_err(|e| AppError::Internal(e.to_string()))??;
+        let ds = Arc::new(ds);
+        self.datasets.lock().expect("dataset cache").insert(dataset_id, ds.clone());
+        Ok(ds)
+    }
+
+    /// `relative` inside the data dir; anything that could leave it (absolute, `..`) is
+    /// refused. Stored paths are written by the app, so this is a second line of defence.
+    pub fn data_path(&self, relative: &str) -> AppResult<PathBuf> {
+        let p = Path::new(relative);
+        let ok = !relative.is_empty()
+            && p.components().all(|c| matches!(c, std::path::Component::Normal(_)));
+        if !ok {
+            return Err(AppError::Internal(format!("stored path {relative:?} is not inside the data dir")));
+        }
+        Ok(self.config.data_dir.join(p))
+    }
+}
+
+/// A random secret, hex (sessions, tokens, links).
+pub fn random_token() -> String {
+    let bytes: [u8; 24] = rand::random();
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// SHA-256 of a secret, hex: what the store keeps.
+pub fn token_hash(token: &str) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(token.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+}

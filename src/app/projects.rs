@@ -1,0 +1,380 @@
+//! Projects: created from a built-in environment (its dataset generated) or an uploaded
+//! D4RL/Minari file; prepared by a job (dataset written and hashed, segment pairs built: crowd
+//! queries from the project's sampler, gold pairs answered by the oracle teacher where the
+//! dataset has rewards, practice pairs, repeats for consistency).
+
+use super::{App, AppError, AppResult};
+use crate::data::generate::{GenerateConfig, PolicyKind};
+use crate::data::labels::Segment;
+use crate::data::{Dataset, d4rl};
+use crate::learn::samplers::{SamplerConfig, SamplerKind, Windows, sample_pairs};
+use crate::learn::teachers::{TeacherConfig, TeacherKind, segment_return};
+use crate::store::{NewDataset, NewPair, NewProject, PairKind, ProjectRow};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Where a project's data comes from.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Source {
+    /// Generate a behaviour dataset of a built-in environment.
+    Generate {
+        /// Behaviour family (`medium-replay`, ...).
+        policy: String,
+        /// Raw rows.
+        steps: usize,
+        /// Seed.
+        seed: u64,
+    },
+    /// A file already streamed into the data dir (relative path).
+    Upload {
+        /// Path relative to the data dir.
+        path: String,
+        /// The name the researcher gave it.
+        name: String,
+    },
+}
+
+/// A project to create, as a form or the API sends it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CreateProject {
+    /// Name.
+    pub name: String,
+    /// Built-in environment: generates the dataset, draws the segments.
+    pub env: Option<String>,
+    /// Data source.
+    pub source: Source,
+    /// Instructions shown to annotators.
+    #[serde(default)]
+    pub instructions: String,
+    /// Rows per segment.
+    #[serde(default = "default_len")]
+    pub segment_len: usize,
+    /// `uniform` (until a reward model exists) or another sampler.
+    #[serde(default = "default_sampler")]
+    pub sampler: String,
+    /// k.
+    #[serde(default = "default_k")]
+    pub labels_per_pair: i64,
+    /// Share of gold pairs.
+    #[serde(default = "default_gold")]
+    pub gold_share: f64,
+    /// Share of repeats.
+    #[serde(default = "default_repeat")]
+    pub repeat_share: f64,
+    /// Practice pairs.
+    #[serde(default = "default_practice")]
+    pub practice_pairs: i64,
+    /// Lease length, seconds.
+    #[serde(default = "default_lease")]
+    pub lease_seconds: i64,
+    /// Query pairs made at the start (more are added as they fill).
+    #[serde(default = "default_pairs")]
+    pub initial_pairs: usize,
+    /// Gold pairs made at the start.
+    #[serde(default = "default_gold_pairs")]
+    pub gold_pairs: usize,
+    /// Completion code shown at the end (empty: one is made up).
+    #[serde(default)]
+    pub completion_code: String,
+}
+
+fn default_len() -> usize {
+    50
+}
+fn default_sampler() -> String {
+    "uniform".into()
+}
+fn default_k() -> i64 {
+    3
+}
+fn default_gold() -> f64 {
+    0.1
+}
+fn default_repeat() -> f64 {
+    0.05
+}
+fn default_practice() -> i64 {
+    3
+}
+fn default_lease() -> i64 {
+    120
+}
+fn default_pairs() -> usize {
+    200
+}
+fn default_gold_pairs() -> usize {
+    20
+}
+
+impl CreateProject {
+    /// A project on a generated dataset of `env` with default settings.
+    pub fn generated(name: &str, env: &str, steps: usize, seed: u64) -> CreateProject {
+        let mut p: CreateProject = serde_json::from_value(serde_json::json!({
+            "name": name, "env": env,
+            "source": {"kind": "generate", "policy": "medium-replay", "steps": steps, "seed": seed}
+        }))
+        .expect("defaults deserialize");
+        p.instructions = default_instructions(env);
+        p
+    }
+
+    /// Checks every field; the message names the one at fault.
+    pub fn validate(&self) -> AppResult<()> {
+        let bad = |m: String| Err(AppError::Invalid(m));
+        if self.name.trim().is_empty() || self.name.len() > 200 {
+            return bad("name must be 1 to 200 characters".into());
+        }
+        if let Some(env) = &self.env {
+            if !crate::envs::ENV_NAMES.contains(&env.as_str()) {
+                return bad(format!("unknown environment {env:?}; one of {}", crate::envs::ENV_NAMES.join(", ")));
+            }
+        }
+        if let Source::Generate { policy, steps, .. } = &self.source {
+            if self.env.is_none() {
+                return bad("a generated dataset needs an environment".into());
+            }
+            policy.parse::<PolicyKind>().map_err(AppError::Invalid)?;
+            if !(1_000..=2_000_000).contains(steps) {
+                return bad(format!("steps = {steps}: must be 1000 to 2000000"));
+            }
+        }
+        if !(2..=1000).contains(&self.segment_len) {
+            return bad(format!("segment length {}: must be 2 to 1000 rows", self.segment_len));
+        }
+        self.sampler.parse::<SamplerKind>().map_err(AppError::Invalid)?;
+        if !(1..=50).contains(&self.labels_per_pair) {
+            return bad(format!("labels per pair {}: must be 1 to 50", self.labels_per_pair));
+        }
+        for (what, v) in [("gold share", self.gold_share), ("repeat share", self.repeat_share)] {
+            if !(0.0..=0.5).contains(&v) {
+                return bad(format!("{what} {v}: must be between 0 and 0.5"));
+            }
+        }
+        if !(0..=20).contains(&self.practice_pairs) {
+            return bad(format!("practice pairs {}: must be 0 to 20", self.practice_pairs));
+        }
+        if !(10..=3600).contains(&self.lease_seconds) {
+            return bad(format!("lease {} s: must be 10 to 3600 seconds", self.lease_seconds));
+        }
+        if !(1..=20_000).contains(&self.initial_pairs) || self.gold_pairs > 1000 {
+            return bad("initial pairs must be 1 to 20000 and gold pairs at most 1000".into());
+        }
+        Ok(())
+    }
+}
+
+/// What annotators read when a project does not say otherwise.
+pub fn default_instructions(env: &str) -> String {
+    let goal = if env.starts_with("point-maze") {
+        "The ball (blue) should reach the goal (green) as directly as possible."
+    } else if env == "pendulum" {
+        "The pendulum should swing up and stay upright, using little force."
+    } else {
+        "The car should reach the flag on the right hill."
+    };
+    format!(
+        "Two clips of the same task play side by side. {goal} Pick the clip that does better, \
+         or say they are equally good. If you cannot tell (for example both do nothing), skip \
+         and say why."
+    )
+}
+
+/// The payload of a `prepare_project` job.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PreparePayload {
+    /// The project.
+    pub project_id: i64,
+    /// The request it was made from.
+    pub request: CreateProject,
+}
+
+impl App {
+    /// Creates the project row and queues the job that prepares it.
+    pub async fn create_project(&self, req: CreateProject, by: Option<i64>) -> AppResult<(ProjectRow, i64)> {
+        req.validate()?;
+        let settings = NewProject {
+            name: req.name.trim().to_string(),
+            env: req.env.clone(),
+            instructions: if req.instructions.trim().is_empty() {
+                req.env.as_deref().map(default_instructions).unwrap_or_default()
+            } else {
+                req.instructions.clone()
+            },
+            segment_len: req.segment_len as i64,
+            sampler: req.sampler.clone(),
+            labels_per_pair: req.labels_per_pair,
+            gold_share: req.gold_share,
+            repeat_share: req.repeat_share,
+            practice_pairs: req.practice_pairs,
+            lease_ms: req.lease_seconds * 1000,
+            completion_code: if req.completion_code.trim().is_empty() {
+                super::random_token()[..10].to_uppercase()
+            } else {
+                req.completion_code.trim().to_string()
+            },
+        };
+        let project = self.store.create_project(&settings, by).await?;
+        let payload = serde_json::to_value(PreparePayload { project_id: project.id, request: req })
+            .map_err(|e| AppError::Internal(e.to_string()))?;
+        let job = self.store.enqueue_job("prepare_project", &payload, 3).await?;
+        Ok((project, job.id))
+    }
+
+    /// The `prepare_project` job: dataset, then pairs. Safe to run again after a crash: a
+    /// dataset already recorded is reused, pairs already built are kept.
+    pub async fn prepare_project(&self, p: &PreparePayload, progress: &(dyn Fn(&str, f64) + Sync)) -> AppResult<serde_json::Value> {
+        let project = self.store.project(p.project_id).await?;
+        let req = &p.request;
+        let dataset_id = match project.dataset_id {
+            Some(id) => id,
+            None => {
+                progress("dataset", 0.0);
+                let id = self.record_dataset(&project, req).await?;
+                self.store.set_project_status(project.id, "preparing", Some(id)).await?;
+                id
+            }
+        };
+        let ds = self.dataset(dataset_id).await?;
+        progress("pairs", 0.5);
+        let existing = self.store.pairs(project.id).await?;
+        if existing.is_empty() {
+            let pairs = build_pairs(&ds, req, project.id as u64)?;
+            let queries: Vec<NewPair> = pairs.iter().filter(|p| p.kind != PairKind::Repeat).cloned().collect();
+            let ids = self.store.insert_pairs(project.id, &queries).await?;
+            // Repeats point at the first queries, segments swapped.
+            let n_rep = ((req.initial_pairs as f64) * req.repeat_share.min(0.5)).ceil() as usize;
+            let repeats: Vec<NewPair> = queries
+                .iter()
+                .zip(&ids)
+                .filter(|(q, _)| q.kind == PairKind::Query)
+                .take(n_rep)
+                .map(|(q, &id)| NewPair {
+                    kind: PairKind::Repeat,
+                    a: q.b,
+                    b: q.a,
+                    gold_y: None,
+                    gold_source: None,
+                    repeat_of: Some(id),
+                })
+                .collect();
+            self.store.insert_pairs(project.id, &repeats).await?;
+        }
+        self.store.set_project_status(project.id, "ready", Some(dataset_id)).await?;
+        progress("ready", 1.0);
+        Ok(serde_json::json!({"project_id": project.id, "dataset_id": dataset_id, "rows": ds.len()}))
+    }
+
+    async fn record_dataset(&self, project: &ProjectRow, req: &CreateProject) -> AppResult<i64> {
+        let dir = self.config.data_dir.join("datasets");
+        std::fs::create_dir_all(&dir).map_err(|e| AppError::Internal(format!("{}: {e}", dir.display())))?;
+        let (relative, name, format) = match &req.source {
+            Source::Generate { policy, steps, seed } => {
+                let env = req.env.clone().expect("validated: generate has an env");
+                let cfg = GenerateConfig {
+                    env: env.clone(),
+                    policy: policy.parse().map_err(AppError::Invalid)?,
+                    steps: *steps,
+                    seed: *seed,
+                };
+                let relative = format!("datasets/project-{}-{env}-{policy}-{steps}-{seed}.hdf5", project.id);
+                let path = self.config.data_dir.join(&relative);
+                tokio::task::spawn_blocking(move || -> AppResult<()> {
+                    let ds = crate::data::generate::generate(&cfg, &mut |_| {})?;
+                    let tmp = path.with_extension("hdf5.tmp");
+                    d4rl::write(&ds, &tmp, d4rl::Precision::F32)?;
+                    std::fs::rename(&tmp, &path).map_err(|e| AppError::Internal(e.to_string()))?;
+                    Ok(())
+                })
+                .await
+                .map_err(|e| AppError::Internal(e.to_string()))??;
+                (relative, format!("{env} {policy} ({steps} steps, seed {seed})"), "d4rl".to_string())
+            }
+            Source::Upload { path, name } => {
+                let full = self.data_path(path)?;
+                let layout = tokio::task::spawn_blocking(move || crate::data::detect_layout(&full))
+                    .await
+                    .map_err(|e| AppError::Internal(e.to_string()))??;
+                let format = match layout {
+                    crate::data::Layout::D4rl => "d4rl",
+                    crate::data::Layout::Minari => "minari",
+                };
+                (path.clone(), name.clone(), format.to_string())
+            }
+        };
+        let full = self.data_path(&relative)?;
+        let (ds, sha) = tokio::task::spawn_blocking(move || -> AppResult<(Dataset, String)> {
+            let ds = crate::data::load(&full)?;
+            ds.validate(&full)?;
+            Ok((ds, crate::data::sha256_file(&full).map_err(|e| AppError::Internal(e.to_string()))?))
+        })
+        .await
+        .map_err(|e| AppError::Internal(e.to_string()))??;
+        let row = self
+            .store
+            .create_dataset(&NewDataset {
+                name,
+                path: relative,
+                sha256: sha,
+                format,
+                env: req.env.clone(),
+                rows: ds.len() as i64,
+                episodes: ds.episodes().len() as i64,
+            })
+            .await?;
+        Ok(row.id)
+    }
+
+    /// Adds `n` query pairs from the project's sampler (uniform until a reward model exists).
+    pub async fn add_query_pairs(&self, project: &ProjectRow, n: usize, seed: u64) -> AppResult<usize> {
+        let Some(dataset_id) = project.dataset_id else { return Ok(0) };
+        let ds = self.dataset(dataset_id).await?;
+        let len = project.settings.segment_len as usize;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let pairs = sample_pairs(&ds, n, &SamplerConfig::uniform(len), None, &mut rng).map_err(AppError::Invalid)?;
+        let new: Vec<NewPair> = pairs.into_iter().map(|(a, b)| query(a, b)).collect();
+        Ok(self.store.insert_pairs(project.id, &new).await?.len())
+    }
+}
+
+fn query(a: Segment, b: Segment) -> NewPair {
+    NewPair {
+        kind: PairKind::Query,
+        a: (a.start as i64, a.len as i64),
+        b: (b.start as i64, b.len as i64),
+        gold_y: None,
+        gold_source: None,
+        repeat_of: None,
+    }
+}
+
+/// The first pairs of a project: queries, gold (oracle answers on pairs with a clear return
+/// gap, where the dataset has rewards) and practice pairs (the clearest gold).
+fn build_pairs(ds: &Dataset, req: &CreateProject, seed: u64) -> AppResult<Vec<NewPair>> {
+    let len = req.segment_len;
+    if Windows::new(ds, len).is_none() {
+        return Err(AppError::Invalid(format!("no episode of this dataset is longer than the {len}-row segments")));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let cfg = SamplerConfig::uniform(len);
+    let mut out: Vec<NewPair> =
+        sample_pairs(ds, req.initial_pairs, &cfg, None, &mut rng).map_err(AppError::Invalid)?.into_iter().map(|(a, b)| query(a, b)).collect();
+    let want_known = req.gold_pairs + req.practice_pairs as usize;
+    if let (Some(rewards), true) = (&ds.rewards, want_known > 0) {
+        // Candidates ranked by return gap: a gold pair should have one right answer.
+        let pool = sample_pairs(ds, want_known * 20, &cfg, None, &mut rng).map_err(AppError::Invalid)?;
+        let mut scored: Vec<(f64, Segment, Segment)> = pool
+            .into_iter()
+            .map(|(a, b)| ((segment_return(rewards, a, 1.0) - segment_return(rewards, b, 1.0)).abs(), a, b))
+            .collect();
+        scored.sort_by(|x, y| y.0.total_cmp(&x.0));
+        let teacher = TeacherConfig::new(TeacherKind::Oracle, 0.0);
+        for (i, (_, a, b)) in scored.into_iter().take(want_known).enumerate() {
+            let y = crate::learn::teachers::label(&teacher, rewards, a, b, &mut rng);
+            let kind = if i < req.practice_pairs as usize { PairKind::Practice } else { PairKind::Gold };
+            out.push(NewPair { kind, gold_y: y, gold_source: Some("oracle".into()), ..query(a, b) });
+        }
+    }
+    Ok(out)
+}

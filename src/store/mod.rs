@@ -1,0 +1,163 @@
+//! The store: the only place with SQL. One code path for SQLite (the embedded default) and
+//! PostgreSQL through `sqlx::Any` (rust-stack.md §4.2): `$N` placeholders, BIGINT for every
+//! integer and flag, epoch-ms times, JSON as TEXT.
+//!
+//! Durability: a label is acknowledged only after its transaction commits. On SQLite that is
+//! WAL with `synchronous=FULL` (set on every connection in `after_connect`, checked by a test),
+//! so a commit survives a power loss; on PostgreSQL the default `synchronous_commit=on`.
+
+mod jobs;
+mod projects;
+mod users;
+mod work;
+
+pub use jobs::{Job, JobStatus};
+pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRow, ProjectRow};
+pub use users::{ApiTokenRow, InviteRow, Role, SessionRow, UserRow};
+pub use work::{Choice, LabelRow, LeaseRow, Submit, SubmitOutcome, UndoOutcome};
+
+use sqlx::any::{AnyPoolOptions, install_default_drivers};
+use sqlx::{AnyPool, Executor};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+/// What can go wrong in the store. Constraint violations that callers act on have their own
+/// variants; everything else is a database error with its message.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// No such row (or not visible to the caller).
+    #[error("{0} not found")]
+    NotFound(String),
+    /// The request conflicts with what is stored (already labeled, lease taken, ...).
+    #[error("{0}")]
+    Conflict(String),
+    /// The request is malformed in a way only the store can tell.
+    #[error("{0}")]
+    Invalid(String),
+    /// The database failed or refused.
+    #[error("database: {0}")]
+    Db(#[from] sqlx::Error),
+    /// Migrations failed.
+    #[error("migrations: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+/// Shorthand.
+pub type Result<T> = std::result::Result<T, StoreError>;
+
+/// Which database the pool talks to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DbKind {
+    /// SQLite (one file, one writer).
+    Sqlite,
+    /// PostgreSQL.
+    Postgres,
+}
+
+/// A connection pool plus the knowledge of which database it is.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pool: AnyPool,
+    kind: DbKind,
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> i64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)
+}
+
+impl Store {
+    /// Connects to `url` (`sqlite:///path/app.db?mode=rwc` or `postgres://...`) and applies
+    /// the migrations.
+    pub async fn connect(url: &str) -> Result<Store> {
+        install_default_drivers();
+        let kind = if url.starts_with("sqlite:") {
+            DbKind::Sqlite
+        } else if url.starts_with("postgres:") || url.starts_with("postgresql:") {
+            DbKind::Postgres
+        } else {
+            return Err(StoreError::Invalid(format!(
+                "database URL {url:?} is neither sqlite: nor postgres:"
+            )));
+        };
+        let pool = AnyPoolOptions::new()
+            // SQLite has one writer; a few connections let readers run beside it (WAL).
+            .max_connections(if kind == DbKind::Sqlite { 4 } else { 16 })
+            .acquire_timeout(Duration::from_secs(30))
+            .after_connect(|conn, _| {
+                Box::pin(async move {
+                    if conn.backend_name() == "SQLite" {
+                        // FULL: a commit is on disk (WAL fsynced) before it returns, so an
+                        // acknowledged label survives a power loss, not only a crash.
+                        conn.execute(
+                            "PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL; \
+                             PRAGMA busy_timeout = 10000; PRAGMA foreign_keys = ON;",
+                        )
+                        .await?;
+                    }
+                    Ok(())
+                })
+            })
+            .connect(url)
+            .await?;
+        let mut m = match kind {
+            DbKind::Sqlite => sqlx::migrate!("./migrations/sqlite"),
+            DbKind::Postgres => sqlx::migrate!("./migrations/postgres"),
+        };
+        m.set_ignore_missing(true);
+        m.run(&pool).await?;
+        Ok(Store { pool, kind })
+    }
+
+    /// Which database this is.
+    pub fn kind(&self) -> DbKind {
+        self.kind
+    }
+
+    /// The pool (for health checks and tests).
+    pub fn pool(&self) -> &AnyPool {
+        &self.pool
+    }
+
+    /// Answers when the database does (`/healthz`).
+    pub async fn ping(&self) -> Result<()> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// The durability settings in force on a pooled connection, as `(name, value)` pairs:
+    /// SQLite's `journal_mode` and `synchronous` (2 = FULL), PostgreSQL's
+    /// `synchronous_commit` and `fsync`.
+    pub async fn durability(&self) -> Result<Vec<(String, String)>> {
+        use sqlx::Row;
+        let mut out = Vec::new();
+        let queries: &[(&str, &'static str)] = match self.kind {
+            DbKind::Sqlite => {
+                &[("journal_mode", "PRAGMA journal_mode"), ("synchronous", "PRAGMA synchronous")]
+            }
+            DbKind::Postgres => {
+                &[("synchronous_commit", "SHOW synchronous_commit"), ("fsync", "SHOW fsync")]
+            }
+        };
+        let mut conn = self.pool.acquire().await?;
+        for (name, q) in queries {
+            let row = sqlx::query(*q).fetch_one(&mut *conn).await?;
+            let value = row.try_get::<String, _>(0).or_else(|_| row.try_get::<i64, _>(0).map(|v| v.to_string()))?;
+            out.push((name.to_string(), value));
+        }
+        Ok(out)
+    }
+
+    /// Opens a write transaction. On SQLite `BEGIN IMMEDIATE` takes the write lock at once, so
+    /// read-then-write logic never fails on a lock upgrade (rust-stack.md §4.5).
+    pub(crate) async fn begin_write(&self) -> Result<sqlx::Transaction<'static, sqlx::Any>> {
+        Ok(match self.kind {
+            DbKind::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
+            DbKind::Postgres => self.pool.begin().await?,
+        })
+    }
+}
+
+/// True when `e` is a unique-constraint violation.
+pub(crate) fn is_unique_violation(e: &sqlx::Error) -> bool {
+    matches!(e, sqlx::Error::Database(d) if d.is_unique_violation())
+}

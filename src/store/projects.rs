@@ -1,0 +1,378 @@
+//! Projects, their datasets (files under the data dir, hash recorded) and segment pairs.
+
+use super::{Result, Store, StoreError, now_ms};
+use sqlx::Row;
+use sqlx::any::AnyRow;
+
+/// A dataset file to record.
+#[derive(Debug, Clone)]
+pub struct NewDataset {
+    /// Display name.
+    pub name: String,
+    /// Path relative to the data dir.
+    pub path: String,
+    /// SHA-256 of the file, hex.
+    pub sha256: String,
+    /// `d4rl`, `minari`, ...
+    pub format: String,
+    /// The built-in environment that can draw it, if any.
+    pub env: Option<String>,
+    /// Raw rows.
+    pub rows: i64,
+    /// Episodes.
+    pub episodes: i64,
+}
+
+/// A recorded dataset.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DatasetRow {
+    /// Id.
+    pub id: i64,
+    /// Display name.
+    pub name: String,
+    /// Path relative to the data dir.
+    pub path: String,
+    /// SHA-256, hex.
+    pub sha256: String,
+    /// Layout.
+    pub format: String,
+    /// Drawing environment.
+    pub env: Option<String>,
+    /// Raw rows.
+    pub rows: i64,
+    /// Episodes.
+    pub episodes: i64,
+}
+
+/// A project's settings at creation.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct NewProject {
+    /// Name.
+    pub name: String,
+    /// The built-in environment (drawing and, for generated data, the dataset).
+    pub env: Option<String>,
+    /// Shown to annotators before they start (plain text).
+    pub instructions: String,
+    /// Rows per segment.
+    pub segment_len: i64,
+    /// Query sampler name (`uniform`, `disagreement`, ...).
+    pub sampler: String,
+    /// k: labels wanted per query pair.
+    pub labels_per_pair: i64,
+    /// Share of gold pairs among what an annotator is shown.
+    pub gold_share: f64,
+    /// Share of repeated pairs (consistency checks).
+    pub repeat_share: f64,
+    /// Practice pairs before real work.
+    pub practice_pairs: i64,
+    /// How long a shown pair stays reserved for its annotator.
+    pub lease_ms: i64,
+    /// Shown when an annotator finishes (crowd platforms' completion code).
+    pub completion_code: String,
+}
+
+/// A stored project.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ProjectRow {
+    /// Id.
+    pub id: i64,
+    /// `preparing` (its job runs), `ready`, `failed`.
+    pub status: String,
+    /// The dataset once prepared.
+    pub dataset_id: Option<i64>,
+    /// Settings.
+    #[serde(flatten)]
+    pub settings: NewProject,
+    /// Created, epoch ms.
+    pub created_ms: i64,
+}
+
+/// What a pair is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PairKind {
+    /// Crowd work: k labels.
+    Query,
+    /// Known answer, shown to every annotator, scores them.
+    Gold,
+    /// Known answer, shown first with feedback; not crowd data.
+    Practice,
+    /// A query shown again (segments swapped) to those who labeled it.
+    Repeat,
+}
+
+impl PairKind {
+    /// Stored name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PairKind::Query => "query",
+            PairKind::Gold => "gold",
+            PairKind::Practice => "practice",
+            PairKind::Repeat => "repeat",
+        }
+    }
+
+    fn parse(s: &str) -> Result<PairKind> {
+        Ok(match s {
+            "query" => PairKind::Query,
+            "gold" => PairKind::Gold,
+            "practice" => PairKind::Practice,
+            "repeat" => PairKind::Repeat,
+            _ => return Err(StoreError::Invalid(format!("stored pair kind {s:?}"))),
+        })
+    }
+}
+
+/// A pair to insert.
+#[derive(Debug, Clone)]
+pub struct NewPair {
+    /// Kind.
+    pub kind: PairKind,
+    /// Segment a: (start, len) in raw rows.
+    pub a: (i64, i64),
+    /// Segment b.
+    pub b: (i64, i64),
+    /// The known y (gold, practice).
+    pub gold_y: Option<f64>,
+    /// Who knew it: `oracle` or `researcher`.
+    pub gold_source: Option<String>,
+    /// The query a repeat repeats.
+    pub repeat_of: Option<i64>,
+}
+
+/// A stored pair.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PairRow {
+    /// Id.
+    pub id: i64,
+    /// Project.
+    pub project_id: i64,
+    /// Kind.
+    pub kind: PairKind,
+    /// Segment a (start, len).
+    pub a: (i64, i64),
+    /// Segment b.
+    pub b: (i64, i64),
+    /// Known answer.
+    pub gold_y: Option<f64>,
+    /// Repeated query.
+    pub repeat_of: Option<i64>,
+}
+
+pub(super) fn pair(r: &AnyRow) -> Result<PairRow> {
+    let kind: String = r.try_get("kind")?;
+    Ok(PairRow {
+        id: r.try_get("id")?,
+        project_id: r.try_get("project_id")?,
+        kind: PairKind::parse(&kind)?,
+        a: (r.try_get("a_start")?, r.try_get("a_len")?),
+        b: (r.try_get("b_start")?, r.try_get("b_len")?),
+        gold_y: r.try_get("gold_y")?,
+        repeat_of: r.try_get("repeat_of")?,
+    })
+}
+
+pub(super) const PAIR_COLS: &str = "id, project_id, kind, a_start, a_len, b_start, b_len, gold_y, repeat_of";
+const PROJECT_COLS: &str = "id, status, dataset_id, name, env, instructions, segment_len, sampler, \
+    labels_per_pair, gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_ms";
+
+fn project(r: &AnyRow) -> Result<ProjectRow> {
+    Ok(ProjectRow {
+        id: r.try_get("id")?,
+        status: r.try_get("status")?,
+        dataset_id: r.try_get("dataset_id")?,
+        created_ms: r.try_get("created_ms")?,
+        settings: NewProject {
+            name: r.try_get("name")?,
+            env: r.try_get("env")?,
+            instructions: r.try_get("instructions")?,
+            segment_len: r.try_get("segment_len")?,
+            sampler: r.try_get("sampler")?,
+            labels_per_pair: r.try_get("labels_per_pair")?,
+            gold_share: r.try_get("gold_share")?,
+            repeat_share: r.try_get("repeat_share")?,
+            practice_pairs: r.try_get("practice_pairs")?,
+            lease_ms: r.try_get("lease_ms")?,
+            completion_code: r.try_get("completion_code")?,
+        },
+    })
+}
+
+impl Store {
+    /// Records a dataset file.
+    pub async fn create_dataset(&self, d: &NewDataset) -> Result<DatasetRow> {
+        let r = sqlx::query(
+            "INSERT INTO datasets (name, path, sha256, format, env, rows_count, episodes, created_ms) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
+        )
+        .bind(&d.name)
+        .bind(&d.path)
+        .bind(&d.sha256)
+        .bind(&d.format)
+        .bind(&d.env)
+        .bind(d.rows)
+        .bind(d.episodes)
+        .bind(now_ms())
+        .fetch_one(&self.pool)
+        .await?;
+        self.dataset(r.try_get("id")?).await
+    }
+
+    /// One dataset.
+    pub async fn dataset(&self, id: i64) -> Result<DatasetRow> {
+        let r = sqlx::query(
+            "SELECT id, name, path, sha256, format, env, rows_count, episodes FROM datasets WHERE id = $1",
+        )
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| StoreError::NotFound(format!("dataset {id}")))?;
+        Ok(DatasetRow {
+            id: r.try_get("id")?,
+            name: r.try_get("name")?,
+            path: r.try_get("path")?,
+            sha256: r.try_get("sha256")?,
+            format: r.try_get("format")?,
+            env: r.try_get("env")?,
+            rows: r.try_get("rows_count")?,
+            episodes: r.try_get("episodes")?,
+        })
+    }
+
+    /// Creates a project in `preparing` state.
+    pub async fn create_project(&self, p: &NewProject, created_by: Option<i64>) -> Result<ProjectRow> {
+        let r = sqlx::query(
+            "INSERT INTO projects (name, status, env, instructions, segment_len, sampler, labels_per_pair, \
+             gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_by, created_ms) \
+             VALUES ($1, 'preparing', $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13) RETURNING id",
+        )
+        .bind(&p.name)
+        .bind(&p.env)
+        .bind(&p.instructions)
+        .bind(p.segment_len)
+        .bind(&p.sampler)
+        .bind(p.labels_per_pair)
+        .bind(p.gold_share)
+        .bind(p.repeat_share)
+        .bind(p.practice_pairs)
+        .bind(p.lease_ms)
+        .bind(&p.completion_code)
+        .bind(created_by)
+        .bind(now_ms())
+        .fetch_one(&self.pool)
+        .await?;
+        self.project(r.try_get("id")?).await
+    }
+
+    /// One project.
+    pub async fn project(&self, id: i64) -> Result<ProjectRow> {
+        let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects WHERE id = $1")))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("project {id}")))?;
+        project(&r)
+    }
+
+    /// All projects, newest first.
+    pub async fn projects(&self) -> Result<Vec<ProjectRow>> {
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects ORDER BY id DESC")))
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter().map(project).collect()
+    }
+
+    /// Marks a project ready (with its dataset) or failed.
+    pub async fn set_project_status(&self, id: i64, status: &str, dataset_id: Option<i64>) -> Result<()> {
+        sqlx::query("UPDATE projects SET status = $1, dataset_id = COALESCE($2, dataset_id) WHERE id = $3")
+            .bind(status)
+            .bind(dataset_id)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Updates the settings a researcher may change after creation.
+    pub async fn update_project_settings(&self, id: i64, p: &NewProject) -> Result<()> {
+        sqlx::query(
+            "UPDATE projects SET name = $1, instructions = $2, labels_per_pair = $3, gold_share = $4, \
+             repeat_share = $5, lease_ms = $6, completion_code = $7, sampler = $8 WHERE id = $9",
+        )
+        .bind(&p.name)
+        .bind(&p.instructions)
+        .bind(p.labels_per_pair)
+        .bind(p.gold_share)
+        .bind(p.repeat_share)
+        .bind(p.lease_ms)
+        .bind(&p.completion_code)
+        .bind(&p.sampler)
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Inserts pairs in one transaction; returns their ids in order.
+    pub async fn insert_pairs(&self, project_id: i64, pairs: &[NewPair]) -> Result<Vec<i64>> {
+        let mut tx = self.begin_write().await?;
+        let now = now_ms();
+        let mut ids = Vec::with_capacity(pairs.len());
+        for p in pairs {
+            let r = sqlx::query(
+                "INSERT INTO pairs (project_id, kind, a_start, a_len, b_start, b_len, gold_y, gold_source, repeat_of, created_ms) \
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id",
+            )
+            .bind(project_id)
+            .bind(p.kind.as_str())
+            .bind(p.a.0)
+            .bind(p.a.1)
+            .bind(p.b.0)
+            .bind(p.b.1)
+            .bind(p.gold_y)
+            .bind(&p.gold_source)
+            .bind(p.repeat_of)
+            .bind(now)
+            .fetch_one(&mut *tx)
+            .await?;
+            ids.push(r.try_get("id")?);
+        }
+        tx.commit().await?;
+        Ok(ids)
+    }
+
+    /// One pair.
+    pub async fn pair(&self, id: i64) -> Result<PairRow> {
+        let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PAIR_COLS} FROM pairs WHERE id = $1")))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("pair {id}")))?;
+        pair(&r)
+    }
+
+    /// A project's pairs, by id.
+    pub async fn pairs(&self, project_id: i64) -> Result<Vec<PairRow>> {
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {PAIR_COLS} FROM pairs WHERE project_id = $1 ORDER BY id"
+        )))
+        .bind(project_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(pair).collect()
+    }
+
+    /// Sets a gold answer (the researcher's, or the oracle's), turning a pair into gold.
+    pub async fn set_gold(&self, pair_id: i64, y: f64, source: &str) -> Result<()> {
+        let done = sqlx::query("UPDATE pairs SET gold_y = $1, gold_source = $2 WHERE id = $3 AND kind IN ('gold', 'practice')")
+            .bind(y)
+            .bind(source)
+            .bind(pair_id)
+            .execute(&self.pool)
+            .await?;
+        match done.rows_affected() {
+            0 => Err(StoreError::NotFound(format!("gold or practice pair {pair_id}"))),
+            _ => Ok(()),
+        }
+    }
+}

@@ -1,0 +1,417 @@
+//! Accounts: users and their roles, sessions, one-time sign-in links, API tokens, invites.
+//! Secrets are never stored: sessions, links, tokens and invites are kept as SHA-256 hashes
+//! of the random value the user holds.
+
+use super::{Result, Store, StoreError, is_unique_violation, now_ms};
+use sqlx::Row;
+use sqlx::any::AnyRow;
+
+/// What a user may do. Ordered: a higher role may do everything a lower one may.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Labels the pairs of the one project they were invited to.
+    Annotator,
+    /// Creates projects, invites annotators, reads and exports labels.
+    Researcher,
+    /// Everything, including accounts.
+    Admin,
+}
+
+impl Role {
+    /// The name stored in the database.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Annotator => "annotator",
+            Role::Researcher => "researcher",
+            Role::Admin => "admin",
+        }
+    }
+
+    /// Parses a stored or submitted role name.
+    pub fn parse(s: &str) -> Option<Role> {
+        match s {
+            "annotator" => Some(Role::Annotator),
+            "researcher" => Some(Role::Researcher),
+            "admin" => Some(Role::Admin),
+            _ => None,
+        }
+    }
+}
+
+/// A user.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct UserRow {
+    /// Id.
+    pub id: i64,
+    /// Unique name (annotators from invites get a generated one).
+    pub name: String,
+    /// Role.
+    pub role: Role,
+    /// The project an annotator belongs to.
+    pub project_id: Option<i64>,
+    /// The crowd platform's worker id, if the invite link carried one.
+    pub external_id: Option<String>,
+    /// Created, epoch ms.
+    pub created_ms: i64,
+    /// Argon2 PHC string, if the user has a password.
+    #[serde(skip)]
+    pub password_hash: Option<String>,
+}
+
+fn user(r: &AnyRow) -> Result<UserRow> {
+    let role: String = r.try_get("role")?;
+    Ok(UserRow {
+        id: r.try_get("id")?,
+        name: r.try_get("name")?,
+        role: Role::parse(&role).ok_or_else(|| StoreError::Invalid(format!("stored role {role:?}")))?,
+        project_id: r.try_get("project_id")?,
+        external_id: r.try_get("external_id")?,
+        created_ms: r.try_get("created_ms")?,
+        password_hash: r.try_get("password_hash")?,
+    })
+}
+
+const USER_COLS: &str = "id, name, role, project_id, external_id, created_ms, password_hash";
+
+/// A live session.
+#[derive(Debug, Clone)]
+pub struct SessionRow {
+    /// The signed-in user.
+    pub user: UserRow,
+    /// The session's CSRF token, echoed by every form and page-made API call.
+    pub csrf: String,
+    /// Expiry, epoch ms.
+    pub expires_ms: i64,
+}
+
+/// An invite link's row.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct InviteRow {
+    /// Id.
+    pub id: i64,
+    /// Project.
+    pub project_id: i64,
+    /// The researcher's name for it (e.g. "Prolific batch 1").
+    pub name: String,
+    /// Created, epoch ms.
+    pub created_ms: i64,
+    /// Revoked, epoch ms.
+    pub revoked_ms: Option<i64>,
+    /// Annotators who joined through it.
+    pub joined: i64,
+}
+
+/// An API token's row (never the token).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ApiTokenRow {
+    /// Id.
+    pub id: i64,
+    /// Owner.
+    pub user_id: i64,
+    /// Name given at creation.
+    pub name: String,
+    /// Created, epoch ms.
+    pub created_ms: i64,
+    /// Revoked, epoch ms.
+    pub revoked_ms: Option<i64>,
+}
+
+impl Store {
+    /// Creates a user; a taken name is a conflict.
+    pub async fn create_user(&self, name: &str, role: Role, password_hash: Option<&str>) -> Result<UserRow> {
+        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "INSERT INTO users (name, role, password_hash, created_ms) VALUES ($1, $2, $3, $4) RETURNING {USER_COLS}"
+        )))
+        .bind(name)
+        .bind(role.as_str())
+        .bind(password_hash)
+        .bind(now_ms())
+        .fetch_one(&self.pool)
+        .await
+        .map_err(|e| match is_unique_violation(&e) {
+            true => StoreError::Conflict(format!("a user named {name:?} exists")),
+            false => e.into(),
+        })?;
+        user(&r)
+    }
+
+    /// A user by id.
+    pub async fn user(&self, id: i64) -> Result<UserRow> {
+        let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {USER_COLS} FROM users WHERE id = $1")))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("user {id}")))?;
+        user(&r)
+    }
+
+    /// A user by name.
+    pub async fn user_by_name(&self, name: &str) -> Result<Option<UserRow>> {
+        let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {USER_COLS} FROM users WHERE name = $1")))
+            .bind(name)
+            .fetch_optional(&self.pool)
+            .await?;
+        r.as_ref().map(user).transpose()
+    }
+
+    /// All users with a role of at least researcher.
+    pub async fn staff(&self) -> Result<Vec<UserRow>> {
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {USER_COLS} FROM users WHERE role <> 'annotator' ORDER BY id"
+        )))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(user).collect()
+    }
+
+    /// Sets (or clears) a user's password hash.
+    pub async fn set_password_hash(&self, user_id: i64, hash: Option<&str>) -> Result<()> {
+        sqlx::query("UPDATE users SET password_hash = $1 WHERE id = $2")
+            .bind(hash)
+            .bind(user_id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Stores a session.
+    pub async fn create_session(&self, token_hash: &str, user_id: i64, csrf: &str, ttl_ms: i64) -> Result<()> {
+        let now = now_ms();
+        sqlx::query(
+            "INSERT INTO sessions (token_hash, user_id, csrf, created_ms, expires_ms) VALUES ($1, $2, $3, $4, $5)",
+        )
+        .bind(token_hash)
+        .bind(user_id)
+        .bind(csrf)
+        .bind(now)
+        .bind(now + ttl_ms)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// The unexpired session with this token hash.
+    pub async fn session(&self, token_hash: &str) -> Result<Option<SessionRow>> {
+        let r = sqlx::query("SELECT user_id, csrf, expires_ms FROM sessions WHERE token_hash = $1 AND expires_ms > $2")
+            .bind(token_hash)
+            .bind(now_ms())
+            .fetch_optional(&self.pool)
+            .await?;
+        let Some(r) = r else { return Ok(None) };
+        let user = self.user(r.try_get("user_id")?).await?;
+        Ok(Some(SessionRow { user, csrf: r.try_get("csrf")?, expires_ms: r.try_get("expires_ms")? }))
+    }
+
+    /// Ends a session.
+    pub async fn delete_session(&self, token_hash: &str) -> Result<()> {
+        sqlx::query("DELETE FROM sessions WHERE token_hash = $1").bind(token_hash).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Stores a one-time sign-in link for `user_id`.
+    pub async fn create_signin_link(&self, token_hash: &str, user_id: i64, ttl_ms: i64) -> Result<()> {
+        sqlx::query("INSERT INTO signin_links (token_hash, user_id, expires_ms) VALUES ($1, $2, $3)")
+            .bind(token_hash)
+            .bind(user_id)
+            .bind(now_ms() + ttl_ms)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Uses up a sign-in link: its user, once; `None` if unknown, used or expired.
+    pub async fn consume_signin_link(&self, token_hash: &str) -> Result<Option<UserRow>> {
+        let now = now_ms();
+        let r = sqlx::query(
+            "UPDATE signin_links SET used_ms = $1 WHERE token_hash = $2 AND used_ms IS NULL AND expires_ms > $1 RETURNING user_id",
+        )
+        .bind(now)
+        .bind(token_hash)
+        .fetch_optional(&self.pool)
+        .await?;
+        match r {
+            Some(r) => Ok(Some(self.user(r.try_get("user_id")?).await?)),
+            None => Ok(None),
+        }
+    }
+
+    /// Stores an API token.
+    pub async fn create_api_token(&self, user_id: i64, name: &str, token_hash: &str) -> Result<ApiTokenRow> {
+        let r = sqlx::query(
+            "INSERT INTO api_tokens (user_id, name, token_hash, created_ms) VALUES ($1, $2, $3, $4) \
+             RETURNING id, user_id, name, created_ms, revoked_ms",
+        )
+        .bind(user_id)
+        .bind(name)
+        .bind(token_hash)
+        .bind(now_ms())
+        .fetch_one(&self.pool)
+        .await?;
+        token(&r)
+    }
+
+    /// The owner of an unrevoked API token.
+    pub async fn api_token_user(&self, token_hash: &str) -> Result<Option<UserRow>> {
+        let r = sqlx::query("SELECT user_id FROM api_tokens WHERE token_hash = $1 AND revoked_ms IS NULL")
+            .bind(token_hash)
+            .fetch_optional(&self.pool)
+            .await?;
+        match r {
+            Some(r) => Ok(Some(self.user(r.try_get("user_id")?).await?)),
+            None => Ok(None),
+        }
+    }
+
+    /// A user's API tokens.
+    pub async fn api_tokens(&self, user_id: i64) -> Result<Vec<ApiTokenRow>> {
+        let rows = sqlx::query(
+            "SELECT id, user_id, name, created_ms, revoked_ms FROM api_tokens WHERE user_id = $1 ORDER BY id",
+        )
+        .bind(user_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(token).collect()
+    }
+
+    /// Revokes one of `user_id`'s tokens.
+    pub async fn revoke_api_token(&self, user_id: i64, id: i64) -> Result<()> {
+        let done = sqlx::query("UPDATE api_tokens SET revoked_ms = $1 WHERE id = $2 AND user_id = $3 AND revoked_ms IS NULL")
+            .bind(now_ms())
+            .bind(id)
+            .bind(user_id)
+            .execute(&self.pool)
+            .await?;
+        match done.rows_affected() {
+            0 => Err(StoreError::NotFound(format!("active API token {id}"))),
+            _ => Ok(()),
+        }
+    }
+
+    /// Stores an invite link for a project.
+    pub async fn create_invite(&self, project_id: i64, name: &str, token_hash: &str) -> Result<InviteRow> {
+        let r = sqlx::query(
+            "INSERT INTO invites (project_id, name, token_hash, created_ms) VALUES ($1, $2, $3, $4) RETURNING id",
+        )
+        .bind(project_id)
+        .bind(name)
+        .bind(token_hash)
+        .bind(now_ms())
+        .fetch_one(&self.pool)
+        .await?;
+        self.invite(r.try_get("id")?).await
+    }
+
+    /// One invite.
+    pub async fn invite(&self, id: i64) -> Result<InviteRow> {
+        let r = sqlx::query(INVITE_SELECT_ONE)
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("invite {id}")))?;
+        invite(&r)
+    }
+
+    /// A project's invites.
+    pub async fn invites(&self, project_id: i64) -> Result<Vec<InviteRow>> {
+        let rows = sqlx::query(INVITE_SELECT_PROJECT).bind(project_id).fetch_all(&self.pool).await?;
+        rows.iter().map(invite).collect()
+    }
+
+    /// Revokes an invite: its link stops working; annotators who joined keep their sessions'
+    /// work but cannot sign in through it again.
+    pub async fn revoke_invite(&self, id: i64) -> Result<()> {
+        let done = sqlx::query("UPDATE invites SET revoked_ms = $1 WHERE id = $2 AND revoked_ms IS NULL")
+            .bind(now_ms())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        if done.rows_affected() == 0 {
+            return Err(StoreError::NotFound(format!("active invite {id}")));
+        }
+        // Sessions of its annotators end too, so a leaked link is shut at once.
+        sqlx::query("DELETE FROM sessions WHERE user_id IN (SELECT id FROM users WHERE invite_id = $1)")
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// The annotator for someone opening an unrevoked invite: the one already made for this
+    /// `external_id` (a returning Prolific worker), else a new one. `None` if the invite is
+    /// unknown or revoked.
+    pub async fn join_invite(&self, token_hash: &str, external_id: Option<&str>) -> Result<Option<UserRow>> {
+        let r = sqlx::query("SELECT id, project_id FROM invites WHERE token_hash = $1 AND revoked_ms IS NULL")
+            .bind(token_hash)
+            .fetch_optional(&self.pool)
+            .await?;
+        let Some(r) = r else { return Ok(None) };
+        let (invite_id, project_id): (i64, i64) = (r.try_get("id")?, r.try_get("project_id")?);
+        if let Some(ext) = external_id {
+            let found = sqlx::query("SELECT id FROM users WHERE invite_id = $1 AND external_id = $2")
+                .bind(invite_id)
+                .bind(ext)
+                .fetch_optional(&self.pool)
+                .await?;
+            if let Some(f) = found {
+                return Ok(Some(self.user(f.try_get("id")?).await?));
+            }
+        }
+        // A name nobody picks by hand: invite id plus a counter-free random tail.
+        for _ in 0..4 {
+            let name = format!("i{invite_id}-{:08x}", rand::random::<u32>());
+            let res = sqlx::query(sqlx::AssertSqlSafe(format!(
+                "INSERT INTO users (name, role, project_id, invite_id, external_id, created_ms) \
+                 VALUES ($1, 'annotator', $2, $3, $4, $5) RETURNING {USER_COLS}"
+            )))
+            .bind(&name)
+            .bind(project_id)
+            .bind(invite_id)
+            .bind(external_id)
+            .bind(now_ms())
+            .fetch_one(&self.pool)
+            .await;
+            match res {
+                Ok(r) => return Ok(Some(user(&r)?)),
+                // Two tabs joining with the same worker id at once: the other one won.
+                Err(e) if is_unique_violation(&e) && external_id.is_some() => {
+                    let f = sqlx::query("SELECT id FROM users WHERE invite_id = $1 AND external_id = $2")
+                        .bind(invite_id)
+                        .bind(external_id)
+                        .fetch_one(&self.pool)
+                        .await?;
+                    return Ok(Some(self.user(f.try_get("id")?).await?));
+                }
+                Err(e) if is_unique_violation(&e) => continue,
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Err(StoreError::Conflict("could not pick a free annotator name".into()))
+    }
+}
+
+const INVITE_SELECT_ONE: &str = "SELECT i.id, i.project_id, i.name, i.created_ms, i.revoked_ms, \
+     (SELECT COUNT(*) FROM users u WHERE u.invite_id = i.id) AS joined FROM invites i WHERE i.id = $1";
+const INVITE_SELECT_PROJECT: &str = "SELECT i.id, i.project_id, i.name, i.created_ms, i.revoked_ms, \
+     (SELECT COUNT(*) FROM users u WHERE u.invite_id = i.id) AS joined FROM invites i WHERE i.project_id = $1 ORDER BY i.id";
+
+fn invite(r: &AnyRow) -> Result<InviteRow> {
+    Ok(InviteRow {
+        id: r.try_get("id")?,
+        project_id: r.try_get("project_id")?,
+        name: r.try_get("name")?,
+        created_ms: r.try_get("created_ms")?,
+        revoked_ms: r.try_get("revoked_ms")?,
+        joined: r.try_get("joined")?,
+    })
+}
+
+fn token(r: &AnyRow) -> Result<ApiTokenRow> {
+    Ok(ApiTokenRow {
+        id: r.try_get("id")?,
+        user_id: r.try_get("user_id")?,
+        name: r.try_get("name")?,
+        created_ms: r.try_get("created_ms")?,
+        revoked_ms: r.try_get("revoked_ms")?,
+    })
+}
