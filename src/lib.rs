@@ -23,4 +23,5 @@ pub mod envs;
 pub mod learn;
 pub mod nn;
 pub mod rollouts;
+pub mod server;
 pub mod store;

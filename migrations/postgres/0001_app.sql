@@ -156,6 +156,7 @@ CREATE TABLE label_audit (
 CREATE TABLE jobs (
     id BIGSERIAL PRIMARY KEY,
     kind TEXT NOT NULL,
+    project_id BIGINT,
     payload_json TEXT NOT NULL,
     status TEXT NOT NULL CHECK (status IN ('queued', 'running', 'done', 'failed', 'cancelled')),
     attempts BIGINT NOT NULL,

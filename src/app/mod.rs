@@ -2,6 +2,7 @@
 //! parses, authorizes and renders) and the store (SQL) and learning core (data, envs, learn).
 //! Nothing here knows HTTP.
 
+pub mod export;
 pub mod frames;
 pub mod jobs;
 pub mod projects;

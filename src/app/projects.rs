@@ -218,7 +218,7 @@ impl App {
         let project = self.store.create_project(&settings, by).await?;
         let payload = serde_json::to_value(PreparePayload { project_id: project.id, request: req })
             .map_err(|e| AppError::Internal(e.to_string()))?;
-        let job = self.store.enqueue_job("prepare_project", &payload, 3).await?;
+        let job = self.store.enqueue_job("prepare_project", Some(project.id), &payload, 3).await?;
         Ok((project, job.id))
     }
 

@@ -10,6 +10,7 @@ mod dataset;
 mod env;
 mod labels;
 mod reward;
+mod serve;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -28,6 +29,8 @@ pub struct Cli {
 /// Top-level subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// The web app: crowd labeling in the browser, projects, dashboards, the JSON API.
+    Serve(serve::ServeArgs),
     /// Built-in environments: list them, step them.
     #[command(subcommand)]
     Env(env::EnvCommand),
@@ -77,6 +80,7 @@ pub fn main() -> ExitCode {
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Serve(a) => serve::run(a),
         Command::Env(c) => env::run(c),
         Command::Dataset(c) => dataset::run(c),
         Command::Labels(c) => labels::run(c),

@@ -84,15 +84,16 @@ fn job(r: &AnyRow) -> Result<Job> {
 
 impl Store {
     /// Queues a job.
-    pub async fn enqueue_job(&self, kind: &str, payload: &serde_json::Value, max_attempts: i64) -> Result<Job> {
+    pub async fn enqueue_job(&self, kind: &str, project_id: Option<i64>, payload: &serde_json::Value, max_attempts: i64) -> Result<Job> {
         let r = sqlx::query(
-            "INSERT INTO jobs (kind, payload_json, status, attempts, max_attempts, cancel_requested, created_ms) \
-             VALUES ($1, $2, 'queued', 0, $3, 0, $4) RETURNING id",
+            "INSERT INTO jobs (kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, created_ms) \
+             VALUES ($1, $5, $2, 'queued', 0, $3, 0, $4) RETURNING id",
         )
         .bind(kind)
         .bind(payload.to_string())
         .bind(max_attempts)
         .bind(now_ms())
+        .bind(project_id)
         .fetch_one(&self.pool)
         .await?;
         self.job(r.try_get("id")?).await
@@ -106,6 +107,17 @@ impl Store {
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("job {id}")))?;
         job(&r)
+    }
+
+    /// The newest job of a project, if any.
+    pub async fn project_job(&self, project_id: i64) -> Result<Option<Job>> {
+        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {JOB_COLS} FROM jobs WHERE project_id = $1 ORDER BY id DESC LIMIT 1"
+        )))
+        .bind(project_id)
+        .fetch_optional(&self.pool)
+        .await?;
+        r.as_ref().map(job).transpose()
     }
 
     /// Claims the oldest queued job, or a running one whose lease ran out (its worker died),

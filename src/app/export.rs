@@ -1,0 +1,98 @@
+//! Label export: preflab's JSON Lines (one label a line, with annotator, shown order and
+//! response time), CSV, and the Uni-RLHF pickle triple the Clean-Offline-RLHF trainer reads.
+//! Practice labels are not crowd data and are left out.
+
+use super::{App, AppError, AppResult};
+use crate::data::labels::{Label, Segment, Shown};
+use crate::store::{LabelRow, PairKind};
+
+fn to_label(l: &LabelRow) -> Label {
+    Label {
+        a: Segment { start: l.a.0 as usize, len: l.a.1 as usize },
+        b: Segment { start: l.b.0 as usize, len: l.b.1 as usize },
+        y: l.y,
+        skip: l.skip_reason.clone(),
+        annotator: Some(format!("u{}", l.annotator_id)),
+        teacher: None,
+        shown: Some(if l.shown == "b_left" { Shown::BLeft } else { Shown::ALeft }),
+        response_ms: Some(l.response_ms as u64),
+    }
+}
+
+impl App {
+    /// A project's crowd labels (query, gold and repeat pairs) as [`Label`]s.
+    pub async fn export_labels(&self, project_id: i64) -> AppResult<Vec<(LabelRow, Label)>> {
+        let rows = self.store.labels(project_id).await?;
+        Ok(rows.into_iter().filter(|l| l.kind != PairKind::Practice).map(|l| {
+            let label = to_label(&l);
+            (l, label)
+        }).collect())
+    }
+
+    /// JSON Lines: preflab's label file, plus `pair_id`, `kind`, `late` and `label_id`.
+    pub async fn export_jsonl(&self, project_id: i64) -> AppResult<String> {
+        let mut out = String::new();
+        for (row, l) in self.export_labels(project_id).await? {
+            let mut v = serde_json::to_value(&l).map_err(|e| AppError::Internal(e.to_string()))?;
+            v["pair_id"] = row.pair_id.into();
+            v["kind"] = row.kind.as_str().into();
+            v["late"] = row.late.into();
+            v["label_id"] = row.id.into();
+            v["created_ms"] = row.created_ms.into();
+            out.push_str(&v.to_string());
+            out.push('\n');
+        }
+        Ok(out)
+    }
+
+    /// CSV with a header row.
+    pub async fn export_csv(&self, project_id: i64) -> AppResult<String> {
+        let mut out = String::from("label_id,pair_id,kind,annotator,a_start,a_len,b_start,b_len,y,skip_reason,shown,response_ms,late,created_ms\n");
+        for (row, l) in self.export_labels(project_id).await? {
+            let reason = l.skip.as_deref().map(|r| format!("\"{}\"", r.replace('"', "\"\""))).unwrap_or_default();
+            out.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                row.id,
+                row.pair_id,
+                row.kind.as_str(),
+                l.annotator.as_deref().unwrap_or(""),
+                l.a.start,
+                l.a.len,
+                l.b.start,
+                l.b.len,
+                l.y.map(|y| y.to_string()).unwrap_or_default(),
+                reason,
+                row.shown,
+                row.response_ms,
+                row.late as u8,
+                row.created_ms
+            ));
+        }
+        Ok(out)
+    }
+
+    /// The Uni-RLHF triple (`human_label`, `indices_1`, `indices_2` pickles) of the query
+    /// labels: `(file name, bytes)` for each. Skips are left out (the format has none).
+    pub async fn export_uni_rlhf(&self, project_id: i64) -> AppResult<Vec<(String, Vec<u8>)>> {
+        let project = self.store.project(project_id).await?;
+        let dataset_id = project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset yet".into()))?;
+        let ds = self.dataset(dataset_id).await?;
+        let labels: Vec<Label> = self.export_labels(project_id).await?.into_iter().map(|(_, l)| l).collect();
+        let env = project.settings.env.clone().unwrap_or_else(|| "dataset".into());
+        let dir = tempfile_dir(&self.config.data_dir)?;
+        let summary = crate::data::uni_rlhf::export(&labels, &ds, &dir, "preflab", &env)?;
+        let mut out = Vec::new();
+        for p in [&summary.labels, &summary.indices_1, &summary.indices_2] {
+            let bytes = std::fs::read(p).map_err(|e| AppError::Internal(e.to_string()))?;
+            out.push((p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), bytes));
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(out)
+    }
+}
+
+fn tempfile_dir(data_dir: &std::path::Path) -> AppResult<std::path::PathBuf> {
+    let dir = data_dir.join("tmp").join(format!("export-{}", super::random_token()));
+    std::fs::create_dir_all(&dir).map_err(|e| AppError::Internal(format!("{}: {e}", dir.display())))?;
+    Ok(dir)
+}

@@ -1,0 +1,75 @@
+//! `preflab serve`: the web app. With no flags: SQLite in the data dir, the demo project on
+//! first start, the URL and a one-time admin sign-in link printed. Stops gracefully on Ctrl-C
+//! or SIGTERM.
+
+use crate::server::{ServeConfig, serve};
+use clap::Args;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+/// `preflab serve` arguments.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on (port 0 picks a free one).
+    #[arg(long, default_value = "127.0.0.1:8080", env = "PREFLAB_ADDR")]
+    addr: SocketAddr,
+    /// Data dir: the SQLite file, datasets, uploads.
+    #[arg(long, default_value = "preflab-data", env = "PREFLAB_DATA_DIR")]
+    data_dir: PathBuf,
+    /// `postgres://...` to use PostgreSQL instead of the embedded SQLite file.
+    #[arg(long, env = "PREFLAB_DATABASE_URL")]
+    database_url: Option<String>,
+    /// The URL people reach the server at (for printed links; `https://...` marks cookies Secure).
+    #[arg(long, env = "PREFLAB_PUBLIC_URL")]
+    public_url: Option<String>,
+    /// Do not make the demo project on first start.
+    #[arg(long)]
+    no_demo: bool,
+    /// Do not run the job worker in this process.
+    #[arg(long)]
+    no_worker: bool,
+}
+
+/// Runs the server until Ctrl-C / SIGTERM.
+pub fn run(a: ServeArgs) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async move {
+        let cfg = ServeConfig {
+            addr: a.addr,
+            data_dir: a.data_dir,
+            database_url: a.database_url,
+            public_url: a.public_url,
+            demo: !a.no_demo,
+            worker: !a.no_worker,
+        };
+        serve(
+            cfg,
+            |s| {
+                // Machine-readable first line for scripts and tests, then the human version.
+                println!("{}", serde_json::json!({"url": s.url, "admin_link": s.admin_link, "demo_invite": s.demo_invite}));
+                eprintln!("preflab is serving at {}", s.url);
+                eprintln!("admin sign-in link (one use, 1 hour): {}", s.admin_link);
+                if let Some(i) = &s.demo_invite {
+                    eprintln!("demo annotator invite link: {i}");
+                }
+            },
+            shutdown_signal(),
+        )
+        .await
+    })
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            s.recv().await;
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}

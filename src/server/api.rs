@@ -1,0 +1,242 @@
+//! The JSON API under `/api/v1`: everything the pages do, for scripts and simulated crowds
+//! (API tokens in `Authorization: Bearer`). Handlers parse, call the app, serialize.
+
+use super::AppState;
+use super::auth::{Auth, hash_password};
+use super::error::{HttpError, Json};
+use crate::app::projects::CreateProject;
+use crate::app::stats::{ProjectStats, project_stats};
+use crate::app::work::{Next, ShownPair, SubmitRequest, Submitted};
+use crate::app::{random_token, token_hash};
+use crate::store::{InviteRow, Job, LabelRow, ProjectRow, Role, UserRow, now_ms};
+use axum::extract::{Path, State};
+use serde::{Deserialize, Serialize};
+
+/// `GET /healthz`: 200 when the database answers.
+pub async fn healthz(State(st): State<AppState>) -> Result<&'static str, HttpError> {
+    st.app.store.ping().await?;
+    Ok("ok")
+}
+
+/// `GET /api/v1/me`.
+pub async fn me(auth: Auth) -> Json<UserRow> {
+    Json(auth.user)
+}
+
+/// `GET /api/v1/projects`.
+pub async fn projects(State(st): State<AppState>) -> Result<Json<Vec<ProjectRow>>, HttpError> {
+    Ok(Json(st.app.store.projects().await?))
+}
+
+/// A created project and the job preparing it.
+#[derive(Serialize)]
+pub struct Created {
+    /// The project (status `preparing`).
+    pub project: ProjectRow,
+    /// Poll `GET /api/v1/jobs/{job_id}`.
+    pub job_id: i64,
+}
+
+/// `POST /api/v1/projects`.
+pub async fn create_project(
+    State(st): State<AppState>,
+    auth: Auth,
+    Json(req): Json<CreateProject>,
+) -> Result<Json<Created>, HttpError> {
+    let (project, job_id) = st.app.create_project(req, Some(auth.user.id)).await?;
+    Ok(Json(Created { project, job_id }))
+}
+
+/// `GET /api/v1/projects/{id}`: annotators see their own project only.
+pub async fn project(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Json<serde_json::Value>, HttpError> {
+    let p = st.app.project_for(&auth.user, id).await?;
+    if auth.user.role == Role::Annotator {
+        // What the annotator page needs, not the researcher's settings.
+        return Ok(Json(serde_json::json!({
+            "id": p.id, "name": p.settings.name, "status": p.status, "instructions": p.settings.instructions,
+            "practice_pairs": p.settings.practice_pairs,
+        })));
+    }
+    Ok(Json(serde_json::to_value(p).map_err(|e| HttpError::bad_request(e.to_string()))?))
+}
+
+/// `GET /api/v1/projects/{id}/stats`.
+pub async fn stats(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<ProjectStats>, HttpError> {
+    Ok(Json(stats_of(&st, id).await?))
+}
+
+/// The dashboard numbers of a project.
+pub async fn stats_of(st: &AppState, id: i64) -> Result<ProjectStats, HttpError> {
+    let p = st.app.store.project(id).await?;
+    let labels = st.app.store.labels(id).await?;
+    let (pairs, _, _) = st.app.store.queue_counts(id).await?;
+    Ok(project_stats(&labels, p.settings.labels_per_pair as usize, pairs as usize, now_ms()))
+}
+
+/// Body of `next`.
+#[derive(Deserialize, Default)]
+pub struct NextRequest {
+    /// Pairs the client already holds (the one on screen, when prefetching).
+    #[serde(default)]
+    pub exclude: Vec<i64>,
+}
+
+/// `POST /api/v1/projects/{id}/next`: leases the next pair.
+pub async fn next(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+    body: axum::body::Bytes,
+) -> Result<Json<Next>, HttpError> {
+    // The body is optional: an empty one means "nothing held".
+    let req: NextRequest = if body.iter().all(u8::is_ascii_whitespace) {
+        NextRequest::default()
+    } else {
+        serde_json::from_slice(&body).map_err(|e| HttpError::bad_request(format!("body: {e}")))?
+    };
+    if req.exclude.len() > 20 {
+        return Err(HttpError::bad_request("exclude holds at most 20 pair ids"));
+    }
+    let mut n = st.app.next_pair(&auth.user, id, &req.exclude).await?;
+    if n.pair.is_none() {
+        n.progress = st.app.finished(&auth.user, id).await?;
+    }
+    Ok(Json(n))
+}
+
+/// `POST /api/v1/labels`: stores a label (idempotent by `idempotency_key`).
+pub async fn submit(State(st): State<AppState>, auth: Auth, Json(req): Json<SubmitRequest>) -> Result<Json<Submitted>, HttpError> {
+    Ok(Json(st.app.submit(&auth.user, &req).await?))
+}
+
+/// `POST /api/v1/labels/{id}/undo`: takes back the caller's label; returns its pair to show.
+pub async fn undo(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Json<ShownPair>, HttpError> {
+    Ok(Json(st.app.undo(&auth.user, id).await?))
+}
+
+/// `GET /api/v1/me/labels`: the caller's own labels.
+pub async fn my_labels(State(st): State<AppState>, auth: Auth) -> Result<Json<Vec<LabelRow>>, HttpError> {
+    Ok(Json(st.app.store.labels_of(auth.user.id).await?))
+}
+
+/// `GET /api/v1/projects/{id}/labels`: every label of a project.
+pub async fn labels(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Vec<LabelRow>>, HttpError> {
+    st.app.store.project(id).await?;
+    Ok(Json(st.app.store.labels(id).await?))
+}
+
+/// Body of invite creation.
+#[derive(Deserialize)]
+pub struct InviteRequest {
+    /// A name for the link (e.g. "Prolific batch 1").
+    pub name: String,
+}
+
+/// A new invite with its link (shown once: only its hash is stored).
+#[derive(Serialize)]
+pub struct NewInvite {
+    /// The invite.
+    pub invite: InviteRow,
+    /// Path of the link; append `?PROLIFIC_PID=...` (or `worker_id=`) for crowd platforms.
+    pub path: String,
+}
+
+/// Creates an invite for a project.
+pub async fn make_invite(st: &AppState, project_id: i64, name: &str) -> Result<NewInvite, HttpError> {
+    let name = name.trim();
+    if name.is_empty() || name.len() > 200 {
+        return Err(HttpError::bad_request("invite name must be 1 to 200 characters"));
+    }
+    st.app.store.project(project_id).await?;
+    let token = random_token();
+    let invite = st.app.store.create_invite(project_id, name, &token_hash(&token)).await?;
+    Ok(NewInvite { invite, path: format!("/join/{token}") })
+}
+
+/// `POST /api/v1/projects/{id}/invites`.
+pub async fn create_invite(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Json(req): Json<InviteRequest>,
+) -> Result<Json<NewInvite>, HttpError> {
+    Ok(Json(make_invite(&st, id, &req.name).await?))
+}
+
+/// `GET /api/v1/projects/{id}/invites`.
+pub async fn invites(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Vec<InviteRow>>, HttpError> {
+    Ok(Json(st.app.store.invites(id).await?))
+}
+
+/// `POST /api/v1/invites/{id}/revoke`.
+pub async fn revoke_invite(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<InviteRow>, HttpError> {
+    st.app.store.revoke_invite(id).await?;
+    Ok(Json(st.app.store.invite(id).await?))
+}
+
+/// `GET /api/v1/jobs/{id}`.
+pub async fn job(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Job>, HttpError> {
+    Ok(Json(st.app.store.job(id).await?))
+}
+
+/// Body of token creation.
+#[derive(Deserialize)]
+pub struct TokenRequest {
+    /// What the token is for.
+    pub name: String,
+}
+
+/// `POST /api/v1/tokens`: a new API token for the caller (shown once).
+pub async fn create_token(State(st): State<AppState>, auth: Auth, Json(req): Json<TokenRequest>) -> Result<Json<serde_json::Value>, HttpError> {
+    let (token, row) = make_token(&st, &auth.user, &req.name).await?;
+    Ok(Json(serde_json::json!({"token": token, "id": row.id, "name": row.name})))
+}
+
+/// Creates an API token for `user`.
+pub async fn make_token(st: &AppState, user: &UserRow, name: &str) -> Result<(String, crate::store::ApiTokenRow), HttpError> {
+    let name = name.trim();
+    if name.is_empty() || name.len() > 200 {
+        return Err(HttpError::bad_request("token name must be 1 to 200 characters"));
+    }
+    let token = format!("pfl_{}", random_token());
+    let row = st.app.store.create_api_token(user.id, name, &token_hash(&token)).await?;
+    Ok((token, row))
+}
+
+/// `POST /api/v1/tokens/{id}/revoke`.
+pub async fn revoke_token(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Json<serde_json::Value>, HttpError> {
+    st.app.store.revoke_api_token(auth.user.id, id).await?;
+    Ok(Json(serde_json::json!({"revoked": id})))
+}
+
+/// Body of user creation.
+#[derive(Deserialize)]
+pub struct UserRequest {
+    /// Name (sign-in name).
+    pub name: String,
+    /// `researcher` or `admin`.
+    pub role: String,
+    /// Password, at least 10 characters.
+    pub password: String,
+}
+
+/// `POST /api/v1/users` (admin): a researcher or admin account with a password.
+pub async fn create_user(State(st): State<AppState>, Json(req): Json<UserRequest>) -> Result<Json<UserRow>, HttpError> {
+    Ok(Json(make_user(&st, &req).await?))
+}
+
+/// Creates a staff account.
+pub async fn make_user(st: &AppState, req: &UserRequest) -> Result<UserRow, HttpError> {
+    let role = match Role::parse(&req.role) {
+        Some(r @ (Role::Researcher | Role::Admin)) => r,
+        _ => return Err(HttpError::bad_request(format!("role {:?}: researcher or admin", req.role))),
+    };
+    let name = req.name.trim();
+    if name.is_empty() || name.len() > 100 || name.starts_with('i') && name.contains('-') {
+        return Err(HttpError::bad_request("name must be 1 to 100 characters (and not look like an invite's annotator)"));
+    }
+    if req.password.chars().count() < 10 {
+        return Err(HttpError::bad_request("password must be at least 10 characters"));
+    }
+    let hash = hash_password(&req.password)?;
+    Ok(st.app.store.create_user(name, role, Some(&hash)).await?)
+}

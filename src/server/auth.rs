@@ -1,0 +1,240 @@
+//! Who is asking and may they: sessions (HttpOnly, SameSite=Lax cookies, Secure behind TLS),
+//! API tokens (`Authorization: Bearer`), roles per route, and CSRF checks on every unsafe
+//! request made with a session cookie (the session's token in an `x-csrf-token` header, a
+//! `csrf` form field or a `csrf` query parameter; cross-site requests refused outright).
+
+use super::AppState;
+use super::error::HttpError;
+use crate::app::{random_token, token_hash};
+use crate::store::{Role, UserRow};
+use axum::body::Body;
+use axum::extract::{FromRequestParts, Request, State};
+use axum::http::request::Parts;
+use axum::http::{HeaderMap, HeaderValue, Method, header};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+
+/// The session cookie's name.
+pub const COOKIE: &str = "preflab_session";
+/// Session lifetime.
+pub const SESSION_TTL_MS: i64 = 14 * 24 * 3_600_000;
+
+/// Who may call a route.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Access {
+    /// Anyone.
+    Public,
+    /// Any signed-in user (annotators see only their own work; handlers check ownership).
+    Annotator,
+    /// Researchers and admins.
+    Researcher,
+    /// Admins.
+    Admin,
+}
+
+impl Access {
+    /// Whether `role` may call a route with this access.
+    pub fn allows(self, role: Role) -> bool {
+        match self {
+            Access::Public | Access::Annotator => true,
+            Access::Researcher => role >= Role::Researcher,
+            Access::Admin => role == Role::Admin,
+        }
+    }
+}
+
+/// The caller, once authenticated.
+#[derive(Debug, Clone)]
+pub struct Auth {
+    /// The user.
+    pub user: UserRow,
+    /// The session's CSRF token (`None` for API tokens, which need none: a browser never
+    /// attaches them on its own).
+    pub csrf: Option<String>,
+}
+
+impl<S: Send + Sync> FromRequestParts<S> for Auth {
+    type Rejection = HttpError;
+
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        parts.extensions.get::<Auth>().cloned().ok_or_else(HttpError::unauthenticated)
+    }
+}
+
+/// The caller if signed in, for pages that change with it.
+#[derive(Debug, Clone)]
+pub struct MaybeAuth(pub Option<Auth>);
+
+impl<S: Send + Sync> FromRequestParts<S> for MaybeAuth {
+    type Rejection = std::convert::Infallible;
+
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        Ok(MaybeAuth(parts.extensions.get::<Auth>().cloned()))
+    }
+}
+
+fn cookie_value(headers: &HeaderMap, name: &str) -> Option<String> {
+    headers.get_all(header::COOKIE).iter().filter_map(|v| v.to_str().ok()).flat_map(|v| v.split(';')).find_map(|kv| {
+        let (k, v) = kv.trim().split_once('=')?;
+        (k == name).then(|| v.to_string())
+    })
+}
+
+/// Resolves the caller (bearer token first, then session cookie) into the request's
+/// extensions. Runs on every request; unknown credentials are simply no credentials.
+pub async fn authenticate(State(st): State<AppState>, mut req: Request, next: Next) -> Response {
+    let bearer = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(|t| t.trim().to_string());
+    let auth = if let Some(t) = bearer {
+        match st.app.store.api_token_user(&token_hash(&t)).await {
+            Ok(Some(user)) => Some(Auth { user, csrf: None }),
+            Ok(None) => return HttpError::new(axum::http::StatusCode::UNAUTHORIZED, "unknown or revoked API token").into_response(),
+            Err(e) => return HttpError::from(e).into_response(),
+        }
+    } else if let Some(c) = cookie_value(req.headers(), COOKIE) {
+        match st.app.store.session(&token_hash(&c)).await {
+            Ok(Some(s)) => Some(Auth { user: s.user, csrf: Some(s.csrf) }),
+            Ok(None) => None,
+            Err(e) => return HttpError::from(e).into_response(),
+        }
+    } else {
+        None
+    };
+    if let Some(a) = auth {
+        req.extensions_mut().insert(a);
+    }
+    next.run(req).await
+}
+
+/// Enforces a route's [`Access`] and the CSRF rule. Built per route from the route table,
+/// so what the route-by-role test checks is what runs.
+pub async fn guard(access: Access, req: Request, next: Next) -> Response {
+    let page = !req.uri().path().starts_with("/api/");
+    let err = |e: HttpError| if page { e.page().into_response() } else { e.into_response() };
+    let unsafe_method = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    if unsafe_method
+        && req.headers().get("sec-fetch-site").and_then(|v| v.to_str().ok()) == Some("cross-site")
+    {
+        return err(HttpError::forbidden("cross-site requests are refused"));
+    }
+    if access == Access::Public {
+        return next.run(req).await;
+    }
+    let Some(auth) = req.extensions().get::<Auth>().cloned() else {
+        if page && req.method() == Method::GET {
+            let to = format!("/login?next={}", urlencode(&req.uri().to_string()));
+            return axum::response::Redirect::to(&to).into_response();
+        }
+        return err(HttpError::unauthenticated());
+    };
+    if !access.allows(auth.user.role) {
+        return err(HttpError::forbidden(format!(
+            "this needs the {} role; you are signed in as {} ({})",
+            match access {
+                Access::Admin => "admin",
+                _ => "researcher",
+            },
+            auth.user.name,
+            auth.user.role.as_str()
+        )));
+    }
+    let req = match (&auth.csrf, unsafe_method) {
+        (Some(csrf), true) => match check_csrf(req, csrf).await {
+            Ok(r) => r,
+            Err(e) => return err(e),
+        },
+        _ => req,
+    };
+    next.run(req).await
+}
+
+/// Passes the request on if it carries the session's CSRF token; a urlencoded form body is
+/// read (bounded) and put back.
+async fn check_csrf(req: Request, csrf: &str) -> Result<Request, HttpError> {
+    let ok = |v: &str| constant_time_eq(v.as_bytes(), csrf.as_bytes());
+    if req.headers().get("x-csrf-token").and_then(|v| v.to_str().ok()).is_some_and(ok) {
+        return Ok(req);
+    }
+    if let Some(q) = req.uri().query() {
+        if form_field(q, "csrf").as_deref().is_some_and(ok) {
+            return Ok(req);
+        }
+    }
+    let is_form = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/x-www-form-urlencoded"));
+    if is_form {
+        let (parts, body) = req.into_parts();
+        let bytes = axum::body::to_bytes(body, 1 << 20)
+            .await
+            .map_err(|_| HttpError::new(axum::http::StatusCode::PAYLOAD_TOO_LARGE, "form body over 1 MiB"))?;
+        let text = String::from_utf8_lossy(&bytes);
+        if form_field(&text, "csrf").as_deref().is_some_and(ok) {
+            return Ok(Request::from_parts(parts, Body::from(bytes)));
+        }
+    }
+    Err(HttpError::forbidden("missing or wrong CSRF token (reload the page and try again)"))
+}
+
+fn form_field(encoded: &str, name: &str) -> Option<String> {
+    url::form_urlencoded::parse(encoded.as_bytes()).find(|(k, _)| k == name).map(|(_, v)| v.into_owned())
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Percent-encodes a query value.
+pub fn urlencode(s: &str) -> String {
+    url::form_urlencoded::byte_serialize(s.as_bytes()).collect()
+}
+
+/// Starts a session for `user`: the `Set-Cookie` value to send.
+pub async fn start_session(st: &AppState, user: &UserRow, secure: bool) -> Result<HeaderValue, HttpError> {
+    let token = random_token();
+    st.app.store.create_session(&token_hash(&token), user.id, &random_token(), SESSION_TTL_MS).await?;
+    let cookie = format!(
+        "{COOKIE}={token}; Path=/; HttpOnly; SameSite=Lax; Max-Age={}{}",
+        SESSION_TTL_MS / 1000,
+        if secure { "; Secure" } else { "" }
+    );
+    HeaderValue::from_str(&cookie).map_err(|e| HttpError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
+}
+
+/// The cookie that ends a session in the browser.
+pub fn clear_cookie() -> HeaderValue {
+    HeaderValue::from_static("preflab_session=; Path=/; HttpOnly; SameSite=Lax; Max-Age=0")
+}
+
+/// The session token in a request's cookies, hashed (for sign-out).
+pub fn session_hash(headers: &HeaderMap) -> Option<String> {
+    cookie_value(headers, COOKIE).map(|c| token_hash(&c))
+}
+
+/// Whether the request came over TLS (directly configured, or said by a proxy).
+pub fn is_secure(st: &AppState, headers: &HeaderMap) -> bool {
+    st.secure_cookies || headers.get("x-forwarded-proto").and_then(|v| v.to_str().ok()) == Some("https")
+}
+
+/// Hashes a password with argon2id (PHC string).
+pub fn hash_password(pw: &str) -> Result<String, HttpError> {
+    use argon2::password_hash::{PasswordHasher, SaltString};
+    let salt = SaltString::encode_b64(&rand::random::<[u8; 16]>())
+        .map_err(|e| HttpError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    argon2::Argon2::default()
+        .hash_password(pw.as_bytes(), &salt)
+        .map(|h| h.to_string())
+        .map_err(|e| HttpError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
+}
+
+/// Checks a password against a stored PHC string.
+pub fn verify_password(pw: &str, phc: &str) -> bool {
+    use argon2::password_hash::{PasswordHash, PasswordVerifier};
+    PasswordHash::new(phc).is_ok_and(|h| argon2::Argon2::default().verify_password(pw.as_bytes(), &h).is_ok())
+}

@@ -1,0 +1,216 @@
+//! The HTTP server: the route table (every route with the role it needs, so the
+//! route-by-role test walks the same list the router is built from), tower-http layers,
+//! the in-process job worker, graceful shutdown, and `preflab serve`'s first-start demo.
+
+pub mod api;
+pub mod auth;
+pub mod error;
+pub mod pages;
+
+use crate::app::{App, AppConfig, random_token, token_hash};
+use crate::store::{Role, Store};
+use auth::Access;
+use axum::Router;
+use axum::extract::DefaultBodyLimit;
+use axum::http::{HeaderValue, Method, StatusCode, header};
+use axum::routing::{MethodRouter, get, post};
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+use tower_http::compression::CompressionLayer;
+use tower_http::services::ServeDir;
+use tower_http::set_header::SetResponseHeaderLayer;
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::TraceLayer;
+
+/// What every handler gets.
+#[derive(Clone)]
+pub struct AppState {
+    /// The app.
+    pub app: Arc<App>,
+    /// Mark cookies `Secure` (the server is reached over TLS).
+    pub secure_cookies: bool,
+}
+
+/// One row of the route table.
+#[derive(Debug, Clone)]
+pub struct RouteSpec {
+    /// Method.
+    pub method: Method,
+    /// Path, axum 0.8 syntax (`/projects/{id}`).
+    pub path: &'static str,
+    /// Who may call it.
+    pub access: Access,
+}
+
+/// Every route: method, path, access, handler.
+pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)> {
+    use Access::*;
+    let r = |method: Method, path: &'static str, access: Access, h: MethodRouter<AppState>| (RouteSpec { method, path, access }, h);
+    vec![
+        r(Method::GET, "/healthz", Public, get(api::healthz)),
+        r(Method::GET, "/", Public, get(pages::home)),
+        r(Method::GET, "/login", Public, get(pages::login_page)),
+        r(Method::POST, "/login", Public, post(pages::login)),
+        r(Method::POST, "/logout", Annotator, post(pages::logout)),
+        r(Method::GET, "/signin/{token}", Public, get(pages::signin_link)),
+        r(Method::GET, "/join/{token}", Public, get(pages::join)),
+        r(Method::GET, "/projects", Researcher, get(pages::projects)),
+        r(Method::POST, "/projects", Researcher, post(pages::create_project)),
+        r(Method::POST, "/projects/upload", Researcher, post(pages::upload).layer(DefaultBodyLimit::max(max_upload))),
+        r(Method::GET, "/projects/{id}", Researcher, get(pages::project)),
+        r(Method::POST, "/projects/{id}/invites", Researcher, post(pages::create_invite)),
+        r(Method::POST, "/invites/{id}/revoke", Researcher, post(pages::revoke_invite)),
+        r(Method::GET, "/projects/{id}/annotate", Annotator, get(pages::annotate)),
+        r(Method::GET, "/projects/{id}/export/labels.jsonl", Researcher, get(pages::export_jsonl)),
+        r(Method::GET, "/projects/{id}/export/labels.csv", Researcher, get(pages::export_csv)),
+        r(Method::GET, "/projects/{id}/export/uni-rlhf/{part}", Researcher, get(pages::export_uni_rlhf)),
+        r(Method::POST, "/tokens", Researcher, post(pages::create_token)),
+        r(Method::POST, "/users", Admin, post(pages::create_user)),
+        r(Method::GET, "/api/v1/me", Annotator, get(api::me)),
+        r(Method::GET, "/api/v1/me/labels", Annotator, get(api::my_labels)),
+        r(Method::GET, "/api/v1/projects", Researcher, get(api::projects)),
+        r(Method::POST, "/api/v1/projects", Researcher, post(api::create_project)),
+        r(Method::GET, "/api/v1/projects/{id}", Annotator, get(api::project)),
+        r(Method::GET, "/api/v1/projects/{id}/stats", Researcher, get(api::stats)),
+        r(Method::GET, "/api/v1/projects/{id}/labels", Researcher, get(api::labels)),
+        r(Method::POST, "/api/v1/projects/{id}/next", Annotator, post(api::next)),
+        r(Method::GET, "/api/v1/projects/{id}/invites", Researcher, get(api::invites)),
+        r(Method::POST, "/api/v1/projects/{id}/invites", Researcher, post(api::create_invite)),
+        r(Method::POST, "/api/v1/invites/{id}/revoke", Researcher, post(api::revoke_invite)),
+        r(Method::POST, "/api/v1/labels", Annotator, post(api::submit)),
+        r(Method::POST, "/api/v1/labels/{id}/undo", Annotator, post(api::undo)),
+        r(Method::GET, "/api/v1/jobs/{id}", Researcher, get(api::job)),
+        r(Method::POST, "/api/v1/tokens", Researcher, post(api::create_token)),
+        r(Method::POST, "/api/v1/tokens/{id}/revoke", Researcher, post(api::revoke_token)),
+        r(Method::POST, "/api/v1/users", Admin, post(api::create_user)),
+    ]
+}
+
+/// Where the browser files are: `./static` when run from the repository, else the one
+/// next to the sources the binary was built from.
+pub fn static_dir() -> PathBuf {
+    let here = PathBuf::from("static");
+    if here.join("annotate.js").exists() { here } else { PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static") }
+}
+
+/// The router with every layer.
+pub fn router(state: AppState) -> Router {
+    let max_upload = state.app.config.max_upload_bytes as usize;
+    let mut by_path: BTreeMap<&'static str, MethodRouter<AppState>> = BTreeMap::new();
+    for (spec, handler) in route_table(max_upload) {
+        let access = spec.access;
+        let guarded = handler.layer(axum::middleware::from_fn(move |req, next| auth::guard(access, req, next)));
+        let merged = match by_path.remove(spec.path) {
+            Some(existing) => existing.merge(guarded),
+            None => guarded,
+        };
+        by_path.insert(spec.path, merged);
+    }
+    let mut r = Router::new();
+    for (path, mr) in by_path {
+        r = r.route(path, mr);
+    }
+    r.nest_service("/static", ServeDir::new(static_dir()))
+        .fallback(|| async { error::HttpError::new(StatusCode::NOT_FOUND, "no such page or API route") })
+        .layer(axum::middleware::from_fn_with_state(state.clone(), auth::authenticate))
+        .layer(DefaultBodyLimit::max(1 << 20))
+        .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, Duration::from_secs(60)))
+        .layer(CompressionLayer::new())
+        .layer(SetResponseHeaderLayer::if_not_present(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff")))
+        .layer(SetResponseHeaderLayer::if_not_present(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY")))
+        .layer(SetResponseHeaderLayer::if_not_present(
+            header::REFERRER_POLICY,
+            HeaderValue::from_static("same-origin"),
+        ))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// Settings of `preflab serve`.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// Listen address.
+    pub addr: SocketAddr,
+    /// Data dir.
+    pub data_dir: PathBuf,
+    /// Database URL; `None`: SQLite in the data dir.
+    pub database_url: Option<String>,
+    /// The URL people reach the server at (printed links; `https://` turns on Secure cookies).
+    pub public_url: Option<String>,
+    /// Make the demo project when the database has no project.
+    pub demo: bool,
+    /// Run the job worker in this process.
+    pub worker: bool,
+}
+
+/// What a started server tells its caller.
+pub struct Started {
+    /// The bound address.
+    pub addr: SocketAddr,
+    /// The base URL printed.
+    pub url: String,
+    /// A one-time admin sign-in link.
+    pub admin_link: String,
+    /// An annotator invite link to the demo project, if one was made now.
+    pub demo_invite: Option<String>,
+}
+
+/// Connects, migrates, prepares the first-start demo, binds; then serves until `shutdown`
+/// resolves. `on_start` gets the links once listening.
+pub async fn serve(
+    cfg: ServeConfig,
+    on_start: impl FnOnce(&Started),
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&cfg.data_dir)?;
+    let data_dir = cfg.data_dir.canonicalize()?;
+    let url = match &cfg.database_url {
+        Some(u) => u.clone(),
+        None => format!("sqlite://{}?mode=rwc", data_dir.join("preflab.db").display()),
+    };
+    let store = Store::connect(&url).await?;
+    let app = Arc::new(App::new(store, AppConfig::new(&data_dir)));
+    let admin = match app.store.staff().await?.into_iter().find(|u| u.role == Role::Admin) {
+        Some(a) => a,
+        None => app.store.create_user("admin", Role::Admin, None).await?,
+    };
+    let mut demo_invite = None;
+    if cfg.demo && app.store.projects().await?.is_empty() {
+        let req = crate::app::projects::CreateProject::generated("Demo: point maze", "point-maze-umaze", 20_000, 0);
+        let (p, _) = app.create_project(req, Some(admin.id)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        let token = random_token();
+        app.store.create_invite(p.id, "demo", &token_hash(&token)).await?;
+        demo_invite = Some(format!("/join/{token}"));
+    }
+    let token = random_token();
+    app.store.create_signin_link(&token_hash(&token), admin.id, 3_600_000).await?;
+    let listener = tokio::net::TcpListener::bind(cfg.addr).await?;
+    let addr = listener.local_addr()?;
+    let base = cfg.public_url.clone().unwrap_or_else(|| format!("http://{addr}")).trim_end_matches('/').to_string();
+    let state = AppState { app: app.clone(), secure_cookies: base.starts_with("https://") };
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let worker = cfg.worker.then(|| {
+        let id = format!("{}-{}", std::process::id(), &random_token()[..6]);
+        tokio::spawn(crate::app::jobs::run_worker(app.clone(), id, stop_rx))
+    });
+    on_start(&Started {
+        addr,
+        url: base.clone(),
+        admin_link: format!("{base}/signin/{token}"),
+        demo_invite: demo_invite.map(|p| format!("{base}{p}")),
+    });
+    axum::serve(listener, router(state))
+        .with_graceful_shutdown(async move {
+            shutdown.await;
+            let _ = stop_tx.send(true);
+        })
+        .await?;
+    if let Some(w) = worker {
+        // A job mid-way keeps its lease and is claimed again at the next start.
+        let _ = tokio::time::timeout(Duration::from_secs(5), w).await;
+    }
+    Ok(())
+}

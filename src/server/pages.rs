@@ -1,0 +1,394 @@
+//! Pages for people (askama templates in `templates/`): sign-in, the researcher's projects
+//! and dashboard, and the annotator's labeling page (whose player is `web/annotate.ts`).
+
+use super::AppState;
+use super::api::{NewInvite, UserRequest, make_invite, make_token, make_user, stats_of};
+use super::auth::{Auth, MaybeAuth, clear_cookie, is_secure, session_hash, start_session, verify_password};
+use super::error::HttpError;
+use crate::app::projects::{CreateProject, Source};
+use crate::app::stats::ProjectStats;
+use crate::app::token_hash;
+use crate::store::{InviteRow, Job, ProjectRow, Role, UserRow};
+use askama::Template;
+use askama_web::WebTemplate;
+use axum::extract::{Form, Multipart, Path, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Redirect, Response};
+use serde::Deserialize;
+use tokio::io::AsyncWriteExt;
+
+/// `/`: where each role starts.
+pub async fn home(MaybeAuth(auth): MaybeAuth) -> Redirect {
+    match auth.map(|a| a.user) {
+        None => Redirect::to("/login"),
+        Some(UserRow { role: Role::Annotator, project_id: Some(p), .. }) => Redirect::to(&format!("/projects/{p}/annotate")),
+        Some(_) => Redirect::to("/projects"),
+    }
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "login.html")]
+struct LoginPage {
+    next: String,
+    error: Option<String>,
+}
+
+/// `?next=` of the sign-in page.
+#[derive(Deserialize)]
+pub struct NextQuery {
+    next: Option<String>,
+}
+
+/// Only same-site paths are followed after sign-in (no open redirect).
+fn safe_next(n: Option<&str>) -> String {
+    match n {
+        Some(p) if p.starts_with('/') && !p.starts_with("//") && !p.contains('\\') => p.to_string(),
+        _ => "/".to_string(),
+    }
+}
+
+/// `GET /login`.
+pub async fn login_page(Query(q): Query<NextQuery>) -> impl IntoResponse {
+    LoginPage { next: safe_next(q.next.as_deref()), error: None }
+}
+
+/// The sign-in form.
+#[derive(Deserialize)]
+pub struct LoginForm {
+    name: String,
+    password: String,
+    #[serde(default)]
+    next: Option<String>,
+}
+
+/// `POST /login`: name and password (staff accounts).
+pub async fn login(State(st): State<AppState>, headers: HeaderMap, Form(f): Form<LoginForm>) -> Result<Response, HttpError> {
+    let user = st.app.store.user_by_name(f.name.trim()).await?;
+    let ok = user.as_ref().and_then(|u| u.password_hash.as_deref()).is_some_and(|h| verify_password(&f.password, h));
+    let Some(user) = user.filter(|_| ok) else {
+        let page = LoginPage { next: safe_next(f.next.as_deref()), error: Some("wrong name or password".into()) };
+        return Ok((StatusCode::UNAUTHORIZED, page).into_response());
+    };
+    let cookie = start_session(&st, &user, is_secure(&st, &headers)).await?;
+    Ok(([(header::SET_COOKIE, cookie)], Redirect::to(&safe_next(f.next.as_deref()))).into_response())
+}
+
+/// `POST /logout`.
+pub async fn logout(State(st): State<AppState>, headers: HeaderMap) -> Result<Response, HttpError> {
+    if let Some(h) = session_hash(&headers) {
+        st.app.store.delete_session(&h).await?;
+    }
+    Ok(([(header::SET_COOKIE, clear_cookie())], Redirect::to("/login")).into_response())
+}
+
+/// `GET /signin/{token}`: the one-time link printed at start.
+pub async fn signin_link(State(st): State<AppState>, headers: HeaderMap, Path(token): Path<String>) -> Result<Response, HttpError> {
+    let user = st.app.store.consume_signin_link(&token_hash(&token)).await?.ok_or_else(|| {
+        HttpError::new(StatusCode::NOT_FOUND, "this sign-in link is unknown, used or expired (restart the server for a new one)").page()
+    })?;
+    let cookie = start_session(&st, &user, is_secure(&st, &headers)).await?;
+    Ok(([(header::SET_COOKIE, cookie)], Redirect::to("/projects")).into_response())
+}
+
+/// Crowd-platform ids an invite link may carry.
+#[derive(Deserialize)]
+pub struct JoinQuery {
+    #[serde(rename = "PROLIFIC_PID")]
+    prolific_pid: Option<String>,
+    worker_id: Option<String>,
+}
+
+/// `GET /join/{token}`: an annotator arrives through an invite link.
+pub async fn join(
+    State(st): State<AppState>,
+    headers: HeaderMap,
+    Path(token): Path<String>,
+    Query(q): Query<JoinQuery>,
+) -> Result<Response, HttpError> {
+    let external = q.prolific_pid.or(q.worker_id).filter(|s| !s.is_empty());
+    if external.as_ref().is_some_and(|e| e.len() > 100) {
+        return Err(HttpError::bad_request("worker id longer than 100 characters").page());
+    }
+    let user = st.app.store.join_invite(&token_hash(&token), external.as_deref()).await?.ok_or_else(|| {
+        HttpError::new(StatusCode::NOT_FOUND, "this invite link is unknown or was revoked").page()
+    })?;
+    let cookie = start_session(&st, &user, is_secure(&st, &headers)).await?;
+    let to = format!("/projects/{}/annotate", user.project_id.unwrap_or(0));
+    Ok(([(header::SET_COOKIE, cookie)], Redirect::to(&to)).into_response())
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "projects.html")]
+struct ProjectsPage {
+    user: UserRow,
+    csrf: String,
+    projects: Vec<ProjectRow>,
+    envs: Vec<&'static str>,
+    new_token: Option<String>,
+    message: Option<String>,
+}
+
+async fn projects_page(st: &AppState, auth: &Auth, new_token: Option<String>, message: Option<String>) -> Result<Response, HttpError> {
+    Ok(ProjectsPage {
+        user: auth.user.clone(),
+        csrf: auth.csrf.clone().unwrap_or_default(),
+        projects: st.app.store.projects().await?,
+        envs: crate::envs::ENV_NAMES.to_vec(),
+        new_token,
+        message,
+    }
+    .into_response())
+}
+
+/// `GET /projects`.
+pub async fn projects(State(st): State<AppState>, auth: Auth) -> Result<Response, HttpError> {
+    projects_page(&st, &auth, None, None).await
+}
+
+/// The new-project form.
+#[derive(Deserialize)]
+pub struct NewProjectForm {
+    name: String,
+    env: String,
+    policy: String,
+    steps: usize,
+    seed: u64,
+    segment_len: usize,
+    labels_per_pair: i64,
+    gold_share: f64,
+    repeat_share: f64,
+    practice_pairs: i64,
+    #[serde(default)]
+    instructions: String,
+    #[serde(default)]
+    completion_code: String,
+}
+
+/// `POST /projects`: a project on a generated dataset.
+pub async fn create_project(State(st): State<AppState>, auth: Auth, Form(f): Form<NewProjectForm>) -> Result<Response, HttpError> {
+    let mut req = CreateProject::generated(&f.name, &f.env, f.steps, f.seed);
+    req.source = Source::Generate { policy: f.policy, steps: f.steps, seed: f.seed };
+    req.segment_len = f.segment_len;
+    req.labels_per_pair = f.labels_per_pair;
+    req.gold_share = f.gold_share;
+    req.repeat_share = f.repeat_share;
+    req.practice_pairs = f.practice_pairs;
+    req.completion_code = f.completion_code;
+    if !f.instructions.trim().is_empty() {
+        req.instructions = f.instructions;
+    }
+    match st.app.create_project(req, Some(auth.user.id)).await {
+        Ok((p, _)) => Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response()),
+        Err(e) => projects_page(&st, &auth, None, Some(e.to_string())).await.map(|r| (StatusCode::UNPROCESSABLE_ENTITY, r).into_response()),
+    }
+}
+
+/// `POST /projects/upload` (multipart: `name`, `env`, `segment_len`, `labels_per_pair`,
+/// `file`): the file is streamed to the data dir under the size limit, then a job validates it.
+pub async fn upload(State(st): State<AppState>, auth: Auth, mut mp: Multipart) -> Result<Response, HttpError> {
+    let bad = |m: String| HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, m).page();
+    let dir = st.app.config.data_dir.join("uploads");
+    tokio::fs::create_dir_all(&dir).await.map_err(|e| bad(e.to_string()))?;
+    let relative = format!("uploads/{}.hdf5", crate::app::random_token());
+    let path = st.app.config.data_dir.join(&relative);
+    let (mut name, mut env, mut len, mut k, mut wrote) = (String::new(), String::new(), 50usize, 3i64, 0u64);
+    while let Some(mut field) = mp.next_field().await.map_err(|e| bad(format!("upload: {e}")))? {
+        let field_name = field.name().unwrap_or("").to_string();
+        match field_name.as_str() {
+            "file" => {
+                let mut f = tokio::fs::File::create(&path).await.map_err(|e| bad(e.to_string()))?;
+                while let Some(chunk) = field.chunk().await.map_err(|e| bad(format!("upload interrupted: {e}")))? {
+                    if wrote == 0 && !chunk.starts_with(b"\x89HDF\r\n\x1a\n") {
+                        drop(f);
+                        let _ = tokio::fs::remove_file(&path).await;
+                        return Err(bad("the file is not HDF5 (D4RL .hdf5 or Minari main_data.hdf5 expected)".into()));
+                    }
+                    wrote += chunk.len() as u64;
+                    if wrote > st.app.config.max_upload_bytes {
+                        drop(f);
+                        let _ = tokio::fs::remove_file(&path).await;
+                        return Err(bad(format!("the file is over the {} MiB limit", st.app.config.max_upload_bytes >> 20)));
+                    }
+                    f.write_all(&chunk).await.map_err(|e| bad(e.to_string()))?;
+                }
+                f.sync_all().await.map_err(|e| bad(e.to_string()))?;
+            }
+            other => {
+                let text = field.text().await.map_err(|e| bad(e.to_string()))?;
+                match other {
+                    "name" => name = text,
+                    "env" => env = text,
+                    "segment_len" => len = text.trim().parse().map_err(|_| bad(format!("segment_len {text:?} is not a number")))?,
+                    "labels_per_pair" => k = text.trim().parse().map_err(|_| bad(format!("labels_per_pair {text:?} is not a number")))?,
+                    _ => {}
+                }
+            }
+        }
+    }
+    if wrote == 0 {
+        return Err(bad("no file was uploaded".into()));
+    }
+    let mut req = CreateProject::generated(&name, "pendulum", 1000, 0);
+    req.env = (!env.is_empty()).then_some(env.clone());
+    req.instructions = req.env.as_deref().map(crate::app::projects::default_instructions).unwrap_or_default();
+    req.source = Source::Upload { path: relative, name: name.clone() };
+    req.segment_len = len;
+    req.labels_per_pair = k;
+    let (p, _) = st.app.create_project(req, Some(auth.user.id)).await.map_err(|e| bad(e.to_string()))?;
+    Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response())
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "project.html")]
+struct ProjectPage {
+    user: UserRow,
+    csrf: String,
+    project: ProjectRow,
+    stats: ProjectStats,
+    invites: Vec<InviteRow>,
+    new_invite: Option<NewInvite>,
+    job: Option<Job>,
+    base: String,
+}
+
+impl ProjectPage {
+    fn fmt_opt(&self, v: &Option<f64>) -> String {
+        v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into())
+    }
+    fn pct(&self, n: &usize, d: &usize) -> String {
+        let (n, d) = (*n, *d);
+        if d == 0 { "n/a".into() } else { format!("{:.0}%", 100.0 * n as f64 / d as f64) }
+    }
+}
+
+async fn project_page(st: &AppState, auth: &Auth, headers: &HeaderMap, id: i64, new_invite: Option<NewInvite>) -> Result<Response, HttpError> {
+    let project = st.app.store.project(id).await.map_err(|e| HttpError::from(e).page())?;
+    let job = st.app.store.project_job(id).await?;
+    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("localhost");
+    let scheme = if is_secure(st, headers) { "https" } else { "http" };
+    Ok(ProjectPage {
+        user: auth.user.clone(),
+        csrf: auth.csrf.clone().unwrap_or_default(),
+        stats: stats_of(st, id).await?,
+        invites: st.app.store.invites(id).await?,
+        project,
+        new_invite,
+        job,
+        base: format!("{scheme}://{host}"),
+    }
+    .into_response())
+}
+
+/// `GET /projects/{id}`: the dashboard.
+pub async fn project(State(st): State<AppState>, auth: Auth, headers: HeaderMap, Path(id): Path<i64>) -> Result<Response, HttpError> {
+    project_page(&st, &auth, &headers, id, None).await
+}
+
+/// The invite form.
+#[derive(Deserialize)]
+pub struct InviteForm {
+    name: String,
+}
+
+/// `POST /projects/{id}/invites`: shows the new link once.
+pub async fn create_invite(
+    State(st): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    Path(id): Path<i64>,
+    Form(f): Form<InviteForm>,
+) -> Result<Response, HttpError> {
+    let inv = make_invite(&st, id, &f.name).await.map_err(HttpError::page)?;
+    project_page(&st, &auth, &headers, id, Some(inv)).await
+}
+
+/// `POST /invites/{id}/revoke`.
+pub async fn revoke_invite(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
+    let inv = st.app.store.invite(id).await.map_err(|e| HttpError::from(e).page())?;
+    st.app.store.revoke_invite(id).await.map_err(|e| HttpError::from(e).page())?;
+    Ok(Redirect::to(&format!("/projects/{}", inv.project_id)).into_response())
+}
+
+/// The token form.
+#[derive(Deserialize)]
+pub struct TokenForm {
+    name: String,
+}
+
+/// `POST /tokens`: a new API token, shown once.
+pub async fn create_token(State(st): State<AppState>, auth: Auth, Form(f): Form<TokenForm>) -> Result<Response, HttpError> {
+    let (token, _) = make_token(&st, &auth.user, &f.name).await.map_err(HttpError::page)?;
+    projects_page(&st, &auth, Some(token), None).await
+}
+
+/// The account form (admin).
+#[derive(Deserialize)]
+pub struct UserForm {
+    name: String,
+    role: String,
+    password: String,
+}
+
+/// `POST /users` (admin): a staff account.
+pub async fn create_user(State(st): State<AppState>, auth: Auth, Form(f): Form<UserForm>) -> Result<Response, HttpError> {
+    let req = UserRequest { name: f.name, role: f.role, password: f.password };
+    let msg = match make_user(&st, &req).await {
+        Ok(u) => format!("created {} ({})", u.name, u.role.as_str()),
+        Err(e) => e.message,
+    };
+    projects_page(&st, &auth, None, Some(msg)).await
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "annotate.html")]
+struct AnnotatePage {
+    csrf: String,
+    project_id: i64,
+    name: String,
+    instructions: String,
+    user: UserRow,
+}
+
+/// `GET /projects/{id}/annotate`: the labeling page (staff may open it to try it).
+pub async fn annotate(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Response, HttpError> {
+    let p = st.app.project_for(&auth.user, id).await.map_err(|e| HttpError::from(e).page())?;
+    Ok(AnnotatePage {
+        csrf: auth.csrf.clone().unwrap_or_default(),
+        project_id: p.id,
+        name: p.settings.name,
+        instructions: p.settings.instructions,
+        user: auth.user,
+    }
+    .into_response())
+}
+
+fn download(name: &str, mime: &'static str, body: Vec<u8>) -> Response {
+    let disp = format!("attachment; filename=\"{name}\"");
+    ([(header::CONTENT_TYPE, mime.to_string()), (header::CONTENT_DISPOSITION, disp)], body).into_response()
+}
+
+/// `GET /projects/{id}/export/labels.jsonl`.
+pub async fn export_jsonl(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
+    let body = st.app.export_jsonl(id).await?;
+    Ok(download(&format!("project-{id}-labels.jsonl"), "application/x-ndjson", body.into_bytes()))
+}
+
+/// `GET /projects/{id}/export/labels.csv`.
+pub async fn export_csv(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
+    let body = st.app.export_csv(id).await?;
+    Ok(download(&format!("project-{id}-labels.csv"), "text/csv", body.into_bytes()))
+}
+
+/// `GET /projects/{id}/export/uni-rlhf/{part}` with part `human_label`, `indices_1` or
+/// `indices_2`: one file of the Uni-RLHF triple.
+pub async fn export_uni_rlhf(State(st): State<AppState>, Path((id, part)): Path<(i64, String)>) -> Result<Response, HttpError> {
+    if !["human_label", "indices_1", "indices_2"].contains(&part.as_str()) {
+        return Err(HttpError::new(StatusCode::NOT_FOUND, format!("{part:?}: one of human_label, indices_1, indices_2")));
+    }
+    let files = st.app.export_uni_rlhf(id).await?;
+    let (name, bytes) = files
+        .into_iter()
+        .find(|(n, _)| n.starts_with(&format!("{part}_")))
+        .ok_or_else(|| HttpError::new(StatusCode::INTERNAL_SERVER_ERROR, "export is missing a file"))?;
+    Ok(download(&name, "application/octet-stream", bytes))
+}

@@ -1,0 +1,380 @@
+// The annotator page: two segments drawn on canvases from their frames, on one shared
+// timeline (play/pause, scrub, speed, loop), answered with keys or buttons; the next pair is
+// fetched while this one plays; a submit is retried with the same idempotency key until the
+// server acknowledges it, so a flaky network never loses or duplicates a label.
+
+type Vec2 = [number, number];
+type Shape =
+  | { kind: "line"; from: Vec2; to: Vec2; width: number; color: string }
+  | { kind: "circle"; center: Vec2; radius: number; color: string }
+  | { kind: "capsule"; from: Vec2; to: Vec2; radius: number; color: string }
+  | { kind: "polygon"; points: Vec2[]; color: string }
+  | { kind: "polyline"; points: Vec2[]; width: number; color: string };
+
+interface SegmentView {
+  view: [number, number, number, number];
+  background: Shape[];
+  frames: Shape[][];
+}
+
+interface ShownPair {
+  pair_id: number;
+  lease_id: number;
+  practice: boolean;
+  expires_ms: number;
+  left: SegmentView;
+  right: SegmentView;
+}
+
+interface Progress {
+  done: number;
+  practice_done: number;
+  practice_total: number;
+  completion_code: string | null;
+}
+
+interface Next {
+  pair: ShownPair | null;
+  progress: Progress;
+}
+
+interface Submitted {
+  label_id: number;
+  y: number | null;
+  late: boolean;
+  replayed: boolean;
+  undo_until_ms: number;
+  feedback: { correct: boolean; expected: "left" | "right" | "equal" } | null;
+}
+
+type Choice = "left" | "right" | "equal" | "skip";
+
+const STEP_MS = 50; // one dataset step per 50 ms at 1x, as the MCAP rollouts
+const meta = (name: string) => document.querySelector<HTMLMetaElement>(`meta[name="${name}"]`)?.content ?? "";
+const csrf = meta("csrf");
+const projectId = Number(meta("project"));
+const $ = <T extends HTMLElement>(id: string) => document.getElementById(id) as T;
+
+const canvases = { left: $<HTMLCanvasElement>("left"), right: $<HTMLCanvasElement>("right") };
+const playBtn = $<HTMLButtonElement>("play");
+const scrub = $<HTMLInputElement>("scrub");
+const speedSel = $<HTMLSelectElement>("speed");
+const loopBox = $<HTMLInputElement>("loop");
+const stepLabel = $<HTMLSpanElement>("step");
+const statusEl = $<HTMLParagraphElement>("status");
+const progressEl = $<HTMLParagraphElement>("progress");
+const feedbackEl = $<HTMLParagraphElement>("feedback");
+const skipBox = $<HTMLDivElement>("skip-box");
+const undoBtn = $<HTMLButtonElement>("btn-undo");
+
+let current: ShownPair | null = null;
+let queued: Promise<Next> | null = null;
+let shownAt = 0;
+let t = 0; // timeline position in steps
+let playing = true;
+let lastTick = 0;
+let busy = false;
+let lastLabel: { id: number; until: number } | null = null;
+
+class HttpError extends Error {
+  constructor(public status: number, message: string) {
+    super(message);
+  }
+}
+
+async function api<T>(method: string, path: string, body?: unknown): Promise<T> {
+  const res = await fetch(path, {
+    method,
+    headers: { "content-type": "application/json", "x-csrf-token": csrf },
+    body: body === undefined ? undefined : JSON.stringify(body),
+    credentials: "same-origin",
+  });
+  const text = await res.text();
+  if (!res.ok) {
+    let msg = text;
+    try {
+      msg = JSON.parse(text).error ?? text;
+    } catch {
+      /* not JSON */
+    }
+    throw new HttpError(res.status, msg);
+  }
+  return JSON.parse(text) as T;
+}
+
+function newKey(): string {
+  if (typeof crypto !== "undefined" && "randomUUID" in crypto) return crypto.randomUUID();
+  return `${Date.now().toString(36)}-${Math.random().toString(36).slice(2)}-${Math.random().toString(36).slice(2)}`;
+}
+
+// ---- drawing -------------------------------------------------------------------------------
+
+function draw(canvas: HTMLCanvasElement, seg: SegmentView, step: number) {
+  const ctx = canvas.getContext("2d");
+  if (!ctx) return;
+  const [x0, y0, x1, y1] = seg.view;
+  const w = canvas.width;
+  const h = canvas.height;
+  const scale = Math.min(w / (x1 - x0), h / (y1 - y0));
+  const ox = (w - scale * (x1 - x0)) / 2;
+  const oy = (h - scale * (y1 - y0)) / 2;
+  ctx.setTransform(1, 0, 0, 1, 0, 0);
+  ctx.fillStyle = "#ffffff";
+  ctx.fillRect(0, 0, w, h);
+  // World (y up) to canvas (y down).
+  ctx.setTransform(scale, 0, 0, -scale, ox - scale * x0, h - oy + scale * y0);
+  const frame = seg.frames[Math.min(step, seg.frames.length - 1)] ?? [];
+  for (const s of seg.background) shape(ctx, s);
+  for (const s of frame) shape(ctx, s);
+}
+
+function shape(ctx: CanvasRenderingContext2D, s: Shape) {
+  ctx.fillStyle = s.color;
+  ctx.strokeStyle = s.color;
+  ctx.lineCap = "round";
+  ctx.lineJoin = "round";
+  switch (s.kind) {
+    case "line":
+      ctx.lineWidth = s.width;
+      ctx.beginPath();
+      ctx.moveTo(...s.from);
+      ctx.lineTo(...s.to);
+      ctx.stroke();
+      break;
+    case "circle":
+      ctx.beginPath();
+      ctx.arc(s.center[0], s.center[1], s.radius, 0, 2 * Math.PI);
+      ctx.fill();
+      break;
+    case "capsule":
+      ctx.lineWidth = 2 * s.radius;
+      ctx.beginPath();
+      ctx.moveTo(...s.from);
+      ctx.lineTo(...s.to);
+      ctx.stroke();
+      break;
+    case "polygon":
+      if (s.points.length < 3) break;
+      ctx.beginPath();
+      ctx.moveTo(...s.points[0]);
+      for (const p of s.points.slice(1)) ctx.lineTo(...p);
+      ctx.closePath();
+      ctx.fill();
+      break;
+    case "polyline":
+      if (s.points.length < 2) break;
+      ctx.lineWidth = s.width;
+      ctx.beginPath();
+      ctx.moveTo(...s.points[0]);
+      for (const p of s.points.slice(1)) ctx.lineTo(...p);
+      ctx.stroke();
+      break;
+  }
+}
+
+function steps(): number {
+  if (!current) return 0;
+  return Math.max(current.left.frames.length, current.right.frames.length);
+}
+
+function render() {
+  if (!current) return;
+  const step = Math.floor(t);
+  draw(canvases.left, current.left, step);
+  draw(canvases.right, current.right, step);
+  scrub.value = String(step);
+  stepLabel.textContent = `step ${step + 1} / ${steps()}`;
+  document.body.dataset.step = String(step);
+}
+
+function tick(now: number) {
+  if (current && playing) {
+    const dt = lastTick ? now - lastTick : 0;
+    t += (dt / STEP_MS) * Number(speedSel.value);
+    const n = steps();
+    if (t >= n) {
+      if (loopBox.checked) t = t % n;
+      else {
+        t = n - 1;
+        setPlaying(false);
+      }
+    }
+    render();
+  }
+  lastTick = now;
+  requestAnimationFrame(tick);
+}
+
+function setPlaying(p: boolean) {
+  playing = p;
+  playBtn.textContent = p ? "Pause" : "Play";
+}
+
+// ---- work ----------------------------------------------------------------------------------
+
+function show(p: ShownPair | null, progress?: Progress) {
+  current = p;
+  t = 0;
+  shownAt = performance.now();
+  if (progress) showProgress(progress);
+  if (!p) {
+    document.body.dataset.pairId = "";
+    const code = progress?.completion_code;
+    statusEl.textContent = code
+      ? `All done, thank you! Your completion code: ${code}`
+      : "No pairs are waiting right now. Come back later.";
+    for (const c of Object.values(canvases)) c.getContext("2d")?.clearRect(0, 0, c.width, c.height);
+    return;
+  }
+  document.body.dataset.pairId = String(p.pair_id);
+  scrub.max = String(steps() - 1);
+  statusEl.textContent = p.practice ? "Practice pair: you will see the expected answer." : "Which clip is better?";
+  setPlaying(true);
+  render();
+  // Prefetch the next pair while this one plays.
+  queued = api<Next>("POST", `/api/v1/projects/${projectId}/next`, { exclude: [p.pair_id] });
+  queued.catch(() => {
+    queued = null;
+  });
+}
+
+function showProgress(p: Progress) {
+  const practice = p.practice_total > 0 ? ` · practice ${Math.min(p.practice_done, p.practice_total)}/${p.practice_total}` : "";
+  progressEl.textContent = `${p.done} labeled${practice}`;
+}
+
+async function advance() {
+  let next: Next | null = null;
+  if (queued) {
+    try {
+      next = await queued;
+    } catch {
+      next = null;
+    }
+    queued = null;
+  }
+  if (!next || (next.pair && next.pair.pair_id === current?.pair_id)) {
+    next = await api<Next>("POST", `/api/v1/projects/${projectId}/next`, { exclude: [] });
+  }
+  show(next.pair, next.progress);
+}
+
+async function submit(choice: Choice, reason?: string) {
+  if (!current || busy) return;
+  busy = true;
+  const body = {
+    pair_id: current.pair_id,
+    choice,
+    skip_reason: reason ?? null,
+    response_ms: Math.round(performance.now() - shownAt),
+    idempotency_key: newKey(),
+  };
+  statusEl.textContent = "Saving…";
+  try {
+    let res: Submitted | null = null;
+    for (let attempt = 0; res === null; attempt++) {
+      try {
+        res = await api<Submitted>("POST", "/api/v1/labels", body);
+      } catch (e) {
+        // A 4xx is final (the message says why); anything else is retried with the same key.
+        if (e instanceof HttpError && e.status >= 400 && e.status < 500) throw e;
+        if (attempt >= 8) throw e;
+        statusEl.textContent = "Connection problem, retrying…";
+        await new Promise((r) => setTimeout(r, Math.min(8000, 250 * 2 ** attempt)));
+      }
+    }
+    lastLabel = { id: res.label_id, until: res.undo_until_ms };
+    undoBtn.disabled = false;
+    setTimeout(() => {
+      if (lastLabel && Date.now() >= lastLabel.until) undoBtn.disabled = true;
+    }, Math.max(0, res.undo_until_ms - Date.now()) + 50);
+    if (res.feedback) {
+      const word = { left: "left better", right: "right better", equal: "equally good" }[res.feedback.expected];
+      feedbackEl.hidden = false;
+      feedbackEl.textContent = res.feedback.correct ? "Correct!" : `Expected: ${word}.`;
+      feedbackEl.dataset.correct = String(res.feedback.correct);
+      await new Promise((r) => setTimeout(r, 900));
+      feedbackEl.hidden = true;
+    }
+    await advance();
+  } catch (e) {
+    statusEl.textContent = `Not saved: ${(e as Error).message}`;
+  } finally {
+    busy = false;
+  }
+}
+
+async function undo() {
+  if (!lastLabel || busy || Date.now() > lastLabel.until) return;
+  busy = true;
+  try {
+    const p = await api<ShownPair>("POST", `/api/v1/labels/${lastLabel.id}/undo`);
+    lastLabel = null;
+    undoBtn.disabled = true;
+    // The prefetched pair stays leased; it comes back after this one.
+    const keep = queued;
+    show(p);
+    queued = keep;
+    statusEl.textContent = "Label taken back: answer this pair again.";
+  } catch (e) {
+    statusEl.textContent = `Undo failed: ${(e as Error).message}`;
+  } finally {
+    busy = false;
+  }
+}
+
+function openSkip() {
+  if (!current) return;
+  skipBox.hidden = false;
+  skipBox.querySelector<HTMLButtonElement>("button")?.focus();
+}
+
+// ---- controls ------------------------------------------------------------------------------
+
+playBtn.addEventListener("click", () => setPlaying(!playing));
+scrub.addEventListener("input", () => {
+  t = Number(scrub.value);
+  setPlaying(false);
+  render();
+});
+for (const b of document.querySelectorAll<HTMLButtonElement>("button[data-choice]")) {
+  b.addEventListener("click", () => submit(b.dataset.choice as Choice));
+}
+$<HTMLButtonElement>("btn-skip").addEventListener("click", openSkip);
+undoBtn.addEventListener("click", undo);
+for (const b of skipBox.querySelectorAll<HTMLButtonElement>("button[data-reason]")) {
+  b.addEventListener("click", () => {
+    skipBox.hidden = true;
+    if (b.dataset.reason !== "cancel") submit("skip", b.dataset.reason);
+  });
+}
+
+document.addEventListener("keydown", (e) => {
+  if (e.ctrlKey || e.metaKey || e.altKey) return;
+  const target = e.target as HTMLElement | null;
+  if (target && ["INPUT", "TEXTAREA", "SELECT"].includes(target.tagName) && target !== scrub) return;
+  if (!skipBox.hidden) {
+    if (e.key === "Escape") skipBox.hidden = true;
+    return;
+  }
+  const key = e.key.length === 1 ? e.key.toLowerCase() : e.key;
+  const actions: Record<string, () => void> = {
+    ArrowLeft: () => submit("left"),
+    ArrowRight: () => submit("right"),
+    ArrowDown: () => submit("equal"),
+    e: () => submit("equal"),
+    s: openSkip,
+    " ": () => setPlaying(!playing),
+    u: undo,
+  };
+  const act = actions[key];
+  if (act) {
+    e.preventDefault();
+    act();
+  }
+});
+
+advance().catch((e) => {
+  statusEl.textContent = `Could not load work: ${(e as Error).message}`;
+});
+requestAnimationFrame(tick);
