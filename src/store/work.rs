@@ -215,7 +215,8 @@ impl Store {
         } else if roll < g + r {
             order.extend(["repeat", "query", "gold"]);
         } else {
-            order.extend(["query"]);
+            // Gold and repeats left over once the queries run out still get answered.
+            order.extend(["query", "gold", "repeat"]);
         }
         for kind in order {
             if let Some(l) = self.lease_of_kind(project, annotator_id, kind, exclude, now, shown).await? {

@@ -1,0 +1,249 @@
+//! The store and the crowd distribution on both databases: durability settings in force,
+//! k respected and no annotator twice under 60 concurrent clients with retried submits,
+//! late labels kept, undo audited, jobs reclaimed after a worker dies.
+
+mod common;
+
+use common::{TestDb, annotator, app_with_project};
+use preflab::app::work::SubmitRequest;
+use preflab::store::{Choice, JobStatus, PairKind, Store, Submit, SubmitOutcome};
+use sqlx::Row;
+use std::collections::{HashMap, HashSet};
+
+#[tokio::test]
+async fn durability_settings_are_in_force() {
+    for db in TestDb::both().await {
+        let store = Store::connect(&db.url).await.unwrap();
+        let got: HashMap<String, String> = store.durability().await.unwrap().into_iter().collect();
+        if db.kind == "sqlite" {
+            assert_eq!(got["journal_mode"].to_lowercase(), "wal", "{got:?}");
+            // 2 = FULL: the WAL is fsynced at every commit, so an acknowledged label survives
+            // a power loss.
+            assert_eq!(got["synchronous"], "2", "{got:?}");
+        } else {
+            assert_eq!(got["synchronous_commit"], "on", "{got:?}");
+            assert_eq!(got["fsync"], "on", "{got:?}");
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn sixty_concurrent_annotators_never_exceed_k_nor_label_twice() {
+    for db in TestDb::both().await {
+        let (pairs, k, clients) = (30usize, 3i64, 60usize);
+        let (app, pid) = app_with_project(&db, pairs, k, |_| {}).await;
+        let mut users = Vec::new();
+        for i in 0..clients {
+            users.push(annotator(&app, pid, &format!("w{i}")).await);
+        }
+        let mut tasks = Vec::new();
+        for (i, u) in users.into_iter().enumerate() {
+            let app = app.clone();
+            tasks.push(tokio::spawn(async move {
+                let mut acked = Vec::new();
+                loop {
+                    let next = app.next_pair(&u, pid, &[]).await.expect("next");
+                    let Some(p) = next.pair else { break };
+                    let req = SubmitRequest {
+                        pair_id: p.pair_id,
+                        choice: [Choice::Left, Choice::Right, Choice::Equal][(i + p.pair_id as usize) % 3],
+                        skip_reason: None,
+                        response_ms: 900,
+                        idempotency_key: format!("{}-{}", u.id, p.pair_id),
+                    };
+                    // The same submit three times at once: a client retrying over a flaky link.
+                    let (a, b, c) = tokio::join!(app.submit(&u, &req), app.submit(&u, &req), app.submit(&u, &req));
+                    let outs = [a.expect("submit"), b.expect("submit"), c.expect("submit")];
+                    assert!(outs.iter().all(|o| o.label_id == outs[0].label_id));
+                    assert_eq!(outs.iter().filter(|o| !o.replayed).count(), 1, "one of the three stored it");
+                    acked.push((u.id, p.pair_id, outs[0].label_id));
+                }
+                acked
+            }));
+        }
+        let mut acked = Vec::new();
+        for t in tasks {
+            acked.extend(t.await.unwrap());
+        }
+        let labels = app.store.labels(pid).await.unwrap();
+        assert_eq!(labels.len(), pairs * k as usize, "{}: every slot filled once", db.kind);
+        assert_eq!(acked.len(), labels.len());
+        let mut per_pair: HashMap<i64, usize> = HashMap::new();
+        let mut seen = HashSet::new();
+        for l in &labels {
+            *per_pair.entry(l.pair_id).or_default() += 1;
+            assert!(seen.insert((l.annotator_id, l.pair_id)), "annotator {} twice on pair {}", l.annotator_id, l.pair_id);
+            assert!(!l.late);
+        }
+        assert!(per_pair.values().all(|&n| n == k as usize), "{}: {per_pair:?}", db.kind);
+        let ids: HashSet<i64> = acked.iter().map(|a| a.2).collect();
+        assert_eq!(ids, labels.iter().map(|l| l.id).collect::<HashSet<_>>());
+        // The constraints themselves: a second label of the same annotator and pair is refused
+        // by the database, not only by the code path above.
+        let l = &labels[0];
+        let dup = sqlx::query(
+            "INSERT INTO labels (project_id, pair_id, annotator_id, y, shown, response_ms, idempotency_key, late, created_ms) \
+             VALUES ($1, $2, $3, 0.0, 'a_left', 1, 'other-key', 0, 0)",
+        )
+        .bind(pid)
+        .bind(l.pair_id)
+        .bind(l.annotator_id)
+        .execute(app.store.pool())
+        .await;
+        assert!(dup.is_err(), "{}: UNIQUE (pair_id, annotator_id) holds", db.kind);
+        let over = sqlx::query(
+            "INSERT INTO leases (pair_id, project_id, annotator_id, slot, state, shown, leased_ms, expires_ms) \
+             VALUES ($1, $2, $3, 0, 'leased', 'a_left', 0, 0)",
+        )
+        .bind(l.pair_id)
+        .bind(pid)
+        .bind(l.annotator_id + 1000)
+        .execute(app.store.pool())
+        .await;
+        assert!(over.is_err(), "{}: UNIQUE (pair_id, slot) holds", db.kind);
+    }
+}
+
+#[tokio::test]
+async fn a_late_label_is_kept_and_marked_even_when_its_slot_was_taken() {
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 1, 1, |_| {}).await;
+        // Leases of 1 ms: expired as soon as they are handed out.
+        sqlx::query("UPDATE projects SET lease_ms = 1 WHERE id = $1").bind(pid).execute(app.store.pool()).await.unwrap();
+        let (u1, u2) = (annotator(&app, pid, "a").await, annotator(&app, pid, "b").await);
+        let p1 = app.next_pair(&u1, pid, &[]).await.unwrap().pair.expect("u1 gets the pair");
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+        let p2 = app.next_pair(&u2, pid, &[]).await.unwrap().pair.expect("the expired slot goes to u2");
+        assert_eq!(p1.pair_id, p2.pair_id);
+        let submit = |pair_id, key: &str| SubmitRequest {
+            pair_id,
+            choice: Choice::Right,
+            skip_reason: None,
+            response_ms: 10,
+            idempotency_key: key.into(),
+        };
+        let late = app.submit(&u1, &submit(p1.pair_id, "k1")).await.unwrap();
+        assert!(late.late, "{}", db.kind);
+        let l2 = app.submit(&u2, &submit(p2.pair_id, "k2")).await.unwrap();
+        assert!(l2.late, "u2's 1 ms lease ran out too");
+        assert_eq!(app.store.labels(pid).await.unwrap().len(), 2, "human work is never thrown away");
+        // A label for a pair never shown is refused with a message that says so.
+        let u3 = annotator(&app, pid, "c").await;
+        let err = app.submit(&u3, &submit(p1.pair_id, "k3")).await.unwrap_err();
+        assert!(err.to_string().contains("was not shown to you"), "{err}");
+    }
+}
+
+#[tokio::test]
+async fn undo_moves_the_label_to_the_audit_log_and_reopens_the_pair() {
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 3, 1, |_| {}).await;
+        let u = annotator(&app, pid, "a").await;
+        let other = annotator(&app, pid, "b").await;
+        let p = app.next_pair(&u, pid, &[]).await.unwrap().pair.unwrap();
+        let req = SubmitRequest { pair_id: p.pair_id, choice: Choice::Left, skip_reason: None, response_ms: 5, idempotency_key: "x".into() };
+        let s = app.submit(&u, &req).await.unwrap();
+        assert!(app.undo(&other, s.label_id).await.is_err(), "not someone else's label");
+        let again = app.undo(&u, s.label_id).await.unwrap();
+        assert_eq!(again.pair_id, p.pair_id);
+        assert!(app.store.labels(pid).await.unwrap().is_empty());
+        let audit = sqlx::query("SELECT action, before_json FROM label_audit WHERE label_id = $1")
+            .bind(s.label_id)
+            .fetch_one(app.store.pool())
+            .await
+            .unwrap();
+        assert_eq!(audit.get::<String, _>("action"), "undo");
+        assert!(audit.get::<String, _>("before_json").contains(&format!("\"pair_id\":{}", p.pair_id)));
+        let req2 = SubmitRequest { idempotency_key: "y".into(), choice: Choice::Right, ..req.clone() };
+        let s2 = app.submit(&u, &req2).await.unwrap();
+        assert!(!s2.replayed);
+        // Past the window: refused, label kept.
+        sqlx::query("UPDATE labels SET created_ms = created_ms - 3600000 WHERE id = $1")
+            .bind(s2.label_id)
+            .execute(app.store.pool())
+            .await
+            .unwrap();
+        let err = app.undo(&u, s2.label_id).await.unwrap_err();
+        assert!(err.to_string().contains("can no longer be undone"), "{err}");
+        assert_eq!(app.store.labels(pid).await.unwrap().len(), 1);
+    }
+}
+
+#[tokio::test]
+async fn practice_gold_and_repeats_reach_each_annotator() {
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 20, 2, |r| {
+            r.practice_pairs = 2;
+            r.gold_pairs = 4;
+            r.gold_share = 0.3;
+            r.repeat_share = 0.3;
+        })
+        .await;
+        let pairs = app.store.pairs(pid).await.unwrap();
+        let count = |k: PairKind| pairs.iter().filter(|p| p.kind == k).count();
+        assert_eq!((count(PairKind::Practice), count(PairKind::Gold)), (2, 4));
+        assert_eq!(count(PairKind::Repeat), 6, "ceil(20 * 0.3)");
+        let u = annotator(&app, pid, "a").await;
+        let mut kinds = Vec::new();
+        while let Some(p) = app.next_pair(&u, pid, &[]).await.unwrap().pair {
+            let pair = app.store.pair(p.pair_id).await.unwrap();
+            kinds.push(pair.kind);
+            let req = SubmitRequest {
+                pair_id: p.pair_id,
+                choice: Choice::Left,
+                skip_reason: None,
+                response_ms: 5,
+                idempotency_key: format!("k{}", p.pair_id),
+            };
+            let s = app.submit(&u, &req).await.unwrap();
+            assert_eq!(s.feedback.is_some(), pair.kind == PairKind::Practice);
+        }
+        assert_eq!(&kinds[..2], &[PairKind::Practice, PairKind::Practice], "practice first: {kinds:?}");
+        assert_eq!(kinds.iter().filter(|k| **k == PairKind::Gold).count(), 4);
+        assert_eq!(kinds.iter().filter(|k| **k == PairKind::Query).count(), 20);
+        assert_eq!(kinds.iter().filter(|k| **k == PairKind::Repeat).count(), 6, "every repeat after its original");
+        let stats = preflab::app::stats::project_stats(&app.store.labels(pid).await.unwrap(), 2, 20, preflab::store::now_ms());
+        let me = &stats.annotators[0];
+        assert_eq!(me.gold.0, 4);
+        assert_eq!(me.repeats.0, 6);
+        // Always "left": consistent on a swapped repeat exactly when the two orders differ.
+        assert!(me.left_share == Some(1.0));
+    }
+}
+
+#[tokio::test]
+async fn a_job_whose_worker_died_is_claimed_again_then_failed_after_its_attempts() {
+    for db in TestDb::both().await {
+        let store = Store::connect(&db.url).await.unwrap();
+        let job = store.enqueue_job("noop", None, &serde_json::json!({"x": 1}), 2).await.unwrap();
+        let c1 = store.claim_job("w1", 1).await.unwrap().expect("claimed");
+        assert_eq!((c1.id, c1.attempts), (job.id, 1));
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        // w1 "crashed": its 1 ms lease ran out, so the job is claimed again.
+        let c2 = store.claim_job("w2", 1).await.unwrap().expect("reclaimed");
+        assert_eq!((c2.id, c2.attempts), (job.id, 2));
+        assert!(store.heartbeat_job(job.id, "w1", 1000, &serde_json::json!({})).await.is_err(), "w1 lost it");
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        assert!(store.claim_job("w3", 1000).await.unwrap().is_none(), "no attempts left");
+        let j = store.job(job.id).await.unwrap();
+        assert_eq!(j.status, JobStatus::Failed, "{}", db.kind);
+        assert!(j.error.unwrap().contains("too many times"));
+    }
+}
+
+#[tokio::test]
+async fn a_retried_key_for_another_pair_is_a_conflict_not_a_silent_drop() {
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+        let u = annotator(&app, pid, "a").await;
+        let a = app.next_pair(&u, pid, &[]).await.unwrap().pair.unwrap();
+        let b = app.next_pair(&u, pid, &[a.pair_id]).await.unwrap().pair.unwrap();
+        assert_ne!(a.pair_id, b.pair_id, "prefetch gets another pair");
+        let s = Submit { pair_id: a.pair_id, annotator_id: u.id, choice: Choice::Left, skip_reason: None, response_ms: 1, idempotency_key: "same".into() };
+        assert!(matches!(app.store.submit_label(&s).await.unwrap(), SubmitOutcome::Stored(_)));
+        let err = app.store.submit_label(&Submit { pair_id: b.pair_id, ..s.clone() }).await.unwrap_err();
+        assert!(err.to_string().contains("was used for pair"), "{err}");
+        let skip = Submit { pair_id: b.pair_id, choice: Choice::Skip, idempotency_key: "s".into(), ..s.clone() };
+        assert!(app.store.submit_label(&skip).await.unwrap_err().to_string().contains("needs a reason"));
+    }
+}
