@@ -1,0 +1,138 @@
+//! Kill -9 the server while 50 annotators label, restart it: every label that got a success
+//! response is stored, none twice, and the submits that were in flight land once when the
+//! clients retry them with their keys. On SQLite and PostgreSQL.
+
+mod common;
+
+use common::{TestDb, annotator, app_with_project};
+use preflab::app::{random_token, token_hash};
+use std::collections::{HashMap, HashSet};
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+fn start(db: &TestDb) -> (Child, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_preflab"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
+        .arg(db.dir.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("{e}: {line:?}"));
+    (child, v["url"].as_str().unwrap().to_string())
+}
+
+struct Client {
+    cookie: String,
+    csrf: String,
+}
+
+/// One annotator: next, submit, until told to stop; `acked` gets every key the server
+/// confirmed, `pending` the submit in flight when the server went away.
+async fn work(http: reqwest::Client, base: Arc<Mutex<String>>, c: Client, pid: i64, stop: Arc<Mutex<bool>>, acked: Arc<Mutex<Vec<String>>>) -> Option<serde_json::Value> {
+    let mut n = 0;
+    loop {
+        if *stop.lock().unwrap() {
+            return None;
+        }
+        let url = base.lock().unwrap().clone();
+        let next = http
+            .post(format!("{url}/api/v1/projects/{pid}/next"))
+            .header("cookie", &c.cookie)
+            .header("x-csrf-token", &c.csrf)
+            .send()
+            .await;
+        let Ok(next) = next else { return None };
+        let Ok(v) = next.json::<serde_json::Value>().await else { return None };
+        let Some(pair_id) = v["pair"]["pair_id"].as_i64() else { return None };
+        n += 1;
+        let choice = ["left", "right", "equal"][n % 3];
+        let body = serde_json::json!({"pair_id": pair_id, "choice": choice,
+            "response_ms": 500, "idempotency_key": format!("{}-{}", &c.csrf[..8], pair_id)});
+        let res = http
+            .post(format!("{url}/api/v1/labels"))
+            .header("cookie", &c.cookie)
+            .header("x-csrf-token", &c.csrf)
+            .json(&body)
+            .send()
+            .await;
+        match res {
+            Ok(r) if r.status().is_success() => acked.lock().unwrap().push(body["idempotency_key"].as_str().unwrap().into()),
+            Ok(r) => panic!("submit refused: {} {}", r.status(), r.text().await.unwrap_or_default()),
+            Err(_) => return Some(body),
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn kill_dash_nine_loses_no_acknowledged_label() {
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 400, 3, |_| {}).await;
+        let mut clients = Vec::new();
+        for i in 0..50 {
+            let u = annotator(&app, pid, &format!("w{i}")).await;
+            let (token, csrf) = (random_token(), random_token());
+            app.store.create_session(&token_hash(&token), u.id, &csrf, 3_600_000).await.unwrap();
+            clients.push(Client { cookie: format!("preflab_session={token}"), csrf });
+        }
+        let (mut server, url) = start(&db);
+        let base = Arc::new(Mutex::new(url));
+        let stop = Arc::new(Mutex::new(false));
+        let acked = Arc::new(Mutex::new(Vec::new()));
+        let http = reqwest::Client::builder().timeout(Duration::from_secs(10)).build().unwrap();
+        let mut tasks = Vec::new();
+        let creds: Vec<(String, String)> = clients.iter().map(|c| (c.cookie.clone(), c.csrf.clone())).collect();
+        for c in clients {
+            tasks.push(tokio::spawn(work(http.clone(), base.clone(), c, pid, stop.clone(), acked.clone())));
+        }
+        // Let labels flow, then SIGKILL in the middle of it.
+        let t0 = Instant::now();
+        while acked.lock().unwrap().len() < 150 && t0.elapsed() < Duration::from_secs(60) {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        server.kill().unwrap();
+        server.wait().unwrap();
+        let mut in_flight = Vec::new();
+        for (t, cred) in tasks.into_iter().zip(&creds) {
+            if let Some(body) = t.await.unwrap() {
+                in_flight.push((cred.clone(), body));
+            }
+        }
+        let acked_before: Vec<String> = acked.lock().unwrap().clone();
+        // Restart on the same database; the clients retry what was in flight, same keys.
+        let (mut server, url) = start(&db);
+        let mut retried_ok = 0;
+        for ((cookie, csrf), body) in &in_flight {
+            let r = http.post(format!("{url}/api/v1/labels")).header("cookie", cookie).header("x-csrf-token", csrf).json(body).send().await.unwrap();
+            assert!(r.status().is_success(), "retry after restart: {}", r.text().await.unwrap_or_default());
+            retried_ok += 1;
+        }
+        let stored = app.store.labels(pid).await.unwrap();
+        let keys: HashMap<String, usize> = stored.iter().fold(HashMap::new(), |mut m, l| {
+            *m.entry(l.idempotency_key.clone()).or_default() += 1;
+            m
+        });
+        let missing: Vec<&String> = acked_before.iter().filter(|k| !keys.contains_key(*k)).collect();
+        assert!(missing.is_empty(), "{}: acknowledged but lost: {missing:?}", db.kind);
+        assert!(keys.values().all(|&n| n == 1), "{}: a key stored twice", db.kind);
+        let in_flight_keys: HashSet<&str> = in_flight.iter().map(|(_, b)| b["idempotency_key"].as_str().unwrap()).collect();
+        assert!(in_flight_keys.iter().all(|k| keys.contains_key(*k)));
+        assert_eq!(stored.len(), acked_before.len() + in_flight_keys.iter().filter(|k| !acked_before.contains(&k.to_string())).count());
+        eprintln!(
+            "crash test ({}): {} labels acknowledged before kill -9, all {} found after restart; {} submits in flight, retried once each ({} ok); {} stored in all, none twice",
+            db.kind,
+            acked_before.len(),
+            acked_before.len(),
+            in_flight.len(),
+            retried_ok,
+            stored.len()
+        );
+        *stop.lock().unwrap() = true;
+        server.kill().unwrap();
+        server.wait().unwrap();
+    }
+}
