@@ -167,7 +167,10 @@ function show(p, progress) {
     queued = null;
   });
 }
+var lastProgress = null;
+var emptyProgress = { done: 0, practice_done: 0, practice_total: 0, completion_code: null };
 function showProgress(p) {
+  lastProgress = p;
   const practice = p.practice_total > 0 ? ` \xB7 practice ${Math.min(p.practice_done, p.practice_total)}/${p.practice_total}` : "";
   progressEl.textContent = `${p.done} labeled${practice}`;
 }
@@ -236,9 +239,9 @@ async function undo() {
     const p = await api("POST", `/api/v1/labels/${lastLabel.id}/undo`);
     lastLabel = null;
     undoBtn.disabled = true;
-    const keep = queued;
+    const onScreen = current;
     show(p);
-    queued = keep;
+    if (onScreen) queued = Promise.resolve({ pair: onScreen, progress: lastProgress ?? emptyProgress });
     statusEl.textContent = "Label taken back: answer this pair again.";
   } catch (e) {
     statusEl.textContent = `Undo failed: ${e.message}`;

@@ -238,7 +238,11 @@ function show(p: ShownPair | null, progress?: Progress) {
   });
 }
 
+let lastProgress: Progress | null = null;
+const emptyProgress: Progress = { done: 0, practice_done: 0, practice_total: 0, completion_code: null };
+
 function showProgress(p: Progress) {
+  lastProgress = p;
   const practice = p.practice_total > 0 ? ` · practice ${Math.min(p.practice_done, p.practice_total)}/${p.practice_total}` : "";
   progressEl.textContent = `${p.done} labeled${practice}`;
 }
@@ -311,10 +315,11 @@ async function undo() {
     const p = await api<ShownPair>("POST", `/api/v1/labels/${lastLabel.id}/undo`);
     lastLabel = null;
     undoBtn.disabled = true;
-    // The prefetched pair stays leased; it comes back after this one.
-    const keep = queued;
+    // The pair that was on screen comes back right after this one (still leased to us; the
+    // prefetched one stays leased too and is handed out again by the server later).
+    const onScreen = current;
     show(p);
-    queued = keep;
+    if (onScreen) queued = Promise.resolve({ pair: onScreen, progress: lastProgress ?? emptyProgress });
     statusEl.textContent = "Label taken back: answer this pair again.";
   } catch (e) {
     statusEl.textContent = `Undo failed: ${(e as Error).message}`;

@@ -1,0 +1,90 @@
+//! The annotator page in a real browser (Debian's Chromium, driven by playwright-core from
+//! `web/tests/annotate.mjs`): an annotator joins through an invite link, both canvases change
+//! as the segments play, pairs are labeled with keys and a button, one is undone, and every
+//! answer is found in the database with its shown order and the right y.
+
+mod common;
+
+use common::{TestDb, app_with_project};
+use preflab::app::work::shown_for;
+use preflab::app::{random_token, token_hash};
+use preflab::store::Choice;
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
+
+fn chromium() -> Option<String> {
+    let path = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+    let web = Path::new(env!("CARGO_MANIFEST_DIR")).join("web/node_modules/playwright-core");
+    let node = Command::new("node").arg("--version").output().is_ok_and(|o| o.status.success());
+    let ok = Path::new(&path).exists() && web.exists() && node;
+    if !ok {
+        let why = format!("needs node, {path} and web/node_modules (cd web && npm ci)");
+        if std::env::var("CI").as_deref() == Ok("true") {
+            panic!("the browser test {why}");
+        }
+        eprintln!("SKIPPED the browser test: it {why}");
+        return None;
+    }
+    Some(path)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
+    let Some(chromium) = chromium() else { return };
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 40, 2, |r| r.segment_len = 40).await;
+    let token = random_token();
+    app.store.create_invite(pid, "browser", &token_hash(&token)).await.unwrap();
+    let mut server = Command::new(env!("CARGO_BIN_EXE_preflab"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
+        .arg(db.dir.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(server.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let url = serde_json::from_str::<serde_json::Value>(&line).unwrap()["url"].as_str().unwrap().to_string();
+    let invite = format!("{url}/join/{token}?PROLIFIC_PID=browser-worker-1");
+    let out = Command::new("node")
+        .arg("tests/annotate.mjs")
+        .arg(&invite)
+        .arg("12")
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+        .env("CHROMIUM", &chromium)
+        .output()
+        .unwrap();
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "browser run failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    eprintln!("browser: {}", report);
+    let answers = report["answers"].as_array().unwrap();
+    assert_eq!(answers.len(), 12);
+    assert_eq!(answers.iter().filter(|a| a["how"] == "button").count(), 1);
+    assert!(answers.iter().filter(|a| a["how"] != "button").count() >= 3);
+    // The annotator the invite made, found by the worker id it carried.
+    let labels = app.store.labels(pid).await.unwrap();
+    assert_eq!(labels.len(), 12, "one label per answer; the undone one replaced");
+    let annotator = app.store.user(labels[0].annotator_id).await.unwrap();
+    assert_eq!(annotator.external_id.as_deref(), Some("browser-worker-1"));
+    let mut orders = std::collections::HashSet::new();
+    for a in answers {
+        let pair_id = a["pair_id"].as_i64().unwrap();
+        let l = labels.iter().find(|l| l.pair_id == pair_id).unwrap_or_else(|| panic!("no label for pair {pair_id}"));
+        let choice: Choice = serde_json::from_value(a["choice"].clone()).unwrap();
+        assert_eq!(l.shown, shown_for(annotator.id, pair_id), "stored order is the one shown");
+        assert_eq!(l.y, choice.y(&l.shown), "pair {pair_id}: {choice:?} shown {}", l.shown);
+        assert!(l.response_ms > 0);
+        orders.insert(l.shown.clone());
+    }
+    assert_eq!(orders.len(), 2, "both display orders occurred, so y was checked under a swap too");
+    let undone = report["undone"].as_i64().unwrap();
+    let audit: i64 = sqlx::Row::get(
+        &sqlx::query("SELECT COUNT(*) AS n FROM label_audit WHERE action = 'undo'").fetch_one(app.store.pool()).await.unwrap(),
+        "n",
+    );
+    assert_eq!(audit, 1, "the undo of pair {undone} is in the audit log");
+}
