@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{TestDb, app_with_project};
+use common::app::{TestDb, app_with_project};
 use preflab::app::work::shown_for;
 use preflab::app::{random_token, token_hash};
 use preflab::store::Choice;
@@ -73,7 +73,10 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     let mut orders = std::collections::HashSet::new();
     for a in answers {
         let pair_id = a["pair_id"].as_i64().unwrap();
-        let l = labels.iter().find(|l| l.pair_id == pair_id).unwrap_or_else(|| panic!("no label for pair {pair_id}"));
+        let l = labels
+            .iter()
+            .find(|l| l.pair_id == pair_id)
+            .unwrap_or_else(|| panic!("no label for pair {pair_id}"));
         let choice: Choice = serde_json::from_value(a["choice"].clone()).unwrap();
         assert_eq!(l.shown, shown_for(annotator.id, pair_id), "stored order is the one shown");
         assert_eq!(l.y, choice.y(&l.shown), "pair {pair_id}: {choice:?} shown {}", l.shown);
@@ -83,7 +86,10 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     assert_eq!(orders.len(), 2, "both display orders occurred, so y was checked under a swap too");
     let undone = report["undone"].as_i64().unwrap();
     let audit: i64 = sqlx::Row::get(
-        &sqlx::query("SELECT COUNT(*) AS n FROM label_audit WHERE action = 'undo'").fetch_one(app.store.pool()).await.unwrap(),
+        &sqlx::query("SELECT COUNT(*) AS n FROM label_audit WHERE action = 'undo'")
+            .fetch_one(app.store.pool())
+            .await
+            .unwrap(),
         "n",
     );
     assert_eq!(audit, 1, "the undo of pair {undone} is in the audit log");

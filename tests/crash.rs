@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{TestDb, annotator, app_with_project};
+use common::app::{TestDb, annotator, app_with_project};
 use preflab::app::{random_token, token_hash};
 use std::collections::{HashMap, HashSet};
 use std::io::{BufRead, BufReader};
@@ -33,7 +33,14 @@ struct Client {
 
 /// One annotator: next, submit, until told to stop; `acked` gets every key the server
 /// confirmed, `pending` the submit in flight when the server went away.
-async fn work(http: reqwest::Client, base: Arc<Mutex<String>>, c: Client, pid: i64, stop: Arc<Mutex<bool>>, acked: Arc<Mutex<Vec<String>>>) -> Option<serde_json::Value> {
+async fn work(
+    http: reqwest::Client,
+    base: Arc<Mutex<String>>,
+    c: Client,
+    pid: i64,
+    stop: Arc<Mutex<bool>>,
+    acked: Arc<Mutex<Vec<String>>>,
+) -> Option<serde_json::Value> {
     let mut n = 0;
     loop {
         if *stop.lock().unwrap() {
@@ -48,7 +55,7 @@ async fn work(http: reqwest::Client, base: Arc<Mutex<String>>, c: Client, pid: i
             .await;
         let Ok(next) = next else { return None };
         let Ok(v) = next.json::<serde_json::Value>().await else { return None };
-        let Some(pair_id) = v["pair"]["pair_id"].as_i64() else { return None };
+        let pair_id = v["pair"]["pair_id"].as_i64()?;
         n += 1;
         let choice = ["left", "right", "equal"][n % 3];
         let body = serde_json::json!({"pair_id": pair_id, "choice": choice,
@@ -61,7 +68,9 @@ async fn work(http: reqwest::Client, base: Arc<Mutex<String>>, c: Client, pid: i
             .send()
             .await;
         match res {
-            Ok(r) if r.status().is_success() => acked.lock().unwrap().push(body["idempotency_key"].as_str().unwrap().into()),
+            Ok(r) if r.status().is_success() => {
+                acked.lock().unwrap().push(body["idempotency_key"].as_str().unwrap().into())
+            }
             Ok(r) => panic!("submit refused: {} {}", r.status(), r.text().await.unwrap_or_default()),
             Err(_) => return Some(body),
         }
@@ -85,7 +94,8 @@ async fn kill_dash_nine_loses_no_acknowledged_label() {
         let acked = Arc::new(Mutex::new(Vec::new()));
         let http = reqwest::Client::builder().timeout(Duration::from_secs(10)).build().unwrap();
         let mut tasks = Vec::new();
-        let creds: Vec<(String, String)> = clients.iter().map(|c| (c.cookie.clone(), c.csrf.clone())).collect();
+        let creds: Vec<(String, String)> =
+            clients.iter().map(|c| (c.cookie.clone(), c.csrf.clone())).collect();
         for c in clients {
             tasks.push(tokio::spawn(work(http.clone(), base.clone(), c, pid, stop.clone(), acked.clone())));
         }
@@ -107,7 +117,14 @@ async fn kill_dash_nine_loses_no_acknowledged_label() {
         let (mut server, url) = start(&db);
         let mut retried_ok = 0;
         for ((cookie, csrf), body) in &in_flight {
-            let r = http.post(format!("{url}/api/v1/labels")).header("cookie", cookie).header("x-csrf-token", csrf).json(body).send().await.unwrap();
+            let r = http
+                .post(format!("{url}/api/v1/labels"))
+                .header("cookie", cookie)
+                .header("x-csrf-token", csrf)
+                .json(body)
+                .send()
+                .await
+                .unwrap();
             assert!(r.status().is_success(), "retry after restart: {}", r.text().await.unwrap_or_default());
             retried_ok += 1;
         }
@@ -119,9 +136,14 @@ async fn kill_dash_nine_loses_no_acknowledged_label() {
         let missing: Vec<&String> = acked_before.iter().filter(|k| !keys.contains_key(*k)).collect();
         assert!(missing.is_empty(), "{}: acknowledged but lost: {missing:?}", db.kind);
         assert!(keys.values().all(|&n| n == 1), "{}: a key stored twice", db.kind);
-        let in_flight_keys: HashSet<&str> = in_flight.iter().map(|(_, b)| b["idempotency_key"].as_str().unwrap()).collect();
+        let in_flight_keys: HashSet<&str> =
+            in_flight.iter().map(|(_, b)| b["idempotency_key"].as_str().unwrap()).collect();
         assert!(in_flight_keys.iter().all(|k| keys.contains_key(*k)));
-        assert_eq!(stored.len(), acked_before.len() + in_flight_keys.iter().filter(|k| !acked_before.contains(&k.to_string())).count());
+        assert_eq!(
+            stored.len(),
+            acked_before.len()
+                + in_flight_keys.iter().filter(|k| !acked_before.contains(&k.to_string())).count()
+        );
         eprintln!(
             "crash test ({}): {} labels acknowledged before kill -9, all {} found after restart; {} submits in flight, retried once each ({} ok); {} stored in all, none twice",
             db.kind,

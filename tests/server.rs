@@ -6,7 +6,7 @@ mod common;
 
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode, header};
-use common::{TestDb, annotator, app_with_project};
+use common::app::{TestDb, annotator, app_with_project};
 use preflab::app::{App, random_token, token_hash};
 use preflab::server::auth::Access;
 use preflab::server::{AppState, route_table, router};
@@ -34,7 +34,8 @@ async fn send(app: &Arc<App>, req: Request<Body>) -> (StatusCode, String) {
 }
 
 fn request(method: &Method, path: &str, caller: Option<&Caller>, body: &str) -> Request<Body> {
-    let mut b = Request::builder().method(method.clone()).uri(path).header(header::CONTENT_TYPE, "application/json");
+    let mut b =
+        Request::builder().method(method.clone()).uri(path).header(header::CONTENT_TYPE, "application/json");
     if let Some(c) = caller {
         b = b.header(header::COOKIE, &c.cookie).header("x-csrf-token", &c.csrf);
     }
@@ -53,8 +54,12 @@ async fn every_route_against_every_role() {
     let admin = app.store.create_user("root", Role::Admin, None).await.unwrap();
     let researcher = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
     let worker = annotator(&app, pid, "w1").await;
-    let roles: [(&str, Option<&UserRow>); 4] =
-        [("nobody", None), ("annotator", Some(&worker)), ("researcher", Some(&researcher)), ("admin", Some(&admin))];
+    let roles: [(&str, Option<&UserRow>); 4] = [
+        ("nobody", None),
+        ("annotator", Some(&worker)),
+        ("researcher", Some(&researcher)),
+        ("admin", Some(&admin)),
+    ];
     let table = route_table(1 << 20);
     assert!(table.len() >= 30, "the table is the whole API: {}", table.len());
     let mut checked = 0;
@@ -65,12 +70,14 @@ async fn every_route_against_every_role() {
                 Some(u) => Some(session(&app, u).await),
                 None => None,
             };
-            let (status, body) = send(&app, request(&spec.method, &fill(spec.path), caller.as_ref(), "{}")).await;
+            let (status, body) =
+                send(&app, request(&spec.method, &fill(spec.path), caller.as_ref(), "{}")).await;
             let allowed = match user {
                 None => spec.access == Access::Public,
                 Some(u) => spec.access.allows(u.role),
             };
-            let what = format!("{} {} as {name}: {status} {}", spec.method, spec.path, &body[..body.len().min(160)]);
+            let what =
+                format!("{} {} as {name}: {status} {}", spec.method, spec.path, &body[..body.len().min(160)]);
             if allowed {
                 assert!(![StatusCode::UNAUTHORIZED, StatusCode::FORBIDDEN].contains(&status), "{what}");
             } else if user.is_none() && spec.method == Method::GET && !spec.path.starts_with("/api/") {
@@ -92,7 +99,12 @@ async fn unsafe_requests_need_the_sessions_csrf_token_but_api_tokens_do_not() {
     let worker = annotator(&app, pid, "w1").await;
     let c = session(&app, &worker).await;
     let path = format!("/api/v1/projects/{pid}/next");
-    let no_csrf = Request::builder().method("POST").uri(&path).header(header::COOKIE, &c.cookie).body(Body::empty()).unwrap();
+    let no_csrf = Request::builder()
+        .method("POST")
+        .uri(&path)
+        .header(header::COOKIE, &c.cookie)
+        .body(Body::empty())
+        .unwrap();
     let (s, body) = send(&app, no_csrf).await;
     assert_eq!(s, StatusCode::FORBIDDEN);
     assert!(body.contains("CSRF"), "{body}");
@@ -130,10 +142,15 @@ async fn unsafe_requests_need_the_sessions_csrf_token_but_api_tokens_do_not() {
             .body(Body::from(body.to_string()))
             .unwrap()
     };
-    let (s, body) = send(&app, api("POST", &format!("/api/v1/projects/{pid}/invites"), r#"{"name":"batch"}"#)).await;
+    let (s, body) =
+        send(&app, api("POST", &format!("/api/v1/projects/{pid}/invites"), r#"{"name":"batch"}"#)).await;
     assert_eq!(s, StatusCode::OK, "{body}");
     assert!(body.contains("/join/"));
-    let bad = Request::builder().uri("/api/v1/projects").header(header::AUTHORIZATION, "Bearer wrong").body(Body::empty()).unwrap();
+    let bad = Request::builder()
+        .uri("/api/v1/projects")
+        .header(header::AUTHORIZATION, "Bearer wrong")
+        .body(Body::empty())
+        .unwrap();
     let (s, body) = send(&app, bad).await;
     assert_eq!(s, StatusCode::UNAUTHORIZED);
     assert!(body.contains("unknown or revoked API token"));
@@ -147,26 +164,41 @@ async fn annotators_see_only_their_own_work() {
     req.initial_pairs = 3;
     req.segment_len = 20;
     let (p2row, _) = app.create_project(req.clone(), None).await.unwrap();
-    app.prepare_project(&preflab::app::projects::PreparePayload { project_id: p2row.id, request: req }, &|_, _| {}).await.unwrap();
+    app.prepare_project(
+        &preflab::app::projects::PreparePayload { project_id: p2row.id, request: req },
+        &|_, _| {},
+    )
+    .await
+    .unwrap();
     let (a, b) = (annotator(&app, p1, "a").await, annotator(&app, p2row.id, "b").await);
     let (ca, cb) = (session(&app, &a).await, session(&app, &b).await);
-    let (s, body) = send(&app, request(&Method::POST, &format!("/api/v1/projects/{p1}/next"), Some(&ca), "")).await;
+    let (s, body) =
+        send(&app, request(&Method::POST, &format!("/api/v1/projects/{p1}/next"), Some(&ca), "")).await;
     assert_eq!(s, StatusCode::OK, "{body}");
     let next: serde_json::Value = serde_json::from_str(&body).unwrap();
     let pair_id = next["pair"]["pair_id"].as_i64().unwrap();
-    assert!(next["pair"].get("a").is_none() && !body.contains("gold_y"), "no a/b or answers leak to annotators");
+    assert!(
+        next["pair"].get("a").is_none() && !body.contains("gold_y"),
+        "no a/b or answers leak to annotators"
+    );
     // b (project 2) cannot see project 1, get its work, label its pairs.
-    for (m, p) in [(Method::GET, format!("/api/v1/projects/{p1}")), (Method::POST, format!("/api/v1/projects/{p1}/next"))] {
+    for (m, p) in [
+        (Method::GET, format!("/api/v1/projects/{p1}")),
+        (Method::POST, format!("/api/v1/projects/{p1}/next")),
+    ] {
         let (s, _) = send(&app, request(&m, &p, Some(&cb), "")).await;
         assert_eq!(s, StatusCode::NOT_FOUND, "{m} {p}");
     }
-    let submit = |key: &str| format!(r#"{{"pair_id":{pair_id},"choice":"left","response_ms":800,"idempotency_key":"{key}"}}"#);
+    let submit = |key: &str| {
+        format!(r#"{{"pair_id":{pair_id},"choice":"left","response_ms":800,"idempotency_key":"{key}"}}"#)
+    };
     let (s, _) = send(&app, request(&Method::POST, "/api/v1/labels", Some(&cb), &submit("b1"))).await;
     assert_eq!(s, StatusCode::NOT_FOUND);
     let (s, body) = send(&app, request(&Method::POST, "/api/v1/labels", Some(&ca), &submit("a1"))).await;
     assert_eq!(s, StatusCode::OK, "{body}");
     let label_id = serde_json::from_str::<serde_json::Value>(&body).unwrap()["label_id"].as_i64().unwrap();
-    let (s, _) = send(&app, request(&Method::POST, &format!("/api/v1/labels/{label_id}/undo"), Some(&cb), "")).await;
+    let (s, _) =
+        send(&app, request(&Method::POST, &format!("/api/v1/labels/{label_id}/undo"), Some(&cb), "")).await;
     assert_eq!(s, StatusCode::NOT_FOUND);
     let (_, mine) = send(&app, request(&Method::GET, "/api/v1/me/labels", Some(&cb), "")).await;
     assert_eq!(mine, "[]");
@@ -183,19 +215,75 @@ async fn bad_input_gets_a_message_that_names_the_problem() {
     let (cr, cw) = (session(&app, &r).await, session(&app, &w).await);
     let cases: Vec<(Method, String, &Caller, &str, StatusCode, &str)> = vec![
         (Method::POST, "/api/v1/labels".into(), &cw, "{not json", StatusCode::BAD_REQUEST, "JSON"),
-        (Method::POST, "/api/v1/labels".into(), &cw, r#"{"pair_id":1,"choice":"up","response_ms":1,"idempotency_key":"k"}"#, StatusCode::UNPROCESSABLE_ENTITY, "unknown variant"),
-        (Method::POST, "/api/v1/labels".into(), &cw, r#"{"pair_id":1,"choice":"left","response_ms":-5,"idempotency_key":"k"}"#, StatusCode::UNPROCESSABLE_ENTITY, "response_ms"),
-        (Method::POST, "/api/v1/labels".into(), &cw, r#"{"pair_id":999,"choice":"left","response_ms":5,"idempotency_key":"k"}"#, StatusCode::NOT_FOUND, "pair 999"),
-        (Method::POST, "/api/v1/labels".into(), &cw, r#"{"pair_id":1,"choice":"left","response_ms":5,"idempotency_key":""}"#, StatusCode::UNPROCESSABLE_ENTITY, "idempotency_key"),
-        (Method::POST, format!("/api/v1/projects/{pid}/next"), &cw, r#"{"exclude":"x"}"#, StatusCode::BAD_REQUEST, "expected a sequence"),
-        (Method::POST, "/api/v1/projects".into(), &cr, r#"{"name":"x","env":"mars","source":{"kind":"generate","policy":"medium","steps":5000,"seed":0}}"#, StatusCode::UNPROCESSABLE_ENTITY, "unknown environment"),
-        (Method::POST, "/api/v1/projects".into(), &cr, r#"{"name":"x","env":"pendulum","source":{"kind":"generate","policy":"medium","steps":5000,"seed":0},"labels_per_pair":0}"#, StatusCode::UNPROCESSABLE_ENTITY, "labels per pair"),
+        (
+            Method::POST,
+            "/api/v1/labels".into(),
+            &cw,
+            r#"{"pair_id":1,"choice":"up","response_ms":1,"idempotency_key":"k"}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "unknown variant",
+        ),
+        (
+            Method::POST,
+            "/api/v1/labels".into(),
+            &cw,
+            r#"{"pair_id":1,"choice":"left","response_ms":-5,"idempotency_key":"k"}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "response_ms",
+        ),
+        (
+            Method::POST,
+            "/api/v1/labels".into(),
+            &cw,
+            r#"{"pair_id":999,"choice":"left","response_ms":5,"idempotency_key":"k"}"#,
+            StatusCode::NOT_FOUND,
+            "pair 999",
+        ),
+        (
+            Method::POST,
+            "/api/v1/labels".into(),
+            &cw,
+            r#"{"pair_id":1,"choice":"left","response_ms":5,"idempotency_key":""}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "idempotency_key",
+        ),
+        (
+            Method::POST,
+            format!("/api/v1/projects/{pid}/next"),
+            &cw,
+            r#"{"exclude":"x"}"#,
+            StatusCode::BAD_REQUEST,
+            "expected a sequence",
+        ),
+        (
+            Method::POST,
+            "/api/v1/projects".into(),
+            &cr,
+            r#"{"name":"x","env":"mars","source":{"kind":"generate","policy":"medium","steps":5000,"seed":0}}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "unknown environment",
+        ),
+        (
+            Method::POST,
+            "/api/v1/projects".into(),
+            &cr,
+            r#"{"name":"x","env":"pendulum","source":{"kind":"generate","policy":"medium","steps":5000,"seed":0},"labels_per_pair":0}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "labels per pair",
+        ),
         (Method::GET, "/api/v1/projects/abc".into(), &cr, "", StatusCode::BAD_REQUEST, "parse"),
         (Method::GET, "/api/v1/projects/77".into(), &cr, "", StatusCode::NOT_FOUND, "project 77"),
         (Method::GET, "/api/v1/nothing".into(), &cr, "", StatusCode::NOT_FOUND, "no such"),
         (Method::GET, "/static/../Cargo.toml".into(), &cr, "", StatusCode::NOT_FOUND, ""),
         (Method::GET, "/static/%2e%2e/Cargo.toml".into(), &cr, "", StatusCode::NOT_FOUND, ""),
-        (Method::GET, format!("/projects/{pid}/export/uni-rlhf/etc%2fpasswd"), &cr, "", StatusCode::NOT_FOUND, "one of"),
+        (
+            Method::GET,
+            format!("/projects/{pid}/export/uni-rlhf/etc%2fpasswd"),
+            &cr,
+            "",
+            StatusCode::NOT_FOUND,
+            "one of",
+        ),
     ];
     for (m, p, c, body, want, says) in cases {
         let (s, text) = send(&app, request(&m, &p, Some(c), body)).await;
@@ -238,7 +326,9 @@ async fn exports_hold_the_labels_with_their_shown_order() {
         stored.push(app.submit(&w, &req).await.unwrap());
     }
     let cr = session(&app, &r).await;
-    let (s, jsonl) = send(&app, request(&Method::GET, &format!("/projects/{pid}/export/labels.jsonl"), Some(&cr), "")).await;
+    let (s, jsonl) =
+        send(&app, request(&Method::GET, &format!("/projects/{pid}/export/labels.jsonl"), Some(&cr), ""))
+            .await;
     assert_eq!(s, StatusCode::OK);
     let lines: Vec<serde_json::Value> = jsonl.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.len(), 4);
@@ -253,9 +343,14 @@ async fn exports_hold_the_labels_with_their_shown_order() {
     std::fs::write(&labels, &jsonl).unwrap();
     let back = preflab::data::labels::read_jsonl(&labels).unwrap();
     assert_eq!(back.len(), 4, "the export is preflab's own label file");
-    let (s, csv) = send(&app, request(&Method::GET, &format!("/projects/{pid}/export/labels.csv"), Some(&cr), "")).await;
+    let (s, csv) =
+        send(&app, request(&Method::GET, &format!("/projects/{pid}/export/labels.csv"), Some(&cr), "")).await;
     assert_eq!(s, StatusCode::OK);
     assert_eq!(csv.lines().count(), 5);
-    let (s, _) = send(&app, request(&Method::GET, &format!("/projects/{pid}/export/uni-rlhf/human_label"), Some(&cr), "")).await;
+    let (s, _) = send(
+        &app,
+        request(&Method::GET, &format!("/projects/{pid}/export/uni-rlhf/human_label"), Some(&cr), ""),
+    )
+    .await;
     assert_eq!(s, StatusCode::OK);
 }

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{TestDb, annotator, app_with_project};
+use common::app::{TestDb, annotator, app_with_project};
 use preflab::app::work::SubmitRequest;
 use preflab::store::{Choice, JobStatus, PairKind, Store, Submit, SubmitOutcome};
 use sqlx::Row;
@@ -52,7 +52,8 @@ async fn sixty_concurrent_annotators_never_exceed_k_nor_label_twice() {
                         idempotency_key: format!("{}-{}", u.id, p.pair_id),
                     };
                     // The same submit three times at once: a client retrying over a flaky link.
-                    let (a, b, c) = tokio::join!(app.submit(&u, &req), app.submit(&u, &req), app.submit(&u, &req));
+                    let (a, b, c) =
+                        tokio::join!(app.submit(&u, &req), app.submit(&u, &req), app.submit(&u, &req));
                     let outs = [a.expect("submit"), b.expect("submit"), c.expect("submit")];
                     assert!(outs.iter().all(|o| o.label_id == outs[0].label_id));
                     assert_eq!(outs.iter().filter(|o| !o.replayed).count(), 1, "one of the three stored it");
@@ -72,7 +73,12 @@ async fn sixty_concurrent_annotators_never_exceed_k_nor_label_twice() {
         let mut seen = HashSet::new();
         for l in &labels {
             *per_pair.entry(l.pair_id).or_default() += 1;
-            assert!(seen.insert((l.annotator_id, l.pair_id)), "annotator {} twice on pair {}", l.annotator_id, l.pair_id);
+            assert!(
+                seen.insert((l.annotator_id, l.pair_id)),
+                "annotator {} twice on pair {}",
+                l.annotator_id,
+                l.pair_id
+            );
             assert!(!l.late);
         }
         assert!(per_pair.values().all(|&n| n == k as usize), "{}: {per_pair:?}", db.kind);
@@ -109,7 +115,11 @@ async fn a_late_label_is_kept_and_marked_even_when_its_slot_was_taken() {
     for db in TestDb::both().await {
         let (app, pid) = app_with_project(&db, 1, 1, |_| {}).await;
         // Leases of 1 ms: expired as soon as they are handed out.
-        sqlx::query("UPDATE projects SET lease_ms = 1 WHERE id = $1").bind(pid).execute(app.store.pool()).await.unwrap();
+        sqlx::query("UPDATE projects SET lease_ms = 1 WHERE id = $1")
+            .bind(pid)
+            .execute(app.store.pool())
+            .await
+            .unwrap();
         let (u1, u2) = (annotator(&app, pid, "a").await, annotator(&app, pid, "b").await);
         let p1 = app.next_pair(&u1, pid, &[]).await.unwrap().pair.expect("u1 gets the pair");
         tokio::time::sleep(std::time::Duration::from_millis(5)).await;
@@ -141,7 +151,13 @@ async fn undo_moves_the_label_to_the_audit_log_and_reopens_the_pair() {
         let u = annotator(&app, pid, "a").await;
         let other = annotator(&app, pid, "b").await;
         let p = app.next_pair(&u, pid, &[]).await.unwrap().pair.unwrap();
-        let req = SubmitRequest { pair_id: p.pair_id, choice: Choice::Left, skip_reason: None, response_ms: 5, idempotency_key: "x".into() };
+        let req = SubmitRequest {
+            pair_id: p.pair_id,
+            choice: Choice::Left,
+            skip_reason: None,
+            response_ms: 5,
+            idempotency_key: "x".into(),
+        };
         let s = app.submit(&u, &req).await.unwrap();
         assert!(app.undo(&other, s.label_id).await.is_err(), "not someone else's label");
         let again = app.undo(&u, s.label_id).await.unwrap();
@@ -201,8 +217,17 @@ async fn practice_gold_and_repeats_reach_each_annotator() {
         assert_eq!(&kinds[..2], &[PairKind::Practice, PairKind::Practice], "practice first: {kinds:?}");
         assert_eq!(kinds.iter().filter(|k| **k == PairKind::Gold).count(), 4);
         assert_eq!(kinds.iter().filter(|k| **k == PairKind::Query).count(), 20);
-        assert_eq!(kinds.iter().filter(|k| **k == PairKind::Repeat).count(), 6, "every repeat after its original");
-        let stats = preflab::app::stats::project_stats(&app.store.labels(pid).await.unwrap(), 2, 20, preflab::store::now_ms());
+        assert_eq!(
+            kinds.iter().filter(|k| **k == PairKind::Repeat).count(),
+            6,
+            "every repeat after its original"
+        );
+        let stats = preflab::app::stats::project_stats(
+            &app.store.labels(pid).await.unwrap(),
+            2,
+            20,
+            preflab::store::now_ms(),
+        );
         let me = &stats.annotators[0];
         assert_eq!(me.gold.0, 4);
         assert_eq!(me.repeats.0, 6);
@@ -239,11 +264,19 @@ async fn a_retried_key_for_another_pair_is_a_conflict_not_a_silent_drop() {
         let a = app.next_pair(&u, pid, &[]).await.unwrap().pair.unwrap();
         let b = app.next_pair(&u, pid, &[a.pair_id]).await.unwrap().pair.unwrap();
         assert_ne!(a.pair_id, b.pair_id, "prefetch gets another pair");
-        let s = Submit { pair_id: a.pair_id, annotator_id: u.id, choice: Choice::Left, skip_reason: None, response_ms: 1, idempotency_key: "same".into() };
+        let s = Submit {
+            pair_id: a.pair_id,
+            annotator_id: u.id,
+            choice: Choice::Left,
+            skip_reason: None,
+            response_ms: 1,
+            idempotency_key: "same".into(),
+        };
         assert!(matches!(app.store.submit_label(&s).await.unwrap(), SubmitOutcome::Stored(_)));
         let err = app.store.submit_label(&Submit { pair_id: b.pair_id, ..s.clone() }).await.unwrap_err();
         assert!(err.to_string().contains("was used for pair"), "{err}");
-        let skip = Submit { pair_id: b.pair_id, choice: Choice::Skip, idempotency_key: "s".into(), ..s.clone() };
+        let skip =
+            Submit { pair_id: b.pair_id, choice: Choice::Skip, idempotency_key: "s".into(), ..s.clone() };
         assert!(app.store.submit_label(&skip).await.unwrap_err().to_string().contains("needs a reason"));
     }
 }

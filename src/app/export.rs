@@ -23,10 +23,14 @@ impl App {
     /// A project's crowd labels (query, gold and repeat pairs) as [`Label`]s.
     pub async fn export_labels(&self, project_id: i64) -> AppResult<Vec<(LabelRow, Label)>> {
         let rows = self.store.labels(project_id).await?;
-        Ok(rows.into_iter().filter(|l| l.kind != PairKind::Practice).map(|l| {
-            let label = to_label(&l);
-            (l, label)
-        }).collect())
+        Ok(rows
+            .into_iter()
+            .filter(|l| l.kind != PairKind::Practice)
+            .map(|l| {
+                let label = to_label(&l);
+                (l, label)
+            })
+            .collect())
     }
 
     /// JSON Lines: preflab's label file, plus `pair_id`, `kind`, `late` and `label_id`.
@@ -47,9 +51,12 @@ impl App {
 
     /// CSV with a header row.
     pub async fn export_csv(&self, project_id: i64) -> AppResult<String> {
-        let mut out = String::from("label_id,pair_id,kind,annotator,a_start,a_len,b_start,b_len,y,skip_reason,shown,response_ms,late,created_ms\n");
+        let mut out = String::from(
+            "label_id,pair_id,kind,annotator,a_start,a_len,b_start,b_len,y,skip_reason,shown,response_ms,late,created_ms\n",
+        );
         for (row, l) in self.export_labels(project_id).await? {
-            let reason = l.skip.as_deref().map(|r| format!("\"{}\"", r.replace('"', "\"\""))).unwrap_or_default();
+            let reason =
+                l.skip.as_deref().map(|r| format!("\"{}\"", r.replace('"', "\"\""))).unwrap_or_default();
             out.push_str(&format!(
                 "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 row.id,
@@ -75,7 +82,8 @@ impl App {
     /// labels: `(file name, bytes)` for each. Skips are left out (the format has none).
     pub async fn export_uni_rlhf(&self, project_id: i64) -> AppResult<Vec<(String, Vec<u8>)>> {
         let project = self.store.project(project_id).await?;
-        let dataset_id = project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset yet".into()))?;
+        let dataset_id =
+            project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset yet".into()))?;
         let ds = self.dataset(dataset_id).await?;
         let labels: Vec<Label> = self.export_labels(project_id).await?.into_iter().map(|(_, l)| l).collect();
         let env = project.settings.env.clone().unwrap_or_else(|| "dataset".into());

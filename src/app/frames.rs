@@ -41,9 +41,8 @@ pub fn segment_view(env: &str, ds: &Dataset, start: usize, len: usize) -> AppRes
     }
     // The longest prefix of shapes equal in every frame.
     let first = all[0].clone();
-    let common = all.iter().fold(first.len(), |n, f| {
-        first.iter().zip(f).take(n).take_while(|(a, b)| a == b).count()
-    });
+    let common =
+        all.iter().fold(first.len(), |n, f| first.iter().zip(f).take(n).take_while(|(a, b)| a == b).count());
     let background = first[..common].to_vec();
     let frames = all.into_iter().map(|f| f[common..].to_vec()).collect();
     Ok(SegmentView { view, background, frames })
@@ -56,7 +55,12 @@ mod tests {
 
     #[test]
     fn maze_walls_go_to_the_background_and_the_ball_moves() {
-        let cfg = GenerateConfig { env: "point-maze-umaze".into(), policy: PolicyKind::Medium, steps: 300, seed: 3 };
+        let cfg = GenerateConfig {
+            env: "point-maze-umaze".into(),
+            policy: PolicyKind::Medium,
+            steps: 300,
+            seed: 3,
+        };
         let ds = generate(&cfg, &mut |_| {}).unwrap();
         let v = segment_view("point-maze-umaze", &ds, 10, 40).unwrap();
         assert_eq!(v.frames.len(), 40);

@@ -120,8 +120,7 @@ impl App {
     /// refused. Stored paths are written by the app, so this is a second line of defence.
     pub fn data_path(&self, relative: &str) -> AppResult<PathBuf> {
         let p = Path::new(relative);
-        let ok = !relative.is_empty()
-            && p.components().all(|c| matches!(c, std::path::Component::Normal(_)));
+        let ok = !relative.is_empty() && p.components().all(|c| matches!(c, std::path::Component::Normal(_)));
         if !ok {
             return Err(AppError::Internal(format!("stored path {relative:?} is not inside the data dir")));
         }

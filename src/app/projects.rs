@@ -126,10 +126,10 @@ impl CreateProject {
         if self.name.trim().is_empty() || self.name.len() > 200 {
             return bad("name must be 1 to 200 characters".into());
         }
-        if let Some(env) = &self.env {
-            if !crate::envs::ENV_NAMES.contains(&env.as_str()) {
-                return bad(format!("unknown environment {env:?}; one of {}", crate::envs::ENV_NAMES.join(", ")));
-            }
+        if let Some(env) = &self.env
+            && !crate::envs::ENV_NAMES.contains(&env.as_str())
+        {
+            return bad(format!("unknown environment {env:?}; one of {}", crate::envs::ENV_NAMES.join(", ")));
         }
         if let Source::Generate { policy, steps, .. } = &self.source {
             if self.env.is_none() {
@@ -224,7 +224,11 @@ impl App {
 
     /// The `prepare_project` job: dataset, then pairs. Safe to run again after a crash: a
     /// dataset already recorded is reused, pairs already built are kept.
-    pub async fn prepare_project(&self, p: &PreparePayload, progress: &(dyn Fn(&str, f64) + Sync)) -> AppResult<serde_json::Value> {
+    pub async fn prepare_project(
+        &self,
+        p: &PreparePayload,
+        progress: &(dyn Fn(&str, f64) + Sync),
+    ) -> AppResult<serde_json::Value> {
         let project = self.store.project(p.project_id).await?;
         let req = &p.request;
         let dataset_id = match project.dataset_id {
@@ -241,7 +245,8 @@ impl App {
         let existing = self.store.pairs(project.id).await?;
         if existing.is_empty() {
             let pairs = build_pairs(&ds, req, project.id as u64)?;
-            let queries: Vec<NewPair> = pairs.iter().filter(|p| p.kind != PairKind::Repeat).cloned().collect();
+            let queries: Vec<NewPair> =
+                pairs.iter().filter(|p| p.kind != PairKind::Repeat).cloned().collect();
             let ids = self.store.insert_pairs(project.id, &queries).await?;
             // Repeats point at the first queries, segments swapped.
             let n_rep = ((req.initial_pairs as f64) * req.repeat_share.min(0.5)).ceil() as usize;
@@ -332,7 +337,8 @@ impl App {
         let ds = self.dataset(dataset_id).await?;
         let len = project.settings.segment_len as usize;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let pairs = sample_pairs(&ds, n, &SamplerConfig::uniform(len), None, &mut rng).map_err(AppError::Invalid)?;
+        let pairs =
+            sample_pairs(&ds, n, &SamplerConfig::uniform(len), None, &mut rng).map_err(AppError::Invalid)?;
         let new: Vec<NewPair> = pairs.into_iter().map(|(a, b)| query(a, b)).collect();
         Ok(self.store.insert_pairs(project.id, &new).await?.len())
     }
@@ -354,12 +360,17 @@ fn query(a: Segment, b: Segment) -> NewPair {
 fn build_pairs(ds: &Dataset, req: &CreateProject, seed: u64) -> AppResult<Vec<NewPair>> {
     let len = req.segment_len;
     if Windows::new(ds, len).is_none() {
-        return Err(AppError::Invalid(format!("no episode of this dataset is longer than the {len}-row segments")));
+        return Err(AppError::Invalid(format!(
+            "no episode of this dataset is longer than the {len}-row segments"
+        )));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let cfg = SamplerConfig::uniform(len);
-    let mut out: Vec<NewPair> =
-        sample_pairs(ds, req.initial_pairs, &cfg, None, &mut rng).map_err(AppError::Invalid)?.into_iter().map(|(a, b)| query(a, b)).collect();
+    let mut out: Vec<NewPair> = sample_pairs(ds, req.initial_pairs, &cfg, None, &mut rng)
+        .map_err(AppError::Invalid)?
+        .into_iter()
+        .map(|(a, b)| query(a, b))
+        .collect();
     let want_known = req.gold_pairs + req.practice_pairs as usize;
     if let (Some(rewards), true) = (&ds.rewards, want_known > 0) {
         // Candidates ranked by return gap: a gold pair should have one right answer.

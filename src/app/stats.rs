@@ -57,8 +57,8 @@ pub struct AnnotatorStats {
 
 fn picked_left(l: &LabelRow) -> Option<bool> {
     match l.y {
-        Some(y) if y == 0.0 => Some(l.shown == "a_left"),
-        Some(y) if y == 1.0 => Some(l.shown == "b_left"),
+        Some(0.0) => Some(l.shown == "a_left"),
+        Some(1.0) => Some(l.shown == "b_left"),
         _ => None,
     }
 }
@@ -115,7 +115,8 @@ pub fn project_stats(labels: &[LabelRow], k: usize, query_pairs: usize, now_ms: 
         .map(|(id, ls)| {
             let mut rts: Vec<i64> = ls.iter().map(|l| l.response_ms).collect();
             rts.sort_unstable();
-            let span = ls.iter().map(|l| l.created_ms).max().unwrap_or(0) - ls.iter().map(|l| l.created_ms).min().unwrap_or(0);
+            let span = ls.iter().map(|l| l.created_ms).max().unwrap_or(0)
+                - ls.iter().map(|l| l.created_ms).min().unwrap_or(0);
             let gold: Vec<bool> = ls
                 .iter()
                 .filter(|l| l.kind == PairKind::Gold)
@@ -211,10 +212,14 @@ pub fn krippendorff_nominal(items: &[&Vec<usize>]) -> Option<f64> {
     if n <= 1.0 {
         return None;
     }
-    let d_o: f64 = (0..3).flat_map(|c| (0..3).map(move |k| (c, k))).filter(|(c, k)| c != k).map(|(c, k)| o[c][k]).sum();
-    let d_e: f64 =
-        (0..3).flat_map(|c| (0..3).map(move |k| (c, k))).filter(|(c, k)| c != k).map(|(c, k)| n_c[c] * n_c[k]).sum::<f64>()
-            / (n - 1.0);
+    let d_o: f64 =
+        (0..3).flat_map(|c| (0..3).map(move |k| (c, k))).filter(|(c, k)| c != k).map(|(c, k)| o[c][k]).sum();
+    let d_e: f64 = (0..3)
+        .flat_map(|c| (0..3).map(move |k| (c, k)))
+        .filter(|(c, k)| c != k)
+        .map(|(c, k)| n_c[c] * n_c[k])
+        .sum::<f64>()
+        / (n - 1.0);
     if d_e.abs() < 1e-12 {
         return None;
     }

@@ -110,7 +110,10 @@ impl App {
     pub async fn next_pair(&self, user: &UserRow, project_id: i64, exclude: &[i64]) -> AppResult<Next> {
         let project = self.project_for(user, project_id).await?;
         if project.status != "ready" {
-            return Err(AppError::Conflict(format!("project {} is {} and has no work yet", project.id, project.status)));
+            return Err(AppError::Conflict(format!(
+                "project {} is {} and has no work yet",
+                project.id, project.status
+            )));
         }
         let roll: f64 = rand::random();
         let shown = move |pair_id: i64| shown_for(user.id, pair_id);
@@ -125,7 +128,13 @@ impl App {
         Ok(Next { pair, progress: self.progress(&project, user, false).await? })
     }
 
-    async fn refill_and_retry(&self, project: &ProjectRow, user: &UserRow, exclude: &[i64], roll: f64) -> AppResult<Option<LeaseRow>> {
+    async fn refill_and_retry(
+        &self,
+        project: &ProjectRow,
+        user: &UserRow,
+        exclude: &[i64],
+        roll: f64,
+    ) -> AppResult<Option<LeaseRow>> {
         let _one_at_a_time = self.refill.lock().await;
         let shown = move |pair_id: i64| shown_for(user.id, pair_id);
         // Another request may have refilled while this one waited.
@@ -142,7 +151,8 @@ impl App {
     }
 
     async fn show(&self, project: &ProjectRow, l: &LeaseRow) -> AppResult<ShownPair> {
-        let dataset_id = project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset".into()))?;
+        let dataset_id =
+            project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset".into()))?;
         let ds = self.dataset(dataset_id).await?;
         let env = project.settings.env.as_deref().ok_or_else(|| {
             AppError::Conflict("this project has no built-in environment to draw its segments".into())
@@ -184,7 +194,10 @@ impl App {
             return Err(AppError::Invalid("idempotency_key must be 1 to 100 characters".into()));
         }
         if !(0..=86_400_000).contains(&req.response_ms) {
-            return Err(AppError::Invalid(format!("response_ms = {} is not a plausible time", req.response_ms)));
+            return Err(AppError::Invalid(format!(
+                "response_ms = {} is not a plausible time",
+                req.response_ms
+            )));
         }
         if req.skip_reason.as_ref().is_some_and(|r| r.len() > 500) {
             return Err(AppError::Invalid("skip_reason is longer than 500 characters".into()));
@@ -225,7 +238,10 @@ impl App {
             return Err(AppError::NotFound(format!("label {label_id} not found")));
         }
         let project = self.project_for(user, l.project_id).await?;
-        let out = self.store.undo_label(label_id, user.id, self.config.undo_window_ms, project.settings.lease_ms).await?;
+        let out = self
+            .store
+            .undo_label(label_id, user.id, self.config.undo_window_ms, project.settings.lease_ms)
+            .await?;
         self.show(&project, &out.lease).await
     }
 }

@@ -48,7 +48,11 @@ pub async fn create_project(
 }
 
 /// `GET /api/v1/projects/{id}`: annotators see their own project only.
-pub async fn project(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Json<serde_json::Value>, HttpError> {
+pub async fn project(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+) -> Result<Json<serde_json::Value>, HttpError> {
     let p = st.app.project_for(&auth.user, id).await?;
     if auth.user.role == Role::Annotator {
         // What the annotator page needs, not the researcher's settings.
@@ -105,12 +109,20 @@ pub async fn next(
 }
 
 /// `POST /api/v1/labels`: stores a label (idempotent by `idempotency_key`).
-pub async fn submit(State(st): State<AppState>, auth: Auth, Json(req): Json<SubmitRequest>) -> Result<Json<Submitted>, HttpError> {
+pub async fn submit(
+    State(st): State<AppState>,
+    auth: Auth,
+    Json(req): Json<SubmitRequest>,
+) -> Result<Json<Submitted>, HttpError> {
     Ok(Json(st.app.submit(&auth.user, &req).await?))
 }
 
 /// `POST /api/v1/labels/{id}/undo`: takes back the caller's label; returns its pair to show.
-pub async fn undo(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Json<ShownPair>, HttpError> {
+pub async fn undo(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+) -> Result<Json<ShownPair>, HttpError> {
     Ok(Json(st.app.undo(&auth.user, id).await?))
 }
 
@@ -120,7 +132,10 @@ pub async fn my_labels(State(st): State<AppState>, auth: Auth) -> Result<Json<Ve
 }
 
 /// `GET /api/v1/projects/{id}/labels`: every label of a project.
-pub async fn labels(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Vec<LabelRow>>, HttpError> {
+pub async fn labels(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+) -> Result<Json<Vec<LabelRow>>, HttpError> {
     st.app.store.project(id).await?;
     Ok(Json(st.app.store.labels(id).await?))
 }
@@ -163,12 +178,18 @@ pub async fn create_invite(
 }
 
 /// `GET /api/v1/projects/{id}/invites`.
-pub async fn invites(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Vec<InviteRow>>, HttpError> {
+pub async fn invites(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+) -> Result<Json<Vec<InviteRow>>, HttpError> {
     Ok(Json(st.app.store.invites(id).await?))
 }
 
 /// `POST /api/v1/invites/{id}/revoke`.
-pub async fn revoke_invite(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<InviteRow>, HttpError> {
+pub async fn revoke_invite(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+) -> Result<Json<InviteRow>, HttpError> {
     st.app.store.revoke_invite(id).await?;
     Ok(Json(st.app.store.invite(id).await?))
 }
@@ -186,13 +207,21 @@ pub struct TokenRequest {
 }
 
 /// `POST /api/v1/tokens`: a new API token for the caller (shown once).
-pub async fn create_token(State(st): State<AppState>, auth: Auth, Json(req): Json<TokenRequest>) -> Result<Json<serde_json::Value>, HttpError> {
+pub async fn create_token(
+    State(st): State<AppState>,
+    auth: Auth,
+    Json(req): Json<TokenRequest>,
+) -> Result<Json<serde_json::Value>, HttpError> {
     let (token, row) = make_token(&st, &auth.user, &req.name).await?;
     Ok(Json(serde_json::json!({"token": token, "id": row.id, "name": row.name})))
 }
 
 /// Creates an API token for `user`.
-pub async fn make_token(st: &AppState, user: &UserRow, name: &str) -> Result<(String, crate::store::ApiTokenRow), HttpError> {
+pub async fn make_token(
+    st: &AppState,
+    user: &UserRow,
+    name: &str,
+) -> Result<(String, crate::store::ApiTokenRow), HttpError> {
     let name = name.trim();
     if name.is_empty() || name.len() > 200 {
         return Err(HttpError::bad_request("token name must be 1 to 200 characters"));
@@ -203,7 +232,11 @@ pub async fn make_token(st: &AppState, user: &UserRow, name: &str) -> Result<(St
 }
 
 /// `POST /api/v1/tokens/{id}/revoke`.
-pub async fn revoke_token(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Json<serde_json::Value>, HttpError> {
+pub async fn revoke_token(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+) -> Result<Json<serde_json::Value>, HttpError> {
     st.app.store.revoke_api_token(auth.user.id, id).await?;
     Ok(Json(serde_json::json!({"revoked": id})))
 }
@@ -220,7 +253,10 @@ pub struct UserRequest {
 }
 
 /// `POST /api/v1/users` (admin): a researcher or admin account with a password.
-pub async fn create_user(State(st): State<AppState>, Json(req): Json<UserRequest>) -> Result<Json<UserRow>, HttpError> {
+pub async fn create_user(
+    State(st): State<AppState>,
+    Json(req): Json<UserRequest>,
+) -> Result<Json<UserRow>, HttpError> {
     Ok(Json(make_user(&st, &req).await?))
 }
 
@@ -232,7 +268,9 @@ pub async fn make_user(st: &AppState, req: &UserRequest) -> Result<UserRow, Http
     };
     let name = req.name.trim();
     if name.is_empty() || name.len() > 100 || name.starts_with('i') && name.contains('-') {
-        return Err(HttpError::bad_request("name must be 1 to 100 characters (and not look like an invite's annotator)"));
+        return Err(HttpError::bad_request(
+            "name must be 1 to 100 characters (and not look like an invite's annotator)",
+        ));
     }
     if req.password.chars().count() < 10 {
         return Err(HttpError::bad_request("password must be at least 10 characters"));

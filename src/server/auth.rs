@@ -74,10 +74,15 @@ impl<S: Send + Sync> FromRequestParts<S> for MaybeAuth {
 }
 
 fn cookie_value(headers: &HeaderMap, name: &str) -> Option<String> {
-    headers.get_all(header::COOKIE).iter().filter_map(|v| v.to_str().ok()).flat_map(|v| v.split(';')).find_map(|kv| {
-        let (k, v) = kv.trim().split_once('=')?;
-        (k == name).then(|| v.to_string())
-    })
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .find_map(|kv| {
+            let (k, v) = kv.trim().split_once('=')?;
+            (k == name).then(|| v.to_string())
+        })
 }
 
 /// Resolves the caller (bearer token first, then session cookie) into the request's
@@ -92,7 +97,10 @@ pub async fn authenticate(State(st): State<AppState>, mut req: Request, next: Ne
     let auth = if let Some(t) = bearer {
         match st.app.store.api_token_user(&token_hash(&t)).await {
             Ok(Some(user)) => Some(Auth { user, csrf: None }),
-            Ok(None) => return HttpError::new(axum::http::StatusCode::UNAUTHORIZED, "unknown or revoked API token").into_response(),
+            Ok(None) => {
+                return HttpError::new(axum::http::StatusCode::UNAUTHORIZED, "unknown or revoked API token")
+                    .into_response();
+            }
             Err(e) => return HttpError::from(e).into_response(),
         }
     } else if let Some(c) = cookie_value(req.headers(), COOKIE) {
@@ -159,10 +167,10 @@ async fn check_csrf(req: Request, csrf: &str) -> Result<Request, HttpError> {
     if req.headers().get("x-csrf-token").and_then(|v| v.to_str().ok()).is_some_and(ok) {
         return Ok(req);
     }
-    if let Some(q) = req.uri().query() {
-        if form_field(q, "csrf").as_deref().is_some_and(ok) {
-            return Ok(req);
-        }
+    if let Some(q) = req.uri().query()
+        && form_field(q, "csrf").as_deref().is_some_and(ok)
+    {
+        return Ok(req);
     }
     let is_form = req
         .headers()
@@ -204,7 +212,8 @@ pub async fn start_session(st: &AppState, user: &UserRow, secure: bool) -> Resul
         SESSION_TTL_MS / 1000,
         if secure { "; Secure" } else { "" }
     );
-    HeaderValue::from_str(&cookie).map_err(|e| HttpError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
+    HeaderValue::from_str(&cookie)
+        .map_err(|e| HttpError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
 }
 
 /// The cookie that ends a session in the browser.

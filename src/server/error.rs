@@ -24,7 +24,10 @@ impl HttpError {
 
     /// 401.
     pub fn unauthenticated() -> HttpError {
-        HttpError::new(StatusCode::UNAUTHORIZED, "sign in first (session cookie or Authorization: Bearer token)")
+        HttpError::new(
+            StatusCode::UNAUTHORIZED,
+            "sign in first (session cookie or Authorization: Bearer token)",
+        )
     }
 
     /// 403.
@@ -53,7 +56,10 @@ impl From<AppError> for HttpError {
             AppError::Conflict(_) => StatusCode::CONFLICT,
             AppError::Internal(m) => {
                 tracing::error!("internal error: {m}");
-                return HttpError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal error (logged on the server)");
+                return HttpError::new(
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    "internal error (logged on the server)",
+                );
             }
         };
         HttpError::new(status, e.to_string())
@@ -84,7 +90,11 @@ impl IntoResponse for HttpError {
 
 /// Escapes text for HTML.
 pub fn html_escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;").replace('\'', "&#39;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+        .replace('\'', "&#39;")
 }
 
 /// JSON body extractor whose rejections are [`HttpError`]s that name the problem.

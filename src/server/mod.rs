@@ -48,7 +48,9 @@ pub struct RouteSpec {
 /// Every route: method, path, access, handler.
 pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)> {
     use Access::*;
-    let r = |method: Method, path: &'static str, access: Access, h: MethodRouter<AppState>| (RouteSpec { method, path, access }, h);
+    let r = |method: Method, path: &'static str, access: Access, h: MethodRouter<AppState>| {
+        (RouteSpec { method, path, access }, h)
+    };
     vec![
         r(Method::GET, "/healthz", Public, get(api::healthz)),
         r(Method::GET, "/", Public, get(pages::home)),
@@ -59,7 +61,12 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
         r(Method::GET, "/join/{token}", Public, get(pages::join)),
         r(Method::GET, "/projects", Researcher, get(pages::projects)),
         r(Method::POST, "/projects", Researcher, post(pages::create_project)),
-        r(Method::POST, "/projects/upload", Researcher, post(pages::upload).layer(DefaultBodyLimit::max(max_upload))),
+        r(
+            Method::POST,
+            "/projects/upload",
+            Researcher,
+            post(pages::upload).layer(DefaultBodyLimit::max(max_upload)),
+        ),
         r(Method::GET, "/projects/{id}", Researcher, get(pages::project)),
         r(Method::POST, "/projects/{id}/invites", Researcher, post(pages::create_invite)),
         r(Method::POST, "/invites/{id}/revoke", Researcher, post(pages::revoke_invite)),
@@ -93,7 +100,11 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
 /// next to the sources the binary was built from.
 pub fn static_dir() -> PathBuf {
     let here = PathBuf::from("static");
-    if here.join("annotate.js").exists() { here } else { PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static") }
+    if here.join("annotate.js").exists() {
+        here
+    } else {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static")
+    }
 }
 
 /// The router with every layer.
@@ -102,7 +113,8 @@ pub fn router(state: AppState) -> Router {
     let mut by_path: BTreeMap<&'static str, MethodRouter<AppState>> = BTreeMap::new();
     for (spec, handler) in route_table(max_upload) {
         let access = spec.access;
-        let guarded = handler.layer(axum::middleware::from_fn(move |req, next| auth::guard(access, req, next)));
+        let guarded =
+            handler.layer(axum::middleware::from_fn(move |req, next| auth::guard(access, req, next)));
         let merged = match by_path.remove(spec.path) {
             Some(existing) => existing.merge(guarded),
             None => guarded,
@@ -119,8 +131,14 @@ pub fn router(state: AppState) -> Router {
         .layer(DefaultBodyLimit::max(1 << 20))
         .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, Duration::from_secs(60)))
         .layer(CompressionLayer::new())
-        .layer(SetResponseHeaderLayer::if_not_present(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff")))
-        .layer(SetResponseHeaderLayer::if_not_present(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY")))
+        .layer(SetResponseHeaderLayer::if_not_present(
+            header::X_CONTENT_TYPE_OPTIONS,
+            HeaderValue::from_static("nosniff"),
+        ))
+        .layer(SetResponseHeaderLayer::if_not_present(
+            header::X_FRAME_OPTIONS,
+            HeaderValue::from_static("DENY"),
+        ))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::REFERRER_POLICY,
             HeaderValue::from_static("same-origin"),
@@ -179,7 +197,8 @@ pub async fn serve(
     };
     let mut demo_invite = None;
     if cfg.demo && app.store.projects().await?.is_empty() {
-        let req = crate::app::projects::CreateProject::generated("Demo: point maze", "point-maze-umaze", 20_000, 0);
+        let req =
+            crate::app::projects::CreateProject::generated("Demo: point maze", "point-maze-umaze", 20_000, 0);
         let (p, _) = app.create_project(req, Some(admin.id)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
         let token = random_token();
         app.store.create_invite(p.id, "demo", &token_hash(&token)).await?;
@@ -189,7 +208,8 @@ pub async fn serve(
     app.store.create_signin_link(&token_hash(&token), admin.id, 3_600_000).await?;
     let listener = tokio::net::TcpListener::bind(cfg.addr).await?;
     let addr = listener.local_addr()?;
-    let base = cfg.public_url.clone().unwrap_or_else(|| format!("http://{addr}")).trim_end_matches('/').to_string();
+    let base =
+        cfg.public_url.clone().unwrap_or_else(|| format!("http://{addr}")).trim_end_matches('/').to_string();
     let state = AppState { app: app.clone(), secure_cookies: base.starts_with("https://") };
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let worker = cfg.worker.then(|| {

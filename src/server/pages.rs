@@ -21,7 +21,9 @@ use tokio::io::AsyncWriteExt;
 pub async fn home(MaybeAuth(auth): MaybeAuth) -> Redirect {
     match auth.map(|a| a.user) {
         None => Redirect::to("/login"),
-        Some(UserRow { role: Role::Annotator, project_id: Some(p), .. }) => Redirect::to(&format!("/projects/{p}/annotate")),
+        Some(UserRow { role: Role::Annotator, project_id: Some(p), .. }) => {
+            Redirect::to(&format!("/projects/{p}/annotate"))
+        }
         Some(_) => Redirect::to("/projects"),
     }
 }
@@ -62,11 +64,19 @@ pub struct LoginForm {
 }
 
 /// `POST /login`: name and password (staff accounts).
-pub async fn login(State(st): State<AppState>, headers: HeaderMap, Form(f): Form<LoginForm>) -> Result<Response, HttpError> {
+pub async fn login(
+    State(st): State<AppState>,
+    headers: HeaderMap,
+    Form(f): Form<LoginForm>,
+) -> Result<Response, HttpError> {
     let user = st.app.store.user_by_name(f.name.trim()).await?;
-    let ok = user.as_ref().and_then(|u| u.password_hash.as_deref()).is_some_and(|h| verify_password(&f.password, h));
+    let ok = user
+        .as_ref()
+        .and_then(|u| u.password_hash.as_deref())
+        .is_some_and(|h| verify_password(&f.password, h));
     let Some(user) = user.filter(|_| ok) else {
-        let page = LoginPage { next: safe_next(f.next.as_deref()), error: Some("wrong name or password".into()) };
+        let page =
+            LoginPage { next: safe_next(f.next.as_deref()), error: Some("wrong name or password".into()) };
         return Ok((StatusCode::UNAUTHORIZED, page).into_response());
     };
     let cookie = start_session(&st, &user, is_secure(&st, &headers)).await?;
@@ -82,9 +92,17 @@ pub async fn logout(State(st): State<AppState>, headers: HeaderMap) -> Result<Re
 }
 
 /// `GET /signin/{token}`: the one-time link printed at start.
-pub async fn signin_link(State(st): State<AppState>, headers: HeaderMap, Path(token): Path<String>) -> Result<Response, HttpError> {
+pub async fn signin_link(
+    State(st): State<AppState>,
+    headers: HeaderMap,
+    Path(token): Path<String>,
+) -> Result<Response, HttpError> {
     let user = st.app.store.consume_signin_link(&token_hash(&token)).await?.ok_or_else(|| {
-        HttpError::new(StatusCode::NOT_FOUND, "this sign-in link is unknown, used or expired (restart the server for a new one)").page()
+        HttpError::new(
+            StatusCode::NOT_FOUND,
+            "this sign-in link is unknown, used or expired (restart the server for a new one)",
+        )
+        .page()
     })?;
     let cookie = start_session(&st, &user, is_secure(&st, &headers)).await?;
     Ok(([(header::SET_COOKIE, cookie)], Redirect::to("/projects")).into_response())
@@ -109,9 +127,10 @@ pub async fn join(
     if external.as_ref().is_some_and(|e| e.len() > 100) {
         return Err(HttpError::bad_request("worker id longer than 100 characters").page());
     }
-    let user = st.app.store.join_invite(&token_hash(&token), external.as_deref()).await?.ok_or_else(|| {
-        HttpError::new(StatusCode::NOT_FOUND, "this invite link is unknown or was revoked").page()
-    })?;
+    let user =
+        st.app.store.join_invite(&token_hash(&token), external.as_deref()).await?.ok_or_else(|| {
+            HttpError::new(StatusCode::NOT_FOUND, "this invite link is unknown or was revoked").page()
+        })?;
     let cookie = start_session(&st, &user, is_secure(&st, &headers)).await?;
     let to = format!("/projects/{}/annotate", user.project_id.unwrap_or(0));
     Ok(([(header::SET_COOKIE, cookie)], Redirect::to(&to)).into_response())
@@ -128,7 +147,12 @@ struct ProjectsPage {
     message: Option<String>,
 }
 
-async fn projects_page(st: &AppState, auth: &Auth, new_token: Option<String>, message: Option<String>) -> Result<Response, HttpError> {
+async fn projects_page(
+    st: &AppState,
+    auth: &Auth,
+    new_token: Option<String>,
+    message: Option<String>,
+) -> Result<Response, HttpError> {
     Ok(ProjectsPage {
         user: auth.user.clone(),
         csrf: auth.csrf.clone().unwrap_or_default(),
@@ -165,7 +189,11 @@ pub struct NewProjectForm {
 }
 
 /// `POST /projects`: a project on a generated dataset.
-pub async fn create_project(State(st): State<AppState>, auth: Auth, Form(f): Form<NewProjectForm>) -> Result<Response, HttpError> {
+pub async fn create_project(
+    State(st): State<AppState>,
+    auth: Auth,
+    Form(f): Form<NewProjectForm>,
+) -> Result<Response, HttpError> {
     let mut req = CreateProject::generated(&f.name, &f.env, f.steps, f.seed);
     req.source = Source::Generate { policy: f.policy, steps: f.steps, seed: f.seed };
     req.segment_len = f.segment_len;
@@ -179,13 +207,19 @@ pub async fn create_project(State(st): State<AppState>, auth: Auth, Form(f): For
     }
     match st.app.create_project(req, Some(auth.user.id)).await {
         Ok((p, _)) => Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response()),
-        Err(e) => projects_page(&st, &auth, None, Some(e.to_string())).await.map(|r| (StatusCode::UNPROCESSABLE_ENTITY, r).into_response()),
+        Err(e) => projects_page(&st, &auth, None, Some(e.to_string()))
+            .await
+            .map(|r| (StatusCode::UNPROCESSABLE_ENTITY, r).into_response()),
     }
 }
 
 /// `POST /projects/upload` (multipart: `name`, `env`, `segment_len`, `labels_per_pair`,
 /// `file`): the file is streamed to the data dir under the size limit, then a job validates it.
-pub async fn upload(State(st): State<AppState>, auth: Auth, mut mp: Multipart) -> Result<Response, HttpError> {
+pub async fn upload(
+    State(st): State<AppState>,
+    auth: Auth,
+    mut mp: Multipart,
+) -> Result<Response, HttpError> {
     let bad = |m: String| HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, m).page();
     let dir = st.app.config.data_dir.join("uploads");
     tokio::fs::create_dir_all(&dir).await.map_err(|e| bad(e.to_string()))?;
@@ -197,17 +231,24 @@ pub async fn upload(State(st): State<AppState>, auth: Auth, mut mp: Multipart) -
         match field_name.as_str() {
             "file" => {
                 let mut f = tokio::fs::File::create(&path).await.map_err(|e| bad(e.to_string()))?;
-                while let Some(chunk) = field.chunk().await.map_err(|e| bad(format!("upload interrupted: {e}")))? {
+                while let Some(chunk) =
+                    field.chunk().await.map_err(|e| bad(format!("upload interrupted: {e}")))?
+                {
                     if wrote == 0 && !chunk.starts_with(b"\x89HDF\r\n\x1a\n") {
                         drop(f);
                         let _ = tokio::fs::remove_file(&path).await;
-                        return Err(bad("the file is not HDF5 (D4RL .hdf5 or Minari main_data.hdf5 expected)".into()));
+                        return Err(bad(
+                            "the file is not HDF5 (D4RL .hdf5 or Minari main_data.hdf5 expected)".into(),
+                        ));
                     }
                     wrote += chunk.len() as u64;
                     if wrote > st.app.config.max_upload_bytes {
                         drop(f);
                         let _ = tokio::fs::remove_file(&path).await;
-                        return Err(bad(format!("the file is over the {} MiB limit", st.app.config.max_upload_bytes >> 20)));
+                        return Err(bad(format!(
+                            "the file is over the {} MiB limit",
+                            st.app.config.max_upload_bytes >> 20
+                        )));
                     }
                     f.write_all(&chunk).await.map_err(|e| bad(e.to_string()))?;
                 }
@@ -218,8 +259,18 @@ pub async fn upload(State(st): State<AppState>, auth: Auth, mut mp: Multipart) -
                 match other {
                     "name" => name = text,
                     "env" => env = text,
-                    "segment_len" => len = text.trim().parse().map_err(|_| bad(format!("segment_len {text:?} is not a number")))?,
-                    "labels_per_pair" => k = text.trim().parse().map_err(|_| bad(format!("labels_per_pair {text:?} is not a number")))?,
+                    "segment_len" => {
+                        len = text
+                            .trim()
+                            .parse()
+                            .map_err(|_| bad(format!("segment_len {text:?} is not a number")))?
+                    }
+                    "labels_per_pair" => {
+                        k = text
+                            .trim()
+                            .parse()
+                            .map_err(|_| bad(format!("labels_per_pair {text:?} is not a number")))?
+                    }
                     _ => {}
                 }
             }
@@ -261,7 +312,13 @@ impl ProjectPage {
     }
 }
 
-async fn project_page(st: &AppState, auth: &Auth, headers: &HeaderMap, id: i64, new_invite: Option<NewInvite>) -> Result<Response, HttpError> {
+async fn project_page(
+    st: &AppState,
+    auth: &Auth,
+    headers: &HeaderMap,
+    id: i64,
+    new_invite: Option<NewInvite>,
+) -> Result<Response, HttpError> {
     let project = st.app.store.project(id).await.map_err(|e| HttpError::from(e).page())?;
     let job = st.app.store.project_job(id).await?;
     let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("localhost");
@@ -280,7 +337,12 @@ async fn project_page(st: &AppState, auth: &Auth, headers: &HeaderMap, id: i64, 
 }
 
 /// `GET /projects/{id}`: the dashboard.
-pub async fn project(State(st): State<AppState>, auth: Auth, headers: HeaderMap, Path(id): Path<i64>) -> Result<Response, HttpError> {
+pub async fn project(
+    State(st): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    Path(id): Path<i64>,
+) -> Result<Response, HttpError> {
     project_page(&st, &auth, &headers, id, None).await
 }
 
@@ -316,7 +378,11 @@ pub struct TokenForm {
 }
 
 /// `POST /tokens`: a new API token, shown once.
-pub async fn create_token(State(st): State<AppState>, auth: Auth, Form(f): Form<TokenForm>) -> Result<Response, HttpError> {
+pub async fn create_token(
+    State(st): State<AppState>,
+    auth: Auth,
+    Form(f): Form<TokenForm>,
+) -> Result<Response, HttpError> {
     let (token, _) = make_token(&st, &auth.user, &f.name).await.map_err(HttpError::page)?;
     projects_page(&st, &auth, Some(token), None).await
 }
@@ -330,7 +396,11 @@ pub struct UserForm {
 }
 
 /// `POST /users` (admin): a staff account.
-pub async fn create_user(State(st): State<AppState>, auth: Auth, Form(f): Form<UserForm>) -> Result<Response, HttpError> {
+pub async fn create_user(
+    State(st): State<AppState>,
+    auth: Auth,
+    Form(f): Form<UserForm>,
+) -> Result<Response, HttpError> {
     let req = UserRequest { name: f.name, role: f.role, password: f.password };
     let msg = match make_user(&st, &req).await {
         Ok(u) => format!("created {} ({})", u.name, u.role.as_str()),
@@ -350,7 +420,11 @@ struct AnnotatePage {
 }
 
 /// `GET /projects/{id}/annotate`: the labeling page (staff may open it to try it).
-pub async fn annotate(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Response, HttpError> {
+pub async fn annotate(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+) -> Result<Response, HttpError> {
     let p = st.app.project_for(&auth.user, id).await.map_err(|e| HttpError::from(e).page())?;
     Ok(AnnotatePage {
         csrf: auth.csrf.clone().unwrap_or_default(),
@@ -381,9 +455,15 @@ pub async fn export_csv(State(st): State<AppState>, Path(id): Path<i64>) -> Resu
 
 /// `GET /projects/{id}/export/uni-rlhf/{part}` with part `human_label`, `indices_1` or
 /// `indices_2`: one file of the Uni-RLHF triple.
-pub async fn export_uni_rlhf(State(st): State<AppState>, Path((id, part)): Path<(i64, String)>) -> Result<Response, HttpError> {
+pub async fn export_uni_rlhf(
+    State(st): State<AppState>,
+    Path((id, part)): Path<(i64, String)>,
+) -> Result<Response, HttpError> {
     if !["human_label", "indices_1", "indices_2"].contains(&part.as_str()) {
-        return Err(HttpError::new(StatusCode::NOT_FOUND, format!("{part:?}: one of human_label, indices_1, indices_2")));
+        return Err(HttpError::new(
+            StatusCode::NOT_FOUND,
+            format!("{part:?}: one of human_label, indices_1, indices_2"),
+        ));
     }
     let files = st.app.export_uni_rlhf(id).await?;
     let (name, bytes) = files

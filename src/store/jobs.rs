@@ -60,7 +60,8 @@ pub struct Job {
     pub finished_ms: Option<i64>,
 }
 
-const JOB_COLS: &str = "id, kind, payload_json, status, attempts, progress_json, result_json, error, created_ms, finished_ms";
+const JOB_COLS: &str =
+    "id, kind, payload_json, status, attempts, progress_json, result_json, error, created_ms, finished_ms";
 
 fn json(s: Option<String>) -> Option<serde_json::Value> {
     s.and_then(|s| serde_json::from_str(&s).ok())
@@ -84,7 +85,13 @@ fn job(r: &AnyRow) -> Result<Job> {
 
 impl Store {
     /// Queues a job.
-    pub async fn enqueue_job(&self, kind: &str, project_id: Option<i64>, payload: &serde_json::Value, max_attempts: i64) -> Result<Job> {
+    pub async fn enqueue_job(
+        &self,
+        kind: &str,
+        project_id: Option<i64>,
+        payload: &serde_json::Value,
+        max_attempts: i64,
+    ) -> Result<Job> {
         let r = sqlx::query(
             "INSERT INTO jobs (kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, created_ms) \
              VALUES ($1, $5, $2, 'queued', 0, $3, 0, $4) RETURNING id",
@@ -155,7 +162,13 @@ impl Store {
 
     /// Renews a claimed job's lease and records its progress; returns whether a cancel was
     /// requested.
-    pub async fn heartbeat_job(&self, id: i64, worker: &str, lease_ms: i64, progress: &serde_json::Value) -> Result<bool> {
+    pub async fn heartbeat_job(
+        &self,
+        id: i64,
+        worker: &str,
+        lease_ms: i64,
+        progress: &serde_json::Value,
+    ) -> Result<bool> {
         let r = sqlx::query(
             "UPDATE jobs SET lease_until_ms = $1, progress_json = $2 WHERE id = $3 AND worker_id = $4 AND status = 'running' \
              RETURNING cancel_requested",
@@ -171,32 +184,45 @@ impl Store {
     }
 
     /// Ends a job: `done` with a result, or `failed` with an error, or `cancelled`.
-    pub async fn finish_job(&self, id: i64, status: JobStatus, result: Option<&serde_json::Value>, error: Option<&str>) -> Result<()> {
+    pub async fn finish_job(
+        &self,
+        id: i64,
+        status: JobStatus,
+        result: Option<&serde_json::Value>,
+        error: Option<&str>,
+    ) -> Result<()> {
         let status = match status {
             JobStatus::Done => "done",
             JobStatus::Failed => "failed",
             JobStatus::Cancelled => "cancelled",
             other => return Err(StoreError::Invalid(format!("{other:?} is not an end state"))),
         };
-        sqlx::query("UPDATE jobs SET status = $1, result_json = $2, error = $3, finished_ms = $4 WHERE id = $5")
-            .bind(status)
-            .bind(result.map(|r| r.to_string()))
-            .bind(error)
-            .bind(now_ms())
-            .bind(id)
-            .execute(&self.pool)
-            .await?;
+        sqlx::query(
+            "UPDATE jobs SET status = $1, result_json = $2, error = $3, finished_ms = $4 WHERE id = $5",
+        )
+        .bind(status)
+        .bind(result.map(|r| r.to_string()))
+        .bind(error)
+        .bind(now_ms())
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
         Ok(())
     }
 
     /// Asks a job to stop (workers see it at their next heartbeat; a queued one ends now).
     pub async fn cancel_job(&self, id: i64) -> Result<()> {
-        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1").bind(id).execute(&self.pool).await?;
-        sqlx::query("UPDATE jobs SET status = 'cancelled', finished_ms = $1 WHERE id = $2 AND status = 'queued'")
-            .bind(now_ms())
+        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1")
             .bind(id)
             .execute(&self.pool)
             .await?;
+        sqlx::query(
+            "UPDATE jobs SET status = 'cancelled', finished_ms = $1 WHERE id = $2 AND status = 'queued'",
+        )
+        .bind(now_ms())
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
         Ok(())
     }
 }

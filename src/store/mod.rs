@@ -134,14 +134,13 @@ impl Store {
             DbKind::Sqlite => {
                 &[("journal_mode", "PRAGMA journal_mode"), ("synchronous", "PRAGMA synchronous")]
             }
-            DbKind::Postgres => {
-                &[("synchronous_commit", "SHOW synchronous_commit"), ("fsync", "SHOW fsync")]
-            }
+            DbKind::Postgres => &[("synchronous_commit", "SHOW synchronous_commit"), ("fsync", "SHOW fsync")],
         };
         let mut conn = self.pool.acquire().await?;
         for (name, q) in queries {
             let row = sqlx::query(*q).fetch_one(&mut *conn).await?;
-            let value = row.try_get::<String, _>(0).or_else(|_| row.try_get::<i64, _>(0).map(|v| v.to_string()))?;
+            let value =
+                row.try_get::<String, _>(0).or_else(|_| row.try_get::<i64, _>(0).map(|v| v.to_string()))?;
             out.push((name.to_string(), value));
         }
         Ok(out)

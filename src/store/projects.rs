@@ -266,19 +266,21 @@ impl Store {
 
     /// One project.
     pub async fn project(&self, id: i64) -> Result<ProjectRow> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects WHERE id = $1")))
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("project {id}")))?;
+        let r =
+            sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects WHERE id = $1")))
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?
+                .ok_or_else(|| StoreError::NotFound(format!("project {id}")))?;
         project(&r)
     }
 
     /// All projects, newest first.
     pub async fn projects(&self) -> Result<Vec<ProjectRow>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects ORDER BY id DESC")))
-            .fetch_all(&self.pool)
-            .await?;
+        let rows =
+            sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects ORDER BY id DESC")))
+                .fetch_all(&self.pool)
+                .await?;
         rows.iter().map(project).collect()
     }
 
@@ -364,12 +366,14 @@ impl Store {
 
     /// Sets a gold answer (the researcher's, or the oracle's), turning a pair into gold.
     pub async fn set_gold(&self, pair_id: i64, y: f64, source: &str) -> Result<()> {
-        let done = sqlx::query("UPDATE pairs SET gold_y = $1, gold_source = $2 WHERE id = $3 AND kind IN ('gold', 'practice')")
-            .bind(y)
-            .bind(source)
-            .bind(pair_id)
-            .execute(&self.pool)
-            .await?;
+        let done = sqlx::query(
+            "UPDATE pairs SET gold_y = $1, gold_source = $2 WHERE id = $3 AND kind IN ('gold', 'practice')",
+        )
+        .bind(y)
+        .bind(source)
+        .bind(pair_id)
+        .execute(&self.pool)
+        .await?;
         match done.rows_affected() {
             0 => Err(StoreError::NotFound(format!("gold or practice pair {pair_id}"))),
             _ => Ok(()),

@@ -176,7 +176,13 @@ impl Store {
     }
 
     /// Stores a session.
-    pub async fn create_session(&self, token_hash: &str, user_id: i64, csrf: &str, ttl_ms: i64) -> Result<()> {
+    pub async fn create_session(
+        &self,
+        token_hash: &str,
+        user_id: i64,
+        csrf: &str,
+        ttl_ms: i64,
+    ) -> Result<()> {
         let now = now_ms();
         sqlx::query(
             "INSERT INTO sessions (token_hash, user_id, csrf, created_ms, expires_ms) VALUES ($1, $2, $3, $4, $5)",
@@ -193,11 +199,13 @@ impl Store {
 
     /// The unexpired session with this token hash.
     pub async fn session(&self, token_hash: &str) -> Result<Option<SessionRow>> {
-        let r = sqlx::query("SELECT user_id, csrf, expires_ms FROM sessions WHERE token_hash = $1 AND expires_ms > $2")
-            .bind(token_hash)
-            .bind(now_ms())
-            .fetch_optional(&self.pool)
-            .await?;
+        let r = sqlx::query(
+            "SELECT user_id, csrf, expires_ms FROM sessions WHERE token_hash = $1 AND expires_ms > $2",
+        )
+        .bind(token_hash)
+        .bind(now_ms())
+        .fetch_optional(&self.pool)
+        .await?;
         let Some(r) = r else { return Ok(None) };
         let user = self.user(r.try_get("user_id")?).await?;
         Ok(Some(SessionRow { user, csrf: r.try_get("csrf")?, expires_ms: r.try_get("expires_ms")? }))
@@ -205,7 +213,10 @@ impl Store {
 
     /// Ends a session.
     pub async fn delete_session(&self, token_hash: &str) -> Result<()> {
-        sqlx::query("DELETE FROM sessions WHERE token_hash = $1").bind(token_hash).execute(&self.pool).await?;
+        sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
+            .bind(token_hash)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
@@ -276,12 +287,14 @@ impl Store {
 
     /// Revokes one of `user_id`'s tokens.
     pub async fn revoke_api_token(&self, user_id: i64, id: i64) -> Result<()> {
-        let done = sqlx::query("UPDATE api_tokens SET revoked_ms = $1 WHERE id = $2 AND user_id = $3 AND revoked_ms IS NULL")
-            .bind(now_ms())
-            .bind(id)
-            .bind(user_id)
-            .execute(&self.pool)
-            .await?;
+        let done = sqlx::query(
+            "UPDATE api_tokens SET revoked_ms = $1 WHERE id = $2 AND user_id = $3 AND revoked_ms IS NULL",
+        )
+        .bind(now_ms())
+        .bind(id)
+        .bind(user_id)
+        .execute(&self.pool)
+        .await?;
         match done.rows_affected() {
             0 => Err(StoreError::NotFound(format!("active API token {id}"))),
             _ => Ok(()),
@@ -341,10 +354,11 @@ impl Store {
     /// `external_id` (a returning Prolific worker), else a new one. `None` if the invite is
     /// unknown or revoked.
     pub async fn join_invite(&self, token_hash: &str, external_id: Option<&str>) -> Result<Option<UserRow>> {
-        let r = sqlx::query("SELECT id, project_id FROM invites WHERE token_hash = $1 AND revoked_ms IS NULL")
-            .bind(token_hash)
-            .fetch_optional(&self.pool)
-            .await?;
+        let r =
+            sqlx::query("SELECT id, project_id FROM invites WHERE token_hash = $1 AND revoked_ms IS NULL")
+                .bind(token_hash)
+                .fetch_optional(&self.pool)
+                .await?;
         let Some(r) = r else { return Ok(None) };
         let (invite_id, project_id): (i64, i64) = (r.try_get("id")?, r.try_get("project_id")?);
         if let Some(ext) = external_id {

@@ -226,7 +226,12 @@ impl Store {
         Ok(None)
     }
 
-    async fn count_labels_of_kind(&self, project_id: i64, annotator_id: i64, kind: &'static str) -> Result<i64> {
+    async fn count_labels_of_kind(
+        &self,
+        project_id: i64,
+        annotator_id: i64,
+        kind: &'static str,
+    ) -> Result<i64> {
         let r = sqlx::query(
             "SELECT COUNT(*) AS n FROM labels l JOIN pairs p ON p.id = l.pair_id \
              WHERE l.project_id = $1 AND l.annotator_id = $2 AND p.kind = $3",
@@ -253,10 +258,14 @@ impl Store {
         // free slot (query) or labeled original (repeat). The order is scrambled per annotator
         // so that a crowd does not queue on the same few rows.
         let filter = match kind {
-            "query" => "AND (SELECT COUNT(*) FROM leases s WHERE s.pair_id = p.id AND \
-                        (s.state = 'labeled' OR s.expires_ms > $3)) < $4",
-            "repeat" => "AND EXISTS (SELECT 1 FROM labels o WHERE o.pair_id = p.repeat_of AND o.annotator_id = $2) \
-                         AND $4 >= 0",
+            "query" => {
+                "AND (SELECT COUNT(*) FROM leases s WHERE s.pair_id = p.id AND \
+                        (s.state = 'labeled' OR s.expires_ms > $3)) < $4"
+            }
+            "repeat" => {
+                "AND EXISTS (SELECT 1 FROM labels o WHERE o.pair_id = p.repeat_of AND o.annotator_id = $2) \
+                         AND $4 >= 0"
+            }
             _ => "AND $4 >= 0",
         };
         let sql = format!(
@@ -307,10 +316,12 @@ impl Store {
         now: i64,
         expires: i64,
     ) -> Result<Option<i64>> {
-        let rows = sqlx::query("SELECT id, slot, state, expires_ms FROM leases WHERE pair_id = $1 AND slot IS NOT NULL")
-            .bind(pair_id)
-            .fetch_all(&self.pool)
-            .await?;
+        let rows = sqlx::query(
+            "SELECT id, slot, state, expires_ms FROM leases WHERE pair_id = $1 AND slot IS NOT NULL",
+        )
+        .bind(pair_id)
+        .fetch_all(&self.pool)
+        .await?;
         let mut used = Vec::new();
         let mut expired = None;
         for r in &rows {
@@ -336,7 +347,9 @@ impl Store {
             .execute(&self.pool)
             .await?;
             if released.rows_affected() == 1 {
-                return self.insert_lease(project_id, pair_id, annotator_id, Some(slot), shown, now, expires).await;
+                return self
+                    .insert_lease(project_id, pair_id, annotator_id, Some(slot), shown, now, expires)
+                    .await;
             }
             return Ok(None);
         }
@@ -473,12 +486,11 @@ impl Store {
 
     /// A project's labels (all annotators), oldest first.
     pub async fn labels(&self, project_id: i64) -> Result<Vec<LabelRow>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "{LABEL_SELECT} WHERE l.project_id = $1 ORDER BY l.id"
-        )))
-        .bind(project_id)
-        .fetch_all(&self.pool)
-        .await?;
+        let rows =
+            sqlx::query(sqlx::AssertSqlSafe(format!("{LABEL_SELECT} WHERE l.project_id = $1 ORDER BY l.id")))
+                .bind(project_id)
+                .fetch_all(&self.pool)
+                .await?;
         rows.iter().map(label).collect()
     }
 
@@ -495,7 +507,13 @@ impl Store {
 
     /// Takes back the annotator's own label within `window_ms` of storing it: the row moves
     /// to the audit log and the pair goes back on a fresh lease, to be labeled again.
-    pub async fn undo_label(&self, label_id: i64, annotator_id: i64, window_ms: i64, lease_ms: i64) -> Result<UndoOutcome> {
+    pub async fn undo_label(
+        &self,
+        label_id: i64,
+        annotator_id: i64,
+        window_ms: i64,
+        lease_ms: i64,
+    ) -> Result<UndoOutcome> {
         let l = self.label(label_id).await?;
         if l.annotator_id != annotator_id {
             return Err(StoreError::NotFound(format!("label {label_id}")));
@@ -541,7 +559,12 @@ impl Store {
 
     /// Records imported labels (a researcher's file): each becomes a label of the importing
     /// user on a pair made for it, and an audit entry. Returns how many were stored.
-    pub async fn import_labels(&self, project_id: i64, actor_id: i64, labels: &[(PairRow, Option<f64>, Option<String>)]) -> Result<usize> {
+    pub async fn import_labels(
+        &self,
+        project_id: i64,
+        actor_id: i64,
+        labels: &[(PairRow, Option<f64>, Option<String>)],
+    ) -> Result<usize> {
         let mut tx = self.begin_write().await?;
         let now = now_ms();
         for (i, (p, y, skip)) in labels.iter().enumerate() {

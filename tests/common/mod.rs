@@ -1,110 +1,177 @@
-//! Helpers of the app tests: a throwaway database of each kind (SQLite in a temp dir, a
-//! PostgreSQL database created and dropped per test on 127.0.0.1:5432), and a small project.
+//! Helpers shared by the integration tests: golden-trace replay, Python availability.
 #![allow(dead_code)]
 
-use preflab::app::projects::{CreateProject, PreparePayload};
-use preflab::app::{App, AppConfig};
-use preflab::store::Store;
-use std::sync::Arc;
+pub mod app;
 
-/// The server every PostgreSQL test database is made on (`TEST_PG_URL` overrides).
-pub fn pg_admin_url() -> String {
-    std::env::var("TEST_PG_URL").unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into())
+use preflab::envs;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// One recorded step.
+#[derive(Deserialize)]
+pub struct TraceStep {
+    pub obs: Vec<f64>,
+    pub reward: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+    /// Point maze: the reference ball was clear of every wall after this step.
+    #[serde(default = "yes")]
+    pub free_space: bool,
 }
 
-/// A database for one test.
-pub struct TestDb {
-    /// Connect here.
-    pub url: String,
-    /// `sqlite` or `postgres`.
-    pub kind: &'static str,
-    /// Data dir (and the SQLite file).
-    pub dir: tempfile::TempDir,
-    pg_name: Option<String>,
+fn yes() -> bool {
+    true
 }
 
-impl TestDb {
-    /// A fresh SQLite file.
-    pub fn sqlite() -> TestDb {
-        let dir = tempfile::tempdir().unwrap();
-        let url = format!("sqlite://{}?mode=rwc", dir.path().join("preflab.db").display());
-        TestDb { url, kind: "sqlite", dir, pg_name: None }
-    }
+/// One recorded episode.
+#[derive(Deserialize)]
+pub struct TraceCase {
+    pub state: Option<Vec<f64>>,
+    pub seed: Option<u64>,
+    pub actions: Vec<Vec<f64>>,
+    pub steps: Vec<TraceStep>,
+}
 
-    /// A fresh PostgreSQL database, or `None` (with a loud note) when no server answers
-    /// outside CI; under `CI=true` a missing server fails the test.
-    pub async fn postgres() -> Option<TestDb> {
-        sqlx::any::install_default_drivers();
-        let admin = pg_admin_url();
-        let conn = sqlx::AnyPool::connect(&admin).await;
-        let pool = match conn {
-            Ok(p) => p,
-            Err(e) if std::env::var("CI").as_deref() == Ok("true") => {
-                panic!("PostgreSQL at {admin} is needed under CI: {e}")
+/// A trace file of `scripts/golden_traces.py`.
+#[derive(Deserialize)]
+pub struct Trace {
+    pub env: String,
+    pub reference: String,
+    pub cases: Vec<TraceCase>,
+}
+
+/// What a replay found.
+#[derive(Debug, Default)]
+pub struct Replay {
+    pub steps_compared: usize,
+    pub max_err: f64,
+    /// Steps at which the reference reported `terminated`.
+    pub terminations: usize,
+}
+
+/// Replays every case of `path` in preflab's env; panics on the first mismatch beyond `tol`.
+/// Point-maze steps are compared until the reference ball first comes near a wall.
+pub fn replay(path: &Path, tol: f64) -> Replay {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let trace: Trace = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut out = Replay::default();
+    for (ci, case) in trace.cases.iter().enumerate() {
+        let mut env = envs::make(&trace.env).unwrap();
+        match (&case.state, case.seed) {
+            (Some(s), _) => {
+                env.reset_to(s).unwrap();
             }
-            Err(e) => {
-                eprintln!("SKIPPED the PostgreSQL half: no server at {admin} ({e})");
-                return None;
+            (None, Some(seed)) => {
+                env.reset(seed);
             }
-        };
-        let name = format!("preflab_test_{}_{:08x}", std::process::id(), rand::random::<u32>());
-        sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&pool).await.unwrap();
-        pool.close().await;
-        let base = admin.rsplit_once('/').map(|(b, _)| b.to_string()).unwrap();
-        Some(TestDb { url: format!("{base}/{name}"), kind: "postgres", dir: tempfile::tempdir().unwrap(), pg_name: Some(name) })
+            _ => panic!("case {ci} has neither state nor seed"),
+        }
+        assert_eq!(case.actions.len(), case.steps.len());
+        for (t, (a, want)) in case.actions.iter().zip(&case.steps).enumerate() {
+            if !want.free_space {
+                break;
+            }
+            let got = env.step(a);
+            let at = || format!("{} ({}) case {ci} step {t}", trace.env, trace.reference);
+            assert_eq!(got.obs.len(), want.obs.len(), "{}", at());
+            for (g, w) in got.obs.iter().zip(&want.obs) {
+                let e = (g - w).abs();
+                out.max_err = out.max_err.max(e);
+                assert!(e <= tol, "{}: obs {:?} vs reference {:?}", at(), got.obs, want.obs);
+            }
+            let e = (got.reward - want.reward).abs();
+            out.max_err = out.max_err.max(e);
+            assert!(e <= tol, "{}: reward {} vs reference {}", at(), got.reward, want.reward);
+            assert_eq!(got.terminated, want.terminated, "{}: terminated", at());
+            assert_eq!(got.truncated, want.truncated, "{}: truncated", at());
+            out.steps_compared += 1;
+            out.terminations += usize::from(want.terminated);
+        }
     }
-
-    /// Both kinds (PostgreSQL when available).
-    pub async fn both() -> Vec<TestDb> {
-        let mut v = vec![TestDb::sqlite()];
-        v.extend(TestDb::postgres().await);
-        v
-    }
+    out
 }
 
-impl Drop for TestDb {
-    fn drop(&mut self) {
-        let Some(name) = self.pg_name.take() else { return };
-        let admin = pg_admin_url();
-        // Drop runs inside a tokio test; a plain thread with its own runtime does the async work.
-        let _ = std::thread::spawn(move || {
-            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-            rt.block_on(async move {
-                if let Ok(pool) = sqlx::AnyPool::connect(&admin).await {
-                    let _ = sqlx::query(sqlx::AssertSqlSafe(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)")))
-                        .execute(&pool)
-                        .await;
-                }
-            })
-        })
-        .join();
+/// The committed fixtures folder.
+pub fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+/// Whether CI asked for every test to run (`CI=true`).
+pub fn under_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true" || v == "1")
+}
+
+/// The Python interpreter to use (`PREFLAB_PYTHON`, else `python3`).
+pub fn python() -> String {
+    std::env::var("PREFLAB_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+/// Whether Python can import all `modules`. Under CI a missing module fails the test instead
+/// of skipping it; elsewhere the test prints why it skipped and passes.
+pub fn python_has(modules: &[&str], test: &str) -> bool {
+    let code = format!("import {}", modules.join(", "));
+    let ok = Command::new(python()).args(["-c", &code]).output().is_ok_and(|o| o.status.success());
+    if !ok {
+        assert!(
+            !under_ci(),
+            "{test}: CI=true but `{} -c \"{code}\"` fails; .ci/run must install it",
+            python()
+        );
+        eprintln!("SKIPPED {test}: Python lacks one of {modules:?} (pip install {})", modules.join(" "));
     }
+    ok
 }
 
-/// An app on `db` with a prepared point-maze project: `pairs` query pairs, `k` labels each,
-/// no gold, practice or repeats unless asked; refills off (the project stays this size).
-pub async fn app_with_project(db: &TestDb, pairs: usize, k: i64, tweak: impl FnOnce(&mut CreateProject)) -> (Arc<App>, i64) {
-    let store = Store::connect(&db.url).await.unwrap();
-    let mut cfg = AppConfig::new(db.dir.path());
-    cfg.max_query_pairs = pairs;
-    let app = Arc::new(App::new(store, cfg));
-    let mut req = CreateProject::generated("test", "point-maze-umaze", 3000, 1);
-    req.initial_pairs = pairs;
-    req.labels_per_pair = k;
-    req.gold_share = 0.0;
-    req.repeat_share = 0.0;
-    req.practice_pairs = 0;
-    req.gold_pairs = 0;
-    req.segment_len = 20;
-    tweak(&mut req);
-    let (p, _job) = app.create_project(req.clone(), None).await.unwrap();
-    app.prepare_project(&PreparePayload { project_id: p.id, request: req }, &|_, _| {}).await.unwrap();
-    (app, p.id)
+/// Runs a Python script from `scripts/`, panicking with its stderr on failure.
+pub fn run_script(script: &str, args: &[&str]) -> String {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts").join(script);
+    let out = Command::new(python()).arg(&path).args(args).output().expect("python runs");
+    assert!(
+        out.status.success(),
+        "{script} {args:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
-/// An annotator of `project_id` (through a fresh invite).
-pub async fn annotator(app: &App, project_id: i64, ext: &str) -> preflab::store::UserRow {
-    let token = preflab::app::random_token();
-    app.store.create_invite(project_id, "t", &preflab::app::token_hash(&token)).await.unwrap();
-    app.store.join_invite(&preflab::app::token_hash(&token), Some(ext)).await.unwrap().unwrap()
+/// Checks a dataset loaded by preflab against one entry of `make_fixtures.py`'s manifest.
+pub fn check_against_manifest(dir: &Path, entry: &serde_json::Value) {
+    let path = dir.join(entry["path"].as_str().unwrap());
+    let ds = preflab::data::load(&path).unwrap_or_else(|e| panic!("{e}"));
+    let info = ds.info();
+    let want = |k: &str| entry[k].as_u64().unwrap_or_else(|| panic!("manifest lacks {k}")) as usize;
+    let name = path.display().to_string();
+    assert_eq!(info.transitions, want("transitions"), "{name}: transitions");
+    assert_eq!(info.episodes, want("episodes"), "{name}: episodes");
+    assert_eq!(info.qlearning_rows, want("qlearning_rows"), "{name}: qlearning rows");
+    assert_eq!(info.obs_dim, want("obs_dim"), "{name}: obs_dim");
+    assert_eq!(info.act_dim, want("act_dim"), "{name}: act_dim");
+    for k in ["return_min", "return_mean", "return_max"] {
+        let got = match k {
+            "return_min" => info.return_min,
+            "return_mean" => info.return_mean,
+            _ => info.return_max,
+        }
+        .unwrap();
+        let w = entry[k].as_f64().unwrap();
+        assert!((got - w).abs() <= 1e-4 * w.abs().max(1.0), "{name}: {k} {got} vs {w}");
+    }
+    if let Some(t) = entry.get("terminal_episodes") {
+        assert_eq!(info.terminal_episodes as u64, t.as_u64().unwrap(), "{name}: terminal episodes");
+        assert_eq!(info.timeout_episodes as u64, entry["timeout_episodes"].as_u64().unwrap());
+    }
+    if let Some(f) = entry.get("float64") {
+        assert_eq!(info.float64, f.as_bool().unwrap(), "{name}: float64");
+        assert!(info.has_qpos, "{name}: infos/qpos and infos/qvel");
+    }
+    if let Some(first) = entry.get("first_obs") {
+        for (g, w) in ds.observations.row(0).iter().zip(first.as_array().unwrap()) {
+            assert!((f64::from(*g) - w.as_f64().unwrap()).abs() < 1e-6, "{name}: first observation");
+        }
+        let sum: f64 = ds.observations.data.iter().map(|v| f64::from(*v)).sum();
+        let w = entry["obs_sum"].as_f64().unwrap();
+        assert!((sum - w).abs() < 1e-3, "{name}: observation sum {sum} vs {w}");
+    }
 }
