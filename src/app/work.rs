@@ -172,11 +172,10 @@ impl App {
     }
 
     async fn progress(&self, project: &ProjectRow, user: &UserRow, finished: bool) -> AppResult<Progress> {
-        let labels = self.store.labels_of(user.id).await?;
-        let practice_done = labels.iter().filter(|l| l.kind == PairKind::Practice).count();
+        let (done, practice_done) = self.store.label_counts(project.id, user.id).await?;
         Ok(Progress {
-            done: labels.len() - practice_done,
-            practice_done,
+            done: done as usize,
+            practice_done: practice_done as usize,
             practice_total: project.settings.practice_pairs,
             completion_code: finished.then(|| project.settings.completion_code.clone()),
         })

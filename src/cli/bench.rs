@@ -56,6 +56,9 @@ pub enum BenchCommand {
     Paper(super::bench_paper::Args),
     /// Held-out accuracy vs number of oracle labels, and incremental vs from-scratch retraining.
     Labels(super::bench_labels::Args),
+    /// Load run of the annotation server: N simulated annotators on SQLite and PostgreSQL,
+    /// labels/s and p50/p99 latency, vs bare database inserts in the same run.
+    Serve(super::bench_serve::Args),
     /// One reward-ensemble training epoch and relabeling N rows, per CPU backend, vs the
     /// authors' model in PyTorch (`scripts/bench_reward_torch.py`, needs torch).
     Reward {
@@ -104,6 +107,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
         BenchCommand::Labels(a) => super::bench_labels::run(a),
+        BenchCommand::Serve(a) => super::bench_serve::run(a),
         BenchCommand::Dtr(a) => super::bench_dtr::run(a),
         BenchCommand::Paper(a) => super::bench_paper::run(a),
         BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {

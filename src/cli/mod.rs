@@ -6,6 +6,7 @@ mod bench_dtr;
 mod bench_labels;
 mod bench_paper;
 mod bench_reward;
+mod bench_serve;
 mod dataset;
 mod env;
 mod labels;

@@ -81,7 +81,7 @@ impl Store {
         };
         let pool = AnyPoolOptions::new()
             // SQLite has one writer; a few connections let readers run beside it (WAL).
-            .max_connections(if kind == DbKind::Sqlite { 4 } else { 16 })
+            .max_connections(if kind == DbKind::Sqlite { 8 } else { 16 })
             .acquire_timeout(Duration::from_secs(30))
             .after_connect(|conn, _| {
                 Box::pin(async move {

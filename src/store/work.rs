@@ -226,6 +226,18 @@ impl Store {
         Ok(None)
     }
 
+    /// How many labels `annotator_id` gave in a project, practice ones apart:
+    /// `(work, practice)`.
+    pub async fn label_counts(&self, project_id: i64, annotator_id: i64) -> Result<(i64, i64)> {
+        let practice = self.count_labels_of_kind(project_id, annotator_id, "practice").await?;
+        let r = sqlx::query("SELECT COUNT(*) AS n FROM labels WHERE project_id = $1 AND annotator_id = $2")
+            .bind(project_id)
+            .bind(annotator_id)
+            .fetch_one(&self.pool)
+            .await?;
+        Ok((r.try_get::<i64, _>("n")? - practice, practice))
+    }
+
     async fn count_labels_of_kind(
         &self,
         project_id: i64,
@@ -254,9 +266,16 @@ impl Store {
         shown: &(dyn Fn(i64) -> &'static str + Sync),
     ) -> Result<Option<LeaseRow>> {
         let k = project.settings.labels_per_pair;
+        let bounds = sqlx::query("SELECT MIN(id) AS lo, MAX(id) AS hi FROM pairs WHERE project_id = $1 AND kind = $2")
+            .bind(project.id)
+            .bind(kind)
+            .fetch_one(&self.pool)
+            .await?;
+        let (lo, hi): (Option<i64>, Option<i64>) = (bounds.try_get("lo")?, bounds.try_get("hi")?);
+        let (Some(lo), Some(hi)) = (lo, hi) else { return Ok(None) };
+        let rand_start = lo + (rand::random::<u64>() % (hi - lo + 1) as u64) as i64;
         // Candidates: pairs of this kind the annotator has neither labeled nor leased, with a
-        // free slot (query) or labeled original (repeat). The order is scrambled per annotator
-        // so that a crowd does not queue on the same few rows.
+        // free slot (query) or labeled original (repeat).
         let filter = match kind {
             "query" => {
                 "AND (SELECT COUNT(*) FROM leases s WHERE s.pair_id = p.id AND \
@@ -268,24 +287,41 @@ impl Store {
             }
             _ => "AND $4 >= 0",
         };
+        // Scanned in id order from a random point (wrapping once), so a crowd spreads over the
+        // queue and each request stops at the first CANDIDATES open pairs instead of ranking
+        // the whole project.
         let sql = format!(
-            "SELECT p.id FROM pairs p WHERE p.project_id = $1 AND p.kind = $5 \
+            "SELECT p.id FROM pairs p WHERE p.project_id = $1 AND p.kind = $5 AND p.id >= $6 \
              AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.pair_id = p.id AND l.annotator_id = $2) \
              AND NOT EXISTS (SELECT 1 FROM leases s WHERE s.pair_id = p.id AND s.annotator_id = $2) \
              AND $3 >= 0 {filter} \
-             ORDER BY (p.id * 7919 + $2 * 104729) % 1013, p.id LIMIT {CANDIDATES}"
+             ORDER BY p.id LIMIT {CANDIDATES}"
         );
-        let cands = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(project.id)
-            .bind(annotator_id)
-            .bind(now)
-            .bind(k)
-            .bind(kind)
-            .fetch_all(&self.pool)
-            .await?;
+        let start = (rand_start as i64).max(0);
+        let mut cands = Vec::new();
+        for from in [start, 0] {
+            let rows = sqlx::query(sqlx::AssertSqlSafe(sql.clone()))
+                .bind(project.id)
+                .bind(annotator_id)
+                .bind(now)
+                .bind(k)
+                .bind(kind)
+                .bind(from)
+                .fetch_all(&self.pool)
+                .await?;
+            for r in rows {
+                let id: i64 = r.try_get("id")?;
+                if from == 0 && id >= start {
+                    break;
+                }
+                cands.push(id);
+            }
+            if !cands.is_empty() || start == 0 {
+                break;
+            }
+        }
         let expires = now + project.settings.lease_ms;
-        for c in cands {
-            let pair_id: i64 = c.try_get("id")?;
+        for pair_id in cands {
             if exclude.contains(&pair_id) {
                 continue;
             }

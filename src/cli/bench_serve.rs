@@ -1,0 +1,259 @@
+//! `preflab bench serve`: a bounded load run on loopback. N simulated annotators (each: ask
+//! for the next pair, submit a label, again) against a `preflab serve` child process on
+//! SQLite and on PostgreSQL; labels per second and p50/p99 latency of "next" and "submit",
+//! next to the reference measured in the same run: the same number of concurrent clients
+//! inserting single-row label transactions with the bare database client (sqlx, the same
+//! durability settings), which is the ceiling a label store can reach.
+
+use super::print_json;
+use crate::app::projects::{CreateProject, PreparePayload};
+use crate::app::{App, AppConfig, random_token, token_hash};
+use crate::store::Store;
+use anyhow::{Context, bail};
+use clap::Args as ClapArgs;
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// `preflab bench serve` arguments.
+#[derive(Debug, ClapArgs)]
+pub struct Args {
+    /// Simulated annotators, one run each.
+    #[arg(long, value_delimiter = ',', default_value = "50,200")]
+    annotators: Vec<usize>,
+    /// Databases: sqlite, postgres.
+    #[arg(long, value_delimiter = ',', default_value = "sqlite,postgres")]
+    db: Vec<String>,
+    /// Seconds of load per run (after a 1 s warm-up).
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// PostgreSQL server to create the bench databases on.
+    #[arg(long, default_value = "postgres://postgres@127.0.0.1:5432/test")]
+    pg_url: String,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+struct Row {
+    db: String,
+    annotators: usize,
+    labels_per_s: f64,
+    next_p50_ms: f64,
+    next_p99_ms: f64,
+    submit_p50_ms: f64,
+    submit_p99_ms: f64,
+    bare_inserts_per_s: f64,
+    bare_p50_ms: f64,
+    bare_p99_ms: f64,
+    ratio_vs_bare: f64,
+    errors: usize,
+}
+
+fn pct(v: &mut [f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() as f64 - 1.0) * p).round() as usize]
+}
+
+/// Runs the bench.
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let mut rows = Vec::new();
+    for db in &a.db {
+        for &n in &a.annotators {
+            let row = rt.block_on(one(db, n, a.seconds, &a.pg_url))?;
+            eprintln!(
+                "{:<8} {:>4} annotators: {:>7.0} labels/s (next p50 {:.1} p99 {:.1} ms, submit p50 {:.1} p99 {:.1} ms) | bare client {:>7.0} inserts/s (p50 {:.1} p99 {:.1} ms) | {:.2}x of bare",
+                row.db, row.annotators, row.labels_per_s, row.next_p50_ms, row.next_p99_ms, row.submit_p50_ms, row.submit_p99_ms,
+                row.bare_inserts_per_s, row.bare_p50_ms, row.bare_p99_ms, row.ratio_vs_bare
+            );
+            rows.push(row);
+        }
+    }
+    if a.json {
+        print_json(&rows)?;
+    }
+    Ok(())
+}
+
+struct Db {
+    url: String,
+    dir: tempfile::TempDir,
+    pg: Option<(String, String)>,
+}
+
+async fn make_db(kind: &str, pg_url: &str) -> anyhow::Result<Db> {
+    let dir = tempfile::tempdir()?;
+    match kind {
+        "sqlite" => Ok(Db { url: format!("sqlite://{}?mode=rwc", dir.path().join("preflab.db").display()), dir, pg: None }),
+        "postgres" => {
+            sqlx::any::install_default_drivers();
+            let pool = sqlx::AnyPool::connect(pg_url).await.with_context(|| format!("PostgreSQL at {pg_url}"))?;
+            let name = format!("preflab_bench_{:08x}", rand::random::<u32>());
+            sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&pool).await?;
+            let base = pg_url.rsplit_once('/').map(|(b, _)| b.to_string()).context("database URL has no /db")?;
+            Ok(Db { url: format!("{base}/{name}"), dir, pg: Some((pg_url.to_string(), name)) })
+        }
+        other => bail!("unknown database {other:?}: sqlite or postgres"),
+    }
+}
+
+async fn drop_db(db: Db) {
+    if let Some((admin, name)) = db.pg
+        && let Ok(pool) = sqlx::AnyPool::connect(&admin).await
+    {
+        let _ = sqlx::query(sqlx::AssertSqlSafe(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))).execute(&pool).await;
+    }
+}
+
+async fn one(kind: &str, n: usize, seconds: f64, pg_url: &str) -> anyhow::Result<Row> {
+    let db = make_db(kind, pg_url).await?;
+    let store = Store::connect(&db.url).await?;
+    let app = App::new(store, AppConfig::new(db.dir.path()));
+    let mut req = CreateProject::generated("bench", "point-maze-umaze", 20_000, 0);
+    (req.initial_pairs, req.labels_per_pair, req.segment_len, req.gold_pairs, req.practice_pairs) = (3000, 3, 50, 0, 0);
+    let (p, _) = app.create_project(req.clone(), None).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    app.prepare_project(&PreparePayload { project_id: p.id, request: req }, &|_, _| {}).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut creds = Vec::new();
+    for i in 0..n {
+        let t = random_token();
+        app.store.create_invite(p.id, "bench", &token_hash(&t)).await?;
+        let u = app.store.join_invite(&token_hash(&t), Some(&format!("w{i}"))).await?.context("invite")?;
+        let (s, csrf) = (random_token(), random_token());
+        app.store.create_session(&token_hash(&s), u.id, &csrf, 3_600_000).await?;
+        creds.push((format!("preflab_session={s}"), csrf));
+    }
+    let mut child = Command::new(std::env::current_exe()?)
+        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
+        .arg(db.dir.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().context("child stdout")?).read_line(&mut line)?;
+    let url = serde_json::from_str::<serde_json::Value>(&line)?["url"].as_str().context("url")?.to_string();
+    let http = reqwest::Client::builder().pool_max_idle_per_host(n).timeout(Duration::from_secs(30)).build()?;
+    let warm = Duration::from_secs(1);
+    let run = Duration::from_secs_f64(seconds);
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for (i, (cookie, csrf)) in creds.into_iter().enumerate() {
+        let (http, url, pid) = (http.clone(), url.clone(), p.id);
+        tasks.push(tokio::spawn(async move {
+            let (mut next_ms, mut submit_ms, mut labels, mut errors) = (Vec::new(), Vec::new(), 0usize, 0usize);
+            let mut k = 0;
+            while t0.elapsed() < warm + run {
+                let measured = t0.elapsed() >= warm;
+                let s = Instant::now();
+                let r = http.post(format!("{url}/api/v1/projects/{pid}/next")).header("cookie", &cookie).header("x-csrf-token", &csrf).send().await;
+                let v = match r {
+                    Ok(r) if r.status().is_success() => r.json::<serde_json::Value>().await.ok(),
+                    _ => None,
+                };
+                let Some(pair_id) = v.as_ref().and_then(|v| v["pair"]["pair_id"].as_i64()) else {
+                    errors += 1;
+                    continue;
+                };
+                if measured {
+                    next_ms.push(s.elapsed().as_secs_f64() * 1e3);
+                }
+                k += 1;
+                let choice = ["left", "right", "equal"][(i + k) % 3];
+                let body = serde_json::json!({"pair_id": pair_id, "choice": choice,
+                    "response_ms": 1000, "idempotency_key": format!("{i}-{k}")});
+                let s = Instant::now();
+                let r = http.post(format!("{url}/api/v1/labels")).header("cookie", &cookie).header("x-csrf-token", &csrf).json(&body).send().await;
+                match r {
+                    Ok(r) if r.status().is_success() => {
+                        if measured {
+                            submit_ms.push(s.elapsed().as_secs_f64() * 1e3);
+                            labels += 1;
+                        }
+                    }
+                    _ => errors += 1,
+                }
+            }
+            (next_ms, submit_ms, labels, errors)
+        }));
+    }
+    let (mut next_ms, mut submit_ms, mut labels, mut errors) = (Vec::new(), Vec::new(), 0, 0);
+    for t in tasks {
+        let (a, b, c, d) = t.await?;
+        next_ms.extend(a);
+        submit_ms.extend(b);
+        labels += c;
+        errors += d;
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    let (bare, mut bare_ms) = bare_inserts(&app.store, n, seconds).await?;
+    let labels_per_s = labels as f64 / seconds;
+    let row = Row {
+        db: kind.to_string(),
+        annotators: n,
+        labels_per_s,
+        next_p50_ms: pct(&mut next_ms, 0.5),
+        next_p99_ms: pct(&mut next_ms, 0.99),
+        submit_p50_ms: pct(&mut submit_ms, 0.5),
+        submit_p99_ms: pct(&mut submit_ms, 0.99),
+        bare_inserts_per_s: bare,
+        bare_p50_ms: pct(&mut bare_ms, 0.5),
+        bare_p99_ms: pct(&mut bare_ms, 0.99),
+        ratio_vs_bare: labels_per_s / bare,
+        errors,
+    };
+    app.store.pool().close().await;
+    drop_db(db).await;
+    Ok(row)
+}
+
+/// The reference: `n` concurrent clients, each inserting one label row per transaction into
+/// a table shaped like `labels`, through the same pool settings, for `seconds`.
+async fn bare_inserts(store: &Store, n: usize, seconds: f64) -> anyhow::Result<(f64, Vec<f64>)> {
+    sqlx::query(
+        "CREATE TABLE bench_labels (id BIGINT NOT NULL, pair_id BIGINT NOT NULL, annotator_id BIGINT NOT NULL, y DOUBLE PRECISION, \
+         shown TEXT NOT NULL, response_ms BIGINT NOT NULL, idempotency_key TEXT NOT NULL, created_ms BIGINT NOT NULL, \
+         UNIQUE (pair_id, annotator_id), UNIQUE (annotator_id, idempotency_key))",
+    )
+    .execute(store.pool())
+    .await?;
+    let store = Arc::new(store.clone());
+    let t0 = Instant::now();
+    let run = Duration::from_secs_f64(seconds);
+    let mut tasks = Vec::new();
+    for i in 0..n {
+        let store = store.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut ms = Vec::new();
+            let mut k = 0i64;
+            while t0.elapsed() < run {
+                k += 1;
+                let s = Instant::now();
+                let r = sqlx::query(
+                    "INSERT INTO bench_labels (id, pair_id, annotator_id, y, shown, response_ms, idempotency_key, created_ms) \
+                     VALUES ($1, $2, $3, 0.5, 'a_left', 1000, $4, 0)",
+                )
+                .bind(i as i64 * 1_000_000 + k)
+                .bind(k)
+                .bind(i as i64)
+                .bind(format!("{i}-{k}"))
+                .execute(store.pool())
+                .await;
+                if r.is_ok() {
+                    ms.push(s.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            ms
+        }));
+    }
+    let mut all = Vec::new();
+    for t in tasks {
+        all.extend(t.await?);
+    }
+    Ok((all.len() as f64 / seconds, all))
+}
