@@ -202,7 +202,9 @@ impl App {
             return Err(AppError::Invalid("skip_reason is longer than 500 characters".into()));
         }
         let pair = self.store.pair(req.pair_id).await?;
-        self.project_for(user, pair.project_id).await?;
+        if user.role == crate::store::Role::Annotator && user.project_id != Some(pair.project_id) {
+            return Err(AppError::NotFound(format!("pair {} not found", req.pair_id)));
+        }
         let out = self
             .store
             .submit_label(&Submit {

@@ -197,18 +197,18 @@ impl Store {
         Ok(())
     }
 
-    /// The unexpired session with this token hash.
+    /// The unexpired session with this token hash (one query: it runs on every request).
     pub async fn session(&self, token_hash: &str) -> Result<Option<SessionRow>> {
         let r = sqlx::query(
-            "SELECT user_id, csrf, expires_ms FROM sessions WHERE token_hash = $1 AND expires_ms > $2",
+            "SELECT u.id, u.name, u.role, u.project_id, u.external_id, u.created_ms, u.password_hash, s.csrf, \
+             s.expires_ms FROM sessions s JOIN users u ON u.id = s.user_id WHERE s.token_hash = $1 AND s.expires_ms > $2",
         )
         .bind(token_hash)
         .bind(now_ms())
         .fetch_optional(&self.pool)
         .await?;
         let Some(r) = r else { return Ok(None) };
-        let user = self.user(r.try_get("user_id")?).await?;
-        Ok(Some(SessionRow { user, csrf: r.try_get("csrf")?, expires_ms: r.try_get("expires_ms")? }))
+        Ok(Some(SessionRow { user: user(&r)?, csrf: r.try_get("csrf")?, expires_ms: r.try_get("expires_ms")? }))
     }
 
     /// Ends a session.

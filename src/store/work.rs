@@ -203,7 +203,11 @@ impl Store {
         }
         // 2. Practice first, then gold / repeat by their shares, else crowd work; each falls
         // through to the next when it has nothing for this annotator.
-        let practice_done = self.count_labels_of_kind(pid, annotator_id, "practice").await?;
+        let practice_done = if project.settings.practice_pairs > 0 {
+            self.count_labels_of_kind(pid, annotator_id, "practice").await?
+        } else {
+            0
+        };
         let mut order: Vec<&str> = Vec::new();
         if practice_done < project.settings.practice_pairs {
             order.push("practice");
@@ -229,12 +233,15 @@ impl Store {
     /// How many labels `annotator_id` gave in a project, practice ones apart:
     /// `(work, practice)`.
     pub async fn label_counts(&self, project_id: i64, annotator_id: i64) -> Result<(i64, i64)> {
-        let practice = self.count_labels_of_kind(project_id, annotator_id, "practice").await?;
-        let r = sqlx::query("SELECT COUNT(*) AS n FROM labels WHERE project_id = $1 AND annotator_id = $2")
-            .bind(project_id)
-            .bind(annotator_id)
-            .fetch_one(&self.pool)
-            .await?;
+        let r = sqlx::query(
+            "SELECT COUNT(*) AS n, COALESCE(SUM(CASE WHEN p.kind = 'practice' THEN 1 ELSE 0 END), 0) AS practice \
+             FROM labels l JOIN pairs p ON p.id = l.pair_id WHERE l.project_id = $1 AND l.annotator_id = $2",
+        )
+        .bind(project_id)
+        .bind(annotator_id)
+        .fetch_one(&self.pool)
+        .await?;
+        let practice: i64 = r.try_get("practice")?;
         Ok((r.try_get::<i64, _>("n")? - practice, practice))
     }
 
@@ -422,14 +429,17 @@ impl Store {
 
     /// One lease with its pair.
     pub async fn lease(&self, id: i64) -> Result<LeaseRow> {
-        let r = sqlx::query("SELECT id, pair_id, shown, expires_ms FROM leases WHERE id = $1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("lease {id}")))?;
+        let r = sqlx::query(
+            "SELECT s.id AS lease_id, s.shown, s.expires_ms, p.id, p.project_id, p.kind, p.a_start, p.a_len, p.b_start, \
+             p.b_len, p.gold_y, p.repeat_of FROM leases s JOIN pairs p ON p.id = s.pair_id WHERE s.id = $1",
+        )
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| StoreError::NotFound(format!("lease {id}")))?;
         Ok(LeaseRow {
-            id: r.try_get("id")?,
-            pair: self.pair(r.try_get("pair_id")?).await?,
+            id: r.try_get("lease_id")?,
+            pair: pair(&r)?,
             shown: r.try_get("shown")?,
             expires_ms: r.try_get("expires_ms")?,
         })
@@ -442,39 +452,45 @@ impl Store {
         if s.choice == Choice::Skip && s.skip_reason.as_deref().is_none_or(|r| r.trim().is_empty()) {
             return Err(StoreError::Invalid("a skip needs a reason".into()));
         }
-        if let Some(prev) = self.label_by_key(s.annotator_id, &s.idempotency_key).await? {
-            return replay(prev, s);
-        }
         let now = now_ms();
         let mut tx = self.begin_write().await?;
         let lease = sqlx::query(
-            "SELECT s.id, s.project_id, s.shown, s.expires_ms FROM leases s \
+            "SELECT s.id AS lease_id, s.shown, s.expires_ms, p.id, p.project_id, p.kind, p.a_start, p.a_len, p.b_start, \
+             p.b_len, p.gold_y, p.repeat_of FROM leases s JOIN pairs p ON p.id = s.pair_id \
              WHERE s.pair_id = $1 AND s.annotator_id = $2",
         )
         .bind(s.pair_id)
         .bind(s.annotator_id)
         .fetch_optional(&mut *tx)
-        .await?
-        .ok_or_else(|| StoreError::Conflict(format!("pair {} was not shown to you", s.pair_id)))?;
-        let lease_id: i64 = lease.try_get("id")?;
-        let project_id: i64 = lease.try_get("project_id")?;
+        .await?;
+        let Some(lease) = lease else {
+            tx.rollback().await?;
+            // A retry of a submit whose pair went through an undo and back is still a replay.
+            if let Some(prev) = self.label_by_key(s.annotator_id, &s.idempotency_key).await? {
+                return replay(prev, s);
+            }
+            return Err(StoreError::Conflict(format!("pair {} was not shown to you", s.pair_id)));
+        };
+        let p = pair(&lease)?;
+        let lease_id: i64 = lease.try_get("lease_id")?;
         let shown: String = lease.try_get("shown")?;
         // Late: the lease ran out (whether or not another annotator took its slot since).
         let late = lease.try_get::<i64, _>("expires_ms")? <= now;
         let y = s.choice.y(&shown);
         let reason = if s.choice == Choice::Skip { s.skip_reason.clone() } else { None };
+        let response_ms = s.response_ms.max(0);
         let inserted = sqlx::query(
             "INSERT INTO labels (project_id, pair_id, annotator_id, y, skip_reason, shown, response_ms, \
              idempotency_key, late, created_ms) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
              ON CONFLICT DO NOTHING RETURNING id",
         )
-        .bind(project_id)
+        .bind(p.project_id)
         .bind(s.pair_id)
         .bind(s.annotator_id)
         .bind(y)
-        .bind(reason)
+        .bind(reason.clone())
         .bind(&shown)
-        .bind(s.response_ms.max(0))
+        .bind(response_ms)
         .bind(&s.idempotency_key)
         .bind(late as i64)
         .bind(now)
@@ -482,7 +498,8 @@ impl Store {
         .await?;
         let Some(row) = inserted else {
             tx.rollback().await?;
-            // A constraint stopped it: the same key raced in, or the pair was labeled before.
+            // A constraint stopped it: this key was stored before (a retry), or the pair was
+            // labeled under another key.
             if let Some(prev) = self.label_by_key(s.annotator_id, &s.idempotency_key).await? {
                 return replay(prev, s);
             }
@@ -491,12 +508,26 @@ impl Store {
         let id: i64 = row.try_get("id")?;
         // The lease keeps its slot as a labeled one (a late label whose slot was taken over
         // keeps a slot-less lease: the pair then has one label beyond k, human work kept).
-        sqlx::query("UPDATE leases SET state = 'labeled' WHERE id = $1")
-            .bind(lease_id)
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query("UPDATE leases SET state = 'labeled' WHERE id = $1").bind(lease_id).execute(&mut *tx).await?;
         tx.commit().await?;
-        Ok(SubmitOutcome::Stored(self.label(id).await?))
+        Ok(SubmitOutcome::Stored(LabelRow {
+            id,
+            project_id: p.project_id,
+            pair_id: p.id,
+            kind: p.kind,
+            annotator_id: s.annotator_id,
+            y,
+            skip_reason: reason,
+            shown,
+            response_ms,
+            idempotency_key: s.idempotency_key.clone(),
+            late,
+            created_ms: now,
+            a: p.a,
+            b: p.b,
+            gold_y: p.gold_y,
+            repeat_of: p.repeat_of,
+        }))
     }
 
     async fn label_by_key(&self, annotator_id: i64, key: &str) -> Result<Option<LabelRow>> {
