@@ -99,6 +99,46 @@ impl App {
     }
 }
 
+impl App {
+    /// Imports a preflab JSON Lines label file into a project: every line is checked (the
+    /// error names the line) and its segments checked against the project's dataset before
+    /// anything is stored; then all lines land in one transaction. Returns the count.
+    pub async fn import_jsonl(&self, project_id: i64, actor_id: i64, body: &[u8]) -> AppResult<usize> {
+        let project = self.store.project(project_id).await?;
+        let dataset_id =
+            project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset yet".into()))?;
+        let ds = self.dataset(dataset_id).await?;
+        let dir = tempfile_dir(&self.config.data_dir)?;
+        let path = dir.join("import.jsonl");
+        std::fs::write(&path, body).map_err(|e| AppError::Internal(e.to_string()))?;
+        let parsed = crate::data::labels::read_jsonl(&path).and_then(|l| {
+            crate::data::labels::check_against(&l, &ds, &path)?;
+            Ok(l)
+        });
+        let _ = std::fs::remove_dir_all(&dir);
+        let labels = parsed
+            .map_err(|e| AppError::Invalid(e.to_string().replace(&path.display().to_string(), "the file")))?;
+        if labels.is_empty() {
+            return Err(AppError::Invalid("the file holds no labels".into()));
+        }
+        let rows: Vec<_> = labels
+            .iter()
+            .map(|l| {
+                let pair = crate::store::NewPair {
+                    kind: PairKind::Query,
+                    a: (l.a.start as i64, l.a.len as i64),
+                    b: (l.b.start as i64, l.b.len as i64),
+                    gold_y: None,
+                    gold_source: None,
+                    repeat_of: None,
+                };
+                (pair, l.y, l.skip.clone(), l.source())
+            })
+            .collect();
+        Ok(self.store.import_labels(project_id, actor_id, &rows).await?)
+    }
+}
+
 fn tempfile_dir(data_dir: &std::path::Path) -> AppResult<std::path::PathBuf> {
     let dir = data_dir.join("tmp").join(format!("export-{}", super::random_token()));
     std::fs::create_dir_all(&dir).map_err(|e| AppError::Internal(format!("{}: {e}", dir.display())))?;

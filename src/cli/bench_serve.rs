@@ -69,8 +69,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let row = rt.block_on(one(db, n, a.seconds, &a.pg_url))?;
             eprintln!(
                 "{:<8} {:>4} annotators: {:>7.0} labels/s (next p50 {:.1} p99 {:.1} ms, submit p50 {:.1} p99 {:.1} ms) | bare client {:>7.0} inserts/s (p50 {:.1} p99 {:.1} ms) | {:.2}x of bare",
-                row.db, row.annotators, row.labels_per_s, row.next_p50_ms, row.next_p99_ms, row.submit_p50_ms, row.submit_p99_ms,
-                row.bare_inserts_per_s, row.bare_p50_ms, row.bare_p99_ms, row.ratio_vs_bare
+                row.db,
+                row.annotators,
+                row.labels_per_s,
+                row.next_p50_ms,
+                row.next_p99_ms,
+                row.submit_p50_ms,
+                row.submit_p99_ms,
+                row.bare_inserts_per_s,
+                row.bare_p50_ms,
+                row.bare_p99_ms,
+                row.ratio_vs_bare
             );
             rows.push(row);
         }
@@ -90,13 +99,19 @@ struct Db {
 async fn make_db(kind: &str, pg_url: &str) -> anyhow::Result<Db> {
     let dir = tempfile::tempdir()?;
     match kind {
-        "sqlite" => Ok(Db { url: format!("sqlite://{}?mode=rwc", dir.path().join("preflab.db").display()), dir, pg: None }),
+        "sqlite" => Ok(Db {
+            url: format!("sqlite://{}?mode=rwc", dir.path().join("preflab.db").display()),
+            dir,
+            pg: None,
+        }),
         "postgres" => {
             sqlx::any::install_default_drivers();
-            let pool = sqlx::AnyPool::connect(pg_url).await.with_context(|| format!("PostgreSQL at {pg_url}"))?;
+            let pool =
+                sqlx::AnyPool::connect(pg_url).await.with_context(|| format!("PostgreSQL at {pg_url}"))?;
             let name = format!("preflab_bench_{:08x}", rand::random::<u32>());
             sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&pool).await?;
-            let base = pg_url.rsplit_once('/').map(|(b, _)| b.to_string()).context("database URL has no /db")?;
+            let base =
+                pg_url.rsplit_once('/').map(|(b, _)| b.to_string()).context("database URL has no /db")?;
             Ok(Db { url: format!("{base}/{name}"), dir, pg: Some((pg_url.to_string(), name)) })
         }
         other => bail!("unknown database {other:?}: sqlite or postgres"),
@@ -107,7 +122,9 @@ async fn drop_db(db: Db) {
     if let Some((admin, name)) = db.pg
         && let Ok(pool) = sqlx::AnyPool::connect(&admin).await
     {
-        let _ = sqlx::query(sqlx::AssertSqlSafe(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))).execute(&pool).await;
+        let _ = sqlx::query(sqlx::AssertSqlSafe(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)")))
+            .execute(&pool)
+            .await;
     }
 }
 
@@ -116,9 +133,12 @@ async fn one(kind: &str, n: usize, seconds: f64, pg_url: &str) -> anyhow::Result
     let store = Store::connect(&db.url).await?;
     let app = App::new(store, AppConfig::new(db.dir.path()));
     let mut req = CreateProject::generated("bench", "point-maze-umaze", 20_000, 0);
-    (req.initial_pairs, req.labels_per_pair, req.segment_len, req.gold_pairs, req.practice_pairs) = (3000, 3, 50, 0, 0);
+    (req.initial_pairs, req.labels_per_pair, req.segment_len, req.gold_pairs, req.practice_pairs) =
+        (3000, 3, 50, 0, 0);
     let (p, _) = app.create_project(req.clone(), None).await.map_err(|e| anyhow::anyhow!("{e}"))?;
-    app.prepare_project(&PreparePayload { project_id: p.id, request: req }, &|_, _| {}).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    app.prepare_project(&PreparePayload { project_id: p.id, request: req }, &|_, _| {})
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut creds = Vec::new();
     for i in 0..n {
         let t = random_token();
@@ -137,7 +157,8 @@ async fn one(kind: &str, n: usize, seconds: f64, pg_url: &str) -> anyhow::Result
     let mut line = String::new();
     BufReader::new(child.stdout.take().context("child stdout")?).read_line(&mut line)?;
     let url = serde_json::from_str::<serde_json::Value>(&line)?["url"].as_str().context("url")?.to_string();
-    let http = reqwest::Client::builder().pool_max_idle_per_host(n).timeout(Duration::from_secs(30)).build()?;
+    let http =
+        reqwest::Client::builder().pool_max_idle_per_host(n).timeout(Duration::from_secs(30)).build()?;
     let warm = Duration::from_secs(1);
     let run = Duration::from_secs_f64(seconds);
     let t0 = Instant::now();
@@ -145,12 +166,18 @@ async fn one(kind: &str, n: usize, seconds: f64, pg_url: &str) -> anyhow::Result
     for (i, (cookie, csrf)) in creds.into_iter().enumerate() {
         let (http, url, pid) = (http.clone(), url.clone(), p.id);
         tasks.push(tokio::spawn(async move {
-            let (mut next_ms, mut submit_ms, mut labels, mut errors) = (Vec::new(), Vec::new(), 0usize, 0usize);
+            let (mut next_ms, mut submit_ms, mut labels, mut errors) =
+                (Vec::new(), Vec::new(), 0usize, 0usize);
             let mut k = 0;
             while t0.elapsed() < warm + run {
                 let measured = t0.elapsed() >= warm;
                 let s = Instant::now();
-                let r = http.post(format!("{url}/api/v1/projects/{pid}/next")).header("cookie", &cookie).header("x-csrf-token", &csrf).send().await;
+                let r = http
+                    .post(format!("{url}/api/v1/projects/{pid}/next"))
+                    .header("cookie", &cookie)
+                    .header("x-csrf-token", &csrf)
+                    .send()
+                    .await;
                 let v = match r {
                     Ok(r) if r.status().is_success() => r.json::<serde_json::Value>().await.ok(),
                     _ => None,
@@ -167,7 +194,13 @@ async fn one(kind: &str, n: usize, seconds: f64, pg_url: &str) -> anyhow::Result
                 let body = serde_json::json!({"pair_id": pair_id, "choice": choice,
                     "response_ms": 1000, "idempotency_key": format!("{i}-{k}")});
                 let s = Instant::now();
-                let r = http.post(format!("{url}/api/v1/labels")).header("cookie", &cookie).header("x-csrf-token", &csrf).json(&body).send().await;
+                let r = http
+                    .post(format!("{url}/api/v1/labels"))
+                    .header("cookie", &cookie)
+                    .header("x-csrf-token", &csrf)
+                    .json(&body)
+                    .send()
+                    .await;
                 match r {
                     Ok(r) if r.status().is_success() => {
                         if measured {

@@ -140,6 +140,17 @@ pub async fn labels(
     Ok(Json(st.app.store.labels(id).await?))
 }
 
+/// `POST /api/v1/projects/{id}/labels/import`: a preflab JSON Lines label file as the body.
+pub async fn import_labels(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+    body: axum::body::Bytes,
+) -> Result<Json<serde_json::Value>, HttpError> {
+    let n = st.app.import_jsonl(id, auth.user.id, &body).await?;
+    Ok(Json(serde_json::json!({"imported": n})))
+}
+
 /// Body of invite creation.
 #[derive(Deserialize)]
 pub struct InviteRequest {

@@ -83,6 +83,18 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
         r(Method::GET, "/api/v1/projects/{id}", Annotator, get(api::project)),
         r(Method::GET, "/api/v1/projects/{id}/stats", Researcher, get(api::stats)),
         r(Method::GET, "/api/v1/projects/{id}/labels", Researcher, get(api::labels)),
+        r(
+            Method::POST,
+            "/api/v1/projects/{id}/labels/import",
+            Researcher,
+            post(api::import_labels).layer(DefaultBodyLimit::max(64 << 20)),
+        ),
+        r(
+            Method::POST,
+            "/projects/{id}/import",
+            Researcher,
+            post(pages::import_labels).layer(DefaultBodyLimit::max(64 << 20)),
+        ),
         r(Method::POST, "/api/v1/projects/{id}/next", Annotator, post(api::next)),
         r(Method::GET, "/api/v1/projects/{id}/invites", Researcher, get(api::invites)),
         r(Method::POST, "/api/v1/projects/{id}/invites", Researcher, post(api::create_invite)),

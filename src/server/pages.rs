@@ -436,6 +436,24 @@ pub async fn annotate(
     .into_response())
 }
 
+/// `POST /projects/{id}/import` (multipart `file`): a label file from the dashboard.
+pub async fn import_labels(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+    mut mp: Multipart,
+) -> Result<Response, HttpError> {
+    let bad = |m: String| HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, m).page();
+    let mut body = Vec::new();
+    while let Some(field) = mp.next_field().await.map_err(|e| bad(format!("upload: {e}")))? {
+        if field.name() == Some("file") {
+            body = field.bytes().await.map_err(|e| bad(format!("upload: {e}")))?.to_vec();
+        }
+    }
+    st.app.import_jsonl(id, auth.user.id, &body).await.map_err(|e| HttpError::from(e).page())?;
+    Ok(Redirect::to(&format!("/projects/{id}")).into_response())
+}
+
 fn download(name: &str, mime: &'static str, body: Vec<u8>) -> Response {
     let disp = format!("attachment; filename=\"{name}\"");
     ([(header::CONTENT_TYPE, mime.to_string()), (header::CONTENT_DISPOSITION, disp)], body).into_response()

@@ -208,7 +208,11 @@ impl Store {
         .fetch_optional(&self.pool)
         .await?;
         let Some(r) = r else { return Ok(None) };
-        Ok(Some(SessionRow { user: user(&r)?, csrf: r.try_get("csrf")?, expires_ms: r.try_get("expires_ms")? }))
+        Ok(Some(SessionRow {
+            user: user(&r)?,
+            csrf: r.try_get("csrf")?,
+            expires_ms: r.try_get("expires_ms")?,
+        }))
     }
 
     /// Ends a session.

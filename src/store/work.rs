@@ -8,7 +8,7 @@
 //! constraint says another request won.
 
 use super::projects::{PAIR_COLS, pair};
-use super::{DbKind, PairKind, PairRow, ProjectRow, Result, Store, StoreError, is_unique_violation, now_ms};
+use super::{DbKind, NewPair, PairKind, PairRow, ProjectRow, Result, Store, StoreError, now_ms};
 use sqlx::Row;
 use sqlx::any::AnyRow;
 
@@ -273,11 +273,12 @@ impl Store {
         shown: &(dyn Fn(i64) -> &'static str + Sync),
     ) -> Result<Option<LeaseRow>> {
         let k = project.settings.labels_per_pair;
-        let bounds = sqlx::query("SELECT MIN(id) AS lo, MAX(id) AS hi FROM pairs WHERE project_id = $1 AND kind = $2")
-            .bind(project.id)
-            .bind(kind)
-            .fetch_one(&self.pool)
-            .await?;
+        let bounds =
+            sqlx::query("SELECT MIN(id) AS lo, MAX(id) AS hi FROM pairs WHERE project_id = $1 AND kind = $2")
+                .bind(project.id)
+                .bind(kind)
+                .fetch_one(&self.pool)
+                .await?;
         let (lo, hi): (Option<i64>, Option<i64>) = (bounds.try_get("lo")?, bounds.try_get("hi")?);
         let (Some(lo), Some(hi)) = (lo, hi) else { return Ok(None) };
         let rand_start = lo + (rand::random::<u64>() % (hi - lo + 1) as u64) as i64;
@@ -508,7 +509,10 @@ impl Store {
         let id: i64 = row.try_get("id")?;
         // The lease keeps its slot as a labeled one (a late label whose slot was taken over
         // keeps a slot-less lease: the pair then has one label beyond k, human work kept).
-        sqlx::query("UPDATE leases SET state = 'labeled' WHERE id = $1").bind(lease_id).execute(&mut *tx).await?;
+        sqlx::query("UPDATE leases SET state = 'labeled' WHERE id = $1")
+            .bind(lease_id)
+            .execute(&mut *tx)
+            .await?;
         tx.commit().await?;
         Ok(SubmitOutcome::Stored(LabelRow {
             id,
@@ -624,35 +628,44 @@ impl Store {
         Ok(UndoOutcome { removed: l, lease })
     }
 
-    /// Records imported labels (a researcher's file): each becomes a label of the importing
-    /// user on a pair made for it, and an audit entry. Returns how many were stored.
+    /// Records imported labels (a researcher's file) in one transaction: each becomes a query
+    /// pair, a label of the importing user on it, and an audit entry naming its source.
+    /// Returns how many were stored.
     pub async fn import_labels(
         &self,
         project_id: i64,
         actor_id: i64,
-        labels: &[(PairRow, Option<f64>, Option<String>)],
+        labels: &[(NewPair, Option<f64>, Option<String>, String)],
     ) -> Result<usize> {
         let mut tx = self.begin_write().await?;
         let now = now_ms();
-        for (i, (p, y, skip)) in labels.iter().enumerate() {
-            let key = format!("import-{now}-{i}");
+        for (i, (p, y, skip, source)) in labels.iter().enumerate() {
+            let pair = sqlx::query(
+                "INSERT INTO pairs (project_id, kind, a_start, a_len, b_start, b_len, created_ms) \
+                 VALUES ($1, 'query', $2, $3, $4, $5, $6) RETURNING id",
+            )
+            .bind(project_id)
+            .bind(p.a.0)
+            .bind(p.a.1)
+            .bind(p.b.0)
+            .bind(p.b.1)
+            .bind(now)
+            .fetch_one(&mut *tx)
+            .await?;
+            let pair_id: i64 = pair.try_get("id")?;
             let r = sqlx::query(
                 "INSERT INTO labels (project_id, pair_id, annotator_id, y, skip_reason, shown, response_ms, idempotency_key, late, created_ms) \
                  VALUES ($1, $2, $3, $4, $5, 'a_left', 0, $6, 0, $7) RETURNING id",
             )
             .bind(project_id)
-            .bind(p.id)
+            .bind(pair_id)
             .bind(actor_id)
             .bind(*y)
             .bind(skip.clone())
-            .bind(&key)
+            .bind(format!("import-{now}-{i}"))
             .bind(now)
             .fetch_one(&mut *tx)
-            .await
-            .map_err(|e| match is_unique_violation(&e) {
-                true => StoreError::Conflict(format!("label {} of the file is a duplicate pair for you", i + 1)),
-                false => e.into(),
-            })?;
+            .await?;
             let id: i64 = r.try_get("id")?;
             sqlx::query(
                 "INSERT INTO label_audit (label_id, project_id, actor_id, action, after_json, at_ms) VALUES ($1, $2, $3, 'import', $4, $5)",
@@ -660,7 +673,7 @@ impl Store {
             .bind(id)
             .bind(project_id)
             .bind(actor_id)
-            .bind(serde_json::json!({"pair_id": p.id, "y": y, "skip": skip}).to_string())
+            .bind(serde_json::json!({"pair_id": pair_id, "y": y, "skip": skip, "source": source}).to_string())
             .bind(now)
             .execute(&mut *tx)
             .await?;

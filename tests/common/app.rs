@@ -51,7 +51,12 @@ impl TestDb {
         sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&pool).await.unwrap();
         pool.close().await;
         let base = admin.rsplit_once('/').map(|(b, _)| b.to_string()).unwrap();
-        Some(TestDb { url: format!("{base}/{name}"), kind: "postgres", dir: tempfile::tempdir().unwrap(), pg_name: Some(name) })
+        Some(TestDb {
+            url: format!("{base}/{name}"),
+            kind: "postgres",
+            dir: tempfile::tempdir().unwrap(),
+            pg_name: Some(name),
+        })
     }
 
     /// Both kinds (PostgreSQL when available).
@@ -71,9 +76,11 @@ impl Drop for TestDb {
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
             rt.block_on(async move {
                 if let Ok(pool) = sqlx::AnyPool::connect(&admin).await {
-                    let _ = sqlx::query(sqlx::AssertSqlSafe(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)")))
-                        .execute(&pool)
-                        .await;
+                    let _ = sqlx::query(sqlx::AssertSqlSafe(format!(
+                        "DROP DATABASE IF EXISTS {name} WITH (FORCE)"
+                    )))
+                    .execute(&pool)
+                    .await;
                 }
             })
         })
@@ -83,7 +90,12 @@ impl Drop for TestDb {
 
 /// An app on `db` with a prepared point-maze project: `pairs` query pairs, `k` labels each,
 /// no gold, practice or repeats unless asked; refills off (the project stays this size).
-pub async fn app_with_project(db: &TestDb, pairs: usize, k: i64, tweak: impl FnOnce(&mut CreateProject)) -> (Arc<App>, i64) {
+pub async fn app_with_project(
+    db: &TestDb,
+    pairs: usize,
+    k: i64,
+    tweak: impl FnOnce(&mut CreateProject),
+) -> (Arc<App>, i64) {
     let store = Store::connect(&db.url).await.unwrap();
     let mut cfg = AppConfig::new(db.dir.path());
     cfg.max_query_pairs = pairs;
