@@ -28,6 +28,10 @@ pub struct Args {
     /// Seconds of load per run (after a 1 s warm-up).
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
+    /// Each simulated annotator pauses this long between a pair and its answer (0: as fast
+    /// as the server allows, the stress case; real annotators take seconds).
+    #[arg(long, default_value_t = 0)]
+    think_ms: u64,
     /// PostgreSQL server to create the bench databases on.
     #[arg(long, default_value = "postgres://postgres@127.0.0.1:5432/test")]
     pg_url: String,
@@ -40,6 +44,7 @@ pub struct Args {
 struct Row {
     db: String,
     annotators: usize,
+    think_ms: u64,
     labels_per_s: f64,
     next_p50_ms: f64,
     next_p99_ms: f64,
@@ -66,11 +71,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for db in &a.db {
         for &n in &a.annotators {
-            let row = rt.block_on(one(db, n, a.seconds, &a.pg_url))?;
+            let row = rt.block_on(one(db, n, a.seconds, a.think_ms, &a.pg_url))?;
             eprintln!(
-                "{:<8} {:>4} annotators: {:>7.0} labels/s (next p50 {:.1} p99 {:.1} ms, submit p50 {:.1} p99 {:.1} ms) | bare client {:>7.0} inserts/s (p50 {:.1} p99 {:.1} ms) | {:.2}x of bare",
+                "{:<8} {:>4} annotators (think {} ms): {:>7.0} labels/s (next p50 {:.1} p99 {:.1} ms, submit p50 {:.1} p99 {:.1} ms) | bare client {:>7.0} inserts/s (p50 {:.1} p99 {:.1} ms) | {:.2}x of bare",
                 row.db,
                 row.annotators,
+                row.think_ms,
                 row.labels_per_s,
                 row.next_p50_ms,
                 row.next_p99_ms,
@@ -128,7 +134,7 @@ async fn drop_db(db: Db) {
     }
 }
 
-async fn one(kind: &str, n: usize, seconds: f64, pg_url: &str) -> anyhow::Result<Row> {
+async fn one(kind: &str, n: usize, seconds: f64, think_ms: u64, pg_url: &str) -> anyhow::Result<Row> {
     let db = make_db(kind, pg_url).await?;
     let store = Store::connect(&db.url).await?;
     let app = App::new(store, AppConfig::new(db.dir.path()));
@@ -190,6 +196,9 @@ async fn one(kind: &str, n: usize, seconds: f64, pg_url: &str) -> anyhow::Result
                     next_ms.push(s.elapsed().as_secs_f64() * 1e3);
                 }
                 k += 1;
+                if think_ms > 0 {
+                    tokio::time::sleep(Duration::from_millis(think_ms)).await;
+                }
                 let choice = ["left", "right", "equal"][(i + k) % 3];
                 let body = serde_json::json!({"pair_id": pair_id, "choice": choice,
                     "response_ms": 1000, "idempotency_key": format!("{i}-{k}")});
@@ -229,6 +238,7 @@ async fn one(kind: &str, n: usize, seconds: f64, pg_url: &str) -> anyhow::Result
     let row = Row {
         db: kind.to_string(),
         annotators: n,
+        think_ms,
         labels_per_s,
         next_p50_ms: pct(&mut next_ms, 0.5),
         next_p99_ms: pct(&mut next_ms, 0.99),

@@ -101,7 +101,7 @@ impl Store {
         .bind(max_attempts)
         .bind(now_ms())
         .bind(project_id)
-        .fetch_one(&self.pool)
+        .fetch_one(&self.writer)
         .await?;
         self.job(r.try_get("id")?).await
     }
@@ -177,7 +177,7 @@ impl Store {
         .bind(progress.to_string())
         .bind(id)
         .bind(worker)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&self.writer)
         .await?
         .ok_or_else(|| StoreError::Conflict(format!("job {id} is no longer held by {worker}")))?;
         Ok(r.try_get::<i64, _>("cancel_requested")? != 0)
@@ -205,7 +205,7 @@ impl Store {
         .bind(error)
         .bind(now_ms())
         .bind(id)
-        .execute(&self.pool)
+        .execute(&self.writer)
         .await?;
         Ok(())
     }
@@ -214,14 +214,14 @@ impl Store {
     pub async fn cancel_job(&self, id: i64) -> Result<()> {
         sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1")
             .bind(id)
-            .execute(&self.pool)
+            .execute(&self.writer)
             .await?;
         sqlx::query(
             "UPDATE jobs SET status = 'cancelled', finished_ms = $1 WHERE id = $2 AND status = 'queued'",
         )
         .bind(now_ms())
         .bind(id)
-        .execute(&self.pool)
+        .execute(&self.writer)
         .await?;
         Ok(())
     }

@@ -56,7 +56,12 @@ pub enum DbKind {
 /// A connection pool plus the knowledge of which database it is.
 #[derive(Debug, Clone)]
 pub struct Store {
+    /// Reads (and everything on PostgreSQL).
     pool: AnyPool,
+    /// Writes. On SQLite one connection: writers queue in the pool (FIFO, async) instead of
+    /// meeting in SQLite's busy handler, whose sleep-and-retry backoff (1 ms up to 100 ms)
+    /// turned lock contention into tail latency. On PostgreSQL the same pool as `pool`.
+    writer: AnyPool,
     kind: DbKind,
 }
 
@@ -79,33 +84,37 @@ impl Store {
                 "database URL {url:?} is neither sqlite: nor postgres:"
             )));
         };
-        let pool = AnyPoolOptions::new()
-            // SQLite has one writer; a few connections let readers run beside it (WAL).
-            .max_connections(if kind == DbKind::Sqlite { 8 } else { 16 })
-            .acquire_timeout(Duration::from_secs(30))
-            .after_connect(|conn, _| {
-                Box::pin(async move {
-                    if conn.backend_name() == "SQLite" {
-                        // FULL: a commit is on disk (WAL fsynced) before it returns, so an
-                        // acknowledged label survives a power loss, not only a crash.
-                        conn.execute(
-                            "PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL; \
+        let options = |max: u32| {
+            AnyPoolOptions::new().max_connections(max).acquire_timeout(Duration::from_secs(30)).after_connect(
+                |conn, _| {
+                    Box::pin(async move {
+                        if conn.backend_name() == "SQLite" {
+                            // FULL: a commit is on disk (WAL fsynced) before it returns, so an
+                            // acknowledged label survives a power loss, not only a crash.
+                            conn.execute(
+                                "PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL; \
                              PRAGMA busy_timeout = 10000; PRAGMA foreign_keys = ON;",
-                        )
-                        .await?;
-                    }
-                    Ok(())
-                })
-            })
-            .connect(url)
-            .await?;
+                            )
+                            .await?;
+                        }
+                        Ok(())
+                    })
+                },
+            )
+        };
+        // SQLite: readers run beside the one writer (WAL).
+        let pool = options(if kind == DbKind::Sqlite { 6 } else { 16 }).connect(url).await?;
+        let writer = match kind {
+            DbKind::Sqlite => options(1).connect(url).await?,
+            DbKind::Postgres => pool.clone(),
+        };
         let mut m = match kind {
             DbKind::Sqlite => sqlx::migrate!("./migrations/sqlite"),
             DbKind::Postgres => sqlx::migrate!("./migrations/postgres"),
         };
         m.set_ignore_missing(true);
-        m.run(&pool).await?;
-        Ok(Store { pool, kind })
+        m.run(&writer).await?;
+        Ok(Store { pool, writer, kind })
     }
 
     /// Which database this is.
@@ -150,8 +159,8 @@ impl Store {
     /// read-then-write logic never fails on a lock upgrade (rust-stack.md §4.5).
     pub(crate) async fn begin_write(&self) -> Result<sqlx::Transaction<'static, sqlx::Any>> {
         Ok(match self.kind {
-            DbKind::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
-            DbKind::Postgres => self.pool.begin().await?,
+            DbKind::Sqlite => self.writer.begin_with("BEGIN IMMEDIATE").await?,
+            DbKind::Postgres => self.writer.begin().await?,
         })
     }
 }

@@ -213,7 +213,7 @@ impl Store {
         .bind(d.rows)
         .bind(d.episodes)
         .bind(now_ms())
-        .fetch_one(&self.pool)
+        .fetch_one(&self.writer)
         .await?;
         self.dataset(r.try_get("id")?).await
     }
@@ -259,7 +259,7 @@ impl Store {
         .bind(&p.completion_code)
         .bind(created_by)
         .bind(now_ms())
-        .fetch_one(&self.pool)
+        .fetch_one(&self.writer)
         .await?;
         self.project(r.try_get("id")?).await
     }
@@ -290,7 +290,7 @@ impl Store {
             .bind(status)
             .bind(dataset_id)
             .bind(id)
-            .execute(&self.pool)
+            .execute(&self.writer)
             .await?;
         Ok(())
     }
@@ -310,7 +310,7 @@ impl Store {
         .bind(&p.completion_code)
         .bind(&p.sampler)
         .bind(id)
-        .execute(&self.pool)
+        .execute(&self.writer)
         .await?;
         Ok(())
     }
@@ -372,7 +372,7 @@ impl Store {
         .bind(y)
         .bind(source)
         .bind(pair_id)
-        .execute(&self.pool)
+        .execute(&self.writer)
         .await?;
         match done.rows_affected() {
             0 => Err(StoreError::NotFound(format!("gold or practice pair {pair_id}"))),

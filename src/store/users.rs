@@ -127,7 +127,7 @@ impl Store {
         .bind(role.as_str())
         .bind(password_hash)
         .bind(now_ms())
-        .fetch_one(&self.pool)
+        .fetch_one(&self.writer)
         .await
         .map_err(|e| match is_unique_violation(&e) {
             true => StoreError::Conflict(format!("a user named {name:?} exists")),
@@ -170,7 +170,7 @@ impl Store {
         sqlx::query("UPDATE users SET password_hash = $1 WHERE id = $2")
             .bind(hash)
             .bind(user_id)
-            .execute(&self.pool)
+            .execute(&self.writer)
             .await?;
         Ok(())
     }
@@ -192,7 +192,7 @@ impl Store {
         .bind(csrf)
         .bind(now)
         .bind(now + ttl_ms)
-        .execute(&self.pool)
+        .execute(&self.writer)
         .await?;
         Ok(())
     }
@@ -219,7 +219,7 @@ impl Store {
     pub async fn delete_session(&self, token_hash: &str) -> Result<()> {
         sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
             .bind(token_hash)
-            .execute(&self.pool)
+            .execute(&self.writer)
             .await?;
         Ok(())
     }
@@ -230,7 +230,7 @@ impl Store {
             .bind(token_hash)
             .bind(user_id)
             .bind(now_ms() + ttl_ms)
-            .execute(&self.pool)
+            .execute(&self.writer)
             .await?;
         Ok(())
     }
@@ -243,7 +243,7 @@ impl Store {
         )
         .bind(now)
         .bind(token_hash)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&self.writer)
         .await?;
         match r {
             Some(r) => Ok(Some(self.user(r.try_get("user_id")?).await?)),
@@ -261,7 +261,7 @@ impl Store {
         .bind(name)
         .bind(token_hash)
         .bind(now_ms())
-        .fetch_one(&self.pool)
+        .fetch_one(&self.writer)
         .await?;
         token(&r)
     }
@@ -297,7 +297,7 @@ impl Store {
         .bind(now_ms())
         .bind(id)
         .bind(user_id)
-        .execute(&self.pool)
+        .execute(&self.writer)
         .await?;
         match done.rows_affected() {
             0 => Err(StoreError::NotFound(format!("active API token {id}"))),
@@ -314,7 +314,7 @@ impl Store {
         .bind(name)
         .bind(token_hash)
         .bind(now_ms())
-        .fetch_one(&self.pool)
+        .fetch_one(&self.writer)
         .await?;
         self.invite(r.try_get("id")?).await
     }
@@ -341,7 +341,7 @@ impl Store {
         let done = sqlx::query("UPDATE invites SET revoked_ms = $1 WHERE id = $2 AND revoked_ms IS NULL")
             .bind(now_ms())
             .bind(id)
-            .execute(&self.pool)
+            .execute(&self.writer)
             .await?;
         if done.rows_affected() == 0 {
             return Err(StoreError::NotFound(format!("active invite {id}")));
@@ -349,7 +349,7 @@ impl Store {
         // Sessions of its annotators end too, so a leaked link is shut at once.
         sqlx::query("DELETE FROM sessions WHERE user_id IN (SELECT id FROM users WHERE invite_id = $1)")
             .bind(id)
-            .execute(&self.pool)
+            .execute(&self.writer)
             .await?;
         Ok(())
     }
@@ -387,7 +387,7 @@ impl Store {
             .bind(invite_id)
             .bind(external_id)
             .bind(now_ms())
-            .fetch_one(&self.pool)
+            .fetch_one(&self.writer)
             .await;
             match res {
                 Ok(r) => return Ok(Some(user(&r)?)),

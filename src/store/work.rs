@@ -388,7 +388,7 @@ impl Store {
             .bind(lease_id)
             .bind(now)
             .bind(slot)
-            .execute(&self.pool)
+            .execute(&self.writer)
             .await?;
             if released.rows_affected() == 1 {
                 return self
@@ -423,7 +423,7 @@ impl Store {
         .bind(shown)
         .bind(now)
         .bind(expires)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&self.writer)
         .await?;
         r.map(|r| r.try_get("id")).transpose().map_err(Into::into)
     }
@@ -454,7 +454,9 @@ impl Store {
             return Err(StoreError::Invalid("a skip needs a reason".into()));
         }
         let now = now_ms();
-        let mut tx = self.begin_write().await?;
+        // Read outside the write transaction (SQLite's one writer is the scarce resource):
+        // what the lease says about this annotator and pair (shown order, expiry) is changed
+        // only by this annotator's own undo, and the constraints below catch any race.
         let lease = sqlx::query(
             "SELECT s.id AS lease_id, s.shown, s.expires_ms, p.id, p.project_id, p.kind, p.a_start, p.a_len, p.b_start, \
              p.b_len, p.gold_y, p.repeat_of FROM leases s JOIN pairs p ON p.id = s.pair_id \
@@ -462,10 +464,9 @@ impl Store {
         )
         .bind(s.pair_id)
         .bind(s.annotator_id)
-        .fetch_optional(&mut *tx)
+        .fetch_optional(&self.pool)
         .await?;
         let Some(lease) = lease else {
-            tx.rollback().await?;
             // A retry of a submit whose pair went through an undo and back is still a replay.
             if let Some(prev) = self.label_by_key(s.annotator_id, &s.idempotency_key).await? {
                 return replay(prev, s);
@@ -480,6 +481,7 @@ impl Store {
         let y = s.choice.y(&shown);
         let reason = if s.choice == Choice::Skip { s.skip_reason.clone() } else { None };
         let response_ms = s.response_ms.max(0);
+        let mut tx = self.begin_write().await?;
         let inserted = sqlx::query(
             "INSERT INTO labels (project_id, pair_id, annotator_id, y, skip_reason, shown, response_ms, \
              idempotency_key, late, created_ms) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
