@@ -354,3 +354,101 @@ async fn exports_hold_the_labels_with_their_shown_order() {
     .await;
     assert_eq!(s, StatusCode::OK);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() {
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let cr = session(&app, &r).await;
+    let cfg = preflab::data::generate::GenerateConfig {
+        env: "pendulum".into(),
+        policy: preflab::data::generate::PolicyKind::Medium,
+        steps: 2000,
+        seed: 5,
+    };
+    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
+    let file = db.dir.path().join("upload-src.hdf5");
+    preflab::data::d4rl::write(&ds, &file, preflab::data::d4rl::Precision::F32).unwrap();
+    let bytes = std::fs::read(&file).unwrap();
+    let boundary = "b0undary";
+    let mut mp = Vec::new();
+    for (name, value) in
+        [("name", "uploaded pendulum"), ("env", "pendulum"), ("segment_len", "25"), ("labels_per_pair", "2")]
+    {
+        mp.extend(
+            format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n{value}\r\n")
+                .into_bytes(),
+        );
+    }
+    mp.extend(
+        format!("--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"p.hdf5\"\r\n\r\n")
+            .into_bytes(),
+    );
+    mp.extend(&bytes);
+    mp.extend(format!("\r\n--{boundary}--\r\n").into_bytes());
+    let req = Request::builder()
+        .method("POST")
+        .uri(format!("/projects/upload?csrf={}", cr.csrf))
+        .header(header::COOKIE, &cr.cookie)
+        .header(header::CONTENT_TYPE, format!("multipart/form-data; boundary={boundary}"))
+        .body(Body::from(mp))
+        .unwrap();
+    let (s, body) = send(&app, req).await;
+    assert_eq!(s, StatusCode::SEE_OTHER, "{body}");
+    let project = app
+        .store
+        .projects()
+        .await
+        .unwrap()
+        .into_iter()
+        .find(|p| p.settings.name == "uploaded pendulum")
+        .unwrap();
+    assert_eq!(project.status, "preparing");
+    // The worker picks the job up, validates the file, builds pairs.
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let worker = tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "test-worker".into(), stop_rx));
+    let t0 = std::time::Instant::now();
+    let ready = loop {
+        let p = app.store.project(project.id).await.unwrap();
+        if p.status != "preparing" || t0.elapsed() > std::time::Duration::from_secs(60) {
+            break p;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    };
+    stop_tx.send(true).unwrap();
+    worker.await.unwrap();
+    assert_eq!(ready.status, "ready", "{:?}", app.store.project_job(project.id).await.unwrap());
+    let dsrow = app.store.dataset(ready.dataset_id.unwrap()).await.unwrap();
+    assert_eq!(dsrow.rows, 2000);
+    assert_eq!(dsrow.sha256, preflab::data::sha256_file(&file).unwrap(), "the hash of the bytes sent");
+    assert!(dsrow.path.starts_with("uploads/"), "{}", dsrow.path);
+    let job = app.store.project_job(project.id).await.unwrap().unwrap();
+    assert_eq!(job.status, preflab::store::JobStatus::Done);
+    // Its pairs draw: the pendulum frames come from the file's qpos/qvel.
+    let w = annotator(&app, project.id, "u").await;
+    let next = app.next_pair(&w, project.id, &[]).await.unwrap();
+    assert_eq!(next.pair.unwrap().left.frames.len(), 25);
+    // A researcher's own gold answer.
+    let gold = app
+        .store
+        .pairs(project.id)
+        .await
+        .unwrap()
+        .into_iter()
+        .find(|p| p.kind == preflab::store::PairKind::Gold)
+        .unwrap();
+    let (s, body) = send(
+        &app,
+        request(&Method::POST, &format!("/api/v1/pairs/{}/gold", gold.id), Some(&cr), r#"{"y":0.5}"#),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{body}");
+    assert_eq!(app.store.pair(gold.id).await.unwrap().gold_y, Some(0.5));
+    let (s, _) = send(
+        &app,
+        request(&Method::POST, &format!("/api/v1/pairs/{}/gold", gold.id), Some(&cr), r#"{"y":0.7}"#),
+    )
+    .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+}

@@ -151,6 +151,39 @@ pub async fn import_labels(
     Ok(Json(serde_json::json!({"imported": n})))
 }
 
+/// Body of a gold answer.
+#[derive(Deserialize)]
+pub struct GoldRequest {
+    /// The known y: 0 (a better), 0.5 (equal) or 1 (b better).
+    pub y: f64,
+}
+
+/// `POST /api/v1/pairs/{id}/gold`: the researcher's own answer for a gold or practice pair
+/// (replacing the oracle's).
+pub async fn set_gold(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Json(req): Json<GoldRequest>,
+) -> Result<Json<serde_json::Value>, HttpError> {
+    if ![0.0, 0.5, 1.0].contains(&req.y) {
+        return Err(HttpError::new(
+            axum::http::StatusCode::UNPROCESSABLE_ENTITY,
+            format!("y = {}: one of 0, 0.5, 1", req.y),
+        ));
+    }
+    st.app.store.set_gold(id, req.y, "researcher").await?;
+    Ok(Json(serde_json::json!({"pair_id": id, "gold_y": req.y})))
+}
+
+/// `GET /api/v1/projects/{id}/pairs`: a project's pairs with segments and gold answers.
+pub async fn pairs(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+) -> Result<Json<Vec<crate::store::PairRow>>, HttpError> {
+    st.app.store.project(id).await?;
+    Ok(Json(st.app.store.pairs(id).await?))
+}
+
 /// Body of invite creation.
 #[derive(Deserialize)]
 pub struct InviteRequest {

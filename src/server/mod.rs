@@ -96,6 +96,8 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
             post(pages::import_labels).layer(DefaultBodyLimit::max(64 << 20)),
         ),
         r(Method::POST, "/api/v1/projects/{id}/next", Annotator, post(api::next)),
+        r(Method::GET, "/api/v1/projects/{id}/pairs", Researcher, get(api::pairs)),
+        r(Method::POST, "/api/v1/pairs/{id}/gold", Researcher, post(api::set_gold)),
         r(Method::GET, "/api/v1/projects/{id}/invites", Researcher, get(api::invites)),
         r(Method::POST, "/api/v1/projects/{id}/invites", Researcher, post(api::create_invite)),
         r(Method::POST, "/api/v1/invites/{id}/revoke", Researcher, post(api::revoke_invite)),
