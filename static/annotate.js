@@ -276,7 +276,14 @@ document.addEventListener("keydown", (e) => {
   const target = e.target;
   if (target && ["INPUT", "TEXTAREA", "SELECT"].includes(target.tagName) && target !== scrub) return;
   if (!skipBox.hidden) {
+    const reasons = [...skipBox.querySelectorAll("button[data-reason]")];
+    const pick = reasons[Number(e.key) - 1];
     if (e.key === "Escape") skipBox.hidden = true;
+    else if (pick && pick.dataset.reason !== "cancel") {
+      e.preventDefault();
+      skipBox.hidden = true;
+      submit("skip", pick.dataset.reason);
+    }
     return;
   }
   const key = e.key.length === 1 ? e.key.toLowerCase() : e.key;

@@ -1,6 +1,7 @@
 //! The annotator page in a real browser (Debian's Chromium, driven by playwright-core from
 //! `web/tests/annotate.mjs`): an annotator joins through an invite link, both canvases change
-//! as the segments play, pairs are labeled with keys and a button, one is undone, and every
+//! as the segments play, pairs are labeled with keys and a button, one is skipped with a
+//! reason, one is undone, and every
 //! answer is found in the database with its shown order and the right y.
 
 mod common;
@@ -64,7 +65,8 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     let answers = report["answers"].as_array().unwrap();
     assert_eq!(answers.len(), 12);
     assert_eq!(answers.iter().filter(|a| a["how"] == "button").count(), 1);
-    assert!(answers.iter().filter(|a| a["how"] != "button").count() >= 3);
+    assert!(answers.iter().filter(|a| a["how"] != "button" && a["choice"] != "skip").count() >= 3);
+    assert_eq!(answers.iter().filter(|a| a["choice"] == "skip").count(), 1);
     // The annotator the invite made, found by the worker id it carried.
     let labels = app.store.labels(pid).await.unwrap();
     assert_eq!(labels.len(), 12, "one label per answer; the undone one replaced");
@@ -81,6 +83,9 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
         assert_eq!(l.shown, shown_for(annotator.id, pair_id), "stored order is the one shown");
         assert_eq!(l.y, choice.y(&l.shown), "pair {pair_id}: {choice:?} shown {}", l.shown);
         assert!(l.response_ms > 0);
+        if choice == Choice::Skip {
+            assert_eq!(l.skip_reason.as_deref(), a["reason"].as_str(), "the skip keeps its reason");
+        }
         orders.insert(l.shown.clone());
     }
     assert_eq!(orders.len(), 2, "both display orders occurred, so y was checked under a swap too");

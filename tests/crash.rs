@@ -158,3 +158,60 @@ async fn kill_dash_nine_loses_no_acknowledged_label() {
         server.wait().unwrap();
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_cut_off_by_kill_dash_nine_finishes_after_the_restart() {
+    let db = TestDb::sqlite();
+    let serve = |demo: bool| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_preflab"));
+        c.args(["serve", "--addr", "127.0.0.1:0", "--database-url", &db.url, "--data-dir"])
+            .arg(db.dir.path());
+        if !demo {
+            c.arg("--no-demo");
+        }
+        let mut child = c.stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        child
+    };
+    // First start makes the demo project and its job; kill the server while the job runs.
+    let mut first = serve(true);
+    let store = preflab::store::Store::connect(&db.url).await.unwrap();
+    let t0 = Instant::now();
+    loop {
+        let job = store.project_job(1).await.unwrap();
+        if job.as_ref().is_some_and(|j| j.status == preflab::store::JobStatus::Running)
+            || t0.elapsed() > Duration::from_secs(20)
+        {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let cut = store.project(1).await.unwrap();
+    assert_eq!(cut.status, "preparing", "killed mid-job");
+    // The restarted server claims it again once the dead worker's lease runs out.
+    let mut second = serve(false);
+    let t0 = Instant::now();
+    let done = loop {
+        let p = store.project(1).await.unwrap();
+        if p.status != "preparing" || t0.elapsed() > Duration::from_secs(60) {
+            break p;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    second.kill().unwrap();
+    second.wait().unwrap();
+    assert_eq!(done.status, "ready");
+    let job = store.project_job(1).await.unwrap().unwrap();
+    assert_eq!((job.status, job.attempts), (preflab::store::JobStatus::Done, 2), "{job:?}");
+    assert_eq!(store.projects().await.unwrap().len(), 1, "no second demo on the restart");
+    let pairs = store.pairs(1).await.unwrap();
+    let queries = pairs.iter().filter(|p| p.kind == preflab::store::PairKind::Query).count();
+    assert_eq!(queries, 200, "pairs built once");
+    eprintln!(
+        "job restart: killed during attempt 1, done on attempt 2 after {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+}

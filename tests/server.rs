@@ -452,3 +452,53 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
     .await;
     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
 }
+
+#[tokio::test]
+async fn settings_change_after_creation_and_bad_ones_are_refused() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 2, 1, |_| {}).await;
+    let w = annotator(&app, pid, "a").await;
+    let first = app.next_pair(&w, pid, &[]).await.unwrap().pair.unwrap();
+    let req = preflab::app::work::SubmitRequest {
+        pair_id: first.pair_id,
+        choice: preflab::store::Choice::Left,
+        skip_reason: None,
+        response_ms: 5,
+        idempotency_key: "k".into(),
+    };
+    app.submit(&w, &req).await.unwrap();
+    let second = app.next_pair(&w, pid, &[]).await.unwrap().pair.unwrap();
+    app.submit(
+        &w,
+        &preflab::app::work::SubmitRequest {
+            pair_id: second.pair_id,
+            idempotency_key: "k2".into(),
+            ..req.clone()
+        },
+    )
+    .await
+    .unwrap();
+    let w2 = annotator(&app, pid, "b").await;
+    assert!(app.next_pair(&w2, pid, &[]).await.unwrap().pair.is_none(), "k = 1 and both pairs labeled");
+    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let cr = session(&app, &r).await;
+    let path = format!("/api/v1/projects/{pid}/settings");
+    let body = |k: i64| {
+        format!(
+            r#"{{"name":"renamed","instructions":"Pick the one that reaches the goal.","labels_per_pair":{k},"gold_share":0.0,"repeat_share":0.0,"lease_seconds":60,"completion_code":"DONE-1"}}"#
+        )
+    };
+    let (s, text) = send(&app, request(&Method::POST, &path, Some(&cr), &body(0))).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("labels per pair"), "{text}");
+    let (s, text) = send(&app, request(&Method::POST, &path, Some(&cr), &body(2))).await;
+    assert_eq!(s, StatusCode::OK, "{text}");
+    let p = app.store.project(pid).await.unwrap();
+    assert_eq!(
+        (p.settings.name.as_str(), p.settings.labels_per_pair, p.settings.lease_ms),
+        ("renamed", 2, 60_000)
+    );
+    assert!(app.next_pair(&w2, pid, &[]).await.unwrap().pair.is_some(), "raising k reopens the pairs");
+    let done = app.finished(&w, pid).await.unwrap();
+    assert_eq!(done.completion_code.as_deref(), Some("DONE-1"));
+}

@@ -10,7 +10,7 @@ use std::time::Duration;
 use tokio::sync::watch;
 
 /// How long a claim lasts without a heartbeat.
-pub const LEASE_MS: i64 = 30_000;
+pub const LEASE_MS: i64 = 10_000;
 
 /// Runs jobs until `stop` turns true.
 pub async fn run_worker(app: Arc<App>, worker_id: String, mut stop: watch::Receiver<bool>) {

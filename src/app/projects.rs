@@ -165,6 +165,25 @@ impl CreateProject {
     }
 }
 
+/// The settings a researcher may change once a project exists (segments and data stay).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct UpdateSettings {
+    /// Name.
+    pub name: String,
+    /// Instructions shown to annotators.
+    pub instructions: String,
+    /// k: labels wanted per query pair (raising it reopens complete pairs).
+    pub labels_per_pair: i64,
+    /// Share of gold pairs.
+    pub gold_share: f64,
+    /// Share of repeats.
+    pub repeat_share: f64,
+    /// Lease length, seconds.
+    pub lease_seconds: i64,
+    /// Completion code.
+    pub completion_code: String,
+}
+
 /// What annotators read when a project does not say otherwise.
 pub fn default_instructions(env: &str) -> String {
     let goal = if env.starts_with("point-maze") {
@@ -222,6 +241,28 @@ impl App {
         Ok((project, job.id))
     }
 
+    /// Changes a project's settings after checking them as at creation.
+    pub async fn update_settings(&self, project_id: i64, u: &UpdateSettings) -> AppResult<ProjectRow> {
+        let project = self.store.project(project_id).await?;
+        let mut check = CreateProject::generated(&u.name, "pendulum", 1000, 0);
+        (check.labels_per_pair, check.gold_share, check.repeat_share, check.lease_seconds) =
+            (u.labels_per_pair, u.gold_share, u.repeat_share, u.lease_seconds);
+        check.validate()?;
+        if u.completion_code.trim().is_empty() || u.completion_code.len() > 100 {
+            return Err(AppError::Invalid("completion code must be 1 to 100 characters".into()));
+        }
+        let mut s = project.settings.clone();
+        s.name = u.name.trim().to_string();
+        s.instructions = u.instructions.clone();
+        s.labels_per_pair = u.labels_per_pair;
+        s.gold_share = u.gold_share;
+        s.repeat_share = u.repeat_share;
+        s.lease_ms = u.lease_seconds * 1000;
+        s.completion_code = u.completion_code.trim().to_string();
+        self.store.update_project_settings(project_id, &s).await?;
+        Ok(self.store.project(project_id).await?)
+    }
+
     /// The `prepare_project` job: dataset, then pairs. Safe to run again after a crash: a
     /// dataset already recorded is reused, pairs already built are kept.
     pub async fn prepare_project(
@@ -242,26 +283,27 @@ impl App {
         };
         let ds = self.dataset(dataset_id).await?;
         progress("pairs", 0.5);
-        let existing = self.store.pairs(project.id).await?;
+        // Each step checks what a crashed earlier attempt already stored.
+        let mut existing = self.store.pairs(project.id).await?;
         if existing.is_empty() {
             let pairs = build_pairs(&ds, req, project.id as u64)?;
-            let queries: Vec<NewPair> =
-                pairs.iter().filter(|p| p.kind != PairKind::Repeat).cloned().collect();
-            let ids = self.store.insert_pairs(project.id, &queries).await?;
-            // Repeats point at the first queries, segments swapped.
-            let n_rep = ((req.initial_pairs as f64) * req.repeat_share.min(0.5)).ceil() as usize;
-            let repeats: Vec<NewPair> = queries
+            self.store.insert_pairs(project.id, &pairs).await?;
+            existing = self.store.pairs(project.id).await?;
+        }
+        // Repeats point at the first queries, segments swapped.
+        let n_rep = ((req.initial_pairs as f64) * req.repeat_share.min(0.5)).ceil() as usize;
+        if n_rep > 0 && !existing.iter().any(|p| p.kind == PairKind::Repeat) {
+            let repeats: Vec<NewPair> = existing
                 .iter()
-                .zip(&ids)
-                .filter(|(q, _)| q.kind == PairKind::Query)
+                .filter(|q| q.kind == PairKind::Query)
                 .take(n_rep)
-                .map(|(q, &id)| NewPair {
+                .map(|q| NewPair {
                     kind: PairKind::Repeat,
                     a: q.b,
                     b: q.a,
                     gold_y: None,
                     gold_source: None,
-                    repeat_of: Some(id),
+                    repeat_of: Some(q.id),
                 })
                 .collect();
             self.store.insert_pairs(project.id, &repeats).await?;

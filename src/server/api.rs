@@ -64,6 +64,16 @@ pub async fn project(
     Ok(Json(serde_json::to_value(p).map_err(|e| HttpError::bad_request(e.to_string()))?))
 }
 
+/// `POST /api/v1/projects/{id}/settings`: change name, instructions, k, shares, lease,
+/// completion code.
+pub async fn update_settings(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Json(u): Json<crate::app::projects::UpdateSettings>,
+) -> Result<Json<ProjectRow>, HttpError> {
+    Ok(Json(st.app.update_settings(id, &u).await?))
+}
+
 /// `GET /api/v1/projects/{id}/stats`.
 pub async fn stats(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<ProjectStats>, HttpError> {
     Ok(Json(stats_of(&st, id).await?))

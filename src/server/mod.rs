@@ -69,6 +69,7 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
         ),
         r(Method::GET, "/projects/{id}", Researcher, get(pages::project)),
         r(Method::POST, "/projects/{id}/invites", Researcher, post(pages::create_invite)),
+        r(Method::POST, "/projects/{id}/settings", Researcher, post(pages::update_settings)),
         r(Method::POST, "/invites/{id}/revoke", Researcher, post(pages::revoke_invite)),
         r(Method::GET, "/projects/{id}/annotate", Annotator, get(pages::annotate)),
         r(Method::GET, "/projects/{id}/export/labels.jsonl", Researcher, get(pages::export_jsonl)),
@@ -82,6 +83,7 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
         r(Method::POST, "/api/v1/projects", Researcher, post(api::create_project)),
         r(Method::GET, "/api/v1/projects/{id}", Annotator, get(api::project)),
         r(Method::GET, "/api/v1/projects/{id}/stats", Researcher, get(api::stats)),
+        r(Method::POST, "/api/v1/projects/{id}/settings", Researcher, post(api::update_settings)),
         r(Method::GET, "/api/v1/projects/{id}/labels", Researcher, get(api::labels)),
         r(
             Method::POST,

@@ -346,6 +346,16 @@ pub async fn project(
     project_page(&st, &auth, &headers, id, None).await
 }
 
+/// `POST /projects/{id}/settings` (the dashboard's settings form).
+pub async fn update_settings(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Form(u): Form<crate::app::projects::UpdateSettings>,
+) -> Result<Response, HttpError> {
+    st.app.update_settings(id, &u).await.map_err(|e| HttpError::from(e).page())?;
+    Ok(Redirect::to(&format!("/projects/{id}")).into_response())
+}
+
 /// The invite form.
 #[derive(Deserialize)]
 pub struct InviteForm {

@@ -1,6 +1,7 @@
 // Drives the annotator page in Chromium (playwright-core, Debian's chromium): joins through an
 // invite link, checks that both canvases' pixels change while the segments play (and stop
-// when paused), labels pairs with the keyboard and with a button, takes one back with U, and
+// when paused), labels pairs with the keyboard and with a button, skips one with S and a
+// reason key, takes one back with U, and
 // prints what it answered as JSON for the Rust test to compare with the database.
 //
 // usage: node tests/annotate.mjs INVITE_URL [PAIRS]
@@ -74,6 +75,15 @@ try {
   await answer("ArrowDown", "equal");
   if ((await pairId()) !== shownNow) await fail("after the undo, the pair that was on screen should come back");
   await answer("button", "right");
+  // S opens the reasons, 2 picks "both fail".
+  {
+    const before = await pairId();
+    await page.keyboard.press("s");
+    await page.waitForSelector("#skip-box:not([hidden])");
+    await page.keyboard.press("2");
+    answers.push({ pair_id: Number(before), choice: "skip", how: "s 2", reason: "both fail" });
+    await page.waitForFunction((b) => document.body.dataset.pairId !== b, before, { timeout: 15000 });
+  }
   while (answers.length < total) await answer(answers.length % 2 ? "ArrowLeft" : "ArrowRight", answers.length % 2 ? "left" : "right");
   const progress = await page.textContent("#progress");
   console.log(JSON.stringify({ answers, undone, playing, paused, progress }));
