@@ -273,15 +273,6 @@ impl Store {
         shown: &(dyn Fn(i64) -> &'static str + Sync),
     ) -> Result<Option<LeaseRow>> {
         let k = project.settings.labels_per_pair;
-        let bounds =
-            sqlx::query("SELECT MIN(id) AS lo, MAX(id) AS hi FROM pairs WHERE project_id = $1 AND kind = $2")
-                .bind(project.id)
-                .bind(kind)
-                .fetch_one(&self.pool)
-                .await?;
-        let (lo, hi): (Option<i64>, Option<i64>) = (bounds.try_get("lo")?, bounds.try_get("hi")?);
-        let (Some(lo), Some(hi)) = (lo, hi) else { return Ok(None) };
-        let rand_start = lo + (rand::random::<u64>() % (hi - lo + 1) as u64) as i64;
         // Candidates: pairs of this kind the annotator has neither labeled nor leased, with a
         // free slot (query) or labeled original (repeat).
         let filter = match kind {
@@ -298,16 +289,21 @@ impl Store {
         // Scanned in id order from a random point (wrapping once), so a crowd spreads over the
         // queue and each request stops at the first CANDIDATES open pairs instead of ranking
         // the whole project.
+        // The start is MIN(id) + f (MAX(id) - MIN(id) + 1) of this kind, computed by the database
+        // in the same statement; a pass from f = 0 follows only when the first finds nothing.
+        let range = "(SELECT MIN(id) FROM pairs WHERE project_id = $1 AND kind = $5)";
+        let top = "(SELECT MAX(id) FROM pairs WHERE project_id = $1 AND kind = $5)";
         let sql = format!(
-            "SELECT p.id FROM pairs p WHERE p.project_id = $1 AND p.kind = $5 AND p.id >= $6 \
+            "SELECT {cols} FROM pairs p WHERE p.project_id = $1 AND p.kind = $5 \
+             AND p.id >= {range} + CAST($6 * ({top} - {range} + 1) AS BIGINT) \
              AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.pair_id = p.id AND l.annotator_id = $2) \
              AND NOT EXISTS (SELECT 1 FROM leases s WHERE s.pair_id = p.id AND s.annotator_id = $2) \
              AND $3 >= 0 {filter} \
-             ORDER BY p.id LIMIT {CANDIDATES}"
+             ORDER BY p.id LIMIT {CANDIDATES}",
+            cols = PAIR_COLS.split(", ").map(|c| format!("p.{c}")).collect::<Vec<_>>().join(", ")
         );
-        let start = (rand_start as i64).max(0);
         let mut cands = Vec::new();
-        for from in [start, 0] {
+        for from in [rand::random::<f64>(), 0.0] {
             let rows = sqlx::query(sqlx::AssertSqlSafe(sql.clone()))
                 .bind(project.id)
                 .bind(annotator_id)
@@ -317,19 +313,16 @@ impl Store {
                 .bind(from)
                 .fetch_all(&self.pool)
                 .await?;
-            for r in rows {
-                let id: i64 = r.try_get("id")?;
-                if from == 0 && id >= start {
-                    break;
-                }
-                cands.push(id);
+            for r in &rows {
+                cands.push(pair(r)?);
             }
-            if !cands.is_empty() || start == 0 {
+            if !cands.is_empty() {
                 break;
             }
         }
         let expires = now + project.settings.lease_ms;
-        for pair_id in cands {
+        for p in cands {
+            let pair_id = p.id;
             if exclude.contains(&pair_id) {
                 continue;
             }
@@ -340,7 +333,7 @@ impl Store {
                 self.insert_lease(project.id, pair_id, annotator_id, None, order, now, expires).await?
             };
             if let Some(id) = got {
-                return Ok(Some(self.lease(id).await?));
+                return Ok(Some(LeaseRow { id, pair: p, shown: order.to_string(), expires_ms: expires }));
             }
         }
         Ok(None)
