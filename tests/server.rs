@@ -502,3 +502,82 @@ async fn settings_change_after_creation_and_bad_ones_are_refused() {
     let done = app.finished(&w, pid).await.unwrap();
     assert_eq!(done.completion_code.as_deref(), Some("DONE-1"));
 }
+
+#[tokio::test]
+async fn staff_sign_in_with_argon2_passwords_and_one_time_links() {
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let admin = app.store.create_user("root", Role::Admin, None).await.unwrap();
+    let ca = session(&app, &admin).await;
+    let (s, body) = send(
+        &app,
+        request(
+            &Method::POST,
+            "/api/v1/users",
+            Some(&ca),
+            r#"{"name":"rita","role":"researcher","password":"correct horse battery"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{body}");
+    let stored = app.store.user_by_name("rita").await.unwrap().unwrap();
+    assert!(stored.password_hash.as_deref().unwrap().starts_with("$argon2id$"), "argon2id PHC string");
+    assert!(!body.contains("argon2"), "the hash never leaves the server: {body}");
+    let (s, body) = send(
+        &app,
+        request(
+            &Method::POST,
+            "/api/v1/users",
+            Some(&ca),
+            r#"{"name":"x","role":"researcher","password":"short"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    assert!(body.contains("at least 10"), "{body}");
+    let login = |pw: &str| {
+        Request::builder()
+            .method("POST")
+            .uri("/login")
+            .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+            .body(Body::from(format!("name=rita&password={}&next=/projects", pw.replace(' ', "+"))))
+            .unwrap()
+    };
+    let r = router(AppState { app: app.clone(), secure_cookies: false });
+    let wrong = r.clone().oneshot(login("wrong password!")).await.unwrap();
+    assert_eq!(wrong.status(), StatusCode::UNAUTHORIZED);
+    assert!(wrong.headers().get(header::SET_COOKIE).is_none());
+    let ok = r.clone().oneshot(login("correct horse battery")).await.unwrap();
+    assert_eq!(ok.status(), StatusCode::SEE_OTHER);
+    assert_eq!(ok.headers()[header::LOCATION], "/projects");
+    let cookie = ok.headers()[header::SET_COOKIE].to_str().unwrap().to_string();
+    assert!(
+        cookie.contains("HttpOnly") && cookie.contains("SameSite=Lax") && !cookie.contains("Secure"),
+        "{cookie}"
+    );
+    let session_cookie = cookie.split(';').next().unwrap().to_string();
+    let page = Request::builder()
+        .uri("/projects")
+        .header(header::COOKIE, &session_cookie)
+        .body(Body::empty())
+        .unwrap();
+    assert_eq!(r.clone().oneshot(page).await.unwrap().status(), StatusCode::OK);
+    // Behind TLS the cookie is Secure; a one-time link works once.
+    let token = random_token();
+    app.store.create_signin_link(&token_hash(&token), admin.id, 60_000).await.unwrap();
+    let tls = router(AppState { app: app.clone(), secure_cookies: true });
+    let link = |t: &str| Request::builder().uri(format!("/signin/{t}")).body(Body::empty()).unwrap();
+    let first = tls.clone().oneshot(link(&token)).await.unwrap();
+    assert_eq!(first.status(), StatusCode::SEE_OTHER);
+    assert!(first.headers()[header::SET_COOKIE].to_str().unwrap().contains("Secure"));
+    assert_eq!(tls.clone().oneshot(link(&token)).await.unwrap().status(), StatusCode::NOT_FOUND, "used up");
+    // Open redirects after sign-in are refused.
+    let evil = Request::builder()
+        .method("POST")
+        .uri("/login")
+        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+        .body(Body::from("name=rita&password=correct+horse+battery&next=//evil.example/"))
+        .unwrap();
+    let res = r.oneshot(evil).await.unwrap();
+    assert_eq!(res.headers()[header::LOCATION], "/");
+}
