@@ -169,7 +169,14 @@ function show(p, progress) {
 }
 var lastProgress = null;
 var emptyProgress = { done: 0, practice_done: 0, practice_total: 0, completion_code: null };
+function showProgressExact(p) {
+  lastProgress = null;
+  showProgress(p);
+}
 function showProgress(p) {
+  if (lastProgress) {
+    p = { ...p, done: Math.max(p.done, lastProgress.done), practice_done: Math.max(p.practice_done, lastProgress.practice_done) };
+  }
   lastProgress = p;
   const practice = p.practice_total > 0 ? ` \xB7 practice ${Math.min(p.practice_done, p.practice_total)}/${p.practice_total}` : "";
   progressEl.textContent = `${p.done} labeled${practice}`;
@@ -212,7 +219,11 @@ async function submit(choice, reason) {
         await new Promise((r) => setTimeout(r, Math.min(8e3, 250 * 2 ** attempt)));
       }
     }
-    lastLabel = { id: res.label_id, until: res.undo_until_ms };
+    lastLabel = { id: res.label_id, until: res.undo_until_ms, practice: current.practice };
+    if (lastProgress && !res.replayed) {
+      const key = current.practice ? "practice_done" : "done";
+      showProgress({ ...lastProgress, [key]: lastProgress[key] + 1 });
+    }
     undoBtn.disabled = false;
     setTimeout(() => {
       if (lastLabel && Date.now() >= lastLabel.until) undoBtn.disabled = true;
@@ -237,6 +248,11 @@ async function undo() {
   busy = true;
   try {
     const p = await api("POST", `/api/v1/labels/${lastLabel.id}/undo`);
+    if (lastProgress) {
+      const key = lastLabel.practice ? "practice_done" : "done";
+      lastProgress = { ...lastProgress, [key]: Math.max(0, lastProgress[key] - 1) };
+      showProgressExact(lastProgress);
+    }
     lastLabel = null;
     undoBtn.disabled = true;
     const onScreen = current;

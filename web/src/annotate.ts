@@ -74,7 +74,7 @@ let t = 0; // timeline position in steps
 let playing = true;
 let lastTick = 0;
 let busy = false;
-let lastLabel: { id: number; until: number } | null = null;
+let lastLabel: { id: number; until: number; practice: boolean } | null = null;
 
 class HttpError extends Error {
   constructor(public status: number, message: string) {
@@ -241,7 +241,17 @@ function show(p: ShownPair | null, progress?: Progress) {
 let lastProgress: Progress | null = null;
 const emptyProgress: Progress = { done: 0, practice_done: 0, practice_total: 0, completion_code: null };
 
+function showProgressExact(p: Progress) {
+  lastProgress = null;
+  showProgress(p);
+}
+
+// A prefetched pair's progress was computed before the answers given since; counts only grow
+// between undos, so the larger of the local and the server's count is the current one.
 function showProgress(p: Progress) {
+  if (lastProgress) {
+    p = { ...p, done: Math.max(p.done, lastProgress.done), practice_done: Math.max(p.practice_done, lastProgress.practice_done) };
+  }
   lastProgress = p;
   const practice = p.practice_total > 0 ? ` · practice ${Math.min(p.practice_done, p.practice_total)}/${p.practice_total}` : "";
   progressEl.textContent = `${p.done} labeled${practice}`;
@@ -287,7 +297,11 @@ async function submit(choice: Choice, reason?: string) {
         await new Promise((r) => setTimeout(r, Math.min(8000, 250 * 2 ** attempt)));
       }
     }
-    lastLabel = { id: res.label_id, until: res.undo_until_ms };
+    lastLabel = { id: res.label_id, until: res.undo_until_ms, practice: current.practice };
+    if (lastProgress && !res.replayed) {
+      const key = current.practice ? "practice_done" : "done";
+      showProgress({ ...lastProgress, [key]: lastProgress[key] + 1 });
+    }
     undoBtn.disabled = false;
     setTimeout(() => {
       if (lastLabel && Date.now() >= lastLabel.until) undoBtn.disabled = true;
@@ -313,6 +327,12 @@ async function undo() {
   busy = true;
   try {
     const p = await api<ShownPair>("POST", `/api/v1/labels/${lastLabel.id}/undo`);
+    if (lastProgress) {
+      const key = lastLabel.practice ? "practice_done" : "done";
+      // Set, not merged: an undo is the one time a count goes down.
+      lastProgress = { ...lastProgress, [key]: Math.max(0, lastProgress[key] - 1) };
+      showProgressExact(lastProgress);
+    }
     lastLabel = null;
     undoBtn.disabled = true;
     // The pair that was on screen comes back right after this one (still leased to us; the
