@@ -2,18 +2,17 @@
 //! for the next pair, submit a label, again) against a `preflab serve` child process on
 //! SQLite and on PostgreSQL; labels per second and p50/p99 latency of "next" and "submit",
 //! next to the reference measured in the same run: the same number of concurrent clients
-//! inserting single-row label transactions with the bare database client (sqlx, the same
-//! durability settings), which is the ceiling a label store can reach.
+//! inserting single-row label transactions with the bare database client (the same pools and
+//! durability settings, `Store::bare_label_inserts`), the ceiling a label store can reach.
 
 use super::print_json;
 use crate::app::projects::{CreateProject, PreparePayload};
 use crate::app::{App, AppConfig, random_token, token_hash};
-use crate::store::Store;
+use crate::store::{Store, scratch};
 use anyhow::{Context, bail};
 use clap::Args as ClapArgs;
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// `preflab bench serve` arguments.
@@ -111,26 +110,18 @@ async fn make_db(kind: &str, pg_url: &str) -> anyhow::Result<Db> {
             pg: None,
         }),
         "postgres" => {
-            sqlx::any::install_default_drivers();
-            let pool =
-                sqlx::AnyPool::connect(pg_url).await.with_context(|| format!("PostgreSQL at {pg_url}"))?;
-            let name = format!("preflab_bench_{:08x}", rand::random::<u32>());
-            sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&pool).await?;
-            let base =
-                pg_url.rsplit_once('/').map(|(b, _)| b.to_string()).context("database URL has no /db")?;
-            Ok(Db { url: format!("{base}/{name}"), dir, pg: Some((pg_url.to_string(), name)) })
+            let (url, name) = scratch::create_pg_database(pg_url, "preflab_bench")
+                .await
+                .with_context(|| format!("PostgreSQL at {pg_url}"))?;
+            Ok(Db { url, dir, pg: Some((pg_url.to_string(), name)) })
         }
         other => bail!("unknown database {other:?}: sqlite or postgres"),
     }
 }
 
 async fn drop_db(db: Db) {
-    if let Some((admin, name)) = db.pg
-        && let Ok(pool) = sqlx::AnyPool::connect(&admin).await
-    {
-        let _ = sqlx::query(sqlx::AssertSqlSafe(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)")))
-            .execute(&pool)
-            .await;
+    if let Some((admin, name)) = db.pg {
+        let _ = scratch::drop_pg_database(&admin, &name).await;
     }
 }
 
@@ -233,7 +224,8 @@ async fn one(kind: &str, n: usize, seconds: f64, think_ms: u64, pg_url: &str) ->
     }
     let _ = child.kill();
     let _ = child.wait();
-    let (bare, mut bare_ms) = bare_inserts(&app.store, n, seconds).await?;
+    let mut bare_ms = app.store.bare_label_inserts(n, run).await?;
+    let bare = bare_ms.len() as f64 / seconds;
     let labels_per_s = labels as f64 / seconds;
     let row = Row {
         db: kind.to_string(),
@@ -253,50 +245,4 @@ async fn one(kind: &str, n: usize, seconds: f64, think_ms: u64, pg_url: &str) ->
     app.store.pool().close().await;
     drop_db(db).await;
     Ok(row)
-}
-
-/// The reference: `n` concurrent clients, each inserting one label row per transaction into
-/// a table shaped like `labels`, through the same pool settings, for `seconds`.
-async fn bare_inserts(store: &Store, n: usize, seconds: f64) -> anyhow::Result<(f64, Vec<f64>)> {
-    sqlx::query(
-        "CREATE TABLE bench_labels (id BIGINT NOT NULL, pair_id BIGINT NOT NULL, annotator_id BIGINT NOT NULL, y DOUBLE PRECISION, \
-         shown TEXT NOT NULL, response_ms BIGINT NOT NULL, idempotency_key TEXT NOT NULL, created_ms BIGINT NOT NULL, \
-         UNIQUE (pair_id, annotator_id), UNIQUE (annotator_id, idempotency_key))",
-    )
-    .execute(store.pool())
-    .await?;
-    let store = Arc::new(store.clone());
-    let t0 = Instant::now();
-    let run = Duration::from_secs_f64(seconds);
-    let mut tasks = Vec::new();
-    for i in 0..n {
-        let store = store.clone();
-        tasks.push(tokio::spawn(async move {
-            let mut ms = Vec::new();
-            let mut k = 0i64;
-            while t0.elapsed() < run {
-                k += 1;
-                let s = Instant::now();
-                let r = sqlx::query(
-                    "INSERT INTO bench_labels (id, pair_id, annotator_id, y, shown, response_ms, idempotency_key, created_ms) \
-                     VALUES ($1, $2, $3, 0.5, 'a_left', 1000, $4, 0)",
-                )
-                .bind(i as i64 * 1_000_000 + k)
-                .bind(k)
-                .bind(i as i64)
-                .bind(format!("{i}-{k}"))
-                .execute(store.pool())
-                .await;
-                if r.is_ok() {
-                    ms.push(s.elapsed().as_secs_f64() * 1e3);
-                }
-            }
-            ms
-        }));
-    }
-    let mut all = Vec::new();
-    for t in tasks {
-        all.extend(t.await?);
-    }
-    Ok((all.len() as f64 / seconds, all))
 }

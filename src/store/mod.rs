@@ -8,6 +8,7 @@
 
 mod jobs;
 mod projects;
+pub mod scratch;
 mod users;
 mod work;
 
@@ -16,7 +17,8 @@ pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRo
 pub use users::{ApiTokenRow, InviteRow, Role, SessionRow, UserRow};
 pub use work::{Choice, LabelRow, LeaseRow, Submit, SubmitOutcome, UndoOutcome};
 
-use sqlx::any::{AnyPoolOptions, install_default_drivers};
+use sqlx::ConnectOptions;
+use sqlx::any::{AnyConnectOptions, AnyPoolOptions, install_default_drivers};
 use sqlx::{AnyPool, Executor};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -102,10 +104,16 @@ impl Store {
                 },
             )
         };
+        // A statement is reported as slow (a warning) after 5 s, not sqlx's 1 s: under a
+        // deliberate overload (`preflab bench serve`) queued inserts pass 1 s, and a warning
+        // should mean something is wrong.
+        let connect = url
+            .parse::<AnyConnectOptions>()?
+            .log_slow_statements(log::LevelFilter::Warn, Duration::from_secs(5));
         // SQLite: readers run beside the one writer (WAL).
-        let pool = options(if kind == DbKind::Sqlite { 6 } else { 16 }).connect(url).await?;
+        let pool = options(if kind == DbKind::Sqlite { 6 } else { 16 }).connect_with(connect.clone()).await?;
         let writer = match kind {
-            DbKind::Sqlite => options(1).connect(url).await?,
+            DbKind::Sqlite => options(1).connect_with(connect).await?,
             DbKind::Postgres => pool.clone(),
         };
         let mut m = match kind {

@@ -34,11 +34,9 @@ impl TestDb {
     /// A fresh PostgreSQL database, or `None` (with a loud note) when no server answers
     /// outside CI; under `CI=true` a missing server fails the test.
     pub async fn postgres() -> Option<TestDb> {
-        sqlx::any::install_default_drivers();
         let admin = pg_admin_url();
-        let conn = sqlx::AnyPool::connect(&admin).await;
-        let pool = match conn {
-            Ok(p) => p,
+        let (url, name) = match preflab::store::scratch::create_pg_database(&admin, "preflab_test").await {
+            Ok(made) => made,
             Err(e) if std::env::var("CI").as_deref() == Ok("true") => {
                 panic!("PostgreSQL at {admin} is needed under CI: {e}")
             }
@@ -47,16 +45,7 @@ impl TestDb {
                 return None;
             }
         };
-        let name = format!("preflab_test_{}_{:08x}", std::process::id(), rand::random::<u32>());
-        sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&pool).await.unwrap();
-        pool.close().await;
-        let base = admin.rsplit_once('/').map(|(b, _)| b.to_string()).unwrap();
-        Some(TestDb {
-            url: format!("{base}/{name}"),
-            kind: "postgres",
-            dir: tempfile::tempdir().unwrap(),
-            pg_name: Some(name),
-        })
+        Some(TestDb { url, kind: "postgres", dir: tempfile::tempdir().unwrap(), pg_name: Some(name) })
     }
 
     /// Both kinds (PostgreSQL when available).
@@ -75,13 +64,7 @@ impl Drop for TestDb {
         let _ = std::thread::spawn(move || {
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
             rt.block_on(async move {
-                if let Ok(pool) = sqlx::AnyPool::connect(&admin).await {
-                    let _ = sqlx::query(sqlx::AssertSqlSafe(format!(
-                        "DROP DATABASE IF EXISTS {name} WITH (FORCE)"
-                    )))
-                    .execute(&pool)
-                    .await;
-                }
+                let _ = preflab::store::scratch::drop_pg_database(&admin, &name).await;
             })
         })
         .join();
