@@ -1,4 +1,4 @@
-//! Label export: preflab's JSON Lines (one label a line, with annotator, shown order and
+//! Label export and import: preflab's JSON Lines (one label a line, with annotator, shown order and
 //! response time), CSV, and the Uni-RLHF pickle triple the Clean-Offline-RLHF trainer reads.
 //! Practice labels are not crowd data and are left out.
 
@@ -97,9 +97,7 @@ impl App {
         let _ = std::fs::remove_dir_all(&dir);
         Ok(out)
     }
-}
 
-impl App {
     /// Imports a preflab JSON Lines label file into a project: every line is checked (the
     /// error names the line) and its segments checked against the project's dataset before
     /// anything is stored; then all lines land in one transaction. Returns the count.
@@ -108,16 +106,9 @@ impl App {
         let dataset_id =
             project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset yet".into()))?;
         let ds = self.dataset(dataset_id).await?;
-        let dir = tempfile_dir(&self.config.data_dir)?;
-        let path = dir.join("import.jsonl");
-        std::fs::write(&path, body).map_err(|e| AppError::Internal(e.to_string()))?;
-        let parsed = crate::data::labels::read_jsonl(&path).and_then(|l| {
-            crate::data::labels::check_against(&l, &ds, &path)?;
-            Ok(l)
-        });
-        let _ = std::fs::remove_dir_all(&dir);
-        let labels = parsed
-            .map_err(|e| AppError::Invalid(e.to_string().replace(&path.display().to_string(), "the file")))?;
+        let origin = std::path::Path::new("the uploaded file");
+        let labels = crate::data::labels::parse_jsonl(body, origin)
+            .and_then(|l| crate::data::labels::check_against(&l, &ds, origin).map(|()| l))?;
         if labels.is_empty() {
             return Err(AppError::Invalid("the file holds no labels".into()));
         }

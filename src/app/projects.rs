@@ -109,23 +109,23 @@ fn default_gold_pairs() -> usize {
 }
 
 impl CreateProject {
-    /// A project on a generated dataset of `env` with default settings.
+    /// A project on `source` with default settings (the ones a form or the API leaves out);
+    /// empty instructions become the environment's at creation.
+    pub fn new(name: &str, env: Option<&str>, source: Source) -> CreateProject {
+        serde_json::from_value(serde_json::json!({"name": name, "env": env, "source": source}))
+            .expect("a name, an env and a source deserialize with the defaults")
+    }
+
+    /// A project on a generated medium-replay dataset of `env` with default settings.
     pub fn generated(name: &str, env: &str, steps: usize, seed: u64) -> CreateProject {
-        let mut p: CreateProject = serde_json::from_value(serde_json::json!({
-            "name": name, "env": env,
-            "source": {"kind": "generate", "policy": "medium-replay", "steps": steps, "seed": seed}
-        }))
-        .expect("defaults deserialize");
-        p.instructions = default_instructions(env);
-        p
+        let source = Source::Generate { policy: "medium-replay".into(), steps, seed };
+        CreateProject::new(name, Some(env), source)
     }
 
     /// Checks every field; the message names the one at fault.
     pub fn validate(&self) -> AppResult<()> {
         let bad = |m: String| Err(AppError::Invalid(m));
-        if self.name.trim().is_empty() || self.name.len() > 200 {
-            return bad("name must be 1 to 200 characters".into());
-        }
+        check_name(&self.name)?;
         if let Some(env) = &self.env
             && !crate::envs::ENV_NAMES.contains(&env.as_str())
         {
@@ -144,25 +144,39 @@ impl CreateProject {
             return bad(format!("segment length {}: must be 2 to 1000 rows", self.segment_len));
         }
         self.sampler.parse::<SamplerKind>().map_err(AppError::Invalid)?;
-        if !(1..=50).contains(&self.labels_per_pair) {
-            return bad(format!("labels per pair {}: must be 1 to 50", self.labels_per_pair));
-        }
-        for (what, v) in [("gold share", self.gold_share), ("repeat share", self.repeat_share)] {
-            if !(0.0..=0.5).contains(&v) {
-                return bad(format!("{what} {v}: must be between 0 and 0.5"));
-            }
-        }
+        check_crowd(self.labels_per_pair, self.gold_share, self.repeat_share, self.lease_seconds)?;
         if !(0..=20).contains(&self.practice_pairs) {
             return bad(format!("practice pairs {}: must be 0 to 20", self.practice_pairs));
-        }
-        if !(10..=3600).contains(&self.lease_seconds) {
-            return bad(format!("lease {} s: must be 10 to 3600 seconds", self.lease_seconds));
         }
         if !(1..=20_000).contains(&self.initial_pairs) || self.gold_pairs > 1000 {
             return bad("initial pairs must be 1 to 20000 and gold pairs at most 1000".into());
         }
         Ok(())
     }
+}
+
+fn check_name(name: &str) -> AppResult<()> {
+    if name.trim().is_empty() || name.len() > 200 {
+        return Err(AppError::Invalid("name must be 1 to 200 characters".into()));
+    }
+    Ok(())
+}
+
+/// The crowd settings checked at creation and on every change.
+fn check_crowd(k: i64, gold_share: f64, repeat_share: f64, lease_seconds: i64) -> AppResult<()> {
+    let bad = |m: String| Err(AppError::Invalid(m));
+    if !(1..=50).contains(&k) {
+        return bad(format!("labels per pair {k}: must be 1 to 50"));
+    }
+    for (what, v) in [("gold share", gold_share), ("repeat share", repeat_share)] {
+        if !(0.0..=0.5).contains(&v) {
+            return bad(format!("{what} {v}: must be between 0 and 0.5"));
+        }
+    }
+    if !(10..=3600).contains(&lease_seconds) {
+        return bad(format!("lease {lease_seconds} s: must be 10 to 3600 seconds"));
+    }
+    Ok(())
 }
 
 /// The settings a researcher may change once a project exists (segments and data stay).
@@ -185,7 +199,7 @@ pub struct UpdateSettings {
 }
 
 /// What annotators read when a project does not say otherwise.
-pub fn default_instructions(env: &str) -> String {
+fn default_instructions(env: &str) -> String {
     let goal = if env.starts_with("point-maze") {
         "The ball (blue) should reach the goal (green) as directly as possible."
     } else if env == "pendulum" {
@@ -244,10 +258,8 @@ impl App {
     /// Changes a project's settings after checking them as at creation.
     pub async fn update_settings(&self, project_id: i64, u: &UpdateSettings) -> AppResult<ProjectRow> {
         let project = self.store.project(project_id).await?;
-        let mut check = CreateProject::generated(&u.name, "pendulum", 1000, 0);
-        (check.labels_per_pair, check.gold_share, check.repeat_share, check.lease_seconds) =
-            (u.labels_per_pair, u.gold_share, u.repeat_share, u.lease_seconds);
-        check.validate()?;
+        check_name(&u.name)?;
+        check_crowd(u.labels_per_pair, u.gold_share, u.repeat_share, u.lease_seconds)?;
         if u.completion_code.trim().is_empty() || u.completion_code.len() > 100 {
             return Err(AppError::Invalid("completion code must be 1 to 100 characters".into()));
         }

@@ -100,14 +100,18 @@ impl App {
     /// Checks that `user` may work on `project_id` and returns the project (annotators only
     /// on the project their invite is for; staff on any).
     pub async fn project_for(&self, user: &UserRow, project_id: i64) -> AppResult<ProjectRow> {
-        if user.role == crate::store::Role::Annotator && user.project_id != Some(project_id) {
+        if !may_work_on(user, project_id) {
             return Err(AppError::NotFound(format!("project {project_id} not found")));
         }
         Ok(self.store.project(project_id).await?)
     }
 
-    /// Leases and draws the next pair for `user`; `exclude` are pairs the client holds.
+    /// Leases and draws the next pair for `user`; `exclude` are pairs the client holds (at
+    /// most 20). With no work left, the progress carries the completion code.
     pub async fn next_pair(&self, user: &UserRow, project_id: i64, exclude: &[i64]) -> AppResult<Next> {
+        if exclude.len() > 20 {
+            return Err(AppError::Invalid("exclude holds at most 20 pair ids".into()));
+        }
         let project = self.project_for(user, project_id).await?;
         if project.status != "ready" {
             return Err(AppError::Conflict(format!(
@@ -125,7 +129,8 @@ impl App {
             Some(l) => Some(self.show(&project, &l).await?),
             None => None,
         };
-        Ok(Next { pair, progress: self.progress(&project, user, false).await? })
+        let progress = self.progress(&project, user, pair.is_none()).await?;
+        Ok(Next { pair, progress })
     }
 
     async fn refill_and_retry(
@@ -141,7 +146,7 @@ impl App {
         if let Some(l) = self.store.next_pair(project, user.id, exclude, roll, &shown).await? {
             return Ok(Some(l));
         }
-        let (pairs, _, _) = self.store.queue_counts(project.id).await?;
+        let pairs = self.store.query_pair_count(project.id).await?;
         if pairs as usize >= self.config.max_query_pairs {
             return Ok(None);
         }
@@ -202,7 +207,7 @@ impl App {
             return Err(AppError::Invalid("skip_reason is longer than 500 characters".into()));
         }
         let pair = self.store.pair(req.pair_id).await?;
-        if user.role == crate::store::Role::Annotator && user.project_id != Some(pair.project_id) {
+        if !may_work_on(user, pair.project_id) {
             return Err(AppError::NotFound(format!("pair {} not found", req.pair_id)));
         }
         let out = self
@@ -245,6 +250,11 @@ impl App {
             .await?;
         self.show(&project, &out.lease).await
     }
+}
+
+/// Annotators work only on the project their invite is for; staff on any.
+fn may_work_on(user: &UserRow, project_id: i64) -> bool {
+    user.role != crate::store::Role::Annotator || user.project_id == Some(project_id)
 }
 
 fn practice_feedback(l: &LabelRow, gold_y: f64) -> Feedback {

@@ -191,14 +191,20 @@ impl LabelCounts {
 /// Reads a JSON Lines label file; each line is checked, and errors name the line.
 pub fn read_jsonl(path: &Path) -> Result<Vec<Label>> {
     let file = std::fs::File::open(path).map_err(|source| Error::Io { path: path.into(), source })?;
+    parse_jsonl(std::io::BufReader::new(file), path)
+}
+
+/// Parses JSON Lines labels from `input` (a file, an upload's bytes); `origin` names it in
+/// errors, which also name the line.
+pub fn parse_jsonl(input: impl BufRead, origin: &Path) -> Result<Vec<Label>> {
     let mut out = Vec::new();
-    for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
-        let line = line.map_err(|source| Error::Io { path: path.into(), source })?;
+    for (i, line) in input.lines().enumerate() {
+        let line = line.map_err(|source| Error::Io { path: origin.into(), source })?;
         if line.trim().is_empty() {
             continue;
         }
         let bad = |problem: String| Error::Invalid {
-            path: path.into(),
+            path: origin.into(),
             problem: format!("line {}: {problem}", i + 1),
         };
         let label: Label = serde_json::from_str(&line).map_err(|e| bad(e.to_string()))?;

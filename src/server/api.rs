@@ -83,7 +83,7 @@ pub async fn stats(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Js
 pub async fn stats_of(st: &AppState, id: i64) -> Result<ProjectStats, HttpError> {
     let p = st.app.store.project(id).await?;
     let labels = st.app.store.labels(id).await?;
-    let (pairs, _, _) = st.app.store.queue_counts(id).await?;
+    let pairs = st.app.store.query_pair_count(id).await?;
     Ok(project_stats(&labels, p.settings.labels_per_pair as usize, pairs as usize, now_ms()))
 }
 
@@ -108,14 +108,7 @@ pub async fn next(
     } else {
         serde_json::from_slice(&body).map_err(|e| HttpError::bad_request(format!("body: {e}")))?
     };
-    if req.exclude.len() > 20 {
-        return Err(HttpError::bad_request("exclude holds at most 20 pair ids"));
-    }
-    let mut n = st.app.next_pair(&auth.user, id, &req.exclude).await?;
-    if n.pair.is_none() {
-        n.progress = st.app.finished(&auth.user, id).await?;
-    }
-    Ok(Json(n))
+    Ok(Json(st.app.next_pair(&auth.user, id, &req.exclude).await?))
 }
 
 /// `POST /api/v1/labels`: stores a label (idempotent by `idempotency_key`).

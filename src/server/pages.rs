@@ -194,17 +194,17 @@ pub async fn create_project(
     auth: Auth,
     Form(f): Form<NewProjectForm>,
 ) -> Result<Response, HttpError> {
-    let mut req = CreateProject::generated(&f.name, &f.env, f.steps, f.seed);
-    req.source = Source::Generate { policy: f.policy, steps: f.steps, seed: f.seed };
-    req.segment_len = f.segment_len;
-    req.labels_per_pair = f.labels_per_pair;
-    req.gold_share = f.gold_share;
-    req.repeat_share = f.repeat_share;
-    req.practice_pairs = f.practice_pairs;
-    req.completion_code = f.completion_code;
-    if !f.instructions.trim().is_empty() {
-        req.instructions = f.instructions;
-    }
+    let source = Source::Generate { policy: f.policy, steps: f.steps, seed: f.seed };
+    let req = CreateProject {
+        segment_len: f.segment_len,
+        labels_per_pair: f.labels_per_pair,
+        gold_share: f.gold_share,
+        repeat_share: f.repeat_share,
+        practice_pairs: f.practice_pairs,
+        instructions: f.instructions,
+        completion_code: f.completion_code,
+        ..CreateProject::new(&f.name, Some(&f.env), source)
+    };
     match st.app.create_project(req, Some(auth.user.id)).await {
         Ok((p, _)) => Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response()),
         Err(e) => projects_page(&st, &auth, None, Some(e.to_string()))
@@ -279,12 +279,10 @@ pub async fn upload(
     if wrote == 0 {
         return Err(bad("no file was uploaded".into()));
     }
-    let mut req = CreateProject::generated(&name, "pendulum", 1000, 0);
-    req.env = (!env.is_empty()).then_some(env.clone());
-    req.instructions = req.env.as_deref().map(crate::app::projects::default_instructions).unwrap_or_default();
-    req.source = Source::Upload { path: relative, name: name.clone() };
-    req.segment_len = len;
-    req.labels_per_pair = k;
+    let source = Source::Upload { path: relative, name: name.clone() };
+    let env = (!env.is_empty()).then_some(env.as_str());
+    let req =
+        CreateProject { segment_len: len, labels_per_pair: k, ..CreateProject::new(&name, env, source) };
     let (p, _) = st.app.create_project(req, Some(auth.user.id)).await.map_err(|e| bad(e.to_string()))?;
     Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response())
 }

@@ -160,27 +160,28 @@ impl Store {
         }
     }
 
-    /// Renews a claimed job's lease and records its progress; returns whether a cancel was
-    /// requested.
+    /// Renews a claimed job's lease and records its progress. (`cancel_requested` is in the
+    /// table for the training jobs to come; nothing sets it yet.)
     pub async fn heartbeat_job(
         &self,
         id: i64,
         worker: &str,
         lease_ms: i64,
         progress: &serde_json::Value,
-    ) -> Result<bool> {
-        let r = sqlx::query(
-            "UPDATE jobs SET lease_until_ms = $1, progress_json = $2 WHERE id = $3 AND worker_id = $4 AND status = 'running' \
-             RETURNING cancel_requested",
+    ) -> Result<()> {
+        let done = sqlx::query(
+            "UPDATE jobs SET lease_until_ms = $1, progress_json = $2 WHERE id = $3 AND worker_id = $4 AND status = 'running'",
         )
         .bind(now_ms() + lease_ms)
         .bind(progress.to_string())
         .bind(id)
         .bind(worker)
-        .fetch_optional(&self.writer)
-        .await?
-        .ok_or_else(|| StoreError::Conflict(format!("job {id} is no longer held by {worker}")))?;
-        Ok(r.try_get::<i64, _>("cancel_requested")? != 0)
+        .execute(&self.writer)
+        .await?;
+        match done.rows_affected() {
+            0 => Err(StoreError::Conflict(format!("job {id} is no longer held by {worker}"))),
+            _ => Ok(()),
+        }
     }
 
     /// Ends a job: `done` with a result, or `failed` with an error, or `cancelled`.
@@ -203,22 +204,6 @@ impl Store {
         .bind(status)
         .bind(result.map(|r| r.to_string()))
         .bind(error)
-        .bind(now_ms())
-        .bind(id)
-        .execute(&self.writer)
-        .await?;
-        Ok(())
-    }
-
-    /// Asks a job to stop (workers see it at their next heartbeat; a queued one ends now).
-    pub async fn cancel_job(&self, id: i64) -> Result<()> {
-        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1")
-            .bind(id)
-            .execute(&self.writer)
-            .await?;
-        sqlx::query(
-            "UPDATE jobs SET status = 'cancelled', finished_ms = $1 WHERE id = $2 AND status = 'queued'",
-        )
         .bind(now_ms())
         .bind(id)
         .execute(&self.writer)

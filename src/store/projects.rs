@@ -112,7 +112,7 @@ impl PairKind {
         }
     }
 
-    fn parse(s: &str) -> Result<PairKind> {
+    pub(super) fn parse(s: &str) -> Result<PairKind> {
         Ok(match s {
             "query" => PairKind::Query,
             "gold" => PairKind::Gold,

@@ -165,16 +165,6 @@ impl Store {
         rows.iter().map(user).collect()
     }
 
-    /// Sets (or clears) a user's password hash.
-    pub async fn set_password_hash(&self, user_id: i64, hash: Option<&str>) -> Result<()> {
-        sqlx::query("UPDATE users SET password_hash = $1 WHERE id = $2")
-            .bind(hash)
-            .bind(user_id)
-            .execute(&self.writer)
-            .await?;
-        Ok(())
-    }
-
     /// Stores a session.
     pub async fn create_session(
         &self,
@@ -276,17 +266,6 @@ impl Store {
             Some(r) => Ok(Some(self.user(r.try_get("user_id")?).await?)),
             None => Ok(None),
         }
-    }
-
-    /// A user's API tokens.
-    pub async fn api_tokens(&self, user_id: i64) -> Result<Vec<ApiTokenRow>> {
-        let rows = sqlx::query(
-            "SELECT id, user_id, name, created_ms, revoked_ms FROM api_tokens WHERE user_id = $1 ORDER BY id",
-        )
-        .bind(user_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(token).collect()
     }
 
     /// Revokes one of `user_id`'s tokens.

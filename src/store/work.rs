@@ -8,7 +8,7 @@
 //! constraint says another request won.
 
 use super::projects::{PAIR_COLS, pair};
-use super::{DbKind, NewPair, PairKind, PairRow, ProjectRow, Result, Store, StoreError, now_ms};
+use super::{NewPair, PairKind, PairRow, ProjectRow, Result, Store, StoreError, now_ms};
 use sqlx::Row;
 use sqlx::any::AnyRow;
 
@@ -139,13 +139,7 @@ const LABEL_SELECT: &str = "SELECT l.id, l.project_id, l.pair_id, p.kind, l.anno
      FROM labels l JOIN pairs p ON p.id = l.pair_id";
 
 fn label(r: &AnyRow) -> Result<LabelRow> {
-    let kind: String = r.try_get("kind")?;
-    let kind = match kind.as_str() {
-        "query" => PairKind::Query,
-        "gold" => PairKind::Gold,
-        "practice" => PairKind::Practice,
-        _ => PairKind::Repeat,
-    };
+    let kind = PairKind::parse(&r.try_get::<String, _>("kind")?)?;
     Ok(LabelRow {
         id: r.try_get("id")?,
         project_id: r.try_get("project_id")?,
@@ -677,34 +671,13 @@ impl Store {
         Ok(labels.len())
     }
 
-    /// Counts of a project's query pairs and their slots: `(pairs, labeled slots, active leases)`.
-    pub async fn queue_counts(&self, project_id: i64) -> Result<(i64, i64, i64)> {
-        let r = sqlx::query(
-            "SELECT (SELECT COUNT(*) FROM pairs WHERE project_id = $1 AND kind = 'query') AS pairs, \
-             (SELECT COUNT(*) FROM leases WHERE project_id = $1 AND slot IS NOT NULL AND state = 'labeled') AS labeled, \
-             (SELECT COUNT(*) FROM leases WHERE project_id = $1 AND slot IS NOT NULL AND state = 'leased' AND expires_ms > $2) AS active",
-        )
-        .bind(project_id)
-        .bind(now_ms())
-        .fetch_one(&self.pool)
-        .await?;
-        Ok((r.try_get("pairs")?, r.try_get("labeled")?, r.try_get("active")?))
-    }
-
-    /// Pairs of a project with their segments (for the sampler to avoid repeats).
-    pub async fn query_pairs(&self, project_id: i64) -> Result<Vec<PairRow>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "SELECT {PAIR_COLS} FROM pairs WHERE project_id = $1 AND kind = 'query' ORDER BY id"
-        )))
-        .bind(project_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(pair).collect()
-    }
-
-    /// Whether this is SQLite (tests).
-    pub fn is_sqlite(&self) -> bool {
-        self.kind == DbKind::Sqlite
+    /// How many query pairs a project has.
+    pub async fn query_pair_count(&self, project_id: i64) -> Result<i64> {
+        let r = sqlx::query("SELECT COUNT(*) AS n FROM pairs WHERE project_id = $1 AND kind = 'query'")
+            .bind(project_id)
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(r.try_get("n")?)
     }
 }
 
