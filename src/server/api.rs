@@ -314,10 +314,9 @@ pub async fn make_user(st: &AppState, req: &UserRequest) -> Result<UserRow, Http
         _ => return Err(HttpError::bad_request(format!("role {:?}: researcher or admin", req.role))),
     };
     let name = req.name.trim();
-    if name.is_empty() || name.len() > 100 || name.starts_with('i') && name.contains('-') {
-        return Err(HttpError::bad_request(
-            "name must be 1 to 100 characters (and not look like an invite's annotator)",
-        ));
+    // A taken name (an invite's generated annotator names included) is a 409 from the store.
+    if name.is_empty() || name.len() > 100 {
+        return Err(HttpError::bad_request("name must be 1 to 100 characters"));
     }
     if req.password.chars().count() < 10 {
         return Err(HttpError::bad_request("password must be at least 10 characters"));
