@@ -406,8 +406,9 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
         .unwrap();
     assert_eq!(project.status, "preparing");
     // The worker picks the job up, validates the file, builds pairs.
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let worker = tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "test-worker".into(), stop_rx));
+    let stop = tokio_util::sync::CancellationToken::new();
+    let worker =
+        tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "test-worker".into(), stop.clone()));
     let t0 = std::time::Instant::now();
     let ready = loop {
         let p = app.store.project(project.id).await.unwrap();
@@ -416,7 +417,7 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
         }
         tokio::time::sleep(std::time::Duration::from_millis(100)).await;
     };
-    stop_tx.send(true).unwrap();
+    stop.cancel();
     worker.await.unwrap();
     assert_eq!(ready.status, "ready", "{:?}", app.store.project_job(project.id).await.unwrap());
     let dsrow = app.store.dataset(ready.dataset_id.unwrap()).await.unwrap();

@@ -122,6 +122,7 @@ impl App {
                     gold_y: None,
                     gold_source: None,
                     repeat_of: None,
+                    sampler: Some("import".into()),
                 };
                 (pair, l.y, l.skip.clone(), l.source())
             })

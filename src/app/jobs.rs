@@ -1,29 +1,217 @@
-//! The in-process job worker: claims jobs from the jobs table, runs them, renews their lease
-//! while they run, and records the result. A job whose worker died (kill -9, power loss) is
-//! claimed again once its lease runs out, so long work survives a restart.
+//! Jobs: the typed payload of every long piece of work (prepare a project, train a reward
+//! version, relabel, train a policy, evaluate) and the worker loop that claims them from the
+//! jobs table, runs them, renews their lease and records the end. The same loop runs inside
+//! `preflab serve` and as `preflab worker` processes.
+//!
+//! Crash safety: a claim is a lease renewed every second; a worker that dies (kill -9, power
+//! loss) stops renewing, and once the lease runs out another claim takes the job up again
+//! (a policy run continues from its last checkpoint). Cancel: the heartbeat reads the job's
+//! `cancel_requested` flag and raises the job's cancel check, which the learning core reads
+//! every step. Shutdown: the process's root token stops the job at its next step, the run
+//! checkpoints, and the job is handed back to the queue (its claim not counted).
+//!
+//! CPU: the learning core runs on a blocking thread inside a rayon pool of all cores but one
+//! ([`App::compute`]), so the async runtime keeps a core for annotators while a DTR run trains
+//! in the same process.
 
-use super::App;
 use super::projects::PreparePayload;
-use crate::store::{Job, JobStatus};
-use std::sync::Arc;
+use super::{App, AppError, AppResult};
+use crate::store::{Job, JobStatus, StoreError};
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
 
 /// How long a claim lasts without a heartbeat.
 pub const LEASE_MS: i64 = 10_000;
 
-/// Runs jobs until `stop` turns true.
-pub async fn run_worker(app: Arc<App>, worker_id: String, mut stop: watch::Receiver<bool>) {
+/// Claims a job gets before it is failed (a crash costs one).
+pub const MAX_ATTEMPTS: i64 = 3;
+
+/// What a job does, with its input: the jobs table's `payload_json` (tagged by `kind`, which
+/// is also the table's `kind` column).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum JobPayload {
+    /// Write and hash the dataset, build the first pairs.
+    PrepareProject(PreparePayload),
+    /// Train a new reward version from the project's labels.
+    TrainReward(TrainRewardPayload),
+    /// Relabel the project's dataset with a reward version.
+    Relabel(RelabelPayload),
+    /// Train (or resume) a policy run.
+    TrainPolicy(TrainPolicyPayload),
+    /// Evaluate a run's policy, writing MCAP rollouts.
+    Evaluate(EvaluatePayload),
+}
+
+/// Input of a reward training job.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainRewardPayload {
+    /// The project.
+    pub project_id: i64,
+    /// Fresh weights instead of fine-tuning the newest version.
+    #[serde(default)]
+    pub from_scratch: bool,
+    /// What started it: `button`, `api`, or `every N labels`.
+    #[serde(default)]
+    pub trigger: String,
+}
+
+/// Input of a relabel job.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RelabelPayload {
+    /// The project.
+    pub project_id: i64,
+    /// The reward version.
+    pub reward_version_id: i64,
+    /// `ensemble` (Eq. 10), `none`, `mean-then-normalize` or `min-max`.
+    pub normalization: crate::learn::relabel::Normalization,
+}
+
+/// Input of a policy run job.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainPolicyPayload {
+    /// The project.
+    pub project_id: i64,
+    /// The run (its row holds the spec).
+    pub run_id: i64,
+}
+
+/// Input of an evaluation job.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvaluatePayload {
+    /// The project.
+    pub project_id: i64,
+    /// The evaluation (its row holds the run, episodes and seed).
+    pub evaluation_id: i64,
+}
+
+impl JobPayload {
+    /// The `kind` column.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            JobPayload::PrepareProject(_) => "prepare_project",
+            JobPayload::TrainReward(_) => "train_reward",
+            JobPayload::Relabel(_) => "relabel",
+            JobPayload::TrainPolicy(_) => "train_policy",
+            JobPayload::Evaluate(_) => "evaluate",
+        }
+    }
+
+    /// The payload of a stored job. Rows written before payloads were tagged carry the kind
+    /// only in their `kind` column.
+    pub fn of(job: &Job) -> Result<JobPayload, String> {
+        let mut v = job.payload.clone();
+        if let Some(obj) = v.as_object_mut() {
+            obj.entry("kind").or_insert_with(|| job.kind.clone().into());
+        }
+        serde_json::from_value(v).map_err(|e| format!("job {} ({}): bad payload: {e}", job.id, job.kind))
+    }
+}
+
+/// Why a job ended without a result.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    /// Its cancel check turned true (a cancel request or the process shutting down).
+    #[error("cancelled")]
+    Cancelled,
+    /// It failed; the message is shown on the page.
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl From<AppError> for JobError {
+    fn from(e: AppError) -> Self {
+        JobError::Failed(e.to_string())
+    }
+}
+
+impl From<crate::learn::pipeline::Error> for JobError {
+    fn from(e: crate::learn::pipeline::Error) -> Self {
+        match e {
+            crate::learn::pipeline::Error::Cancelled => JobError::Cancelled,
+            other => JobError::Failed(other.to_string()),
+        }
+    }
+}
+
+impl From<StoreError> for JobError {
+    fn from(e: StoreError) -> Self {
+        JobError::Failed(e.to_string())
+    }
+}
+
+/// What a running job gets: its row, a place for its latest progress (the heartbeat writes
+/// it to the row), and its cancel check.
+#[derive(Clone)]
+pub struct JobCtx {
+    /// The job.
+    pub job: Job,
+    progress: Arc<Mutex<serde_json::Value>>,
+    cancel: Arc<AtomicBool>,
+    shutdown: CancellationToken,
+}
+
+impl JobCtx {
+    /// Replaces the job's progress (`{"stage": .., "done": .., "total": .., ...}`).
+    pub fn report(&self, progress: serde_json::Value) {
+        *self.progress.lock().expect("progress lock") = progress;
+    }
+
+    /// True once the job should stop: a cancel was asked for or the process is shutting down.
+    pub fn is_cancelled(&self) -> bool {
+        self.cancel.load(Ordering::Relaxed) || self.shutdown.is_cancelled()
+    }
+}
+
+impl App {
+    /// Queues `payload` as a job of its project.
+    pub async fn enqueue(&self, payload: &JobPayload, project_id: Option<i64>) -> AppResult<Job> {
+        let v = serde_json::to_value(payload).map_err(|e| AppError::Internal(e.to_string()))?;
+        Ok(self.store.enqueue_job(payload.kind(), project_id, &v, MAX_ATTEMPTS).await?)
+    }
+
+    /// One job.
+    pub async fn job(&self, id: i64) -> AppResult<Job> {
+        Ok(self.store.job(id).await?)
+    }
+
+    /// A project's newest jobs.
+    pub async fn project_jobs(&self, project_id: i64) -> AppResult<Vec<Job>> {
+        self.store.project(project_id).await?;
+        Ok(self.store.project_jobs(project_id, 50).await?)
+    }
+
+    /// Asks a job to stop (a queued one is cancelled at once).
+    pub async fn cancel_job(&self, id: i64) -> AppResult<Job> {
+        Ok(self.store.request_cancel(id).await?)
+    }
+
+    /// Runs `f` on a blocking thread inside the compute pool (all cores but one), so the
+    /// learning core's rayon work never takes the runtime's last core.
+    pub async fn compute<T: Send + 'static>(&self, f: impl FnOnce() -> T + Send + 'static) -> AppResult<T> {
+        let pool = self.compute_pool.clone();
+        tokio::task::spawn_blocking(move || pool.install(f))
+            .await
+            .map_err(|e| AppError::Internal(format!("a job thread failed: {e}")))
+    }
+}
+
+/// Runs jobs until `shutdown` is cancelled. A job running then is stopped at its next step
+/// (a run checkpoints) and handed back to the queue.
+pub async fn run_worker(app: Arc<App>, worker_id: String, shutdown: CancellationToken) {
     loop {
-        if *stop.borrow() {
+        if shutdown.is_cancelled() {
             return;
         }
         match app.store.claim_job(&worker_id, LEASE_MS).await {
-            Ok(Some(job)) => run_one(&app, &worker_id, job).await,
+            Ok(Some(job)) => run_one(&app, &worker_id, job, &shutdown).await,
             Ok(None) => {
                 tokio::select! {
                     _ = tokio::time::sleep(Duration::from_millis(500)) => {}
-                    _ = stop.changed() => {}
+                    _ = shutdown.cancelled() => {}
                 }
             }
             Err(e) => {
@@ -34,50 +222,88 @@ pub async fn run_worker(app: Arc<App>, worker_id: String, mut stop: watch::Recei
     }
 }
 
-async fn run_one(app: &Arc<App>, worker_id: &str, job: Job) {
+async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &CancellationToken) {
     tracing::info!(job = job.id, kind = %job.kind, attempt = job.attempts, "job started");
-    let progress = Arc::new(std::sync::Mutex::new(serde_json::json!({"stage": "started"})));
-    // Heartbeat: renew the lease and publish progress every few seconds while the job runs.
-    let beat = {
-        let (app, worker, progress, id) = (app.clone(), worker_id.to_string(), progress.clone(), job.id);
+    let ctx = JobCtx {
+        job: job.clone(),
+        progress: Arc::new(Mutex::new(serde_json::json!({"stage": "started"}))),
+        cancel: Arc::new(AtomicBool::new(job.cancel_requested)),
+        shutdown: shutdown.clone(),
+    };
+    // Heartbeat: renew the lease, publish progress, read the cancel flag, every second. The
+    // guard stops it however this function ends.
+    let beat = CancellationToken::new();
+    let stop_beat = beat.clone().drop_guard();
+    {
+        let (app, worker, ctx) = (app.clone(), worker_id.to_string(), ctx.clone());
         tokio::spawn(async move {
             loop {
-                tokio::time::sleep(Duration::from_millis(1000)).await;
-                let p = progress.lock().expect("progress").clone();
-                if let Err(e) = app.store.heartbeat_job(id, &worker, LEASE_MS, &p).await {
-                    tracing::warn!(job = id, "heartbeat: {e}");
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(1000)) => {}
+                    _ = beat.cancelled() => return,
+                }
+                let p = ctx.progress.lock().expect("progress lock").clone();
+                match app.store.heartbeat_job(ctx.job.id, &worker, LEASE_MS, &p).await {
+                    Ok(true) => ctx.cancel.store(true, Ordering::Relaxed),
+                    Ok(false) => {}
+                    // Another worker holds it now (this one stalled past its lease): stop.
+                    Err(StoreError::Conflict(m)) => {
+                        tracing::warn!(job = ctx.job.id, "{m}; stopping");
+                        ctx.cancel.store(true, Ordering::Relaxed);
+                    }
+                    Err(e) => tracing::warn!(job = ctx.job.id, "heartbeat: {e}"),
                 }
             }
-        })
+        });
+    }
+    let result = match JobPayload::of(&job) {
+        Ok(payload) => run_payload(app, &ctx, payload).await,
+        Err(e) => Err(JobError::Failed(e)),
     };
-    let report = |stage: &str, fraction: f64| {
-        *progress.lock().expect("progress") = serde_json::json!({"stage": stage, "fraction": fraction});
-    };
-    let result = match job.kind.as_str() {
-        "prepare_project" => match serde_json::from_value::<PreparePayload>(job.payload.clone()) {
-            Ok(p) => {
-                let r = app.prepare_project(&p, &report).await;
-                if r.is_err() {
-                    let _ = app.store.set_project_status(p.project_id, "failed", None).await;
-                }
-                r.map_err(|e| e.to_string())
-            }
-            Err(e) => Err(format!("bad payload: {e}")),
-        },
-        other => Err(format!("unknown job kind {other:?}")),
-    };
-    beat.abort();
-    let p = progress.lock().expect("progress").clone();
+    drop(stop_beat);
+    let p = ctx.progress.lock().expect("progress lock").clone();
     let _ = app.store.heartbeat_job(job.id, worker_id, LEASE_MS, &p).await;
-    let done = match &result {
+    let user_cancel = ctx.cancel.load(Ordering::Relaxed);
+    let recorded = match &result {
         Ok(v) => app.store.finish_job(job.id, JobStatus::Done, Some(v), None).await,
-        Err(e) => app.store.finish_job(job.id, JobStatus::Failed, None, Some(e)).await,
+        Err(JobError::Cancelled) if !user_cancel => {
+            tracing::info!(job = job.id, "shutting down: the job goes back to the queue");
+            app.store.release_job(job.id, worker_id).await
+        }
+        Err(JobError::Cancelled) => {
+            let at = p.get("done").map(|d| format!(" at step {d}")).unwrap_or_default();
+            app.store.finish_job(job.id, JobStatus::Cancelled, None, Some(&format!("cancelled{at}"))).await
+        }
+        Err(JobError::Failed(e)) => app.store.finish_job(job.id, JobStatus::Failed, None, Some(e)).await,
     };
-    if let Err(e) = done {
+    if let Err(e) = recorded {
         tracing::warn!(job = job.id, "recording the job's end: {e}");
     }
     match result {
         Ok(_) => tracing::info!(job = job.id, "job done"),
-        Err(e) => tracing::warn!(job = job.id, "job failed: {e}"),
+        Err(e) => tracing::warn!(job = job.id, "job ended: {e}"),
+    }
+}
+
+async fn run_payload(
+    app: &Arc<App>,
+    ctx: &JobCtx,
+    payload: JobPayload,
+) -> Result<serde_json::Value, JobError> {
+    match payload {
+        JobPayload::PrepareProject(p) => {
+            let report = |stage: &str, fraction: f64| {
+                ctx.report(serde_json::json!({"stage": stage, "fraction": fraction}))
+            };
+            let r = app.prepare_project(&p, &report).await;
+            if r.is_err() {
+                let _ = app.store.set_project_status(p.project_id, "failed", None).await;
+            }
+            Ok(r?)
+        }
+        JobPayload::TrainReward(p) => app.train_reward_job(ctx, &p).await,
+        JobPayload::Relabel(p) => app.relabel_job(ctx, &p).await,
+        JobPayload::TrainPolicy(p) => app.train_policy_job(ctx, &p).await,
+        JobPayload::Evaluate(p) => app.evaluate_job(ctx, &p).await,
     }
 }

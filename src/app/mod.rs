@@ -6,6 +6,8 @@ pub mod export;
 pub mod frames;
 pub mod jobs;
 pub mod projects;
+pub mod rewards;
+pub mod runs;
 pub mod stats;
 pub mod work;
 
@@ -93,12 +95,26 @@ pub struct App {
     datasets: Mutex<HashMap<i64, Arc<Dataset>>>,
     /// Serializes queue refills within this process.
     refill: tokio::sync::Mutex<()>,
+    /// Where jobs run the learning core: all cores but one, so that requests keep a core.
+    compute_pool: Arc<rayon::ThreadPool>,
 }
 
 impl App {
     /// An app over a connected store.
     pub fn new(store: Store, config: AppConfig) -> App {
-        App { store, config, datasets: Mutex::new(HashMap::new()), refill: tokio::sync::Mutex::new(()) }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let compute_pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(cores.saturating_sub(1).max(1))
+            .thread_name(|i| format!("preflab-compute-{i}"))
+            .build()
+            .expect("a thread pool of at least one thread builds");
+        App {
+            store,
+            config,
+            datasets: Mutex::new(HashMap::new()),
+            refill: tokio::sync::Mutex::new(()),
+            compute_pool: Arc::new(compute_pool),
+        }
     }
 
     /// The rows of a recorded dataset, loaded once (off the async runtime).

@@ -3,6 +3,7 @@
 //! queries from the project's sampler, gold pairs answered by the oracle teacher where the
 //! dataset has rewards, practice pairs, repeats for consistency).
 
+use super::jobs::JobPayload;
 use super::{App, AppError, AppResult};
 use crate::data::generate::{GenerateConfig, PolicyKind};
 use crate::data::labels::Segment;
@@ -78,6 +79,33 @@ pub struct CreateProject {
     /// Completion code shown at the end (empty: one is made up).
     #[serde(default)]
     pub completion_code: String,
+    /// Retrain the reward every this many new crowd labels (0: only on demand).
+    #[serde(default)]
+    pub retrain_every: i64,
+    /// How several labels of a pair become one target: `mean`, `majority` or
+    /// `reliability-weighted` (by gold accuracy).
+    #[serde(default = "default_aggregation")]
+    pub aggregation: String,
+}
+
+fn default_aggregation() -> String {
+    "mean".into()
+}
+
+/// The aggregation named `s`.
+pub fn parse_aggregation(s: &str) -> AppResult<crate::data::labels::Aggregation> {
+    serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| {
+        AppError::Invalid(format!("aggregation {s:?}: one of mean, majority, reliability-weighted"))
+    })
+}
+
+fn check_retrain(retrain_every: i64) -> AppResult<()> {
+    if !(0..=1_000_000).contains(&retrain_every) {
+        return Err(AppError::Invalid(format!(
+            "retrain every {retrain_every} labels: must be 0 (on demand) to 1000000"
+        )));
+    }
+    Ok(())
 }
 
 fn default_len() -> usize {
@@ -144,6 +172,8 @@ impl CreateProject {
             return bad(format!("segment length {}: must be 2 to 1000 rows", self.segment_len));
         }
         self.sampler.parse::<SamplerKind>().map_err(AppError::Invalid)?;
+        parse_aggregation(&self.aggregation)?;
+        check_retrain(self.retrain_every)?;
         check_crowd(self.labels_per_pair, self.gold_share, self.repeat_share, self.lease_seconds)?;
         if !(0..=20).contains(&self.practice_pairs) {
             return bad(format!("practice pairs {}: must be 0 to 20", self.practice_pairs));
@@ -196,6 +226,16 @@ pub struct UpdateSettings {
     pub lease_seconds: i64,
     /// Completion code.
     pub completion_code: String,
+    /// Query sampler for refills (`uniform`, `disagreement`, `entropy`, `kcenter`); absent:
+    /// unchanged.
+    #[serde(default)]
+    pub sampler: Option<String>,
+    /// Retrain every this many new labels (0: on demand); absent: unchanged.
+    #[serde(default)]
+    pub retrain_every: Option<i64>,
+    /// Label aggregation; absent: unchanged.
+    #[serde(default)]
+    pub aggregation: Option<String>,
 }
 
 /// What annotators read when a project does not say otherwise.
@@ -247,11 +287,12 @@ impl App {
             } else {
                 req.completion_code.trim().to_string()
             },
+            retrain_every: req.retrain_every,
+            aggregation: req.aggregation.clone(),
         };
         let project = self.store.create_project(&settings, by).await?;
-        let payload = serde_json::to_value(PreparePayload { project_id: project.id, request: req })
-            .map_err(|e| AppError::Internal(e.to_string()))?;
-        let job = self.store.enqueue_job("prepare_project", Some(project.id), &payload, 3).await?;
+        let payload = JobPayload::PrepareProject(PreparePayload { project_id: project.id, request: req });
+        let job = self.enqueue(&payload, Some(project.id)).await?;
         Ok((project, job.id))
     }
 
@@ -271,6 +312,18 @@ impl App {
         s.repeat_share = u.repeat_share;
         s.lease_ms = u.lease_seconds * 1000;
         s.completion_code = u.completion_code.trim().to_string();
+        if let Some(sampler) = u.sampler.as_deref().filter(|x| !x.is_empty()) {
+            sampler.parse::<SamplerKind>().map_err(AppError::Invalid)?;
+            s.sampler = sampler.to_string();
+        }
+        if let Some(n) = u.retrain_every {
+            check_retrain(n)?;
+            s.retrain_every = n;
+        }
+        if let Some(a) = u.aggregation.as_deref().filter(|x| !x.is_empty()) {
+            parse_aggregation(a)?;
+            s.aggregation = a.to_string();
+        }
         self.store.update_project_settings(project_id, &s).await?;
         Ok(self.store.project(project_id).await?)
     }
@@ -316,6 +369,7 @@ impl App {
                     gold_y: None,
                     gold_source: None,
                     repeat_of: Some(q.id),
+                    sampler: None,
                 })
                 .collect();
             self.store.insert_pairs(project.id, &repeats).await?;
@@ -385,20 +439,44 @@ impl App {
         Ok(row.id)
     }
 
-    /// Adds `n` query pairs from the project's sampler (uniform until a reward model exists).
+    /// Adds `n` query pairs from the project's sampler: `uniform` and `kcenter` from the data
+    /// alone, `disagreement` and `entropy` from the newest reward version (uniform until one
+    /// exists). Each pair records which sampler chose it (`disagreement@v2`).
     pub async fn add_query_pairs(&self, project: &ProjectRow, n: usize, seed: u64) -> AppResult<usize> {
         let Some(dataset_id) = project.dataset_id else { return Ok(0) };
         let ds = self.dataset(dataset_id).await?;
         let len = project.settings.segment_len as usize;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let pairs =
-            sample_pairs(&ds, n, &SamplerConfig::uniform(len), None, &mut rng).map_err(AppError::Invalid)?;
-        let new: Vec<NewPair> = pairs.into_iter().map(|(a, b)| query(a, b)).collect();
+        let mut kind = project.settings.sampler.parse::<SamplerKind>().map_err(AppError::Invalid)?;
+        let needs_model = matches!(kind, SamplerKind::Disagreement | SamplerKind::Entropy);
+        let version = if needs_model { self.store.latest_reward_version(project.id).await? } else { None };
+        if needs_model && version.is_none() {
+            kind = SamplerKind::Uniform;
+        }
+        let model_dir = version.as_ref().map(|v| self.data_path(&v.path)).transpose()?;
+        let name = match &version {
+            Some(v) => format!("{}@v{}", project.settings.sampler, v.version),
+            None => {
+                serde_json::to_value(kind).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
+            }
+        };
+        let cfg = SamplerConfig { kind, ..SamplerConfig::uniform(len) };
+        let pairs = self
+            .compute(move || -> AppResult<Vec<(Segment, Segment)>> {
+                let model = model_dir
+                    .map(|d| crate::learn::reward::RewardEnsemble::load(&d, None))
+                    .transpose()
+                    .map_err(|e| AppError::Internal(e.to_string()))?;
+                let model = model.as_ref().map(|m| m as &dyn crate::learn::samplers::PreferenceModel);
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                sample_pairs(&ds, n, &cfg, model, &mut rng).map_err(AppError::Invalid)
+            })
+            .await??;
+        let new: Vec<NewPair> = pairs.into_iter().map(|(a, b)| query(a, b, &name)).collect();
         Ok(self.store.insert_pairs(project.id, &new).await?.len())
     }
 }
 
-fn query(a: Segment, b: Segment) -> NewPair {
+fn query(a: Segment, b: Segment, sampler: &str) -> NewPair {
     NewPair {
         kind: PairKind::Query,
         a: (a.start as i64, a.len as i64),
@@ -406,6 +484,7 @@ fn query(a: Segment, b: Segment) -> NewPair {
         gold_y: None,
         gold_source: None,
         repeat_of: None,
+        sampler: Some(sampler.to_string()),
     }
 }
 
@@ -423,7 +502,7 @@ fn build_pairs(ds: &Dataset, req: &CreateProject, seed: u64) -> AppResult<Vec<Ne
     let mut out: Vec<NewPair> = sample_pairs(ds, req.initial_pairs, &cfg, None, &mut rng)
         .map_err(AppError::Invalid)?
         .into_iter()
-        .map(|(a, b)| query(a, b))
+        .map(|(a, b)| query(a, b, "uniform"))
         .collect();
     let want_known = req.gold_pairs + req.practice_pairs as usize;
     if let (Some(rewards), true) = (&ds.rewards, want_known > 0) {
@@ -438,7 +517,13 @@ fn build_pairs(ds: &Dataset, req: &CreateProject, seed: u64) -> AppResult<Vec<Ne
         for (i, (_, a, b)) in scored.into_iter().take(want_known).enumerate() {
             let y = crate::learn::teachers::label(&teacher, rewards, a, b, &mut rng);
             let kind = if i < req.practice_pairs as usize { PairKind::Practice } else { PairKind::Gold };
-            out.push(NewPair { kind, gold_y: y, gold_source: Some("oracle".into()), ..query(a, b) });
+            out.push(NewPair {
+                kind,
+                gold_y: y,
+                gold_source: Some("oracle".into()),
+                sampler: None,
+                ..query(a, b, "")
+            });
         }
     }
     Ok(out)

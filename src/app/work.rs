@@ -222,6 +222,9 @@ impl App {
             })
             .await?;
         let replayed = matches!(out, crate::store::SubmitOutcome::Replayed(_));
+        if !replayed && pair.kind != PairKind::Practice {
+            self.after_label(pair.project_id).await;
+        }
         let l = out.label();
         let feedback = match (pair.kind, pair.gold_y) {
             (PairKind::Practice, Some(gy)) => Some(practice_feedback(l, gy)),

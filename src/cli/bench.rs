@@ -59,6 +59,9 @@ pub enum BenchCommand {
     /// Load run of the annotation server: N simulated annotators on SQLite and PostgreSQL,
     /// labels/s and p50/p99 latency, vs bare database inserts in the same run.
     Serve(super::bench_serve::Args),
+    /// Time from the Nth label to a new reward version in the app (N = 100, 1000; fine-tune
+    /// and from scratch), vs the same training through the pipeline alone.
+    Retrain(super::bench_retrain::Args),
     /// One reward-ensemble training epoch and relabeling N rows, per CPU backend, vs the
     /// authors' model in PyTorch (`scripts/bench_reward_torch.py`, needs torch).
     Reward {
@@ -108,6 +111,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
         BenchCommand::Labels(a) => super::bench_labels::run(a),
         BenchCommand::Serve(a) => super::bench_serve::run(a),
+        BenchCommand::Retrain(a) => super::bench_retrain::run(a),
         BenchCommand::Dtr(a) => super::bench_dtr::run(a),
         BenchCommand::Paper(a) => super::bench_paper::run(a),
         BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {

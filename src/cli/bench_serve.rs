@@ -4,9 +4,13 @@
 //! next to the reference measured in the same run: the same number of concurrent clients
 //! inserting single-row label transactions with the bare database client (the same pools and
 //! durability settings, `Store::bare_label_inserts`), the ceiling a label store can reach.
+//! With `--train dtr` each load also runs with a DTR policy run training in the server's own
+//! job worker (the bench-size network: embed 128, 2 layers, H 10, batch 64), and prints the
+//! latency ratio against the idle run: training must not make labeling sluggish.
 
 use super::print_json;
 use crate::app::projects::{CreateProject, PreparePayload};
+use crate::app::runs::LaunchRun;
 use crate::app::{App, AppConfig, random_token, token_hash};
 use crate::store::{Store, scratch};
 use anyhow::{Context, bail};
@@ -31,6 +35,10 @@ pub struct Args {
     /// as the server allows, the stress case; real annotators take seconds).
     #[arg(long, default_value_t = 0)]
     think_ms: u64,
+    /// Background work in the server during the load: `none` (idle) and/or `dtr` (a DTR run
+    /// training in the same process).
+    #[arg(long, value_delimiter = ',', default_value = "none,dtr")]
+    train: Vec<String>,
     /// PostgreSQL server to create the bench databases on.
     #[arg(long, default_value = "postgres://postgres@127.0.0.1:5432/test")]
     pg_url: String,
@@ -44,6 +52,8 @@ struct Row {
     db: String,
     annotators: usize,
     think_ms: u64,
+    training: bool,
+    train_steps_per_s: Option<f64>,
     labels_per_s: f64,
     next_p50_ms: f64,
     next_p99_ms: f64,
@@ -70,23 +80,47 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for db in &a.db {
         for &n in &a.annotators {
-            let row = rt.block_on(one(db, n, a.seconds, a.think_ms, &a.pg_url))?;
-            eprintln!(
-                "{:<8} {:>4} annotators (think {} ms): {:>7.0} labels/s (next p50 {:.1} p99 {:.1} ms, submit p50 {:.1} p99 {:.1} ms) | bare client {:>7.0} inserts/s (p50 {:.1} p99 {:.1} ms) | {:.2}x of bare",
-                row.db,
-                row.annotators,
-                row.think_ms,
-                row.labels_per_s,
-                row.next_p50_ms,
-                row.next_p99_ms,
-                row.submit_p50_ms,
-                row.submit_p99_ms,
-                row.bare_inserts_per_s,
-                row.bare_p50_ms,
-                row.bare_p99_ms,
-                row.ratio_vs_bare
-            );
-            rows.push(row);
+            for train in &a.train {
+                let training = match train.as_str() {
+                    "none" => false,
+                    "dtr" => true,
+                    other => bail!("--train {other:?}: none or dtr"),
+                };
+                let row = rt.block_on(one(db, n, a.seconds, a.think_ms, training, &a.pg_url))?;
+                eprintln!(
+                    "{:<8} {:>4} annotators (think {} ms, {}): {:>7.0} labels/s (next p50 {:.1} p99 {:.1} ms, submit p50 {:.1} p99 {:.1} ms) | bare client {:>7.0} inserts/s (p50 {:.1} p99 {:.1} ms) | {:.2}x of bare",
+                    row.db,
+                    row.annotators,
+                    row.think_ms,
+                    row.train_steps_per_s
+                        .map_or("idle".into(), |s| format!("DTR training at {s:.1} steps/s")),
+                    row.labels_per_s,
+                    row.next_p50_ms,
+                    row.next_p99_ms,
+                    row.submit_p50_ms,
+                    row.submit_p99_ms,
+                    row.bare_inserts_per_s,
+                    row.bare_p50_ms,
+                    row.bare_p99_ms,
+                    row.ratio_vs_bare
+                );
+                rows.push(row);
+            }
+            let idle = rows.iter().find(|r| r.db == *db && r.annotators == n && !r.training);
+            let busy = rows.iter().find(|r| r.db == *db && r.annotators == n && r.training);
+            if let (Some(i), Some(b)) = (idle, busy) {
+                eprintln!(
+                    "{:<8} {:>4} annotators: p99 while training / idle: next {:.2}x ({:.1} vs {:.1} ms), submit {:.2}x ({:.1} vs {:.1} ms)",
+                    db,
+                    n,
+                    b.next_p99_ms / i.next_p99_ms,
+                    b.next_p99_ms,
+                    i.next_p99_ms,
+                    b.submit_p99_ms / i.submit_p99_ms,
+                    b.submit_p99_ms,
+                    i.submit_p99_ms
+                );
+            }
         }
     }
     if a.json {
@@ -125,7 +159,14 @@ async fn drop_db(db: Db) {
     }
 }
 
-async fn one(kind: &str, n: usize, seconds: f64, think_ms: u64, pg_url: &str) -> anyhow::Result<Row> {
+async fn one(
+    kind: &str,
+    n: usize,
+    seconds: f64,
+    think_ms: u64,
+    training: bool,
+    pg_url: &str,
+) -> anyhow::Result<Row> {
     let db = make_db(kind, pg_url).await?;
     let store = Store::connect(&db.url).await?;
     let app = App::new(store, AppConfig::new(db.dir.path()));
@@ -136,6 +177,18 @@ async fn one(kind: &str, n: usize, seconds: f64, think_ms: u64, pg_url: &str) ->
     app.prepare_project(&PreparePayload { project_id: p.id, request: req }, &|_, _| {})
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
+    // The background run: DTR at the bench size on the true reward, long enough to outlast
+    // the load; the server's worker claims it.
+    let background = if training {
+        let req: LaunchRun = serde_json::from_value(
+            serde_json::json!({"algo": "dtr", "reward": "ground-truth",
+            "steps": 1_000_000, "eval_every": 0, "checkpoint_every": 1_000_000,
+            "config": {"embed_dim": 128, "n_layer": 2, "n_head": 4, "n_inner": 512, "context_len": 10, "batch_size": 64}}),
+        )?;
+        Some(app.launch_run(p.id, &req, None).await.map_err(|e| anyhow::anyhow!("{e}"))?)
+    } else {
+        None
+    };
     let mut creds = Vec::new();
     for i in 0..n {
         let t = random_token();
@@ -154,6 +207,21 @@ async fn one(kind: &str, n: usize, seconds: f64, think_ms: u64, pg_url: &str) ->
     let mut line = String::new();
     BufReader::new(child.stdout.take().context("child stdout")?).read_line(&mut line)?;
     let url = serde_json::from_str::<serde_json::Value>(&line)?["url"].as_str().context("url")?.to_string();
+    let progress = |job: i64| {
+        let store = app.store.clone();
+        async move { store.job(job).await.ok().and_then(|j| j.progress?["done"].as_u64()) }
+    };
+    let mut steps_at_start = None;
+    if let Some(job) = background.as_ref().and_then(|r| r.job_id) {
+        let t = Instant::now();
+        while progress(job).await.unwrap_or(0) < 3 {
+            if t.elapsed() > Duration::from_secs(300) {
+                bail!("the background DTR run did not start training within 5 minutes");
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        steps_at_start = progress(job).await;
+    }
     let http =
         reqwest::Client::builder().pool_max_idle_per_host(n).timeout(Duration::from_secs(30)).build()?;
     let warm = Duration::from_secs(1);
@@ -222,6 +290,12 @@ async fn one(kind: &str, n: usize, seconds: f64, think_ms: u64, pg_url: &str) ->
         labels += c;
         errors += d;
     }
+    let load_seconds = t0.elapsed().as_secs_f64();
+    let mut train_steps_per_s = None;
+    if let (Some(job), Some(s0)) = (background.as_ref().and_then(|r| r.job_id), steps_at_start) {
+        let s1 = progress(job).await.unwrap_or(s0);
+        train_steps_per_s = Some((s1 - s0) as f64 / load_seconds);
+    }
     let _ = child.kill();
     let _ = child.wait();
     let mut bare_ms = app.store.bare_label_inserts(n, run).await?;
@@ -231,6 +305,8 @@ async fn one(kind: &str, n: usize, seconds: f64, think_ms: u64, pg_url: &str) ->
         db: kind.to_string(),
         annotators: n,
         think_ms,
+        training,
+        train_steps_per_s,
         labels_per_s,
         next_p50_ms: pct(&mut next_ms, 0.5),
         next_p99_ms: pct(&mut next_ms, 0.99),

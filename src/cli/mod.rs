@@ -5,6 +5,7 @@ mod bench;
 mod bench_dtr;
 mod bench_labels;
 mod bench_paper;
+mod bench_retrain;
 mod bench_reward;
 mod bench_serve;
 mod dataset;
@@ -13,6 +14,7 @@ mod labels;
 mod reward;
 mod serve;
 mod train;
+mod worker;
 
 use clap::{Parser, Subcommand};
 use std::io::Write;
@@ -32,6 +34,9 @@ pub struct Cli {
 pub enum Command {
     /// The web app: crowd labeling in the browser, projects, dashboards, the JSON API.
     Serve(serve::ServeArgs),
+    /// The job loop alone (reward training, relabeling, runs, evaluations) against the
+    /// server's database, beside `preflab serve --no-worker`.
+    Worker(worker::WorkerArgs),
     /// Built-in environments: list them, step them.
     #[command(subcommand)]
     Env(env::EnvCommand),
@@ -82,6 +87,7 @@ pub fn main() -> ExitCode {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(a) => serve::run(a),
+        Command::Worker(a) => worker::run(a),
         Command::Env(c) => env::run(c),
         Command::Dataset(c) => dataset::run(c),
         Command::Labels(c) => labels::run(c),

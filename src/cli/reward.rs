@@ -1,13 +1,15 @@
-//! `preflab reward train | eval` and `preflab relabel`.
+//! `preflab reward train | eval` and `preflab relabel`: flags turned into the pipeline's
+//! [`RewardSpec`] and [`RelabelSpec`] (the app's jobs run the same specs).
 
 use super::{print_json, progress_bar};
-use crate::data::{self, d4rl, labels};
-use crate::learn::relabel::{self, Normalization};
-use crate::learn::reward::{self, RewardConfig, RewardEnsemble, RewardTrainer};
+use crate::data::{self, labels};
+use crate::learn::pipeline::{self, FineTuneSpec, RelabelSpec, RewardSpec};
+use crate::learn::relabel::Normalization;
+use crate::learn::reward::{self, RewardEnsemble};
 use crate::nn::Backend;
 use anyhow::{Context, bail};
 use clap::Subcommand;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// `preflab reward ...`
 #[derive(Debug, Subcommand)]
@@ -89,40 +91,6 @@ pub struct RelabelArgs {
     json: bool,
 }
 
-/// `config` with `NAME=VALUE` overrides applied; names are the struct's field names.
-pub fn apply_sets<T: serde::Serialize + serde::de::DeserializeOwned>(
-    config: T,
-    sets: &[String],
-) -> anyhow::Result<T> {
-    let mut v = serde_json::to_value(config)?;
-    for s in sets {
-        let Some((name, value)) = s.split_once('=') else { bail!("--set {s:?}: expected NAME=VALUE") };
-        let obj = v.as_object_mut().context("configs are JSON objects")?;
-        if !obj.contains_key(name) {
-            let names: Vec<&String> = obj.keys().collect();
-            bail!(
-                "--set {name}: no such field; fields: {}",
-                names.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
-            );
-        }
-        let parsed =
-            serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
-        obj.insert(name.to_string(), parsed);
-    }
-    serde_json::from_value(v).context("applying --set")
-}
-
-fn load_config(path: Option<&Path>, sets: &[String]) -> anyhow::Result<RewardConfig> {
-    let base = match path {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("config {}", p.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?
-        }
-        None => RewardConfig::default(),
-    };
-    apply_sets(base, sets)
-}
-
 /// Runs a `reward` subcommand.
 pub fn run(cmd: RewardCommand) -> anyhow::Result<()> {
     match cmd {
@@ -138,72 +106,35 @@ pub fn run(cmd: RewardCommand) -> anyhow::Result<()> {
             replay,
             json,
         } => {
-            let ds = data::load(&dataset).with_context(|| format!("loading {}", dataset.display()))?;
-            let all = labels::read_jsonl(&lpath)?;
-            labels::check_against(&all, &ds, &lpath)?;
-            let cancel = || false;
-            let (ensemble, report) = match init {
-                None => {
-                    let cfg = load_config(config.as_deref(), &sets)?;
-                    let bar = progress_bar(cfg.max_epochs as u64, "epochs");
-                    let r = reward::train(
-                        &cfg,
-                        &ds,
-                        &all,
-                        &mut |p| {
-                            bar.set_position(p.done as u64);
-                            bar.set_message(format!("acc {:.3} loss {:.3}", p.accuracy, p.loss));
-                        },
-                        &cancel,
-                    )?;
-                    bar.finish_and_clear();
-                    r
-                }
-                Some(dir) => {
-                    let t0 = std::time::Instant::now();
-                    let prev = RewardEnsemble::load(&dir, None)?;
-                    let seed = load_config(config.as_deref(), &sets)?.seed;
-                    let mut trainer = RewardTrainer::from_ensemble(&prev, seed)?;
-                    let old = match &replay_labels {
-                        Some(p) => reward::pairs_of(&labels::read_jsonl(p)?),
-                        None => Vec::new(),
-                    };
-                    let new = reward::pairs_of(&all);
-                    let bar = progress_bar(steps as u64, "steps");
-                    let (loss, acc) = trainer.fine_tune(
-                        &ds,
-                        &new,
-                        &old,
-                        reward::FineTune { steps, replay },
-                        &mut |p| {
-                            bar.set_position(p.done as u64);
-                        },
-                        &cancel,
-                    )?;
-                    bar.finish_and_clear();
-                    let e = trainer.ensemble()?;
-                    let report = reward::TrainReport {
-                        epochs: steps,
-                        stopped_early: false,
-                        train_accuracy: acc,
-                        train_loss: loss,
-                        validation_accuracy: None,
-                        train_pairs: new.len() + old.len(),
-                        validation_pairs: 0,
-                        seconds: t0.elapsed().as_secs_f64(),
-                    };
-                    (e, report)
-                }
+            let spec = RewardSpec {
+                dataset,
+                labels: lpath,
+                out: out.clone(),
+                config: config.as_deref().map(pipeline::read_fields).transpose()?.unwrap_or_default(),
+                sets,
+                fine_tune: init.map(|init| FineTuneSpec { init, steps, replay, replay_labels }),
             };
-            ensemble.save(&out, Some(&report))?;
+            let unit = if spec.fine_tune.is_some() { "steps" } else { "epochs" };
+            let bar = progress_bar(0, unit);
+            let outcome = pipeline::fit_reward(
+                &spec,
+                &mut |p| {
+                    bar.set_length(p.total as u64);
+                    bar.set_position(p.done as u64);
+                    bar.set_message(format!("acc {:.3} loss {:.3}", p.accuracy, p.loss));
+                },
+                &|| false,
+            )?;
+            bar.finish_and_clear();
+            let report = outcome.report;
             if json {
                 return print_json(
-                    &serde_json::json!({"out": out, "report": report, "config": ensemble.config}),
+                    &serde_json::json!({"out": out, "report": report, "config": outcome.config}),
                 );
             }
             eprintln!(
-                "trained {} members for {} epochs in {:.1}s: train accuracy {:.3}, validation accuracy {}",
-                ensemble.config.members,
+                "trained {} members for {} {unit} in {:.1}s: train accuracy {:.3}, validation accuracy {}",
+                outcome.config.members,
                 report.epochs,
                 report.seconds,
                 report.train_accuracy,
@@ -238,15 +169,15 @@ pub fn run(cmd: RewardCommand) -> anyhow::Result<()> {
 
 /// Runs `preflab relabel`.
 pub fn relabel(args: RelabelArgs) -> anyhow::Result<()> {
-    let mut ds = data::load(&args.dataset).with_context(|| format!("loading {}", args.dataset.display()))?;
-    let model = RewardEnsemble::load(&args.reward, args.device)?;
-    let report = relabel::relabel(&mut ds, &model, args.norm)?;
-    let precision = if matches!(ds.source, data::SourceFormat::D4rl { float64: true }) {
-        d4rl::Precision::F64
-    } else {
-        d4rl::Precision::F32
+    let spec = RelabelSpec {
+        dataset: args.dataset,
+        reward: args.reward,
+        norm: args.norm,
+        out: args.out.clone(),
+        device: args.device,
+        metadata: Default::default(),
     };
-    d4rl::write(&ds, &args.out, precision)?;
+    let report = pipeline::relabel(&spec, &|| false)?;
     if args.json {
         return print_json(&serde_json::json!({"out": args.out, "report": report}));
     }

@@ -7,6 +7,7 @@ pub mod dtr;
 pub mod evaluate;
 pub mod iql;
 pub mod optim;
+pub mod pipeline;
 pub mod relabel;
 pub mod reward;
 pub mod run;

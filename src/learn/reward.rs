@@ -629,6 +629,33 @@ fn check_pairs(ds: &Dataset, pairs: &[Pair]) -> Result<()> {
     Ok(())
 }
 
+/// Splits `pairs` into (held out, trained on): a pair is held out when a hash of its two
+/// segments (in either order) and `seed` falls below `fraction`. The split depends on each
+/// pair alone, not on which others are present, so as labels arrive a held-out pair stays held
+/// out: reward versions trained on growing label sets are scored on nested held-out sets and
+/// a fine-tune never trains on a pair an earlier version was scored on. (A seeded shuffle of
+/// the whole set, the usual split, reshuffles with every new label.)
+pub fn holdout(pairs: &[Pair], fraction: f64, seed: u64) -> (Vec<Pair>, Vec<Pair>) {
+    let fraction = fraction.clamp(0.0, 0.9);
+    let key = |s: Segment| ((s.start as u64) << 20) ^ s.len as u64;
+    pairs.iter().partition(|p| {
+        let (lo, hi) = if key(p.a) <= key(p.b) { (p.a, p.b) } else { (p.b, p.a) };
+        let mut h = splitmix(seed ^ 0x5eed);
+        for x in [lo.start as u64, lo.len as u64, hi.start as u64, hi.len as u64] {
+            h = splitmix(h ^ x);
+        }
+        ((h >> 11) as f64 / (1u64 << 53) as f64) < fraction
+    })
+}
+
+/// SplitMix64's finalizer: a well-mixed 64-bit hash step.
+fn splitmix(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
 /// Trains an ensemble from scratch on `labels` (skips left out), holding out
 /// `validation_fraction` of the pairs (seeded) to report accuracy on.
 pub fn train(
@@ -639,11 +666,9 @@ pub fn train(
     cancel: &dyn Fn() -> bool,
 ) -> Result<(RewardEnsemble, TrainReport)> {
     let t0 = std::time::Instant::now();
-    let mut pairs = pairs_of(labels);
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x5eed);
-    pairs.shuffle(&mut rng);
-    let n_val = ((pairs.len() as f64) * config.validation_fraction.clamp(0.0, 0.9)).floor() as usize;
-    let (val, train_pairs) = pairs.split_at(n_val);
+    let pairs = pairs_of(labels);
+    let (val, train_pairs) = holdout(&pairs, config.validation_fraction, config.seed);
+    let (val, train_pairs) = (val.as_slice(), train_pairs.as_slice());
     let mut trainer = RewardTrainer::new(config.clone(), ds)?;
     let (epochs, stopped_early, train_accuracy, train_loss) =
         trainer.train_epochs(ds, train_pairs, progress, cancel)?;
@@ -676,6 +701,21 @@ mod tests {
         let logits = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 2.0, 0.0], [2, 2]), &dev);
         let loss: f32 = bradley_terry_loss(logits, &[1.0, 0.5]).into_scalar();
         assert!((loss - 0.720_094_9).abs() < 1e-6, "{loss}");
+    }
+
+    #[test]
+    fn holdout_is_stable_as_pairs_arrive() {
+        let seg = |s| Segment { start: s, len: 10 };
+        let pairs: Vec<Pair> = (0..400).map(|i| Pair { a: seg(i * 7), b: seg(i * 13 + 3), y: 1.0 }).collect();
+        let (val_small, _) = holdout(&pairs[..200], 0.1, 7);
+        let (val_all, train_all) = holdout(&pairs, 0.1, 7);
+        assert!(val_small.iter().all(|p| val_all.contains(p)), "a held-out pair left the held-out set");
+        assert_eq!(val_all.len() + train_all.len(), 400);
+        assert!((20..=60).contains(&val_all.len()), "{} held out of 400 at 10%", val_all.len());
+        // The same pair swapped is held out the same way.
+        let swapped: Vec<Pair> = pairs.iter().map(|p| Pair { a: p.b, b: p.a, y: 1.0 - p.y }).collect();
+        assert_eq!(holdout(&swapped, 0.1, 7).0.len(), val_all.len());
+        assert!(holdout(&pairs, 0.0, 7).0.is_empty());
     }
 
     #[test]

@@ -41,6 +41,21 @@ pub struct Lineage {
     pub labels_sha256: Option<String>,
     /// The reward model folder (or `ground-truth` for oracle runs), if known.
     pub reward_model: Option<String>,
+    /// Labels in the label set (skips included), if known.
+    #[serde(default)]
+    pub labels_count: Option<usize>,
+    /// The app's reward version number, if the reward came from one.
+    #[serde(default)]
+    pub reward_version: Option<i64>,
+    /// Held-out accuracy of that reward model.
+    #[serde(default)]
+    pub reward_heldout_accuracy: Option<f64>,
+    /// How the ensemble's rewards were combined (`ensemble`, `none`, ...).
+    #[serde(default)]
+    pub normalization: Option<String>,
+    /// The preflab that trained it.
+    #[serde(default)]
+    pub preflab_version: String,
 }
 
 /// How the loop around the trainer behaves.
@@ -86,6 +101,23 @@ pub trait Learner {
     fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value, String>;
     /// Writes the bundle's weight files into `dir`; returns the policy spec and file names.
     fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String>;
+}
+
+/// Why a run stopped before its last step.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RunError {
+    /// The caller asked to stop; the run checkpointed first, so it resumes from there.
+    #[error("cancelled")]
+    Cancelled,
+    /// Something failed (the message names the file or setting).
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl From<String> for RunError {
+    fn from(m: String) -> Self {
+        RunError::Failed(m)
+    }
 }
 
 /// Progress of a run.
@@ -154,7 +186,7 @@ pub fn run(
     opts: &RunOptions,
     progress: &mut dyn FnMut(&RunEvent),
     cancel: &dyn Fn() -> bool,
-) -> Result<RunSummary, String> {
+) -> Result<RunSummary, RunError> {
     let io = |p: &Path, e: std::io::Error| format!("{}: {e}", p.display());
     std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
     let run_json = opts.out.join("run.json");
@@ -164,11 +196,11 @@ pub fn run(
         let text = std::fs::read_to_string(&run_json).map_err(|e| io(&run_json, e))?;
         let old: RunFile = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", run_json.display()))?;
         if old.config != config || old.algo != opts.algo {
-            return Err(format!(
+            return Err(RunError::Failed(format!(
                 "{} holds a {} run with another configuration; resume it with the same settings or choose a new --out",
                 opts.out.display(),
                 old.algo
-            ));
+            )));
         }
     }
     let file = RunFile {
@@ -206,7 +238,13 @@ pub fn run(
     let mut final_losses = None;
     while learner.steps_done() < total {
         if cancel() {
-            return Err("cancelled".into());
+            // A checkpoint now, so the stop loses no step (steps since the last one included).
+            if learner.steps_done() > first {
+                metrics.flush().map_err(|e| io(&metrics_path, e))?;
+                metrics.sync_data().map_err(|e| io(&metrics_path, e))?;
+                learner.save_checkpoint(&ckpt, serde_json::json!({ "best": best, "last": last }))?;
+            }
+            return Err(RunError::Cancelled);
         }
         let mut line = learner.step();
         let done = learner.steps_done();

@@ -6,6 +6,7 @@ pub mod api;
 pub mod auth;
 pub mod error;
 pub mod pages;
+pub mod runs;
 
 use crate::app::{App, AppConfig, random_token, token_hash};
 use crate::store::{Role, Store};
@@ -110,6 +111,9 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
         r(Method::POST, "/api/v1/tokens/{id}/revoke", Researcher, post(api::revoke_token)),
         r(Method::POST, "/api/v1/users", Admin, post(api::create_user)),
     ]
+    .into_iter()
+    .chain(runs::routes())
+    .collect()
 }
 
 /// Where the browser files are: `./static` when run from the repository, else the one
@@ -227,10 +231,11 @@ pub async fn serve(
     let base =
         cfg.public_url.clone().unwrap_or_else(|| format!("http://{addr}")).trim_end_matches('/').to_string();
     let state = AppState { app: app.clone(), secure_cookies: base.starts_with("https://") };
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    // The root token: cancelled on shutdown, it stops the worker and the job it runs.
+    let stop = tokio_util::sync::CancellationToken::new();
     let worker = cfg.worker.then(|| {
         let id = format!("{}-{}", std::process::id(), &random_token()[..6]);
-        tokio::spawn(crate::app::jobs::run_worker(app.clone(), id, stop_rx))
+        tokio::spawn(crate::app::jobs::run_worker(app.clone(), id, stop.clone()))
     });
     on_start(&Started {
         addr,
@@ -239,14 +244,18 @@ pub async fn serve(
         demo_invite: demo_invite.map(|p| format!("{base}{p}")),
     });
     axum::serve(listener, router(state))
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            let _ = stop_tx.send(true);
+        .with_graceful_shutdown({
+            let stop = stop.clone();
+            async move {
+                shutdown.await;
+                stop.cancel();
+            }
         })
         .await?;
     if let Some(w) = worker {
-        // A job mid-way keeps its lease and is claimed again at the next start.
-        let _ = tokio::time::timeout(Duration::from_secs(5), w).await;
+        // The job mid-way stops at its next step (a run checkpoints) and goes back to the
+        // queue; a step of the paper's network can take seconds, hence the wait.
+        let _ = tokio::time::timeout(Duration::from_secs(30), w).await;
     }
     Ok(())
 }

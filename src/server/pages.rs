@@ -298,9 +298,88 @@ struct ProjectPage {
     new_invite: Option<NewInvite>,
     job: Option<Job>,
     base: String,
+    versions: Vec<crate::store::RewardVersionRow>,
+    relabels: Vec<crate::store::RelabelRow>,
+    runs: Vec<crate::app::runs::RunView>,
+    jobs: Vec<Job>,
+    forms: Vec<AlgoForm>,
+}
+
+/// The run form's fields of one learner: the resolved defaults for the project's environment,
+/// each with its doc comment.
+struct AlgoForm {
+    algo: &'static str,
+    fields: Vec<(String, String, &'static str)>,
+}
+
+/// The run form's fields for every learner; the launch fields (steps, seed, device) are
+/// asked for once, above them.
+async fn algo_forms(st: &AppState, project_id: i64) -> Result<Vec<AlgoForm>, HttpError> {
+    use crate::learn::pipeline::{Algo, config_docs};
+    let mut out = Vec::new();
+    for algo in Algo::ALL {
+        let config = st.app.run_defaults(project_id, algo).await?;
+        let docs = config_docs(algo);
+        let fields = config
+            .as_object()
+            .into_iter()
+            .flatten()
+            .filter(|(k, _)| !["steps", "seed", "device"].contains(&k.as_str()))
+            .map(|(k, v)| {
+                let shown = v.as_str().map_or_else(|| v.to_string(), str::to_string);
+                let doc = docs.iter().find(|(f, _)| f == k).map_or("", |(_, d)| *d);
+                (k.clone(), shown, doc)
+            })
+            .collect();
+        out.push(AlgoForm { algo: algo.name(), fields });
+    }
+    Ok(out)
 }
 
 impl ProjectPage {
+    fn fmt_f(&self, v: &f64) -> String {
+        format!("{v:.3}")
+    }
+    fn job_text(&self, j: &Option<Job>) -> String {
+        match j {
+            None => "-".into(),
+            Some(j) => {
+                let s = format!("{:?}", j.status).to_lowercase();
+                match (&j.progress, j.status) {
+                    (Some(p), crate::store::JobStatus::Running) => {
+                        match (p["done"].as_u64(), p["total"].as_u64()) {
+                            (Some(d), Some(t)) => format!("{s} {d}/{t}"),
+                            _ => s,
+                        }
+                    }
+                    _ => s,
+                }
+            }
+        }
+    }
+    fn score(&self, summary: &Option<serde_json::Value>, which: &str) -> String {
+        summary
+            .as_ref()
+            .and_then(|s| s[which]["normalized_score_mean"].as_f64())
+            .map_or_else(|| "-".into(), |v| format!("{v:.1}"))
+    }
+    fn losses(&self, j: &Option<Job>) -> String {
+        let Some(p) = j.as_ref().and_then(|j| j.progress.as_ref()) else { return String::new() };
+        let l = &p["losses"];
+        ["bc", "q", "critic", "actor"]
+            .iter()
+            .filter_map(|k| l[*k].as_f64().map(|v| format!("{k} {v:.3}")))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+    fn is_active(&self, j: &Option<Job>) -> bool {
+        j.as_ref().is_some_and(|j| {
+            matches!(j.status, crate::store::JobStatus::Queued | crate::store::JobStatus::Running)
+        })
+    }
+    fn bar_width(&self, v: &Option<f64>) -> String {
+        format!("{:.0}", v.unwrap_or(0.0) * 200.0)
+    }
     fn fmt_opt(&self, v: &Option<f64>) -> String {
         v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into())
     }
@@ -330,6 +409,11 @@ async fn project_page(
         new_invite,
         job,
         base: format!("{scheme}://{host}"),
+        versions: st.app.reward_versions(id).await?,
+        relabels: st.app.relabels(id).await?,
+        runs: st.app.runs(id).await?,
+        jobs: st.app.project_jobs(id).await?.into_iter().take(10).collect(),
+        forms: algo_forms(st, id).await?,
     }
     .into_response())
 }

@@ -1,8 +1,9 @@
-//! The jobs table: long work started from a page (dataset generation, upload validation, pair
-//! building; training later) claimed by workers with a lease, so a job whose worker died is
-//! claimed again after a restart (rust-stack.md §5.2).
+//! The jobs table: long work started from a page or the API (project preparation, reward
+//! training, relabeling, policy runs, evaluations) claimed by workers with a lease, so a job
+//! whose worker died is claimed again after a restart (rust-stack.md §5.2). Cancelling sets a
+//! flag the running worker reads with its heartbeat; a queued job is cancelled at once.
 
-use super::{DbKind, Result, Store, StoreError, now_ms};
+use super::{DbKind, Result, Store, StoreError, is_unique_violation, now_ms};
 use sqlx::Row;
 use sqlx::any::AnyRow;
 
@@ -46,8 +47,14 @@ pub struct Job {
     pub payload: serde_json::Value,
     /// Status.
     pub status: JobStatus,
+    /// The project it belongs to.
+    pub project_id: Option<i64>,
     /// Claims so far.
     pub attempts: i64,
+    /// Claims allowed.
+    pub max_attempts: i64,
+    /// A cancel was asked for while it ran.
+    pub cancel_requested: bool,
     /// Latest progress, JSON (`{"done":..,"total":..,"stage":..}`).
     pub progress: Option<serde_json::Value>,
     /// Result, JSON.
@@ -60,8 +67,8 @@ pub struct Job {
     pub finished_ms: Option<i64>,
 }
 
-const JOB_COLS: &str =
-    "id, kind, payload_json, status, attempts, progress_json, result_json, error, created_ms, finished_ms";
+const JOB_COLS: &str = "id, kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, \
+    progress_json, result_json, error, created_ms, finished_ms";
 
 fn json(s: Option<String>) -> Option<serde_json::Value> {
     s.and_then(|s| serde_json::from_str(&s).ok())
@@ -74,7 +81,10 @@ fn job(r: &AnyRow) -> Result<Job> {
         kind: r.try_get("kind")?,
         payload: json(Some(r.try_get("payload_json")?)).unwrap_or(serde_json::Value::Null),
         status: JobStatus::parse(&status)?,
+        project_id: r.try_get("project_id")?,
         attempts: r.try_get("attempts")?,
+        max_attempts: r.try_get("max_attempts")?,
+        cancel_requested: r.try_get::<i64, _>("cancel_requested")? != 0,
         progress: json(r.try_get("progress_json")?),
         result: json(r.try_get("result_json")?),
         error: r.try_get("error")?,
@@ -84,7 +94,8 @@ fn job(r: &AnyRow) -> Result<Job> {
 }
 
 impl Store {
-    /// Queues a job.
+    /// Queues a job. A second queued reward retraining of a project is a
+    /// [`StoreError::Conflict`] (the partial unique index `jobs_one_queued_retrain`).
     pub async fn enqueue_job(
         &self,
         kind: &str,
@@ -92,18 +103,74 @@ impl Store {
         payload: &serde_json::Value,
         max_attempts: i64,
     ) -> Result<Job> {
-        let r = sqlx::query(
-            "INSERT INTO jobs (kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, created_ms) \
-             VALUES ($1, $5, $2, 'queued', 0, $3, 0, $4) RETURNING id",
-        )
-        .bind(kind)
-        .bind(payload.to_string())
-        .bind(max_attempts)
-        .bind(now_ms())
+        let mut tx = self.begin_write().await?;
+        let id = insert_job(&mut tx, kind, project_id, payload, max_attempts).await?;
+        tx.commit().await?;
+        self.job(id).await
+    }
+
+    /// A project's jobs, newest first (at most `limit`).
+    pub async fn project_jobs(&self, project_id: i64, limit: i64) -> Result<Vec<Job>> {
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {JOB_COLS} FROM jobs WHERE project_id = $1 ORDER BY id DESC LIMIT $2"
+        )))
         .bind(project_id)
-        .fetch_one(&self.writer)
+        .bind(limit)
+        .fetch_all(&self.pool)
         .await?;
-        self.job(r.try_get("id")?).await
+        rows.iter().map(job).collect()
+    }
+
+    /// Whether a job of `kind` is queued or running for the project.
+    pub async fn has_pending_job(&self, project_id: i64, kind: &str) -> Result<bool> {
+        let r = sqlx::query(
+            "SELECT count(*) AS n FROM jobs WHERE project_id = $1 AND kind = $2 AND status IN ('queued', 'running')",
+        )
+        .bind(project_id)
+        .bind(kind)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(r.try_get::<i64, _>("n")? > 0)
+    }
+
+    /// Asks a job to stop: a queued one is cancelled at once, a running one is flagged (its
+    /// worker sees the flag at the next heartbeat and stops at the next step). Returns the
+    /// job as it is now; a job that has ended is a conflict.
+    pub async fn request_cancel(&self, id: i64) -> Result<Job> {
+        let mut tx = self.begin_write().await?;
+        let now = now_ms();
+        sqlx::query(
+            "UPDATE jobs SET status = 'cancelled', error = 'cancelled before it started', finished_ms = $1 \
+             WHERE id = $2 AND status = 'queued'",
+        )
+        .bind(now)
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND status = 'running'")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        let j = self.job(id).await?;
+        if matches!(j.status, JobStatus::Done | JobStatus::Failed) {
+            return Err(StoreError::Conflict(format!("job {id} has already ended ({:?})", j.status)));
+        }
+        Ok(j)
+    }
+
+    /// Gives a claimed job back (its worker is shutting down): queued again, the claim not
+    /// counted, so the next worker resumes it from its checkpoint at once.
+    pub async fn release_job(&self, id: i64, worker: &str) -> Result<()> {
+        sqlx::query(
+            "UPDATE jobs SET status = 'queued', worker_id = NULL, lease_until_ms = NULL, attempts = attempts - 1 \
+             WHERE id = $1 AND worker_id = $2 AND status = 'running'",
+        )
+        .bind(id)
+        .bind(worker)
+        .execute(&self.writer)
+        .await?;
+        Ok(())
     }
 
     /// One job.
@@ -135,7 +202,7 @@ impl Store {
         let sql = format!(
             "UPDATE jobs SET status = 'running', worker_id = $1, lease_until_ms = $2, attempts = attempts + 1, \
              started_ms = $3 WHERE id = (SELECT id FROM jobs WHERE (status = 'queued' OR (status = 'running' \
-             AND lease_until_ms < $3)) AND attempts < max_attempts ORDER BY id LIMIT 1 {lock}) RETURNING id"
+             AND lease_until_ms < $3 AND cancel_requested = 0)) AND attempts < max_attempts ORDER BY id LIMIT 1 {lock}) RETURNING id"
         );
         let mut tx = self.begin_write().await?;
         let r = sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -144,6 +211,14 @@ impl Store {
             .bind(now)
             .fetch_optional(&mut *tx)
             .await?;
+        // A job whose cancel was asked for and whose worker then died is cancelled, not rerun.
+        sqlx::query(
+            "UPDATE jobs SET status = 'cancelled', error = 'cancelled', finished_ms = $1 \
+             WHERE status = 'running' AND lease_until_ms < $1 AND cancel_requested = 1",
+        )
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
         // Jobs that ran out of attempts while their worker was gone are failed, not left
         // "running" forever.
         sqlx::query(
@@ -160,27 +235,28 @@ impl Store {
         }
     }
 
-    /// Renews a claimed job's lease and records its progress. (`cancel_requested` is in the
-    /// table for the training jobs to come; nothing sets it yet.)
+    /// Renews a claimed job's lease and records its progress; returns whether a cancel was
+    /// asked for. A job no longer held by `worker` is a conflict.
     pub async fn heartbeat_job(
         &self,
         id: i64,
         worker: &str,
         lease_ms: i64,
         progress: &serde_json::Value,
-    ) -> Result<()> {
-        let done = sqlx::query(
-            "UPDATE jobs SET lease_until_ms = $1, progress_json = $2 WHERE id = $3 AND worker_id = $4 AND status = 'running'",
+    ) -> Result<bool> {
+        let r = sqlx::query(
+            "UPDATE jobs SET lease_until_ms = $1, progress_json = $2 WHERE id = $3 AND worker_id = $4 AND status = 'running' \
+             RETURNING cancel_requested",
         )
         .bind(now_ms() + lease_ms)
         .bind(progress.to_string())
         .bind(id)
         .bind(worker)
-        .execute(&self.writer)
+        .fetch_optional(&self.writer)
         .await?;
-        match done.rows_affected() {
-            0 => Err(StoreError::Conflict(format!("job {id} is no longer held by {worker}"))),
-            _ => Ok(()),
+        match r {
+            None => Err(StoreError::Conflict(format!("job {id} is no longer held by {worker}"))),
+            Some(r) => Ok(r.try_get::<i64, _>("cancel_requested")? != 0),
         }
     }
 
@@ -210,4 +286,33 @@ impl Store {
         .await?;
         Ok(())
     }
+}
+
+/// Inserts a queued job inside `tx` (for rows made together with their job); returns its id.
+pub(super) async fn insert_job(
+    tx: &mut sqlx::Transaction<'static, sqlx::Any>,
+    kind: &str,
+    project_id: Option<i64>,
+    payload: &serde_json::Value,
+    max_attempts: i64,
+) -> Result<i64> {
+    let r = sqlx::query(
+        "INSERT INTO jobs (kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, created_ms) \
+         VALUES ($1, $5, $2, 'queued', 0, $3, 0, $4) RETURNING id",
+    )
+    .bind(kind)
+    .bind(payload.to_string())
+    .bind(max_attempts)
+    .bind(now_ms())
+    .bind(project_id)
+    .fetch_one(&mut **tx)
+    .await
+    .map_err(|e| {
+        if is_unique_violation(&e) {
+            StoreError::Conflict(format!("a {kind} job is already queued for this project"))
+        } else {
+            e.into()
+        }
+    })?;
+    Ok(r.try_get("id")?)
 }

@@ -8,12 +8,14 @@
 
 mod jobs;
 mod projects;
+mod runs;
 pub mod scratch;
 mod users;
 mod work;
 
 pub use jobs::{Job, JobStatus};
 pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRow, ProjectRow};
+pub use runs::{EvaluationRow, NewRewardVersion, RelabelRow, RewardVersionRow, RunRow};
 pub use users::{ApiTokenRow, InviteRow, Role, SessionRow, UserRow};
 pub use work::{Choice, LabelRow, LeaseRow, Submit, SubmitOutcome, UndoOutcome};
 

@@ -69,6 +69,11 @@ pub struct NewProject {
     pub lease_ms: i64,
     /// Shown when an annotator finishes (crowd platforms' completion code).
     pub completion_code: String,
+    /// Retrain the reward every this many new crowd labels (0: only on demand).
+    pub retrain_every: i64,
+    /// How several labels of a pair become one target (`mean`, `majority`,
+    /// `reliability-weighted`).
+    pub aggregation: String,
 }
 
 /// A stored project.
@@ -138,6 +143,8 @@ pub struct NewPair {
     pub gold_source: Option<String>,
     /// The query a repeat repeats.
     pub repeat_of: Option<i64>,
+    /// Which sampler chose it (`uniform`, `disagreement@v2`), for query pairs.
+    pub sampler: Option<String>,
 }
 
 /// A stored pair.
@@ -157,6 +164,8 @@ pub struct PairRow {
     pub gold_y: Option<f64>,
     /// Repeated query.
     pub repeat_of: Option<i64>,
+    /// Which sampler chose it (`uniform`, `disagreement@v2`); `None` before samplers were recorded.
+    pub sampler: Option<String>,
 }
 
 pub(super) fn pair(r: &AnyRow) -> Result<PairRow> {
@@ -169,12 +178,15 @@ pub(super) fn pair(r: &AnyRow) -> Result<PairRow> {
         b: (r.try_get("b_start")?, r.try_get("b_len")?),
         gold_y: r.try_get("gold_y")?,
         repeat_of: r.try_get("repeat_of")?,
+        sampler: r.try_get("sampler")?,
     })
 }
 
-pub(super) const PAIR_COLS: &str = "id, project_id, kind, a_start, a_len, b_start, b_len, gold_y, repeat_of";
+pub(super) const PAIR_COLS: &str =
+    "id, project_id, kind, a_start, a_len, b_start, b_len, gold_y, repeat_of, sampler";
 const PROJECT_COLS: &str = "id, status, dataset_id, name, env, instructions, segment_len, sampler, \
-    labels_per_pair, gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_ms";
+    labels_per_pair, gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_ms, \
+    retrain_every, aggregation";
 
 fn project(r: &AnyRow) -> Result<ProjectRow> {
     Ok(ProjectRow {
@@ -194,6 +206,8 @@ fn project(r: &AnyRow) -> Result<ProjectRow> {
             practice_pairs: r.try_get("practice_pairs")?,
             lease_ms: r.try_get("lease_ms")?,
             completion_code: r.try_get("completion_code")?,
+            retrain_every: r.try_get("retrain_every")?,
+            aggregation: r.try_get("aggregation")?,
         },
     })
 }
@@ -243,8 +257,8 @@ impl Store {
     pub async fn create_project(&self, p: &NewProject, created_by: Option<i64>) -> Result<ProjectRow> {
         let r = sqlx::query(
             "INSERT INTO projects (name, status, env, instructions, segment_len, sampler, labels_per_pair, \
-             gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_by, created_ms) \
-             VALUES ($1, 'preparing', $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13) RETURNING id",
+             gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_by, created_ms, retrain_every, aggregation) \
+             VALUES ($1, 'preparing', $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15) RETURNING id",
         )
         .bind(&p.name)
         .bind(&p.env)
@@ -259,6 +273,8 @@ impl Store {
         .bind(&p.completion_code)
         .bind(created_by)
         .bind(now_ms())
+        .bind(p.retrain_every)
+        .bind(&p.aggregation)
         .fetch_one(&self.writer)
         .await?;
         self.project(r.try_get("id")?).await
@@ -299,7 +315,8 @@ impl Store {
     pub async fn update_project_settings(&self, id: i64, p: &NewProject) -> Result<()> {
         sqlx::query(
             "UPDATE projects SET name = $1, instructions = $2, labels_per_pair = $3, gold_share = $4, \
-             repeat_share = $5, lease_ms = $6, completion_code = $7, sampler = $8 WHERE id = $9",
+             repeat_share = $5, lease_ms = $6, completion_code = $7, sampler = $8, retrain_every = $9, \
+             aggregation = $10 WHERE id = $11",
         )
         .bind(&p.name)
         .bind(&p.instructions)
@@ -309,6 +326,8 @@ impl Store {
         .bind(p.lease_ms)
         .bind(&p.completion_code)
         .bind(&p.sampler)
+        .bind(p.retrain_every)
+        .bind(&p.aggregation)
         .bind(id)
         .execute(&self.writer)
         .await?;
@@ -322,8 +341,8 @@ impl Store {
         let mut ids = Vec::with_capacity(pairs.len());
         for p in pairs {
             let r = sqlx::query(
-                "INSERT INTO pairs (project_id, kind, a_start, a_len, b_start, b_len, gold_y, gold_source, repeat_of, created_ms) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id",
+                "INSERT INTO pairs (project_id, kind, a_start, a_len, b_start, b_len, gold_y, gold_source, repeat_of, created_ms, sampler) \
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11) RETURNING id",
             )
             .bind(project_id)
             .bind(p.kind.as_str())
@@ -335,6 +354,7 @@ impl Store {
             .bind(&p.gold_source)
             .bind(p.repeat_of)
             .bind(now)
+            .bind(&p.sampler)
             .fetch_one(&mut *tx)
             .await?;
             ids.push(r.try_get("id")?);

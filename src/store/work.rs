@@ -419,7 +419,7 @@ impl Store {
     pub async fn lease(&self, id: i64) -> Result<LeaseRow> {
         let r = sqlx::query(
             "SELECT s.id AS lease_id, s.shown, s.expires_ms, p.id, p.project_id, p.kind, p.a_start, p.a_len, p.b_start, \
-             p.b_len, p.gold_y, p.repeat_of FROM leases s JOIN pairs p ON p.id = s.pair_id WHERE s.id = $1",
+             p.b_len, p.gold_y, p.repeat_of, p.sampler FROM leases s JOIN pairs p ON p.id = s.pair_id WHERE s.id = $1",
         )
         .bind(id)
         .fetch_optional(&self.pool)
@@ -446,7 +446,7 @@ impl Store {
         // only by this annotator's own undo, and the constraints below catch any race.
         let lease = sqlx::query(
             "SELECT s.id AS lease_id, s.shown, s.expires_ms, p.id, p.project_id, p.kind, p.a_start, p.a_len, p.b_start, \
-             p.b_len, p.gold_y, p.repeat_of FROM leases s JOIN pairs p ON p.id = s.pair_id \
+             p.b_len, p.gold_y, p.repeat_of, p.sampler FROM leases s JOIN pairs p ON p.id = s.pair_id \
              WHERE s.pair_id = $1 AND s.annotator_id = $2",
         )
         .bind(s.pair_id)

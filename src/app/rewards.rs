@@ -1,0 +1,256 @@
+//! Reward versions: the project's reward ensemble retrained as labels arrive. Every N new
+//! crowd labels (the project's `retrain_every`) and on request, a job aggregates the labels as
+//! the project says, fine-tunes the newest version on the pairs that are new or changed with a
+//! replay of the rest (or trains from scratch when asked, or when there is no version yet),
+//! and records a new numbered version with its held-out accuracy, label count and label-set
+//! hash. The label set is written into the version's folder (`labels.jsonl`), so the version
+//! can always be retrained or audited from what it saw.
+
+use super::jobs::{JobCtx, JobError, JobPayload, TrainRewardPayload};
+use super::projects::parse_aggregation;
+use super::{App, AppError, AppResult};
+use crate::data::labels::{self, Label, Segment};
+use crate::learn::pipeline::{self, FineTuneSpec, RewardSpec};
+use crate::store::{Job, NewRewardVersion, PairKind, ProjectRow, RewardVersionRow, StoreError};
+use std::collections::HashSet;
+
+/// Settings of retraining that are the app's, not the reward model's.
+#[derive(Debug, Clone, Copy)]
+pub struct RetrainSettings {
+    /// A fine-tune runs this many passes over the new pairs (at the new pairs' share of each
+    /// batch). 25: `preflab bench labels` fine-tunes 250 new labels with 200 steps.
+    pub fine_tune_epochs: f64,
+    /// Fewest fine-tune steps per member.
+    pub min_steps: usize,
+    /// Most fine-tune steps per member.
+    pub max_steps: usize,
+    /// Share of each fine-tune batch replayed from the labels the version already saw.
+    pub replay: f64,
+}
+
+impl Default for RetrainSettings {
+    fn default() -> Self {
+        RetrainSettings { fine_tune_epochs: 25.0, min_steps: 50, max_steps: 1000, replay: 0.5 }
+    }
+}
+
+impl RetrainSettings {
+    /// Fine-tune steps for `new_pairs` new pairs at `batch_size` pairs a batch.
+    pub fn steps(&self, new_pairs: usize, batch_size: usize) -> usize {
+        let per_batch = (batch_size as f64 * (1.0 - self.replay)).max(1.0);
+        let steps = (self.fine_tune_epochs * new_pairs as f64 / per_batch).ceil() as usize;
+        steps.clamp(self.min_steps, self.max_steps)
+    }
+}
+
+impl App {
+    /// Queues a reward training job for a project that has crowd labels. A second one while
+    /// one is queued is a conflict.
+    pub async fn request_reward_version(
+        &self,
+        project_id: i64,
+        from_scratch: bool,
+        trigger: &str,
+    ) -> AppResult<Job> {
+        let project = self.store.project(project_id).await?;
+        if project.status != "ready" {
+            return Err(AppError::Conflict(format!("project {project_id} is {}, not ready", project.status)));
+        }
+        if self.store.crowd_label_count(project_id).await? == 0 {
+            return Err(AppError::Invalid(format!(
+                "project {project_id} has no labels yet (skips and practice do not count): label some pairs first"
+            )));
+        }
+        let payload =
+            JobPayload::TrainReward(TrainRewardPayload { project_id, from_scratch, trigger: trigger.into() });
+        match self.enqueue(&payload, Some(project_id)).await {
+            Err(AppError::Conflict(_)) => Err(AppError::Conflict(format!(
+                "a reward retraining of project {project_id} is already queued; it will include every label so far"
+            ))),
+            other => other,
+        }
+    }
+
+    /// After a label: queues a retraining once `retrain_every` crowd labels have arrived since
+    /// the newest version, unless one is queued or running (it will see them, or the next
+    /// label after it will). Never fails the submit it follows.
+    pub async fn after_label(&self, project_id: i64) {
+        if let Err(e) = self.maybe_retrain(project_id).await {
+            tracing::warn!(project = project_id, "automatic reward retraining: {e}");
+        }
+    }
+
+    async fn maybe_retrain(&self, project_id: i64) -> AppResult<()> {
+        let project = self.store.project(project_id).await?;
+        let every = project.settings.retrain_every;
+        if every <= 0 {
+            return Ok(());
+        }
+        let seen = self.store.latest_reward_version(project_id).await?.map_or(0, |v| v.label_count);
+        if self.store.crowd_label_count(project_id).await? - seen < every {
+            return Ok(());
+        }
+        if self.store.has_pending_job(project_id, "train_reward").await? {
+            return Ok(());
+        }
+        match self.request_reward_version(project_id, false, &format!("every {every} labels")).await {
+            Ok(_) | Err(AppError::Conflict(_)) => Ok(()),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// A project's reward versions, oldest first.
+    pub async fn reward_versions(&self, project_id: i64) -> AppResult<Vec<RewardVersionRow>> {
+        self.store.project(project_id).await?;
+        Ok(self.store.reward_versions(project_id).await?)
+    }
+
+    /// The reward version `id` of project `project_id` (another project's is not found).
+    pub async fn reward_version_of(&self, project_id: i64, id: i64) -> AppResult<RewardVersionRow> {
+        let v = self.store.reward_version(id).await?;
+        if v.project_id != project_id {
+            return Err(AppError::NotFound(format!("reward version {id} not found in project {project_id}")));
+        }
+        Ok(v)
+    }
+
+    /// The crowd labels of a project aggregated per pair as the project says (skips and
+    /// practice left out), and how many labels went in.
+    async fn aggregated_labels(&self, project: &ProjectRow) -> AppResult<(Vec<Label>, usize)> {
+        let method = parse_aggregation(&project.settings.aggregation)?;
+        let crowd: Vec<Label> = self.export_labels(project.id).await?.into_iter().map(|(_, l)| l).collect();
+        let gold: Vec<Label> = self
+            .store
+            .pairs(project.id)
+            .await?
+            .into_iter()
+            .filter(|p| p.kind == PairKind::Gold)
+            .filter_map(|p| {
+                let seg = |(start, len): (i64, i64)| Segment { start: start as usize, len: len as usize };
+                p.gold_y.map(|y| Label::by_teacher(seg(p.a), seg(p.b), Some(y), "gold"))
+            })
+            .collect();
+        let scores = labels::gold_scores(&crowd, &gold);
+        let count = crowd.iter().filter(|l| l.y.is_some()).count();
+        let pairs = labels::aggregate(&crowd, method, &scores, None)
+            .into_iter()
+            .map(|p| {
+                Label::by_teacher(
+                    p.a,
+                    p.b,
+                    Some(p.y),
+                    &format!("{} of {}", project.settings.aggregation, p.n),
+                )
+            })
+            .collect();
+        Ok((pairs, count))
+    }
+
+    /// The `train_reward` job.
+    pub(super) async fn train_reward_job(
+        &self,
+        ctx: &JobCtx,
+        p: &TrainRewardPayload,
+    ) -> Result<serde_json::Value, JobError> {
+        let project = self.store.project(p.project_id).await?;
+        let dataset_id = project
+            .dataset_id
+            .ok_or_else(|| JobError::Failed(format!("project {} has no dataset", project.id)))?;
+        let dataset = self.data_path(&self.store.dataset(dataset_id).await?.path)?;
+        let (set, label_count) = self.aggregated_labels(&project).await?;
+        if set.is_empty() {
+            return Err(JobError::Failed("no labels to train on (skips and practice do not count)".into()));
+        }
+        let parent = if p.from_scratch { None } else { self.store.latest_reward_version(project.id).await? };
+        let relative = format!("projects/{}/rewards/job-{}", project.id, ctx.job.id);
+        let dir = self.data_path(&relative)?;
+        // The parent's model folder, and its label set beside it.
+        let parent_dir = parent.as_ref().map(|v| self.data_path(&v.path)).transpose()?;
+        let settings = RetrainSettings::default();
+        let ctx2 = ctx.clone();
+        let outcome = self
+            .compute(move || -> Result<(pipeline::RewardOutcome, String, usize, Option<usize>), JobError> {
+                std::fs::create_dir_all(&dir)
+                    .map_err(|e| JobError::Failed(format!("{}: {e}", dir.display())))?;
+                let all = dir.join("labels.jsonl");
+                labels::write_jsonl(&all, &set).map_err(|e| JobError::Failed(e.to_string()))?;
+                let sha = crate::data::sha256_file(&all).map_err(|e| JobError::Failed(e.to_string()))?;
+                let fine_tune = match &parent_dir {
+                    None => None,
+                    Some(pdir) => {
+                        // New = pairs the parent never saw, or saw with another target (a
+                        // pair that got one more label); replayed = the rest.
+                        let seen = labels::read_jsonl(&pdir.with_file_name("labels.jsonl"))
+                            .map_err(|e| JobError::Failed(e.to_string()))?;
+                        let key = |l: &Label| (l.a, l.b, l.y.map(f64::to_bits));
+                        let seen: HashSet<_> = seen.iter().map(key).collect();
+                        let (old, new): (Vec<Label>, Vec<Label>) =
+                            set.iter().cloned().partition(|l| seen.contains(&key(l)));
+                        if new.is_empty() {
+                            return Err(JobError::Failed(
+                                "no new labels since the newest reward version".into(),
+                            ));
+                        }
+                        labels::write_jsonl(&dir.join("new.jsonl"), &new)
+                            .map_err(|e| JobError::Failed(e.to_string()))?;
+                        labels::write_jsonl(&dir.join("replay.jsonl"), &old)
+                            .map_err(|e| JobError::Failed(e.to_string()))?;
+                        Some(FineTuneSpec {
+                            init: pdir.clone(),
+                            steps: settings
+                                .steps(new.len(), crate::learn::reward::RewardConfig::default().batch_size),
+                            replay: settings.replay,
+                            replay_labels: (!old.is_empty()).then(|| dir.join("replay.jsonl")),
+                        })
+                    }
+                };
+                let labels_file = if fine_tune.is_some() { dir.join("new.jsonl") } else { all };
+                let spec = RewardSpec {
+                    dataset,
+                    labels: labels_file,
+                    out: dir.join("model"),
+                    config: Default::default(),
+                    sets: Vec::new(),
+                    fine_tune,
+                };
+                let outcome = pipeline::fit_reward(
+                    &spec,
+                    &mut |r| {
+                        ctx2.report(serde_json::json!({"stage": "training", "done": r.done, "total": r.total,
+                            "loss": r.loss, "accuracy": r.accuracy}))
+                    },
+                    &|| ctx2.is_cancelled(),
+                )?;
+                let steps = spec.fine_tune.as_ref().map(|f| f.steps);
+                Ok((outcome, sha, set.len(), steps))
+            })
+            .await??;
+        let (outcome, sha, pair_count, fine_tune_steps) = outcome;
+        let v = self
+            .store
+            .add_reward_version(&NewRewardVersion {
+                project_id: project.id,
+                job_id: ctx.job.id,
+                parent_id: parent.as_ref().map(|v| v.id),
+                mode: if parent.is_some() { "fine-tune" } else { "scratch" }.into(),
+                path: format!("{relative}/model"),
+                label_count: label_count as i64,
+                pair_count: pair_count as i64,
+                labels_sha256: sha,
+                aggregation: project.settings.aggregation.clone(),
+                heldout_accuracy: outcome.report.validation_accuracy,
+                heldout_pairs: outcome.report.validation_pairs as i64,
+                train_accuracy: outcome.report.train_accuracy,
+                seconds: outcome.report.seconds,
+            })
+            .await
+            .map_err(|e| match e {
+                StoreError::Conflict(m) => JobError::Failed(m),
+                other => other.into(),
+            })?;
+        Ok(
+            serde_json::json!({"reward_version_id": v.id, "version": v.version, "heldout_accuracy": v.heldout_accuracy,
+            "label_count": v.label_count, "mode": v.mode, "fine_tune_steps": fine_tune_steps}),
+        )
+    }
+}

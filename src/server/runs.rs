@@ -1,0 +1,365 @@
+//! The loop's routes: reward versions, relabeled datasets, policy runs, evaluations, jobs and
+//! the downloads (JSON API under `/api/v1`, and the project page's forms, which redirect back
+//! to the page). Downloads stream: a folder is written as a tar on a blocking thread into a
+//! pipe that the response body reads.
+
+use super::auth::{Access, Auth};
+use super::error::{HttpError, Json};
+use super::{AppState, RouteSpec};
+use crate::app::runs::{
+    Download, DownloadBody, EvaluateRequest, LaunchRun, RelabelRequest, RunView, write_tar,
+};
+use crate::learn::pipeline::Algo;
+use crate::store::{EvaluationRow, Job, RelabelRow, RewardVersionRow, RunRow};
+use axum::body::Body;
+use axum::extract::{Form, Path, RawQuery, State};
+use axum::http::{Method, StatusCode, header};
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::{MethodRouter, get, post};
+use serde::Deserialize;
+use serde_json::{Map, Value, json};
+
+/// This module's rows of the route table.
+pub fn routes() -> Vec<(RouteSpec, MethodRouter<AppState>)> {
+    use Access::*;
+    let r = |method: Method, path: &'static str, access: Access, h: MethodRouter<AppState>| {
+        (RouteSpec { method, path, access }, h)
+    };
+    vec![
+        r(Method::GET, "/api/v1/projects/{id}/reward-versions", Researcher, get(reward_versions)),
+        r(Method::POST, "/api/v1/projects/{id}/reward-versions", Researcher, post(train_reward)),
+        r(Method::GET, "/api/v1/reward-versions/{id}", Researcher, get(reward_version)),
+        r(Method::GET, "/api/v1/reward-versions/{id}/download", Researcher, get(download_reward)),
+        r(Method::GET, "/api/v1/projects/{id}/relabels", Researcher, get(relabels)),
+        r(Method::POST, "/api/v1/projects/{id}/relabels", Researcher, post(relabel)),
+        r(Method::GET, "/api/v1/relabels/{id}", Researcher, get(relabel_one)),
+        r(Method::GET, "/api/v1/relabels/{id}/download", Researcher, get(download_relabel)),
+        r(Method::GET, "/api/v1/projects/{id}/run-defaults", Researcher, get(run_defaults)),
+        r(Method::GET, "/api/v1/projects/{id}/runs", Researcher, get(runs)),
+        r(Method::POST, "/api/v1/projects/{id}/runs", Researcher, post(launch)),
+        r(Method::GET, "/api/v1/runs/{id}", Researcher, get(run)),
+        r(Method::POST, "/api/v1/runs/{id}/cancel", Researcher, post(cancel_run)),
+        r(Method::POST, "/api/v1/runs/{id}/evaluations", Researcher, post(evaluate)),
+        r(Method::GET, "/api/v1/runs/{id}/bundle", Researcher, get(download_bundle)),
+        r(Method::GET, "/api/v1/evaluations/{id}", Researcher, get(evaluation)),
+        r(Method::GET, "/api/v1/evaluations/{id}/download", Researcher, get(download_evaluation)),
+        r(Method::GET, "/api/v1/projects/{id}/jobs", Researcher, get(jobs)),
+        r(Method::POST, "/api/v1/jobs/{id}/cancel", Researcher, post(cancel_job)),
+        r(Method::POST, "/projects/{id}/reward-versions", Researcher, post(train_reward_form)),
+        r(Method::POST, "/projects/{id}/relabels", Researcher, post(relabel_form)),
+        r(Method::POST, "/projects/{id}/runs", Researcher, post(launch_form)),
+        r(Method::POST, "/runs/{id}/cancel", Researcher, post(cancel_run_form)),
+        r(Method::POST, "/runs/{id}/evaluations", Researcher, post(evaluate_form)),
+    ]
+}
+
+/// Body of a reward training request.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainRewardRequest {
+    /// Fresh weights instead of fine-tuning the newest version.
+    #[serde(default)]
+    pub from_scratch: bool,
+}
+
+async fn reward_versions(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+) -> Result<Json<Vec<RewardVersionRow>>, HttpError> {
+    Ok(Json(st.app.reward_versions(id).await?))
+}
+
+async fn train_reward(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    body: axum::body::Bytes,
+) -> Result<Json<Job>, HttpError> {
+    let req: TrainRewardRequest = optional_json(&body)?;
+    Ok(Json(st.app.request_reward_version(id, req.from_scratch, "api").await?))
+}
+
+async fn reward_version(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Value>, HttpError> {
+    let card = st.app.reward_version_card(id).await?;
+    Ok(Json(json!({"lineage": card})))
+}
+
+async fn relabels(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+) -> Result<Json<Vec<RelabelRow>>, HttpError> {
+    Ok(Json(st.app.relabels(id).await?))
+}
+
+async fn relabel(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Json(req): Json<RelabelRequest>,
+) -> Result<Json<Job>, HttpError> {
+    Ok(Json(st.app.request_relabel(id, &req).await?))
+}
+
+async fn relabel_one(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Value>, HttpError> {
+    let row = st.app.relabel_row(id).await?;
+    let card = st.app.relabel_card(id).await?;
+    Ok(Json(json!({"relabel": row, "lineage": card})))
+}
+
+async fn run_defaults(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    RawQuery(q): RawQuery,
+) -> Result<Json<Value>, HttpError> {
+    let algo = query_param(q.as_deref(), "algo").unwrap_or_else(|| "dtr".into());
+    let algo: Algo = algo.parse().map_err(HttpError::bad_request)?;
+    let config = st.app.run_defaults(id, algo).await?;
+    let docs: Map<String, Value> =
+        crate::learn::pipeline::config_docs(algo).iter().map(|(f, d)| (f.to_string(), (*d).into())).collect();
+    Ok(Json(json!({"algo": algo, "config": config, "docs": docs})))
+}
+
+async fn runs(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Vec<RunView>>, HttpError> {
+    Ok(Json(st.app.runs(id).await?))
+}
+
+async fn launch(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+    Json(req): Json<LaunchRun>,
+) -> Result<Json<RunRow>, HttpError> {
+    Ok(Json(st.app.launch_run(id, &req, Some(auth.user.id)).await?))
+}
+
+async fn run(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Value>, HttpError> {
+    let view = st.app.run(id).await?;
+    let card = st.app.run_card(id).await?;
+    let mut v = serde_json::to_value(view).map_err(|e| HttpError::bad_request(e.to_string()))?;
+    v["lineage"] = card;
+    Ok(Json(v))
+}
+
+async fn cancel_run(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Job>, HttpError> {
+    let run = st.app.run(id).await?;
+    let job =
+        run.run.job_id.ok_or_else(|| HttpError::new(StatusCode::CONFLICT, format!("run {id} has no job")))?;
+    Ok(Json(st.app.cancel_job(job).await?))
+}
+
+async fn evaluate(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    body: axum::body::Bytes,
+) -> Result<Json<EvaluationRow>, HttpError> {
+    let req: EvaluateRequest = optional_json(&body)?;
+    Ok(Json(st.app.request_evaluation(id, &req).await?))
+}
+
+async fn evaluation(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Value>, HttpError> {
+    let row = st.app.evaluation(id).await?;
+    let job = match row.job_id {
+        Some(j) => Some(st.app.job(j).await?),
+        None => None,
+    };
+    let card = st.app.evaluation_card(id).await?;
+    Ok(Json(json!({"evaluation": row, "job": job, "lineage": card})))
+}
+
+async fn jobs(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Vec<Job>>, HttpError> {
+    Ok(Json(st.app.project_jobs(id).await?))
+}
+
+async fn cancel_job(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Job>, HttpError> {
+    Ok(Json(st.app.cancel_job(id).await?))
+}
+
+async fn download_reward(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
+    stream(st.app.reward_download(id).await?).await
+}
+
+async fn download_relabel(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
+    stream(st.app.relabel_download(id).await?).await
+}
+
+async fn download_bundle(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    RawQuery(q): RawQuery,
+) -> Result<Response, HttpError> {
+    let best = matches!(query_param(q.as_deref(), "best").as_deref(), Some("1" | "true"));
+    stream(st.app.bundle_download(id, best).await?).await
+}
+
+async fn download_evaluation(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
+    stream(st.app.evaluation_download(id).await?).await
+}
+
+/// Sends a download: a file as it is, a folder as a tar written while it is sent.
+async fn stream(d: Download) -> Result<Response, HttpError> {
+    let disposition = format!("attachment; filename=\"{}\"", d.filename);
+    let (content_type, body) = match d.body {
+        DownloadBody::File(path) => {
+            let file = tokio::fs::File::open(&path).await.map_err(|e| {
+                tracing::error!("download {}: {e}", path.display());
+                HttpError::new(StatusCode::NOT_FOUND, "the file is gone from the data dir")
+            })?;
+            let len = file.metadata().await.map(|m| m.len()).ok();
+            let body = Body::from_stream(tokio_util::io::ReaderStream::new(file));
+            let mut resp = (
+                [
+                    (header::CONTENT_TYPE, "application/x-hdf5".to_string()),
+                    (header::CONTENT_DISPOSITION, disposition),
+                ],
+                body,
+            )
+                .into_response();
+            if let Some(n) = len {
+                resp.headers_mut().insert(header::CONTENT_LENGTH, n.into());
+            }
+            return Ok(resp);
+        }
+        DownloadBody::Tar { dir, prefix, lineage } => {
+            // The tar is written on a blocking thread into one end of a pipe; the body reads
+            // the other, so memory stays at the pipe's 64 KiB whatever the folder's size.
+            let (reader, writer) = tokio::io::duplex(64 << 10);
+            tokio::task::spawn_blocking(move || {
+                let out = tokio_util::io::SyncIoBridge::new(writer);
+                if let Err(e) = write_tar(&dir, &prefix, &lineage, out) {
+                    // The client sees the connection end early; a tar reader then reports
+                    // a truncated archive.
+                    tracing::warn!("tar of {}: {e}", dir.display());
+                }
+            });
+            ("application/x-tar", Body::from_stream(tokio_util::io::ReaderStream::new(reader)))
+        }
+    };
+    Ok(([(header::CONTENT_TYPE, content_type.to_string()), (header::CONTENT_DISPOSITION, disposition)], body)
+        .into_response())
+}
+
+/// An optional JSON body: empty means the defaults.
+fn optional_json<T: serde::de::DeserializeOwned + Default>(body: &[u8]) -> Result<T, HttpError> {
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Ok(T::default());
+    }
+    serde_json::from_slice(body)
+        .map_err(|e| HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, format!("body: {e}")))
+}
+
+fn query_param(q: Option<&str>, name: &str) -> Option<String> {
+    url::form_urlencoded::parse(q?.as_bytes()).find(|(k, _)| k == name).map(|(_, v)| v.into_owned())
+}
+
+fn back(project_id: i64) -> Response {
+    Redirect::to(&format!("/projects/{project_id}#loop")).into_response()
+}
+
+/// Form fields as pairs (repeated names allowed).
+type Fields = Vec<(String, String)>;
+
+fn field<'a>(f: &'a Fields, name: &str) -> Option<&'a str> {
+    f.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str()).filter(|v| !v.trim().is_empty())
+}
+
+fn number<T: std::str::FromStr>(f: &Fields, name: &str) -> Result<Option<T>, HttpError> {
+    field(f, name)
+        .map(|v| {
+            v.trim()
+                .parse::<T>()
+                .map_err(|_| HttpError::bad_request(format!("{name} = {v:?} is not a number")).page())
+        })
+        .transpose()
+}
+
+async fn train_reward_form(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Form(f): Form<Fields>,
+) -> Result<Response, HttpError> {
+    let scratch = field(&f, "from_scratch") == Some("1");
+    st.app.request_reward_version(id, scratch, "button").await.map_err(|e| HttpError::from(e).page())?;
+    Ok(back(id))
+}
+
+async fn relabel_form(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Form(f): Form<Fields>,
+) -> Result<Response, HttpError> {
+    let reward_version_id = number(&f, "reward_version_id")?
+        .ok_or_else(|| HttpError::bad_request("choose a reward version").page())?;
+    let normalization = field(&f, "normalization")
+        .unwrap_or("ensemble")
+        .parse()
+        .map_err(|e: String| HttpError::bad_request(e).page())?;
+    let req = RelabelRequest { reward_version_id, normalization };
+    st.app.request_relabel(id, &req).await.map_err(|e| HttpError::from(e).page())?;
+    Ok(back(id))
+}
+
+/// The run form: the launch fields, and `cfg.NAME` for each config field. A config field
+/// whose value is still the default the form showed is left out, so defaults that follow
+/// other settings (the `episodes` preset scales schedules to `steps`) keep following them.
+async fn launch_form(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+    Form(f): Form<Fields>,
+) -> Result<Response, HttpError> {
+    let page = |e: crate::app::AppError| HttpError::from(e).page();
+    let algo: Algo =
+        field(&f, "algo").unwrap_or("dtr").parse().map_err(|e: String| HttpError::bad_request(e).page())?;
+    let shown = st.app.run_defaults(id, algo).await.map_err(page)?;
+    let mut config = Map::new();
+    for (k, v) in &f {
+        let Some(name) = k.strip_prefix(&format!("{}.", algo.name())) else { continue };
+        let value = serde_json::from_str(v.trim()).unwrap_or_else(|_| Value::String(v.trim().to_string()));
+        if shown.get(name) != Some(&value) {
+            config.insert(name.to_string(), value);
+        }
+    }
+    let (relabel_id, reward) = match field(&f, "relabel_id") {
+        Some("ground-truth") => (None, crate::learn::pipeline::RewardSource::GroundTruth),
+        Some(v) => (
+            Some(v.parse().map_err(|_| HttpError::bad_request(format!("relabel_id {v:?}")).page())?),
+            crate::learn::pipeline::RewardSource::Dataset,
+        ),
+        None => (None, crate::learn::pipeline::RewardSource::Dataset),
+    };
+    let req = LaunchRun {
+        algo,
+        name: field(&f, "name").unwrap_or("").to_string(),
+        relabel_id,
+        reward,
+        steps: number(&f, "steps")?,
+        seed: number(&f, "seed")?.unwrap_or(0),
+        preset: None,
+        config,
+        eval_every: number(&f, "eval_every")?,
+        eval_episodes: number(&f, "eval_episodes")?,
+        checkpoint_every: number(&f, "checkpoint_every")?,
+    };
+    st.app.launch_run(id, &req, Some(auth.user.id)).await.map_err(page)?;
+    Ok(back(id))
+}
+
+async fn cancel_run_form(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
+    let run = st.app.run(id).await.map_err(|e| HttpError::from(e).page())?;
+    if let Some(job) = run.run.job_id {
+        st.app.cancel_job(job).await.map_err(|e| HttpError::from(e).page())?;
+    }
+    Ok(back(run.run.project_id))
+}
+
+async fn evaluate_form(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Form(f): Form<Fields>,
+) -> Result<Response, HttpError> {
+    let req = EvaluateRequest {
+        episodes: number(&f, "episodes")?.unwrap_or(10),
+        seed: number(&f, "seed")?.unwrap_or(0),
+        best: field(&f, "best") == Some("1"),
+    };
+    let e = st.app.request_evaluation(id, &req).await.map_err(|e| HttpError::from(e).page())?;
+    Ok(back(e.project_id))
+}

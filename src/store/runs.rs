@@ -1,0 +1,437 @@
+//! The loop's artifacts: reward versions, relabeled datasets, policy runs and evaluations.
+//! Files live under the data dir; these rows say what they are and which job made them.
+//! Reward versions and relabels are written by their job once the files exist (`job_id`
+//! UNIQUE: a job run again after a crash finds its row); runs and evaluations are written
+//! together with their job, so the page lists them while they are queued.
+
+use super::jobs::insert_job;
+use super::{Result, Store, StoreError, is_unique_violation, now_ms};
+use serde::Serialize;
+
+/// A reward model trained on a project's labels.
+#[derive(Debug, Clone, Serialize, sqlx::FromRow)]
+pub struct RewardVersionRow {
+    /// Id (global).
+    pub id: i64,
+    /// Project.
+    pub project_id: i64,
+    /// 1, 2, ... within the project.
+    pub version: i64,
+    /// The job that trained it.
+    pub job_id: i64,
+    /// The version a fine-tune continued.
+    pub parent_id: Option<i64>,
+    /// `scratch` or `fine-tune`.
+    pub mode: String,
+    /// Model folder, relative to the data dir.
+    pub path: String,
+    /// Crowd labels in the set.
+    pub label_count: i64,
+    /// Pairs they aggregate to.
+    pub pair_count: i64,
+    /// SHA-256 of the label set file (`labels.jsonl` in the folder).
+    pub labels_sha256: String,
+    /// How labels were aggregated.
+    pub aggregation: String,
+    /// Accuracy on the held-out pairs.
+    pub heldout_accuracy: Option<f64>,
+    /// Held-out pairs.
+    pub heldout_pairs: i64,
+    /// Last training accuracy.
+    pub train_accuracy: f64,
+    /// Training time.
+    pub seconds: f64,
+    /// Created, epoch ms.
+    pub created_ms: i64,
+}
+
+/// A reward version to record (the number is given by the store).
+#[derive(Debug, Clone)]
+pub struct NewRewardVersion {
+    /// Project.
+    pub project_id: i64,
+    /// The job that trained it.
+    pub job_id: i64,
+    /// Continued version.
+    pub parent_id: Option<i64>,
+    /// `scratch` or `fine-tune`.
+    pub mode: String,
+    /// Model folder.
+    pub path: String,
+    /// Crowd labels.
+    pub label_count: i64,
+    /// Aggregated pairs.
+    pub pair_count: i64,
+    /// Label set hash.
+    pub labels_sha256: String,
+    /// Aggregation.
+    pub aggregation: String,
+    /// Held-out accuracy.
+    pub heldout_accuracy: Option<f64>,
+    /// Held-out pairs.
+    pub heldout_pairs: i64,
+    /// Training accuracy.
+    pub train_accuracy: f64,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// A relabeled dataset.
+#[derive(Debug, Clone, Serialize, sqlx::FromRow)]
+pub struct RelabelRow {
+    /// Id.
+    pub id: i64,
+    /// Project.
+    pub project_id: i64,
+    /// The reward version it used.
+    pub reward_version_id: i64,
+    /// The job that made it.
+    pub job_id: i64,
+    /// Normalization (`ensemble`, ...).
+    pub normalization: String,
+    /// D4RL file, relative to the data dir.
+    pub path: String,
+    /// Rows.
+    pub rows_count: i64,
+    /// Pearson correlation with the true reward, when known.
+    pub pearson: Option<f64>,
+    /// Created.
+    pub created_ms: i64,
+}
+
+/// A policy run.
+#[derive(Debug, Clone, Serialize, sqlx::FromRow)]
+pub struct RunRow {
+    /// Id.
+    pub id: i64,
+    /// Project.
+    pub project_id: i64,
+    /// The relabeled dataset (None: the true reward).
+    pub relabel_id: Option<i64>,
+    /// `dtr`, `dt`, `td3bc`, `iql`.
+    pub algo: String,
+    /// A name for the page.
+    pub name: String,
+    /// The pipeline's TrainSpec, JSON (paths relative to the data dir).
+    pub spec_json: String,
+    /// Run folder, relative to the data dir.
+    pub path: String,
+    /// Its job.
+    pub job_id: Option<i64>,
+    /// The RunSummary, JSON, once finished.
+    pub summary_json: Option<String>,
+    /// Who launched it.
+    pub created_by: Option<i64>,
+    /// Created.
+    pub created_ms: i64,
+}
+
+/// An evaluation of a run.
+#[derive(Debug, Clone, Serialize, sqlx::FromRow)]
+pub struct EvaluationRow {
+    /// Id.
+    pub id: i64,
+    /// The run.
+    pub run_id: i64,
+    /// Project.
+    pub project_id: i64,
+    /// Episodes.
+    pub episodes: i64,
+    /// Seed of episode 0.
+    pub seed: i64,
+    /// 1: the best evaluation's policy, 0: the last.
+    pub best: i64,
+    /// MCAP folder, relative to the data dir.
+    pub path: String,
+    /// Its job.
+    pub job_id: Option<i64>,
+    /// The EvalReport, JSON, once finished.
+    pub report_json: Option<String>,
+    /// Created.
+    pub created_ms: i64,
+}
+
+impl Store {
+    /// Records a reward version under the next number; a job that already recorded one gets
+    /// that one back.
+    pub async fn add_reward_version(&self, v: &NewRewardVersion) -> Result<RewardVersionRow> {
+        if let Some(done) = self.reward_version_of_job(v.job_id).await? {
+            return Ok(done);
+        }
+        let mut tx = self.begin_write().await?;
+        // The next number is read and written in one write transaction (BEGIN IMMEDIATE on
+        // SQLite); on PostgreSQL two racing jobs meet UNIQUE (project_id, version) instead.
+        let r = sqlx::query(
+            "insert into reward_versions (project_id, version, job_id, parent_id, mode, path, label_count, pair_count,
+                 labels_sha256, aggregation, heldout_accuracy, heldout_pairs, train_accuracy, seconds, created_ms)
+             select $1, coalesce(max(version), 0) + 1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14
+             from reward_versions where project_id = $1
+             returning id",
+        )
+        .bind(v.project_id)
+        .bind(v.job_id)
+        .bind(v.parent_id)
+        .bind(&v.mode)
+        .bind(&v.path)
+        .bind(v.label_count)
+        .bind(v.pair_count)
+        .bind(&v.labels_sha256)
+        .bind(&v.aggregation)
+        .bind(v.heldout_accuracy)
+        .bind(v.heldout_pairs)
+        .bind(v.train_accuracy)
+        .bind(v.seconds)
+        .bind(now_ms())
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(|e| {
+            if is_unique_violation(&e) {
+                StoreError::Conflict("another reward version was recorded at the same time; retry".into())
+            } else {
+                e.into()
+            }
+        })?;
+        let id: i64 = sqlx::Row::try_get(&r, "id")?;
+        tx.commit().await?;
+        self.reward_version(id).await
+    }
+
+    async fn reward_version_of_job(&self, job_id: i64) -> Result<Option<RewardVersionRow>> {
+        Ok(sqlx::query_as("select * from reward_versions where job_id = $1")
+            .bind(job_id)
+            .fetch_optional(&self.pool)
+            .await?)
+    }
+
+    /// One reward version.
+    pub async fn reward_version(&self, id: i64) -> Result<RewardVersionRow> {
+        sqlx::query_as("select * from reward_versions where id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("reward version {id}")))
+    }
+
+    /// A project's reward versions, oldest first.
+    pub async fn reward_versions(&self, project_id: i64) -> Result<Vec<RewardVersionRow>> {
+        Ok(sqlx::query_as("select * from reward_versions where project_id = $1 order by version")
+            .bind(project_id)
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// A project's newest reward version.
+    pub async fn latest_reward_version(&self, project_id: i64) -> Result<Option<RewardVersionRow>> {
+        Ok(sqlx::query_as(
+            "select * from reward_versions where project_id = $1 order by version desc limit 1",
+        )
+        .bind(project_id)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
+
+    /// Records a relabeled dataset; a job that already recorded one gets that one back.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn add_relabel(
+        &self,
+        project_id: i64,
+        reward_version_id: i64,
+        job_id: i64,
+        normalization: &str,
+        path: &str,
+        rows: i64,
+        pearson: Option<f64>,
+    ) -> Result<RelabelRow> {
+        let inserted = sqlx::query(
+            "insert into relabels (project_id, reward_version_id, job_id, normalization, path, rows_count, pearson, created_ms)
+             values ($1, $2, $3, $4, $5, $6, $7, $8)",
+        )
+        .bind(project_id)
+        .bind(reward_version_id)
+        .bind(job_id)
+        .bind(normalization)
+        .bind(path)
+        .bind(rows)
+        .bind(pearson)
+        .bind(now_ms())
+        .execute(&self.writer)
+        .await;
+        match inserted {
+            Ok(_) => {}
+            // Recorded by an earlier attempt of the same job.
+            Err(e) if is_unique_violation(&e) => {}
+            Err(e) => return Err(e.into()),
+        }
+        sqlx::query_as("select * from relabels where job_id = $1")
+            .bind(job_id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("relabel of job {job_id}")))
+    }
+
+    /// One relabeled dataset.
+    pub async fn relabel(&self, id: i64) -> Result<RelabelRow> {
+        sqlx::query_as("select * from relabels where id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("relabeled dataset {id}")))
+    }
+
+    /// A project's relabeled datasets, oldest first.
+    pub async fn relabels(&self, project_id: i64) -> Result<Vec<RelabelRow>> {
+        Ok(sqlx::query_as("select * from relabels where project_id = $1 order by id")
+            .bind(project_id)
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// Creates a run and its job in one transaction. `spec` and `payload` get the run's id
+    /// (its folder and the job's input name it).
+    #[allow(clippy::too_many_arguments)]
+    pub async fn create_run(
+        &self,
+        project_id: i64,
+        relabel_id: Option<i64>,
+        algo: &str,
+        name: &str,
+        created_by: Option<i64>,
+        spec: impl FnOnce(i64) -> (String, String),
+        payload: impl FnOnce(i64) -> serde_json::Value,
+        max_attempts: i64,
+    ) -> Result<RunRow> {
+        let mut tx = self.begin_write().await?;
+        let r = sqlx::query(
+            "insert into runs (project_id, relabel_id, algo, name, spec_json, path, created_by, created_ms)
+             values ($1, $2, $3, $4, '', '', $5, $6)
+             returning id",
+        )
+        .bind(project_id)
+        .bind(relabel_id)
+        .bind(algo)
+        .bind(name)
+        .bind(created_by)
+        .bind(now_ms())
+        .fetch_one(&mut *tx)
+        .await?;
+        let id: i64 = sqlx::Row::try_get(&r, "id")?;
+        let (spec_json, path) = spec(id);
+        let job_id =
+            insert_job(&mut tx, "train_policy", Some(project_id), &payload(id), max_attempts).await?;
+        sqlx::query("update runs set spec_json = $1, path = $2, job_id = $3 where id = $4")
+            .bind(spec_json)
+            .bind(path)
+            .bind(job_id)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        self.run(id).await
+    }
+
+    /// One run.
+    pub async fn run(&self, id: i64) -> Result<RunRow> {
+        sqlx::query_as("select * from runs where id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("run {id}")))
+    }
+
+    /// A project's runs, newest first.
+    pub async fn runs(&self, project_id: i64) -> Result<Vec<RunRow>> {
+        Ok(sqlx::query_as("select * from runs where project_id = $1 order by id desc")
+            .bind(project_id)
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// Stores a finished run's summary.
+    pub async fn set_run_summary(&self, id: i64, summary: &serde_json::Value) -> Result<()> {
+        sqlx::query("update runs set summary_json = $1 where id = $2")
+            .bind(summary.to_string())
+            .bind(id)
+            .execute(&self.writer)
+            .await?;
+        Ok(())
+    }
+
+    /// Creates an evaluation and its job in one transaction; `path` and `payload` get its id.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn create_evaluation(
+        &self,
+        run: &RunRow,
+        episodes: i64,
+        seed: i64,
+        best: bool,
+        path: impl FnOnce(i64) -> String,
+        payload: impl FnOnce(i64) -> serde_json::Value,
+        max_attempts: i64,
+    ) -> Result<EvaluationRow> {
+        let mut tx = self.begin_write().await?;
+        let r = sqlx::query(
+            "insert into evaluations (run_id, project_id, episodes, seed, best, path, created_ms)
+             values ($1, $2, $3, $4, $5, '', $6)
+             returning id",
+        )
+        .bind(run.id)
+        .bind(run.project_id)
+        .bind(episodes)
+        .bind(seed)
+        .bind(i64::from(best))
+        .bind(now_ms())
+        .fetch_one(&mut *tx)
+        .await?;
+        let id: i64 = sqlx::Row::try_get(&r, "id")?;
+        let job_id =
+            insert_job(&mut tx, "evaluate", Some(run.project_id), &payload(id), max_attempts).await?;
+        sqlx::query("update evaluations set path = $1, job_id = $2 where id = $3")
+            .bind(path(id))
+            .bind(job_id)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        self.evaluation(id).await
+    }
+
+    /// One evaluation.
+    pub async fn evaluation(&self, id: i64) -> Result<EvaluationRow> {
+        sqlx::query_as("select * from evaluations where id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("evaluation {id}")))
+    }
+
+    /// A run's evaluations, oldest first.
+    pub async fn evaluations(&self, run_id: i64) -> Result<Vec<EvaluationRow>> {
+        Ok(sqlx::query_as("select * from evaluations where run_id = $1 order by id")
+            .bind(run_id)
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// Stores a finished evaluation's report.
+    pub async fn set_evaluation_report(&self, id: i64, report: &serde_json::Value) -> Result<()> {
+        sqlx::query("update evaluations set report_json = $1 where id = $2")
+            .bind(report.to_string())
+            .bind(id)
+            .execute(&self.writer)
+            .await?;
+        Ok(())
+    }
+
+    /// Crowd labels of a project (query, gold and repeat pairs; skips and practice left out):
+    /// what a reward version is trained on, counted to decide when to retrain.
+    pub async fn crowd_label_count(&self, project_id: i64) -> Result<i64> {
+        let r = sqlx::query(
+            "select count(*) as n from labels l join pairs p on p.id = l.pair_id
+             where l.project_id = $1 and l.y is not null and p.kind <> 'practice'",
+        )
+        .bind(project_id)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(sqlx::Row::try_get(&r, "n")?)
+    }
+}

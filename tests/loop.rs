@@ -1,0 +1,609 @@
+//! The loop inside the app, over HTTP against `preflab serve` children (issue 10): a simulated
+//! crowd (an oracle teacher answering through the JSON API, three annotators, k = 2) labels
+//! until the reward retrains on its own twice, then the researcher relabels, trains a DTR run,
+//! evaluates it and fetches every download, which are checked by their real readers (the
+//! bundle by scripts/bundle_forward.py, MCAP by the `mcap` reader, HDF5 by h5py). The same loop
+//! runs with the job worker in the server on SQLite and with `preflab worker` beside
+//! `preflab serve --no-worker` on PostgreSQL. A run killed with the server (kill -9) resumes
+//! from its checkpoint on the same losses; a cancelled run stops and says so.
+
+mod common;
+
+use common::app::TestDb;
+use preflab::app::{random_token, token_hash};
+use preflab::data::Dataset;
+use preflab::store::{Role, Store};
+use serde_json::{Value, json};
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A `preflab serve` (or `preflab worker`) child, killed when dropped.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn serve(db: &TestDb, worker: bool) -> (Proc, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_preflab"));
+    cmd.args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
+        .arg(db.dir.path());
+    if !worker {
+        cmd.arg("--no-worker");
+    }
+    let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let v: Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("{e}: {line:?}"));
+    (Proc(child), v["url"].as_str().unwrap().to_string())
+}
+
+fn worker(db: &TestDb) -> Proc {
+    let child = Command::new(env!("CARGO_BIN_EXE_preflab"))
+        .args(["worker", "--database-url", &db.url, "--data-dir"])
+        .arg(db.dir.path())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    Proc(child)
+}
+
+/// A researcher's view of the API (a bearer token), and annotators' (session cookies).
+struct Api {
+    http: reqwest::Client,
+    url: String,
+    token: String,
+}
+
+impl Api {
+    async fn call(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> (u16, Value) {
+        let mut req = self.http.request(method, format!("{}{path}", self.url)).bearer_auth(&self.token);
+        if let Some(b) = body {
+            req = req.json(&b);
+        }
+        let r = req.send().await.unwrap_or_else(|e| panic!("{path}: {e}"));
+        let status = r.status().as_u16();
+        let text = r.text().await.unwrap();
+        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    }
+
+    async fn get(&self, path: &str) -> Value {
+        let (s, v) = self.call(reqwest::Method::GET, path, None).await;
+        assert_eq!(s, 200, "GET {path}: {v}");
+        v
+    }
+
+    async fn post(&self, path: &str, body: Value) -> Value {
+        let (s, v) = self.call(reqwest::Method::POST, path, Some(body)).await;
+        assert_eq!(s, 200, "POST {path}: {v}");
+        v
+    }
+
+    async fn bytes(&self, path: &str) -> (reqwest::header::HeaderMap, Vec<u8>) {
+        let r = self.http.get(format!("{}{path}", self.url)).bearer_auth(&self.token).send().await.unwrap();
+        assert_eq!(r.status(), 200, "GET {path}");
+        let headers = r.headers().clone();
+        (headers, r.bytes().await.unwrap().to_vec())
+    }
+
+    /// Waits for a job to end; returns it.
+    async fn wait_job(&self, id: i64, limit: Duration) -> Value {
+        let t0 = Instant::now();
+        loop {
+            let j = self.get(&format!("/api/v1/jobs/{id}")).await;
+            if ["done", "failed", "cancelled"].contains(&j["status"].as_str().unwrap()) {
+                return j;
+            }
+            assert!(t0.elapsed() < limit, "job {id} still {} after {limit:?}: {j}", j["status"]);
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+
+    async fn wait_done(&self, id: i64, limit: Duration) -> Value {
+        let j = self.wait_job(id, limit).await;
+        assert_eq!(j["status"], "done", "job {id}: {j}");
+        j
+    }
+}
+
+async fn researcher(store: &Store, http: &reqwest::Client, url: &str) -> Api {
+    let name = format!("researcher-{}", &random_token()[..6]);
+    let user = store.create_user(&name, Role::Researcher, None).await.unwrap();
+    let token = format!("pfl_{}", random_token());
+    store.create_api_token(user.id, "test", &token_hash(&token)).await.unwrap();
+    Api { http: http.clone(), url: url.to_string(), token }
+}
+
+/// The crowd: annotators with sessions, answering as the oracle teacher does (the segment
+/// with the larger true return; equal returns are equal), through `next` and `labels`.
+struct Crowd {
+    people: Vec<(String, String)>,
+    ds: Dataset,
+    labeled: usize,
+}
+
+impl Crowd {
+    async fn join(store: &Store, pid: i64, n: usize, ds: Dataset) -> Crowd {
+        let mut people = Vec::new();
+        for i in 0..n {
+            let invite = random_token();
+            store.create_invite(pid, "crowd", &token_hash(&invite)).await.unwrap();
+            let u = store.join_invite(&token_hash(&invite), Some(&format!("w{i}"))).await.unwrap().unwrap();
+            let (token, csrf) = (random_token(), random_token());
+            store.create_session(&token_hash(&token), u.id, &csrf, 3_600_000).await.unwrap();
+            people.push((format!("preflab_session={token}"), csrf));
+        }
+        Crowd { people, ds, labeled: 0 }
+    }
+
+    /// One label from annotator `who`; false when there is no pair for them.
+    async fn label(&mut self, api: &Api, store: &Store, pid: i64, who: usize) -> bool {
+        let (cookie, csrf) = &self.people[who];
+        let r = api
+            .http
+            .post(format!("{}/api/v1/projects/{pid}/next", api.url))
+            .header("cookie", cookie)
+            .header("x-csrf-token", csrf)
+            .send()
+            .await
+            .unwrap();
+        let next: Value = r.json().await.unwrap();
+        let Some(pair) = next["pair"].as_object() else { return false };
+        // What the page showed on the left, from the lease (the oracle knows the segments).
+        let lease = store.lease(pair["lease_id"].as_i64().unwrap()).await.unwrap();
+        let rewards = self.ds.rewards.as_ref().unwrap();
+        let ret = |(s, l): (i64, i64)| {
+            rewards[s as usize..(s + l) as usize].iter().map(|r| f64::from(*r)).sum::<f64>()
+        };
+        let (ra, rb) = (ret(lease.pair.a), ret(lease.pair.b));
+        let b_better = rb > ra;
+        let choice = if (ra - rb).abs() < 1e-9 {
+            "equal"
+        } else if b_better == (lease.shown == "b_left") {
+            "left"
+        } else {
+            "right"
+        };
+        let body = json!({"pair_id": pair["pair_id"], "choice": choice, "response_ms": 900,
+            "idempotency_key": format!("{csrf}-{}", pair["pair_id"])});
+        let r = api
+            .http
+            .post(format!("{}/api/v1/labels", api.url))
+            .header("cookie", cookie)
+            .header("x-csrf-token", csrf)
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200, "submit: {}", r.text().await.unwrap());
+        let got: Value = r.json().await.unwrap();
+        let want_y = if choice == "equal" {
+            0.5
+        } else if b_better {
+            1.0
+        } else {
+            0.0
+        };
+        assert_eq!(got["y"].as_f64(), Some(want_y), "y follows the shown order");
+        self.labeled += 1;
+        true
+    }
+
+    /// Labels round-robin until `n` labels in all (or nobody has work).
+    async fn label_until(&mut self, api: &Api, store: &Store, pid: i64, n: usize) {
+        let (mut idle, mut turn) = (0, 0);
+        while self.labeled < n && idle < self.people.len() {
+            let who = turn % self.people.len();
+            turn += 1;
+            if self.label(api, store, pid, who).await {
+                idle = 0;
+            } else {
+                idle += 1;
+            }
+        }
+    }
+}
+
+fn project_request(name: &str, retrain_every: i64) -> Value {
+    json!({"name": name, "env": "point-maze-umaze-dense",
+        "source": {"kind": "generate", "policy": "medium-replay", "steps": 3000, "seed": 1},
+        "segment_len": 20, "labels_per_pair": 2, "gold_share": 0.0, "repeat_share": 0.0, "practice_pairs": 0,
+        "initial_pairs": 30, "gold_pairs": 0, "sampler": "disagreement", "retrain_every": retrain_every})
+}
+
+/// A project made through the API and prepared by the worker; (id, its dataset file).
+async fn new_project(api: &Api, store: &Store, data_dir: &Path, req: Value) -> (i64, PathBuf) {
+    let created = api.post("/api/v1/projects", req).await;
+    api.wait_done(created["job_id"].as_i64().unwrap(), Duration::from_secs(120)).await;
+    let pid = created["project"]["id"].as_i64().unwrap();
+    let p = store.project(pid).await.unwrap();
+    let path = data_dir.join(store.dataset(p.dataset_id.unwrap()).await.unwrap().path);
+    (pid, path)
+}
+
+/// A tiny DTR that trains in seconds; argmax selection so that bundle_forward.py can replay it.
+fn tiny_dtr() -> Value {
+    json!({"embed_dim": 16, "n_layer": 1, "n_head": 2, "n_inner": 32, "context_len": 4, "batch_size": 8,
+        "critic_hidden": 16, "critic_depth": 2, "selection": "argmax"})
+}
+
+fn untar(bytes: &[u8], into: &Path) {
+    tar::Archive::new(bytes).unpack(into).unwrap();
+}
+
+fn python(code: &str) -> Value {
+    let out = Command::new(common::python()).args(["-c", code]).output().unwrap();
+    assert!(out.status.success(), "python: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+async fn versions(api: &Api, path: &str) -> Vec<Value> {
+    api.get(path).await.as_array().unwrap().clone()
+}
+
+async fn whole_loop(db: TestDb, separate_worker: bool) {
+    let peers = common::python_has(&["h5py", "mcap", "safetensors", "numpy"], "the loop's downloads");
+    let store = Store::connect(&db.url).await.unwrap();
+    let (_server, url) = serve(&db, !separate_worker);
+    let _worker = separate_worker.then(|| worker(&db));
+    let http = reqwest::Client::builder().timeout(Duration::from_secs(60)).build().unwrap();
+    let api = researcher(&store, &http, &url).await;
+    let data_dir = db.dir.path().canonicalize().unwrap();
+
+    let (pid, ds_path) = new_project(&api, &store, &data_dir, project_request("loop", 60)).await;
+    let (empty, _) = new_project(&api, &store, &data_dir, project_request("empty", 0)).await;
+    // Named errors on a project without labels; nothing is written.
+    let (s, e) =
+        api.call(reqwest::Method::POST, &format!("/api/v1/projects/{empty}/reward-versions"), None).await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("no labels"), "{e}");
+    let (s, e) = api
+        .call(
+            reqwest::Method::POST,
+            &format!("/api/v1/projects/{empty}/runs"),
+            Some(json!({"algo": "dtr", "steps": 10})),
+        )
+        .await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("no labels"), "{e}");
+    assert_eq!(api.get(&format!("/api/v1/projects/{empty}/runs")).await, json!([]));
+
+    // The crowd labels; the reward retrains every 60 labels by itself.
+    let ds = preflab::data::load(&ds_path).unwrap();
+    let mut crowd = Crowd::join(&store, pid, 3, ds).await;
+    let versions_path = format!("/api/v1/projects/{pid}/reward-versions");
+    let t0 = Instant::now();
+    let mut target = 60;
+    loop {
+        crowd.label_until(&api, &store, pid, target).await;
+        // Wait for the version these labels started (so the next refill can use it).
+        let want = target / 60;
+        while versions(&api, &versions_path).await.len() < want.min(2) {
+            let jobs = api.get(&format!("/api/v1/projects/{pid}/jobs")).await;
+            let failed = jobs.as_array().unwrap().iter().find(|j| j["status"] == "failed").cloned();
+            if t0.elapsed() > Duration::from_secs(240) || failed.is_some() {
+                panic!("no reward version {want} after {} labels; jobs: {jobs:#}", crowd.labeled);
+            }
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+        let pairs = api.get(&format!("/api/v1/projects/{pid}/pairs")).await;
+        let refilled = pairs
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|p| p["sampler"].as_str().is_some_and(|s| s.starts_with("disagreement@v")));
+        if versions(&api, &versions_path).await.len() >= 2 && refilled {
+            break;
+        }
+        assert!(crowd.labeled < 600, "no disagreement refill after {} labels", crowd.labeled);
+        target += 60;
+    }
+    let vs = versions(&api, &versions_path).await;
+    let (v1, v2) = (&vs[0], &vs[1]);
+    assert_eq!((v1["version"].as_i64(), v2["version"].as_i64()), (Some(1), Some(2)));
+    assert_eq!(v1["mode"], "scratch");
+    assert_eq!(v2["mode"], "fine-tune", "v2 continues v1: {v2}");
+    assert_eq!(v2["parent_id"], v1["id"]);
+    for v in [v1, v2] {
+        assert!(v["heldout_pairs"].as_i64().unwrap() > 0, "{v}");
+        let acc = v["heldout_accuracy"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&acc), "{v}");
+        assert!(v["label_count"].as_i64().unwrap() >= 60, "{v}");
+    }
+    assert!(v2["label_count"].as_i64() > v1["label_count"].as_i64());
+    // The oracle's labels are learnable: the newest version beats chance on held-out pairs.
+    let newest = vs.last().unwrap();
+    assert!(newest["heldout_accuracy"].as_f64().unwrap() >= 0.6, "{newest}");
+
+    // Bad input: another project's reward version, an unknown config field.
+    let (s, e) = api
+        .call(
+            reqwest::Method::POST,
+            &format!("/api/v1/projects/{empty}/relabels"),
+            Some(json!({"reward_version_id": v2["id"]})),
+        )
+        .await;
+    assert_eq!(s, 404, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("not found in project"), "{e}");
+
+    // Relabel with v2, ensemble normalization.
+    let job = api
+        .post(
+            &format!("/api/v1/projects/{pid}/relabels"),
+            json!({"reward_version_id": v2["id"], "normalization": "ensemble"}),
+        )
+        .await;
+    let done = api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(120)).await;
+    let relabel_id = done["result"]["relabel_id"].as_i64().unwrap();
+
+    let mut cfg = tiny_dtr();
+    cfg["embed_dimm"] = 3.into();
+    let launch = |config: Value| {
+        json!({"algo": "dtr", "relabel_id": relabel_id, "steps": 40, "seed": 1,
+        "eval_every": 20, "eval_episodes": 1, "checkpoint_every": 10, "config": config})
+    };
+    let (s, e) =
+        api.call(reqwest::Method::POST, &format!("/api/v1/projects/{pid}/runs"), Some(launch(cfg))).await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("embed_dimm"), "{e}");
+    assert_eq!(
+        api.get(&format!("/api/v1/projects/{pid}/runs")).await,
+        json!([]),
+        "a refused launch writes nothing"
+    );
+
+    // A short DTR run, launched through the API.
+    let run = api.post(&format!("/api/v1/projects/{pid}/runs"), launch(tiny_dtr())).await;
+    let run_id = run["id"].as_i64().unwrap();
+    api.wait_done(run["job_id"].as_i64().unwrap(), Duration::from_secs(300)).await;
+    let view = api.get(&format!("/api/v1/runs/{run_id}")).await;
+    assert_eq!(view["summary"]["steps"], 40, "{view}");
+    assert!(view["summary"]["last"]["normalized_score_mean"].is_number(), "{view}");
+
+    // Evaluate with MCAP.
+    let ev = api.post(&format!("/api/v1/runs/{run_id}/evaluations"), json!({"episodes": 2, "seed": 5})).await;
+    api.wait_done(ev["job_id"].as_i64().unwrap(), Duration::from_secs(120)).await;
+    let ev_id = ev["id"].as_i64().unwrap();
+
+    // Every download, with its lineage card.
+    let out = tempfile::tempdir().unwrap();
+    let (h, bundle) = api.bytes(&format!("/api/v1/runs/{run_id}/bundle")).await;
+    assert!(h["content-disposition"].to_str().unwrap().contains(&format!("run-{run_id}-policy.tar")));
+    untar(&bundle, out.path());
+    let bundle_dir = out.path().join(format!("run-{run_id}-policy"));
+    let card: Value =
+        serde_json::from_str(&std::fs::read_to_string(bundle_dir.join("lineage.json")).unwrap()).unwrap();
+    let sha = preflab::data::sha256_file(&ds_path).unwrap();
+    assert_eq!(card["dataset"]["sha256"], sha.as_str(), "{card}");
+    assert_eq!(card["reward_version"]["version"], 2);
+    assert_eq!(card["reward_version"]["heldout_accuracy"], v2["heldout_accuracy"]);
+    assert_eq!(card["reward_version"]["labels"]["count"], v2["label_count"]);
+    assert_eq!(card["reward_version"]["labels"]["sha256"], v2["labels_sha256"]);
+    assert_eq!(card["normalization"], "ensemble");
+    assert_eq!(card["run"]["config"]["embed_dim"], 16);
+    assert_eq!(card["scores"]["last"], view["summary"]["last"]);
+    assert_eq!(card["preflab_version"], env!("CARGO_PKG_VERSION"));
+    let policy: Value =
+        serde_json::from_str(&std::fs::read_to_string(bundle_dir.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(policy["lineage"]["reward_version"], 2);
+
+    let (_, mcap) = api.bytes(&format!("/api/v1/evaluations/{ev_id}/download")).await;
+    untar(&mcap, out.path());
+    let mcap_dir = out.path().join(format!("evaluation-{ev_id}"));
+    let ev_card: Value =
+        serde_json::from_str(&std::fs::read_to_string(mcap_dir.join("lineage.json")).unwrap()).unwrap();
+    assert_eq!(ev_card["evaluation"]["episodes"], 2);
+    assert!(mcap_dir.join("episode-0001.mcap").exists());
+
+    let (_, reward_tar) = api.bytes(&format!("/api/v1/reward-versions/{}/download", v2["id"])).await;
+    untar(&reward_tar, out.path());
+    let labels_file = out.path().join("reward-v2/labels.jsonl");
+    assert_eq!(preflab::data::sha256_file(&labels_file).unwrap(), v2["labels_sha256"].as_str().unwrap());
+    assert!(out.path().join("reward-v2/model/members.safetensors").exists());
+
+    let (_, hdf5) = api.bytes(&format!("/api/v1/relabels/{relabel_id}/download")).await;
+    let hdf5_path = out.path().join("relabeled.hdf5");
+    std::fs::write(&hdf5_path, &hdf5).unwrap();
+    // The policy learned from this very file.
+    let relabeled_sha = preflab::data::sha256_file(&hdf5_path).unwrap();
+    assert_eq!(policy["lineage"]["dataset_sha256"], relabeled_sha.as_str());
+    let relabeled = preflab::data::load(&hdf5_path).unwrap();
+    assert_eq!(relabeled.len(), crowd.ds.len());
+
+    let (_, jsonl) = api.bytes(&format!("/projects/{pid}/export/labels.jsonl")).await;
+    assert_eq!(String::from_utf8(jsonl).unwrap().lines().count(), crowd.labeled);
+
+    if peers {
+        let line = common::run_script(
+            "bundle_forward.py",
+            &[
+                "--bundle",
+                bundle_dir.to_str().unwrap(),
+                "--mcap",
+                mcap_dir.join("episode-0000.mcap").to_str().unwrap(),
+            ],
+        );
+        let r: Value = serde_json::from_str(line.trim()).unwrap();
+        assert!(r["max_abs_diff"].as_f64().unwrap() < 1e-5, "NumPy and preflab disagree: {r}");
+        let got = python(&format!(
+            r#"
+import json, h5py
+from mcap.reader import make_reader
+with open({m:?}, "rb") as f:
+    steps = sum(1 for _ in make_reader(f).iter_messages(topics=["/rollout/step"]))
+with h5py.File({h:?}, "r") as f:
+    lineage = f["metadata"].attrs.get("preflab_lineage")
+    if lineage is None:
+        lineage = f["metadata/preflab_lineage"][()]
+    if isinstance(lineage, bytes):
+        lineage = lineage.decode()
+    out = dict(steps=steps, rows=int(f["rewards"].shape[0]), gt="ground_truth_rewards" in f["infos"],
+               lineage=json.loads(lineage))
+print(json.dumps(out))
+"#,
+            m = mcap_dir.join("episode-0000.mcap").display().to_string(),
+            h = hdf5_path.display().to_string()
+        ));
+        assert!(got["steps"].as_u64().unwrap() > 0, "{got}");
+        assert_eq!(got["rows"].as_u64().unwrap() as usize, crowd.ds.len());
+        assert_eq!(got["gt"], true);
+        assert_eq!(got["lineage"]["reward_version"]["version"], 2);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_loop_runs_end_to_end_in_the_app_on_sqlite() {
+    whole_loop(TestDb::sqlite(), false).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_loop_runs_with_a_separate_worker_on_postgres() {
+    if let Some(db) = TestDb::postgres().await {
+        whole_loop(db, true).await;
+    }
+}
+
+/// Oracle labels for `n` uniform pairs of `ds`, as a preflab JSON Lines body.
+fn oracle_labels(ds: &Dataset, n: usize) -> String {
+    use preflab::learn::samplers::{SamplerConfig, sample_pairs};
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let rewards = ds.rewards.as_ref().unwrap();
+    let ret = |s: preflab::data::labels::Segment| {
+        rewards[s.start..s.end()].iter().map(|r| f64::from(*r)).sum::<f64>()
+    };
+    sample_pairs(ds, n, &SamplerConfig::uniform(20), None, &mut rng)
+        .unwrap()
+        .into_iter()
+        .map(|(a, b)| {
+            let y = if ret(b) > ret(a) {
+                1.0
+            } else if ret(b) < ret(a) {
+                0.0
+            } else {
+                0.5
+            };
+            let l = preflab::data::labels::Label {
+                annotator: Some("oracle".into()),
+                ..preflab::data::labels::Label::by_teacher(a, b, Some(y), "oracle")
+            };
+            serde_json::to_string(&l).unwrap() + "\n"
+        })
+        .collect()
+}
+
+fn train_losses(run_dir: &Path) -> Vec<Value> {
+    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .filter(|v| v["kind"] == "train")
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_killed_with_the_server_resumes_on_the_same_losses_and_cancel_stops_one() {
+    let db = TestDb::sqlite();
+    let store = Store::connect(&db.url).await.unwrap();
+    let (server, url) = serve(&db, true);
+    let http = reqwest::Client::builder().timeout(Duration::from_secs(60)).build().unwrap();
+    let api = researcher(&store, &http, &url).await;
+    let data_dir = db.dir.path().canonicalize().unwrap();
+    let (pid, ds_path) = new_project(&api, &store, &data_dir, project_request("resume", 0)).await;
+    let ds = preflab::data::load(&ds_path).unwrap();
+    let body = oracle_labels(&ds, 200);
+    let r = http
+        .post(format!("{url}/api/v1/projects/{pid}/labels/import"))
+        .bearer_auth(&api.token)
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    let job = api.post(&format!("/api/v1/projects/{pid}/reward-versions"), json!({})).await;
+    let v = api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(300)).await;
+    let job = api
+        .post(
+            &format!("/api/v1/projects/{pid}/relabels"),
+            json!({"reward_version_id": v["result"]["reward_version_id"]}),
+        )
+        .await;
+    let relabel_id =
+        api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(120)).await["result"]["relabel_id"]
+            .clone();
+    let launch = |steps: usize| {
+        json!({"algo": "dtr", "relabel_id": relabel_id, "steps": steps, "seed": 3, "eval_every": 0,
+            "checkpoint_every": 100, "config": tiny_dtr()})
+    };
+
+    // Kill -9 the server while the run trains, past its third checkpoint.
+    let cut = api.post(&format!("/api/v1/projects/{pid}/runs"), launch(1500)).await;
+    let cut_dir = data_dir.join(cut["path"].as_str().unwrap());
+    let state = cut_dir.join("checkpoint/state.json");
+    let t0 = Instant::now();
+    let killed_at = loop {
+        let step = std::fs::read_to_string(&state)
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .and_then(|v| v["step"].as_u64());
+        if let Some(s) = step.filter(|s| *s >= 300) {
+            drop(server); // SIGKILL
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(300), "the run never reached step 300");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert!(killed_at < 1500, "the run finished before the kill");
+    let (server, url) = serve(&db, true);
+    let api = Api { url, ..api };
+    let j = api.wait_done(cut["job_id"].as_i64().unwrap(), Duration::from_secs(300)).await;
+    assert_eq!(j["attempts"], 2, "claimed again after the crash: {j}");
+    assert!(j["result"]["resumed_from"].as_u64().unwrap() >= killed_at, "{j}");
+
+    // The same spec uninterrupted: the same losses, step for step.
+    let whole = api.post(&format!("/api/v1/projects/{pid}/runs"), launch(1500)).await;
+    api.wait_done(whole["job_id"].as_i64().unwrap(), Duration::from_secs(300)).await;
+    let a = train_losses(&cut_dir);
+    let b = train_losses(&data_dir.join(whole["path"].as_str().unwrap()));
+    assert_eq!(a.len(), b.len());
+    assert_eq!(a, b, "the resumed run left the uninterrupted run's loss curve");
+
+    // Cancel: the run stops at its next step, checkpoints, and says so.
+    let long = api.post(&format!("/api/v1/projects/{pid}/runs"), launch(1_000_000)).await;
+    let long_job = long["job_id"].as_i64().unwrap();
+    let t0 = Instant::now();
+    loop {
+        let j = api.get(&format!("/api/v1/jobs/{long_job}")).await;
+        if j["progress"]["done"].as_u64().is_some_and(|d| d >= 50) {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "the long run never started: {j}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let asked = Instant::now();
+    api.post(&format!("/api/v1/runs/{}/cancel", long["id"]), json!({})).await;
+    let j = api.wait_job(long_job, Duration::from_secs(60)).await;
+    assert_eq!(j["status"], "cancelled", "{j}");
+    assert!(asked.elapsed() < Duration::from_secs(10), "cancel took {:?}", asked.elapsed());
+    let err = j["error"].as_str().unwrap();
+    assert!(err.starts_with("cancelled at step"), "{err}");
+    let saved: Value = serde_json::from_str(
+        &std::fs::read_to_string(data_dir.join(long["path"].as_str().unwrap()).join("checkpoint/state.json"))
+            .unwrap(),
+    )
+    .unwrap();
+    assert!(
+        saved["step"].as_u64().unwrap() >= 50,
+        "the cancelled run checkpointed where it stopped: {saved}"
+    );
+    // A finished job cannot be cancelled.
+    let (s, e) =
+        api.call(reqwest::Method::POST, &format!("/api/v1/runs/{}/cancel", cut["id"]), Some(json!({}))).await;
+    assert_eq!(s, 409, "{e}");
+    drop(server);
+}
