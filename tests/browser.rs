@@ -2,7 +2,9 @@
 //! `web/tests/annotate.mjs`): an annotator joins through an invite link, both canvases change
 //! as the segments play, pairs are labeled with keys and a button, one is skipped with a
 //! reason, one is undone, and every
-//! answer is found in the database with its shown order and the right y.
+//! answer is found in the database with its shown order and the right y. And the researcher's
+//! side (`web/tests/research.mjs`): the run form, holding the preset's defaults, launches a DTR
+//! run that the page shows finished.
 
 mod common;
 
@@ -99,4 +101,96 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
         "n",
     );
     assert_eq!(audit, 1, "the undo of pair {undone} is in the audit log");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
+    let Some(chromium) = chromium() else { return };
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 20, 1, |r| r.env = Some("point-maze-umaze-dense".into())).await;
+    // Oracle labels, a reward version and a relabeled dataset, made by the server's worker.
+    let project = app.store.project(pid).await.unwrap();
+    let ds = app.dataset(project.dataset_id.unwrap()).await.unwrap();
+    let rewards = ds.rewards.clone().unwrap();
+    let ret = |s: preflab::data::labels::Segment| {
+        rewards[s.start..s.end()].iter().map(|r| f64::from(*r)).sum::<f64>()
+    };
+    let mut body = String::new();
+    for p in app.store.pairs(pid).await.unwrap() {
+        let seg = |(start, len): (i64, i64)| preflab::data::labels::Segment {
+            start: start as usize,
+            len: len as usize,
+        };
+        let (a, b) = (seg(p.a), seg(p.b));
+        let y = if ret(b) > ret(a) {
+            1.0
+        } else if ret(b) < ret(a) {
+            0.0
+        } else {
+            0.5
+        };
+        let l = preflab::data::labels::Label::by_teacher(a, b, Some(y), "oracle");
+        body += &(serde_json::to_string(&l).unwrap() + "\n");
+    }
+    let staff = app.store.create_user("staff", preflab::store::Role::Researcher, None).await.unwrap();
+    app.import_jsonl(pid, staff.id, body.as_bytes()).await.unwrap();
+    let mut server = Command::new(env!("CARGO_BIN_EXE_preflab"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
+        .arg(db.dir.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(server.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let started: serde_json::Value = serde_json::from_str(&line).unwrap();
+    let wait = |job: i64| {
+        let app = app.clone();
+        async move {
+            for _ in 0..600 {
+                let j = app.store.job(job).await.unwrap();
+                if j.status == preflab::store::JobStatus::Done {
+                    return j;
+                }
+                assert!(j.status != preflab::store::JobStatus::Failed, "{j:?}");
+                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+            }
+            panic!("job {job} did not finish");
+        }
+    };
+    let job = app.request_reward_version(pid, true, "test").await.unwrap();
+    let v = wait(job.id).await.result.unwrap()["reward_version_id"].as_i64().unwrap();
+    let req = preflab::app::runs::RelabelRequest { reward_version_id: v, normalization: Default::default() };
+    wait(app.request_relabel(pid, &req).await.unwrap().id).await;
+
+    let out = Command::new("node")
+        .arg("tests/research.mjs")
+        .arg(started["admin_link"].as_str().unwrap())
+        .arg(pid.to_string())
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+        .env("CHROMIUM", &chromium)
+        .output()
+        .unwrap();
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "browser run failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    eprintln!("browser: {report}");
+    assert!(report["status"].as_str().unwrap().starts_with("done"), "{report}");
+    assert_eq!(report["name"], "from the browser");
+    assert_eq!(report["bundle"], 1, "the finished run offers its bundle");
+    assert_eq!(report["shownEmbed"], "256", "the form starts at the preset's defaults");
+    assert!(report["doc"].as_str().unwrap().contains("η_max"), "each field says what it is: {report}");
+    // The run trained what the form said, and only the fields changed were overridden.
+    let run = app.store.runs(pid).await.unwrap().remove(0);
+    let spec: serde_json::Value = serde_json::from_str(&run.spec_json).unwrap();
+    assert_eq!(spec["config"]["embed_dim"], 16);
+    assert_eq!(spec["steps"], 30);
+    assert!(
+        spec["config"].get("ema_start").is_none(),
+        "an untouched default is left to follow steps: {spec}"
+    );
+    let summary: serde_json::Value = serde_json::from_str(run.summary_json.as_deref().unwrap()).unwrap();
+    assert_eq!(summary["steps"], 30);
 }

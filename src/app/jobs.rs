@@ -35,7 +35,7 @@ pub const MAX_ATTEMPTS: i64 = 3;
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum JobPayload {
     /// Write and hash the dataset, build the first pairs.
-    PrepareProject(PreparePayload),
+    PrepareProject(Box<PreparePayload>),
     /// Train a new reward version from the project's labels.
     TrainReward(TrainRewardPayload),
     /// Relabel the project's dataset with a reward version.

@@ -291,7 +291,8 @@ impl App {
             aggregation: req.aggregation.clone(),
         };
         let project = self.store.create_project(&settings, by).await?;
-        let payload = JobPayload::PrepareProject(PreparePayload { project_id: project.id, request: req });
+        let payload =
+            JobPayload::PrepareProject(Box::new(PreparePayload { project_id: project.id, request: req }));
         let job = self.enqueue(&payload, Some(project.id)).await?;
         Ok((project, job.id))
     }
