@@ -142,7 +142,7 @@ impl App {
         let out = self.data_path(&relative)?;
         let norm =
             serde_json::to_value(p.normalization).expect("serializes").as_str().unwrap_or("").to_string();
-        let card = self.lineage(&project, Some(&v.id), Some(&norm)).await?;
+        let card = self.lineage(&project, Some(v.id), Some(&norm)).await?;
         let spec = RelabelSpec {
             dataset,
             reward: self.data_path(&v.path)?,
@@ -184,7 +184,7 @@ impl App {
 
     /// The spec of a launch, checked: the relabeled dataset is the project's, the config
     /// fields exist and validate, the sizes are bounded. Paths are relative to the data dir.
-    async fn launch_spec(&self, project: &ProjectRow, req: &LaunchRun) -> AppResult<(TrainSpec, Lineage)> {
+    async fn launch_spec(&self, project: &ProjectRow, req: &LaunchRun) -> AppResult<TrainSpec> {
         let (dataset, lineage) = match (req.relabel_id, req.reward) {
             (Some(id), _) => {
                 let r = self.store.relabel(id).await?;
@@ -246,7 +246,7 @@ impl App {
         spec.eval_every = req.eval_every;
         spec.eval_episodes = eval_episodes;
         spec.checkpoint_every = req.checkpoint_every;
-        spec.lineage = lineage.clone();
+        spec.lineage = lineage;
         // Every field named, every value checked, before anything is written.
         pipeline::resolve_config(&spec, spec.env.as_deref()).map_err(|e| AppError::Invalid(e.to_string()))?;
         if spec.preset.is_some() && matches!(spec.algo, Algo::Td3bc | Algo::Iql) {
@@ -254,7 +254,7 @@ impl App {
                 "a preset applies to dtr and dt; td3bc and iql take config fields".into(),
             ));
         }
-        Ok((spec, lineage))
+        Ok(spec)
     }
 
     /// The resolved config a launch would train with (the form's defaults).
@@ -274,7 +274,7 @@ impl App {
         if req.name.len() > 200 {
             return Err(AppError::Invalid("name must be at most 200 characters".into()));
         }
-        let (spec, _) = self.launch_spec(&project, req).await?;
+        let spec = self.launch_spec(&project, req).await?;
         let name = if req.name.trim().is_empty() {
             format!(
                 "{} on {}",
@@ -452,7 +452,7 @@ impl App {
     async fn lineage(
         &self,
         project: &ProjectRow,
-        reward_version_id: Option<&i64>,
+        reward_version_id: Option<i64>,
         norm: Option<&str>,
     ) -> AppResult<Value> {
         let dataset = match project.dataset_id {
@@ -464,7 +464,7 @@ impl App {
         };
         let reward = match reward_version_id {
             Some(id) => {
-                let v = self.store.reward_version(*id).await?;
+                let v = self.store.reward_version(id).await?;
                 json!({"id": v.id, "version": v.version, "mode": v.mode, "heldout_accuracy": v.heldout_accuracy,
                     "heldout_pairs": v.heldout_pairs, "labels": {"count": v.label_count, "pairs": v.pair_count,
                     "sha256": v.labels_sha256, "aggregation": v.aggregation}})
@@ -484,14 +484,14 @@ impl App {
     pub async fn reward_version_card(&self, id: i64) -> AppResult<Value> {
         let v = self.store.reward_version(id).await?;
         let project = self.store.project(v.project_id).await?;
-        self.lineage(&project, Some(&v.id), None).await
+        self.lineage(&project, Some(v.id), None).await
     }
 
     /// The lineage card of a relabeled dataset.
     pub async fn relabel_card(&self, id: i64) -> AppResult<Value> {
         let r = self.store.relabel(id).await?;
         let project = self.store.project(r.project_id).await?;
-        let mut card = self.lineage(&project, Some(&r.reward_version_id), Some(&r.normalization)).await?;
+        let mut card = self.lineage(&project, Some(r.reward_version_id), Some(&r.normalization)).await?;
         card["relabel"] = json!({"id": r.id, "rows": r.rows_count, "pearson_with_ground_truth": r.pearson});
         Ok(card)
     }
@@ -508,7 +508,8 @@ impl App {
                 c
             }
         };
-        let run_json: Value = std::fs::read_to_string(self.data_path(&run.path)?.join("run.json"))
+        let run_json: Value = tokio::fs::read_to_string(self.data_path(&run.path)?.join("run.json"))
+            .await
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
             .unwrap_or(Value::Null);

@@ -61,13 +61,13 @@ pub fn overlay<T: Serialize + DeserializeOwned>(
 ) -> Result<T> {
     let mut v = serde_json::to_value(base).map_err(|e| Error::Failed(e.to_string()))?;
     let obj = v.as_object_mut().ok_or_else(|| Error::Failed("configs are JSON objects".into()))?;
-    let unknown = |name: &str, obj: &Map<String, Value>| {
+    let unknown = |what: String, obj: &Map<String, Value>| {
         let names: Vec<&str> = obj.keys().map(|s| s.as_str()).collect();
-        Error::Invalid(format!("no such config field {name:?}; fields: {}", names.join(", ")))
+        Error::Invalid(format!("{what}: no such field; fields: {}", names.join(", ")))
     };
     for (name, value) in fields {
         if !obj.contains_key(name) {
-            return Err(unknown(name, obj));
+            return Err(unknown(format!("config field {name:?}"), obj));
         }
         obj.insert(name.clone(), value.clone());
     }
@@ -76,7 +76,7 @@ pub fn overlay<T: Serialize + DeserializeOwned>(
             return Err(Error::Invalid(format!("--set {s:?}: expected NAME=VALUE")));
         };
         if !obj.contains_key(name) {
-            return Err(unknown(name, obj));
+            return Err(unknown(format!("--set {name}"), obj));
         }
         let parsed = serde_json::from_str(value).unwrap_or_else(|_| Value::String(value.to_string()));
         obj.insert(name.to_string(), parsed);
