@@ -8,13 +8,12 @@
 
 mod common;
 
-use common::app::{TestDb, app_with_project};
+use common::app::{TestDb, app_with_project, serve};
 use preflab::app::work::shown_for;
 use preflab::app::{random_token, token_hash};
 use preflab::store::Choice;
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 
 fn chromium() -> Option<String> {
     let path = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
@@ -39,16 +38,8 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     let (app, pid) = app_with_project(&db, 40, 2, |r| r.segment_len = 40).await;
     let token = random_token();
     app.store.create_invite(pid, "browser", &token_hash(&token)).await.unwrap();
-    let mut server = Command::new(env!("CARGO_BIN_EXE_preflab"))
-        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
-        .arg(db.dir.path())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(server.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let url = serde_json::from_str::<serde_json::Value>(&line).unwrap()["url"].as_str().unwrap().to_string();
+    let (mut server, started) = serve(&db, &[]);
+    let url = started["url"].as_str().unwrap().to_string();
     let invite = format!("{url}/join/{token}?PROLIFIC_PID=browser-worker-1");
     let out = Command::new("node")
         .arg("tests/annotate.mjs")
@@ -134,16 +125,7 @@ async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
     }
     let staff = app.store.create_user("staff", preflab::store::Role::Researcher, None).await.unwrap();
     app.import_jsonl(pid, staff.id, body.as_bytes()).await.unwrap();
-    let mut server = Command::new(env!("CARGO_BIN_EXE_preflab"))
-        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
-        .arg(db.dir.path())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(server.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let started: serde_json::Value = serde_json::from_str(&line).unwrap();
+    let (mut server, started) = serve(&db, &[]);
     let wait = |job: i64| {
         let app = app.clone();
         async move {

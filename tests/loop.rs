@@ -14,7 +14,6 @@ use preflab::app::{random_token, token_hash};
 use preflab::data::Dataset;
 use preflab::store::{Role, Store};
 use serde_json::{Value, json};
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -30,17 +29,8 @@ impl Drop for Proc {
 }
 
 fn serve(db: &TestDb, worker: bool) -> (Proc, String) {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_preflab"));
-    cmd.args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
-        .arg(db.dir.path());
-    if !worker {
-        cmd.arg("--no-worker");
-    }
-    let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let v: Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("{e}: {line:?}"));
-    (Proc(child), v["url"].as_str().unwrap().to_string())
+    let (child, started) = common::app::serve(db, if worker { &[] } else { &["--no-worker"] });
+    (Proc(child), started["url"].as_str().unwrap().to_string())
 }
 
 fn worker(db: &TestDb) -> Proc {

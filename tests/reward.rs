@@ -114,9 +114,7 @@ fn incremental_retraining_learns_the_new_labels() {
     let mut trainer = RewardTrainer::new(RewardConfig { max_epochs: 10, ..small() }, &ds).unwrap();
     trainer.train_epochs(&ds, &old, &mut |_| {}, &|| false).unwrap();
     let before = reward::accuracy(&trainer.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
-    trainer
-        .fine_tune(&ds, &new, &old, reward::FineTune { steps: 150, replay: 0.5 }, &mut |_| {}, &|| false)
-        .unwrap();
+    trainer.fine_tune(&ds, &new, &old, reward::FineTune::fixed(150, 0.5), &mut |_| {}, &|| false).unwrap();
     let after = reward::accuracy(&trainer.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
     eprintln!("held-out accuracy {before:.3} -> {after:.3}");
     assert!(after > before, "{before} -> {after}");
@@ -129,10 +127,21 @@ fn incremental_retraining_learns_the_new_labels() {
     first.ensemble().unwrap().save(dir.path(), None).unwrap();
     let saved = RewardEnsemble::load(dir.path(), None).unwrap();
     let mut again = RewardTrainer::from_ensemble(&saved, 3).unwrap();
-    let fine = reward::FineTune { steps: 150, replay: 0.5 };
+    let fine = reward::FineTune::fixed(150, 0.5);
     again.fine_tune(&ds, &new, &old, fine, &mut |_| {}, &|| false).unwrap();
     let resumed = reward::accuracy(&again.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
     assert!(resumed > before, "{before} -> {resumed}");
+
+    // With the authors' stopping rule a fine-tune stops once a pass over the new pairs is
+    // learned, well before its step limit, and has still learned them.
+    let mut early = RewardTrainer::from_ensemble(&saved, 3).unwrap();
+    let schedule =
+        reward::FineTune { stop_accuracy: Some(0.9), check_every: 10, ..reward::FineTune::fixed(3000, 0.5) };
+    let (_, _, steps) = early.fine_tune(&ds, &new, &old, schedule, &mut |_| {}, &|| false).unwrap();
+    let stopped = reward::accuracy(&early.ensemble().unwrap().predict(&ds, &test).unwrap(), &test);
+    eprintln!("early stop after {steps} of 3000 steps: held-out accuracy {stopped:.3}");
+    assert!(steps < 3000 && steps % 10 == 0, "{steps}");
+    assert!(stopped > before, "{before} -> {stopped}");
 }
 
 #[test]

@@ -11,8 +11,9 @@
 //! checkpoints, and the job is handed back to the queue (its claim not counted).
 //!
 //! CPU: the learning core runs on a blocking thread inside a rayon pool of all cores but one
-//! ([`App::compute`]), so the async runtime keeps a core for annotators while a DTR run trains
-//! in the same process.
+//! ([`App::compute`]) whose threads run at the lowest priority ([`lower_priority`]), so the
+//! async runtime keeps a core for annotators, and wins any core it needs, while a DTR run
+//! trains in the same process.
 
 use super::projects::PreparePayload;
 use super::{App, AppError, AppResult};
@@ -196,6 +197,20 @@ impl App {
         tokio::task::spawn_blocking(move || pool.install(f))
             .await
             .map_err(|e| AppError::Internal(format!("a job thread failed: {e}")))
+    }
+}
+
+/// Gives the calling thread the lowest CPU priority (Linux: nice 19, for this thread only;
+/// threads it starts inherit it). The compute threads call it once as they start, so that
+/// when requests and training want the same core the scheduler gives it to the requests, and
+/// training still has every idle cycle. (Raising a priority back needs privileges, so it is
+/// only ever done on threads made for the learning core.)
+pub fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority take plain integers and touch no memory of ours.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, 19);
     }
 }
 

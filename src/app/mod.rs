@@ -106,8 +106,17 @@ impl App {
         let compute_pool = rayon::ThreadPoolBuilder::new()
             .num_threads(cores.saturating_sub(1).max(1))
             .thread_name(|i| format!("preflab-compute-{i}"))
+            .start_handler(|_| jobs::lower_priority())
             .build()
             .expect("a thread pool of at least one thread builds");
+        // rayon's global pool serves the learning core's threads outside the compute pool
+        // (the DTR step runs its critic update on a second thread); in this process nothing
+        // else uses it, so its threads yield to requests too. Another App, or a test, may
+        // have made it already: then it stays as it is.
+        let _ = rayon::ThreadPoolBuilder::new()
+            .thread_name(|i| format!("preflab-rayon-{i}"))
+            .start_handler(|_| jobs::lower_priority())
+            .build_global();
         App {
             store,
             config,

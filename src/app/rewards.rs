@@ -20,6 +20,10 @@ pub struct RetrainSettings {
     /// A fine-tune runs this many passes over the new pairs (at the new pairs' share of each
     /// batch). 25: `preflab bench labels` fine-tunes 250 new labels with 200 steps.
     pub fine_tune_epochs: f64,
+    /// Stop a fine-tune early, as training from scratch does, once a pass over the new pairs
+    /// has training accuracy above 0.968. Off: `preflab bench retrain` measured 1000 new
+    /// labels (1000 replayed) in 5 s to held-out accuracy 0.80 with it, 137 s to 0.96 without.
+    pub early_stop: bool,
     /// Fewest fine-tune steps per member.
     pub min_steps: usize,
     /// Most fine-tune steps per member.
@@ -30,7 +34,7 @@ pub struct RetrainSettings {
 
 impl Default for RetrainSettings {
     fn default() -> Self {
-        RetrainSettings { fine_tune_epochs: 25.0, min_steps: 50, max_steps: 1000, replay: 0.5 }
+        RetrainSettings { fine_tune_epochs: 25.0, min_steps: 50, max_steps: 1000, replay: 0.5, early_stop: false }
     }
 }
 
@@ -201,6 +205,7 @@ impl App {
                                 .steps(new.len(), crate::learn::reward::RewardConfig::default().batch_size),
                             replay: settings.replay,
                             replay_labels: (!old.is_empty()).then(|| dir.join("replay.jsonl")),
+                            early_stop: settings.early_stop,
                         })
                     }
                 };

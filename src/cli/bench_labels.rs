@@ -94,7 +94,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         &ds,
         &reward::pairs_of(new),
         &reward::pairs_of(old),
-        reward::FineTune { steps: a.fine_tune_steps, replay: 0.5 },
+        reward::FineTune::fixed(a.fine_tune_steps, 0.5),
         &mut |_| {},
         &|| false,
     )?;

@@ -146,6 +146,7 @@ async fn one(n: usize) -> anyhow::Result<Vec<Row>> {
                 steps: job.result.as_ref().and_then(|r| r["fine_tune_steps"].as_u64()).unwrap_or(0) as usize,
                 replay: crate::app::rewards::RetrainSettings::default().replay,
                 replay_labels: Some(folder.join("replay.jsonl")).filter(|p| p.exists()),
+                early_stop: crate::app::rewards::RetrainSettings::default().early_stop,
             }),
         };
         let t1 = Instant::now();

@@ -44,6 +44,10 @@ pub enum RewardCommand {
         /// With --init: share of each batch drawn from the replayed labels.
         #[arg(long, default_value_t = 0.5)]
         replay: f64,
+        /// With --init: stop, as training from scratch does, once a pass over the new labels
+        /// has a training accuracy above the model's stop_accuracy (--steps is then the most).
+        #[arg(long)]
+        early_stop: bool,
         /// Print a JSON report.
         #[arg(long)]
         json: bool,
@@ -104,6 +108,7 @@ pub fn run(cmd: RewardCommand) -> anyhow::Result<()> {
             steps,
             replay_labels,
             replay,
+            early_stop,
             json,
         } => {
             let spec = RewardSpec {
@@ -112,7 +117,7 @@ pub fn run(cmd: RewardCommand) -> anyhow::Result<()> {
                 out: out.clone(),
                 config: config.as_deref().map(pipeline::read_fields).transpose()?.unwrap_or_default(),
                 sets,
-                fine_tune: init.map(|init| FineTuneSpec { init, steps, replay, replay_labels }),
+                fine_tune: init.map(|init| FineTuneSpec { init, steps, replay, replay_labels, early_stop }),
             };
             let unit = if spec.fine_tune.is_some() { "steps" } else { "epochs" };
             let bar = progress_bar(0, unit);

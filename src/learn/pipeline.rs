@@ -135,6 +135,10 @@ pub struct FineTuneSpec {
     /// Labels the saved model already learned (replayed so they are not forgotten); `labels`
     /// are then only the new ones.
     pub replay_labels: Option<PathBuf>,
+    /// Stop early, as training from scratch does, once a pass over the new pairs has a mean
+    /// training accuracy above the model's `stop_accuracy`; `steps` is then the most.
+    #[serde(default)]
+    pub early_stop: bool,
 }
 
 /// What [`fit_reward`] made.
@@ -178,21 +182,28 @@ pub fn fit_reward(
             let (val_new, train_new) = reward::holdout(&new, fraction, prev.config.seed);
             let (val_old, train_old) = reward::holdout(&old, fraction, prev.config.seed);
             let mut trainer = RewardTrainer::from_ensemble(&prev, cfg.seed)?;
-            let (loss, acc) = trainer.fine_tune(
-                &ds,
-                &train_new,
-                &train_old,
-                reward::FineTune { steps: ft.steps, replay: ft.replay },
-                &mut |p| progress(&p),
-                cancel,
-            )?;
+            // A pass over the new pairs: the new share of each batch is what a step sees of them.
+            let new_per_batch = if train_old.is_empty() {
+                prev.config.batch_size
+            } else {
+                prev.config.batch_size
+                    - (prev.config.batch_size as f64 * ft.replay.clamp(0.0, 1.0)).round() as usize
+            };
+            let schedule = reward::FineTune {
+                steps: ft.steps,
+                replay: ft.replay,
+                stop_accuracy: ft.early_stop.then_some(prev.config.stop_accuracy),
+                check_every: train_new.len().div_ceil(new_per_batch.max(1)),
+            };
+            let (loss, acc, steps_run) =
+                trainer.fine_tune(&ds, &train_new, &train_old, schedule, &mut |p| progress(&p), cancel)?;
             let e = trainer.ensemble()?;
             let val: Vec<reward::Pair> = val_new.into_iter().chain(val_old).collect();
             let validation_accuracy =
                 if val.is_empty() { None } else { Some(reward::accuracy(&e.predict(&ds, &val)?, &val)) };
             let report = TrainReport {
-                epochs: ft.steps,
-                stopped_early: false,
+                epochs: steps_run,
+                stopped_early: steps_run < ft.steps,
                 train_accuracy: acc,
                 train_loss: loss,
                 validation_accuracy,

@@ -415,10 +415,25 @@ fn new_members(config: &RewardConfig, input: usize, device: &Device) -> Members 
 /// How long incremental retraining runs and how much it replays.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FineTune {
-    /// Minibatch steps per member.
+    /// Minibatch steps per member (the most, with `stop_accuracy`).
     pub steps: usize,
     /// Share of each minibatch drawn from the old labels.
     pub replay: f64,
+    /// Stop once the mean training accuracy of the last `check_every` steps passes this: the
+    /// authors' per-epoch criterion of [`RewardConfig::stop_accuracy`], with a pass over the
+    /// new pairs as the epoch. `None`: run every step.
+    #[serde(default)]
+    pub stop_accuracy: Option<f64>,
+    /// Steps per accuracy check under `stop_accuracy` (0: every 100).
+    #[serde(default)]
+    pub check_every: usize,
+}
+
+impl FineTune {
+    /// `steps` steps replaying a `replay` share, no early stop.
+    pub fn fixed(steps: usize, replay: f64) -> FineTune {
+        FineTune { steps, replay, stop_accuracy: None, check_every: 0 }
+    }
 }
 
 /// The training state: members on an autodiff device, one Adam each, the RNG. Kept by the
@@ -512,9 +527,10 @@ impl RewardTrainer {
         Ok(last)
     }
 
-    /// Incremental retraining: `steps` minibatch steps per member, each batch drawn from the
-    /// new pairs and, for a `replay` share of it, from the old ones (so earlier labels are not
-    /// forgotten), continuing from the current weights and optimizer state.
+    /// Incremental retraining: `steps` minibatch steps per member (fewer once `stop_accuracy`
+    /// is passed), each batch drawn from the new pairs and, for a `replay` share of it, from
+    /// the old ones (so earlier labels are not forgotten), continuing from the current weights
+    /// and optimizer state. Returns the last loss, accuracy and the steps run.
     pub fn fine_tune(
         &mut self,
         ds: &Dataset,
@@ -523,13 +539,15 @@ impl RewardTrainer {
         schedule: FineTune,
         progress: &mut dyn FnMut(Progress),
         cancel: &dyn Fn() -> bool,
-    ) -> Result<(f64, f64)> {
+    ) -> Result<(f64, f64, usize)> {
         self.check_dims(ds)?;
         check_pairs(ds, new)?;
         if !old.is_empty() {
             check_pairs(ds, old)?;
         }
-        let FineTune { steps, replay } = schedule;
+        let FineTune { steps, replay, stop_accuracy, check_every } = schedule;
+        let check_every = if check_every == 0 { 100 } else { check_every };
+        let mut window = 0.0;
         let bs = self.config.batch_size;
         let n_old = if old.is_empty() { 0 } else { ((bs as f64) * replay.clamp(0.0, 1.0)).round() as usize };
         let n_new = bs - n_old.min(bs);
@@ -557,8 +575,17 @@ impl RewardTrainer {
             if (s + 1) % 100 == 0 || s + 1 == steps {
                 progress(Progress { done: s + 1, total: steps, loss, accuracy: acc });
             }
+            window += acc;
+            if (s + 1) % check_every == 0 {
+                let mean = window / check_every as f64;
+                window = 0.0;
+                if stop_accuracy.is_some_and(|stop| mean > stop) {
+                    progress(Progress { done: s + 1, total: steps, loss, accuracy: acc });
+                    return Ok((loss, acc, s + 1));
+                }
+            }
         }
-        Ok((loss, acc))
+        Ok((loss, acc, steps))
     }
 
     /// A copy for inference (no autodiff).

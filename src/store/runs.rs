@@ -152,6 +152,34 @@ pub struct EvaluationRow {
 }
 
 impl Store {
+    /// One row of `table` by id; `what` names it in the not-found error.
+    async fn row_by_id<T>(&self, table: &'static str, what: &str, id: i64) -> Result<T>
+    where
+        T: for<'r> sqlx::FromRow<'r, sqlx::any::AnyRow> + Send + Unpin,
+    {
+        sqlx::query_as(sqlx::AssertSqlSafe(format!("select * from {table} where id = $1")))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("{what} {id}")))
+    }
+
+    /// Sets the JSON text column `column` of row `id` of `table` (a finished job's result).
+    async fn set_json(
+        &self,
+        table: &'static str,
+        column: &'static str,
+        id: i64,
+        v: &serde_json::Value,
+    ) -> Result<()> {
+        sqlx::query(sqlx::AssertSqlSafe(format!("update {table} set {column} = $1 where id = $2")))
+            .bind(v.to_string())
+            .bind(id)
+            .execute(&self.writer)
+            .await?;
+        Ok(())
+    }
+
     /// Records a reward version under the next number; a job that already recorded one gets
     /// that one back.
     pub async fn add_reward_version(&self, v: &NewRewardVersion) -> Result<RewardVersionRow> {
@@ -205,11 +233,7 @@ impl Store {
 
     /// One reward version.
     pub async fn reward_version(&self, id: i64) -> Result<RewardVersionRow> {
-        sqlx::query_as("select * from reward_versions where id = $1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("reward version {id}")))
+        self.row_by_id("reward_versions", "reward version", id).await
     }
 
     /// A project's reward versions, oldest first.
@@ -271,11 +295,7 @@ impl Store {
 
     /// One relabeled dataset.
     pub async fn relabel(&self, id: i64) -> Result<RelabelRow> {
-        sqlx::query_as("select * from relabels where id = $1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("relabeled dataset {id}")))
+        self.row_by_id("relabels", "relabeled dataset", id).await
     }
 
     /// A project's relabeled datasets, oldest first.
@@ -331,11 +351,7 @@ impl Store {
 
     /// One run.
     pub async fn run(&self, id: i64) -> Result<RunRow> {
-        sqlx::query_as("select * from runs where id = $1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("run {id}")))
+        self.row_by_id("runs", "run", id).await
     }
 
     /// A project's runs, newest first.
@@ -348,12 +364,7 @@ impl Store {
 
     /// Stores a finished run's summary.
     pub async fn set_run_summary(&self, id: i64, summary: &serde_json::Value) -> Result<()> {
-        sqlx::query("update runs set summary_json = $1 where id = $2")
-            .bind(summary.to_string())
-            .bind(id)
-            .execute(&self.writer)
-            .await?;
-        Ok(())
+        self.set_json("runs", "summary_json", id, summary).await
     }
 
     /// Creates an evaluation and its job in one transaction; `path` and `payload` get its id.
@@ -397,11 +408,7 @@ impl Store {
 
     /// One evaluation.
     pub async fn evaluation(&self, id: i64) -> Result<EvaluationRow> {
-        sqlx::query_as("select * from evaluations where id = $1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("evaluation {id}")))
+        self.row_by_id("evaluations", "evaluation", id).await
     }
 
     /// A run's evaluations, oldest first.
@@ -414,12 +421,7 @@ impl Store {
 
     /// Stores a finished evaluation's report.
     pub async fn set_evaluation_report(&self, id: i64, report: &serde_json::Value) -> Result<()> {
-        sqlx::query("update evaluations set report_json = $1 where id = $2")
-            .bind(report.to_string())
-            .bind(id)
-            .execute(&self.writer)
-            .await?;
-        Ok(())
+        self.set_json("evaluations", "report_json", id, report).await
     }
 
     /// Crowd labels of a project (query, gold and repeat pairs; skips and practice left out):

@@ -103,3 +103,21 @@ pub async fn annotator(app: &App, project_id: i64, ext: &str) -> preflab::store:
     app.store.create_invite(project_id, "t", &preflab::app::token_hash(&token)).await.unwrap();
     app.store.join_invite(&preflab::app::token_hash(&token), Some(ext)).await.unwrap().unwrap()
 }
+
+/// A `preflab serve` child on `db` (port 0, no demo, `extra` flags added), and the JSON of
+/// its first stdout line (`url`, `admin_link`).
+pub fn serve(db: &TestDb, extra: &[&str]) -> (std::process::Child, serde_json::Value) {
+    use std::io::BufRead;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_preflab"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
+        .arg(db.dir.path())
+        .args(extra)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let v = serde_json::from_str(&line).unwrap_or_else(|e| panic!("{e}: {line:?}"));
+    (child, v)
+}
