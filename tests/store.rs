@@ -1,12 +1,15 @@
 //! The store and the crowd distribution on both databases: durability settings in force,
 //! k respected and no annotator twice under 60 concurrent clients with retried submits,
-//! late labels kept, undo audited, jobs reclaimed after a worker dies.
+//! late labels kept, undo audited, jobs reclaimed after a worker dies, one queued retraining
+//! per project, cancel and hand-back, reward versions numbered once per job.
 
 mod common;
 
 use common::app::{TestDb, annotator, app_with_project};
 use preflab::app::work::SubmitRequest;
-use preflab::store::{Choice, JobStatus, PairKind, Store, Submit, SubmitOutcome};
+use preflab::store::{
+    Choice, JobStatus, NewRewardVersion, PairKind, Store, StoreError, Submit, SubmitOutcome,
+};
 use sqlx::Row;
 use std::collections::{HashMap, HashSet};
 
@@ -278,5 +281,75 @@ async fn a_retried_key_for_another_pair_is_a_conflict_not_a_silent_drop() {
         let skip =
             Submit { pair_id: b.pair_id, choice: Choice::Skip, idempotency_key: "s".into(), ..s.clone() };
         assert!(app.store.submit_label(&skip).await.unwrap_err().to_string().contains("needs a reason"));
+    }
+}
+
+#[tokio::test]
+async fn one_queued_retrain_per_project_cancel_and_hand_back() {
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+        let store = &app.store;
+        // The prepare job of the project is done already (prepared in-process); clear it.
+        while let Some(j) = store.claim_job("prep", 60_000).await.unwrap() {
+            store.finish_job(j.id, JobStatus::Done, None, None).await.unwrap();
+        }
+        let payload = serde_json::json!({"kind": "train_reward", "project_id": pid});
+        let first = store.enqueue_job("train_reward", Some(pid), &payload, 3).await.unwrap();
+        let again = store.enqueue_job("train_reward", Some(pid), &payload, 3).await.unwrap_err();
+        assert!(matches!(again, StoreError::Conflict(_)), "{}: {again}", db.kind);
+        assert!(store.has_pending_job(pid, "train_reward").await.unwrap());
+        // Claimed, it no longer blocks the next one.
+        let claimed = store.claim_job("w1", 60_000).await.unwrap().expect("claimed");
+        assert_eq!(claimed.id, first.id);
+        let second = store.enqueue_job("train_reward", Some(pid), &payload, 3).await.unwrap();
+        // A queued job is cancelled at once; a running one is flagged and its heartbeat says so.
+        assert_eq!(store.request_cancel(second.id).await.unwrap().status, JobStatus::Cancelled);
+        assert!(!store.heartbeat_job(first.id, "w1", 60_000, &serde_json::json!({})).await.unwrap());
+        assert!(store.request_cancel(first.id).await.unwrap().cancel_requested);
+        assert!(store.heartbeat_job(first.id, "w1", 60_000, &serde_json::json!({})).await.unwrap());
+        // A job handed back on shutdown is queued again with its claim not counted.
+        let other = store.enqueue_job("relabel", Some(pid), &serde_json::json!({}), 3).await.unwrap();
+        let c = store.claim_job("w2", 60_000).await.unwrap().expect("claimed");
+        assert_eq!((c.id, c.attempts), (other.id, 1));
+        store.release_job(other.id, "w2").await.unwrap();
+        let back = store.job(other.id).await.unwrap();
+        assert_eq!((back.status, back.attempts), (JobStatus::Queued, 0), "{}", db.kind);
+        store.finish_job(first.id, JobStatus::Cancelled, None, Some("cancelled")).await.unwrap();
+        assert!(matches!(store.request_cancel(first.id).await, Ok(_)), "a cancelled job stays cancelled");
+        store.finish_job(other.id, JobStatus::Done, None, None).await.unwrap();
+        assert!(matches!(store.request_cancel(other.id).await, Err(StoreError::Conflict(_))));
+    }
+}
+
+#[tokio::test]
+async fn reward_versions_number_per_project_and_a_rerun_job_finds_its_row() {
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+        let v = |job_id: i64| NewRewardVersion {
+            project_id: pid,
+            job_id,
+            parent_id: None,
+            mode: "scratch".into(),
+            path: format!("projects/{pid}/rewards/job-{job_id}/model"),
+            label_count: 10,
+            pair_count: 5,
+            labels_sha256: "ab".into(),
+            aggregation: "mean".into(),
+            heldout_accuracy: Some(0.75),
+            heldout_pairs: 1,
+            train_accuracy: 1.0,
+            seconds: 0.5,
+        };
+        let a = app.store.add_reward_version(&v(101)).await.unwrap();
+        let b = app.store.add_reward_version(&v(102)).await.unwrap();
+        assert_eq!((a.version, b.version), (1, 2), "{}", db.kind);
+        let again = app.store.add_reward_version(&v(102)).await.unwrap();
+        assert_eq!(again.id, b.id, "the same job records its version once");
+        assert_eq!(app.store.latest_reward_version(pid).await.unwrap().unwrap().id, b.id);
+        assert_eq!(app.store.reward_version(a.id).await.unwrap().heldout_accuracy, Some(0.75));
+        let r1 = app.store.add_relabel(pid, b.id, 201, "ensemble", "x.hdf5", 100, Some(0.5)).await.unwrap();
+        let r2 = app.store.add_relabel(pid, b.id, 201, "ensemble", "x.hdf5", 100, Some(0.5)).await.unwrap();
+        assert_eq!(r1.id, r2.id);
+        assert_eq!(app.store.relabels(pid).await.unwrap().len(), 1);
     }
 }

@@ -34,7 +34,13 @@ pub struct RetrainSettings {
 
 impl Default for RetrainSettings {
     fn default() -> Self {
-        RetrainSettings { fine_tune_epochs: 25.0, min_steps: 50, max_steps: 1000, replay: 0.5, early_stop: false }
+        RetrainSettings {
+            fine_tune_epochs: 25.0,
+            min_steps: 50,
+            max_steps: 1000,
+            replay: 0.5,
+            early_stop: false,
+        }
     }
 }
 
