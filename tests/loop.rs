@@ -5,7 +5,8 @@
 //! bundle by scripts/bundle_forward.py, MCAP by the `mcap` reader, HDF5 by h5py). The same loop
 //! runs with the job worker in the server on SQLite and with `preflab worker` beside
 //! `preflab serve --no-worker` on PostgreSQL. A run killed with the server (kill -9) resumes
-//! from its checkpoint on the same losses; a cancelled run stops and says so.
+//! from its checkpoint on the same losses; a cancelled run stops and says so; SIGTERM hands
+//! the running job back to the queue and the next server finishes it.
 
 mod common;
 
@@ -595,5 +596,29 @@ async fn a_run_killed_with_the_server_resumes_on_the_same_losses_and_cancel_stop
     let (s, e) =
         api.call(reqwest::Method::POST, &format!("/api/v1/runs/{}/cancel", cut["id"]), Some(json!({}))).await;
     assert_eq!(s, 409, "{e}");
-    drop(server);
+
+    // SIGTERM: the server stops the run at its next step, checkpoints, hands the job back
+    // (queued, its claim not counted) and exits; the next server finishes it.
+    let term = api.post(&format!("/api/v1/projects/{pid}/runs"), launch(1500)).await;
+    let term_job = term["job_id"].as_i64().unwrap();
+    let t0 = Instant::now();
+    while api.get(&format!("/api/v1/jobs/{term_job}")).await["progress"]["done"].as_u64().unwrap_or(0) < 100 {
+        assert!(t0.elapsed() < Duration::from_secs(120), "the run never started");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let mut server = server;
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(server.0.id() as libc::pid_t, libc::SIGTERM) };
+    let t0 = Instant::now();
+    while server.0.try_wait().unwrap().is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(40), "the server did not stop on SIGTERM");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let j = store.job(term_job).await.unwrap();
+    assert_eq!((j.status, j.attempts), (preflab::store::JobStatus::Queued, 0), "{j:?}");
+    let (_server, url) = serve(&db, true);
+    let api = Api { url, ..api };
+    let j = api.wait_done(term_job, Duration::from_secs(300)).await;
+    assert_eq!(j["attempts"], 1, "the hand-back did not count as an attempt: {j}");
+    assert!(j["result"]["resumed_from"].as_u64().unwrap() >= 100, "{j}");
 }
