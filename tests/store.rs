@@ -315,7 +315,11 @@ async fn one_queued_retrain_per_project_cancel_and_hand_back() {
         let back = store.job(other.id).await.unwrap();
         assert_eq!((back.status, back.attempts), (JobStatus::Queued, 0), "{}", db.kind);
         store.finish_job(first.id, JobStatus::Cancelled, None, Some("cancelled")).await.unwrap();
-        assert!(matches!(store.request_cancel(first.id).await, Ok(_)), "a cancelled job stays cancelled");
+        assert_eq!(
+            store.request_cancel(first.id).await.unwrap().status,
+            JobStatus::Cancelled,
+            "stays cancelled"
+        );
         store.finish_job(other.id, JobStatus::Done, None, None).await.unwrap();
         assert!(matches!(store.request_cancel(other.id).await, Err(StoreError::Conflict(_))));
     }
