@@ -342,6 +342,13 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
         api.call(reqwest::Method::POST, &format!("/api/v1/projects/{pid}/runs"), Some(launch(cfg))).await;
     assert_eq!(s, 422, "{e}");
     assert!(e["error"].as_str().unwrap().contains("embed_dimm"), "{e}");
+    // A size is an allocation: a network too large for the server is refused up front.
+    let mut huge = tiny_dtr();
+    huge["embed_dim"] = 1_000_000_000.into();
+    let (s, e) =
+        api.call(reqwest::Method::POST, &format!("/api/v1/projects/{pid}/runs"), Some(launch(huge))).await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("embed_dim = 1000000000: at most"), "{e}");
     assert_eq!(
         api.get(&format!("/api/v1/projects/{pid}/runs")).await,
         json!([]),

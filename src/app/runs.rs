@@ -248,7 +248,9 @@ impl App {
         spec.checkpoint_every = req.checkpoint_every;
         spec.lineage = lineage;
         // Every field named, every value checked, before anything is written.
-        pipeline::resolve_config(&spec, spec.env.as_deref()).map_err(|e| AppError::Invalid(e.to_string()))?;
+        let resolved = pipeline::resolve_config(&spec, spec.env.as_deref())
+            .map_err(|e| AppError::Invalid(e.to_string()))?;
+        check_sizes(&resolved)?;
         if spec.preset.is_some() && matches!(spec.algo, Algo::Td3bc | Algo::Iql) {
             return Err(AppError::Invalid(
                 "a preset applies to dtr and dt; td3bc and iql take config fields".into(),
@@ -531,6 +533,40 @@ impl App {
             "return_mean": report["return_mean"], "normalized_score_mean": report["normalized_score_mean"]});
         Ok(card)
     }
+}
+
+/// The largest value each size field of a learner's config may take from a request: a run
+/// trains inside the server's process, so a size is an allocation the request asks for.
+/// (The paper's network is embed 256, 4 layers, MLP 1024, H 20, batch 256.)
+const SIZE_LIMITS: [(&str, u64); 14] = [
+    ("embed_dim", 4096),
+    ("n_layer", 48),
+    ("n_head", 64),
+    ("n_inner", 16_384),
+    ("context_len", 1000),
+    ("batch_size", 65_536),
+    ("critic_hidden", 8192),
+    ("critic_depth", 32),
+    ("hidden", 8192),
+    ("depth", 32),
+    ("chunk_len", 100_000),
+    ("max_ep_len", 1_000_000),
+    ("copies_per_target", 1000),
+    ("rtg_decrement_steps", 10_000_000),
+];
+
+fn check_sizes(config: &Value) -> AppResult<()> {
+    for (field, max) in SIZE_LIMITS {
+        if let Some(v) = config.get(field).and_then(Value::as_u64)
+            && v > max
+        {
+            return Err(AppError::Invalid(format!("{field} = {v}: at most {max} for a run in the app")));
+        }
+    }
+    if config.get("rtg_multipliers").and_then(Value::as_array).is_some_and(|m| m.len() > 100) {
+        return Err(AppError::Invalid("rtg_multipliers: at most 100 targets".into()));
+    }
+    Ok(())
 }
 
 /// A download: files of a folder (or one file) under the data dir plus the lineage card.
