@@ -583,6 +583,21 @@ async fn a_run_killed_with_the_server_resumes_on_the_same_losses_and_cancel_stop
         assert!(t0.elapsed() < Duration::from_secs(120), "the long run never started: {j}");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
+    // Annotators are not held up by the training run: one labels every pair there is (the 30
+    // made at the start and the 200 imported), and the refill after them, sampled from the
+    // reward version, answers while the run trains.
+    let mut crowd = Crowd::join(&store, pid, 1, preflab::data::load(&ds_path).unwrap()).await;
+    let t1 = Instant::now();
+    crowd.label_until(&api, &store, pid, 235).await;
+    assert_eq!(crowd.labeled, 235, "the refill gave the annotator more pairs");
+    assert!(
+        t1.elapsed() < Duration::from_secs(120),
+        "235 labels took {:?} while a run trained",
+        t1.elapsed()
+    );
+    let pairs = api.get(&format!("/api/v1/projects/{pid}/pairs")).await;
+    assert!(pairs.as_array().unwrap().iter().any(|p| p["sampler"] == "disagreement@v1"), "no refill from v1");
+    assert_eq!(api.get(&format!("/api/v1/jobs/{long_job}")).await["status"], "running");
     let asked = Instant::now();
     api.post(&format!("/api/v1/runs/{}/cancel", long["id"]), json!({})).await;
     let j = api.wait_job(long_job, Duration::from_secs(60)).await;

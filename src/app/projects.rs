@@ -454,24 +454,39 @@ impl App {
             kind = SamplerKind::Uniform;
         }
         let model_dir = version.as_ref().map(|v| self.data_path(&v.path)).transpose()?;
-        let name = match &version {
-            Some(v) => format!("{}@v{}", project.settings.sampler, v.version),
-            None => {
-                serde_json::to_value(kind).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
-            }
-        };
-        let cfg = SamplerConfig { kind, ..SamplerConfig::uniform(len) };
-        let pairs = self
-            .compute(move || -> AppResult<Vec<(Segment, Segment)>> {
-                let model = model_dir
-                    .map(|d| crate::learn::reward::RewardEnsemble::load(&d, None))
-                    .transpose()
-                    .map_err(|e| AppError::Internal(e.to_string()))?;
-                let model = model.as_ref().map(|m| m as &dyn crate::learn::samplers::PreferenceModel);
+        let model_name = version.as_ref().map(|v| format!("{}@v{}", project.settings.sampler, v.version));
+        // On a plain blocking thread, not the compute pool: a refill answers an annotator's
+        // request and must not wait behind a training run.
+        let (pairs, name) =
+            tokio::task::spawn_blocking(move || -> AppResult<(Vec<(Segment, Segment)>, String)> {
                 let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                sample_pairs(&ds, n, &cfg, model, &mut rng).map_err(AppError::Invalid)
+                let sample = |kind: SamplerKind,
+                              model: Option<&dyn crate::learn::samplers::PreferenceModel>,
+                              rng: &mut ChaCha8Rng| {
+                    let cfg = SamplerConfig { kind, ..SamplerConfig::uniform(len) };
+                    sample_pairs(&ds, n, &cfg, model, rng).map_err(AppError::Invalid)
+                };
+                let kind_name = |k: SamplerKind| {
+                    serde_json::to_value(k)
+                        .ok()
+                        .and_then(|v| v.as_str().map(String::from))
+                        .unwrap_or_default()
+                };
+                match model_dir.map(|d| crate::learn::reward::RewardEnsemble::load(&d, None)) {
+                    Some(Ok(model)) => {
+                        Ok((sample(kind, Some(&model), &mut rng)?, model_name.unwrap_or_default()))
+                    }
+                    // A version whose files are unreadable must not stop the crowd: refill
+                    // uniformly, and say so in the log and on the pairs.
+                    Some(Err(e)) => {
+                        tracing::warn!("refill: reward model unreadable ({e}); sampling uniformly");
+                        Ok((sample(SamplerKind::Uniform, None, &mut rng)?, "uniform".into()))
+                    }
+                    None => Ok((sample(kind, None, &mut rng)?, kind_name(kind))),
+                }
             })
-            .await??;
+            .await
+            .map_err(|e| AppError::Internal(e.to_string()))??;
         let new: Vec<NewPair> = pairs.into_iter().map(|(a, b)| query(a, b, &name)).collect();
         Ok(self.store.insert_pairs(project.id, &new).await?.len())
     }
