@@ -153,6 +153,26 @@ impl App {
     }
 }
 
+impl App {
+    /// The user an API token (as sent) belongs to, unless unknown or revoked.
+    pub async fn user_of_api_token(&self, token: &str) -> AppResult<Option<crate::store::UserRow>> {
+        Ok(self.store.api_token_user(&token_hash(token)).await?)
+    }
+
+    /// The live session a session cookie (as sent) names.
+    pub async fn session_of_cookie(&self, cookie: &str) -> AppResult<Option<crate::store::SessionRow>> {
+        Ok(self.store.session(&token_hash(cookie)).await?)
+    }
+
+    /// Starts a session for `user_id` lasting `ttl_ms`; returns the cookie's secret (only its
+    /// hash is stored).
+    pub async fn start_session(&self, user_id: i64, ttl_ms: i64) -> AppResult<String> {
+        let token = random_token();
+        self.store.create_session(&token_hash(&token), user_id, &random_token(), ttl_ms).await?;
+        Ok(token)
+    }
+}
+
 /// A random secret, hex (sessions, tokens, links).
 pub fn random_token() -> String {
     let bytes: [u8; 24] = rand::random();

@@ -5,7 +5,7 @@
 
 use super::AppState;
 use super::error::HttpError;
-use crate::app::{random_token, token_hash};
+use crate::app::token_hash;
 use crate::store::{Role, UserRow};
 use axum::body::Body;
 use axum::extract::{FromRequestParts, Request, State};
@@ -95,7 +95,7 @@ pub async fn authenticate(State(st): State<AppState>, mut req: Request, next: Ne
         .and_then(|v| v.strip_prefix("Bearer "))
         .map(|t| t.trim().to_string());
     let auth = if let Some(t) = bearer {
-        match st.app.store.api_token_user(&token_hash(&t)).await {
+        match st.app.user_of_api_token(&t).await {
             Ok(Some(user)) => Some(Auth { user, csrf: None }),
             Ok(None) => {
                 return HttpError::new(axum::http::StatusCode::UNAUTHORIZED, "unknown or revoked API token")
@@ -104,7 +104,7 @@ pub async fn authenticate(State(st): State<AppState>, mut req: Request, next: Ne
             Err(e) => return HttpError::from(e).into_response(),
         }
     } else if let Some(c) = cookie_value(req.headers(), COOKIE) {
-        match st.app.store.session(&token_hash(&c)).await {
+        match st.app.session_of_cookie(&c).await {
             Ok(Some(s)) => Some(Auth { user: s.user, csrf: Some(s.csrf) }),
             Ok(None) => None,
             Err(e) => return HttpError::from(e).into_response(),
@@ -205,8 +205,7 @@ pub fn urlencode(s: &str) -> String {
 
 /// Starts a session for `user`: the `Set-Cookie` value to send.
 pub async fn start_session(st: &AppState, user: &UserRow, secure: bool) -> Result<HeaderValue, HttpError> {
-    let token = random_token();
-    st.app.store.create_session(&token_hash(&token), user.id, &random_token(), SESSION_TTL_MS).await?;
+    let token = st.app.start_session(user.id, SESSION_TTL_MS).await?;
     let cookie = format!(
         "{COOKIE}={token}; Path=/; HttpOnly; SameSite=Lax; Max-Age={}{}",
         SESSION_TTL_MS / 1000,

@@ -7,10 +7,10 @@ use super::auth::{Access, Auth};
 use super::error::{HttpError, Json};
 use super::{AppState, RouteSpec};
 use crate::app::runs::{
-    Download, DownloadBody, EvaluateRequest, LaunchRun, RelabelRequest, RunView, write_tar,
+    Download, DownloadBody, EvaluateRequest, EvaluationRow, Job, LaunchRun, RelabelRequest, RelabelRow,
+    RewardVersionRow, RunRow, RunView, write_tar,
 };
 use crate::learn::pipeline::Algo;
-use crate::store::{EvaluationRow, Job, RelabelRow, RewardVersionRow, RunRow};
 use axum::body::Body;
 use axum::extract::{Form, Path, RawQuery, State};
 use axum::http::{Method, StatusCode, header};
