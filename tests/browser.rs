@@ -94,11 +94,13 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     assert_eq!(audit, 1, "the undo of pair {undone} is in the audit log");
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
-    let Some(chromium) = chromium() else { return };
-    let db = TestDb::sqlite();
-    let (app, pid) = app_with_project(&db, 20, 1, |r| r.env = Some("point-maze-umaze-dense".into())).await;
+/// A dense point-maze project with oracle labels on every pair, its first reward version and
+/// a relabeled dataset, made by a `preflab serve` child's worker: (app, project, server,
+/// its start line, reward version id, relabel id).
+async fn project_with_reward(
+    db: &TestDb,
+) -> (std::sync::Arc<preflab::app::App>, i64, std::process::Child, serde_json::Value, i64, i64) {
+    let (app, pid) = app_with_project(db, 20, 1, |r| r.env = Some("point-maze-umaze-dense".into())).await;
     // Oracle labels, a reward version and a relabeled dataset, made by the server's worker.
     let project = app.store.project(pid).await.unwrap();
     let ds = app.dataset(project.dataset_id.unwrap()).await.unwrap();
@@ -125,25 +127,33 @@ async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
     }
     let staff = app.store.create_user("staff", preflab::store::Role::Researcher, None).await.unwrap();
     app.import_jsonl(pid, staff.id, body.as_bytes()).await.unwrap();
-    let (mut server, started) = serve(&db, &[]);
-    let wait = |job: i64| {
-        let app = app.clone();
-        async move {
-            for _ in 0..600 {
-                let j = app.store.job(job).await.unwrap();
-                if j.status == preflab::store::JobStatus::Done {
-                    return j;
-                }
-                assert!(j.status != preflab::store::JobStatus::Failed, "{j:?}");
-                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
-            }
-            panic!("job {job} did not finish");
-        }
-    };
+    let (server, started) = serve(db, &[]);
     let job = app.request_reward_version(pid, true, "test").await.unwrap();
-    let v = wait(job.id).await.result.unwrap()["reward_version_id"].as_i64().unwrap();
+    let v = wait_job(&app, job.id).await.result.unwrap()["reward_version_id"].as_i64().unwrap();
     let req = preflab::app::runs::RelabelRequest { reward_version_id: v, normalization: Default::default() };
-    wait(app.request_relabel(pid, &req).await.unwrap().id).await;
+    let done = wait_job(&app, app.request_relabel(pid, &req).await.unwrap().id).await;
+    let relabel = done.result.unwrap()["relabel_id"].as_i64().unwrap();
+    (app, pid, server, started, v, relabel)
+}
+
+/// Waits for job `id` to finish; panics if it fails.
+async fn wait_job(app: &preflab::app::App, id: i64) -> preflab::store::Job {
+    for _ in 0..1500 {
+        let j = app.store.job(id).await.unwrap();
+        if j.status == preflab::store::JobStatus::Done {
+            return j;
+        }
+        assert!(j.status != preflab::store::JobStatus::Failed, "{j:?}");
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    }
+    panic!("job {id} did not finish");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
+    let Some(chromium) = chromium() else { return };
+    let db = TestDb::sqlite();
+    let (app, pid, mut server, started, _v, _relabel) = project_with_reward(&db).await;
 
     let out = Command::new("node")
         .arg("tests/research.mjs")
@@ -175,4 +185,96 @@ async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
     );
     let summary: serde_json::Value = serde_json::from_str(run.summary_json.as_deref().unwrap()).unwrap();
     assert_eq!(summary["steps"], 30);
+}
+
+/// A tiny DTR network, for runs that must train in seconds.
+fn tiny_dtr() -> serde_json::Value {
+    serde_json::json!({"embed_dim": 16, "n_layer": 1, "n_head": 2, "n_inner": 32, "context_len": 4,
+        "batch_size": 8, "critic_hidden": 16, "critic_depth": 2})
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
+    use preflab::app::runs::{EvaluateRequest, LaunchRun};
+    let Some(chromium) = chromium() else { return };
+    let db = TestDb::sqlite();
+    let (app, pid, mut server, started, v, relabel) = project_with_reward(&db).await;
+    let launch = |algo: &str, steps: usize, config: serde_json::Value| -> LaunchRun {
+        serde_json::from_value(serde_json::json!({"algo": algo, "relabel_id": relabel, "steps": steps,
+            "eval_every": steps / 2, "eval_episodes": 1, "config": config}))
+        .unwrap()
+    };
+    // Two finished runs with an evaluation each, from the same seeds.
+    let dtr = app.launch_run(pid, &launch("dtr", 40, tiny_dtr()), None).await.unwrap();
+    let td3bc = app.launch_run(pid, &launch("td3bc", 60, serde_json::json!({})), None).await.unwrap();
+    let mut evals = Vec::new();
+    for r in [&dtr, &td3bc] {
+        wait_job(&app, r.job_id.unwrap()).await;
+        let e = app.request_evaluation(r.id, &EvaluateRequest { episodes: 2, seed: 3, best: false }).await.unwrap();
+        wait_job(&app, e.job_id.unwrap()).await;
+        evals.push(e.id);
+    }
+    // A third run trains while the browser watches its page.
+    let long = app.launch_run(pid, &launch("dtr", 20_000, tiny_dtr()), None).await.unwrap();
+    for _ in 0..300 {
+        if app.store.job(long.job_id.unwrap()).await.unwrap().status == preflab::store::JobStatus::Running {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    let shots = std::env::var("PREFLAB_SCREENSHOTS").ok();
+    let mut cmd = Command::new("node");
+    cmd.arg("tests/views.mjs")
+        .arg(started["admin_link"].as_str().unwrap())
+        .args([pid, long.id, evals[0], evals[1], v].map(|x| x.to_string()))
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+        .env("CHROMIUM", &chromium);
+    if let Some(dir) = &shots {
+        cmd.env("SHOTS", dir);
+    }
+    let out = cmd.output().unwrap();
+    app.cancel_job(long.job_id.unwrap()).await.unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "browser run failed:\n{stdout}\n{stderr}");
+    let r: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    eprintln!("browser: {r}");
+    assert_eq!(r["errors"], serde_json::json!([]), "no error on any page");
+    let run = &r["run"];
+    assert!(run["p2"].as_u64() > run["p1"].as_u64(), "the chart grows while the run trains: {run}");
+    assert!(run["p3"].as_u64() >= run["p2"].as_u64(), "a reload draws the history again: {run}");
+    assert!(run["p4"].as_u64() > run["p3"].as_u64(), "and goes on live: {run}");
+    let replay = &r["replay"];
+    assert_eq!(replay["twoShown"], true, "another run's episode from the same seed beside it: {replay}");
+    assert_eq!(replay["changedWhilePlaying"], true, "{replay}");
+    assert_eq!(replay["cursorMoved"], true, "{replay}");
+    assert_eq!(replay["playingAfterSpace"], "false", "{replay}");
+    assert_eq!(replay["stillWhenPaused"], true, "{replay}");
+    assert_eq!(replay["stepKeyMovesCursor"], true, "{replay}");
+    for (k, changed) in r["map"]["layers"].as_object().unwrap() {
+        assert_eq!(changed, true, "layer {k} redraws the map: {}", r["map"]);
+    }
+    let added = r["map"]["added"].as_u64().unwrap();
+    assert!(added > 0, "{}", r["map"]);
+    assert_eq!(r["stitching"]["runs"], 2);
+    assert!(r["stitching"]["paths"].as_u64().unwrap() >= 4, "two episodes per run: {}", r["stitching"]);
+    assert_eq!(r["project"]["compared"].as_u64().unwrap(), 2, "both runs with evaluations: {}", r["project"]);
+    assert_eq!(r["project"]["curve"], 1);
+    server.kill().unwrap();
+    server.wait().unwrap();
+    // The pairs "label here" queued are the next annotator's work.
+    let here: Vec<i64> = app
+        .store
+        .pairs(pid)
+        .await
+        .unwrap()
+        .into_iter()
+        .filter(|p| p.sampler.as_deref().is_some_and(|s| s.ends_with(":label-here")))
+        .map(|p| p.id)
+        .collect();
+    assert_eq!(here.len() as u64, added);
+    let worker = common::app::annotator(&app, pid, "after-the-map").await;
+    let next = app.next_pair(&worker, pid, &[]).await.unwrap();
+    let served = next.pair.expect("work for the annotator").pair_id;
+    assert!(here.contains(&served), "pair {served} is not one of label-here's {here:?}");
 }

@@ -29,6 +29,14 @@ async fn send(app: &Arc<App>, req: Request<Body>) -> (StatusCode, String) {
     let r = router(AppState { app: app.clone(), secure_cookies: false });
     let res = r.oneshot(req).await.unwrap();
     let status = res.status();
+    let stream = res.headers().get(header::CONTENT_TYPE).is_some_and(|v| v == "text/event-stream");
+    if stream {
+        // A live stream never ends: its first event is what it answered.
+        use futures_util::StreamExt;
+        let mut body = res.into_body().into_data_stream();
+        let first = body.next().await.map(|c| c.unwrap()).unwrap_or_default();
+        return (status, String::from_utf8_lossy(&first).into_owned());
+    }
     let body = axum::body::to_bytes(res.into_body(), 1 << 24).await.unwrap();
     (status, String::from_utf8_lossy(&body).into_owned())
 }
@@ -43,7 +51,7 @@ fn request(method: &Method, path: &str, caller: Option<&Caller>, body: &str) -> 
 }
 
 fn fill(path: &str) -> String {
-    path.replace("{id}", "1").replace("{token}", "0000").replace("{part}", "indices_1")
+    path.replace("{id}", "1").replace("{token}", "0000").replace("{part}", "indices_1").replace("{file}", "x.mcap")
 }
 
 #[tokio::test]

@@ -4,7 +4,9 @@
 
 pub mod export;
 pub mod frames;
+pub mod inspect;
 pub mod jobs;
+pub mod live;
 pub mod projects;
 pub mod rewards;
 pub mod runs;
@@ -97,6 +99,11 @@ pub struct App {
     refill: tokio::sync::Mutex<()>,
     /// Where jobs run the learning core: all cores but one, so that requests keep a core.
     compute_pool: Arc<rayon::ThreadPool>,
+    /// The live feeds of watched projects (the pages' SSE streams).
+    pub live: live::Live,
+    /// Cancelled when the process shuts down: the worker's job stops at its next step and
+    /// the pages' live streams end (so a graceful shutdown does not wait on them).
+    pub shutdown: tokio_util::sync::CancellationToken,
 }
 
 impl App {
@@ -123,6 +130,8 @@ impl App {
             datasets: Mutex::new(HashMap::new()),
             refill: tokio::sync::Mutex::new(()),
             compute_pool: Arc::new(compute_pool),
+            live: live::Live::default(),
+            shutdown: tokio_util::sync::CancellationToken::new(),
         }
     }
 

@@ -354,15 +354,21 @@ impl App {
             .compute(move || {
                 let mut last_eval: Option<Value> = None;
                 let mut best: Option<f64> = None;
+                // The ETA from this attempt's own pace (a resumed run starts mid-way).
+                let mut pace: Option<(std::time::Instant, u64)> = None;
                 let mut on_event = |e: &RunEvent| match e {
                     RunEvent::Resumed(step) => {
                         ctx2.report(json!({"stage": "resumed", "done": step, "total": total}))
                     }
                     RunEvent::Step(losses) => {
                         let done = losses["step"].as_u64().unwrap_or(0) + 1;
+                        let (t0, first) = *pace.get_or_insert((std::time::Instant::now(), done));
+                        let eta_s = (done > first).then(|| {
+                            t0.elapsed().as_secs_f64() / (done - first) as f64 * (total as u64 - done) as f64
+                        });
                         ctx2.report(
                             json!({"stage": "training", "done": done, "total": total, "losses": losses,
-                            "last_eval": last_eval, "best_normalized": best}),
+                            "last_eval": last_eval, "best_normalized": best, "eta_s": eta_s}),
                         );
                     }
                     RunEvent::Eval { step, report } => {

@@ -62,6 +62,9 @@ pub enum BenchCommand {
     /// Time from the Nth label to a new reward version in the app (N = 100, 1000; fine-tune
     /// and from scratch), vs the same training through the pipeline alone.
     Retrain(super::bench_retrain::Args),
+    /// The researcher's views: live-stream events per second to N open pages while a run
+    /// trains, and replay frames per second and time to first frame in headless Chromium.
+    Views(super::bench_views::Args),
     /// One reward-ensemble training epoch and relabeling N rows, per CPU backend, vs the
     /// authors' model in PyTorch (`scripts/bench_reward_torch.py`, needs torch).
     Reward {
@@ -112,6 +115,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Labels(a) => super::bench_labels::run(a),
         BenchCommand::Serve(a) => super::bench_serve::run(a),
         BenchCommand::Retrain(a) => super::bench_retrain::run(a),
+        BenchCommand::Views(a) => super::bench_views::run(a),
         BenchCommand::Dtr(a) => super::bench_dtr::run(a),
         BenchCommand::Paper(a) => super::bench_paper::run(a),
         BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {

@@ -8,6 +8,7 @@ mod bench_paper;
 mod bench_retrain;
 mod bench_reward;
 mod bench_serve;
+mod bench_views;
 mod dataset;
 mod env;
 mod labels;

@@ -16,6 +16,7 @@ mod frame;
 mod mountain_car;
 pub mod np_random;
 mod pendulum;
+pub mod plane;
 mod point_maze;
 
 pub use frame::{Color, Frame, Shape};

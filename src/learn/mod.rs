@@ -2,6 +2,7 @@
 //! DTR). Synchronous library code: it takes configs and data, reports progress through a
 //! callback, and knows no HTTP or SQL.
 
+pub mod bias_map;
 pub mod checkpoint;
 pub mod dtr;
 pub mod evaluate;

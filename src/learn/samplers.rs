@@ -97,6 +97,24 @@ impl Windows {
         (total > 0).then_some(Windows { runs, cumulative, len })
     }
 
+    /// The windows of `len` rows that cover one of `rows` (the row in the window's middle
+    /// where the episode allows), each once; `None` if none fits.
+    pub fn covering(ds: &Dataset, len: usize, rows: &[usize]) -> Option<Windows> {
+        let all = Windows::new(ds, len)?;
+        let mut starts = std::collections::BTreeSet::new();
+        for &r in rows {
+            // The episode run (first start, starts) whose windows can hold row r.
+            let Some(&(first, n)) = all.runs.iter().find(|(first, n)| r >= *first && r < first + n - 1 + len)
+            else {
+                continue;
+            };
+            starts.insert(r.saturating_sub(len / 2).clamp(first, first + n - 1));
+        }
+        let runs: Vec<(usize, usize)> = starts.into_iter().map(|s| (s, 1)).collect();
+        let cumulative = (1..=runs.len()).collect();
+        (!runs.is_empty()).then_some(Windows { runs, cumulative, len })
+    }
+
     /// Number of windows.
     pub fn count(&self) -> usize {
         self.cumulative.last().copied().unwrap_or(0)
@@ -198,13 +216,26 @@ pub fn sample_pairs(
     let w = Windows::new(ds, cfg.len).ok_or_else(|| {
         format!("no episode has room for a {}-row segment (without its timeout row)", cfg.len)
     })?;
+    sample_pairs_within(ds, &w, n, cfg, model, rng)
+}
+
+/// [`sample_pairs`] with both segments of every pair drawn from `w` (e.g. the windows through
+/// one region of the state space: [`Windows::covering`]).
+pub fn sample_pairs_within(
+    ds: &Dataset,
+    w: &Windows,
+    n: usize,
+    cfg: &SamplerConfig,
+    model: Option<&dyn PreferenceModel>,
+    rng: &mut impl Rng,
+) -> Result<Vec<(Segment, Segment)>, String> {
     if cfg.kind == SamplerKind::Uniform {
-        return Ok(uniform_pairs(ds, &w, n, cfg, rng));
+        return Ok(uniform_pairs(ds, w, n, cfg, rng));
     }
     if n == 0 {
         return Ok(Vec::new());
     }
-    let pool = uniform_pairs(ds, &w, n * cfg.pool_factor.max(1), cfg, rng);
+    let pool = uniform_pairs(ds, w, n * cfg.pool_factor.max(1), cfg, rng);
     let pick_top = |scores: Vec<f64>| -> Vec<(Segment, Segment)> {
         let mut order: Vec<usize> = (0..pool.len()).collect();
         order.sort_by(|&i, &j| scores[j].total_cmp(&scores[i]));
@@ -287,5 +318,13 @@ mod tests {
         }
         assert!(idx.check(Segment { start: 6, len: 4 }).is_err(), "the final row is refused");
         assert!(idx.check(Segment { start: 1, len: 4 }).is_err(), "the timeout row is refused");
+        // Windows through rows 2 and 7: the one window of each episode.
+        let through = Windows::covering(&ds, 4, &[2, 7, 9]).unwrap();
+        assert_eq!(through.count(), 2);
+        let mut seen: Vec<Segment> = (0..40).map(|_| through.draw(&mut rng)).collect();
+        seen.sort_by_key(|s| s.start);
+        seen.dedup();
+        assert_eq!(seen, [Segment { start: 0, len: 4 }, Segment { start: 5, len: 4 }]);
+        assert!(Windows::covering(&ds, 4, &[]).is_none());
     }
 }

@@ -181,3 +181,42 @@ pub fn write_index(dir: &Path, meta: &serde_json::Value, entries: &[IndexEntry])
     std::fs::write(&path, serde_json::to_vec_pretty(&doc).expect("serializes"))
         .map_err(|e| Error { path: path.display().to_string(), problem: e.to_string() })
 }
+
+/// The largest episode file [`read_steps`] reads (a 1000-step episode is ~100 KB).
+pub const MAX_EPISODE_BYTES: u64 = 256 << 20;
+
+/// The steps of one episode file, in order (the frames are left to the browser).
+pub fn read_steps(path: &Path) -> Result<Vec<StepRecord>, Error> {
+    let err = |e: &dyn std::fmt::Display| Error { path: path.display().to_string(), problem: e.to_string() };
+    let len = std::fs::metadata(path).map_err(|e| err(&e))?.len();
+    if len > MAX_EPISODE_BYTES {
+        return Err(err(&format!("{len} bytes, more than the {MAX_EPISODE_BYTES} an episode may have")));
+    }
+    let bytes = std::fs::read(path).map_err(|e| err(&e))?;
+    let mut steps = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).map_err(|e| err(&e))? {
+        let m = m.map_err(|e| err(&e))?;
+        if m.channel.topic == STEP_TOPIC {
+            steps.push(serde_json::from_slice::<StepRecord>(&m.data).map_err(|e| err(&e))?);
+        }
+    }
+    steps.sort_by_key(|s| s.t);
+    Ok(steps)
+}
+
+/// A run's `index.json`: its metadata and episodes.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Index {
+    /// What was evaluated (env, policy, seed).
+    pub rollout: serde_json::Value,
+    /// The episodes.
+    pub episodes: Vec<IndexEntry>,
+}
+
+/// Reads `index.json` in `dir`.
+pub fn read_index(dir: &Path) -> Result<Index, Error> {
+    let path = dir.join("index.json");
+    let err = |e: &dyn std::fmt::Display| Error { path: path.display().to_string(), problem: e.to_string() };
+    let bytes = std::fs::read(&path).map_err(|e| err(&e))?;
+    serde_json::from_slice(&bytes).map_err(|e| err(&e))
+}

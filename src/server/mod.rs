@@ -7,6 +7,7 @@ pub mod auth;
 pub mod error;
 pub mod pages;
 pub mod runs;
+pub mod views;
 
 use crate::app::{App, AppConfig, random_token, token_hash};
 use crate::store::{Role, Store};
@@ -113,6 +114,7 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
     ]
     .into_iter()
     .chain(runs::routes())
+    .chain(views::routes())
     .collect()
 }
 
@@ -231,8 +233,9 @@ pub async fn serve(
     let base =
         cfg.public_url.clone().unwrap_or_else(|| format!("http://{addr}")).trim_end_matches('/').to_string();
     let state = AppState { app: app.clone(), secure_cookies: base.starts_with("https://") };
-    // The root token: cancelled on shutdown, it stops the worker and the job it runs.
-    let stop = tokio_util::sync::CancellationToken::new();
+    // The root token: cancelled on shutdown, it stops the worker and the job it runs, and
+    // ends the pages' live streams.
+    let stop = app.shutdown.clone();
     let worker = cfg.worker.then(|| {
         let id = format!("{}-{}", std::process::id(), &random_token()[..6]);
         tokio::spawn(crate::app::jobs::run_worker(app.clone(), id, stop.clone()))

@@ -3,13 +3,7 @@
 // fetched while this one plays; a submit is retried with the same idempotency key until the
 // server acknowledges it, so a flaky network never loses or duplicates a label.
 
-type Vec2 = [number, number];
-type Shape =
-  | { kind: "line"; from: Vec2; to: Vec2; width: number; color: string }
-  | { kind: "circle"; center: Vec2; radius: number; color: string }
-  | { kind: "capsule"; from: Vec2; to: Vec2; radius: number; color: string }
-  | { kind: "polygon"; points: Vec2[]; color: string }
-  | { kind: "polyline"; points: Vec2[]; width: number; color: string };
+import { type Shape, drawScene } from "./draw";
 
 interface SegmentView {
   view: [number, number, number, number];
@@ -110,66 +104,8 @@ function newKey(): string {
 // ---- drawing -------------------------------------------------------------------------------
 
 function draw(canvas: HTMLCanvasElement, seg: SegmentView, step: number) {
-  const ctx = canvas.getContext("2d");
-  if (!ctx) return;
-  const [x0, y0, x1, y1] = seg.view;
-  const w = canvas.width;
-  const h = canvas.height;
-  const scale = Math.min(w / (x1 - x0), h / (y1 - y0));
-  const ox = (w - scale * (x1 - x0)) / 2;
-  const oy = (h - scale * (y1 - y0)) / 2;
-  ctx.setTransform(1, 0, 0, 1, 0, 0);
-  ctx.fillStyle = "#ffffff";
-  ctx.fillRect(0, 0, w, h);
-  // World (y up) to canvas (y down).
-  ctx.setTransform(scale, 0, 0, -scale, ox - scale * x0, h - oy + scale * y0);
   const frame = seg.frames[Math.min(step, seg.frames.length - 1)] ?? [];
-  for (const s of seg.background) shape(ctx, s);
-  for (const s of frame) shape(ctx, s);
-}
-
-function shape(ctx: CanvasRenderingContext2D, s: Shape) {
-  ctx.fillStyle = s.color;
-  ctx.strokeStyle = s.color;
-  ctx.lineCap = "round";
-  ctx.lineJoin = "round";
-  switch (s.kind) {
-    case "line":
-      ctx.lineWidth = s.width;
-      ctx.beginPath();
-      ctx.moveTo(...s.from);
-      ctx.lineTo(...s.to);
-      ctx.stroke();
-      break;
-    case "circle":
-      ctx.beginPath();
-      ctx.arc(s.center[0], s.center[1], s.radius, 0, 2 * Math.PI);
-      ctx.fill();
-      break;
-    case "capsule":
-      ctx.lineWidth = 2 * s.radius;
-      ctx.beginPath();
-      ctx.moveTo(...s.from);
-      ctx.lineTo(...s.to);
-      ctx.stroke();
-      break;
-    case "polygon":
-      if (s.points.length < 3) break;
-      ctx.beginPath();
-      ctx.moveTo(...s.points[0]);
-      for (const p of s.points.slice(1)) ctx.lineTo(...p);
-      ctx.closePath();
-      ctx.fill();
-      break;
-    case "polyline":
-      if (s.points.length < 2) break;
-      ctx.lineWidth = s.width;
-      ctx.beginPath();
-      ctx.moveTo(...s.points[0]);
-      for (const p of s.points.slice(1)) ctx.lineTo(...p);
-      ctx.stroke();
-      break;
-  }
+  drawScene(canvas, seg.view, seg.background, frame);
 }
 
 function steps(): number {

@@ -1,0 +1,249 @@
+// Live progress: the project's server-sent event stream (a snapshot first, then changes; the
+// browser's EventSource reconnects with Last-Event-ID on its own and the server replays what
+// was missed), drawn with uPlot: a run's losses and scores on its page, every run's score
+// against steps and the label-value curve on the project's page.
+import uPlot from "uplot";
+import { $, PALETTE, el } from "./util";
+
+type Rec = Record<string, number | string | null> & { line: number; kind: string; step: number };
+interface Job {
+  id: number;
+  kind: string;
+  status: string;
+  progress: Record<string, unknown> | null;
+  error: string | null;
+}
+interface RunBrief {
+  id: number;
+  name: string;
+  algo: string;
+  relabel_id: number | null;
+  status: string;
+  summary: Record<string, any> | null;
+  evals?: Rec[];
+}
+interface Version {
+  id: number;
+  version: number;
+  labels: number;
+  heldout_accuracy: number | null;
+}
+interface Snapshot {
+  jobs: Job[];
+  runs: RunBrief[];
+  reward_versions: Version[];
+  relabels: { id: number; reward_version_id: number }[];
+  metrics: { run_id: number; records: Rec[] } | null;
+}
+
+interface Handlers {
+  snapshot(s: Snapshot): void;
+  job?(j: Job): void;
+  run?(r: RunBrief): void;
+  metrics?(m: { run_id: number; reset: boolean; records: Rec[] }): void;
+  reward_version?(v: Version): void;
+}
+
+/** Opens the project's stream; every event goes to its handler. */
+function subscribe(projectId: number, query: string, h: Handlers): EventSource {
+  const es = new EventSource(`/api/v1/projects/${projectId}/events${query}`);
+  const on = (name: keyof Handlers) =>
+    es.addEventListener(name, (ev) => {
+      const f = h[name] as ((x: unknown) => void) | undefined;
+      f?.(JSON.parse((ev as MessageEvent).data));
+      document.body.dataset.events = String(Number(document.body.dataset.events ?? 0) + 1);
+    });
+  for (const n of ["snapshot", "job", "run", "metrics", "reward_version"] as const) on(n);
+  es.addEventListener("open", () => (document.body.dataset.live = "open"));
+  es.addEventListener("error", () => (document.body.dataset.live = "reconnecting"));
+  return es;
+}
+
+/** The score a point shows: the normalized score where the environment has references. */
+const score = (r: Rec) => (typeof r.normalized_score_mean === "number" ? r.normalized_score_mean : (r.return_mean as number));
+
+function chart(target: HTMLElement, title: string, series: uPlot.Series[], data: uPlot.AlignedData, xLabel = "step") {
+  const opts: uPlot.Options = {
+    title,
+    width: Math.max(320, target.clientWidth || 480),
+    height: 240,
+    scales: { x: { time: false } },
+    axes: [{ label: xLabel }, {}],
+    series: [{ label: xLabel }, ...series],
+  };
+  target.replaceChildren();
+  return new uPlot(opts, data, target);
+}
+
+function jobText(j: Job): string {
+  const p = j.progress ?? {};
+  let s = j.status.toLowerCase();
+  if (typeof p.done === "number" && typeof p.total === "number") s += ` · ${p.done}/${p.total}`;
+  if (typeof p.eta_s === "number") s += ` · eta ${Math.round(p.eta_s)} s`;
+  return s;
+}
+
+// ---- the run page --------------------------------------------------------------------------
+
+/** The run page: losses and scores, from the snapshot (the run's metrics.jsonl) and live. */
+export function runPage(projectId: number, view: { id: number; job: Job | null; evaluations: any[] }) {
+  const runId = view.id;
+  const jobId = view.job?.id;
+  const records = new Map<number, Rec>();
+  let lossChart: uPlot | null = null;
+  let scoreChart: uPlot | null = null;
+  let lossKeys: string[] = [];
+  const draw = () => {
+    const all = [...records.values()].sort((a, b) => a.line - b.line);
+    const train = all.filter((r) => r.kind === "train");
+    const evals = all.filter((r) => r.kind === "eval");
+    const keys = Object.keys(train[0] ?? {}).filter((k) => k.includes("loss") && typeof train[0][k] === "number");
+    const lossData: uPlot.AlignedData = [train.map((r) => r.step + 1), ...keys.map((k) => train.map((r) => r[k] as number))];
+    if (!lossChart || keys.join() !== lossKeys.join()) {
+      lossKeys = keys;
+      lossChart = chart($("loss-chart"), "losses", keys.map((k, i) => ({ label: k, stroke: PALETTE[i % 8] })), lossData);
+    } else lossChart.setData(lossData);
+    const scoreData: uPlot.AlignedData = [evals.map((r) => r.step), evals.map(score)];
+    if (!scoreChart) scoreChart = chart($("score-chart"), "evaluation score", [{ label: "score", stroke: PALETTE[0] }], scoreData);
+    else scoreChart.setData(scoreData);
+    $("loss-chart").dataset.points = String(train.length);
+    $("score-chart").dataset.points = String(evals.length);
+  };
+  const evalList = (evaluations: any[]) => {
+    const box = $("evaluations");
+    box.replaceChildren();
+    for (const e of evaluations) {
+      const p = el("p");
+      if (e.report_json) {
+        const r = JSON.parse(e.report_json);
+        const a = el("a", `evaluation ${e.id}: ${e.episodes} episodes from seed ${e.seed}, return ${r.return_mean.toFixed(1)}`);
+        a.setAttribute("href", `/evaluations/${e.id}/replay`);
+        p.append(a, " · ");
+        const s = el("a", "paths on the environment");
+        s.setAttribute("href", `/projects/${projectId}/stitching?evaluations=${e.id}`);
+        p.append(s);
+      } else p.textContent = `evaluation ${e.id}: running`;
+      box.append(p);
+    }
+    if (!evaluations.length) box.textContent = "No evaluation yet: use Evaluate on the project page once the run is done.";
+  };
+  evalList(view.evaluations);
+  subscribe(projectId, `?run=${runId}`, {
+    snapshot(s) {
+      records.clear();
+      for (const r of s.metrics?.records ?? []) records.set(r.line, r);
+      const job = s.jobs.find((j) => j.id === jobId);
+      if (job) $("run-state").textContent = jobText(job);
+      draw();
+    },
+    metrics(m) {
+      if (m.run_id !== runId) return;
+      if (m.reset) records.clear();
+      for (const r of m.records) records.set(r.line, r);
+      draw();
+    },
+    job(j) {
+      if (j.id === jobId) $("run-state").textContent = jobText(j);
+    },
+    run(r) {
+      if (r.id === runId && r.status === "done") fetch(`/api/v1/runs/${runId}`).then((x) => x.json()).then((v) => evalList(v.evaluations));
+    },
+  });
+}
+
+// ---- the project page ----------------------------------------------------------------------
+
+/** The dashboard: jobs and runs change in place; every run's score against steps; the
+ * label-value curve (held-out accuracy and policy score against labels per reward version). */
+export function projectPage(projectId: number) {
+  const runs = new Map<number, RunBrief>();
+  let versions: Version[] = [];
+  let relabels = new Map<number, number>();
+  const drawCompare = () => {
+    const withEvals = [...runs.values()].filter((r) => (r.evals ?? []).length > 0).sort((a, b) => a.id - b.id);
+    const box = $("compare-chart");
+    if (!withEvals.length) {
+      box.textContent = "Scores appear here as runs evaluate.";
+      return;
+    }
+    const tables = withEvals.map((r) => [r.evals!.map((e) => e.step), r.evals!.map(score)] as uPlot.AlignedData);
+    const data = tables.length === 1 ? tables[0] : uPlot.join(tables);
+    chart(box, "score vs step (normalized where the environment has references)",
+      withEvals.map((r, i) => ({ label: `${r.id} ${r.algo}`, stroke: PALETTE[i % 8], spanGaps: true, points: { show: true } })), data);
+    box.dataset.runs = String(withEvals.length);
+  };
+  const drawCurve = () => {
+    const box = $("label-curve");
+    if (!versions.length) {
+      box.textContent = "The curve appears once a reward version is trained.";
+      return;
+    }
+    const vs = [...versions].sort((a, b) => a.labels - b.labels);
+    // A policy's score per reward version: the best last-score of the runs trained on it.
+    const best = new Map<number, number>();
+    for (const r of runs.values()) {
+      const v = r.relabel_id !== null ? relabels.get(r.relabel_id) : undefined;
+      const last = r.summary?.last;
+      const s = last ? (typeof last.normalized_score_mean === "number" ? last.normalized_score_mean : last.return_mean) : null;
+      if (v !== undefined && typeof s === "number") best.set(v, Math.max(best.get(v) ?? -Infinity, s));
+    }
+    const data: uPlot.AlignedData = [
+      vs.map((v) => v.labels),
+      vs.map((v) => (v.heldout_accuracy === null ? null : 100 * v.heldout_accuracy)),
+      vs.map((v) => best.get(v.id) ?? null),
+    ];
+    chart(box, "do more labels still help?", [
+      { label: "held-out accuracy %", stroke: PALETTE[1], points: { show: true }, spanGaps: true },
+      { label: "policy score", stroke: PALETTE[0], points: { show: true }, spanGaps: true },
+    ], data, "crowd labels");
+    box.dataset.points = String(vs.length);
+  };
+  const jobRow = (j: Job) => {
+    const body = document.querySelector("#jobs tbody");
+    if (!body) return;
+    let tr = body.querySelector<HTMLTableRowElement>(`tr[data-job="${j.id}"]`);
+    if (!tr) {
+      tr = el("tr");
+      tr.dataset.job = String(j.id);
+      tr.append(el("td", String(j.id)), el("td", j.kind), el("td", "", "job-status"), el("td"));
+      body.prepend(tr);
+    }
+    tr.querySelector(".job-status")!.textContent = jobText(j);
+    const err = tr.lastElementChild!;
+    err.textContent = j.error ?? "";
+    err.className = j.error ? "error" : "";
+    const runRow = document.querySelector(`#runs tr[data-job="${j.id}"] .run-status`);
+    if (runRow) runRow.textContent = jobText(j);
+  };
+  subscribe(projectId, "", {
+    snapshot(s) {
+      runs.clear();
+      for (const r of s.runs) runs.set(r.id, r);
+      versions = s.reward_versions;
+      relabels = new Map(s.relabels.map((r) => [r.id, r.reward_version_id]));
+      for (const j of [...s.jobs].reverse()) jobRow(j);
+      drawCompare();
+      drawCurve();
+    },
+    job: jobRow,
+    run(r) {
+      const old = runs.get(r.id);
+      runs.set(r.id, { ...r, evals: old?.evals ?? [] });
+      drawCurve();
+    },
+    metrics(m) {
+      const r = runs.get(m.run_id);
+      if (!r) return;
+      if (m.reset) r.evals = [];
+      const evals = m.records.filter((x) => x.kind === "eval");
+      if (evals.length) {
+        r.evals = [...(r.evals ?? []), ...evals].filter((x, i, all) => all.findIndex((y) => y.line === x.line) === i);
+        drawCompare();
+      }
+    },
+    reward_version(v) {
+      versions = [...versions.filter((x) => x.id !== v.id), v];
+      drawCurve();
+    },
+  });
+}

@@ -1,0 +1,124 @@
+// Drives the researcher's views in Chromium (playwright-core, Debian's chromium) and prints
+// what it saw as JSON:
+// - the run page of a run that is training: its loss chart grows, survives a reload (the
+//   history comes back from the stream's snapshot) and keeps growing;
+// - the replay page of an evaluation: the canvases change while playing and stop when paused,
+//   the timeline cursor follows; frames per second with two episodes side by side and the time
+//   to the first frame;
+// - the reward-bias map: it draws, each layer and normalization redraws it, "label here"
+//   queues pairs;
+// - the stitching inspector with two evaluations; the project page's comparison chart and
+//   label-value curve.
+// With SHOTS set, a screenshot of each page goes there.
+//
+// usage: node tests/views.mjs SIGNIN_URL PROJECT_ID TRAINING_RUN EVAL_A EVAL_B VERSION
+import { chromium } from "playwright-core";
+
+const [signin, pid, trainingRun, evalA, evalB, version] = process.argv.slice(2);
+const shots = process.env.SHOTS;
+const browser = await chromium.launch({
+  executablePath: process.env.CHROMIUM ?? "/usr/bin/chromium",
+  args: ["--no-sandbox", "--disable-dev-shm-usage"],
+  headless: true,
+});
+const out = {};
+const errors = [];
+const shot = async (page, name) => {
+  if (shots) await page.screenshot({ path: `${shots}/${name}.png`, fullPage: true });
+};
+const num = async (page, sel, attr) => Number((await page.locator(sel).getAttribute(attr)) ?? "0");
+const waitFor = async (what, f, ms = 30000) => {
+  const t0 = Date.now();
+  for (;;) {
+    const v = await f();
+    if (v) return v;
+    if (Date.now() - t0 > ms) throw new Error(`timed out waiting for ${what}`);
+    await new Promise((r) => setTimeout(r, 100));
+  }
+};
+const pixels = (page, id) => page.evaluate((id) => document.getElementById(id).toDataURL(), id);
+try {
+  const page = await browser.newPage({ viewport: { width: 1280, height: 1000 } });
+  page.on("pageerror", (e) => errors.push(e.message));
+  page.on("console", (m) => m.type() === "error" && errors.push(m.text()));
+  await page.goto(signin);
+  const base = new URL(signin).origin;
+
+  // The run page while the run trains.
+  await page.goto(`${base}/runs/${trainingRun}`);
+  const points = () => num(page, "#loss-chart", "data-points");
+  const p1 = await waitFor("the loss chart", async () => (await points()) || null);
+  const p2 = await waitFor("the chart to grow", async () => ((await points()) > p1 ? points() : null));
+  await page.reload();
+  const p3 = await waitFor("the chart after a reload", async () => (await points()) || null);
+  const p4 = await waitFor("the chart to grow after the reload", async () => ((await points()) > p3 ? points() : null));
+  out.run = { p1, p2, p3, p4, state: await page.locator("#run-state").textContent() };
+  await shot(page, "run");
+
+  // The replay page, two runs' episodes side by side.
+  await page.goto(`${base}/evaluations/${evalA}/replay`);
+  await waitFor("the first frame", () => page.locator("body[data-first-frame-ms]").count());
+  const firstFrameMs = Number(await page.locator("body").getAttribute("data-first-frame-ms"));
+  const twoShown = !(await page.locator("#replay-b").isHidden());
+  const a1 = await pixels(page, "replay-a");
+  const c1 = await num(page, "#timeline", "data-cursor-x");
+  const f1 = await num(page, "body", "data-frames");
+  const t0 = Date.now();
+  await page.waitForTimeout(1500);
+  const fps = ((await num(page, "body", "data-frames")) - f1) / ((Date.now() - t0) / 1000);
+  const a2 = await pixels(page, "replay-a");
+  const c2 = await num(page, "#timeline", "data-cursor-x");
+  await page.keyboard.press("Space");
+  const playing = await page.locator("body").getAttribute("data-playing");
+  const a3 = await pixels(page, "replay-a");
+  const c3 = await num(page, "#timeline", "data-cursor-x");
+  await page.waitForTimeout(600);
+  const a4 = await pixels(page, "replay-a");
+  const c4 = await num(page, "#timeline", "data-cursor-x");
+  await page.keyboard.press("ArrowRight");
+  const c5 = await num(page, "#timeline", "data-cursor-x");
+  out.replay = {
+    firstFrameMs, twoShown, fps,
+    changedWhilePlaying: a1 !== a2, cursorMoved: c2 !== c1,
+    playingAfterSpace: playing, stillWhenPaused: a3 === a4 && c3 === c4, stepKeyMovesCursor: c5 > c4,
+  };
+  await shot(page, "replay");
+
+  // The reward-bias map and "label here".
+  await page.goto(`${base}/reward-versions/${version}/map`);
+  await waitFor("the map", () => num(page, "#map", "data-drawn"));
+  const m1 = await pixels(page, "map");
+  const layers = {};
+  for (const [layer, norm] of [["std", "ensemble"], ["bias", "ensemble"], ["mean", "none"], ["mean", "mean-then-normalize"]]) {
+    await page.selectOption("#layer", layer);
+    await page.selectOption("#norm", norm);
+    layers[`${layer}/${norm}`] = (await pixels(page, "map")) !== m1;
+  }
+  await shot(page, "map");
+  await page.click("#label-here");
+  const added = await waitFor("label here", async () => Number((await page.locator("#map-status").getAttribute("data-added")) ?? 0) || null);
+  out.map = { layers, added, legend: await page.locator("#map-legend").textContent() };
+
+  // The stitching inspector with two evaluations.
+  await page.goto(`${base}/projects/${pid}/stitching?evaluations=${evalA},${evalB}`);
+  await waitFor("the paths", () => num(page, "#stitch", "data-runs"));
+  out.stitching = { runs: await num(page, "#stitch", "data-runs"), paths: await num(page, "#stitch", "data-paths") };
+  await shot(page, "stitching");
+
+  // The project page: every run's scores, the label-value curve.
+  await page.goto(`${base}/projects/${pid}`);
+  await waitFor("the comparison chart", () => num(page, "#compare-chart", "data-runs"));
+  out.project = {
+    compared: await num(page, "#compare-chart", "data-runs"),
+    curve: await num(page, "#label-curve", "data-points"),
+  };
+  await page.locator("#view").scrollIntoViewIfNeeded();
+  await shot(page, "project");
+  out.errors = errors;
+  console.log(JSON.stringify(out));
+  await browser.close();
+} catch (e) {
+  console.error(`browser test: ${e.stack ?? e}\nerrors: ${errors.join("\n")}\nso far: ${JSON.stringify(out)}`);
+  await browser.close();
+  process.exit(1);
+}
