@@ -198,7 +198,16 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     use preflab::app::runs::{EvaluateRequest, LaunchRun};
     let Some(chromium) = chromium() else { return };
     let db = TestDb::sqlite();
-    let (app, pid, mut server, started, v, relabel) = project_with_reward(&db).await;
+    let (app, pid, server, started, v, relabel) = project_with_reward(&db).await;
+    // Killed however the test ends (a panic included), so no server outlives it.
+    struct Kill(std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let server = Kill(server);
     let launch = |algo: &str, steps: usize, config: serde_json::Value| -> LaunchRun {
         serde_json::from_value(serde_json::json!({"algo": algo, "relabel_id": relabel, "steps": steps,
             "eval_every": steps / 2, "eval_episodes": 1, "config": config}))
@@ -244,6 +253,7 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     assert!(run["p2"].as_u64() > run["p1"].as_u64(), "the chart grows while the run trains: {run}");
     assert!(run["p3"].as_u64() >= run["p2"].as_u64(), "a reload draws the history again: {run}");
     assert!(run["p4"].as_u64() > run["p3"].as_u64(), "and goes on live: {run}");
+    assert!(run["series"].as_u64().unwrap() >= 3, "DTR's losses (bc, q, critic, actor): {run}");
     let replay = &r["replay"];
     assert_eq!(replay["twoShown"], true, "another run's episode from the same seed beside it: {replay}");
     assert_eq!(replay["changedWhilePlaying"], true, "{replay}");
@@ -260,8 +270,7 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     assert!(r["stitching"]["paths"].as_u64().unwrap() >= 4, "two episodes per run: {}", r["stitching"]);
     assert_eq!(r["project"]["compared"].as_u64().unwrap(), 2, "both runs with evaluations: {}", r["project"]);
     assert_eq!(r["project"]["curve"], 1);
-    server.kill().unwrap();
-    server.wait().unwrap();
+    drop(server);
     // The pairs "label here" queued are the next annotator's work.
     let here: Vec<i64> = app
         .store

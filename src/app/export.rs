@@ -123,6 +123,7 @@ impl App {
                     gold_source: None,
                     repeat_of: None,
                     sampler: Some("import".into()),
+                    priority: 0,
                 };
                 (pair, l.y, l.skip.clone(), l.source())
             })

@@ -239,6 +239,8 @@ impl App {
                 gold_source: None,
                 repeat_of: None,
                 sampler: Some(name.clone()),
+                // Asked for on purpose: served before the rest of the queue.
+                priority: 1,
             })
             .collect();
         Ok((self.store.insert_pairs(project.id, &new).await?.len(), cells_used))

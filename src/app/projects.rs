@@ -371,6 +371,7 @@ impl App {
                     gold_source: None,
                     repeat_of: Some(q.id),
                     sampler: None,
+                    priority: 0,
                 })
                 .collect();
             self.store.insert_pairs(project.id, &repeats).await?;
@@ -501,6 +502,7 @@ fn query(a: Segment, b: Segment, sampler: &str) -> NewPair {
         gold_source: None,
         repeat_of: None,
         sampler: Some(sampler.to_string()),
+        priority: 0,
     }
 }
 
@@ -538,6 +540,7 @@ fn build_pairs(ds: &Dataset, req: &CreateProject, seed: u64) -> AppResult<Vec<Ne
                 gold_y: y,
                 gold_source: Some("oracle".into()),
                 sampler: None,
+                priority: 0,
                 ..query(a, b, "")
             });
         }

@@ -145,6 +145,8 @@ pub struct NewPair {
     pub repeat_of: Option<i64>,
     /// Which sampler chose it (`uniform`, `disagreement@v2`), for query pairs.
     pub sampler: Option<String>,
+    /// Pairs with a higher priority are served first (0: the queue's random order).
+    pub priority: i64,
 }
 
 /// A stored pair.
@@ -341,8 +343,8 @@ impl Store {
         let mut ids = Vec::with_capacity(pairs.len());
         for p in pairs {
             let r = sqlx::query(
-                "INSERT INTO pairs (project_id, kind, a_start, a_len, b_start, b_len, gold_y, gold_source, repeat_of, created_ms, sampler) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11) RETURNING id",
+                "INSERT INTO pairs (project_id, kind, a_start, a_len, b_start, b_len, gold_y, gold_source, repeat_of, created_ms, sampler, priority) \
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12) RETURNING id",
             )
             .bind(project_id)
             .bind(p.kind.as_str())
@@ -355,6 +357,7 @@ impl Store {
             .bind(p.repeat_of)
             .bind(now)
             .bind(&p.sampler)
+            .bind(p.priority)
             .fetch_one(&mut *tx)
             .await?;
             ids.push(r.try_get("id")?);

@@ -292,12 +292,13 @@ impl Store {
              AND p.id >= {range} + CAST($6 * ({top} - {range} + 1) AS BIGINT) \
              AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.pair_id = p.id AND l.annotator_id = $2) \
              AND NOT EXISTS (SELECT 1 FROM leases s WHERE s.pair_id = p.id AND s.annotator_id = $2) \
-             AND $3 >= 0 {filter} \
-             ORDER BY p.id LIMIT {CANDIDATES}",
+             AND $3 >= 0 AND p.priority >= $7 {filter} \
+             ORDER BY p.priority DESC, p.id LIMIT {CANDIDATES}",
             cols = PAIR_COLS.split(", ").map(|c| format!("p.{c}")).collect::<Vec<_>>().join(", ")
         );
         let mut cands = Vec::new();
-        for from in [rand::random::<f64>(), 0.0] {
+        // Pairs queued on purpose (priority > 0) first, from the start; then the queue.
+        for (from, priority) in [(0.0, 1), (rand::random::<f64>(), 0), (0.0, 0)] {
             let rows = sqlx::query(sqlx::AssertSqlSafe(sql.clone()))
                 .bind(project.id)
                 .bind(annotator_id)
@@ -305,6 +306,7 @@ impl Store {
                 .bind(k)
                 .bind(kind)
                 .bind(from)
+                .bind(priority)
                 .fetch_all(&self.pool)
                 .await?;
             for r in &rows {

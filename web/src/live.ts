@@ -97,7 +97,9 @@ export function runPage(projectId: number, view: { id: number; job: Job | null; 
     const all = [...records.values()].sort((a, b) => a.line - b.line);
     const train = all.filter((r) => r.kind === "train");
     const evals = all.filter((r) => r.kind === "eval");
-    const keys = Object.keys(train[0] ?? {}).filter((k) => k.includes("loss") && typeof train[0][k] === "number");
+    // Every logged number but the bookkeeping and the schedules: the learner's losses.
+    const skip = /^(step|line|kind)$|norm|lr|eta|lambda|seconds/;
+    const keys = Object.keys(train[0] ?? {}).filter((k) => !skip.test(k) && typeof train[0][k] === "number");
     const lossData: uPlot.AlignedData = [train.map((r) => r.step + 1), ...keys.map((k) => train.map((r) => r[k] as number))];
     if (!lossChart || keys.join() !== lossKeys.join()) {
       lossKeys = keys;
@@ -107,6 +109,7 @@ export function runPage(projectId: number, view: { id: number; job: Job | null; 
     if (!scoreChart) scoreChart = chart($("score-chart"), "evaluation score", [{ label: "score", stroke: PALETTE[0] }], scoreData);
     else scoreChart.setData(scoreData);
     $("loss-chart").dataset.points = String(train.length);
+    $("loss-chart").dataset.series = String(keys.length);
     $("score-chart").dataset.points = String(evals.length);
   };
   const evalList = (evaluations: any[]) => {

@@ -41,6 +41,7 @@ try {
   const page = await browser.newPage({ viewport: { width: 1280, height: 1000 } });
   page.on("pageerror", (e) => errors.push(e.message));
   page.on("console", (m) => m.type() === "error" && errors.push(m.text()));
+  page.on("response", (r) => r.status() >= 400 && errors.push(`${r.status()} ${r.url()}`));
   await page.goto(signin);
   const base = new URL(signin).origin;
 
@@ -52,7 +53,7 @@ try {
   await page.reload();
   const p3 = await waitFor("the chart after a reload", async () => (await points()) || null);
   const p4 = await waitFor("the chart to grow after the reload", async () => ((await points()) > p3 ? points() : null));
-  out.run = { p1, p2, p3, p4, state: await page.locator("#run-state").textContent() };
+  out.run = { p1, p2, p3, p4, series: await num(page, "#loss-chart", "data-series"), state: await page.locator("#run-state").textContent() };
   await shot(page, "run");
 
   // The replay page, two runs' episodes side by side.
