@@ -219,7 +219,10 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     let mut evals = Vec::new();
     for r in [&dtr, &td3bc] {
         wait_job(&app, r.job_id.unwrap()).await;
-        let e = app.request_evaluation(r.id, &EvaluateRequest { episodes: 2, seed: 3, best: false }).await.unwrap();
+        let e = app
+            .request_evaluation(r.id, &EvaluateRequest { episodes: 2, seed: 3, best: false })
+            .await
+            .unwrap();
         wait_job(&app, e.job_id.unwrap()).await;
         evals.push(e.id);
     }

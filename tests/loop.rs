@@ -399,7 +399,7 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
     assert!(mcap_dir.join("episode-0001.mcap").exists());
 
     let metrics = data_dir.join(format!("projects/{pid}/runs/run-{run_id}/metrics.jsonl"));
-    views_answer(&api, &crowd, pid, run_id, ev_id, &v2, &mcap_dir, &metrics).await;
+    views_answer(&api, &crowd, pid, run_id, ev_id, v2, &mcap_dir, &metrics).await;
 
     let (_, reward_tar) = api.bytes(&format!("/api/v1/reward-versions/{}/download", v2["id"])).await;
     untar(&reward_tar, out.path());
@@ -479,12 +479,17 @@ async fn views_answer(
     assert_eq!(r.bytes().await.unwrap().as_ref(), &file[8..100], "the range is the file's own bytes");
     let tail = api.http.get(&url).bearer_auth(&api.token).header("range", "bytes=-16").send().await.unwrap();
     assert_eq!(tail.status(), 206);
-    assert_eq!(tail.bytes().await.unwrap().as_ref(), &file[file.len() - 16..], "the footer, as readers ask for it");
+    assert_eq!(
+        tail.bytes().await.unwrap().as_ref(),
+        &file[file.len() - 16..],
+        "the footer, as readers ask for it"
+    );
     let (cookie, _) = &crowd.people[0];
     let annotator = api.http.get(&url).header("cookie", cookie).send().await.unwrap();
     assert_eq!(annotator.status(), 404, "an annotator learns nothing of evaluations");
     for bad in ["..%2Fpreflab.db", "index.json", "episode-9999.mcap"] {
-        let (s, e) = api.call(reqwest::Method::GET, &format!("/evaluations/{ev_id}/episodes/{bad}"), None).await;
+        let (s, e) =
+            api.call(reqwest::Method::GET, &format!("/evaluations/{ev_id}/episodes/{bad}"), None).await;
         assert_eq!(s, 404, "{bad}: {e}");
     }
 
@@ -510,18 +515,29 @@ async fn views_answer(
     assert_eq!(run["status"], "done");
     assert_eq!(run["evals"].as_array().unwrap().len(), 2, "evaluations at steps 20 and 40: {run}");
     assert!(snap["reward_versions"].as_array().unwrap().len() >= 2);
-    let mut again =
-        api.http.get(&events).bearer_auth(&api.token).header("last-event-id", field("id")).send().await.unwrap();
+    let mut again = api
+        .http
+        .get(&events)
+        .bearer_auth(&api.token)
+        .header("last-event-id", field("id"))
+        .send()
+        .await
+        .unwrap();
     let quiet = tokio::time::timeout(Duration::from_millis(1500), again.chunk()).await;
     assert!(quiet.is_err(), "a resumed stream repeats nothing: {quiet:?}");
-    let stale = api.http.get(&events).bearer_auth(&api.token).header("last-event-id", "1.999").send().await.unwrap();
+    let stale =
+        api.http.get(&events).bearer_auth(&api.token).header("last-event-id", "1.999").send().await.unwrap();
     let mut text = String::new();
     let mut stale = stale;
     while !text.contains("\n\n") {
-        let chunk = tokio::time::timeout(Duration::from_secs(10), stale.chunk()).await.unwrap().unwrap().unwrap();
+        let chunk =
+            tokio::time::timeout(Duration::from_secs(10), stale.chunk()).await.unwrap().unwrap().unwrap();
         text += &String::from_utf8_lossy(&chunk);
     }
-    assert!(text.contains("event: snapshot") || text.contains("event:snapshot"), "an unknown id gets a snapshot: {text}");
+    assert!(
+        text.contains("event: snapshot") || text.contains("event:snapshot"),
+        "an unknown id gets a snapshot: {text}"
+    );
 
     // The bias map of v2 on the maze, and "label here".
     let map = api.get(&format!("/api/v1/reward-versions/{}/map", v2["id"])).await;
@@ -531,12 +547,22 @@ async fn views_answer(
     assert_eq!(rows as usize, crowd.ds.len(), "every maze state falls on the floor");
     assert_eq!(map["layers"].as_array().unwrap().len(), 3);
     assert!(map["truth"].is_array(), "a generated dataset has its true reward");
-    let (s, e) = api.call(reqwest::Method::GET, &format!("/api/v1/reward-versions/{}/map?grid=100000", v2["id"]), None).await;
+    let (s, e) = api
+        .call(reqwest::Method::GET, &format!("/api/v1/reward-versions/{}/map?grid=100000", v2["id"]), None)
+        .await;
     assert_eq!(s, 422, "{e}");
-    let here = api.post(&format!("/api/v1/reward-versions/{}/label-here", v2["id"]), json!({"cells": 5, "pairs": 7})).await;
+    let here = api
+        .post(&format!("/api/v1/reward-versions/{}/label-here", v2["id"]), json!({"cells": 5, "pairs": 7}))
+        .await;
     assert_eq!(here["pairs_added"], 7, "{here}");
     assert_eq!(here["cells"].as_array().unwrap().len(), 5);
-    let (s, e) = api.call(reqwest::Method::POST, &format!("/api/v1/reward-versions/{}/label-here", v2["id"]), Some(json!({"pairs": 0}))).await;
+    let (s, e) = api
+        .call(
+            reqwest::Method::POST,
+            &format!("/api/v1/reward-versions/{}/label-here", v2["id"]),
+            Some(json!({"pairs": 0})),
+        )
+        .await;
     assert_eq!(s, 422, "{e}");
 
     // The stitching inspector's paths.
@@ -545,7 +571,9 @@ async fn views_answer(
     assert_eq!(eps.len(), 2);
     assert!(eps.iter().all(|e| e["points"].as_array().unwrap().len() > 1), "{pic}");
     assert!(!pic["dataset"].as_array().unwrap().is_empty());
-    let (s, e) = api.call(reqwest::Method::GET, &format!("/api/v1/projects/{pid}/stitching?evaluations=x"), None).await;
+    let (s, e) = api
+        .call(reqwest::Method::GET, &format!("/api/v1/projects/{pid}/stitching?evaluations=x"), None)
+        .await;
     assert_eq!(s, 400, "{e}");
 }
 

@@ -51,7 +51,10 @@ fn request(method: &Method, path: &str, caller: Option<&Caller>, body: &str) -> 
 }
 
 fn fill(path: &str) -> String {
-    path.replace("{id}", "1").replace("{token}", "0000").replace("{part}", "indices_1").replace("{file}", "x.mcap")
+    path.replace("{id}", "1")
+        .replace("{token}", "0000")
+        .replace("{part}", "indices_1")
+        .replace("{file}", "x.mcap")
 }
 
 #[tokio::test]

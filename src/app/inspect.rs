@@ -140,7 +140,8 @@ impl App {
         let mut out = Vec::new();
         for run in self.store.runs(project_id).await? {
             for e in self.store.evaluations(run.id).await? {
-                if let Some(r) = e.report_json.as_deref().and_then(|s| serde_json::from_str::<Value>(s).ok()) {
+                if let Some(r) = e.report_json.as_deref().and_then(|s| serde_json::from_str::<Value>(s).ok())
+                {
                     out.push(json!({"id": e.id, "run_id": run.id, "run": run.name, "algo": run.algo,
                         "seed": e.seed, "episodes": e.episodes, "return_mean": r["return_mean"],
                         "normalized_score_mean": r["normalized_score_mean"]}));

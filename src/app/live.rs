@@ -222,7 +222,8 @@ impl App {
             brief["evals"] = records.into_iter().filter(|m| m["kind"] == "eval").collect();
             runs.push(brief);
         }
-        let versions: Vec<Value> = self.store.reward_versions(project_id).await?.iter().map(version_point).collect();
+        let versions: Vec<Value> =
+            self.store.reward_versions(project_id).await?.iter().map(version_point).collect();
         let relabels: Vec<Value> = self
             .store
             .relabels(project_id)
@@ -358,7 +359,8 @@ mod tests {
     #[test]
     fn a_reconnect_gets_what_it_missed_or_nothing_it_can_trust() {
         let (tx, _) = broadcast::channel(8);
-        let feed = Feed { project_id: 1, epoch: 7, tx, recent: Mutex::new(VecDeque::new()), seq: Mutex::new(0) };
+        let feed =
+            Feed { project_id: 1, epoch: 7, tx, recent: Mutex::new(VecDeque::new()), seq: Mutex::new(0) };
         for i in 0..3 {
             feed.send("job", json!({"i": i}));
         }

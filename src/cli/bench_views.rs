@@ -86,15 +86,21 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
     let base = serde_json::from_str::<serde_json::Value>(&line)?["url"].as_str().context("url")?.to_string();
     let tiny = serde_json::json!({"embed_dim": 16, "n_layer": 1, "n_head": 2, "n_inner": 32, "context_len": 4,
         "batch_size": 8, "critic_hidden": 16, "critic_depth": 2});
-    let launch = |steps: usize, eval_every: usize| -> anyhow::Result<LaunchRun> {
-        Ok(serde_json::from_value(serde_json::json!({"algo": "dtr", "reward": "ground-truth", "steps": steps,
-            "eval_every": eval_every, "eval_episodes": 1, "checkpoint_every": steps, "config": tiny}))?)
+    let launch = |algo: &str, steps: usize, config: &serde_json::Value| -> anyhow::Result<LaunchRun> {
+        Ok(serde_json::from_value(
+            serde_json::json!({"algo": algo, "reward": "ground-truth", "steps": steps,
+            "eval_every": 0, "eval_episodes": 1, "checkpoint_every": steps, "config": config}),
+        )?)
     };
 
-    // The replay's episodes first (the worker is free): a short run, two 999-step episodes.
+    // The replay's episodes first (the worker is free): a TD3BC policy one step from its
+    // random start pushes too weakly to climb the hill, so both episodes run all 999 steps.
     let mut replay = serde_json::Value::Null;
     if !a.no_browser {
-        let r = app.launch_run(p.id, &launch(20, 0)?, None).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        let r = app
+            .launch_run(p.id, &launch("td3bc", 1, &serde_json::json!({}))?, None)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         wait(&app, r.job_id.context("job")?, Duration::from_secs(300)).await?;
         let e = app
             .request_evaluation(r.id, &EvaluateRequest { episodes: 2, seed: 0, best: false })
@@ -108,7 +114,9 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
             .arg(e.id.to_string())
             .current_dir(&web)
             .output()
-            .context("node (the replay bench needs node, web/node_modules and Chromium; --no-browser skips it)")?;
+            .context(
+                "node (the replay bench needs node, web/node_modules and Chromium; --no-browser skips it)",
+            )?;
         if !out.status.success() {
             bail!("the replay bench failed: {}", String::from_utf8_lossy(&out.stderr));
         }
@@ -126,7 +134,7 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
     }
 
     // SSE: a run that logs every step trains while the pages listen.
-    let mut train = launch(1_000_000, 0)?;
+    let mut train = launch("dtr", 1_000_000, &tiny)?;
     train.checkpoint_every = Some(1_000_000);
     let r = app.launch_run(p.id, &train, None).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let t0 = Instant::now();
@@ -140,7 +148,8 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
     let window = Duration::from_secs_f64(a.seconds);
     let mut tasks = Vec::new();
     for _ in 0..a.pages {
-        let (http, url, token) = (http.clone(), format!("{base}/api/v1/projects/{}/events", p.id), token.clone());
+        let (http, url, token) =
+            (http.clone(), format!("{base}/api/v1/projects/{}/events", p.id), token.clone());
         tasks.push(tokio::spawn(async move {
             let mut res = http.get(&url).bearer_auth(&token).send().await?.error_for_status()?;
             // (events after the snapshot, first and last sequence number seen)

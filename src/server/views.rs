@@ -96,7 +96,8 @@ async fn events(
         .chain(live)
         .map(Ok::<_, Infallible>)
         .take_until(st.app.shutdown.clone().cancelled_owned());
-    let mut res = Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))).into_response();
+    let mut res =
+        Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))).into_response();
     res.headers_mut().insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
     Ok(res)
 }
@@ -127,7 +128,11 @@ fn page(auth: &Auth, view: &'static str, title: String, project_id: i64, data: V
 }
 
 /// `GET /runs/{id}`: the run's charts (losses and scores, live), evaluations and replays.
-async fn run_page(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Response, HttpError> {
+async fn run_page(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+) -> Result<Response, HttpError> {
     let run = st.app.run(id).await.map_err(|e| HttpError::from(e).page())?;
     let title = format!("Run {}: {} ({})", run.run.id, run.run.name, run.run.algo);
     let pid = run.run.project_id;
@@ -164,10 +169,15 @@ async fn episode_file(
 }
 
 /// `GET /reward-versions/{id}/map`: the reward-bias map.
-async fn map_page(State(st): State<AppState>, auth: Auth, Path(id): Path<i64>) -> Result<Response, HttpError> {
+async fn map_page(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+) -> Result<Response, HttpError> {
     let v = st.app.store.reward_version(id).await.map_err(|e| HttpError::from(e).page())?;
     let p = st.app.store.project(v.project_id).await.map_err(|e| HttpError::from(e).page())?;
-    let data = json!({"version": v, "sampler": p.settings.sampler, "env": p.settings.env, "grid": DEFAULT_GRID});
+    let data =
+        json!({"version": v, "sampler": p.settings.sampler, "env": p.settings.env, "grid": DEFAULT_GRID});
     Ok(page(&auth, "map", format!("Reward v{} on the state space", v.version), v.project_id, data))
 }
 
@@ -234,7 +244,11 @@ fn ids(q: &StitchQuery) -> Result<Vec<i64>, HttpError> {
         .unwrap_or("")
         .split(',')
         .filter(|s| !s.trim().is_empty())
-        .map(|s| s.trim().parse().map_err(|_| HttpError::bad_request(format!("evaluation id {s:?} is not a number"))))
+        .map(|s| {
+            s.trim()
+                .parse()
+                .map_err(|_| HttpError::bad_request(format!("evaluation id {s:?} is not a number")))
+        })
         .collect()
 }
 

@@ -26,10 +26,11 @@ try {
         requestAnimationFrame(tick);
       }),
   );
-  const data = await (await page.request.get(`${base}/evaluations/${evaluation}/replay`)).text();
-  const eps = JSON.parse(
-    data.match(/data-json="([^"]*)"/)[1].replaceAll("&quot;", '"').replaceAll("&#x27;", "'").replaceAll("&amp;", "&"),
-  ).evaluations.find((e) => e.id === Number(evaluation)).episodes;
+  await page.goto(`${base}/evaluations/${evaluation}/replay`);
+  const eps = await page.evaluate(
+    (id) => JSON.parse(document.getElementById("view").dataset.json).evaluations.find((e) => e.id === id).episodes,
+    Number(evaluation),
+  );
   const [a, b] = eps;
   await page.goto(`${base}/evaluations/${evaluation}/replay?a=${evaluation}:${a.episode}&b=${evaluation}:${b.episode}`);
   await page.waitForSelector("body[data-first-frame-ms]", { timeout: 60000 });

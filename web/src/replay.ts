@@ -36,29 +36,48 @@ interface Episode {
 
 const STEP_MS = 50; // the MCAP clock: 20 steps per second at 1x
 
-/** An IReadable over HTTP range requests (the server answers 206 with exactly the bytes). */
+/** An IReadable over HTTP range requests (the server answers 206 with exactly the bytes),
+ * fetched in 256 KiB blocks and kept: a 1000-step episode (~100 KB) is one request, the
+ * first, which also tells the size; a large file is read only where the reader looks. */
 class HttpReadable implements IReadable {
-  private total: bigint | null = null;
+  static BLOCK = 256 * 1024;
+  private total: number | null = null;
+  private blocks = new Map<number, Promise<Uint8Array>>();
   constructor(private url: string) {}
-  async size(): Promise<bigint> {
-    if (this.total === null) {
-      const res = await fetch(this.url, { headers: { range: "bytes=0-0" }, credentials: "same-origin" });
-      const range = res.headers.get("content-range");
-      if (res.status !== 206 || !range) throw new Error(`${this.url}: no range support (${res.status})`);
-      this.total = BigInt(range.split("/")[1]);
+  private block(k: number): Promise<Uint8Array> {
+    let b = this.blocks.get(k);
+    if (!b) {
+      const from = k * HttpReadable.BLOCK;
+      const to = (this.total === null ? from + HttpReadable.BLOCK : Math.min(this.total, from + HttpReadable.BLOCK)) - 1;
+      b = fetch(this.url, { headers: { range: `bytes=${from}-${to}` }, credentials: "same-origin" }).then(async (res) => {
+        const range = res.headers.get("content-range");
+        if (res.status !== 206 || !range) throw new Error(`${this.url}: range request answered ${res.status}`);
+        this.total = Number(range.split("/")[1]);
+        return new Uint8Array(await res.arrayBuffer());
+      });
+      this.blocks.set(k, b);
     }
-    return this.total;
+    return b;
+  }
+  async size(): Promise<bigint> {
+    if (this.total === null) await this.block(0);
+    return BigInt(this.total!);
   }
   async read(offset: bigint, size: bigint): Promise<Uint8Array> {
-    if (size === 0n) return new Uint8Array();
-    const res = await fetch(this.url, {
-      headers: { range: `bytes=${offset}-${offset + size - 1n}` },
-      credentials: "same-origin",
+    const [from, n] = [Number(offset), Number(size)];
+    if (n === 0) return new Uint8Array();
+    if (from + n > (this.total ?? 0)) throw new Error(`${this.url}: read past the end`);
+    const first = Math.floor(from / HttpReadable.BLOCK);
+    const last = Math.floor((from + n - 1) / HttpReadable.BLOCK);
+    const parts = await Promise.all(Array.from({ length: last - first + 1 }, (_, i) => this.block(first + i)));
+    const out = new Uint8Array(n);
+    parts.forEach((p, i) => {
+      const start = (first + i) * HttpReadable.BLOCK;
+      const lo = Math.max(from, start) - start;
+      const hi = Math.min(from + n, start + p.length) - start;
+      out.set(p.subarray(lo, hi), start + lo - from);
     });
-    if (res.status !== 206) throw new Error(`${this.url}: range request answered ${res.status}`);
-    const buf = new Uint8Array(await res.arrayBuffer());
-    if (BigInt(buf.length) !== size) throw new Error(`${this.url}: asked for ${size} bytes, got ${buf.length}`);
-    return buf;
+    return out;
   }
 }
 

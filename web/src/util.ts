@@ -55,6 +55,6 @@ export function ramp(t: number): [number, number, number] {
 /** Blue–white–red, t in [-1, 1]. */
 export function diverging(t: number): [number, number, number] {
   const x = Math.max(-1, Math.min(1, t));
-  if (x < 0) return [Math.round(255 * (1 + x)), Math.round(255 * (1 + x)), 255].map((v, i) => (i === 2 ? 255 : v)) as [number, number, number];
-  return [255, Math.round(255 * (1 - x)), Math.round(255 * (1 - x))];
+  const f = Math.round(255 * (1 - Math.abs(x)));
+  return x < 0 ? [f, f, 255] : [255, f, f];
 }

@@ -113,8 +113,7 @@ try {
     compared: await num(page, "#compare-chart", "data-runs"),
     curve: await num(page, "#label-curve", "data-points"),
   };
-  await page.locator("#view").scrollIntoViewIfNeeded();
-  await shot(page, "project");
+  if (shots) await page.locator("#view").screenshot({ path: `${shots}/project.png` });
   out.errors = errors;
   console.log(JSON.stringify(out));
   await browser.close();
