@@ -156,7 +156,10 @@ impl App {
 
     /// One look: compares with `seen` and sends what changed to `feed` (none: only records).
     async fn look(&self, project_id: i64, seen: &mut Seen, feed: Option<&Feed>) -> AppResult<()> {
-        for job in self.store.project_jobs(project_id, 50).await? {
+        let jobs = self.store.project_jobs(project_id, 50).await?;
+        let status_of: HashMap<i64, String> =
+            jobs.iter().map(|j| (j.id, format!("{:?}", j.status))).collect();
+        for job in jobs {
             let print = format!("{:?}{:?}{:?}", job.status, job.progress, job.error);
             if seen.jobs.get(&job.id) != Some(&print) {
                 seen.jobs.insert(job.id, print);
@@ -166,15 +169,23 @@ impl App {
             }
         }
         for run in self.store.runs(project_id).await? {
+            // A run's job is among the project's 50 newest, or finished long ago: then it was
+            // read once and cannot change.
             let status = match run.job_id {
-                Some(id) => format!("{:?}", self.store.job(id).await?.status),
-                None => String::new(),
+                Some(id) => match status_of.get(&id) {
+                    Some(s) => Some(s.clone()),
+                    None if seen.runs.contains_key(&run.id) => None,
+                    None => Some(format!("{:?}", self.store.job(id).await?.status)),
+                },
+                None => Some(String::new()),
             };
-            let print = format!("{status}{:?}", run.summary_json);
-            if seen.runs.get(&run.id) != Some(&print) {
-                seen.runs.insert(run.id, print);
-                if let Some(f) = feed {
-                    f.send("run", run_brief(&run, &status));
+            if let Some(status) = status {
+                let print = format!("{status}{:?}", run.summary_json);
+                if seen.runs.get(&run.id) != Some(&print) {
+                    seen.runs.insert(run.id, print);
+                    if let Some(f) = feed {
+                        f.send("run", run_brief(&run, &status));
+                    }
                 }
             }
             let Ok(path) = self.data_path(&run.path) else { continue };
