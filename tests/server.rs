@@ -214,7 +214,14 @@ async fn annotators_see_only_their_own_work() {
     let (_, mine) = send(&app, request(&Method::GET, "/api/v1/me/labels", Some(&cb), "")).await;
     assert_eq!(mine, "[]");
     let (_, mine) = send(&app, request(&Method::GET, "/api/v1/me/labels", Some(&ca), "")).await;
-    assert!(mine.contains(&format!("\"id\":{label_id}")));
+    let mine: serde_json::Value = serde_json::from_str(&mine).unwrap();
+    assert_eq!(mine[0]["id"], label_id);
+    assert_eq!(mine[0]["choice"], "left", "the answer as given");
+    // Nothing that tells a gold pair or a repeat from a query (with the undo an annotator
+    // could fix wrong gold answers).
+    for hidden in ["kind", "gold_y", "repeat_of", "a", "b", "y", "shown", "annotator_id"] {
+        assert!(mine[0].get(hidden).is_none(), "{hidden} leaks: {mine}");
+    }
 }
 
 #[tokio::test]
@@ -327,10 +334,12 @@ async fn exports_hold_the_labels_with_their_shown_order() {
     let w = annotator(&app, pid, "a").await;
     let mut stored = Vec::new();
     while let Some(p) = app.next_pair(&w, pid, &[]).await.unwrap().pair {
+        // One skip whose reason a spreadsheet would run as a formula.
+        let skip = stored.is_empty();
         let req = preflab::app::work::SubmitRequest {
             pair_id: p.pair_id,
-            choice: preflab::store::Choice::Right,
-            skip_reason: None,
+            choice: if skip { preflab::store::Choice::Skip } else { preflab::store::Choice::Right },
+            skip_reason: skip.then(|| r#"=HYPERLINK("http://evil.example","x")"#.to_string()),
             response_ms: 1000,
             idempotency_key: format!("k{}", p.pair_id),
         };
@@ -343,7 +352,7 @@ async fn exports_hold_the_labels_with_their_shown_order() {
     assert_eq!(s, StatusCode::OK);
     let lines: Vec<serde_json::Value> = jsonl.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.len(), 4);
-    for l in &lines {
+    for l in lines.iter().filter(|l| l.get("skip").is_none_or(|s| s.is_null())) {
         // "right" is b when a is on the left, a when b is.
         let want = if l["shown"] == "a_left" { 1.0 } else { 0.0 };
         assert_eq!(l["y"].as_f64().unwrap(), want, "{l}");
@@ -358,6 +367,15 @@ async fn exports_hold_the_labels_with_their_shown_order() {
         send(&app, request(&Method::GET, &format!("/projects/{pid}/export/labels.csv"), Some(&cr), "")).await;
     assert_eq!(s, StatusCode::OK);
     assert_eq!(csv.lines().count(), 5);
+    assert!(!csv.contains(",=HYPERLINK") && !csv.contains(",\"=HYPERLINK"), "a formula cell: {csv}");
+    assert!(csv.contains(r#""'=HYPERLINK(""http://evil.example"",""x"")""#), "{csv}");
+    // A project that does not exist has no export (not an empty 200), and the page says so.
+    for part in ["labels.jsonl", "labels.csv", "uni-rlhf/human_label"] {
+        let (s, body) =
+            send(&app, request(&Method::GET, &format!("/projects/999/export/{part}"), Some(&cr), "")).await;
+        assert_eq!(s, StatusCode::NOT_FOUND, "{part}");
+        assert!(!body.starts_with('{'), "a page, not JSON: {body}");
+    }
     let (s, _) = send(
         &app,
         request(&Method::GET, &format!("/projects/{pid}/export/uni-rlhf/human_label"), Some(&cr), ""),
@@ -590,6 +608,47 @@ async fn staff_sign_in_with_argon2_passwords_and_one_time_links() {
         .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
         .body(Body::from("name=rita&password=correct+horse+battery&next=//evil.example/"))
         .unwrap();
-    let res = r.oneshot(evil).await.unwrap();
+    let res = r.clone().oneshot(evil).await.unwrap();
     assert_eq!(res.headers()[header::LOCATION], "/");
+    // A tab (browsers drop it: `//evil.example`), CR/LF and non-ASCII in `next`: sign-in still
+    // works and lands on `/`, never a 500 or another host.
+    for next in ["/%09/evil.example", "/%0d%0aSet-Cookie:%20x=1", "/caf%C3%A9", "/%5Cevil.example"] {
+        let req = Request::builder()
+            .method("POST")
+            .uri("/login")
+            .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+            .body(Body::from(format!("name=rita&password=correct+horse+battery&next={next}")))
+            .unwrap();
+        let res = r.clone().oneshot(req).await.unwrap();
+        assert_eq!(res.status(), StatusCode::SEE_OTHER, "next={next}");
+        assert_eq!(res.headers()[header::LOCATION], "/", "next={next}");
+    }
+}
+
+#[tokio::test]
+async fn every_answer_has_a_content_security_policy_and_pages_are_not_cached() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let cr = session(&app, &r).await;
+    let router = router(AppState { app: app.clone(), secure_cookies: false });
+    let get = |path: String| {
+        let mut b = Request::builder().uri(path);
+        b = b.header(header::COOKIE, &cr.cookie);
+        b.body(Body::empty()).unwrap()
+    };
+    let page = router.clone().oneshot(get(format!("/projects/{pid}"))).await.unwrap();
+    assert_eq!(page.status(), StatusCode::OK);
+    let csp = page.headers()[header::CONTENT_SECURITY_POLICY].to_str().unwrap();
+    assert!(csp.contains("script-src 'self'") && !csp.contains("unsafe-eval"), "{csp}");
+    assert!(csp.contains("frame-ancestors 'none'"), "{csp}");
+    assert_eq!(page.headers()[header::CACHE_CONTROL], "no-store", "the page can show a one-time invite link");
+    let js = router.clone().oneshot(get("/static/annotate.js".into())).await.unwrap();
+    assert_eq!(js.status(), StatusCode::OK);
+    assert!(js.headers().contains_key(header::CONTENT_SECURITY_POLICY));
+    assert!(js.headers().get(header::CACHE_CONTROL).is_none(), "static files may be cached");
+    // No folder redirect under /static (it used to send `/static/.` to `/./`).
+    let dot = router.clone().oneshot(get("/static/.".into())).await.unwrap();
+    assert_eq!(dot.status(), StatusCode::NOT_FOUND);
+    assert!(dot.headers().get(header::LOCATION).is_none());
 }

@@ -22,6 +22,8 @@ fn to_label(l: &LabelRow) -> Label {
 impl App {
     /// A project's crowd labels (query, gold and repeat pairs) as [`Label`]s.
     pub async fn export_labels(&self, project_id: i64) -> AppResult<Vec<(LabelRow, Label)>> {
+        // A project that does not exist is a 404, not an empty file.
+        self.store.project(project_id).await?;
         let rows = self.store.labels(project_id).await?;
         Ok(rows
             .into_iter()
@@ -55,14 +57,13 @@ impl App {
             "label_id,pair_id,kind,annotator,a_start,a_len,b_start,b_len,y,skip_reason,shown,response_ms,late,created_ms\n",
         );
         for (row, l) in self.export_labels(project_id).await? {
-            let reason =
-                l.skip.as_deref().map(|r| format!("\"{}\"", r.replace('"', "\"\""))).unwrap_or_default();
+            let reason = csv_cell(l.skip.as_deref().unwrap_or(""));
             out.push_str(&format!(
                 "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 row.id,
                 row.pair_id,
                 row.kind.as_str(),
-                l.annotator.as_deref().unwrap_or(""),
+                csv_cell(l.annotator.as_deref().unwrap_or("")),
                 l.a.start,
                 l.a.len,
                 l.b.start,
@@ -136,4 +137,37 @@ fn tempfile_dir(data_dir: &std::path::Path) -> AppResult<std::path::PathBuf> {
     let dir = data_dir.join("tmp").join(format!("export-{}", super::random_token()));
     std::fs::create_dir_all(&dir).map_err(|e| AppError::Internal(format!("{}: {e}", dir.display())))?;
     Ok(dir)
+}
+
+/// A text cell of the CSV export: quoted when it holds a comma, quote or line break, and
+/// neutralized when a spreadsheet would run it as a formula (OWASP's rule: a cell starting
+/// with `=`, `+`, `-`, `@`, tab or CR gets a leading `'`). Skip reasons and annotator ids are
+/// typed by annotators.
+pub fn csv_cell(s: &str) -> String {
+    let formula = s.starts_with(['=', '+', '-', '@', '\t', '\r']);
+    let text = if formula { format!("'{s}") } else { s.to_string() };
+    if text.contains([',', '"', '\n', '\r']) || formula {
+        format!("\"{}\"", text.replace('"', "\"\""))
+    } else {
+        text
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::csv_cell;
+
+    #[test]
+    fn csv_cells_never_start_a_formula_and_quote_what_needs_it() {
+        assert_eq!(csv_cell("too fast"), "too fast");
+        assert_eq!(
+            csv_cell(r#"=HYPERLINK("http://evil.example","x")"#),
+            r#""'=HYPERLINK(""http://evil.example"",""x"")""#
+        );
+        for bad in ["+1", "-1+2", "@SUM(A1)", "\tx", "\rx"] {
+            assert!(csv_cell(bad).starts_with("\"'"), "{bad:?} → {}", csv_cell(bad));
+        }
+        assert_eq!(csv_cell("a,b"), "\"a,b\"");
+        assert_eq!(csv_cell("line\nbreak"), "\"line\nbreak\"");
+    }
 }

@@ -96,7 +96,47 @@ pub fn shown_for(annotator_id: i64, pair_id: i64) -> &'static str {
     if splitmix64(&mut s) & 1 == 0 { "a_left" } else { "b_left" }
 }
 
+/// One of an annotator's own labels, as they may see it: what they answered and when,
+/// nothing about the pair (its kind, a gold answer, what it repeats, the segments): an
+/// annotator who could tell gold pairs apart could fix those answers with the undo.
+#[derive(Debug, Clone, Serialize)]
+pub struct MyLabel {
+    /// The label.
+    pub id: i64,
+    /// The project.
+    pub project_id: i64,
+    /// The pair it answers.
+    pub pair_id: i64,
+    /// The answer as given (left and right as they were shown).
+    pub choice: Choice,
+    /// Why skipped.
+    pub skip_reason: Option<String>,
+    /// Time taken.
+    pub response_ms: i64,
+    /// Given, epoch ms.
+    pub created_ms: i64,
+}
+
 impl App {
+    /// An annotator's own labels, without anything that tells pairs apart.
+    pub async fn my_labels(&self, user: &UserRow) -> AppResult<Vec<MyLabel>> {
+        Ok(self
+            .store
+            .labels_of(user.id)
+            .await?
+            .into_iter()
+            .map(|l| MyLabel {
+                id: l.id,
+                project_id: l.project_id,
+                pair_id: l.pair_id,
+                choice: Choice::of(l.y, &l.shown),
+                skip_reason: l.skip_reason,
+                response_ms: l.response_ms,
+                created_ms: l.created_ms,
+            })
+            .collect())
+    }
+
     /// Checks that `user` may work on `project_id` and returns the project (annotators only
     /// on the project their invite is for; staff on any).
     pub async fn project_for(&self, user: &UserRow, project_id: i64) -> AppResult<ProjectRow> {

@@ -130,8 +130,11 @@ pub async fn undo(
 }
 
 /// `GET /api/v1/me/labels`: the caller's own labels.
-pub async fn my_labels(State(st): State<AppState>, auth: Auth) -> Result<Json<Vec<LabelRow>>, HttpError> {
-    Ok(Json(st.app.store.labels_of(auth.user.id).await?))
+pub async fn my_labels(
+    State(st): State<AppState>,
+    auth: Auth,
+) -> Result<Json<Vec<crate::app::work::MyLabel>>, HttpError> {
+    Ok(Json(st.app.my_labels(&auth.user).await?))
 }
 
 /// `GET /api/v1/projects/{id}/labels`: every label of a project.

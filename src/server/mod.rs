@@ -129,6 +129,10 @@ pub fn static_dir() -> PathBuf {
     }
 }
 
+/// The Content-Security-Policy of every answer.
+pub const CSP: &str = "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; \
+    connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'; form-action 'self'";
+
 /// The router with every layer.
 pub fn router(state: AppState) -> Router {
     let max_upload = state.app.config.max_upload_bytes as usize;
@@ -147,7 +151,14 @@ pub fn router(state: AppState) -> Router {
     for (path, mr) in by_path {
         r = r.route(path, mr);
     }
-    r.nest_service("/static", ServeDir::new(static_dir()))
+    // Pages and API answers are never cached: some show one-time secrets (invite links,
+    // tokens). The static files, nested after this layer, may be.
+    let r = r.layer(SetResponseHeaderLayer::if_not_present(
+        header::CACHE_CONTROL,
+        HeaderValue::from_static("no-store"),
+    ));
+    // No directory listing and no redirect for a folder (`/static/.` is a 404).
+    r.nest_service("/static", ServeDir::new(static_dir()).append_index_html_on_directories(false))
         .fallback(|| async { error::HttpError::new(StatusCode::NOT_FOUND, "no such page or API route") })
         .layer(axum::middleware::from_fn_with_state(state.clone(), auth::authenticate))
         .layer(DefaultBodyLimit::max(1 << 20))
@@ -160,6 +171,12 @@ pub fn router(state: AppState) -> Router {
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_FRAME_OPTIONS,
             HeaderValue::from_static("DENY"),
+        ))
+        // The pages load scripts and styles from /static only and run no inline script;
+        // style attributes are allowed (the dashboard's bars, uPlot's layout).
+        .layer(SetResponseHeaderLayer::if_not_present(
+            header::CONTENT_SECURITY_POLICY,
+            HeaderValue::from_static(CSP),
         ))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::REFERRER_POLICY,

@@ -41,10 +41,19 @@ pub struct NextQuery {
     next: Option<String>,
 }
 
-/// Only same-site paths are followed after sign-in (no open redirect).
-fn safe_next(n: Option<&str>) -> String {
+/// Only a path on this site is followed after sign-in (no open redirect): one `/`, then
+/// printable ASCII only. Browsers drop tabs and newlines from a `Location` (so `/\t/evil`
+/// is `//evil`, another host) and treat `\` as `/`; CR, LF and non-ASCII cannot go in a header.
+pub fn safe_next(n: Option<&str>) -> String {
     match n {
-        Some(p) if p.starts_with('/') && !p.starts_with("//") && !p.contains('\\') => p.to_string(),
+        Some(p)
+            if p.starts_with('/')
+                && !p.starts_with("//")
+                && !p.contains('\\')
+                && p.bytes().all(|b| b.is_ascii_graphic()) =>
+        {
+            p.to_string()
+        }
         _ => "/".to_string(),
     }
 }
@@ -553,13 +562,13 @@ fn download(name: &str, mime: &'static str, body: Vec<u8>) -> Response {
 
 /// `GET /projects/{id}/export/labels.jsonl`.
 pub async fn export_jsonl(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
-    let body = st.app.export_jsonl(id).await?;
+    let body = st.app.export_jsonl(id).await.map_err(|e| HttpError::from(e).page())?;
     Ok(download(&format!("project-{id}-labels.jsonl"), "application/x-ndjson", body.into_bytes()))
 }
 
 /// `GET /projects/{id}/export/labels.csv`.
 pub async fn export_csv(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
-    let body = st.app.export_csv(id).await?;
+    let body = st.app.export_csv(id).await.map_err(|e| HttpError::from(e).page())?;
     Ok(download(&format!("project-{id}-labels.csv"), "text/csv", body.into_bytes()))
 }
 
@@ -575,7 +584,7 @@ pub async fn export_uni_rlhf(
             format!("{part:?}: one of human_label, indices_1, indices_2"),
         ));
     }
-    let files = st.app.export_uni_rlhf(id).await?;
+    let files = st.app.export_uni_rlhf(id).await.map_err(|e| HttpError::from(e).page())?;
     let (name, bytes) = files
         .into_iter()
         .find(|(n, _)| n.starts_with(&format!("{part}_")))

@@ -51,6 +51,17 @@ impl Choice {
             Choice::Skip => None,
         }
     }
+
+    /// The choice that gave `y` under the shown order (the inverse of [`Choice::y`]).
+    pub fn of(y: Option<f64>, shown: &str) -> Choice {
+        let b_left = shown == "b_left";
+        match y {
+            None => Choice::Skip,
+            Some(y) if y == 0.5 => Choice::Equal,
+            Some(y) if (y > 0.5) == b_left => Choice::Left,
+            Some(_) => Choice::Right,
+        }
+    }
 }
 
 /// A label submission.
