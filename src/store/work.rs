@@ -57,7 +57,7 @@ impl Choice {
         let b_left = shown == "b_left";
         match y {
             None => Choice::Skip,
-            Some(y) if y == 0.5 => Choice::Equal,
+            Some(0.5) => Choice::Equal,
             Some(y) if (y > 0.5) == b_left => Choice::Left,
             Some(_) => Choice::Right,
         }
