@@ -652,3 +652,40 @@ async fn every_answer_has_a_content_security_policy_and_pages_are_not_cached() {
     assert_eq!(dot.status(), StatusCode::NOT_FOUND);
     assert!(dot.headers().get(header::LOCATION).is_none());
 }
+
+#[tokio::test]
+async fn a_client_cannot_name_a_server_file_and_errors_name_no_server_path() {
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let cr = session(&app, &r).await;
+    let body = r#"{"name":"x","env":"pendulum","source":{"kind":"upload","path":"preflab.db","name":"x"}}"#;
+    let (s, msg) = send(&app, request(&Method::POST, "/api/v1/projects", Some(&cr), body)).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST, "{msg}");
+    assert!(msg.contains("set by the server"), "{msg}");
+    // A file the reader refuses: the message names the researcher's file, not the server's path.
+    let cfg = preflab::data::generate::GenerateConfig {
+        env: "pendulum".into(),
+        policy: preflab::data::generate::PolicyKind::Medium,
+        steps: 500,
+        seed: 1,
+    };
+    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
+    let uploads = db.dir.path().join("uploads");
+    std::fs::create_dir_all(&uploads).unwrap();
+    let good = uploads.join("good.hdf5");
+    preflab::data::d4rl::write(&ds, &good, preflab::data::d4rl::Precision::F32).unwrap();
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(uploads.join("cut.hdf5"), &bytes[..bytes.len() / 3]).unwrap();
+    let mut req = preflab::app::projects::CreateProject::generated("cut", "pendulum", 500, 1);
+    req.source = preflab::app::projects::Source::Upload {
+        path: "uploads/cut.hdf5".into(),
+        name: "my-run.hdf5".into(),
+    };
+    let (p, _) = app.create_project(req.clone(), None).await.unwrap();
+    let payload = preflab::app::projects::PreparePayload { project_id: p.id, request: req };
+    let err = app.prepare_project(&payload, &|_, _| {}).await.unwrap_err().to_string();
+    let dir = db.dir.path().canonicalize().unwrap().display().to_string();
+    assert!(!err.contains(&dir) && !err.contains(&db.dir.path().display().to_string()), "{err}");
+    assert!(err.contains("my-run.hdf5"), "the file as the researcher named it: {err}");
+}

@@ -408,9 +408,11 @@ impl App {
             }
             Source::Upload { path, name } => {
                 let full = self.data_path(path)?;
+                let server_path = full.display().to_string();
                 let layout = tokio::task::spawn_blocking(move || crate::data::detect_layout(&full))
                     .await
-                    .map_err(|e| AppError::Internal(e.to_string()))??;
+                    .map_err(|e| AppError::Internal(e.to_string()))?
+                    .map_err(|e| AppError::Invalid(e.to_string().replace(&server_path, name)))?;
                 let format = match layout {
                     crate::data::Layout::D4rl => "d4rl",
                     crate::data::Layout::Minari => "minari",
@@ -419,13 +421,21 @@ impl App {
             }
         };
         let full = self.data_path(&relative)?;
+        // The reader's messages name the file by its path on the server; the researcher sees
+        // the name they gave it instead.
+        let (server_path, shown) = (full.display().to_string(), name.clone());
+        let public = move |e: AppError| match e {
+            AppError::Invalid(m) => AppError::Invalid(m.replace(&server_path, &shown)),
+            other => other,
+        };
         let (ds, sha) = tokio::task::spawn_blocking(move || -> AppResult<(Dataset, String)> {
             let ds = crate::data::load(&full)?;
             ds.validate(&full)?;
             Ok((ds, crate::data::sha256_file(&full).map_err(|e| AppError::Internal(e.to_string()))?))
         })
         .await
-        .map_err(|e| AppError::Internal(e.to_string()))??;
+        .map_err(|e| AppError::Internal(e.to_string()))?
+        .map_err(public)?;
         let row = self
             .store
             .create_dataset(&NewDataset {

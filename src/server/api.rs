@@ -43,6 +43,13 @@ pub async fn create_project(
     auth: Auth,
     Json(req): Json<CreateProject>,
 ) -> Result<Json<Created>, HttpError> {
+    // Only the server names an uploaded file (the upload form streams it to a random name);
+    // a client that could name one could point a project at any file in the data dir.
+    if matches!(req.source, crate::app::projects::Source::Upload { .. }) {
+        return Err(HttpError::bad_request(
+            "source kind \"upload\" is set by the server: upload the file with POST /projects/upload",
+        ));
+    }
     let (project, job_id) = st.app.create_project(req, Some(auth.user.id)).await?;
     Ok(Json(Created { project, job_id }))
 }
