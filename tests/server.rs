@@ -689,3 +689,57 @@ async fn a_client_cannot_name_a_server_file_and_errors_name_no_server_path() {
     assert!(!err.contains(&dir) && !err.contains(&db.dir.path().display().to_string()), "{err}");
     assert!(err.contains("my-run.hdf5"), "the file as the researcher named it: {err}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sign_in_backs_off_tells_no_names_apart_and_refuses_other_sites() {
+    use preflab::app::signin::ACCOUNT_BURST;
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let hash = preflab::server::auth::hash_password("correct horse battery").unwrap();
+    app.store.create_user("rita", Role::Researcher, Some(&hash)).await.unwrap();
+    let r = router(AppState { app: app.clone(), secure_cookies: false });
+    let login = |name: &str, pw: &str, origin: Option<&str>| {
+        let mut b = Request::builder()
+            .method("POST")
+            .uri("/login")
+            .header(header::HOST, "preflab.test")
+            .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded");
+        if let Some(o) = origin {
+            b = b.header(header::ORIGIN, o);
+        }
+        b.body(Body::from(format!("name={name}&password={}", pw.replace(' ', "+")))).unwrap()
+    };
+    // Login CSRF: a form posted from another site is refused before any password check.
+    let cross = r
+        .clone()
+        .oneshot(login("rita", "correct horse battery", Some("https://evil.example")))
+        .await
+        .unwrap();
+    assert_eq!(cross.status(), StatusCode::FORBIDDEN);
+    // An unknown name costs what a known one does (argon2 on a dummy hash).
+    let mut known = Vec::new();
+    let mut unknown = Vec::new();
+    for i in 0..3 {
+        let t = std::time::Instant::now();
+        let res = r.clone().oneshot(login("rita", "wrong", Some("http://preflab.test"))).await.unwrap();
+        assert_eq!(res.status(), StatusCode::UNAUTHORIZED);
+        known.push(t.elapsed());
+        let t = std::time::Instant::now();
+        let res = r.clone().oneshot(login(&format!("nobody{i}"), "wrong", None)).await.unwrap();
+        assert_eq!(res.status(), StatusCode::UNAUTHORIZED);
+        unknown.push(t.elapsed());
+    }
+    known.sort();
+    unknown.sort();
+    assert!(unknown[1] * 3 > known[1], "unknown names answer in {unknown:?}, known in {known:?}");
+    // Backoff: the account's burst, then 429 with Retry-After, the right password included.
+    let mut last = StatusCode::OK;
+    for _ in 3..ACCOUNT_BURST {
+        last = r.clone().oneshot(login("rita", "wrong", None)).await.unwrap().status();
+    }
+    assert_eq!(last, StatusCode::UNAUTHORIZED);
+    let held = r.clone().oneshot(login("rita", "correct horse battery", None)).await.unwrap();
+    assert_eq!(held.status(), StatusCode::TOO_MANY_REQUESTS);
+    let wait: u64 = held.headers()[header::RETRY_AFTER].to_str().unwrap().parse().unwrap();
+    assert!((1..=31).contains(&wait), "{wait}");
+}

@@ -10,6 +10,7 @@ pub mod live;
 pub mod projects;
 pub mod rewards;
 pub mod runs;
+pub mod signin;
 pub mod stats;
 pub mod work;
 
@@ -99,6 +100,8 @@ pub struct App {
     refill: tokio::sync::Mutex<()>,
     /// Where jobs run the learning core: all cores but one, so that requests keep a core.
     compute_pool: Arc<rayon::ThreadPool>,
+    /// Sign-in backoff per account and address.
+    pub signin: signin::SignInLimits,
     /// The live feeds of watched projects (the pages' SSE streams).
     pub live: live::Live,
     /// Cancelled when the process shuts down: the worker's job stops at its next step and
@@ -130,6 +133,7 @@ impl App {
             datasets: Mutex::new(HashMap::new()),
             refill: tokio::sync::Mutex::new(()),
             compute_pool: Arc::new(compute_pool),
+            signin: signin::SignInLimits::default(),
             live: live::Live::default(),
             shutdown: tokio_util::sync::CancellationToken::new(),
         }

@@ -61,6 +61,35 @@ impl<S: Send + Sync> FromRequestParts<S> for Auth {
     }
 }
 
+/// The client's address, when the server was started with connect info (`preflab serve`;
+/// router tests have none).
+#[derive(Debug, Clone, Copy)]
+pub struct ClientAddr(pub Option<std::net::IpAddr>);
+
+impl<S: Send + Sync> FromRequestParts<S> for ClientAddr {
+    type Rejection = std::convert::Infallible;
+
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        let info = parts.extensions.get::<axum::extract::ConnectInfo<std::net::SocketAddr>>();
+        Ok(ClientAddr(info.map(|c| c.0.ip())))
+    }
+}
+
+/// Whether a request came from another site: `Sec-Fetch-Site: cross-site`, or an `Origin`
+/// whose host is not the `Host` it was sent to. A sign-in form posted from another site
+/// would sign the victim in as the attacker (login CSRF).
+pub fn from_another_site(headers: &HeaderMap) -> bool {
+    let text = |h: header::HeaderName| headers.get(h).and_then(|v| v.to_str().ok());
+    if headers.get("sec-fetch-site").is_some_and(|v| v == "cross-site") {
+        return true;
+    }
+    match (text(header::ORIGIN), text(header::HOST)) {
+        (Some("null"), _) => true,
+        (Some(origin), Some(host)) => origin.split_once("://").map(|(_, h)| h) != Some(host),
+        _ => false,
+    }
+}
+
 /// The caller if signed in, for pages that change with it.
 #[derive(Debug, Clone)]
 pub struct MaybeAuth(pub Option<Auth>);

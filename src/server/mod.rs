@@ -263,7 +263,7 @@ pub async fn serve(
         admin_link: format!("{base}/signin/{token}"),
         demo_invite: demo_invite.map(|p| format!("{base}{p}")),
     });
-    axum::serve(listener, router(state))
+    axum::serve(listener, router(state).into_make_service_with_connect_info::<SocketAddr>())
         .with_graceful_shutdown({
             let stop = stop.clone();
             async move {
