@@ -259,3 +259,46 @@ fn minari_directory_without_data_is_refused() {
     let e = err_of(tmp.path());
     assert!(e.contains("main_data.hdf5"), "{e}");
 }
+
+/// Files that declare more than they hold (h5py writes them in a few KB): a (2^40, 4) array
+/// with no chunk stored, and a gzip-chunked (150M, 4) array of zeros with no chunk written
+/// (read back as its fill value). Each is refused by its declared shape, before anything is
+/// allocated, naming the key and the limit; a 400-row file written the same way loads.
+#[test]
+fn files_that_declare_more_than_they_hold_are_refused_before_reading() {
+    if !common::python_has(&["h5py", "numpy"], "declared-size bombs") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let code = r#"
+import sys, h5py, numpy as np
+out = sys.argv[1]
+def common(f, n):
+    f.create_dataset("actions", data=np.zeros((n, 2), "f4"))
+    f.create_dataset("rewards", data=np.zeros(n, "f4"))
+    f.create_dataset("terminals", data=np.zeros(n, bool))
+    f.create_dataset("timeouts", data=np.zeros(n, bool))
+with h5py.File(out + "/huge.hdf5", "w") as f:
+    f.create_dataset("observations", shape=(2**40, 4), dtype="f4")
+    common(f, 10)
+with h5py.File(out + "/bomb.hdf5", "w") as f:
+    f.create_dataset("observations", shape=(150_000_000, 4), dtype="f4", chunks=(65536, 4), compression="gzip")
+    common(f, 10)
+with h5py.File(out + "/ok.hdf5", "w") as f:
+    f.create_dataset("observations", data=np.zeros((400, 4), "f4"), chunks=(64, 4), compression="gzip")
+    common(f, 400)
+"#;
+    let st =
+        std::process::Command::new(common::python()).args(["-c", code]).arg(dir.path()).status().unwrap();
+    assert!(st.success());
+    for (file, want) in [("huge.hdf5", "1099511627776"), ("bomb.hdf5", "150000000")] {
+        let path = dir.path().join(file);
+        assert!(std::fs::metadata(&path).unwrap().len() < 100_000, "{file} is small");
+        let t = std::time::Instant::now();
+        let e = err_of(&path);
+        assert!(t.elapsed() < std::time::Duration::from_secs(2), "{file}: refused at once, not read");
+        assert!(e.contains("observations") && e.contains(want), "{file}: {e}");
+        assert!(e.contains("10000000 rows"), "the limit is named: {e}");
+    }
+    assert_eq!(data::load(&dir.path().join("ok.hdf5")).unwrap().len(), 400);
+}

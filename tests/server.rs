@@ -743,3 +743,49 @@ async fn sign_in_backs_off_tells_no_names_apart_and_refuses_other_sites() {
     let wait: u64 = held.headers()[header::RETRY_AFTER].to_str().unwrap().parse().unwrap();
     assert!((1..=31).contains(&wait), "{wait}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_whose_reading_killed_the_server_is_not_read_again() {
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let uploads = db.dir.path().join("uploads");
+    std::fs::create_dir_all(&uploads).unwrap();
+    let cfg = preflab::data::generate::GenerateConfig {
+        env: "pendulum".into(),
+        policy: preflab::data::generate::PolicyKind::Medium,
+        steps: 300,
+        seed: 2,
+    };
+    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
+    preflab::data::d4rl::write(&ds, &uploads.join("u.hdf5"), preflab::data::d4rl::Precision::F32).unwrap();
+    let mut req = preflab::app::projects::CreateProject::generated("crashy", "pendulum", 300, 1);
+    req.source =
+        preflab::app::projects::Source::Upload { path: "uploads/u.hdf5".into(), name: "u.hdf5".into() };
+    let (p, job) = app.create_project(req, None).await.unwrap();
+    // A worker claims the job and dies reading (its lease runs out, nothing is recorded).
+    let claimed = loop {
+        let c = app.store.claim_job("died", 1).await.unwrap().expect("the upload's job is queued");
+        if c.id == job {
+            break c;
+        }
+        // The fixture project's own prepare job, run by hand already.
+        app.store.finish_job(c.id, preflab::store::JobStatus::Done, None, None).await.unwrap();
+    };
+    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    let stop = tokio_util::sync::CancellationToken::new();
+    let worker = tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "next".into(), stop.clone()));
+    let t0 = std::time::Instant::now();
+    let j = loop {
+        let j = app.store.job(claimed.id).await.unwrap();
+        if j.status == preflab::store::JobStatus::Failed || t0.elapsed() > std::time::Duration::from_secs(30)
+        {
+            break j;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    };
+    stop.cancel();
+    worker.await.unwrap();
+    assert_eq!(j.status, preflab::store::JobStatus::Failed, "{j:?}");
+    assert!(j.error.as_deref().unwrap().contains("the server stopped while reading this file"), "{j:?}");
+    assert_eq!(app.store.project(p.id).await.unwrap().status, "failed");
+}

@@ -310,7 +310,19 @@ async fn run_payload(
             let report = |stage: &str, fraction: f64| {
                 ctx.report(serde_json::json!({"stage": stage, "fraction": fraction}))
             };
-            let r = app.prepare_project(&p, &report).await;
+            // The claim counted this attempt before any byte was read. An uploaded file whose
+            // earlier attempt never ended (the process died: a crash, the OS's OOM killer) is
+            // not read again into the same crash; a shutdown hands the job back uncounted.
+            let upload = matches!(p.request.source, super::projects::Source::Upload { .. });
+            let r = if upload && ctx.job.attempts > 1 {
+                Err(super::AppError::Invalid(format!(
+                    "the server stopped while reading this file (attempt {} of this job); it is not \
+                     read again: check the file, or upload a fixed one",
+                    ctx.job.attempts - 1
+                )))
+            } else {
+                app.prepare_project(&p, &report).await
+            };
             if r.is_err() {
                 let _ = app.store.set_project_status(p.project_id, "failed", None).await;
             }

@@ -48,7 +48,50 @@ pub fn column(file: &File, path: &Path, key: &str) -> Result<Option<Column>> {
     };
     let shape = ds.shape().map_err(|e| hdf5_err(path, Some(key), e))?;
     let dtype = ds.dtype().map_err(|e| hdf5_err(path, Some(key), e))?;
+    check_declared(path, key, &shape, &dtype)?;
     Ok(Some(Column { ds, key: key.to_string(), shape, dtype }))
+}
+
+/// The most rows an array may declare (D4RL's largest files have 2M).
+pub const MAX_ROWS: u64 = 10_000_000;
+/// The most values an array may declare (1 GiB as float32).
+pub const MAX_VALUES: u64 = 1 << 28;
+/// What deflate can compress at best (~1032:1), rounded up: an array cannot hold more bytes
+/// than this many times the file's size (unwritten chunks read as zeros from nothing).
+pub const MAX_EXPANSION: u64 = 1100;
+
+/// Refuses, before anything is allocated, an array whose declared shape asks for more than
+/// preflab reads or than the file can hold: a reader never trusts a size it is told.
+fn check_declared(path: &Path, key: &str, shape: &[u64], dtype: &DType) -> Result<()> {
+    let bad = |problem: String| Error::BadKey { path: path.into(), key: key.to_string(), problem };
+    let shown = fmt_shape(shape);
+    let values = shape
+        .iter()
+        .try_fold(1u64, |acc, d| acc.checked_mul(*d))
+        .ok_or_else(|| bad(format!("shape {shown} overflows")))?;
+    if shape.first().is_some_and(|&n| n > MAX_ROWS) {
+        return Err(bad(format!("declares shape {shown}: more than the {MAX_ROWS} rows preflab reads")));
+    }
+    if values > MAX_VALUES {
+        return Err(bad(format!(
+            "declares shape {shown}: more than the {MAX_VALUES} values preflab reads per array"
+        )));
+    }
+    let size = match dtype {
+        DType::I8 | DType::U8 | DType::Enum(_) => 1,
+        DType::I16 | DType::U16 => 2,
+        DType::F32 | DType::I32 | DType::U32 => 4,
+        _ => 8,
+    };
+    let file_len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let room = file_len.saturating_mul(MAX_EXPANSION).saturating_add(1 << 16);
+    if values.saturating_mul(size) > room {
+        return Err(bad(format!(
+            "declares shape {shown} ({} bytes), more than a {file_len}-byte file can hold even compressed",
+            values.saturating_mul(size)
+        )));
+    }
+    Ok(())
 }
 
 impl Column {
