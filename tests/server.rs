@@ -311,11 +311,12 @@ async fn bad_input_gets_a_message_that_names_the_problem() {
     // An upload that is not HDF5 is refused before anything is stored.
     let boundary = "XyZ";
     let mp = format!(
-        "--{boundary}\r\nContent-Disposition: form-data; name=\"name\"\r\n\r\nbad\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"x.hdf5\"\r\nContent-Type: application/octet-stream\r\n\r\nnot an hdf5 file\r\n--{boundary}--\r\n"
+        "--{boundary}\r\nContent-Disposition: form-data; name=\"csrf\"\r\n\r\n{}\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"name\"\r\n\r\nbad\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"x.hdf5\"\r\nContent-Type: application/octet-stream\r\n\r\nnot an hdf5 file\r\n--{boundary}--\r\n",
+        cr.csrf
     );
     let req = Request::builder()
         .method("POST")
-        .uri(format!("/projects/upload?csrf={}", cr.csrf))
+        .uri("/projects/upload")
         .header(header::COOKIE, &cr.cookie)
         .header(header::CONTENT_TYPE, format!("multipart/form-data; boundary={boundary}"))
         .body(Body::from(mp))
@@ -402,9 +403,13 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
     let bytes = std::fs::read(&file).unwrap();
     let boundary = "b0undary";
     let mut mp = Vec::new();
-    for (name, value) in
-        [("name", "uploaded pendulum"), ("env", "pendulum"), ("segment_len", "25"), ("labels_per_pair", "2")]
-    {
+    for (name, value) in [
+        ("csrf", cr.csrf.as_str()),
+        ("name", "uploaded pendulum"),
+        ("env", "pendulum"),
+        ("segment_len", "25"),
+        ("labels_per_pair", "2"),
+    ] {
         mp.extend(
             format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n{value}\r\n")
                 .into_bytes(),
@@ -418,7 +423,7 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
     mp.extend(format!("\r\n--{boundary}--\r\n").into_bytes());
     let req = Request::builder()
         .method("POST")
-        .uri(format!("/projects/upload?csrf={}", cr.csrf))
+        .uri("/projects/upload")
         .header(header::COOKIE, &cr.cookie)
         .header(header::CONTENT_TYPE, format!("multipart/form-data; boundary={boundary}"))
         .body(Body::from(mp))
@@ -788,4 +793,53 @@ async fn an_upload_whose_reading_killed_the_server_is_not_read_again() {
     assert_eq!(j.status, preflab::store::JobStatus::Failed, "{j:?}");
     assert!(j.error.as_deref().unwrap().contains("the server stopped while reading this file"), "{j:?}");
     assert_eq!(app.store.project(p.id).await.unwrap().status, "failed");
+    assert!(!uploads.join("u.hdf5").exists(), "a refused upload is deleted");
+}
+
+#[tokio::test]
+async fn the_csrf_token_travels_in_bodies_only_and_a_cut_off_upload_leaves_no_file() {
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let cr = session(&app, &r).await;
+    // In the URL it is refused (URLs land in logs and Referer headers).
+    let in_url = Request::builder()
+        .method("POST")
+        .uri(format!("/tokens?csrf={}", cr.csrf))
+        .header(header::COOKIE, &cr.cookie)
+        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+        .body(Body::from("name=t"))
+        .unwrap();
+    assert_eq!(send(&app, in_url).await.0, StatusCode::FORBIDDEN);
+    let multipart = |fields: &[(&str, &str)], tail: &[u8]| {
+        let b = "B0und";
+        let mut body = Vec::new();
+        for (k, v) in fields {
+            body.extend(
+                format!("--{b}\r\nContent-Disposition: form-data; name=\"{k}\"\r\n\r\n{v}\r\n").bytes(),
+            );
+        }
+        body.extend_from_slice(tail);
+        Request::builder()
+            .method("POST")
+            .uri("/projects/upload")
+            .header(header::COOKIE, &cr.cookie)
+            .header(header::CONTENT_TYPE, format!("multipart/form-data; boundary={b}"))
+            .body(Body::from(body))
+            .unwrap()
+    };
+    // A multipart form whose first field is not the token is refused before it is read.
+    let (s, text) = send(&app, multipart(&[("name", "x"), ("csrf", &cr.csrf)], b"--B0und--\r\n")).await;
+    assert_eq!(s, StatusCode::FORBIDDEN, "{text}");
+    assert!(text.contains("first field must be csrf"), "{text}");
+    // Cut off in the middle of the file: refused, and nothing stays in uploads/.
+    let mut cut =
+        b"--B0und\r\nContent-Disposition: form-data; name=\"file\"; filename=\"x.hdf5\"\r\n\r\n".to_vec();
+    cut.extend_from_slice(b"\x89HDF\r\n\x1a\n and then the connection drops");
+    let (s, text) = send(&app, multipart(&[("csrf", &cr.csrf), ("name", "cut")], &cut)).await;
+    assert!(s.is_client_error(), "{s}: {text}");
+    let left: Vec<_> = std::fs::read_dir(db.dir.path().join("uploads"))
+        .map(|d| d.filter_map(Result::ok).map(|e| e.path()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "partial uploads left behind: {left:?}");
 }

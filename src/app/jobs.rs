@@ -325,6 +325,12 @@ async fn run_payload(
             };
             if r.is_err() {
                 let _ = app.store.set_project_status(p.project_id, "failed", None).await;
+                // A refused upload is not kept: nothing refers to it.
+                if let super::projects::Source::Upload { path, .. } = &p.request.source
+                    && let Ok(file) = app.data_path(path)
+                {
+                    let _ = tokio::fs::remove_file(file).await;
+                }
             }
             Ok(r?)
         }

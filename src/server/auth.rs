@@ -1,7 +1,8 @@
 //! Who is asking and may they: sessions (HttpOnly, SameSite=Lax cookies, Secure behind TLS),
 //! API tokens (`Authorization: Bearer`), roles per route, and CSRF checks on every unsafe
-//! request made with a session cookie (the session's token in an `x-csrf-token` header, a
-//! `csrf` form field or a `csrf` query parameter; cross-site requests refused outright).
+//! request made with a session cookie (the session's token in an `x-csrf-token` header or a
+//! `csrf` form field, the first field of a multipart form; never in the URL, where it would
+//! land in logs and `Referer`s; cross-site requests refused outright).
 
 use super::AppState;
 use super::error::HttpError;
@@ -190,22 +191,44 @@ pub async fn guard(access: Access, req: Request, next: Next) -> Response {
 }
 
 /// Passes the request on if it carries the session's CSRF token; a urlencoded form body is
-/// read (bounded) and put back.
+/// read (bounded) and put back; of a multipart body (an upload, up to gigabytes) only the
+/// first field is read, which must be `csrf`, and the stream goes on from where it was.
 async fn check_csrf(req: Request, csrf: &str) -> Result<Request, HttpError> {
     let ok = |v: &str| constant_time_eq(v.as_bytes(), csrf.as_bytes());
     if req.headers().get("x-csrf-token").and_then(|v| v.to_str().ok()).is_some_and(ok) {
         return Ok(req);
     }
-    if let Some(q) = req.uri().query()
-        && form_field(q, "csrf").as_deref().is_some_and(ok)
-    {
-        return Ok(req);
+    let content_type =
+        req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+    if let Some(boundary) = multipart_boundary(&content_type) {
+        use futures_util::StreamExt;
+        let (parts, body) = req.into_parts();
+        let mut stream = body.into_data_stream();
+        let mut head: Vec<u8> = Vec::new();
+        let first = loop {
+            if let Some(field) = first_field(&head, &boundary) {
+                break Some(field);
+            }
+            if head.len() > 8192 {
+                break None;
+            }
+            match stream.next().await {
+                Some(Ok(chunk)) => head.extend_from_slice(&chunk),
+                _ => break None,
+            }
+        };
+        return match first {
+            Some((name, value)) if name == "csrf" && ok(&value) => {
+                let rest = futures_util::stream::iter([Ok::<_, axum::Error>(axum::body::Bytes::from(head))])
+                    .chain(stream);
+                Ok(Request::from_parts(parts, Body::from_stream(rest)))
+            }
+            _ => Err(HttpError::forbidden(
+                "missing or wrong CSRF token: a multipart form's first field must be csrf (reload the page and try again)",
+            )),
+        };
     }
-    let is_form = req
-        .headers()
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.starts_with("application/x-www-form-urlencoded"));
+    let is_form = content_type.starts_with("application/x-www-form-urlencoded");
     if is_form {
         let (parts, body) = req.into_parts();
         let bytes = axum::body::to_bytes(body, 1 << 20)
@@ -217,6 +240,31 @@ async fn check_csrf(req: Request, csrf: &str) -> Result<Request, HttpError> {
         }
     }
     Err(HttpError::forbidden("missing or wrong CSRF token (reload the page and try again)"))
+}
+
+/// The boundary of a `multipart/form-data` content type.
+fn multipart_boundary(content_type: &str) -> Option<String> {
+    let rest = content_type.strip_prefix("multipart/form-data")?;
+    rest.split(';').find_map(|p| p.trim().strip_prefix("boundary=")).map(|b| b.trim_matches('"').to_string())
+}
+
+/// The first field of a multipart body, `(name, value)`, once `head` holds all of it.
+fn first_field(head: &[u8], boundary: &str) -> Option<(String, String)> {
+    let text = std::str::from_utf8(head).unwrap_or_else(|e| {
+        // The first part is text; what follows may not be (a file).
+        std::str::from_utf8(&head[..e.valid_up_to()]).expect("valid up to here")
+    });
+    let after = text.strip_prefix(&format!("--{boundary}\r\n"))?;
+    let (headers, rest) = after.split_once("\r\n\r\n")?;
+    let (value, _) = rest.split_once(&format!("\r\n--{boundary}"))?;
+    let name = headers
+        .lines()
+        .find(|l| l.to_ascii_lowercase().starts_with("content-disposition:"))?
+        .split(';')
+        .find_map(|p| p.trim().strip_prefix("name="))?
+        .trim_matches('"')
+        .to_string();
+    Some((name, value.to_string()))
 }
 
 fn form_field(encoded: &str, name: &str) -> Option<String> {

@@ -259,65 +259,77 @@ pub async fn upload(
     let relative = format!("uploads/{}.hdf5", crate::app::random_token());
     let path = st.app.config.data_dir.join(&relative);
     let (mut name, mut env, mut len, mut k, mut wrote) = (String::new(), String::new(), 50usize, 3i64, 0u64);
-    while let Some(mut field) = mp.next_field().await.map_err(|e| bad(format!("upload: {e}")))? {
-        let field_name = field.name().unwrap_or("").to_string();
-        match field_name.as_str() {
-            "file" => {
-                let mut f = tokio::fs::File::create(&path).await.map_err(|e| bad(e.to_string()))?;
-                while let Some(chunk) =
-                    field.chunk().await.map_err(|e| bad(format!("upload interrupted: {e}")))?
-                {
-                    if wrote == 0 && !chunk.starts_with(b"\x89HDF\r\n\x1a\n") {
-                        drop(f);
-                        let _ = tokio::fs::remove_file(&path).await;
-                        return Err(bad(
-                            "the file is not HDF5 (D4RL .hdf5 or Minari main_data.hdf5 expected)".into(),
-                        ));
+    // However the request ends short of a project (cut off, refused, invalid settings), the
+    // file it was writing goes.
+    let made = async {
+        while let Some(mut field) = mp.next_field().await.map_err(|e| bad(format!("upload: {e}")))? {
+            let field_name = field.name().unwrap_or("").to_string();
+            match field_name.as_str() {
+                "file" => {
+                    let mut f = tokio::fs::File::create(&path).await.map_err(|e| bad(e.to_string()))?;
+                    while let Some(chunk) =
+                        field.chunk().await.map_err(|e| bad(format!("upload interrupted: {e}")))?
+                    {
+                        if wrote == 0 && !chunk.starts_with(b"\x89HDF\r\n\x1a\n") {
+                            drop(f);
+                            let _ = tokio::fs::remove_file(&path).await;
+                            return Err(bad(
+                                "the file is not HDF5 (D4RL .hdf5 or Minari main_data.hdf5 expected)".into(),
+                            ));
+                        }
+                        wrote += chunk.len() as u64;
+                        if wrote > st.app.config.max_upload_bytes {
+                            drop(f);
+                            let _ = tokio::fs::remove_file(&path).await;
+                            return Err(bad(format!(
+                                "the file is over the {} MiB limit",
+                                st.app.config.max_upload_bytes >> 20
+                            )));
+                        }
+                        f.write_all(&chunk).await.map_err(|e| bad(e.to_string()))?;
                     }
-                    wrote += chunk.len() as u64;
-                    if wrote > st.app.config.max_upload_bytes {
-                        drop(f);
-                        let _ = tokio::fs::remove_file(&path).await;
-                        return Err(bad(format!(
-                            "the file is over the {} MiB limit",
-                            st.app.config.max_upload_bytes >> 20
-                        )));
-                    }
-                    f.write_all(&chunk).await.map_err(|e| bad(e.to_string()))?;
+                    f.sync_all().await.map_err(|e| bad(e.to_string()))?;
                 }
-                f.sync_all().await.map_err(|e| bad(e.to_string()))?;
-            }
-            other => {
-                let text = field.text().await.map_err(|e| bad(e.to_string()))?;
-                match other {
-                    "name" => name = text,
-                    "env" => env = text,
-                    "segment_len" => {
-                        len = text
-                            .trim()
-                            .parse()
-                            .map_err(|_| bad(format!("segment_len {text:?} is not a number")))?
+                other => {
+                    let text = field.text().await.map_err(|e| bad(e.to_string()))?;
+                    match other {
+                        "name" => name = text,
+                        "env" => env = text,
+                        "segment_len" => {
+                            len = text
+                                .trim()
+                                .parse()
+                                .map_err(|_| bad(format!("segment_len {text:?} is not a number")))?
+                        }
+                        "labels_per_pair" => {
+                            k = text
+                                .trim()
+                                .parse()
+                                .map_err(|_| bad(format!("labels_per_pair {text:?} is not a number")))?
+                        }
+                        _ => {}
                     }
-                    "labels_per_pair" => {
-                        k = text
-                            .trim()
-                            .parse()
-                            .map_err(|_| bad(format!("labels_per_pair {text:?} is not a number")))?
-                    }
-                    _ => {}
                 }
             }
         }
+        if wrote == 0 {
+            return Err(bad("no file was uploaded".into()));
+        }
+        let source = Source::Upload { path: relative.clone(), name: name.clone() };
+        let env = (!env.is_empty()).then_some(env.as_str());
+        let req =
+            CreateProject { segment_len: len, labels_per_pair: k, ..CreateProject::new(&name, env, source) };
+        let (p, _) = st.app.create_project(req, Some(auth.user.id)).await.map_err(|e| bad(e.to_string()))?;
+        Ok(p)
     }
-    if wrote == 0 {
-        return Err(bad("no file was uploaded".into()));
+    .await;
+    match made {
+        Ok(p) => Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response()),
+        Err(e) => {
+            let _ = tokio::fs::remove_file(&path).await;
+            Err(e)
+        }
     }
-    let source = Source::Upload { path: relative, name: name.clone() };
-    let env = (!env.is_empty()).then_some(env.as_str());
-    let req =
-        CreateProject { segment_len: len, labels_per_pair: k, ..CreateProject::new(&name, env, source) };
-    let (p, _) = st.app.create_project(req, Some(auth.user.id)).await.map_err(|e| bad(e.to_string()))?;
-    Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response())
 }
 
 #[derive(Template, WebTemplate)]
