@@ -838,8 +838,56 @@ async fn the_csrf_token_travels_in_bodies_only_and_a_cut_off_upload_leaves_no_fi
     cut.extend_from_slice(b"\x89HDF\r\n\x1a\n and then the connection drops");
     let (s, text) = send(&app, multipart(&[("csrf", &cr.csrf), ("name", "cut")], &cut)).await;
     assert!(s.is_client_error(), "{s}: {text}");
-    let left: Vec<_> = std::fs::read_dir(db.dir.path().join("uploads"))
+    let folder = db.dir.path().join(app.upload_dir(r.id));
+    let left: Vec<_> = std::fs::read_dir(&folder)
         .map(|d| d.filter_map(Result::ok).map(|e| e.path()).collect())
         .unwrap_or_default();
     assert!(left.is_empty(), "partial uploads left behind: {left:?}");
+}
+
+#[tokio::test]
+async fn a_researchers_uploads_stop_at_their_space_and_others_are_not_held_up() {
+    let db = TestDb::sqlite();
+    let cfg = preflab::data::generate::GenerateConfig {
+        env: "pendulum".into(),
+        policy: preflab::data::generate::PolicyKind::Medium,
+        steps: 2000,
+        seed: 4,
+    };
+    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
+    let file = db.dir.path().join("src.hdf5");
+    preflab::data::d4rl::write(&ds, &file, preflab::data::d4rl::Precision::F32).unwrap();
+    let bytes = std::fs::read(&file).unwrap();
+    let store = preflab::store::Store::connect(&db.url).await.unwrap();
+    let mut config = preflab::app::AppConfig::new(db.dir.path());
+    config.max_upload_space_bytes = bytes.len() as u64 * 3 / 2;
+    let app = Arc::new(App::new(store, config));
+    let upload = |c: &Caller, name: &str| {
+        let b = "Qq";
+        let mut body = format!(
+            "--{b}\r\nContent-Disposition: form-data; name=\"csrf\"\r\n\r\n{}\r\n--{b}\r\nContent-Disposition: form-data; name=\"name\"\r\n\r\n{name}\r\n--{b}\r\nContent-Disposition: form-data; name=\"env\"\r\n\r\npendulum\r\n--{b}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"p.hdf5\"\r\n\r\n",
+            c.csrf
+        )
+        .into_bytes();
+        body.extend_from_slice(&bytes);
+        body.extend(format!("\r\n--{b}--\r\n").into_bytes());
+        Request::builder()
+            .method("POST")
+            .uri("/projects/upload")
+            .header(header::COOKIE, &c.cookie)
+            .header(header::CONTENT_TYPE, format!("multipart/form-data; boundary={b}"))
+            .body(Body::from(body))
+            .unwrap()
+    };
+    let rita = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let sam = app.store.create_user("sam", Role::Researcher, None).await.unwrap();
+    let (cr, cs) = (session(&app, &rita).await, session(&app, &sam).await);
+    let (s, text) = send(&app, upload(&cr, "first")).await;
+    assert_eq!(s, StatusCode::SEE_OTHER, "{text}");
+    let (s, text) = send(&app, upload(&cr, "second")).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("your uploads take") && text.contains("MiB"), "{text}");
+    assert_eq!(app.upload_space_used(rita.id).await, bytes.len() as u64, "the refused file is gone");
+    let (s, text) = send(&app, upload(&cs, "sam's")).await;
+    assert_eq!(s, StatusCode::SEE_OTHER, "another researcher has their own space: {text}");
 }

@@ -73,6 +73,9 @@ pub struct AppConfig {
     pub max_query_pairs: usize,
     /// Largest upload accepted.
     pub max_upload_bytes: u64,
+    /// The most space one researcher's uploads may take in all (kept files; refused ones are
+    /// deleted).
+    pub max_upload_space_bytes: u64,
 }
 
 impl AppConfig {
@@ -84,6 +87,7 @@ impl AppConfig {
             refill_pairs: 50,
             max_query_pairs: 20_000,
             max_upload_bytes: 2 << 30,
+            max_upload_space_bytes: 20 << 30,
         }
     }
 }
@@ -183,6 +187,25 @@ impl App {
         let token = random_token();
         self.store.create_session(&token_hash(&token), user_id, &random_token(), ttl_ms).await?;
         Ok(token)
+    }
+}
+
+impl App {
+    /// Where `user_id`'s uploads go, relative to the data dir: one folder per researcher, so
+    /// their space is the folder's size.
+    pub fn upload_dir(&self, user_id: i64) -> String {
+        format!("uploads/u{user_id}")
+    }
+
+    /// Bytes `user_id`'s kept uploads take.
+    pub async fn upload_space_used(&self, user_id: i64) -> u64 {
+        let dir = self.config.data_dir.join(self.upload_dir(user_id));
+        let Ok(mut entries) = tokio::fs::read_dir(&dir).await else { return 0 };
+        let mut total = 0;
+        while let Ok(Some(e)) = entries.next_entry().await {
+            total += e.metadata().await.map_or(0, |m| m.len());
+        }
+        total
     }
 }
 

@@ -28,6 +28,9 @@ pub struct ServeArgs {
     /// Do not run the job worker in this process.
     #[arg(long)]
     no_worker: bool,
+    /// The most space one researcher's uploads may take in all, GiB.
+    #[arg(long, default_value_t = 20, env = "PREFLAB_MAX_UPLOAD_SPACE_GIB")]
+    max_upload_space_gib: u64,
 }
 
 /// Runs the server until Ctrl-C / SIGTERM.
@@ -41,6 +44,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
             public_url: a.public_url,
             demo: !a.no_demo,
             worker: !a.no_worker,
+            max_upload_space_bytes: a.max_upload_space_gib.saturating_mul(1 << 30),
         };
         serve(
             cfg,

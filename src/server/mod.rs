@@ -201,6 +201,8 @@ pub struct ServeConfig {
     pub demo: bool,
     /// Run the job worker in this process.
     pub worker: bool,
+    /// The most space one researcher's uploads may take, bytes.
+    pub max_upload_space_bytes: u64,
 }
 
 /// What a started server tells its caller.
@@ -229,7 +231,10 @@ pub async fn serve(
         None => format!("sqlite://{}?mode=rwc", data_dir.join("preflab.db").display()),
     };
     let store = Store::connect(&url).await?;
-    let app = Arc::new(App::new(store, AppConfig::new(&data_dir)));
+    let app = Arc::new(App::new(
+        store,
+        AppConfig { max_upload_space_bytes: cfg.max_upload_space_bytes, ..AppConfig::new(&data_dir) },
+    ));
     let admin = match app.store.staff().await?.into_iter().find(|u| u.role == Role::Admin) {
         Some(a) => a,
         None => app.store.create_user("admin", Role::Admin, None).await?,

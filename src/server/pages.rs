@@ -254,9 +254,14 @@ pub async fn upload(
     mut mp: Multipart,
 ) -> Result<Response, HttpError> {
     let bad = |m: String| HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, m).page();
-    let dir = st.app.config.data_dir.join("uploads");
+    let folder = st.app.upload_dir(auth.user.id);
+    let dir = st.app.config.data_dir.join(&folder);
     tokio::fs::create_dir_all(&dir).await.map_err(|e| bad(e.to_string()))?;
-    let relative = format!("uploads/{}.hdf5", crate::app::random_token());
+    let relative = format!("{folder}/{}.hdf5", crate::app::random_token());
+    // The file may take what the per-file limit and what is left of the researcher's space allow.
+    let used = st.app.upload_space_used(auth.user.id).await;
+    let space = st.app.config.max_upload_space_bytes;
+    let room = space.saturating_sub(used).min(st.app.config.max_upload_bytes);
     let path = st.app.config.data_dir.join(&relative);
     let (mut name, mut env, mut len, mut k, mut wrote) = (String::new(), String::new(), 50usize, 3i64, 0u64);
     // However the request ends short of a project (cut off, refused, invalid settings), the
@@ -278,13 +283,18 @@ pub async fn upload(
                             ));
                         }
                         wrote += chunk.len() as u64;
-                        if wrote > st.app.config.max_upload_bytes {
+                        if wrote > room {
                             drop(f);
                             let _ = tokio::fs::remove_file(&path).await;
-                            return Err(bad(format!(
-                                "the file is over the {} MiB limit",
-                                st.app.config.max_upload_bytes >> 20
-                            )));
+                            return Err(bad(if room < st.app.config.max_upload_bytes {
+                                format!(
+                                    "your uploads take {} MiB of your {} MiB: delete a project's data or ask an admin for more space",
+                                    used >> 20,
+                                    space >> 20
+                                )
+                            } else {
+                                format!("the file is over the {} MiB limit", st.app.config.max_upload_bytes >> 20)
+                            }));
                         }
                         f.write_all(&chunk).await.map_err(|e| bad(e.to_string()))?;
                     }
