@@ -10,7 +10,7 @@ use crate::learn::bias_map::{self, BiasMap};
 use crate::learn::reward::RewardEnsemble;
 use crate::learn::samplers::{SamplerConfig, SamplerKind, Windows, sample_pairs_within};
 use crate::rollouts::{self, IndexEntry};
-use crate::store::{EvaluationRow, NewPair, PairKind, RewardVersionRow};
+use crate::store::{EvaluationRow, NewPair, RewardVersionRow};
 use rand::SeedableRng;
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -135,6 +135,25 @@ impl App {
         .map_err(internal)?
     }
 
+    /// What the bias-map page of reward version `id` starts from: the version, the project's
+    /// sampler and environment, the grid.
+    pub async fn map_page_data(&self, id: i64) -> AppResult<Value> {
+        let v = self.store.reward_version(id).await?;
+        let p = self.store.project(v.project_id).await?;
+        Ok(json!({"version": v, "sampler": p.settings.sampler, "env": p.settings.env,
+            "grid": bias_map::DEFAULT_GRID}))
+    }
+
+    /// What the stitching page of a project starts from: its finished evaluations and the
+    /// ones `chosen`; with the project's name for the title.
+    pub async fn stitching_page_data(&self, project_id: i64, chosen: &[i64]) -> AppResult<(String, Value)> {
+        let p = self.store.project(project_id).await?;
+        let evaluations = self.finished_evaluations(project_id).await?;
+        let data = json!({"project_id": project_id, "env": p.settings.env, "evaluations": evaluations,
+            "chosen": chosen});
+        Ok((p.settings.name, data))
+    }
+
     /// The project's finished evaluations (for the stitching inspector's choices).
     pub async fn finished_evaluations(&self, project_id: i64) -> AppResult<Vec<Value>> {
         let mut out = Vec::new();
@@ -230,19 +249,10 @@ impl App {
         })
         .await
         .map_err(internal)??;
+        // Asked for on purpose: served before the rest of the queue.
         let new: Vec<NewPair> = drawn
             .into_iter()
-            .map(|(a, b)| NewPair {
-                kind: PairKind::Query,
-                a: (a.start as i64, a.len as i64),
-                b: (b.start as i64, b.len as i64),
-                gold_y: None,
-                gold_source: None,
-                repeat_of: None,
-                sampler: Some(name.clone()),
-                // Asked for on purpose: served before the rest of the queue.
-                priority: 1,
-            })
+            .map(|(a, b)| NewPair { priority: 1, ..super::projects::query(a, b, &name) })
             .collect();
         Ok((self.store.insert_pairs(project.id, &new).await?.len(), cells_used))
     }

@@ -157,8 +157,7 @@ impl App {
     /// One look: compares with `seen` and sends what changed to `feed` (none: only records).
     async fn look(&self, project_id: i64, seen: &mut Seen, feed: Option<&Feed>) -> AppResult<()> {
         let jobs = self.store.project_jobs(project_id, 50).await?;
-        let status_of: HashMap<i64, String> =
-            jobs.iter().map(|j| (j.id, format!("{:?}", j.status))).collect();
+        let status_of = statuses(&jobs);
         for job in jobs {
             let print = format!("{:?}{:?}{:?}", job.status, job.progress, job.error);
             if seen.jobs.get(&job.id) != Some(&print) {
@@ -214,10 +213,12 @@ impl App {
     /// [`SNAPSHOT_RECORDS`]).
     pub async fn live_snapshot(&self, project_id: i64, run: Option<i64>) -> AppResult<Value> {
         let jobs: Vec<Job> = self.store.project_jobs(project_id, 50).await?;
+        let status_of = statuses(&jobs);
         let mut runs = Vec::new();
         let mut metrics = Value::Null;
         for r in self.store.runs(project_id).await? {
             let status = match r.job_id {
+                Some(id) if status_of.contains_key(&id) => status_of[&id].clone(),
                 Some(id) => format!("{:?}", self.store.job(id).await?.status),
                 None => String::new(),
             };
@@ -245,6 +246,11 @@ impl App {
         Ok(json!({"project_id": project_id, "jobs": jobs, "runs": runs, "reward_versions": versions,
             "relabels": relabels, "metrics": metrics}))
     }
+}
+
+/// Each job's status by id, as the run briefs show it.
+fn statuses(jobs: &[Job]) -> HashMap<i64, String> {
+    jobs.iter().map(|j| (j.id, format!("{:?}", j.status))).collect()
 }
 
 /// A run as the live pages show it.

@@ -15,6 +15,7 @@ pub mod stats;
 pub mod work;
 
 use crate::data::Dataset;
+pub use crate::store::{Role, UserRow};
 use crate::store::{Store, StoreError};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -170,7 +171,42 @@ impl App {
     }
 }
 
+/// What a starting server prints: the admin's one-time sign-in path and, on the first start
+/// with the demo, the demo project's invite path.
+pub struct StartLinks {
+    /// `/signin/TOKEN`, valid for an hour.
+    pub signin_path: String,
+    /// `/join/TOKEN`.
+    pub demo_invite: Option<String>,
+}
+
 impl App {
+    /// Connects to the database (migrating it) and builds the app.
+    pub async fn connect(database_url: &str, config: AppConfig) -> AppResult<App> {
+        Ok(App::new(Store::connect(database_url).await?, config))
+    }
+
+    /// The start of `preflab serve`: an admin account if there is none, the demo project
+    /// (point maze) when `demo` and the database has no project, and a one-time admin link.
+    pub async fn start_links(&self, demo: bool) -> AppResult<StartLinks> {
+        use crate::store::Role;
+        let admin = match self.store.staff().await?.into_iter().find(|u| u.role == Role::Admin) {
+            Some(a) => a,
+            None => self.store.create_user("admin", Role::Admin, None).await?,
+        };
+        let mut demo_invite = None;
+        if demo && self.store.projects().await?.is_empty() {
+            let req = projects::CreateProject::generated("Demo: point maze", "point-maze-umaze", 20_000, 0);
+            let (p, _) = self.create_project(req, Some(admin.id)).await?;
+            let token = random_token();
+            self.store.create_invite(p.id, "demo", &token_hash(&token)).await?;
+            demo_invite = Some(format!("/join/{token}"));
+        }
+        let token = random_token();
+        self.store.create_signin_link(&token_hash(&token), admin.id, 3_600_000).await?;
+        Ok(StartLinks { signin_path: format!("/signin/{token}"), demo_invite })
+    }
+
     /// The user an API token (as sent) belongs to, unless unknown or revoked.
     pub async fn user_of_api_token(&self, token: &str) -> AppResult<Option<crate::store::UserRow>> {
         Ok(self.store.api_token_user(&token_hash(token)).await?)

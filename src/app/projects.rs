@@ -503,7 +503,8 @@ impl App {
     }
 }
 
-fn query(a: Segment, b: Segment, sampler: &str) -> NewPair {
+/// A query pair chosen by `sampler`, in the queue's random order.
+pub(super) fn query(a: Segment, b: Segment, sampler: &str) -> NewPair {
     NewPair {
         kind: PairKind::Query,
         a: (a.start as i64, a.len as i64),

@@ -3,6 +3,8 @@
 //! attempt) cannot be used to load the server. Unknown names cost an attempt too, and their
 //! check runs argon2 on a dummy hash, so the answer's timing does not tell which names exist.
 
+use super::{App, AppError, AppResult};
+use crate::store::UserRow;
 use governor::clock::{Clock, DefaultClock};
 use governor::{DefaultKeyedRateLimiter, Quota};
 use std::net::IpAddr;
@@ -57,6 +59,45 @@ impl SignInLimits {
         }
         self.accounts.check_key(&name.trim().to_lowercase()).map_err(|n| n.wait_time_from(now))
     }
+}
+
+/// How a sign-in attempt ended.
+#[derive(Debug)]
+pub enum SignIn {
+    /// The name and password match.
+    Ok(UserRow),
+    /// Wrong name or password (which, is not said).
+    Wrong,
+    /// No attempt left for this account or address: wait this long.
+    Wait(Duration),
+}
+
+impl App {
+    /// A password sign-in: spends an attempt, then checks the password with argon2 on a
+    /// blocking thread (50 ms of hashing never holds up the runtime), on a dummy hash for
+    /// unknown names so that the timing tells no names apart.
+    pub async fn sign_in(&self, name: &str, password: &str, address: Option<IpAddr>) -> AppResult<SignIn> {
+        if let Err(wait) = self.signin.attempt(name, address) {
+            return Ok(SignIn::Wait(wait));
+        }
+        let user = self.store.user_by_name(name.trim()).await?;
+        let hash =
+            user.as_ref().and_then(|u| u.password_hash.clone()).unwrap_or_else(|| dummy_hash().to_string());
+        let password = password.to_string();
+        let verified = tokio::task::spawn_blocking(move || verify_password(&password, &hash))
+            .await
+            .map_err(|e| AppError::Internal(e.to_string()))?;
+        Ok(match user {
+            Some(u) if verified && u.password_hash.is_some() => SignIn::Ok(u),
+            _ => SignIn::Wrong,
+        })
+    }
+}
+
+/// Checks a password against a stored PHC string.
+pub fn verify_password(pw: &str, phc: &str) -> bool {
+    use argon2::password_hash::{PasswordHash, PasswordVerifier};
+    PasswordHash::new(phc).is_ok_and(|h| argon2::Argon2::default().verify_password(pw.as_bytes(), &h).is_ok())
 }
 
 /// An argon2id hash of a password nobody has, to verify against when the name is unknown.

@@ -159,6 +159,24 @@ async fn drop_db(db: Db) {
     }
 }
 
+/// A `preflab serve` child on loopback (any port, no demo) over `database_url` and `data_dir`,
+/// and the URL it printed.
+pub(super) fn spawn_serve(
+    database_url: &str,
+    data_dir: &std::path::Path,
+) -> anyhow::Result<(std::process::Child, String)> {
+    let mut child = Command::new(std::env::current_exe()?)
+        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", database_url, "--data-dir"])
+        .arg(data_dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().context("child stdout")?).read_line(&mut line)?;
+    let url = serde_json::from_str::<serde_json::Value>(&line)?["url"].as_str().context("url")?.to_string();
+    Ok((child, url))
+}
+
 async fn one(
     kind: &str,
     n: usize,
@@ -198,15 +216,7 @@ async fn one(
         app.store.create_session(&token_hash(&s), u.id, &csrf, 3_600_000).await?;
         creds.push((format!("preflab_session={s}"), csrf));
     }
-    let mut child = Command::new(std::env::current_exe()?)
-        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
-        .arg(db.dir.path())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()?;
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().context("child stdout")?).read_line(&mut line)?;
-    let url = serde_json::from_str::<serde_json::Value>(&line)?["url"].as_str().context("url")?.to_string();
+    let (mut child, url) = spawn_serve(&db.url, db.dir.path())?;
     let progress = |job: i64| {
         let store = app.store.clone();
         async move { store.job(job).await.ok().and_then(|j| j.progress?["done"].as_u64()) }

@@ -16,8 +16,7 @@ use crate::app::{App, AppConfig, random_token, token_hash};
 use crate::store::{JobStatus, Role, Store};
 use anyhow::{Context, bail};
 use clap::Args as ClapArgs;
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 /// `preflab bench views` arguments.
@@ -75,15 +74,7 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
     app.store.create_api_token(user.id, "bench", &token_hash(&token)).await?;
     let signin = random_token();
     app.store.create_signin_link(&token_hash(&signin), user.id, 3_600_000).await?;
-    let mut child = Command::new(std::env::current_exe()?)
-        .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &url, "--data-dir"])
-        .arg(dir.path())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()?;
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().context("child stdout")?).read_line(&mut line)?;
-    let base = serde_json::from_str::<serde_json::Value>(&line)?["url"].as_str().context("url")?.to_string();
+    let (mut child, base) = super::bench_serve::spawn_serve(&url, dir.path())?;
     let tiny = serde_json::json!({"embed_dim": 16, "n_layer": 1, "n_head": 2, "n_inner": 32, "context_len": 4,
         "batch_size": 8, "critic_hidden": 16, "critic_depth": 2});
     let launch = |algo: &str, steps: usize, config: &serde_json::Value| -> anyhow::Result<LaunchRun> {

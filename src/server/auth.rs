@@ -7,7 +7,7 @@
 use super::AppState;
 use super::error::HttpError;
 use crate::app::token_hash;
-use crate::store::{Role, UserRow};
+use crate::app::{Role, UserRow};
 use axum::body::Body;
 use axum::extract::{FromRequestParts, Request, State};
 use axum::http::request::Parts;
@@ -316,10 +316,4 @@ pub fn hash_password(pw: &str) -> Result<String, HttpError> {
         .hash_password(pw.as_bytes(), &salt)
         .map(|h| h.to_string())
         .map_err(|e| HttpError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
-}
-
-/// Checks a password against a stored PHC string.
-pub fn verify_password(pw: &str, phc: &str) -> bool {
-    use argon2::password_hash::{PasswordHash, PasswordVerifier};
-    PasswordHash::new(phc).is_ok_and(|h| argon2::Argon2::default().verify_password(pw.as_bytes(), &h).is_ok())
 }

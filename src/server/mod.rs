@@ -9,8 +9,7 @@ pub mod pages;
 pub mod runs;
 pub mod views;
 
-use crate::app::{App, AppConfig, random_token, token_hash};
-use crate::store::{Role, Store};
+use crate::app::{App, AppConfig, random_token};
 use auth::Access;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
@@ -47,12 +46,20 @@ pub struct RouteSpec {
     pub access: Access,
 }
 
+/// One row of the route table.
+pub(crate) fn route(
+    method: Method,
+    path: &'static str,
+    access: Access,
+    h: MethodRouter<AppState>,
+) -> (RouteSpec, MethodRouter<AppState>) {
+    (RouteSpec { method, path, access }, h)
+}
+
 /// Every route: method, path, access, handler.
 pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)> {
     use Access::*;
-    let r = |method: Method, path: &'static str, access: Access, h: MethodRouter<AppState>| {
-        (RouteSpec { method, path, access }, h)
-    };
+    let r = route;
     vec![
         r(Method::GET, "/healthz", Public, get(api::healthz)),
         r(Method::GET, "/", Public, get(pages::home)),
@@ -230,26 +237,10 @@ pub async fn serve(
         Some(u) => u.clone(),
         None => format!("sqlite://{}?mode=rwc", data_dir.join("preflab.db").display()),
     };
-    let store = Store::connect(&url).await?;
-    let app = Arc::new(App::new(
-        store,
-        AppConfig { max_upload_space_bytes: cfg.max_upload_space_bytes, ..AppConfig::new(&data_dir) },
-    ));
-    let admin = match app.store.staff().await?.into_iter().find(|u| u.role == Role::Admin) {
-        Some(a) => a,
-        None => app.store.create_user("admin", Role::Admin, None).await?,
-    };
-    let mut demo_invite = None;
-    if cfg.demo && app.store.projects().await?.is_empty() {
-        let req =
-            crate::app::projects::CreateProject::generated("Demo: point maze", "point-maze-umaze", 20_000, 0);
-        let (p, _) = app.create_project(req, Some(admin.id)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
-        let token = random_token();
-        app.store.create_invite(p.id, "demo", &token_hash(&token)).await?;
-        demo_invite = Some(format!("/join/{token}"));
-    }
-    let token = random_token();
-    app.store.create_signin_link(&token_hash(&token), admin.id, 3_600_000).await?;
+    let config =
+        AppConfig { max_upload_space_bytes: cfg.max_upload_space_bytes, ..AppConfig::new(&data_dir) };
+    let app = Arc::new(App::connect(&url, config).await.map_err(|e| anyhow::anyhow!("{e}"))?);
+    let links = app.start_links(cfg.demo).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let listener = tokio::net::TcpListener::bind(cfg.addr).await?;
     let addr = listener.local_addr()?;
     let base =
@@ -265,8 +256,8 @@ pub async fn serve(
     on_start(&Started {
         addr,
         url: base.clone(),
-        admin_link: format!("{base}/signin/{token}"),
-        demo_invite: demo_invite.map(|p| format!("{base}{p}")),
+        admin_link: format!("{base}{}", links.signin_path),
+        demo_invite: links.demo_invite.map(|p| format!("{base}{p}")),
     });
     axum::serve(listener, router(state).into_make_service_with_connect_info::<SocketAddr>())
         .with_graceful_shutdown({

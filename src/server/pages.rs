@@ -5,10 +5,10 @@ use super::AppState;
 use super::api::{NewInvite, UserRequest, make_invite, make_token, make_user, stats_of};
 use super::auth::{
     Auth, ClientAddr, MaybeAuth, clear_cookie, from_another_site, is_secure, session_hash, start_session,
-    verify_password,
 };
 use super::error::HttpError;
 use crate::app::projects::{CreateProject, Source};
+use crate::app::signin::SignIn;
 use crate::app::stats::ProjectStats;
 use crate::app::token_hash;
 use crate::store::{InviteRow, Job, ProjectRow, Role, UserRow};
@@ -85,32 +85,24 @@ pub async fn login(
     if from_another_site(&headers) {
         return Err(HttpError::forbidden("sign-in from another site is refused").page());
     }
-    if let Err(wait) = st.app.signin.attempt(&f.name, addr) {
-        let secs = wait.as_secs() + 1;
-        let page = LoginPage {
-            next: safe_next(f.next.as_deref()),
-            error: Some(format!("too many sign-in attempts: try again in {secs} s")),
-        };
-        return Ok(
-            (StatusCode::TOO_MANY_REQUESTS, [(header::RETRY_AFTER, secs.to_string())], page).into_response()
-        );
-    }
-    let user = st.app.store.user_by_name(f.name.trim()).await?;
-    // argon2 runs for unknown names too (on a dummy hash), so timing tells no names apart;
-    // on a blocking thread, so 50 ms of hashing never holds up the async runtime.
-    let hash = user
-        .as_ref()
-        .and_then(|u| u.password_hash.clone())
-        .unwrap_or_else(|| crate::app::signin::dummy_hash().to_string());
-    let password = f.password.clone();
-    let verified = tokio::task::spawn_blocking(move || verify_password(&password, &hash))
-        .await
-        .map_err(|e| HttpError::from(crate::app::AppError::Internal(e.to_string())))?;
-    let ok = verified && user.as_ref().is_some_and(|u| u.password_hash.is_some());
-    let Some(user) = user.filter(|_| ok) else {
-        let page =
-            LoginPage { next: safe_next(f.next.as_deref()), error: Some("wrong name or password".into()) };
-        return Ok((StatusCode::UNAUTHORIZED, page).into_response());
+    let user = match st.app.sign_in(&f.name, &f.password, addr).await? {
+        SignIn::Ok(user) => user,
+        SignIn::Wait(wait) => {
+            let secs = wait.as_secs() + 1;
+            let page = LoginPage {
+                next: safe_next(f.next.as_deref()),
+                error: Some(format!("too many sign-in attempts: try again in {secs} s")),
+            };
+            let retry = [(header::RETRY_AFTER, secs.to_string())];
+            return Ok((StatusCode::TOO_MANY_REQUESTS, retry, page).into_response());
+        }
+        SignIn::Wrong => {
+            let page = LoginPage {
+                next: safe_next(f.next.as_deref()),
+                error: Some("wrong name or password".into()),
+            };
+            return Ok((StatusCode::UNAUTHORIZED, page).into_response());
+        }
     };
     let cookie = start_session(&st, &user, is_secure(&st, &headers)).await?;
     Ok(([(header::SET_COOKIE, cookie)], Redirect::to(&safe_next(f.next.as_deref()))).into_response())

@@ -22,9 +22,7 @@ use serde_json::{Map, Value, json};
 /// This module's rows of the route table.
 pub fn routes() -> Vec<(RouteSpec, MethodRouter<AppState>)> {
     use Access::*;
-    let r = |method: Method, path: &'static str, access: Access, h: MethodRouter<AppState>| {
-        (RouteSpec { method, path, access }, h)
-    };
+    let r = super::route;
     vec![
         r(Method::GET, "/api/v1/projects/{id}/reward-versions", Researcher, get(reward_versions)),
         r(Method::POST, "/api/v1/projects/{id}/reward-versions", Researcher, post(train_reward)),

@@ -6,8 +6,8 @@
 use super::auth::{Access, Auth};
 use super::error::{HttpError, Json};
 use super::{AppState, RouteSpec};
+use crate::app::{Role, UserRow};
 use crate::learn::bias_map::DEFAULT_GRID;
-use crate::store::{Role, UserRow};
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::{Path, Query, Request, State};
@@ -25,9 +25,7 @@ use tower::ServiceExt;
 /// This module's rows of the route table.
 pub fn routes() -> Vec<(RouteSpec, MethodRouter<AppState>)> {
     use Access::*;
-    let r = |method: Method, path: &'static str, access: Access, h: MethodRouter<AppState>| {
-        (RouteSpec { method, path, access }, h)
-    };
+    let r = super::route;
     vec![
         r(Method::GET, "/api/v1/projects/{id}/events", Researcher, get(events)),
         r(Method::GET, "/runs/{id}", Researcher, get(run_page)),
@@ -174,11 +172,10 @@ async fn map_page(
     auth: Auth,
     Path(id): Path<i64>,
 ) -> Result<Response, HttpError> {
-    let v = st.app.store.reward_version(id).await.map_err(|e| HttpError::from(e).page())?;
-    let p = st.app.store.project(v.project_id).await.map_err(|e| HttpError::from(e).page())?;
-    let data =
-        json!({"version": v, "sampler": p.settings.sampler, "env": p.settings.env, "grid": DEFAULT_GRID});
-    Ok(page(&auth, "map", format!("Reward v{} on the state space", v.version), v.project_id, data))
+    let data = st.app.map_page_data(id).await.map_err(|e| HttpError::from(e).page())?;
+    let title = format!("Reward v{} on the state space", data["version"]["version"]);
+    let pid = data["version"]["project_id"].as_i64().unwrap_or_default();
+    Ok(page(&auth, "map", title, pid, data))
 }
 
 /// `?grid=` of the map.
@@ -260,10 +257,9 @@ async fn stitching_page(
     Query(q): Query<StitchQuery>,
 ) -> Result<Response, HttpError> {
     let chosen = ids(&q).map_err(HttpError::page)?;
-    let p = st.app.store.project(id).await.map_err(|e| HttpError::from(e).page())?;
-    let evaluations = st.app.finished_evaluations(id).await.map_err(|e| HttpError::from(e).page())?;
-    let data = json!({"project_id": id, "env": p.settings.env, "evaluations": evaluations, "chosen": chosen});
-    Ok(page(&auth, "stitching", format!("{}: stitching", p.settings.name), id, data))
+    let (name, data) =
+        st.app.stitching_page_data(id, &chosen).await.map_err(|e| HttpError::from(e).page())?;
+    Ok(page(&auth, "stitching", format!("{name}: stitching"), id, data))
 }
 
 /// `GET /api/v1/projects/{id}/stitching?evaluations=..`: the paths.

@@ -4,6 +4,7 @@
 // server acknowledges it, so a flaky network never loses or duplicates a label.
 
 import { type Shape, drawScene } from "./draw";
+import { $, HttpError, api } from "./util";
 
 interface SegmentView {
   view: [number, number, number, number];
@@ -45,9 +46,7 @@ type Choice = "left" | "right" | "equal" | "skip";
 
 const STEP_MS = 50; // one dataset step per 50 ms at 1x, as the MCAP rollouts
 const meta = (name: string) => document.querySelector<HTMLMetaElement>(`meta[name="${name}"]`)?.content ?? "";
-const csrf = meta("csrf");
 const projectId = Number(meta("project"));
-const $ = <T extends HTMLElement>(id: string) => document.getElementById(id) as T;
 
 const canvases = { left: $<HTMLCanvasElement>("left"), right: $<HTMLCanvasElement>("right") };
 const playBtn = $<HTMLButtonElement>("play");
@@ -69,32 +68,6 @@ let playing = true;
 let lastTick = 0;
 let busy = false;
 let lastLabel: { id: number; until: number; practice: boolean } | null = null;
-
-class HttpError extends Error {
-  constructor(public status: number, message: string) {
-    super(message);
-  }
-}
-
-async function api<T>(method: string, path: string, body?: unknown): Promise<T> {
-  const res = await fetch(path, {
-    method,
-    headers: { "content-type": "application/json", "x-csrf-token": csrf },
-    body: body === undefined ? undefined : JSON.stringify(body),
-    credentials: "same-origin",
-  });
-  const text = await res.text();
-  if (!res.ok) {
-    let msg = text;
-    try {
-      msg = JSON.parse(text).error ?? text;
-    } catch {
-      /* not JSON */
-    }
-    throw new HttpError(res.status, msg);
-  }
-  return JSON.parse(text) as T;
-}
 
 function newKey(): string {
   if (typeof crypto !== "undefined" && "randomUUID" in crypto) return crypto.randomUUID();

@@ -4,7 +4,17 @@ export const csrf = () => document.querySelector<HTMLMetaElement>('meta[name="cs
 
 export const $ = <T extends HTMLElement>(id: string) => document.getElementById(id) as T;
 
-/** A JSON request; a non-2xx answer throws the server's message. */
+/** A non-2xx answer: its status and the server's message. */
+export class HttpError extends Error {
+  constructor(
+    public status: number,
+    message: string,
+  ) {
+    super(message);
+  }
+}
+
+/** A JSON request with the session's CSRF token; a non-2xx answer throws an HttpError. */
 export async function api<T>(method: string, path: string, body?: unknown): Promise<T> {
   const res = await fetch(path, {
     method,
@@ -20,7 +30,7 @@ export async function api<T>(method: string, path: string, body?: unknown): Prom
     } catch {
       /* not JSON */
     }
-    throw new Error(`${res.status}: ${msg}`);
+    throw new HttpError(res.status, msg);
   }
   return JSON.parse(text) as T;
 }
