@@ -645,7 +645,9 @@ async fn a_run_killed_with_the_server_resumes_on_the_same_losses_and_cancel_stop
         .send()
         .await
         .unwrap();
-    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    assert_eq!(r.status(), 202);
+    let import: Value = r.json().await.unwrap();
+    api.wait_done(import["job"]["id"].as_i64().unwrap(), Duration::from_secs(60)).await;
     let job = api.post(&format!("/api/v1/projects/{pid}/reward-versions"), json!({})).await;
     let v = api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(300)).await;
     let job = api

@@ -6,7 +6,7 @@ mod common;
 
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode, header};
-use common::app::{TestDb, annotator, app_with_project};
+use common::app::{TestDb, annotator, app_with_project, owner};
 use preflab::app::{App, random_token, token_hash};
 use preflab::server::auth::Access;
 use preflab::server::{AppState, route_table, router};
@@ -57,25 +57,95 @@ fn fill(path: &str) -> String {
         .replace("{file}", "x.mcap")
 }
 
+/// Rows with id 1 of every kind a route can name, all in project 1: a reward version, a
+/// relabel, a run and an evaluation (the project, its pairs, its prepare job and the
+/// annotator's invite exist already).
+async fn one_of_each(app: &App, pid: i64) {
+    let v = app
+        .store
+        .add_reward_version(&preflab::store::NewRewardVersion {
+            project_id: pid,
+            job_id: 1,
+            parent_id: None,
+            mode: "scratch".into(),
+            path: "rewards/v1".into(),
+            label_count: 0,
+            pair_count: 0,
+            labels_sha256: String::new(),
+            aggregation: "mean".into(),
+            heldout_accuracy: None,
+            heldout_pairs: 0,
+            train_accuracy: 0.5,
+            seconds: 0.0,
+        })
+        .await
+        .unwrap();
+    let rl = app.store.add_relabel(pid, v.id, 1, "ensemble", "relabels/1.hdf5", 0, None).await.unwrap();
+    let run = app
+        .store
+        .create_run(
+            pid,
+            Some(rl.id),
+            "dtr",
+            "r",
+            None,
+            |id| ("{}".into(), format!("runs/{id}")),
+            |_| serde_json::json!({}),
+            3,
+        )
+        .await
+        .unwrap();
+    let e = app
+        .store
+        .create_evaluation(&run, 1, 0, false, |id| format!("evals/{id}"), |_| serde_json::json!({}), 3)
+        .await
+        .unwrap();
+    assert_eq!((v.id, rl.id, run.id, e.id), (1, 1, 1, 1));
+}
+
 #[tokio::test]
-async fn every_route_against_every_role() {
+async fn every_route_against_every_role_and_membership() {
+    use preflab::store::MemberRole;
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
     assert_eq!(pid, 1);
     let admin = app.store.create_user("root", Role::Admin, None).await.unwrap();
-    let researcher = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
     let worker = annotator(&app, pid, "w1").await;
-    let roles: [(&str, Option<&UserRow>); 4] = [
-        ("nobody", None),
-        ("annotator", Some(&worker)),
-        ("researcher", Some(&researcher)),
-        ("admin", Some(&admin)),
+    one_of_each(&app, pid).await;
+    // An outsider: a researcher who owns another project, not this one.
+    let outsider = app.store.create_user("otto", Role::Researcher, None).await.unwrap();
+    let other = preflab::app::projects::CreateProject::generated("other", "pendulum", 1000, 1);
+    app.create_project(other, Some(outsider.id)).await.unwrap();
+    let mut members = Vec::new();
+    for (name, role) in
+        [("vera", MemberRole::Viewer), ("ed", MemberRole::Editor), ("olga", MemberRole::Owner)]
+    {
+        let u = app.store.create_user(name, Role::Researcher, None).await.unwrap();
+        app.store.set_member(pid, u.id, Some(role)).await.unwrap();
+        members.push((u, role));
+    }
+    // (name, user, role in project 1)
+    let mut callers: Vec<(&str, Option<&UserRow>, Option<MemberRole>)> = vec![
+        ("nobody", None, None),
+        ("annotator", Some(&worker), None),
+        ("outsider", Some(&outsider), None),
+        ("admin", Some(&admin), None),
     ];
+    for (u, role) in &members {
+        callers.push((u.name.as_str(), Some(u), Some(*role)));
+    }
     let table = route_table(1 << 20);
     assert!(table.len() >= 30, "the table is the whole API: {}", table.len());
     let mut checked = 0;
     for (spec, _) in &table {
-        for (name, user) in roles {
+        if spec.access.need().is_some() {
+            assert!(
+                preflab::server::auth::scope_of(spec.path, &fill(spec.path)).is_some(),
+                "{} needs a project but its path names none",
+                spec.path
+            );
+        }
+        for (name, user, member) in &callers {
             // A fresh session per request: /logout ends the one it is called with.
             let caller = match user {
                 Some(u) => Some(session(&app, u).await),
@@ -83,9 +153,16 @@ async fn every_route_against_every_role() {
             };
             let (status, body) =
                 send(&app, request(&spec.method, &fill(spec.path), caller.as_ref(), "{}")).await;
-            let allowed = match user {
-                None => spec.access == Access::Public,
-                Some(u) => spec.access.allows(u.role),
+            let allowed = match (user, spec.access) {
+                (None, access) => access == Access::Public,
+                (Some(u), _) if u.role == Role::Admin => true,
+                (Some(u), Access::Member(need)) => {
+                    u.role >= Role::Researcher && member.is_some_and(|m| m >= need)
+                }
+                (Some(u), Access::Work(need)) => {
+                    u.role == Role::Annotator || member.is_some_and(|m| m >= need)
+                }
+                (Some(u), access) => access.allows(u.role),
             };
             let what =
                 format!("{} {} as {name}: {status} {}", spec.method, spec.path, &body[..body.len().min(160)]);
@@ -100,7 +177,126 @@ async fn every_route_against_every_role() {
             checked += 1;
         }
     }
-    assert_eq!(checked, table.len() * 4);
+    assert_eq!(checked, table.len() * callers.len());
+}
+
+#[tokio::test]
+async fn researchers_see_only_their_projects_and_owners_manage_members() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let olga = owner(&app, pid, "olga").await;
+    let otto = app.store.create_user("otto", Role::Researcher, None).await.unwrap();
+    let (co, ct) = (session(&app, &olga).await, session(&app, &otto).await);
+    // A project a researcher creates is theirs; the list shows only the caller's.
+    let (s, text) = send(
+        &app,
+        request(&Method::POST, "/api/v1/projects", Some(&ct), r#"{"name": "otto's", "env": "pendulum", "source": {"kind": "generate", "policy": "medium-replay", "steps": 1000, "seed": 1}}"#),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{text}");
+    let theirs = serde_json::from_str::<serde_json::Value>(&text).unwrap()["project"]["id"].as_i64().unwrap();
+    let list = |c| {
+        let app = app.clone();
+        async move {
+            let (_, text) = send(&app, request(&Method::GET, "/api/v1/projects", Some(c), "")).await;
+            serde_json::from_str::<Vec<serde_json::Value>>(&text)
+                .unwrap()
+                .iter()
+                .map(|p| p["id"].as_i64().unwrap())
+                .collect::<Vec<_>>()
+        }
+    };
+    assert_eq!(list(&co).await, vec![pid]);
+    assert_eq!(list(&ct).await, vec![theirs]);
+    let (s, page) = send(&app, request(&Method::GET, "/projects", Some(&ct), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(page.contains("otto&#39;s"), "{page}");
+    assert!(!page.contains(&format!("/projects/{pid}\"")), "another's project is not listed: {page}");
+    // Otto cannot read or change olga's project; the message says why.
+    let (s, text) =
+        send(&app, request(&Method::GET, &format!("/api/v1/projects/{pid}/labels"), Some(&ct), "")).await;
+    assert_eq!(s, StatusCode::FORBIDDEN, "{text}");
+    assert!(text.contains("not a member of project"), "{text}");
+    // Olga makes him a viewer: he reads, and still cannot change.
+    let add = |role: &str| {
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/members"),
+            Some(&co),
+            &format!(r#"{{"name": "otto", "role": "{role}"}}"#),
+        )
+    };
+    let (s, text) = send(&app, add("viewer")).await;
+    assert_eq!(s, StatusCode::OK, "{text}");
+    assert!(text.contains("\"viewer\""), "{text}");
+    let (s, _) =
+        send(&app, request(&Method::GET, &format!("/api/v1/projects/{pid}/labels"), Some(&ct), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    let (s, text) = send(
+        &app,
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/settings"),
+            Some(&ct),
+            r#"{"name": "mine now"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::FORBIDDEN, "{text}");
+    assert!(text.contains("needs the editor role") && text.contains("you are a viewer"), "{text}");
+    // A viewer cannot manage members; an annotator cannot be one; the last owner stays.
+    let (s, _) = send(
+        &app,
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/members"),
+            Some(&ct),
+            r#"{"name": "otto", "role": "owner"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let w = annotator(&app, pid, "w").await;
+    let body = format!(r#"{{"name": "{}", "role": "viewer"}}"#, w.name);
+    let (s, text) =
+        send(&app, request(&Method::POST, &format!("/api/v1/projects/{pid}/members"), Some(&co), &body))
+            .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("is an annotator"), "{text}");
+    let (s, text) = send(
+        &app,
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/members"),
+            Some(&co),
+            r#"{"name": "nobody-here", "role": "viewer"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("no user called"), "{text}");
+    let (s, text) = send(
+        &app,
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/members"),
+            Some(&co),
+            r#"{"name": "olga", "role": "remove"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::CONFLICT, "{text}");
+    assert!(text.contains("only owner"), "{text}");
+    let (s, text) = send(&app, add("sovereign")).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    // Removed, he is out again.
+    let (s, _) = send(&app, add("remove")).await;
+    assert_eq!(s, StatusCode::OK);
+    let (s, _) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&ct), "")).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    // The owner's page lists the members and has the form.
+    let (_, page) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&co), "")).await;
+    assert!(page.contains("id=\"members\"") && page.contains("/members\""), "{page}");
 }
 
 #[tokio::test]
@@ -141,7 +337,7 @@ async fn unsafe_requests_need_the_sessions_csrf_token_but_api_tokens_do_not() {
         .unwrap();
     assert_eq!(send(&app, form).await.0, StatusCode::SEE_OTHER);
     // API tokens: no cookie, no CSRF.
-    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let r = owner(&app, pid, "rita").await;
     let token = "pfl_test_token";
     app.store.create_api_token(r.id, "t", &token_hash(token)).await.unwrap();
     let api = |m: &str, p: &str, body: &str| {
@@ -228,7 +424,7 @@ async fn annotators_see_only_their_own_work() {
 async fn bad_input_gets_a_message_that_names_the_problem() {
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
-    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let r = owner(&app, pid, "rita").await;
     let w = annotator(&app, pid, "a").await;
     let (cr, cw) = (session(&app, &r).await, session(&app, &w).await);
     let cases: Vec<(Method, String, &Caller, &str, StatusCode, &str)> = vec![
@@ -331,7 +527,7 @@ async fn bad_input_gets_a_message_that_names_the_problem() {
 async fn exports_hold_the_labels_with_their_shown_order() {
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
-    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let r = owner(&app, pid, "rita").await;
     let w = annotator(&app, pid, "a").await;
     let mut stored = Vec::new();
     while let Some(p) = app.next_pair(&w, pid, &[]).await.unwrap().pair {
@@ -515,7 +711,7 @@ async fn settings_change_after_creation_and_bad_ones_are_refused() {
     .unwrap();
     let w2 = annotator(&app, pid, "b").await;
     assert!(app.next_pair(&w2, pid, &[]).await.unwrap().pair.is_none(), "k = 1 and both pairs labeled");
-    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let r = owner(&app, pid, "rita").await;
     let cr = session(&app, &r).await;
     let path = format!("/api/v1/projects/{pid}/settings");
     let body = |k: i64| {
@@ -634,7 +830,7 @@ async fn staff_sign_in_with_argon2_passwords_and_one_time_links() {
 async fn every_answer_has_a_content_security_policy_and_pages_are_not_cached() {
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
-    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let r = owner(&app, pid, "rita").await;
     let cr = session(&app, &r).await;
     let router = router(AppState { app: app.clone(), secure_cookies: false });
     let get = |path: String| {
@@ -890,4 +1086,136 @@ async fn a_researchers_uploads_stop_at_their_space_and_others_are_not_held_up() 
     assert_eq!(app.upload_space_used(rita.id).await, bytes.len() as u64, "the refused file is gone");
     let (s, text) = send(&app, upload(&cs, "sam's")).await;
     assert_eq!(s, StatusCode::SEE_OTHER, "another researcher has their own space: {text}");
+}
+
+/// A project's pairs as a label file: every pair `copies` times, y = 0, then `tail` appended.
+fn label_file(pairs: &[preflab::store::PairRow], copies: usize, tail: &str) -> String {
+    let mut out = String::new();
+    for i in 0..copies {
+        for p in pairs {
+            let seg = |(start, len): (i64, i64)| preflab::data::labels::Segment {
+                start: start as usize,
+                len: len as usize,
+            };
+            let l =
+                preflab::data::labels::Label::by_teacher(seg(p.a), seg(p.b), Some((i % 2) as f64), "file");
+            out.push_str(&serde_json::to_string(&l).unwrap());
+            out.push('\n');
+        }
+    }
+    out + tail
+}
+
+async fn run_jobs_until(
+    app: &Arc<App>,
+    done: impl Fn(&preflab::store::Job) -> bool,
+    job_id: i64,
+) -> preflab::store::Job {
+    let stop = tokio_util::sync::CancellationToken::new();
+    let worker =
+        tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "test-worker".into(), stop.clone()));
+    let t0 = std::time::Instant::now();
+    let job = loop {
+        let j = app.store.job(job_id).await.unwrap();
+        if done(&j) || t0.elapsed() > std::time::Duration::from_secs(60) {
+            break j;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    };
+    stop.cancel();
+    worker.await.unwrap();
+    job
+}
+
+#[tokio::test]
+async fn a_label_import_is_a_job_counted_once_all_or_nothing_and_its_pairs_go_to_no_annotator() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 40, 1, |_| {}).await;
+    let rita = owner(&app, pid, "rita").await;
+    let cr = session(&app, &rita).await;
+    let pairs = app.store.pairs(pid).await.unwrap();
+    // 30 copies of 40 pairs: 1200 labels, three batches.
+    let body = label_file(&pairs, 30, "");
+    let import = |body: String| {
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/labels/import?name=crowd.jsonl"),
+            Some(&cr),
+            &body,
+        )
+    };
+    let (s, text) = send(&app, import(body.clone())).await;
+    assert_eq!(s, StatusCode::ACCEPTED, "{text}");
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["import"]["state"], "queued");
+    assert_eq!(v["import"]["file_name"], "crowd.jsonl");
+    assert!(v["import"].get("path").is_none(), "no server path in the answer: {v}");
+    let job_id = v["job"]["id"].as_i64().unwrap();
+    assert_eq!(app.store.labels(pid).await.unwrap().len(), 0, "nothing counts before the job");
+    // The same file again, while the first is queued: refused, naming the first.
+    let (s, text) = send(&app, import(body.clone())).await;
+    assert_eq!(s, StatusCode::CONFLICT, "{text}");
+    assert!(text.contains("imported into this project already") && text.contains("crowd.jsonl"), "{text}");
+
+    let job = run_jobs_until(&app, |j| j.finished_ms.is_some(), job_id).await;
+    assert_eq!(job.status, preflab::store::JobStatus::Done, "{job:?}");
+    assert_eq!(job.result.as_ref().unwrap()["labels"], 1200);
+    assert_eq!(job.progress.as_ref().unwrap()["done"], 1200, "{:?}", job.progress);
+    assert_eq!(app.store.labels(pid).await.unwrap().len(), 1200);
+    assert_eq!(app.store.crowd_label_count(pid).await.unwrap(), 1200);
+    let imports = app.label_imports(pid).await.unwrap();
+    assert_eq!(
+        (imports[0].state.as_str(), imports[0].imported, imports[0].total),
+        ("done", 1200, Some(1200))
+    );
+    assert!(!app.config.data_dir.join(&imports[0].path).exists(), "the stored file goes once read");
+    // Imported twice: still 1200.
+    let (s, text) = send(&app, import(body.clone())).await;
+    assert_eq!(s, StatusCode::CONFLICT, "{text}");
+    assert!(text.contains("1200 labels"), "{text}");
+    assert_eq!(app.store.labels(pid).await.unwrap().len(), 1200);
+
+    // A file whose last line is wrong stores nothing, and says which line.
+    let bad = label_file(
+        &pairs,
+        20,
+        "{\"a\": {\"start\": 0, \"len\": 5}, \"b\": {\"start\": 9, \"len\": 5}, \"y\": 2}\n",
+    );
+    let (s, text) = send(&app, import(bad)).await;
+    assert_eq!(s, StatusCode::ACCEPTED, "{text}");
+    let job_id = serde_json::from_str::<serde_json::Value>(&text).unwrap()["job"]["id"].as_i64().unwrap();
+    let job = run_jobs_until(&app, |j| j.finished_ms.is_some(), job_id).await;
+    assert_eq!(job.status, preflab::store::JobStatus::Failed);
+    let err = job.error.unwrap();
+    assert!(err.contains("line 801") && err.contains("outside [0, 1]"), "{err}");
+    assert!(!err.contains(&app.config.data_dir.display().to_string()), "no server path: {err}");
+    assert_eq!(app.store.labels(pid).await.unwrap().len(), 1200, "all or nothing");
+    assert_eq!(app.store.pairs(pid).await.unwrap().len(), 40 + 1200, "the failed import's pairs are gone");
+
+    // The project's own pairs go to annotators; the imported ones (already labeled) do not.
+    let w = annotator(&app, pid, "w").await;
+    let own: std::collections::HashSet<i64> = pairs.iter().map(|p| p.id).collect();
+    let mut served = 0;
+    while let Some(p) = app.next_pair(&w, pid, &[]).await.unwrap().pair {
+        assert!(own.contains(&p.pair_id), "pair {} is an imported one", p.pair_id);
+        let submit = preflab::store::Submit {
+            pair_id: p.pair_id,
+            annotator_id: w.id,
+            choice: preflab::store::Choice::Left,
+            skip_reason: None,
+            response_ms: 1,
+            idempotency_key: format!("k{served}"),
+        };
+        app.store.submit_label(&submit).await.unwrap();
+        served += 1;
+        assert!(served <= 40);
+    }
+    assert_eq!(served, 40);
+    // The page lists the imports.
+    let (s, page) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&cr), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(
+        page.contains("crowd.jsonl") && page.contains("1200 / 1200") && page.contains("line 801"),
+        "{page}"
+    );
 }

@@ -357,3 +357,69 @@ async fn reward_versions_number_per_project_and_a_rerun_job_finds_its_row() {
         assert_eq!(app.store.relabels(pid).await.unwrap().len(), 1);
     }
 }
+
+#[tokio::test]
+async fn an_import_counts_only_once_done_restarts_clean_and_a_cancelled_one_frees_its_file() {
+    use preflab::store::{ImportedLabel, NewLabelImport};
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+        let store = &app.store;
+        let rita = store.create_user("rita", preflab::store::Role::Researcher, None).await.unwrap();
+        let new = NewLabelImport {
+            project_id: pid,
+            actor_id: rita.id,
+            sha256: "ab".repeat(32),
+            file_name: "f.jsonl".into(),
+            path: "uploads/u1/f.jsonl".into(),
+            bytes: 10,
+        };
+        let import = store.create_label_import(&new).await.unwrap();
+        let batch: Vec<ImportedLabel> = (0..10)
+            .map(|i| ImportedLabel {
+                a: (i, 5),
+                b: (i + 20, 5),
+                y: Some(0.0),
+                skip: None,
+                source: "x".into(),
+            })
+            .collect();
+        store.start_label_import(import.id, 20).await.unwrap();
+        store.write_label_import_batch(&import, 0, &batch).await.unwrap();
+        assert_eq!(store.labels(pid).await.unwrap().len(), 0, "{}: a running import does not count", db.kind);
+        assert_eq!(store.crowd_label_count(pid).await.unwrap(), 0);
+        assert_eq!(store.pairs(pid).await.unwrap().len(), 14);
+        // The process died here; the job's next attempt starts the import over.
+        store.start_label_import(import.id, 20).await.unwrap();
+        assert_eq!(
+            store.pairs(pid).await.unwrap().len(),
+            4,
+            "{}: the first attempt's rows are gone",
+            db.kind
+        );
+        store.write_label_import_batch(&import, 0, &batch).await.unwrap();
+        store.write_label_import_batch(&import, 10, &batch).await.unwrap();
+        store.finish_label_import(import.id, None).await.unwrap();
+        assert_eq!(store.labels(pid).await.unwrap().len(), 20, "{}", db.kind);
+        assert_eq!(store.label_import(import.id).await.unwrap().imported, 20);
+        let again = store.create_label_import(&new).await.unwrap_err();
+        assert!(again.to_string().contains("20 labels"), "{again}");
+
+        // An import whose job was cancelled while queued no longer holds its file's hash.
+        let other = NewLabelImport { sha256: "cd".repeat(32), ..new.clone() };
+        let queued = store.create_label_import(&other).await.unwrap();
+        let job = store.enqueue_job("import_labels", Some(pid), &serde_json::json!({}), 3).await.unwrap();
+        store.set_label_import_job(queued.id, job.id).await.unwrap();
+        assert!(store.create_label_import(&other).await.is_err(), "queued: refused");
+        store.request_cancel(job.id).await.unwrap();
+        let retry = store.create_label_import(&other).await.unwrap();
+        assert_ne!(retry.id, queued.id);
+        let old = store.label_import(queued.id).await.unwrap();
+        assert_eq!(old.state, "failed", "{}", db.kind);
+        // A failed import's rows are deleted.
+        store.start_label_import(retry.id, 10).await.unwrap();
+        store.write_label_import_batch(&retry, 0, &batch).await.unwrap();
+        store.finish_label_import(retry.id, Some("line 3: bad")).await.unwrap();
+        assert_eq!(store.pairs(pid).await.unwrap().len(), 24, "{}", db.kind);
+        assert_eq!(store.labels(pid).await.unwrap().len(), 20);
+    }
+}

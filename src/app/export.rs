@@ -1,4 +1,4 @@
-//! Label export and import: preflab's JSON Lines (one label a line, with annotator, shown order and
+//! Label export: preflab's JSON Lines (one label a line, with annotator, shown order and
 //! response time), CSV, and the Uni-RLHF pickle triple the Clean-Offline-RLHF trainer reads.
 //! Practice labels are not crowd data and are left out.
 
@@ -97,39 +97,6 @@ impl App {
         }
         let _ = std::fs::remove_dir_all(&dir);
         Ok(out)
-    }
-
-    /// Imports a preflab JSON Lines label file into a project: every line is checked (the
-    /// error names the line) and its segments checked against the project's dataset before
-    /// anything is stored; then all lines land in one transaction. Returns the count.
-    pub async fn import_jsonl(&self, project_id: i64, actor_id: i64, body: &[u8]) -> AppResult<usize> {
-        let project = self.store.project(project_id).await?;
-        let dataset_id =
-            project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset yet".into()))?;
-        let ds = self.dataset(dataset_id).await?;
-        let origin = std::path::Path::new("the uploaded file");
-        let labels = crate::data::labels::parse_jsonl(body, origin)
-            .and_then(|l| crate::data::labels::check_against(&l, &ds, origin).map(|()| l))?;
-        if labels.is_empty() {
-            return Err(AppError::Invalid("the file holds no labels".into()));
-        }
-        let rows: Vec<_> = labels
-            .iter()
-            .map(|l| {
-                let pair = crate::store::NewPair {
-                    kind: PairKind::Query,
-                    a: (l.a.start as i64, l.a.len as i64),
-                    b: (l.b.start as i64, l.b.len as i64),
-                    gold_y: None,
-                    gold_source: None,
-                    repeat_of: None,
-                    sampler: Some("import".into()),
-                    priority: 0,
-                };
-                (pair, l.y, l.skip.clone(), l.source())
-            })
-            .collect();
-        Ok(self.store.import_labels(project_id, actor_id, &rows).await?)
     }
 }
 

@@ -1,7 +1,7 @@
 //! Jobs: the typed payload of every long piece of work (prepare a project, train a reward
-//! version, relabel, train a policy, evaluate) and the worker loop that claims them from the
-//! jobs table, runs them, renews their lease and records the end. The same loop runs inside
-//! `preflab serve` and as `preflab worker` processes.
+//! version, relabel, train a policy, evaluate, import labels) and the worker loop that claims
+//! them from the jobs table, runs them, renews their lease and records the end. The same loop
+//! runs inside `preflab serve` and as `preflab worker` processes.
 //!
 //! Crash safety: a claim is a lease renewed every second; a worker that dies (kill -9, power
 //! loss) stops renewing, and once the lease runs out another claim takes the job up again
@@ -45,6 +45,8 @@ pub enum JobPayload {
     TrainPolicy(TrainPolicyPayload),
     /// Evaluate a run's policy, writing MCAP rollouts.
     Evaluate(EvaluatePayload),
+    /// Import a researcher's label file in batches.
+    ImportLabels(super::imports::ImportLabelsPayload),
 }
 
 /// Input of a reward training job.
@@ -98,6 +100,7 @@ impl JobPayload {
             JobPayload::Relabel(_) => "relabel",
             JobPayload::TrainPolicy(_) => "train_policy",
             JobPayload::Evaluate(_) => "evaluate",
+            JobPayload::ImportLabels(_) => "import_labels",
         }
     }
 
@@ -164,6 +167,11 @@ impl JobCtx {
     /// True once the job should stop: a cancel was asked for or the process is shutting down.
     pub fn is_cancelled(&self) -> bool {
         self.cancel.load(Ordering::Relaxed) || self.shutdown.is_cancelled()
+    }
+
+    /// True when the stop is a shutdown (the job goes back to the queue), not a cancel.
+    pub fn is_shutting_down(&self) -> bool {
+        self.shutdown.is_cancelled() && !self.cancel.load(Ordering::Relaxed)
     }
 }
 
@@ -338,5 +346,6 @@ async fn run_payload(
         JobPayload::Relabel(p) => app.relabel_job(ctx, &p).await,
         JobPayload::TrainPolicy(p) => app.train_policy_job(ctx, &p).await,
         JobPayload::Evaluate(p) => app.evaluate_job(ctx, &p).await,
+        JobPayload::ImportLabels(p) => app.import_labels_job(ctx, &p).await,
     }
 }

@@ -4,9 +4,11 @@
 
 pub mod export;
 pub mod frames;
+pub mod imports;
 pub mod inspect;
 pub mod jobs;
 pub mod live;
+pub mod members;
 pub mod projects;
 pub mod rewards;
 pub mod runs;
@@ -77,6 +79,9 @@ pub struct AppConfig {
     /// The most space one researcher's uploads may take in all (kept files; refused ones are
     /// deleted).
     pub max_upload_space_bytes: u64,
+    /// The URL people reach the server at (`--public-url`), when it is behind a proxy: a
+    /// form posted from it is from this site whatever `Host` the proxy sends.
+    pub public_url: Option<String>,
 }
 
 impl AppConfig {
@@ -89,6 +94,7 @@ impl AppConfig {
             max_query_pairs: 20_000,
             max_upload_bytes: 2 << 30,
             max_upload_space_bytes: 20 << 30,
+            public_url: None,
         }
     }
 }

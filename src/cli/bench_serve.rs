@@ -6,7 +6,10 @@
 //! durability settings, `Store::bare_label_inserts`), the ceiling a label store can reach.
 //! With `--train dtr` each load also runs with a DTR policy run training in the server's own
 //! job worker (the bench-size network: embed 128, 2 layers, H 10, batch 64), and prints the
-//! latency ratio against the idle run: training must not make labeling sluggish.
+//! latency ratio against the idle run: training must not make labeling sluggish. With
+//! `--train import` the load runs while the server's worker imports a researcher's label
+//! file (`--import-lines`, 150k by default, posted through the API): its p99 against the idle
+//! run's is what annotators feel of a big import.
 
 use super::print_json;
 use crate::app::projects::{CreateProject, PreparePayload};
@@ -35,10 +38,13 @@ pub struct Args {
     /// as the server allows, the stress case; real annotators take seconds).
     #[arg(long, default_value_t = 0)]
     think_ms: u64,
-    /// Background work in the server during the load: `none` (idle) and/or `dtr` (a DTR run
-    /// training in the same process).
+    /// Background work in the server during the load: `none` (idle), `dtr` (a DTR run
+    /// training in the same process) and/or `import` (a label import job).
     #[arg(long, value_delimiter = ',', default_value = "none,dtr")]
     train: Vec<String>,
+    /// Lines of the label file `--train import` imports.
+    #[arg(long, default_value_t = 150_000)]
+    import_lines: usize,
     /// PostgreSQL server to create the bench databases on.
     #[arg(long, default_value = "postgres://postgres@127.0.0.1:5432/test")]
     pg_url: String,
@@ -52,8 +58,9 @@ struct Row {
     db: String,
     annotators: usize,
     think_ms: u64,
-    training: bool,
+    background: String,
     train_steps_per_s: Option<f64>,
+    import_labels_per_s: Option<f64>,
     labels_per_s: f64,
     next_p50_ms: f64,
     next_p99_ms: f64,
@@ -81,19 +88,23 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     for db in &a.db {
         for &n in &a.annotators {
             for train in &a.train {
-                let training = match train.as_str() {
-                    "none" => false,
-                    "dtr" => true,
-                    other => bail!("--train {other:?}: none or dtr"),
+                let background = match train.as_str() {
+                    "none" => Background::Idle,
+                    "dtr" => Background::Dtr,
+                    "import" => Background::Import(a.import_lines),
+                    other => bail!("--train {other:?}: none, dtr or import"),
                 };
-                let row = rt.block_on(one(db, n, a.seconds, a.think_ms, training, &a.pg_url))?;
+                let row = rt.block_on(one(db, n, a.seconds, a.think_ms, background, &a.pg_url))?;
                 eprintln!(
                     "{:<8} {:>4} annotators (think {} ms, {}): {:>7.0} labels/s (next p50 {:.1} p99 {:.1} ms, submit p50 {:.1} p99 {:.1} ms) | bare client {:>7.0} inserts/s (p50 {:.1} p99 {:.1} ms) | {:.2}x of bare",
                     row.db,
                     row.annotators,
                     row.think_ms,
-                    row.train_steps_per_s
-                        .map_or("idle".into(), |s| format!("DTR training at {s:.1} steps/s")),
+                    match (row.train_steps_per_s, row.import_labels_per_s) {
+                        (Some(s), _) => format!("DTR training at {s:.1} steps/s"),
+                        (_, Some(l)) => format!("importing labels at {l:.0}/s"),
+                        _ => "idle".into(),
+                    },
                     row.labels_per_s,
                     row.next_p50_ms,
                     row.next_p99_ms,
@@ -106,13 +117,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 );
                 rows.push(row);
             }
-            let idle = rows.iter().find(|r| r.db == *db && r.annotators == n && !r.training);
-            let busy = rows.iter().find(|r| r.db == *db && r.annotators == n && r.training);
-            if let (Some(i), Some(b)) = (idle, busy) {
+            let here = |r: &&Row| r.db == *db && r.annotators == n;
+            let idle = rows.iter().filter(here).find(|r| r.background == "idle");
+            for b in rows.iter().filter(here).filter(|r| r.background != "idle") {
+                let Some(i) = idle else { break };
                 eprintln!(
-                    "{:<8} {:>4} annotators: p99 while training / idle: next {:.2}x ({:.1} vs {:.1} ms), submit {:.2}x ({:.1} vs {:.1} ms)",
+                    "{:<8} {:>4} annotators: p99 while {} / idle: next {:.2}x ({:.1} vs {:.1} ms), submit {:.2}x ({:.1} vs {:.1} ms)",
                     db,
                     n,
+                    b.background,
                     b.next_p99_ms / i.next_p99_ms,
                     b.next_p99_ms,
                     i.next_p99_ms,
@@ -127,6 +140,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         print_json(&rows)?;
     }
     Ok(())
+}
+
+/// What the server does besides serving the annotators.
+#[derive(Debug, Clone, Copy)]
+enum Background {
+    Idle,
+    Dtr,
+    /// A label import of this many lines.
+    Import(usize),
 }
 
 struct Db {
@@ -182,7 +204,7 @@ async fn one(
     n: usize,
     seconds: f64,
     think_ms: u64,
-    training: bool,
+    work: Background,
     pg_url: &str,
 ) -> anyhow::Result<Row> {
     let db = make_db(kind, pg_url).await?;
@@ -197,7 +219,7 @@ async fn one(
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     // The background run: DTR at the bench size on the true reward, long enough to outlast
     // the load; the server's worker claims it.
-    let background = if training {
+    let background = if matches!(work, Background::Dtr) {
         let req: LaunchRun = serde_json::from_value(
             serde_json::json!({"algo": "dtr", "reward": "ground-truth",
             "steps": 1_000_000, "eval_every": 0, "checkpoint_every": 1_000_000,
@@ -220,6 +242,14 @@ async fn one(
     let progress = |job: i64| {
         let store = app.store.clone();
         async move { store.job(job).await.ok().and_then(|j| j.progress?["done"].as_u64()) }
+    };
+    let import_job = match work {
+        Background::Import(lines) => Some(start_import(&app, p.id, &url, lines).await?),
+        _ => None,
+    };
+    let imported_at_start = match import_job {
+        Some(job) => progress(job).await,
+        None => None,
     };
     let mut steps_at_start = None;
     if let Some(job) = background.as_ref().and_then(|r| r.job_id) {
@@ -306,6 +336,14 @@ async fn one(
         let s1 = progress(job).await.unwrap_or(s0);
         train_steps_per_s = Some((s1 - s0) as f64 / load_seconds);
     }
+    let mut import_labels_per_s = None;
+    if let (Some(job), Some(l0)) = (import_job, imported_at_start) {
+        let l1 = progress(job).await.unwrap_or(l0);
+        if app.store.job(job).await?.finished_ms.is_some() && l1 > l0 {
+            eprintln!("  (the import ended during the load: use more --import-lines for a full overlap)");
+        }
+        import_labels_per_s = Some((l1 - l0) as f64 / load_seconds);
+    }
     let _ = child.kill();
     let _ = child.wait();
     let mut bare_ms = app.store.bare_label_inserts(n, run).await?;
@@ -315,8 +353,13 @@ async fn one(
         db: kind.to_string(),
         annotators: n,
         think_ms,
-        training,
+        background: match work {
+            Background::Idle => "idle".into(),
+            Background::Dtr => "training".into(),
+            Background::Import(n) => format!("importing {n} labels"),
+        },
         train_steps_per_s,
+        import_labels_per_s,
         labels_per_s,
         next_p50_ms: pct(&mut next_ms, 0.5),
         next_p99_ms: pct(&mut next_ms, 0.99),
@@ -331,4 +374,48 @@ async fn one(
     app.store.pool().close().await;
     drop_db(db).await;
     Ok(row)
+}
+
+/// Posts a label file of `lines` labels (the project's pairs, repeated) through the API as the
+/// project's owner and waits until the server's worker is writing it; returns the job.
+async fn start_import(app: &App, project_id: i64, url: &str, lines: usize) -> anyhow::Result<i64> {
+    let user = app.store.create_user("importer", crate::store::Role::Researcher, None).await?;
+    app.store.set_member(project_id, user.id, Some(crate::store::MemberRole::Owner)).await?;
+    let token = format!("pfl_{}", random_token());
+    app.store.create_api_token(user.id, "bench", &token_hash(&token)).await?;
+    let pairs = app.store.pairs(project_id).await?;
+    let mut body = String::new();
+    for (i, p) in pairs.iter().cycle().take(lines).enumerate() {
+        let seg = |(start, len): (i64, i64)| crate::data::labels::Segment {
+            start: start as usize,
+            len: len as usize,
+        };
+        let l = crate::data::labels::Label::by_teacher(seg(p.a), seg(p.b), Some((i % 2) as f64), "bench");
+        body.push_str(&serde_json::to_string(&l)?);
+        body.push('\n');
+    }
+    let r = reqwest::Client::new()
+        .post(format!("{url}/api/v1/projects/{project_id}/labels/import?name=bench.jsonl"))
+        .bearer_auth(&token)
+        .body(body)
+        .send()
+        .await?;
+    if r.status() != reqwest::StatusCode::ACCEPTED {
+        bail!("the import was refused: {} {}", r.status(), r.text().await?);
+    }
+    let job = r.json::<serde_json::Value>().await?["job"]["id"].as_i64().context("job id")?;
+    let t = Instant::now();
+    loop {
+        let j = app.store.job(job).await?;
+        if j.progress.as_ref().and_then(|p| p["done"].as_u64()).unwrap_or(0) > 0 {
+            return Ok(job);
+        }
+        if j.finished_ms.is_some() {
+            bail!("the import ended before the load: {:?}", j.error);
+        }
+        if t.elapsed() > Duration::from_secs(120) {
+            bail!("the import did not start writing within 2 minutes");
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }

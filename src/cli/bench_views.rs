@@ -70,6 +70,7 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let user = app.store.create_user("bench", Role::Researcher, None).await?;
+    app.store.set_member(p.id, user.id, Some(crate::store::MemberRole::Owner)).await?;
     let token = format!("pfl_{}", random_token());
     app.store.create_api_token(user.id, "bench", &token_hash(&token)).await?;
     let signin = random_token();

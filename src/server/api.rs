@@ -9,7 +9,8 @@ use crate::app::stats::{ProjectStats, project_stats};
 use crate::app::work::{Next, ShownPair, SubmitRequest, Submitted};
 use crate::app::{random_token, token_hash};
 use crate::store::{InviteRow, Job, LabelRow, ProjectRow, Role, UserRow, now_ms};
-use axum::extract::{Path, State};
+use axum::extract::{Path, Query, State};
+use axum::http::StatusCode;
 use serde::{Deserialize, Serialize};
 
 /// `GET /healthz`: 200 when the database answers.
@@ -24,8 +25,8 @@ pub async fn me(auth: Auth) -> Json<UserRow> {
 }
 
 /// `GET /api/v1/projects`.
-pub async fn projects(State(st): State<AppState>) -> Result<Json<Vec<ProjectRow>>, HttpError> {
-    Ok(Json(st.app.store.projects().await?))
+pub async fn projects(State(st): State<AppState>, auth: Auth) -> Result<Json<Vec<ProjectRow>>, HttpError> {
+    Ok(Json(st.app.visible_projects(&auth.user).await?))
 }
 
 /// A created project and the job preparing it.
@@ -153,15 +154,74 @@ pub async fn labels(
     Ok(Json(st.app.store.labels(id).await?))
 }
 
-/// `POST /api/v1/projects/{id}/labels/import`: a preflab JSON Lines label file as the body.
+/// `POST /api/v1/projects/{id}/labels/import[?name=FILE]`: a preflab JSON Lines label file as
+/// the body. 202: the import and the job that reads it (`GET /api/v1/jobs/{job}` follows it).
 pub async fn import_labels(
     State(st): State<AppState>,
     auth: Auth,
     Path(id): Path<i64>,
+    Query(q): Query<ImportQuery>,
     body: axum::body::Bytes,
-) -> Result<Json<serde_json::Value>, HttpError> {
-    let n = st.app.import_jsonl(id, auth.user.id, &body).await?;
-    Ok(Json(serde_json::json!({"imported": n})))
+) -> Result<(StatusCode, Json<serde_json::Value>), HttpError> {
+    let name = q.name.as_deref().unwrap_or("labels.jsonl");
+    let (import, job) = st.app.queue_label_import(id, auth.user.id, name, &body).await?;
+    Ok((StatusCode::ACCEPTED, Json(serde_json::json!({"import": import, "job": job}))))
+}
+
+/// Body of a member change.
+#[derive(Deserialize)]
+pub struct MemberRequest {
+    /// The user's name.
+    pub name: String,
+    /// `owner`, `editor`, `viewer`, or `remove`.
+    pub role: String,
+}
+
+/// A submitted member role: `None` for `remove`.
+pub fn member_role(s: &str) -> Result<Option<crate::store::MemberRole>, HttpError> {
+    if s == "remove" {
+        return Ok(None);
+    }
+    crate::store::MemberRole::parse(s).map(Some).ok_or_else(|| {
+        HttpError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            format!("role {s:?}: expected owner, editor, viewer or remove"),
+        )
+    })
+}
+
+/// `GET /api/v1/projects/{id}/members`.
+pub async fn members(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+) -> Result<Json<Vec<crate::store::MemberRow>>, HttpError> {
+    Ok(Json(st.app.members(id).await?))
+}
+
+/// `POST /api/v1/projects/{id}/members`: adds a member, changes their role or removes them;
+/// answers the members.
+pub async fn set_member(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Json(m): Json<MemberRequest>,
+) -> Result<Json<Vec<crate::store::MemberRow>>, HttpError> {
+    st.app.set_member(id, m.name.trim(), member_role(&m.role)?).await?;
+    Ok(Json(st.app.members(id).await?))
+}
+
+/// Query of a label import.
+#[derive(Deserialize)]
+pub struct ImportQuery {
+    /// The file's name, shown on the project page.
+    pub name: Option<String>,
+}
+
+/// `GET /api/v1/projects/{id}/label-imports`: the project's imports, newest first.
+pub async fn label_imports(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+) -> Result<Json<Vec<crate::store::LabelImportRow>>, HttpError> {
+    Ok(Json(st.app.label_imports(id).await?))
 }
 
 /// Body of a gold answer.

@@ -6,8 +6,10 @@
 
 use super::AppState;
 use super::error::HttpError;
+use crate::app::members::Need;
 use crate::app::token_hash;
 use crate::app::{Role, UserRow};
+use crate::store::{MemberRole, Owned};
 use axum::body::Body;
 use axum::extract::{FromRequestParts, Request, State};
 use axum::http::request::Parts;
@@ -31,17 +33,61 @@ pub enum Access {
     Researcher,
     /// Admins.
     Admin,
+    /// Of the project the path's `{id}` names (directly or through the run, evaluation, ...
+    /// it names): members with at least this role, and admins.
+    Member(MemberRole),
+    /// Of the project the path names: its annotators, members with at least this role, and
+    /// admins.
+    Work(MemberRole),
 }
 
+/// Reads a project (pages, labels, runs, exports, downloads).
+pub const VIEW: Access = Access::Member(MemberRole::Viewer);
+/// Changes a project (settings, invites, labels, training).
+pub const EDIT: Access = Access::Member(MemberRole::Editor);
+/// Manages a project's members.
+pub const OWN: Access = Access::Member(MemberRole::Owner);
+
 impl Access {
-    /// Whether `role` may call a route with this access.
+    /// Whether `role` may call a route with this access (for a project's routes, before the
+    /// membership check).
     pub fn allows(self, role: Role) -> bool {
         match self {
-            Access::Public | Access::Annotator => true,
-            Access::Researcher => role >= Role::Researcher,
+            Access::Public | Access::Annotator | Access::Work(_) => true,
+            Access::Researcher | Access::Member(_) => role >= Role::Researcher,
             Access::Admin => role == Role::Admin,
         }
     }
+
+    /// What it needs of the project the path names, if anything.
+    pub fn need(self) -> Option<Need> {
+        match self {
+            Access::Member(r) => Some(Need::Member(r)),
+            Access::Work(r) => Some(Need::Work(r)),
+            _ => None,
+        }
+    }
+}
+
+/// What a route's path names by its `{id}`: the kind (the segment before it) and the id in
+/// `path` (its text when that is not a number). `None` when the template has no `{id}` after
+/// a known kind.
+pub fn scope_of(template: &str, path: &str) -> Option<(Owned, Result<i64, String>)> {
+    let t: Vec<&str> = template.split('/').collect();
+    let at = t.iter().position(|s| *s == "{id}")?;
+    let what = match *t.get(at.checked_sub(1)?)? {
+        "projects" => Owned::Project,
+        "runs" => Owned::Run,
+        "evaluations" => Owned::Evaluation,
+        "reward-versions" => Owned::RewardVersion,
+        "relabels" => Owned::Relabel,
+        "jobs" => Owned::Job,
+        "invites" => Owned::Invite,
+        "pairs" => Owned::Pair,
+        _ => return None,
+    };
+    let text = path.split('/').nth(at).unwrap_or("");
+    Some((what, text.parse().map_err(|_| text.to_string())))
 }
 
 /// The caller, once authenticated.
@@ -77,18 +123,27 @@ impl<S: Send + Sync> FromRequestParts<S> for ClientAddr {
 }
 
 /// Whether a request came from another site: `Sec-Fetch-Site: cross-site`, or an `Origin`
-/// whose host is not the `Host` it was sent to. A sign-in form posted from another site
-/// would sign the victim in as the attacker (login CSRF).
-pub fn from_another_site(headers: &HeaderMap) -> bool {
-    let text = |h: header::HeaderName| headers.get(h).and_then(|v| v.to_str().ok());
-    if headers.get("sec-fetch-site").is_some_and(|v| v == "cross-site") {
+/// whose host is none of this site's: the `Host` it was sent to, the `X-Forwarded-Host` a
+/// proxy in front set, or the host of `public_url` (`--public-url`). A sign-in form posted
+/// from another site would sign the victim in as the attacker (login CSRF).
+pub fn from_another_site(headers: &HeaderMap, public_url: Option<&str>) -> bool {
+    let text = |h: &str| headers.get(h).and_then(|v| v.to_str().ok());
+    if text("sec-fetch-site") == Some("cross-site") {
         return true;
     }
-    match (text(header::ORIGIN), text(header::HOST)) {
-        (Some("null"), _) => true,
-        (Some(origin), Some(host)) => origin.split_once("://").map(|(_, h)| h) != Some(host),
-        _ => false,
+    let host_of =
+        |url: &str| url.split_once("://").map(|(_, rest)| rest.split('/').next().unwrap_or("").to_string());
+    let Some(origin) = text("origin") else { return false };
+    if origin == "null" {
+        return true;
     }
+    let Some(origin_host) = host_of(origin) else { return true };
+    let ours = [
+        text("host").map(str::to_string),
+        text("x-forwarded-host").map(str::to_string),
+        public_url.and_then(host_of),
+    ];
+    !ours.iter().flatten().any(|h| h.eq_ignore_ascii_case(&origin_host))
 }
 
 /// The caller if signed in, for pages that change with it.
@@ -148,9 +203,15 @@ pub async fn authenticate(State(st): State<AppState>, mut req: Request, next: Ne
     next.run(req).await
 }
 
-/// Enforces a route's [`Access`] and the CSRF rule. Built per route from the route table,
-/// so what the route-by-role test checks is what runs.
-pub async fn guard(access: Access, req: Request, next: Next) -> Response {
+/// Enforces a route's [`Access`] (its project's membership included) and the CSRF rule. Built
+/// per route from the route table, so what the route-by-role test checks is what runs.
+pub async fn guard(
+    st: AppState,
+    access: Access,
+    template: &'static str,
+    req: Request,
+    next: Next,
+) -> Response {
     let page = !req.uri().path().starts_with("/api/");
     let err = |e: HttpError| if page { e.page().into_response() } else { e.into_response() };
     let unsafe_method = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
@@ -179,6 +240,26 @@ pub async fn guard(access: Access, req: Request, next: Next) -> Response {
             auth.user.name,
             auth.user.role.as_str()
         )));
+    }
+    if let Some(need) = access.need() {
+        let Some((what, id)) = scope_of(template, req.uri().path()) else {
+            return err(HttpError::new(
+                axum::http::StatusCode::INTERNAL_SERVER_ERROR,
+                format!("route {template} needs a project but names none"),
+            ));
+        };
+        let id = match id {
+            Ok(id) => id,
+            Err(text) => {
+                return err(HttpError::bad_request(format!(
+                    "cannot parse {text:?} as a {} id (a number)",
+                    what.noun()
+                )));
+            }
+        };
+        if let Err(e) = st.app.check_access(&auth.user, what, id, need).await {
+            return err(e.into());
+        }
     }
     let req = match (&auth.csrf, unsafe_method) {
         (Some(csrf), true) => match check_csrf(req, csrf).await {
@@ -316,4 +397,53 @@ pub fn hash_password(pw: &str) -> Result<String, HttpError> {
         .hash_password(pw.as_bytes(), &salt)
         .map(|h| h.to_string())
         .map_err(|e| HttpError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{from_another_site, scope_of};
+    use crate::store::Owned;
+    use axum::http::HeaderMap;
+
+    fn headers(pairs: &[(&'static str, &str)]) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        for (k, v) in pairs {
+            h.insert(*k, v.parse().unwrap());
+        }
+        h
+    }
+
+    #[test]
+    fn a_form_from_this_site_passes_behind_a_proxy_and_others_do_not() {
+        let direct = headers(&[("host", "127.0.0.1:8080"), ("origin", "http://127.0.0.1:8080")]);
+        assert!(!from_another_site(&direct, None));
+        // A proxy that sends its upstream's Host: the Origin is the public one.
+        let proxied = headers(&[("host", "127.0.0.1:8080"), ("origin", "https://preflab.example")]);
+        assert!(from_another_site(&proxied, None), "unknown without the public URL");
+        assert!(!from_another_site(&proxied, Some("https://preflab.example/")));
+        let forwarded = headers(&[
+            ("host", "127.0.0.1:8080"),
+            ("x-forwarded-host", "preflab.example"),
+            ("origin", "https://preflab.example"),
+        ]);
+        assert!(!from_another_site(&forwarded, None));
+        let evil = headers(&[("host", "preflab.example"), ("origin", "https://evil.example")]);
+        assert!(from_another_site(&evil, Some("https://preflab.example")));
+        assert!(from_another_site(&headers(&[("origin", "null")]), None));
+        assert!(from_another_site(&headers(&[("sec-fetch-site", "cross-site")]), None));
+        assert!(!from_another_site(&headers(&[("host", "a")]), None), "no Origin: a same-site navigation");
+    }
+
+    #[test]
+    fn a_routes_path_names_its_project_or_the_resource_that_belongs_to_one() {
+        assert_eq!(scope_of("/projects/{id}", "/projects/7"), Some((Owned::Project, Ok(7))));
+        assert_eq!(scope_of("/api/v1/runs/{id}/bundle", "/api/v1/runs/3/bundle"), Some((Owned::Run, Ok(3))));
+        assert_eq!(
+            scope_of("/evaluations/{id}/episodes/{file}", "/evaluations/2/episodes/e.mcap"),
+            Some((Owned::Evaluation, Ok(2)))
+        );
+        assert_eq!(scope_of("/projects/{id}", "/projects/x"), Some((Owned::Project, Err("x".into()))));
+        assert_eq!(scope_of("/signin/{token}", "/signin/abc"), None);
+        assert_eq!(scope_of("/api/v1/tokens/{id}/revoke", "/api/v1/tokens/1/revoke"), None);
+    }
 }

@@ -10,7 +10,7 @@ pub mod runs;
 pub mod views;
 
 use crate::app::{App, AppConfig, random_token};
-use auth::Access;
+use auth::{Access, EDIT, OWN, VIEW};
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use axum::http::{HeaderValue, Method, StatusCode, header};
@@ -58,6 +58,7 @@ pub(crate) fn route(
 
 /// Every route: method, path, access, handler.
 pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)> {
+    use crate::store::MemberRole;
     use Access::*;
     let r = route;
     vec![
@@ -76,45 +77,49 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
             Researcher,
             post(pages::upload).layer(DefaultBodyLimit::max(max_upload)),
         ),
-        r(Method::GET, "/projects/{id}", Researcher, get(pages::project)),
-        r(Method::POST, "/projects/{id}/invites", Researcher, post(pages::create_invite)),
-        r(Method::POST, "/projects/{id}/settings", Researcher, post(pages::update_settings)),
-        r(Method::POST, "/invites/{id}/revoke", Researcher, post(pages::revoke_invite)),
-        r(Method::GET, "/projects/{id}/annotate", Annotator, get(pages::annotate)),
-        r(Method::GET, "/projects/{id}/export/labels.jsonl", Researcher, get(pages::export_jsonl)),
-        r(Method::GET, "/projects/{id}/export/labels.csv", Researcher, get(pages::export_csv)),
-        r(Method::GET, "/projects/{id}/export/uni-rlhf/{part}", Researcher, get(pages::export_uni_rlhf)),
+        r(Method::GET, "/projects/{id}", VIEW, get(pages::project)),
+        r(Method::POST, "/projects/{id}/invites", EDIT, post(pages::create_invite)),
+        r(Method::POST, "/projects/{id}/settings", EDIT, post(pages::update_settings)),
+        r(Method::POST, "/invites/{id}/revoke", EDIT, post(pages::revoke_invite)),
+        r(Method::GET, "/projects/{id}/annotate", Work(MemberRole::Viewer), get(pages::annotate)),
+        r(Method::GET, "/projects/{id}/export/labels.jsonl", VIEW, get(pages::export_jsonl)),
+        r(Method::GET, "/projects/{id}/export/labels.csv", VIEW, get(pages::export_csv)),
+        r(Method::GET, "/projects/{id}/export/uni-rlhf/{part}", VIEW, get(pages::export_uni_rlhf)),
         r(Method::POST, "/tokens", Researcher, post(pages::create_token)),
         r(Method::POST, "/users", Admin, post(pages::create_user)),
         r(Method::GET, "/api/v1/me", Annotator, get(api::me)),
         r(Method::GET, "/api/v1/me/labels", Annotator, get(api::my_labels)),
         r(Method::GET, "/api/v1/projects", Researcher, get(api::projects)),
         r(Method::POST, "/api/v1/projects", Researcher, post(api::create_project)),
-        r(Method::GET, "/api/v1/projects/{id}", Annotator, get(api::project)),
-        r(Method::GET, "/api/v1/projects/{id}/stats", Researcher, get(api::stats)),
-        r(Method::POST, "/api/v1/projects/{id}/settings", Researcher, post(api::update_settings)),
-        r(Method::GET, "/api/v1/projects/{id}/labels", Researcher, get(api::labels)),
+        r(Method::GET, "/api/v1/projects/{id}", Work(MemberRole::Viewer), get(api::project)),
+        r(Method::GET, "/api/v1/projects/{id}/stats", VIEW, get(api::stats)),
+        r(Method::POST, "/api/v1/projects/{id}/settings", EDIT, post(api::update_settings)),
+        r(Method::GET, "/api/v1/projects/{id}/labels", VIEW, get(api::labels)),
         r(
             Method::POST,
             "/api/v1/projects/{id}/labels/import",
-            Researcher,
+            EDIT,
             post(api::import_labels).layer(DefaultBodyLimit::max(64 << 20)),
         ),
+        r(Method::GET, "/api/v1/projects/{id}/label-imports", VIEW, get(api::label_imports)),
         r(
             Method::POST,
             "/projects/{id}/import",
-            Researcher,
+            EDIT,
             post(pages::import_labels).layer(DefaultBodyLimit::max(64 << 20)),
         ),
-        r(Method::POST, "/api/v1/projects/{id}/next", Annotator, post(api::next)),
-        r(Method::GET, "/api/v1/projects/{id}/pairs", Researcher, get(api::pairs)),
-        r(Method::POST, "/api/v1/pairs/{id}/gold", Researcher, post(api::set_gold)),
-        r(Method::GET, "/api/v1/projects/{id}/invites", Researcher, get(api::invites)),
-        r(Method::POST, "/api/v1/projects/{id}/invites", Researcher, post(api::create_invite)),
-        r(Method::POST, "/api/v1/invites/{id}/revoke", Researcher, post(api::revoke_invite)),
+        r(Method::GET, "/api/v1/projects/{id}/members", VIEW, get(api::members)),
+        r(Method::POST, "/api/v1/projects/{id}/members", OWN, post(api::set_member)),
+        r(Method::POST, "/projects/{id}/members", OWN, post(pages::set_member)),
+        r(Method::POST, "/api/v1/projects/{id}/next", Work(MemberRole::Editor), post(api::next)),
+        r(Method::GET, "/api/v1/projects/{id}/pairs", VIEW, get(api::pairs)),
+        r(Method::POST, "/api/v1/pairs/{id}/gold", EDIT, post(api::set_gold)),
+        r(Method::GET, "/api/v1/projects/{id}/invites", VIEW, get(api::invites)),
+        r(Method::POST, "/api/v1/projects/{id}/invites", EDIT, post(api::create_invite)),
+        r(Method::POST, "/api/v1/invites/{id}/revoke", EDIT, post(api::revoke_invite)),
         r(Method::POST, "/api/v1/labels", Annotator, post(api::submit)),
         r(Method::POST, "/api/v1/labels/{id}/undo", Annotator, post(api::undo)),
-        r(Method::GET, "/api/v1/jobs/{id}", Researcher, get(api::job)),
+        r(Method::GET, "/api/v1/jobs/{id}", VIEW, get(api::job)),
         r(Method::POST, "/api/v1/tokens", Researcher, post(api::create_token)),
         r(Method::POST, "/api/v1/tokens/{id}/revoke", Researcher, post(api::revoke_token)),
         r(Method::POST, "/api/v1/users", Admin, post(api::create_user)),
@@ -145,9 +150,10 @@ pub fn router(state: AppState) -> Router {
     let max_upload = state.app.config.max_upload_bytes as usize;
     let mut by_path: BTreeMap<&'static str, MethodRouter<AppState>> = BTreeMap::new();
     for (spec, handler) in route_table(max_upload) {
-        let access = spec.access;
-        let guarded =
-            handler.layer(axum::middleware::from_fn(move |req, next| auth::guard(access, req, next)));
+        let (access, template, st) = (spec.access, spec.path, state.clone());
+        let guarded = handler.layer(axum::middleware::from_fn(move |req, next| {
+            auth::guard(st.clone(), access, template, req, next)
+        }));
         let merged = match by_path.remove(spec.path) {
             Some(existing) => existing.merge(guarded),
             None => guarded,
@@ -237,8 +243,11 @@ pub async fn serve(
         Some(u) => u.clone(),
         None => format!("sqlite://{}?mode=rwc", data_dir.join("preflab.db").display()),
     };
-    let config =
-        AppConfig { max_upload_space_bytes: cfg.max_upload_space_bytes, ..AppConfig::new(&data_dir) };
+    let config = AppConfig {
+        max_upload_space_bytes: cfg.max_upload_space_bytes,
+        public_url: cfg.public_url.clone(),
+        ..AppConfig::new(&data_dir)
+    };
     let app = Arc::new(App::connect(&url, config).await.map_err(|e| anyhow::anyhow!("{e}"))?);
     let links = app.start_links(cfg.demo).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let listener = tokio::net::TcpListener::bind(cfg.addr).await?;

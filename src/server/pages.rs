@@ -82,7 +82,7 @@ pub async fn login(
     headers: HeaderMap,
     Form(f): Form<LoginForm>,
 ) -> Result<Response, HttpError> {
-    if from_another_site(&headers) {
+    if from_another_site(&headers, st.app.config.public_url.as_deref()) {
         return Err(HttpError::forbidden("sign-in from another site is refused").page());
     }
     let user = match st.app.sign_in(&f.name, &f.password, addr).await? {
@@ -181,7 +181,7 @@ async fn projects_page(
     Ok(ProjectsPage {
         user: auth.user.clone(),
         csrf: auth.csrf.clone().unwrap_or_default(),
-        projects: st.app.store.projects().await?,
+        projects: st.app.visible_projects(&auth.user).await?,
         envs: crate::envs::ENV_NAMES.to_vec(),
         new_token,
         message,
@@ -349,6 +349,9 @@ struct ProjectPage {
     relabels: Vec<crate::store::RelabelRow>,
     runs: Vec<crate::app::runs::RunView>,
     jobs: Vec<Job>,
+    imports: Vec<crate::store::LabelImportRow>,
+    members: Vec<crate::store::MemberRow>,
+    is_owner: bool,
     forms: Vec<AlgoForm>,
 }
 
@@ -445,6 +448,7 @@ async fn project_page(
 ) -> Result<Response, HttpError> {
     let project = st.app.store.project(id).await.map_err(|e| HttpError::from(e).page())?;
     let job = st.app.store.project_job(id).await?;
+    let members = st.app.members(id).await?;
     let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("localhost");
     let scheme = if is_secure(st, headers) { "https" } else { "http" };
     Ok(ProjectPage {
@@ -460,6 +464,10 @@ async fn project_page(
         relabels: st.app.relabels(id).await?,
         runs: st.app.runs(id).await?,
         jobs: st.app.project_jobs(id).await?.into_iter().take(10).collect(),
+        imports: st.app.label_imports(id).await?.into_iter().take(10).collect(),
+        is_owner: auth.user.role == crate::app::Role::Admin
+            || members.iter().any(|m| m.user_id == auth.user.id && m.role == crate::store::MemberRole::Owner),
+        members,
         forms: algo_forms(st, id).await?,
     }
     .into_response())
@@ -575,6 +583,24 @@ pub async fn annotate(
     .into_response())
 }
 
+/// The member form: a user's name and a role (`owner`, `editor`, `viewer`, or `remove`).
+#[derive(Deserialize)]
+pub struct MemberForm {
+    name: String,
+    role: String,
+}
+
+/// `POST /projects/{id}/members`: adds a member, changes their role or removes them.
+pub async fn set_member(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Form(f): Form<MemberForm>,
+) -> Result<Response, HttpError> {
+    let role = crate::server::api::member_role(&f.role).map_err(HttpError::page)?;
+    st.app.set_member(id, f.name.trim(), role).await.map_err(|e| HttpError::from(e).page())?;
+    Ok(Redirect::to(&format!("/projects/{id}")).into_response())
+}
+
 /// `POST /projects/{id}/import` (multipart `file`): a label file from the dashboard.
 pub async fn import_labels(
     State(st): State<AppState>,
@@ -583,13 +609,14 @@ pub async fn import_labels(
     mut mp: Multipart,
 ) -> Result<Response, HttpError> {
     let bad = |m: String| HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, m).page();
-    let mut body = Vec::new();
+    let (mut body, mut name) = (Vec::new(), String::new());
     while let Some(field) = mp.next_field().await.map_err(|e| bad(format!("upload: {e}")))? {
         if field.name() == Some("file") {
+            name = field.file_name().unwrap_or("labels.jsonl").to_string();
             body = field.bytes().await.map_err(|e| bad(format!("upload: {e}")))?.to_vec();
         }
     }
-    st.app.import_jsonl(id, auth.user.id, &body).await.map_err(|e| HttpError::from(e).page())?;
+    st.app.queue_label_import(id, auth.user.id, &name, &body).await.map_err(|e| HttpError::from(e).page())?;
     Ok(Redirect::to(&format!("/projects/{id}")).into_response())
 }
 

@@ -3,7 +3,7 @@
 //! to the page). Downloads stream: a folder is written as a tar on a blocking thread into a
 //! pipe that the response body reads.
 
-use super::auth::{Access, Auth};
+use super::auth::{Auth, EDIT, VIEW};
 use super::error::{HttpError, Json};
 use super::{AppState, RouteSpec};
 use crate::app::runs::{
@@ -21,33 +21,32 @@ use serde_json::{Map, Value, json};
 
 /// This module's rows of the route table.
 pub fn routes() -> Vec<(RouteSpec, MethodRouter<AppState>)> {
-    use Access::*;
     let r = super::route;
     vec![
-        r(Method::GET, "/api/v1/projects/{id}/reward-versions", Researcher, get(reward_versions)),
-        r(Method::POST, "/api/v1/projects/{id}/reward-versions", Researcher, post(train_reward)),
-        r(Method::GET, "/api/v1/reward-versions/{id}", Researcher, get(reward_version)),
-        r(Method::GET, "/api/v1/reward-versions/{id}/download", Researcher, get(download_reward)),
-        r(Method::GET, "/api/v1/projects/{id}/relabels", Researcher, get(relabels)),
-        r(Method::POST, "/api/v1/projects/{id}/relabels", Researcher, post(relabel)),
-        r(Method::GET, "/api/v1/relabels/{id}", Researcher, get(relabel_one)),
-        r(Method::GET, "/api/v1/relabels/{id}/download", Researcher, get(download_relabel)),
-        r(Method::GET, "/api/v1/projects/{id}/run-defaults", Researcher, get(run_defaults)),
-        r(Method::GET, "/api/v1/projects/{id}/runs", Researcher, get(runs)),
-        r(Method::POST, "/api/v1/projects/{id}/runs", Researcher, post(launch)),
-        r(Method::GET, "/api/v1/runs/{id}", Researcher, get(run)),
-        r(Method::POST, "/api/v1/runs/{id}/cancel", Researcher, post(cancel_run)),
-        r(Method::POST, "/api/v1/runs/{id}/evaluations", Researcher, post(evaluate)),
-        r(Method::GET, "/api/v1/runs/{id}/bundle", Researcher, get(download_bundle)),
-        r(Method::GET, "/api/v1/evaluations/{id}", Researcher, get(evaluation)),
-        r(Method::GET, "/api/v1/evaluations/{id}/download", Researcher, get(download_evaluation)),
-        r(Method::GET, "/api/v1/projects/{id}/jobs", Researcher, get(jobs)),
-        r(Method::POST, "/api/v1/jobs/{id}/cancel", Researcher, post(cancel_job)),
-        r(Method::POST, "/projects/{id}/reward-versions", Researcher, post(train_reward_form)),
-        r(Method::POST, "/projects/{id}/relabels", Researcher, post(relabel_form)),
-        r(Method::POST, "/projects/{id}/runs", Researcher, post(launch_form)),
-        r(Method::POST, "/runs/{id}/cancel", Researcher, post(cancel_run_form)),
-        r(Method::POST, "/runs/{id}/evaluations", Researcher, post(evaluate_form)),
+        r(Method::GET, "/api/v1/projects/{id}/reward-versions", VIEW, get(reward_versions)),
+        r(Method::POST, "/api/v1/projects/{id}/reward-versions", EDIT, post(train_reward)),
+        r(Method::GET, "/api/v1/reward-versions/{id}", VIEW, get(reward_version)),
+        r(Method::GET, "/api/v1/reward-versions/{id}/download", VIEW, get(download_reward)),
+        r(Method::GET, "/api/v1/projects/{id}/relabels", VIEW, get(relabels)),
+        r(Method::POST, "/api/v1/projects/{id}/relabels", EDIT, post(relabel)),
+        r(Method::GET, "/api/v1/relabels/{id}", VIEW, get(relabel_one)),
+        r(Method::GET, "/api/v1/relabels/{id}/download", VIEW, get(download_relabel)),
+        r(Method::GET, "/api/v1/projects/{id}/run-defaults", VIEW, get(run_defaults)),
+        r(Method::GET, "/api/v1/projects/{id}/runs", VIEW, get(runs)),
+        r(Method::POST, "/api/v1/projects/{id}/runs", EDIT, post(launch)),
+        r(Method::GET, "/api/v1/runs/{id}", VIEW, get(run)),
+        r(Method::POST, "/api/v1/runs/{id}/cancel", EDIT, post(cancel_run)),
+        r(Method::POST, "/api/v1/runs/{id}/evaluations", EDIT, post(evaluate)),
+        r(Method::GET, "/api/v1/runs/{id}/bundle", VIEW, get(download_bundle)),
+        r(Method::GET, "/api/v1/evaluations/{id}", VIEW, get(evaluation)),
+        r(Method::GET, "/api/v1/evaluations/{id}/download", VIEW, get(download_evaluation)),
+        r(Method::GET, "/api/v1/projects/{id}/jobs", VIEW, get(jobs)),
+        r(Method::POST, "/api/v1/jobs/{id}/cancel", EDIT, post(cancel_job)),
+        r(Method::POST, "/projects/{id}/reward-versions", EDIT, post(train_reward_form)),
+        r(Method::POST, "/projects/{id}/relabels", EDIT, post(relabel_form)),
+        r(Method::POST, "/projects/{id}/runs", EDIT, post(launch_form)),
+        r(Method::POST, "/runs/{id}/cancel", EDIT, post(cancel_run_form)),
+        r(Method::POST, "/runs/{id}/evaluations", EDIT, post(evaluate_form)),
     ]
 }
 

@@ -3,10 +3,10 @@
 //! reward-bias map and its "label here" action, and the stitching inspector. The pages are one
 //! template (`view.html`) whose data the browser code (`web/src/research.ts`) draws.
 
-use super::auth::{Access, Auth};
+use super::auth::{Auth, EDIT, VIEW};
 use super::error::{HttpError, Json};
 use super::{AppState, RouteSpec};
-use crate::app::{Role, UserRow};
+use crate::app::UserRow;
 use crate::learn::bias_map::DEFAULT_GRID;
 use askama::Template;
 use askama_web::WebTemplate;
@@ -24,20 +24,19 @@ use tower::ServiceExt;
 
 /// This module's rows of the route table.
 pub fn routes() -> Vec<(RouteSpec, MethodRouter<AppState>)> {
-    use Access::*;
     let r = super::route;
     vec![
-        r(Method::GET, "/api/v1/projects/{id}/events", Researcher, get(events)),
-        r(Method::GET, "/runs/{id}", Researcher, get(run_page)),
-        r(Method::GET, "/evaluations/{id}/replay", Researcher, get(replay_page)),
+        r(Method::GET, "/api/v1/projects/{id}/events", VIEW, get(events)),
+        r(Method::GET, "/runs/{id}", VIEW, get(run_page)),
+        r(Method::GET, "/evaluations/{id}/replay", VIEW, get(replay_page)),
         // Any signed-in user reaches the handler, which answers 404 to all but researchers:
         // an annotator learns nothing about which evaluations exist.
-        r(Method::GET, "/evaluations/{id}/episodes/{file}", Annotator, get(episode_file)),
-        r(Method::GET, "/reward-versions/{id}/map", Researcher, get(map_page)),
-        r(Method::GET, "/api/v1/reward-versions/{id}/map", Researcher, get(bias_map)),
-        r(Method::POST, "/api/v1/reward-versions/{id}/label-here", Researcher, post(label_here)),
-        r(Method::GET, "/projects/{id}/stitching", Researcher, get(stitching_page)),
-        r(Method::GET, "/api/v1/projects/{id}/stitching", Researcher, get(stitching)),
+        r(Method::GET, "/evaluations/{id}/episodes/{file}", VIEW, get(episode_file)),
+        r(Method::GET, "/reward-versions/{id}/map", VIEW, get(map_page)),
+        r(Method::GET, "/api/v1/reward-versions/{id}/map", VIEW, get(bias_map)),
+        r(Method::POST, "/api/v1/reward-versions/{id}/label-here", EDIT, post(label_here)),
+        r(Method::GET, "/projects/{id}/stitching", VIEW, get(stitching_page)),
+        r(Method::GET, "/api/v1/projects/{id}/stitching", VIEW, get(stitching)),
     ]
 }
 
@@ -151,13 +150,9 @@ async fn replay_page(
 /// `GET /evaluations/{id}/episodes/{file}`: one episode's MCAP, with range requests (206).
 async fn episode_file(
     State(st): State<AppState>,
-    auth: Auth,
     Path((id, file)): Path<(i64, String)>,
     req: Request,
 ) -> Result<Response, HttpError> {
-    if auth.user.role < Role::Researcher {
-        return Err(HttpError::new(axum::http::StatusCode::NOT_FOUND, format!("evaluation {id} not found")));
-    }
     let path = st.app.episode_file(id, &file).await?;
     let res = match tower_http::services::ServeFile::new(&path).oneshot(req).await {
         Ok(res) => res,

@@ -6,14 +6,18 @@
 //! WAL with `synchronous=FULL` (set on every connection in `after_connect`, checked by a test),
 //! so a commit survives a power loss; on PostgreSQL the default `synchronous_commit=on`.
 
+mod imports;
 mod jobs;
+mod members;
 mod projects;
 mod runs;
 pub mod scratch;
 mod users;
 mod work;
 
+pub use imports::{ImportedLabel, LabelImportRow, NewLabelImport};
 pub use jobs::{Job, JobStatus};
+pub use members::{MemberRole, MemberRow, Owned};
 pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRow, ProjectRow};
 pub use runs::{EvaluationRow, NewRewardVersion, RelabelRow, RewardVersionRow, RunRow};
 pub use users::{ApiTokenRow, InviteRow, Role, SessionRow, UserRow};

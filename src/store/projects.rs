@@ -255,8 +255,10 @@ impl Store {
         })
     }
 
-    /// Creates a project in `preparing` state.
+    /// Creates a project in `preparing` state; its creator (if a user) is its owner.
     pub async fn create_project(&self, p: &NewProject, created_by: Option<i64>) -> Result<ProjectRow> {
+        let mut tx = self.begin_write().await?;
+        let now = now_ms();
         let r = sqlx::query(
             "INSERT INTO projects (name, status, env, instructions, segment_len, sampler, labels_per_pair, \
              gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_by, created_ms, retrain_every, aggregation) \
@@ -274,12 +276,24 @@ impl Store {
         .bind(p.lease_ms)
         .bind(&p.completion_code)
         .bind(created_by)
-        .bind(now_ms())
+        .bind(now)
         .bind(p.retrain_every)
         .bind(&p.aggregation)
-        .fetch_one(&self.writer)
+        .fetch_one(&mut *tx)
         .await?;
-        self.project(r.try_get("id")?).await
+        let id: i64 = r.try_get("id")?;
+        if let Some(user) = created_by {
+            sqlx::query(
+                "INSERT INTO project_members (project_id, user_id, role, added_ms) VALUES ($1, $2, 'owner', $3)",
+            )
+            .bind(id)
+            .bind(user)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        self.project(id).await
     }
 
     /// One project.

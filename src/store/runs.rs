@@ -427,10 +427,11 @@ impl Store {
     /// Crowd labels of a project (query, gold and repeat pairs; skips and practice left out):
     /// what a reward version is trained on, counted to decide when to retrain.
     pub async fn crowd_label_count(&self, project_id: i64) -> Result<i64> {
-        let r = sqlx::query(
-            "select count(*) as n from labels l join pairs p on p.id = l.pair_id
-             where l.project_id = $1 and l.y is not null and p.kind <> 'practice'",
-        )
+        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT COUNT(*) AS n FROM labels l JOIN pairs p ON p.id = l.pair_id \
+                 WHERE l.project_id = $1 AND l.y IS NOT NULL AND p.kind <> 'practice' AND {}",
+            super::work::COUNTED
+        )))
         .bind(project_id)
         .fetch_one(&self.pool)
         .await?;

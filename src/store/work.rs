@@ -8,7 +8,7 @@
 //! constraint says another request won.
 
 use super::projects::{PAIR_COLS, pair};
-use super::{NewPair, PairKind, PairRow, ProjectRow, Result, Store, StoreError, now_ms};
+use super::{PairKind, PairRow, ProjectRow, Result, Store, StoreError, now_ms};
 use sqlx::Row;
 use sqlx::any::AnyRow;
 
@@ -144,6 +144,11 @@ pub struct UndoOutcome {
     /// The lease the pair is back on, to show it again.
     pub lease: LeaseRow,
 }
+
+/// The labels that count: the crowd's, and those of imports that are done (an import's
+/// labels appear all at once when it ends).
+pub(super) const COUNTED: &str = "(p.import_id IS NULL OR EXISTS (SELECT 1 FROM label_imports i \
+     WHERE i.id = p.import_id AND i.state = 'done'))";
 
 const LABEL_SELECT: &str = "SELECT l.id, l.project_id, l.pair_id, p.kind, l.annotator_id, l.y, l.skip_reason, l.shown, \
      l.response_ms, l.idempotency_key, l.late, l.created_ms, p.a_start, p.a_len, p.b_start, p.b_len, p.gold_y, p.repeat_of \
@@ -296,14 +301,14 @@ impl Store {
         // the whole project.
         // The start is MIN(id) + f (MAX(id) - MIN(id) + 1) of this kind, computed by the database
         // in the same statement; a pass from f = 0 follows only when the first finds nothing.
-        let range = "(SELECT MIN(id) FROM pairs WHERE project_id = $1 AND kind = $5)";
-        let top = "(SELECT MAX(id) FROM pairs WHERE project_id = $1 AND kind = $5)";
+        let range = "(SELECT MIN(id) FROM pairs WHERE project_id = $1 AND kind = $5 AND import_id IS NULL)";
+        let top = "(SELECT MAX(id) FROM pairs WHERE project_id = $1 AND kind = $5 AND import_id IS NULL)";
         let sql = format!(
             "SELECT {cols} FROM pairs p WHERE p.project_id = $1 AND p.kind = $5 \
              AND p.id >= {range} + CAST($6 * ({top} - {range} + 1) AS BIGINT) \
              AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.pair_id = p.id AND l.annotator_id = $2) \
              AND NOT EXISTS (SELECT 1 FROM leases s WHERE s.pair_id = p.id AND s.annotator_id = $2) \
-             AND $3 >= 0 AND p.priority >= $7 {filter} \
+             AND $3 >= 0 AND p.priority >= $7 AND p.import_id IS NULL {filter} \
              ORDER BY p.priority DESC, p.id LIMIT {CANDIDATES}",
             cols = PAIR_COLS.split(", ").map(|c| format!("p.{c}")).collect::<Vec<_>>().join(", ")
         );
@@ -557,13 +562,14 @@ impl Store {
         label(&r)
     }
 
-    /// A project's labels (all annotators), oldest first.
+    /// A project's labels (all annotators) that count ([`COUNTED`]), oldest first.
     pub async fn labels(&self, project_id: i64) -> Result<Vec<LabelRow>> {
-        let rows =
-            sqlx::query(sqlx::AssertSqlSafe(format!("{LABEL_SELECT} WHERE l.project_id = $1 ORDER BY l.id")))
-                .bind(project_id)
-                .fetch_all(&self.pool)
-                .await?;
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "{LABEL_SELECT} WHERE l.project_id = $1 AND {COUNTED} ORDER BY l.id"
+        )))
+        .bind(project_id)
+        .fetch_all(&self.pool)
+        .await?;
         rows.iter().map(label).collect()
     }
 
@@ -628,60 +634,6 @@ impl Store {
         tx.commit().await?;
         let lease = self.lease(lease.try_get("id")?).await?;
         Ok(UndoOutcome { removed: l, lease })
-    }
-
-    /// Records imported labels (a researcher's file) in one transaction: each becomes a query
-    /// pair, a label of the importing user on it, and an audit entry naming its source.
-    /// Returns how many were stored.
-    pub async fn import_labels(
-        &self,
-        project_id: i64,
-        actor_id: i64,
-        labels: &[(NewPair, Option<f64>, Option<String>, String)],
-    ) -> Result<usize> {
-        let mut tx = self.begin_write().await?;
-        let now = now_ms();
-        for (i, (p, y, skip, source)) in labels.iter().enumerate() {
-            let pair = sqlx::query(
-                "INSERT INTO pairs (project_id, kind, a_start, a_len, b_start, b_len, created_ms) \
-                 VALUES ($1, 'query', $2, $3, $4, $5, $6) RETURNING id",
-            )
-            .bind(project_id)
-            .bind(p.a.0)
-            .bind(p.a.1)
-            .bind(p.b.0)
-            .bind(p.b.1)
-            .bind(now)
-            .fetch_one(&mut *tx)
-            .await?;
-            let pair_id: i64 = pair.try_get("id")?;
-            let r = sqlx::query(
-                "INSERT INTO labels (project_id, pair_id, annotator_id, y, skip_reason, shown, response_ms, idempotency_key, late, created_ms) \
-                 VALUES ($1, $2, $3, $4, $5, 'a_left', 0, $6, 0, $7) RETURNING id",
-            )
-            .bind(project_id)
-            .bind(pair_id)
-            .bind(actor_id)
-            .bind(*y)
-            .bind(skip.clone())
-            .bind(format!("import-{now}-{i}"))
-            .bind(now)
-            .fetch_one(&mut *tx)
-            .await?;
-            let id: i64 = r.try_get("id")?;
-            sqlx::query(
-                "INSERT INTO label_audit (label_id, project_id, actor_id, action, after_json, at_ms) VALUES ($1, $2, $3, 'import', $4, $5)",
-            )
-            .bind(id)
-            .bind(project_id)
-            .bind(actor_id)
-            .bind(serde_json::json!({"pair_id": pair_id, "y": y, "skip": skip, "source": source}).to_string())
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
-        }
-        tx.commit().await?;
-        Ok(labels.len())
     }
 
     /// How many query pairs a project has.

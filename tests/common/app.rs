@@ -121,3 +121,10 @@ pub fn serve(db: &TestDb, extra: &[&str]) -> (std::process::Child, serde_json::V
     let v = serde_json::from_str(&line).unwrap_or_else(|e| panic!("{e}: {line:?}"));
     (child, v)
 }
+
+/// A researcher called `name` who owns `project_id`.
+pub async fn owner(app: &App, project_id: i64, name: &str) -> preflab::store::UserRow {
+    let u = app.store.create_user(name, preflab::store::Role::Researcher, None).await.unwrap();
+    app.store.set_member(project_id, u.id, Some(preflab::store::MemberRole::Owner)).await.unwrap();
+    u
+}

@@ -1,0 +1,354 @@
+//! Label imports: the `label_imports` rows and the batched writes of an import job.
+//!
+//! An import writes its pairs (tagged with the import's id) and labels in short transactions,
+//! so annotators' labels, which need the same single SQLite writer, wait for one batch at most.
+//! Its labels are left out of [`Store::labels`] until the import is `done`, so a reward trained
+//! meanwhile never sees half a file; a failed import's rows are deleted, batch by batch.
+
+use super::{Result, Store, StoreError, is_unique_violation, now_ms};
+use serde::Serialize;
+use sqlx::Row;
+use sqlx::any::AnyRow;
+
+/// One row of `label_imports`.
+#[derive(Debug, Clone, Serialize)]
+pub struct LabelImportRow {
+    /// Id.
+    pub id: i64,
+    /// The project.
+    pub project_id: i64,
+    /// The researcher who imported it (the labels' annotator).
+    pub actor_id: i64,
+    /// SHA-256 of the file, hex.
+    pub sha256: String,
+    /// The file's name as uploaded.
+    pub file_name: String,
+    /// Where the file waits for its job, relative to the data dir (not shown to users).
+    #[serde(skip)]
+    pub path: String,
+    /// The file's size.
+    pub bytes: i64,
+    /// `queued`, `running`, `done` or `failed`.
+    pub state: String,
+    /// The job that runs it.
+    pub job_id: Option<i64>,
+    /// Labels in the file, once read.
+    pub total: Option<i64>,
+    /// Labels written so far (all of them count only once `state` is `done`).
+    pub imported: i64,
+    /// Why it failed.
+    pub error: Option<String>,
+    /// Created, epoch ms.
+    pub created_ms: i64,
+    /// Done or failed, epoch ms.
+    pub finished_ms: Option<i64>,
+}
+
+/// An import about to be stored.
+#[derive(Debug, Clone)]
+pub struct NewLabelImport {
+    /// The project.
+    pub project_id: i64,
+    /// The researcher.
+    pub actor_id: i64,
+    /// SHA-256 of the file, hex.
+    pub sha256: String,
+    /// The file's name as uploaded.
+    pub file_name: String,
+    /// Where it is stored, relative to the data dir.
+    pub path: String,
+    /// Its size.
+    pub bytes: i64,
+}
+
+/// One imported label: its pair's two segments `(start, len)`, the answer, and where it came
+/// from (kept in the audit log).
+#[derive(Debug, Clone)]
+pub struct ImportedLabel {
+    /// Segment a.
+    pub a: (i64, i64),
+    /// Segment b.
+    pub b: (i64, i64),
+    /// y (None: a skip).
+    pub y: Option<f64>,
+    /// The skip's reason.
+    pub skip: Option<String>,
+    /// Annotator or teacher named in the file.
+    pub source: String,
+}
+
+const IMPORT_COLS: &str = "id, project_id, actor_id, sha256, file_name, path, bytes, state, job_id, total, \
+     imported, error, created_ms, finished_ms";
+
+fn import_row(r: &AnyRow) -> Result<LabelImportRow> {
+    Ok(LabelImportRow {
+        id: r.try_get("id")?,
+        project_id: r.try_get("project_id")?,
+        actor_id: r.try_get("actor_id")?,
+        sha256: r.try_get("sha256")?,
+        file_name: r.try_get("file_name")?,
+        path: r.try_get("path")?,
+        bytes: r.try_get("bytes")?,
+        state: r.try_get("state")?,
+        job_id: r.try_get("job_id")?,
+        total: r.try_get("total")?,
+        imported: r.try_get("imported")?,
+        error: r.try_get("error")?,
+        created_ms: r.try_get("created_ms")?,
+        finished_ms: r.try_get("finished_ms")?,
+    })
+}
+
+impl Store {
+    /// Stores a queued import. The same file (SHA-256) in the same project is refused while
+    /// an earlier import of it is queued, running or done: the conflict names that import.
+    pub async fn create_label_import(&self, n: &NewLabelImport) -> Result<LabelImportRow> {
+        self.fail_stale_label_imports(n.project_id).await?;
+        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "INSERT INTO label_imports (project_id, actor_id, sha256, file_name, path, bytes, state, created_ms) \
+             VALUES ($1, $2, $3, $4, $5, $6, 'queued', $7) RETURNING {IMPORT_COLS}"
+        )))
+        .bind(n.project_id)
+        .bind(n.actor_id)
+        .bind(&n.sha256)
+        .bind(&n.file_name)
+        .bind(&n.path)
+        .bind(n.bytes)
+        .bind(now_ms())
+        .fetch_one(&self.writer)
+        .await;
+        match r {
+            Ok(r) => import_row(&r),
+            Err(e) if is_unique_violation(&e) => {
+                let prev = sqlx::query(sqlx::AssertSqlSafe(format!(
+                    "SELECT {IMPORT_COLS} FROM label_imports WHERE project_id = $1 AND sha256 = $2 \
+                     AND state <> 'failed'"
+                )))
+                .bind(n.project_id)
+                .bind(&n.sha256)
+                .fetch_one(&self.pool)
+                .await?;
+                let prev = import_row(&prev)?;
+                Err(StoreError::Conflict(format!(
+                    "this file was imported into this project already (import {}, {:?}, {}): the same \
+                     labels are not stored twice",
+                    prev.id,
+                    prev.file_name,
+                    match prev.state.as_str() {
+                        "done" => format!("{} labels", prev.imported),
+                        s => s.to_string(),
+                    }
+                )))
+            }
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// Fails the project's imports whose job ended without ending them (cancelled while
+    /// queued, or out of attempts after crashes), deleting what they wrote, so their file can
+    /// be imported again.
+    async fn fail_stale_label_imports(&self, project_id: i64) -> Result<()> {
+        let stale = sqlx::query(
+            "SELECT i.id FROM label_imports i JOIN jobs j ON j.id = i.job_id WHERE i.project_id = $1 \
+             AND i.state IN ('queued', 'running') AND j.status IN ('failed', 'cancelled')",
+        )
+        .bind(project_id)
+        .fetch_all(&self.pool)
+        .await?;
+        for r in &stale {
+            self.finish_label_import(r.try_get("id")?, Some("its job ended before the import did")).await?;
+        }
+        Ok(())
+    }
+
+    /// Sets the job that runs an import.
+    pub async fn set_label_import_job(&self, id: i64, job_id: i64) -> Result<()> {
+        sqlx::query("UPDATE label_imports SET job_id = $1 WHERE id = $2")
+            .bind(job_id)
+            .bind(id)
+            .execute(&self.writer)
+            .await?;
+        Ok(())
+    }
+
+    /// One import.
+    pub async fn label_import(&self, id: i64) -> Result<LabelImportRow> {
+        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {IMPORT_COLS} FROM label_imports WHERE id = $1"
+        )))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| StoreError::NotFound(format!("label import {id}")))?;
+        import_row(&r)
+    }
+
+    /// A project's imports, newest first.
+    pub async fn label_imports(&self, project_id: i64) -> Result<Vec<LabelImportRow>> {
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {IMPORT_COLS} FROM label_imports WHERE project_id = $1 ORDER BY id DESC"
+        )))
+        .bind(project_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(import_row).collect()
+    }
+
+    /// Marks an import running with `total` labels to write, after deleting whatever an
+    /// earlier attempt of it wrote (an attempt cut off by a crash starts over).
+    pub async fn start_label_import(&self, id: i64, total: i64) -> Result<()> {
+        self.delete_label_import_rows(id).await?;
+        sqlx::query("UPDATE label_imports SET state = 'running', total = $1, imported = 0, error = NULL WHERE id = $2")
+            .bind(total)
+            .bind(id)
+            .execute(&self.writer)
+            .await?;
+        Ok(())
+    }
+
+    /// Writes one batch of an import in one transaction: a pair tagged with the import (and
+    /// its line) and a label by the importing researcher for each, with an audit row. Four
+    /// statements a batch, not three a label: the transaction holds the writer for
+    /// milliseconds. `first` is the batch's first line.
+    pub async fn write_label_import_batch(
+        &self,
+        import: &LabelImportRow,
+        first: usize,
+        batch: &[ImportedLabel],
+    ) -> Result<()> {
+        if batch.is_empty() {
+            return Ok(());
+        }
+        let (lo, hi) = (first as i64, (first + batch.len()) as i64);
+        let mut tx = self.begin_write().await?;
+        let now = now_ms();
+        let rows = |per: usize, row: &dyn Fn(usize) -> String| {
+            (0..batch.len()).map(|i| row(4 + i * per)).collect::<Vec<_>>().join(", ")
+        };
+        let sql = format!(
+            "INSERT INTO pairs (project_id, kind, a_start, a_len, b_start, b_len, created_ms, sampler, import_id, import_line) \
+             VALUES {}",
+            rows(5, &|b| format!(
+                "($1, 'query', ${}, ${}, ${}, ${}, $2, 'import', $3, ${})",
+                b,
+                b + 1,
+                b + 2,
+                b + 3,
+                b + 4
+            ))
+        );
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(import.project_id).bind(now).bind(import.id);
+        for (i, l) in batch.iter().enumerate() {
+            q = q.bind(l.a.0).bind(l.a.1).bind(l.b.0).bind(l.b.1).bind(lo + i as i64);
+        }
+        q.execute(&mut *tx).await?;
+        let mut pair_ids = vec![0i64; batch.len()];
+        for r in sqlx::query("SELECT id, import_line FROM pairs WHERE import_id = $1 AND import_line >= $2 AND import_line < $3")
+            .bind(import.id)
+            .bind(lo)
+            .bind(hi)
+            .fetch_all(&mut *tx)
+            .await?
+        {
+            let line: i64 = r.try_get("import_line")?;
+            pair_ids[(line - lo) as usize] = r.try_get("id")?;
+        }
+        let sql = format!(
+            "INSERT INTO labels (project_id, pair_id, annotator_id, y, skip_reason, shown, response_ms, idempotency_key, late, created_ms) \
+             VALUES {}",
+            rows(4, &|b| format!("($1, ${}, $2, ${}, ${}, 'a_left', 0, ${}, 0, $3)", b, b + 1, b + 2, b + 3))
+        );
+        let mut q =
+            sqlx::query(sqlx::AssertSqlSafe(sql)).bind(import.project_id).bind(import.actor_id).bind(now);
+        for (i, l) in batch.iter().enumerate() {
+            q = q.bind(pair_ids[i]).bind(l.y).bind(l.skip.clone()).bind(format!(
+                "import-{}-{}",
+                import.id,
+                lo + i as i64
+            ));
+        }
+        q.execute(&mut *tx).await?;
+        let mut label_ids = std::collections::HashMap::with_capacity(batch.len());
+        for r in sqlx::query(
+            "SELECT l.id, l.pair_id FROM labels l JOIN pairs p ON p.id = l.pair_id \
+             WHERE p.import_id = $1 AND p.import_line >= $2 AND p.import_line < $3",
+        )
+        .bind(import.id)
+        .bind(lo)
+        .bind(hi)
+        .fetch_all(&mut *tx)
+        .await?
+        {
+            label_ids.insert(r.try_get::<i64, _>("pair_id")?, r.try_get::<i64, _>("id")?);
+        }
+        let sql = format!(
+            "INSERT INTO label_audit (label_id, project_id, actor_id, action, after_json, at_ms) VALUES {}",
+            rows(2, &|b| format!("(${}, $1, $2, 'import', ${}, $3)", b, b + 1))
+        );
+        let mut q =
+            sqlx::query(sqlx::AssertSqlSafe(sql)).bind(import.project_id).bind(import.actor_id).bind(now);
+        for (i, l) in batch.iter().enumerate() {
+            let label_id = label_ids.get(&pair_ids[i]).copied().unwrap_or_default();
+            let after = serde_json::json!({"pair_id": pair_ids[i], "y": l.y, "skip": l.skip, "source": l.source,
+                "import_id": import.id, "line": lo + i as i64 + 1});
+            q = q.bind(label_id).bind(after.to_string());
+        }
+        q.execute(&mut *tx).await?;
+        sqlx::query("UPDATE label_imports SET imported = imported + $1 WHERE id = $2")
+            .bind(batch.len() as i64)
+            .bind(import.id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Ends an import: `done` makes its labels count (one row changes, so they appear at
+    /// once); `failed` records why, and its rows are deleted.
+    pub async fn finish_label_import(&self, id: i64, error: Option<&str>) -> Result<()> {
+        if error.is_some() {
+            self.delete_label_import_rows(id).await?;
+        }
+        sqlx::query("UPDATE label_imports SET state = $1, error = $2, finished_ms = $3 WHERE id = $4")
+            .bind(if error.is_some() { "failed" } else { "done" })
+            .bind(error)
+            .bind(now_ms())
+            .bind(id)
+            .execute(&self.writer)
+            .await?;
+        Ok(())
+    }
+
+    /// Deletes an import's labels, their audit rows and its pairs, a batch per transaction.
+    async fn delete_label_import_rows(&self, id: i64) -> Result<()> {
+        const BATCH: i64 = 2000;
+        loop {
+            let mut tx = self.begin_write().await?;
+            let ids: Vec<i64> = sqlx::query("SELECT id FROM pairs WHERE import_id = $1 ORDER BY id LIMIT $2")
+                .bind(id)
+                .bind(BATCH)
+                .fetch_all(&mut *tx)
+                .await?
+                .iter()
+                .map(|r| r.try_get("id"))
+                .collect::<std::result::Result<_, _>>()?;
+            if ids.is_empty() {
+                tx.commit().await?;
+                return Ok(());
+            }
+            let (lo, hi) = (ids[0], ids[ids.len() - 1]);
+            let within = "pair_id IN (SELECT id FROM pairs WHERE import_id = $1 AND id BETWEEN $2 AND $3)";
+            for sql in [
+                format!(
+                    "DELETE FROM label_audit WHERE action = 'import' AND label_id IN \
+                     (SELECT id FROM labels WHERE {within})"
+                ),
+                format!("DELETE FROM labels WHERE {within}"),
+                "DELETE FROM pairs WHERE import_id = $1 AND id BETWEEN $2 AND $3".to_string(),
+            ] {
+                sqlx::query(sqlx::AssertSqlSafe(sql)).bind(id).bind(lo).bind(hi).execute(&mut *tx).await?;
+            }
+            tx.commit().await?;
+        }
+    }
+}
