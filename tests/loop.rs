@@ -485,8 +485,23 @@ async fn views_answer(
         "the footer, as readers ask for it"
     );
     let (cookie, _) = &crowd.people[0];
+    // An annotator is refused for the role, before anything is looked up: the answer is the
+    // same for an evaluation that does not exist.
     let annotator = api.http.get(&url).header("cookie", cookie).send().await.unwrap();
-    assert_eq!(annotator.status(), 404, "an annotator learns nothing of evaluations");
+    assert_eq!(annotator.status(), 403);
+    let said = annotator.text().await.unwrap();
+    let none = api
+        .http
+        .get(format!("{}/evaluations/999999/episodes/x.mcap", api.url))
+        .header("cookie", cookie)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        (none.status().as_u16(), none.text().await.unwrap()),
+        (403, said),
+        "an annotator learns nothing of evaluations"
+    );
     for bad in ["..%2Fpreflab.db", "index.json", "episode-9999.mcap"] {
         let (s, e) =
             api.call(reqwest::Method::GET, &format!("/evaluations/{ev_id}/episodes/{bad}"), None).await;

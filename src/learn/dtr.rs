@@ -14,7 +14,8 @@
 //!   with (x, y) = (1, 2) or (2, 1) at random each step (§14.11).
 //! - Targets: Polyak critics (τ = 0.005 each step), the actor's EMA (0.995 every 5 steps after
 //!   step 1000, §14.6), Adam with coupled L2 on the actor, global-norm clipping, cosine LR.
-//! - Inference, Eq. (11): several return-to-go targets c·R_max, each decremented by
+//! - Inference, Eq. (11): several return-to-go targets c·R_max (ordered by c also when R_max
+//!   is negative, [`RtgRule`]), each decremented by
 //!   R0/max_timestep per step; the candidates' actions are scored by the target critic and the
 //!   best taken (argmax, the paper) or sampled from softmax(Q) over 50 noisy copies (the code).
 
@@ -60,6 +61,29 @@ pub enum EtaSchedule {
     Linear,
     /// η = η_max from the first step (the "constant η" ablation).
     Constant,
+}
+
+/// How a target multiplier c becomes a return-to-go target (§11, Eq. 11).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RtgRule {
+    /// c · R_max, the authors' rule. With a negative R_max (pendulum, any all-negative reward)
+    /// it inverts: 0.5 · R_max is then the most optimistic target.
+    Multiple,
+    /// R_max + (c − 1) · |R_max|: c · R_max when R_max ≥ 0 (the authors' targets), and still
+    /// higher for a larger c when R_max < 0.
+    #[default]
+    Signed,
+}
+
+impl RtgRule {
+    /// The target of multiplier `c` on the largest path return `r_max`.
+    pub fn target(self, c: f64, r_max: f64) -> f64 {
+        match self {
+            RtgRule::Multiple => c * r_max,
+            RtgRule::Signed => r_max + (c - 1.0) * r_max.abs(),
+        }
+    }
 }
 
 /// How an action is chosen among the candidates (§11, §14.5).
@@ -132,7 +156,8 @@ pub struct DtrConfig {
     pub lr_min: f64,
     /// γ. Code: 0.99.
     pub discount: f64,
-    /// Polyak rate of the critic targets. Code: 0.005.
+    /// Polyak rate of the critic targets. Code: 0.005. The `episodes` preset scales it to the
+    /// run's length ([`DtrConfig::scale_target_horizons`]).
     pub tau: f64,
     /// η_max (`--eta`). Paper Table D3: 1.0 for hopper-m, 3.0 for hopper-m-r, …
     pub eta_max: f64,
@@ -144,7 +169,8 @@ pub struct DtrConfig {
     pub q_normalization: QNormalization,
     /// The bootstrap actor (§14.6).
     pub actor_target: ActorTarget,
-    /// EMA decay β. Code: 0.995.
+    /// EMA decay β. Code: 0.995. Scaled by the `episodes` preset, as `ema_every`,
+    /// `ema_start` and `tau` ([`DtrConfig::scale_target_horizons`]).
     pub ema_decay: f64,
     /// EMA every this many steps. Code: 5.
     pub ema_every: usize,
@@ -157,6 +183,9 @@ pub struct DtrConfig {
     pub drop_last_reward_on_terminal: bool,
     /// Inference targets as multiples of the largest path return. Code: 0.5, 0.75, 1, 1.5, 2.
     pub rtg_multipliers: Vec<f64>,
+    /// How a multiplier becomes a target: `signed` (default; the authors' c · R_max for
+    /// R_max ≥ 0, and ordered by c for R_max < 0) or `multiple` (c · R_max always, the code).
+    pub rtg_rule: RtgRule,
     /// Candidate selection.
     pub selection: Selection,
     /// Copies per target under `softmax`. Code: 10.
@@ -213,6 +242,7 @@ impl Default for DtrConfig {
             ema_dropout: true,
             drop_last_reward_on_terminal: true,
             rtg_multipliers: vec![0.5, 0.75, 1.0, 1.5, 2.0],
+            rtg_rule: RtgRule::Signed,
             selection: Selection::Softmax,
             copies_per_target: 10,
             rtg_noise: 0.1,
@@ -240,12 +270,51 @@ impl DtrConfig {
                 c.steps = steps;
                 c.max_ep_len = max_episode_steps.max(1);
                 c.rtg_decrement_steps = max_episode_steps.max(1);
-                // The code's EMA starts at 2% of training (1000 of 50k).
-                c.ema_start = steps / 50;
+                c.scale_target_horizons();
             }
             _ => return Err(format!("unknown preset {name:?}; one of {}", PRESETS.join(", "))),
         }
         Ok(c)
+    }
+
+    /// EMA updates of the bootstrap actor over `steps`, by the training loop's rule: at every
+    /// step s (0-based) past `ema_start` that `ema_every` divides.
+    pub fn ema_updates(&self) -> usize {
+        let last = self.steps.saturating_sub(1);
+        if self.steps == 0 || last <= self.ema_start {
+            return 0;
+        }
+        last / self.ema_every - self.ema_start / self.ema_every
+    }
+
+    /// ln of the share of their initial weights the targets still hold at the end of
+    /// training: `(bootstrap actor, critics)`. The authors' run: ln(0.995) · 9799 ≈ −49.1
+    /// (1e-22) and ln(0.995) · 50000 ≈ −250.6.
+    pub fn target_memory_ln(&self) -> (f64, f64) {
+        let polyak = self.steps as f64 * (1.0 - self.tau).ln();
+        let actor = match self.actor_target {
+            ActorTarget::Ema => self.ema_updates() as f64 * self.ema_decay.ln(),
+            ActorTarget::Polyak => polyak,
+        };
+        (actor, polyak)
+    }
+
+    /// Sizes the target networks' horizons to `steps`, so that they forget their initial
+    /// weights as the authors' 50k-step run does: the EMA starts at 2% of training (1000 of
+    /// 50k), runs every 5 per 50k steps (at least every step), and β and τ are solved so that
+    /// the share of the initial weights left at the end is the authors' (so each half-life is
+    /// the same share of training). At 50k steps this gives the authors' values back; at 600,
+    /// β = 0.92 every step and τ = 0.34 instead of 0.995 and 0.005, under which the EMA actor
+    /// would still be 56% its random initialization at the end.
+    pub fn scale_target_horizons(&mut self) {
+        let authors = DtrConfig::default();
+        let (ln_actor, ln_critic) = authors.target_memory_ln();
+        let steps = self.steps.max(1);
+        self.ema_start = steps / 50;
+        self.ema_every =
+            ((authors.ema_every * steps) as f64 / authors.steps as f64).round().max(1.0) as usize;
+        self.ema_decay = (ln_actor / self.ema_updates().max(1) as f64).exp();
+        self.tau = 1.0 - (ln_critic / steps as f64).exp();
     }
 
     /// Pb-DT on top of a preset: no critic, one return-to-go target (the largest return).
@@ -304,13 +373,15 @@ impl DtrConfig {
     }
 
     /// The learning rate at `step`: cosine annealing stepped `lr_stages` times over training,
-    /// lr_k = lr_min + (lr − lr_min)(1 + cos(πk/stages))/2 (torch's CosineAnnealingLR).
+    /// lr_k = lr_min + (lr − lr_min)(1 + cos(πk/stages))/2 (torch's CosineAnnealingLR), with
+    /// stage k = ⌊step · stages / steps⌋ ≤ stages, so the rate never rises again, whatever
+    /// `steps % lr_stages` (the code's stages are 1000 steps of 50k).
     pub fn lr_at(&self, base: f64, step: usize) -> f64 {
         if !self.lr_decay {
             return base;
         }
-        let per_stage = (self.steps / self.lr_stages).max(1);
-        let k = (step / per_stage) as f64;
+        let k = ((step as u128 * self.lr_stages as u128 / self.steps.max(1) as u128) as usize)
+            .min(self.lr_stages) as f64;
         self.lr_min
             + (base - self.lr_min) * (1.0 + (std::f64::consts::PI * k / self.lr_stages as f64).cos()) / 2.0
     }
@@ -379,6 +450,12 @@ fn stream(seed: u64, step: usize, purpose: u64) -> ChaCha8Rng {
 const BATCH: u64 = 1;
 const DROPOUT_ACTOR: u64 = 2;
 const DROPOUT_TARGET: u64 = 3;
+
+/// The dropout seeds of step `step`: `(online actor, bootstrap actor)`. Public so that the
+/// parity fixtures can hand them to the PyTorch port, which draws preflab's masks from them.
+pub fn dropout_seeds(seed: u64, step: usize) -> (u64, u64) {
+    (stream(seed, step, DROPOUT_ACTOR).random(), stream(seed, step, DROPOUT_TARGET).random())
+}
 
 /// The code's coin flip for the Q term's head (u > 0.5 → Q1 over |Q2|), as a documented hash
 /// of (seed, step) so that a port (scripts/dtr_torch.py) can make the same draw.
@@ -460,7 +537,7 @@ impl DtrTrainer {
 
         // The critic update (§10.1) and the actor's forward pass do not depend on each other:
         // run them on two threads (each op is too small to fill both cores by itself).
-        let mut drop = Dropout::new(c.dropout, stream(c.seed, s, DROPOUT_ACTOR).random());
+        let mut drop = Dropout::new(c.dropout, dropout_seeds(c.seed, s).0);
         let ad_input = DtInput {
             returns_to_go: Tensor::from_inner(input.returns_to_go.clone()),
             states: Tensor::from_inner(input.states.clone()),
@@ -582,11 +659,8 @@ fn nstep_targets(
     input: &DtInput,
 ) -> Vec<f32> {
     let (b, k, o, a) = (batch.batch, batch.k, batch.obs_dim, batch.act_dim);
-    let mut drop = if c.ema_dropout {
-        Dropout::new(c.dropout, stream(c.seed, step, DROPOUT_TARGET).random())
-    } else {
-        Dropout::off()
-    };
+    let mut drop =
+        if c.ema_dropout { Dropout::new(c.dropout, dropout_seeds(c.seed, step).1) } else { Dropout::off() };
     let boot = actor_target.forward(input.clone(), &mut drop);
     let last_action = boot.actions.narrow(1, k - 1, 1).reshape([b, a]);
     let last_state = input.states.clone().narrow(1, k - 1, 1).reshape([b, o]);
@@ -759,6 +833,10 @@ pub struct InferenceSettings {
     pub rtg_scale: f64,
     /// Targets as multiples of `max_return`.
     pub rtg_multipliers: Vec<f64>,
+    /// How a multiplier becomes a target (bundles made before the option: `signed`, which
+    /// is what they did for a non-negative `max_return`).
+    #[serde(default)]
+    pub rtg_rule: RtgRule,
     /// Candidate selection.
     pub selection: Selection,
     /// Copies per target under `softmax`.
@@ -776,6 +854,11 @@ pub struct InferenceSettings {
 }
 
 impl InferenceSettings {
+    /// The return-to-go target R0 of multiplier `c` (Eq. 11), unscaled.
+    pub fn target(&self, c: f64) -> f64 {
+        self.rtg_rule.target(c, self.max_return)
+    }
+
     /// The settings of a trained run.
     pub fn of(config: &DtrConfig, data: &Trajectories) -> InferenceSettings {
         InferenceSettings {
@@ -784,6 +867,7 @@ impl InferenceSettings {
             max_return: data.max_return(),
             rtg_scale: config.rtg_scale,
             rtg_multipliers: config.rtg_multipliers.clone(),
+            rtg_rule: config.rtg_rule,
             selection: if config.critic { config.selection } else { Selection::Argmax },
             copies_per_target: config.copies_per_target,
             rtg_noise: config.rtg_noise,
@@ -807,6 +891,13 @@ pub struct Decision {
     pub rtg: Option<f64>,
     /// Candidates scored.
     pub candidates: usize,
+    /// Each candidate's current return-to-go token (scaled; noise included), and its
+    /// min(Q1', Q2') (empty without a critic); `chosen` indexes both.
+    pub candidate_rtgs: Vec<f32>,
+    /// See `candidate_rtgs`.
+    pub scores: Vec<f32>,
+    /// The chosen candidate.
+    pub chosen: usize,
 }
 
 /// The return-conditioned policy at test time: the online actor with dropout off and the
@@ -860,7 +951,7 @@ impl DtrPolicy {
         self.states.clear();
         self.actions.clear();
         let s = &self.settings;
-        self.rtgs = s.rtg_multipliers.iter().map(|c| vec![(c * s.max_return / s.rtg_scale) as f32]).collect();
+        self.rtgs = s.rtg_multipliers.iter().map(|c| vec![(s.target(*c) / s.rtg_scale) as f32]).collect();
     }
 
     /// The action for observation `obs`, then the return-to-go decrement of §11.5.
@@ -926,8 +1017,8 @@ impl DtrPolicy {
         let out = self.actor.forward(input, &mut Dropout::off());
         let cand = out.actions.narrow(1, k - 1, 1).reshape([rows, a]);
         let values = tensor_values(&cand);
-        let (chosen, q) = match &self.critic {
-            None => (0, None),
+        let (chosen, scores) = match &self.critic {
+            None => (0, Vec::new()),
             Some(critic) => {
                 let cur = t2(rep(&self.states[t - 1]), [rows, o], &self.device);
                 let q = tensor_values(&critic.min(Tensor::cat(vec![cur, cand], 1)));
@@ -935,9 +1026,10 @@ impl DtrPolicy {
                     Selection::Argmax => argmax(&q),
                     Selection::Softmax => sample_softmax(&q, &mut self.rng),
                 };
-                (pick, Some(q[pick]))
+                (pick, q)
             }
         };
+        let q = scores.get(chosen).copied();
         let unit = values[chosen * a..(chosen + 1) * a].to_vec();
         *self.actions.last_mut().expect("pushed above") = unit.clone();
         let mut action = unit;
@@ -946,11 +1038,12 @@ impl DtrPolicy {
         }
         let used_rtg = f64::from(rtg[chosen * k + k - 1]) * s.rtg_scale;
         for (target, hist) in self.rtgs.iter_mut().enumerate() {
-            let r0 = s.rtg_multipliers[target] * s.max_return / s.rtg_scale;
+            let r0 = s.target(s.rtg_multipliers[target]) / s.rtg_scale;
             let last = *hist.last().expect("non-empty");
             hist.push(last - (r0 / s.rtg_decrement_steps as f64) as f32);
         }
-        Decision { action, q, rtg: Some(used_rtg), candidates: rows }
+        let candidate_rtgs = (0..rows).map(|r| rtg[r * k + k - 1]).collect();
+        Decision { action, q, rtg: Some(used_rtg), candidates: rows, candidate_rtgs, scores, chosen }
     }
 }
 
@@ -1001,6 +1094,72 @@ mod tests {
         // Terminal: no bootstrap; the code also drops r_2 → [2, 2, 0]; the fix keeps it.
         assert_eq!(nstep_values(&done, &[8.0], 0.5, true), vec![2.0, 2.0, 0.0]);
         assert_eq!(nstep_values(&done, &[8.0], 0.5, false), vec![3.0, 4.0, 4.0]);
+    }
+
+    #[test]
+    fn the_targets_forget_their_initial_weights_as_the_authors_do_at_any_length() {
+        let authors = DtrConfig::default();
+        let (ln_a, ln_c) = authors.target_memory_ln();
+        assert!((ln_a - 9799.0 * 0.995f64.ln()).abs() < 1e-9, "{ln_a}");
+        for steps in [7, 149, 600, 1000, 4000, 10_000, 50_000, 123_457] {
+            let c = DtrConfig::preset("episodes", steps, 1000).unwrap();
+            c.validate().unwrap();
+            // Count the updates as the training loop makes them, not by the formula.
+            let (mut actor, mut critic) = (0.0f64, 0.0f64);
+            for s in 0..steps {
+                if s > c.ema_start && s.is_multiple_of(c.ema_every) {
+                    actor += c.ema_decay.ln();
+                }
+                critic += (1.0 - c.tau).ln();
+            }
+            assert!(
+                (actor / ln_a - 1.0).abs() < 1e-6,
+                "{steps} steps: EMA keeps e^{actor} of its start, authors e^{ln_a}"
+            );
+            // (At a handful of steps τ → 1, and 1 − τ keeps few digits.)
+            assert!(
+                (critic / ln_c - 1.0).abs() < 1e-2,
+                "{steps} steps: Polyak keeps e^{critic}, authors e^{ln_c}"
+            );
+            assert_eq!(c.ema_start, steps / 50);
+        }
+        let c = DtrConfig::preset("episodes", 50_000, 1000).unwrap();
+        assert_eq!((c.ema_every, c.ema_start), (5, 1000));
+        assert!((c.ema_decay - 0.995).abs() < 1e-12 && (c.tau - 0.005).abs() < 1e-12, "{c:?}");
+    }
+
+    #[test]
+    fn the_learning_rate_never_rises_again_at_awkward_lengths() {
+        for steps in [3, 7, 49, 51, 149, 999, 1001, 50_001] {
+            let c = DtrConfig { steps, ..DtrConfig::default() };
+            let lrs: Vec<f64> = (0..steps).map(|s| c.lr_at(3e-4, s)).collect();
+            assert!((lrs[0] - 3e-4).abs() < 1e-15);
+            assert!(lrs.windows(2).all(|w| w[1] <= w[0]), "{steps} steps: the rate rises");
+            let last = *lrs.last().unwrap();
+            assert!(last <= 3e-4 * 0.5, "{steps} steps: ends at {last}");
+            if steps >= 50 {
+                assert!(last < 3e-4 * 0.01, "{steps} steps: ends at {last}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_larger_multiplier_is_a_higher_target_whatever_the_sign_of_the_return() {
+        let cs = [0.5, 0.75, 1.0, 1.5, 2.0];
+        for r_max in [-900.0, -1.0, 0.0, 3.0, 250.0] {
+            let t: Vec<f64> = cs.iter().map(|c| RtgRule::Signed.target(*c, r_max)).collect();
+            assert!(t.windows(2).all(|w| w[1] >= w[0]), "R_max {r_max}: {t:?}");
+            assert_eq!(RtgRule::Signed.target(1.0, r_max), r_max);
+            if r_max >= 0.0 {
+                for c in cs {
+                    assert_eq!(RtgRule::Signed.target(c, r_max), RtgRule::Multiple.target(c, r_max));
+                }
+            }
+        }
+        // Pendulum-like: the authors' rule puts 0.5·R_max above 2·R_max.
+        assert!(RtgRule::Multiple.target(0.5, -900.0) > RtgRule::Multiple.target(2.0, -900.0));
+        assert_eq!(RtgRule::Signed.target(2.0, -900.0), 0.0);
+        assert_eq!(RtgRule::Signed.target(0.5, -900.0), -1350.0);
     }
 
     #[test]

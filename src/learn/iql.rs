@@ -2,7 +2,10 @@
 //! settings (the offline PbRL baseline of Uni-RLHF and of the DTR paper's Table 1).
 //!
 //! - Value, expectile regression: L_V = mean |τ − 1(u < 0)| u², u = min_k Q'_k(s, a) − V(s).
-//! - Critics: y = r + γ(1 − d) V(s'); L_Q = ½ Σ_k mean (Q_k(s, a) − y)²; Polyak Q'.
+//! - Critics: y = r + γ(1 − d) V(s'), with V(s') computed before this step's value update
+//!   (CORL); L_Q = ½ Σ_k mean (Q_k(s, a) − y)²; Polyak Q'.
+//! - Rewards: CORL's `modify_reward`: locomotion tasks (halfcheetah, hopper, walker2d) scaled by
+//!   max_episode_steps / (max − min episode return), antmaze shifted by −1, others unchanged.
 //! - Actor, advantage-weighted regression: L_π = mean min(exp(β u), 100) · (−log π(a|s)), a
 //!   Gaussian with a tanh mean and a learned state-independent log σ (clamped to [−20, 2]);
 //!   the actor's LR follows a cosine over training. Evaluation takes the mean action.
@@ -44,8 +47,13 @@ pub struct IqlConfig {
     pub hidden: usize,
     /// Hidden layers. 2.
     pub depth: usize,
-    /// Rescale rewards by 1000 / (max − min episode return) (CORL: on for locomotion).
-    pub normalize_reward: bool,
+    /// How rewards are rescaled before training: `corl` (CORL's `modify_reward`, by task
+    /// name), `range` (× 1000 / (max − min episode return) on every task: preflab before
+    /// matching CORL; `true` in older configs) or `none` (`false`).
+    pub normalize_reward: RewardScaling,
+    /// Bootstrap the critics from V(s') as it was before this step's value update (CORL's
+    /// order); `false`: from the updated V.
+    pub next_v_before_value_update: bool,
     /// Actions are clipped to ±this.
     pub action_clip: f64,
     /// Seed.
@@ -67,7 +75,8 @@ impl Default for IqlConfig {
             lr: 3e-4,
             hidden: 256,
             depth: 2,
-            normalize_reward: true,
+            normalize_reward: RewardScaling::Corl,
+            next_v_before_value_update: true,
             action_clip: 1.0,
             seed: 0,
             device: Backend::Flex,
@@ -88,6 +97,69 @@ impl IqlConfig {
             return Err("lr must be positive and discount in [0, 1]".into());
         }
         Ok(())
+    }
+}
+
+/// How IQL rescales rewards.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardScaling {
+    /// CORL's `modify_reward`: by the task's name.
+    Corl,
+    /// × 1000 / (max − min episode return), on every task.
+    Range,
+    /// Rewards as they are.
+    None,
+}
+
+impl<'de> Deserialize<'de> for RewardScaling {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        // Configs written before the option was an enum hold a bool.
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Either {
+            Flag(bool),
+            Name(String),
+        }
+        match Either::deserialize(d)? {
+            Either::Flag(true) => Ok(RewardScaling::Range),
+            Either::Flag(false) => Ok(RewardScaling::None),
+            Either::Name(n) => match n.as_str() {
+                "corl" => Ok(RewardScaling::Corl),
+                "range" => Ok(RewardScaling::Range),
+                "none" => Ok(RewardScaling::None),
+                other => Err(serde::de::Error::custom(format!(
+                    "normalize_reward {other:?}: one of corl, range, none"
+                ))),
+            },
+        }
+    }
+}
+
+/// The task a dataset was made on, as CORL's reward rule reads it.
+#[derive(Debug, Clone, Default)]
+pub struct Task {
+    /// Its name (`hopper-medium-replay-v2`, `pendulum`, ...), if known.
+    pub name: Option<String>,
+    /// Its episode limit (CORL: 1000).
+    pub max_episode_steps: usize,
+}
+
+/// The factor and shift CORL's `modify_reward` applies for `task`, given the episode returns:
+/// `r ← r · factor + shift`.
+pub fn corl_reward_rule(task: &Task, episode_returns: &[f64]) -> (f64, f64) {
+    let name = task.name.as_deref().unwrap_or("").to_ascii_lowercase();
+    if ["halfcheetah", "hopper", "walker2d"].iter().any(|t| name.contains(t)) {
+        let (lo, hi) = episode_returns
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), r| (l.min(*r), h.max(*r)));
+        let span = hi - lo;
+        let factor = if span.is_finite() && span > 0.0 { task.max_episode_steps as f64 / span } else { 1.0 };
+        (factor, 0.0)
+    } else if name.contains("antmaze") {
+        (1.0, -1.0)
+    } else {
+        (1.0, 0.0)
     }
 }
 
@@ -137,10 +209,22 @@ pub struct Iql {
 
 impl Iql {
     /// Fresh networks.
-    pub fn new(config: IqlConfig, mut data: Transitions, episode_returns: &[f64]) -> Result<Iql, String> {
+    pub fn new(
+        config: IqlConfig,
+        mut data: Transitions,
+        episode_returns: &[f64],
+        task: &Task,
+    ) -> Result<Iql, String> {
         config.validate()?;
-        if config.normalize_reward {
-            data.scale_rewards(episode_returns);
+        match config.normalize_reward {
+            RewardScaling::Corl => {
+                let (factor, shift) = corl_reward_rule(task, episode_returns);
+                data.rewards.iter_mut().for_each(|r| *r = (f64::from(*r) * factor + shift) as f32);
+            }
+            RewardScaling::Range => {
+                data.scale_rewards(episode_returns);
+            }
+            RewardScaling::None => {}
         }
         let device = config.device.device()?.autodiff();
         let (o, a) = (data.obs_dim, data.act_dim);
@@ -199,6 +283,8 @@ impl Iql {
             m(&batch.dones, 1),
         );
         let ad = Tensor::<2>::from_inner;
+        // CORL computes V(s') first, so the critics bootstrap from the value before its update.
+        let next_v_before = c.next_v_before_value_update.then(|| self.value.valid().forward(s2.clone()));
         let target_q = self.critic_target.min(Tensor::cat(vec![s.clone(), act.clone()], 1));
         // Value: expectile regression towards the target critics.
         let v = self.value.forward(ad(s.clone()));
@@ -209,8 +295,11 @@ impl Iql {
         let adv_host = adv.inner();
         let value = self.value.clone();
         self.value = self.value_optim.step(value, value_loss, c.lr).0;
-        // Critics towards r + γ(1 − d) V(s') with the updated V.
-        let next_v = self.value.valid().forward(s2);
+        // Critics towards r + γ(1 − d) V(s').
+        let next_v = match next_v_before {
+            Some(v) => v,
+            None => self.value.valid().forward(s2),
+        };
         let y = ad(rew + (done.neg() + 1.0) * next_v.mul_scalar(c.discount));
         let (q1, q2) = self.critic.forward(ad(Tensor::cat(vec![s.clone(), act.clone()], 1)));
         let critic_loss = ((q1 - y.clone()).square().mean() + (q2 - y).square().mean()).div_scalar(2.0);
@@ -276,5 +365,68 @@ impl Iql {
         self.actor_optim = r.optim("actor_optim", &self.actor_optim, &base)?;
         self.step = state["step"].as_u64().ok_or("checkpoint state has no step")? as usize;
         Ok(state["extra"].clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{Dataset, Matrix};
+
+    #[test]
+    fn rewards_are_rescaled_as_corl_does_by_task() {
+        let returns = [100.0, 600.0, 350.0];
+        let task = |name: &str| Task { name: Some(name.into()), max_episode_steps: 1000 };
+        assert_eq!(corl_reward_rule(&task("hopper-medium-replay-v2"), &returns), (2.0, 0.0));
+        assert_eq!(corl_reward_rule(&task("Walker2d-v4"), &returns), (2.0, 0.0));
+        assert_eq!(corl_reward_rule(&task("antmaze-umaze-v2"), &returns), (1.0, -1.0));
+        for other in ["pendulum", "point-maze-medium", "mountain-car"] {
+            assert_eq!(corl_reward_rule(&task(other), &returns), (1.0, 0.0), "{other}");
+        }
+        assert_eq!(corl_reward_rule(&Task::default(), &returns), (1.0, 0.0));
+        // Older configs hold a bool.
+        let old: IqlConfig = serde_json::from_str(r#"{"normalize_reward": true}"#).unwrap();
+        assert_eq!(old.normalize_reward, RewardScaling::Range);
+        let named: IqlConfig = serde_json::from_str(r#"{"normalize_reward": "none"}"#).unwrap();
+        assert_eq!(named.normalize_reward, RewardScaling::None);
+        assert!(serde_json::from_str::<IqlConfig>(r#"{"normalize_reward": "max"}"#).is_err());
+    }
+
+    /// The critics' target uses V(s') from before the step's value update (CORL's order): the
+    /// reported critic loss is the one computed by hand from the networks as they were.
+    #[test]
+    fn the_critics_bootstrap_from_the_value_before_its_update() {
+        let n = 64;
+        let obs: Vec<f32> = (0..n * 3).map(|i| ((i * 37 % 17) as f32 / 17.0) - 0.5).collect();
+        let act: Vec<f32> = (0..n).map(|i| ((i * 11 % 7) as f32 / 7.0) - 0.5).collect();
+        let mut ds = Dataset::from_rows(Matrix::new(3, obs), Matrix::new(1, act));
+        ds.rewards = Some((0..n).map(|i| (i % 5) as f32).collect());
+        for before in [true, false] {
+            let data = Transitions::build(&ds, None, 1e-3, 1.0).unwrap();
+            // A large value LR, so that V moves visibly in one step.
+            let c = IqlConfig {
+                steps: 10,
+                batch_size: 32,
+                hidden: 16,
+                lr: 0.5,
+                normalize_reward: RewardScaling::None,
+                next_v_before_value_update: before,
+                ..Default::default()
+            };
+            let mut iql = Iql::new(c.clone(), data, &[], &Task::default()).unwrap();
+            let mut r = ChaCha8Rng::seed_from_u64(5);
+            let batch = iql.data.sample(&mut r, 32);
+            let base = iql.device.clone().inner();
+            let m = |v: &[f32], w: usize| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [32, w]), &base);
+            let v0 = iql.value.valid().forward(m(&batch.next_states, 3));
+            let y = m(&batch.rewards, 1) + (m(&batch.dones, 1).neg() + 1.0) * v0.mul_scalar(c.discount);
+            let (q1, q2) =
+                iql.critic.valid().forward(Tensor::cat(vec![m(&batch.states, 3), m(&batch.actions, 1)], 1));
+            let by_hand = ((q1 - y.clone()).square().mean() + (q2 - y).square().mean()).div_scalar(2.0);
+            let by_hand = f64::from(by_hand.into_scalar::<f32>());
+            let got = iql.train_step_on(&batch).critic;
+            let same = (got - by_hand).abs() <= 1e-5 * (1.0 + by_hand.abs());
+            assert_eq!(same, before, "before = {before}: step {got} vs by hand {by_hand}");
+        }
     }
 }

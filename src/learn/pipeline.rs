@@ -532,7 +532,19 @@ pub fn train_policy(
         Algo::Iql => {
             let c = iql_config(spec)?;
             let data = Transitions::build(&ds, scale, 1e-3, c.action_clip as f32).map_err(bad_data)?;
-            Box::new(Iql::new(c, data, &ds.episode_returns().unwrap_or_default()).map_err(Error::Invalid)?)
+            let task = super::iql::Task {
+                name: env.clone().or_else(|| ds.task.clone()),
+                max_episode_steps: match &env {
+                    Some(e) => {
+                        envs::make(e).map_err(|err| Error::Invalid(err.to_string()))?.spec().max_episode_steps
+                    }
+                    None => 1000,
+                },
+            };
+            Box::new(
+                Iql::new(c, data, &ds.episode_returns().unwrap_or_default(), &task)
+                    .map_err(Error::Invalid)?,
+            )
         }
     };
     let total = learner.total_steps();

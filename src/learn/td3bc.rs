@@ -308,6 +308,14 @@ impl Policy for MlpPolicy {
         if let Some(sc) = &self.action_scale {
             sc.from_unit(&mut action);
         }
-        Decision { action, q, rtg: None, candidates: 1 }
+        Decision {
+            action,
+            q,
+            rtg: None,
+            candidates: 1,
+            candidate_rtgs: Vec::new(),
+            scores: q.into_iter().collect(),
+            chosen: 0,
+        }
     }
 }
