@@ -1,23 +1,24 @@
 #!/usr/bin/env python3
-"""A PyTorch port of the authors' DTR training step, written from
-shared/reference/dtr-spec.md (sections 8-10), to produce parity fixtures for preflab.
+"""A PyTorch port of the authors' DTR training step and inference, written from
+shared/reference/dtr-spec.md (sections 8-11), to produce parity fixtures for preflab.
 
 It builds the authors' networks (Decision Transformer on kzl's GPT-2 with Conv1D layers,
-twin Mish critics), runs two training steps (critic update, actor update, EMA and Polyak
-targets, cosine LR, Adam with coupled L2, clip_grad_norm_) on two fixed batches, and writes:
+twin Mish critics) and, from the inputs preflab wrote (`cargo test --release --test
+dtr_parity write_parity_inputs -- --ignored` with PREFLAB_PARITY_DIR set), runs the training
+steps (critic update, actor update, EMA and Polyak targets, cosine LR, Adam with coupled L2,
+clip_grad_norm_) on preflab's batches with preflab's dropout masks (drawn here from the seeds
+preflab gives, by preflab's documented SplitMix64 rule), and the K-RTG inference on preflab's
+candidate tokens. It writes next to the inputs:
 
-  config.json      the preflab DtrConfig fields used, and the start step
-  batches.json     the two batches (preflab's Batch layout)
-  weights/*.safetensors   initial actor, actor_target, critic, critic_target (preflab names,
-                   Linear weights [in, out])
-  expected.json    per step: n-step targets y, critic/bc/q/actor losses, eta, lr
-  expected/*.safetensors  step 1 gradients (before clipping), weights after steps 1 and 2
+  expected.json            per step: n-step targets y, critic/bc/q/actor losses, eta, lr
+  expected/*.safetensors   step 1 gradients (before clipping), weights after every step
+  inference_expected.json  per inference step: the noiseless targets, every candidate's
+                           min(Q1', Q2'), the argmax, and the chosen candidate's action
 
-Dropout is 0 here: PyTorch's and preflab's masks come from different generators. The random
-choice of Q head (u > 0.5 in the code) is taken from preflab's documented hash
-`q_head_first(seed, step)` so that both sides make the same draw.
+The random choice of Q head (u > 0.5 in the code) is preflab's documented hash
+`q_head_first(seed, step)`, so both sides make the same draw.
 
-Usage: python scripts/dtr_torch.py --out tests/fixtures/dtr_parity
+Usage: python scripts/dtr_torch.py --parity tests/fixtures/dtr_parity
        python scripts/dtr_torch.py --bench --embed 256 --layers 4 --k 20 --batch 256 --steps 5
        (times the same step with dropout 0.1 on 2 threads; `preflab bench dtr` runs it)
 """
@@ -49,6 +50,45 @@ def q_head_first(seed, step):
     return (splitmix64(seed ^ ((step * 0x9E3779B97F4A7C15) & MASK64)) >> 63) == 1
 
 
+def mask_values(n, p, seed, call):
+    """preflab's dropout mask (src/nn/dropout.rs): per 65536-element chunk c a SplitMix64
+    stream from seed ^ call*C1 ^ c*C2, warmed by one draw; each word gives four 16-bit
+    uniforms u, and an element is dropped when u < round(p * 65536), else scaled 1/(1-p)."""
+    G, C1, C2 = 0x9E3779B97F4A7C15, 0xD1B54A32D192ED03, 0x8CB92BA72F3D8DD7
+    threshold = int(math.floor(p * 65536.0 + 0.5))
+    scale = np.float32(1.0 / (1.0 - p))
+    out = np.empty(n, np.float32)
+    chunk = 1 << 16
+    with np.errstate(over="ignore"):
+        for c in range((n + chunk - 1) // chunk):
+            m = min(chunk, n - c * chunk)
+            state0 = (seed ^ ((call * C1) & MASK64) ^ ((c * C2) & MASK64)) & MASK64
+            quads = (m + 3) // 4
+            z = np.uint64(state0) + np.arange(2, quads + 2, dtype=np.uint64) * np.uint64(G)
+            z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+            z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+            z = z ^ (z >> np.uint64(31))
+            lanes = (z[:, None] >> (np.arange(4, dtype=np.uint64) * np.uint64(16))) & np.uint64(0xFFFF)
+            u = lanes.reshape(-1)[:m]
+            out[c * chunk: c * chunk + m] = np.where(u < threshold, np.float32(0.0), scale)
+    return out
+
+
+class PreflabDropout:
+    """Dropout with preflab's masks: call i of a forward pass uses mask_values(.., seed, i)."""
+
+    def __init__(self, p, seed):
+        self.p, self.seed, self.calls = p, seed, 0
+
+    def __call__(self, x):
+        mask = mask_values(x.numel(), self.p, self.seed, self.calls)
+        self.calls += 1
+        return x * torch.from_numpy(mask).reshape(x.shape)
+
+    def __bool__(self):
+        return True
+
+
 class Conv1D(nn.Module):
     """GPT-2's Conv1D: y = x @ W + b with W stored [in, out]."""
 
@@ -73,7 +113,8 @@ class Block(nn.Module):
         self.c_fc = Conv1D(d, inner)
         self.mlp_proj = Conv1D(inner, d)
 
-    def forward(self, x, attention_mask):
+    def forward(self, x, attention_mask, drop=None):
+        attn_drop, resid_drop, mlp_drop = (drop, drop, drop) if drop else (self.attn_drop, self.resid_drop, self.mlp_drop)
         b, l, d = x.shape
         h = self.ln_1(x)
         q, k, v = self.c_attn(h).split(d, dim=2)
@@ -84,10 +125,10 @@ class Block(nn.Module):
         # HF GPT-2: replace future scores by masked_bias = -1e4, then add the padding mask.
         w = torch.where(causal, w, torch.tensor(-1e4))
         w = w + attention_mask
-        w = self.attn_drop(F.softmax(w, dim=-1))
+        w = attn_drop(F.softmax(w, dim=-1))
         a = (w @ v).permute(0, 2, 1, 3).reshape(b, l, d)
-        x = x + self.resid_drop(self.attn_proj(a))
-        x = x + self.mlp_drop(self.mlp_proj(F.relu(self.c_fc(self.ln_2(x)))))
+        x = x + resid_drop(self.attn_proj(a))
+        x = x + mlp_drop(self.mlp_proj(F.relu(self.c_fc(self.ln_2(x)))))
         return x
 
 
@@ -105,18 +146,18 @@ class DecisionTransformer(nn.Module):
         self.ln_f = nn.LayerNorm(d, eps=eps)
         self.predict_action = nn.Linear(d, act)
 
-    def forward(self, states, actions, rtg, timesteps, mask):
+    def forward(self, states, actions, rtg, timesteps, mask, drop=None):
         b, k, _ = states.shape
         t = self.embed_timestep(timesteps)
         s = self.embed_state(states) + t
         a = self.embed_action(actions) + t
         r = self.embed_return(rtg) + t
         x = torch.stack((r, s, a), dim=1).permute(0, 2, 1, 3).reshape(b, 3 * k, self.d)
-        x = self.embd_drop(self.embed_ln(x))
+        x = (drop or self.embd_drop)(self.embed_ln(x))
         m = torch.stack((mask, mask, mask), dim=1).permute(0, 2, 1).reshape(b, 3 * k)
         attention_mask = (1.0 - m[:, None, None, :]) * -10000.0
         for blk in self.blocks:
-            x = blk(x, attention_mask)
+            x = blk(x, attention_mask, drop)
         x = self.ln_f(x).reshape(b, k, 3, self.d).permute(0, 2, 1, 3)
         return torch.tanh(self.predict_action(x[:, 1]))
 
@@ -193,37 +234,6 @@ def layout_grads(module, names_fn):
     return g
 
 
-def make_batch(rng, b, k, obs, act, max_t, pad_rows, terminal_rows):
-    mask = np.ones((b, k), np.float32)
-    for bi, pad in pad_rows.items():
-        mask[bi, :pad] = 0
-    states = rng.normal(size=(b, k, obs)).astype(np.float32)
-    actions = np.clip(rng.normal(size=(b, k, act)) * 0.5, -0.999, 0.999).astype(np.float32)
-    rewards = rng.normal(size=(b, k)).astype(np.float32)
-    dones = np.zeros((b, k), np.float32)
-    rtg = (rng.normal(size=(b, k + 1)) + 2.0).astype(np.float32)
-    timesteps = np.zeros((b, k), np.int64)
-    for bi in range(b):
-        start = int(rng.integers(0, max_t - k))
-        timesteps[bi] = np.arange(start, start + k)
-    for bi in terminal_rows:
-        dones[bi, k - 1] = 1
-    # Padding as preflab/the authors write it.
-    actions[mask == 0] = 0
-    rewards[mask == 0] = 0
-    dones[mask == 0] = 1
-    timesteps[mask == 0] = 0
-    for bi, pad in pad_rows.items():
-        rtg[bi, :pad] = 0
-    return dict(
-        batch=b, k=k, obs_dim=obs, act_dim=act,
-        states=states.reshape(-1).tolist(), actions=actions.reshape(-1).tolist(),
-        rewards=rewards.reshape(-1).tolist(), dones=dones.reshape(-1).tolist(),
-        returns_to_go=rtg.reshape(-1).tolist(), timesteps=timesteps.reshape(-1).tolist(),
-        mask=mask.reshape(-1).tolist(),
-    )
-
-
 def to_t(batch):
     b, k, o, a = batch["batch"], batch["k"], batch["obs_dim"], batch["act_dim"]
     f = lambda key, shape: torch.tensor(np.array(batch[key], np.float32).reshape(shape))
@@ -247,9 +257,183 @@ class Adam:
 
 
 def cosine(base, lr_min, step, steps, stages):
-    per = max(steps // stages, 1)
-    k = step // per
+    """Cosine annealing in `stages` stages: stage k = floor(step * stages / steps) <= stages."""
+    k = min(step * stages // max(steps, 1), stages)
     return lr_min + (base - lr_min) * (1 + math.cos(math.pi * k / stages)) / 2
+
+
+def load_named(names, path):
+    """Copies a preflab safetensors file into the tensors `names` maps (views included)."""
+    from safetensors.numpy import load_file
+
+    saved = load_file(path)
+    assert sorted(saved) == sorted(names), (path, sorted(set(saved) ^ set(names)))
+    with torch.no_grad():
+        for n, view in names.items():
+            view.copy_(torch.from_numpy(saved[n]).reshape(view.shape))
+
+
+def rtg_target(rule, c, r_max):
+    return c * r_max if rule == "multiple" else r_max + (c - 1.0) * abs(r_max)
+
+
+def infer(actor, critic_t, case):
+    """preflab's DtrPolicy::act (dtr-spec section 11) on preflab's candidate tokens."""
+    st = case["settings"]
+    mean, std = np.array(st["state_mean"], np.float32), np.array(st["state_std"], np.float32)
+    K, scale, dec = st["context_len"], st["rtg_scale"], st["rtg_decrement_steps"]
+    mults = st["rtg_multipliers"]
+    copies = st["copies_per_target"] if st["selection"] == "softmax" else 1
+    n_t = len(mults)
+    rows = n_t * copies
+    r0 = [rtg_target(st["rtg_rule"], c, st["max_return"]) / scale for c in mults]
+    hist = [[np.float32(r)] for r in r0]
+    states, actions, out = [], [], []
+    for obs, dec_in in zip(case["observations"], case["decisions"]):
+        states.append((np.array(obs, np.float32) - mean) / std)
+        actions.append(np.zeros(actor.predict_action.out_features, np.float32))
+        t = len(states)
+        real = min(t, K)
+        pad = K - real
+        O, A = len(mean), actions[0].shape[0]
+        s = np.zeros((K, O), np.float32)
+        a = np.zeros((K, A), np.float32)
+        ts = np.zeros(K, np.int64)
+        mask = np.zeros(K, np.float32)
+        for j in range(real):
+            i = t - real + j
+            s[pad + j], a[pad + j] = states[i], actions[i]
+            ts[pad + j] = min(i, st["max_ep_len"] - 1)
+            mask[pad + j] = 1
+        rtg = np.zeros((rows, K), np.float32)
+        given = np.array(dec_in["candidate_rtgs"], np.float32)
+        for target in range(n_t):
+            for c in range(copies):
+                r = target * copies + c
+                for j in range(real):
+                    rtg[r, pad + j] = hist[target][len(hist[target]) - real + j]
+        targets = rtg[:n_t, K - 1].copy()
+        rtg[:, K - 1] = given  # the noise is preflab's draw
+        rep = lambda x: torch.from_numpy(np.repeat(x[None], rows, 0))
+        with torch.no_grad():
+            pred = actor(rep(s), rep(a), torch.from_numpy(rtg[:, :, None]), rep(ts), rep(mask))[:, K - 1]
+            cur = rep(states[-1])
+            sa = torch.cat([cur, pred], -1)
+            q = torch.min(critic_t.q1(sa), critic_t.q2(sa))[:, 0].numpy()
+        chosen = dec_in["chosen"]
+        unit = pred[chosen].numpy()
+        actions[-1] = unit
+        for target in range(n_t):
+            hist[target].append(np.float32(hist[target][-1] - np.float32(r0[target] / dec)))
+        out.append(dict(targets=targets.tolist(), scores=q.tolist(), argmax=int(np.argmax(q)), action=unit.tolist()))
+    return out
+
+
+def parity(d):
+    """Writes the expected values for preflab's parity inputs in `d` (see the module doc)."""
+    with open(os.path.join(d, "inputs.json")) as f:
+        inputs = json.load(f)
+    with open(os.path.join(d, "batches.json")) as f:
+        batches = json.load(f)
+    cfg = inputs["config"]
+    B, K = batches[0]["batch"], batches[0]["k"]
+    O, A = batches[0]["obs_dim"], batches[0]["act_dim"]
+    mk = lambda: DecisionTransformer(O, A, cfg["embed_dim"], cfg["n_layer"], cfg["n_head"], cfg["n_inner"], cfg["max_ep_len"])
+    actor, ema = mk(), mk()
+    critic, critic_t = Critic(O + A, cfg["critic_hidden"], cfg["critic_depth"]), Critic(O + A, cfg["critic_hidden"], cfg["critic_depth"])
+    for m, name, fn in [(actor, "actor", dt_names), (ema, "actor_target", dt_names), (critic, "critic", critic_names), (critic_t, "critic_target", critic_names)]:
+        load_named(fn(m), os.path.join(d, "weights", name + ".safetensors"))
+    initial_actor = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+    initial_critic_t = {k: v.detach().clone() for k, v in critic_t.state_dict().items()}
+    for m in [ema, critic_t]:
+        for p in m.parameters():
+            p.requires_grad_(False)
+    a_opt = Adam(actor.parameters(), cfg["weight_decay"])
+    c_opt = Adam(critic.parameters(), cfg["critic_weight_decay"])
+    gamma, T, p_drop = cfg["discount"], K, cfg["dropout"]
+    os.makedirs(os.path.join(d, "expected"), exist_ok=True)
+    expected = []
+    for n, (batch, meta) in enumerate(zip(batches, inputs["steps"])):
+        step = meta["step"]
+        x = to_t(batch)
+        lr = cosine(cfg["lr"], cfg["lr_min"], step, cfg["steps"], cfg["lr_stages"])
+        assert abs(lr - meta["lr"]) < 1e-12, (lr, meta["lr"])
+        # 10.1 critic, bootstrapped by the EMA actor in train mode (dropout on, its own masks).
+        sa = torch.cat([x["s"], x["a"]], -1)
+        q1, q2 = critic.q1(sa)[..., 0], critic.q2(sa)[..., 0]
+        with torch.no_grad():
+            tdrop = PreflabDropout(p_drop, int(meta["dropout_target"])) if cfg["ema_dropout"] and p_drop > 0 else None
+            a_boot = ema(x["s"], x["a"], x["rtg"][:, :T], x["t"], x["mask"], tdrop)[:, T - 1]
+            s_last = x["s"][:, T - 1]
+            sl = torch.cat([s_last, a_boot], -1)
+            qn = torch.min(critic_t.q1(sl), critic_t.q2(sl))[:, 0]
+            nd = 1 - x["d"][:, T - 1]
+            r = x["r"].clone()
+            if cfg["drop_last_reward_on_terminal"]:
+                r[:, T - 1] = 0
+            y = torch.zeros(B, T)
+            for i in range(T):
+                acc = torch.zeros(B)
+                for j in range(i, T - 1):
+                    acc = acc + gamma ** (j - i) * r[:, j]
+                y[:, i] = acc + nd * gamma ** (T - 1 - i) * qn
+        cm = x["mask"][:, : T - 1] > 0
+        critic_loss = F.mse_loss(q1[:, : T - 1][cm], y[:, : T - 1][cm]) + F.mse_loss(q2[:, : T - 1][cm], y[:, : T - 1][cm])
+        c_opt.opt.zero_grad()
+        critic_loss.backward()
+        critic_grads = layout_grads(critic, critic_names)
+        torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg["grad_norm"])
+        c_opt.step(cosine(cfg["critic_lr"], cfg["lr_min"], step, cfg["steps"], cfg["lr_stages"]))
+        # 10.2 actor, dropout on with preflab's masks of this step.
+        adrop = PreflabDropout(p_drop, int(meta["dropout_actor"])) if p_drop > 0 else None
+        pred = actor(x["s"], x["a"], x["rtg"][:, :T], x["t"], x["mask"], adrop)
+        m = x["mask"] > 0
+        bc = F.mse_loss(pred[m], x["a"][m])
+        sp = torch.cat([x["s"], pred], -1)
+        q1p, q2p = critic.q1(sp)[..., 0][m], critic.q2(sp)[..., 0][m]
+        assert q_head_first(cfg["seed"], step) == meta["head_first"]
+        if meta["head_first"]:
+            q_loss = -q1p.mean() / q2p.abs().mean().detach()
+        else:
+            q_loss = -q2p.mean() / q1p.abs().mean().detach()
+        eta = cfg["eta_max"] * step / cfg["steps"]
+        actor_loss = cfg["eta2"] * bc + eta * q_loss
+        a_opt.opt.zero_grad()
+        critic.zero_grad()
+        actor_loss.backward()
+        actor_grads = layout_grads(actor, dt_names)
+        torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg["grad_norm"])
+        a_opt.step(lr)
+        # 10.3 targets.
+        with torch.no_grad():
+            if step > cfg["ema_start"] and step % cfg["ema_every"] == 0:
+                for pe, pa in zip(ema.parameters(), actor.parameters()):
+                    pe.mul_(cfg["ema_decay"]).add_(pa, alpha=1 - cfg["ema_decay"])
+            for pt, pc in zip(critic_t.parameters(), critic.parameters()):
+                pt.mul_(1 - cfg["tau"]).add_(pc, alpha=cfg["tau"])
+        expected.append(dict(
+            step=step, lr=lr, eta=eta, head_first=bool(meta["head_first"]),
+            y=y.reshape(-1).tolist(), critic=critic_loss.item(), bc=bc.item(), q=q_loss.item(), actor=actor_loss.item(),
+        ))
+        tag = f"step{n + 1}"
+        if n == 0:
+            save_file(actor_grads, os.path.join(d, "expected/actor_grads.safetensors"))
+            save_file(critic_grads, os.path.join(d, "expected/critic_grads.safetensors"))
+        save_file(values(dt_names(actor)), os.path.join(d, f"expected/actor_{tag}.safetensors"))
+        save_file(values(dt_names(ema)), os.path.join(d, f"expected/actor_target_{tag}.safetensors"))
+        save_file(values(critic_names(critic)), os.path.join(d, f"expected/critic_{tag}.safetensors"))
+        save_file(values(critic_names(critic_t)), os.path.join(d, f"expected/critic_target_{tag}.safetensors"))
+    with open(os.path.join(d, "expected.json"), "w") as f:
+        json.dump(dict(torch=torch.__version__, steps=expected)["steps"], f, indent=1)
+    # Inference from the initial actor (dropout off) and the initial target critics.
+    actor.load_state_dict(initial_actor)
+    critic_t.load_state_dict(initial_critic_t)
+    actor.eval()
+    with open(os.path.join(d, "inference.json")) as f:
+        cases = json.load(f)
+    result = [dict(name=c["name"], decisions=infer(actor, critic_t, c)) for c in cases]
+    with open(os.path.join(d, "inference_expected.json"), "w") as f:
+        json.dump(result, f, indent=1)
 
 
 def bench(args):
@@ -332,7 +516,7 @@ def one_step(actor, ema, critic, critic_t, a_opt, c_opt, x, step, max_steps, gam
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--out")
+    ap.add_argument("--parity", help="the folder of preflab's parity inputs; expected values are written there")
     ap.add_argument("--bench", action="store_true", help="time the training step instead of writing fixtures")
     ap.add_argument("--embed", type=int, default=256)
     ap.add_argument("--layers", type=int, default=4)
@@ -344,114 +528,10 @@ def main():
     args = ap.parse_args()
     if args.bench:
         return bench(args)
-    if not args.out:
-        ap.error("--out is required to write fixtures")
-    torch.manual_seed(0)
-    rng = np.random.default_rng(0)
-    O, A, D, LAYERS, HEADS, INNER, MAXT, K, B = 3, 2, 32, 2, 2, 64, 50, 5, 4
-    cfg = dict(
-        critic=True, context_len=K, embed_dim=D, n_layer=LAYERS, n_head=HEADS, n_inner=INNER,
-        max_ep_len=MAXT, dropout=0.0, critic_hidden=16, critic_depth=3, critic_activation="mish",
-        batch_size=B, steps=2000, lr=3e-4, critic_lr=3e-4, weight_decay=1e-4, critic_weight_decay=0.0,
-        grad_norm=1.0, lr_decay=True, lr_stages=50, lr_min=0.0, discount=0.99, tau=0.005, eta_max=3.0,
-        eta2=1.0, eta_schedule="linear", q_normalization="other-head-at-policy", actor_target="ema",
-        ema_decay=0.995, ema_every=5, ema_start=1000, ema_dropout=True, drop_last_reward_on_terminal=True,
-        seed=7,
-    )
-    start_step = 1500
-    actor = DecisionTransformer(O, A, D, LAYERS, HEADS, INNER, MAXT)
-    ema = DecisionTransformer(O, A, D, LAYERS, HEADS, INNER, MAXT)
-    critic = Critic(O + A, 16, 3)
-    critic_t = Critic(O + A, 16, 3)
-    for m in [ema, critic_t]:
-        for p in m.parameters():
-            p.requires_grad_(False)
-    # Distinct targets (a real run's differ from the online nets by then).
-    os.makedirs(os.path.join(args.out, "weights"), exist_ok=True)
-    os.makedirs(os.path.join(args.out, "expected"), exist_ok=True)
-    save_file(values(dt_names(actor)), os.path.join(args.out, "weights/actor.safetensors"))
-    save_file(values(dt_names(ema)), os.path.join(args.out, "weights/actor_target.safetensors"))
-    save_file(values(critic_names(critic)), os.path.join(args.out, "weights/critic.safetensors"))
-    save_file(values(critic_names(critic_t)), os.path.join(args.out, "weights/critic_target.safetensors"))
-
-    batches = [
-        make_batch(rng, B, K, O, A, MAXT, {1: 2}, [2]),
-        make_batch(rng, B, K, O, A, MAXT, {3: 4}, [0]),
-    ]
-    a_opt = Adam(actor.parameters(), cfg["weight_decay"])
-    c_opt = Adam(critic.parameters(), 0.0)
-    gamma, T = cfg["discount"], K
-    expected = []
-    for n, batch in enumerate(batches):
-        step = start_step + n
-        x = to_t(batch)
-        lr = cosine(3e-4, 0.0, step, cfg["steps"], cfg["lr_stages"])
-        # 10.1 critic.
-        sa = torch.cat([x["s"], x["a"]], -1)
-        q1, q2 = critic.q1(sa)[..., 0], critic.q2(sa)[..., 0]
-        with torch.no_grad():
-            a_boot = ema(x["s"], x["a"], x["rtg"][:, :T], x["t"], x["mask"])[:, T - 1]
-            s_last = x["s"][:, T - 1]
-            qn = torch.min(critic_t.q1(torch.cat([s_last, a_boot], -1)), critic_t.q2(torch.cat([s_last, a_boot], -1)))[:, 0]
-            nd = 1 - x["d"][:, T - 1]
-            r = x["r"].clone()
-            r[:, T - 1] = 0
-            y = torch.zeros(B, T)
-            for i in range(T):
-                acc = torch.zeros(B)
-                for j in range(i, T - 1):
-                    acc = acc + gamma ** (j - i) * r[:, j]
-                y[:, i] = acc + nd * gamma ** (T - 1 - i) * qn
-        cm = x["mask"][:, : T - 1] > 0
-        critic_loss = F.mse_loss(q1[:, : T - 1][cm], y[:, : T - 1][cm]) + F.mse_loss(q2[:, : T - 1][cm], y[:, : T - 1][cm])
-        c_opt.opt.zero_grad()
-        critic_loss.backward()
-        critic_grads = layout_grads(critic, critic_names)
-        torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg["grad_norm"])
-        c_opt.step(lr)
-        # 10.2 actor.
-        pred = actor(x["s"], x["a"], x["rtg"][:, :T], x["t"], x["mask"])
-        m = x["mask"] > 0
-        bc = F.mse_loss(pred[m], x["a"][m])
-        sp = torch.cat([x["s"], pred], -1)
-        q1p, q2p = critic.q1(sp)[..., 0][m], critic.q2(sp)[..., 0][m]
-        if q_head_first(cfg["seed"], step):
-            q_loss = -q1p.mean() / q2p.abs().mean().detach()
-        else:
-            q_loss = -q2p.mean() / q1p.abs().mean().detach()
-        eta = cfg["eta_max"] * step / cfg["steps"]
-        actor_loss = cfg["eta2"] * bc + eta * q_loss
-        a_opt.opt.zero_grad()
-        critic.zero_grad()
-        actor_loss.backward()
-        actor_grads = layout_grads(actor, dt_names)
-        torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg["grad_norm"])
-        a_opt.step(lr)
-        # 10.3 targets.
-        with torch.no_grad():
-            if step > cfg["ema_start"] and step % cfg["ema_every"] == 0:
-                for pe, pa in zip(ema.parameters(), actor.parameters()):
-                    pe.mul_(cfg["ema_decay"]).add_(pa, alpha=1 - cfg["ema_decay"])
-            for pt, pc in zip(critic_t.parameters(), critic.parameters()):
-                pt.mul_(1 - cfg["tau"]).add_(pc, alpha=cfg["tau"])
-        expected.append(dict(
-            step=step, lr=lr, eta=eta, head_first=bool(q_head_first(cfg["seed"], step)),
-            y=y.reshape(-1).tolist(), critic=critic_loss.item(), bc=bc.item(), q=q_loss.item(), actor=actor_loss.item(),
-        ))
-        tag = f"step{n + 1}"
-        if n == 0:
-            save_file(actor_grads, os.path.join(args.out, "expected/actor_grads.safetensors"))
-            save_file(critic_grads, os.path.join(args.out, "expected/critic_grads.safetensors"))
-        save_file(values(dt_names(actor)), os.path.join(args.out, f"expected/actor_{tag}.safetensors"))
-        save_file(values(dt_names(ema)), os.path.join(args.out, f"expected/actor_target_{tag}.safetensors"))
-        save_file(values(critic_names(critic)), os.path.join(args.out, f"expected/critic_{tag}.safetensors"))
-        save_file(values(critic_names(critic_t)), os.path.join(args.out, f"expected/critic_target_{tag}.safetensors"))
-    with open(os.path.join(args.out, "config.json"), "w") as f:
-        json.dump(dict(config=cfg, start_step=start_step, torch=torch.__version__), f, indent=1)
-    with open(os.path.join(args.out, "batches.json"), "w") as f:
-        json.dump(batches, f)
-    with open(os.path.join(args.out, "expected.json"), "w") as f:
-        json.dump(expected, f, indent=1)
+    if not args.parity:
+        ap.error("--parity DIR or --bench")
+    torch.set_num_threads(1)
+    parity(args.parity)
 
 
 if __name__ == "__main__":
