@@ -63,3 +63,40 @@ fn medium_replay_improves_over_time_and_medium_expert_is_both() {
     let (medium, expert) = r.split_at(r.len() / 2);
     assert!(mean(medium) + 200.0 < mean(expert), "medium {} expert {}", mean(medium), mean(expert));
 }
+
+/// D4RL's maze2d generation: one continuous run between random cells that are never the goal,
+/// each leg an episode; no leg aims at the goal, so a policy that reaches it stitches legs.
+#[test]
+fn waypoint_data_never_aims_at_the_goal_and_runs_on_between_legs() {
+    let cfg = GenerateConfig {
+        env: "point-maze-medium-dense".into(),
+        policy: PolicyKind::Waypoints,
+        steps: 20_000,
+        seed: 3,
+    };
+    let ds = generate::generate(&cfg, &mut |_| {}).unwrap();
+    assert_eq!(ds.len(), 20_000);
+    assert!(ds.terminals.iter().all(|t| !t), "the run never terminates");
+    let ends: Vec<usize> = (0..ds.len()).filter(|i| ds.timeouts[*i]).collect();
+    assert!(ends.len() > 30, "{} legs", ends.len());
+    let goal =
+        preflab::envs::PointMaze::new(preflab::envs::MazeLayout::Medium, preflab::envs::RewardKind::Dense)
+            .target();
+    let cell = |x: f32, y: f32| ((x as f64).round() as i64, (y as f64).round() as i64);
+    let goal_cell = cell(goal[0] as f32, goal[1] as f32);
+    let targets = &ds.infos["goal"];
+    assert!(
+        (0..ds.len()).all(|i| cell(targets.row(i)[0], targets.row(i)[1]) != goal_cell),
+        "a leg aimed at the goal"
+    );
+    // Each leg starts where the last one stopped (the env is not reset).
+    let next = ds.next_observations.as_ref().unwrap();
+    for &e in ends.iter().filter(|e| **e + 1 < ds.len()) {
+        assert_eq!(ds.observations.row(e + 1), next.row(e), "leg after row {e} jumps");
+    }
+    // Legs end at their own targets, almost never at the goal.
+    let at_goal = ends.iter().filter(|e| cell(next.row(**e)[0], next.row(**e)[1]) == goal_cell).count();
+    assert!(at_goal * 50 <= ends.len(), "{at_goal} of {} legs end at the goal", ends.len());
+    let err = generate::generate(&GenerateConfig { env: "pendulum".into(), ..cfg }, &mut |_| {}).unwrap_err();
+    assert!(err.to_string().contains("not a maze"), "{err}");
+}

@@ -28,7 +28,7 @@ pub struct Args {
     /// whole pipeline, not a measurement).
     #[arg(long)]
     quick: bool,
-    /// Only these datasets (names as in the table; default: all four).
+    /// Only these datasets (names as in the table; default: all).
     #[arg(long, value_delimiter = ',')]
     datasets: Vec<String>,
     /// Only these methods (names as in the table, e.g. `DTR,Pb-DT`; default: all).
@@ -49,7 +49,7 @@ struct DatasetSpec {
     steps: usize,
 }
 
-const BUILTIN: [DatasetSpec; 4] = [
+const BUILTIN: [DatasetSpec; 5] = [
     DatasetSpec {
         name: "maze-medium-replay",
         env: "point-maze-medium-dense",
@@ -69,6 +69,14 @@ const BUILTIN: [DatasetSpec; 4] = [
         steps: 100_000,
     },
     DatasetSpec { name: "pendulum-replay", env: "pendulum", policy: "medium-replay", steps: 50_000 },
+    // D4RL maze2d's own generation: legs between random non-goal cells, so reaching the goal
+    // needs stitching.
+    DatasetSpec {
+        name: "maze-medium-stitch",
+        env: "point-maze-medium-dense",
+        policy: "waypoints",
+        steps: 100_000,
+    },
 ];
 
 /// The methods, in table order: (name, algo, reward file, extra settings).

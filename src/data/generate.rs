@@ -10,7 +10,11 @@
 //!   (p = 10, d = −1, as `waypoint_controller.py`) toward the next cell on the path. `expert`
 //!   heads for the goal; `medium` visits random goal cells one after another (D4RL's maze2d
 //!   data), heading for the true goal only part of the time, so that good trajectories have to
-//!   be stitched from pieces.
+//!   be stitched from pieces. `waypoints` is D4RL's `maze2d-*-v1` generation itself: one
+//!   continuous run, never reset, between random target cells that are never the goal, each
+//!   leg an episode (ended by reaching the target or the step limit, marked as a timeout),
+//!   with N(0, 0.5²) action noise; no trajectory aims at the goal, so reaching it needs pieces
+//!   of several.
 
 use super::{Dataset, Error, Matrix, MetaValue, Result, SourceFormat};
 use crate::envs::{self, Env, MazeLayout, PointMaze, RewardKind};
@@ -33,6 +37,8 @@ pub enum PolicyKind {
     MediumReplay,
     /// Half medium rows, then half expert rows, as D4RL's stitched medium-expert files.
     MediumExpert,
+    /// Mazes only: legs between random non-goal cells in one continuous run (D4RL maze2d).
+    Waypoints,
 }
 
 impl std::str::FromStr for PolicyKind {
@@ -48,12 +54,13 @@ impl std::str::FromStr for PolicyKind {
 
 impl PolicyKind {
     /// Every family, in order of quality.
-    pub const ALL: [PolicyKind; 5] = [
+    pub const ALL: [PolicyKind; 6] = [
         PolicyKind::Random,
         PolicyKind::MediumReplay,
         PolicyKind::Medium,
         PolicyKind::MediumExpert,
         PolicyKind::Expert,
+        PolicyKind::Waypoints,
     ];
 
     /// The name on the command line and in file metadata.
@@ -64,6 +71,7 @@ impl PolicyKind {
             PolicyKind::Expert => "expert",
             PolicyKind::MediumReplay => "medium-replay",
             PolicyKind::MediumExpert => "medium-expert",
+            PolicyKind::Waypoints => "waypoints",
         }
     }
 }
@@ -161,6 +169,18 @@ impl Controller {
                 let (w, h) = cells[rng.random_range(0..cells.len())];
                 [w as f64, h as f64]
             };
+        }
+    }
+
+    /// Picks a random open cell, neither the goal's nor the one the ball is in, as the target
+    /// (mazes).
+    fn new_waypoint(&mut self, rng: &mut ChaCha8Rng, pos: [f64; 2]) {
+        if let Controller::Maze { waypoints, goal, target } = self {
+            let skip = [MazeLayout::cell_of(goal[0], goal[1]), MazeLayout::cell_of(pos[0], pos[1])];
+            let cells: Vec<_> =
+                waypoints.layout.open_cells().into_iter().filter(|c| !skip.contains(c)).collect();
+            let (w, h) = cells[rng.random_range(0..cells.len())];
+            *target = [w as f64, h as f64];
         }
     }
 
@@ -344,6 +364,49 @@ impl Collector {
     }
 }
 
+impl Collector {
+    /// One leg of the `waypoints` run from `obs` (the env continues where the last leg
+    /// stopped): to a random non-goal cell, until within 0.2 of it, the step limit or
+    /// `max_rows`; its last row is a timeout. Returns the rows and where the ball is.
+    fn leg(&mut self, obs: Vec<f64>, max_rows: usize) -> Result<(usize, Vec<f64>)> {
+        // A fresh step count for the leg; the ball stays where it is.
+        let mut obs = self.env.reset_to(&obs)?;
+        self.controller.new_waypoint(&mut self.rng, [obs[0], obs[1]]);
+        let target = self.controller.target().expect("mazes have a target");
+        let spec = self.env.spec().clone();
+        let (mut n, mut ret) = (0, 0.0);
+        loop {
+            let mut a = self.controller.act(&obs, &mut self.rng, 0.0);
+            for (i, ai) in a.iter_mut().enumerate() {
+                let (lo, hi) = (spec.action_space.low[i], spec.action_space.high[i]);
+                let z: f64 = self.rng.sample(StandardNormal);
+                *ai = f64::from(((*ai + 0.5 * z).clamp(lo, hi)) as f32);
+            }
+            let (qpos, qvel) = self.env.qpos_qvel();
+            let step = self.env.step(&a);
+            let r = &mut self.rows;
+            r.obs.extend(obs.iter().map(|&v| v as f32));
+            r.next.extend(step.obs.iter().map(|&v| v as f32));
+            r.act.extend(a.iter().map(|&v| v as f32));
+            r.rew.push(step.reward as f32);
+            r.qpos.extend(qpos.iter().map(|&v| v as f32));
+            r.qvel.extend(qvel.iter().map(|&v| v as f32));
+            r.goal.extend(target.iter().map(|&v| v as f32));
+            ret += step.reward;
+            n += 1;
+            let reached = (step.obs[0] - target[0]).hypot(step.obs[1] - target[1]) < 0.2;
+            let done = reached || step.truncated || step.terminated || n == max_rows;
+            r.term.push(false);
+            r.timeout.push(done);
+            if done {
+                r.returns.push(ret);
+                return Ok((n, step.obs));
+            }
+            obs = step.obs;
+        }
+    }
+}
+
 /// Generates a behaviour dataset; `progress` receives the number of rows done so far.
 pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result<Dataset> {
     if cfg.steps == 0 {
@@ -352,6 +415,22 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
     let mut c = Collector::new(&cfg.env, cfg.seed)?;
     let medium = Skill::medium(&cfg.env);
     let mut done = 0;
+    if cfg.policy == PolicyKind::Waypoints {
+        if !matches!(c.controller, Controller::Maze { .. }) {
+            return Err(Error::Config(format!(
+                "policy waypoints drives between maze cells: {} is not a maze",
+                cfg.env
+            )));
+        }
+        let seed = c.rng.random::<u64>();
+        let mut obs = c.env.reset(seed);
+        while done < cfg.steps {
+            let (n, at) = c.leg(obs, cfg.steps - done)?;
+            obs = at;
+            done += n;
+            progress(done);
+        }
+    }
     while done < cfg.steps {
         let frac = done as f64 / cfg.steps as f64;
         let skill = match cfg.policy {
@@ -361,6 +440,7 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
             PolicyKind::MediumReplay => Skill::lerp(Skill::RANDOM, medium, frac),
             PolicyKind::MediumExpert if frac < 0.5 => medium,
             PolicyKind::MediumExpert => Skill::EXPERT,
+            PolicyKind::Waypoints => unreachable!("generated above"),
         };
         let cap = if cfg.policy == PolicyKind::MediumExpert && frac < 0.5 {
             cfg.steps / 2 - done
