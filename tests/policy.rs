@@ -285,3 +285,50 @@ fn bad_training_input_gets_a_clear_error() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("neither a policy bundle"));
     std::fs::remove_dir_all(dir).ok();
 }
+
+/// With no size flags, a run on a built-in environment on the CPU gets the `cpu` preset, and
+/// the CLI says what will train and, after a few steps, how long it will take.
+#[test]
+fn the_default_network_is_cpu_sized_and_the_cli_says_how_long_it_will_take() {
+    let dir = tmp("cpu-default");
+    let ds = dataset(&dir);
+    let run = dir.join("run");
+    let out = preflab(&[
+        "train",
+        "--dataset",
+        &ds,
+        "--steps",
+        "8",
+        "--eval-every",
+        "0",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("dtr: embed 64 x 2 layers, 2 heads, context 10, batch 64; 8 steps"), "{err}");
+    assert!(err.contains("s a step here: 8 steps in all, about"), "{err}");
+    let config: Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(config["config"]["embed_dim"], 64);
+    assert_eq!(config["config"]["segmentation"], "episodes");
+    // The paper's network is one flag away.
+    let paper = dir.join("paper");
+    let out = preflab(&[
+        "train",
+        "--dataset",
+        &ds,
+        "--steps",
+        "1",
+        "--eval-every",
+        "0",
+        "--preset",
+        "episodes",
+        "--out",
+        paper.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("dtr: embed 256 x 4 layers"), "{err}");
+    let _ = std::fs::remove_dir_all(dir);
+}

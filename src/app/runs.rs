@@ -226,7 +226,9 @@ impl App {
                 }));
             }
         };
-        let steps = req.steps.unwrap_or(50_000);
+        let steps = req.steps.unwrap_or_else(|| {
+            pipeline::default_steps(req.algo, req.preset.as_deref(), project.settings.env.as_deref(), None)
+        });
         if !(1..=MAX_RUN_STEPS).contains(&steps) {
             return Err(AppError::Invalid(format!("steps {steps}: must be 1 to {MAX_RUN_STEPS}")));
         }
@@ -264,7 +266,8 @@ impl App {
     pub async fn run_defaults(&self, project_id: i64, algo: Algo) -> AppResult<Value> {
         let project = self.store.project(project_id).await?;
         let spec = TrainSpec::new(algo, PathBuf::new(), PathBuf::new());
-        pipeline::resolve_config(&TrainSpec { steps: Some(50_000), ..spec }, project.settings.env.as_deref())
+        let steps = pipeline::default_steps(algo, None, project.settings.env.as_deref(), None);
+        pipeline::resolve_config(&TrainSpec { steps: Some(steps), ..spec }, project.settings.env.as_deref())
             .map_err(|e| AppError::Invalid(e.to_string()))
     }
 
@@ -357,6 +360,7 @@ impl App {
                 // The ETA from this attempt's own pace (a resumed run starts mid-way).
                 let mut pace: Option<(std::time::Instant, u64)> = None;
                 let mut on_event = |e: &RunEvent| match e {
+                    RunEvent::Started { .. } => {}
                     RunEvent::Resumed(step) => {
                         ctx2.report(json!({"stage": "resumed", "done": step, "total": total}))
                     }

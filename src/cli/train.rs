@@ -21,7 +21,8 @@ pub struct TrainArgs {
     /// it is a built-in environment).
     #[arg(long)]
     env: Option<String>,
-    /// Gradient steps (default: the preset's, 50000).
+    /// Gradient steps (default: the preset's: 10000 for `cpu`, 50000 for the others; 50000
+    /// for td3bc and iql).
     #[arg(long)]
     steps: Option<usize>,
     /// Seed of initialization, batches, dropout.
@@ -30,8 +31,10 @@ pub struct TrainArgs {
     /// The run folder; an existing run with the same settings resumes.
     #[arg(long)]
     out: PathBuf,
-    /// d4rl-paper (the authors' chunks and schedules) or episodes (real episodes, schedules
-    /// scaled to --steps). Default: episodes for built-in environments, d4rl-paper otherwise.
+    /// d4rl-paper (the authors' chunks, schedules and network), episodes (real episodes,
+    /// schedules scaled to --steps, the paper's network: ~10 s a step on 2 cores) or cpu
+    /// (episodes with a network sized for a CPU: ~0.1 s a step). Default: cpu for built-in
+    /// environments on a CPU device, episodes on a GPU, d4rl-paper for other data.
     #[arg(long)]
     preset: Option<String>,
     /// A JSON file of config fields (see `DtrConfig`), applied over the preset.
@@ -136,25 +139,52 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let spec = spec_of(&args)?;
     let algo = spec.algo.name();
     let bar = progress_bar(args.steps.unwrap_or(50_000) as u64, &format!("train {algo}"));
+    // The measured pace after a few steps, said once: (time and step of the first one seen).
+    let mut pace: Option<(std::time::Instant, u64)> = None;
+    let mut told = false;
+    let mut total = 0u64;
     let mut on_event = |e: &RunEvent| match e {
+        RunEvent::Started { total: t, config } => {
+            total = *t as u64;
+            bar.set_length(total);
+            say(&bar, network_line(algo, config, total));
+        }
         RunEvent::Resumed(s) => {
             bar.set_position(*s as u64);
-            bar.println(format!("resuming {} from step {s}", args.out.display()));
+            say(&bar, format!("resuming {} from step {s}", args.out.display()));
         }
         RunEvent::Step(l) => {
             let step = l["step"].as_u64().unwrap_or(0);
             bar.set_position(step + 1);
+            // The first step pays for warm-up; the pace counts from the second.
+            let (t0, first) = *pace.get_or_insert((std::time::Instant::now(), step + 1));
+            let timed = step + 1 - first;
+            if !told && (timed >= 5 || (timed >= 1 && t0.elapsed().as_secs_f64() > 10.0)) {
+                told = true;
+                let per = t0.elapsed().as_secs_f64() / timed as f64;
+                say(
+                    &bar,
+                    format!(
+                        "about {per:.3} s a step here: {} steps in all, about {} to go",
+                        total,
+                        duration_text(per * total.saturating_sub(step + 1) as f64)
+                    ),
+                );
+            }
             if step % 50 == 0 {
                 let f = |k: &str| l[k].as_f64().map_or(String::new(), |v| format!(" {k} {v:.4}"));
                 bar.set_message(format!("train {algo}{}{}{}{}", f("bc"), f("q"), f("critic"), f("actor")));
             }
         }
-        RunEvent::Eval { step, report } => bar.println(format!(
-            "step {step}: return {:.2} ± {:.2}, normalized {}",
-            report.return_mean,
-            report.return_std,
-            report.normalized_score_mean.map_or("n/a".into(), |s| format!("{s:.1}"))
-        )),
+        RunEvent::Eval { step, report } => say(
+            &bar,
+            format!(
+                "step {step}: return {:.2} ± {:.2}, normalized {}",
+                report.return_mean,
+                report.return_std,
+                report.normalized_score_mean.map_or("n/a".into(), |s| format!("{s:.1}"))
+            ),
+        ),
     };
     let summary = pipeline::train_policy(&spec, &mut on_event, &|| false)
         .with_context(|| format!("training {}", args.dataset.display()))?;
@@ -172,6 +202,43 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         args.out.join("policy").display()
     );
     Ok(())
+}
+
+/// A line above the progress bar, or on stderr when there is no bar to draw (not a terminal).
+fn say(bar: &indicatif::ProgressBar, line: String) {
+    if bar.is_hidden() { eprintln!("{line}") } else { bar.println(line) }
+}
+
+/// What will train, said before the first step: the network's size (DTR/DT) and the steps.
+fn network_line(algo: &str, config: &serde_json::Value, total: u64) -> String {
+    let n = |k: &str| config[k].as_u64().map_or("?".into(), |v| v.to_string());
+    match algo {
+        "dtr" | "dt" => format!(
+            "{algo}: embed {} x {} layers, {} heads, context {}, batch {}; {total} steps (--preset d4rl-paper or \
+             episodes for the paper's network, --preset cpu for a CPU-sized one)",
+            n("embed_dim"),
+            n("n_layer"),
+            n("n_head"),
+            n("context_len"),
+            n("batch_size")
+        ),
+        _ => format!(
+            "{algo}: hidden {} x {}, batch {}; {total} steps",
+            n("hidden"),
+            n("depth"),
+            n("batch_size")
+        ),
+    }
+}
+
+/// `3 h 05 min`, `12 min`, `40 s`.
+fn duration_text(seconds: f64) -> String {
+    let s = seconds.max(0.0).round() as u64;
+    match s {
+        0..60 => format!("{s} s"),
+        60..3600 => format!("{} min", s / 60),
+        _ => format!("{} h {:02} min", s / 3600, (s % 3600) / 60),
+    }
 }
 
 /// `preflab eval`

@@ -254,18 +254,29 @@ impl Default for DtrConfig {
 }
 
 /// Named starting points for [`DtrConfig`].
-pub const PRESETS: [&str; 2] = ["d4rl-paper", "episodes"];
+pub const PRESETS: [&str; 3] = ["d4rl-paper", "episodes", "cpu"];
+
+/// The gradient steps a preset trains for when none are asked for.
+pub fn preset_steps(name: &str) -> usize {
+    if name == "cpu" { 10_000 } else { 50_000 }
+}
 
 impl DtrConfig {
     /// `d4rl-paper`: the authors' settings as released (1000-row chunks, schedules over 50k
     /// steps). `episodes`: real episode boundaries, the timestep table and the return-to-go
-    /// decrement sized to the environment's episode limit, every schedule scaled to `steps`
-    /// (the default for the built-in environments).
+    /// decrement sized to the environment's episode limit, every schedule scaled to `steps`.
+    /// `cpu` (the default for the built-in environments on a CPU): `episodes` with a network
+    /// sized for two cores (embed 64, 2 layers, 2 heads, K 10, batch 64, critics 128 wide),
+    /// about 0.1 s a step where the paper's takes ~10 s, and 10k steps by default.
     pub fn preset(name: &str, steps: usize, max_episode_steps: usize) -> Result<DtrConfig, String> {
         let mut c = DtrConfig::default();
         match name {
             "d4rl-paper" => {}
-            "episodes" => {
+            "episodes" | "cpu" => {
+                if name == "cpu" {
+                    (c.embed_dim, c.n_layer, c.n_head, c.n_inner) = (64, 2, 2, 256);
+                    (c.context_len, c.batch_size, c.critic_hidden) = (10, 64, 128);
+                }
                 c.segmentation = Segmentation::Episodes;
                 c.steps = steps;
                 c.max_ep_len = max_episode_steps.max(1);

@@ -417,6 +417,27 @@ pub fn resolve_config(spec: &TrainSpec, env: Option<&str>) -> Result<Value> {
     Ok(v.expect("configs serialize"))
 }
 
+/// The preset a DTR or DT run gets when none is named: `cpu` for a built-in environment on a
+/// CPU device, `episodes` for one on a GPU, `d4rl-paper` for other data.
+pub fn default_preset(env: Option<&str>, device: Option<Backend>) -> &'static str {
+    match (env, device.unwrap_or_default()) {
+        (None, _) => "d4rl-paper",
+        (Some(_), Backend::Flex | Backend::Ndarray) => "cpu",
+        (Some(_), _) => "episodes",
+    }
+}
+
+/// The steps a run trains for when none are asked for: the preset's for DTR and DT (10k for
+/// `cpu`, 50k for the others), 50k for TD3+BC and IQL.
+pub fn default_steps(algo: Algo, preset: Option<&str>, env: Option<&str>, device: Option<Backend>) -> usize {
+    match algo {
+        Algo::Dtr | Algo::Dt => {
+            super::dtr::preset_steps(preset.unwrap_or_else(|| default_preset(env, device)))
+        }
+        Algo::Td3bc | Algo::Iql => 50_000,
+    }
+}
+
 /// Preset, then the learner's flags (steps, seed, device), then `config`, then `sets`.
 fn dtr_config(spec: &TrainSpec, env: Option<&str>) -> Result<DtrConfig> {
     let max_steps = env
@@ -424,12 +445,11 @@ fn dtr_config(spec: &TrainSpec, env: Option<&str>) -> Result<DtrConfig> {
         .transpose()
         .map_err(|e| Error::Invalid(e.to_string()))?
         .unwrap_or(1000);
-    let preset =
-        spec.preset.clone().unwrap_or_else(|| if env.is_some() { "episodes" } else { "d4rl-paper" }.into());
+    let preset = spec.preset.clone().unwrap_or_else(|| default_preset(env, spec.device).into());
     if !PRESETS.contains(&preset.as_str()) {
         return Err(Error::Invalid(format!("preset {preset:?}: unknown; one of {}", PRESETS.join(", "))));
     }
-    let steps = spec.steps.unwrap_or(50_000);
+    let steps = spec.steps.unwrap_or_else(|| super::dtr::preset_steps(&preset));
     let mut c = DtrConfig::preset(&preset, steps, max_steps).map_err(Error::Invalid)?;
     if spec.algo == Algo::Dt {
         c = c.as_plain_dt();

@@ -123,6 +123,13 @@ impl From<String> for RunError {
 /// Progress of a run.
 #[derive(Debug, Clone)]
 pub enum RunEvent {
+    /// About to train: the steps in all and the resolved config.
+    Started {
+        /// Steps the run trains to.
+        total: usize,
+        /// The learner's config, as `run.json` records it.
+        config: serde_json::Value,
+    },
     /// Resumed from a checkpoint at this step.
     Resumed(usize),
     /// A step finished: its losses.
@@ -211,6 +218,7 @@ pub fn run(
         summary: None,
     };
     write_atomic(&run_json, &serde_json::to_vec_pretty(&file).expect("serializes"))?;
+    progress(&RunEvent::Started { total, config: config.clone() });
 
     let ckpt = opts.out.join("checkpoint");
     let metrics_path = opts.out.join("metrics.jsonl");
