@@ -2,7 +2,13 @@
 //! dataset: generate it, label pairs with the oracle teacher, train the reward ensemble,
 //! relabel (with and without ensemble normalization); then train every method over several
 //! seeds and print normalized scores (mean ± std and the 95% t-interval over seeds) at the last
-//! and at the best evaluation, with an average row and the wall time.
+//! and at the best evaluation, with an average row, each method's learning curve (the mean
+//! score at every evaluation, one each 10% of training) and the wall time.
+//!
+//! Two protocols, side by side (`--protocol`): `steps` gives every method the same gradient
+//! steps (`--steps`, 10k by default; the DT-based ones on the small network); `wallclock` gives
+//! every method the wall time the DTR run took under `steps` on the same dataset and seed, as
+//! steps at the method's own measured pace there (so it runs after `steps`).
 //!
 //! Every step is a `preflab` subcommand run as a child process into a folder under `--out`, and
 //! a step whose output exists is skipped, so an interrupted bench resumes where it stopped (a
@@ -34,6 +40,12 @@ pub struct Args {
     /// Only these methods (names as in the table, e.g. `DTR,Pb-DT`; default: all).
     #[arg(long, value_delimiter = ',')]
     methods: Vec<String>,
+    /// `steps` (equal gradient steps), `wallclock` (equal time, after `steps`), or both.
+    #[arg(long, value_delimiter = ',', default_value = "steps,wallclock")]
+    protocol: Vec<String>,
+    /// Gradient steps of every method under the `steps` protocol (default 10000; --quick 60).
+    #[arg(long)]
+    steps: Option<usize>,
     /// Working folder (resumable).
     #[arg(long, default_value = "bench-paper")]
     out: PathBuf,
@@ -49,7 +61,7 @@ struct DatasetSpec {
     steps: usize,
 }
 
-const BUILTIN: [DatasetSpec; 5] = [
+const BUILTIN: [DatasetSpec; 6] = [
     DatasetSpec {
         name: "maze-medium-replay",
         env: "point-maze-medium-dense",
@@ -69,6 +81,7 @@ const BUILTIN: [DatasetSpec; 5] = [
         steps: 100_000,
     },
     DatasetSpec { name: "pendulum-replay", env: "pendulum", policy: "medium-replay", steps: 50_000 },
+    DatasetSpec { name: "mountain-car-replay", env: "mountain-car", policy: "medium-replay", steps: 50_000 },
     // D4RL maze2d's own generation: legs between random non-goal cells, so reaching the goal
     // needs stitching.
     DatasetSpec {
@@ -79,16 +92,18 @@ const BUILTIN: [DatasetSpec; 5] = [
     },
 ];
 
-/// The methods, in table order: (name, algo, reward file, extra settings).
-const METHODS: [(&str, &str, &str, &[&str]); 8] = [
+/// The methods, in table order: (name, algo, reward file, extra settings). `DTR` selects by
+/// argmax (the paper), `DTR softmax` samples softmax(Q) over noisy candidates (the code).
+const METHODS: [(&str, &str, &str, &[&str]); 9] = [
     ("Pb-IQL", "iql", "relabeled", &[]),
     ("Pb-TD3BC", "td3bc", "relabeled", &[]),
     ("Pb-DT", "dt", "relabeled", &[]),
-    ("DTR", "dtr", "relabeled", &[]),
-    ("DTR eta=0", "dtr", "relabeled", &["eta_max=0"]),
-    ("DTR const eta", "dtr", "relabeled", &["eta_schedule=constant"]),
-    ("DTR w/o EN", "dtr", "relabeled-raw", &[]),
-    ("DTR oracle r", "dtr", "ground-truth", &[]),
+    ("DTR", "dtr", "relabeled", &["selection=argmax"]),
+    ("DTR softmax", "dtr", "relabeled", &["selection=softmax"]),
+    ("DTR eta=0", "dtr", "relabeled", &["eta_max=0", "selection=argmax"]),
+    ("DTR const eta", "dtr", "relabeled", &["eta_schedule=constant", "selection=argmax"]),
+    ("DTR w/o EN", "dtr", "relabeled-raw", &["selection=argmax"]),
+    ("DTR oracle r", "dtr", "ground-truth", &["selection=argmax"]),
 ];
 
 struct Budget {
@@ -96,8 +111,7 @@ struct Budget {
     queries: usize,
     segment: usize,
     reward_epochs: usize,
-    dt_steps: usize,
-    mlp_steps: usize,
+    steps: usize,
     evals: usize,
     episodes: usize,
     dt_sets: Vec<&'static str>,
@@ -111,9 +125,8 @@ impl Budget {
                 queries: 200,
                 segment: 25,
                 reward_epochs: 5,
-                dt_steps: 60,
-                mlp_steps: 400,
-                evals: 1,
+                steps: 60,
+                evals: 2,
                 episodes: 2,
                 dt_sets: vec![
                     "embed_dim=64",
@@ -123,7 +136,6 @@ impl Budget {
                     "context_len=5",
                     "batch_size=32",
                     "critic_hidden=64",
-                    "selection=argmax",
                 ],
             }
         } else {
@@ -132,9 +144,8 @@ impl Budget {
                 queries: 500,
                 segment: 50,
                 reward_epochs: 50,
-                dt_steps: 600,
-                mlp_steps: 6000,
-                evals: 3,
+                steps: 10_000,
+                evals: 10,
                 episodes: 5,
                 dt_sets: vec![
                     "embed_dim=128",
@@ -144,7 +155,6 @@ impl Budget {
                     "context_len=10",
                     "batch_size=64",
                     "critic_hidden=128",
-                    "selection=argmax",
                 ],
             }
         }
@@ -259,26 +269,48 @@ fn prepare(ds: &DatasetSpec, b: &Budget, dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A run's folder name.
+fn slug(name: &str) -> String {
+    name.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect()
+}
+
+/// The evaluations of a finished run, `[(step, normalized score)]`, from its metrics log.
+fn curve(out: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(out.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["kind"] == "eval")
+        .filter_map(|v| Some((v["step"].as_u64()?, v["normalized_score_mean"].as_f64()?)))
+        .collect()
+}
+
+/// Trains one method on one dataset and seed for `steps` into `dir/protocol/slug-seedN`
+/// (skipped when it finished before); returns its summary with its curve.
+#[allow(clippy::too_many_arguments)]
 fn run_method(
     ds: &DatasetSpec,
     method: &(&str, &str, &str, &[&str]),
     seed: u64,
     b: &Budget,
     dir: &Path,
+    protocol: &str,
+    steps: usize,
 ) -> anyhow::Result<Value> {
     let (name, algo, reward, sets) = *method;
-    let slug: String =
-        name.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect();
-    let out = dir.join(format!("{slug}-seed{seed}"));
+    let out = dir.join(protocol).join(format!("{}-seed{seed}", slug(name)));
+    let with_curve = |mut v: Value| {
+        v["curve"] = serde_json::json!(curve(&out));
+        v
+    };
     if let Ok(text) = std::fs::read_to_string(out.join("run.json"))
         && let Ok(v) = serde_json::from_str::<Value>(&text)
         && v["summary"].is_object()
     {
-        return Ok(v["summary"].clone());
+        return Ok(with_curve(v["summary"].clone()));
     }
     let file = if reward == "relabeled-raw" { "relabeled-raw.hdf5" } else { "relabeled.hdf5" };
     let dt_like = algo == "dt" || algo == "dtr";
-    let steps = if dt_like { b.dt_steps } else { b.mlp_steps };
     let mut a = vec![
         s("train"),
         s("--algo"),
@@ -311,7 +343,9 @@ fn run_method(
         a.extend([s("--set"), s(x)]);
     }
     let text = preflab(&a)?;
-    serde_json::from_str(text.trim()).with_context(|| format!("train printed no JSON: {text}"))
+    let v: Value =
+        serde_json::from_str(text.trim()).with_context(|| format!("train printed no JSON: {text}"))?;
+    Ok(with_curve(v))
 }
 
 /// Runs the benchmark.
@@ -334,70 +368,123 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             bail!("--methods {m}: one of {}", METHODS.iter().map(|x| x.0).collect::<Vec<_>>().join(", "));
         }
     }
+    for p in &a.protocol {
+        if p != "steps" && p != "wallclock" {
+            bail!("--protocol {p}: steps or wallclock");
+        }
+    }
     let datasets: Vec<&DatasetSpec> =
         BUILTIN.iter().filter(|d| a.datasets.is_empty() || a.datasets.iter().any(|x| x == d.name)).collect();
     let methods: Vec<&(&str, &str, &str, &[&str])> =
         METHODS.iter().filter(|m| a.methods.is_empty() || a.methods.iter().any(|x| x == m.0)).collect();
+    let steps = a.steps.unwrap_or(b.steps);
+    let dtr = METHODS.iter().find(|m| m.0 == "DTR").expect("DTR is a method");
     let mut cells = Vec::new();
-    for ds in datasets.iter().copied() {
-        let dir = a.out.join(ds.name);
-        prepare(ds, &b, &dir).with_context(|| format!("preparing {}", ds.name))?;
-        for m in methods.iter().copied() {
-            let mut last = Vec::new();
-            let mut best = Vec::new();
-            for seed in 0..a.seeds {
-                let summary = run_method(ds, m, seed, &b, &dir)
-                    .with_context(|| format!("{} on {} seed {seed}", m.0, ds.name))?;
-                last.push(summary["last"]["normalized_score_mean"].as_f64().unwrap_or(f64::NAN));
-                best.push(summary["best"]["normalized_score_mean"].as_f64().unwrap_or(f64::NAN));
-                eprintln!(
-                    "{:<20} {:<14} seed {seed}: last {:.1} best {:.1} ({:.0}s elapsed)",
-                    ds.name,
-                    m.0,
-                    last[last.len() - 1],
-                    best[best.len() - 1],
-                    t0.elapsed().as_secs_f64()
-                );
+    // `steps` first: the wall-clock budgets come from its runs.
+    let protocols: Vec<&str> =
+        ["steps", "wallclock"].into_iter().filter(|p| a.protocol.iter().any(|x| x == p)).collect();
+    for protocol in protocols.iter().copied() {
+        for ds in datasets.iter().copied() {
+            let dir = a.out.join(ds.name);
+            prepare(ds, &b, &dir).with_context(|| format!("preparing {}", ds.name))?;
+            for m in methods.iter().copied() {
+                let (mut last, mut best, mut curves) = (Vec::new(), Vec::new(), Vec::new());
+                for seed in 0..a.seeds {
+                    let budget = if protocol == "steps" {
+                        steps
+                    } else {
+                        // DTR's time under `steps`, at this method's own pace under `steps`.
+                        let reference = run_method(ds, dtr, seed, &b, &dir, "steps", steps)?;
+                        let own = run_method(ds, m, seed, &b, &dir, "steps", steps)?;
+                        let seconds = reference["seconds"].as_f64().unwrap_or(0.0);
+                        let pace = own["steps_per_second"].as_f64().unwrap_or(0.0);
+                        ((seconds * pace).round() as usize).clamp(10, 1_000_000)
+                    };
+                    // DTR under `wallclock` is its own `steps` run.
+                    let as_run = if m.0 == dtr.0 { "steps" } else { protocol };
+                    let summary = run_method(ds, m, seed, &b, &dir, as_run, budget)
+                        .with_context(|| format!("{} on {} seed {seed} ({protocol})", m.0, ds.name))?;
+                    last.push(summary["last"]["normalized_score_mean"].as_f64().unwrap_or(f64::NAN));
+                    best.push(summary["best"]["normalized_score_mean"].as_f64().unwrap_or(f64::NAN));
+                    curves.push(summary["curve"].clone());
+                    eprintln!(
+                        "{protocol:<9} {:<20} {:<14} seed {seed}: {budget} steps in {:.0}s, last {:.1} best {:.1} ({:.0}s elapsed)",
+                        ds.name,
+                        m.0,
+                        summary["seconds"].as_f64().unwrap_or(f64::NAN),
+                        last[last.len() - 1],
+                        best[best.len() - 1],
+                        t0.elapsed().as_secs_f64()
+                    );
+                }
+                cells.push(serde_json::json!({"protocol": protocol, "dataset": ds.name, "method": m.0,
+                    "last": last, "best": best, "curves": curves}));
             }
-            cells.push(serde_json::json!({"dataset": ds.name, "method": m.0, "last": last, "best": best}));
         }
     }
     let seconds = t0.elapsed().as_secs_f64();
     if a.json {
-        return print_json(
-            &serde_json::json!({"quick": a.quick, "seeds": a.seeds, "cells": cells, "seconds": seconds}),
-        );
+        return print_json(&serde_json::json!({"quick": a.quick, "seeds": a.seeds, "steps": steps,
+            "cells": cells, "seconds": seconds}));
     }
-    for which in ["last", "best"] {
-        println!(
-            "\nnormalized score at the {which} evaluation: mean ± std [95% interval] over {} seeds",
-            a.seeds
-        );
-        print!("{:<20}", "dataset");
-        for m in &methods {
-            print!(" | {:^24}", m.0);
-        }
-        println!();
-        let mut sums = vec![Vec::new(); methods.len()];
-        for ds in &datasets {
-            print!("{:<20}", ds.name);
-            for (j, m) in methods.iter().enumerate() {
-                let cell = cells
-                    .iter()
-                    .find(|c| c["dataset"] == ds.name && c["method"] == m.0)
-                    .expect("every cell ran");
-                let xs: Vec<f64> = cell[which].as_array().unwrap().iter().filter_map(Value::as_f64).collect();
-                let (mean, sd, hw) = stats(&xs);
-                sums[j].push(mean);
-                print!(" | {:>6.1} ± {:<4.1} [{:>5.1},{:>5.1}]", mean, sd, mean - hw, mean + hw);
+    for protocol in protocols.iter().copied() {
+        let what = if protocol == "steps" {
+            format!("{steps} gradient steps for every method")
+        } else {
+            "the wall time of DTR's run for every method".into()
+        };
+        for which in ["last", "best"] {
+            println!(
+                "\n[{protocol}: {what}] normalized score at the {which} evaluation: mean ± std [95% interval] over {} seeds",
+                a.seeds
+            );
+            print!("{:<20}", "dataset");
+            for m in &methods {
+                print!(" | {:^24}", m.0);
+            }
+            println!();
+            let mut sums = vec![Vec::new(); methods.len()];
+            for ds in &datasets {
+                print!("{:<20}", ds.name);
+                for (j, m) in methods.iter().enumerate() {
+                    let cell = cells
+                        .iter()
+                        .find(|c| c["protocol"] == protocol && c["dataset"] == ds.name && c["method"] == m.0)
+                        .expect("every cell ran");
+                    let xs: Vec<f64> =
+                        cell[which].as_array().unwrap().iter().filter_map(Value::as_f64).collect();
+                    let (mean, sd, hw) = stats(&xs);
+                    sums[j].push(mean);
+                    print!(" | {:>6.1} ± {:<4.1} [{:>5.1},{:>5.1}]", mean, sd, mean - hw, mean + hw);
+                }
+                println!();
+            }
+            print!("{:<20}", "average");
+            for col in &sums {
+                print!(" | {:>6.1}{:17}", col.iter().sum::<f64>() / col.len() as f64, "");
             }
             println!();
         }
-        print!("{:<20}", "average");
-        for col in &sums {
-            print!(" | {:>6.1}{:17}", col.iter().sum::<f64>() / col.len() as f64, "");
+        println!("\n[{protocol}] learning curves: mean normalized score at each evaluation (step: score)");
+        for cell in cells.iter().filter(|c| c["protocol"] == protocol) {
+            let curves: Vec<&Vec<Value>> =
+                cell["curves"].as_array().unwrap().iter().filter_map(Value::as_array).collect();
+            let points = curves.iter().map(|c| c.len()).min().unwrap_or(0);
+            let text: Vec<String> = (0..points)
+                .map(|i| {
+                    let step = curves[0][i][0].as_u64().unwrap_or(0);
+                    let mean = curves.iter().filter_map(|c| c[i][1].as_f64()).sum::<f64>()
+                        / curves.len().max(1) as f64;
+                    format!("{step}: {mean:.1}")
+                })
+                .collect();
+            println!(
+                "{:<20} {:<14} {}",
+                cell["dataset"].as_str().unwrap_or(""),
+                cell["method"].as_str().unwrap_or(""),
+                text.join(", ")
+            );
         }
-        println!();
     }
     println!(
         "\nwall time: {seconds:.0} s{}",
