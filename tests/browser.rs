@@ -172,7 +172,7 @@ async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
     assert!(report["status"].as_str().unwrap().starts_with("done"), "{report}");
     assert_eq!(report["name"], "from the browser");
     assert_eq!(report["bundle"], 1, "the finished run offers its bundle");
-    assert_eq!(report["shownEmbed"], "256", "the form starts at the preset's defaults");
+    assert_eq!(report["shownEmbed"], "64", "the form starts at the cpu preset's defaults");
     assert!(report["doc"].as_str().unwrap().contains("η_max"), "each field says what it is: {report}");
     // The run trained what the form said, and only the fields changed were overridden.
     let run = app.store.runs(pid).await.unwrap().remove(0);

@@ -217,6 +217,19 @@ export function projectPage(projectId: number) {
     err.className = j.error ? "error" : "";
     const runRow = document.querySelector(`#runs tr[data-job="${j.id}"] .run-status`);
     if (runRow) runRow.textContent = jobText(j);
+    // A run that just finished offers its bundles without a reload (its summary is stored
+    // before its job is marked done).
+    const tr2 = runRow?.closest<HTMLTableRowElement>("tr");
+    if (tr2 && j.status === "done" && !tr2.querySelector('a[href$="/bundle"]')) {
+      const id = tr2.dataset.run;
+      const last = tr2.lastElementChild!;
+      const link = (href: string, text: string) => {
+        const a = el("a", text);
+        a.setAttribute("href", href);
+        return a;
+      };
+      last.append(link(`/api/v1/runs/${id}/bundle`, "bundle"), " · ", link(`/api/v1/runs/${id}/bundle?best=1`, "best"));
+    }
   };
   subscribe(projectId, "", {
     snapshot(s) {
