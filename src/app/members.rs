@@ -5,7 +5,8 @@
 //! routes it covers.
 
 use super::{App, AppError, AppResult, Role, UserRow};
-use crate::store::{MemberRole, MemberRow, Owned, ProjectRow};
+use crate::store::ProjectRow;
+pub use crate::store::{MemberRole, MemberRow, Owned};
 
 /// What a route needs of the project its path names.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]

@@ -308,6 +308,31 @@ struct Rows {
     returns: Vec<f64>,
 }
 
+impl Rows {
+    /// One transition: the observation and action, the step's next observation and reward,
+    /// the state before the step, and the behaviour's waypoint target (mazes).
+    fn record(
+        &mut self,
+        obs: &[f64],
+        a: &[f64],
+        step: &envs::Step,
+        qpos: &[f64],
+        qvel: &[f64],
+        goal: Option<[f64; 2]>,
+    ) {
+        let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+        self.obs.extend(f(obs));
+        self.next.extend(f(&step.obs));
+        self.act.extend(f(a));
+        self.rew.push(step.reward as f32);
+        self.qpos.extend(f(qpos));
+        self.qvel.extend(f(qvel));
+        if let Some(g) = goal {
+            self.goal.extend(f(&g));
+        }
+    }
+}
+
 impl Collector {
     fn new(env: &str, seed: u64) -> Result<Collector> {
         let env = envs::make(env)?;
@@ -340,16 +365,8 @@ impl Collector {
             }
             let (qpos, qvel) = self.env.qpos_qvel();
             let step = self.env.step(&a);
+            self.rows.record(&obs, &a, &step, &qpos, &qvel, self.controller.target());
             let r = &mut self.rows;
-            r.obs.extend(obs.iter().map(|&v| v as f32));
-            r.next.extend(step.obs.iter().map(|&v| v as f32));
-            r.act.extend(a.iter().map(|&v| v as f32));
-            r.rew.push(step.reward as f32);
-            r.qpos.extend(qpos.iter().map(|&v| v as f32));
-            r.qvel.extend(qvel.iter().map(|&v| v as f32));
-            if let Some(g) = self.controller.target() {
-                r.goal.extend(g.iter().map(|&v| v as f32));
-            }
             ret += step.reward;
             n += 1;
             let done = step.terminated || step.truncated || n == max_rows;
@@ -384,14 +401,8 @@ impl Collector {
             }
             let (qpos, qvel) = self.env.qpos_qvel();
             let step = self.env.step(&a);
+            self.rows.record(&obs, &a, &step, &qpos, &qvel, Some(target));
             let r = &mut self.rows;
-            r.obs.extend(obs.iter().map(|&v| v as f32));
-            r.next.extend(step.obs.iter().map(|&v| v as f32));
-            r.act.extend(a.iter().map(|&v| v as f32));
-            r.rew.push(step.reward as f32);
-            r.qpos.extend(qpos.iter().map(|&v| v as f32));
-            r.qvel.extend(qvel.iter().map(|&v| v as f32));
-            r.goal.extend(target.iter().map(|&v| v as f32));
             ret += step.reward;
             n += 1;
             let reached = (step.obs[0] - target[0]).hypot(step.obs[1] - target[1]) < 0.2;

@@ -6,10 +6,9 @@
 
 use super::AppState;
 use super::error::HttpError;
-use crate::app::members::Need;
+use crate::app::members::{MemberRole, Need, Owned};
 use crate::app::token_hash;
 use crate::app::{Role, UserRow};
-use crate::store::{MemberRole, Owned};
 use axum::body::Body;
 use axum::extract::{FromRequestParts, Request, State};
 use axum::http::request::Parts;
@@ -402,7 +401,7 @@ pub fn hash_password(pw: &str) -> Result<String, HttpError> {
 #[cfg(test)]
 mod tests {
     use super::{from_another_site, scope_of};
-    use crate::store::Owned;
+    use crate::app::members::Owned;
     use axum::http::HeaderMap;
 
     fn headers(pairs: &[(&'static str, &str)]) -> HeaderMap {

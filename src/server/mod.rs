@@ -58,7 +58,7 @@ pub(crate) fn route(
 
 /// Every route: method, path, access, handler.
 pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)> {
-    use crate::store::MemberRole;
+    use crate::app::members::MemberRole;
     use Access::*;
     let r = route;
     vec![
