@@ -1009,29 +1009,43 @@ impl DtrPolicy {
                 }
             }
         }
-        let rep = |v: &[f32]| -> Vec<f32> { (0..rows).flat_map(|_| v.iter().copied()).collect() };
-        let input = DtInput {
-            returns_to_go: t3(rtg.clone(), [rows, k, 1], &self.device),
-            states: t3(rep(&st), [rows, k, o], &self.device),
-            actions: t3(rep(&ac), [rows, k, a], &self.device),
-            timesteps: Tensor::from_data(
-                TensorData::new((0..rows).flat_map(|_| ts.iter().copied()).collect::<Vec<_>>(), [rows, k]),
-                &self.device,
-            ),
-            bias: attention_bias(
-                &(0..rows).flat_map(|_| mask.iter().copied()).collect::<Vec<_>>(),
-                rows,
-                k,
-                &self.device,
-            ),
+        let rep = |v: &[f32], n: usize| -> Vec<f32> { (0..n).flat_map(|_| v.iter().copied()).collect() };
+        // One context per target when the copies share their history (all but the last
+        // return token), else one per row.
+        let shared = copies > 1 && k >= 2;
+        let contexts = if shared { n_targets } else { rows };
+        let context_rtg: Vec<f32> = if shared {
+            (0..n_targets)
+                .flat_map(|target| rtg[target * copies * k..(target * copies + 1) * k].to_vec())
+                .collect()
+        } else {
+            rtg.clone()
         };
-        let out = self.actor.forward(input, &mut Dropout::off());
-        let cand = out.actions.narrow(1, k - 1, 1).reshape([rows, a]);
+        let input = DtInput {
+            returns_to_go: t3(context_rtg, [contexts, k, 1], &self.device),
+            states: t3(rep(&st, contexts), [contexts, k, o], &self.device),
+            actions: t3(rep(&ac, contexts), [contexts, k, a], &self.device),
+            timesteps: Tensor::from_data(
+                TensorData::new(
+                    (0..contexts).flat_map(|_| ts.iter().copied()).collect::<Vec<_>>(),
+                    [contexts, k],
+                ),
+                &self.device,
+            ),
+            bias: attention_bias(&rep(&mask, contexts), contexts, k, &self.device),
+        };
+        let cand = if shared {
+            let row_context: Vec<usize> = (0..rows).map(|r| r / copies).collect();
+            let row_rtg: Vec<f32> = (0..rows).map(|r| rtg[r * k + k - 1]).collect();
+            self.actor.last_actions_shared(input, &row_context, &row_rtg)
+        } else {
+            self.actor.forward(input, &mut Dropout::off()).actions.narrow(1, k - 1, 1).reshape([rows, a])
+        };
         let values = tensor_values(&cand);
         let (chosen, scores) = match &self.critic {
             None => (0, Vec::new()),
             Some(critic) => {
-                let cur = t2(rep(&self.states[t - 1]), [rows, o], &self.device);
+                let cur = t2(rep(&self.states[t - 1], rows), [rows, o], &self.device);
                 let q = tensor_values(&critic.min(Tensor::cat(vec![cur, cand], 1)));
                 let pick = match s.selection {
                     Selection::Argmax => argmax(&q),

@@ -133,15 +133,33 @@ pub struct Attention {
 impl Attention {
     /// `x` `[B, L, D]`, `bias` `[B, 1, L, L]` additive scores → `[B, L, D]`.
     fn forward(&self, x: Tensor<3>, bias: Tensor<4>, drop: &mut Dropout) -> Tensor<3> {
+        let (q, k, v) = self.qkv(x);
+        self.attend(q, k, v, bias, drop)
+    }
+
+    /// Queries, keys and values `[B, H, L, dh]` of `x` `[B, L, D]` (one fused projection).
+    fn qkv(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
         let [b, l, d] = x.dims();
         let h = self.n_head;
-        let dh = d / h;
-        let qkv = self.c_attn.forward(x).reshape([b, l, 3, h, dh]);
-        let head = |i: usize| qkv.clone().narrow(2, i, 1).reshape([b, l, h, dh]).swap_dims(1, 2);
-        let (q, k, v) = (head(0), head(1), head(2)); // [B, H, L, dh]
+        let qkv = self.c_attn.forward(x).reshape([b, l, 3, h, d / h]);
+        let head = |i: usize| qkv.clone().narrow(2, i, 1).reshape([b, l, h, d / h]).swap_dims(1, 2);
+        (head(0), head(1), head(2))
+    }
+
+    /// softmax(q kᵀ / √dh + bias) v with the heads merged and projected: queries `[B, H, Lq, dh]`,
+    /// keys and values `[B, H, Lk, dh]`, `bias` `[B, 1, Lq, Lk]` → `[B, Lq, D]`.
+    fn attend(
+        &self,
+        q: Tensor<4>,
+        k: Tensor<4>,
+        v: Tensor<4>,
+        bias: Tensor<4>,
+        drop: &mut Dropout,
+    ) -> Tensor<3> {
+        let [b, h, lq, dh] = q.dims();
         let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(1.0 / (dh as f64).sqrt()) + bias;
         let weights = drop.apply(softmax(scores, 3));
-        let y = weights.matmul(v).swap_dims(1, 2).reshape([b, l, d]);
+        let y = weights.matmul(v).swap_dims(1, 2).reshape([b, lq, h * dh]);
         drop.apply(self.c_proj.forward(y))
     }
 }
@@ -165,8 +183,30 @@ pub struct Block {
 impl Block {
     fn forward(&self, x: Tensor<3>, bias: Tensor<4>, drop: &mut Dropout) -> Tensor<3> {
         let x = x.clone() + self.attn.forward(self.ln_1.forward(x), bias, drop);
+        self.mlp_residual(x, drop)
+    }
+
+    /// The MLP half: x + MLP(LN₂(x)).
+    fn mlp_residual(&self, x: Tensor<3>, drop: &mut Dropout) -> Tensor<3> {
         let h = relu(self.mlp.c_fc.forward(self.ln_2.forward(x.clone())));
         x + drop.apply(self.mlp.c_proj.forward(h))
+    }
+
+    /// The block over a shared prefix `x` `[T, P, D]` (dropout off), with the keys and values
+    /// `[T, H, P, dh]` that later tokens attend to.
+    fn forward_keeping_kv(&self, x: Tensor<3>, bias: Tensor<4>) -> (Tensor<3>, Tensor<4>, Tensor<4>) {
+        let (q, k, v) = self.attn.qkv(self.ln_1.forward(x.clone()));
+        let x = x + self.attn.attend(q, k.clone(), v.clone(), bias, &mut Dropout::off());
+        (self.mlp_residual(x, &mut Dropout::off()), k, v)
+    }
+
+    /// The block over tail tokens `x` `[R, T, D]` that attend to a prefix's keys and values
+    /// `[R, H, P, dh]` and then to each other; `bias` `[R, 1, T, P + T]`. Dropout off.
+    fn forward_tail(&self, x: Tensor<3>, pk: Tensor<4>, pv: Tensor<4>, bias: Tensor<4>) -> Tensor<3> {
+        let (q, k, v) = self.attn.qkv(self.ln_1.forward(x.clone()));
+        let (k, v) = (Tensor::cat(vec![pk, k], 2), Tensor::cat(vec![pv, v], 2));
+        let x = x + self.attn.attend(q, k, v, bias, &mut Dropout::off());
+        self.mlp_residual(x, &mut Dropout::off())
     }
 }
 
@@ -229,6 +269,61 @@ impl DecisionTransformer {
         let actions = tanh(self.predict_action.forward(token(1)));
         let states = self.predict_state.as_ref().map(|head| head.forward(token(2)));
         DtOutput { actions, states }
+    }
+
+    /// â at the last step for `R` candidate rows that share everything but their last
+    /// return-to-go token with one of `T` contexts (K-RTG inference's noisy copies of a
+    /// target, §11): the `3(K−1)` tokens before the last step go through the network once per
+    /// context, and each row only adds its last return and state tokens, which attend to its
+    /// context's cached keys and values. Equal to [`forward`](Self::forward) on the `R`
+    /// expanded rows (causal attention: nothing before a token depends on it), without
+    /// dropout, at about `T + 2R/(3K)` rows' cost instead of `R`.
+    ///
+    /// `input` holds the `T` contexts (`K ≥ 2` steps; their own last return is unused),
+    /// `row_context[r]` the context of row `r`, `row_rtg[r]` its last return-to-go token.
+    /// Returns `[R, A]`.
+    pub fn last_actions_shared(&self, input: DtInput, row_context: &[usize], row_rtg: &[f32]) -> Tensor<2> {
+        let [t, k, _] = input.states.dims();
+        assert!(k >= 2, "a shared prefix needs two steps or more");
+        assert_eq!(row_context.len(), row_rtg.len());
+        let rows = row_context.len();
+        let device = input.states.device();
+        let d = self.ln_f.gamma.dims()[0];
+        let p = 3 * (k - 1);
+        let time = self.embed_timestep.forward(input.timesteps);
+        let r = self.embed_return.forward(input.returns_to_go) + time.clone();
+        let s = self.embed_state.forward(input.states) + time.clone();
+        let a = self.embed_action.forward(input.actions) + time.clone();
+        let first = |x: Tensor<3>| x.narrow(1, 0, k - 1);
+        let prefix: Tensor<4> = Tensor::stack(vec![first(r), first(s.clone()), first(a)], 2);
+        let mut xp = self.embed_ln.forward(prefix.reshape([t, p, d]));
+        // Each row's last return token (its own value) and its context's last state token.
+        let index = Tensor::<1, Int>::from_data(
+            TensorData::new(row_context.iter().map(|&c| c as i64).collect::<Vec<_>>(), [rows]),
+            &device,
+        );
+        let last = |x: Tensor<3>| x.narrow(1, k - 1, 1).select(0, index.clone());
+        let rtg = Tensor::<3>::from_data(TensorData::new(row_rtg.to_vec(), [rows, 1, 1]), &device);
+        let r_tail = self.embed_return.forward(rtg) + last(time);
+        let mut xt = self.embed_ln.forward(Tensor::cat(vec![r_tail, last(s)], 1));
+        // Prefix: causal plus its padding; tail: the context's real prefix keys, then causal.
+        let bias = input.bias.narrow(2, 0, p).narrow(3, 0, p);
+        let pad = bias.clone().narrow(2, p - 1, 1).select(0, index.clone()); // [R, 1, 1, P]: padding only
+        let causal =
+            Tensor::<4>::from_data(TensorData::new(vec![0.0, MASKED, 0.0, 0.0], [1, 1, 2, 2]), &device);
+        let tail_bias = Tensor::cat(vec![pad.repeat_dim(2, 2), causal.repeat_dim(0, rows)], 3);
+        for block in &self.blocks {
+            let (x, pk, pv) = block.forward_keeping_kv(xp, bias.clone());
+            xp = x;
+            xt = block.forward_tail(
+                xt,
+                pk.select(0, index.clone()),
+                pv.select(0, index.clone()),
+                tail_bias.clone(),
+            );
+        }
+        let state_token = self.ln_f.forward(xt).narrow(1, 1, 1).reshape([rows, d]);
+        tanh(self.predict_action.forward(state_token))
     }
 }
 
@@ -302,6 +397,54 @@ mod tests {
         );
         assert_eq!(va, vb);
         assert!(va.iter().all(|v| v.abs() < 1.0));
+    }
+
+    #[test]
+    fn shared_prefix_rows_equal_the_full_forward() {
+        // Three contexts (one left-padded), seven rows that differ in their last return.
+        let device = Device::flex();
+        let mut cfg = DtConfig::new(4, 2);
+        cfg.embed_dim = 16;
+        cfg.n_inner = 32;
+        cfg.n_layer = 2;
+        cfg.n_head = 2;
+        cfg.max_ep_len = 20;
+        let model = cfg.init(&device);
+        let (t, k) = (3, 4);
+        let full = input(t, k, &cfg, &device, 0.3);
+        let mask = [1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0];
+        let contexts = DtInput { bias: attention_bias(&mask, t, k, &device), ..full };
+        let row_context = [0, 0, 1, 1, 1, 2, 2];
+        let row_rtg = [0.5, -0.2, 1.5, 0.0, 2.0, -1.0, 0.7];
+        let shared = model.last_actions_shared(contexts.clone(), &row_context, &row_rtg);
+        // The same rows expanded, each with its own last return token.
+        let index = Tensor::<1, Int>::from_data(
+            TensorData::new(row_context.map(|c| c as i64).to_vec(), [7]),
+            &device,
+        );
+        let pick3 = |x: Tensor<3>| x.select(0, index.clone());
+        let mut rtg = pick3(contexts.returns_to_go.clone()).into_data().try_to_vec::<f32>().unwrap();
+        for (r, v) in row_rtg.iter().enumerate() {
+            rtg[r * k + k - 1] = *v;
+        }
+        let rows_mask: Vec<f32> =
+            row_context.iter().flat_map(|&c| mask[c * k..(c + 1) * k].to_vec()).collect();
+        let expanded = DtInput {
+            returns_to_go: Tensor::from_data(TensorData::new(rtg, [7, k, 1]), &device),
+            states: pick3(contexts.states),
+            actions: pick3(contexts.actions),
+            timesteps: contexts.timesteps.select(0, index.clone()),
+            bias: attention_bias(&rows_mask, 7, k, &device),
+        };
+        let want = model.forward(expanded, &mut Dropout::off()).actions.narrow(1, k - 1, 1).reshape([7, 2]);
+        let (got, want) =
+            (shared.into_data().try_to_vec::<f32>().unwrap(), want.into_data().try_to_vec::<f32>().unwrap());
+        assert_eq!(got.len(), 14);
+        for (x, y) in got.iter().zip(&want) {
+            assert!((x - y).abs() < 1e-5, "{got:?} vs {want:?}");
+        }
+        // The rows of one context differ (each row's own last return reaches its action).
+        assert_ne!(got[0..2], got[2..4]);
     }
 
     #[test]
