@@ -469,7 +469,26 @@ def bench(args):
         times.append(time.perf_counter() - t0)
     times = sorted(times[1:])
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps(dict(median_s=times[len(times) // 2], steps=args.steps, peak_rss_mb=rss, threads=args.threads, torch=torch.__version__)))
+    # Inference as the authors' code does it (dtr-spec section 11): every candidate row (5 targets,
+    # times 10 noisy copies under softmax) through the whole context, then min(Q1', Q2').
+    actor.eval()
+    inference = {}
+    for name, rows in [("softmax", 50), ("argmax", 5)]:
+        s, a = torch.randn(rows, K, O, generator=g), torch.rand(rows, K, A, generator=g) * 2 - 1
+        rtg, t = torch.randn(rows, K, 1, generator=g), torch.randint(0, MAXT, (rows, K), generator=g)
+        mask = torch.ones(rows, K)
+        per = []
+        for i in range(args.actions + 1):
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                pred = actor(s, a, rtg, t, mask)[:, K - 1]
+                sa = torch.cat([s[:, K - 1], pred], -1)
+                q = torch.min(critic_t.q1(sa), critic_t.q2(sa))[:, 0]
+                int(torch.argmax(q))
+            per.append(time.perf_counter() - t0)
+        per = sorted(per[1:])
+        inference[name] = dict(seconds_per_action=per[len(per) // 2], candidates=rows)
+    print(json.dumps(dict(median_s=times[len(times) // 2], steps=args.steps, peak_rss_mb=rss, threads=args.threads, torch=torch.__version__, inference=inference)))
 
 
 def one_step(actor, ema, critic, critic_t, a_opt, c_opt, x, step, max_steps, gamma, eta_max, grad_norm, tau, ema_decay):
@@ -525,6 +544,7 @@ def main():
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--actions", type=int, default=50, help="timed inference actions (--bench)")
     args = ap.parse_args()
     if args.bench:
         return bench(args)

@@ -187,7 +187,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let script = a.scripts.join("dtr_torch.py");
             let out = std::process::Command::new(py)
                 .arg(&script)
-                .args(["--bench", "--steps", &a.steps.to_string(), "--threads", "2"])
+                .args([
+                    "--bench",
+                    "--steps",
+                    &a.steps.to_string(),
+                    "--threads",
+                    "2",
+                    "--actions",
+                    &a.actions.to_string(),
+                ])
                 .args([
                     "--embed",
                     &s.embed.to_string(),
@@ -209,6 +217,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             row["torch_gflops"] = (flops / torch_s / 1e9).into();
             row["torch_peak_rss_mb"] = v["peak_rss_mb"].clone();
             row["ratio_vs_torch"] = (step_s / torch_s).into();
+            for sel in ["softmax", "argmax"] {
+                let theirs = v["inference"][sel]["seconds_per_action"].as_f64().unwrap_or(f64::NAN);
+                let ours = row["inference"][sel]["seconds_per_action"].as_f64().unwrap_or(f64::NAN);
+                row["inference"][sel]["torch_seconds_per_action"] = theirs.into();
+                row["inference"][sel]["ratio_vs_torch"] = (ours / theirs).into();
+            }
         }
         rows.push(row);
     }
@@ -218,22 +232,39 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     println!("machine: {machine}; nominal peak {:.0} GFLOP/s", peak / 1e9);
     println!(
-        "{:<6} {:>9} {:>9} {:>7} {:>9} {:>8} {:>10} {:>12} {:>12}",
-        "size", "step_s", "torch_s", "ratio", "GFLOP/s", "of peak", "rss_MB", "softmax_ms", "argmax_ms"
+        "{:<6} {:>9} {:>9} {:>7} {:>9} {:>8} {:>8} | {:>10} {:>9} {:>6} | {:>10} {:>9} {:>6}",
+        "size",
+        "step_s",
+        "torch_s",
+        "ratio",
+        "GFLOP/s",
+        "of peak",
+        "rss_MB",
+        "softmax_ms",
+        "torch_ms",
+        "ratio",
+        "argmax_ms",
+        "torch_ms",
+        "ratio"
     );
     for r in &rows {
-        let ms = |k: &str| r["inference"][k]["seconds_per_action"].as_f64().unwrap_or(f64::NAN) * 1e3;
+        let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+        let inf = |k: &str, f2: &str| f(&r["inference"][k][f2]);
         println!(
-            "{:<6} {:>9.3} {:>9.3} {:>7.2} {:>9.1} {:>7.1}% {:>10.0} {:>12.2} {:>12.2}",
+            "{:<6} {:>9.3} {:>9.3} {:>7.2} {:>9.1} {:>7.1}% {:>8.0} | {:>10.2} {:>9.2} {:>6.2} | {:>10.2} {:>9.2} {:>6.2}",
             r["size"].as_str().unwrap_or(""),
-            r["step_s"].as_f64().unwrap_or(f64::NAN),
-            r["torch_step_s"].as_f64().unwrap_or(f64::NAN),
-            r["ratio_vs_torch"].as_f64().unwrap_or(f64::NAN),
-            r["gflops"].as_f64().unwrap_or(f64::NAN),
-            100.0 * r["share_of_peak"].as_f64().unwrap_or(f64::NAN),
-            r["peak_rss_mb_so_far"].as_f64().unwrap_or(f64::NAN),
-            ms("softmax"),
-            ms("argmax"),
+            f(&r["step_s"]),
+            f(&r["torch_step_s"]),
+            f(&r["ratio_vs_torch"]),
+            f(&r["gflops"]),
+            100.0 * f(&r["share_of_peak"]),
+            f(&r["peak_rss_mb_so_far"]),
+            inf("softmax", "seconds_per_action") * 1e3,
+            inf("softmax", "torch_seconds_per_action") * 1e3,
+            inf("softmax", "ratio_vs_torch"),
+            inf("argmax", "seconds_per_action") * 1e3,
+            inf("argmax", "torch_seconds_per_action") * 1e3,
+            inf("argmax", "ratio_vs_torch"),
         );
     }
     Ok(())
