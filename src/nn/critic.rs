@@ -19,12 +19,18 @@ pub enum Activation {
     Relu,
 }
 
-/// Mish, x · tanh(softplus(x)), through one exponential: with n = eˣ,
+/// Mish, x · tanh(softplus(x)): on a CPU one fused pass ([`super::fused::mish`]), elsewhere
+/// [`mish_ops`].
+pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    super::fused::mish(x)
+}
+
+/// Mish through one exponential in burn's ops: with n = eˣ,
 /// tanh(ln(1 + n)) = (n² + 2n) / (n² + 2n + 2). burn's `mish` calls libm's expm1, log1p and
 /// tanh element by element, which took a fifth of a small DTR step (perf); this form costs one
 /// exp and a few vector ops, forward and backward. x is capped at 20 inside the exponential,
 /// where the ratio is 1 in f32 anyway.
-pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+pub fn mish_ops<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let n = x.clone().clamp_max(20.0).exp();
     let p = n.clone() * n.add_scalar(2.0);
     x * p.clone() / p.add_scalar(2.0)

@@ -60,7 +60,8 @@ impl Dropout {
     }
 }
 
-fn is_cpu(device: &Device) -> bool {
+/// Whether `device` computes on this machine's CPU (where host-side kernels pay off).
+pub(crate) fn is_cpu(device: &Device) -> bool {
     let name = format!("{device:?}").to_lowercase();
     name.contains("flex") || name.contains("ndarray") || name.contains("cpu")
 }

@@ -17,7 +17,7 @@ use super::dropout::Dropout;
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::TensorData;
-use burn::tensor::activation::{relu, softmax, tanh};
+use burn::tensor::activation::{relu, tanh};
 use serde::{Deserialize, Serialize};
 
 /// The additive score of a masked attention entry (GPT-2's `masked_bias` and its padding mask).
@@ -158,7 +158,7 @@ impl Attention {
     ) -> Tensor<3> {
         let [b, h, lq, dh] = q.dims();
         let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(1.0 / (dh as f64).sqrt()) + bias;
-        let weights = drop.apply(softmax(scores, 3));
+        let weights = drop.apply(super::fused::softmax_last(scores));
         let y = weights.matmul(v).swap_dims(1, 2).reshape([b, lq, h * dh]);
         drop.apply(self.c_proj.forward(y))
     }

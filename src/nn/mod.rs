@@ -6,6 +6,7 @@
 pub mod critic;
 pub mod dropout;
 pub mod dt;
+pub mod fused;
 mod mlp;
 
 pub use mlp::{RewardMlp, RewardMlpConfig};
