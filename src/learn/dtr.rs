@@ -669,11 +669,10 @@ fn nstep_targets(
     batch: &Batch,
     input: &DtInput,
 ) -> Vec<f32> {
-    let (b, k, o, a) = (batch.batch, batch.k, batch.obs_dim, batch.act_dim);
+    let (b, k, o) = (batch.batch, batch.k, batch.obs_dim);
     let mut drop =
         if c.ema_dropout { Dropout::new(c.dropout, dropout_seeds(c.seed, step).1) } else { Dropout::off() };
-    let boot = actor_target.forward(input.clone(), &mut drop);
-    let last_action = boot.actions.narrow(1, k - 1, 1).reshape([b, a]);
+    let last_action = actor_target.last_actions(input.clone(), &mut drop);
     let last_state = input.states.clone().narrow(1, k - 1, 1).reshape([b, o]);
     let q_next = tensor_values(&critic_target.min(Tensor::cat(vec![last_state, last_action], 1)));
     nstep_values(batch, &q_next, c.discount, c.drop_last_reward_on_terminal)

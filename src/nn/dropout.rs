@@ -60,6 +60,41 @@ impl Dropout {
     }
 }
 
+impl Dropout {
+    /// [`apply`](Self::apply) to the slice at `index` along `axis` of a tensor of shape `full`
+    /// (`x` has that shape with `axis` of length 1): the mask is the one `apply` would draw for
+    /// the whole tensor at this call, restricted to the slice, so a network that computes only
+    /// some positions drops exactly what the full computation would there.
+    pub fn apply_at<const D: usize>(
+        &mut self,
+        x: Tensor<D>,
+        full: [usize; D],
+        axis: usize,
+        index: usize,
+    ) -> Tensor<D> {
+        if !self.is_on() {
+            return x;
+        }
+        let call = self.calls;
+        self.calls += 1;
+        let device = x.device();
+        let dims = x.dims();
+        if !is_cpu(&device) {
+            let keep = Tensor::<D>::random(dims, Distribution::Bernoulli(1.0 - self.p), &device);
+            return x * keep.mul_scalar(1.0 / (1.0 - self.p));
+        }
+        let mask = mask_values(full.iter().product(), self.p, self.seed, call);
+        let inner: usize = full[axis + 1..].iter().product();
+        let outer: usize = full[..axis].iter().product();
+        let mut slice = Vec::with_capacity(outer * inner);
+        for o in 0..outer {
+            let start = (o * full[axis] + index) * inner;
+            slice.extend_from_slice(&mask[start..start + inner]);
+        }
+        x * Tensor::<D>::from_data(TensorData::new(slice, dims), &device)
+    }
+}
+
 /// Whether `device` computes on this machine's CPU (where host-side kernels pay off).
 pub(crate) fn is_cpu(device: &Device) -> bool {
     let name = format!("{device:?}").to_lowercase();

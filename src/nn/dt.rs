@@ -192,6 +192,23 @@ impl Block {
         x + drop.apply(self.mlp.c_proj.forward(h))
     }
 
+    /// The block's output at token `t` only, `[B, 1, D]`, from all tokens `x` `[B, L, D]`
+    /// (keys and values need them all): the last block when only one position is read. Its
+    /// dropout masks are the full computation's, restricted to that token.
+    fn forward_at(&self, x: Tensor<3>, bias: Tensor<4>, t: usize, drop: &mut Dropout) -> Tensor<3> {
+        let [b, l, d] = x.dims();
+        let h = self.attn.n_head;
+        let (q, k, v) = self.attn.qkv(self.ln_1.forward(x.clone()));
+        let q = q.narrow(2, t, 1);
+        let scores =
+            q.matmul(k.swap_dims(2, 3)).mul_scalar(1.0 / ((d / h) as f64).sqrt()) + bias.narrow(2, t, 1);
+        let weights = drop.apply_at(super::fused::softmax_last(scores), [b, h, l, l], 2, t);
+        let y = weights.matmul(v).swap_dims(1, 2).reshape([b, 1, d]);
+        let x = x.narrow(1, t, 1) + drop.apply_at(self.attn.c_proj.forward(y), [b, l, d], 1, t);
+        let hidden = relu(self.mlp.c_fc.forward(self.ln_2.forward(x.clone())));
+        x + drop.apply_at(self.mlp.c_proj.forward(hidden), [b, l, d], 1, t)
+    }
+
     /// The block over a shared prefix `x` `[T, P, D]` (dropout off), with the keys and values
     /// `[T, H, P, dh]` that later tokens attend to.
     fn forward_keeping_kv(&self, x: Tensor<3>, bias: Tensor<4>) -> (Tensor<3>, Tensor<4>, Tensor<4>) {
@@ -254,13 +271,7 @@ impl DecisionTransformer {
     pub fn forward(&self, input: DtInput, drop: &mut Dropout) -> DtOutput {
         let [b, k, _] = input.states.dims();
         let d = self.ln_f.gamma.dims()[0];
-        let time = self.embed_timestep.forward(input.timesteps);
-        let r = self.embed_return.forward(input.returns_to_go) + time.clone();
-        let s = self.embed_state.forward(input.states) + time.clone();
-        let a = self.embed_action.forward(input.actions) + time;
-        // (R_1, s_1, a_1, R_2, …): stack on a new axis after K, then flatten to 3K tokens.
-        let x: Tensor<4> = Tensor::stack(vec![r, s, a], 2);
-        let mut x = drop.apply(self.embed_ln.forward(x.reshape([b, 3 * k, d])));
+        let mut x = self.embed(&input, drop);
         for block in &self.blocks {
             x = block.forward(x, input.bias.clone(), drop);
         }
@@ -269,6 +280,35 @@ impl DecisionTransformer {
         let actions = tanh(self.predict_action.forward(token(1)));
         let states = self.predict_state.as_ref().map(|head| head.forward(token(2)));
         DtOutput { actions, states }
+    }
+
+    /// â at the last step only, `[B, A]`: [`forward`](Self::forward)'s last action (same
+    /// dropout masks), with the last block computed at that one token (the n-step bootstrap of
+    /// §10.1 reads nothing else).
+    pub fn last_actions(&self, input: DtInput, drop: &mut Dropout) -> Tensor<2> {
+        let [b, k, _] = input.states.dims();
+        let d = self.ln_f.gamma.dims()[0];
+        let mut x = self.embed(&input, drop);
+        let (last, rest) = self.blocks.split_last().expect("a transformer has a block");
+        for block in rest {
+            x = block.forward(x, input.bias.clone(), drop);
+        }
+        let x = last.forward_at(x, input.bias, 3 * (k - 1) + 1, drop);
+        tanh(self.predict_action.forward(self.ln_f.forward(x).reshape([b, d])))
+    }
+
+    /// The token sequence (R̂_1, s_1, a_1, R̂_2, …) `[B, 3K, D]`: embeddings plus the timestep
+    /// embedding, LayerNorm, dropout.
+    fn embed(&self, input: &DtInput, drop: &mut Dropout) -> Tensor<3> {
+        let [b, k, _] = input.states.dims();
+        let d = self.ln_f.gamma.dims()[0];
+        let time = self.embed_timestep.forward(input.timesteps.clone());
+        let r = self.embed_return.forward(input.returns_to_go.clone()) + time.clone();
+        let s = self.embed_state.forward(input.states.clone()) + time.clone();
+        let a = self.embed_action.forward(input.actions.clone()) + time;
+        // Stack on a new axis after K, then flatten to 3K tokens.
+        let x: Tensor<4> = Tensor::stack(vec![r, s, a], 2);
+        drop.apply(self.embed_ln.forward(x.reshape([b, 3 * k, d])))
     }
 
     /// â at the last step for `R` candidate rows that share everything but their last
@@ -445,6 +485,40 @@ mod tests {
         }
         // The rows of one context differ (each row's own last return reaches its action).
         assert_ne!(got[0..2], got[2..4]);
+    }
+
+    #[test]
+    fn the_last_step_alone_equals_the_full_forward_with_the_same_dropout() {
+        let device = Device::flex();
+        let mut cfg = DtConfig::new(4, 3);
+        cfg.embed_dim = 16;
+        cfg.n_inner = 32;
+        cfg.n_layer = 2;
+        cfg.n_head = 2;
+        cfg.max_ep_len = 20;
+        cfg.dropout = 0.3;
+        let model = cfg.init(&device);
+        let (b, k) = (3, 4);
+        let mut inp = input(b, k, &cfg, &device, 0.2);
+        inp.bias =
+            attention_bias(&[0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0], b, k, &device);
+        for drop in [Dropout::off(), Dropout::new(0.3, 7)] {
+            let full =
+                model.forward(inp.clone(), &mut drop.clone()).actions.narrow(1, k - 1, 1).reshape([b, 3]);
+            let last = model.last_actions(inp.clone(), &mut drop.clone());
+            let (f, l) = (
+                full.into_data().try_to_vec::<f32>().unwrap(),
+                last.into_data().try_to_vec::<f32>().unwrap(),
+            );
+            for (x, y) in l.iter().zip(&f) {
+                assert!((x - y).abs() < 1e-6, "dropout {}: {l:?} vs {f:?}", drop.is_on());
+            }
+        }
+        // Dropout does change the answer (the check above is not vacuous).
+        let off =
+            model.last_actions(inp.clone(), &mut Dropout::off()).into_data().try_to_vec::<f32>().unwrap();
+        let on = model.last_actions(inp, &mut Dropout::new(0.3, 7)).into_data().try_to_vec::<f32>().unwrap();
+        assert_ne!(off, on);
     }
 
     #[test]
