@@ -2,6 +2,7 @@
 //! parses, authorizes and renders) and the store (SQL) and learning core (data, envs, learn).
 //! Nothing here knows HTTP.
 
+pub mod accounts;
 pub mod export;
 pub mod frames;
 pub mod imports;
@@ -17,7 +18,12 @@ pub mod stats;
 pub mod work;
 
 use crate::data::Dataset;
-pub use crate::store::{Role, UserRow};
+// The rows and enums the app answers with, so callers (the HTTP layer) name the app, not the
+// store.
+pub use crate::store::{
+    ApiTokenRow, InviteRow, Job, JobStatus, LabelImportRow, LabelRow, PairRow, ProjectRow, RelabelRow,
+    RewardVersionRow, Role, UserRow,
+};
 use crate::store::{Store, StoreError};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

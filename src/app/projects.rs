@@ -264,6 +264,48 @@ pub struct PreparePayload {
 }
 
 impl App {
+    /// One project.
+    pub async fn project(&self, id: i64) -> AppResult<ProjectRow> {
+        Ok(self.store.project(id).await?)
+    }
+
+    /// The project's preparation job, if it had one.
+    pub async fn project_job(&self, id: i64) -> AppResult<Option<crate::store::Job>> {
+        Ok(self.store.project_job(id).await?)
+    }
+
+    /// Every label of a project.
+    pub async fn project_labels(&self, id: i64) -> AppResult<Vec<crate::store::LabelRow>> {
+        self.store.project(id).await?;
+        Ok(self.store.labels(id).await?)
+    }
+
+    /// A project's pairs with segments and gold answers.
+    pub async fn project_pairs(&self, id: i64) -> AppResult<Vec<crate::store::PairRow>> {
+        self.store.project(id).await?;
+        Ok(self.store.pairs(id).await?)
+    }
+
+    /// The dashboard numbers of a project.
+    pub async fn stats(&self, id: i64) -> AppResult<super::stats::ProjectStats> {
+        let p = self.store.project(id).await?;
+        let labels = self.store.labels(id).await?;
+        let pairs = self.store.query_pair_count(id).await?;
+        Ok(super::stats::project_stats(
+            &labels,
+            p.settings.labels_per_pair as usize,
+            pairs as usize,
+            crate::store::now_ms(),
+        ))
+    }
+
+    /// The researcher's own answer `y` for a gold or practice pair (replacing the oracle's).
+    pub async fn set_gold(&self, pair_id: i64, y: f64) -> AppResult<()> {
+        Ok(self.store.set_gold(pair_id, y, "researcher").await?)
+    }
+}
+
+impl App {
     /// Creates the project row and queues the job that prepares it.
     pub async fn create_project(&self, req: CreateProject, by: Option<i64>) -> AppResult<(ProjectRow, i64)> {
         req.validate()?;

@@ -4,18 +4,18 @@
 use super::AppState;
 use super::auth::{Auth, hash_password};
 use super::error::{HttpError, Json};
+use crate::app::members::{MemberRole, MemberRow};
 use crate::app::projects::CreateProject;
-use crate::app::stats::{ProjectStats, project_stats};
+use crate::app::stats::ProjectStats;
 use crate::app::work::{Next, ShownPair, SubmitRequest, Submitted};
-use crate::app::{random_token, token_hash};
-use crate::store::{InviteRow, Job, LabelRow, ProjectRow, Role, UserRow, now_ms};
+use crate::app::{ApiTokenRow, InviteRow, Job, LabelImportRow, LabelRow, PairRow, ProjectRow, Role, UserRow};
 use axum::extract::{Path, Query, State};
 use axum::http::StatusCode;
 use serde::{Deserialize, Serialize};
 
 /// `GET /healthz`: 200 when the database answers.
 pub async fn healthz(State(st): State<AppState>) -> Result<&'static str, HttpError> {
-    st.app.store.ping().await?;
+    st.app.ping().await?;
     Ok("ok")
 }
 
@@ -84,15 +84,7 @@ pub async fn update_settings(
 
 /// `GET /api/v1/projects/{id}/stats`.
 pub async fn stats(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<ProjectStats>, HttpError> {
-    Ok(Json(stats_of(&st, id).await?))
-}
-
-/// The dashboard numbers of a project.
-pub async fn stats_of(st: &AppState, id: i64) -> Result<ProjectStats, HttpError> {
-    let p = st.app.store.project(id).await?;
-    let labels = st.app.store.labels(id).await?;
-    let pairs = st.app.store.query_pair_count(id).await?;
-    Ok(project_stats(&labels, p.settings.labels_per_pair as usize, pairs as usize, now_ms()))
+    Ok(Json(st.app.stats(id).await?))
 }
 
 /// Body of `next`.
@@ -150,8 +142,7 @@ pub async fn labels(
     State(st): State<AppState>,
     Path(id): Path<i64>,
 ) -> Result<Json<Vec<LabelRow>>, HttpError> {
-    st.app.store.project(id).await?;
-    Ok(Json(st.app.store.labels(id).await?))
+    Ok(Json(st.app.project_labels(id).await?))
 }
 
 /// `POST /api/v1/projects/{id}/labels/import[?name=FILE]`: a preflab JSON Lines label file as
@@ -178,11 +169,11 @@ pub struct MemberRequest {
 }
 
 /// A submitted member role: `None` for `remove`.
-pub fn member_role(s: &str) -> Result<Option<crate::store::MemberRole>, HttpError> {
+pub fn member_role(s: &str) -> Result<Option<MemberRole>, HttpError> {
     if s == "remove" {
         return Ok(None);
     }
-    crate::store::MemberRole::parse(s).map(Some).ok_or_else(|| {
+    MemberRole::parse(s).map(Some).ok_or_else(|| {
         HttpError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             format!("role {s:?}: expected owner, editor, viewer or remove"),
@@ -194,7 +185,7 @@ pub fn member_role(s: &str) -> Result<Option<crate::store::MemberRole>, HttpErro
 pub async fn members(
     State(st): State<AppState>,
     Path(id): Path<i64>,
-) -> Result<Json<Vec<crate::store::MemberRow>>, HttpError> {
+) -> Result<Json<Vec<MemberRow>>, HttpError> {
     Ok(Json(st.app.members(id).await?))
 }
 
@@ -204,7 +195,7 @@ pub async fn set_member(
     State(st): State<AppState>,
     Path(id): Path<i64>,
     Json(m): Json<MemberRequest>,
-) -> Result<Json<Vec<crate::store::MemberRow>>, HttpError> {
+) -> Result<Json<Vec<MemberRow>>, HttpError> {
     st.app.set_member(id, m.name.trim(), member_role(&m.role)?).await?;
     Ok(Json(st.app.members(id).await?))
 }
@@ -220,7 +211,7 @@ pub struct ImportQuery {
 pub async fn label_imports(
     State(st): State<AppState>,
     Path(id): Path<i64>,
-) -> Result<Json<Vec<crate::store::LabelImportRow>>, HttpError> {
+) -> Result<Json<Vec<LabelImportRow>>, HttpError> {
     Ok(Json(st.app.label_imports(id).await?))
 }
 
@@ -244,17 +235,13 @@ pub async fn set_gold(
             format!("y = {}: one of 0, 0.5, 1", req.y),
         ));
     }
-    st.app.store.set_gold(id, req.y, "researcher").await?;
+    st.app.set_gold(id, req.y).await?;
     Ok(Json(serde_json::json!({"pair_id": id, "gold_y": req.y})))
 }
 
 /// `GET /api/v1/projects/{id}/pairs`: a project's pairs with segments and gold answers.
-pub async fn pairs(
-    State(st): State<AppState>,
-    Path(id): Path<i64>,
-) -> Result<Json<Vec<crate::store::PairRow>>, HttpError> {
-    st.app.store.project(id).await?;
-    Ok(Json(st.app.store.pairs(id).await?))
+pub async fn pairs(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Vec<PairRow>>, HttpError> {
+    Ok(Json(st.app.project_pairs(id).await?))
 }
 
 /// Body of invite creation.
@@ -279,9 +266,7 @@ pub async fn make_invite(st: &AppState, project_id: i64, name: &str) -> Result<N
     if name.is_empty() || name.len() > 200 {
         return Err(HttpError::bad_request("invite name must be 1 to 200 characters"));
     }
-    st.app.store.project(project_id).await?;
-    let token = random_token();
-    let invite = st.app.store.create_invite(project_id, name, &token_hash(&token)).await?;
+    let (token, invite) = st.app.create_invite(project_id, name).await?;
     Ok(NewInvite { invite, path: format!("/join/{token}") })
 }
 
@@ -299,7 +284,7 @@ pub async fn invites(
     State(st): State<AppState>,
     Path(id): Path<i64>,
 ) -> Result<Json<Vec<InviteRow>>, HttpError> {
-    Ok(Json(st.app.store.invites(id).await?))
+    Ok(Json(st.app.invites(id).await?))
 }
 
 /// `POST /api/v1/invites/{id}/revoke`.
@@ -307,13 +292,12 @@ pub async fn revoke_invite(
     State(st): State<AppState>,
     Path(id): Path<i64>,
 ) -> Result<Json<InviteRow>, HttpError> {
-    st.app.store.revoke_invite(id).await?;
-    Ok(Json(st.app.store.invite(id).await?))
+    Ok(Json(st.app.revoke_invite(id).await?))
 }
 
 /// `GET /api/v1/jobs/{id}`.
 pub async fn job(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Job>, HttpError> {
-    Ok(Json(st.app.store.job(id).await?))
+    Ok(Json(st.app.job(id).await?))
 }
 
 /// Body of token creation.
@@ -338,14 +322,12 @@ pub async fn make_token(
     st: &AppState,
     user: &UserRow,
     name: &str,
-) -> Result<(String, crate::store::ApiTokenRow), HttpError> {
+) -> Result<(String, ApiTokenRow), HttpError> {
     let name = name.trim();
     if name.is_empty() || name.len() > 200 {
         return Err(HttpError::bad_request("token name must be 1 to 200 characters"));
     }
-    let token = format!("pfl_{}", random_token());
-    let row = st.app.store.create_api_token(user.id, name, &token_hash(&token)).await?;
-    Ok((token, row))
+    Ok(st.app.create_api_token(user.id, name).await?)
 }
 
 /// `POST /api/v1/tokens/{id}/revoke`.
@@ -354,7 +336,7 @@ pub async fn revoke_token(
     auth: Auth,
     Path(id): Path<i64>,
 ) -> Result<Json<serde_json::Value>, HttpError> {
-    st.app.store.revoke_api_token(auth.user.id, id).await?;
+    st.app.revoke_api_token(auth.user.id, id).await?;
     Ok(Json(serde_json::json!({"revoked": id})))
 }
 
@@ -392,5 +374,5 @@ pub async fn make_user(st: &AppState, req: &UserRequest) -> Result<UserRow, Http
         return Err(HttpError::bad_request("password must be at least 10 characters"));
     }
     let hash = hash_password(&req.password)?;
-    Ok(st.app.store.create_user(name, role, Some(&hash)).await?)
+    Ok(st.app.create_user(name, role, &hash).await?)
 }

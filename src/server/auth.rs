@@ -7,7 +7,6 @@
 use super::AppState;
 use super::error::HttpError;
 use crate::app::members::{MemberRole, Need, Owned};
-use crate::app::token_hash;
 use crate::app::{Role, UserRow};
 use axum::body::Body;
 use axum::extract::{FromRequestParts, Request, State};
@@ -377,9 +376,9 @@ pub fn clear_cookie() -> HeaderValue {
     HeaderValue::from_static("preflab_session=; Path=/; HttpOnly; SameSite=Lax; Max-Age=0")
 }
 
-/// The session token in a request's cookies, hashed (for sign-out).
-pub fn session_hash(headers: &HeaderMap) -> Option<String> {
-    cookie_value(headers, COOKIE).map(|c| token_hash(&c))
+/// The session cookie a request carries, as sent (for sign-out).
+pub fn session_cookie(headers: &HeaderMap) -> Option<String> {
+    cookie_value(headers, COOKIE)
 }
 
 /// Whether the request came over TLS (directly configured, or said by a proxy).

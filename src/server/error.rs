@@ -66,12 +66,6 @@ impl From<AppError> for HttpError {
     }
 }
 
-impl From<crate::store::StoreError> for HttpError {
-    fn from(e: crate::store::StoreError) -> Self {
-        AppError::from(e).into()
-    }
-}
-
 impl IntoResponse for HttpError {
     fn into_response(self) -> Response {
         if self.json {

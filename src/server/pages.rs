@@ -2,16 +2,18 @@
 //! and dashboard, and the annotator's labeling page (whose player is `web/annotate.ts`).
 
 use super::AppState;
-use super::api::{NewInvite, UserRequest, make_invite, make_token, make_user, stats_of};
+use super::api::{NewInvite, UserRequest, make_invite, make_token, make_user};
 use super::auth::{
-    Auth, ClientAddr, MaybeAuth, clear_cookie, from_another_site, is_secure, session_hash, start_session,
+    Auth, ClientAddr, MaybeAuth, clear_cookie, from_another_site, is_secure, session_cookie, start_session,
 };
 use super::error::HttpError;
+use crate::app::members::{MemberRole, MemberRow};
 use crate::app::projects::{CreateProject, Source};
 use crate::app::signin::SignIn;
 use crate::app::stats::ProjectStats;
-use crate::app::token_hash;
-use crate::store::{InviteRow, Job, ProjectRow, Role, UserRow};
+use crate::app::{
+    InviteRow, Job, JobStatus, LabelImportRow, ProjectRow, RelabelRow, RewardVersionRow, Role, UserRow,
+};
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::{Form, Multipart, Path, Query, State};
@@ -110,8 +112,8 @@ pub async fn login(
 
 /// `POST /logout`.
 pub async fn logout(State(st): State<AppState>, headers: HeaderMap) -> Result<Response, HttpError> {
-    if let Some(h) = session_hash(&headers) {
-        st.app.store.delete_session(&h).await?;
+    if let Some(cookie) = session_cookie(&headers) {
+        st.app.end_session(&cookie).await?;
     }
     Ok(([(header::SET_COOKIE, clear_cookie())], Redirect::to("/login")).into_response())
 }
@@ -122,7 +124,7 @@ pub async fn signin_link(
     headers: HeaderMap,
     Path(token): Path<String>,
 ) -> Result<Response, HttpError> {
-    let user = st.app.store.consume_signin_link(&token_hash(&token)).await?.ok_or_else(|| {
+    let user = st.app.use_signin_link(&token).await?.ok_or_else(|| {
         HttpError::new(
             StatusCode::NOT_FOUND,
             "this sign-in link is unknown, used or expired (restart the server for a new one)",
@@ -152,10 +154,9 @@ pub async fn join(
     if external.as_ref().is_some_and(|e| e.len() > 100) {
         return Err(HttpError::bad_request("worker id longer than 100 characters").page());
     }
-    let user =
-        st.app.store.join_invite(&token_hash(&token), external.as_deref()).await?.ok_or_else(|| {
-            HttpError::new(StatusCode::NOT_FOUND, "this invite link is unknown or was revoked").page()
-        })?;
+    let user = st.app.join_invite(&token, external.as_deref()).await?.ok_or_else(|| {
+        HttpError::new(StatusCode::NOT_FOUND, "this invite link is unknown or was revoked").page()
+    })?;
     let cookie = start_session(&st, &user, is_secure(&st, &headers)).await?;
     let to = format!("/projects/{}/annotate", user.project_id.unwrap_or(0));
     Ok(([(header::SET_COOKIE, cookie)], Redirect::to(&to)).into_response())
@@ -345,12 +346,12 @@ struct ProjectPage {
     new_invite: Option<NewInvite>,
     job: Option<Job>,
     base: String,
-    versions: Vec<crate::store::RewardVersionRow>,
-    relabels: Vec<crate::store::RelabelRow>,
+    versions: Vec<RewardVersionRow>,
+    relabels: Vec<RelabelRow>,
     runs: Vec<crate::app::runs::RunView>,
     jobs: Vec<Job>,
-    imports: Vec<crate::store::LabelImportRow>,
-    members: Vec<crate::store::MemberRow>,
+    imports: Vec<LabelImportRow>,
+    members: Vec<MemberRow>,
     is_owner: bool,
     forms: Vec<AlgoForm>,
 }
@@ -396,12 +397,10 @@ impl ProjectPage {
             Some(j) => {
                 let s = format!("{:?}", j.status).to_lowercase();
                 match (&j.progress, j.status) {
-                    (Some(p), crate::store::JobStatus::Running) => {
-                        match (p["done"].as_u64(), p["total"].as_u64()) {
-                            (Some(d), Some(t)) => format!("{s} {d}/{t}"),
-                            _ => s,
-                        }
-                    }
+                    (Some(p), JobStatus::Running) => match (p["done"].as_u64(), p["total"].as_u64()) {
+                        (Some(d), Some(t)) => format!("{s} {d}/{t}"),
+                        _ => s,
+                    },
                     _ => s,
                 }
             }
@@ -423,9 +422,7 @@ impl ProjectPage {
             .join(", ")
     }
     fn is_active(&self, j: &Option<Job>) -> bool {
-        j.as_ref().is_some_and(|j| {
-            matches!(j.status, crate::store::JobStatus::Queued | crate::store::JobStatus::Running)
-        })
+        j.as_ref().is_some_and(|j| matches!(j.status, JobStatus::Queued | JobStatus::Running))
     }
     fn bar_width(&self, v: &Option<f64>) -> String {
         format!("{:.0}", v.unwrap_or(0.0) * 200.0)
@@ -446,16 +443,16 @@ async fn project_page(
     id: i64,
     new_invite: Option<NewInvite>,
 ) -> Result<Response, HttpError> {
-    let project = st.app.store.project(id).await.map_err(|e| HttpError::from(e).page())?;
-    let job = st.app.store.project_job(id).await?;
+    let project = st.app.project(id).await.map_err(|e| HttpError::from(e).page())?;
+    let job = st.app.project_job(id).await?;
     let members = st.app.members(id).await?;
     let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("localhost");
     let scheme = if is_secure(st, headers) { "https" } else { "http" };
     Ok(ProjectPage {
         user: auth.user.clone(),
         csrf: auth.csrf.clone().unwrap_or_default(),
-        stats: stats_of(st, id).await?,
-        invites: st.app.store.invites(id).await?,
+        stats: st.app.stats(id).await?,
+        invites: st.app.invites(id).await?,
         project,
         new_invite,
         job,
@@ -466,7 +463,7 @@ async fn project_page(
         jobs: st.app.project_jobs(id).await?.into_iter().take(10).collect(),
         imports: st.app.label_imports(id).await?.into_iter().take(10).collect(),
         is_owner: auth.user.role == crate::app::Role::Admin
-            || members.iter().any(|m| m.user_id == auth.user.id && m.role == crate::store::MemberRole::Owner),
+            || members.iter().any(|m| m.user_id == auth.user.id && m.role == MemberRole::Owner),
         members,
         forms: algo_forms(st, id).await?,
     }
@@ -513,8 +510,8 @@ pub async fn create_invite(
 
 /// `POST /invites/{id}/revoke`.
 pub async fn revoke_invite(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
-    let inv = st.app.store.invite(id).await.map_err(|e| HttpError::from(e).page())?;
-    st.app.store.revoke_invite(id).await.map_err(|e| HttpError::from(e).page())?;
+    let inv = st.app.invite(id).await.map_err(|e| HttpError::from(e).page())?;
+    st.app.revoke_invite(id).await.map_err(|e| HttpError::from(e).page())?;
     Ok(Redirect::to(&format!("/projects/{}", inv.project_id)).into_response())
 }
 
