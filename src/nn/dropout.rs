@@ -43,24 +43,10 @@ impl Dropout {
 
     /// Zeroes each element with probability p and scales the rest by 1/(1 − p).
     pub fn apply<const D: usize>(&mut self, x: Tensor<D>) -> Tensor<D> {
-        if !self.is_on() {
-            return x;
-        }
-        let call = self.calls;
-        self.calls += 1;
-        let device = x.device();
         let dims = x.dims();
-        if !is_cpu(&device) {
-            let keep = Tensor::<D>::random(dims, Distribution::Bernoulli(1.0 - self.p), &device);
-            return x * keep.mul_scalar(1.0 / (1.0 - self.p));
-        }
-        let n: usize = dims.iter().product();
-        let mask = mask_values(n, self.p, self.seed, call);
-        x * Tensor::<D>::from_data(TensorData::new(mask, dims), &device)
+        self.masked(x, dims, None)
     }
-}
 
-impl Dropout {
     /// [`apply`](Self::apply) to the slice at `index` along `axis` of a tensor of shape `full`
     /// (`x` has that shape with `axis` of length 1): the mask is the one `apply` would draw for
     /// the whole tensor at this call, restricted to the slice, so a network that computes only
@@ -71,6 +57,16 @@ impl Dropout {
         full: [usize; D],
         axis: usize,
         index: usize,
+    ) -> Tensor<D> {
+        self.masked(x, full, Some((axis, index)))
+    }
+
+    /// `x` times this call's mask for a tensor of shape `full`, or for its `(axis, index)` slice.
+    fn masked<const D: usize>(
+        &mut self,
+        x: Tensor<D>,
+        full: [usize; D],
+        slice: Option<(usize, usize)>,
     ) -> Tensor<D> {
         if !self.is_on() {
             return x;
@@ -83,15 +79,18 @@ impl Dropout {
             let keep = Tensor::<D>::random(dims, Distribution::Bernoulli(1.0 - self.p), &device);
             return x * keep.mul_scalar(1.0 / (1.0 - self.p));
         }
-        let mask = mask_values(full.iter().product(), self.p, self.seed, call);
-        let inner: usize = full[axis + 1..].iter().product();
-        let outer: usize = full[..axis].iter().product();
-        let mut slice = Vec::with_capacity(outer * inner);
-        for o in 0..outer {
-            let start = (o * full[axis] + index) * inner;
-            slice.extend_from_slice(&mask[start..start + inner]);
+        let mut mask = mask_values(full.iter().product(), self.p, self.seed, call);
+        if let Some((axis, index)) = slice {
+            let inner: usize = full[axis + 1..].iter().product();
+            let outer: usize = full[..axis].iter().product();
+            mask = (0..outer)
+                .flat_map(|o| {
+                    let start = (o * full[axis] + index) * inner;
+                    mask[start..start + inner].to_vec()
+                })
+                .collect();
         }
-        x * Tensor::<D>::from_data(TensorData::new(slice, dims), &device)
+        x * Tensor::<D>::from_data(TensorData::new(mask, dims), &device)
     }
 }
 

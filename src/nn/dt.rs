@@ -134,7 +134,7 @@ impl Attention {
     /// `x` `[B, L, D]`, `bias` `[B, 1, L, L]` additive scores → `[B, L, D]`.
     fn forward(&self, x: Tensor<3>, bias: Tensor<4>, drop: &mut Dropout) -> Tensor<3> {
         let (q, k, v) = self.qkv(x);
-        self.attend(q, k, v, bias, drop)
+        self.attend(q, k, v, bias, drop, None)
     }
 
     /// Queries, keys and values `[B, H, L, dh]` of `x` `[B, L, D]` (one fused projection).
@@ -147,7 +147,9 @@ impl Attention {
     }
 
     /// softmax(q kᵀ / √dh + bias) v with the heads merged and projected: queries `[B, H, Lq, dh]`,
-    /// keys and values `[B, H, Lk, dh]`, `bias` `[B, 1, Lq, Lk]` → `[B, Lq, D]`.
+    /// keys and values `[B, H, Lk, dh]`, `bias` `[B, 1, Lq, Lk]` → `[B, Lq, D]`. With `at` =
+    /// `Some((t, L))` the one query is token `t` of `L` and dropout uses the full computation's
+    /// masks there ([`Dropout::apply_at`]).
     fn attend(
         &self,
         q: Tensor<4>,
@@ -155,12 +157,29 @@ impl Attention {
         v: Tensor<4>,
         bias: Tensor<4>,
         drop: &mut Dropout,
+        at: Option<(usize, usize)>,
     ) -> Tensor<3> {
         let [b, h, lq, dh] = q.dims();
         let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(1.0 / (dh as f64).sqrt()) + bias;
-        let weights = drop.apply(super::fused::softmax_last(scores));
+        let weights = super::fused::softmax_last(scores);
+        let weights = match at {
+            None => drop.apply(weights),
+            Some((t, l)) => drop.apply_at(weights, [b, h, l, l], 2, t),
+        };
         let y = weights.matmul(v).swap_dims(1, 2).reshape([b, lq, h * dh]);
-        drop.apply(self.c_proj.forward(y))
+        drop_tokens(drop, self.c_proj.forward(y), at)
+    }
+}
+
+/// Dropout on `[B, L, D]` activations, or on token `t` of `L` alone (`at`), with the full
+/// computation's mask there.
+fn drop_tokens(drop: &mut Dropout, x: Tensor<3>, at: Option<(usize, usize)>) -> Tensor<3> {
+    match at {
+        None => drop.apply(x),
+        Some((t, l)) => {
+            let [b, _, d] = x.dims();
+            drop.apply_at(x, [b, l, d], 1, t)
+        }
     }
 }
 
@@ -183,38 +202,31 @@ pub struct Block {
 impl Block {
     fn forward(&self, x: Tensor<3>, bias: Tensor<4>, drop: &mut Dropout) -> Tensor<3> {
         let x = x.clone() + self.attn.forward(self.ln_1.forward(x), bias, drop);
-        self.mlp_residual(x, drop)
+        self.mlp_residual(x, drop, None)
     }
 
-    /// The MLP half: x + MLP(LN₂(x)).
-    fn mlp_residual(&self, x: Tensor<3>, drop: &mut Dropout) -> Tensor<3> {
+    /// The MLP half: x + MLP(LN₂(x)) (`at` as in [`Attention::attend`]).
+    fn mlp_residual(&self, x: Tensor<3>, drop: &mut Dropout, at: Option<(usize, usize)>) -> Tensor<3> {
         let h = relu(self.mlp.c_fc.forward(self.ln_2.forward(x.clone())));
-        x + drop.apply(self.mlp.c_proj.forward(h))
+        x + drop_tokens(drop, self.mlp.c_proj.forward(h), at)
     }
 
     /// The block's output at token `t` only, `[B, 1, D]`, from all tokens `x` `[B, L, D]`
     /// (keys and values need them all): the last block when only one position is read. Its
     /// dropout masks are the full computation's, restricted to that token.
     fn forward_at(&self, x: Tensor<3>, bias: Tensor<4>, t: usize, drop: &mut Dropout) -> Tensor<3> {
-        let [b, l, d] = x.dims();
-        let h = self.attn.n_head;
+        let at = Some((t, x.dims()[1]));
         let (q, k, v) = self.attn.qkv(self.ln_1.forward(x.clone()));
-        let q = q.narrow(2, t, 1);
-        let scores =
-            q.matmul(k.swap_dims(2, 3)).mul_scalar(1.0 / ((d / h) as f64).sqrt()) + bias.narrow(2, t, 1);
-        let weights = drop.apply_at(super::fused::softmax_last(scores), [b, h, l, l], 2, t);
-        let y = weights.matmul(v).swap_dims(1, 2).reshape([b, 1, d]);
-        let x = x.narrow(1, t, 1) + drop.apply_at(self.attn.c_proj.forward(y), [b, l, d], 1, t);
-        let hidden = relu(self.mlp.c_fc.forward(self.ln_2.forward(x.clone())));
-        x + drop.apply_at(self.mlp.c_proj.forward(hidden), [b, l, d], 1, t)
+        let y = self.attn.attend(q.narrow(2, t, 1), k, v, bias.narrow(2, t, 1), drop, at);
+        self.mlp_residual(x.narrow(1, t, 1) + y, drop, at)
     }
 
     /// The block over a shared prefix `x` `[T, P, D]` (dropout off), with the keys and values
     /// `[T, H, P, dh]` that later tokens attend to.
     fn forward_keeping_kv(&self, x: Tensor<3>, bias: Tensor<4>) -> (Tensor<3>, Tensor<4>, Tensor<4>) {
         let (q, k, v) = self.attn.qkv(self.ln_1.forward(x.clone()));
-        let x = x + self.attn.attend(q, k.clone(), v.clone(), bias, &mut Dropout::off());
-        (self.mlp_residual(x, &mut Dropout::off()), k, v)
+        let x = x + self.attn.attend(q, k.clone(), v.clone(), bias, &mut Dropout::off(), None);
+        (self.mlp_residual(x, &mut Dropout::off(), None), k, v)
     }
 
     /// The block over tail tokens `x` `[R, T, D]` that attend to a prefix's keys and values
@@ -222,8 +234,8 @@ impl Block {
     fn forward_tail(&self, x: Tensor<3>, pk: Tensor<4>, pv: Tensor<4>, bias: Tensor<4>) -> Tensor<3> {
         let (q, k, v) = self.attn.qkv(self.ln_1.forward(x.clone()));
         let (k, v) = (Tensor::cat(vec![pk, k], 2), Tensor::cat(vec![pv, v], 2));
-        let x = x + self.attn.attend(q, k, v, bias, &mut Dropout::off());
-        self.mlp_residual(x, &mut Dropout::off())
+        let x = x + self.attn.attend(q, k, v, bias, &mut Dropout::off(), None);
+        self.mlp_residual(x, &mut Dropout::off(), None)
     }
 }
 
@@ -439,16 +451,23 @@ mod tests {
         assert!(va.iter().all(|v| v.abs() < 1.0));
     }
 
+    /// A two-block network small enough for exact comparisons.
+    fn two_blocks(obs: usize, act: usize) -> DtConfig {
+        DtConfig {
+            embed_dim: 16,
+            n_inner: 32,
+            n_layer: 2,
+            n_head: 2,
+            max_ep_len: 20,
+            ..DtConfig::new(obs, act)
+        }
+    }
+
     #[test]
     fn shared_prefix_rows_equal_the_full_forward() {
         // Three contexts (one left-padded), seven rows that differ in their last return.
         let device = Device::flex();
-        let mut cfg = DtConfig::new(4, 2);
-        cfg.embed_dim = 16;
-        cfg.n_inner = 32;
-        cfg.n_layer = 2;
-        cfg.n_head = 2;
-        cfg.max_ep_len = 20;
+        let cfg = two_blocks(4, 2);
         let model = cfg.init(&device);
         let (t, k) = (3, 4);
         let full = input(t, k, &cfg, &device, 0.3);
@@ -490,13 +509,7 @@ mod tests {
     #[test]
     fn the_last_step_alone_equals_the_full_forward_with_the_same_dropout() {
         let device = Device::flex();
-        let mut cfg = DtConfig::new(4, 3);
-        cfg.embed_dim = 16;
-        cfg.n_inner = 32;
-        cfg.n_layer = 2;
-        cfg.n_head = 2;
-        cfg.max_ep_len = 20;
-        cfg.dropout = 0.3;
+        let cfg = DtConfig { dropout: 0.3, ..two_blocks(4, 3) };
         let model = cfg.init(&device);
         let (b, k) = (3, 4);
         let mut inp = input(b, k, &cfg, &device, 0.2);
