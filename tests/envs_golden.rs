@@ -52,7 +52,7 @@ fn point_maze_stays_close_to_mujoco_at_walls() {
                 if here.free_space {
                     continue;
                 }
-                let got = env.step(&case.actions[t + 1]);
+                let got = env.step(&case.actions[t + 1]).unwrap();
                 let want = &case.steps[t + 1].obs;
                 let err = (got.obs[0] - want[0]).abs().max((got.obs[1] - want[1]).abs());
                 max_err = max_err.max(err);

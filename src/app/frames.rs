@@ -1,11 +1,13 @@
 //! What the annotator page draws: each segment's frames, computed from the dataset's recorded
-//! states (`infos/qpos` and `infos/qvel`) by the built-in environment's own drawing. Shapes
+//! states (`infos/qpos` and `infos/qvel`) by the environment's own drawing: a built-in one's,
+//! or a Gymnasium robot's geoms from one forward-kinematics call of a pooled worker. Shapes
 //! that every frame of the segment shares (maze walls, the hill) are sent once as the
-//! background, so a frame carries only what moves.
+//! background, so a frame carries only what moves; a camera that follows the robot gives
+//! each frame its own view.
 
 use super::{AppError, AppResult};
 use crate::data::Dataset;
-use crate::envs::{self, Shape};
+use crate::envs::{self, Shape, gym::DrawPool};
 use serde::Serialize;
 
 /// One segment, ready to draw.
@@ -17,10 +19,20 @@ pub struct SegmentView {
     pub background: Vec<Shape>,
     /// Per step, the shapes drawn on top of the background.
     pub frames: Vec<Vec<Shape>>,
+    /// Per step, the view, when the camera moves (a robot followed along the floor).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub views: Option<Vec<[f64; 4]>>,
 }
 
-/// The frames of rows `[start, start + len)` of `ds`, drawn by environment `env`.
-pub fn segment_view(env: &str, ds: &Dataset, start: usize, len: usize) -> AppResult<SegmentView> {
+/// The frames of rows `[start, start + len)` of `ds`, drawn by environment `env` (Gymnasium
+/// ones by `pool`'s worker).
+pub fn segment_view(
+    pool: &DrawPool,
+    env: &str,
+    ds: &Dataset,
+    start: usize,
+    len: usize,
+) -> AppResult<SegmentView> {
     let (Some(qpos), Some(qvel)) = (&ds.qpos, &ds.qvel) else {
         return Err(AppError::Invalid(
             "this dataset has no infos/qpos and infos/qvel, so its segments cannot be drawn".into(),
@@ -29,23 +41,26 @@ pub fn segment_view(env: &str, ds: &Dataset, start: usize, len: usize) -> AppRes
     if len == 0 || start + len > ds.len() {
         return Err(AppError::Invalid(format!("rows {start}..{} are outside the dataset", start + len)));
     }
-    let mut e = envs::make(env).map_err(|e| AppError::Invalid(e.to_string()))?;
-    let mut view = [0.0; 4];
-    let mut all: Vec<Vec<Shape>> = Vec::with_capacity(len);
-    for row in start..start + len {
-        let state: Vec<f64> = qpos.row(row).iter().chain(qvel.row(row)).map(|&v| f64::from(v)).collect();
-        e.reset_to(&state).map_err(|e| AppError::Invalid(format!("row {row}: {e}")))?;
-        let f = e.frame();
-        view = f.view;
-        all.push(f.shapes);
-    }
+    let states: Vec<Vec<f64>> = (start..start + len)
+        .map(|row| qpos.row(row).iter().chain(qvel.row(row)).map(|&v| f64::from(v)).collect())
+        .collect();
+    let drawn = if env.starts_with(envs::gym::PREFIX) {
+        pool.frames(env, &states)
+    } else {
+        envs::make(env).and_then(|mut e| e.frames_of(&states))
+    };
+    let drawn = drawn.map_err(|e| AppError::Invalid(format!("rows {start}..{}: {e}", start + len)))?;
+    let view = drawn[0].view;
+    let moving = drawn.iter().any(|f| f.view != view);
+    let views = moving.then(|| drawn.iter().map(|f| f.view).collect());
+    let all: Vec<Vec<Shape>> = drawn.into_iter().map(|f| f.shapes).collect();
     // The longest prefix of shapes equal in every frame.
     let first = all[0].clone();
     let common =
         all.iter().fold(first.len(), |n, f| first.iter().zip(f).take(n).take_while(|(a, b)| a == b).count());
     let background = first[..common].to_vec();
     let frames = all.into_iter().map(|f| f[common..].to_vec()).collect();
-    Ok(SegmentView { view, background, frames })
+    Ok(SegmentView { view, background, frames, views })
 }
 
 #[cfg(test)]
@@ -62,11 +77,13 @@ mod tests {
             seed: 3,
         };
         let ds = generate(&cfg, &mut |_| {}).unwrap();
-        let v = segment_view("point-maze-umaze", &ds, 10, 40).unwrap();
+        let pool = DrawPool::new();
+        let v = segment_view(&pool, "point-maze-umaze", &ds, 10, 40).unwrap();
+        assert!(v.views.is_none(), "the maze does not move");
         assert_eq!(v.frames.len(), 40);
         assert!(v.background.len() > 4, "walls are shared: {}", v.background.len());
         assert!(v.frames.iter().all(|f| !f.is_empty() && f.len() < 4));
         assert_ne!(v.frames[0], v.frames[39], "the ball moved");
-        assert!(segment_view("point-maze-umaze", &ds, 290, 40).is_err());
+        assert!(segment_view(&pool, "point-maze-umaze", &ds, 290, 40).is_err());
     }
 }

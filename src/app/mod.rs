@@ -121,6 +121,8 @@ pub struct App {
     pub signin: signin::SignInLimits,
     /// The live feeds of watched projects (the pages' SSE streams).
     pub live: live::Live,
+    /// Python workers that draw Gymnasium robots, one per environment id.
+    draw: Arc<crate::envs::gym::DrawPool>,
     /// Cancelled when the process shuts down: the worker's job stops at its next step and
     /// the pages' live streams end (so a graceful shutdown does not wait on them).
     pub shutdown: tokio_util::sync::CancellationToken,
@@ -148,6 +150,7 @@ impl App {
             store,
             config,
             datasets: Mutex::new(HashMap::new()),
+            draw: Arc::new(crate::envs::gym::DrawPool::new()),
             refill: tokio::sync::Mutex::new(()),
             compute_pool: Arc::new(compute_pool),
             signin: signin::SignInLimits::default(),

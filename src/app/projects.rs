@@ -155,9 +155,12 @@ impl CreateProject {
         let bad = |m: String| Err(AppError::Invalid(m));
         check_name(&self.name)?;
         if let Some(env) = &self.env
-            && !crate::envs::ENV_NAMES.contains(&env.as_str())
+            && !crate::envs::is_env_name(env)
         {
-            return bad(format!("unknown environment {env:?}; one of {}", crate::envs::ENV_NAMES.join(", ")));
+            return bad(format!(
+                "unknown environment {env:?}; one of {}, or gym:<Gymnasium id>",
+                crate::envs::ENV_NAMES.join(", ")
+            ));
         }
         if let Source::Generate { policy, steps, .. } = &self.source {
             if self.env.is_none() {
@@ -244,6 +247,8 @@ fn default_instructions(env: &str) -> String {
         "The ball (blue) should reach the goal (green) as directly as possible."
     } else if env == "pendulum" {
         "The pendulum should swing up and stay upright, using little force."
+    } else if env.starts_with(crate::envs::gym::PREFIX) {
+        "The robot should move forward (to the right) as fast as it can without falling."
     } else {
         "The car should reach the flag on the right hill."
     };

@@ -203,8 +203,15 @@ impl App {
             AppError::Conflict("this project has no built-in environment to draw its segments".into())
         })?;
         let (a, b) = (l.pair.a, l.pair.b);
-        let va = segment_view(env, &ds, a.0 as usize, a.1 as usize)?;
-        let vb = segment_view(env, &ds, b.0 as usize, b.1 as usize)?;
+        // A Gymnasium robot is drawn by a Python worker: off the async threads.
+        let (pool, env) = (self.draw.clone(), env.to_string());
+        let (va, vb) = tokio::task::spawn_blocking(move || {
+            let va = segment_view(&pool, &env, &ds, a.0 as usize, a.1 as usize)?;
+            let vb = segment_view(&pool, &env, &ds, b.0 as usize, b.1 as usize)?;
+            AppResult::Ok((va, vb))
+        })
+        .await
+        .map_err(|e| AppError::Internal(format!("drawing the segments: {e}")))??;
         let (left, right) = if l.shown == "b_left" { (vb, va) } else { (va, vb) };
         Ok(ShownPair {
             pair_id: l.pair.id,

@@ -166,14 +166,14 @@ fn rust_steps_per_s(name: &str, steps: usize) -> anyhow::Result<f64> {
                 .collect()
         })
         .collect();
-    env.reset(0);
+    env.reset(0)?;
     let mut episodes = 0u64;
     let t0 = Instant::now();
     for t in 0..steps {
-        let s = env.step(&actions[t % 1000]);
+        let s = env.step(&actions[t % 1000])?;
         if s.terminated || s.truncated {
             episodes += 1;
-            env.reset(episodes);
+            env.reset(episodes)?;
         }
     }
     let dt = t0.elapsed().as_secs_f64();

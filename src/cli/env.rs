@@ -124,7 +124,7 @@ fn rollout(
             env.reset_to(&s)?;
         }
         (None, Some(seed)) => {
-            env.reset(seed);
+            env.reset(seed)?;
         }
         (None, None) => bail!("give the start as --state {} or --seed S", spec.state_names.join(",")),
     }
@@ -132,8 +132,8 @@ fn rollout(
         envs::check_action(&spec, i, a)?;
     }
     for (i, a) in actions.iter().enumerate() {
-        let step = env.step(a);
-        let frame = frames.then(|| env.frame());
+        let step = env.step(a)?;
+        let frame = if frames { Some(env.frame()?) } else { None };
         print_json(&StepLine {
             obs: &step.obs,
             reward: step.reward,

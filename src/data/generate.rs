@@ -137,7 +137,15 @@ pub struct GenerateConfig {
 enum Controller {
     Pendulum,
     MountainCar,
-    Maze { waypoints: Box<Waypoints>, goal: [f64; 2], target: [f64; 2] },
+    Maze {
+        waypoints: Box<Waypoints>,
+        goal: [f64; 2],
+        target: [f64; 2],
+    },
+    /// No controller (Gymnasium environments): only uniform random actions.
+    None {
+        act_dim: usize,
+    },
 }
 
 impl Controller {
@@ -154,6 +162,9 @@ impl Controller {
                 };
                 let goal = PointMaze::new(layout, RewardKind::Sparse).target();
                 Controller::Maze { waypoints: Box::new(Waypoints::new(layout)), goal, target: goal }
+            }
+            n if n.starts_with(envs::gym::PREFIX) => {
+                Controller::None { act_dim: env.spec().action_space.dim() }
             }
             other => return Err(Error::Config(format!("no scripted controller for environment {other:?}"))),
         })
@@ -220,6 +231,7 @@ impl Controller {
                 let aim = waypoints.aim(pos, *target);
                 (0..2).map(|i| (10.0 * (aim[i] - pos[i]) - obs[2 + i]).clamp(-1.0, 1.0)).collect()
             }
+            Controller::None { act_dim } => vec![0.0; *act_dim],
         }
     }
 }
@@ -342,9 +354,9 @@ impl Collector {
 
     /// Runs one episode at `skill`, stopping early after `max_rows` rows (then the last row is
     /// marked as a timeout: the data ends there).
-    fn episode(&mut self, skill: Skill, max_rows: usize) -> usize {
+    fn episode(&mut self, skill: Skill, max_rows: usize) -> Result<usize> {
         let seed = self.rng.random::<u64>();
-        let mut obs = self.env.reset(seed);
+        let mut obs = self.env.reset(seed)?;
         self.controller.new_target(&mut self.rng, skill.goal_prob);
         let spec = self.env.spec().clone();
         let mut ret = 0.0;
@@ -364,7 +376,7 @@ impl Collector {
                 *ai = f64::from(*ai as f32);
             }
             let (qpos, qvel) = self.env.qpos_qvel();
-            let step = self.env.step(&a);
+            let step = self.env.step(&a)?;
             self.rows.record(&obs, &a, &step, &qpos, &qvel, self.controller.target());
             let r = &mut self.rows;
             ret += step.reward;
@@ -374,7 +386,7 @@ impl Collector {
             r.timeout.push(done && !step.terminated);
             if done {
                 r.returns.push(ret);
-                return n;
+                return Ok(n);
             }
             obs = step.obs;
         }
@@ -400,7 +412,7 @@ impl Collector {
                 *ai = f64::from(((*ai + 0.5 * z).clamp(lo, hi)) as f32);
             }
             let (qpos, qvel) = self.env.qpos_qvel();
-            let step = self.env.step(&a);
+            let step = self.env.step(&a)?;
             self.rows.record(&obs, &a, &step, &qpos, &qvel, Some(target));
             let r = &mut self.rows;
             ret += step.reward;
@@ -424,6 +436,12 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
         return Err(Error::Config("--steps must be at least 1".into()));
     }
     let mut c = Collector::new(&cfg.env, cfg.seed)?;
+    if matches!(c.controller, Controller::None { .. }) && cfg.policy != PolicyKind::Random {
+        return Err(Error::Config(format!(
+            "{} has no scripted controller in preflab: only --policy random generates its data",
+            cfg.env
+        )));
+    }
     let medium = Skill::medium(&cfg.env);
     let mut done = 0;
     if cfg.policy == PolicyKind::Waypoints {
@@ -434,7 +452,7 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
             )));
         }
         let seed = c.rng.random::<u64>();
-        let mut obs = c.env.reset(seed);
+        let mut obs = c.env.reset(seed)?;
         while done < cfg.steps {
             let (n, at) = c.leg(obs, cfg.steps - done)?;
             obs = at;
@@ -458,7 +476,7 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
         } else {
             cfg.steps - done
         };
-        done += c.episode(skill, cap.max(1));
+        done += c.episode(skill, cap.max(1))?;
         progress(done);
     }
     let spec = c.env.spec().clone();
@@ -498,7 +516,7 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
 pub fn episode_returns(env: &str, skill: Skill, episodes: usize, seed: u64) -> Result<Vec<f64>> {
     let mut c = Collector::new(env, seed)?;
     for _ in 0..episodes {
-        c.episode(skill, usize::MAX);
+        c.episode(skill, usize::MAX)?;
     }
     Ok(c.rows.returns)
 }

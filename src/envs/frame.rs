@@ -120,8 +120,8 @@ mod tests {
     fn every_env_frame_shows_its_moving_part_inside_the_view() {
         for name in crate::envs::ENV_NAMES {
             let mut env = crate::envs::make(name).unwrap();
-            env.reset(1);
-            let f = env.frame();
+            env.reset(1).unwrap();
+            let f = env.frame().unwrap();
             let [x0, y0, x1, y1] = f.view;
             let inside = |p: [f64; 2]| p[0] >= x0 && p[0] <= x1 && p[1] >= y0 && p[1] <= y1;
             let moving = f.shapes.iter().rev().find_map(|s| match s {

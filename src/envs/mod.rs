@@ -9,11 +9,16 @@
 //!   (MuJoCo's Euler step with implicit damping in closed form) and with a deterministic wall
 //!   rule of its own where MuJoCo's soft contacts are solver-dependent.
 //!
+//! Any Gymnasium MuJoCo environment runs through a Python worker as `gym:<id>`
+//! (`gym:Hopper-v4`; [`gym`]), drawn from its geoms ([`mujoco_draw`]).
+//!
 //! Actions are float32 values, as in Gymnasium's `Box(dtype=float32)` action spaces: `step`
 //! rounds each component to f32 before using it.
 
 mod frame;
+pub mod gym;
 mod mountain_car;
+pub mod mujoco_draw;
 pub mod np_random;
 mod pendulum;
 pub mod plane;
@@ -43,6 +48,14 @@ pub enum Error {
         /// Environment name.
         env: String,
         /// What is wrong with the state.
+        problem: String,
+    },
+    /// A Gymnasium environment could not start or its worker failed.
+    #[error("{env}: {problem}")]
+    Gym {
+        /// `gym:<id>`.
+        env: String,
+        /// What went wrong, and what to do about it where that is known.
         problem: String,
     },
     /// An action vector of the wrong length or with non-finite values.
@@ -111,15 +124,26 @@ pub trait Env: Send {
     /// Name, spaces, limits.
     fn spec(&self) -> &EnvSpec;
     /// Resets to a random initial state drawn from `seed`; returns the observation.
-    fn reset(&mut self, seed: u64) -> Vec<f64>;
+    fn reset(&mut self, seed: u64) -> Result<Vec<f64>>;
     /// Resets to a given internal state (see [`EnvSpec::state_names`]); returns the observation.
     fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>>;
     /// The current internal state.
     fn state(&self) -> Vec<f64>;
     /// Advances one step. `action` must have the action space's dimension.
-    fn step(&mut self, action: &[f64]) -> Step;
+    fn step(&mut self, action: &[f64]) -> Result<Step>;
     /// A drawable picture of the current state, for the browser.
-    fn frame(&self) -> Frame;
+    fn frame(&mut self) -> Result<Frame>;
+    /// Pictures of several internal states (the rows of a segment); leaves the environment in
+    /// the last. A worker-backed environment answers them in one round trip.
+    fn frames_of(&mut self, states: &[Vec<f64>]) -> Result<Vec<Frame>> {
+        states
+            .iter()
+            .map(|s| {
+                self.reset_to(s)?;
+                self.frame()
+            })
+            .collect()
+    }
     /// MuJoCo-style `(qpos, qvel)` of the current state: positions and velocities (pendulum:
     /// θ and θ̇; mountain car: position and velocity), stored as `infos/qpos`/`infos/qvel`.
     fn qpos_qvel(&self) -> (Vec<f64>, Vec<f64>);
@@ -137,8 +161,13 @@ pub const ENV_NAMES: [&str; 8] = [
     "point-maze-large-dense",
 ];
 
-/// Builds a built-in environment by name.
+/// Builds an environment by name: a built-in one, or `gym:<id>` through a Python worker.
 pub fn make(name: &str) -> Result<Box<dyn Env>> {
+    if let Some(id) = name.strip_prefix(gym::PREFIX) {
+        let env = gym::GymEnv::spawn(id)?;
+        remember_spec(env.spec());
+        return Ok(Box::new(env));
+    }
     let maze = |layout, reward| Box::new(PointMaze::new(layout, reward)) as Box<dyn Env>;
     Ok(match name {
         "pendulum" => Box::new(Pendulum::new()),
@@ -150,9 +179,41 @@ pub fn make(name: &str) -> Result<Box<dyn Env>> {
         "point-maze-medium-dense" => maze(MazeLayout::Medium, RewardKind::Dense),
         "point-maze-large-dense" => maze(MazeLayout::Large, RewardKind::Dense),
         _ => {
-            return Err(Error::UnknownEnv { name: name.to_string(), known: ENV_NAMES.join(", ") });
+            return Err(Error::UnknownEnv {
+                name: name.to_string(),
+                known: format!("{}, or gym:<Gymnasium id>", ENV_NAMES.join(", ")),
+            });
         }
     })
+}
+
+/// Specs of the Gymnasium environments started so far, so that asking again starts no worker.
+static GYM_SPECS: std::sync::Mutex<Vec<EnvSpec>> = std::sync::Mutex::new(Vec::new());
+
+fn remember_spec(spec: &EnvSpec) {
+    let mut all = GYM_SPECS.lock().unwrap_or_else(|p| p.into_inner());
+    if !all.iter().any(|s| s.name == spec.name) {
+        all.push(spec.clone());
+    }
+}
+
+/// The description of environment `name` (a Gymnasium one's from its first worker: later
+/// calls start none).
+pub fn spec_of(name: &str) -> Result<EnvSpec> {
+    if name.starts_with(gym::PREFIX) {
+        let known =
+            GYM_SPECS.lock().unwrap_or_else(|p| p.into_inner()).iter().find(|s| s.name == name).cloned();
+        if let Some(s) = known {
+            return Ok(s);
+        }
+    }
+    Ok(make(name)?.spec().clone())
+}
+
+/// Whether `name` is a built-in environment or has the form of a Gymnasium one (`gym:<id>`;
+/// whether Gymnasium knows the id is learnt by starting it).
+pub fn is_env_name(name: &str) -> bool {
+    ENV_NAMES.contains(&name) || name.strip_prefix(gym::PREFIX).is_some_and(|id| !id.is_empty())
 }
 
 /// Checks a state vector's length and finiteness.

@@ -134,14 +134,14 @@ impl Env for MountainCar {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64) -> Vec<f64> {
+    fn reset(&mut self, seed: u64) -> super::Result<Vec<f64>> {
         // Gymnasium: np.array([np_random.uniform(low=-0.6, high=-0.4), 0]) (float64).
         let mut rng = NpRandom::from_seed(seed);
         self.position = rng.uniform(-0.6, -0.4);
         self.velocity = 0.0;
         self.state_is_f64 = true;
         self.elapsed = 0;
-        self.obs()
+        Ok(self.obs())
     }
 
     fn reset_to(&mut self, state: &[f64]) -> super::Result<Vec<f64>> {
@@ -157,7 +157,7 @@ impl Env for MountainCar {
         vec![self.position, self.velocity]
     }
 
-    fn step(&mut self, action: &[f64]) -> Step {
+    fn step(&mut self, action: &[f64]) -> super::Result<Step> {
         let a = action[0] as f32;
         let (p, v, terminated) = if self.state_is_f64 { self.step_f64(a) } else { self.step_f32(a) };
         let mut reward = if terminated { 100.0 } else { 0.0 };
@@ -167,14 +167,14 @@ impl Env for MountainCar {
         self.velocity = f64::from(v as f32);
         self.state_is_f64 = false;
         self.elapsed += 1;
-        Step { obs: self.obs(), reward, terminated, truncated: self.elapsed >= MAX_STEPS }
+        Ok(Step { obs: self.obs(), reward, terminated, truncated: self.elapsed >= MAX_STEPS })
     }
 
     fn qpos_qvel(&self) -> (Vec<f64>, Vec<f64>) {
         (vec![self.position], vec![self.velocity])
     }
 
-    fn frame(&self) -> Frame {
+    fn frame(&mut self) -> super::Result<Frame> {
         let hill: Vec<[f64; 2]> = (0..=60)
             .map(|i| {
                 let x = MIN_POSITION + (MAX_POSITION - MIN_POSITION) * f64::from(i) / 60.0;
@@ -183,7 +183,7 @@ impl Env for MountainCar {
             .collect();
         let x = self.position;
         let flag = [GOAL_POSITION, height(GOAL_POSITION)];
-        Frame {
+        Ok(Frame {
             view: [MIN_POSITION, -0.1, MAX_POSITION, 1.1],
             shapes: vec![
                 Shape::Polyline { points: hill, width: 0.01, color: Color([40, 40, 40]) },
@@ -203,6 +203,6 @@ impl Env for MountainCar {
                 },
                 Shape::Circle { center: [x, height(x) + 0.03], radius: 0.03, color: Color([60, 60, 200]) },
             ],
-        }
+        })
     }
 }

@@ -76,14 +76,14 @@ impl Env for Pendulum {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64) -> Vec<f64> {
+    fn reset(&mut self, seed: u64) -> super::Result<Vec<f64>> {
         // Gymnasium: np_random.uniform(low=[-π, -1], high=[π, 1]).
         let mut rng = NpRandom::from_seed(seed);
         self.th = rng.uniform(-PI, PI);
         self.thdot = rng.uniform(-1.0, 1.0);
         self.elapsed = 0;
         self.last_u = 0.0;
-        self.obs()
+        Ok(self.obs())
     }
 
     fn reset_to(&mut self, state: &[f64]) -> super::Result<Vec<f64>> {
@@ -98,7 +98,7 @@ impl Env for Pendulum {
         vec![self.th, self.thdot]
     }
 
-    fn step(&mut self, action: &[f64]) -> Step {
+    fn step(&mut self, action: &[f64]) -> super::Result<Step> {
         let u = (action[0] as f32).clamp(-MAX_TORQUE, MAX_TORQUE);
         // angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * (u**2), in NumPy's order and ops.
         let costs = np_square(angle_normalize(self.th))
@@ -111,17 +111,17 @@ impl Env for Pendulum {
         self.thdot = newthdot;
         self.last_u = f64::from(u);
         self.elapsed += 1;
-        Step { obs: self.obs(), reward: -costs, terminated: false, truncated: self.elapsed >= MAX_STEPS }
+        Ok(Step { obs: self.obs(), reward: -costs, terminated: false, truncated: self.elapsed >= MAX_STEPS })
     }
 
     fn qpos_qvel(&self) -> (Vec<f64>, Vec<f64>) {
         (vec![self.th], vec![self.thdot])
     }
 
-    fn frame(&self) -> Frame {
+    fn frame(&mut self) -> super::Result<Frame> {
         // Gymnasium draws the rod rotated by θ + π/2 from the x axis: upright at θ = 0.
         let tip = [-self.th.sin() * L, self.th.cos() * L];
-        Frame {
+        Ok(Frame {
             view: [-1.3, -1.3, 1.3, 1.3],
             shapes: vec![
                 Shape::Capsule { from: [0.0, 0.0], to: tip, radius: 0.1, color: Color([204, 77, 77]) },
@@ -134,7 +134,7 @@ impl Env for Pendulum {
                     color: Color([60, 60, 200]),
                 },
             ],
-        }
+        })
     }
 }
 
@@ -153,7 +153,7 @@ mod tests {
     fn reset_matches_gymnasium_seed_zero() {
         // gym.make("Pendulum-v1").reset(seed=0)[0], float32
         let mut env = Pendulum::new();
-        let obs = env.reset(0);
+        let obs = env.reset(0).unwrap();
         let want: [f64; 3] = [0.652016282081604, 0.758204996585846, -0.46042656898498535];
         for (o, w) in obs.iter().zip(want) {
             assert_eq!(*o, w, "{obs:?}");

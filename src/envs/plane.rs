@@ -29,8 +29,8 @@ impl Plane {
             "mountain-car" => Some(phase(["position", "velocity"], [-1.2, -0.07, 0.6, 0.07])),
             e if e.starts_with("point-maze-") => {
                 let mut env = super::make(e).ok()?;
-                env.reset(0);
-                let Frame { view, mut shapes } = env.frame();
+                env.reset(0).ok()?;
+                let Frame { view, mut shapes } = env.frame().ok()?;
                 // The ball is the frame's last shape; the rest is the maze.
                 shapes.pop();
                 Some(Plane { env: e.to_string(), axes: ["x", "y"], bounds: view, background: shapes })
@@ -79,8 +79,8 @@ mod tests {
         let m = Plane::of("point-maze-umaze").unwrap();
         assert!(!m.background.is_empty(), "the maze is drawn under the points");
         let mut env = crate::envs::make("point-maze-umaze").unwrap();
-        env.reset(0);
-        assert_eq!(m.background.len(), env.frame().shapes.len() - 1, "all but the ball");
+        env.reset(0).unwrap();
+        assert_eq!(m.background.len(), env.frame().unwrap().shapes.len() - 1, "all but the ball");
         assert!(Plane::of("gym:Hopper-v4").is_none());
     }
 }

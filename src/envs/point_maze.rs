@@ -291,7 +291,7 @@ impl Env for PointMaze {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64) -> Vec<f64> {
+    fn reset(&mut self, seed: u64) -> super::Result<Vec<f64>> {
         // D4RL reset_model: a uniform open cell, position noise U(±0.1), qvel ~ N(0, 0.1²).
         let mut rng = NpRandom::from_seed(seed);
         let cells = self.layout.open_cells();
@@ -299,7 +299,7 @@ impl Env for PointMaze {
         self.qpos = [w as f64 + rng.uniform(-0.1, 0.1), h as f64 + rng.uniform(-0.1, 0.1)];
         self.qvel = [rng.normal() * 0.1, rng.normal() * 0.1];
         self.elapsed = 0;
-        self.obs()
+        Ok(self.obs())
     }
 
     fn reset_to(&mut self, state: &[f64]) -> super::Result<Vec<f64>> {
@@ -324,7 +324,7 @@ impl Env for PointMaze {
         self.obs()
     }
 
-    fn step(&mut self, action: &[f64]) -> Step {
+    fn step(&mut self, action: &[f64]) -> super::Result<Step> {
         let m_eff = self.mass + DT * DAMPING;
         let mut dq = [0.0; 2];
         for i in 0..2 {
@@ -340,15 +340,15 @@ impl Env for PointMaze {
             }
         }
         self.elapsed += 1;
-        Step {
+        Ok(Step {
             obs: self.obs(),
             reward: self.reward_at(self.qpos[0], self.qpos[1]),
             terminated: false,
             truncated: self.elapsed >= self.spec.max_episode_steps,
-        }
+        })
     }
 
-    fn frame(&self) -> Frame {
+    fn frame(&mut self) -> super::Result<Frame> {
         let (rows, cols) = self.layout.size();
         let wall = Color([90, 90, 110]);
         let mut shapes = vec![Frame::rect(
@@ -369,7 +369,7 @@ impl Env for PointMaze {
         shapes.push(Shape::Circle { center: self.target, radius: 0.5, color: Color([200, 235, 200]) });
         shapes.push(Shape::Circle { center: self.target, radius: 0.1, color: Color([40, 160, 60]) });
         shapes.push(Shape::Circle { center: self.qpos, radius: RADIUS, color: Color([40, 80, 220]) });
-        Frame { view: [-CELL_LO, -CELL_LO, rows as f64 - CELL_LO, cols as f64 - CELL_LO], shapes }
+        Ok(Frame { view: [-CELL_LO, -CELL_LO, rows as f64 - CELL_LO, cols as f64 - CELL_LO], shapes })
     }
 
     fn qpos_qvel(&self) -> (Vec<f64>, Vec<f64>) {
@@ -393,14 +393,14 @@ mod tests {
         for layout in [MazeLayout::UMaze, MazeLayout::Medium, MazeLayout::Large] {
             let mut env = PointMaze::new(layout, RewardKind::Sparse);
             for seed in 0..20 {
-                env.reset(seed);
+                env.reset(seed).unwrap();
                 let mut rng = NpRandom::from_seed(seed + 1000);
                 let mut a = [1.0, 1.0];
                 for t in 0..2000 {
                     if t % 37 == 0 {
                         a = [rng.uniform(-1.0, 1.0).signum(), rng.uniform(-1.0, 1.0).signum()];
                     }
-                    env.step(&a);
+                    env.step(&a).unwrap();
                     let [x, y] = env.qpos;
                     assert!(!layout.square_hits_wall(x, y), "{layout:?} seed {seed} t {t}: ({x}, {y})");
                 }
@@ -415,7 +415,7 @@ mod tests {
         let mut env = PointMaze::new(MazeLayout::UMaze, RewardKind::Sparse);
         env.reset_to(&[0.4, 1.0, 0.0, 0.0]).unwrap();
         for _ in 0..25 {
-            env.step(&[-1.0, 1.0]);
+            env.step(&[-1.0, 1.0]).unwrap();
         }
         let [x, y] = env.qpos;
         assert!((x - 0.4).abs() < 1e-12, "held at the face, x = {x}");
@@ -443,7 +443,7 @@ mod tests {
     fn free_space_step_is_closed_form() {
         let mut env = PointMaze::new(MazeLayout::Large, RewardKind::Dense);
         env.reset_to(&[3.0, 3.0, 0.5, -0.25]).unwrap();
-        let s = env.step(&[0.3, -0.7]);
+        let s = env.step(&[0.3, -0.7]).unwrap();
         let m = ball_mass() + 0.01;
         let u = f64::from(0.3f32);
         let vx = 0.5 + 0.01 * (100.0 * u - 0.5) / m;

@@ -107,7 +107,7 @@ pub fn evaluate(
     let mut index = Vec::new();
     for e in 0..episodes {
         let ep_seed = seed + e as u64;
-        let mut obs = env.reset(ep_seed);
+        let mut obs = env.reset(ep_seed).map_err(|e| e.to_string())?;
         policy.reset(ep_seed);
         let mut writer = match &mcap {
             Some(m) => {
@@ -119,7 +119,7 @@ pub fn evaluate(
                 ]);
                 let path = m.dir.join(format!("episode-{e:04}.mcap"));
                 let mut w = EpisodeWriter::create(&path, meta).map_err(|e| e.to_string())?;
-                w.frame(0, &env.frame()).map_err(|e| e.to_string())?;
+                w.frame(0, &env.frame().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
                 Some(w)
             }
             None => None,
@@ -137,7 +137,7 @@ pub fn evaluate(
                 .zip(spec.action_space.low.iter().zip(&spec.action_space.high))
                 .map(|(a, (lo, hi))| f64::from(*a).clamp(*lo, *hi))
                 .collect();
-            let step = env.step(&action);
+            let step = env.step(&action).map_err(|e| e.to_string())?;
             ret += step.reward;
             if let Some(w) = writer.as_mut() {
                 w.step(&StepRecord {
@@ -151,7 +151,7 @@ pub fn evaluate(
                     truncated: step.truncated,
                 })
                 .map_err(|e| e.to_string())?;
-                w.frame(steps + 1, &env.frame()).map_err(|e| e.to_string())?;
+                w.frame(steps + 1, &env.frame().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
             }
             steps += 1;
             obs = step.obs;

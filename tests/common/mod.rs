@@ -63,7 +63,7 @@ pub fn replay(path: &Path, tol: f64) -> Replay {
                 env.reset_to(s).unwrap();
             }
             (None, Some(seed)) => {
-                env.reset(seed);
+                env.reset(seed).unwrap();
             }
             _ => panic!("case {ci} has neither state nor seed"),
         }
@@ -72,7 +72,7 @@ pub fn replay(path: &Path, tol: f64) -> Replay {
             if !want.free_space {
                 break;
             }
-            let got = env.step(a);
+            let got = env.step(a).unwrap();
             let at = || format!("{} ({}) case {ci} step {t}", trace.env, trace.reference);
             assert_eq!(got.obs.len(), want.obs.len(), "{}", at());
             for (g, w) in got.obs.iter().zip(&want.obs) {

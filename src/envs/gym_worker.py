@@ -1,0 +1,214 @@
+"""preflab's Gymnasium worker: runs a batch of one Gymnasium environment for preflab.
+
+preflab starts it as `python -c <this file> <env id> <batch size>` (the source is compiled
+into the binary, src/envs/gym.rs) and talks to it over stdin/stdout in binary frames:
+
+    frame   = u32 little-endian payload length, payload
+    request = u8 op, op's arguments (little-endian)
+    reply   = u8 status (0 ok, 1 error), then the op's answer or a UTF-8 message
+
+The first reply, sent unasked, is the environment's description as UTF-8 JSON (or an error:
+a missing package, an unknown id). Ops (n = batch size, d = observation size, a = action
+size, nq/nv = MuJoCo's qpos/qvel sizes, g = geom count):
+
+    1 RESET      n × u64 seeds                  -> n×d obs f64, n×(nq+nv) state f64
+    2 STEP       n × u8 active, n×a actions f64 -> n×d obs, n reward f64, n u8 flags
+                                                   (1 terminated, 2 truncated), n×(nq+nv) state
+    3 SET_STATE  u32 env, nq+nv f64             -> d obs f64 (and a fresh step count)
+    4 GEOMS      u32 m, m×nq qpos f64           -> m×g×12 f64: each geom's world position (3)
+                                                   and rotation matrix (9, row-major)
+
+An inactive env (STEP's mask 0) does not step and answers its last observation. The worker
+exits when stdin closes, and (Linux) when preflab dies, through PR_SET_PDEATHSIG.
+"""
+
+import json
+import os
+import struct
+import sys
+
+
+def die_with_parent():
+    """Asks Linux to kill this process when preflab exits, however it exits."""
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except Exception:  # not Linux: stdin's EOF still ends the worker
+        pass
+
+
+def read_exact(inp, n):
+    buf = b""
+    while len(buf) < n:
+        chunk = inp.read(n - len(buf))
+        if not chunk:
+            return None
+        buf += chunk
+    return buf
+
+
+def send(out, status, payload):
+    out.write(struct.pack("<IB", len(payload) + 1, status))
+    out.write(payload)
+    out.flush()
+
+
+def pip_line(module):
+    pkg = {"gymnasium_robotics": "gymnasium-robotics"}.get(module, module)
+    return f"pip install {pkg} (preflab is tested with the versions in scripts/requirements.txt)"
+
+
+def main():
+    die_with_parent()
+    # The protocol owns the real stdout; anything a library prints (MuJoCo's C warnings go to
+    # fd 1) is sent to stderr instead, which preflab keeps for error messages.
+    out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    inp = sys.stdin.buffer
+    env_id, n = sys.argv[1], int(sys.argv[2])
+
+    try:
+        import warnings
+
+        warnings.simplefilter("ignore")
+        import numpy as np
+        import gymnasium as gym
+        import mujoco
+    except ImportError as e:
+        name = (e.name or str(e)).split(".")[0]
+        send(out, 1, f"missing Python package {name!r}: {pip_line(name)}".encode())
+        return
+
+    if env_id not in gym.registry:
+        try:
+            import gymnasium_robotics
+
+            gym.register_envs(gymnasium_robotics)
+        except ImportError:
+            pass
+    if env_id not in gym.registry:
+        known = sorted(k for k in gym.registry if "-v" in k and "/" not in k)
+        send(out, 1, f"unknown Gymnasium environment id {env_id!r} (Gymnasium {gym.__version__} knows "
+             f"{len(known)}, e.g. {', '.join(known[:8])}; Adroit needs gymnasium-robotics)".encode())
+        return
+    try:
+        envs = [gym.make(env_id) for _ in range(n)]
+    except Exception as e:  # a missing optional dependency, a broken install
+        send(out, 1, f"gymnasium.make({env_id!r}) failed: {type(e).__name__}: {e}".encode())
+        return
+    base = [e.unwrapped for e in envs]
+    model = getattr(base[0], "model", None)
+    if model is None or not hasattr(base[0], "set_state"):
+        send(out, 1, f"{env_id} is not a MuJoCo environment; preflab's worker runs MuJoCo ones".encode())
+        return
+
+    def box(space):
+        def side(v):
+            return [None if not np.isfinite(x) else float(x) for x in np.asarray(v, np.float64).ravel()]
+        return {"low": side(space.low), "high": side(space.high)}
+
+    obs_space, act_space = envs[0].observation_space, envs[0].action_space
+    d, a = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
+    nq, nv, g = model.nq, model.nv, model.ngeom
+    joints = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or "" for j in range(model.njnt)]
+    rgba = [
+        (model.mat_rgba[m] if m >= 0 else model.geom_rgba[i]).tolist()
+        for i, m in enumerate(model.geom_matid)
+    ]
+    info = {
+        "id": env_id,
+        "batch": n,
+        "gymnasium": gym.__version__,
+        "mujoco": mujoco.__version__,
+        "observation_space": box(obs_space),
+        "action_space": box(act_space),
+        "max_episode_steps": envs[0].spec.max_episode_steps or 1000,
+        "dt": float(base[0].dt),
+        "nq": nq,
+        "nv": nv,
+        "joints": joints,
+        "qpos0": model.qpos0.tolist(),
+        "geoms": [
+            {
+                "type": int(model.geom_type[i]),
+                "size": model.geom_size[i].tolist(),
+                "rgba": rgba[i],
+                "group": int(model.geom_group[i]),
+                "body": int(model.geom_bodyid[i]),
+                "aabb": model.geom_aabb[i].tolist(),
+            }
+            for i in range(g)
+        ],
+    }
+    send(out, 0, json.dumps(info).encode())
+
+    last = [np.zeros(d) for _ in range(n)]
+    draw = mujoco.MjData(model)
+
+    def state(i):
+        return np.concatenate([base[i].data.qpos, base[i].data.qvel]).astype(np.float64)
+
+    def f64(x):
+        return np.ascontiguousarray(x, dtype="<f8").tobytes()
+
+    while True:
+        head = read_exact(inp, 4)
+        if head is None:
+            return
+        (length,) = struct.unpack("<I", head)
+        msg = read_exact(inp, length)
+        if msg is None or length == 0:
+            return
+        op, body = msg[0], memoryview(msg)[1:]
+        try:
+            if op == 1:
+                seeds = struct.unpack(f"<{n}Q", body)
+                for i, s in enumerate(seeds):
+                    last[i] = np.asarray(envs[i].reset(seed=int(s))[0], np.float64).ravel()
+                send(out, 0, f64(np.concatenate(last)) + f64(np.concatenate([state(i) for i in range(n)])))
+            elif op == 2:
+                active = body[:n]
+                acts = np.frombuffer(body[n:], "<f8").reshape(n, a)
+                rew, flags = np.zeros(n), bytearray(n)
+                for i in range(n):
+                    if not active[i]:
+                        continue
+                    act = acts[i].astype(act_space.dtype).reshape(act_space.shape)
+                    o, r, term, trunc, _ = envs[i].step(act)
+                    last[i] = np.asarray(o, np.float64).ravel()
+                    rew[i] = float(r)
+                    flags[i] = (1 if term else 0) | (2 if trunc else 0)
+                send(
+                    out, 0,
+                    f64(np.concatenate(last)) + f64(rew) + bytes(flags)
+                    + f64(np.concatenate([state(i) for i in range(n)])),
+                )
+            elif op == 3:
+                (i,) = struct.unpack("<I", body[:4])
+                s = np.frombuffer(body[4:], "<f8")
+                envs[i].reset(seed=0)  # a fresh step count (TimeLimit), then the state
+                base[i].set_state(s[:nq].copy(), s[nq:].copy())
+                last[i] = np.asarray(base[i]._get_obs(), np.float64).ravel()
+                send(out, 0, f64(last[i]))
+            elif op == 4:
+                (m,) = struct.unpack("<I", body[:4])
+                qpos = np.frombuffer(body[4:], "<f8").reshape(m, nq)
+                poses = np.empty((m, g, 12))
+                for k in range(m):
+                    draw.qpos[:] = qpos[k]
+                    mujoco.mj_kinematics(model, draw)
+                    poses[k, :, :3] = draw.geom_xpos
+                    poses[k, :, 3:] = draw.geom_xmat
+                send(out, 0, f64(poses))
+            else:
+                send(out, 1, f"unknown op {op}".encode())
+        except Exception as e:
+            send(out, 1, f"{env_id}: {type(e).__name__}: {e}".encode())
+
+
+if __name__ == "__main__":
+    main()

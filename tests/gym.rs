@@ -1,0 +1,279 @@
+//! Gymnasium MuJoCo environments through preflab's Python worker, checked against Gymnasium and
+//! MuJoCo run directly by the test: the same seeds and actions give the same observations,
+//! rewards and flags; the drawn robot's geoms sit where MuJoCo's forward kinematics puts them;
+//! a worker killed mid-episode, a missing Python, a missing package and an unknown id are
+//! named errors. Under `CI=true` a missing gymnasium or mujoco fails these tests.
+
+mod common;
+
+use preflab::envs::gym::{GymBatch, GymEnv};
+use preflab::envs::{self, Env, Shape};
+use serde_json::Value;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+const NEEDS: [&str; 3] = ["gymnasium", "mujoco", "numpy"];
+
+/// Gymnasium itself, in the test's own Python: `episodes` seeded resets, each followed by the
+/// same seeded float32 actions until the episode ends or `steps` pass.
+const REFERENCE: &str = r#"
+import json, sys, warnings
+warnings.simplefilter("ignore")
+import numpy as np, gymnasium as gym
+env_id, seeds, steps = sys.argv[1], [int(s) for s in sys.argv[2].split(",")], int(sys.argv[3])
+env = gym.make(env_id)
+out = []
+for seed in seeds:
+    rng = np.random.default_rng(seed + 1000)
+    obs, _ = env.reset(seed=seed)
+    case = {"seed": seed, "reset": obs.tolist(), "actions": [], "obs": [], "reward": [], "terminated": [], "truncated": []}
+    for t in range(steps):
+        a = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+        o, r, te, tr, _ = env.step(a)
+        case["actions"].append(a.astype(np.float64).tolist())
+        case["obs"].append(o.tolist()); case["reward"].append(float(r))
+        case["terminated"].append(bool(te)); case["truncated"].append(bool(tr))
+        if te or tr:
+            break
+    out.append(case)
+print(json.dumps(out))
+"#;
+
+/// MuJoCo directly: the geoms' world positions and z axes for the qpos rows on stdin.
+const KINEMATICS: &str = r#"
+import json, sys, warnings
+warnings.simplefilter("ignore")
+import numpy as np, gymnasium as gym, mujoco
+m = gym.make(sys.argv[1]).unwrapped.model
+d = mujoco.MjData(m)
+rows = json.load(sys.stdin)
+out = []
+for q in rows:
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    out.append({"xpos": d.geom_xpos.tolist(), "zaxis": d.geom_xmat.reshape(-1, 3, 3)[:, :, 2].tolist()})
+print(json.dumps({"types": m.geom_type.tolist(), "size": m.geom_size.tolist(), "poses": out}))
+"#;
+
+fn python_json(code: &str, args: &[&str], stdin: Option<String>) -> Value {
+    use std::io::Write;
+    let mut child = Command::new(common::python())
+        .arg("-c")
+        .arg(code)
+        .args(args)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("python starts");
+    child.stdin.take().unwrap().write_all(stdin.unwrap_or_default().as_bytes()).unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+}
+
+fn close(a: &[f64], b: &[f64], tol: f64) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let e = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+    assert!(e <= tol, "{a:?} vs {b:?}: {e}");
+    e
+}
+
+#[test]
+fn rollouts_through_the_worker_equal_gymnasiums_own() {
+    if !common::python_has(&NEEDS, "rollouts_through_the_worker_equal_gymnasiums_own") {
+        return;
+    }
+    for id in ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Hopper-v5"] {
+        let want = python_json(REFERENCE, &[id, "0,7,123,5,6,8,9,10,11,12", "300"], None);
+        let mut env = envs::make(&format!("gym:{id}")).unwrap();
+        assert_eq!(env.spec().name, format!("gym:{id}"));
+        let (mut steps, mut worst, mut ended) = (0, 0f64, 0);
+        for case in want.as_array().unwrap() {
+            let obs = env.reset(case["seed"].as_u64().unwrap()).unwrap();
+            worst = worst.max(close(&obs, &floats(&case["reset"]), 1e-12));
+            for (t, a) in case["actions"].as_array().unwrap().iter().enumerate() {
+                let s = env.step(&floats(a)).unwrap();
+                worst = worst.max(close(&s.obs, &floats(&case["obs"][t]), 1e-12));
+                worst = worst.max((s.reward - case["reward"][t].as_f64().unwrap()).abs());
+                assert_eq!(s.terminated, case["terminated"][t].as_bool().unwrap(), "{id} step {t}");
+                assert_eq!(s.truncated, case["truncated"][t].as_bool().unwrap(), "{id} step {t}");
+                ended += usize::from(s.terminated);
+                steps += 1;
+            }
+        }
+        assert!(worst <= 1e-12, "{id}: {worst}");
+        assert!(steps >= 200, "{id}: {steps} steps compared");
+        if id.starts_with("Hopper") {
+            assert!(ended > 0, "random hoppers fall: the terminal rule was compared");
+        }
+    }
+}
+
+#[test]
+fn a_batch_steps_its_environments_independently() {
+    if !common::python_has(&NEEDS, "a_batch_steps_its_environments_independently") {
+        return;
+    }
+    let want = python_json(REFERENCE, &["Hopper-v4", "3,4,5", "60"], None);
+    let cases = want.as_array().unwrap();
+    let mut b = GymBatch::spawn("Hopper-v4", 3).unwrap();
+    let resets = b.reset(&[3, 4, 5]).unwrap();
+    for (i, (obs, state)) in resets.iter().enumerate() {
+        close(obs, &floats(&cases[i]["reset"]), 0.0);
+        assert_eq!(state.len(), 12, "qpos and qvel of the hopper");
+    }
+    let len = |i: usize| cases[i]["actions"].as_array().unwrap().len();
+    let mut t = [0usize; 3];
+    // Env 1 waits every other step: a paused env neither moves nor answers.
+    for k in 0..120 {
+        let acts: Vec<Option<Vec<f64>>> = (0..3)
+            .map(|i| (t[i] < len(i) && (i != 1 || k % 2 == 0)).then(|| floats(&cases[i]["actions"][t[i]])))
+            .collect();
+        let refs: Vec<Option<&[f64]>> = acts.iter().map(|a| a.as_deref()).collect();
+        for (i, got) in b.step(&refs).unwrap().into_iter().enumerate() {
+            match got {
+                Some(s) => {
+                    close(&s.step.obs, &floats(&cases[i]["obs"][t[i]]), 0.0);
+                    t[i] += 1;
+                }
+                None => assert!(refs[i].is_none()),
+            }
+        }
+    }
+    assert!((0..3).all(|i| t[i] == len(i)), "{t:?}");
+    // Bad input is named, and the worker survives it.
+    let err = b.step(&[Some(&[0.0, 0.0][..]), None, None]).unwrap_err().to_string();
+    assert!(err.contains("action 0") && err.contains("expected 3"), "{err}");
+    assert!(b.reset(&[1, 2, 3]).is_ok());
+}
+
+#[test]
+fn drawn_geoms_sit_where_mujoco_puts_them() {
+    if !common::python_has(&NEEDS, "drawn_geoms_sit_where_mujoco_puts_them") {
+        return;
+    }
+    for id in ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4"] {
+        // States along a random rollout, drawn in one request.
+        let mut env = GymEnv::spawn(id).unwrap();
+        env.reset(11).unwrap();
+        let mut states = Vec::new();
+        for t in 0..80 {
+            let a: Vec<f64> = (0..env.spec().action_space.dim())
+                .map(|i| ((t * 7 + i * 3) % 11) as f64 / 5.5 - 1.0)
+                .collect();
+            states.push(env.state());
+            if env.step(&a).unwrap().terminated {
+                break;
+            }
+        }
+        let frames = env.frames_of(&states).unwrap();
+        let nq = env.info().nq;
+        let qpos: Vec<Vec<f64>> = states.iter().map(|s| s[..nq].to_vec()).collect();
+        let mj = python_json(KINEMATICS, &[id], Some(serde_json::to_string(&qpos).unwrap()));
+        let types: Vec<u64> = mj["types"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        let capsules: Vec<usize> = (0..types.len()).filter(|&g| types[g] == 3).collect();
+        assert!(capsules.len() >= 4, "{id}: {types:?}");
+        let mut worst = 0f64;
+        for (k, f) in frames.iter().enumerate() {
+            let drawn: Vec<([f64; 2], [f64; 2], f64)> = f
+                .shapes
+                .iter()
+                .filter_map(|s| match s {
+                    Shape::Capsule { from, to, radius, .. } => Some((*from, *to, *radius)),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(drawn.len(), capsules.len(), "{id} frame {k}: every capsule is drawn");
+            for &g in &capsules {
+                let p = floats(&mj["poses"][k]["xpos"][g]);
+                let z = floats(&mj["poses"][k]["zaxis"][g]);
+                let size = floats(&mj["size"][g]);
+                let (r, hl) = (size[0], size[1]);
+                // The side view: world (x, z). Match the capsule by its ends.
+                let want_from = [p[0] - hl * z[0], p[2] - hl * z[2]];
+                let want_to = [p[0] + hl * z[0], p[2] + hl * z[2]];
+                let err = |d: &([f64; 2], [f64; 2], f64)| {
+                    (d.0[0] - want_from[0])
+                        .abs()
+                        .max((d.0[1] - want_from[1]).abs())
+                        .max((d.1[0] - want_to[0]).abs())
+                        .max((d.1[1] - want_to[1]).abs())
+                        .max((d.2 - r).abs())
+                };
+                let best = drawn.iter().map(err).fold(f64::INFINITY, f64::min);
+                worst = worst.max(best);
+            }
+            // The camera follows the robot: its root is inside the view.
+            let root = floats(&mj["poses"][k]["xpos"][1]);
+            assert!(root[0] > f.view[0] && root[0] < f.view[2] && root[2] < f.view[3], "{id} frame {k}");
+        }
+        assert!(worst < 1e-9, "{id}: drawn capsules are {worst} from MuJoCo's");
+    }
+}
+
+#[test]
+fn a_killed_worker_is_a_named_error_not_a_hang() {
+    if !common::python_has(&NEEDS, "a_killed_worker_is_a_named_error_not_a_hang") {
+        return;
+    }
+    let mut env = GymEnv::spawn("Hopper-v4").unwrap();
+    env.reset(0).unwrap();
+    for _ in 0..5 {
+        env.step(&[0.1, -0.2, 0.3]).unwrap();
+    }
+    let pid = env.pid().to_string();
+    assert!(Command::new("kill").args(["-9", &pid]).status().unwrap().success());
+    let t0 = Instant::now();
+    let err = env.step(&[0.1, -0.2, 0.3]).unwrap_err().to_string();
+    assert!(t0.elapsed() < Duration::from_secs(10), "answered in {:?}", t0.elapsed());
+    assert!(err.contains("gym:Hopper-v4") && err.contains("died") && err.contains("SIGKILL"), "{err}");
+    // Later calls give the same reason at once.
+    let again = env.reset(1).unwrap_err().to_string();
+    assert!(again.contains("died"), "{again}");
+}
+
+#[test]
+fn a_worker_exits_with_its_owner() {
+    if !common::python_has(&NEEDS, "a_worker_exits_with_its_owner") {
+        return;
+    }
+    let env = GymEnv::spawn("Hopper-v4").unwrap();
+    let pid = env.pid();
+    drop(env);
+    let alive = || std::path::Path::new(&format!("/proc/{pid}")).exists();
+    let t0 = Instant::now();
+    while alive() && t0.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(!alive(), "worker {pid} outlived its handle");
+}
+
+#[test]
+fn missing_python_packages_and_ids_are_named() {
+    let err = GymEnv::spawn_with("/nonexistent/python3", "Hopper-v4").unwrap_err().to_string();
+    assert!(err.contains("cannot start Python") && err.contains("PREFLAB_PYTHON"), "{err}");
+    if !common::python_has(&NEEDS, "missing_python_packages_and_ids_are_named") {
+        return;
+    }
+    // An interpreter without site-packages lacks numpy, gymnasium and mujoco.
+    let dir = std::env::temp_dir().join(format!("preflab-gym-nosite-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let wrapper = dir.join("python-nosite");
+    std::fs::write(&wrapper, format!("#!/bin/sh\nexec {} -S \"$@\"\n", common::python())).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&wrapper, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let err = GymEnv::spawn_with(wrapper.to_str().unwrap(), "Hopper-v4").unwrap_err().to_string();
+    assert!(err.contains("missing Python package 'numpy'") && err.contains("pip install numpy"), "{err}");
+    let err = GymEnv::spawn("NoSuchRobot-v9").unwrap_err().to_string();
+    assert!(err.contains("unknown Gymnasium environment id 'NoSuchRobot-v9'"), "{err}");
+    let err = GymEnv::spawn("Hopper-v4; rm -rf /").unwrap_err().to_string();
+    assert!(err.contains("letters, digits"), "{err}");
+    let err = GymEnv::spawn("CartPole-v1").unwrap_err().to_string();
+    assert!(err.contains("not a MuJoCo environment"), "{err}");
+    std::fs::remove_dir_all(dir).ok();
+}
