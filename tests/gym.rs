@@ -211,6 +211,7 @@ fn drawn_geoms_sit_where_mujoco_puts_them() {
             // The camera follows the robot: its root is inside the view.
             let root = floats(&mj["poses"][k]["xpos"][1]);
             assert!(root[0] > f.view[0] && root[0] < f.view[2] && root[2] < f.view[3], "{id} frame {k}");
+            assert!(f.view[2] - f.view[0] < 8.0, "{id}: framed on the robot: {:?}", f.view);
         }
         assert!(worst < 1e-9, "{id}: drawn capsules are {worst} from MuJoCo's");
     }
@@ -275,5 +276,142 @@ fn missing_python_packages_and_ids_are_named() {
     assert!(err.contains("letters, digits"), "{err}");
     let err = GymEnv::spawn("CartPole-v1").unwrap_err().to_string();
     assert!(err.contains("not a MuJoCo environment"), "{err}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+/// The CLI on a Gymnasium task: generate a dataset, train on it, evaluate into MCAP; the
+/// rollout's actions replayed in Gymnasium from the logged seed give the logged observations,
+/// and every frame draws the hopper's four capsules.
+#[test]
+fn generate_train_and_evaluate_on_gym_hopper_through_the_cli() {
+    if !common::python_has(
+        &["gymnasium", "mujoco", "numpy", "mcap", "h5py"],
+        "generate_train_and_evaluate_on_gym_hopper_through_the_cli",
+    ) {
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("preflab-gym-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = |name: &str| dir.join(name).to_str().unwrap().to_string();
+    let run = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_preflab")).args(args).output().unwrap();
+        assert!(out.status.success(), "preflab {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8(out.stdout).unwrap()
+    };
+    run(&[
+        "dataset",
+        "generate",
+        "--env",
+        "gym:Hopper-v4",
+        "--policy",
+        "random",
+        "--steps",
+        "1500",
+        "--seed",
+        "2",
+        "--out",
+        &p("hop.hdf5"),
+    ]);
+    let shapes = python_json(
+        "import h5py, json, sys; f = h5py.File(sys.argv[1]); print(json.dumps({k: list(f[k].shape) for k in ['observations', 'actions', 'infos/qpos', 'infos/qvel']} | {'env': f.attrs['env'] if 'env' in f.attrs else None}))",
+        &[&p("hop.hdf5")],
+        None,
+    );
+    assert_eq!(shapes["observations"], serde_json::json!([1500, 11]), "{shapes}");
+    assert_eq!(shapes["infos/qpos"], serde_json::json!([1500, 6]), "{shapes}");
+    assert_eq!(shapes["infos/qvel"], serde_json::json!([1500, 6]), "{shapes}");
+    // A policy bred for other dimensions is refused by name.
+    let bad = Command::new(env!("CARGO_BIN_EXE_preflab"))
+        .args([
+            "dataset",
+            "generate",
+            "--env",
+            "gym:Hopper-v4",
+            "--policy",
+            "expert",
+            "--steps",
+            "10",
+            "--out",
+            &p("x.hdf5"),
+        ])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("only --policy random"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+
+    run(&[
+        "train",
+        "--algo",
+        "td3bc",
+        "--dataset",
+        &p("hop.hdf5"),
+        "--env",
+        "gym:Hopper-v4",
+        "--steps",
+        "100",
+        "--eval-every",
+        "100",
+        "--eval-episodes",
+        "1",
+        "--set",
+        "hidden=32",
+        "--out",
+        &p("run"),
+    ]);
+    let report: Value = serde_json::from_str(&run(&[
+        "eval",
+        "--policy",
+        &p("run"),
+        "--env",
+        "gym:Hopper-v4",
+        "--episodes",
+        "2",
+        "--seed",
+        "40",
+        "--mcap",
+        &p("mcap"),
+        "--json",
+    ]))
+    .unwrap();
+    assert!(report["normalized_score_mean"].is_number(), "D4RL's hopper reference applies: {report}");
+    let replay = format!(
+        r#"
+import json, sys, warnings
+warnings.simplefilter("ignore")
+import numpy as np, gymnasium as gym
+from mcap.reader import make_reader
+env = gym.make("Hopper-v4")
+out = []
+for ep in json.load(open({index:?}))["episodes"]:
+    with open({dir:?} + "/" + ep["file"], "rb") as f:
+        r = make_reader(f)
+        steps = [json.loads(m.data) for _, _, m in r.iter_messages(topics=["/rollout/step"])]
+    with open({dir:?} + "/" + ep["file"], "rb") as f:
+        frames = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/rollout/frame"])]
+    obs, _ = env.reset(seed=ep["seed"])
+    err = 0.0
+    for s in steps:
+        err = max(err, float(np.max(np.abs(np.asarray(s["observation"]) - obs))))
+        obs, r, te, tr, _ = env.step(np.asarray(s["action"], np.float32))
+        err = max(err, abs(r - s["reward"]))
+    capsules = sorted({{sum(1 for sh in fr["frame"]["shapes"] if sh["kind"] == "capsule") for fr in frames}})
+    out.append(dict(steps=len(steps), frames=len(frames), err=err, capsules=capsules))
+print(json.dumps(out))
+"#,
+        index = p("mcap/index.json"),
+        dir = p("mcap"),
+    );
+    let got = python_json(&replay, &[], None);
+    for ep in got.as_array().unwrap() {
+        assert!(ep["steps"].as_u64().unwrap() > 5, "{got}");
+        assert_eq!(ep["frames"].as_u64().unwrap(), ep["steps"].as_u64().unwrap() + 1, "{got}");
+        assert!(ep["err"].as_f64().unwrap() < 1e-6, "the rollout is Gymnasium's (float32 logs): {got}");
+        assert_eq!(ep["capsules"], serde_json::json!([4]), "{got}");
+    }
     std::fs::remove_dir_all(dir).ok();
 }

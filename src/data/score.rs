@@ -52,14 +52,18 @@ pub const D4RL_REFS: [(&str, ScoreRef); 13] = [
     ("maze2d-large-dense", ScoreRef { random: 30.569041, expert: 303.4857382709002 }),
 ];
 
-/// The reference for a built-in env name or a D4RL task id (`hopper-medium-v2`,
-/// `door-human-v1`, `maze2d-large-dense-v1`): the longest D4RL prefix that matches whole
+/// The reference for a built-in env name, a D4RL task id (`hopper-medium-v2`,
+/// `door-human-v1`, `maze2d-large-dense-v1`) or the Gymnasium environment of a D4RL task
+/// (`gym:Hopper-v4`, `gym:AdroitHandPen-v1`): the longest D4RL prefix that matches whole
 /// words, so `maze2d-umaze-dense-v1` is not taken for `maze2d-umaze`.
 pub fn reference(task: &str) -> Option<ScoreRef> {
     if let Some((_, r)) = BUILTIN_REFS.iter().find(|(n, _)| *n == task) {
         return Some(*r);
     }
-    let task = task.to_ascii_lowercase().replace('_', "-");
+    let mut task = task.to_ascii_lowercase().replace('_', "-");
+    if let Some(id) = task.strip_prefix(crate::envs::gym::PREFIX) {
+        task = id.strip_prefix("adroithand").unwrap_or(id).to_string();
+    }
     D4RL_REFS
         .iter()
         .filter(|(prefix, _)| {
@@ -109,5 +113,9 @@ mod tests {
         assert_eq!(reference("maze2d-large-dense-v1").unwrap().expert, 303.4857382709002);
         assert_eq!(reference("walker2d_medium_replay-v2").unwrap().random, 1.629008);
         assert_eq!(reference("door-human-v2").unwrap().random, -56.512833);
+        assert_eq!(reference("gym:Hopper-v4").unwrap().expert, 3234.3);
+        assert_eq!(reference("gym:HalfCheetah-v5").unwrap().random, -280.178953);
+        assert_eq!(reference("gym:AdroitHandPen-v1").unwrap().random, 96.262799);
+        assert!(reference("gym:Ant-v4").is_none());
     }
 }

@@ -71,7 +71,7 @@ pub struct GeomInfo {
     pub kind: u8,
     /// `geom_size` (meaning depends on the type).
     pub size: [f64; 3],
-    /// Colour (the material's where it has one).
+    /// Colour: the geom's own, or an untextured material's where the geom keeps the default.
     pub rgba: [f64; 4],
     /// Visibility group (MuJoCo shows 0-2 by default).
     pub group: i32,

@@ -115,10 +115,15 @@ def main():
     d, a = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
     nq, nv, g = model.nq, model.nv, model.ngeom
     joints = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or "" for j in range(model.njnt)]
-    rgba = [
-        (model.mat_rgba[m] if m >= 0 else model.geom_rgba[i]).tolist()
-        for i, m in enumerate(model.geom_matid)
-    ]
+    def color(i):
+        # MuJoCo: a geom's own rgba wins unless it is the default, then an untextured
+        # material's colour applies (textures are not drawn).
+        g, m = model.geom_rgba[i], model.geom_matid[i]
+        if m >= 0 and np.allclose(g, [0.5, 0.5, 0.5, 1.0]) and (np.asarray(model.mat_texid[m]) < 0).all():
+            return model.mat_rgba[m].tolist()
+        return g.tolist()
+
+    rgba = [color(i) for i in range(model.ngeom)]
     info = {
         "id": env_id,
         "batch": n,

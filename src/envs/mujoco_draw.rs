@@ -116,9 +116,13 @@ impl Drawing {
             center: [0.0, 0.0],
             tick: 0.5,
         };
+        if planar {
+            let root = d.geoms.iter().position(|g| g.body >= 1 && g.kind != PLANE);
+            d.follow = root.map(|i| d.geoms[i].body);
+        }
         // The reference pose's extent on the screen, planes left out.
         let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for s in d.shapes(poses, None) {
+        for s in d.shapes(poses, None, false) {
             let (pts, r) = outline(&s);
             for p in pts {
                 for k in 0..2 {
@@ -131,8 +135,6 @@ impl Drawing {
             (lo, hi) = ([-1.0, -1.0], [1.0, 1.0]);
         }
         if planar {
-            let root = d.geoms.iter().position(|g| g.body >= 1 && g.kind != PLANE);
-            d.follow = root.map(|i| d.geoms[i].body);
             let cx = d.root_x(poses);
             let height = hi[1].max(0.1) * 1.25;
             d.half_width = (1.25 * height).max(1.5 * (hi[0] - cx).max(cx - lo[0]));
@@ -180,7 +182,7 @@ impl Drawing {
         if self.follow.is_some() {
             shapes.extend(self.floor(poses, view));
         }
-        shapes.extend(self.shapes(poses, Some(view)));
+        shapes.extend(self.shapes(poses, Some(view), true));
         Frame { view, shapes }
     }
 
@@ -204,18 +206,19 @@ impl Drawing {
         out
     }
 
-    /// Every visible geom but the side view's planes, far first; `view` (when known) culls
-    /// what lies wholly outside it.
-    fn shapes(&self, poses: &[f64], view: Option<[f64; 4]>) -> Vec<Shape> {
+    /// Every visible geom but the side view's planes (and any plane unless `planes`), far
+    /// first; `view` (when known) culls what lies wholly outside it.
+    fn shapes(&self, poses: &[f64], view: Option<[f64; 4]>, planes: bool) -> Vec<Shape> {
         let cam = self.camera;
         let mut out: Vec<(f64, Shape)> = Vec::new();
         for (i, g) in self.geoms.iter().enumerate() {
-            if g.group > 2 || g.rgba[3] <= 0.0 || (g.kind == PLANE && self.follow.is_some()) {
+            if g.group > 2 || g.rgba[3] <= 0.0 || (g.kind == PLANE && (self.follow.is_some() || !planes)) {
                 continue;
             }
             let p = &poses[12 * i..12 * i + 12];
             let pose = Pose { pos: [p[0], p[1], p[2]], mat: &p[3..12] };
-            let color = shade(g.rgba, 1.0);
+            // Neighbouring bodies a shade apart, so limbs of one colour stay apart.
+            let color = shade(g.rgba, if g.body % 2 == 0 { 0.8 } else { 1.0 });
             let s = g.size;
             let shape = match g.kind {
                 SPHERE => Shape::Circle { center: cam.project(pose.pos), radius: s[0], color },
@@ -376,6 +379,7 @@ mod tests {
         assert_eq!((from, to, r), ([3.0, 0.8], [3.0, 1.2], 0.05));
         assert!((f.view[0] + f.view[2]) / 2.0 - 3.0 < 1e-12, "centred on the root: {:?}", f.view);
         assert!(f.view[3] > 1.25 && f.view[1] < 0.0, "the robot and the floor fit: {:?}", f.view);
+        assert!(f.view[2] - f.view[0] < 5.0, "framed on the robot, not the floor: {:?}", f.view);
         // The ticks are at fixed world x: a step forward moves them against the window.
         let ticks = |f: &Frame| -> Vec<f64> {
             f.shapes
@@ -397,7 +401,7 @@ mod tests {
         let rot = [c, 0.0, c, 0.0, 1.0, 0.0, -c, 0.0, c];
         let geoms = vec![geom(BOX, [1.0, 1.0, 1.0], 1)];
         let d = Drawing::framed(geoms, true, &pose([0.0; 3], rot));
-        let shapes = d.shapes(&pose([0.0; 3], rot), None);
+        let shapes = d.shapes(&pose([0.0; 3], rot), None, true);
         let Shape::Polygon { points, .. } = &shapes[0] else { panic!("a polygon: {shapes:?}") };
         assert_eq!(points.len(), 4, "{points:?}");
         let s2 = std::f64::consts::SQRT_2;
@@ -421,7 +425,7 @@ mod tests {
         let far = [cam.forward[0], cam.forward[1], cam.forward[2]];
         let poses = [pose(near, EYE), pose(far, EYE)].concat();
         let d = Drawing::framed(geoms, false, &poses);
-        let shapes = d.shapes(&poses, None);
+        let shapes = d.shapes(&poses, None, true);
         assert!(matches!(shapes[0], Shape::Circle { radius, .. } if radius == 0.2), "{shapes:?}");
     }
 

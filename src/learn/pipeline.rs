@@ -400,10 +400,10 @@ impl TrainSpec {
 /// The environment to evaluate in: `env`, else the dataset's task when it is built in.
 fn env_for(ds: &Dataset, env: Option<&str>) -> Result<Option<String>> {
     if let Some(e) = env {
-        envs::make(e).map_err(|err| Error::Invalid(format!("env {e}: {err}")))?;
+        envs::spec_of(e).map_err(|err| Error::Invalid(format!("env {e}: {err}")))?;
         return Ok(Some(e.to_string()));
     }
-    Ok(ds.task.clone().filter(|t| envs::ENV_NAMES.contains(&t.as_str())))
+    Ok(ds.task.clone().filter(|t| envs::is_env_name(t)))
 }
 
 /// The resolved config of a learner as JSON: what [`train_policy`] will train with (a form
@@ -441,7 +441,7 @@ pub fn default_steps(algo: Algo, preset: Option<&str>, env: Option<&str>, device
 /// Preset, then the learner's flags (steps, seed, device), then `config`, then `sets`.
 fn dtr_config(spec: &TrainSpec, env: Option<&str>) -> Result<DtrConfig> {
     let max_steps = env
-        .map(|e| envs::make(e).map(|x| x.spec().max_episode_steps))
+        .map(|e| envs::spec_of(e).map(|x| x.max_episode_steps))
         .transpose()
         .map_err(|e| Error::Invalid(e.to_string()))?
         .unwrap_or(1000);
@@ -514,7 +514,7 @@ pub fn train_policy(
     let env = env_for(&ds, spec.env.as_deref())?;
     let scale = match &env {
         Some(e) => {
-            let spec_env = envs::make(e).map_err(|err| Error::Invalid(err.to_string()))?.spec().clone();
+            let spec_env = envs::spec_of(e).map_err(|err| Error::Invalid(err.to_string()))?;
             if spec_env.action_space.dim() != ds.act_dim() || spec_env.observation_space.dim() != ds.obs_dim()
             {
                 return Err(Error::Invalid(format!(
@@ -556,7 +556,7 @@ pub fn train_policy(
                 name: env.clone().or_else(|| ds.task.clone()),
                 max_episode_steps: match &env {
                     Some(e) => {
-                        envs::make(e).map_err(|err| Error::Invalid(err.to_string()))?.spec().max_episode_steps
+                        envs::spec_of(e).map_err(|err| Error::Invalid(err.to_string()))?.max_episode_steps
                     }
                     None => 1000,
                 },
@@ -650,8 +650,7 @@ pub fn evaluate(spec: &EvalSpec, cancel: &dyn Fn() -> bool) -> Result<EvalReport
     }
     let (mut policy, bundle) =
         run::load_policy(&spec.policy, spec.best, spec.device).map_err(Error::Invalid)?;
-    let env = envs::make(&spec.env).map_err(|e| Error::Invalid(format!("env {}: {e}", spec.env)))?;
-    let s = env.spec();
+    let s = envs::spec_of(&spec.env).map_err(|e| Error::Invalid(format!("env {}: {e}", spec.env)))?;
     if s.observation_space.dim() != bundle.obs_dim || s.action_space.dim() != bundle.act_dim {
         return Err(Error::Invalid(format!(
             "env {} has {} observation and {} action dimensions, the policy {} and {}",

@@ -8,6 +8,8 @@ import { $, HttpError, api } from "./util";
 
 interface SegmentView {
   view: [number, number, number, number];
+  /** Per step, when the camera follows the robot. */
+  views?: [number, number, number, number][];
   background: Shape[];
   frames: Shape[][];
 }
@@ -77,8 +79,10 @@ function newKey(): string {
 // ---- drawing -------------------------------------------------------------------------------
 
 function draw(canvas: HTMLCanvasElement, seg: SegmentView, step: number) {
-  const frame = seg.frames[Math.min(step, seg.frames.length - 1)] ?? [];
-  drawScene(canvas, seg.view, seg.background, frame);
+  const k = Math.min(step, seg.frames.length - 1);
+  const frame = seg.frames[k] ?? [];
+  // A robot followed along the floor gives every frame its own view.
+  drawScene(canvas, seg.views?.[k] ?? seg.view, seg.background, frame);
 }
 
 function steps(): number {
