@@ -4,6 +4,10 @@
   envs --steps N     steps/s of each Gymnasium env that a built-in env ports (gym.make, random
                      actions sampled beforehand, reset at episode end); the point mazes are
                      gymnasium-robotics' PointMaze_*-v3
+  gym --id ID --steps N --batch B
+                     steps/s of B Gymnasium environments ID stepped in turn in one Python loop
+                     (actions from a seeded rng beforehand, each env reset when its episode
+                     ends): what preflab's worker does, without the worker
   h5py FILE --repeat K
                      best-of-K seconds to open a D4RL file and load every dataset into numpy
 """
@@ -45,6 +49,28 @@ def bench_envs(steps):
     return out
 
 
+def bench_gym(gid, steps, batch):
+    import gymnasium as gym
+    import numpy as np
+    envs = [gym.make(gid) for _ in range(batch)]
+    for i, e in enumerate(envs):
+        e.reset(seed=i)
+    rng = np.random.default_rng(0)
+    shape = envs[0].action_space.shape
+    acts = rng.uniform(-1, 1, (1000, batch) + shape).astype(np.float32)
+    rounds = max(1, steps // batch)
+    seed = batch
+    t0 = time.perf_counter()
+    for t in range(rounds):
+        for i, e in enumerate(envs):
+            _, _, term, trunc, _ = e.step(acts[t % 1000, i])
+            if term or trunc:
+                e.reset(seed=seed)
+                seed += 1
+    dt = time.perf_counter() - t0
+    return {"gym_id": gid, "batch": batch, "steps": rounds * batch, "steps_per_s": rounds * batch / dt}
+
+
 def bench_h5py(path, repeat):
     import h5py
     best = float("inf")
@@ -63,11 +89,20 @@ def main():
     sub = p.add_subparsers(dest="cmd", required=True)
     e = sub.add_parser("envs")
     e.add_argument("--steps", type=int, default=20000)
+    g = sub.add_parser("gym")
+    g.add_argument("--id", required=True)
+    g.add_argument("--steps", type=int, default=5000)
+    g.add_argument("--batch", type=int, default=1)
     h = sub.add_parser("h5py")
     h.add_argument("file")
     h.add_argument("--repeat", type=int, default=3)
     args = p.parse_args()
-    res = bench_envs(args.steps) if args.cmd == "envs" else bench_h5py(args.file, args.repeat)
+    if args.cmd == "envs":
+        res = bench_envs(args.steps)
+    elif args.cmd == "gym":
+        res = bench_gym(args.id, args.steps, args.batch)
+    else:
+        res = bench_h5py(args.file, args.repeat)
     print(json.dumps(res))
 
 

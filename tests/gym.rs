@@ -122,7 +122,9 @@ fn a_batch_steps_its_environments_independently() {
     let want = python_json(REFERENCE, &["Hopper-v4", "3,4,5", "60"], None);
     let cases = want.as_array().unwrap();
     let mut b = GymBatch::spawn("Hopper-v4", 3).unwrap();
-    let resets = b.reset(&[3, 4, 5]).unwrap();
+    // Env 2 is reset alone first: the others keep their state until reset themselves.
+    b.reset(&[None, None, Some(5)]).unwrap();
+    let resets = b.reset(&[Some(3), Some(4), None]).unwrap();
     for (i, (obs, state)) in resets.iter().enumerate() {
         close(obs, &floats(&cases[i]["reset"]), 0.0);
         assert_eq!(state.len(), 12, "qpos and qvel of the hopper");
@@ -149,7 +151,7 @@ fn a_batch_steps_its_environments_independently() {
     // Bad input is named, and the worker survives it.
     let err = b.step(&[Some(&[0.0, 0.0][..]), None, None]).unwrap_err().to_string();
     assert!(err.contains("action 0") && err.contains("expected 3"), "{err}");
-    assert!(b.reset(&[1, 2, 3]).is_ok());
+    assert!(b.reset(&[Some(1), Some(2), Some(3)]).is_ok());
 }
 
 #[test]

@@ -30,6 +30,9 @@ pub enum BenchCommand {
         #[command(flatten)]
         common: Common,
     },
+    /// The Gymnasium worker's cost per step against the same environments stepped in Python
+    /// alone, for batches of environments per worker.
+    Gym(super::bench_gym::Args),
     /// Generate, write and load a dataset of N transitions; load time vs h5py on the same file.
     Dataset {
         /// Environment to generate from.
@@ -116,6 +119,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Serve(a) => super::bench_serve::run(a),
         BenchCommand::Retrain(a) => super::bench_retrain::run(a),
         BenchCommand::Views(a) => super::bench_views::run(a),
+        BenchCommand::Gym(a) => super::bench_gym::run(a),
         BenchCommand::Dtr(a) => super::bench_dtr::run(a),
         BenchCommand::Paper(a) => super::bench_paper::run(a),
         BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {
@@ -141,7 +145,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     }
 }
 
-fn python_ref(common: &Common, args: &[&str]) -> anyhow::Result<serde_json::Value> {
+pub(crate) fn python_ref(common: &Common, args: &[&str]) -> anyhow::Result<serde_json::Value> {
     let script = common.scripts.join("bench_ref.py");
     let out = Command::new(&common.python)
         .arg(&script)

@@ -3,6 +3,7 @@
 
 mod bench;
 mod bench_dtr;
+mod bench_gym;
 mod bench_labels;
 mod bench_paper;
 mod bench_retrain;

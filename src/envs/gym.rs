@@ -293,14 +293,16 @@ impl GymBatch {
         self.info.nq + self.info.nv
     }
 
-    /// Resets every environment with its seed; returns each one's observation and state.
-    pub fn reset(&mut self, seeds: &[u64]) -> Result<Vec<(Vec<f64>, Vec<f64>)>> {
+    /// Resets the environments whose seed is `Some`; returns every one's observation and
+    /// state (the others' as they are).
+    pub fn reset(&mut self, seeds: &[Option<u64>]) -> Result<Vec<(Vec<f64>, Vec<f64>)>> {
         let n = self.len();
         if seeds.len() != n {
             return Err(self.fail(format!("{} seeds for {n} environments", seeds.len())));
         }
         let mut msg = vec![1u8];
-        seeds.iter().for_each(|s| msg.extend(s.to_le_bytes()));
+        msg.extend(seeds.iter().map(|s| u8::from(s.is_some())));
+        seeds.iter().for_each(|s| msg.extend(s.unwrap_or(0).to_le_bytes()));
         let (d, s) = (self.spec.observation_space.dim(), self.state_len());
         let r = self.call(&msg, 8 * n * (d + s))?;
         let f = f64s(&r);
@@ -537,7 +539,7 @@ impl Env for GymEnv {
     }
 
     fn reset(&mut self, seed: u64) -> Result<Vec<f64>> {
-        let (obs, state) = self.batch.reset(&[seed])?.remove(0);
+        let (obs, state) = self.batch.reset(&[Some(seed)])?.remove(0);
         self.state = state;
         Ok(obs)
     }

@@ -11,14 +11,14 @@ The first reply, sent unasked, is the environment's description as UTF-8 JSON (o
 a missing package, an unknown id). Ops (n = batch size, d = observation size, a = action
 size, nq/nv = MuJoCo's qpos/qvel sizes, g = geom count):
 
-    1 RESET      n × u64 seeds                  -> n×d obs f64, n×(nq+nv) state f64
+    1 RESET      n × u8 active, n × u64 seeds   -> n×d obs f64, n×(nq+nv) state f64
     2 STEP       n × u8 active, n×a actions f64 -> n×d obs, n reward f64, n u8 flags
                                                    (1 terminated, 2 truncated), n×(nq+nv) state
     3 SET_STATE  u32 env, nq+nv f64             -> d obs f64 (and a fresh step count)
     4 GEOMS      u32 m, m×nq qpos f64           -> m×g×12 f64: each geom's world position (3)
                                                    and rotation matrix (9, row-major)
 
-An inactive env (STEP's mask 0) does not step and answers its last observation. The worker
+An inactive env (mask 0) is neither reset nor stepped and answers its last observation. The worker
 exits when stdin closes, and (Linux) when preflab dies, through PR_SET_PDEATHSIG.
 """
 
@@ -171,9 +171,10 @@ def main():
         op, body = msg[0], memoryview(msg)[1:]
         try:
             if op == 1:
-                seeds = struct.unpack(f"<{n}Q", body)
+                active, seeds = body[:n], struct.unpack(f"<{n}Q", body[n:])
                 for i, s in enumerate(seeds):
-                    last[i] = np.asarray(envs[i].reset(seed=int(s))[0], np.float64).ravel()
+                    if active[i]:
+                        last[i] = np.asarray(envs[i].reset(seed=int(s))[0], np.float64).ravel()
                 send(out, 0, f64(np.concatenate(last)) + f64(np.concatenate([state(i) for i in range(n)])))
             elif op == 2:
                 active = body[:n]
