@@ -372,6 +372,7 @@ async fn an_import_counts_only_once_done_restarts_clean_and_a_cancelled_one_free
             file_name: "f.jsonl".into(),
             path: "uploads/u1/f.jsonl".into(),
             bytes: 10,
+            label_as: None,
         };
         let import = store.create_label_import(&new).await.unwrap();
         let batch: Vec<ImportedLabel> = (0..10)

@@ -5,6 +5,12 @@
 //! in (the store leaves a running import's labels out), and a failed or cancelled import's rows
 //! are deleted. The same file (SHA-256) is imported into a project once.
 //!
+//! A Uni-RLHF label triple (three pickles, as the crowd platform writes them) goes the same
+//! way: it is read against the project's dataset in the request, so a wrong file is refused at
+//! once with the reason, and its labels are queued as a preflab file whose labels are the
+//! `uni-rlhf` annotator's, not the researcher's: the project's own crowd can label more pairs
+//! beside them, and aggregation and stats keep the two apart.
+//!
 //! Why a job: written in one request and one transaction, 150k labels held SQLite's only
 //! writer for ~30 s, so annotators' `next` and submits waited behind it, and 650k ran into the
 //! request timeout.
@@ -37,7 +43,75 @@ impl App {
         file_name: &str,
         body: &[u8],
     ) -> AppResult<(LabelImportRow, Job)> {
-        let import = self.store_label_file(project_id, actor_id, file_name, body).await?;
+        let import = self.store_label_file(project_id, actor_id, file_name, body, None).await?;
+        self.queue_stored_import(project_id, import).await
+    }
+
+    /// Reads a Uni-RLHF triple (`files`: three `(file name, bytes)`, named as Uni-RLHF names
+    /// them: `human_label_…`/`fake_label_…`, `indices_1_…`, `indices_2_…`) against the
+    /// project's dataset and queues its labels as the `uni-rlhf` annotator's.
+    pub async fn queue_uni_rlhf_import(
+        &self,
+        project_id: i64,
+        actor_id: i64,
+        files: Vec<(String, Vec<u8>)>,
+    ) -> AppResult<(LabelImportRow, Job)> {
+        let project = self.store.project(project_id).await?;
+        let dataset_id =
+            project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset yet".into()))?;
+        if files.len() != 3 {
+            return Err(AppError::Invalid(format!(
+                "a Uni-RLHF label set is three files (human_label_*, indices_1_*, indices_2_*), not {}",
+                files.len()
+            )));
+        }
+        let ds = self.dataset(dataset_id).await?;
+        // The names say the segment length; the files go to a folder of their own to be read.
+        let dir = self
+            .config
+            .data_dir
+            .join(self.upload_dir(actor_id))
+            .join(format!("uni-rlhf-{}", super::random_token()));
+        let read = tokio::task::spawn_blocking(move || -> AppResult<(String, Vec<u8>)> {
+            std::fs::create_dir_all(&dir).map_err(|e| AppError::Internal(format!("{}: {e}", dir.display())))?;
+            let result = (|| {
+                for (name, body) in &files {
+                    // Only the base name, and only the names of a triple.
+                    let base = std::path::Path::new(name).file_name().and_then(|n| n.to_str()).unwrap_or("");
+                    if !base.ends_with(".pkl") || base.contains(['/', '\\']) {
+                        return Err(AppError::Invalid(format!(
+                            "{name:?} is not a Uni-RLHF file name (human_label_domain_<d>_env_<e>_num_<n>_len_<l>_<id>.pkl)"
+                        )));
+                    }
+                    std::fs::write(dir.join(base), body).map_err(|e| AppError::Internal(e.to_string()))?;
+                }
+                let triple = crate::data::uni_rlhf::find(&dir, None)?;
+                let labels = crate::data::uni_rlhf::import(&triple, &ds)?;
+                let mut body = Vec::new();
+                for l in &labels {
+                    serde_json::to_writer(&mut body, l).map_err(|e| AppError::Internal(e.to_string()))?;
+                    body.push(b'\n');
+                }
+                let name = triple.labels.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                Ok((name, body))
+            })();
+            let _ = std::fs::remove_dir_all(&dir);
+            result
+        })
+        .await
+        .map_err(|e| AppError::Internal(format!("reading the label files: {e}")))??;
+        let (name, body) = read;
+        let as_user = self.store.import_annotator("uni-rlhf").await?;
+        let import = self.store_label_file(project_id, actor_id, &name, &body, Some(as_user.id)).await?;
+        self.queue_stored_import(project_id, import).await
+    }
+
+    /// Queues the job of a stored import.
+    async fn queue_stored_import(
+        &self,
+        project_id: i64,
+        import: LabelImportRow,
+    ) -> AppResult<(LabelImportRow, Job)> {
         let payload = JobPayload::ImportLabels(ImportLabelsPayload { project_id, import_id: import.id });
         let queued = async {
             let job = self.enqueue(&payload, Some(project_id)).await?;
@@ -64,6 +138,7 @@ impl App {
         actor_id: i64,
         file_name: &str,
         body: &[u8],
+        label_as: Option<i64>,
     ) -> AppResult<LabelImportRow> {
         let project = self.store.project(project_id).await?;
         if project.dataset_id.is_none() {
@@ -101,6 +176,7 @@ impl App {
             file_name: if shown_name.is_empty() { "labels.jsonl".into() } else { shown_name },
             path: relative,
             bytes: body.len() as i64,
+            label_as,
         };
         let r = self.store.create_label_import(&new).await;
         if r.is_err() {
@@ -118,7 +194,7 @@ impl App {
     /// Imports a label file now, in this task (the CLI's benches and tests): the job's work
     /// without the queue. Returns the number of labels.
     pub async fn import_jsonl(&self, project_id: i64, actor_id: i64, body: &[u8]) -> AppResult<usize> {
-        let import = self.store_label_file(project_id, actor_id, "labels.jsonl", body).await?;
+        let import = self.store_label_file(project_id, actor_id, "labels.jsonl", body, None).await?;
         match self.run_label_import(&import, None).await? {
             Written::All(n) => Ok(n),
             Written::Stopped => Err(AppError::Internal("the import stopped".into())),

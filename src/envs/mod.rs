@@ -216,6 +216,48 @@ pub fn is_env_name(name: &str) -> bool {
     ENV_NAMES.contains(&name) || name.strip_prefix(gym::PREFIX).is_some_and(|id| !id.is_empty())
 }
 
+/// Gymnasium environments offered beside the built-in ones (any other `gym:<id>` works too):
+/// the paper's D4RL tasks (v4 for D4RL's v2 files, v5 for Minari's) and Adroit.
+pub const GYM_SUGGESTIONS: [&str; 10] = [
+    "gym:Hopper-v4",
+    "gym:Walker2d-v4",
+    "gym:HalfCheetah-v4",
+    "gym:Hopper-v5",
+    "gym:Walker2d-v5",
+    "gym:HalfCheetah-v5",
+    "gym:AdroitHandPen-v1",
+    "gym:AdroitHandDoor-v1",
+    "gym:AdroitHandHammer-v1",
+    "gym:AdroitHandRelocate-v1",
+];
+
+/// The environment a dataset's file name or task id suggests: D4RL's `hopper_medium_replay-v2`
+/// and `maze2d-large-dense-v1`, Minari's `mujoco/hopper/medium-v0` (v5 environments) and
+/// `D4RL/pen/human-v2`.
+pub fn suggest(name: &str) -> Option<String> {
+    let n = name.to_ascii_lowercase().replace('_', "-");
+    let minari = n.starts_with("mujoco/") || n.contains("/mujoco/");
+    let version = if minari { "v5" } else { "v4" };
+    let words: Vec<&str> = n.split(|c: char| !c.is_ascii_alphanumeric()).collect();
+    let has = |w: &str| words.contains(&w);
+    for (word, id) in [("halfcheetah", "HalfCheetah"), ("walker2d", "Walker2d"), ("hopper", "Hopper")] {
+        if has(word) {
+            return Some(format!("gym:{id}-{version}"));
+        }
+    }
+    for (word, id) in [("pen", "Pen"), ("door", "Door"), ("hammer", "Hammer"), ("relocate", "Relocate")] {
+        if has(word) {
+            return Some(format!("gym:AdroitHand{id}-v1"));
+        }
+    }
+    if has("maze2d") {
+        let layout = ["umaze", "medium", "large"].into_iter().find(|l| has(l))?;
+        let dense = if has("dense") { "-dense" } else { "" };
+        return Some(format!("point-maze-{layout}{dense}"));
+    }
+    None
+}
+
 /// Checks a state vector's length and finiteness.
 pub(crate) fn check_state(spec: &EnvSpec, state: &[f64]) -> Result<()> {
     let want = spec.state_names.len();
@@ -243,6 +285,23 @@ pub fn check_action(spec: &EnvSpec, index: usize, action: &[f64]) -> Result<()> 
         return Err(bad("holds a non-finite value".into()));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn file_names_suggest_their_environment() {
+        let s = |n: &str| super::suggest(n);
+        assert_eq!(s("hopper_medium_replay-v2.hdf5").as_deref(), Some("gym:Hopper-v4"));
+        assert_eq!(s("halfcheetah-medium-expert-v2").as_deref(), Some("gym:HalfCheetah-v4"));
+        assert_eq!(s("mujoco/walker2d/medium-v0").as_deref(), Some("gym:Walker2d-v5"));
+        assert_eq!(s("D4RL/pen/human-v2").as_deref(), Some("gym:AdroitHandPen-v1"));
+        assert_eq!(s("maze2d-large-dense-v1.hdf5").as_deref(), Some("point-maze-large-dense"));
+        assert_eq!(s("maze2d-umaze-v1").as_deref(), Some("point-maze-umaze"));
+        assert_eq!(s("open-door-dataset.hdf5").as_deref(), Some("gym:AdroitHandDoor-v1"));
+        assert_eq!(s("my-data.hdf5"), None);
+        assert_eq!(s("shopper.hdf5"), None, "whole words only");
+    }
 }
 
 /// `x ** 2` as NumPy and Python's `math.pow` compute it: libm's `pow(x, 2.0)`, which is not

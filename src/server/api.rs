@@ -159,6 +159,20 @@ pub async fn import_labels(
     Ok((StatusCode::ACCEPTED, Json(serde_json::json!({"import": import, "job": job}))))
 }
 
+/// `POST /api/v1/projects/{id}/labels/uni-rlhf` (multipart: the triple's three files, any
+/// field names, each with the file name Uni-RLHF gave it): crowd labels as the `uni-rlhf`
+/// annotator's. 202 as for a JSON Lines import.
+pub async fn import_uni_rlhf(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+    mp: axum::extract::Multipart,
+) -> Result<(StatusCode, Json<serde_json::Value>), HttpError> {
+    let files = super::multipart_files(mp).await?;
+    let (import, job) = st.app.queue_uni_rlhf_import(id, auth.user.id, files).await?;
+    Ok((StatusCode::ACCEPTED, Json(serde_json::json!({"import": import, "job": job}))))
+}
+
 /// Body of a member change.
 #[derive(Deserialize)]
 pub struct MemberRequest {

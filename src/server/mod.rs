@@ -101,6 +101,18 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
             EDIT,
             post(api::import_labels).layer(DefaultBodyLimit::max(64 << 20)),
         ),
+        r(
+            Method::POST,
+            "/api/v1/projects/{id}/labels/uni-rlhf",
+            EDIT,
+            post(api::import_uni_rlhf).layer(DefaultBodyLimit::max(64 << 20)),
+        ),
+        r(
+            Method::POST,
+            "/projects/{id}/import/uni-rlhf",
+            EDIT,
+            post(pages::import_uni_rlhf).layer(DefaultBodyLimit::max(64 << 20)),
+        ),
         r(Method::GET, "/api/v1/projects/{id}/label-imports", VIEW, get(api::label_imports)),
         r(
             Method::POST,
@@ -283,4 +295,22 @@ pub async fn serve(
         let _ = tokio::time::timeout(Duration::from_secs(30), w).await;
     }
     Ok(())
+}
+
+/// The files of a multipart form: each field that carries a file name, with its bytes (the
+/// route's body limit bounds them all); at most eight.
+pub(crate) async fn multipart_files(
+    mut mp: axum::extract::Multipart,
+) -> Result<Vec<(String, Vec<u8>)>, error::HttpError> {
+    let bad = |m: String| error::HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, m);
+    let mut files = Vec::new();
+    while let Some(field) = mp.next_field().await.map_err(|e| bad(format!("upload: {e}")))? {
+        let Some(name) = field.file_name().map(str::to_string) else { continue };
+        if files.len() == 8 {
+            return Err(bad("more than eight files in one upload".into()));
+        }
+        let body = field.bytes().await.map_err(|e| bad(format!("upload: {e}")))?;
+        files.push((name, body.to_vec()));
+    }
+    Ok(files)
 }

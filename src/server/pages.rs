@@ -169,6 +169,7 @@ struct ProjectsPage {
     csrf: String,
     projects: Vec<ProjectRow>,
     envs: Vec<&'static str>,
+    gym_envs: Vec<&'static str>,
     new_token: Option<String>,
     message: Option<String>,
 }
@@ -184,6 +185,7 @@ async fn projects_page(
         csrf: auth.csrf.clone().unwrap_or_default(),
         projects: st.app.visible_projects(&auth.user).await?,
         envs: crate::envs::ENV_NAMES.to_vec(),
+        gym_envs: crate::envs::GYM_SUGGESTIONS.to_vec(),
         new_token,
         message,
     }
@@ -257,6 +259,7 @@ pub async fn upload(
     let room = space.saturating_sub(used).min(st.app.config.max_upload_bytes);
     let path = st.app.config.data_dir.join(&relative);
     let (mut name, mut env, mut len, mut k, mut wrote) = (String::new(), String::new(), 50usize, 3i64, 0u64);
+    let mut file_name = String::new();
     // However the request ends short of a project (cut off, refused, invalid settings), the
     // file it was writing goes.
     let made = async {
@@ -264,6 +267,7 @@ pub async fn upload(
             let field_name = field.name().unwrap_or("").to_string();
             match field_name.as_str() {
                 "file" => {
+                    file_name = field.file_name().unwrap_or_default().to_string();
                     let mut f = tokio::fs::File::create(&path).await.map_err(|e| bad(e.to_string()))?;
                     while let Some(chunk) =
                         field.chunk().await.map_err(|e| bad(format!("upload interrupted: {e}")))?
@@ -319,7 +323,13 @@ pub async fn upload(
             return Err(bad("no file was uploaded".into()));
         }
         let source = Source::Upload { path: relative.clone(), name: name.clone() };
-        let env = (!env.is_empty()).then_some(env.as_str());
+        // No environment chosen: the one the file's name (or the project's) suggests.
+        let env = match env.trim() {
+            "" => crate::envs::suggest(&file_name).or_else(|| crate::envs::suggest(&name)),
+            "none" => None,
+            e => Some(e.to_string()),
+        };
+        let env = env.as_deref();
         let req =
             CreateProject { segment_len: len, labels_per_pair: k, ..CreateProject::new(&name, env, source) };
         let (p, _) = st.app.create_project(req, Some(auth.user.id)).await.map_err(|e| bad(e.to_string()))?;
@@ -614,6 +624,19 @@ pub async fn import_labels(
         }
     }
     st.app.queue_label_import(id, auth.user.id, &name, &body).await.map_err(|e| HttpError::from(e).page())?;
+    Ok(Redirect::to(&format!("/projects/{id}")).into_response())
+}
+
+/// `POST /projects/{id}/import/uni-rlhf` (multipart `files`: the triple): crowd labels from
+/// the dashboard.
+pub async fn import_uni_rlhf(
+    State(st): State<AppState>,
+    auth: Auth,
+    Path(id): Path<i64>,
+    mp: Multipart,
+) -> Result<Response, HttpError> {
+    let files = super::multipart_files(mp).await.map_err(HttpError::page)?;
+    st.app.queue_uni_rlhf_import(id, auth.user.id, files).await.map_err(|e| HttpError::from(e).page())?;
     Ok(Redirect::to(&format!("/projects/{id}")).into_response())
 }
 

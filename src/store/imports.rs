@@ -17,8 +17,10 @@ pub struct LabelImportRow {
     pub id: i64,
     /// The project.
     pub project_id: i64,
-    /// The researcher who imported it (the labels' annotator).
+    /// The researcher who imported it (the labels' annotator unless `label_as` is set).
     pub actor_id: i64,
+    /// The annotator the labels are written as, when not the researcher (`uni-rlhf`).
+    pub label_as: Option<i64>,
     /// SHA-256 of the file, hex.
     pub sha256: String,
     /// The file's name as uploaded.
@@ -59,6 +61,8 @@ pub struct NewLabelImport {
     pub path: String,
     /// Its size.
     pub bytes: i64,
+    /// The annotator to write the labels as (`None`: the researcher).
+    pub label_as: Option<i64>,
 }
 
 /// One imported label: its pair's two segments `(start, len)`, the answer, and where it came
@@ -77,14 +81,15 @@ pub struct ImportedLabel {
     pub source: String,
 }
 
-const IMPORT_COLS: &str = "id, project_id, actor_id, sha256, file_name, path, bytes, state, job_id, total, \
-     imported, error, created_ms, finished_ms";
+const IMPORT_COLS: &str = "id, project_id, actor_id, label_as, sha256, file_name, path, bytes, state, job_id, \
+     total, imported, error, created_ms, finished_ms";
 
 fn import_row(r: &AnyRow) -> Result<LabelImportRow> {
     Ok(LabelImportRow {
         id: r.try_get("id")?,
         project_id: r.try_get("project_id")?,
         actor_id: r.try_get("actor_id")?,
+        label_as: r.try_get("label_as")?,
         sha256: r.try_get("sha256")?,
         file_name: r.try_get("file_name")?,
         path: r.try_get("path")?,
@@ -105,8 +110,8 @@ impl Store {
     pub async fn create_label_import(&self, n: &NewLabelImport) -> Result<LabelImportRow> {
         self.fail_stale_label_imports(n.project_id).await?;
         let r = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "INSERT INTO label_imports (project_id, actor_id, sha256, file_name, path, bytes, state, created_ms) \
-             VALUES ($1, $2, $3, $4, $5, $6, 'queued', $7) RETURNING {IMPORT_COLS}"
+            "INSERT INTO label_imports (project_id, actor_id, sha256, file_name, path, bytes, state, created_ms, label_as) \
+             VALUES ($1, $2, $3, $4, $5, $6, 'queued', $7, $8) RETURNING {IMPORT_COLS}"
         )))
         .bind(n.project_id)
         .bind(n.actor_id)
@@ -115,6 +120,7 @@ impl Store {
         .bind(&n.path)
         .bind(n.bytes)
         .bind(now_ms())
+        .bind(n.label_as)
         .fetch_one(&self.writer)
         .await;
         match r {
@@ -258,8 +264,10 @@ impl Store {
              VALUES {}",
             rows(4, &|b| format!("($1, ${}, $2, ${}, ${}, 'a_left', 0, ${}, 0, $3)", b, b + 1, b + 2, b + 3))
         );
-        let mut q =
-            sqlx::query(sqlx::AssertSqlSafe(sql)).bind(import.project_id).bind(import.actor_id).bind(now);
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(import.project_id)
+            .bind(import.label_as.unwrap_or(import.actor_id))
+            .bind(now);
         for (i, l) in batch.iter().enumerate() {
             q = q.bind(pair_ids[i]).bind(l.y).bind(l.skip.clone()).bind(format!(
                 "import-{}-{}",

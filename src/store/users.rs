@@ -136,6 +136,27 @@ impl Store {
         user(&r)
     }
 
+    /// The annotator account named `name` that labels from outside arrive as (`uni-rlhf`):
+    /// made on first use, with no password, so nobody signs in as it. A person's account of
+    /// that name is a conflict.
+    pub async fn import_annotator(&self, name: &str) -> Result<UserRow> {
+        if let Some(u) = self.user_by_name(name).await? {
+            return match (u.role, u.password_hash.is_none()) {
+                (Role::Annotator, true) => Ok(u),
+                _ => Err(StoreError::Conflict(format!(
+                    "the account {name:?} belongs to a person: rename it to import labels as {name:?}"
+                ))),
+            };
+        }
+        match self.create_user(name, Role::Annotator, None).await {
+            // Another import made it meanwhile.
+            Err(StoreError::Conflict(_)) => {
+                self.user_by_name(name).await?.ok_or_else(|| StoreError::NotFound(format!("user {name:?}")))
+            }
+            other => other,
+        }
+    }
+
     /// A user by id.
     pub async fn user(&self, id: i64) -> Result<UserRow> {
         let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {USER_COLS} FROM users WHERE id = $1")))

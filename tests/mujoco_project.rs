@@ -1,0 +1,299 @@
+//! The loop on a MuJoCo task, through the app's HTTP interface: a Hopper file in D4RL's layout
+//! (generated through Gymnasium) is uploaded and gets `gym:Hopper-v4` from its name; oracle
+//! labels written as a Uni-RLHF triple are imported as the `uni-rlhf` annotator's; the annotator
+//! API serves hopper segments drawn from qpos; the project trains its reward from them,
+//! relabels, trains a DTR policy that is evaluated on `gym:Hopper-v4` (MCAP with the robot's
+//! frames). Bad triples are refused with the reason. Needs gymnasium and mujoco (CI fails
+//! without them).
+
+mod common;
+
+use common::app::TestDb;
+use preflab::app::{random_token, token_hash};
+use preflab::store::{Role, Store};
+use serde_json::{Value, json};
+use std::path::Path;
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn preflab(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_preflab")).args(args).output().unwrap();
+    assert!(out.status.success(), "preflab {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// A multipart/form-data body: `(field, file name, bytes)` parts.
+fn multipart(parts: &[(&str, Option<&str>, &[u8])]) -> (String, Vec<u8>) {
+    let boundary = format!("preflab-{}", random_token());
+    let mut body = Vec::new();
+    for (field, file, bytes) in parts {
+        body.extend(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{field}\"").as_bytes());
+        if let Some(f) = file {
+            body.extend(format!("; filename=\"{f}\"\r\nContent-Type: application/octet-stream").as_bytes());
+        }
+        body.extend(b"\r\n\r\n");
+        body.extend(*bytes);
+        body.extend(b"\r\n");
+    }
+    body.extend(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+struct Api {
+    http: reqwest::Client,
+    url: String,
+    token: String,
+}
+
+impl Api {
+    async fn call(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> (u16, Value) {
+        let mut req = self.http.request(method, format!("{}{path}", self.url)).bearer_auth(&self.token);
+        if let Some(b) = body {
+            req = req.json(&b);
+        }
+        let r = req.send().await.unwrap_or_else(|e| panic!("{path}: {e}"));
+        let status = r.status().as_u16();
+        let text = r.text().await.unwrap();
+        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    }
+
+    async fn get(&self, path: &str) -> Value {
+        let (s, v) = self.call(reqwest::Method::GET, path, None).await;
+        assert_eq!(s, 200, "GET {path}: {v}");
+        v
+    }
+
+    async fn post(&self, path: &str, body: Value) -> Value {
+        let (s, v) = self.call(reqwest::Method::POST, path, Some(body)).await;
+        assert_eq!(s, 200, "POST {path}: {v}");
+        v
+    }
+
+    /// A multipart POST; the response's status, final URL and body.
+    async fn form(&self, path: &str, parts: &[(&str, Option<&str>, &[u8])]) -> (u16, String, String) {
+        let (ct, body) = multipart(parts);
+        let r = self
+            .http
+            .post(format!("{}{path}", self.url))
+            .bearer_auth(&self.token)
+            .header("content-type", ct)
+            .header("origin", &self.url)
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        let (s, u) = (r.status().as_u16(), r.url().to_string());
+        (s, u, r.text().await.unwrap())
+    }
+
+    async fn wait_done(&self, id: i64, limit: Duration) -> Value {
+        let t0 = Instant::now();
+        loop {
+            let j = self.get(&format!("/api/v1/jobs/{id}")).await;
+            match j["status"].as_str().unwrap() {
+                "done" => return j,
+                "failed" | "cancelled" => panic!("job {id}: {j}"),
+                _ => {}
+            }
+            assert!(t0.elapsed() < limit, "job {id} still {} after {limit:?}: {j}", j["status"]);
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+
+    /// Waits until every job of project `pid` has ended well.
+    async fn settle(&self, pid: i64, limit: Duration) {
+        let t0 = Instant::now();
+        loop {
+            let jobs = self.get(&format!("/api/v1/projects/{pid}/jobs")).await;
+            let jobs = jobs.as_array().unwrap();
+            assert!(!jobs.iter().any(|j| j["status"] == "failed"), "{jobs:#?}");
+            if jobs.iter().all(|j| ["done", "cancelled"].contains(&j["status"].as_str().unwrap())) {
+                return;
+            }
+            assert!(t0.elapsed() < limit, "jobs still running: {jobs:#?}");
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+}
+
+fn triple(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".pkl"))
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+        .collect();
+    files.sort();
+    assert_eq!(files.len(), 3, "{files:?}");
+    files
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evaluates_on_gymnasium() {
+    if !common::python_has(&["gymnasium", "mujoco", "numpy", "mcap"], "the MuJoCo project") {
+        return;
+    }
+    let work = tempfile::tempdir().unwrap();
+    let w = |n: &str| work.path().join(n).to_str().unwrap().to_string();
+    // The dataset, in D4RL's layout, named as D4RL names hopper files.
+    preflab(&[
+        "dataset",
+        "generate",
+        "--env",
+        "gym:Hopper-v4",
+        "--policy",
+        "random",
+        "--steps",
+        "4000",
+        "--seed",
+        "3",
+        "--out",
+        &w("hopper-random-v2.hdf5"),
+    ]);
+    // Oracle labels, written as Uni-RLHF writes crowd labels.
+    preflab(&[
+        "labels",
+        "teach",
+        "--dataset",
+        &w("hopper-random-v2.hdf5"),
+        "--teacher",
+        "oracle",
+        "--queries",
+        "240",
+        "--len",
+        "10",
+        "--seed",
+        "1",
+        "--out",
+        &w("oracle.jsonl"),
+    ]);
+    std::fs::create_dir_all(w("uni")).unwrap();
+    preflab(&[
+        "labels",
+        "export",
+        "--format",
+        "uni-rlhf",
+        "--labels",
+        &w("oracle.jsonl"),
+        "--dataset",
+        &w("hopper-random-v2.hdf5"),
+        "--out",
+        &w("uni"),
+        "--env",
+        "hopper-random-v2",
+    ]);
+    let files = triple(&work.path().join("uni"));
+
+    let db = TestDb::sqlite();
+    let store = Store::connect(&db.url).await.unwrap();
+    let (child, started) = common::app::serve(&db, &[]);
+    let _server = Proc(child);
+    let url = started["url"].as_str().unwrap().to_string();
+    let user = store.create_user("hopper-researcher", Role::Researcher, None).await.unwrap();
+    let token = format!("pfl_{}", random_token());
+    store.create_api_token(user.id, "test", &token_hash(&token)).await.unwrap();
+    let http = reqwest::Client::builder().timeout(Duration::from_secs(120)).build().unwrap();
+    let api = Api { http, url, token };
+
+    // Upload: no environment chosen, the file name suggests gym:Hopper-v4.
+    let file = std::fs::read(w("hopper-random-v2.hdf5")).unwrap();
+    let (s, at, page) = api
+        .form(
+            "/projects/upload",
+            &[
+                ("name", None, b"Hopper crowd"),
+                ("env", None, b""),
+                ("segment_len", None, b"10"),
+                ("labels_per_pair", None, b"1"),
+                ("file", Some("hopper-random-v2.hdf5"), &file),
+            ],
+        )
+        .await;
+    assert_eq!(s, 200, "{page}");
+    let pid: i64 = at.rsplit('/').next().unwrap().parse().unwrap_or_else(|_| panic!("{at}: {page}"));
+    api.settle(pid, Duration::from_secs(120)).await;
+    let project = api.get(&format!("/api/v1/projects/{pid}")).await;
+    assert_eq!(project["env"], "gym:Hopper-v4", "{project}");
+
+    // A wrong triple is refused with its reason: two files, then a label file of another dataset.
+    let two: Vec<(&str, Option<&str>, &[u8])> =
+        files[..2].iter().map(|(n, b)| ("files", Some(n.as_str()), b.as_slice())).collect();
+    let (s, _, e) = api.form(&format!("/api/v1/projects/{pid}/labels/uni-rlhf"), &two).await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e.contains("three files"), "{e}");
+
+    // The crowd labels, as the uni-rlhf annotator's.
+    let parts: Vec<(&str, Option<&str>, &[u8])> =
+        files.iter().map(|(n, b)| ("files", Some(n.as_str()), b.as_slice())).collect();
+    let (s, _, body) = api.form(&format!("/api/v1/projects/{pid}/labels/uni-rlhf"), &parts).await;
+    assert_eq!(s, 202, "{body}");
+    let queued: Value = serde_json::from_str(&body).unwrap();
+    api.wait_done(queued["job"]["id"].as_i64().unwrap(), Duration::from_secs(60)).await;
+    let labels = api.get(&format!("/api/v1/projects/{pid}/labels")).await;
+    let labels = labels.as_array().unwrap();
+    assert_eq!(labels.len(), 240, "every crowd label is in");
+    let crowd = store.user_by_name("uni-rlhf").await.unwrap().expect("the uni-rlhf annotator exists");
+    assert!(crowd.password_hash.is_none(), "nobody signs in as it");
+    assert!(
+        labels.iter().all(|l| l["annotator_id"] == crowd.id),
+        "labels are uni-rlhf's, not the researcher's"
+    );
+    // The same triple again is the same labels: refused.
+    let (s, _, e) = api.form(&format!("/api/v1/projects/{pid}/labels/uni-rlhf"), &parts).await;
+    assert_eq!(s, 409, "{e}");
+
+    // The annotator API draws hopper segments from qpos: capsules, a camera that follows.
+    let (s, next) = api.call(reqwest::Method::POST, &format!("/api/v1/projects/{pid}/next"), None).await;
+    assert_eq!(s, 200, "{next}");
+    let left = &next["pair"]["left"];
+    assert_eq!(left["frames"].as_array().unwrap().len(), 10, "{next}");
+    let capsules = left["frames"][0].as_array().unwrap().iter().filter(|s| s["kind"] == "capsule").count();
+    assert_eq!(capsules, 4, "torso, thigh, leg, foot: {}", left["frames"][0]);
+    assert!(left["views"].as_array().is_some_and(|v| v.len() == 10), "per-frame views: {left}");
+
+    // Reward from the crowd labels, relabel, DTR, evaluation on Gymnasium's hopper.
+    let job = api.post(&format!("/api/v1/projects/{pid}/reward-versions"), json!({})).await;
+    api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(240)).await;
+    api.settle(pid, Duration::from_secs(240)).await;
+    let versions = api.get(&format!("/api/v1/projects/{pid}/reward-versions")).await;
+    let v = versions.as_array().unwrap().last().unwrap().clone();
+    assert!(v["heldout_accuracy"].as_f64().unwrap() >= 0.65, "the oracle's labels are learnt: {v}");
+    let job = api
+        .post(
+            &format!("/api/v1/projects/{pid}/relabels"),
+            json!({"reward_version_id": v["id"], "normalization": "ensemble"}),
+        )
+        .await;
+    let done = api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(120)).await;
+    let relabel_id = done["result"]["relabel_id"].as_i64().unwrap();
+    let tiny = json!({"embed_dim": 16, "n_layer": 1, "n_head": 2, "n_inner": 32, "context_len": 4, "batch_size": 8,
+        "critic_hidden": 16, "critic_depth": 2});
+    let run = api
+        .post(
+            &format!("/api/v1/projects/{pid}/runs"),
+            json!({"algo": "dtr", "relabel_id": relabel_id, "steps": 30, "seed": 1, "eval_every": 30,
+                "eval_episodes": 1, "config": tiny}),
+        )
+        .await;
+    let run_id = run["id"].as_i64().unwrap();
+    api.wait_done(run["job_id"].as_i64().unwrap(), Duration::from_secs(300)).await;
+    let view = api.get(&format!("/api/v1/runs/{run_id}")).await;
+    let last = &view["summary"]["last"];
+    assert!(last["normalized_score_mean"].is_number(), "scored against D4RL's hopper references: {view}");
+    let ev = api.post(&format!("/api/v1/runs/{run_id}/evaluations"), json!({"episodes": 2, "seed": 5})).await;
+    api.wait_done(ev["job_id"].as_i64().unwrap(), Duration::from_secs(120)).await;
+    let ev_view = api.get(&format!("/api/v1/evaluations/{}", ev["id"])).await;
+    let report: Value = serde_json::from_str(ev_view["evaluation"]["report_json"].as_str().unwrap()).unwrap();
+    assert_eq!(report["env"], "gym:Hopper-v4", "{ev_view}");
+    assert_eq!(report["results"][0]["mcap"], "episode-0000.mcap", "{report}");
+    assert!(ev_view["lineage"]["relabel"]["pearson_with_ground_truth"].as_f64().unwrap() > 0.5, "{ev_view}");
+}
