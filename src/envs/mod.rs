@@ -287,6 +287,18 @@ pub fn check_action(spec: &EnvSpec, index: usize, action: &[f64]) -> Result<()> 
     Ok(())
 }
 
+/// `x ** 2` as NumPy and Python's `math.pow` compute it: libm's `pow(x, 2.0)`, which is not
+/// always the correctly rounded `x * x` (83 in 100,000 random doubles differ by an ulp). The
+/// exponent goes through `black_box` because LLVM otherwise rewrites `pow(x, 2.0)` as `x * x`.
+pub(crate) fn np_square(x: f64) -> f64 {
+    x.powf(std::hint::black_box(2.0))
+}
+
+/// `u ** 2` for an `np.float32`: libm's `powf(u, 2.0)` (see [`np_square`]).
+pub(crate) fn np_square_f32(u: f32) -> f32 {
+    u.powf(std::hint::black_box(2.0))
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -302,16 +314,4 @@ mod tests {
         assert_eq!(s("my-data.hdf5"), None);
         assert_eq!(s("shopper.hdf5"), None, "whole words only");
     }
-}
-
-/// `x ** 2` as NumPy and Python's `math.pow` compute it: libm's `pow(x, 2.0)`, which is not
-/// always the correctly rounded `x * x` (83 in 100,000 random doubles differ by an ulp). The
-/// exponent goes through `black_box` because LLVM otherwise rewrites `pow(x, 2.0)` as `x * x`.
-pub(crate) fn np_square(x: f64) -> f64 {
-    x.powf(std::hint::black_box(2.0))
-}
-
-/// `u ** 2` for an `np.float32`: libm's `powf(u, 2.0)` (see [`np_square`]).
-pub(crate) fn np_square_f32(u: f32) -> f32 {
-    u.powf(std::hint::black_box(2.0))
 }
