@@ -15,25 +15,9 @@ use preflab::store::Choice;
 use std::path::Path;
 use std::process::Command;
 
-fn chromium() -> Option<String> {
-    let path = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
-    let web = Path::new(env!("CARGO_MANIFEST_DIR")).join("web/node_modules/playwright-core");
-    let node = Command::new("node").arg("--version").output().is_ok_and(|o| o.status.success());
-    let ok = Path::new(&path).exists() && web.exists() && node;
-    if !ok {
-        let why = format!("needs node, {path} and web/node_modules (cd web && npm ci)");
-        if std::env::var("CI").as_deref() == Ok("true") {
-            panic!("the browser test {why}");
-        }
-        eprintln!("SKIPPED the browser test: it {why}");
-        return None;
-    }
-    Some(path)
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
-    let Some(chromium) = chromium() else { return };
+    let Some(chromium) = common::chromium() else { return };
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 40, 2, |r| r.segment_len = 40).await;
     let token = random_token();
@@ -151,7 +135,7 @@ async fn wait_job(app: &preflab::app::App, id: i64) -> preflab::store::Job {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
-    let Some(chromium) = chromium() else { return };
+    let Some(chromium) = common::chromium() else { return };
     let db = TestDb::sqlite();
     let (app, pid, mut server, started, _v, _relabel) = project_with_reward(&db).await;
 
@@ -196,7 +180,7 @@ fn tiny_dtr() -> serde_json::Value {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     use preflab::app::runs::{EvaluateRequest, LaunchRun};
-    let Some(chromium) = chromium() else { return };
+    let Some(chromium) = common::chromium() else { return };
     let db = TestDb::sqlite();
     let (app, pid, server, started, v, relabel) = project_with_reward(&db).await;
     // Killed however the test ends (a panic included), so no server outlives it.

@@ -260,6 +260,33 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
     assert_eq!(capsules, 4, "torso, thigh, leg, foot: {}", left["frames"][0]);
     assert!(left["views"].as_array().is_some_and(|v| v.len() == 10), "per-frame views: {left}");
 
+    // The annotator page draws it in Chromium: the clips play, the page keeps its frame rate.
+    if let Some(chromium) = common::chromium() {
+        let invite = api.post(&format!("/api/v1/projects/{pid}/invites"), json!({"name": "browser"})).await;
+        let link = format!("{}{}?PROLIFIC_PID=hopper-1", api.url, invite["path"].as_str().unwrap());
+        let mut cmd = Command::new("node");
+        cmd.arg("tests/robot.mjs")
+            .arg(&link)
+            .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+            .env("CHROMIUM", &chromium);
+        if let Ok(dir) = std::env::var("PREFLAB_SCREENSHOTS") {
+            cmd.env("SHOTS", std::path::absolute(dir).unwrap());
+        }
+        let out = cmd.output().unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "browser: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+        let r: Value = serde_json::from_str(stdout.trim()).unwrap();
+        eprintln!("hopper page: {r}");
+        assert_eq!(r["errors"], json!([]), "{r}");
+        assert!(
+            r["changes"].as_array().unwrap().iter().all(|c| c.as_u64() >= Some(2)),
+            "the clips play: {r}"
+        );
+        assert!(r["ink"].as_f64().unwrap() > 0.02, "a robot and a floor are drawn, not a blank canvas: {r}");
+        // Playing keeps at least half the page's idle frame rate.
+        assert!(r["playingFps"].as_f64().unwrap() >= 0.5 * r["pausedFps"].as_f64().unwrap(), "{r}");
+    }
+
     // Reward from the crowd labels, relabel, DTR, evaluation on Gymnasium's hopper.
     let job = api.post(&format!("/api/v1/projects/{pid}/reward-versions"), json!({})).await;
     api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(240)).await;

@@ -175,3 +175,21 @@ pub fn check_against_manifest(dir: &Path, entry: &serde_json::Value) {
         assert!((sum - w).abs() < 1e-3, "{name}: observation sum {sum} vs {w}");
     }
 }
+
+/// Chromium for the browser tests (`CHROMIUM`, else Debian's), with node and
+/// web/node_modules; under CI their absence fails the test, elsewhere it skips.
+pub fn chromium() -> Option<String> {
+    let path = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+    let web = Path::new(env!("CARGO_MANIFEST_DIR")).join("web/node_modules/playwright-core");
+    let node = Command::new("node").arg("--version").output().is_ok_and(|o| o.status.success());
+    let ok = Path::new(&path).exists() && web.exists() && node;
+    if !ok {
+        let why = format!("needs node, {path} and web/node_modules (cd web && npm ci)");
+        if std::env::var("CI").as_deref() == Ok("true") {
+            panic!("the browser test {why}");
+        }
+        eprintln!("SKIPPED the browser test: it {why}");
+        return None;
+    }
+    Some(path)
+}
