@@ -61,6 +61,8 @@ fn python_json(code: &str, args: &[&str], stdin: Option<String>) -> Value {
         .arg("-c")
         .arg(code)
         .args(args)
+        // MuJoCo writes MUJOCO_LOG.TXT into the current folder on a warning (HalfCheetah's).
+        .current_dir(std::env::temp_dir())
         .stdin(std::process::Stdio::piped())
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())

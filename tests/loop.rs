@@ -11,6 +11,7 @@
 mod common;
 
 use common::app::TestDb;
+use common::http::Api;
 use preflab::app::{random_token, token_hash};
 use preflab::data::Dataset;
 use preflab::store::{Role, Store};
@@ -45,63 +46,6 @@ fn worker(db: &TestDb) -> Proc {
 }
 
 /// A researcher's view of the API (a bearer token), and annotators' (session cookies).
-struct Api {
-    http: reqwest::Client,
-    url: String,
-    token: String,
-}
-
-impl Api {
-    async fn call(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> (u16, Value) {
-        let mut req = self.http.request(method, format!("{}{path}", self.url)).bearer_auth(&self.token);
-        if let Some(b) = body {
-            req = req.json(&b);
-        }
-        let r = req.send().await.unwrap_or_else(|e| panic!("{path}: {e}"));
-        let status = r.status().as_u16();
-        let text = r.text().await.unwrap();
-        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
-    }
-
-    async fn get(&self, path: &str) -> Value {
-        let (s, v) = self.call(reqwest::Method::GET, path, None).await;
-        assert_eq!(s, 200, "GET {path}: {v}");
-        v
-    }
-
-    async fn post(&self, path: &str, body: Value) -> Value {
-        let (s, v) = self.call(reqwest::Method::POST, path, Some(body)).await;
-        assert_eq!(s, 200, "POST {path}: {v}");
-        v
-    }
-
-    async fn bytes(&self, path: &str) -> (reqwest::header::HeaderMap, Vec<u8>) {
-        let r = self.http.get(format!("{}{path}", self.url)).bearer_auth(&self.token).send().await.unwrap();
-        assert_eq!(r.status(), 200, "GET {path}");
-        let headers = r.headers().clone();
-        (headers, r.bytes().await.unwrap().to_vec())
-    }
-
-    /// Waits for a job to end; returns it.
-    async fn wait_job(&self, id: i64, limit: Duration) -> Value {
-        let t0 = Instant::now();
-        loop {
-            let j = self.get(&format!("/api/v1/jobs/{id}")).await;
-            if ["done", "failed", "cancelled"].contains(&j["status"].as_str().unwrap()) {
-                return j;
-            }
-            assert!(t0.elapsed() < limit, "job {id} still {} after {limit:?}: {j}", j["status"]);
-            tokio::time::sleep(Duration::from_millis(200)).await;
-        }
-    }
-
-    async fn wait_done(&self, id: i64, limit: Duration) -> Value {
-        let j = self.wait_job(id, limit).await;
-        assert_eq!(j["status"], "done", "job {id}: {j}");
-        j
-    }
-}
-
 async fn researcher(store: &Store, http: &reqwest::Client, url: &str) -> Api {
     let name = format!("researcher-{}", &random_token()[..6]);
     let user = store.create_user(&name, Role::Researcher, None).await.unwrap();

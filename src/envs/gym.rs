@@ -198,6 +198,8 @@ impl GymBatch {
             .arg(id)
             .arg(n.to_string())
             .env("PYTHONWARNINGS", "ignore")
+            // The worker reads no relative path; a library's stray files land in the temp dir.
+            .current_dir(std::env::temp_dir())
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())

@@ -82,6 +82,9 @@ def main():
         name = (e.name or str(e)).split(".")[0]
         send(out, 1, f"missing Python package {name!r}: {pip_line(name)}".encode())
         return
+    # MuJoCo's warnings go to stderr (preflab keeps its end), not to a MUJOCO_LOG.TXT in
+    # whatever folder preflab was started from.
+    mujoco.set_mju_user_warning(lambda msg: print(f"MuJoCo warning: {msg}", file=sys.stderr))
 
     if env_id not in gym.registry:
         try:

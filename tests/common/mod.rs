@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 pub mod app;
+pub mod http;
 
 use preflab::envs;
 use serde::Deserialize;
