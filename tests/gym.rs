@@ -243,6 +243,23 @@ fn a_killed_worker_is_a_named_error_not_a_hang() {
 }
 
 #[test]
+fn the_drawing_pool_replaces_a_dead_worker() {
+    if !common::python_has(&NEEDS, "the_drawing_pool_replaces_a_dead_worker") {
+        return;
+    }
+    let pool = preflab::envs::gym::DrawPool::new();
+    let mut env = GymEnv::spawn("Hopper-v4").unwrap();
+    env.reset(2).unwrap();
+    let states = vec![env.state(); 3];
+    assert_eq!(pool.frames("gym:Hopper-v4", &states).unwrap().len(), 3);
+    let first = pool.worker_pid("gym:Hopper-v4").unwrap();
+    assert!(Command::new("kill").args(["-9", &first.to_string()]).status().unwrap().success());
+    // The request that finds it dead is answered by a fresh worker.
+    assert_eq!(pool.frames("gym:Hopper-v4", &states).unwrap().len(), 3);
+    assert_ne!(pool.worker_pid("gym:Hopper-v4"), Some(first));
+}
+
+#[test]
 fn a_worker_exits_with_its_owner() {
     if !common::python_has(&NEEDS, "a_worker_exits_with_its_owner") {
         return;

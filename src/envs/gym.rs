@@ -291,6 +291,12 @@ impl GymBatch {
         self.child.id()
     }
 
+    /// Whether the worker has failed for good (died, or broke the protocol): every call
+    /// answers the same error, and a new worker is needed.
+    pub fn is_dead(&self) -> bool {
+        self.dead.is_some()
+    }
+
     fn state_len(&self) -> usize {
         self.info.nq + self.info.nv
     }
@@ -533,6 +539,11 @@ impl GymEnv {
     pub fn info(&self) -> &GymInfo {
         self.batch.info()
     }
+
+    /// Whether the worker has failed for good.
+    pub fn is_dead(&self) -> bool {
+        self.batch.is_dead()
+    }
 }
 
 impl Env for GymEnv {
@@ -597,6 +608,13 @@ impl DrawPool {
         DrawPool::default()
     }
 
+    /// The process id of the pool's worker for `env`, if one runs.
+    pub fn worker_pid(&self, env: &str) -> Option<u32> {
+        let id = env.strip_prefix(PREFIX).unwrap_or(env);
+        let map = self.workers.lock().unwrap_or_else(|p| p.into_inner());
+        map.get(id).map(|w| w.lock().unwrap_or_else(|p| p.into_inner()).pid())
+    }
+
     /// The frames of `states` (rows of `qpos ++ qvel`) of `env` (`gym:<id>`).
     pub fn frames(&self, env: &str, states: &[Vec<f64>]) -> Result<Vec<Frame>> {
         let id = env.strip_prefix(PREFIX).unwrap_or(env);
@@ -612,12 +630,18 @@ impl DrawPool {
                     }
                 }
             };
-            let got = worker.lock().unwrap_or_else(|p| p.into_inner()).frames_of(states);
-            match got {
-                Err(Error::Gym { problem, .. }) if attempt == 0 && problem.contains("worker (pid") => {
-                    self.workers.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
-                }
-                other => return other,
+            let (got, dead) = {
+                let mut w = worker.lock().unwrap_or_else(|p| p.into_inner());
+                let got = w.frames_of(states);
+                (got, w.is_dead())
+            };
+            if !dead {
+                return got;
+            }
+            // A dead worker leaves the pool; the first time, a fresh one tries again.
+            self.workers.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
+            if attempt == 1 {
+                return got;
             }
         }
         unreachable!("the second attempt returns")
