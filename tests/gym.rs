@@ -315,11 +315,7 @@ fn generate_train_and_evaluate_on_gym_hopper_through_the_cli() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let p = |name: &str| dir.join(name).to_str().unwrap().to_string();
-    let run = |args: &[&str]| {
-        let out = Command::new(env!("CARGO_BIN_EXE_preflab")).args(args).output().unwrap();
-        assert!(out.status.success(), "preflab {args:?}: {}", String::from_utf8_lossy(&out.stderr));
-        String::from_utf8(out.stdout).unwrap()
-    };
+    let run = common::preflab_ok;
     run(&[
         "dataset",
         "generate",

@@ -26,12 +26,6 @@ impl Drop for Proc {
     }
 }
 
-fn preflab(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_preflab")).args(args).output().unwrap();
-    assert!(out.status.success(), "preflab {args:?}: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap()
-}
-
 fn triple(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
         .unwrap()
@@ -52,7 +46,7 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
     let work = tempfile::tempdir().unwrap();
     let w = |n: &str| work.path().join(n).to_str().unwrap().to_string();
     // The dataset, in D4RL's layout, named as D4RL names hopper files.
-    preflab(&[
+    common::preflab_ok(&[
         "dataset",
         "generate",
         "--env",
@@ -67,7 +61,7 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
         &w("hopper-random-v2.hdf5"),
     ]);
     // Oracle labels, written as Uni-RLHF writes crowd labels.
-    preflab(&[
+    common::preflab_ok(&[
         "labels",
         "teach",
         "--dataset",
@@ -84,7 +78,7 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
         &w("oracle.jsonl"),
     ]);
     std::fs::create_dir_all(w("uni")).unwrap();
-    preflab(&[
+    common::preflab_ok(&[
         "labels",
         "export",
         "--format",

@@ -66,37 +66,27 @@ impl App {
             )));
         }
         let ds = self.dataset(dataset_id).await?;
-        // The names say the segment length; the files go to a folder of their own to be read.
-        let dir = self
-            .config
-            .data_dir
-            .join(self.upload_dir(actor_id))
-            .join(format!("uni-rlhf-{}", super::random_token()));
+        // The names say which file is which and the segment length; parsing is CPU work.
         let read = tokio::task::spawn_blocking(move || -> AppResult<(String, Vec<u8>)> {
-            std::fs::create_dir_all(&dir).map_err(|e| AppError::Internal(format!("{}: {e}", dir.display())))?;
-            let result = (|| {
-                for (name, body) in &files {
-                    // Only the base name, and only the names of a triple.
-                    let base = std::path::Path::new(name).file_name().and_then(|n| n.to_str()).unwrap_or("");
-                    if !base.ends_with(".pkl") || base.contains(['/', '\\']) {
-                        return Err(AppError::Invalid(format!(
-                            "{name:?} is not a Uni-RLHF file name (human_label_domain_<d>_env_<e>_num_<n>_len_<l>_<id>.pkl)"
-                        )));
-                    }
-                    std::fs::write(dir.join(base), body).map_err(|e| AppError::Internal(e.to_string()))?;
-                }
-                let triple = crate::data::uni_rlhf::find(&dir, None)?;
-                let labels = crate::data::uni_rlhf::import(&triple, &ds)?;
-                let mut body = Vec::new();
-                for l in &labels {
-                    serde_json::to_writer(&mut body, l).map_err(|e| AppError::Internal(e.to_string()))?;
-                    body.push(b'\n');
-                }
-                let name = triple.labels.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                Ok((name, body))
-            })();
-            let _ = std::fs::remove_dir_all(&dir);
-            result
+            // A browser may send a path: only the base name is Uni-RLHF's.
+            let base = |n: &str| n.rsplit(['/', '\\']).next().unwrap_or(n).to_string();
+            let files: Vec<(String, Vec<u8>)> = files.into_iter().map(|(n, b)| (base(&n), b)).collect();
+            let names: Vec<&str> = files.iter().map(|(n, _)| n.as_str()).collect();
+            let triple = crate::data::uni_rlhf::triple_named(&names)?;
+            let bytes_of = |path: &std::path::Path| {
+                files
+                    .iter()
+                    .find(|(n, _)| std::path::Path::new(n) == path)
+                    .map_or(&[][..], |(_, b)| b.as_slice())
+            };
+            let bytes = [bytes_of(&triple.labels), bytes_of(&triple.indices_1), bytes_of(&triple.indices_2)];
+            let labels = crate::data::uni_rlhf::import_bytes(&triple, bytes, &ds)?;
+            let mut body = Vec::new();
+            for l in &labels {
+                serde_json::to_writer(&mut body, l).map_err(|e| AppError::Internal(e.to_string()))?;
+                body.push(b'\n');
+            }
+            Ok((triple.labels.to_string_lossy().into_owned(), body))
         })
         .await
         .map_err(|e| AppError::Internal(format!("reading the label files: {e}")))??;

@@ -47,14 +47,31 @@ fn parse_rest(rest: &str) -> Option<(String, String, usize, usize)> {
 /// Finds the one label triple in `dir` (or the one for `env` when several are there).
 pub fn find(dir: &Path, env: Option<&str>) -> Result<TripleFiles> {
     let entries = std::fs::read_dir(dir).map_err(|source| Error::Io { path: dir.into(), source })?;
-    // Group files by everything after the kind prefix.
-    let mut groups: BTreeMap<String, BTreeMap<&'static str, PathBuf>> = BTreeMap::new();
+    let mut files = Vec::new();
     for entry in entries {
         let entry = entry.map_err(|source| Error::Io { path: dir.into(), source })?;
-        let name = entry.file_name().to_string_lossy().into_owned();
+        files.push((entry.file_name().to_string_lossy().into_owned(), entry.path()));
+    }
+    choose(files, dir, env)
+}
+
+/// The triple that the files `names` (as Uni-RLHF named them, e.g. uploaded ones) make up;
+/// its paths are the names.
+pub fn triple_named(names: &[&str]) -> Result<TripleFiles> {
+    let files = names.iter().map(|n| (n.to_string(), PathBuf::from(n))).collect();
+    choose(files, Path::new("the uploaded files"), None)
+}
+
+/// The one label set among `files` (`(file name, path)`), or the one for `env`; `origin` names
+/// where they are in errors.
+fn choose(files: Vec<(String, PathBuf)>, origin: &Path, env: Option<&str>) -> Result<TripleFiles> {
+    let dir = origin;
+    // Group files by everything after the kind prefix.
+    let mut groups: BTreeMap<String, BTreeMap<&'static str, PathBuf>> = BTreeMap::new();
+    for (name, path) in files {
         for kind in KINDS {
             if let Some(rest) = name.strip_prefix(kind) {
-                groups.entry(rest.to_string()).or_default().insert(kind, entry.path());
+                groups.entry(rest.to_string()).or_default().insert(kind, path.clone());
             }
         }
     }
@@ -105,9 +122,8 @@ pub fn find(dir: &Path, env: Option<&str>) -> Result<TripleFiles> {
     }
 }
 
-fn read_array(path: &Path) -> Result<pickle::NdArray> {
-    let bytes = std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source })?;
-    pickle::read_ndarray(&bytes)
+fn read_array(path: &Path, bytes: &[u8]) -> Result<pickle::NdArray> {
+    pickle::read_ndarray(bytes)
         .map_err(|e| Error::Invalid { path: path.into(), problem: format!("not a NumPy array pickle: {e}") })
 }
 
@@ -115,8 +131,15 @@ fn read_array(path: &Path) -> Result<pickle::NdArray> {
 /// start outside the view, a segment that crosses a timeout (so its view rows are not
 /// consecutive raw rows) or an episode end, or a label value other than 0, 1, -1.
 pub fn import(files: &TripleFiles, ds: &Dataset) -> Result<Vec<Label>> {
+    let read = |path: &Path| std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source });
+    let (l, i1, i2) = (read(&files.labels)?, read(&files.indices_1)?, read(&files.indices_2)?);
+    import_bytes(files, [&l, &i1, &i2], ds)
+}
+
+/// [`import`] of a triple already in memory: the labels, indices_1 and indices_2 pickles.
+pub fn import_bytes(files: &TripleFiles, bytes: [&[u8]; 3], ds: &Dataset) -> Result<Vec<Label>> {
     let bad = |path: &Path, problem: String| Error::Invalid { path: path.into(), problem };
-    let labels = read_array(&files.labels)?;
+    let labels = read_array(&files.labels, bytes[0])?;
     let ys: Vec<f64> = match labels.shape.as_slice() {
         [_] => labels
             .to_i64()
@@ -145,8 +168,8 @@ pub fn import(files: &TripleFiles, ds: &Dataset) -> Result<Vec<Label>> {
             .collect::<Result<_>>()?,
         s => return Err(bad(&files.labels, format!("expected shape (N,) or (N, 2), got {s:?}"))),
     };
-    let i1 = read_array(&files.indices_1)?.to_i64().map_err(|e| bad(&files.indices_1, e.0))?;
-    let i2 = read_array(&files.indices_2)?.to_i64().map_err(|e| bad(&files.indices_2, e.0))?;
+    let i1 = read_array(&files.indices_1, bytes[1])?.to_i64().map_err(|e| bad(&files.indices_1, e.0))?;
+    let i2 = read_array(&files.indices_2, bytes[2])?.to_i64().map_err(|e| bad(&files.indices_2, e.0))?;
     if i1.len() != ys.len() || i2.len() != ys.len() {
         return Err(bad(
             &files.labels,

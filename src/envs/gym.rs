@@ -148,10 +148,10 @@ pub struct BatchStep {
     pub state: Vec<f64>,
 }
 
-/// A running worker and its batch of environments.
-pub struct GymBatch {
-    info: GymInfo,
-    spec: EnvSpec,
+/// The worker process: its pipes, the end of its stderr, and whether it has failed.
+struct Worker {
+    /// `gym:<id>`, for errors.
+    env: String,
     child: Child,
     stdin: BufWriter<ChildStdin>,
     stdout: BufReader<ChildStdout>,
@@ -160,16 +160,23 @@ pub struct GymBatch {
     dead: Option<String>,
 }
 
-impl std::fmt::Debug for GymBatch {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "GymBatch({} × {}, pid {})", self.info.id, self.info.batch, self.child.id())
-    }
-}
-
-impl Drop for GymBatch {
+impl Drop for Worker {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+    }
+}
+
+/// A running worker and its batch of environments.
+pub struct GymBatch {
+    info: GymInfo,
+    spec: EnvSpec,
+    worker: Worker,
+}
+
+impl std::fmt::Debug for GymBatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "GymBatch({} × {}, pid {})", self.info.id, self.info.batch, self.pid())
     }
 }
 
@@ -230,40 +237,22 @@ impl GymBatch {
         let (Some(stdin), Some(stdout)) = (stdin, stdout) else {
             return Err(fail("the worker's pipes could not be opened".into()));
         };
-        let placeholder: GymInfo = GymInfo {
-            id: id.into(),
-            batch: n,
-            gymnasium: String::new(),
-            mujoco: String::new(),
-            observation_space: RawBox { low: vec![], high: vec![] },
-            action_space: RawBox { low: vec![], high: vec![] },
-            max_episode_steps: 0,
-            dt: 0.0,
-            nq: 0,
-            nv: 0,
-            joints: vec![],
-            qpos0: vec![],
-            geoms: vec![],
-        };
-        let mut w = GymBatch {
-            spec: placeholder.spec(),
-            info: placeholder,
+        let mut worker = Worker {
+            env: env.clone(),
             child,
             stdin: BufWriter::new(stdin),
             stdout: BufReader::new(stdout),
             stderr,
             dead: None,
         };
-        let hello = w.reply(None)?;
+        let hello = worker.reply(None)?;
         let info: GymInfo = serde_json::from_slice(&hello)
             .map_err(|e| fail(format!("the worker's description is not valid: {e}")))?;
         info.check().map_err(fail)?;
         if info.batch != n {
             return Err(fail(format!("asked for {n} environments, the worker made {}", info.batch)));
         }
-        w.spec = info.spec();
-        w.info = info;
-        Ok(w)
+        Ok(GymBatch { spec: info.spec(), info, worker })
     }
 
     /// The model and spaces.
@@ -288,13 +277,13 @@ impl GymBatch {
 
     /// The worker's process id.
     pub fn pid(&self) -> u32 {
-        self.child.id()
+        self.worker.child.id()
     }
 
     /// Whether the worker has failed for good (died, or broke the protocol): every call
     /// answers the same error, and a new worker is needed.
     pub fn is_dead(&self) -> bool {
-        self.dead.is_some()
+        self.worker.dead.is_some()
     }
 
     fn state_len(&self) -> usize {
@@ -393,7 +382,17 @@ impl GymBatch {
     }
 
     fn fail(&self, problem: String) -> Error {
-        Error::Gym { env: self.spec.name.clone(), problem }
+        self.worker.fail(problem)
+    }
+
+    fn call(&mut self, msg: &[u8], want: usize) -> Result<Vec<u8>> {
+        self.worker.call(msg, want)
+    }
+}
+
+impl Worker {
+    fn fail(&self, problem: String) -> Error {
+        Error::Gym { env: self.env.clone(), problem }
     }
 
     /// Sends `msg`, then reads the reply, which must hold `want` bytes.
@@ -512,7 +511,8 @@ fn f64s(b: &[u8]) -> Vec<f64> {
 #[derive(Debug)]
 pub struct GymEnv {
     batch: GymBatch,
-    drawing: Drawing,
+    /// Framed on the first picture asked for (rollouts that draw nothing never ask).
+    drawing: Option<Drawing>,
     state: Vec<f64>,
 }
 
@@ -524,10 +524,9 @@ impl GymEnv {
 
     /// [`GymEnv::spawn`] with the interpreter `py`.
     pub fn spawn_with(py: &str, id: &str) -> Result<GymEnv> {
-        let mut batch = GymBatch::spawn_with(py, id, 1)?;
-        let drawing = Drawing::new(&mut batch)?;
+        let batch = GymBatch::spawn_with(py, id, 1)?;
         let state = batch.info.qpos0.iter().copied().chain(std::iter::repeat_n(0.0, batch.info.nv)).collect();
-        Ok(GymEnv { batch, drawing, state })
+        Ok(GymEnv { batch, drawing: None, state })
     }
 
     /// The worker's process id (tests kill it).
@@ -574,9 +573,8 @@ impl Env for GymEnv {
     }
 
     fn frame(&mut self) -> Result<Frame> {
-        let nq = self.batch.info.nq;
-        let qpos = self.state[..nq].to_vec();
-        Ok(self.drawing.frames(&mut self.batch, &qpos)?.remove(0))
+        let now = self.state.clone();
+        Ok(self.frames_of(std::slice::from_ref(&now))?.remove(0))
     }
 
     fn frames_of(&mut self, states: &[Vec<f64>]) -> Result<Vec<Frame>> {
@@ -586,7 +584,10 @@ impl Env for GymEnv {
             check_state(self.batch.spec(), s)?;
             qpos.extend_from_slice(&s[..nq]);
         }
-        self.drawing.frames(&mut self.batch, &qpos)
+        if self.drawing.is_none() {
+            self.drawing = Some(Drawing::new(&mut self.batch)?);
+        }
+        self.drawing.as_ref().expect("framed above").frames(&mut self.batch, &qpos)
     }
 
     fn qpos_qvel(&self) -> (Vec<f64>, Vec<f64>) {
@@ -618,32 +619,35 @@ impl DrawPool {
     /// The frames of `states` (rows of `qpos ++ qvel`) of `env` (`gym:<id>`).
     pub fn frames(&self, env: &str, states: &[Vec<f64>]) -> Result<Vec<Frame>> {
         let id = env.strip_prefix(PREFIX).unwrap_or(env);
-        for attempt in 0..2 {
-            let worker = {
-                let mut map = self.workers.lock().unwrap_or_else(|p| p.into_inner());
-                match map.get(id) {
-                    Some(w) => w.clone(),
-                    None => {
-                        let w = Arc::new(Mutex::new(GymEnv::spawn(id)?));
-                        map.insert(id.to_string(), w.clone());
-                        w
-                    }
-                }
-            };
-            let (got, dead) = {
-                let mut w = worker.lock().unwrap_or_else(|p| p.into_inner());
-                let got = w.frames_of(states);
-                (got, w.is_dead())
-            };
-            if !dead {
-                return got;
-            }
-            // A dead worker leaves the pool; the first time, a fresh one tries again.
-            self.workers.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
-            if attempt == 1 {
-                return got;
-            }
+        match self.draw_once(id, states)? {
+            // The worker died and left the pool: a fresh one tries once more.
+            (_, true) => self.draw_once(id, states)?.0,
+            (got, false) => got,
         }
-        unreachable!("the second attempt returns")
+    }
+
+    /// One try with the pool's worker for `id` (started if there is none): the answer, and
+    /// whether the worker died (it is then out of the pool).
+    fn draw_once(&self, id: &str, states: &[Vec<f64>]) -> Result<(Result<Vec<Frame>>, bool)> {
+        let worker = {
+            let mut map = self.workers.lock().unwrap_or_else(|p| p.into_inner());
+            match map.get(id) {
+                Some(w) => w.clone(),
+                None => {
+                    let w = Arc::new(Mutex::new(GymEnv::spawn(id)?));
+                    map.insert(id.to_string(), w.clone());
+                    w
+                }
+            }
+        };
+        let (got, dead) = {
+            let mut w = worker.lock().unwrap_or_else(|p| p.into_inner());
+            let got = w.frames_of(states);
+            (got, w.is_dead())
+        };
+        if dead {
+            self.workers.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
+        }
+        Ok((got, dead))
     }
 }

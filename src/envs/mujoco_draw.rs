@@ -377,7 +377,7 @@ mod tests {
         });
         let (from, to, r) = cap.expect("the capsule is drawn");
         assert_eq!((from, to, r), ([3.0, 0.8], [3.0, 1.2], 0.05));
-        assert!((f.view[0] + f.view[2]) / 2.0 - 3.0 < 1e-12, "centred on the root: {:?}", f.view);
+        assert!(((f.view[0] + f.view[2]) / 2.0 - 3.0).abs() < 1e-12, "centred on the root: {:?}", f.view);
         assert!(f.view[3] > 1.25 && f.view[1] < 0.0, "the robot and the floor fit: {:?}", f.view);
         assert!(f.view[2] - f.view[0] < 5.0, "framed on the robot, not the floor: {:?}", f.view);
         // The ticks are at fixed world x: a step forward moves them against the window.
@@ -391,7 +391,7 @@ mod tests {
                 .collect()
         };
         let t = ticks(&f);
-        assert!(t.len() >= 4 && t.iter().all(|x| (x / d.tick).round() * d.tick - x < 1e-9));
+        assert!(t.len() >= 4 && t.iter().all(|x| ((x / d.tick).round() * d.tick - x).abs() < 1e-9));
     }
 
     #[test]

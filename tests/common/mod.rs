@@ -124,6 +124,13 @@ pub fn python_has(modules: &[&str], test: &str) -> bool {
     ok
 }
 
+/// Runs the preflab binary; panics with its stderr unless it succeeds; returns its stdout.
+pub fn preflab_ok(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_preflab")).args(args).output().expect("binary runs");
+    assert!(out.status.success(), "preflab {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).expect("UTF-8 output")
+}
+
 /// Runs a Python script from `scripts/`, panicking with its stderr on failure.
 pub fn run_script(script: &str, args: &[&str]) -> String {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts").join(script);
