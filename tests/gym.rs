@@ -300,6 +300,26 @@ fn missing_python_packages_and_ids_are_named() {
     std::fs::remove_dir_all(dir).ok();
 }
 
+/// Hopper's behaviour data has D4RL's quality ladder: the ARS linear policy (the expert, at
+/// its 0.1 noise) well above the noisy `medium`, itself in D4RL's medium band, far above random.
+#[test]
+fn hopper_behaviour_data_has_the_intended_quality() {
+    if !common::python_has(&NEEDS, "hopper_behaviour_data_has_the_intended_quality") {
+        return;
+    }
+    use preflab::data::generate::{Skill, episode_returns};
+    let r = preflab::data::score::reference("gym:Hopper-v4").unwrap();
+    let score = |skill: Skill| {
+        let returns = episode_returns("gym:Hopper-v4", skill, 10, 0).unwrap();
+        r.normalize(returns.iter().sum::<f64>() / returns.len() as f64)
+    };
+    let (random, medium, expert) =
+        (score(Skill::RANDOM), score(Skill::medium("gym:Hopper-v4")), score(Skill::EXPERT));
+    assert!(random < 5.0, "random {random:.1}");
+    assert!((25.0..=55.0).contains(&medium), "medium {medium:.1}");
+    assert!(expert > 70.0, "expert {expert:.1}");
+}
+
 /// The CLI on a Gymnasium task: generate a dataset, train on it, evaluate into MCAP; the
 /// rollout's actions replayed in Gymnasium from the logged seed give the logged observations,
 /// and every frame draws the hopper's four capsules.
@@ -338,13 +358,13 @@ fn generate_train_and_evaluate_on_gym_hopper_through_the_cli() {
     assert_eq!(shapes["observations"], serde_json::json!([1500, 11]), "{shapes}");
     assert_eq!(shapes["infos/qpos"], serde_json::json!([1500, 6]), "{shapes}");
     assert_eq!(shapes["infos/qvel"], serde_json::json!([1500, 6]), "{shapes}");
-    // A policy bred for other dimensions is refused by name.
+    // An environment without a controller takes only random actions, and says so.
     let bad = Command::new(env!("CARGO_BIN_EXE_preflab"))
         .args([
             "dataset",
             "generate",
             "--env",
-            "gym:Hopper-v4",
+            "gym:Walker2d-v4",
             "--policy",
             "expert",
             "--steps",

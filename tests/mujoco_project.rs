@@ -224,4 +224,17 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
     assert_eq!(report["env"], "gym:Hopper-v4", "{ev_view}");
     assert_eq!(report["results"][0]["mcap"], "episode-0000.mcap", "{report}");
     assert!(ev_view["lineage"]["relabel"]["pearson_with_ground_truth"].as_f64().unwrap() > 0.5, "{ev_view}");
+
+    // The stitching inspector places the hopper's states on (forward velocity, torso height):
+    // the rollouts' paths start at Gymnasium's standing pose; the dataset's pieces are there.
+    let pic = api.get(&format!("/api/v1/projects/{pid}/stitching?evaluations={}", ev["id"])).await;
+    assert_eq!(pic["plane"]["axes"], json!(["forward velocity", "torso height"]), "{pic}");
+    let eps = pic["runs"][0]["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 2);
+    assert!(!pic["dataset"].as_array().unwrap().is_empty(), "{pic}");
+    for e in eps {
+        let start = &e["points"][0];
+        let height = start[1].as_f64().unwrap();
+        assert!((height - 1.25).abs() < 0.01, "an episode starts standing (z = 1.25 ± reset noise): {e}");
+    }
 }

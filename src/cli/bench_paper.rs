@@ -1,9 +1,14 @@
-//! `preflab bench paper`: a reproduction of the paper's Table 1 on built-in datasets. For each
-//! dataset: generate it, label pairs with the oracle teacher, train the reward ensemble,
-//! relabel (with and without ensemble normalization); then train every method over several
-//! seeds and print normalized scores (mean ± std and the 95% t-interval over seeds) at the last
-//! and at the best evaluation, with an average row, each method's learning curve (the mean
-//! score at every evaluation, one each 10% of training) and the wall time.
+//! `preflab bench paper`: the paper's Table 1, reproduced. For each dataset: get its labels,
+//! train the reward ensemble, relabel (with and without ensemble normalization); then train
+//! every method over several seeds and print normalized scores (mean ± std and the 95%
+//! t-interval over seeds) at the last and at the best evaluation, with an average row, each
+//! method's learning curve (the mean score at every evaluation) and the wall time.
+//!
+//! Two suites (`--suite`): `builtin` generates datasets for the built-in environments and labels
+//! them with the oracle teacher; `d4rl` ([`super::bench_paper_d4rl`]) takes the paper's own D4RL
+//! files and Uni-RLHF crowd labels from `--data-dir`, runs the paper's protocol (50k steps, an
+//! evaluation of 10 episodes every 1000, 5 seeds, the last checkpoint's score, Table D3's H and
+//! η_max per task, the paper's network) and prints the paper's numbers beside preflab's.
 //!
 //! Two protocols, side by side (`--protocol`): `steps` gives every method the same gradient
 //! steps (`--steps`, 10k by default; the DT-based ones on the small network); `wallclock` gives
@@ -14,6 +19,7 @@
 //! a step whose output exists is skipped, so an interrupted bench resumes where it stopped (a
 //! half-trained run resumes from its checkpoint).
 
+use super::bench_paper_d4rl::{self as d4rl, PAPER_METHODS, PaperTask};
 use super::print_json;
 use anyhow::{Context, bail};
 use serde_json::Value;
@@ -24,14 +30,27 @@ use std::time::Instant;
 /// Arguments of `preflab bench paper`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Dataset suite (only `builtin` so far).
+    /// Dataset suite: `builtin` (generated datasets, oracle labels) or `d4rl` (the paper's D4RL
+    /// files and Uni-RLHF labels, from --data-dir).
     #[arg(long, default_value = "builtin")]
     suite: String,
-    /// Seeds per method.
-    #[arg(long, default_value_t = 3)]
-    seeds: u64,
-    /// A run under 5 minutes: smaller datasets, networks and budgets (a smoke test of the
-    /// whole pipeline, not a measurement).
+    /// d4rl: the folder of the D4RL files (`hopper_medium_replay-v2.hdf5`, ...).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// d4rl: the folder of the Uni-RLHF label triples, one `<task>_human_labels/` folder each
+    /// (default: --data-dir).
+    #[arg(long)]
+    labels_dir: Option<PathBuf>,
+    /// d4rl: write stand-ins for the selected datasets missing from --data-dir (generated
+    /// through Gymnasium in D4RL's layout, oracle labels as Uni-RLHF triples): the pipeline
+    /// end to end without the downloads, not a measurement. Default datasets: hopper-medium-replay-v2.
+    #[arg(long)]
+    generate: bool,
+    /// Seeds per method (default: 3; d4rl: the paper's 5; --quick: 1 on d4rl).
+    #[arg(long)]
+    seeds: Option<u64>,
+    /// A run of minutes: smaller datasets, networks and budgets (a smoke test of the whole
+    /// pipeline, not a measurement).
     #[arg(long)]
     quick: bool,
     /// Only these datasets (names as in the table; default: all).
@@ -40,12 +59,28 @@ pub struct Args {
     /// Only these methods (names as in the table, e.g. `DTR,Pb-DT`; default: all).
     #[arg(long, value_delimiter = ',')]
     methods: Vec<String>,
-    /// `steps` (equal gradient steps), `wallclock` (equal time, after `steps`), or both.
-    #[arg(long, value_delimiter = ',', default_value = "steps,wallclock")]
+    /// `steps` (equal gradient steps), `wallclock` (equal time, after `steps`), or both
+    /// (default: both; d4rl: `steps`, the paper's).
+    #[arg(long, value_delimiter = ',')]
     protocol: Vec<String>,
-    /// Gradient steps of every method under the `steps` protocol (default 10000; --quick 60).
+    /// Gradient steps of every method under the `steps` protocol (default 10000; d4rl: the
+    /// paper's 50000; --quick 60).
     #[arg(long)]
     steps: Option<usize>,
+    /// Gradient steps of Pb-IQL and Pb-TD3BC under `steps` (default: --steps). The paper's
+    /// numbers for them are Uni-RLHF's, from CORL-based scripts that train longer (1M).
+    #[arg(long)]
+    baseline_steps: Option<usize>,
+    /// Evaluate every this many steps (default: a tenth of the run; d4rl: the paper's 1000).
+    #[arg(long)]
+    eval_every: Option<usize>,
+    /// Episodes per evaluation (default 5; d4rl: the paper's 10; --quick 2).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Device of every run: flex or ndarray (CPU), wgpu or cuda (GPU, in a build with that
+    /// cargo feature). Default: each command's own (flex).
+    #[arg(long)]
+    device: Option<crate::nn::Backend>,
     /// Working folder (resumable).
     #[arg(long, default_value = "bench-paper")]
     out: PathBuf,
@@ -54,11 +89,43 @@ pub struct Args {
     json: bool,
 }
 
+/// A built-in dataset: what to generate.
 struct DatasetSpec {
     name: &'static str,
     env: &'static str,
     policy: &'static str,
     steps: usize,
+}
+
+/// One row of the table: where its data and labels come from and how its runs are set.
+struct Task {
+    name: String,
+    /// Environment of evaluation.
+    env: String,
+    /// Working folder (under --out).
+    dir: PathBuf,
+    data: TaskData,
+    /// Settings of this row's DT-based runs (Table D3's H and η_max for d4rl).
+    dt_sets: Vec<String>,
+    /// The paper's row, for d4rl.
+    paper: Option<&'static PaperTask>,
+}
+
+enum TaskData {
+    /// Generate the dataset and label it with the oracle teacher.
+    Generate(&'static DatasetSpec),
+    /// A D4RL file and the folder of its Uni-RLHF label triple.
+    D4rl { file: PathBuf, labels: PathBuf },
+}
+
+impl Task {
+    /// The unlabeled dataset.
+    fn dataset(&self) -> PathBuf {
+        match &self.data {
+            TaskData::Generate(_) => self.dir.join("dataset.hdf5"),
+            TaskData::D4rl { file, .. } => file.clone(),
+        }
+    }
 }
 
 const BUILTIN: [DatasetSpec; 6] = [
@@ -106,47 +173,71 @@ const METHODS: [(&str, &str, &str, &[&str]); 9] = [
     ("DTR oracle r", "dtr", "ground-truth", &["selection=argmax"]),
 ];
 
+/// Sizes of one bench: datasets, labels, training and evaluation.
 struct Budget {
     dataset_scale: f64,
     queries: usize,
     segment: usize,
-    reward_epochs: usize,
+    /// Reward epochs (`None`: the reward config's own, the authors' 50).
+    reward_epochs: Option<usize>,
     steps: usize,
+    baseline_steps: usize,
+    eval_every: Option<usize>,
     evals: usize,
     episodes: usize,
+    seeds: u64,
+    /// DTR/DT preset (`None`: the train command's default for the environment).
+    preset: Option<&'static str>,
+    /// Network settings of the DT-based runs, after the task's own.
     dt_sets: Vec<&'static str>,
+    /// Settings of the MLP methods.
+    mlp_sets: Vec<&'static str>,
+    /// Device of every run, as the commands spell it.
+    device: Option<String>,
 }
 
+const TINY_DT: [&str; 7] = [
+    "embed_dim=64",
+    "n_layer=1",
+    "n_head=2",
+    "n_inner=256",
+    "context_len=5",
+    "batch_size=32",
+    "critic_hidden=64",
+];
+
 impl Budget {
-    fn new(quick: bool) -> Budget {
-        if quick {
-            Budget {
+    fn new(a: &Args) -> Budget {
+        let d4rl = a.suite == "d4rl";
+        let mut b = match (d4rl, a.quick) {
+            (false, true) => Budget {
                 dataset_scale: 0.2,
                 queries: 200,
                 segment: 25,
-                reward_epochs: 5,
+                reward_epochs: Some(5),
                 steps: 60,
+                baseline_steps: 60,
+                eval_every: None,
                 evals: 2,
                 episodes: 2,
-                dt_sets: vec![
-                    "embed_dim=64",
-                    "n_layer=1",
-                    "n_head=2",
-                    "n_inner=256",
-                    "context_len=5",
-                    "batch_size=32",
-                    "critic_hidden=64",
-                ],
-            }
-        } else {
-            Budget {
+                seeds: 3,
+                preset: None,
+                dt_sets: TINY_DT.to_vec(),
+                mlp_sets: vec!["hidden=64"],
+                device: None,
+            },
+            (false, false) => Budget {
                 dataset_scale: 1.0,
                 queries: 500,
                 segment: 50,
-                reward_epochs: 50,
+                reward_epochs: Some(50),
                 steps: 10_000,
+                baseline_steps: 10_000,
+                eval_every: None,
                 evals: 10,
                 episodes: 5,
+                seeds: 3,
+                preset: None,
                 dt_sets: vec![
                     "embed_dim=128",
                     "n_layer=2",
@@ -156,8 +247,62 @@ impl Budget {
                     "batch_size=64",
                     "critic_hidden=128",
                 ],
-            }
+                mlp_sets: vec![],
+                device: None,
+            },
+            // Stand-ins (--generate) are 5000 rows with 200 oracle queries of 25 steps.
+            (true, true) => Budget {
+                dataset_scale: 1.0,
+                queries: 200,
+                segment: 25,
+                reward_epochs: Some(5),
+                steps: 60,
+                baseline_steps: 60,
+                eval_every: None,
+                evals: 2,
+                episodes: 2,
+                seeds: 1,
+                preset: Some("cpu"),
+                dt_sets: TINY_DT.to_vec(),
+                mlp_sets: vec!["hidden=64"],
+                device: None,
+            },
+            // The paper's protocol (Table D3, §12 of the spec): 50 iterations of 1000 steps,
+            // 10 episodes after each, 5 seeds, the released network.
+            (true, false) => Budget {
+                dataset_scale: 1.0,
+                queries: 2000,
+                segment: 200,
+                reward_epochs: None,
+                steps: 50_000,
+                baseline_steps: 50_000,
+                eval_every: Some(1000),
+                evals: 50,
+                episodes: 10,
+                seeds: 5,
+                preset: Some("d4rl-paper"),
+                dt_sets: vec![],
+                mlp_sets: vec![],
+                device: None,
+            },
+        };
+        if let Some(steps) = a.steps {
+            b.steps = steps;
+            b.baseline_steps = steps;
         }
+        b.baseline_steps = a.baseline_steps.unwrap_or(b.baseline_steps);
+        b.eval_every = a.eval_every.or(b.eval_every);
+        b.episodes = a.episodes.unwrap_or(b.episodes);
+        b.seeds = a.seeds.unwrap_or(b.seeds);
+        b.device = a.device.map(|d| {
+            serde_json::to_value(d).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
+        });
+        b
+    }
+
+    /// The evaluation interval of a run of `steps`.
+    fn eval_every(&self, steps: usize) -> usize {
+        self.eval_every.unwrap_or(steps / self.evals).clamp(1, steps.max(1))
     }
 }
 
@@ -201,32 +346,44 @@ fn stats(x: &[f64]) -> (f64, f64, f64) {
     (mean, sd, t975(n - 1) * sd / (n as f64).sqrt())
 }
 
-fn prepare(ds: &DatasetSpec, b: &Budget, dir: &Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir)?;
-    let p = |f: &str| dir.join(f).display().to_string();
-    if !dir.join("dataset.hdf5").exists() {
-        let steps = ((ds.steps as f64 * b.dataset_scale) as usize).max(5000);
+/// Writes a stand-in for a d4rl task missing from the data folder (`--generate`): a dataset in
+/// D4RL's layout under D4RL's file name, generated through the Gymnasium worker, and oracle
+/// labels written as a Uni-RLHF triple in `<labels>/<task>_human_labels/`.
+fn generate_stand_in(
+    t: &PaperTask,
+    b: &Budget,
+    data: &Path,
+    labels: &Path,
+    work: &Path,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(data)?;
+    std::fs::create_dir_all(work)?;
+    let file = data.join(&t.file_names()[0]);
+    let p = |f: &Path| f.display().to_string();
+    if t.find_dataset(data).is_none() {
         preflab(&[
             s("dataset"),
             s("generate"),
             s("--env"),
-            s(ds.env),
+            s(t.env),
             s("--policy"),
-            s(ds.policy),
+            s(t.stand_in),
             s("--steps"),
-            s(steps),
+            s(((20_000.0 * b.dataset_scale) as usize).max(5000)),
             s("--seed"),
             s(0),
             s("--out"),
-            p("dataset.hdf5"),
+            p(&file),
         ])?;
     }
-    if !dir.join("labels.jsonl").exists() {
+    if t.find_labels(labels).is_none() {
+        let oracle = work.join("stand-in-labels.jsonl");
+        let dataset = t.find_dataset(data).expect("written above");
         preflab(&[
             s("labels"),
             s("teach"),
             s("--dataset"),
-            p("dataset.hdf5"),
+            p(&dataset),
             s("--teacher"),
             s("oracle"),
             s("--queries"),
@@ -234,36 +391,228 @@ fn prepare(ds: &DatasetSpec, b: &Budget, dir: &Path) -> anyhow::Result<()> {
             s("--len"),
             s(b.segment),
             s("--out"),
-            p("labels.jsonl"),
+            p(&oracle),
+        ])?;
+        preflab(&[
+            s("labels"),
+            s("export"),
+            s("--format"),
+            s("uni-rlhf"),
+            s("--labels"),
+            p(&oracle),
+            s("--dataset"),
+            p(&dataset),
+            s("--domain"),
+            s(t.domain()),
+            s("--env"),
+            s(t.name),
+            s("--out"),
+            p(&labels.join(t.labels_folder())),
         ])?;
     }
+    Ok(())
+}
+
+/// The rows of a run: the built-in datasets, or the d4rl tasks found in the data folder (all
+/// of them, or those asked for, each of which must be there).
+fn tasks(a: &Args, b: &Budget) -> anyhow::Result<Vec<Task>> {
+    if a.suite == "builtin" {
+        for d in &a.datasets {
+            if !BUILTIN.iter().any(|x| x.name == d) {
+                bail!(
+                    "--datasets {d}: one of {}",
+                    BUILTIN.iter().map(|x| x.name).collect::<Vec<_>>().join(", ")
+                );
+            }
+        }
+        if a.data_dir.is_some() || a.labels_dir.is_some() || a.generate {
+            bail!("--data-dir, --labels-dir and --generate belong to --suite d4rl");
+        }
+        return Ok(BUILTIN
+            .iter()
+            .filter(|d| a.datasets.is_empty() || a.datasets.iter().any(|x| x == d.name))
+            .map(|d| Task {
+                name: d.name.into(),
+                env: d.env.into(),
+                dir: a.out.join(d.name),
+                data: TaskData::Generate(d),
+                dt_sets: vec![],
+                paper: None,
+            })
+            .collect());
+    }
+    if a.suite != "d4rl" {
+        bail!("--suite {}: builtin or d4rl", a.suite);
+    }
+    let Some(data) = &a.data_dir else {
+        bail!(
+            "--suite d4rl needs --data-dir, the folder of the D4RL files (or --generate stand-ins into it)"
+        );
+    };
+    let labels = a.labels_dir.clone().unwrap_or_else(|| data.clone());
+    for d in &a.datasets {
+        if PaperTask::named(d).is_none() {
+            bail!(
+                "--datasets {d}: one of {}",
+                d4rl::TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
+            );
+        }
+    }
+    let mut wanted: Vec<&PaperTask> =
+        d4rl::TASKS.iter().filter(|t| a.datasets.iter().any(|x| x == t.name)).collect();
+    if a.generate {
+        if wanted.is_empty() {
+            wanted.push(PaperTask::named("hopper-medium-replay-v2").expect("a task"));
+        }
+        for t in &wanted {
+            generate_stand_in(t, b, data, &labels, &a.out.join(t.name))
+                .with_context(|| format!("writing a stand-in for {}", t.name))?;
+        }
+    }
+    let explicit = !wanted.is_empty();
+    let mut out = Vec::new();
+    for t in d4rl::TASKS.iter() {
+        if explicit && !wanted.iter().any(|w| w.name == t.name) {
+            continue;
+        }
+        let (file, folder) = (t.find_dataset(data), t.find_labels(&labels));
+        match (file, folder) {
+            (Some(file), Some(folder)) => out.push(Task {
+                name: t.name.into(),
+                env: t.env.into(),
+                dir: a.out.join(t.name),
+                data: TaskData::D4rl { file, labels: folder },
+                dt_sets: t.dt_sets(),
+                paper: Some(t),
+            }),
+            (None, _) if explicit => bail!(
+                "{}: no dataset in {} (looked for {})",
+                t.name,
+                data.display(),
+                t.file_names().join(", ")
+            ),
+            (Some(_), None) if explicit => bail!(
+                "{}: no Uni-RLHF labels in {} (looked for {}/human_label_domain_{}_env_{}_num_*_len_*_*.pkl)",
+                t.name,
+                labels.display(),
+                t.labels_folder(),
+                t.domain(),
+                t.name
+            ),
+            (Some(file), None) => {
+                eprintln!("skipping {}: {} has no labels in {}", t.name, file.display(), labels.display())
+            }
+            (None, _) => {}
+        }
+    }
+    if out.is_empty() {
+        bail!(
+            "no paper dataset with labels in {} (D4RL names such as hopper_medium_replay-v2.hdf5; labels in {}/<task>_human_labels/); \
+             --generate writes stand-ins",
+            data.display(),
+            labels.display()
+        );
+    }
+    Ok(out)
+}
+
+/// Labels, reward and relabeled datasets of one task (each skipped when it exists).
+fn prepare(t: &Task, b: &Budget) -> anyhow::Result<()> {
+    let dir = &t.dir;
+    std::fs::create_dir_all(dir)?;
+    let p = |f: &str| dir.join(f).display().to_string();
+    let dataset = t.dataset().display().to_string();
+    match &t.data {
+        TaskData::Generate(ds) => {
+            if !dir.join("dataset.hdf5").exists() {
+                let steps = ((ds.steps as f64 * b.dataset_scale) as usize).max(5000);
+                preflab(&[
+                    s("dataset"),
+                    s("generate"),
+                    s("--env"),
+                    s(ds.env),
+                    s("--policy"),
+                    s(ds.policy),
+                    s("--steps"),
+                    s(steps),
+                    s("--seed"),
+                    s(0),
+                    s("--out"),
+                    p("dataset.hdf5"),
+                ])?;
+            }
+            if !dir.join("labels.jsonl").exists() {
+                preflab(&[
+                    s("labels"),
+                    s("teach"),
+                    s("--dataset"),
+                    dataset.clone(),
+                    s("--teacher"),
+                    s("oracle"),
+                    s("--queries"),
+                    s(b.queries),
+                    s("--len"),
+                    s(b.segment),
+                    s("--out"),
+                    p("labels.jsonl"),
+                ])?;
+            }
+        }
+        TaskData::D4rl { labels, .. } => {
+            if !dir.join("labels.jsonl").exists() {
+                preflab(&[
+                    s("labels"),
+                    s("import"),
+                    s("--format"),
+                    s("uni-rlhf"),
+                    s("--dir"),
+                    labels.display().to_string(),
+                    s("--dataset"),
+                    dataset.clone(),
+                    s("--env"),
+                    t.name.clone(),
+                    s("--out"),
+                    p("labels.jsonl"),
+                ])?;
+            }
+        }
+    }
     if !dir.join("reward/config.json").exists() {
-        preflab(&[
+        let mut a = vec![
             s("reward"),
             s("train"),
             s("--dataset"),
-            p("dataset.hdf5"),
+            dataset.clone(),
             s("--labels"),
             p("labels.jsonl"),
             s("--out"),
             p("reward"),
-            s("--set"),
-            format!("max_epochs={}", b.reward_epochs),
-        ])?;
+        ];
+        if let Some(epochs) = b.reward_epochs {
+            a.extend([s("--set"), format!("max_epochs={epochs}")]);
+        }
+        if let Some(d) = &b.device {
+            a.extend([s("--set"), format!("device={d}")]);
+        }
+        preflab(&a)?;
     }
     for (file, norm) in [("relabeled.hdf5", "ensemble"), ("relabeled-raw.hdf5", "none")] {
         if !dir.join(file).exists() {
-            preflab(&[
+            let mut a = vec![
                 s("relabel"),
                 s("--dataset"),
-                p("dataset.hdf5"),
+                dataset.clone(),
                 s("--reward"),
                 p("reward"),
                 s("--norm"),
                 s(norm),
                 s("--out"),
                 p(file),
-            ])?;
+            ];
+            if let Some(d) = &b.device {
+                a.extend([s("--device"), d.clone()]);
+            }
+            preflab(&a)?;
         }
     }
     Ok(())
@@ -285,20 +634,18 @@ fn curve(out: &Path) -> Vec<(u64, f64)> {
         .collect()
 }
 
-/// Trains one method on one dataset and seed for `steps` into `dir/protocol/slug-seedN`
+/// Trains one method on one task and seed for `steps` into `dir/protocol/slug-seedN`
 /// (skipped when it finished before); returns its summary with its curve.
-#[allow(clippy::too_many_arguments)]
 fn run_method(
-    ds: &DatasetSpec,
+    t: &Task,
     method: &(&str, &str, &str, &[&str]),
     seed: u64,
     b: &Budget,
-    dir: &Path,
     protocol: &str,
     steps: usize,
 ) -> anyhow::Result<Value> {
     let (name, algo, reward, sets) = *method;
-    let out = dir.join(protocol).join(format!("{}-seed{seed}", slug(name)));
+    let out = t.dir.join(protocol).join(format!("{}-seed{seed}", slug(name)));
     let with_curve = |mut v: Value| {
         v["curve"] = serde_json::json!(curve(&out));
         v
@@ -316,14 +663,14 @@ fn run_method(
         s("--algo"),
         s(algo),
         s("--dataset"),
-        dir.join(file).display().to_string(),
+        t.dir.join(file).display().to_string(),
         s("--env"),
-        s(ds.env),
+        t.env.clone(),
     ];
     a.extend([s("--steps"), s(steps), s("--seed"), s(seed), s("--out"), out.display().to_string()]);
     a.extend([
         s("--eval-every"),
-        s((steps / b.evals).max(1)),
+        s(b.eval_every(steps)),
         s("--eval-episodes"),
         s(b.episodes),
         s("--log-every"),
@@ -333,14 +680,22 @@ fn run_method(
     if reward == "ground-truth" {
         a.extend([s("--reward"), s("ground-truth")]);
     }
-    let mut all_sets: Vec<&str> = sets.to_vec();
+    if let Some(d) = &b.device {
+        a.extend([s("--device"), d.clone()]);
+    }
+    if dt_like && let Some(preset) = b.preset {
+        a.extend([s("--preset"), s(preset)]);
+    }
+    // The method's own settings, then the task's, then the budget's network (later wins).
+    let mut all_sets: Vec<String> = sets.iter().map(|x| x.to_string()).collect();
     if dt_like {
-        all_sets.extend(b.dt_sets.iter().copied());
-    } else if b.dataset_scale < 1.0 {
-        all_sets.push("hidden=64");
+        all_sets.extend(t.dt_sets.iter().cloned());
+        all_sets.extend(b.dt_sets.iter().map(|x| x.to_string()));
+    } else {
+        all_sets.extend(b.mlp_sets.iter().map(|x| x.to_string()));
     }
     for x in all_sets {
-        a.extend([s("--set"), s(x)]);
+        a.extend([s("--set"), x]);
     }
     let text = preflab(&a)?;
     let v: Value =
@@ -350,18 +705,10 @@ fn run_method(
 
 /// Runs the benchmark.
 pub fn run(a: Args) -> anyhow::Result<()> {
-    if a.suite != "builtin" {
-        bail!("--suite {}: only `builtin` exists (D4RL suites need the Gymnasium worker bridge)", a.suite);
-    }
-    if a.seeds == 0 {
-        bail!("--seeds must be at least 1");
-    }
     let t0 = Instant::now();
-    let b = Budget::new(a.quick);
-    for d in &a.datasets {
-        if !BUILTIN.iter().any(|x| x.name == d) {
-            bail!("--datasets {d}: one of {}", BUILTIN.iter().map(|x| x.name).collect::<Vec<_>>().join(", "));
-        }
+    let b = Budget::new(&a);
+    if b.seeds == 0 {
+        bail!("--seeds must be at least 1");
     }
     for m in &a.methods {
         if !METHODS.iter().any(|x| x.0 == m) {
@@ -373,43 +720,58 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             bail!("--protocol {p}: steps or wallclock");
         }
     }
-    let datasets: Vec<&DatasetSpec> =
-        BUILTIN.iter().filter(|d| a.datasets.is_empty() || a.datasets.iter().any(|x| x == d.name)).collect();
-    let methods: Vec<&(&str, &str, &str, &[&str])> =
-        METHODS.iter().filter(|m| a.methods.is_empty() || a.methods.iter().any(|x| x == m.0)).collect();
-    let steps = a.steps.unwrap_or(b.steps);
+    let tasks = tasks(&a, &b)?;
+    // d4rl defaults to the methods the paper reports.
+    let default_methods: &[&str] = if a.suite == "d4rl" { &PAPER_METHODS[..4] } else { &[] };
+    let methods: Vec<&(&str, &str, &str, &[&str])> = METHODS
+        .iter()
+        .filter(|m| {
+            if a.methods.is_empty() {
+                default_methods.is_empty() || default_methods.contains(&m.0)
+            } else {
+                a.methods.iter().any(|x| x == m.0)
+            }
+        })
+        .collect();
     let dtr = METHODS.iter().find(|m| m.0 == "DTR").expect("DTR is a method");
+    let steps_of = |m: &(&str, &str, &str, &[&str])| {
+        if m.1 == "iql" || m.1 == "td3bc" { b.baseline_steps } else { b.steps }
+    };
     let mut cells = Vec::new();
     // `steps` first: the wall-clock budgets come from its runs.
+    let asked: Vec<String> = match (a.protocol.is_empty(), a.suite.as_str()) {
+        (false, _) => a.protocol.clone(),
+        (true, "d4rl") => vec!["steps".into()],
+        (true, _) => vec!["steps".into(), "wallclock".into()],
+    };
     let protocols: Vec<&str> =
-        ["steps", "wallclock"].into_iter().filter(|p| a.protocol.iter().any(|x| x == p)).collect();
+        ["steps", "wallclock"].into_iter().filter(|p| asked.iter().any(|x| x == p)).collect();
     for protocol in protocols.iter().copied() {
-        for ds in datasets.iter().copied() {
-            let dir = a.out.join(ds.name);
-            prepare(ds, &b, &dir).with_context(|| format!("preparing {}", ds.name))?;
+        for t in &tasks {
+            prepare(t, &b).with_context(|| format!("preparing {}", t.name))?;
             for m in methods.iter().copied() {
                 let (mut last, mut best, mut curves) = (Vec::new(), Vec::new(), Vec::new());
-                for seed in 0..a.seeds {
+                for seed in 0..b.seeds {
                     let budget = if protocol == "steps" {
-                        steps
+                        steps_of(m)
                     } else {
                         // DTR's time under `steps`, at this method's own pace under `steps`.
-                        let reference = run_method(ds, dtr, seed, &b, &dir, "steps", steps)?;
-                        let own = run_method(ds, m, seed, &b, &dir, "steps", steps)?;
+                        let reference = run_method(t, dtr, seed, &b, "steps", b.steps)?;
+                        let own = run_method(t, m, seed, &b, "steps", steps_of(m))?;
                         let seconds = reference["seconds"].as_f64().unwrap_or(0.0);
                         let pace = own["steps_per_second"].as_f64().unwrap_or(0.0);
                         ((seconds * pace).round() as usize).clamp(10, 1_000_000)
                     };
                     // DTR under `wallclock` is its own `steps` run.
                     let as_run = if m.0 == dtr.0 { "steps" } else { protocol };
-                    let summary = run_method(ds, m, seed, &b, &dir, as_run, budget)
-                        .with_context(|| format!("{} on {} seed {seed} ({protocol})", m.0, ds.name))?;
+                    let summary = run_method(t, m, seed, &b, as_run, budget)
+                        .with_context(|| format!("{} on {} seed {seed} ({protocol})", m.0, t.name))?;
                     last.push(summary["last"]["normalized_score_mean"].as_f64().unwrap_or(f64::NAN));
                     best.push(summary["best"]["normalized_score_mean"].as_f64().unwrap_or(f64::NAN));
                     curves.push(summary["curve"].clone());
                     eprintln!(
-                        "{protocol:<9} {:<20} {:<14} seed {seed}: {budget} steps in {:.0}s, last {:.1} best {:.1} ({:.0}s elapsed)",
-                        ds.name,
+                        "{protocol:<9} {:<28} {:<14} seed {seed}: {budget} steps in {:.0}s, last {:.1} best {:.1} ({:.0}s elapsed)",
+                        t.name,
                         m.0,
                         summary["seconds"].as_f64().unwrap_or(f64::NAN),
                         last[last.len() - 1],
@@ -417,51 +779,117 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                         t0.elapsed().as_secs_f64()
                     );
                 }
-                cells.push(serde_json::json!({"protocol": protocol, "dataset": ds.name, "method": m.0,
+                cells.push(serde_json::json!({"protocol": protocol, "dataset": t.name, "method": m.0,
                     "last": last, "best": best, "curves": curves}));
             }
         }
     }
     let seconds = t0.elapsed().as_secs_f64();
     if a.json {
-        return print_json(&serde_json::json!({"quick": a.quick, "seeds": a.seeds, "steps": steps,
-            "cells": cells, "seconds": seconds}));
+        let paper: Vec<Value> = tasks
+            .iter()
+            .filter_map(|t| t.paper)
+            .map(|p| {
+                let scores: serde_json::Map<String, Value> = PAPER_METHODS
+                    .iter()
+                    .filter_map(|m| Some((m.to_string(), serde_json::json!(p.paper_score(m)?))))
+                    .collect();
+                serde_json::json!({"dataset": p.name, "scores": scores})
+            })
+            .collect();
+        return print_json(&serde_json::json!({"suite": a.suite, "quick": a.quick, "seeds": b.seeds,
+            "steps": b.steps, "baseline_steps": b.baseline_steps, "episodes": b.episodes,
+            "cells": cells, "paper": paper, "seconds": seconds}));
     }
+    print_tables(&tasks, &methods, &cells, &protocols, &b);
+    println!(
+        "\nwall time: {seconds:.0} s{}",
+        if a.quick || a.generate { " (--quick or --generate: a smoke test, not a measurement)" } else { "" }
+    );
+    Ok(())
+}
+
+/// The paper's score for a method column (`DTR` at the last checkpoint is the paper's "DTR
+/// (Ours)", at the best evaluation its "DTR (Best)"; the others report the last only).
+fn paper_cell(t: &Task, method: &str, which: &str) -> Option<f64> {
+    let p = t.paper?;
+    match (method, which) {
+        ("DTR", "best") => p.paper_score("DTR (best)"),
+        (_, "last") => p.paper_score(method),
+        _ => None,
+    }
+}
+
+fn print_tables(
+    tasks: &[Task],
+    methods: &[&(&str, &str, &str, &[&str])],
+    cells: &[Value],
+    protocols: &[&str],
+    b: &Budget,
+) {
+    let with_paper = tasks.iter().any(|t| t.paper.is_some());
     for protocol in protocols.iter().copied() {
         let what = if protocol == "steps" {
-            format!("{steps} gradient steps for every method")
+            if b.baseline_steps == b.steps {
+                format!("{} gradient steps for every method", b.steps)
+            } else {
+                format!("{} gradient steps ({} for Pb-IQL and Pb-TD3BC)", b.steps, b.baseline_steps)
+            }
         } else {
             "the wall time of DTR's run for every method".into()
         };
         for which in ["last", "best"] {
             println!(
-                "\n[{protocol}: {what}] normalized score at the {which} evaluation: mean ± std [95% interval] over {} seeds",
-                a.seeds
+                "\n[{protocol}: {what}] normalized score at the {which} evaluation ({} episodes): mean ± std [95% interval] over {} seeds{}",
+                b.episodes,
+                b.seeds,
+                if with_paper { "; (the paper's)" } else { "" }
             );
-            print!("{:<20}", "dataset");
-            for m in &methods {
-                print!(" | {:^24}", m.0);
+            // A cell is 27 characters, 35 with the paper's number.
+            let width = if with_paper { 35 } else { 27 };
+            print!("{:<28}", "dataset");
+            for m in methods {
+                print!(" | {:^width$}", m.0);
             }
             println!();
             let mut sums = vec![Vec::new(); methods.len()];
-            for ds in &datasets {
-                print!("{:<20}", ds.name);
+            let mut paper_sums = vec![Vec::new(); methods.len()];
+            for t in tasks {
+                print!("{:<28}", t.name);
                 for (j, m) in methods.iter().enumerate() {
                     let cell = cells
                         .iter()
-                        .find(|c| c["protocol"] == protocol && c["dataset"] == ds.name && c["method"] == m.0)
+                        .find(|c| c["protocol"] == protocol && c["dataset"] == t.name && c["method"] == m.0)
                         .expect("every cell ran");
                     let xs: Vec<f64> =
                         cell[which].as_array().unwrap().iter().filter_map(Value::as_f64).collect();
                     let (mean, sd, hw) = stats(&xs);
                     sums[j].push(mean);
                     print!(" | {:>6.1} ± {:<4.1} [{:>5.1},{:>5.1}]", mean, sd, mean - hw, mean + hw);
+                    if with_paper {
+                        match paper_cell(t, m.0, which) {
+                            Some(p) => {
+                                paper_sums[j].push(p);
+                                print!(" ({p:>5.1})");
+                            }
+                            None => print!("{:8}", ""),
+                        }
+                    }
                 }
                 println!();
             }
-            print!("{:<20}", "average");
-            for col in &sums {
-                print!(" | {:>6.1}{:17}", col.iter().sum::<f64>() / col.len() as f64, "");
+            print!("{:<28}", "average");
+            for (j, col) in sums.iter().enumerate() {
+                print!(" | {:>6.1}{:21}", col.iter().sum::<f64>() / col.len() as f64, "");
+                if with_paper {
+                    // The paper's average over the same rows, when it reports all of them.
+                    let p = &paper_sums[j];
+                    if p.len() == col.len() && !p.is_empty() {
+                        print!(" ({:>5.1})", p.iter().sum::<f64>() / p.len() as f64);
+                    } else {
+                        print!("{:8}", "");
+                    }
+                }
             }
             println!();
         }
@@ -479,16 +907,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 })
                 .collect();
             println!(
-                "{:<20} {:<14} {}",
+                "{:<28} {:<14} {}",
                 cell["dataset"].as_str().unwrap_or(""),
                 cell["method"].as_str().unwrap_or(""),
                 text.join(", ")
             );
         }
     }
-    println!(
-        "\nwall time: {seconds:.0} s{}",
-        if a.quick { " (--quick: a smoke test, not a measurement)" } else { "" }
-    );
-    Ok(())
 }

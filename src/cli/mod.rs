@@ -6,6 +6,7 @@ mod bench_dtr;
 mod bench_gym;
 mod bench_labels;
 mod bench_paper;
+mod bench_paper_d4rl;
 mod bench_retrain;
 mod bench_reward;
 mod bench_serve;

@@ -15,6 +15,10 @@
 //!   leg an episode (ended by reaching the target or the step limit, marked as a timeout),
 //!   with N(0, 0.5²) action noise; no trajectory aims at the goal, so reaching it needs pieces
 //!   of several.
+//! - `gym:Hopper-*`: a linear policy on normalized observations, found by Augmented Random
+//!   Search (`scripts/ars_linear.py`, which prints these weights): a = clip(M (s − μ) / σ, ±1).
+//!
+//! Other Gymnasium environments have no controller: only `random` generates their data.
 
 use super::{Dataset, Error, Matrix, MetaValue, Result, SourceFormat};
 use crate::envs::{self, Env, MazeLayout, PointMaze, RewardKind};
@@ -104,6 +108,11 @@ impl Skill {
         match env {
             "pendulum" => Skill { epsilon: 0.7, noise: 0.5, goal_prob: 1.0, gain: 1.0 },
             "mountain-car" => Skill { epsilon: 0.3, noise: 0.5, goal_prob: 1.0, gain: 0.12 },
+            // The ARS policy scores 96 alone, 82 at the expert's noise; this gives 39 (Python,
+            // 20 episodes), D4RL's hopper-medium is 44.
+            e if e.starts_with("gym:Hopper-") => {
+                Skill { epsilon: 0.05, noise: 0.2, goal_prob: 0.0, gain: 1.0 }
+            }
             _ => Skill { epsilon: 0.1, noise: 0.3, goal_prob: 0.2, gain: 1.0 },
         }
     }
@@ -142,7 +151,9 @@ enum Controller {
         goal: [f64; 2],
         target: [f64; 2],
     },
-    /// No controller (Gymnasium environments): only uniform random actions.
+    /// A linear policy on normalized observations (Gymnasium's Hopper).
+    Linear(&'static LinearPolicy),
+    /// No controller (other Gymnasium environments): only uniform random actions.
     None {
         act_dim: usize,
     },
@@ -163,6 +174,7 @@ impl Controller {
                 let goal = PointMaze::new(layout, RewardKind::Sparse).target();
                 Controller::Maze { waypoints: Box::new(Waypoints::new(layout)), goal, target: goal }
             }
+            n if n.starts_with("gym:Hopper-") => Controller::Linear(&HOPPER_LINEAR),
             n if n.starts_with(envs::gym::PREFIX) => {
                 Controller::None { act_dim: env.spec().action_space.dim() }
             }
@@ -231,10 +243,106 @@ impl Controller {
                 let aim = waypoints.aim(pos, *target);
                 (0..2).map(|i| (10.0 * (aim[i] - pos[i]) - obs[2 + i]).clamp(-1.0, 1.0)).collect()
             }
+            Controller::Linear(p) => p.act(obs),
             Controller::None { act_dim } => vec![0.0; *act_dim],
         }
     }
 }
+
+/// `a = clip(M (s − μ) / σ, −1, 1)`: ARS's linear policy (Mania et al. 2018, V2-t).
+pub struct LinearPolicy {
+    mu: &'static [f64],
+    sd: &'static [f64],
+    m: &'static [&'static [f64]],
+}
+
+impl LinearPolicy {
+    fn act(&self, obs: &[f64]) -> Vec<f64> {
+        self.m
+            .iter()
+            .map(|row| {
+                let z: f64 = row
+                    .iter()
+                    .zip(obs)
+                    .zip(self.mu.iter().zip(self.sd))
+                    .map(|((w, s), (m, d))| w * (s - m) / d)
+                    .sum();
+                z.clamp(-1.0, 1.0)
+            })
+            .collect()
+    }
+}
+
+/// Hopper-v4, ARS V2-t (`python scripts/ars_linear.py --env Hopper-v4 --iters 150 --seed 0`).
+static HOPPER_LINEAR: LinearPolicy =
+    LinearPolicy { mu: &HOPPER_MU, sd: &HOPPER_SD, m: &[&HOPPER_M[0], &HOPPER_M[1], &HOPPER_M[2]] };
+const HOPPER_MU: [f64; 11] = [
+    1.277298e+00,
+    -7.272987e-02,
+    -3.833353e-01,
+    -3.165545e-01,
+    2.236748e-01,
+    1.875132e+00,
+    -1.092455e-01,
+    -1.112792e-02,
+    -2.727759e-01,
+    -1.386232e-01,
+    -5.224773e-01,
+];
+const HOPPER_SD: [f64; 11] = [
+    1.734136e-01,
+    5.690622e-02,
+    2.725558e-01,
+    2.426674e-01,
+    6.241391e-01,
+    7.780718e-01,
+    1.343813e+00,
+    7.363790e-01,
+    1.693879e+00,
+    2.241313e+00,
+    5.510256e+00,
+];
+const HOPPER_M: [[f64; 11]; 3] = [
+    [
+        -5.480124e-02,
+        -3.332197e-01,
+        -7.423314e-03,
+        -1.846081e-02,
+        -2.561772e-01,
+        -1.566719e-02,
+        8.927163e-02,
+        -1.955131e-01,
+        -4.307128e-02,
+        -1.137435e-01,
+        7.200848e-02,
+    ],
+    [
+        -1.372698e-01,
+        1.239161e-02,
+        1.920641e-01,
+        -1.352200e-01,
+        -1.203468e-01,
+        -1.551462e-01,
+        -1.109224e-01,
+        1.232480e-01,
+        1.491238e-01,
+        -1.751164e-01,
+        -1.624469e-01,
+    ],
+    [
+        3.587330e-01,
+        3.757134e-02,
+        2.926613e-01,
+        4.865790e-02,
+        1.261747e-02,
+        -3.294799e-01,
+        -1.781082e-02,
+        -3.251505e-02,
+        4.740446e-02,
+        -1.630024e-01,
+        3.005989e-01,
+    ],
+];
 
 /// Shortest-path next hops between all cells of a maze, computed once per controller (one
 /// BFS per target cell), so a step costs a table lookup.

@@ -1,7 +1,8 @@
 //! The plane a built-in environment's states are drawn on, for the pictures that place many
 //! states at once (the reward-bias map, the stitching inspector): the maze floor for the point
 //! mazes (x, y in the frame's world units), the phase plane for pendulum (θ, θ̇) and mountain
-//! car (position, velocity).
+//! car (position, velocity), and for Gymnasium's planar robots (hopper, walker2d, halfcheetah)
+//! the plane of forward velocity and torso height, where hopping, falling and running apart.
 
 use super::{Frame, Shape};
 use serde::Serialize;
@@ -35,7 +36,7 @@ impl Plane {
                 shapes.pop();
                 Some(Plane { env: e.to_string(), axes: ["x", "y"], bounds: view, background: shapes })
             }
-            _ => None,
+            e => planar_robot(e).map(|(_, bounds)| phase(["forward velocity", "torso height"], bounds)),
         }
     }
 
@@ -45,8 +46,13 @@ impl Plane {
         match self.env.as_str() {
             // Observation (cos θ, sin θ, θ̇).
             "pendulum" => Some([f(1)?.atan2(f(0)?), f(2)?]),
-            // Observation (position, velocity); the maze's (x, y, vx, vy).
-            _ => Some([f(0)?, f(1)?]),
+            // Gymnasium's planar robots: qpos without root x, then qvel from root x velocity;
+            // the torso's height is the first value.
+            e => match planar_robot(e) {
+                Some((vx, _)) => Some([f(vx)?, f(0)?]),
+                // Observation (position, velocity); the maze's (x, y, vx, vy).
+                None => Some([f(0)?, f(1)?]),
+            },
         }
     }
 
@@ -61,6 +67,19 @@ impl Plane {
         let i = ((u * grid as f64) as usize).min(grid - 1);
         let j = ((v * grid as f64) as usize).min(grid - 1);
         Some(j * grid + i)
+    }
+}
+
+/// For Gymnasium's planar robots: where the root's forward velocity sits in the observation
+/// (the positions but root x come first), and the plane's bounds (velocity from a step back to
+/// a sprint; height from the fall limit to a jump).
+fn planar_robot(env: &str) -> Option<(usize, [f64; 4])> {
+    let id = env.strip_prefix(super::gym::PREFIX)?;
+    match id.split_once('-')?.0 {
+        "Hopper" => Some((5, [-1.0, 0.6, 4.0, 1.8])),
+        "Walker2d" => Some((8, [-2.0, 0.7, 6.0, 2.1])),
+        "HalfCheetah" => Some((8, [-4.0, -0.6, 14.0, 0.6])),
+        _ => None,
     }
 }
 
@@ -81,6 +100,12 @@ mod tests {
         let mut env = crate::envs::make("point-maze-umaze").unwrap();
         env.reset(0).unwrap();
         assert_eq!(m.background.len(), env.frame().unwrap().shapes.len() - 1, "all but the ball");
-        assert!(Plane::of("gym:Hopper-v4").is_none());
+        // Hopper's observation: z, 4 angles, then vx: (vx, z).
+        let h = Plane::of("gym:Hopper-v4").unwrap();
+        let mut obs = [0.0f32; 11];
+        (obs[0], obs[5]) = (1.25, 2.5);
+        assert_eq!(h.point(&obs).unwrap(), [2.5, 1.25]);
+        assert_eq!(Plane::of("gym:Walker2d-v5").unwrap().point(&[0.5; 17]).unwrap(), [0.5, 0.5]);
+        assert!(Plane::of("gym:AdroitHandPen-v1").is_none(), "no plane for a hand");
     }
 }

@@ -15,6 +15,17 @@ interface Picture {
   runs: { evaluation_id: number; run: string; algo: string; seed: number; episodes: (Path & { seed: number })[] }[];
 }
 
+/** Maps a plane's bounds onto the whole canvas, each axis at its own scale (a 10 px margin). */
+function stretch([x0, y0, x1, y1]: [number, number, number, number], w: number, h: number) {
+  const m = 10;
+  return {
+    toCanvas: (x: number, y: number): [number, number] => [
+      m + ((x - x0) / (x1 - x0)) * (w - 2 * m),
+      h - m - ((y - y0) / (y1 - y0)) * (h - 2 * m),
+    ],
+  };
+}
+
 export async function stitchPage(data: { project_id: number; evaluations: any[]; chosen: number[] }) {
   const box = $("stitch-choices");
   const canvas = $<HTMLCanvasElement>("stitch");
@@ -41,8 +52,22 @@ export async function stitchPage(data: { project_id: number; evaluations: any[];
     const pic = await api<Picture>("GET", `/api/v1/projects/${data.project_id}/stitching?evaluations=${ids}`);
     drawScene(canvas, pic.plane.bounds, pic.plane.background, []);
     const ctx = canvas.getContext("2d")!;
-    const t = fit(pic.plane.bounds, canvas.width, canvas.height);
+    // A floor plan keeps its proportions; a phase plane (no background: pendulum, mountain
+    // car, the robots' velocity × height) fills the canvas, its axes named.
+    const phase = !pic.plane.background.length;
+    const t = phase ? stretch(pic.plane.bounds, canvas.width, canvas.height) : fit(pic.plane.bounds, canvas.width, canvas.height);
     ctx.setTransform(1, 0, 0, 1, 0, 0);
+    if (phase) {
+      ctx.fillStyle = "#555";
+      ctx.font = "12px sans-serif";
+      const [x0, y0, x1, y1] = pic.plane.bounds;
+      ctx.fillText(`${pic.plane.axes[0]} ${x0} … ${x1} →`, 8, canvas.height - 8);
+      ctx.save();
+      ctx.translate(16, canvas.height - 24);
+      ctx.rotate(-Math.PI / 2);
+      ctx.fillText(`${pic.plane.axes[1]} ${y0} … ${y1} →`, 0, 0);
+      ctx.restore();
+    }
     ctx.lineJoin = "round";
     const line = (p: [number, number][]) => {
       ctx.beginPath();

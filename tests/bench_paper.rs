@@ -1,0 +1,166 @@
+//! `preflab bench paper --suite d4rl`: the paper's Table 1 from D4RL files and Uni-RLHF label
+//! triples found by name. Here on stand-ins (`--generate`: a Hopper dataset generated through
+//! Gymnasium in D4RL's layout under D4RL's file name, oracle labels written as a Uni-RLHF
+//! triple), end to end and resumed; and the errors of a data folder that lacks what a task
+//! needs. Under `CI=true` a missing gymnasium or mujoco fails the test.
+
+mod common;
+
+use serde_json::Value;
+use std::path::Path;
+use std::process::Command;
+
+fn preflab(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_preflab")).args(args).output().expect("binary runs")
+}
+
+fn stderr_of(args: &[&str]) -> String {
+    let out = preflab(args);
+    assert!(!out.status.success(), "preflab {args:?} should fail");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[test]
+fn d4rl_suite_quick_runs_end_to_end_on_stand_ins_and_resumes() {
+    if !common::python_has(&["gymnasium", "mujoco", "numpy"], "d4rl_suite_quick") {
+        return;
+    }
+    let root = std::env::temp_dir().join(format!("preflab-bench-d4rl-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let (data, out) = (root.join("d4rl"), root.join("bench"));
+    let (data_s, out_s) = (data.to_str().unwrap(), out.to_str().unwrap());
+    let args =
+        ["bench", "paper", "--suite", "d4rl", "--quick", "--generate", "--data-dir", data_s, "--out", out_s];
+    let mut with_json = args.to_vec();
+    with_json.push("--json");
+    let v: Value = serde_json::from_str(&common::preflab_ok(&with_json)).unwrap();
+
+    // The stand-ins are laid out as the real downloads are.
+    assert!(data.join("hopper_medium_replay-v2.hdf5").is_file());
+    let labels = data.join("hopper-medium-replay-v2_human_labels");
+    let mut names: Vec<String> = std::fs::read_dir(&labels)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(names.len(), 3, "{names:?}");
+    for (name, kind) in names.iter().zip(["human_label_", "indices_1_", "indices_2_"]) {
+        assert!(
+            name.starts_with(&format!("{kind}domain_mujoco_env_hopper-medium-replay-v2_num_200_len_25_")),
+            "{name}"
+        );
+    }
+    // The labels went through the Uni-RLHF importer into the reward.
+    let imported = std::fs::read_to_string(out.join("hopper-medium-replay-v2/labels.jsonl")).unwrap();
+    assert_eq!(imported.lines().count(), 200);
+    assert!(out.join("hopper-medium-replay-v2/reward/config.json").is_file());
+
+    // The four methods the paper reports, evaluated on gym:Hopper-v4, beside its numbers.
+    let cells = v["cells"].as_array().unwrap();
+    let methods: Vec<&str> = cells.iter().map(|c| c["method"].as_str().unwrap()).collect();
+    assert_eq!(methods, ["Pb-IQL", "Pb-TD3BC", "Pb-DT", "DTR"]);
+    for c in cells {
+        assert_eq!(c["dataset"], "hopper-medium-replay-v2");
+        let last = c["last"][0].as_f64().unwrap();
+        // Hopper's normalized score: −20.27 → 0, so anything a policy can do lies above −1.
+        assert!(last.is_finite() && last > -1.0 && last < 150.0, "{c}");
+        assert_eq!(c["curves"][0].as_array().unwrap().len(), 2, "two evaluations: {c}");
+    }
+    assert_eq!(v["paper"][0]["dataset"], "hopper-medium-replay-v2");
+    assert_eq!(v["paper"][0]["scores"]["DTR"], 92.5);
+    assert_eq!(v["paper"][0]["scores"]["Pb-IQL"], 87.1);
+    let run: Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("hopper-medium-replay-v2/steps/dtr-seed0/run.json")).unwrap(),
+    )
+    .unwrap();
+    // Table D3's settings for hopper-medium-replay (η_max 3), under the quick network.
+    assert_eq!(run["config"]["eta_max"], 3.0);
+    assert_eq!(run["config"]["context_len"], 5);
+
+    // A second run resumes: nothing is trained again, the table is the same.
+    let t0 = std::time::Instant::now();
+    let table = common::preflab_ok(&args);
+    assert!(t0.elapsed().as_secs() < 30, "resuming took {:?}", t0.elapsed());
+    let row = table.lines().find(|l| l.starts_with("hopper-medium-replay-v2")).expect(&table);
+    assert!(row.contains("( 92.5)") && row.contains("( 87.1)"), "{row}");
+    let dtr_last = cells[3]["last"][0].as_f64().unwrap();
+    assert!(row.contains(&format!("{dtr_last:>6.1} ±")), "{row} vs {dtr_last}");
+    assert!(table.contains("a smoke test, not a measurement"), "{table}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn d4rl_suite_names_what_a_data_folder_lacks() {
+    let root = std::env::temp_dir().join(format!("preflab-bench-d4rl-err-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let dir = root.to_str().unwrap();
+    let err = stderr_of(&["bench", "paper", "--suite", "d4rl"]);
+    assert!(err.contains("--suite d4rl needs --data-dir"), "{err}");
+    let err = stderr_of(&["bench", "paper", "--suite", "d4rl", "--data-dir", dir]);
+    assert!(
+        err.contains("no paper dataset with labels in") && err.contains("hopper_medium_replay-v2.hdf5"),
+        "{err}"
+    );
+    let err = stderr_of(&[
+        "bench",
+        "paper",
+        "--suite",
+        "d4rl",
+        "--data-dir",
+        dir,
+        "--datasets",
+        "hopper-medium-v2",
+    ]);
+    assert!(
+        err.contains("hopper-medium-v2: no dataset in") && err.contains("hopper_medium-v2.hdf5"),
+        "{err}"
+    );
+    let err =
+        stderr_of(&["bench", "paper", "--suite", "d4rl", "--data-dir", dir, "--datasets", "hopper-tiny-v2"]);
+    assert!(err.contains("--datasets hopper-tiny-v2: one of walker2d-medium-v2"), "{err}");
+    let err = stderr_of(&["bench", "paper", "--suite", "builtin", "--data-dir", dir]);
+    assert!(err.contains("belong to --suite d4rl"), "{err}");
+    // A file without its labels: named, with where they were looked for. (An empty file is
+    // enough: the labels are looked for before anything reads it.)
+    std::fs::write(root.join("hopper_medium-v2.hdf5"), b"").unwrap();
+    let err = stderr_of(&[
+        "bench",
+        "paper",
+        "--suite",
+        "d4rl",
+        "--data-dir",
+        dir,
+        "--datasets",
+        "hopper-medium-v2",
+    ]);
+    assert!(
+        err.contains("hopper-medium-v2: no Uni-RLHF labels in")
+            && err.contains(
+                "hopper-medium-v2_human_labels/human_label_domain_mujoco_env_hopper-medium-v2_num_*"
+            ),
+        "{err}"
+    );
+    // The real Uni-RLHF labels next to a file that is not their dataset: the importer's reason.
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/uni-rlhf-labels");
+    if shared.is_dir() {
+        let labels = shared.to_str().unwrap();
+        let out = root.join("out");
+        let err = stderr_of(&[
+            "bench",
+            "paper",
+            "--suite",
+            "d4rl",
+            "--data-dir",
+            dir,
+            "--labels-dir",
+            labels,
+            "--datasets",
+            "hopper-medium-v2",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(err.contains("preparing hopper-medium-v2") && err.contains("labels import"), "{err}");
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
