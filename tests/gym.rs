@@ -52,7 +52,7 @@ for q in rows:
     d.qpos[:] = q
     mujoco.mj_forward(m, d)
     out.append({"xpos": d.geom_xpos.tolist(), "zaxis": d.geom_xmat.reshape(-1, 3, 3)[:, :, 2].tolist()})
-print(json.dumps({"types": m.geom_type.tolist(), "size": m.geom_size.tolist(), "poses": out}))
+print(json.dumps({"types": m.geom_type.tolist(), "group": m.geom_group.tolist(), "size": m.geom_size.tolist(), "poses": out}))
 "#;
 
 fn python_json(code: &str, args: &[&str], stdin: Option<String>) -> Value {
@@ -219,6 +219,93 @@ fn drawn_geoms_sit_where_mujoco_puts_them() {
         }
         assert!(worst < 1e-9, "{id}: drawn capsules are {worst} from MuJoCo's");
     }
+}
+
+/// A robot that is not planar (Adroit's hand, through gymnasium-robotics) is drawn by a fixed
+/// orbit camera (MuJoCo's azimuth 135°, elevation −25°): every visible box and cylinder is a
+/// polygon centred on the projection of where MuJoCo puts it (a centrally symmetric hull: its
+/// vertices' mean is the centre), every visible mesh is drawn, and the view stays put while the
+/// hand moves.
+#[test]
+fn a_hand_is_drawn_from_a_fixed_camera_where_mujoco_puts_its_geoms() {
+    if !common::python_has(&["gymnasium", "gymnasium_robotics", "mujoco", "numpy"], "a_hand_is_drawn") {
+        return;
+    }
+    let id = "AdroitHandPen-v1";
+    let mut env = GymEnv::spawn(id).unwrap();
+    env.reset(3).unwrap();
+    let mut states = vec![env.state()];
+    for t in 0..10 {
+        let a: Vec<f64> =
+            (0..env.spec().action_space.dim()).map(|i| (((t + i) % 5) as f64 - 2.0) / 2.0).collect();
+        env.step(&a).unwrap();
+        states.push(env.state());
+    }
+    let frames = env.frames_of(&states).unwrap();
+    let nq = env.info().nq;
+    let qpos: Vec<Vec<f64>> = states.iter().map(|s| s[..nq].to_vec()).collect();
+    // The pen's target orientation is set in the model at reset, not in qpos: MuJoCo's side
+    // resets with the same seed.
+    let code = KINEMATICS
+        .replace("gymnasium as gym, mujoco", "gymnasium as gym, gymnasium_robotics, mujoco")
+        .replace(
+            "m = gym.make(sys.argv[1]).unwrapped.model",
+            "e = gym.make(sys.argv[1]); e.reset(seed=3); m = e.unwrapped.model",
+        );
+    let mj = python_json(&code, &[id], Some(serde_json::to_string(&qpos).unwrap()));
+    let ints =
+        |k: &str| -> Vec<u64> { mj[k].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect() };
+    let (types, groups) = (ints("types"), ints("group"));
+    let visible = |g: usize| groups[g] <= 2;
+    let solids: Vec<usize> =
+        (0..types.len()).filter(|&g| visible(g) && (types[g] == 5 || types[g] == 6)).collect();
+    let meshes = (0..types.len()).filter(|&g| visible(g) && types[g] == 7).count();
+    assert!(solids.len() >= 10 && meshes >= 10, "{types:?} {groups:?}");
+    let (a, e) = (135f64.to_radians(), (-25f64).to_radians());
+    let forward = [e.cos() * a.cos(), e.cos() * a.sin(), -e.sin()];
+    let right = [a.sin(), -a.cos(), 0.0];
+    let up = [
+        right[1] * forward[2] - right[2] * forward[1],
+        right[2] * forward[0] - right[0] * forward[2],
+        right[0] * forward[1] - right[1] * forward[0],
+    ];
+    let dot = |u: [f64; 3], v: &[f64]| u[0] * v[0] + u[1] * v[1] + u[2] * v[2];
+    for (k, f) in frames.iter().enumerate() {
+        assert_eq!(f.view, frames[0].view, "frame {k}: the camera is fixed");
+        let centres: Vec<[f64; 2]> = f
+            .shapes
+            .iter()
+            .filter_map(|s| match s {
+                Shape::Polygon { points, .. } => {
+                    let n = points.len() as f64;
+                    Some([
+                        points.iter().map(|p| p[0]).sum::<f64>() / n,
+                        points.iter().map(|p| p[1]).sum::<f64>() / n,
+                    ])
+                }
+                _ => None,
+            })
+            .collect();
+        assert!(centres.len() >= solids.len() + meshes, "frame {k}: {} polygons", centres.len());
+        for &g in &solids {
+            let p = floats(&mj["poses"][k]["xpos"][g]);
+            let want = [dot(right, &p), dot(up, &p)];
+            let d = centres
+                .iter()
+                .map(|c| (c[0] - want[0]).abs().max((c[1] - want[1]).abs()))
+                .fold(f64::INFINITY, f64::min);
+            let v = f.view;
+            if want[0] < v[0] || want[0] > v[2] || want[1] < v[1] || want[1] > v[3] {
+                continue; // Outside the view: culled.
+            }
+            assert!(
+                d < 1e-9,
+                "frame {k}: geom {g} (type {}) is drawn {d} from where MuJoCo puts it",
+                types[g]
+            );
+        }
+    }
+    assert_ne!(frames[0].shapes, frames[10].shapes, "the hand moved");
 }
 
 #[test]
