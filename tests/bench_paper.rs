@@ -14,6 +14,13 @@ fn preflab(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_preflab")).args(args).output().expect("binary runs")
 }
 
+/// `bench paper --suite d4rl --data-dir DIR` with `extra`, which must fail: its stderr.
+fn d4rl_error(dir: &str, extra: &[&str]) -> String {
+    let mut args = vec!["bench", "paper", "--suite", "d4rl", "--data-dir", dir];
+    args.extend_from_slice(extra);
+    stderr_of(&args)
+}
+
 fn stderr_of(args: &[&str]) -> String {
     let out = preflab(args);
     assert!(!out.status.success(), "preflab {args:?} should fail");
@@ -86,6 +93,14 @@ fn d4rl_suite_quick_runs_end_to_end_on_stand_ins_and_resumes() {
     let dtr_last = cells[3]["last"][0].as_f64().unwrap();
     assert!(row.contains(&format!("{dtr_last:>6.1} ±")), "{row} vs {dtr_last}");
     assert!(table.contains("a smoke test, not a measurement"), "{table}");
+
+    // Another file under the same name is not resumed onto the old one's runs.
+    let file = data.join("hopper_medium_replay-v2.hdf5");
+    let mut bytes = std::fs::read(&file).unwrap();
+    bytes.push(0);
+    std::fs::write(&file, bytes).unwrap();
+    let err = String::from_utf8_lossy(&preflab(&args).stderr).into_owned();
+    assert!(err.contains("was prepared from another dataset or label set"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -97,43 +112,24 @@ fn d4rl_suite_names_what_a_data_folder_lacks() {
     let dir = root.to_str().unwrap();
     let err = stderr_of(&["bench", "paper", "--suite", "d4rl"]);
     assert!(err.contains("--suite d4rl needs --data-dir"), "{err}");
-    let err = stderr_of(&["bench", "paper", "--suite", "d4rl", "--data-dir", dir]);
+    let err = d4rl_error(dir, &[]);
     assert!(
         err.contains("no paper dataset with labels in") && err.contains("hopper_medium_replay-v2.hdf5"),
         "{err}"
     );
-    let err = stderr_of(&[
-        "bench",
-        "paper",
-        "--suite",
-        "d4rl",
-        "--data-dir",
-        dir,
-        "--datasets",
-        "hopper-medium-v2",
-    ]);
+    let err = d4rl_error(dir, &["--datasets", "hopper-medium-v2"]);
     assert!(
         err.contains("hopper-medium-v2: no dataset in") && err.contains("hopper_medium-v2.hdf5"),
         "{err}"
     );
-    let err =
-        stderr_of(&["bench", "paper", "--suite", "d4rl", "--data-dir", dir, "--datasets", "hopper-tiny-v2"]);
+    let err = d4rl_error(dir, &["--datasets", "hopper-tiny-v2"]);
     assert!(err.contains("--datasets hopper-tiny-v2: one of walker2d-medium-v2"), "{err}");
     let err = stderr_of(&["bench", "paper", "--suite", "builtin", "--data-dir", dir]);
     assert!(err.contains("belong to --suite d4rl"), "{err}");
     // A file without its labels: named, with where they were looked for. (An empty file is
     // enough: the labels are looked for before anything reads it.)
     std::fs::write(root.join("hopper_medium-v2.hdf5"), b"").unwrap();
-    let err = stderr_of(&[
-        "bench",
-        "paper",
-        "--suite",
-        "d4rl",
-        "--data-dir",
-        dir,
-        "--datasets",
-        "hopper-medium-v2",
-    ]);
+    let err = d4rl_error(dir, &["--datasets", "hopper-medium-v2"]);
     assert!(
         err.contains("hopper-medium-v2: no Uni-RLHF labels in")
             && err.contains(
@@ -146,20 +142,10 @@ fn d4rl_suite_names_what_a_data_folder_lacks() {
     if shared.is_dir() {
         let labels = shared.to_str().unwrap();
         let out = root.join("out");
-        let err = stderr_of(&[
-            "bench",
-            "paper",
-            "--suite",
-            "d4rl",
-            "--data-dir",
+        let err = d4rl_error(
             dir,
-            "--labels-dir",
-            labels,
-            "--datasets",
-            "hopper-medium-v2",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+            &["--labels-dir", labels, "--datasets", "hopper-medium-v2", "--out", out.to_str().unwrap()],
+        );
         assert!(err.contains("preparing hopper-medium-v2") && err.contains("labels import"), "{err}");
     }
     let _ = std::fs::remove_dir_all(&root);

@@ -329,6 +329,36 @@ fn a_killed_worker_is_a_named_error_not_a_hang() {
     assert!(again.contains("died"), "{again}");
 }
 
+/// A worker that stops answering (here SIGSTOP: alive, silent) is killed after the reply
+/// limit and named, rather than blocking its caller for ever.
+#[test]
+fn a_hung_worker_is_killed_after_the_reply_limit() {
+    if !common::python_has(&NEEDS, "a_hung_worker_is_killed_after_the_reply_limit") {
+        return;
+    }
+    let mut env = GymEnv::spawn("Hopper-v4").unwrap();
+    env.reset(0).unwrap();
+    env.set_reply_timeout(Duration::from_millis(1500));
+    let pid = env.pid().to_string();
+    assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
+    let t0 = Instant::now();
+    let err = env.step(&[0.1, -0.2, 0.3]).unwrap_err().to_string();
+    let took = t0.elapsed();
+    assert!(took >= Duration::from_millis(1400) && took < Duration::from_secs(10), "answered in {took:?}");
+    assert!(
+        err.contains("did not answer within 1.5 s and was killed") && err.contains("PREFLAB_WORKER_TIMEOUT"),
+        "{err}"
+    );
+    assert!(env.is_dead());
+    let again = env.reset(1).unwrap_err().to_string();
+    assert!(again.contains("did not answer"), "{again}");
+    // It is gone, not left stopped.
+    std::thread::sleep(Duration::from_millis(300));
+    let alive = Command::new("kill").args(["-0", &pid]).output().unwrap().status.success();
+    let zombie = std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.contains(") Z "));
+    assert!(!alive || zombie, "worker {pid} still runs");
+}
+
 #[test]
 fn the_drawing_pool_replaces_a_dead_worker() {
     if !common::python_has(&NEEDS, "the_drawing_pool_replaces_a_dead_worker") {

@@ -209,23 +209,24 @@ const TINY_DT: [&str; 7] = [
 impl Budget {
     fn new(a: &Args) -> Budget {
         let d4rl = a.suite == "d4rl";
+        let quick = Budget {
+            dataset_scale: 0.2,
+            queries: 200,
+            segment: 25,
+            reward_epochs: Some(5),
+            steps: 60,
+            baseline_steps: 60,
+            eval_every: None,
+            evals: 2,
+            episodes: 2,
+            seeds: 3,
+            preset: None,
+            dt_sets: TINY_DT.to_vec(),
+            mlp_sets: vec!["hidden=64"],
+            device: None,
+        };
         let mut b = match (d4rl, a.quick) {
-            (false, true) => Budget {
-                dataset_scale: 0.2,
-                queries: 200,
-                segment: 25,
-                reward_epochs: Some(5),
-                steps: 60,
-                baseline_steps: 60,
-                eval_every: None,
-                evals: 2,
-                episodes: 2,
-                seeds: 3,
-                preset: None,
-                dt_sets: TINY_DT.to_vec(),
-                mlp_sets: vec!["hidden=64"],
-                device: None,
-            },
+            (false, true) => quick,
             (false, false) => Budget {
                 dataset_scale: 1.0,
                 queries: 500,
@@ -250,23 +251,9 @@ impl Budget {
                 mlp_sets: vec![],
                 device: None,
             },
-            // Stand-ins (--generate) are 5000 rows with 200 oracle queries of 25 steps.
-            (true, true) => Budget {
-                dataset_scale: 1.0,
-                queries: 200,
-                segment: 25,
-                reward_epochs: Some(5),
-                steps: 60,
-                baseline_steps: 60,
-                eval_every: None,
-                evals: 2,
-                episodes: 2,
-                seeds: 1,
-                preset: Some("cpu"),
-                dt_sets: TINY_DT.to_vec(),
-                mlp_sets: vec!["hidden=64"],
-                device: None,
-            },
+            // Stand-ins (--generate) of 20 000 rows, 200 oracle queries of 25 steps; one seed,
+            // and the CPU preset (the paper's schedules need 50k steps).
+            (true, true) => Budget { dataset_scale: 1.0, seeds: 1, preset: Some("cpu"), ..quick },
             // The paper's protocol (Table D3, §12 of the spec): 50 iterations of 1000 steps,
             // 10 episodes after each, 5 seeds, the released network.
             (true, false) => Budget {
@@ -516,6 +503,43 @@ fn tasks(a: &Args, b: &Budget) -> anyhow::Result<Vec<Task>> {
     Ok(out)
 }
 
+/// A task's folder holds what was made from one dataset file and one label set: their SHA-256
+/// are written on first use, and a folder made from others is refused (resuming on a new
+/// download would mix its runs with the old file's).
+fn check_source(dir: &Path, file: &Path, labels: &Path) -> anyhow::Result<()> {
+    let mut pickles: Vec<PathBuf> = std::fs::read_dir(labels)?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "pkl"))
+        .collect();
+    pickles.sort();
+    let mut hashes = serde_json::Map::new();
+    hashes.insert("dataset".into(), Value::String(crate::data::sha256_file(file)?));
+    for p in &pickles {
+        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        hashes.insert(name, Value::String(crate::data::sha256_file(p)?));
+    }
+    let now = Value::Object(hashes);
+    let record = dir.join("source.json");
+    match std::fs::read_to_string(&record) {
+        Ok(text) => {
+            let before: Value =
+                serde_json::from_str(&text).with_context(|| format!("{}", record.display()))?;
+            if before != now {
+                bail!(
+                    "{} was prepared from another dataset or label set than {} and {} (see its source.json): \
+                     give another --out, or remove that folder to start over",
+                    dir.display(),
+                    file.display(),
+                    labels.display()
+                );
+            }
+        }
+        Err(_) => std::fs::write(&record, serde_json::to_string_pretty(&now)?)?,
+    }
+    Ok(())
+}
+
 /// Labels, reward and relabeled datasets of one task (each skipped when it exists).
 fn prepare(t: &Task, b: &Budget) -> anyhow::Result<()> {
     let dir = &t.dir;
@@ -558,7 +582,8 @@ fn prepare(t: &Task, b: &Budget) -> anyhow::Result<()> {
                 ])?;
             }
         }
-        TaskData::D4rl { labels, .. } => {
+        TaskData::D4rl { file, labels } => {
+            check_source(dir, file, labels)?;
             if !dir.join("labels.jsonl").exists() {
                 preflab(&[
                     s("labels"),

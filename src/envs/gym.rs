@@ -20,6 +20,7 @@ use std::collections::{HashMap, VecDeque};
 use std::io::{BufReader, BufWriter, Read, Write};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 /// The prefix that marks a Gymnasium environment id.
 pub const PREFIX: &str = "gym:";
@@ -158,6 +159,15 @@ struct Worker {
     stderr: Arc<Mutex<VecDeque<u8>>>,
     /// Set once the worker has failed: every later call answers this.
     dead: Option<String>,
+    /// How long a reply may take before the worker counts as hung.
+    timeout: Duration,
+}
+
+/// How long a worker may take to answer (`PREFLAB_WORKER_TIMEOUT`, seconds; default 120: a
+/// step takes well under a millisecond, starting a worker a few seconds).
+fn reply_timeout() -> Duration {
+    let secs = std::env::var("PREFLAB_WORKER_TIMEOUT").ok().and_then(|v| v.parse::<f64>().ok());
+    Duration::from_secs_f64(secs.filter(|s| s.is_finite() && *s > 0.0).unwrap_or(120.0))
 }
 
 impl Drop for Worker {
@@ -244,6 +254,7 @@ impl GymBatch {
             stdout: BufReader::new(stdout),
             stderr,
             dead: None,
+            timeout: reply_timeout(),
         };
         let hello = worker.reply(None)?;
         let info: GymInfo = serde_json::from_slice(&hello)
@@ -253,6 +264,12 @@ impl GymBatch {
             return Err(fail(format!("asked for {n} environments, the worker made {}", info.batch)));
         }
         Ok(GymBatch { spec: info.spec(), info, worker })
+    }
+
+    /// Sets how long a reply may take before the worker counts as hung (default
+    /// `PREFLAB_WORKER_TIMEOUT`, else 120 s).
+    pub fn set_reply_timeout(&mut self, limit: Duration) {
+        self.worker.timeout = limit;
     }
 
     /// The model and spaces.
@@ -411,8 +428,44 @@ impl Worker {
         self.reply(Some(want))
     }
 
+    /// Waits until the worker's reply starts, at most the timeout; a worker that stays silent
+    /// (hung, or stopped) is killed and fails every later call.
+    fn await_reply(&mut self) -> Result<()> {
+        #[cfg(unix)]
+        if self.stdout.buffer().is_empty() {
+            use std::os::fd::AsRawFd;
+            let mut fd =
+                libc::pollfd { fd: self.stdout.get_ref().as_raw_fd(), events: libc::POLLIN, revents: 0 };
+            let deadline = Instant::now() + self.timeout;
+            loop {
+                let left = deadline.saturating_duration_since(Instant::now());
+                let ms = i32::try_from(left.as_millis()).unwrap_or(i32::MAX);
+                // SAFETY: one valid pollfd, for the length given.
+                let ready = unsafe { libc::poll(&mut fd, 1, ms) };
+                if ready < 0 && std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted {
+                    continue;
+                }
+                if ready == 0 {
+                    let _ = self.child.kill();
+                    let why = format!(
+                        "the Gymnasium worker (pid {}) did not answer within {} s and was killed \
+                         (PREFLAB_WORKER_TIMEOUT sets the limit)",
+                        self.child.id(),
+                        self.timeout.as_secs_f64()
+                    );
+                    self.dead = Some(why.clone());
+                    return Err(self.fail(why));
+                }
+                // Readable, closed or failed: the read says which.
+                return Ok(());
+            }
+        }
+        Ok(())
+    }
+
     /// Reads one reply; `want` is the answer's exact size (`None`: the description).
     fn reply(&mut self, want: Option<usize>) -> Result<Vec<u8>> {
+        self.await_reply()?;
         let mut head = [0u8; 5];
         if self.stdout.read_exact(&mut head).is_err() {
             return Err(self.died());
@@ -532,6 +585,11 @@ impl GymEnv {
     /// The worker's process id (tests kill it).
     pub fn pid(&self) -> u32 {
         self.batch.pid()
+    }
+
+    /// See [`GymBatch::set_reply_timeout`].
+    pub fn set_reply_timeout(&mut self, limit: Duration) {
+        self.batch.set_reply_timeout(limit);
     }
 
     /// The model and versions.
