@@ -2,7 +2,8 @@
 //! triples found by name. Here on stand-ins (`--generate`: a Hopper dataset generated through
 //! Gymnasium in D4RL's layout under D4RL's file name, oracle labels written as a Uni-RLHF
 //! triple), end to end and resumed; and the errors of a data folder that lacks what a task
-//! needs. Under `CI=true` a missing gymnasium or mujoco fails the test.
+//! needs; and the built-in suite through the same driver. Under `CI=true` a missing gymnasium
+//! or mujoco fails the tests that need them.
 
 mod common;
 
@@ -149,4 +150,44 @@ fn d4rl_suite_names_what_a_data_folder_lacks() {
         assert!(err.contains("preparing hopper-medium-v2") && err.contains("labels import"), "{err}");
     }
     let _ = std::fs::remove_dir_all(&root);
+}
+
+/// The built-in suite through the same driver: both protocols, the wall-clock one giving a
+/// method DTR's time at its own pace (so a faster method takes more steps).
+#[test]
+fn builtin_suite_quick_runs_both_protocols() {
+    let out = std::env::temp_dir().join(format!("preflab-bench-builtin-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let text = common::preflab_ok(&[
+        "bench",
+        "paper",
+        "--quick",
+        "--datasets",
+        "pendulum-replay",
+        "--methods",
+        "Pb-IQL,DTR",
+        "--seeds",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    let v: Value = serde_json::from_str(&text).unwrap();
+    let cells = v["cells"].as_array().unwrap();
+    let keys: Vec<(String, String)> = cells
+        .iter()
+        .map(|c| (c["protocol"].as_str().unwrap().into(), c["method"].as_str().unwrap().into()))
+        .collect();
+    let want: Vec<(String, String)> =
+        [("steps", "Pb-IQL"), ("steps", "DTR"), ("wallclock", "Pb-IQL"), ("wallclock", "DTR")]
+            .iter()
+            .map(|(p, m)| (p.to_string(), m.to_string()))
+            .collect();
+    assert_eq!(keys, want);
+    assert!(v["paper"].as_array().unwrap().is_empty(), "no paper numbers for built-in datasets");
+    // The MLP is faster than DTR, so DTR's wall time buys it more than DTR's 60 steps.
+    let iql_wall = &cells[2]["curves"][0];
+    let last_step = iql_wall.as_array().unwrap().last().unwrap()[0].as_u64().unwrap();
+    assert!(last_step > 60, "{iql_wall}");
+    let _ = std::fs::remove_dir_all(&out);
 }
