@@ -74,6 +74,11 @@ fn d4rl_suite_quick_runs_end_to_end_on_stand_ins_and_resumes() {
         assert!(last.is_finite() && last > -1.0 && last < 150.0, "{c}");
         assert_eq!(c["curves"][0].as_array().unwrap().len(), 2, "two evaluations: {c}");
     }
+    assert_eq!(
+        v["stand_ins"],
+        serde_json::json!(["hopper-medium-replay-v2"]),
+        "generated files are marked as such"
+    );
     assert_eq!(v["paper"][0]["dataset"], "hopper-medium-replay-v2");
     assert_eq!(v["paper"][0]["scores"]["DTR"], 92.5);
     assert_eq!(v["paper"][0]["scores"]["Pb-IQL"], 87.1);
@@ -95,13 +100,57 @@ fn d4rl_suite_quick_runs_end_to_end_on_stand_ins_and_resumes() {
     assert!(row.contains(&format!("{dtr_last:>6.1} ±")), "{row} vs {dtr_last}");
     assert!(table.contains("a smoke test, not a measurement"), "{table}");
 
+    // An ablation's own setting wins over the task's: η_max = 0, not Table D3's 3.
+    let mut ablation = args.to_vec();
+    ablation.extend(["--methods", "DTR eta=0"]);
+    common::preflab_ok(&ablation);
+    let run: Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("hopper-medium-replay-v2/steps/dtr-eta-0-seed0/run.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(run["config"]["eta_max"], 0.0);
+    // Another budget in the same folder is refused, not reported as this one's.
+    let full: Vec<&str> = args.iter().copied().filter(|x| *x != "--quick").collect();
+    let err = String::from_utf8_lossy(&preflab(&full).stderr).into_owned();
+    assert!(err.contains("was prepared from another dataset, label set or budget"), "{err}");
+    // --generate keeps its labels beside its stand-ins, and never pairs a stand-in with labels
+    // that index a real download.
+    let err = String::from_utf8_lossy(&preflab(&[&args[..], &["--labels-dir", data_s]].concat()).stderr)
+        .into_owned();
+    assert!(err.contains("leave out --labels-dir"), "{err}");
+    let lonely = root.join("lonely");
+    let labels_only = lonely.join("hopper-medium-replay-v2_human_labels");
+    std::fs::create_dir_all(&labels_only).unwrap();
+    for e in std::fs::read_dir(&labels).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), labels_only.join(e.file_name())).unwrap();
+    }
+    let lonely_s = lonely.to_str().unwrap();
+    let err = String::from_utf8_lossy(
+        &preflab(&[
+            "bench",
+            "paper",
+            "--suite",
+            "d4rl",
+            "--quick",
+            "--generate",
+            "--data-dir",
+            lonely_s,
+            "--out",
+            out_s,
+        ])
+        .stderr,
+    )
+    .into_owned();
+    assert!(err.contains("holds labels for hopper-medium-replay-v2 but not its dataset"), "{err}");
+
     // Another file under the same name is not resumed onto the old one's runs.
     let file = data.join("hopper_medium_replay-v2.hdf5");
     let mut bytes = std::fs::read(&file).unwrap();
     bytes.push(0);
     std::fs::write(&file, bytes).unwrap();
     let err = String::from_utf8_lossy(&preflab(&args).stderr).into_owned();
-    assert!(err.contains("was prepared from another dataset or label set"), "{err}");
+    assert!(err.contains("was prepared from another dataset, label set or budget"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -138,16 +187,36 @@ fn d4rl_suite_names_what_a_data_folder_lacks() {
             ),
         "{err}"
     );
-    // The real Uni-RLHF labels next to a file that is not their dataset: the importer's reason.
+    // The real Uni-RLHF labels next to a file that is not their dataset (a short pendulum
+    // file under hopper's name): the importer's reason.
     let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/uni-rlhf-labels");
+    assert!(shared.is_dir() || !common::under_ci(), "CI=true but {} is missing", shared.display());
     if shared.is_dir() {
+        let fake = root.join("hopper_medium-v2.hdf5");
+        std::fs::remove_file(&fake).unwrap();
+        common::preflab_ok(&[
+            "dataset",
+            "generate",
+            "--env",
+            "pendulum",
+            "--policy",
+            "random",
+            "--steps",
+            "2000",
+            "--out",
+            fake.to_str().unwrap(),
+        ]);
         let labels = shared.to_str().unwrap();
         let out = root.join("out");
         let err = d4rl_error(
             dir,
             &["--labels-dir", labels, "--datasets", "hopper-medium-v2", "--out", out.to_str().unwrap()],
         );
-        assert!(err.contains("preparing hopper-medium-v2") && err.contains("labels import"), "{err}");
+        assert!(
+            err.contains("preparing hopper-medium-v2")
+                && err.contains("run past the q-learning view's 1990 rows"),
+            "{err}"
+        );
     }
     let _ = std::fs::remove_dir_all(&root);
 }

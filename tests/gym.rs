@@ -330,7 +330,8 @@ fn a_killed_worker_is_a_named_error_not_a_hang() {
 }
 
 /// A worker that stops answering (here SIGSTOP: alive, silent) is killed after the reply
-/// limit and named, rather than blocking its caller for ever.
+/// limit and named, rather than blocking its caller for ever: waiting for its reply, or
+/// sending it a request its pipe cannot hold.
 #[test]
 fn a_hung_worker_is_killed_after_the_reply_limit() {
     if !common::python_has(&NEEDS, "a_hung_worker_is_killed_after_the_reply_limit") {
@@ -338,7 +339,7 @@ fn a_hung_worker_is_killed_after_the_reply_limit() {
     }
     let mut env = GymEnv::spawn("Hopper-v4").unwrap();
     env.reset(0).unwrap();
-    env.set_reply_timeout(Duration::from_millis(1500));
+    env.set_reply_timeout(Some(Duration::from_millis(1500)));
     let pid = env.pid().to_string();
     assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
     let t0 = Instant::now();
@@ -357,6 +358,17 @@ fn a_hung_worker_is_killed_after_the_reply_limit() {
     let alive = Command::new("kill").args(["-0", &pid]).output().unwrap().status.success();
     let zombie = std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.contains(") Z "));
     assert!(!alive || zombie, "worker {pid} still runs");
+
+    // A request larger than the pipe holds, sent to a stopped worker: the write gives up too.
+    let mut env = GymEnv::spawn("Hopper-v4").unwrap();
+    env.reset(0).unwrap();
+    env.set_reply_timeout(Some(Duration::from_millis(1500)));
+    assert!(Command::new("kill").args(["-STOP", &env.pid().to_string()]).status().unwrap().success());
+    let states = vec![env.state(); 5000];
+    let t0 = Instant::now();
+    let err = env.frames_of(&states).unwrap_err().to_string();
+    assert!(t0.elapsed() < Duration::from_secs(10), "answered in {:?}", t0.elapsed());
+    assert!(err.contains("did not answer within 1.5 s"), "{err}");
 }
 
 #[test]

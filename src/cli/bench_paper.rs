@@ -81,9 +81,9 @@ pub struct Args {
     /// cargo feature). Default: each command's own (flex).
     #[arg(long)]
     device: Option<crate::nn::Backend>,
-    /// Working folder (resumable).
-    #[arg(long, default_value = "bench-paper")]
-    out: PathBuf,
+    /// Working folder (resumable; default `bench-paper-<suite>`, `-quick` added under --quick).
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// Print one JSON object instead of tables.
     #[arg(long)]
     json: bool,
@@ -109,6 +109,8 @@ struct Task {
     dt_sets: Vec<String>,
     /// The paper's row, for d4rl.
     paper: Option<&'static PaperTask>,
+    /// A d4rl file preflab generated (`--generate`), not a download.
+    stand_in: bool,
 }
 
 enum TaskData {
@@ -333,76 +335,91 @@ fn stats(x: &[f64]) -> (f64, f64, f64) {
     (mean, sd, t975(n - 1) * sd / (n as f64).sqrt())
 }
 
-/// Writes a stand-in for a d4rl task missing from the data folder (`--generate`): a dataset in
-/// D4RL's layout under D4RL's file name, generated through the Gymnasium worker, and oracle
-/// labels written as a Uni-RLHF triple in `<labels>/<task>_human_labels/`.
-fn generate_stand_in(
-    t: &PaperTask,
-    b: &Budget,
-    data: &Path,
-    labels: &Path,
-    work: &Path,
-) -> anyhow::Result<()> {
+/// Stand-ins' size: enough rows and pairs for every method to run, segments short enough for
+/// random behaviour's short episodes.
+const STAND_IN_ROWS: usize = 20_000;
+const STAND_IN_QUERIES: usize = 200;
+const STAND_IN_SEGMENT: usize = 25;
+
+/// Writes a stand-in for a d4rl task whose dataset is missing from `data` (`--generate`): a
+/// dataset in D4RL's layout under D4RL's file name, generated through the Gymnasium worker,
+/// and oracle labels written as a Uni-RLHF triple in `data/<task>_human_labels/`. A task whose
+/// dataset is there is left alone; labels without their dataset are refused (a stand-in would
+/// not be what they index).
+fn generate_stand_in(t: &PaperTask, data: &Path, work: &Path) -> anyhow::Result<()> {
+    if t.find_dataset(data).is_some() {
+        return Ok(());
+    }
+    if let Some(found) = t.find_labels(data) {
+        bail!(
+            "{} holds labels for {} but not its dataset: a generated stand-in would not be what they index \
+             (put the download there, or use another --data-dir)",
+            found.display(),
+            t.name
+        );
+    }
     std::fs::create_dir_all(data)?;
     std::fs::create_dir_all(work)?;
     let file = data.join(&t.file_names()[0]);
     let p = |f: &Path| f.display().to_string();
-    if t.find_dataset(data).is_none() {
-        preflab(&[
-            s("dataset"),
-            s("generate"),
-            s("--env"),
-            s(t.env),
-            s("--policy"),
-            s(t.stand_in),
-            s("--steps"),
-            s(((20_000.0 * b.dataset_scale) as usize).max(5000)),
-            s("--seed"),
-            s(0),
-            s("--out"),
-            p(&file),
-        ])?;
-    }
-    if t.find_labels(labels).is_none() {
-        let oracle = work.join("stand-in-labels.jsonl");
-        let dataset = t.find_dataset(data).expect("written above");
-        preflab(&[
-            s("labels"),
-            s("teach"),
-            s("--dataset"),
-            p(&dataset),
-            s("--teacher"),
-            s("oracle"),
-            s("--queries"),
-            s(b.queries),
-            s("--len"),
-            s(b.segment),
-            s("--out"),
-            p(&oracle),
-        ])?;
-        preflab(&[
-            s("labels"),
-            s("export"),
-            s("--format"),
-            s("uni-rlhf"),
-            s("--labels"),
-            p(&oracle),
-            s("--dataset"),
-            p(&dataset),
-            s("--domain"),
-            s(t.domain()),
-            s("--env"),
-            s(t.name),
-            s("--out"),
-            p(&labels.join(t.labels_folder())),
-        ])?;
-    }
+    preflab(&[
+        s("dataset"),
+        s("generate"),
+        s("--env"),
+        s(t.env),
+        s("--policy"),
+        s(t.stand_in),
+        s("--steps"),
+        s(STAND_IN_ROWS),
+        s("--seed"),
+        s(0),
+        s("--out"),
+        p(&file),
+    ])?;
+    let oracle = work.join("stand-in-labels.jsonl");
+    preflab(&[
+        s("labels"),
+        s("teach"),
+        s("--dataset"),
+        p(&file),
+        s("--teacher"),
+        s("oracle"),
+        s("--queries"),
+        s(STAND_IN_QUERIES),
+        s("--len"),
+        s(STAND_IN_SEGMENT),
+        s("--out"),
+        p(&oracle),
+    ])?;
+    preflab(&[
+        s("labels"),
+        s("export"),
+        s("--format"),
+        s("uni-rlhf"),
+        s("--labels"),
+        p(&oracle),
+        s("--dataset"),
+        p(&file),
+        s("--domain"),
+        s(t.domain()),
+        s("--env"),
+        s(t.name),
+        s("--out"),
+        p(&data.join(t.labels_folder())),
+    ])?;
     Ok(())
+}
+
+/// Whether a d4rl file is one preflab generated (its `generator` attribute), not a download.
+fn is_stand_in(file: &Path) -> anyhow::Result<bool> {
+    let info: Value =
+        serde_json::from_str(&preflab(&[s("dataset"), s("info"), file.display().to_string(), s("--json")])?)?;
+    Ok(info["metadata"]["generator"].as_str().is_some_and(|g| g.starts_with("preflab")))
 }
 
 /// The rows of a run: the built-in datasets, or the d4rl tasks found in the data folder (all
 /// of them, or those asked for, each of which must be there).
-fn tasks(a: &Args, b: &Budget) -> anyhow::Result<Vec<Task>> {
+fn tasks(a: &Args, out_dir: &Path) -> anyhow::Result<Vec<Task>> {
     if a.suite == "builtin" {
         for d in &a.datasets {
             if !BUILTIN.iter().any(|x| x.name == d) {
@@ -421,10 +438,11 @@ fn tasks(a: &Args, b: &Budget) -> anyhow::Result<Vec<Task>> {
             .map(|d| Task {
                 name: d.name.into(),
                 env: d.env.into(),
-                dir: a.out.join(d.name),
+                dir: out_dir.join(d.name),
                 data: TaskData::Generate(d),
                 dt_sets: vec![],
                 paper: None,
+                stand_in: false,
             })
             .collect());
     }
@@ -451,8 +469,13 @@ fn tasks(a: &Args, b: &Budget) -> anyhow::Result<Vec<Task>> {
         if wanted.is_empty() {
             wanted.push(PaperTask::named("hopper-medium-replay-v2").expect("a task"));
         }
+        if a.labels_dir.is_some() {
+            bail!(
+                "--generate writes its stand-ins' labels next to them in --data-dir: leave out --labels-dir"
+            );
+        }
         for t in &wanted {
-            generate_stand_in(t, b, data, &labels, &a.out.join(t.name))
+            generate_stand_in(t, data, &out_dir.join(t.name))
                 .with_context(|| format!("writing a stand-in for {}", t.name))?;
         }
     }
@@ -467,7 +490,8 @@ fn tasks(a: &Args, b: &Budget) -> anyhow::Result<Vec<Task>> {
             (Some(file), Some(folder)) => out.push(Task {
                 name: t.name.into(),
                 env: t.env.into(),
-                dir: a.out.join(t.name),
+                dir: out_dir.join(t.name),
+                stand_in: is_stand_in(&file)?,
                 data: TaskData::D4rl { file, labels: folder },
                 dt_sets: t.dt_sets(),
                 paper: Some(t),
@@ -503,39 +527,55 @@ fn tasks(a: &Args, b: &Budget) -> anyhow::Result<Vec<Task>> {
     Ok(out)
 }
 
-/// A task's folder holds what was made from one dataset file and one label set: their SHA-256
-/// are written on first use, and a folder made from others is refused (resuming on a new
-/// download would mix its runs with the old file's).
-fn check_source(dir: &Path, file: &Path, labels: &Path) -> anyhow::Result<()> {
-    let mut pickles: Vec<PathBuf> = std::fs::read_dir(labels)?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "pkl"))
-        .collect();
-    pickles.sort();
-    let mut hashes = serde_json::Map::new();
-    hashes.insert("dataset".into(), Value::String(crate::data::sha256_file(file)?));
-    for p in &pickles {
-        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        hashes.insert(name, Value::String(crate::data::sha256_file(p)?));
+/// What a task's folder was prepared from: for d4rl the SHA-256 of the dataset file and of
+/// the task's label triple, for built-in datasets what was generated; and the labels' and the
+/// reward's sizes.
+fn preparation(t: &Task, b: &Budget) -> anyhow::Result<Value> {
+    let mut record = serde_json::Map::new();
+    match &t.data {
+        TaskData::Generate(ds) => {
+            record.insert("env".into(), s(ds.env).into());
+            record.insert("policy".into(), s(ds.policy).into());
+            record.insert("rows".into(), (((ds.steps as f64 * b.dataset_scale) as usize).max(5000)).into());
+            record.insert("queries".into(), b.queries.into());
+            record.insert("segment".into(), b.segment.into());
+        }
+        TaskData::D4rl { file, labels } => {
+            record.insert("dataset".into(), crate::data::sha256_file(file)?.into());
+            let paper = t.paper.expect("d4rl tasks have a paper row");
+            let mut pickles: Vec<PathBuf> = std::fs::read_dir(labels)?
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| p.file_name().is_some_and(|n| paper.names_this_task(&n.to_string_lossy())))
+                .collect();
+            pickles.sort();
+            for p in &pickles {
+                let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                record.insert(name, crate::data::sha256_file(p)?.into());
+            }
+        }
     }
-    let now = Value::Object(hashes);
+    record.insert("reward_epochs".into(), b.reward_epochs.into());
+    Ok(Value::Object(record))
+}
+
+/// A task's folder holds what was made from one source with one budget: the record is written
+/// on first use, and a folder made otherwise is refused (resuming would mix the two).
+fn check_prepared(dir: &Path, now: &Value) -> anyhow::Result<()> {
     let record = dir.join("source.json");
     match std::fs::read_to_string(&record) {
         Ok(text) => {
             let before: Value =
                 serde_json::from_str(&text).with_context(|| format!("{}", record.display()))?;
-            if before != now {
+            if &before != now {
                 bail!(
-                    "{} was prepared from another dataset or label set than {} and {} (see its source.json): \
+                    "{} was prepared from another dataset, label set or budget (its source.json: {before}; now: {now}): \
                      give another --out, or remove that folder to start over",
-                    dir.display(),
-                    file.display(),
-                    labels.display()
+                    dir.display()
                 );
             }
         }
-        Err(_) => std::fs::write(&record, serde_json::to_string_pretty(&now)?)?,
+        Err(_) => std::fs::write(&record, serde_json::to_string_pretty(now)?)?,
     }
     Ok(())
 }
@@ -544,6 +584,7 @@ fn check_source(dir: &Path, file: &Path, labels: &Path) -> anyhow::Result<()> {
 fn prepare(t: &Task, b: &Budget) -> anyhow::Result<()> {
     let dir = &t.dir;
     std::fs::create_dir_all(dir)?;
+    check_prepared(dir, &preparation(t, b)?)?;
     let p = |f: &str| dir.join(f).display().to_string();
     let dataset = t.dataset().display().to_string();
     match &t.data {
@@ -582,8 +623,7 @@ fn prepare(t: &Task, b: &Budget) -> anyhow::Result<()> {
                 ])?;
             }
         }
-        TaskData::D4rl { file, labels } => {
-            check_source(dir, file, labels)?;
+        TaskData::D4rl { labels, .. } => {
             if !dir.join("labels.jsonl").exists() {
                 preflab(&[
                     s("labels"),
@@ -675,12 +715,11 @@ fn run_method(
         v["curve"] = serde_json::json!(curve(&out));
         v
     };
-    if let Ok(text) = std::fs::read_to_string(out.join("run.json"))
-        && let Ok(v) = serde_json::from_str::<Value>(&text)
-        && v["summary"].is_object()
-    {
-        return Ok(with_curve(v["summary"].clone()));
-    }
+    let finished = std::fs::read_to_string(out.join("run.json"))
+        .ok()
+        .and_then(|text| serde_json::from_str::<Value>(&text).ok())
+        .filter(|v| v["summary"].is_object())
+        .map(|v| v["summary"].clone());
     let file = if reward == "relabeled-raw" { "relabeled-raw.hdf5" } else { "relabeled.hdf5" };
     let dt_like = algo == "dt" || algo == "dtr";
     let mut a = vec![
@@ -711,17 +750,44 @@ fn run_method(
     if dt_like && let Some(preset) = b.preset {
         a.extend([s("--preset"), s(preset)]);
     }
-    // The method's own settings, then the task's, then the budget's network (later wins).
-    let mut all_sets: Vec<String> = sets.iter().map(|x| x.to_string()).collect();
+    // Later wins: the task's settings (Table D3), the budget's network (--quick's context
+    // over the task's), then the method's own (an ablation's η_max = 0 over the task's).
+    let mut all_sets: Vec<String> = Vec::new();
     if dt_like {
         all_sets.extend(t.dt_sets.iter().cloned());
         all_sets.extend(b.dt_sets.iter().map(|x| x.to_string()));
     } else {
         all_sets.extend(b.mlp_sets.iter().map(|x| x.to_string()));
     }
+    all_sets.extend(sets.iter().map(|x| x.to_string()));
     for x in all_sets {
         a.extend([s("--set"), x]);
     }
+    // A finished run is reused only for the command that made it (on whichever device).
+    let device_at = a.iter().position(|x| x == "--device");
+    let asked: Vec<&String> = a
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| device_at.is_none_or(|d| *i != d && *i != d + 1))
+        .map(|(_, x)| x)
+        .collect();
+    let asked = serde_json::json!(asked);
+    let record = out.join("bench-command.json");
+    if let Some(done) = &finished {
+        let before =
+            std::fs::read_to_string(&record).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok());
+        if before.as_ref() != Some(&asked) {
+            bail!(
+                "{} was trained by another command than this bench's (its bench-command.json: {}): \
+                 give another --out, or remove that folder to train it again",
+                out.display(),
+                before.map_or("missing".into(), |v| v.to_string())
+            );
+        }
+        return Ok(with_curve(done.clone()));
+    }
+    std::fs::create_dir_all(&out)?;
+    std::fs::write(&record, asked.to_string())?;
     let text = preflab(&a)?;
     let v: Value =
         serde_json::from_str(text.trim()).with_context(|| format!("train printed no JSON: {text}"))?;
@@ -745,7 +811,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             bail!("--protocol {p}: steps or wallclock");
         }
     }
-    let tasks = tasks(&a, &b)?;
+    let out_dir = a.out.clone().unwrap_or_else(|| {
+        PathBuf::from(format!("bench-paper-{}{}", a.suite, if a.quick { "-quick" } else { "" }))
+    });
+    let tasks = tasks(&a, &out_dir)?;
     // d4rl defaults to the methods the paper reports.
     let default_methods: &[&str] = if a.suite == "d4rl" { &PAPER_METHODS[..4] } else { &[] };
     let methods: Vec<&(&str, &str, &str, &[&str])> = METHODS
@@ -810,6 +879,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
     }
     let seconds = t0.elapsed().as_secs_f64();
+    let stand_ins = tasks.iter().any(|t| t.stand_in);
     if a.json {
         let paper: Vec<Value> = tasks
             .iter()
@@ -822,14 +892,22 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 serde_json::json!({"dataset": p.name, "scores": scores})
             })
             .collect();
-        return print_json(&serde_json::json!({"suite": a.suite, "quick": a.quick, "seeds": b.seeds,
+        let stand_in_names: Vec<&str> =
+            tasks.iter().filter(|t| t.stand_in).map(|t| t.name.as_str()).collect();
+        return print_json(
+            &serde_json::json!({"suite": a.suite, "quick": a.quick, "stand_ins": stand_in_names, "seeds": b.seeds,
             "steps": b.steps, "baseline_steps": b.baseline_steps, "episodes": b.episodes,
-            "cells": cells, "paper": paper, "seconds": seconds}));
+            "cells": cells, "paper": paper, "seconds": seconds}),
+        );
     }
     print_tables(&tasks, &methods, &cells, &protocols, &b);
     println!(
         "\nwall time: {seconds:.0} s{}",
-        if a.quick || a.generate { " (--quick or --generate: a smoke test, not a measurement)" } else { "" }
+        if a.quick || stand_ins {
+            " (--quick, or generated stand-ins for the D4RL files: a smoke test, not a measurement)"
+        } else {
+            ""
+        }
     );
     Ok(())
 }

@@ -164,10 +164,15 @@ impl PaperTask {
         let names_task = |d: &Path| {
             std::fs::read_dir(d).into_iter().flatten().flatten().any(|e| {
                 let f = e.file_name().to_string_lossy().into_owned();
-                f.starts_with("human_label_") && f.contains(&format!("_env_{}_num_", self.name))
+                (f.starts_with("human_label_") || f.starts_with("fake_label_")) && self.names_this_task(&f)
             })
         };
         [own, dir.to_path_buf()].into_iter().find(|d| names_task(d))
+    }
+
+    /// Whether a Uni-RLHF file name belongs to this task's triple.
+    pub fn names_this_task(&self, file: &str) -> bool {
+        file.ends_with(".pkl") && file.contains(&format!("_env_{}_num_", self.name))
     }
 
     /// Uni-RLHF's folder name for this task's labels.

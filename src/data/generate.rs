@@ -174,7 +174,19 @@ impl Controller {
                 let goal = PointMaze::new(layout, RewardKind::Sparse).target();
                 Controller::Maze { waypoints: Box::new(Waypoints::new(layout)), goal, target: goal }
             }
-            n if n.starts_with("gym:Hopper-") => Controller::Linear(&HOPPER_LINEAR),
+            n if n.starts_with("gym:Hopper-") => {
+                let spec = env.spec();
+                let (obs, act) = (spec.observation_space.dim(), spec.action_space.dim());
+                if (obs, act) != (HOPPER_MU.len(), HOPPER_M.len()) {
+                    return Err(Error::Config(format!(
+                        "{n}: the hopper controller takes Gymnasium's default {}-value observation and {} actions, \
+                         not {obs} and {act}",
+                        HOPPER_MU.len(),
+                        HOPPER_M.len()
+                    )));
+                }
+                Controller::Linear(&HOPPER_LINEAR)
+            }
             n if n.starts_with(envs::gym::PREFIX) => {
                 Controller::None { act_dim: env.spec().action_space.dim() }
             }

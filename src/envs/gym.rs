@@ -154,20 +154,84 @@ struct Worker {
     /// `gym:<id>`, for errors.
     env: String,
     child: Child,
-    stdin: BufWriter<ChildStdin>,
-    stdout: BufReader<ChildStdout>,
+    stdin: BufWriter<Timed<ChildStdin>>,
+    stdout: BufReader<Timed<ChildStdout>>,
     stderr: Arc<Mutex<VecDeque<u8>>>,
     /// Set once the worker has failed: every later call answers this.
     dead: Option<String>,
-    /// How long a reply may take before the worker counts as hung.
-    timeout: Duration,
+    /// How long one request and its reply may take before the worker counts as hung
+    /// (`None`: for ever).
+    timeout: Option<Duration>,
 }
 
-/// How long a worker may take to answer (`PREFLAB_WORKER_TIMEOUT`, seconds; default 120: a
-/// step takes well under a millisecond, starting a worker a few seconds).
-fn reply_timeout() -> Duration {
-    let secs = std::env::var("PREFLAB_WORKER_TIMEOUT").ok().and_then(|v| v.parse::<f64>().ok());
-    Duration::from_secs_f64(secs.filter(|s| s.is_finite() && *s > 0.0).unwrap_or(120.0))
+/// How long a worker may take to answer (`PREFLAB_WORKER_TIMEOUT`, seconds, `0` or `off` for no
+/// limit; default 120: a step takes well under a millisecond, starting a worker a few seconds).
+fn reply_timeout() -> Option<Duration> {
+    let default = Some(Duration::from_secs(120));
+    match std::env::var("PREFLAB_WORKER_TIMEOUT") {
+        Err(_) => default,
+        Ok(v) if v == "off" => None,
+        Ok(v) => match v.parse::<f64>().ok().map(Duration::try_from_secs_f64) {
+            Some(Ok(d)) if d.is_zero() => None,
+            Some(Ok(d)) => Some(d),
+            _ => default,
+        },
+    }
+}
+
+/// One end of a worker's pipe whose reads and writes give up at a deadline: each first polls
+/// the descriptor until it is ready, and fails with `TimedOut` once the deadline has passed.
+/// So a hung worker cannot block preflab, neither while it is sent a request (a full pipe) nor
+/// part-way through a reply.
+struct Timed<T> {
+    io: T,
+    deadline: Option<Instant>,
+}
+
+impl<T> Timed<T> {
+    fn new(io: T) -> Timed<T> {
+        Timed { io, deadline: None }
+    }
+}
+
+#[cfg(unix)]
+fn ready(fd: std::os::fd::RawFd, events: libc::c_short, deadline: Option<Instant>) -> std::io::Result<()> {
+    let Some(deadline) = deadline else { return Ok(()) };
+    let mut p = libc::pollfd { fd, events, revents: 0 };
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let ms = i32::try_from(left.as_millis()).unwrap_or(i32::MAX);
+        // SAFETY: one valid pollfd, for the length given.
+        match unsafe { libc::poll(&mut p, 1, ms) } {
+            0 => return Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "the worker did not answer")),
+            r if r < 0 => {
+                let e = std::io::Error::last_os_error();
+                if e.kind() != std::io::ErrorKind::Interrupted {
+                    return Err(e);
+                }
+            }
+            // Ready, closed or failed: the read or write says which.
+            _ => return Ok(()),
+        }
+    }
+}
+
+impl<T: Read + std::os::fd::AsRawFd> Read for Timed<T> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        ready(self.io.as_raw_fd(), libc::POLLIN, self.deadline)?;
+        self.io.read(buf)
+    }
+}
+
+impl<T: Write + std::os::fd::AsRawFd> Write for Timed<T> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        ready(self.io.as_raw_fd(), libc::POLLOUT, self.deadline)?;
+        self.io.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.io.flush()
+    }
 }
 
 impl Drop for Worker {
@@ -250,12 +314,13 @@ impl GymBatch {
         let mut worker = Worker {
             env: env.clone(),
             child,
-            stdin: BufWriter::new(stdin),
-            stdout: BufReader::new(stdout),
+            stdin: BufWriter::new(Timed::new(stdin)),
+            stdout: BufReader::new(Timed::new(stdout)),
             stderr,
             dead: None,
             timeout: reply_timeout(),
         };
+        worker.arm();
         let hello = worker.reply(None)?;
         let info: GymInfo = serde_json::from_slice(&hello)
             .map_err(|e| fail(format!("the worker's description is not valid: {e}")))?;
@@ -266,9 +331,9 @@ impl GymBatch {
         Ok(GymBatch { spec: info.spec(), info, worker })
     }
 
-    /// Sets how long a reply may take before the worker counts as hung (default
-    /// `PREFLAB_WORKER_TIMEOUT`, else 120 s).
-    pub fn set_reply_timeout(&mut self, limit: Duration) {
+    /// Sets how long a request and its reply may take before the worker counts as hung and is
+    /// killed (default `PREFLAB_WORKER_TIMEOUT`, else 120 s; `None`: no limit).
+    pub fn set_reply_timeout(&mut self, limit: Option<Duration>) {
         self.worker.timeout = limit;
     }
 
@@ -417,58 +482,46 @@ impl Worker {
         if let Some(why) = &self.dead {
             return Err(self.fail(why.clone()));
         }
+        self.arm();
         let sent = self
             .stdin
             .write_all(&(msg.len() as u32).to_le_bytes())
             .and_then(|_| self.stdin.write_all(msg))
             .and_then(|_| self.stdin.flush());
-        if sent.is_err() {
-            return Err(self.died());
+        if let Err(e) = sent {
+            return Err(self.broken(e));
         }
         self.reply(Some(want))
     }
 
-    /// Waits until the worker's reply starts, at most the timeout; a worker that stays silent
-    /// (hung, or stopped) is killed and fails every later call.
-    fn await_reply(&mut self) -> Result<()> {
-        #[cfg(unix)]
-        if self.stdout.buffer().is_empty() {
-            use std::os::fd::AsRawFd;
-            let mut fd =
-                libc::pollfd { fd: self.stdout.get_ref().as_raw_fd(), events: libc::POLLIN, revents: 0 };
-            let deadline = Instant::now() + self.timeout;
-            loop {
-                let left = deadline.saturating_duration_since(Instant::now());
-                let ms = i32::try_from(left.as_millis()).unwrap_or(i32::MAX);
-                // SAFETY: one valid pollfd, for the length given.
-                let ready = unsafe { libc::poll(&mut fd, 1, ms) };
-                if ready < 0 && std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted {
-                    continue;
-                }
-                if ready == 0 {
-                    let _ = self.child.kill();
-                    let why = format!(
-                        "the Gymnasium worker (pid {}) did not answer within {} s and was killed \
-                         (PREFLAB_WORKER_TIMEOUT sets the limit)",
-                        self.child.id(),
-                        self.timeout.as_secs_f64()
-                    );
-                    self.dead = Some(why.clone());
-                    return Err(self.fail(why));
-                }
-                // Readable, closed or failed: the read says which.
-                return Ok(());
-            }
+    /// Starts the clock of one request: its writes and reads must be done by the deadline.
+    fn arm(&mut self) {
+        let deadline = self.timeout.and_then(|t| Instant::now().checked_add(t));
+        self.stdin.get_mut().deadline = deadline;
+        self.stdout.get_mut().deadline = deadline;
+    }
+
+    /// The error for a pipe that failed: the worker hung (then it is killed) or died.
+    fn broken(&mut self, e: std::io::Error) -> Error {
+        if e.kind() != std::io::ErrorKind::TimedOut {
+            return self.died();
         }
-        Ok(())
+        let _ = self.child.kill();
+        let why = format!(
+            "the Gymnasium worker (pid {}) did not answer within {} s and was killed \
+             (PREFLAB_WORKER_TIMEOUT sets the limit)",
+            self.child.id(),
+            self.timeout.map_or(0.0, |t| t.as_secs_f64())
+        );
+        self.dead = Some(why.clone());
+        self.fail(why)
     }
 
     /// Reads one reply; `want` is the answer's exact size (`None`: the description).
     fn reply(&mut self, want: Option<usize>) -> Result<Vec<u8>> {
-        self.await_reply()?;
         let mut head = [0u8; 5];
-        if self.stdout.read_exact(&mut head).is_err() {
-            return Err(self.died());
+        if let Err(e) = self.stdout.read_exact(&mut head) {
+            return Err(self.broken(e));
         }
         let len = u32::from_le_bytes([head[0], head[1], head[2], head[3]]) as usize;
         let body = len.checked_sub(1).ok_or_else(|| self.fail("the worker sent an empty frame".into()))?;
@@ -489,8 +542,8 @@ impl Worker {
             return Err(self.fail(why));
         }
         let mut buf = vec![0u8; body];
-        if self.stdout.read_exact(&mut buf).is_err() {
-            return Err(self.died());
+        if let Err(e) = self.stdout.read_exact(&mut buf) {
+            return Err(self.broken(e));
         }
         if status != 0 {
             let problem = String::from_utf8_lossy(&buf).into_owned();
@@ -588,7 +641,7 @@ impl GymEnv {
     }
 
     /// See [`GymBatch::set_reply_timeout`].
-    pub fn set_reply_timeout(&mut self, limit: Duration) {
+    pub fn set_reply_timeout(&mut self, limit: Option<Duration>) {
         self.batch.set_reply_timeout(limit);
     }
 

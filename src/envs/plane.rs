@@ -36,7 +36,7 @@ impl Plane {
                 shapes.pop();
                 Some(Plane { env: e.to_string(), axes: ["x", "y"], bounds: view, background: shapes })
             }
-            e => planar_robot(e).map(|(_, bounds)| phase(["forward velocity", "torso height"], bounds)),
+            e => planar_robot(e).map(|(_, bounds, height)| phase(["forward velocity", height], bounds)),
         }
     }
 
@@ -49,7 +49,7 @@ impl Plane {
             // Gymnasium's planar robots: qpos without root x, then qvel from root x velocity;
             // the torso's height is the first value.
             e => match planar_robot(e) {
-                Some((vx, _)) => Some([f(vx)?, f(0)?]),
+                Some((vx, _, _)) => Some([f(vx)?, f(0)?]),
                 // Observation (position, velocity); the maze's (x, y, vx, vy).
                 None => Some([f(0)?, f(1)?]),
             },
@@ -71,14 +71,15 @@ impl Plane {
 }
 
 /// For Gymnasium's planar robots: where the root's forward velocity sits in the observation
-/// (the positions but root x come first), and the plane's bounds (velocity from a step back to
-/// a sprint; height from the fall limit to a jump).
-fn planar_robot(env: &str) -> Option<(usize, [f64; 4])> {
+/// (the positions but root x come first), the plane's bounds (velocity from a step back to a
+/// sprint; height from the fall limit to a jump) and what the first value is (hopper's and
+/// walker's torso height; the cheetah's root slide, 0 at rest).
+fn planar_robot(env: &str) -> Option<(usize, [f64; 4], &'static str)> {
     let id = env.strip_prefix(super::gym::PREFIX)?;
     match id.split_once('-')?.0 {
-        "Hopper" => Some((5, [-1.0, 0.6, 4.0, 1.8])),
-        "Walker2d" => Some((8, [-2.0, 0.7, 6.0, 2.1])),
-        "HalfCheetah" => Some((8, [-4.0, -0.6, 14.0, 0.6])),
+        "Hopper" => Some((5, [-1.0, 0.6, 4.0, 1.8], "torso height")),
+        "Walker2d" => Some((8, [-2.0, 0.7, 6.0, 2.1], "torso height")),
+        "HalfCheetah" => Some((8, [-4.0, -0.6, 14.0, 0.6], "root height from rest")),
         _ => None,
     }
 }
