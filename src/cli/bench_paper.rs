@@ -289,6 +289,11 @@ impl Budget {
         b
     }
 
+    /// The rows generated for built-in dataset `ds`.
+    fn rows(&self, ds: &DatasetSpec) -> usize {
+        ((ds.steps as f64 * self.dataset_scale) as usize).max(5000)
+    }
+
     /// The evaluation interval of a run of `steps`.
     fn eval_every(&self, steps: usize) -> usize {
         self.eval_every.unwrap_or(steps / self.evals).clamp(1, steps.max(1))
@@ -536,7 +541,7 @@ fn preparation(t: &Task, b: &Budget) -> anyhow::Result<Value> {
         TaskData::Generate(ds) => {
             record.insert("env".into(), s(ds.env).into());
             record.insert("policy".into(), s(ds.policy).into());
-            record.insert("rows".into(), (((ds.steps as f64 * b.dataset_scale) as usize).max(5000)).into());
+            record.insert("rows".into(), b.rows(ds).into());
             record.insert("queries".into(), b.queries.into());
             record.insert("segment".into(), b.segment.into());
         }
@@ -590,7 +595,7 @@ fn prepare(t: &Task, b: &Budget) -> anyhow::Result<()> {
     match &t.data {
         TaskData::Generate(ds) => {
             if !dir.join("dataset.hdf5").exists() {
-                let steps = ((ds.steps as f64 * b.dataset_scale) as usize).max(5000);
+                let steps = b.rows(ds);
                 preflab(&[
                     s("dataset"),
                     s("generate"),
@@ -744,9 +749,6 @@ fn run_method(
     if reward == "ground-truth" {
         a.extend([s("--reward"), s("ground-truth")]);
     }
-    if let Some(d) = &b.device {
-        a.extend([s("--device"), d.clone()]);
-    }
     if dt_like && let Some(preset) = b.preset {
         a.extend([s("--preset"), s(preset)]);
     }
@@ -763,15 +765,9 @@ fn run_method(
     for x in all_sets {
         a.extend([s("--set"), x]);
     }
-    // A finished run is reused only for the command that made it (on whichever device).
-    let device_at = a.iter().position(|x| x == "--device");
-    let asked: Vec<&String> = a
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| device_at.is_none_or(|d| *i != d && *i != d + 1))
-        .map(|(_, x)| x)
-        .collect();
-    let asked = serde_json::json!(asked);
+    // A finished run is reused only for the command that made it (on whichever device: the
+    // device is added after the record is taken).
+    let asked = serde_json::json!(a);
     let record = out.join("bench-command.json");
     if let Some(done) = &finished {
         let before =
@@ -788,6 +784,9 @@ fn run_method(
     }
     std::fs::create_dir_all(&out)?;
     std::fs::write(&record, asked.to_string())?;
+    if let Some(d) = &b.device {
+        a.extend([s("--device"), d.clone()]);
+    }
     let text = preflab(&a)?;
     let v: Value =
         serde_json::from_str(text.trim()).with_context(|| format!("train printed no JSON: {text}"))?;
