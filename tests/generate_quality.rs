@@ -64,10 +64,13 @@ fn medium_replay_improves_over_time_and_medium_expert_is_both() {
     assert!(mean(medium) + 200.0 < mean(expert), "medium {} expert {}", mean(medium), mean(expert));
 }
 
-/// D4RL's maze2d generation: one continuous run between random cells that are never the goal,
-/// each leg an episode; no leg aims at the goal, so a policy that reaches it stitches legs.
+/// D4RL's maze2d generation (`generate_maze2d_datasets.py --noisy` with its
+/// `WaypointController`): one continuous run between jittered targets over every open cell,
+/// each leg an episode that ends within 0.1 of its target cell's centre, slow, or at the step
+/// limit; rewards from each row's own position (D4RL's relabeling).
 #[test]
-fn waypoint_data_never_aims_at_the_goal_and_runs_on_between_legs() {
+fn waypoint_data_is_d4rls_maze2d_generation() {
+    use preflab::envs::{MazeLayout, PointMaze, RewardKind};
     let cfg = GenerateConfig {
         env: "point-maze-medium-dense".into(),
         policy: PolicyKind::Waypoints,
@@ -79,24 +82,131 @@ fn waypoint_data_never_aims_at_the_goal_and_runs_on_between_legs() {
     assert!(ds.terminals.iter().all(|t| !t), "the run never terminates");
     let ends: Vec<usize> = (0..ds.len()).filter(|i| ds.timeouts[*i]).collect();
     assert!(ends.len() > 30, "{} legs", ends.len());
-    let goal =
-        preflab::envs::PointMaze::new(preflab::envs::MazeLayout::Medium, preflab::envs::RewardKind::Dense)
-            .target();
+    let maze = PointMaze::new(MazeLayout::Medium, RewardKind::Dense);
+    let goal = maze.target();
     let cell = |x: f32, y: f32| ((x as f64).round() as i64, (y as f64).round() as i64);
     let goal_cell = cell(goal[0] as f32, goal[1] as f32);
+    let open = MazeLayout::Medium.open_cells();
     let targets = &ds.infos["goal"];
+    // Targets: an open cell's centre jittered by at most 0.1, one target per leg.
+    let mut start = 0;
+    let mut leg_targets = Vec::new();
+    for &e in &ends {
+        let t = targets.row(start);
+        let c = cell(t[0], t[1]);
+        assert!(open.contains(&c), "target {t:?} is not in an open cell");
+        assert!(
+            (t[0] as f64 - c.0 as f64).abs() <= 0.1 + 1e-6 && (t[1] as f64 - c.1 as f64).abs() <= 0.1 + 1e-6
+        );
+        assert!((start..=e).all(|i| targets.row(i) == t), "leg {start}..={e} changes target");
+        leg_targets.push(c);
+        start = e + 1;
+    }
+    // Every open cell is drawn, the goal's too, as often as any other (1 in the open cells).
+    let at_goal = leg_targets.iter().filter(|c| **c == goal_cell).count();
+    assert!(at_goal > 0, "no leg aimed at the goal in {} legs", leg_targets.len());
     assert!(
-        (0..ds.len()).all(|i| cell(targets.row(i)[0], targets.row(i)[1]) != goal_cell),
-        "a leg aimed at the goal"
+        at_goal * open.len() < 4 * leg_targets.len(),
+        "{at_goal} of {} legs aim at the goal",
+        leg_targets.len()
     );
-    // Each leg starts where the last one stopped (the env is not reset).
+    // A leg ends solved (within 0.1 of its cell's centre, moving under 0.1) or at the limit:
+    // the last row's position, before its step, is where D4RL decided.
+    let obs = &ds.observations;
+    let mut start = 0;
+    for (&e, c) in ends.iter().zip(&leg_targets) {
+        let p = obs.row(e);
+        let d = (p[0] as f64 - c.0 as f64).hypot(p[1] as f64 - c.1 as f64);
+        let rows = e + 1 - start;
+        assert!(
+            d < 0.1 + 1e-6 || rows == 601 || e + 1 == ds.len(),
+            "leg {start}..={e} ended {d} from its target after {rows} rows"
+        );
+        start = e + 1;
+    }
+    // Rewards are the position's before the step; the run chains (the env is never reset).
+    for i in (0..ds.len()).step_by(97) {
+        let p = obs.row(i);
+        let want = maze.reward_at(p[0] as f64, p[1] as f64);
+        assert!((ds.rewards.as_ref().unwrap()[i] as f64 - want).abs() < 1e-5, "row {i}");
+    }
     let next = ds.next_observations.as_ref().unwrap();
     for &e in ends.iter().filter(|e| **e + 1 < ds.len()) {
         assert_eq!(ds.observations.row(e + 1), next.row(e), "leg after row {e} jumps");
     }
-    // Legs end at their own targets, almost never at the goal.
-    let at_goal = ends.iter().filter(|e| cell(next.row(**e)[0], next.row(**e)[1]) == goal_cell).count();
-    assert!(at_goal * 50 <= ends.len(), "{at_goal} of {} legs end at the goal", ends.len());
     let err = generate::generate(&GenerateConfig { env: "pendulum".into(), ..cfg }, &mut |_| {}).unwrap_err();
     assert!(err.to_string().contains("not a maze"), "{err}");
+}
+
+/// A digest of everything a generated dataset holds that training reads.
+fn content_digest(ds: &preflab::data::Dataset) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    let mut floats = |v: &[f32]| v.iter().for_each(|x| h.update(x.to_le_bytes()));
+    floats(&ds.observations.data);
+    floats(&ds.actions.data);
+    floats(ds.rewards.as_deref().unwrap_or(&[]));
+    floats(ds.next_observations.as_ref().map_or(&[][..], |m| &m.data));
+    for m in ds.infos.values() {
+        floats(&m.data);
+    }
+    h.update(ds.terminals.iter().map(|&t| t as u8).collect::<Vec<_>>());
+    h.update(ds.timeouts.iter().map(|&t| t as u8).collect::<Vec<_>>());
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Each generator revision's output, pinned: a change to what a family generates must raise
+/// its `PolicyKind::revision`, so that `bench paper` does not take results made from the old
+/// data for the new data's.
+#[test]
+fn each_generator_revision_makes_the_data_it_made() {
+    const PINNED: &[(&str, &str, u32, &str)] = &[
+        ("pendulum", "medium-replay", 1, "be6337f2790b025a3bfc1fcc56d0783032fcad783ebfaeba8593adb0a8a8a870"),
+        (
+            "mountain-car",
+            "medium-replay",
+            1,
+            "ba3079e416b5d5a3a98ed3658f251e92dda0d95377d12628949eebfa6773d47c",
+        ),
+        (
+            "point-maze-umaze-dense",
+            "medium-replay",
+            1,
+            "460205e126d6d0450131457d1b91d2e07a3b094f2eddca909757ce2584723cb3",
+        ),
+        (
+            "point-maze-medium-dense",
+            "medium-expert",
+            1,
+            "5bc113833836ec3920933e679831bd2566f29e4ed37b8f614f1855a4fe67b5cb",
+        ),
+        (
+            "point-maze-medium-dense",
+            "waypoints",
+            2,
+            "7d7b49ebe97e8cdc7635acf3629a00f34c6ddad3f950240e22d5c89373ffb2bf",
+        ),
+        ("pendulum", "random", 1, "42a4248da14a12a6cb007255f2a80258af2f8ac4f25740fc921bdd2e1adad946"),
+        ("pendulum", "expert", 1, "cf1d263bb7f28b58e264aad4375776a899008862fda23dca817b62ba41f117da"),
+        ("pendulum", "medium", 1, "c3c41bf1620d614136cdd55987eb735a99eed42e87b9df5f6183c75009e3211e"),
+    ];
+    let mut wrong = Vec::new();
+    for &(env, policy, revision, want) in PINNED {
+        let p: PolicyKind = policy.parse().unwrap();
+        let ds = generate::generate(
+            &GenerateConfig { env: env.into(), policy: p, steps: 3000, seed: 0 },
+            &mut |_| {},
+        )
+        .unwrap();
+        let got = content_digest(&ds);
+        if p.revision() != revision || got != want {
+            wrong.push(format!("(\"{env}\", \"{policy}\", {}, \"{got}\")", p.revision()));
+        }
+    }
+    assert!(
+        wrong.is_empty(),
+        "generated data changed: where the data changed on purpose, raise that family's \
+         PolicyKind::revision, then pin these:\n{}",
+        wrong.join(",\n")
+    );
 }

@@ -631,6 +631,12 @@ fn preparation(t: &Task, b: &Budget) -> anyhow::Result<Value> {
         TaskData::Generate(ds) => {
             record.insert("env".into(), s(ds.env).into());
             record.insert("policy".into(), s(ds.policy).into());
+            // Revision 1 is left out, so that records made before revisions were counted keep
+            // their hashes.
+            let revision = ds.policy.parse::<crate::data::generate::PolicyKind>().map_or(1, |p| p.revision());
+            if revision > 1 {
+                record.insert("generator_revision".into(), revision.into());
+            }
             record.insert("rows".into(), b.rows(ds).into());
             record.insert("queries".into(), b.queries.into());
             record.insert("segment".into(), b.segment.into());

@@ -10,11 +10,11 @@
 //!   (p = 10, d = −1, as `waypoint_controller.py`) toward the next cell on the path. `expert`
 //!   heads for the goal; `medium` visits random goal cells one after another (D4RL's maze2d
 //!   data), heading for the true goal only part of the time, so that good trajectories have to
-//!   be stitched from pieces. `waypoints` is D4RL's `maze2d-*-v1` generation itself: one
-//!   continuous run, never reset, between random target cells that are never the goal, each
-//!   leg an episode (ended by reaching the target or the step limit, marked as a timeout),
-//!   with N(0, 0.5²) action noise; no trajectory aims at the goal, so reaching it needs pieces
-//!   of several.
+//!   be stitched from pieces. `waypoints` is D4RL's `maze2d-*-v1` generation itself (its
+//!   `WaypointController` and `generate_maze2d_datasets.py --noisy`, rewards relabeled from
+//!   the position before each step): one continuous run, never reset, between jittered
+//!   targets drawn over every open cell, each leg an episode; few legs aim at the goal, so
+//!   reaching it mostly needs pieces of several.
 //! - `gym:Hopper-*`: a linear policy on normalized observations, found by Augmented Random
 //!   Search (`scripts/ars_linear.py`, which prints these weights): a = clip(M (s − μ) / σ, ±1).
 //!
@@ -76,6 +76,18 @@ impl PolicyKind {
             PolicyKind::MediumReplay => "medium-replay",
             PolicyKind::MediumExpert => "medium-expert",
             PolicyKind::Waypoints => "waypoints",
+        }
+    }
+
+    /// The revision of this family's generator, raised whenever what it generates changes, so
+    /// that results made from the old data are not taken for the new data's (`bench paper`
+    /// hashes it; `tests/generate_quality.rs` pins each revision's output). 2 for `waypoints`:
+    /// D4RL's own controller and target draw (revision 1 drove preflab's PD between cells,
+    /// never to the goal).
+    pub fn revision(self) -> u32 {
+        match self {
+            PolicyKind::Waypoints => 2,
+            _ => 1,
         }
     }
 }
@@ -204,18 +216,6 @@ impl Controller {
                 let (w, h) = cells[rng.random_range(0..cells.len())];
                 [w as f64, h as f64]
             };
-        }
-    }
-
-    /// Picks a random open cell, neither the goal's nor the one the ball is in, as the target
-    /// (mazes).
-    fn new_waypoint(&mut self, rng: &mut ChaCha8Rng, pos: [f64; 2]) {
-        if let Controller::Maze { waypoints, goal, target } = self {
-            let skip = [MazeLayout::cell_of(goal[0], goal[1]), MazeLayout::cell_of(pos[0], pos[1])];
-            let cells: Vec<_> =
-                waypoints.layout.open_cells().into_iter().filter(|c| !skip.contains(c)).collect();
-            let (w, h) = cells[rng.random_range(0..cells.len())];
-            *target = [w as f64, h as f64];
         }
     }
 
@@ -401,6 +401,18 @@ impl Waypoints {
         Waypoints { layout, cols, next }
     }
 
+    /// The neighbour of `from` one step closer to `to` on a shortest path (`None` when either is
+    /// a wall, or `from == to`).
+    fn next_cell(&self, from: (i64, i64), to: (i64, i64)) -> Option<(i64, i64)> {
+        let (rows, cols) = self.layout.size();
+        let inside = |(w, h): (i64, i64)| (0..rows as i64).contains(&w) && (0..cols as i64).contains(&h);
+        if !inside(from) || !inside(to) {
+            return None;
+        }
+        let idx = |(w, h): (i64, i64)| w as usize * self.cols + h as usize;
+        self.next[idx(to) * (rows * cols) + idx(from)]
+    }
+
     /// The point to steer at: the next cell on a shortest path to `target`'s cell, or `target`
     /// itself once in its cell.
     fn aim(&self, pos: [f64; 2], target: [f64; 2]) -> [f64; 2] {
@@ -513,40 +525,151 @@ impl Collector {
     }
 }
 
-impl Collector {
-    /// One leg of the `waypoints` run from `obs` (the env continues where the last leg
-    /// stopped): to a random non-goal cell, until within 0.2 of it, the step limit or
-    /// `max_rows`; its last row is a timeout. Returns the rows and where the ball is.
-    fn leg(&mut self, obs: Vec<f64>, max_rows: usize) -> Result<(usize, Vec<f64>)> {
-        // A fresh step count for the leg; the ball stays where it is.
-        let mut obs = self.env.reset_to(&obs)?;
-        self.controller.new_waypoint(&mut self.rng, [obs[0], obs[1]]);
-        let target = self.controller.target().expect("mazes have a target");
-        let spec = self.env.spec().clone();
-        let (mut n, mut ret) = (0, 0.0);
-        loop {
-            let mut a = self.controller.act(&obs, &mut self.rng, 0.0);
-            for (i, ai) in a.iter_mut().enumerate() {
-                let (lo, hi) = (spec.action_space.low[i], spec.action_space.high[i]);
-                let z: f64 = self.rng.sample(StandardNormal);
-                *ai = f64::from(((*ai + 0.5 * z).clamp(lo, hi)) as f32);
+/// D4RL's `WaypointController` (`d4rl/pointmaze/waypoint_controller.py`, p = 10, d = −1,
+/// thresholds 0.1), which made the `maze2d-*-v1` files.
+///
+/// A new target cell (the target rounded, as `gridify_state`) gets a plan: the cells of a
+/// shortest path from the ball's cell, each intermediate one offset by −U(0, 0.2) per axis,
+/// the last the target cell's centre. The controller steers at the current waypoint and moves
+/// to the next only when within 0.1 of it and slow (the position moved under 0.1 since the last
+/// call); the leg is solved within 0.1 of the target cell's centre, slow.
+struct D4rlWaypoints {
+    /// `_target`: the cell of the current target.
+    target: Option<(i64, i64)>,
+    plan: Vec<[f64; 2]>,
+    next: usize,
+    /// `_waypoint_prev_loc`: the position at the last call (the start *cell* after a new plan,
+    /// as D4RL sets it).
+    prev: [f64; 2],
+}
+
+/// `(int(round(x)), int(round(y)))`: Python rounds half to even.
+fn gridify(p: [f64; 2]) -> (i64, i64) {
+    (p[0].round_ties_even() as i64, p[1].round_ties_even() as i64)
+}
+
+impl D4rlWaypoints {
+    fn new() -> Self {
+        D4rlWaypoints { target: None, plan: Vec::new(), next: 0, prev: [0.0; 2] }
+    }
+
+    /// `_new_target`: the plan from `start` to `target`'s cell. D4RL walks q-iteration's argmax
+    /// (at most 100 steps); a BFS next-cell table gives the same shortest paths.
+    fn plan(&mut self, paths: &Waypoints, start: [f64; 2], target: (i64, i64), rng: &mut ChaCha8Rng) {
+        let from = gridify(start);
+        let mut plan = Vec::new();
+        let mut cell = from;
+        for _ in 0..100 {
+            let step = if cell == target { Some(target) } else { paths.next_cell(cell, target) };
+            let Some(step) = step else { break };
+            let mut p = [step.0 as f64, step.1 as f64];
+            if step != target {
+                p[0] -= rng.random::<f64>() * 0.2;
+                p[1] -= rng.random::<f64>() * 0.2;
             }
-            let (qpos, qvel) = self.env.qpos_qvel();
-            let step = self.env.step(&a)?;
-            self.rows.record(&obs, &a, &step, &qpos, &qvel, Some(target));
-            let r = &mut self.rows;
-            ret += step.reward;
-            n += 1;
-            let reached = (step.obs[0] - target[0]).hypot(step.obs[1] - target[1]) < 0.2;
-            let done = reached || step.truncated || step.terminated || n == max_rows;
-            r.term.push(false);
-            r.timeout.push(done);
-            if done {
-                r.returns.push(ret);
-                return Ok((n, step.obs));
+            plan.push(p);
+            cell = step;
+            if step == target {
+                break;
             }
-            obs = step.obs;
         }
+        if plan.last() != Some(&[target.0 as f64, target.1 as f64]) {
+            // No path (cannot happen on the built-in maps): steer at the target itself.
+            plan.push([target.0 as f64, target.1 as f64]);
+        }
+        *self = D4rlWaypoints { target: Some(target), plan, next: 0, prev: [from.0 as f64, from.1 as f64] };
+    }
+
+    /// `get_action`: the action (before noise) and whether the leg is solved.
+    fn act(
+        &mut self,
+        paths: &Waypoints,
+        pos: [f64; 2],
+        vel: [f64; 2],
+        target: [f64; 2],
+        rng: &mut ChaCha8Rng,
+    ) -> ([f64; 2], bool) {
+        let cell = gridify(target);
+        if self.target != Some(cell) {
+            self.plan(paths, pos, cell, rng);
+        }
+        let centre = [cell.0 as f64, cell.1 as f64];
+        let dist = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
+        let moved = dist(self.prev, pos);
+        let solved = dist(pos, centre) < 0.1 && moved < 0.1;
+        let aim = if solved { centre } else { self.plan[self.next] };
+        let a = [0, 1].map(|i| (10.0 * (aim[i] - pos[i]) - vel[i]).clamp(-1.0, 1.0));
+        if !solved && dist(pos, aim) < 0.1 && moved < 0.1 && self.next + 1 < self.plan.len() {
+            self.next += 1;
+        }
+        self.prev = pos;
+        (a, solved)
+    }
+}
+
+impl Collector {
+    /// D4RL's `generate_maze2d_datasets.py --noisy`: one run, never reset, between targets
+    /// drawn over every open cell (the goal's included) and jittered by U(−0.1, 0.1); actions
+    /// get N(0, 0.5²) noise; a leg ends when solved or after the step limit, and its last row
+    /// is marked as a timeout. Rewards are D4RL's relabeling (`relabel_maze2d_rewards.py`):
+    /// the reward of the row's own position, before its step.
+    ///
+    /// Where preflab differs: D4RL keeps the observation before the last step as the next
+    /// leg's first (its loop skips `s = ns` when a leg ends); here the next leg starts from the
+    /// ball's state, so that rows chain. Leg ends are timeouts rather than terminals, as the
+    /// task's goal is not where a leg ends.
+    fn waypoint_run(&mut self, steps: usize, progress: &mut dyn FnMut(usize)) -> Result<()> {
+        let Controller::Maze { waypoints, .. } = &self.controller else {
+            unreachable!("checked by generate")
+        };
+        let paths = waypoints.as_ref();
+        let name = self.env.spec().name.clone();
+        let maze = PointMaze::new(
+            paths.layout,
+            if name.ends_with("-dense") { RewardKind::Dense } else { RewardKind::Sparse },
+        );
+        let limit = self.env.spec().max_episode_steps;
+        let cells = paths.layout.open_cells();
+        let mut ctrl = D4rlWaypoints::new();
+        let seed = self.rng.random::<u64>();
+        let mut obs = self.env.reset(seed)?;
+        let (mut done, mut ts, mut ret) = (0, 0, 0.0);
+        let mut target = [0.0; 2];
+        let new_target = |rng: &mut ChaCha8Rng, target: &mut [f64; 2]| {
+            let (w, h) = cells[rng.random_range(0..cells.len())];
+            *target = [w as f64 + rng.random_range(-0.1..0.1), h as f64 + rng.random_range(-0.1..0.1)];
+        };
+        new_target(&mut self.rng, &mut target);
+        while done < steps {
+            if ts == 0 {
+                // A fresh step count for the leg; the ball stays where it is.
+                obs = self.env.reset_to(&obs)?;
+            }
+            let (pos, vel) = ([obs[0], obs[1]], [obs[2], obs[3]]);
+            let (mut a, solved) = ctrl.act(paths, pos, vel, target, &mut self.rng);
+            for ai in a.iter_mut() {
+                let z: f64 = self.rng.sample(StandardNormal);
+                *ai = f64::from((*ai + 0.5 * z).clamp(-1.0, 1.0) as f32);
+            }
+            let leg_over = solved || ts >= limit || done + 1 == steps;
+            let (qpos, qvel) = self.env.qpos_qvel();
+            let mut step = self.env.step(&a)?;
+            step.reward = maze.reward_at(pos[0], pos[1]);
+            self.rows.record(&obs, &a, &step, &qpos, &qvel, Some(target));
+            ret += step.reward;
+            self.rows.term.push(false);
+            self.rows.timeout.push(leg_over);
+            done += 1;
+            ts += 1;
+            obs = step.obs;
+            if leg_over {
+                self.rows.returns.push(ret);
+                (ts, ret) = (0, 0.0);
+                new_target(&mut self.rng, &mut target);
+                progress(done);
+            }
+        }
+        Ok(())
     }
 }
 
@@ -571,14 +694,8 @@ pub fn generate(cfg: &GenerateConfig, progress: &mut dyn FnMut(usize)) -> Result
                 cfg.env
             )));
         }
-        let seed = c.rng.random::<u64>();
-        let mut obs = c.env.reset(seed)?;
-        while done < cfg.steps {
-            let (n, at) = c.leg(obs, cfg.steps - done)?;
-            obs = at;
-            done += n;
-            progress(done);
-        }
+        c.waypoint_run(cfg.steps, progress)?;
+        done = cfg.steps;
     }
     while done < cfg.steps {
         let frac = done as f64 / cfg.steps as f64;
