@@ -21,7 +21,7 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 40, 2, |r| r.segment_len = 40).await;
     let token = random_token();
-    app.store.create_invite(pid, "browser", &token_hash(&token)).await.unwrap();
+    app.store.create_invite(pid, "browser", &token_hash(&token), 500).await.unwrap();
     let (mut server, started) = serve(&db, &[]);
     let url = started["url"].as_str().unwrap().to_string();
     let invite = format!("{url}/join/{token}?PROLIFIC_PID=browser-worker-1");

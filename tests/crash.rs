@@ -160,7 +160,7 @@ async fn kill_dash_nine_loses_no_acknowledged_label() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_job_cut_off_by_kill_dash_nine_finishes_after_the_restart() {
+async fn a_job_cut_off_by_kill_dash_nine_in_its_setup_is_failed_not_rerun_after_the_restart() {
     let db = TestDb::sqlite();
     let serve = |demo: bool| {
         let mut c = Command::new(env!("CARGO_BIN_EXE_preflab"));
@@ -191,7 +191,10 @@ async fn a_job_cut_off_by_kill_dash_nine_finishes_after_the_restart() {
     first.wait().unwrap();
     let cut = store.project(1).await.unwrap();
     assert_eq!(cut.status, "preparing", "killed mid-job");
-    // The restarted server claims it again once the dead worker's lease runs out.
+    // The restarted server claims it again once the dead worker's lease runs out, and sees
+    // that the attempt ended with the process before the job made progress: what killed the
+    // process may be the job itself, so it is failed, not run into the same crash. (A job cut
+    // off past its setup resumes: tests/loop.rs and tests/server.rs.)
     let mut second = serve(false);
     let t0 = Instant::now();
     let done = loop {
@@ -203,15 +206,14 @@ async fn a_job_cut_off_by_kill_dash_nine_finishes_after_the_restart() {
     };
     second.kill().unwrap();
     second.wait().unwrap();
-    assert_eq!(done.status, "ready");
+    assert_eq!(done.status, "failed");
     let job = store.project_job(1).await.unwrap().unwrap();
-    assert_eq!((job.status, job.attempts), (preflab::store::JobStatus::Done, 2), "{job:?}");
+    assert_eq!((job.status, job.attempts), (preflab::store::JobStatus::Failed, 2), "{job:?}");
+    let err = job.error.as_deref().unwrap();
+    assert!(err.contains("the server stopped while running this job"), "{err}");
     assert_eq!(store.projects().await.unwrap().len(), 1, "no second demo on the restart");
-    let pairs = store.pairs(1).await.unwrap();
-    let queries = pairs.iter().filter(|p| p.kind == preflab::store::PairKind::Query).count();
-    assert_eq!(queries, 200, "pairs built once");
     eprintln!(
-        "job restart: killed during attempt 1, done on attempt 2 after {:.1} s",
+        "job restart: killed during attempt 1's setup, failed on attempt 2 after {:.1} s",
         t0.elapsed().as_secs_f64()
     );
 }

@@ -302,3 +302,49 @@ with h5py.File(out + "/ok.hdf5", "w") as f:
     }
     assert_eq!(data::load(&dir.path().join("ok.hdf5")).unwrap().len(), 400);
 }
+
+/// Issue 23: per-array limits did not bound the total (three (1M, 256) float32 arrays with no
+/// chunk written, 1.1 MB on disk, took 3 GB), and an `infos` group of thousands of datasets
+/// took minutes. Both are refused at once, naming the limit.
+#[test]
+fn the_total_a_file_declares_and_its_dataset_count_are_bounded() {
+    if !common::python_has(&["h5py", "numpy"], "total-size and many-datasets files") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let code = r#"
+import sys, h5py, numpy as np
+out = sys.argv[1]
+n = 1_000_000
+with h5py.File(out + "/wide.hdf5", "w") as f:
+    for k in ["observations", "next_observations", "infos/qpos"]:
+        f.create_dataset(k, shape=(n, 256), dtype="f4", chunks=(1024, 256), compression="gzip")
+    f.create_dataset("actions", shape=(n, 2), dtype="f4", chunks=(65536, 2), compression="gzip")
+    for k in ["rewards", "terminals", "timeouts"]:
+        f.create_dataset(k, shape=(n,), dtype="f4" if k == "rewards" else bool, chunks=(65536,), compression="gzip")
+    # 1.2 MB of noise, so that each array alone passes the file-size check (as the issue's did).
+    f.create_dataset("pad", data=np.random.default_rng(0).random(300_000, dtype="f4"))
+with h5py.File(out + "/many.hdf5", "w") as f:
+    f.create_dataset("observations", data=np.zeros((10, 4), "f4"))
+    f.create_dataset("actions", data=np.zeros((10, 2), "f4"))
+    f.create_dataset("rewards", data=np.zeros(10, "f4"))
+    f.create_dataset("terminals", data=np.zeros(10, bool))
+    f.create_dataset("timeouts", data=np.zeros(10, bool))
+    for i in range(5000):
+        f.create_dataset(f"infos/x{i}", data=np.zeros(10, "f4"))
+"#;
+    let st =
+        std::process::Command::new(common::python()).args(["-c", code]).arg(dir.path()).status().unwrap();
+    assert!(st.success());
+    let wide = dir.path().join("wide.hdf5");
+    assert!(std::fs::metadata(&wide).unwrap().len() < 5_000_000, "the file is small");
+    let t = std::time::Instant::now();
+    let e = data::load_within(&wide, 2 << 30).unwrap_err().to_string();
+    assert!(t.elapsed() < std::time::Duration::from_secs(5), "refused at once, not read: {:?}", t.elapsed());
+    assert!(e.contains("2048 MiB one dataset may take"), "{e}");
+    let many = dir.path().join("many.hdf5");
+    let t = std::time::Instant::now();
+    let e = data::load(&many).unwrap_err().to_string();
+    assert!(t.elapsed() < std::time::Duration::from_secs(10), "{:?}", t.elapsed());
+    assert!(e.contains("infos") && e.contains("holds 5000 datasets, more than the 256"), "{e}");
+}

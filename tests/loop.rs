@@ -67,7 +67,7 @@ impl Crowd {
         let mut people = Vec::new();
         for i in 0..n {
             let invite = random_token();
-            store.create_invite(pid, "crowd", &token_hash(&invite)).await.unwrap();
+            store.create_invite(pid, "crowd", &token_hash(&invite), 500).await.unwrap();
             let u = store.join_invite(&token_hash(&invite), Some(&format!("w{i}"))).await.unwrap().unwrap();
             let (token, csrf) = (random_token(), random_token());
             store.create_session(&token_hash(&token), u.id, &csrf, 3_600_000).await.unwrap();
@@ -207,6 +207,25 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
     assert_eq!(s, 422, "{e}");
     assert!(e["error"].as_str().unwrap().contains("no labels"), "{e}");
     assert_eq!(api.get(&format!("/api/v1/projects/{empty}/runs")).await, json!([]));
+    // Issue 23: no answer names where the server keeps its data, and a refused export leaves
+    // no folder behind.
+    let r = http
+        .get(format!("{url}/projects/{empty}/export/uni-rlhf/human_label"))
+        .bearer_auth(&api.token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    let text = r.text().await.unwrap();
+    assert!(
+        text.contains("no answered query labels") && !text.contains(&*data_dir.to_string_lossy()),
+        "{text}"
+    );
+    let scratch = data_dir.join("tmp");
+    assert!(
+        !scratch.exists() || std::fs::read_dir(&scratch).unwrap().next().is_none(),
+        "the refused export left a folder"
+    );
 
     // The crowd labels; the reward retrains every 60 labels by itself.
     let ds = preflab::data::load(&ds_path).unwrap();
@@ -308,6 +327,7 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
     let view = api.get(&format!("/api/v1/runs/{run_id}")).await;
     assert_eq!(view["summary"]["steps"], 40, "{view}");
     assert!(view["summary"]["last"]["normalized_score_mean"].is_number(), "{view}");
+    assert_eq!(view["summary"]["out"], view["path"], "the summary names the run's folder in the data folder");
 
     // Evaluate with MCAP.
     let ev = api.post(&format!("/api/v1/runs/{run_id}/evaluations"), json!({"episodes": 2, "seed": 5})).await;
@@ -343,6 +363,10 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
         serde_json::from_str(&std::fs::read_to_string(mcap_dir.join("lineage.json")).unwrap()).unwrap();
     assert_eq!(ev_card["evaluation"]["episodes"], 2);
     assert!(mcap_dir.join("episode-0001.mcap").exists());
+    let bytes = std::fs::read(mcap_dir.join("episode-0001.mcap")).unwrap();
+    let has = |s: &str| bytes.windows(s.len()).any(|w| w == s.as_bytes());
+    assert!(has(&format!("run {run_id} (")), "the rollout's metadata names the run");
+    assert!(!has(&data_dir.to_string_lossy()), "the rollout's metadata holds the server's path");
 
     let metrics = data_dir.join(format!("projects/{pid}/runs/run-{run_id}/metrics.jsonl"));
     views_answer(&api, &crowd, pid, run_id, ev_id, v2, &mcap_dir, &metrics).await;
@@ -674,6 +698,18 @@ async fn a_run_killed_with_the_server_resumes_on_the_same_losses_and_cancel_stop
         assert!(t0.elapsed() < Duration::from_secs(120), "the long run never started: {j}");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
+    // Issue 23: a long run holds back no other project: a new one is prepared while it trains.
+    let t1 = Instant::now();
+    let (other, _) = new_project(&api, &store, &data_dir, project_request("meanwhile", 0)).await;
+    assert_eq!(store.project(other).await.unwrap().status, "ready");
+    assert_eq!(api.get(&format!("/api/v1/jobs/{long_job}")).await["status"], "running");
+    eprintln!("a project prepared in {:?} while a 1M-step run trained", t1.elapsed());
+    // And the server's most steps per run holds.
+    let (s, e) = api
+        .call(reqwest::Method::POST, &format!("/api/v1/projects/{pid}/runs"), Some(launch(5_000_000)))
+        .await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("most steps per run"), "{e}");
     // Annotators are not held up by the training run: one labels every pair there is (the 30
     // made at the start and the 200 imported), and the refill after them, sampled from the
     // reward version, answers while the run trains.

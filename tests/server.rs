@@ -10,7 +10,7 @@ use common::app::{TestDb, annotator, app_with_project, owner};
 use preflab::app::{App, random_token, token_hash};
 use preflab::server::auth::Access;
 use preflab::server::{AppState, route_table, router};
-use preflab::store::{Role, UserRow};
+use preflab::store::{MemberRole, Role, UserRow};
 use std::sync::Arc;
 use tower::ServiceExt;
 
@@ -178,6 +178,86 @@ async fn every_route_against_every_role_and_membership() {
         }
     }
     assert_eq!(checked, table.len() * callers.len());
+}
+
+#[tokio::test]
+async fn a_member_removed_from_a_project_labels_nothing_more_and_gives_back_their_pairs() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let ed = app.store.create_user("ed", Role::Researcher, None).await.unwrap();
+    app.store.set_member(pid, ed.id, Some(MemberRole::Editor)).await.unwrap();
+    let first = app.next_pair(&ed, pid, &[]).await.unwrap().pair.unwrap();
+    let second = app.next_pair(&ed, pid, &[first.pair_id]).await.unwrap().pair.unwrap();
+    let submit = |pair_id: i64, key: &str| preflab::app::work::SubmitRequest {
+        pair_id,
+        choice: preflab::store::Choice::Left,
+        skip_reason: None,
+        response_ms: 900,
+        idempotency_key: key.into(),
+    };
+    let done = app.submit(&ed, &submit(first.pair_id, "k1")).await.unwrap();
+    app.store.set_member(pid, ed.id, None).await.unwrap();
+    // The pair leased before the removal is not theirs to label any more, nor the label to undo.
+    let c = session(&app, &ed).await;
+    let body = serde_json::json!({"pair_id": second.pair_id, "choice": "left", "response_ms": 900,
+        "idempotency_key": "k2"});
+    let (status, text) =
+        send(&app, request(&Method::POST, "/api/v1/labels", Some(&c), &body.to_string())).await;
+    assert_eq!(status, StatusCode::FORBIDDEN, "{text}");
+    assert!(text.contains("not a member of project"), "{text}");
+    let (status, text) =
+        send(&app, request(&Method::POST, &format!("/api/v1/labels/{}/undo", done.label_id), Some(&c), "{}"))
+            .await;
+    assert_eq!(status, StatusCode::FORBIDDEN, "{text}");
+    let labels = app.store.labels(pid).await.unwrap();
+    assert_eq!(labels.iter().filter(|l| l.annotator_id == ed.id).count(), 1, "only the label made before");
+    // Made a viewer: no labeling either. The pairs they held went back: another member gets
+    // both of them at once.
+    app.store.set_member(pid, ed.id, Some(MemberRole::Viewer)).await.unwrap();
+    assert!(matches!(
+        app.submit(&ed, &submit(second.pair_id, "k3")).await,
+        Err(preflab::app::AppError::Forbidden(_))
+    ));
+    let olga = owner(&app, pid, "olga").await;
+    let mut got = Vec::new();
+    while let Some(p) = app.next_pair(&olga, pid, &got).await.unwrap().pair {
+        got.push(p.pair_id);
+    }
+    assert!(got.contains(&second.pair_id), "the removed member's lease was kept: {got:?}");
+}
+
+#[tokio::test]
+async fn an_invite_link_makes_at_most_its_accounts() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let olga = owner(&app, pid, "olga").await;
+    let c = session(&app, &olga).await;
+    let ask = |body: &str| request(&Method::POST, &format!("/api/v1/projects/{pid}/invites"), Some(&c), body);
+    let (status, text) = send(&app, ask(r#"{"name": "batch", "max_accounts": 0}"#)).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("max_accounts = 0"), "{text}");
+    let (status, text) = send(&app, ask(r#"{"name": "batch", "max_accounts": 3}"#)).await;
+    assert_eq!(status, StatusCode::OK, "{text}");
+    let made: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(made["invite"]["max_accounts"], 3);
+    let token = made["path"].as_str().unwrap().trim_start_matches("/join/").to_string();
+    let w7 = app.join_invite(&token, Some("w-7")).await.unwrap().unwrap();
+    for _ in 0..2 {
+        app.join_invite(&token, None).await.unwrap().unwrap();
+    }
+    let err = app.join_invite(&token, None).await.unwrap_err();
+    assert!(err.to_string().contains("has made its 3 accounts"), "{err}");
+    // At the limit the link still signs in whom it made; a new worker id gets the message.
+    assert_eq!(app.join_invite(&token, Some("w-7")).await.unwrap().unwrap().id, w7.id);
+    let (status, text) =
+        send(&app, request(&Method::GET, &format!("/join/{token}?worker_id=w-8"), None, "")).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{text}");
+    assert!(text.contains("ask the researcher for a new link"), "{text}");
+    assert_eq!(app.store.invite(made["invite"]["id"].as_i64().unwrap()).await.unwrap().joined, 3);
+    // A link made without a limit has the default.
+    let (_, text) = send(&app, ask(r#"{"name": "plain"}"#)).await;
+    let plain: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(plain["invite"]["max_accounts"], preflab::app::accounts::DEFAULT_INVITE_ACCOUNTS);
 }
 
 #[tokio::test]
@@ -992,6 +1072,170 @@ async fn an_upload_whose_reading_killed_the_server_is_not_read_again() {
     assert!(!uploads.join("u.hdf5").exists(), "a refused upload is deleted");
 }
 
+/// Labels every pair of the project (one annotator, "left" each time).
+async fn label_all(app: &App, pid: i64) {
+    let w = annotator(app, pid, "labeler").await;
+    let mut n = 0;
+    while let Some(p) = app.next_pair(&w, pid, &[]).await.unwrap().pair {
+        let req = preflab::app::work::SubmitRequest {
+            pair_id: p.pair_id,
+            choice: if n % 2 == 0 { preflab::store::Choice::Left } else { preflab::store::Choice::Right },
+            skip_reason: None,
+            response_ms: 900,
+            idempotency_key: format!("all-{n}"),
+        };
+        app.submit(&w, &req).await.unwrap();
+        n += 1;
+    }
+    assert!(n > 0, "no pair to label");
+}
+
+/// Claims the next queued job as a worker that then dies (its 1 ms lease runs out with nothing
+/// recorded but `progress`), finishing the fixture's own jobs by hand on the way.
+async fn claim_and_die(app: &preflab::app::App, job: i64, progress: Option<serde_json::Value>) {
+    loop {
+        let c = app.store.claim_job("died", 1).await.unwrap().expect("the job is queued");
+        if c.id == job {
+            if let Some(p) = progress {
+                app.store.heartbeat_job(job, "died", 1, &p).await.unwrap();
+            }
+            break;
+        }
+        app.store.finish_job(c.id, preflab::store::JobStatus::Done, None, None).await.unwrap();
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+}
+
+/// Runs a worker until `job` ends; returns its row.
+async fn work_until_ended(app: &std::sync::Arc<preflab::app::App>, job: i64) -> preflab::store::Job {
+    use preflab::store::JobStatus;
+    let stop = tokio_util::sync::CancellationToken::new();
+    let worker = tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "next".into(), stop.clone()));
+    let t0 = std::time::Instant::now();
+    let j = loop {
+        let j = app.store.job(job).await.unwrap();
+        if matches!(j.status, JobStatus::Done | JobStatus::Failed | JobStatus::Cancelled)
+            || t0.elapsed() > std::time::Duration::from_secs(60)
+        {
+            break j;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    };
+    stop.cancel();
+    worker.await.unwrap();
+    j
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_whose_process_died_in_its_setup_is_not_run_into_the_same_crash() {
+    use preflab::store::JobStatus;
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    label_all(&app, pid).await;
+    // Died before it made progress (a run whose sizes abort the process, say): failed, named.
+    let job = app.request_reward_version(pid, true, "test").await.unwrap();
+    claim_and_die(&app, job.id, None).await;
+    let j = work_until_ended(&app, job.id).await;
+    assert_eq!((j.status, j.attempts), (JobStatus::Failed, 2), "{j:?}");
+    let err = j.error.as_deref().unwrap();
+    assert!(
+        err.contains("the server stopped while running this job") && err.contains("not run again"),
+        "{err}"
+    );
+    // A prepare that died reading its dataset: the project fails, it is not read again.
+    let req = preflab::app::projects::CreateProject::generated("died", "pendulum", 1000, 1);
+    let (p, job) = app.create_project(req.clone(), None).await.unwrap();
+    claim_and_die(&app, job, Some(serde_json::json!({"stage": "dataset", "fraction": 0.0}))).await;
+    let j = work_until_ended(&app, job).await;
+    assert_eq!(j.status, JobStatus::Failed, "{j:?}");
+    assert_eq!(app.store.project(p.id).await.unwrap().status, "failed");
+    // One that died past its setup (it reported more done than at its start) is resumed.
+    let (p, job) = app.create_project(req, None).await.unwrap();
+    claim_and_die(&app, job, Some(serde_json::json!({"stage": "pairs", "fraction": 0.5, "advanced": true})))
+        .await;
+    let j = work_until_ended(&app, job).await;
+    assert_eq!((j.status, j.attempts), (JobStatus::Done, 2), "{j:?}");
+    assert_eq!(app.store.project(p.id).await.unwrap().status, "ready");
+    // A job's own reports mark it: the first is where it starts, a larger one is progress.
+    let job = app.request_reward_version(pid, true, "test").await.unwrap();
+    let j = work_until_ended(&app, job.id).await;
+    assert_eq!(j.status, JobStatus::Done, "{j:?}");
+    assert_eq!(j.progress.as_ref().unwrap()["advanced"], true, "{j:?}");
+}
+
+/// Issue 23: an upload whose rows the chosen environment cannot draw was marked ready, and
+/// its annotators got only errors. Now its preparation fails and says why.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_that_can_never_be_drawn_is_refused_not_made_ready() {
+    use preflab::store::JobStatus;
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let uploads = db.dir.path().join("uploads");
+    std::fs::create_dir_all(&uploads).unwrap();
+    let make = |env: &str, drop_states: bool, file: &str| {
+        let cfg = preflab::data::generate::GenerateConfig {
+            env: env.into(),
+            policy: preflab::data::generate::PolicyKind::Medium,
+            steps: 300,
+            seed: 2,
+        };
+        let mut ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
+        if drop_states {
+            (ds.qpos, ds.qvel) = (None, None);
+        }
+        preflab::data::d4rl::write(&ds, &uploads.join(file), preflab::data::d4rl::Precision::F32).unwrap();
+    };
+    make("pendulum", true, "no-states.hdf5");
+    make("point-maze-umaze", false, "maze.hdf5");
+    make("pendulum", false, "fine.hdf5");
+    for (file, env, want) in [
+        ("no-states.hdf5", "pendulum", Some("no infos/qpos")),
+        ("maze.hdf5", "pendulum", Some("cannot be drawn as pendulum")),
+        ("fine.hdf5", "pendulum", None),
+    ] {
+        let mut req = preflab::app::projects::CreateProject::generated(file, env, 300, 1);
+        req.source =
+            preflab::app::projects::Source::Upload { path: format!("uploads/{file}"), name: file.into() };
+        let (p, job) = app.create_project(req, None).await.unwrap();
+        let j = work_until_ended(&app, job).await;
+        let status = app.store.project(p.id).await.unwrap().status;
+        match want {
+            Some(why) => {
+                assert_eq!((j.status, status.as_str()), (JobStatus::Failed, "failed"), "{file}: {j:?}");
+                let err = j.error.unwrap();
+                assert!(err.contains(why) && err.contains("cannot be drawn"), "{file}: {err}");
+                assert!(
+                    !err.contains(&*db.dir.path().to_string_lossy()),
+                    "{file}: the message names a server path: {err}"
+                );
+            }
+            None => assert_eq!((j.status, status.as_str()), (JobStatus::Done, "ready"), "{file}: {j:?}"),
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn label_here_holds_the_projects_pair_cap() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    label_all(&app, pid).await;
+    let job = app.request_reward_version(pid, true, "test").await.unwrap();
+    let j = work_until_ended(&app, job.id).await;
+    let v = j.result.unwrap()["reward_version_id"].as_i64().unwrap();
+    // At the cap (the fixture's cap is its pair count): refused, naming it.
+    let err = app.label_here(v, 5, 7).await.unwrap_err();
+    assert!(matches!(err, preflab::app::AppError::Conflict(_)), "{err:?}");
+    assert!(err.to_string().contains("the most it may (4)"), "{err}");
+    // Two below it: two of the seven asked for, then refused again.
+    let mut cfg = preflab::app::AppConfig::new(db.dir.path());
+    cfg.max_query_pairs = 6;
+    let roomier = App::new(app.store.clone(), cfg);
+    let (added, _) = roomier.label_here(v, 5, 7).await.unwrap();
+    assert_eq!(added, 2);
+    assert_eq!(app.store.query_pair_count(pid).await.unwrap(), 6);
+    assert!(matches!(roomier.label_here(v, 5, 7).await, Err(preflab::app::AppError::Conflict(_))));
+}
+
 #[tokio::test]
 async fn the_csrf_token_travels_in_bodies_only_and_a_cut_off_upload_leaves_no_file() {
     let db = TestDb::sqlite();
@@ -1039,6 +1283,81 @@ async fn the_csrf_token_travels_in_bodies_only_and_a_cut_off_upload_leaves_no_fi
         .map(|d| d.filter_map(Result::ok).map(|e| e.path()).collect())
         .unwrap_or_default();
     assert!(left.is_empty(), "partial uploads left behind: {left:?}");
+}
+
+/// Issue 23: uploads were cut at the request time limit (2 GiB needed 34 MB/s) and left their
+/// partial file. Now an upload may take as long as it keeps sending; one that stalls is cut
+/// and leaves nothing; a crash's partial file is swept at the next start.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_is_limited_by_idle_time_not_total_time_and_leaves_no_partial_file() {
+    use futures_util::StreamExt;
+    let db = TestDb::sqlite();
+    let cfg = preflab::data::generate::GenerateConfig {
+        env: "pendulum".into(),
+        policy: preflab::data::generate::PolicyKind::Medium,
+        steps: 2000,
+        seed: 4,
+    };
+    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
+    let file = db.dir.path().join("src.hdf5");
+    preflab::data::d4rl::write(&ds, &file, preflab::data::d4rl::Precision::F32).unwrap();
+    let bytes = std::fs::read(&file).unwrap();
+    let store = preflab::store::Store::connect(&db.url).await.unwrap();
+    let mut config = preflab::app::AppConfig::new(db.dir.path());
+    config.request_timeout = std::time::Duration::from_millis(1000);
+    config.upload_idle = std::time::Duration::from_millis(400);
+    let app = Arc::new(App::new(store, config));
+    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let c = session(&app, &r).await;
+    // The form in 12 pieces, `gap` apart; `stall` more after the 6th.
+    let upload = |name: &str, gap: u64, stall: u64| {
+        let b = "Zz";
+        let mut body = format!(
+            "--{b}\r\nContent-Disposition: form-data; name=\"csrf\"\r\n\r\n{}\r\n--{b}\r\nContent-Disposition: form-data; name=\"name\"\r\n\r\n{name}\r\n--{b}\r\nContent-Disposition: form-data; name=\"env\"\r\n\r\npendulum\r\n--{b}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"p.hdf5\"\r\n\r\n",
+            c.csrf
+        )
+        .into_bytes();
+        body.extend_from_slice(&bytes);
+        body.extend(format!("\r\n--{b}--\r\n").into_bytes());
+        let piece = body.len().div_ceil(12);
+        let pieces: Vec<Vec<u8>> = body.chunks(piece).map(<[u8]>::to_vec).collect();
+        let stream =
+            futures_util::stream::iter(pieces.into_iter().enumerate()).then(move |(i, p)| async move {
+                let wait = gap + if i == 6 { stall } else { 0 };
+                tokio::time::sleep(std::time::Duration::from_millis(wait)).await;
+                Ok::<_, std::io::Error>(axum::body::Bytes::from(p))
+            });
+        Request::builder()
+            .method("POST")
+            .uri("/projects/upload")
+            .header(header::COOKIE, &c.cookie)
+            .header(header::CONTENT_TYPE, format!("multipart/form-data; boundary={b}"))
+            .body(Body::from_stream(stream))
+            .unwrap()
+    };
+    let folder = db.dir.path().join(app.upload_dir(r.id));
+    let files = || -> Vec<String> {
+        std::fs::read_dir(&folder)
+            .map(|d| d.filter_map(Result::ok).map(|e| e.file_name().to_string_lossy().into_owned()).collect())
+            .unwrap_or_default()
+    };
+    // 12 pieces 150 ms apart: 1.8 s in all, past the 1 s request limit, never idle 400 ms.
+    let t0 = std::time::Instant::now();
+    let (status, text) = send(&app, upload("slow", 150, 0)).await;
+    assert!(t0.elapsed() > std::time::Duration::from_millis(1500));
+    assert_eq!(status, StatusCode::SEE_OTHER, "a slow upload that keeps sending is taken: {text}");
+    let kept = files();
+    assert_eq!(kept.len(), 1, "{kept:?}");
+    assert!(kept[0].ends_with(".hdf5"), "{kept:?}");
+    // Silent for 700 ms mid-file: cut, named, and no file of it stays.
+    let (status, text) = send(&app, upload("stalled", 10, 700)).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("the upload stalled: nothing arrived for"), "{text}");
+    assert_eq!(files(), kept, "the stalled upload left a file");
+    // A partial file a crash left is deleted when the server starts; kept files stay.
+    std::fs::write(folder.join("dead.hdf5.part"), b"\x89HDF\r\n\x1a\n...").unwrap();
+    assert_eq!(app.sweep_partial_uploads(), 1);
+    assert_eq!(files(), kept);
 }
 
 #[tokio::test]

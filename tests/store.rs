@@ -424,3 +424,74 @@ async fn an_import_counts_only_once_done_restarts_clean_and_a_cancelled_one_free
         assert_eq!(store.labels(pid).await.unwrap().len(), 20);
     }
 }
+
+/// Issue 23: cleaning up a failed 20k-pair import held SQLite's one writer for seconds per
+/// batch (each deleted pair read the whole table to check `repeat_of`); annotators waited
+/// behind it. Now the cleanup is batched over indexed keys and submits go on meanwhile.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cleaning_up_a_failed_import_does_not_hold_annotators_up() {
+    use preflab::store::{ImportedLabel, NewLabelImport};
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 300, 1, |_| {}).await;
+    let store = app.store.clone();
+    let rita = store.create_user("rita", preflab::store::Role::Researcher, None).await.unwrap();
+    let new = NewLabelImport {
+        project_id: pid,
+        actor_id: rita.id,
+        sha256: "ef".repeat(32),
+        file_name: "big.jsonl".into(),
+        path: "uploads/u1/big.jsonl".into(),
+        bytes: 10,
+        label_as: None,
+    };
+    let import = store.create_label_import(&new).await.unwrap();
+    const N: i64 = 20_000;
+    store.start_label_import(import.id, N).await.unwrap();
+    for b in 0..N / 1000 {
+        let batch: Vec<ImportedLabel> = (0..1000)
+            .map(|i| {
+                let k = b * 1000 + i;
+                ImportedLabel {
+                    a: (k % 2990, 5),
+                    b: (2000 + k / 2990, 5),
+                    y: Some(1.0),
+                    skip: None,
+                    source: "x".into(),
+                }
+            })
+            .collect();
+        store.write_label_import_batch(&import, (b * 1000) as usize, &batch).await.unwrap();
+    }
+    assert_eq!(store.pairs(pid).await.unwrap().len(), 300 + N as usize);
+    let cleanup = {
+        let store = store.clone();
+        tokio::spawn(async move {
+            let t0 = std::time::Instant::now();
+            store.finish_label_import(import.id, Some("cancelled")).await.unwrap();
+            t0.elapsed()
+        })
+    };
+    // An annotator labels while the cleanup runs; every answer comes quickly.
+    let w = annotator(&app, pid, "w").await;
+    let (mut worst, mut n) = (std::time::Duration::ZERO, 0);
+    while !cleanup.is_finished() && n < 300 {
+        let t0 = std::time::Instant::now();
+        let Some(p) = app.next_pair(&w, pid, &[]).await.unwrap().pair else { break };
+        let req = SubmitRequest {
+            pair_id: p.pair_id,
+            choice: preflab::store::Choice::Left,
+            skip_reason: None,
+            response_ms: 900,
+            idempotency_key: format!("k{n}"),
+        };
+        app.submit(&w, &req).await.unwrap();
+        worst = worst.max(t0.elapsed());
+        n += 1;
+    }
+    let took = cleanup.await.unwrap();
+    assert_eq!(store.pairs(pid).await.unwrap().len(), 300, "the import's pairs are gone");
+    assert!(n > 0, "no label went in while the cleanup ran");
+    eprintln!("cleanup of {N} imported pairs: {took:?}; {n} labels meanwhile, slowest next+submit {worst:?}");
+    assert!(worst < std::time::Duration::from_secs(1), "an annotator waited {worst:?} behind the cleanup");
+    assert!(took < std::time::Duration::from_secs(60), "the cleanup took {took:?}");
+}

@@ -1,8 +1,13 @@
 //! Ways in: staff accounts, API tokens, sessions, one-time sign-in links and invite links. Every
 //! secret arrives here as sent and is stored only as its hash.
 
-use super::{App, AppResult, random_token, token_hash};
+use super::{App, AppError, AppResult, random_token, token_hash};
 use crate::store::{ApiTokenRow, InviteRow, Role, UserRow};
+
+/// The accounts an invite link makes unless its creator says otherwise.
+pub const DEFAULT_INVITE_ACCOUNTS: i64 = 500;
+/// The most accounts one invite link may make.
+pub const MAX_INVITE_ACCOUNTS: i64 = 100_000;
 
 impl App {
     /// Whether the database answers (`/healthz`).
@@ -38,11 +43,24 @@ impl App {
         Ok(self.store.consume_signin_link(&token_hash(token)).await?)
     }
 
-    /// A new invite link for a project: the secret for its path (shown once) and its row.
-    pub async fn create_invite(&self, project_id: i64, name: &str) -> AppResult<(String, InviteRow)> {
+    /// A new invite link for a project: the secret for its path (shown once) and its row. It
+    /// makes at most `max_accounts` annotator accounts (default [`DEFAULT_INVITE_ACCOUNTS`],
+    /// at most [`MAX_INVITE_ACCOUNTS`]).
+    pub async fn create_invite(
+        &self,
+        project_id: i64,
+        name: &str,
+        max_accounts: Option<i64>,
+    ) -> AppResult<(String, InviteRow)> {
+        let max = max_accounts.unwrap_or(DEFAULT_INVITE_ACCOUNTS);
+        if !(1..=MAX_INVITE_ACCOUNTS).contains(&max) {
+            return Err(AppError::Invalid(format!(
+                "max_accounts = {max}: an invite link makes 1 to {MAX_INVITE_ACCOUNTS} accounts"
+            )));
+        }
         self.store.project(project_id).await?;
         let token = random_token();
-        let invite = self.store.create_invite(project_id, name, &token_hash(&token)).await?;
+        let invite = self.store.create_invite(project_id, name, &token_hash(&token), max).await?;
         Ok((token, invite))
     }
 

@@ -87,23 +87,39 @@ impl App {
             project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset yet".into()))?;
         let ds = self.dataset(dataset_id).await?;
         let labels: Vec<Label> = self.export_labels(project_id).await?.into_iter().map(|(_, l)| l).collect();
+        if !labels.iter().any(|l| l.y.is_some()) {
+            return Err(AppError::Conflict(format!(
+                "project {project_id} has no answered query labels yet: the Uni-RLHF format holds \
+                 answers only (skips are left out)"
+            )));
+        }
         let env = project.settings.env.clone().unwrap_or_else(|| "dataset".into());
-        let dir = tempfile_dir(&self.config.data_dir)?;
-        let summary = crate::data::uni_rlhf::export(&labels, &ds, &dir, "preflab", &env)?;
+        let dir = ExportDir::new(&self.config.data_dir)?;
+        let summary = crate::data::uni_rlhf::export(&labels, &ds, &dir.0, "preflab", &env)?;
         let mut out = Vec::new();
         for p in [&summary.labels, &summary.indices_1, &summary.indices_2] {
             let bytes = std::fs::read(p).map_err(|e| AppError::Internal(e.to_string()))?;
             out.push((p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), bytes));
         }
-        let _ = std::fs::remove_dir_all(&dir);
         Ok(out)
     }
 }
 
-fn tempfile_dir(data_dir: &std::path::Path) -> AppResult<std::path::PathBuf> {
-    let dir = data_dir.join("tmp").join(format!("export-{}", super::random_token()));
-    std::fs::create_dir_all(&dir).map_err(|e| AppError::Internal(format!("{}: {e}", dir.display())))?;
-    Ok(dir)
+/// A scratch folder for one export, deleted however the export ends.
+struct ExportDir(std::path::PathBuf);
+
+impl ExportDir {
+    fn new(data_dir: &std::path::Path) -> AppResult<ExportDir> {
+        let dir = data_dir.join("tmp").join(format!("export-{}", super::random_token()));
+        std::fs::create_dir_all(&dir).map_err(|e| AppError::Internal(format!("{}: {e}", dir.display())))?;
+        Ok(ExportDir(dir))
+    }
+}
+
+impl Drop for ExportDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 /// A text cell of the CSV export: quoted when it holds a comma, quote or line break, and

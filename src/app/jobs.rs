@@ -154,14 +154,36 @@ pub struct JobCtx {
     /// The job.
     pub job: Job,
     progress: Arc<Mutex<serde_json::Value>>,
+    /// The amount (`done`, else `fraction`) of this attempt's first report.
+    first_amount: Arc<Mutex<Option<f64>>>,
+    /// Wakes the heartbeat when the attempt first advances, so that the row says so at once.
+    advanced: Arc<tokio::sync::Notify>,
     cancel: Arc<AtomicBool>,
     shutdown: CancellationToken,
 }
 
 impl JobCtx {
-    /// Replaces the job's progress (`{"stage": .., "done": .., "total": .., ...}`).
-    pub fn report(&self, progress: serde_json::Value) {
-        *self.progress.lock().expect("progress lock") = progress;
+    /// Replaces the job's progress (`{"stage": .., "done": .., "total": .., ...}`). Once an
+    /// attempt reports more done (`done`, else `fraction`) than in its first report, the
+    /// progress says `"advanced": true`: the attempt got past its setup, which decides whether
+    /// a crash of this attempt is run again (`earlier_attempt_crashed_in_setup`).
+    pub fn report(&self, mut progress: serde_json::Value) {
+        let amount = progress.get("done").or_else(|| progress.get("fraction")).and_then(|v| v.as_f64());
+        if let Some(a) = amount {
+            let mut first = self.first_amount.lock().expect("progress lock");
+            match *first {
+                None => *first = Some(a),
+                Some(f) if a > f => progress["advanced"] = true.into(),
+                Some(_) => {}
+            }
+        }
+        let mut current = self.progress.lock().expect("progress lock");
+        let first_advance = progress["advanced"] == true && current["advanced"] != true;
+        *current = progress;
+        drop(current);
+        if first_advance {
+            self.advanced.notify_one();
+        }
     }
 
     /// True once the job should stop: a cancel was asked for or the process is shutting down.
@@ -201,7 +223,9 @@ impl App {
     /// Runs `f` on a blocking thread inside the compute pool (all cores but one), so the
     /// learning core's rayon work never takes the runtime's last core.
     pub async fn compute<T: Send + 'static>(&self, f: impl FnOnce() -> T + Send + 'static) -> AppResult<T> {
-        let pool = self.compute_pool.clone();
+        // The short-jobs slot has its own thread, so that it never waits on a training run.
+        let short = SHORT_SLOT.try_with(|s| *s).unwrap_or(false);
+        let pool = if short { self.short_pool.clone() } else { self.compute_pool.clone() };
         tokio::task::spawn_blocking(move || pool.install(f))
             .await
             .map_err(|e| AppError::Internal(format!("a job thread failed: {e}")))
@@ -225,11 +249,27 @@ pub fn lower_priority() {
 /// Runs jobs until `shutdown` is cancelled. A job running then is stopped at its next step
 /// (a run checkpoints) and handed back to the queue.
 pub async fn run_worker(app: Arc<App>, worker_id: String, shutdown: CancellationToken) {
+    // Two slots: one takes any job, the other every job but training runs, so that a long
+    // run (hours) holds back no other project's preparation, label import, reward training,
+    // relabeling or evaluation. Training runs wait for each other, oldest first.
+    let short = tokio::spawn(
+        SHORT_SLOT.scope(true, run_slot(app.clone(), format!("{worker_id}-short"), shutdown.clone(), true)),
+    );
+    run_slot(app, worker_id, shutdown, false).await;
+    let _ = short.await;
+}
+
+tokio::task_local! {
+    /// Set in the short-jobs slot: its computations run on their own thread.
+    static SHORT_SLOT: bool;
+}
+
+async fn run_slot(app: Arc<App>, worker_id: String, shutdown: CancellationToken, short_only: bool) {
     loop {
         if shutdown.is_cancelled() {
             return;
         }
-        match app.store.claim_job(&worker_id, LEASE_MS).await {
+        match app.store.claim_job_of(&worker_id, LEASE_MS, short_only).await {
             Ok(Some(job)) => run_one(&app, &worker_id, job, &shutdown).await,
             Ok(None) => {
                 tokio::select! {
@@ -245,11 +285,29 @@ pub async fn run_worker(app: Arc<App>, worker_id: String, shutdown: Cancellation
     }
 }
 
+/// Whether the attempt before this one ended with the process (a crash, kill -9, the OS's OOM
+/// killer: a shutdown hands a job back uncounted) before it got past its setup. Such a job is
+/// not run again: what killed the process was most likely the job itself (its sizes, its
+/// file), and running it again would take the server down again.
+fn earlier_attempt_crashed_in_setup(job: &Job) -> bool {
+    job.attempts > 1 && !job.progress.as_ref().is_some_and(|p| p["advanced"] == true)
+}
+
 async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &CancellationToken) {
     tracing::info!(job = job.id, kind = %job.kind, attempt = job.attempts, "job started");
+    let crashed_in_setup = earlier_attempt_crashed_in_setup(&job);
+    let started = serde_json::json!({"stage": "started", "attempt": job.attempts});
+    // Recorded before any work, so that the next claim reads this attempt's progress, not an
+    // earlier one's.
+    if let Err(e) = app.store.heartbeat_job(job.id, worker_id, LEASE_MS, &started).await {
+        tracing::warn!(job = job.id, "recording the job's start: {e}");
+        return;
+    }
     let ctx = JobCtx {
         job: job.clone(),
-        progress: Arc::new(Mutex::new(serde_json::json!({"stage": "started"}))),
+        progress: Arc::new(Mutex::new(started)),
+        first_amount: Arc::new(Mutex::new(None)),
+        advanced: Arc::new(tokio::sync::Notify::new()),
         cancel: Arc::new(AtomicBool::new(job.cancel_requested)),
         shutdown: shutdown.clone(),
     };
@@ -263,6 +321,7 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
             loop {
                 tokio::select! {
                     _ = tokio::time::sleep(Duration::from_millis(1000)) => {}
+                    _ = ctx.advanced.notified() => {}
                     _ = beat.cancelled() => return,
                 }
                 let p = ctx.progress.lock().expect("progress lock").clone();
@@ -280,7 +339,7 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
         });
     }
     let result = match JobPayload::of(&job) {
-        Ok(payload) => run_payload(app, &ctx, payload).await,
+        Ok(payload) => run_payload(app, &ctx, payload, crashed_in_setup).await,
         Err(e) => Err(JobError::Failed(e)),
     };
     drop(stop_beat);
@@ -297,7 +356,9 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
             let at = p.get("done").map(|d| format!(" at step {d}")).unwrap_or_default();
             app.store.finish_job(job.id, JobStatus::Cancelled, None, Some(&format!("cancelled{at}"))).await
         }
-        Err(JobError::Failed(e)) => app.store.finish_job(job.id, JobStatus::Failed, None, Some(e)).await,
+        Err(JobError::Failed(e)) => {
+            app.store.finish_job(job.id, JobStatus::Failed, None, Some(&super::redact_paths(e))).await
+        }
     };
     if let Err(e) = recorded {
         tracing::warn!(job = job.id, "recording the job's end: {e}");
@@ -312,7 +373,19 @@ async fn run_payload(
     app: &Arc<App>,
     ctx: &JobCtx,
     payload: JobPayload,
+    crashed_in_setup: bool,
 ) -> Result<serde_json::Value, JobError> {
+    let crashed = || {
+        format!(
+            "the server stopped while running this job (attempt {} of it ended with the process \
+             before the job made progress); it is not run again into the same crash: check its \
+             settings (a run's network, batch and context sizes; the file it reads) and start it again",
+            ctx.job.attempts - 1
+        )
+    };
+    if crashed_in_setup && !matches!(payload, JobPayload::PrepareProject(_)) {
+        return Err(JobError::Failed(crashed()));
+    }
     match payload {
         JobPayload::PrepareProject(p) => {
             let report = |stage: &str, fraction: f64| {
@@ -328,6 +401,8 @@ async fn run_payload(
                      read again: check the file, or upload a fixed one",
                     ctx.job.attempts - 1
                 )))
+            } else if crashed_in_setup {
+                Err(super::AppError::Invalid(crashed()))
             } else {
                 app.prepare_project(&p, &report).await
             };

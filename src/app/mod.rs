@@ -88,6 +88,18 @@ pub struct AppConfig {
     /// The URL people reach the server at (`--public-url`), when it is behind a proxy: a
     /// form posted from it is from this site whatever `Host` the proxy sends.
     pub public_url: Option<String>,
+    /// The longest a request may take, head to answer (uploads excepted: see `upload_idle`).
+    pub request_timeout: std::time::Duration,
+    /// A dataset upload is cut when nothing arrives for this long; it may take as long as it
+    /// keeps sending (a 2 GiB file on a slow link takes minutes).
+    pub upload_idle: std::time::Duration,
+    /// The most steps one run may ask for (`--max-run-steps`).
+    pub max_run_steps: usize,
+    /// The most memory one dataset's arrays may take (checked before they are read).
+    pub max_dataset_bytes: u64,
+    /// The most memory the datasets kept loaded take in all; past it the least recently used
+    /// are let go.
+    pub dataset_cache_bytes: u64,
 }
 
 impl AppConfig {
@@ -101,6 +113,11 @@ impl AppConfig {
             max_upload_bytes: 2 << 30,
             max_upload_space_bytes: 20 << 30,
             public_url: None,
+            request_timeout: std::time::Duration::from_secs(60),
+            upload_idle: std::time::Duration::from_secs(30),
+            max_run_steps: runs::DEFAULT_MAX_RUN_STEPS,
+            max_dataset_bytes: 2 << 30,
+            dataset_cache_bytes: 4 << 30,
         }
     }
 }
@@ -111,8 +128,8 @@ pub struct App {
     pub store: Store,
     /// Settings.
     pub config: AppConfig,
-    /// Loaded datasets by dataset id (frames and samplers need the rows).
-    datasets: Mutex<HashMap<i64, Arc<Dataset>>>,
+    /// Loaded datasets (frames and samplers need the rows), bounded in bytes.
+    datasets: Mutex<DatasetCache>,
     /// Serializes queue refills within this process.
     refill: tokio::sync::Mutex<()>,
     /// Bias maps are computed one at a time (each holds the dataset's reward rows): a crowd
@@ -120,6 +137,8 @@ pub struct App {
     bias_maps: tokio::sync::Mutex<()>,
     /// Where jobs run the learning core: all cores but one, so that requests keep a core.
     compute_pool: Arc<rayon::ThreadPool>,
+    /// Where the worker's short-jobs slot computes (one thread): never behind a training run.
+    short_pool: Arc<rayon::ThreadPool>,
     /// Sign-in backoff per account and address.
     pub signin: signin::SignInLimits,
     /// The live feeds of watched projects (the pages' SSE streams).
@@ -149,14 +168,22 @@ impl App {
             .thread_name(|i| format!("preflab-rayon-{i}"))
             .start_handler(|_| jobs::lower_priority())
             .build_global();
+        let short_pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .thread_name(|i| format!("preflab-short-{i}"))
+            .start_handler(|_| jobs::lower_priority())
+            .build()
+            .expect("a thread pool of one thread builds");
+        register_data_root(&config.data_dir);
         App {
             store,
             config,
-            datasets: Mutex::new(HashMap::new()),
+            datasets: Mutex::new(DatasetCache::default()),
             draw: Arc::new(crate::envs::gym::DrawPool::new()),
             refill: tokio::sync::Mutex::new(()),
             bias_maps: tokio::sync::Mutex::new(()),
             compute_pool: Arc::new(compute_pool),
+            short_pool: Arc::new(short_pool),
             signin: signin::SignInLimits::default(),
             live: live::Live::default(),
             shutdown: tokio_util::sync::CancellationToken::new(),
@@ -165,17 +192,27 @@ impl App {
 
     /// The rows of a recorded dataset, loaded once (off the async runtime).
     pub async fn dataset(&self, dataset_id: i64) -> AppResult<Arc<Dataset>> {
-        if let Some(ds) = self.datasets.lock().expect("dataset cache").get(&dataset_id) {
-            return Ok(ds.clone());
+        if let Some(ds) = self.datasets.lock().expect("dataset cache").get(dataset_id) {
+            return Ok(ds);
         }
         let row = self.store.dataset(dataset_id).await?;
         let path = self.data_path(&row.path)?;
-        let ds = tokio::task::spawn_blocking(move || crate::data::load(&path))
+        let max = self.config.max_dataset_bytes;
+        let ds = tokio::task::spawn_blocking(move || crate::data::load_within(&path, max))
             .await
             .map_err(|e| AppError::Internal(e.to_string()))??;
         let ds = Arc::new(ds);
-        self.datasets.lock().expect("dataset cache").insert(dataset_id, ds.clone());
+        self.datasets.lock().expect("dataset cache").insert(
+            dataset_id,
+            ds.clone(),
+            self.config.dataset_cache_bytes,
+        );
         Ok(ds)
+    }
+
+    /// Bytes the datasets kept loaded take.
+    pub fn dataset_cache_bytes(&self) -> u64 {
+        self.datasets.lock().expect("dataset cache").bytes
     }
 
     /// `relative` inside the data dir; anything that could leave it (absolute, `..`) is
@@ -187,6 +224,40 @@ impl App {
             return Err(AppError::Internal(format!("stored path {relative:?} is not inside the data dir")));
         }
         Ok(self.config.data_dir.join(p))
+    }
+}
+
+/// Loaded datasets by id, at most a budget of bytes in all, the least recently used let go
+/// first (a dataset bigger than the whole budget is not kept).
+#[derive(Default)]
+struct DatasetCache {
+    entries: HashMap<i64, (Arc<Dataset>, u64, u64)>,
+    bytes: u64,
+    clock: u64,
+}
+
+impl DatasetCache {
+    fn get(&mut self, id: i64) -> Option<Arc<Dataset>> {
+        self.clock += 1;
+        let e = self.entries.get_mut(&id)?;
+        e.2 = self.clock;
+        Some(e.0.clone())
+    }
+
+    fn insert(&mut self, id: i64, ds: Arc<Dataset>, budget: u64) {
+        let size = ds.memory_bytes();
+        if size > budget || self.entries.contains_key(&id) {
+            return;
+        }
+        while self.bytes + size > budget {
+            let Some((&old, _)) = self.entries.iter().min_by_key(|(_, e)| e.2) else { break };
+            if let Some((_, b, _)) = self.entries.remove(&old) {
+                self.bytes -= b;
+            }
+        }
+        self.clock += 1;
+        self.entries.insert(id, (ds, size, self.clock));
+        self.bytes += size;
     }
 }
 
@@ -218,7 +289,9 @@ impl App {
             let req = projects::CreateProject::generated("Demo: point maze", "point-maze-umaze", 20_000, 0);
             let (p, _) = self.create_project(req, Some(admin.id)).await?;
             let token = random_token();
-            self.store.create_invite(p.id, "demo", &token_hash(&token)).await?;
+            self.store
+                .create_invite(p.id, "demo", &token_hash(&token), accounts::DEFAULT_INVITE_ACCOUNTS)
+                .await?;
             demo_invite = Some(format!("/join/{token}"));
         }
         let token = random_token();
@@ -252,6 +325,26 @@ impl App {
         format!("uploads/u{user_id}")
     }
 
+    /// Deletes what uploads cut off by a crash left (`*.part` under `uploads/`); returns how
+    /// many. An upload streams into a `.part` file that is renamed once whole, so a `.part`
+    /// seen when the server starts belongs to no request.
+    pub fn sweep_partial_uploads(&self) -> usize {
+        let root = self.config.data_dir.join("uploads");
+        let Ok(users) = std::fs::read_dir(&root) else { return 0 };
+        let mut n = 0;
+        for dir in users.flatten().filter(|e| e.file_type().is_ok_and(|t| t.is_dir())) {
+            let Ok(files) = std::fs::read_dir(dir.path()) else { continue };
+            for f in files.flatten() {
+                if f.file_name().to_string_lossy().ends_with(".part")
+                    && std::fs::remove_file(f.path()).is_ok()
+                {
+                    n += 1;
+                }
+            }
+        }
+        n
+    }
+
     /// Bytes `user_id`'s kept uploads take.
     pub async fn upload_space_used(&self, user_id: i64) -> u64 {
         let dir = self.config.data_dir.join(self.upload_dir(user_id));
@@ -270,8 +363,62 @@ pub fn random_token() -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// The data folders of this process's apps, as configured and canonical.
+static DATA_ROOTS: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+
+fn register_data_root(dir: &std::path::Path) {
+    let mut roots = DATA_ROOTS.lock().expect("roots lock");
+    let canonical = dir.canonicalize().ok();
+    for d in [Some(dir.to_path_buf()), canonical].into_iter().flatten() {
+        let mut s = d.display().to_string();
+        if !s.ends_with('/') {
+            s.push('/');
+        }
+        if s.len() > 1 && !roots.contains(&s) {
+            roots.push(s);
+        }
+    }
+    // Longest first, so that a folder inside another is cut whole.
+    roots.sort_by_key(|r| std::cmp::Reverse(r.len()));
+}
+
+/// `msg` with the server's data folder cut from every path in it: clients (error answers, a
+/// job's error) see files as the data folder names them (`projects/3/relabeled/...`), never
+/// where the server keeps them. The logs keep the whole path.
+pub fn redact_paths(msg: &str) -> String {
+    let roots = DATA_ROOTS.lock().expect("roots lock");
+    roots.iter().fold(msg.to_string(), |m, r| m.replace(r.as_str(), ""))
+}
+
 /// SHA-256 of a secret, hex: what the store keeps.
 pub fn token_hash(token: &str) -> String {
     use sha2::{Digest, Sha256};
     Sha256::digest(token.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows(n: usize) -> Arc<Dataset> {
+        use crate::data::Matrix;
+        Arc::new(Dataset::from_rows(Matrix::new(2, vec![0.0; 2 * n]), Matrix::new(1, vec![0.0; n])))
+    }
+
+    #[test]
+    fn the_dataset_cache_keeps_to_its_budget_and_lets_the_least_recently_used_go() {
+        let one = rows(1000).memory_bytes();
+        let mut c = DatasetCache::default();
+        c.insert(1, rows(1000), 2 * one);
+        c.insert(2, rows(1000), 2 * one);
+        assert!(c.get(1).is_some(), "both fit");
+        // A third pushes out the least recently used: 2 (1 was just read).
+        c.insert(3, rows(1000), 2 * one);
+        assert_eq!((c.get(1).is_some(), c.get(2).is_some(), c.get(3).is_some()), (true, false, true));
+        assert_eq!(c.bytes, 2 * one);
+        // One bigger than the whole budget is not kept.
+        c.insert(4, rows(5000), 2 * one);
+        assert!(c.get(4).is_none());
+        assert_eq!(c.bytes, 2 * one);
+    }
 }

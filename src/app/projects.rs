@@ -395,6 +395,24 @@ impl App {
             }
         };
         let ds = self.dataset(dataset_id).await?;
+        // A project whose segments cannot be drawn would answer its annotators only with
+        // errors: refused now, with the reason (no infos/qpos, a state of another robot).
+        if let Some(env) = project.settings.env.clone() {
+            let (pool, rows) = (self.draw.clone(), ds.clone());
+            let len = ds.len().clamp(1, 2);
+            tokio::task::spawn_blocking(move || {
+                super::frames::segment_view(&pool, &env, &rows, 0, len).map(|_| ())
+            })
+            .await
+            .map_err(|e| AppError::Internal(e.to_string()))?
+            .map_err(|e| {
+                AppError::Invalid(format!(
+                    "this dataset's rows cannot be drawn as {}: {e}; choose the environment the data \
+                         came from, or none",
+                    project.settings.env.as_deref().unwrap_or_default()
+                ))
+            })?;
+        }
         progress("pairs", 0.5);
         // Each step checks what a crashed earlier attempt already stored.
         let mut existing = self.store.pairs(project.id).await?;
@@ -475,8 +493,9 @@ impl App {
             AppError::Invalid(m) => AppError::Invalid(m.replace(&server_path, &shown)),
             other => other,
         };
+        let max = self.config.max_dataset_bytes;
         let (ds, sha) = tokio::task::spawn_blocking(move || -> AppResult<(Dataset, String)> {
-            let ds = crate::data::load(&full)?;
+            let ds = crate::data::load_within(&full, max)?;
             ds.validate(&full)?;
             Ok((ds, crate::data::sha256_file(&full).map_err(|e| AppError::Internal(e.to_string()))?))
         })

@@ -14,8 +14,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
 use std::path::{Path, PathBuf};
 
-/// The most gradient steps a run launched from the app may ask for.
-pub const MAX_RUN_STEPS: usize = 5_000_000;
+/// The most gradient steps a run launched from the app may ask for, unless the server sets
+/// another (`AppConfig::max_run_steps`, `preflab serve --max-run-steps`): 1M cpu-preset DTR
+/// steps are about 14 hours on 2 cores.
+pub const DEFAULT_MAX_RUN_STEPS: usize = 1_000_000;
 
 /// A relabel request.
 #[derive(Debug, Clone, Deserialize)]
@@ -229,8 +231,11 @@ impl App {
         let steps = req.steps.unwrap_or_else(|| {
             pipeline::default_steps(req.algo, req.preset.as_deref(), project.settings.env.as_deref(), None)
         });
-        if !(1..=MAX_RUN_STEPS).contains(&steps) {
-            return Err(AppError::Invalid(format!("steps {steps}: must be 1 to {MAX_RUN_STEPS}")));
+        let max = self.config.max_run_steps;
+        if !(1..=max).contains(&steps) {
+            return Err(AppError::Invalid(format!(
+                "steps {steps}: must be 1 to {max} (this server's most steps per run)"
+            )));
         }
         let eval_episodes = req.eval_episodes.unwrap_or(10);
         if !(1..=pipeline::MAX_EVAL_EPISODES).contains(&eval_episodes) {
@@ -386,6 +391,8 @@ impl App {
                 pipeline::train_policy(&spec, &mut on_event, &|| ctx2.is_cancelled()).map_err(JobError::from)
             })
             .await??;
+        // The run's folder as the data folder names it, not the server's path.
+        let summary = crate::learn::run::RunSummary { out: run.path.clone(), ..summary };
         let v = serde_json::to_value(&summary).expect("summaries serialize");
         self.store.set_run_summary(run.id, &v).await?;
         Ok(v)
@@ -447,6 +454,7 @@ impl App {
             episodes: e.episodes as usize,
             seed: e.seed as u64,
             mcap: Some(self.data_path(&e.path)?),
+            policy_name: Some(format!("run {} ({})", run.id, run.path)),
             device: Default::default(),
         };
         ctx.report(json!({"stage": "evaluating", "total": e.episodes}));

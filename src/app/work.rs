@@ -3,9 +3,10 @@
 //! feedback), a label taken back.
 
 use super::frames::{SegmentView, segment_view};
+use super::members::Need;
 use super::{App, AppError, AppResult};
 use crate::nn::dropout::splitmix64;
-use crate::store::{Choice, LabelRow, LeaseRow, PairKind, ProjectRow, Submit, UserRow};
+use crate::store::{Choice, LabelRow, LeaseRow, MemberRole, Owned, PairKind, ProjectRow, Submit, UserRow};
 use serde::{Deserialize, Serialize};
 
 /// A pair as the annotator sees it: left and right, never which is a or b.
@@ -253,10 +254,10 @@ impl App {
         if req.skip_reason.as_ref().is_some_and(|r| r.len() > 500) {
             return Err(AppError::Invalid("skip_reason is longer than 500 characters".into()));
         }
+        // Who may label now, not who could when the pair was leased: a member removed since
+        // (or made a viewer) holds no lease that still counts.
+        self.check_access(user, Owned::Pair, req.pair_id, Need::Work(MemberRole::Editor)).await?;
         let pair = self.store.pair(req.pair_id).await?;
-        if !may_work_on(user, pair.project_id) {
-            return Err(AppError::NotFound(format!("pair {} not found", req.pair_id)));
-        }
         let out = self
             .store
             .submit_label(&Submit {
@@ -293,7 +294,8 @@ impl App {
         if l.annotator_id != user.id {
             return Err(AppError::NotFound(format!("label {label_id} not found")));
         }
-        let project = self.project_for(user, l.project_id).await?;
+        self.check_access(user, Owned::Project, l.project_id, Need::Work(MemberRole::Editor)).await?;
+        let project = self.store.project(l.project_id).await?;
         let out = self
             .store
             .undo_label(label_id, user.id, self.config.undo_window_ms, project.settings.lease_ms)

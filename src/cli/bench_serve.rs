@@ -232,7 +232,9 @@ async fn one(
     let mut creds = Vec::new();
     for i in 0..n {
         let t = random_token();
-        app.store.create_invite(p.id, "bench", &token_hash(&t)).await?;
+        app.store
+            .create_invite(p.id, "bench", &token_hash(&t), crate::app::accounts::MAX_INVITE_ACCOUNTS)
+            .await?;
         let u = app.store.join_invite(&token_hash(&t), Some(&format!("w{i}"))).await?.context("invite")?;
         let (s, csrf) = (random_token(), random_token());
         app.store.create_session(&token_hash(&s), u.id, &csrf, 3_600_000).await?;

@@ -2,6 +2,7 @@
 //! first start, the URL and a one-time admin sign-in link printed. Stops gracefully on Ctrl-C
 //! or SIGTERM.
 
+use crate::server::listen::ConnLimits;
 use crate::server::{ServeConfig, serve};
 use clap::Args;
 use std::net::SocketAddr;
@@ -31,10 +32,42 @@ pub struct ServeArgs {
     /// The most space one researcher's uploads may take in all, GiB.
     #[arg(long, default_value_t = 20, env = "PREFLAB_MAX_UPLOAD_SPACE_GIB")]
     max_upload_space_gib: u64,
+    /// Connections served at once (default: the open-file limit, raised to its hard limit,
+    /// less 256, at most 4096); more wait to be accepted.
+    #[arg(long, env = "PREFLAB_MAX_CONNECTIONS")]
+    max_connections: Option<usize>,
+    /// Seconds a client may take to send a request's head.
+    #[arg(long, default_value_t = 10.0, env = "PREFLAB_HEADER_TIMEOUT_SECS")]
+    header_timeout_secs: f64,
+    /// The most training steps one run launched from the app may ask for.
+    #[arg(long, default_value_t = crate::app::runs::DEFAULT_MAX_RUN_STEPS, env = "PREFLAB_MAX_RUN_STEPS")]
+    max_run_steps: usize,
+    /// Seconds a shutdown waits for requests in flight before it closes what is open.
+    #[arg(long, default_value_t = 10.0, env = "PREFLAB_SHUTDOWN_GRACE_SECS")]
+    shutdown_grace_secs: f64,
 }
 
 /// Runs the server until Ctrl-C / SIGTERM.
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
+    let secs = |name: &str, v: f64| {
+        if (0.1..=3600.0).contains(&v) {
+            Ok(std::time::Duration::from_secs_f64(v))
+        } else {
+            Err(anyhow::anyhow!("--{name} {v}: must be 0.1 to 3600 seconds"))
+        }
+    };
+    let mut limits = ConnLimits::for_this_process();
+    if let Some(n) = a.max_connections {
+        if !(1..=65_536).contains(&n) {
+            anyhow::bail!("--max-connections {n}: must be 1 to 65536");
+        }
+        limits.max_connections = n;
+    }
+    limits.header_read_timeout = secs("header-timeout-secs", a.header_timeout_secs)?;
+    limits.shutdown_grace = secs("shutdown-grace-secs", a.shutdown_grace_secs)?;
+    if a.max_run_steps == 0 {
+        anyhow::bail!("--max-run-steps must be at least 1");
+    }
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async move {
         let cfg = ServeConfig {
@@ -45,6 +78,8 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
             demo: !a.no_demo,
             worker: !a.no_worker,
             max_upload_space_bytes: a.max_upload_space_gib.saturating_mul(1 << 30),
+            limits,
+            max_run_steps: a.max_run_steps,
         };
         serve(
             cfg,

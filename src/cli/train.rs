@@ -256,6 +256,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         episodes: args.episodes,
         seed: args.seed,
         mcap: args.mcap.clone(),
+        policy_name: None,
         device: args.device,
     };
     let report = pipeline::evaluate(&spec, &|| false)?;

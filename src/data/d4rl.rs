@@ -25,13 +25,22 @@ pub fn read(path: &Path) -> Result<Dataset> {
             hint: hint.map(str::to_string),
         })
     };
+    // Every array is looked up (and charged to the load's memory budget) before any is read,
+    // so that a file declaring too much in all is refused before it costs anything.
     let obs_col = required("observations", Some("is this a D4RL dataset?"))?;
     let (n, obs_dim) = matrix_shape(&obs_col, path)?;
+    let act_col = required("actions", None)?;
+    let term_col = required("terminals", None)?;
+    let timeouts_col = column(&file, path, "timeouts")?;
+    let rewards_col = column(&file, path, "rewards")?;
+    let next_col = column(&file, path, "next_observations")?;
+    let info_cols = infos_columns(&file, path, n)?;
     let float64 = obs_col.dtype == DType::F64;
     let observations = read_matrix(&obs_col, path, n)?;
-    let actions = read_matrix(&required("actions", None)?, path, n)?;
-    let terminals = read_flags(&required("terminals", None)?, path, n)?;
-    let timeouts = match column(&file, path, "timeouts")? {
+    let actions = read_matrix(&act_col, path, n)?;
+    let terminals = read_flags(&term_col, path, n)?;
+    let no_timeouts = timeouts_col.is_none();
+    let timeouts = match timeouts_col {
         Some(c) => read_flags(&c, path, n)?,
         // D4RL v0 files have no timeouts; episodes then only end at terminals.
         None => {
@@ -42,11 +51,11 @@ pub fn read(path: &Path) -> Result<Dataset> {
             vec![false; n]
         }
     };
-    let rewards = match column(&file, path, "rewards")? {
+    let rewards = match rewards_col {
         Some(c) => Some(read_rewards(&c, path, n)?),
         None => None,
     };
-    let next_observations = match column(&file, path, "next_observations")? {
+    let next_observations = match next_col {
         Some(c) => {
             let m = read_matrix(&c, path, n)?;
             if m.cols != obs_dim {
@@ -56,11 +65,15 @@ pub fn read(path: &Path) -> Result<Dataset> {
         }
         None => None,
     };
-    let mut infos = read_infos(&file, path, n)?;
+    let mut infos = BTreeMap::new();
+    for (name, c) in info_cols {
+        let (_, cols) = c.rows_cols(path)?;
+        infos.insert(name, Matrix::new(cols.max(1), c.read_f32(path)?));
+    }
     let qpos = infos.remove("qpos");
     let qvel = infos.remove("qvel");
     let mut metadata = read_metadata(&file, path)?;
-    if column(&file, path, "timeouts")?.is_none() {
+    if no_timeouts {
         metadata.insert(super::NO_TIMEOUTS.into(), MetaValue::Int(1));
     }
     let metadata_env = match metadata.get("env") {
@@ -131,14 +144,33 @@ fn read_flags(c: &Column, path: &Path, n: usize) -> Result<Vec<bool>> {
     c.read_bool(path)
 }
 
-/// Every numeric `infos/<name>` array with one row per raw row.
-fn read_infos(file: &File, path: &Path, n: usize) -> Result<BTreeMap<String, Matrix>> {
-    let mut out = BTreeMap::new();
+/// The most datasets `infos` or `metadata` may hold (D4RL's files have under 20 each): a
+/// file with thousands takes the reader time for each, for nothing preflab uses.
+pub const MAX_GROUP_DATASETS: usize = 256;
+
+/// Refuses a group listing of more than [`MAX_GROUP_DATASETS`] datasets.
+fn bounded(names: Vec<String>, path: &Path, group: &str) -> Result<Vec<String>> {
+    if names.len() > MAX_GROUP_DATASETS {
+        return Err(Error::BadKey {
+            path: path.into(),
+            key: group.into(),
+            problem: format!(
+                "holds {} datasets, more than the {MAX_GROUP_DATASETS} preflab reads",
+                names.len()
+            ),
+        });
+    }
+    Ok(names)
+}
+
+/// Every numeric `infos/<name>` array with one row per raw row, looked up (not yet read).
+fn infos_columns(file: &File, path: &Path, n: usize) -> Result<Vec<(String, Column)>> {
+    let mut out = Vec::new();
     let names = match file.group("infos") {
         Ok(g) => g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some("infos"), e))?,
         Err(_) => return Ok(out),
     };
-    for name in names {
+    for name in bounded(names, path, "infos")? {
         let key = format!("infos/{name}");
         let Some(c) = column(file, path, &key)? else {
             continue;
@@ -152,8 +184,7 @@ fn read_infos(file: &File, path: &Path, n: usize) -> Result<BTreeMap<String, Mat
         } else if !(numeric && per_row) {
             continue; // other infos (strings, per-episode data) are not needed
         }
-        let (_, cols) = c.rows_cols(path)?;
-        out.insert(name, Matrix::new(cols.max(1), c.read_f32(path)?));
+        out.push((name, c));
     }
     Ok(out)
 }
@@ -166,7 +197,7 @@ fn read_metadata(file: &File, path: &Path) -> Result<BTreeMap<String, MetaValue>
         return Ok(out);
     };
     let names = g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some("metadata"), e))?;
-    for name in names {
+    for name in bounded(names, path, "metadata")? {
         let key = format!("metadata/{name}");
         let Some(c) = column(file, path, &key)? else {
             continue;

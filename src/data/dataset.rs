@@ -220,6 +220,20 @@ impl Dataset {
         self.terminals.len()
     }
 
+    /// Bytes its arrays take in memory (what a cache of datasets counts).
+    pub fn memory_bytes(&self) -> u64 {
+        let m = |x: &Matrix| x.data.len() as u64 * 4;
+        let opt = |x: &Option<Matrix>| x.as_ref().map_or(0, m);
+        m(&self.observations)
+            + m(&self.actions)
+            + opt(&self.next_observations)
+            + opt(&self.qpos)
+            + opt(&self.qvel)
+            + self.infos.values().map(m).sum::<u64>()
+            + self.rewards.as_ref().map_or(0, |r| r.len() as u64 * 4)
+            + 2 * self.terminals.len() as u64
+    }
+
     /// Whether there are no rows.
     pub fn is_empty(&self) -> bool {
         self.terminals.is_empty()

@@ -60,6 +60,52 @@ pub const MAX_VALUES: u64 = 1 << 28;
 /// than this many times the file's size (unwritten chunks read as zeros from nothing).
 pub const MAX_EXPANSION: u64 = 1100;
 
+/// The most bytes (as float32 in memory) one load may declare across all its arrays, unless
+/// the caller sets another budget ([`with_total_budget`]).
+pub const MAX_TOTAL_BYTES: u64 = 4 << 30;
+
+thread_local! {
+    /// This thread's current load: (bytes left, its whole budget). Every array a reader looks
+    /// up is charged before it is read (the per-array limits alone let many arrays add up).
+    static BUDGET: std::cell::Cell<Option<(u64, u64)>> = const { std::cell::Cell::new(None) };
+}
+
+/// Runs `read` (a whole load on this thread) with `bytes` as the total its arrays may
+/// declare; a nested call keeps the outer budget.
+pub fn with_total_budget<T>(bytes: u64, read: impl FnOnce() -> T) -> T {
+    if BUDGET.with(|b| b.get()).is_some() {
+        return read();
+    }
+    BUDGET.with(|b| b.set(Some((bytes, bytes))));
+    struct Reset;
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            BUDGET.with(|b| b.set(None));
+        }
+    }
+    let _reset = Reset;
+    read()
+}
+
+/// Charges `bytes` to the current load's budget.
+fn charge(path: &Path, key: &str, bytes: u64) -> Result<()> {
+    BUDGET.with(|b| {
+        let Some((left, total)) = b.get() else { return Ok(()) };
+        if bytes > left {
+            return Err(Error::BadKey {
+                path: path.into(),
+                key: key.to_string(),
+                problem: format!(
+                    "takes the file's arrays past the {} MiB one dataset may take in memory",
+                    total >> 20
+                ),
+            });
+        }
+        b.set(Some((left - bytes, total)));
+        Ok(())
+    })
+}
+
 /// Refuses, before anything is allocated, an array whose declared shape asks for more than
 /// preflab reads or than the file can hold: a reader never trusts a size it is told.
 fn check_declared(path: &Path, key: &str, shape: &[u64], dtype: &DType) -> Result<()> {
@@ -91,7 +137,8 @@ fn check_declared(path: &Path, key: &str, shape: &[u64], dtype: &DType) -> Resul
             values.saturating_mul(size)
         )));
     }
-    Ok(())
+    // Read as float32 (flags as one byte, but charged the same: an upper bound).
+    charge(path, key, values.saturating_mul(4))
 }
 
 impl Column {

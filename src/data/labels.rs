@@ -244,15 +244,37 @@ pub fn write_jsonl(path: &Path, labels: &[Label]) -> Result<()> {
     std::fs::rename(&tmp, path).map_err(io)
 }
 
-/// Checks every label's segments against `ds`, naming the first bad line.
+/// The most labels one file may give one pair (either order): a crowd labels a pair a few
+/// times; thousands of answers to one pair outweigh every other pair in training.
+pub const MAX_LABELS_PER_PAIR: usize = 100;
+
+/// Checks every label's segments against `ds`, and that no pair has more than
+/// [`MAX_LABELS_PER_PAIR`] labels, naming the first bad line.
 pub fn check_against(labels: &[Label], ds: &Dataset, path: &Path) -> Result<()> {
     let idx = EpisodeIndex::new(ds);
+    let mut per_pair: HashMap<(Segment, Segment), usize> = HashMap::new();
     for (i, l) in labels.iter().enumerate() {
         for (which, seg) in [("a", l.a), ("b", l.b)] {
             idx.check(seg).map_err(|p| Error::Invalid {
                 path: path.into(),
                 problem: format!("label {}: segment {which}: {p}", i + 1),
             })?;
+        }
+        let key = if l.a <= l.b { (l.a, l.b) } else { (l.b, l.a) };
+        let n = per_pair.entry(key).or_default();
+        *n += 1;
+        if *n > MAX_LABELS_PER_PAIR {
+            return Err(Error::Invalid {
+                path: path.into(),
+                problem: format!(
+                    "label {}: segments {}+{} and {}+{} have more than {MAX_LABELS_PER_PAIR} labels in this file",
+                    i + 1,
+                    l.a.start,
+                    l.a.len,
+                    l.b.start,
+                    l.b.len
+                ),
+            });
         }
     }
     Ok(())
@@ -439,5 +461,21 @@ mod tests {
         assert!(named.check().is_ok());
         let named = Label { annotator: Some("é".repeat(MAX_NAME_CHARS + 1)), ..named };
         assert!(named.check().unwrap_err().contains("annotator is 201 characters"));
+    }
+
+    #[test]
+    fn a_file_gives_one_pair_at_most_a_hundred_labels() {
+        use crate::data::Matrix;
+        let ds = Dataset::from_rows(Matrix::new(1, vec![0.0; 500]), Matrix::new(1, vec![0.0; 500]));
+        let path = Path::new("x.jsonl");
+        // Both orders count for the pair.
+        let mut labels: Vec<Label> = (0..MAX_LABELS_PER_PAIR)
+            .map(|i| by("u", if i % 2 == 0 { 0 } else { 100 }, if i % 2 == 0 { 100 } else { 0 }, 1.0))
+            .collect();
+        labels.push(by("u", 200, 300, 0.0));
+        assert!(check_against(&labels, &ds, path).is_ok());
+        labels.push(by("u", 100, 0, 0.0));
+        let e = check_against(&labels, &ds, path).unwrap_err().to_string();
+        assert!(e.contains("label 102: segments 100+10 and 0+10 have more than 100 labels"), "{e}");
     }
 }

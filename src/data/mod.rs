@@ -7,6 +7,7 @@ pub mod d4rl;
 mod dataset;
 pub mod generate;
 mod hdf5_read;
+pub use hdf5_read::MAX_TOTAL_BYTES;
 pub mod labels;
 pub mod minari;
 pub mod pickle;
@@ -113,12 +114,19 @@ pub fn detect_layout(path: &Path) -> Result<Layout> {
     if groups.iter().any(|g| g.starts_with("episode_")) { Ok(Layout::Minari) } else { Ok(Layout::D4rl) }
 }
 
-/// Loads a D4RL file or a Minari dataset, whichever `path` holds.
+/// Loads a D4RL file or a Minari dataset, whichever `path` holds; its arrays may take at
+/// most [`MAX_TOTAL_BYTES`] in all.
 pub fn load(path: &Path) -> Result<Dataset> {
-    match detect_layout(path)? {
+    load_within(path, hdf5_read::MAX_TOTAL_BYTES)
+}
+
+/// [`load`] with `max_bytes` as the most its arrays may declare in all (as float32), checked
+/// before each array is read.
+pub fn load_within(path: &Path, max_bytes: u64) -> Result<Dataset> {
+    hdf5_read::with_total_budget(max_bytes, || match detect_layout(path)? {
         Layout::D4rl => d4rl::read(path),
         Layout::Minari => minari::read(path),
-    }
+    })
 }
 
 /// SHA-256 of a file, hex (dataset hashes in lineage and in the app's dataset rows).

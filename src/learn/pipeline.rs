@@ -627,6 +627,10 @@ pub struct EvalSpec {
     /// Write `episode-NNNN.mcap` and `index.json` here.
     #[serde(default)]
     pub mcap: Option<PathBuf>,
+    /// How the rollout files name the policy (default: `policy` as given; the server names
+    /// the run by its path in the data folder, never the server's own path).
+    #[serde(default)]
+    pub policy_name: Option<String>,
     /// Device.
     #[serde(default)]
     pub device: Backend,
@@ -677,7 +681,12 @@ pub fn evaluate(spec: &EvalSpec, cancel: &dyn Fn() -> bool) -> Result<EvalReport
     }
     let mcap = spec.mcap.as_deref().map(|dir| McapOptions {
         dir,
-        policy: format!("{} ({}, {} steps)", spec.policy.display(), bundle.algo, bundle.steps),
+        policy: format!(
+            "{} ({}, {} steps)",
+            spec.policy_name.clone().unwrap_or_else(|| spec.policy.display().to_string()),
+            bundle.algo,
+            bundle.steps
+        ),
     });
     evaluate::evaluate(
         &spec.env,

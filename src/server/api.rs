@@ -263,6 +263,9 @@ pub async fn pairs(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Js
 pub struct InviteRequest {
     /// A name for the link (e.g. "Prolific batch 1").
     pub name: String,
+    /// The most annotator accounts the link makes (default 500, at most 100 000).
+    #[serde(default)]
+    pub max_accounts: Option<i64>,
 }
 
 /// A new invite with its link (shown once: only its hash is stored).
@@ -275,12 +278,17 @@ pub struct NewInvite {
 }
 
 /// Creates an invite for a project.
-pub async fn make_invite(st: &AppState, project_id: i64, name: &str) -> Result<NewInvite, HttpError> {
+pub async fn make_invite(
+    st: &AppState,
+    project_id: i64,
+    name: &str,
+    max_accounts: Option<i64>,
+) -> Result<NewInvite, HttpError> {
     let name = name.trim();
     if name.is_empty() || name.len() > 200 {
         return Err(HttpError::bad_request("invite name must be 1 to 200 characters"));
     }
-    let (token, invite) = st.app.create_invite(project_id, name).await?;
+    let (token, invite) = st.app.create_invite(project_id, name, max_accounts).await?;
     Ok(NewInvite { invite, path: format!("/join/{token}") })
 }
 
@@ -290,7 +298,7 @@ pub async fn create_invite(
     Path(id): Path<i64>,
     Json(req): Json<InviteRequest>,
 ) -> Result<Json<NewInvite>, HttpError> {
-    Ok(Json(make_invite(&st, id, &req.name).await?))
+    Ok(Json(make_invite(&st, id, &req.name, req.max_accounts).await?))
 }
 
 /// `GET /api/v1/projects/{id}/invites`.

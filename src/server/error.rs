@@ -62,7 +62,7 @@ impl From<AppError> for HttpError {
                 );
             }
         };
-        HttpError::new(status, e.to_string())
+        HttpError::new(status, crate::app::redact_paths(&e.to_string()))
     }
 }
 

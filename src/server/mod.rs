@@ -5,6 +5,7 @@
 pub mod api;
 pub mod auth;
 pub mod error;
+pub mod listen;
 pub mod pages;
 pub mod runs;
 pub mod views;
@@ -73,7 +74,7 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
         r(Method::POST, "/projects", Researcher, post(pages::create_project)),
         r(
             Method::POST,
-            "/projects/upload",
+            UPLOAD_PATH,
             Researcher,
             post(pages::upload).layer(DefaultBodyLimit::max(max_upload)),
         ),
@@ -157,6 +158,9 @@ pub fn static_dir() -> PathBuf {
 pub const CSP: &str = "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; \
     connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'; form-action 'self'";
 
+/// The dataset upload's route.
+const UPLOAD_PATH: &str = "/projects/upload";
+
 /// The router with every layer.
 pub fn router(state: AppState) -> Router {
     let max_upload = state.app.config.max_upload_bytes as usize;
@@ -166,6 +170,16 @@ pub fn router(state: AppState) -> Router {
         let guarded = handler.layer(axum::middleware::from_fn(move |req, next| {
             auth::guard(st.clone(), access, template, req, next)
         }));
+        // Every request has a time limit but the dataset upload, which has an idle limit
+        // instead (its handler cuts it when nothing arrives for `upload_idle`).
+        let guarded = if spec.path == UPLOAD_PATH {
+            guarded
+        } else {
+            guarded.layer(TimeoutLayer::with_status_code(
+                StatusCode::REQUEST_TIMEOUT,
+                state.app.config.request_timeout,
+            ))
+        };
         let merged = match by_path.remove(spec.path) {
             Some(existing) => existing.merge(guarded),
             None => guarded,
@@ -187,7 +201,6 @@ pub fn router(state: AppState) -> Router {
         .fallback(|| async { error::HttpError::new(StatusCode::NOT_FOUND, "no such page or API route") })
         .layer(axum::middleware::from_fn_with_state(state.clone(), auth::authenticate))
         .layer(DefaultBodyLimit::max(1 << 20))
-        .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, Duration::from_secs(60)))
         .layer(CompressionLayer::new())
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,
@@ -228,6 +241,10 @@ pub struct ServeConfig {
     pub worker: bool,
     /// The most space one researcher's uploads may take, bytes.
     pub max_upload_space_bytes: u64,
+    /// Connections: how many at once, how long for a request's head, the shutdown's grace.
+    pub limits: listen::ConnLimits,
+    /// The most steps one run may ask for.
+    pub max_run_steps: usize,
 }
 
 /// What a started server tells its caller.
@@ -258,9 +275,14 @@ pub async fn serve(
     let config = AppConfig {
         max_upload_space_bytes: cfg.max_upload_space_bytes,
         public_url: cfg.public_url.clone(),
+        max_run_steps: cfg.max_run_steps,
         ..AppConfig::new(&data_dir)
     };
     let app = Arc::new(App::connect(&url, config).await.map_err(|e| anyhow::anyhow!("{e}"))?);
+    let swept = app.sweep_partial_uploads();
+    if swept > 0 {
+        tracing::info!("deleted {swept} partial upload(s) left by an earlier process");
+    }
     let links = app.start_links(cfg.demo).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let listener = tokio::net::TcpListener::bind(cfg.addr).await?;
     let addr = listener.local_addr()?;
@@ -280,15 +302,19 @@ pub async fn serve(
         admin_link: format!("{base}{}", links.signin_path),
         demo_invite: links.demo_invite.map(|p| format!("{base}{p}")),
     });
-    axum::serve(listener, router(state).into_make_service_with_connect_info::<SocketAddr>())
-        .with_graceful_shutdown({
-            let stop = stop.clone();
-            async move {
-                shutdown.await;
-                stop.cancel();
-            }
-        })
-        .await?;
+    tracing::info!(
+        max_connections = cfg.limits.max_connections,
+        header_read_timeout_s = cfg.limits.header_read_timeout.as_secs_f64(),
+        "listening on {addr}"
+    );
+    listen::serve(listener, router(state), cfg.limits, {
+        let stop = stop.clone();
+        async move {
+            shutdown.await;
+            stop.cancel();
+        }
+    })
+    .await;
     if let Some(w) = worker {
         // The job mid-way stops at its next step (a run checkpoints) and goes back to the
         // queue; a step of the paper's network can take seconds, hence the wait.

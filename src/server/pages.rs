@@ -258,31 +258,40 @@ pub async fn upload(
     let space = st.app.config.max_upload_space_bytes;
     let room = space.saturating_sub(used).min(st.app.config.max_upload_bytes);
     let path = st.app.config.data_dir.join(&relative);
+    // The bytes go to a `.part` file, renamed once whole: a crash mid-upload leaves only a
+    // `.part`, which the next start deletes (`App::sweep_partial_uploads`).
+    let part = path.with_extension("hdf5.part");
+    // However the request ends short of a project (cut off, refused, invalid settings, the
+    // client gone and this future dropped), the files it was writing go.
+    let mut discard = DiscardOnDrop(vec![part.clone(), path.clone()]);
+    let idle = st.app.config.upload_idle;
+    let stalled =
+        || bad(format!("the upload stalled: nothing arrived for {} s", idle.as_secs_f64().round() as u64));
     let (mut name, mut env, mut len, mut k, mut wrote) = (String::new(), String::new(), 50usize, 3i64, 0u64);
     let mut file_name = String::new();
-    // However the request ends short of a project (cut off, refused, invalid settings), the
-    // file it was writing goes.
     let made = async {
-        while let Some(mut field) = mp.next_field().await.map_err(|e| bad(format!("upload: {e}")))? {
+        while let Some(mut field) = tokio::time::timeout(idle, mp.next_field())
+            .await
+            .map_err(|_| stalled())?
+            .map_err(|e| bad(format!("upload: {e}")))?
+        {
             let field_name = field.name().unwrap_or("").to_string();
             match field_name.as_str() {
                 "file" => {
                     file_name = field.file_name().unwrap_or_default().to_string();
-                    let mut f = tokio::fs::File::create(&path).await.map_err(|e| bad(e.to_string()))?;
-                    while let Some(chunk) =
-                        field.chunk().await.map_err(|e| bad(format!("upload interrupted: {e}")))?
+                    let mut f = tokio::fs::File::create(&part).await.map_err(|e| bad(e.to_string()))?;
+                    while let Some(chunk) = tokio::time::timeout(idle, field.chunk())
+                        .await
+                        .map_err(|_| stalled())?
+                        .map_err(|e| bad(format!("upload interrupted: {e}")))?
                     {
                         if wrote == 0 && !chunk.starts_with(b"\x89HDF\r\n\x1a\n") {
-                            drop(f);
-                            let _ = tokio::fs::remove_file(&path).await;
                             return Err(bad(
                                 "the file is not HDF5 (D4RL .hdf5 or Minari main_data.hdf5 expected)".into(),
                             ));
                         }
                         wrote += chunk.len() as u64;
                         if wrote > room {
-                            drop(f);
-                            let _ = tokio::fs::remove_file(&path).await;
                             return Err(bad(if room < st.app.config.max_upload_bytes {
                                 format!(
                                     "your uploads take {} MiB of your {} MiB: delete a project's data or ask an admin for more space",
@@ -296,9 +305,13 @@ pub async fn upload(
                         f.write_all(&chunk).await.map_err(|e| bad(e.to_string()))?;
                     }
                     f.sync_all().await.map_err(|e| bad(e.to_string()))?;
+                    tokio::fs::rename(&part, &path).await.map_err(|e| bad(e.to_string()))?;
                 }
                 other => {
-                    let text = field.text().await.map_err(|e| bad(e.to_string()))?;
+                    let text = tokio::time::timeout(idle, field.text())
+                        .await
+                        .map_err(|_| stalled())?
+                        .map_err(|e| bad(e.to_string()))?;
                     match other {
                         "name" => name = text,
                         "env" => env = text,
@@ -336,11 +349,19 @@ pub async fn upload(
         Ok(p)
     }
     .await;
-    match made {
-        Ok(p) => Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response()),
-        Err(e) => {
-            let _ = tokio::fs::remove_file(&path).await;
-            Err(e)
+    let p = made?;
+    // The project's job owns the file now.
+    discard.0.clear();
+    Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response())
+}
+
+/// Deletes its files when dropped (cleared once they are kept).
+struct DiscardOnDrop(Vec<std::path::PathBuf>);
+
+impl Drop for DiscardOnDrop {
+    fn drop(&mut self) {
+        for p in &self.0 {
+            let _ = std::fs::remove_file(p);
         }
     }
 }
@@ -504,6 +525,9 @@ pub async fn update_settings(
 #[derive(Deserialize)]
 pub struct InviteForm {
     name: String,
+    /// Empty: the default.
+    #[serde(default)]
+    max_accounts: String,
 }
 
 /// `POST /projects/{id}/invites`: shows the new link once.
@@ -514,7 +538,13 @@ pub async fn create_invite(
     Path(id): Path<i64>,
     Form(f): Form<InviteForm>,
 ) -> Result<Response, HttpError> {
-    let inv = make_invite(&st, id, &f.name).await.map_err(HttpError::page)?;
+    let max = match f.max_accounts.trim() {
+        "" => None,
+        m => Some(m.parse::<i64>().map_err(|_| {
+            HttpError::bad_request(format!("the most accounts must be a whole number, not {m:?}")).page()
+        })?),
+    };
+    let inv = make_invite(&st, id, &f.name, max).await.map_err(HttpError::page)?;
     project_page(&st, &auth, &headers, id, Some(inv)).await
 }
 

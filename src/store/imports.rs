@@ -327,9 +327,11 @@ impl Store {
         Ok(())
     }
 
-    /// Deletes an import's labels, their audit rows and its pairs, a batch per transaction.
+    /// Deletes an import's labels, their audit rows and its pairs, a batch per transaction,
+    /// giving the writer to whoever waits between batches (on SQLite there is one writer:
+    /// annotators' submits queue behind each batch).
     async fn delete_label_import_rows(&self, id: i64) -> Result<()> {
-        const BATCH: i64 = 2000;
+        const BATCH: i64 = 500;
         loop {
             let mut tx = self.begin_write().await?;
             let ids: Vec<i64> = sqlx::query("SELECT id FROM pairs WHERE import_id = $1 ORDER BY id LIMIT $2")
@@ -357,6 +359,7 @@ impl Store {
                 sqlx::query(sqlx::AssertSqlSafe(sql)).bind(id).bind(lo).bind(hi).execute(&mut *tx).await?;
             }
             tx.commit().await?;
+            tokio::task::yield_now().await;
         }
     }
 }

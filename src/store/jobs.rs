@@ -197,12 +197,21 @@ impl Store {
     /// Claims the oldest queued job, or a running one whose lease ran out (its worker died),
     /// for `worker` until `now + lease_ms`.
     pub async fn claim_job(&self, worker: &str, lease_ms: i64) -> Result<Option<Job>> {
+        self.claim_job_of(worker, lease_ms, false).await
+    }
+
+    /// [`claim_job`](Self::claim_job), of jobs other than training runs only when
+    /// `short_only` (a worker's second slot, so that a long run holds back no preparation,
+    /// import, reward training, relabeling or evaluation).
+    pub async fn claim_job_of(&self, worker: &str, lease_ms: i64, short_only: bool) -> Result<Option<Job>> {
         let now = now_ms();
         let lock = if self.kind == DbKind::Postgres { "FOR UPDATE SKIP LOCKED" } else { "" };
+        let kinds = if short_only { "AND kind <> 'train_policy'" } else { "" };
         let sql = format!(
             "UPDATE jobs SET status = 'running', worker_id = $1, lease_until_ms = $2, attempts = attempts + 1, \
              started_ms = $3 WHERE id = (SELECT id FROM jobs WHERE (status = 'queued' OR (status = 'running' \
-             AND lease_until_ms < $3 AND cancel_requested = 0)) AND attempts < max_attempts ORDER BY id LIMIT 1 {lock}) RETURNING id"
+             AND lease_until_ms < $3 AND cancel_requested = 0)) AND attempts < max_attempts {kinds} \
+             ORDER BY id LIMIT 1 {lock}) RETURNING id"
         );
         let mut tx = self.begin_write().await?;
         let r = sqlx::query(sqlx::AssertSqlSafe(sql))

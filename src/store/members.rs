@@ -196,6 +196,17 @@ impl Store {
             .bind(user_id)
             .execute(&mut *tx)
             .await?;
+        // A member who may no longer label (removed, or now a viewer) gives back the pairs
+        // they hold, so that others get them now rather than when the leases run out.
+        if role.is_none_or(|r| r < MemberRole::Editor) {
+            sqlx::query(
+                "DELETE FROM leases WHERE project_id = $1 AND annotator_id = $2 AND state = 'leased'",
+            )
+            .bind(project_id)
+            .bind(user_id)
+            .execute(&mut *tx)
+            .await?;
+        }
         if let Some(role) = role {
             sqlx::query(
                 "INSERT INTO project_members (project_id, user_id, role, added_ms) VALUES ($1, $2, $3, $4)",

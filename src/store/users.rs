@@ -2,7 +2,7 @@
 //! Secrets are never stored: sessions, links, tokens and invites are kept as SHA-256 hashes
 //! of the random value the user holds.
 
-use super::{Result, Store, StoreError, is_unique_violation, now_ms};
+use super::{DbKind, Result, Store, StoreError, is_unique_violation, now_ms};
 use sqlx::Row;
 use sqlx::any::AnyRow;
 
@@ -100,6 +100,8 @@ pub struct InviteRow {
     pub revoked_ms: Option<i64>,
     /// Annotators who joined through it.
     pub joined: i64,
+    /// The most accounts it makes.
+    pub max_accounts: i64,
 }
 
 /// An API token's row (never the token).
@@ -306,14 +308,22 @@ impl Store {
     }
 
     /// Stores an invite link for a project.
-    pub async fn create_invite(&self, project_id: i64, name: &str, token_hash: &str) -> Result<InviteRow> {
+    pub async fn create_invite(
+        &self,
+        project_id: i64,
+        name: &str,
+        token_hash: &str,
+        max_accounts: i64,
+    ) -> Result<InviteRow> {
         let r = sqlx::query(
-            "INSERT INTO invites (project_id, name, token_hash, created_ms) VALUES ($1, $2, $3, $4) RETURNING id",
+            "INSERT INTO invites (project_id, name, token_hash, created_ms, max_accounts) \
+             VALUES ($1, $2, $3, $4, $5) RETURNING id",
         )
         .bind(project_id)
         .bind(name)
         .bind(token_hash)
         .bind(now_ms())
+        .bind(max_accounts)
         .fetch_one(&self.writer)
         .await?;
         self.invite(r.try_get("id")?).await
@@ -378,6 +388,28 @@ impl Store {
         // A name nobody picks by hand: invite id plus a counter-free random tail.
         for _ in 0..4 {
             let name = format!("i{invite_id}-{:08x}", rand::random::<u32>());
+            let mut tx = self.begin_write().await?;
+            // The count and the insert in one write transaction (Postgres locks the invite's
+            // row), so that racing joins cannot pass the limit together.
+            let lock = if self.kind == DbKind::Postgres { "FOR UPDATE" } else { "" };
+            let max: i64 = sqlx::query(sqlx::AssertSqlSafe(format!(
+                "SELECT max_accounts FROM invites WHERE id = $1 {lock}"
+            )))
+            .bind(invite_id)
+            .fetch_one(&mut *tx)
+            .await?
+            .try_get("max_accounts")?;
+            let joined: i64 = sqlx::query("SELECT COUNT(*) AS n FROM users WHERE invite_id = $1")
+                .bind(invite_id)
+                .fetch_one(&mut *tx)
+                .await?
+                .try_get("n")?;
+            if joined >= max {
+                return Err(StoreError::Conflict(format!(
+                    "this invite link has made its {max} accounts, the most it may: ask the researcher \
+                     for a new link"
+                )));
+            }
             let res = sqlx::query(sqlx::AssertSqlSafe(format!(
                 "INSERT INTO users (name, role, project_id, invite_id, external_id, created_ms) \
                  VALUES ($1, 'annotator', $2, $3, $4, $5) RETURNING {USER_COLS}"
@@ -387,12 +419,17 @@ impl Store {
             .bind(invite_id)
             .bind(external_id)
             .bind(now_ms())
-            .fetch_one(&self.writer)
+            .fetch_one(&mut *tx)
             .await;
             match res {
-                Ok(r) => return Ok(Some(user(&r)?)),
+                Ok(r) => {
+                    let u = user(&r)?;
+                    tx.commit().await?;
+                    return Ok(Some(u));
+                }
                 // Two tabs joining with the same worker id at once: the other one won.
                 Err(e) if is_unique_violation(&e) && external_id.is_some() => {
+                    drop(tx);
                     let f = sqlx::query("SELECT id FROM users WHERE invite_id = $1 AND external_id = $2")
                         .bind(invite_id)
                         .bind(external_id)
@@ -408,9 +445,9 @@ impl Store {
     }
 }
 
-const INVITE_SELECT_ONE: &str = "SELECT i.id, i.project_id, i.name, i.created_ms, i.revoked_ms, \
+const INVITE_SELECT_ONE: &str = "SELECT i.id, i.project_id, i.name, i.created_ms, i.revoked_ms, i.max_accounts, \
      (SELECT COUNT(*) FROM users u WHERE u.invite_id = i.id) AS joined FROM invites i WHERE i.id = $1";
-const INVITE_SELECT_PROJECT: &str = "SELECT i.id, i.project_id, i.name, i.created_ms, i.revoked_ms, \
+const INVITE_SELECT_PROJECT: &str = "SELECT i.id, i.project_id, i.name, i.created_ms, i.revoked_ms, i.max_accounts, \
      (SELECT COUNT(*) FROM users u WHERE u.invite_id = i.id) AS joined FROM invites i WHERE i.project_id = $1 ORDER BY i.id";
 
 fn invite(r: &AnyRow) -> Result<InviteRow> {
@@ -421,6 +458,7 @@ fn invite(r: &AnyRow) -> Result<InviteRow> {
         created_ms: r.try_get("created_ms")?,
         revoked_ms: r.try_get("revoked_ms")?,
         joined: r.try_get("joined")?,
+        max_accounts: r.try_get("max_accounts")?,
     })
 }
 

@@ -100,7 +100,7 @@ pub async fn app_with_project(
 /// An annotator of `project_id` (through a fresh invite).
 pub async fn annotator(app: &App, project_id: i64, ext: &str) -> preflab::store::UserRow {
     let token = preflab::app::random_token();
-    app.store.create_invite(project_id, "t", &preflab::app::token_hash(&token)).await.unwrap();
+    app.store.create_invite(project_id, "t", &preflab::app::token_hash(&token), 500).await.unwrap();
     app.store.join_invite(&preflab::app::token_hash(&token), Some(ext)).await.unwrap().unwrap()
 }
 
