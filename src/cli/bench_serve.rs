@@ -34,8 +34,9 @@ pub struct Args {
     /// Seconds of load per run (after a 1 s warm-up).
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
-    /// Each simulated annotator pauses this long between a pair and its answer (0: as fast
-    /// as the server allows, the stress case; real annotators take seconds).
+    /// Each simulated annotator pauses this long on average between a pair and its answer
+    /// (each pause drawn from 0.5 to 1.5 times it, each annotator starting at its own point;
+    /// 0: as fast as the server allows, the stress case; real annotators take seconds).
     #[arg(long, default_value_t = 0)]
     think_ms: u64,
     /// Background work in the server during the load: `none` (idle), `dtr` (a DTR run
@@ -273,9 +274,21 @@ async fn one(
     for (i, (cookie, csrf)) in creds.into_iter().enumerate() {
         let (http, url, pid) = (http.clone(), url.clone(), p.id);
         tasks.push(tokio::spawn(async move {
+            use rand::{Rng, SeedableRng};
             let (mut next_ms, mut submit_ms, mut labels, mut errors) =
                 (Vec::new(), Vec::new(), 0usize, 0usize);
             let mut k = 0;
+            // Annotators work independently: each starts at its own point of a think period
+            // and thinks 0.5 to 1.5 times `think_ms` (the mean) per pair. (All starting at
+            // once and thinking exactly as long made them arrive in waves of N requests.)
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
+            let think = move |rng: &mut rand_chacha::ChaCha8Rng| {
+                Duration::from_secs_f64(think_ms as f64 / 1e3 * rng.random_range(0.5..1.5))
+            };
+            if think_ms > 0 {
+                tokio::time::sleep(Duration::from_secs_f64(think_ms as f64 / 1e3 * rng.random::<f64>()))
+                    .await;
+            }
             while t0.elapsed() < warm + run {
                 let measured = t0.elapsed() >= warm;
                 let s = Instant::now();
@@ -298,7 +311,7 @@ async fn one(
                 }
                 k += 1;
                 if think_ms > 0 {
-                    tokio::time::sleep(Duration::from_millis(think_ms)).await;
+                    tokio::time::sleep(think(&mut rng)).await;
                 }
                 let choice = ["left", "right", "equal"][(i + k) % 3];
                 let body = serde_json::json!({"pair_id": pair_id, "choice": choice,

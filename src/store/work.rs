@@ -303,18 +303,29 @@ impl Store {
         // in the same statement; a pass from f = 0 follows only when the first finds nothing.
         let range = "(SELECT MIN(id) FROM pairs WHERE project_id = $1 AND kind = $5 AND import_id IS NULL)";
         let top = "(SELECT MAX(id) FROM pairs WHERE project_id = $1 AND kind = $5 AND import_id IS NULL)";
-        let sql = format!(
-            "SELECT {cols} FROM pairs p WHERE p.project_id = $1 AND p.kind = $5 \
-             AND p.id >= {range} + CAST($6 * ({top} - {range} + 1) AS BIGINT) \
-             AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.pair_id = p.id AND l.annotator_id = $2) \
-             AND NOT EXISTS (SELECT 1 FROM leases s WHERE s.pair_id = p.id AND s.annotator_id = $2) \
-             AND $3 >= 0 AND p.priority >= $7 AND p.import_id IS NULL {filter} \
-             ORDER BY p.priority DESC, p.id LIMIT {CANDIDATES}",
-            cols = PAIR_COLS.split(", ").map(|c| format!("p.{c}")).collect::<Vec<_>>().join(", ")
-        );
+        // Two statements, so that each can stop at its first CANDIDATES rows: pairs queued on
+        // purpose (priority > 0, few, from their partial index) by priority, and the queue
+        // (priority 0) in id order, which its index gives without a sort. One statement
+        // ordered by (priority, id) over both had to read and sort every open pair past the
+        // start on each request (issue 23: `next` p99 345 ms at 200 annotators).
+        let sql = |priority: &str, order: &str| {
+            format!(
+                "SELECT {cols} FROM pairs p WHERE p.project_id = $1 AND p.kind = $5 \
+                 AND p.id >= {range} + CAST($6 * ({top} - {range} + 1) AS BIGINT) \
+                 AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.pair_id = p.id AND l.annotator_id = $2) \
+                 AND NOT EXISTS (SELECT 1 FROM leases s WHERE s.pair_id = p.id AND s.annotator_id = $2) \
+                 AND $3 >= 0 AND $7 >= 0 AND {priority} AND p.import_id IS NULL {filter} \
+                 ORDER BY {order} LIMIT {CANDIDATES}",
+                cols = PAIR_COLS.split(", ").map(|c| format!("p.{c}")).collect::<Vec<_>>().join(", ")
+            )
+        };
+        let asked = sql("p.priority > 0", "p.priority DESC, p.id");
+        let queue = sql("p.priority = 0", "p.id");
         let mut cands = Vec::new();
-        // Pairs queued on purpose (priority > 0) first, from the start; then the queue.
-        for (from, priority) in [(0.0, 1), (rand::random::<f64>(), 0), (0.0, 0)] {
+        // Pairs queued on purpose first, from the start; then the queue from a random point,
+        // wrapping once.
+        for (sql, from, priority) in [(&asked, 0.0, 1), (&queue, rand::random::<f64>(), 0), (&queue, 0.0, 0)]
+        {
             let rows = sqlx::query(sqlx::AssertSqlSafe(sql.clone()))
                 .bind(project.id)
                 .bind(annotator_id)
