@@ -704,6 +704,13 @@ async fn a_run_killed_with_the_server_resumes_on_the_same_losses_and_cancel_stop
     assert_eq!(store.project(other).await.unwrap().status, "ready");
     assert_eq!(api.get(&format!("/api/v1/jobs/{long_job}")).await["status"], "running");
     eprintln!("a project prepared in {:?} while a 1M-step run trained", t1.elapsed());
+    // A second run waits behind it and says where it stands.
+    let second = api.post(&format!("/api/v1/projects/{pid}/runs"), launch(100)).await;
+    let waiting = api.get(&format!("/api/v1/jobs/{}", second["job_id"])).await;
+    assert_eq!(waiting["status"], "queued", "{waiting}");
+    assert_eq!(waiting["queue"]["ahead"], 1, "{waiting}");
+    assert!(waiting["queue"]["running_eta_s"].as_f64().is_some_and(|s| s > 0.0), "{waiting}");
+    api.post(&format!("/api/v1/runs/{}/cancel", second["id"]), json!({})).await;
     // And the server's most steps per run holds.
     let (s, e) = api
         .call(reqwest::Method::POST, &format!("/api/v1/projects/{pid}/runs"), Some(launch(5_000_000)))

@@ -147,6 +147,15 @@ impl From<StoreError> for JobError {
     }
 }
 
+/// Where a queued job stands in its slot's queue.
+#[derive(Debug, Clone, Serialize)]
+pub struct QueuePlace {
+    /// Jobs that run before it (the running one included).
+    pub ahead: usize,
+    /// Seconds until the job running in its slot expects to end, where it says.
+    pub running_eta_s: Option<f64>,
+}
+
 /// What a running job gets: its row, a place for its latest progress (the heartbeat writes
 /// it to the row), and its cancel check.
 #[derive(Clone)]
@@ -207,6 +216,22 @@ impl App {
     /// One job.
     pub async fn job(&self, id: i64) -> AppResult<Job> {
         Ok(self.store.job(id).await?)
+    }
+
+    /// Where a queued job stands: how many jobs run before it in its slot, and when the one
+    /// running there expects to end (its `eta_s`; a training run reports one). `None` for a
+    /// job that is not queued.
+    pub async fn queue_place(&self, id: i64) -> AppResult<Option<QueuePlace>> {
+        let job = self.store.job(id).await?;
+        if job.status != crate::store::JobStatus::Queued {
+            return Ok(None);
+        }
+        let ahead = self.store.jobs_ahead(id).await?;
+        let running_eta_s = ahead
+            .iter()
+            .find(|j| j.status == crate::store::JobStatus::Running)
+            .and_then(|j| j.progress.as_ref()?.get("eta_s")?.as_f64());
+        Ok(Some(QueuePlace { ahead: ahead.len(), running_eta_s }))
     }
 
     /// A project's newest jobs.

@@ -318,8 +318,21 @@ pub async fn revoke_invite(
 }
 
 /// `GET /api/v1/jobs/{id}`.
-pub async fn job(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<Job>, HttpError> {
-    Ok(Json(st.app.job(id).await?))
+pub async fn job(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Json<JobView>, HttpError> {
+    let job = st.app.job(id).await?;
+    let queue = st.app.queue_place(id).await?;
+    Ok(Json(JobView { job, queue }))
+}
+
+/// A job with, while it is queued, its place in the queue.
+#[derive(Serialize)]
+pub struct JobView {
+    /// The job.
+    #[serde(flatten)]
+    pub job: Job,
+    /// Queued: how many jobs run before it and when the running one expects to end.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub queue: Option<crate::app::jobs::QueuePlace>,
 }
 
 /// Body of token creation.

@@ -121,6 +121,26 @@ impl Store {
         rows.iter().map(job).collect()
     }
 
+    /// The jobs that run before queued job `id` in its slot (training runs wait for training
+    /// runs, every other job for the other jobs: `run_worker`'s two slots), running ones
+    /// first, then the queued ones older than it.
+    pub async fn jobs_ahead(&self, id: i64) -> Result<Vec<Job>> {
+        let j = self.job(id).await?;
+        if j.status != JobStatus::Queued {
+            return Ok(Vec::new());
+        }
+        let same_slot =
+            if j.kind == "train_policy" { "kind = 'train_policy'" } else { "kind <> 'train_policy'" };
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {JOB_COLS} FROM jobs WHERE {same_slot} AND (status = 'running' OR (status = 'queued' AND id < $1)) \
+             ORDER BY CASE WHEN status = 'running' THEN 0 ELSE 1 END, id LIMIT 1000"
+        )))
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(job).collect()
+    }
+
     /// Whether a job of `kind` is queued or running for the project.
     pub async fn has_pending_job(&self, project_id: i64, kind: &str) -> Result<bool> {
         let r = sqlx::query(
