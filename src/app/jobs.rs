@@ -168,6 +168,9 @@ pub struct JobCtx {
     /// Wakes the heartbeat when the attempt first advances, so that the row says so at once.
     advanced: Arc<tokio::sync::Notify>,
     cancel: Arc<AtomicBool>,
+    /// Set when a training run gives its turn to another project's (it stops at its next
+    /// step, checkpointed, and queues again behind it).
+    yielded: Arc<AtomicBool>,
     shutdown: CancellationToken,
 }
 
@@ -197,7 +200,9 @@ impl JobCtx {
 
     /// True once the job should stop: a cancel was asked for or the process is shutting down.
     pub fn is_cancelled(&self) -> bool {
-        self.cancel.load(Ordering::Relaxed) || self.shutdown.is_cancelled()
+        self.cancel.load(Ordering::Relaxed)
+            || self.shutdown.is_cancelled()
+            || self.yielded.load(Ordering::Relaxed)
     }
 
     /// True when the stop is a shutdown (the job goes back to the queue), not a cancel.
@@ -276,7 +281,8 @@ pub fn lower_priority() {
 pub async fn run_worker(app: Arc<App>, worker_id: String, shutdown: CancellationToken) {
     // Two slots: one takes any job, the other every job but training runs, so that a long
     // run (hours) holds back no other project's preparation, label import, reward training,
-    // relabeling or evaluation. Training runs wait for each other, oldest first.
+    // relabeling or evaluation. Training runs of different projects take turns
+    // (`AppConfig::training_turn`); within a project they wait, oldest first.
     let short = tokio::spawn(
         SHORT_SLOT.scope(true, run_slot(app.clone(), format!("{worker_id}-short"), shutdown.clone(), true)),
     );
@@ -334,6 +340,7 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
         first_amount: Arc::new(Mutex::new(None)),
         advanced: Arc::new(tokio::sync::Notify::new()),
         cancel: Arc::new(AtomicBool::new(job.cancel_requested)),
+        yielded: Arc::new(AtomicBool::new(false)),
         shutdown: shutdown.clone(),
     };
     // Heartbeat: renew the lease, publish progress, read the cancel flag, every second. The
@@ -342,7 +349,10 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
     let stop_beat = beat.clone().drop_guard();
     {
         let (app, worker, ctx) = (app.clone(), worker_id.to_string(), ctx.clone());
+        let started = std::time::Instant::now();
+        let turn = app.config.training_turn;
         tokio::spawn(async move {
+            let mut beats = 0u64;
             loop {
                 tokio::select! {
                     _ = tokio::time::sleep(Duration::from_millis(1000)) => {}
@@ -360,6 +370,18 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
                     }
                     Err(e) => tracing::warn!(job = ctx.job.id, "heartbeat: {e}"),
                 }
+                // Turns: a training run that has had its turn gives the slot to another
+                // project's waiting run (checked every 5 beats).
+                beats += 1;
+                if let (Some(pid), true) = (ctx.job.project_id, ctx.job.kind == "train_policy")
+                    && beats % 5 == 0
+                    && started.elapsed() >= turn
+                    && !ctx.yielded.load(Ordering::Relaxed)
+                    && app.store.other_project_run_waits(pid).await.unwrap_or(false)
+                {
+                    tracing::info!(job = ctx.job.id, "another project's run waits: giving the turn");
+                    ctx.yielded.store(true, Ordering::Relaxed);
+                }
             }
         });
     }
@@ -373,6 +395,12 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
     let user_cancel = ctx.cancel.load(Ordering::Relaxed);
     let recorded = match &result {
         Ok(v) => app.store.finish_job(job.id, JobStatus::Done, Some(v), None).await,
+        Err(JobError::Cancelled)
+            if !user_cancel && ctx.yielded.load(Ordering::Relaxed) && !shutdown.is_cancelled() =>
+        {
+            tracing::info!(job = job.id, "turn given: the run queues again behind the waiting one");
+            app.store.yield_job(job.id, worker_id).await
+        }
         Err(JobError::Cancelled) if !user_cancel => {
             tracing::info!(job = job.id, "shutting down: the job goes back to the queue");
             app.store.release_job(job.id, worker_id).await

@@ -95,6 +95,9 @@ pub struct AppConfig {
     pub upload_idle: std::time::Duration,
     /// The most steps one run may ask for (`--max-run-steps`).
     pub max_run_steps: usize,
+    /// How long a training run trains before it gives the training slot to another
+    /// project's waiting run (and queues again behind it).
+    pub training_turn: std::time::Duration,
     /// The most memory one dataset's arrays may take (checked before they are read).
     pub max_dataset_bytes: u64,
     /// The most memory the datasets kept loaded take in all; past it the least recently used
@@ -116,6 +119,7 @@ impl AppConfig {
             request_timeout: std::time::Duration::from_secs(60),
             upload_idle: std::time::Duration::from_secs(30),
             max_run_steps: runs::DEFAULT_MAX_RUN_STEPS,
+            training_turn: std::time::Duration::from_secs(600),
             max_dataset_bytes: 2 << 30,
             dataset_cache_bytes: 4 << 30,
         }

@@ -63,11 +63,14 @@ pub struct Job {
     pub error: Option<String>,
     /// Created, epoch ms.
     pub created_ms: i64,
+    /// When it last entered the queue (its creation, or a turn given away), epoch ms: the
+    /// queue's order.
+    pub queued_ms: i64,
     /// Finished, epoch ms.
     pub finished_ms: Option<i64>,
 }
 
-const JOB_COLS: &str = "id, kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, \
+const JOB_COLS: &str = "id, kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, queued_ms, \
     progress_json, result_json, error, created_ms, finished_ms";
 
 fn json(s: Option<String>) -> Option<serde_json::Value> {
@@ -89,6 +92,7 @@ fn job(r: &AnyRow) -> Result<Job> {
         result: json(r.try_get("result_json")?),
         error: r.try_get("error")?,
         created_ms: r.try_get("created_ms")?,
+        queued_ms: r.try_get("queued_ms")?,
         finished_ms: r.try_get("finished_ms")?,
     })
 }
@@ -132,10 +136,12 @@ impl Store {
         let same_slot =
             if j.kind == "train_policy" { "kind = 'train_policy'" } else { "kind <> 'train_policy'" };
         let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "SELECT {JOB_COLS} FROM jobs WHERE {same_slot} AND (status = 'running' OR (status = 'queued' AND id < $1)) \
-             ORDER BY CASE WHEN status = 'running' THEN 0 ELSE 1 END, id LIMIT 1000"
+            "SELECT {JOB_COLS} FROM jobs WHERE {same_slot} AND (status = 'running' OR (status = 'queued' \
+             AND (queued_ms < $2 OR (queued_ms = $2 AND id < $1)))) \
+             ORDER BY CASE WHEN status = 'running' THEN 0 ELSE 1 END, queued_ms, id LIMIT 1000"
         )))
         .bind(id)
+        .bind(j.queued_ms)
         .fetch_all(&self.pool)
         .await?;
         rows.iter().map(job).collect()
@@ -193,6 +199,33 @@ impl Store {
         Ok(())
     }
 
+    /// Gives a running training run's turn away: queued again behind every job queued now,
+    /// the claim not counted (it resumes from its checkpoint when its turn comes back).
+    pub async fn yield_job(&self, id: i64, worker: &str) -> Result<()> {
+        sqlx::query(
+            "UPDATE jobs SET status = 'queued', worker_id = NULL, lease_until_ms = NULL, attempts = attempts - 1, \
+             queued_ms = $3 WHERE id = $1 AND worker_id = $2 AND status = 'running'",
+        )
+        .bind(id)
+        .bind(worker)
+        .bind(now_ms())
+        .execute(&self.writer)
+        .await?;
+        Ok(())
+    }
+
+    /// Whether a training run of a project other than `project_id` waits in the queue.
+    pub async fn other_project_run_waits(&self, project_id: i64) -> Result<bool> {
+        let r = sqlx::query(
+            "SELECT COUNT(*) AS n FROM jobs WHERE status = 'queued' AND kind = 'train_policy' \
+             AND (project_id IS NULL OR project_id <> $1)",
+        )
+        .bind(project_id)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(r.try_get::<i64, _>("n")? > 0)
+    }
+
     /// One job.
     pub async fn job(&self, id: i64) -> Result<Job> {
         let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1")))
@@ -231,7 +264,7 @@ impl Store {
             "UPDATE jobs SET status = 'running', worker_id = $1, lease_until_ms = $2, attempts = attempts + 1, \
              started_ms = $3 WHERE id = (SELECT id FROM jobs WHERE (status = 'queued' OR (status = 'running' \
              AND lease_until_ms < $3 AND cancel_requested = 0)) AND attempts < max_attempts {kinds} \
-             ORDER BY id LIMIT 1 {lock}) RETURNING id"
+             ORDER BY queued_ms, id LIMIT 1 {lock}) RETURNING id"
         );
         let mut tx = self.begin_write().await?;
         let r = sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -326,8 +359,8 @@ pub(super) async fn insert_job(
     max_attempts: i64,
 ) -> Result<i64> {
     let r = sqlx::query(
-        "INSERT INTO jobs (kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, created_ms) \
-         VALUES ($1, $5, $2, 'queued', 0, $3, 0, $4) RETURNING id",
+        "INSERT INTO jobs (kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, created_ms, queued_ms) \
+         VALUES ($1, $5, $2, 'queued', 0, $3, 0, $4, $4) RETURNING id",
     )
     .bind(kind)
     .bind(payload.to_string())
