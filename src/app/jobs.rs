@@ -374,7 +374,7 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
                 // project's waiting run (checked every 5 beats).
                 beats += 1;
                 if let (Some(pid), true) = (ctx.job.project_id, ctx.job.kind == "train_policy")
-                    && beats % 5 == 0
+                    && beats.is_multiple_of(5)
                     && started.elapsed() >= turn
                     && !ctx.yielded.load(Ordering::Relaxed)
                     && app.store.other_project_run_waits(pid).await.unwrap_or(false)
