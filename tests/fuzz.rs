@@ -181,3 +181,61 @@ fn mutated_label_files_are_read_or_refused_never_a_panic() {
         std::fs::write(part, &good).unwrap();
     }
 }
+
+/// Issue 23's structural mutations: pickles of random tuple/list nesting (depths to 100k, as
+/// the 50 KB file that overflowed the stack) and D4RL files with ever more `infos` datasets.
+/// Each is read or refused with a message naming the limit, never a crash, in bounded time.
+#[test]
+fn nested_pickles_and_many_dataset_files_are_read_or_refused_by_their_limits() {
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let (mut read, mut refused) = (0, 0);
+    for case in 0..cases() / 10 {
+        // PROTO 4, then opens and closes of tuples and lists, then STOP.
+        let mut b = vec![0x80, 4];
+        let depth = if case % 4 == 0 { rng.random_range(30..100_000) } else { rng.random_range(1..40) };
+        for _ in 0..depth {
+            match rng.random_range(0..4) {
+                0 => b.push(b')'),           // EMPTY_TUPLE
+                1 => b.extend([b')', 0x85]), // EMPTY_TUPLE, TUPLE1
+                2 => b.push(b'('),           // MARK
+                _ => b.push(b']'),           // EMPTY_LIST
+            }
+            if rng.random_bool(0.7) {
+                b.push(0x85); // TUPLE1: one deeper
+            }
+        }
+        b.push(b'.');
+        match preflab::data::pickle::read_ndarray(&b) {
+            Ok(_) => read += 1,
+            Err(e) => {
+                let m = e.to_string();
+                assert!(!m.is_empty());
+                refused += 1;
+            }
+        }
+    }
+    assert!(refused > 0);
+    eprintln!("nested pickles: {read} read, {refused} refused with a message");
+    let dir = tempfile::tempdir().unwrap();
+    for k in [0usize, 256, 257, 3000] {
+        // `k` datasets in `infos` in all (the maze's qpos, qvel and goal among them).
+        let mut ds = small_dataset();
+        let n = ds.len();
+        let base = ds.infos.len() + usize::from(ds.qpos.is_some()) + usize::from(ds.qvel.is_some());
+        for i in 0..k.saturating_sub(base) {
+            ds.infos.insert(format!("x{i:05}"), preflab::data::Matrix::new(1, vec![0.5; n]));
+        }
+        let path = dir.path().join(format!("infos-{k}.hdf5"));
+        preflab::data::d4rl::write(&ds, &path, preflab::data::d4rl::Precision::F32).unwrap();
+        let t = std::time::Instant::now();
+        let got = preflab::data::load(&path);
+        assert!(t.elapsed() < std::time::Duration::from_secs(20), "{k} infos: {:?}", t.elapsed());
+        match got {
+            Ok(d) => assert!(k <= 256 && d.infos.len() + 2 >= k, "{k} infos read as {}", d.infos.len()),
+            Err(e) => {
+                let m = e.to_string();
+                assert!(k > 256 && m.contains("more than the 256 preflab reads"), "{k}: {m}");
+            }
+        }
+    }
+}
