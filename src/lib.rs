@@ -12,8 +12,17 @@
 //!   its baselines, evaluation.
 //! - [`rollouts`]: evaluation rollouts as MCAP files.
 //!
-//! Above the core:
-//! - [`cli`]: the `preflab` command line (clap), `--json` on stdout, progress on stderr.
+//! Above the core, each layer calling only the ones below it:
+//! - [`store`]: the database (SQLite embedded, PostgreSQL for many annotators): every SQL
+//!   statement of the program lives here, behind typed methods; migrations in `migrations/`.
+//! - [`app`]: what the program does for its users, over the store and the core: projects and
+//!   their preparation, crowd work (leases, labels, undo), imports and exports, reward
+//!   versions, relabels, runs and evaluations as jobs run by a worker, accounts and invites.
+//! - [`server`]: the axum web app: one route table with each route's role, thin handlers
+//!   that call the app, askama pages, the JSON API, live streams, and the connection loop
+//!   with its limits.
+//! - [`cli`]: the `preflab` command line (clap), `--json` on stdout, progress on stderr; the
+//!   benches (`bench ...`).
 #![warn(missing_docs)]
 
 pub mod app;

@@ -1,6 +1,8 @@
-//! Learning: scripted teachers, query samplers, the reward ensemble and relabeling (Phase I of
-//! DTR). Synchronous library code: it takes configs and data, reports progress through a
-//! callback, and knows no HTTP or SQL.
+//! Learning: scripted teachers, query samplers, the reward ensemble and relabeling (DTR's
+//! phase I), the policies (DTR in `dtr`, the Pb-DT/Pb-IQL/Pb-TD3BC baselines), their training
+//! loop with checkpoints and bundles (`run`), evaluation, and the pipeline that ties them to
+//! files (`pipeline`). Synchronous library code: it takes configs and data, reports progress
+//! through a callback, and knows no HTTP or SQL.
 
 pub mod bias_map;
 pub mod checkpoint;
