@@ -1263,6 +1263,24 @@ async fn training_runs_of_two_projects_take_turns() {
     assert!(done(&x) > 20 && done(&y) > 0, "{x:?} {y:?}");
 }
 
+/// Issue 23: a cancel asked for while a project's file was read was ignored. A read is not
+/// cut (it is bounded now), but the cancel stops the preparation when the read returns.
+#[tokio::test]
+async fn a_cancel_during_a_projects_reading_stops_it_when_the_read_returns() {
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let req = preflab::app::projects::CreateProject::generated("c", "pendulum", 1000, 1);
+    let (p, _) = app.create_project(req.clone(), None).await.unwrap();
+    let payload = preflab::app::projects::PreparePayload { project_id: p.id, request: req };
+    // The cancel arrives while the dataset is made: the first look says go, every later one stop.
+    let looks = std::sync::atomic::AtomicUsize::new(0);
+    let asked = || looks.fetch_add(1, std::sync::atomic::Ordering::SeqCst) > 0;
+    let err = app.prepare_project_until(&payload, &|_, _| {}, &asked).await.unwrap_err().to_string();
+    assert!(err.contains("preparation cancelled"), "{err}");
+    assert!(app.store.project(p.id).await.unwrap().dataset_id.is_some(), "the read finished");
+    assert!(app.store.pairs(p.id).await.unwrap().is_empty(), "no pair was built after the cancel");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn label_here_holds_the_projects_pair_cap() {
     let db = TestDb::sqlite();

@@ -457,8 +457,12 @@ async fn run_payload(
             } else if crashed_in_setup {
                 Err(super::AppError::Invalid(crashed()))
             } else {
-                app.prepare_project(&p, &report).await
+                app.prepare_project_until(&p, &report, &|| ctx.is_cancelled()).await
             };
+            if r.is_err() && ctx.is_shutting_down() {
+                // Stopped by a shutdown, not refused: the job goes back to the queue as it is.
+                return Err(JobError::Cancelled);
+            }
             if r.is_err() {
                 let _ = app.store.set_project_status(p.project_id, "failed", None).await;
                 // A refused upload is not kept: nothing refers to it.
@@ -466,6 +470,9 @@ async fn run_payload(
                     && let Ok(file) = app.data_path(path)
                 {
                     let _ = tokio::fs::remove_file(file).await;
+                }
+                if ctx.is_cancelled() {
+                    return Err(JobError::Cancelled);
                 }
             }
             Ok(r?)

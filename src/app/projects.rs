@@ -383,8 +383,27 @@ impl App {
         p: &PreparePayload,
         progress: &(dyn Fn(&str, f64) + Sync),
     ) -> AppResult<serde_json::Value> {
+        self.prepare_project_until(p, progress, &|| false).await
+    }
+
+    /// [`prepare_project`](Self::prepare_project), stopping with "cancelled" at the first
+    /// stage boundary after `cancelled()` turns true: a file's reading is not cut (it is
+    /// bounded in size), but a cancel asked for during it takes effect when it returns.
+    pub async fn prepare_project_until(
+        &self,
+        p: &PreparePayload,
+        progress: &(dyn Fn(&str, f64) + Sync),
+        cancelled: &(dyn Fn() -> bool + Sync),
+    ) -> AppResult<serde_json::Value> {
         let project = self.store.project(p.project_id).await?;
         let req = &p.request;
+        let stop = || -> AppResult<()> {
+            if cancelled() {
+                return Err(AppError::Conflict(format!("project {}: preparation cancelled", project.id)));
+            }
+            Ok(())
+        };
+        stop()?;
         let dataset_id = match project.dataset_id {
             Some(id) => id,
             None => {
@@ -394,6 +413,7 @@ impl App {
                 id
             }
         };
+        stop()?;
         let ds = self.dataset(dataset_id).await?;
         // A project whose segments cannot be drawn would answer its annotators only with
         // errors: refused now, with the reason (no infos/qpos, a state of another robot).
