@@ -59,12 +59,12 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
             .unwrap_or_else(|| panic!("no label for pair {pair_id}"));
         let choice: Choice = serde_json::from_value(a["choice"].clone()).unwrap();
         assert_eq!(l.shown, shown_for(annotator.id, pair_id), "stored order is the one shown");
-        assert_eq!(l.y, choice.y(&l.shown), "pair {pair_id}: {choice:?} shown {}", l.shown);
+        assert_eq!(l.y, choice.y(l.shown), "pair {pair_id}: {choice:?} shown {:?}", l.shown);
         assert!(l.response_ms > 0);
         if choice == Choice::Skip {
             assert_eq!(l.skip_reason.as_deref(), a["reason"].as_str(), "the skip keeps its reason");
         }
-        orders.insert(l.shown.clone());
+        orders.insert(l.shown);
     }
     assert_eq!(orders.len(), 2, "both display orders occurred, so y was checked under a swap too");
     let undone = report["undone"].as_i64().unwrap();

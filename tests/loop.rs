@@ -99,7 +99,7 @@ impl Crowd {
         let b_better = rb > ra;
         let choice = if (ra - rb).abs() < 1e-9 {
             "equal"
-        } else if b_better == (lease.shown == "b_left") {
+        } else if b_better == (lease.shown == preflab::store::Shown::BLeft) {
             "left"
         } else {
             "right"

@@ -3,7 +3,7 @@
 //! Practice labels are not crowd data and are left out.
 
 use super::{App, AppError, AppResult};
-use crate::data::labels::{Label, Segment, Shown};
+use crate::data::labels::{Label, Segment};
 use crate::store::{LabelRow, PairKind};
 
 fn to_label(l: &LabelRow) -> Label {
@@ -14,7 +14,7 @@ fn to_label(l: &LabelRow) -> Label {
         skip: l.skip_reason.clone(),
         annotator: Some(format!("u{}", l.annotator_id)),
         teacher: None,
-        shown: Some(if l.shown == "b_left" { Shown::BLeft } else { Shown::ALeft }),
+        shown: Some(l.shown),
         response_ms: Some(l.response_ms as u64),
     }
 }
@@ -70,7 +70,7 @@ impl App {
                 l.b.len,
                 l.y.map(|y| y.to_string()).unwrap_or_default(),
                 reason,
-                row.shown,
+                row.shown.as_str(),
                 row.response_ms,
                 row.late as u8,
                 row.created_ms

@@ -57,8 +57,9 @@ pub struct AnnotatorStats {
 
 fn picked_left(l: &LabelRow) -> Option<bool> {
     match l.y {
-        Some(0.0) => Some(l.shown == "a_left"),
-        Some(1.0) => Some(l.shown == "b_left"),
+        Some(y) if y == 0.0 || y == 1.0 => {
+            Some(crate::store::Choice::of(l.y, l.shown) == crate::store::Choice::Left)
+        }
         _ => None,
     }
 }

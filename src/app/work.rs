@@ -6,7 +6,9 @@ use super::frames::{SegmentView, segment_view};
 use super::members::Need;
 use super::{App, AppError, AppResult};
 use crate::nn::dropout::splitmix64;
-use crate::store::{Choice, LabelRow, LeaseRow, MemberRole, Owned, PairKind, ProjectRow, Submit, UserRow};
+use crate::store::{
+    Choice, LabelRow, LeaseRow, MemberRole, Owned, PairKind, ProjectRow, Shown, Submit, UserRow,
+};
 use serde::{Deserialize, Serialize};
 
 /// A pair as the annotator sees it: left and right, never which is a or b.
@@ -92,9 +94,9 @@ pub struct Feedback {
 
 /// The display order of `pair_id` for `annotator_id`: a fixed coin flip per (annotator,
 /// pair), so a reload shows the same order and different annotators see different ones.
-pub fn shown_for(annotator_id: i64, pair_id: i64) -> &'static str {
+pub fn shown_for(annotator_id: i64, pair_id: i64) -> Shown {
     let mut s = (annotator_id as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (pair_id as u64);
-    if splitmix64(&mut s) & 1 == 0 { "a_left" } else { "b_left" }
+    if splitmix64(&mut s) & 1 == 0 { Shown::ALeft } else { Shown::BLeft }
 }
 
 /// One of an annotator's own labels, as they may see it: what they answered and when,
@@ -130,7 +132,7 @@ impl App {
                 id: l.id,
                 project_id: l.project_id,
                 pair_id: l.pair_id,
-                choice: Choice::of(l.y, &l.shown),
+                choice: Choice::of(l.y, l.shown),
                 skip_reason: l.skip_reason,
                 response_ms: l.response_ms,
                 created_ms: l.created_ms,
@@ -213,7 +215,7 @@ impl App {
         })
         .await
         .map_err(|e| AppError::Internal(format!("drawing the segments: {e}")))??;
-        let (left, right) = if l.shown == "b_left" { (vb, va) } else { (va, vb) };
+        let (left, right) = if l.shown == Shown::BLeft { (vb, va) } else { (va, vb) };
         Ok(ShownPair {
             pair_id: l.pair.id,
             lease_id: l.id,
@@ -310,15 +312,7 @@ fn may_work_on(user: &UserRow, project_id: i64) -> bool {
 }
 
 fn practice_feedback(l: &LabelRow, gold_y: f64) -> Feedback {
-    let b_left = l.shown == "b_left";
-    let expected = if gold_y == 0.5 {
-        Choice::Equal
-    } else if (gold_y > 0.5) == b_left {
-        Choice::Left
-    } else {
-        Choice::Right
-    };
-    Feedback { correct: l.y == Some(gold_y), expected }
+    Feedback { correct: l.y == Some(gold_y), expected: Choice::of(Some(gold_y), l.shown) }
 }
 
 #[cfg(test)]
@@ -330,17 +324,24 @@ mod tests {
         assert_eq!(shown_for(3, 10), shown_for(3, 10));
         let orders: std::collections::HashSet<_> = (0..64).map(|a| shown_for(a, 10)).collect();
         assert_eq!(orders.len(), 2);
-        let b_left = (0..1000).filter(|&p| shown_for(7, p) == "b_left").count();
+        let b_left = (0..1000).filter(|&p| shown_for(7, p) == Shown::BLeft).count();
         assert!((430..570).contains(&b_left), "{b_left}");
     }
 
     #[test]
     fn choices_map_to_y_through_the_shown_order() {
-        assert_eq!(Choice::Left.y("a_left"), Some(0.0));
-        assert_eq!(Choice::Left.y("b_left"), Some(1.0));
-        assert_eq!(Choice::Right.y("a_left"), Some(1.0));
-        assert_eq!(Choice::Right.y("b_left"), Some(0.0));
-        assert_eq!(Choice::Equal.y("b_left"), Some(0.5));
-        assert_eq!(Choice::Skip.y("a_left"), None);
+        assert_eq!(Choice::Left.y(Shown::ALeft), Some(0.0));
+        assert_eq!(Choice::Left.y(Shown::BLeft), Some(1.0));
+        assert_eq!(Choice::Right.y(Shown::ALeft), Some(1.0));
+        assert_eq!(Choice::Right.y(Shown::BLeft), Some(0.0));
+        assert_eq!(Choice::Equal.y(Shown::BLeft), Some(0.5));
+        assert_eq!(Choice::Skip.y(Shown::ALeft), None);
+        // Choice::of inverts it, and a soft y leans to a side.
+        for shown in [Shown::ALeft, Shown::BLeft] {
+            for c in [Choice::Left, Choice::Right, Choice::Equal, Choice::Skip] {
+                assert_eq!(Choice::of(c.y(shown), shown), c);
+            }
+        }
+        assert_eq!(Choice::of(Some(0.8), Shown::ALeft), Choice::Right);
     }
 }

@@ -27,13 +27,72 @@ impl Segment {
 }
 
 /// Which segment the annotator saw on the left.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Shown {
     /// `a` left, `b` right.
     ALeft,
     /// `b` left, `a` right.
     BLeft,
+}
+
+impl Shown {
+    /// The stored and serialized name: `a_left` or `b_left`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Shown::ALeft => "a_left",
+            Shown::BLeft => "b_left",
+        }
+    }
+
+    /// The order a stored name names.
+    pub fn parse(s: &str) -> Option<Shown> {
+        match s {
+            "a_left" => Some(Shown::ALeft),
+            "b_left" => Some(Shown::BLeft),
+            _ => None,
+        }
+    }
+}
+
+/// What the annotator chose, in screen terms. The one place a screen answer becomes y and
+/// back (DESIGN.md's label convention: y = P(b preferred)).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Choice {
+    /// The left segment is better.
+    Left,
+    /// The right segment is better.
+    Right,
+    /// Equally good (y = 0.5).
+    Equal,
+    /// No label, with a reason.
+    Skip,
+}
+
+impl Choice {
+    /// y for this choice under the shown order; `None` for a skip.
+    pub fn y(self, shown: Shown) -> Option<f64> {
+        let b_left = shown == Shown::BLeft;
+        match self {
+            Choice::Left => Some(if b_left { 1.0 } else { 0.0 }),
+            Choice::Right => Some(if b_left { 0.0 } else { 1.0 }),
+            Choice::Equal => Some(0.5),
+            Choice::Skip => None,
+        }
+    }
+
+    /// The choice that gives `y` under the shown order (the inverse of [`Choice::y`]; a soft
+    /// y counts for the side it leans to).
+    pub fn of(y: Option<f64>, shown: Shown) -> Choice {
+        let b_left = shown == Shown::BLeft;
+        match y {
+            None => Choice::Skip,
+            Some(0.5) => Choice::Equal,
+            Some(y) if (y > 0.5) == b_left => Choice::Left,
+            Some(_) => Choice::Right,
+        }
+    }
 }
 
 /// One labeled (or skipped) pair.

@@ -21,7 +21,7 @@ pub use members::{MemberRole, MemberRow, Owned};
 pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRow, ProjectRow};
 pub use runs::{EvaluationRow, NewRewardVersion, RelabelRow, RewardVersionRow, RunRow};
 pub use users::{ApiTokenRow, InviteRow, Role, SessionRow, UserRow};
-pub use work::{Choice, LabelRow, LeaseRow, Submit, SubmitOutcome, UndoOutcome};
+pub use work::{Choice, LabelRow, LeaseRow, Shown, Submit, SubmitOutcome, UndoOutcome};
 
 use sqlx::ConnectOptions;
 use sqlx::any::{AnyConnectOptions, AnyPoolOptions, install_default_drivers};

@@ -19,49 +19,18 @@ pub struct LeaseRow {
     pub id: i64,
     /// The pair.
     pub pair: PairRow,
-    /// Which segment is on the left: `a_left` or `b_left`.
-    pub shown: String,
+    /// Which segment is on the left.
+    pub shown: Shown,
     /// Reserved until, epoch ms.
     pub expires_ms: i64,
 }
 
-/// What the annotator chose, in screen terms.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Choice {
-    /// The left segment is better.
-    Left,
-    /// The right segment is better.
-    Right,
-    /// Equally good (y = 0.5).
-    Equal,
-    /// No label, with a reason.
-    Skip,
-}
+pub use crate::data::labels::{Choice, Shown};
 
-impl Choice {
-    /// y (P(b preferred), DESIGN.md's convention) for this choice under the shown order;
-    /// `None` for a skip.
-    pub fn y(self, shown: &str) -> Option<f64> {
-        let b_left = shown == "b_left";
-        match self {
-            Choice::Left => Some(if b_left { 1.0 } else { 0.0 }),
-            Choice::Right => Some(if b_left { 0.0 } else { 1.0 }),
-            Choice::Equal => Some(0.5),
-            Choice::Skip => None,
-        }
-    }
-
-    /// The choice that gave `y` under the shown order (the inverse of [`Choice::y`]).
-    pub fn of(y: Option<f64>, shown: &str) -> Choice {
-        let b_left = shown == "b_left";
-        match y {
-            None => Choice::Skip,
-            Some(0.5) => Choice::Equal,
-            Some(y) if (y > 0.5) == b_left => Choice::Left,
-            Some(_) => Choice::Right,
-        }
-    }
+/// The `shown` column of a row.
+fn shown_of(r: &AnyRow) -> Result<Shown> {
+    let s: String = r.try_get("shown")?;
+    Shown::parse(&s).ok_or_else(|| StoreError::Invalid(format!("stored shown order {s:?}")))
 }
 
 /// A label submission.
@@ -99,7 +68,7 @@ pub struct LabelRow {
     /// Why skipped.
     pub skip_reason: Option<String>,
     /// Shown order.
-    pub shown: String,
+    pub shown: Shown,
     /// Response time.
     pub response_ms: i64,
     /// The client's key.
@@ -164,7 +133,7 @@ fn label(r: &AnyRow) -> Result<LabelRow> {
         annotator_id: r.try_get("annotator_id")?,
         y: r.try_get("y")?,
         skip_reason: r.try_get("skip_reason")?,
-        shown: r.try_get("shown")?,
+        shown: shown_of(r)?,
         response_ms: r.try_get("response_ms")?,
         idempotency_key: r.try_get("idempotency_key")?,
         late: r.try_get::<i64, _>("late")? != 0,
@@ -191,7 +160,7 @@ impl Store {
         annotator_id: i64,
         exclude: &[i64],
         roll: f64,
-        shown: &(dyn Fn(i64) -> &'static str + Sync),
+        shown: &(dyn Fn(i64) -> Shown + Sync),
     ) -> Result<Option<LeaseRow>> {
         let now = now_ms();
         let pid = project.id;
@@ -280,7 +249,7 @@ impl Store {
         kind: &'static str,
         exclude: &[i64],
         now: i64,
-        shown: &(dyn Fn(i64) -> &'static str + Sync),
+        shown: &(dyn Fn(i64) -> Shown + Sync),
     ) -> Result<Option<LeaseRow>> {
         let k = project.settings.labels_per_pair;
         // Candidates: pairs of this kind the annotator has neither labeled nor leased, with a
@@ -350,13 +319,14 @@ impl Store {
                 continue;
             }
             let order = shown(pair_id);
+            let order_name = order.as_str();
             let got = if kind == "query" {
-                self.claim_slot(project.id, pair_id, annotator_id, k, order, now, expires).await?
+                self.claim_slot(project.id, pair_id, annotator_id, k, order_name, now, expires).await?
             } else {
-                self.insert_lease(project.id, pair_id, annotator_id, None, order, now, expires).await?
+                self.insert_lease(project.id, pair_id, annotator_id, None, order_name, now, expires).await?
             };
             if let Some(id) = got {
-                return Ok(Some(LeaseRow { id, pair: p, shown: order.to_string(), expires_ms: expires }));
+                return Ok(Some(LeaseRow { id, pair: p, shown: order, expires_ms: expires }));
             }
         }
         Ok(None)
@@ -457,7 +427,7 @@ impl Store {
         Ok(LeaseRow {
             id: r.try_get("lease_id")?,
             pair: pair(&r)?,
-            shown: r.try_get("shown")?,
+            shown: shown_of(&r)?,
             expires_ms: r.try_get("expires_ms")?,
         })
     }
@@ -491,10 +461,10 @@ impl Store {
         };
         let p = pair(&lease)?;
         let lease_id: i64 = lease.try_get("lease_id")?;
-        let shown: String = lease.try_get("shown")?;
+        let shown = shown_of(&lease)?;
         // Late: the lease ran out (whether or not another annotator took its slot since).
         let late = lease.try_get::<i64, _>("expires_ms")? <= now;
-        let y = s.choice.y(&shown);
+        let y = s.choice.y(shown);
         let reason = if s.choice == Choice::Skip { s.skip_reason.clone() } else { None };
         let response_ms = s.response_ms.max(0);
         let mut tx = self.begin_write().await?;
@@ -508,7 +478,7 @@ impl Store {
         .bind(s.annotator_id)
         .bind(y)
         .bind(reason.clone())
-        .bind(&shown)
+        .bind(shown.as_str())
         .bind(response_ms)
         .bind(&s.idempotency_key)
         .bind(late as i64)
