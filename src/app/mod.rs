@@ -3,6 +3,8 @@
 //! Nothing here knows HTTP.
 
 pub mod accounts;
+pub mod downloads;
+pub mod evaluations;
 pub mod export;
 pub mod frames;
 pub mod imports;
@@ -11,6 +13,7 @@ pub mod jobs;
 pub mod live;
 pub mod members;
 pub mod projects;
+pub mod relabels;
 pub mod rewards;
 pub mod runs;
 pub mod signin;

@@ -1,37 +1,24 @@
-//! From a reward version to a policy: relabel the project's dataset, launch policy runs (DTR,
-//! Pb-DT, Pb-TD3BC, Pb-IQL) from a spec the form or the API fills, evaluate finished runs with
-//! MCAP rollouts, and the lineage card every download carries. Each long step is a job; the
-//! rows here say what the files under the data dir are.
-
-use super::jobs::{EvaluatePayload, JobCtx, JobError, JobPayload, RelabelPayload, TrainPolicyPayload};
+//! Policy runs (DTR, Pb-DT, Pb-TD3BC, Pb-IQL) launched from a spec the form or the API fills,
+//! checked and bounded, trained as a job. Relabeling is in `relabels`, evaluations in
+//! `evaluations`, downloads and their lineage cards in `downloads`; their request and row
+//! types are named here too, where the server and the CLI find them.
+pub use super::downloads::{Download, DownloadBody, write_tar};
+pub use super::evaluations::EvaluateRequest;
+use super::jobs::{JobCtx, JobError, JobPayload, TrainPolicyPayload};
+pub use super::relabels::RelabelRequest;
 use super::{App, AppError, AppResult};
-use crate::learn::pipeline::{self, Algo, EvalSpec, RelabelSpec, RewardSource, TrainSpec};
-use crate::learn::relabel::Normalization;
+use crate::learn::pipeline::{self, Algo, RewardSource, TrainSpec};
 use crate::learn::run::{Lineage, RunEvent};
 use crate::store::ProjectRow;
 pub use crate::store::{EvaluationRow, Job, RelabelRow, RewardVersionRow, RunRow};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// The most gradient steps a run launched from the app may ask for, unless the server sets
 /// another (`AppConfig::max_run_steps`, `preflab serve --max-run-steps`): 1M cpu-preset DTR
 /// steps are about 14 hours on 2 cores.
 pub const DEFAULT_MAX_RUN_STEPS: usize = 1_000_000;
-
-/// A relabel request.
-#[derive(Debug, Clone, Deserialize)]
-pub struct RelabelRequest {
-    /// The reward version (of this project).
-    pub reward_version_id: i64,
-    /// Normalization; default `ensemble` (Eq. 10).
-    #[serde(default = "default_norm")]
-    pub normalization: Normalization,
-}
-
-fn default_norm() -> Normalization {
-    Normalization::Ensemble
-}
 
 /// A run launch, as the form or the API sends it. Everything the learner takes beyond these
 /// is in `config`, over the preset's defaults for the project's environment.
@@ -74,31 +61,6 @@ pub struct LaunchRun {
     pub checkpoint_every: Option<usize>,
 }
 
-/// An evaluation request.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct EvaluateRequest {
-    /// Episodes.
-    #[serde(default = "default_episodes")]
-    pub episodes: usize,
-    /// Seed of episode 0.
-    #[serde(default)]
-    pub seed: u64,
-    /// The best evaluation's policy instead of the last.
-    #[serde(default)]
-    pub best: bool,
-}
-
-fn default_episodes() -> usize {
-    10
-}
-
-impl Default for EvaluateRequest {
-    fn default() -> Self {
-        EvaluateRequest { episodes: default_episodes(), seed: 0, best: false }
-    }
-}
-
 /// A run as the page and the API show it: the row, its job and its numbers.
 #[derive(Debug, Clone, Serialize)]
 pub struct RunView {
@@ -114,71 +76,7 @@ pub struct RunView {
 }
 
 impl App {
-    /// Queues relabeling the project's dataset with one of its reward versions.
-    pub async fn request_relabel(&self, project_id: i64, req: &RelabelRequest) -> AppResult<Job> {
-        let v = self.reward_version_of(project_id, req.reward_version_id).await?;
-        let payload = JobPayload::Relabel(RelabelPayload {
-            project_id,
-            reward_version_id: v.id,
-            normalization: req.normalization,
-        });
-        self.enqueue(&payload, Some(project_id)).await
-    }
-
-    /// A project's relabeled datasets.
-    pub async fn relabels(&self, project_id: i64) -> AppResult<Vec<RelabelRow>> {
-        self.store.project(project_id).await?;
-        Ok(self.store.relabels(project_id).await?)
-    }
-
-    /// The relabeled dataset `id` (its project's own).
-    pub async fn relabel_row(&self, id: i64) -> AppResult<RelabelRow> {
-        Ok(self.store.relabel(id).await?)
-    }
-
-    /// The `relabel` job.
-    pub(super) async fn relabel_job(&self, ctx: &JobCtx, p: &RelabelPayload) -> Result<Value, JobError> {
-        let project = self.store.project(p.project_id).await?;
-        let v = self.reward_version_of(project.id, p.reward_version_id).await?;
-        let dataset = self.project_dataset_path(&project).await?;
-        let relative = format!("projects/{}/relabeled/job-{}.hdf5", project.id, ctx.job.id);
-        let out = self.data_path(&relative)?;
-        let norm =
-            serde_json::to_value(p.normalization).expect("serializes").as_str().unwrap_or("").to_string();
-        let card = self.lineage(&project, Some(v.id), Some(&norm)).await?;
-        let spec = RelabelSpec {
-            dataset,
-            reward: self.data_path(&v.path)?,
-            norm: p.normalization,
-            out: out.clone(),
-            device: None,
-            metadata: [("preflab_lineage".to_string(), card.to_string())].into(),
-        };
-        ctx.report(json!({"stage": "relabeling"}));
-        let ctx2 = ctx.clone();
-        let report = self
-            .compute(move || {
-                std::fs::create_dir_all(out.parent().expect("a file in a folder"))
-                    .map_err(|e| JobError::Failed(e.to_string()))?;
-                pipeline::relabel(&spec, &|| ctx2.is_cancelled()).map_err(JobError::from)
-            })
-            .await??;
-        let row = self
-            .store
-            .add_relabel(
-                project.id,
-                v.id,
-                ctx.job.id,
-                &norm,
-                &relative,
-                report.rows as i64,
-                report.pearson_with_ground_truth,
-            )
-            .await?;
-        Ok(json!({"relabel_id": row.id, "rows": row.rows_count, "pearson_with_ground_truth": row.pearson}))
-    }
-
-    async fn project_dataset_path(&self, project: &ProjectRow) -> AppResult<PathBuf> {
+    pub(super) async fn project_dataset_path(&self, project: &ProjectRow) -> AppResult<PathBuf> {
         let id = project
             .dataset_id
             .ok_or_else(|| AppError::Conflict(format!("project {} has no dataset yet", project.id)))?;
@@ -397,161 +295,6 @@ impl App {
         self.store.set_run_summary(run.id, &v).await?;
         Ok(v)
     }
-
-    /// Queues an evaluation of a run that has written a policy.
-    pub async fn request_evaluation(&self, run_id: i64, req: &EvaluateRequest) -> AppResult<EvaluationRow> {
-        let run = self.store.run(run_id).await?;
-        let project = self.store.project(run.project_id).await?;
-        if project.settings.env.is_none() {
-            return Err(AppError::Invalid(format!(
-                "project {} has no built-in environment to evaluate in",
-                project.id
-            )));
-        }
-        if !(1..=pipeline::MAX_EVAL_EPISODES).contains(&req.episodes) {
-            return Err(AppError::Invalid(format!(
-                "episodes {}: must be 1 to {}",
-                req.episodes,
-                pipeline::MAX_EVAL_EPISODES
-            )));
-        }
-        let folder = if req.best { "best-policy" } else { "policy" };
-        if !self.data_path(&run.path)?.join(folder).join("policy.json").exists() {
-            return Err(AppError::Conflict(format!("run {run_id} has not written a {folder} yet")));
-        }
-        let (project_id, base) = (run.project_id, run.path.clone());
-        Ok(self
-            .store
-            .create_evaluation(
-                &run,
-                req.episodes as i64,
-                req.seed as i64,
-                req.best,
-                |id| format!("{base}/eval-{id}"),
-                |evaluation_id| {
-                    serde_json::to_value(JobPayload::Evaluate(EvaluatePayload { project_id, evaluation_id }))
-                        .expect("payloads serialize")
-                },
-                super::jobs::MAX_ATTEMPTS,
-            )
-            .await?)
-    }
-
-    /// One evaluation.
-    pub async fn evaluation(&self, id: i64) -> AppResult<EvaluationRow> {
-        Ok(self.store.evaluation(id).await?)
-    }
-
-    /// The `evaluate` job.
-    pub(super) async fn evaluate_job(&self, ctx: &JobCtx, p: &EvaluatePayload) -> Result<Value, JobError> {
-        let e = self.store.evaluation(p.evaluation_id).await?;
-        let run = self.store.run(e.run_id).await?;
-        let project = self.store.project(run.project_id).await?;
-        let spec = EvalSpec {
-            policy: self.data_path(&run.path)?,
-            best: e.best != 0,
-            env: project.settings.env.clone().ok_or_else(|| JobError::Failed("no environment".into()))?,
-            episodes: e.episodes as usize,
-            seed: e.seed as u64,
-            mcap: Some(self.data_path(&e.path)?),
-            policy_name: Some(format!("run {} ({})", run.id, run.path)),
-            device: Default::default(),
-        };
-        ctx.report(json!({"stage": "evaluating", "total": e.episodes}));
-        let ctx2 = ctx.clone();
-        let report = self
-            .compute(move || pipeline::evaluate(&spec, &|| ctx2.is_cancelled()).map_err(JobError::from))
-            .await??;
-        let v = serde_json::to_value(&report).expect("reports serialize");
-        self.store.set_evaluation_report(e.id, &v).await?;
-        Ok(json!({"evaluation_id": e.id, "return_mean": report.return_mean,
-            "normalized_score_mean": report.normalized_score_mean}))
-    }
-
-    /// The lineage card of an artifact of `project`: dataset, label set, reward version,
-    /// normalization (and, from the callers below, run and evaluation).
-    async fn lineage(
-        &self,
-        project: &ProjectRow,
-        reward_version_id: Option<i64>,
-        norm: Option<&str>,
-    ) -> AppResult<Value> {
-        let dataset = match project.dataset_id {
-            Some(id) => {
-                let d = self.store.dataset(id).await?;
-                json!({"id": d.id, "name": d.name, "sha256": d.sha256, "rows": d.rows, "episodes": d.episodes})
-            }
-            None => Value::Null,
-        };
-        let reward = match reward_version_id {
-            Some(id) => {
-                let v = self.store.reward_version(id).await?;
-                json!({"id": v.id, "version": v.version, "mode": v.mode, "heldout_accuracy": v.heldout_accuracy,
-                    "heldout_pairs": v.heldout_pairs, "labels": {"count": v.label_count, "pairs": v.pair_count,
-                    "sha256": v.labels_sha256, "aggregation": v.aggregation}})
-            }
-            None => Value::Null,
-        };
-        Ok(json!({
-            "preflab_version": env!("CARGO_PKG_VERSION"),
-            "project": {"id": project.id, "name": project.settings.name, "env": project.settings.env},
-            "dataset": dataset,
-            "reward_version": reward,
-            "normalization": norm,
-        }))
-    }
-
-    /// The lineage card of a reward version.
-    pub async fn reward_version_card(&self, id: i64) -> AppResult<Value> {
-        let v = self.store.reward_version(id).await?;
-        let project = self.store.project(v.project_id).await?;
-        self.lineage(&project, Some(v.id), None).await
-    }
-
-    /// The lineage card of a relabeled dataset.
-    pub async fn relabel_card(&self, id: i64) -> AppResult<Value> {
-        let r = self.store.relabel(id).await?;
-        let project = self.store.project(r.project_id).await?;
-        let mut card = self.lineage(&project, Some(r.reward_version_id), Some(&r.normalization)).await?;
-        card["relabel"] = json!({"id": r.id, "rows": r.rows_count, "pearson_with_ground_truth": r.pearson});
-        Ok(card)
-    }
-
-    /// The lineage card of a run: its relabel's card, the resolved config and the scores.
-    pub async fn run_card(&self, id: i64) -> AppResult<Value> {
-        let run = self.store.run(id).await?;
-        let project = self.store.project(run.project_id).await?;
-        let mut card = match run.relabel_id {
-            Some(r) => self.relabel_card(r).await?,
-            None => {
-                let mut c = self.lineage(&project, None, None).await?;
-                c["reward"] = "ground-truth".into();
-                c
-            }
-        };
-        let run_json: Value = tokio::fs::read_to_string(self.data_path(&run.path)?.join("run.json"))
-            .await
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .unwrap_or(Value::Null);
-        let summary: Value =
-            run.summary_json.as_deref().and_then(|s| serde_json::from_str(s).ok()).unwrap_or(Value::Null);
-        card["run"] = json!({"id": run.id, "name": run.name, "algo": run.algo, "config": run_json["config"],
-            "steps": summary["steps"]});
-        card["scores"] = json!({"last": summary["last"], "best": summary["best"]});
-        Ok(card)
-    }
-
-    /// The lineage card of an evaluation.
-    pub async fn evaluation_card(&self, id: i64) -> AppResult<Value> {
-        let e = self.store.evaluation(id).await?;
-        let mut card = self.run_card(e.run_id).await?;
-        let report: Value =
-            e.report_json.as_deref().and_then(|s| serde_json::from_str(s).ok()).unwrap_or(Value::Null);
-        card["evaluation"] = json!({"id": e.id, "episodes": e.episodes, "seed": e.seed, "best_policy": e.best != 0,
-            "return_mean": report["return_mean"], "normalized_score_mean": report["normalized_score_mean"]});
-        Ok(card)
-    }
 }
 
 /// The largest value each size field of a learner's config may take from a request: a run
@@ -586,98 +329,4 @@ fn check_sizes(config: &Value) -> AppResult<()> {
         return Err(AppError::Invalid("rtg_multipliers: at most 100 targets".into()));
     }
     Ok(())
-}
-
-/// A download: files of a folder (or one file) under the data dir plus the lineage card.
-#[derive(Debug, Clone)]
-pub struct Download {
-    /// The file name the browser saves.
-    pub filename: String,
-    /// What to send.
-    pub body: DownloadBody,
-}
-
-/// What a download sends.
-#[derive(Debug, Clone)]
-pub enum DownloadBody {
-    /// A folder as a `.tar`, `lineage.json` added at its top.
-    Tar {
-        /// The folder.
-        dir: PathBuf,
-        /// The name of the folder inside the archive.
-        prefix: String,
-        /// The lineage card.
-        lineage: Value,
-    },
-    /// One file as it is.
-    File(PathBuf),
-}
-
-impl App {
-    /// A run's policy bundle (`best`: the best evaluation's) as a tar.
-    pub async fn bundle_download(&self, run_id: i64, best: bool) -> AppResult<Download> {
-        let run = self.store.run(run_id).await?;
-        let folder = if best { "best-policy" } else { "policy" };
-        let dir = self.data_path(&run.path)?.join(folder);
-        if !dir.join("policy.json").exists() {
-            return Err(AppError::NotFound(format!("run {run_id} has no {folder} yet")));
-        }
-        let lineage = self.run_card(run_id).await?;
-        Ok(Download {
-            filename: format!("run-{run_id}-{folder}.tar"),
-            body: DownloadBody::Tar { dir, prefix: format!("run-{run_id}-{folder}"), lineage },
-        })
-    }
-
-    /// A reward version's model folder (and its label set) as a tar.
-    pub async fn reward_download(&self, id: i64) -> AppResult<Download> {
-        let v = self.store.reward_version(id).await?;
-        let model = self.data_path(&v.path)?;
-        let dir = model.parent().map(Path::to_path_buf).unwrap_or(model);
-        let lineage = self.reward_version_card(id).await?;
-        Ok(Download {
-            filename: format!("project-{}-reward-v{}.tar", v.project_id, v.version),
-            body: DownloadBody::Tar { dir, prefix: format!("reward-v{}", v.version), lineage },
-        })
-    }
-
-    /// A relabeled dataset (D4RL HDF5; its lineage card is in `metadata/preflab_lineage`).
-    pub async fn relabel_download(&self, id: i64) -> AppResult<Download> {
-        let r = self.store.relabel(id).await?;
-        Ok(Download {
-            filename: format!("project-{}-relabeled-{}.hdf5", r.project_id, r.id),
-            body: DownloadBody::File(self.data_path(&r.path)?),
-        })
-    }
-
-    /// An evaluation's MCAP files as a tar.
-    pub async fn evaluation_download(&self, id: i64) -> AppResult<Download> {
-        let e = self.store.evaluation(id).await?;
-        if e.report_json.is_none() {
-            return Err(AppError::NotFound(format!("evaluation {id} has not finished")));
-        }
-        let lineage = self.evaluation_card(id).await?;
-        Ok(Download {
-            filename: format!("evaluation-{id}-mcap.tar"),
-            body: DownloadBody::Tar {
-                dir: self.data_path(&e.path)?,
-                prefix: format!("evaluation-{id}"),
-                lineage,
-            },
-        })
-    }
-}
-
-/// Writes `dir` (files, recursively) as a tar with `lineage.json` first into `out`.
-pub fn write_tar(dir: &Path, prefix: &str, lineage: &Value, out: impl std::io::Write) -> std::io::Result<()> {
-    let mut tar = tar::Builder::new(out);
-    tar.mode(tar::HeaderMode::Deterministic);
-    let card = serde_json::to_vec_pretty(lineage).expect("cards serialize");
-    let mut header = tar::Header::new_gnu();
-    header.set_size(card.len() as u64);
-    header.set_mode(0o644);
-    header.set_cksum();
-    tar.append_data(&mut header, format!("{prefix}/lineage.json"), card.as_slice())?;
-    tar.append_dir_all(prefix, dir)?;
-    tar.into_inner()?.flush()
 }
