@@ -38,6 +38,14 @@ impl App {
         Ok(self.store.delete_session(&token_hash(cookie)).await?)
     }
 
+    /// A one-time sign-in link for `user_id`, valid `ttl_ms`: its secret (only the hash is
+    /// stored).
+    pub async fn create_signin_link(&self, user_id: i64, ttl_ms: i64) -> AppResult<String> {
+        let token = random_token();
+        self.store.create_signin_link(&token_hash(&token), user_id, ttl_ms).await?;
+        Ok(token)
+    }
+
     /// The user of a one-time sign-in link, using it up; `None` if unknown, used or expired.
     pub async fn use_signin_link(&self, token: &str) -> AppResult<Option<UserRow>> {
         Ok(self.store.consume_signin_link(&token_hash(token)).await?)

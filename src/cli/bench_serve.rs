@@ -14,7 +14,7 @@
 use super::print_json;
 use crate::app::projects::{CreateProject, PreparePayload};
 use crate::app::runs::LaunchRun;
-use crate::app::{App, AppConfig, random_token, token_hash};
+use crate::app::{App, AppConfig};
 use crate::store::{Store, scratch};
 use anyhow::{Context, bail};
 use clap::Args as ClapArgs;
@@ -231,15 +231,16 @@ async fn one(
         None
     };
     let mut creds = Vec::new();
+    let err = |e: crate::app::AppError| anyhow::anyhow!("{e}");
+    let (invite, _) = app
+        .create_invite(p.id, "bench", Some(crate::app::accounts::MAX_INVITE_ACCOUNTS))
+        .await
+        .map_err(err)?;
     for i in 0..n {
-        let t = random_token();
-        app.store
-            .create_invite(p.id, "bench", &token_hash(&t), crate::app::accounts::MAX_INVITE_ACCOUNTS)
-            .await?;
-        let u = app.store.join_invite(&token_hash(&t), Some(&format!("w{i}"))).await?.context("invite")?;
-        let (s, csrf) = (random_token(), random_token());
-        app.store.create_session(&token_hash(&s), u.id, &csrf, 3_600_000).await?;
-        creds.push((format!("preflab_session={s}"), csrf));
+        let u = app.join_invite(&invite, Some(&format!("w{i}"))).await.map_err(err)?.context("invite")?;
+        let cookie = app.start_session(u.id, 3_600_000).await.map_err(err)?;
+        let csrf = app.session_of_cookie(&cookie).await.map_err(err)?.context("session")?.csrf;
+        creds.push((format!("preflab_session={cookie}"), csrf));
     }
     let (mut child, url) = spawn_serve(&db.url, db.dir.path())?;
     let progress = |job: i64| {
@@ -396,8 +397,7 @@ async fn one(
 async fn start_import(app: &App, project_id: i64, url: &str, lines: usize) -> anyhow::Result<i64> {
     let user = app.store.create_user("importer", crate::store::Role::Researcher, None).await?;
     app.store.set_member(project_id, user.id, Some(crate::store::MemberRole::Owner)).await?;
-    let token = format!("pfl_{}", random_token());
-    app.store.create_api_token(user.id, "bench", &token_hash(&token)).await?;
+    let (token, _) = app.create_api_token(user.id, "bench").await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let pairs = app.store.pairs(project_id).await?;
     let mut body = String::new();
     for (i, p) in pairs.iter().cycle().take(lines).enumerate() {

@@ -12,7 +12,7 @@
 
 use crate::app::projects::{CreateProject, PreparePayload};
 use crate::app::runs::{EvaluateRequest, LaunchRun};
-use crate::app::{App, AppConfig, random_token, token_hash};
+use crate::app::{App, AppConfig};
 use crate::store::{JobStatus, Role, Store};
 use anyhow::{Context, bail};
 use clap::Args as ClapArgs;
@@ -71,10 +71,9 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let user = app.store.create_user("bench", Role::Researcher, None).await?;
     app.store.set_member(p.id, user.id, Some(crate::store::MemberRole::Owner)).await?;
-    let token = format!("pfl_{}", random_token());
-    app.store.create_api_token(user.id, "bench", &token_hash(&token)).await?;
-    let signin = random_token();
-    app.store.create_signin_link(&token_hash(&signin), user.id, 3_600_000).await?;
+    let err = |e: crate::app::AppError| anyhow::anyhow!("{e}");
+    let (token, _) = app.create_api_token(user.id, "bench").await.map_err(err)?;
+    let signin = app.create_signin_link(user.id, 3_600_000).await.map_err(err)?;
     let (mut child, base) = super::bench_serve::spawn_serve(&url, dir.path())?;
     let tiny = serde_json::json!({"embed_dim": 16, "n_layer": 1, "n_head": 2, "n_inner": 32, "context_len": 4,
         "batch_size": 8, "critic_hidden": 16, "critic_depth": 2});
