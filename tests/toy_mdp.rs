@@ -128,3 +128,48 @@ fn td3bc_stitches_and_the_return_conditioned_policy_stays_in_the_dataset() {
     let a3 = policy.act(&one_hot(3)).action[0];
     assert!(a3 < -0.3, "and up again at s3 towards s5, got {a3}");
 }
+
+#[test]
+fn pb_dt_trains_the_same_network_whatever_the_settings_it_does_not_read() {
+    // The bench leaves these settings out of a Pb-DT record's identity
+    // (`DtrConfig::unread_settings`), so they must not change a bit of its training.
+    let ds = dataset(8);
+    let mut c = DtrConfig::preset("episodes", 40, 2).unwrap().as_plain_dt();
+    (c.embed_dim, c.n_layer, c.n_head, c.n_inner, c.context_len, c.batch_size) = (16, 1, 2, 32, 2, 16);
+    let unread = c.unread_settings();
+    let serialized = serde_json::to_value(&c).unwrap();
+    for key in unread {
+        assert!(serialized.get(*key).is_some(), "{key} is not a setting");
+    }
+    assert!(!DtrConfig::default().unread_settings().contains(&"tau"), "DTR reads its targets");
+    let changed = serde_json::json!({
+        "actor_target": "polyak", "copies_per_target": 3, "critic_activation": "relu",
+        "critic_depth": 2, "critic_hidden": 8, "critic_lr": 0.1, "critic_weight_decay": 0.5,
+        "discount": 0.5, "drop_last_reward_on_terminal": false, "ema_decay": 0.5,
+        "ema_dropout": false, "ema_every": 2, "ema_start": 3, "eta_max": 9.0,
+        "eta_schedule": "constant", "q_normalization": "dataset-actions", "rtg_noise": 0.9,
+        "selection": "softmax", "tau": 0.9,
+    });
+    let train = |c: DtrConfig| {
+        let data = Trajectories::build(&ds, Segmentation::Episodes, 0, 0.999, None).unwrap();
+        let mut dt = DtrTrainer::new(c, data).unwrap();
+        let losses: Vec<f64> = (0..40).map(|_| dt.train_step().bc).collect();
+        let mut policy = trainer_policy(&dt);
+        policy.reset(0);
+        let actions: Vec<f32> = (1..=4).map(|s| policy.act(&one_hot(s)).action[0]).collect();
+        (losses, actions)
+    };
+    let base = train(c.clone());
+    let with = |keys: &[&str]| {
+        let mut other = serde_json::to_value(&c).unwrap();
+        for key in keys {
+            other[*key] = changed.get(*key).unwrap_or_else(|| panic!("the test changes {key}")).clone();
+        }
+        serde_json::from_value::<DtrConfig>(other).unwrap()
+    };
+    let read: Vec<&str> = unread.iter().copied().filter(|k| train(with(&[k])) != base).collect();
+    assert!(read.is_empty(), "Pb-DT's training changes with {read:?}");
+    assert_eq!(base, train(with(unread)), "the unread settings together changed Pb-DT's training");
+    // The check can fail: a setting Pb-DT reads changes the losses.
+    assert_ne!(base.0, train(DtrConfig { lr: c.lr * 2.0, ..c }).0);
+}

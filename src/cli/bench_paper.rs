@@ -898,11 +898,11 @@ fn run_method(
         "command": portable(&a, &t.dir), "config": config, "table_steps": b.steps,
         "final_eval": {"episodes": b.final_episodes, "seed": FINAL_SEED},
     });
-    let hash = results::hash_inputs(&inputs);
+    let hash = results::hash_inputs(&results::identity(&inputs));
     let record_path =
         rec.results.as_ref().map(|r| results::record_path(r, rec.suite, &t.name, name, seed, &hash));
-    if let Some(path) = &record_path
-        && let Some(r) = results::read_record(path)?
+    if let Some(root) = &rec.results
+        && let Some(r) = results::find_record(root, rec.suite, &t.name, name, seed, &inputs)?
     {
         return Ok(r);
     }

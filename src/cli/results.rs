@@ -5,11 +5,13 @@
 //! A record is named `<results>/<suite>/<dataset>/<method>-seed<N>-<hash>.json`, where the
 //! hash is the SHA-256 of everything that decides the run's outcome: how the task's data and
 //! labels were made, the training command (paths reduced to file names), the resolved config
-//! of the learner and the final evaluation's episodes and seed. A run whose record exists is
-//! not trained again; a change of defaults changes the hash, so the old records stay as they
-//! were and the report shows the newest configuration of each cell.
+//! of the learner (less the settings it never reads, [`identity`]) and the final evaluation's
+//! episodes and seed. A run whose record exists is not trained again; a change of defaults
+//! changes the hash, so the old records stay as they were and the report shows the newest
+//! configuration of each cell.
 
 use super::print_json;
+use crate::learn::dtr::DtrConfig;
 use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -100,6 +102,56 @@ pub struct RunRecord {
     pub machine: String,
     /// When it finished (Unix seconds).
     pub finished_unix: u64,
+}
+
+/// A run's inputs as they decide its outcome: the resolved config without the settings its
+/// learner never reads ([`DtrConfig::unread_settings`]: a Pb-DT run does not change when the
+/// critics' or targets' defaults do, so its record stays its cell's).
+pub fn identity(inputs: &Value) -> Value {
+    let mut inputs = inputs.clone();
+    let unread = inputs
+        .get("config")
+        .and_then(|c| serde_json::from_value::<DtrConfig>(c.clone()).ok())
+        .map_or(&[][..], |c| c.unread_settings());
+    if let Some(config) = inputs.get_mut("config").and_then(Value::as_object_mut) {
+        for key in unread {
+            config.remove(*key);
+        }
+    }
+    inputs
+}
+
+/// The record of a run with these inputs' [`identity`] under `root`: at its own path, or an
+/// earlier record of the same method and seed whose inputs have the same identity (one made
+/// before an unread setting's default changed).
+pub fn find_record(
+    root: &Path,
+    suite: &str,
+    dataset: &str,
+    method: &str,
+    seed: u64,
+    inputs: &Value,
+) -> anyhow::Result<Option<RunRecord>> {
+    let hash = hash_inputs(&identity(inputs));
+    if let Some(r) = read_record(&record_path(root, suite, dataset, method, seed, &hash))? {
+        return Ok(Some(r));
+    }
+    let dir = root.join(suite).join(slug(dataset));
+    let prefix = format!("{}-seed{seed}-", slug(method));
+    let Ok(entries) = std::fs::read_dir(&dir) else { return Ok(None) };
+    for e in entries.take(MAX_RECORDS) {
+        let name = e?.file_name().to_string_lossy().into_owned();
+        if let Some(rest) = name.strip_prefix(&prefix)
+            && rest.len() == 12 + ".json".len()
+            && rest.ends_with(".json")
+            && let Some(r) = read_record(&dir.join(&name))?
+            && r.method == method
+            && hash_inputs(&identity(&r.inputs)) == hash
+        {
+            return Ok(Some(r));
+        }
+    }
+    Ok(None)
 }
 
 /// The SHA-256 (hex) of a JSON value's text, objects' keys sorted (serde_json's maps are).
@@ -273,7 +325,7 @@ fn mean_se(x: &[f64]) -> (f64, Option<f64>) {
 /// one cell): the hash of its inputs with the command's `--seed` value and the config's `seed`
 /// blanked.
 pub fn config_key(r: &RunRecord) -> String {
-    let mut inputs = r.inputs.clone();
+    let mut inputs = identity(&r.inputs);
     if let Some(cmd) = inputs.get_mut("command").and_then(Value::as_array_mut) {
         for i in 1..cmd.len() {
             if cmd[i - 1] == "--seed" {
@@ -647,6 +699,48 @@ mod tests {
         assert!(md.contains("| maze | 11.0 ± 1.0 (2) | 40.0 ± 10.0 (2) |"), "{md}");
         assert!(md.contains("maze: DTR − Pb-DT = +29.0 ± 10.0 (above)"), "{md}");
         assert!(md.contains("2 records of older configurations"), "{md}");
+    }
+
+    #[test]
+    fn a_pb_dt_record_outlives_a_change_of_the_settings_it_does_not_read() {
+        let dir = std::env::temp_dir().join(format!("preflab-identity-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let inputs = |config: DtrConfig| {
+            serde_json::json!({"table_steps": 100, "command": ["train", "--algo", "dt"],
+                "config": serde_json::to_value(config).unwrap()})
+        };
+        let dt = DtrConfig::preset("cpu", 5000, 300).unwrap().as_plain_dt();
+        let (old, new) = (
+            inputs(DtrConfig { tau: 0.049, ema_every: 1, ..dt.clone() }),
+            inputs(DtrConfig { tau: 0.005, ema_every: 5, ..dt.clone() }),
+        );
+        assert_ne!(hash_inputs(&old), hash_inputs(&new));
+        assert_eq!(hash_inputs(&identity(&old)), hash_inputs(&identity(&new)));
+        // DTR reads its targets: there the change is a new configuration.
+        let dtr = DtrConfig::preset("cpu", 5000, 300).unwrap();
+        let dtr_old = inputs(DtrConfig { tau: 0.049, ..dtr.clone() });
+        assert_ne!(hash_inputs(&identity(&dtr_old)), hash_inputs(&identity(&inputs(dtr))));
+        // A setting Pb-DT reads still makes a new one.
+        let lr = inputs(DtrConfig { lr: 1e-3, ..dt.clone() });
+        assert_ne!(hash_inputs(&identity(&lr)), hash_inputs(&identity(&new)));
+
+        // The record written under the old full hash is found for the new inputs, and only
+        // for its own method and seed.
+        let root = dir.join("results");
+        let mut r = record("maze", "Pb-DT", 0, 5.0, &hash_inputs(&old), 1);
+        r.inputs = old.clone();
+        write_record(&record_path(&root, "builtin", "maze", "Pb-DT", 0, &r.config_hash), &r).unwrap();
+        assert_eq!(find_record(&root, "builtin", "maze", "Pb-DT", 0, &new).unwrap(), Some(r.clone()));
+        assert_eq!(find_record(&root, "builtin", "maze", "Pb-DT", 1, &new).unwrap(), None);
+        assert_eq!(find_record(&root, "builtin", "maze", "DTR", 0, &new).unwrap(), None);
+        assert_eq!(find_record(&root, "builtin", "maze", "Pb-DT", 0, &lr).unwrap(), None);
+        // The report puts old and new records of one identity in one configuration.
+        let mut r2 = record("maze", "Pb-DT", 1, 7.0, "x", 2);
+        r2.inputs = new.clone();
+        r2.inputs["command"] = serde_json::json!(["train", "--algo", "dt"]);
+        let cs = cells(&[r.clone(), r2]);
+        assert_eq!((cs.len(), cs[0].seeds.clone(), cs[0].superseded), (1, vec![0, 1], 0));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! DTR's hyperparameters: [`DtrConfig`] with the authors' defaults, the options where their
-//! code differs from the paper (dtr-spec.md §14), the presets, and the target horizons
-//! rescaled to a run's length.
+//! code differs from the paper (dtr-spec.md §14), the presets, and the floor on the target
+//! networks' horizons for short runs.
 
 use crate::learn::trajectories::Segmentation;
 use crate::nn::Backend;
@@ -131,8 +131,8 @@ pub struct DtrConfig {
     pub lr_min: f64,
     /// γ. Code: 0.99.
     pub discount: f64,
-    /// Polyak rate of the critic targets. Code: 0.005. The `episodes` preset scales it to the
-    /// run's length ([`DtrConfig::scale_target_horizons`]).
+    /// Polyak rate of the critic targets. Code: 0.005. The `episodes` preset raises it only for
+    /// runs too short to forget the start ([`DtrConfig::floor_target_horizons`]).
     pub tau: f64,
     /// η_max (`--eta`). Paper Table D3: 1.0 for hopper-m, 3.0 for hopper-m-r, …
     pub eta_max: f64,
@@ -144,8 +144,8 @@ pub struct DtrConfig {
     pub q_normalization: QNormalization,
     /// The bootstrap actor (§14.6).
     pub actor_target: ActorTarget,
-    /// EMA decay β. Code: 0.995. Scaled by the `episodes` preset, as `ema_every`,
-    /// `ema_start` and `tau` ([`DtrConfig::scale_target_horizons`]).
+    /// EMA decay β. Code: 0.995. The `episodes` preset changes it, `ema_every` and
+    /// `ema_start` only for runs too short to forget the start ([`DtrConfig::floor_target_horizons`]).
     pub ema_decay: f64,
     /// EMA every this many steps. Code: 5.
     pub ema_every: usize,
@@ -231,6 +231,10 @@ impl Default for DtrConfig {
 /// Named starting points for [`DtrConfig`].
 pub const PRESETS: [&str; 3] = ["d4rl-paper", "episodes", "cpu"];
 
+/// ln of the largest share of its initial weights a target network may keep at the end of a
+/// preset's training ([`DtrConfig::floor_target_horizons`]): e^-4 ≈ 1.8%.
+pub const TARGET_MEMORY_FLOOR_LN: f64 = -4.0;
+
 /// The gradient steps a preset trains for when none are asked for.
 pub fn preset_steps(name: &str) -> usize {
     if name == "cpu" { 10_000 } else { 50_000 }
@@ -239,7 +243,9 @@ pub fn preset_steps(name: &str) -> usize {
 impl DtrConfig {
     /// `d4rl-paper`: the authors' settings as released (1000-row chunks, schedules over 50k
     /// steps). `episodes`: real episode boundaries, the timestep table and the return-to-go
-    /// decrement sized to the environment's episode limit, every schedule scaled to `steps`.
+    /// decrement sized to the environment's episode limit, the LR and η schedules over `steps`,
+    /// the authors' target constants unless `steps` is too short for them
+    /// ([`DtrConfig::floor_target_horizons`]).
     /// `cpu` (the default for the built-in environments on a CPU): `episodes` with a network
     /// sized for two cores (embed 64, 2 layers, 2 heads, K 10, batch 64, critics 128 wide),
     /// about 0.1 s a step where the paper's takes ~10 s, and 10k steps by default.
@@ -256,7 +262,7 @@ impl DtrConfig {
                 c.steps = steps;
                 c.max_ep_len = max_episode_steps.max(1);
                 c.rtg_decrement_steps = max_episode_steps.max(1);
-                c.scale_target_horizons();
+                c.floor_target_horizons();
             }
             _ => return Err(format!("unknown preset {name:?}; one of {}", PRESETS.join(", "))),
         }
@@ -285,22 +291,59 @@ impl DtrConfig {
         (actor, polyak)
     }
 
-    /// Sizes the target networks' horizons to `steps`, so that they forget their initial
-    /// weights as the authors' 50k-step run does: the EMA starts at 2% of training (1000 of
-    /// 50k), runs every 5 per 50k steps (at least every step), and β and τ are solved so that
-    /// the share of the initial weights left at the end is the authors' (so each half-life is
-    /// the same share of training). At 50k steps this gives the authors' values back; at 600,
-    /// β = 0.92 every step and τ = 0.34 instead of 0.995 and 0.005, under which the EMA actor
-    /// would still be 56% its random initialization at the end.
-    pub fn scale_target_horizons(&mut self) {
-        let authors = DtrConfig::default();
-        let (ln_actor, ln_critic) = authors.target_memory_ln();
+    /// Keeps the authors' target constants (τ 0.005; EMA β 0.995 every 5 steps after step 1000)
+    /// wherever they let the targets forget their initialization: at the end of training each
+    /// target must keep at most e^[`TARGET_MEMORY_FLOOR_LN`] (1.8%) of its initial weights. The
+    /// authors' 50k-step run keeps e^-49 (EMA actor) and e^-250 (critics); at 5k steps their
+    /// EMA keeps e^-4.0, at 600 steps it never updates. Where a target misses the floor, its
+    /// schedule is sized to `steps` (EMA from 2% of training, every 5 per 50k steps) and its
+    /// rate solved to reach the floor exactly, so short runs get the slowest targets that
+    /// still learn. (The earlier rule solved every length for the authors' e^-49/e^-250: at 5k
+    /// steps τ 0.049 and β 0.990 every step; the defaults sweep found it no better than the
+    /// authors' constants on umaze and the stitching maze and 4 points worse on pendulum.)
+    pub fn floor_target_horizons(&mut self) {
         let steps = self.steps.max(1);
-        self.ema_start = steps / 50;
-        self.ema_every =
-            ((authors.ema_every * steps) as f64 / authors.steps as f64).round().max(1.0) as usize;
-        self.ema_decay = (ln_actor / self.ema_updates().max(1) as f64).exp();
-        self.tau = 1.0 - (ln_critic / steps as f64).exp();
+        if self.target_memory_ln().0 > TARGET_MEMORY_FLOOR_LN {
+            let authors = DtrConfig::default();
+            self.ema_start = steps / 50;
+            self.ema_every =
+                ((authors.ema_every * steps) as f64 / authors.steps as f64).round().max(1.0) as usize;
+            self.ema_decay = (TARGET_MEMORY_FLOOR_LN / self.ema_updates().max(1) as f64).exp();
+        }
+        if self.target_memory_ln().1 > TARGET_MEMORY_FLOOR_LN {
+            self.tau = 1.0 - (TARGET_MEMORY_FLOOR_LN / steps as f64).exp();
+        }
+    }
+
+    /// The settings that neither training nor inference reads under this config (with the
+    /// critic off, Pb-DT: the critics', the target networks', η's and the candidate
+    /// selection's), by their serialized names. Two configs that differ only there train the
+    /// same network (tested), so the bench's records leave them out of a run's identity.
+    pub fn unread_settings(&self) -> &'static [&'static str] {
+        if self.critic {
+            return &[];
+        }
+        &[
+            "actor_target",
+            "copies_per_target",
+            "critic_activation",
+            "critic_depth",
+            "critic_hidden",
+            "critic_lr",
+            "critic_weight_decay",
+            "discount",
+            "drop_last_reward_on_terminal",
+            "ema_decay",
+            "ema_dropout",
+            "ema_every",
+            "ema_start",
+            "eta_max",
+            "eta_schedule",
+            "q_normalization",
+            "rtg_noise",
+            "selection",
+            "tau",
+        ]
     }
 
     /// Pb-DT on top of a preset: no critic, one return-to-go target (the largest return).

@@ -58,11 +58,11 @@ mod tests {
     }
 
     #[test]
-    fn the_targets_forget_their_initial_weights_as_the_authors_do_at_any_length() {
+    fn the_targets_keep_the_authors_constants_unless_too_short_to_forget_their_start() {
         let authors = DtrConfig::default();
-        let (ln_a, ln_c) = authors.target_memory_ln();
+        let (ln_a, _) = authors.target_memory_ln();
         assert!((ln_a - 9799.0 * 0.995f64.ln()).abs() < 1e-9, "{ln_a}");
-        for steps in [7, 149, 600, 1000, 4000, 10_000, 50_000, 123_457] {
+        for steps in [7, 149, 600, 1000, 4000, 4999, 5000, 10_000, 50_000, 123_457] {
             let c = DtrConfig::preset("episodes", steps, 1000).unwrap();
             c.validate().unwrap();
             // Count the updates as the training loop makes them, not by the formula.
@@ -73,20 +73,28 @@ mod tests {
                 }
                 critic += (1.0 - c.tau).ln();
             }
-            assert!(
-                (actor / ln_a - 1.0).abs() < 1e-6,
-                "{steps} steps: EMA keeps e^{actor} of its start, authors e^{ln_a}"
-            );
-            // (At a handful of steps τ → 1, and 1 − τ keeps few digits.)
-            assert!(
-                (critic / ln_c - 1.0).abs() < 1e-2,
-                "{steps} steps: Polyak keeps e^{critic}, authors e^{ln_c}"
-            );
-            assert_eq!(c.ema_start, steps / 50);
+            let floor = super::config::TARGET_MEMORY_FLOOR_LN;
+            assert!(actor <= floor + 1e-9, "{steps} steps: the EMA keeps e^{actor} of its start");
+            assert!(critic <= floor + 1e-6, "{steps} steps: the critics keep e^{critic}");
+            let keeps = |x: f64, y: f64| (x - y).abs() < 1e-12;
+            // Where the authors' constants reach the floor they are kept untouched; where not,
+            // the floor is reached exactly (no faster than needed).
+            let authors_at = DtrConfig { steps, ..DtrConfig::default() }.target_memory_ln();
+            if authors_at.0 <= floor {
+                assert_eq!((c.ema_every, c.ema_start), (5, 1000), "{steps}");
+                assert!(keeps(c.ema_decay, 0.995), "{steps}: {c:?}");
+            } else {
+                assert!((actor / floor - 1.0).abs() < 1e-6, "{steps} steps: EMA e^{actor}");
+                assert_eq!(c.ema_start, steps / 50, "{steps}: {c:?}");
+                assert!(steps < 600 || c.ema_decay > 0.99, "{steps}: {c:?}");
+            }
+            if steps >= 5000 {
+                assert!(keeps(c.ema_decay, 0.995) && keeps(c.tau, 0.005), "{steps}: {c:?}");
+            }
+            if steps >= 800 {
+                assert!(keeps(c.tau, 0.005), "{steps}: {c:?}");
+            }
         }
-        let c = DtrConfig::preset("episodes", 50_000, 1000).unwrap();
-        assert_eq!((c.ema_every, c.ema_start), (5, 1000));
-        assert!((c.ema_decay - 0.995).abs() < 1e-12 && (c.tau - 0.005).abs() < 1e-12, "{c:?}");
     }
 
     #[test]
