@@ -164,11 +164,15 @@ fn samplers_keep_to_episodes_and_use_the_ensemble() {
     assert!(
         samplers::sample_pairs(&ds, 5, &too_long, None, &mut rng)
             .unwrap_err()
+            .to_string()
             .contains("no episode has room")
     );
     let cfg = SamplerConfig { kind: SamplerKind::Disagreement, len: 20, pool_factor: 10, comparable: false };
     assert!(
-        samplers::sample_pairs(&ds, 5, &cfg, None, &mut rng).unwrap_err().contains("needs a reward model")
+        samplers::sample_pairs(&ds, 5, &cfg, None, &mut rng)
+            .unwrap_err()
+            .to_string()
+            .contains("needs a reward model")
     );
 
     let labels = oracle_labels(&ds, 60, 20, 4);

@@ -227,7 +227,7 @@ impl App {
             // The built-in environments' datasets carry their true reward, unless relabeled.
             let relabeled = ds.metadata.contains_key("reward_normalization");
             let truth = if relabeled { None } else { ds.rewards.as_deref() };
-            let map = bias_map::bias_map(&ds, &members, truth, plane, grid).map_err(AppError::Invalid)?;
+            let map = bias_map::bias_map(&ds, &members, truth, plane, grid).map_err(AppError::from)?;
             Ok((map, ds, model))
         })
         .await
@@ -255,7 +255,7 @@ impl App {
         }
         let pairs = pairs.min(room);
         let len = project.settings.segment_len as usize;
-        let kind = project.settings.sampler.parse::<SamplerKind>().map_err(AppError::Invalid)?;
+        let kind = project.settings.sampler.parse::<SamplerKind>().map_err(AppError::from)?;
         let (map, ds, model) = self.compute_bias_map(&v, bias_map::DEFAULT_GRID).await?;
         let chosen = map.most_uncertain(cells);
         let name = format!("{}@v{}:label-here", project.settings.sampler, v.version);
@@ -272,7 +272,7 @@ impl App {
                 SamplerKind::Disagreement | SamplerKind::Entropy => Some(&model),
                 _ => None,
             };
-            sample_pairs_within(&ds, &w, pairs, &cfg, model, &mut rng).map_err(AppError::Invalid)
+            sample_pairs_within(&ds, &w, pairs, &cfg, model, &mut rng).map_err(AppError::from)
         })
         .await
         .map_err(internal)??;

@@ -132,10 +132,10 @@ impl From<AppError> for JobError {
     }
 }
 
-impl From<crate::learn::pipeline::Error> for JobError {
-    fn from(e: crate::learn::pipeline::Error) -> Self {
+impl From<crate::learn::Error> for JobError {
+    fn from(e: crate::learn::Error) -> Self {
         match e {
-            crate::learn::pipeline::Error::Cancelled => JobError::Cancelled,
+            crate::learn::Error::Cancelled => JobError::Cancelled,
             other => JobError::Failed(other.to_string()),
         }
     }

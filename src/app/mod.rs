@@ -69,6 +69,19 @@ impl From<crate::data::Error> for AppError {
     }
 }
 
+impl From<crate::learn::Error> for AppError {
+    fn from(e: crate::learn::Error) -> Self {
+        use crate::learn::Error as L;
+        match e {
+            // What the request asked for cannot be trained, sampled or read: the caller's to fix.
+            L::Invalid(m) => AppError::Invalid(m),
+            L::Data(e) => AppError::Invalid(e.to_string()),
+            L::Nn(e) => AppError::Invalid(e.to_string()),
+            other => AppError::Internal(other.to_string()),
+        }
+    }
+}
+
 /// Shorthand.
 pub type AppResult<T> = std::result::Result<T, AppError>;
 

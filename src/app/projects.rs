@@ -174,7 +174,7 @@ impl CreateProject {
         if !(2..=1000).contains(&self.segment_len) {
             return bad(format!("segment length {}: must be 2 to 1000 rows", self.segment_len));
         }
-        self.sampler.parse::<SamplerKind>().map_err(AppError::Invalid)?;
+        self.sampler.parse::<SamplerKind>().map_err(AppError::from)?;
         parse_aggregation(&self.aggregation)?;
         check_retrain(self.retrain_every)?;
         check_crowd(self.labels_per_pair, self.gold_share, self.repeat_share, self.lease_seconds)?;
@@ -361,7 +361,7 @@ impl App {
         s.lease_ms = u.lease_seconds * 1000;
         s.completion_code = u.completion_code.trim().to_string();
         if let Some(sampler) = u.sampler.as_deref().filter(|x| !x.is_empty()) {
-            sampler.parse::<SamplerKind>().map_err(AppError::Invalid)?;
+            sampler.parse::<SamplerKind>().map_err(AppError::from)?;
             s.sampler = sampler.to_string();
         }
         if let Some(n) = u.retrain_every {
@@ -544,7 +544,7 @@ impl App {
         let Some(dataset_id) = project.dataset_id else { return Ok(0) };
         let ds = self.dataset(dataset_id).await?;
         let len = project.settings.segment_len as usize;
-        let mut kind = project.settings.sampler.parse::<SamplerKind>().map_err(AppError::Invalid)?;
+        let mut kind = project.settings.sampler.parse::<SamplerKind>().map_err(AppError::from)?;
         let needs_model = matches!(kind, SamplerKind::Disagreement | SamplerKind::Entropy);
         let version = if needs_model { self.store.latest_reward_version(project.id).await? } else { None };
         if needs_model && version.is_none() {
@@ -561,7 +561,7 @@ impl App {
                               model: Option<&dyn crate::learn::samplers::PreferenceModel>,
                               rng: &mut ChaCha8Rng| {
                     let cfg = SamplerConfig { kind, ..SamplerConfig::uniform(len) };
-                    sample_pairs(&ds, n, &cfg, model, rng).map_err(AppError::Invalid)
+                    sample_pairs(&ds, n, &cfg, model, rng).map_err(AppError::from)
                 };
                 let kind_name = |k: SamplerKind| {
                     serde_json::to_value(k)
@@ -615,14 +615,14 @@ fn build_pairs(ds: &Dataset, req: &CreateProject, seed: u64) -> AppResult<Vec<Ne
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let cfg = SamplerConfig::uniform(len);
     let mut out: Vec<NewPair> = sample_pairs(ds, req.initial_pairs, &cfg, None, &mut rng)
-        .map_err(AppError::Invalid)?
+        .map_err(AppError::from)?
         .into_iter()
         .map(|(a, b)| query(a, b, "uniform"))
         .collect();
     let want_known = req.gold_pairs + req.practice_pairs as usize;
     if let (Some(rewards), true) = (&ds.rewards, want_known > 0) {
         // Candidates ranked by return gap: a gold pair should have one right answer.
-        let pool = sample_pairs(ds, want_known * 20, &cfg, None, &mut rng).map_err(AppError::Invalid)?;
+        let pool = sample_pairs(ds, want_known * 20, &cfg, None, &mut rng).map_err(AppError::from)?;
         let mut scored: Vec<(f64, Segment, Segment)> = pool
             .into_iter()
             .map(|(a, b)| ((segment_return(rewards, a, 1.0) - segment_return(rewards, b, 1.0)).abs(), a, b))

@@ -128,7 +128,7 @@ fn trainer(s: &Size) -> anyhow::Result<DtrTrainer> {
         batch_size: s.batch,
         ..Default::default()
     };
-    let mut t = DtrTrainer::new(c, synthetic_data(0)).map_err(anyhow::Error::msg)?;
+    let mut t = DtrTrainer::new(c, synthetic_data(0))?;
     // Past the EMA start and with η > 0, so every part of the step runs.
     t.step = 2000;
     Ok(t)

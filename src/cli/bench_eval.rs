@@ -41,16 +41,11 @@ pub struct Args {
 fn time_eval(env: &str, p: &mut dyn Policy, episodes: usize, batched: bool) -> anyhow::Result<(f64, usize)> {
     let t0 = Instant::now();
     let steps = if batched {
-        evaluate(env, p, episodes, 0, None, None)
-            .map_err(anyhow::Error::msg)?
-            .results
-            .iter()
-            .map(|r| r.steps)
-            .sum()
+        evaluate(env, p, episodes, 0, None, None)?.results.iter().map(|r| r.steps).sum()
     } else {
         let mut steps = 0;
         for e in 0..episodes {
-            steps += evaluate(env, p, 1, e as u64, None, None).map_err(anyhow::Error::msg)?.results[0].steps;
+            steps += evaluate(env, p, 1, e as u64, None, None)?.results[0].steps;
         }
         steps
     };
@@ -72,14 +67,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ("Pb-DT", false, Selection::Argmax),
     ];
     for (name, critic, selection) in methods {
-        let mut c = DtrConfig::preset("cpu", 100, spec.max_episode_steps).map_err(anyhow::Error::msg)?;
+        let mut c = DtrConfig::preset("cpu", 100, spec.max_episode_steps)?;
         c.selection = selection;
         if !critic {
             c = c.as_plain_dt();
         }
-        let data = Trajectories::build(&ds, c.segmentation, c.chunk_len, c.action_clip as f32, None)
-            .map_err(anyhow::Error::msg)?;
-        let mut t = DtrTrainer::new(c, data).map_err(anyhow::Error::msg)?;
+        let data = Trajectories::build(&ds, c.segmentation, c.chunk_len, c.action_clip as f32, None)?;
+        let mut t = DtrTrainer::new(c, data)?;
         for _ in 0..10 {
             t.train_step();
         }

@@ -71,9 +71,7 @@ fn oracle_jsonl(ds: &crate::data::Dataset, n: usize, seed: u64) -> anyhow::Resul
     let rewards = ds.rewards.as_ref().context("the generated dataset has rewards")?;
     let teacher = TeacherConfig::new(TeacherKind::Oracle, 0.0);
     let mut out = String::new();
-    for (a, b) in
-        sample_pairs(ds, n, &SamplerConfig::uniform(50), None, &mut rng).map_err(anyhow::Error::msg)?
-    {
+    for (a, b) in sample_pairs(ds, n, &SamplerConfig::uniform(50), None, &mut rng)? {
         let y = label(&teacher, rewards, a, b, &mut rng);
         let l = Label { annotator: Some("oracle".into()), ..Label::by_teacher(a, b, y, "oracle") };
         out.push_str(&serde_json::to_string(&l)?);

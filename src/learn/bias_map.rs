@@ -15,6 +15,7 @@
 use super::relabel::Normalization;
 use crate::data::Dataset;
 use crate::envs::plane::Plane;
+use crate::learn::{Error, Result};
 use serde::Serialize;
 
 /// The normalizations the map compares.
@@ -104,14 +105,14 @@ pub fn bias_map(
     truth: Option<&[f32]>,
     plane: Plane,
     grid: usize,
-) -> Result<BiasMap, String> {
+) -> Result<BiasMap> {
     let grid = grid.clamp(2, MAX_GRID);
     let rows = ds.len();
     if members.is_empty() || members.iter().any(|r| r.len() != rows) {
-        return Err(format!("the reward members do not cover the dataset's {rows} rows"));
+        return Err(Error::Invalid(format!("the reward members do not cover the dataset's {rows} rows")));
     }
     if truth.is_some_and(|t| t.len() != rows) {
-        return Err("the true rewards do not cover the dataset".into());
+        return Err(Error::invalid("the true rewards do not cover the dataset"));
     }
     let cells = grid * grid;
     let cell_of: Vec<Option<usize>> =
@@ -228,6 +229,6 @@ mod tests {
     fn a_model_that_does_not_cover_the_dataset_is_refused() {
         let ds = dataset();
         let err = bias_map(&ds, &[vec![0.0; 3]], None, Plane::of("mountain-car").unwrap(), 8).unwrap_err();
-        assert!(err.contains("4 rows"), "{err}");
+        assert!(err.to_string().contains("4 rows"), "{err}");
     }
 }

@@ -4,30 +4,29 @@
 //! the new checkpoint whole, never half of one.
 
 use super::optim::Adam;
+use crate::learn::{Error, Result};
 use burn::module::Module;
 use burn::prelude::Device;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use std::path::{Path, PathBuf};
 
 /// Writes `m` as safetensors (burn's module paths, `Linear` weights `[in, out]`).
-pub fn save_module<M: Module>(m: &M, path: &Path) -> Result<(), String> {
+pub fn save_module<M: Module>(m: &M, path: &Path) -> Result<()> {
     m.save_into(&mut SafetensorsStore::from_file(path).overwrite(true))
-        .map_err(|e| format!("writing {}: {e}", path.display()))
+        .map_err(|e| Error::Invalid(format!("writing {}: {e}", path.display())))
 }
 
 /// Loads every tensor of `m` from `path`; a missing or an extra tensor is an error (another
 /// architecture).
-pub fn load_module<M: Module>(mut m: M, path: &Path) -> Result<M, String> {
-    let res = m
-        .load_from(&mut SafetensorsStore::from_file(path))
-        .map_err(|e| format!("{}: {e}", path.display()))?;
+pub fn load_module<M: Module>(mut m: M, path: &Path) -> Result<M> {
+    let res = m.load_from(&mut SafetensorsStore::from_file(path)).map_err(|e| Error::file(&path, e))?;
     if !res.missing.is_empty() || !res.unused.is_empty() {
-        return Err(format!(
+        return Err(Error::Invalid(format!(
             "{}: does not fit this architecture (missing {:?}, unexpected {:?})",
             path.display(),
             res.missing.iter().take(4).collect::<Vec<_>>(),
             res.unused.iter().take(4).collect::<Vec<_>>()
-        ));
+        )));
     }
     Ok(m)
 }
@@ -38,13 +37,13 @@ pub struct CheckpointWriter {
     tmp: PathBuf,
 }
 
-fn io(path: &Path, e: std::io::Error) -> String {
-    format!("checkpoint {}: {e}", path.display())
+fn io(path: &Path, e: std::io::Error) -> Error {
+    Error::file(path, format!("checkpoint: {e}"))
 }
 
 impl CheckpointWriter {
     /// Starts writing the checkpoint that will replace `dir`.
-    pub fn begin(dir: &Path) -> Result<CheckpointWriter, String> {
+    pub fn begin(dir: &Path) -> Result<CheckpointWriter> {
         let tmp = dir.with_extension("partial");
         if tmp.exists() {
             std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
@@ -54,12 +53,12 @@ impl CheckpointWriter {
     }
 
     /// Adds `name.safetensors` with the module's weights.
-    pub fn module<M: Module>(&self, name: &str, m: &M) -> Result<(), String> {
+    pub fn module<M: Module>(&self, name: &str, m: &M) -> Result<()> {
         save_module(m, &self.tmp.join(format!("{name}.safetensors")))
     }
 
     /// Adds `name.safetensors` with an optimizer's moments.
-    pub fn optim(&self, name: &str, a: &Adam) -> Result<(), String> {
+    pub fn optim(&self, name: &str, a: &Adam) -> Result<()> {
         let p = self.tmp.join(format!("{name}.safetensors"));
         a.save(&p).map_err(|e| io(&p, e))
     }
@@ -70,12 +69,12 @@ impl CheckpointWriter {
     }
 
     /// Writes `state.json`, syncs everything and swaps the folder in.
-    pub fn finish<T: serde::Serialize>(self, state: &T) -> Result<(), String> {
+    pub fn finish<T: serde::Serialize>(self, state: &T) -> Result<()> {
         self.finish_as("state.json", state)
     }
 
     /// [`CheckpointWriter::finish`] with the JSON written under another name (`policy.json`).
-    pub fn finish_as<T: serde::Serialize>(self, name: &str, state: &T) -> Result<(), String> {
+    pub fn finish_as<T: serde::Serialize>(self, name: &str, state: &T) -> Result<()> {
         let state_path = self.tmp.join(name);
         std::fs::write(&state_path, serde_json::to_vec_pretty(state).expect("states serialize"))
             .map_err(|e| io(&state_path, e))?;
@@ -110,7 +109,7 @@ pub struct CheckpointReader {
 impl CheckpointReader {
     /// Opens `dir`, or explains why it holds no checkpoint. A crash between the two renames of
     /// [`CheckpointWriter::finish`] leaves only `dir.old`: that one is used then.
-    pub fn open(dir: &Path) -> Result<CheckpointReader, String> {
+    pub fn open(dir: &Path) -> Result<CheckpointReader> {
         if dir.join("state.json").exists() {
             return Ok(CheckpointReader { dir: dir.to_path_buf() });
         }
@@ -118,7 +117,7 @@ impl CheckpointReader {
         if old.join("state.json").exists() {
             return Ok(CheckpointReader { dir: old });
         }
-        Err(format!("{}: no checkpoint (state.json) there", dir.display()))
+        Err(Error::Invalid(format!("{}: no checkpoint (state.json) there", dir.display())))
     }
 
     /// Whether `dir` (or its `.old` twin) holds a checkpoint.
@@ -127,19 +126,19 @@ impl CheckpointReader {
     }
 
     /// The JSON state.
-    pub fn state<T: serde::de::DeserializeOwned>(&self) -> Result<T, String> {
+    pub fn state<T: serde::de::DeserializeOwned>(&self) -> Result<T> {
         let p = self.dir.join("state.json");
         let text = std::fs::read_to_string(&p).map_err(|e| io(&p, e))?;
-        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))
+        serde_json::from_str(&text).map_err(|e| Error::file(&p, e))
     }
 
     /// Loads module `name` into `m`.
-    pub fn module<M: Module>(&self, name: &str, m: M) -> Result<M, String> {
+    pub fn module<M: Module>(&self, name: &str, m: M) -> Result<M> {
         load_module(m, &self.dir.join(format!("{name}.safetensors")))
     }
 
     /// Loads optimizer `name`, keeping `like`'s settings.
-    pub fn optim(&self, name: &str, like: &Adam, device: &Device) -> Result<Adam, String> {
+    pub fn optim(&self, name: &str, like: &Adam, device: &Device) -> Result<Adam> {
         let p = self.dir.join(format!("{name}.safetensors"));
         Adam::load(like.settings(), &p, device).map_err(|e| io(&p, e))
     }

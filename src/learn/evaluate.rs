@@ -14,6 +14,7 @@
 use super::dtr::{Decision, DtrPolicy};
 use crate::data::score::ScoreRef;
 use crate::envs::VecEnv;
+use crate::learn::{Error, Result};
 use crate::rollouts::{self, EpisodeWriter, IndexEntry, StepRecord};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -120,14 +121,14 @@ pub fn evaluate(
     seed: u64,
     score: Option<ScoreRef>,
     mcap: Option<McapOptions<'_>>,
-) -> Result<EvalReport, String> {
+) -> Result<EvalReport> {
     if episodes == 0 {
-        return Err("episodes must be at least 1".into());
+        return Err(Error::invalid("episodes must be at least 1"));
     }
     let width = episodes.min(PARALLEL);
-    let mut env = VecEnv::make(env_name, width).map_err(|e| e.to_string())?;
+    let mut env = VecEnv::make(env_name, width).map_err(|e| Error::Env(e.to_string()))?;
     if let Some(m) = &mcap {
-        std::fs::create_dir_all(m.dir).map_err(|e| format!("{}: {e}", m.dir.display()))?;
+        std::fs::create_dir_all(m.dir).map_err(|e| Error::file(&m.dir, e))?;
     }
     let t0 = std::time::Instant::now();
     let mut act_seconds = 0.0;
@@ -161,7 +162,7 @@ pub fn evaluate(
     if let Some(m) = &mcap {
         let meta =
             serde_json::json!({ "env": env_name, "seed": seed, "episodes": episodes, "policy": m.policy });
-        rollouts::write_index(m.dir, &meta, &index).map_err(|e| e.to_string())?;
+        rollouts::write_index(m.dir, &meta, &index).map_err(|e| Error::file(m.dir, e))?;
     }
     let returns: Vec<f64> = results.iter().map(|r| r.r#return).collect();
     let (return_mean, return_std) = mean_std(&returns);
@@ -208,8 +209,11 @@ impl Wave {
         range: std::ops::Range<usize>,
         seed: u64,
         mcap: &Option<McapOptions<'_>>,
-    ) -> Result<Wave, String> {
-        let err = |e: crate::envs::Error| e.to_string();
+    ) -> Result<Wave> {
+        let err = |e: crate::envs::Error| Error::Env(e.to_string());
+        let write_err = |e: crate::rollouts::Error| {
+            Error::file(mcap.as_ref().map_or(std::path::Path::new("."), |m| m.dir), e)
+        };
         let n = range.len();
         let spec = env.spec().clone();
         let seeds: Vec<u64> = range.clone().map(|e| seed + e as u64).collect();
@@ -230,8 +234,8 @@ impl Wave {
                     ("policy".to_string(), m.policy.clone()),
                 ]);
                 let path = m.dir.join(format!("episode-{e:04}.mcap"));
-                let mut w = EpisodeWriter::create(&path, meta).map_err(|e| e.to_string())?;
-                w.frame(0, frame).map_err(|e| e.to_string())?;
+                let mut w = EpisodeWriter::create(&path, meta).map_err(|e| Error::file(&path, e))?;
+                w.frame(0, frame).map_err(|e| Error::file(&path, e))?;
                 writers.push(Some(w));
             }
         } else {
@@ -276,8 +280,8 @@ impl Wave {
                         terminated: step.terminated,
                         truncated: step.truncated,
                     })
-                    .map_err(|e| e.to_string())?;
-                    w.frame(steps[i] + 1, &frames[j]).map_err(|e| e.to_string())?;
+                    .map_err(write_err)?;
+                    w.frame(steps[i] + 1, &frames[j]).map_err(write_err)?;
                 }
                 steps[i] += 1;
                 obs[i] = step.obs.clone();
@@ -291,7 +295,7 @@ impl Wave {
         for (i, w) in writers.into_iter().enumerate() {
             let mcap = match w {
                 Some(w) => {
-                    let p = w.finish().map_err(|e| e.to_string())?;
+                    let p = w.finish().map_err(write_err)?;
                     Some(p.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string())
                 }
                 None => None,

@@ -16,6 +16,7 @@ use super::checkpoint::{CheckpointReader, CheckpointWriter};
 use super::optim::{Adam, AdamSettings, soft_update};
 use super::td3bc::MlpPolicy;
 use super::transitions::{TransitionBatch, Transitions};
+use crate::learn::{Error, Result};
 use crate::nn::Backend;
 use crate::nn::critic::{Activation, Mlp, MlpConfig, TwinQ};
 use burn::module::Param;
@@ -93,15 +94,15 @@ impl Default for IqlConfig {
 
 impl IqlConfig {
     /// Refuses settings that cannot train.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<()> {
         if self.steps == 0 || self.batch_size == 0 || self.hidden == 0 {
-            return Err("steps, batch_size and hidden must be at least 1".into());
+            return Err(Error::invalid("steps, batch_size and hidden must be at least 1"));
         }
         if !(0.0..1.0).contains(&self.expectile) || self.expectile <= 0.0 {
-            return Err("expectile must be in (0, 1)".into());
+            return Err(Error::invalid("expectile must be in (0, 1)"));
         }
         if self.lr.is_nan() || self.lr <= 0.0 || !(0.0..=1.0).contains(&self.discount) {
-            return Err("lr must be positive and discount in [0, 1]".into());
+            return Err(Error::invalid("lr must be positive and discount in [0, 1]"));
         }
         // Actor, twin critics (and IQL's value net), each with a target copy counted in.
         super::check_training_memory(
@@ -228,7 +229,7 @@ impl Iql {
         mut data: Transitions,
         episode_returns: &[f64],
         task: &Task,
-    ) -> Result<Iql, String> {
+    ) -> Result<Iql> {
         config.validate()?;
         match config.normalize_reward {
             RewardScaling::Corl => {
@@ -362,7 +363,7 @@ impl Iql {
     }
 
     /// Writes a resumable checkpoint.
-    pub fn save_checkpoint(&self, dir: &std::path::Path, extra: serde_json::Value) -> Result<(), String> {
+    pub fn save_checkpoint(&self, dir: &std::path::Path, extra: serde_json::Value) -> Result<()> {
         let w = CheckpointWriter::begin(dir)?;
         w.module("value", &self.value)?;
         w.module("critic", &self.critic)?;
@@ -375,7 +376,7 @@ impl Iql {
     }
 
     /// Restores a checkpoint; returns its `extra`.
-    pub fn load_checkpoint(&mut self, dir: &std::path::Path) -> Result<serde_json::Value, String> {
+    pub fn load_checkpoint(&mut self, dir: &std::path::Path) -> Result<serde_json::Value> {
         let r = CheckpointReader::open(dir)?;
         let state: serde_json::Value = r.state()?;
         self.value = r.module("value", self.value.clone())?;
@@ -386,7 +387,8 @@ impl Iql {
         self.value_optim = r.optim("value_optim", &self.value_optim, &base)?;
         self.critic_optim = r.optim("critic_optim", &self.critic_optim, &base)?;
         self.actor_optim = r.optim("actor_optim", &self.actor_optim, &base)?;
-        self.step = state["step"].as_u64().ok_or("checkpoint state has no step")? as usize;
+        self.step =
+            state["step"].as_u64().ok_or_else(|| Error::file(dir, "checkpoint state has no step"))? as usize;
         Ok(state["extra"].clone())
     }
 }

@@ -7,6 +7,7 @@
 pub mod bias_map;
 pub mod checkpoint;
 pub mod dtr;
+mod error;
 pub mod evaluate;
 pub mod iql;
 pub mod optim;
@@ -20,6 +21,8 @@ pub mod teachers;
 pub mod trajectories;
 pub mod transitions;
 
+pub use error::{Error, Result};
+
 /// The most memory one training run may be estimated to need (16 GiB). Each config's
 /// `validate` estimates its run (weights with their Adam moments, targets and gradients, plus
 /// one step's activations kept for the backward pass) and refuses one above this, so a size
@@ -27,15 +30,15 @@ pub mod transitions;
 pub const MAX_TRAINING_BYTES: f64 = 16.0 * (1u64 << 30) as f64;
 
 /// `Err` naming the estimate when `bytes` is above [`MAX_TRAINING_BYTES`].
-pub(crate) fn check_training_memory(bytes: f64, what: &str) -> Result<(), String> {
+pub(crate) fn check_training_memory(bytes: f64, what: &str) -> Result<()> {
     if bytes.is_finite() && bytes <= MAX_TRAINING_BYTES {
         return Ok(());
     }
-    Err(format!(
+    Err(Error::Invalid(format!(
         "{what} would need about {:.1} GiB to train, above the {:.0} GiB a run may use: make it smaller",
         bytes / (1u64 << 30) as f64,
         MAX_TRAINING_BYTES / (1u64 << 30) as f64
-    ))
+    )))
 }
 
 /// Bytes of an MLP's training state: `depth` hidden layers of `hidden` (weights, gradients,

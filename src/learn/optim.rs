@@ -183,11 +183,14 @@ pub fn write_safetensors(
     std::fs::rename(tmp, path)
 }
 
+/// Tensors by name, flattened.
+pub type NamedTensors = BTreeMap<String, Vec<f32>>;
+
+/// A safetensors file's metadata (its header's `__metadata__`).
+pub type Metadata = HashMap<String, String>;
+
 /// Reads every f32 tensor of a safetensors file, flattened, with the file's metadata.
-#[allow(clippy::type_complexity)]
-pub fn read_safetensors(
-    path: &Path,
-) -> std::io::Result<(BTreeMap<String, Vec<f32>>, HashMap<String, String>)> {
+pub fn read_safetensors(path: &Path) -> std::io::Result<(NamedTensors, Metadata)> {
     let data = std::fs::read(path)?;
     let (_, header) =
         safetensors::SafeTensors::read_metadata(&data).map_err(|e| bad(path, &e.to_string()))?;

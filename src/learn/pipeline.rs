@@ -15,41 +15,12 @@ use super::trajectories::{ActionScale, Trajectories};
 use super::transitions::Transitions;
 use crate::data::{self, Dataset, MetaValue, d4rl, labels, score};
 use crate::envs;
+use crate::learn::{Error, Result};
 use crate::nn::Backend;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use std::path::{Path, PathBuf};
-
-/// What can stop a pipeline step.
-#[derive(Debug, thiserror::Error)]
-pub enum Error {
-    /// The caller asked to stop (a run has checkpointed first).
-    #[error("cancelled")]
-    Cancelled,
-    /// The spec or its config cannot be run; the message names the field or file.
-    #[error("{0}")]
-    Invalid(String),
-    /// A dataset or label file could not be read or written.
-    #[error(transparent)]
-    Data(#[from] data::Error),
-    /// Training, relabeling or evaluation failed on the way (I/O, device).
-    #[error("{0}")]
-    Failed(String),
-}
-
-impl From<reward::Error> for Error {
-    fn from(e: reward::Error) -> Self {
-        match e {
-            reward::Error::Cancelled => Error::Cancelled,
-            reward::Error::Invalid(m) => Error::Invalid(m),
-            other => Error::Failed(other.to_string()),
-        }
-    }
-}
-
-/// Result of a pipeline step.
-pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// Config fields over `base`: first `fields` (a JSON object: a `--config` file, a form), then
 /// `sets` (`NAME=VALUE`, the value read as JSON, else as a string). A name the config does
@@ -59,8 +30,8 @@ pub fn overlay<T: Serialize + DeserializeOwned>(
     fields: &Map<String, Value>,
     sets: &[String],
 ) -> Result<T> {
-    let mut v = serde_json::to_value(base).map_err(|e| Error::Failed(e.to_string()))?;
-    let obj = v.as_object_mut().ok_or_else(|| Error::Failed("configs are JSON objects".into()))?;
+    let mut v = serde_json::to_value(base).map_err(|e| Error::Invalid(format!("config: {e}")))?;
+    let obj = v.as_object_mut().ok_or_else(|| Error::invalid("configs are JSON objects"))?;
     let unknown = |what: String, obj: &Map<String, Value>| {
         let names: Vec<&str> = obj.keys().map(|s| s.as_str()).collect();
         Error::Invalid(format!("{what}: no such field; fields: {}", names.join(", ")))
@@ -261,7 +232,7 @@ pub fn relabel(spec: &RelabelSpec, cancel: &dyn Fn() -> bool) -> Result<RelabelR
     };
     let tmp = spec.out.with_extension("hdf5.tmp");
     d4rl::write(&ds, &tmp, precision)?;
-    std::fs::rename(&tmp, &spec.out).map_err(|e| Error::Failed(format!("{}: {e}", spec.out.display())))?;
+    std::fs::rename(&tmp, &spec.out).map_err(|e| Error::file(&spec.out, e))?;
     Ok(report)
 }
 
@@ -299,12 +270,12 @@ impl Algo {
 }
 
 impl std::str::FromStr for Algo {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
         Algo::ALL
             .into_iter()
             .find(|a| a.name() == s)
-            .ok_or_else(|| format!("unknown algo {s:?}; one of dtr, dt, td3bc, iql"))
+            .ok_or_else(|| Error::Invalid(format!("unknown algo {s:?}; one of dtr, dt, td3bc, iql")))
     }
 }
 
@@ -321,10 +292,10 @@ pub enum RewardSource {
 }
 
 impl std::str::FromStr for RewardSource {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
         serde_json::from_value(Value::String(s.into()))
-            .map_err(|_| format!("unknown reward source {s:?}; one of dataset, ground-truth"))
+            .map_err(|_| Error::Invalid(format!("unknown reward source {s:?}; one of dataset, ground-truth")))
     }
 }
 
@@ -461,7 +432,7 @@ fn dtr_config(spec: &TrainSpec, env: Option<&str>) -> Result<DtrConfig> {
         return Err(Error::Invalid(format!("preset {preset:?}: unknown; one of {}", PRESETS.join(", "))));
     }
     let steps = spec.steps.unwrap_or_else(|| super::dtr::preset_steps(&preset));
-    let mut c = DtrConfig::preset(&preset, steps, max_steps).map_err(Error::Invalid)?;
+    let mut c = DtrConfig::preset(&preset, steps, max_steps)?;
     if spec.algo == Algo::Dt {
         c = c.as_plain_dt();
     }
@@ -541,7 +512,11 @@ pub fn train_policy(
         None => None,
     };
     let ds = with_reward(ds, spec.reward)?;
-    let bad_data = |e: String| Error::Invalid(format!("{}: {e}", spec.dataset.display()));
+    // What the data does not allow is said of the dataset file.
+    let bad_data = |e: Error| match e {
+        Error::Invalid(m) => Error::file(&spec.dataset, m),
+        e => e,
+    };
     let mut learner: Box<dyn Learner> = match spec.algo {
         Algo::Dtr | Algo::Dt => {
             let config = dtr_config(spec, env.as_deref())?;
@@ -553,12 +528,12 @@ pub fn train_policy(
                 scale,
             )
             .map_err(bad_data)?;
-            Box::new(DtrTrainer::new(config, data).map_err(Error::Invalid)?)
+            Box::new(DtrTrainer::new(config, data)?)
         }
         Algo::Td3bc => {
             let c = td3bc_config(spec)?;
             let data = Transitions::build(&ds, scale, 1e-3, c.action_clip as f32).map_err(bad_data)?;
-            Box::new(Td3Bc::new(c, data, &ds.episode_returns().unwrap_or_default()).map_err(Error::Invalid)?)
+            Box::new(Td3Bc::new(c, data, &ds.episode_returns().unwrap_or_default())?)
         }
         Algo::Iql => {
             let c = iql_config(spec)?;
@@ -572,17 +547,13 @@ pub fn train_policy(
                     None => 1000,
                 },
             };
-            Box::new(
-                Iql::new(c, data, &ds.episode_returns().unwrap_or_default(), &task)
-                    .map_err(Error::Invalid)?,
-            )
+            Box::new(Iql::new(c, data, &ds.episode_returns().unwrap_or_default(), &task)?)
         }
     };
     let total = learner.total_steps();
     let mut lineage = spec.lineage.clone();
     lineage.dataset = spec.dataset.display().to_string();
-    lineage.dataset_sha256 = data::sha256_file(&spec.dataset)
-        .map_err(|e| Error::Failed(format!("{}: {e}", spec.dataset.display())))?;
+    lineage.dataset_sha256 = data::sha256_file(&spec.dataset).map_err(|e| Error::file(&spec.dataset, e))?;
     if spec.reward == RewardSource::GroundTruth && lineage.reward_model.is_none() {
         lineage.reward_model = Some("ground-truth".into());
     }
@@ -600,10 +571,7 @@ pub fn train_policy(
         lineage,
         algo: spec.algo.name().into(),
     };
-    run::run(learner.as_mut(), &opts, progress, cancel).map_err(|e| match e {
-        run::RunError::Cancelled => Error::Cancelled,
-        run::RunError::Failed(m) => Error::Failed(m),
-    })
+    run::run(learner.as_mut(), &opts, progress, cancel)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -663,8 +631,7 @@ pub fn evaluate(spec: &EvalSpec, cancel: &dyn Fn() -> bool) -> Result<EvalReport
     if !(1..=MAX_EVAL_EPISODES).contains(&spec.episodes) {
         return Err(Error::Invalid(format!("episodes {}: must be 1 to {MAX_EVAL_EPISODES}", spec.episodes)));
     }
-    let (mut policy, bundle) =
-        run::load_policy(&spec.policy, spec.best, spec.device).map_err(Error::Invalid)?;
+    let (mut policy, bundle) = run::load_policy(&spec.policy, spec.best, spec.device)?;
     let s = envs::spec_of(&spec.env).map_err(|e| Error::Invalid(format!("env {}: {e}", spec.env)))?;
     if s.observation_space.dim() != bundle.obs_dim || s.action_space.dim() != bundle.act_dim {
         return Err(Error::Invalid(format!(
@@ -696,7 +663,6 @@ pub fn evaluate(spec: &EvalSpec, cancel: &dyn Fn() -> bool) -> Result<EvalReport
         score::reference(&spec.env),
         mcap,
     )
-    .map_err(Error::Failed)
 }
 
 #[cfg(test)]
@@ -740,6 +706,6 @@ mod tests {
             assert_eq!(a.name().parse::<Algo>().unwrap(), a);
             assert_eq!(serde_json::to_value(a).unwrap(), a.name());
         }
-        assert!("ppo".parse::<Algo>().unwrap_err().contains("dtr"));
+        assert!("ppo".parse::<Algo>().unwrap_err().to_string().contains("dtr"));
     }
 }

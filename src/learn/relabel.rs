@@ -8,8 +8,9 @@
 //! z-scores are averaged:
 //!   r̂_EN(s, a) = (1/M) Σ_m (r̂_m(s, a) − μ_m) / σ_m.
 
-use super::reward::{self, RewardEnsemble};
+use super::reward::RewardEnsemble;
 use crate::data::{Dataset, Matrix, MetaValue};
+use crate::learn::{Error, Result};
 use serde::{Deserialize, Serialize};
 
 /// How member rewards become one reward.
@@ -29,10 +30,12 @@ pub enum Normalization {
 }
 
 impl std::str::FromStr for Normalization {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
         serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| {
-            format!("unknown normalization {s:?}; one of ensemble, none, mean-then-normalize, min-max")
+            Error::Invalid(format!(
+                "unknown normalization {s:?}; one of ensemble, none, mean-then-normalize, min-max"
+            ))
         })
     }
 }
@@ -120,11 +123,7 @@ pub struct RelabelReport {
 /// Replaces `ds.rewards` with the learned reward (statistics over the q-learning view's rows,
 /// as the authors'). The ground truth, when known, moves to
 /// `infos/ground_truth_rewards`; the members' raw rewards go to `infos/reward_members`.
-pub fn relabel(
-    ds: &mut Dataset,
-    model: &RewardEnsemble,
-    norm: Normalization,
-) -> reward::Result<RelabelReport> {
+pub fn relabel(ds: &mut Dataset, model: &RewardEnsemble, norm: Normalization) -> Result<RelabelReport> {
     let t0 = std::time::Instant::now();
     let members = model.rewards(ds, 8192)?;
     let predict_seconds = t0.elapsed().as_secs_f64();

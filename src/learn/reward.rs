@@ -14,6 +14,7 @@
 //! shorter segments are masked), `I` = obs + action width, `M` members.
 
 use super::samplers::PreferenceModel;
+use super::{Error, Result};
 use crate::data::Dataset;
 use crate::data::labels::{Aggregation, Label, Segment};
 use crate::nn::{Backend, RewardMlp, RewardMlpConfig};
@@ -105,31 +106,6 @@ impl Default for RewardConfig {
         }
     }
 }
-
-/// Errors of reward learning.
-#[derive(Debug, thiserror::Error)]
-pub enum Error {
-    /// The labels or the dataset do not allow training.
-    #[error("{0}")]
-    Invalid(String),
-    /// The device could not be made.
-    #[error("device: {0}")]
-    Device(String),
-    /// Saving or loading a model failed.
-    #[error("reward model {path}: {problem}")]
-    Store {
-        /// The model folder.
-        path: String,
-        /// What failed.
-        problem: String,
-    },
-    /// The caller asked to stop.
-    #[error("cancelled")]
-    Cancelled,
-}
-
-/// Result type of reward learning.
-pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// A label as training needs it: two segments and the target y = P(b ≻ a).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -353,7 +329,7 @@ impl RewardEnsemble {
 
     /// Saves `config.json` and `members.safetensors` into `dir`.
     pub fn save(&self, dir: &Path, report: Option<&TrainReport>) -> Result<()> {
-        let fail = |problem: String| Error::Store { path: dir.display().to_string(), problem };
+        let fail = |problem: String| Error::File { path: dir.to_path_buf(), problem };
         std::fs::create_dir_all(dir).map_err(|e| fail(e.to_string()))?;
         let saved = SavedConfig {
             config: self.config.clone(),
@@ -371,7 +347,7 @@ impl RewardEnsemble {
 
     /// Loads a model saved by [`RewardEnsemble::save`] onto `device` (`None`: its own).
     pub fn load(dir: &Path, device: Option<Backend>) -> Result<RewardEnsemble> {
-        let fail = |problem: String| Error::Store { path: dir.display().to_string(), problem };
+        let fail = |problem: String| Error::File { path: dir.to_path_buf(), problem };
         let text = std::fs::read_to_string(dir.join("config.json"))
             .map_err(|e| fail(format!("config.json: {e}")))?;
         let saved: SavedConfig =
@@ -381,7 +357,7 @@ impl RewardEnsemble {
             config.device = d;
         }
         config.validate().map_err(|e| fail(format!("config.json: {e}")))?;
-        let dev = config.device.device().map_err(Error::Device)?;
+        let dev = config.device.device()?;
         let mut members = new_members(&config, saved.obs_dim + saved.act_dim, &dev);
         let weights = dir.join("members.safetensors");
         let applied = members
@@ -399,8 +375,8 @@ impl RewardEnsemble {
 }
 
 impl PreferenceModel for RewardEnsemble {
-    fn member_probs(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Result<Vec<Vec<f64>>, String> {
-        self.member_probabilities(ds, pairs).map_err(|e| e.to_string())
+    fn member_probs(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Result<Vec<Vec<f64>>> {
+        self.member_probabilities(ds, pairs)
     }
 }
 
@@ -452,7 +428,7 @@ impl RewardTrainer {
     /// Fresh members for `ds`'s widths.
     pub fn new(config: RewardConfig, ds: &Dataset) -> Result<RewardTrainer> {
         config.validate()?;
-        let device = config.device.device().map_err(Error::Device)?.autodiff();
+        let device = config.device.device()?.autodiff();
         let nets = crate::nn::seeded_init(&device, config.seed, || {
             let members = new_members(&config, ds.obs_dim() + ds.act_dim(), &device).members;
             members.iter().for_each(crate::nn::materialize);
@@ -592,7 +568,7 @@ impl RewardTrainer {
 
     /// A copy for inference (no autodiff).
     pub fn ensemble(&self) -> Result<RewardEnsemble> {
-        let device = self.config.device.device().map_err(Error::Device)?;
+        let device = self.config.device.device()?;
         let members = Members { members: self.nets.iter().map(|n| n.valid()).collect() };
         Ok(RewardEnsemble {
             config: self.config.clone(),
@@ -606,7 +582,7 @@ impl RewardTrainer {
     /// Continues from a saved ensemble (fresh Adam moments: burn cannot restore them from the
     /// inference copy).
     pub fn from_ensemble(e: &RewardEnsemble, seed: u64) -> Result<RewardTrainer> {
-        let device = e.config.device.device().map_err(Error::Device)?.autodiff();
+        let device = e.config.device.device()?.autodiff();
         // fork moves the weights onto the autodiff device; train() turns gradient tracking back
         // on (the inference copy has it off).
         let nets: Vec<RewardMlp> =

@@ -22,6 +22,7 @@ use super::td3bc::{MlpPolicy, Td3Bc};
 use super::trajectories::ActionScale;
 use super::transitions::{StateNorm, Transitions};
 use crate::data::score::ScoreRef;
+use crate::learn::{Error, Result};
 use crate::nn::Backend;
 use crate::nn::critic::{Activation, Mlp, MlpConfig, TwinQ};
 use crate::nn::dt::DtConfig;
@@ -96,28 +97,11 @@ pub trait Learner {
     /// The current evaluation policy.
     fn policy(&self) -> Box<dyn Policy>;
     /// Writes a resumable checkpoint carrying `extra`.
-    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<(), String>;
+    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<()>;
     /// Restores a checkpoint; returns its `extra`.
-    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value, String>;
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value>;
     /// Writes the bundle's weight files into `dir`; returns the policy spec and file names.
-    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String>;
-}
-
-/// Why a run stopped before its last step.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum RunError {
-    /// The caller asked to stop; the run checkpointed first, so it resumes from there.
-    #[error("cancelled")]
-    Cancelled,
-    /// Something failed (the message names the file or setting).
-    #[error("{0}")]
-    Failed(String),
-}
-
-impl From<String> for RunError {
-    fn from(m: String) -> Self {
-        RunError::Failed(m)
-    }
+    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights)>;
 }
 
 /// Progress of a run.
@@ -206,17 +190,17 @@ pub fn run(
     opts: &RunOptions,
     progress: &mut dyn FnMut(&RunEvent),
     cancel: &dyn Fn() -> bool,
-) -> Result<RunSummary, RunError> {
-    let io = |p: &Path, e: std::io::Error| format!("{}: {e}", p.display());
+) -> Result<RunSummary, Error> {
+    let io = |p: &Path, e: std::io::Error| Error::file(p, e);
     std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
     let run_json = opts.out.join("run.json");
     let config = learner.config_json();
     let total = learner.total_steps();
     if run_json.exists() {
         let text = std::fs::read_to_string(&run_json).map_err(|e| io(&run_json, e))?;
-        let old: RunFile = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", run_json.display()))?;
+        let old: RunFile = serde_json::from_str(&text).map_err(|e| Error::file(&run_json, e))?;
         if old.config != config || old.algo != opts.algo {
-            return Err(RunError::Failed(format!(
+            return Err(Error::Invalid(format!(
                 "{} holds a {} run with another configuration; resume it with the same settings or choose a new --out",
                 opts.out.display(),
                 old.algo
@@ -272,7 +256,7 @@ pub fn run(
                     "train_seconds": train_seconds, "eval_seconds": eval_seconds });
                 learner.save_checkpoint(&ckpt, extra)?;
             }
-            return Err(RunError::Cancelled);
+            return Err(Error::Cancelled);
         }
         let ts = std::time::Instant::now();
         let mut line = learner.step();
@@ -281,10 +265,7 @@ pub fn run(
         if let Some(name) = not_finite(&line) {
             // Nothing after this step can be trusted; the checkpoint on disk is the last good
             // state (a run resumed from it diverges again unless its settings change).
-            return Err(RunError::Failed(format!(
-                "training diverged at step {done}: the {name} loss is not a finite number \
-                 (a learning rate, η or reward scale too large?)"
-            )));
+            return Err(Error::Diverged { step: done, loss: name });
         }
         if done.is_multiple_of(opts.log_every.max(1)) || done == total {
             line["kind"] = "train".into();
@@ -355,7 +336,7 @@ pub fn run(
 }
 
 /// Keeps the metric lines of steps ≤ `step` (what the checkpoint had seen).
-fn truncate_metrics(path: &Path, step: usize) -> Result<(), String> {
+fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
     let kept: String = text
         .lines()
@@ -373,11 +354,9 @@ fn truncate_metrics(path: &Path, step: usize) -> Result<(), String> {
     write_atomic(path, kept.as_bytes())
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes)
-        .and_then(|_| std::fs::rename(&tmp, path))
-        .map_err(|e| format!("{}: {e}", path.display()))
+    std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path)).map_err(|e| Error::file(&path, e))
 }
 
 /// The evaluation policy of a DTR trainer: the online actor, dropout off, and the target
@@ -423,13 +402,13 @@ impl Learner for DtrTrainer {
     fn policy(&self) -> Box<dyn Policy> {
         Box::new(trainer_policy(self))
     }
-    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<(), String> {
+    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<()> {
         DtrTrainer::save_checkpoint(self, dir, extra)
     }
-    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value, String> {
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value> {
         DtrTrainer::load_checkpoint(self, dir).map(|s| s.extra)
     }
-    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String> {
+    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights)> {
         save_module(&self.actor, &dir.join("actor.safetensors"))?;
         if let Some(c) = &self.critic_target {
             save_module(c, &dir.join("critic.safetensors"))?;
@@ -464,13 +443,13 @@ impl Learner for Td3Bc {
     fn policy(&self) -> Box<dyn Policy> {
         Box::new(Td3Bc::policy(self))
     }
-    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<(), String> {
+    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<()> {
         Td3Bc::save_checkpoint(self, dir, extra)
     }
-    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value, String> {
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value> {
         Td3Bc::load_checkpoint(self, dir)
     }
-    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String> {
+    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights)> {
         mlp_weights(dir, &self.actor, &self.critic, &self.data, self.config.hidden, self.config.depth)
     }
 }
@@ -491,13 +470,13 @@ impl Learner for Iql {
     fn policy(&self) -> Box<dyn Policy> {
         Box::new(Iql::policy(self))
     }
-    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<(), String> {
+    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<()> {
         Iql::save_checkpoint(self, dir, extra)
     }
-    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value, String> {
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value> {
         Iql::load_checkpoint(self, dir)
     }
-    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights), String> {
+    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights)> {
         mlp_weights(
             dir,
             &self.actor.mean,
@@ -517,7 +496,7 @@ fn mlp_weights(
     data: &Transitions,
     hidden: usize,
     depth: usize,
-) -> Result<(PolicySpec, BundleWeights), String> {
+) -> Result<(PolicySpec, BundleWeights)> {
     save_module(actor, &dir.join("actor.safetensors"))?;
     save_module(critic, &dir.join("critic.safetensors"))?;
     let (input, output) = (data.obs_dim, data.act_dim);
@@ -614,12 +593,7 @@ impl BundleWeights {
 }
 
 /// Writes the policy bundle of `learner` into `dir` (replaced whole).
-pub fn write_bundle(
-    learner: &dyn Learner,
-    opts: &RunOptions,
-    dir: &Path,
-    steps: usize,
-) -> Result<(), String> {
+pub fn write_bundle(learner: &dyn Learner, opts: &RunOptions, dir: &Path, steps: usize) -> Result<()> {
     let w = CheckpointWriter::begin(dir)?;
     let (policy, weights) = learner.write_weights(w.path())?;
     let (obs_dim, act_dim) = match &policy {
@@ -641,30 +615,30 @@ pub fn write_bundle(
 }
 
 /// Loads a bundle folder, or a run folder's `policy/` (or `best-policy/` with `best`).
-pub fn load_policy(
-    path: &Path,
-    best: bool,
-    device: Backend,
-) -> Result<(Box<dyn Policy>, BundleFile), String> {
+pub fn load_policy(path: &Path, best: bool, device: Backend) -> Result<(Box<dyn Policy>, BundleFile)> {
     let dir = if path.join("policy.json").exists() {
         path.to_path_buf()
     } else if path.join("run.json").exists() {
         path.join(if best { "best-policy" } else { "policy" })
     } else {
-        return Err(format!(
+        return Err(Error::Invalid(format!(
             "{}: neither a policy bundle (policy.json) nor a run folder (run.json)",
             path.display()
-        ));
+        )));
     };
     let pj = dir.join("policy.json");
-    let text = std::fs::read_to_string(&pj).map_err(|e| format!("{}: {e}", pj.display()))?;
-    let file: BundleFile = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", pj.display()))?;
+    let text = std::fs::read_to_string(&pj).map_err(|e| Error::file(&pj, e))?;
+    let file: BundleFile = serde_json::from_str(&text).map_err(|e| Error::file(&pj, e))?;
     if file.format != "preflab-policy" {
-        return Err(format!("{}: format {:?} is not preflab-policy", pj.display(), file.format));
+        return Err(Error::Invalid(format!(
+            "{}: format {:?} is not preflab-policy",
+            pj.display(),
+            file.format
+        )));
     }
     let dev = device.device()?;
     let (o, a) = (file.obs_dim, file.act_dim);
-    let critic = |shape: &Option<CriticShape>| -> Result<Option<TwinQ>, String> {
+    let critic = |shape: &Option<CriticShape>| -> Result<Option<TwinQ>> {
         match (shape, &file.weights.critic) {
             (Some(s), Some(name)) => Ok(Some(load_module(
                 TwinQ::new(o, a, s.hidden, s.depth, s.activation, &dev),
@@ -675,7 +649,7 @@ pub fn load_policy(
     };
     let policy: Box<dyn Policy> = match &file.policy {
         PolicySpec::DecisionTransformer { architecture, critic: shape, inference } => {
-            architecture.validate().map_err(|e| format!("{}: {e}", pj.display()))?;
+            architecture.validate().map_err(|e| Error::file(&pj, e))?;
             if architecture.obs_dim != o
                 || architecture.act_dim != a
                 || inference.state_mean.len() != o
@@ -683,14 +657,20 @@ pub fn load_policy(
                 || inference.context_len == 0
                 || inference.rtg_multipliers.is_empty()
             {
-                return Err(format!("{}: inference settings do not fit the architecture", pj.display()));
+                return Err(Error::Invalid(format!(
+                    "{}: inference settings do not fit the architecture",
+                    pj.display()
+                )));
             }
             let actor = load_module(architecture.init(&dev), &dir.join(&file.weights.actor))?;
             Box::new(DtrPolicy::new(actor, critic(shape)?, inference.clone(), o, a, dev.clone()))
         }
         PolicySpec::Mlp { actor, critic: shape, state_norm, action_scale } => {
             if actor.input != o || actor.output != a || state_norm.mean.len() != o {
-                return Err(format!("{}: the actor does not fit the declared dimensions", pj.display()));
+                return Err(Error::Invalid(format!(
+                    "{}: the actor does not fit the declared dimensions",
+                    pj.display()
+                )));
             }
             let net = load_module(actor.init(&dev), &dir.join(&file.weights.actor))?;
             Box::new(MlpPolicy {

@@ -13,6 +13,7 @@
 
 use crate::data::Dataset;
 use crate::data::labels::Segment;
+use crate::learn::{Error, Result};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -20,7 +21,7 @@ use serde::{Deserialize, Serialize};
 pub trait PreferenceModel {
     /// `out[i][m]`: member `m`'s probability that `pairs[i].1` is preferred to `pairs[i].0`,
     /// or why the model cannot score this dataset.
-    fn member_probs(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Result<Vec<Vec<f64>>, String>;
+    fn member_probs(&self, ds: &Dataset, pairs: &[(Segment, Segment)]) -> Result<Vec<Vec<f64>>>;
 }
 
 /// Which sampler.
@@ -39,10 +40,11 @@ pub enum SamplerKind {
 }
 
 impl std::str::FromStr for SamplerKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        serde_json::from_value(serde_json::Value::String(s.into()))
-            .map_err(|_| format!("unknown sampler {s:?}; one of uniform, disagreement, entropy, kcenter"))
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| {
+            Error::Invalid(format!("unknown sampler {s:?}; one of uniform, disagreement, entropy, kcenter"))
+        })
     }
 }
 
@@ -212,9 +214,9 @@ pub fn sample_pairs(
     cfg: &SamplerConfig,
     model: Option<&dyn PreferenceModel>,
     rng: &mut impl Rng,
-) -> Result<Vec<(Segment, Segment)>, String> {
+) -> Result<Vec<(Segment, Segment)>> {
     let w = Windows::new(ds, cfg.len).ok_or_else(|| {
-        format!("no episode has room for a {}-row segment (without its timeout row)", cfg.len)
+        Error::Invalid(format!("no episode has room for a {}-row segment (without its timeout row)", cfg.len))
     })?;
     sample_pairs_within(ds, &w, n, cfg, model, rng)
 }
@@ -228,7 +230,7 @@ pub fn sample_pairs_within(
     cfg: &SamplerConfig,
     model: Option<&dyn PreferenceModel>,
     rng: &mut impl Rng,
-) -> Result<Vec<(Segment, Segment)>, String> {
+) -> Result<Vec<(Segment, Segment)>> {
     if cfg.kind == SamplerKind::Uniform {
         return Ok(uniform_pairs(ds, w, n, cfg, rng));
     }
@@ -244,7 +246,8 @@ pub fn sample_pairs_within(
     match cfg.kind {
         SamplerKind::Uniform => unreachable!("handled above"),
         SamplerKind::Disagreement | SamplerKind::Entropy => {
-            let model = model.ok_or_else(|| format!("the {:?} sampler needs a reward model", cfg.kind))?;
+            let model = model
+                .ok_or_else(|| Error::Invalid(format!("the {:?} sampler needs a reward model", cfg.kind)))?;
             let probs = model.member_probs(ds, &pool)?;
             let scores = probs
                 .iter()

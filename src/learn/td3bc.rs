@@ -12,6 +12,7 @@ use super::evaluate::Policy;
 use super::optim::{Adam, AdamSettings, soft_update, tensor_values};
 use super::trajectories::ActionScale;
 use super::transitions::{StateNorm, TransitionBatch, Transitions};
+use crate::learn::{Error, Result};
 use crate::nn::Backend;
 use crate::nn::critic::{Activation, Mlp, MlpConfig, TwinQ};
 use burn::prelude::*;
@@ -85,12 +86,12 @@ impl Default for Td3BcConfig {
 
 impl Td3BcConfig {
     /// Refuses settings that cannot train.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<()> {
         if self.steps == 0 || self.batch_size == 0 || self.hidden == 0 || self.policy_freq == 0 {
-            return Err("steps, batch_size, hidden and policy_freq must be at least 1".into());
+            return Err(Error::invalid("steps, batch_size, hidden and policy_freq must be at least 1"));
         }
         if !(self.actor_lr > 0.0 && self.critic_lr > 0.0 && (0.0..=1.0).contains(&self.discount)) {
-            return Err("learning rates must be positive and discount in [0, 1]".into());
+            return Err(Error::invalid("learning rates must be positive and discount in [0, 1]"));
         }
         // Actor, twin critics (and IQL's value net), each with a target copy counted in.
         super::check_training_memory(
@@ -157,7 +158,7 @@ fn rng(seed: u64, step: usize) -> ChaCha8Rng {
 
 impl Td3Bc {
     /// Fresh networks.
-    pub fn new(config: Td3BcConfig, mut data: Transitions, episode_returns: &[f64]) -> Result<Td3Bc, String> {
+    pub fn new(config: Td3BcConfig, mut data: Transitions, episode_returns: &[f64]) -> Result<Td3Bc> {
         config.validate()?;
         if config.normalize_reward {
             data.scale_rewards(episode_returns);
@@ -257,7 +258,7 @@ impl Td3Bc {
     }
 
     /// Writes a resumable checkpoint.
-    pub fn save_checkpoint(&self, dir: &std::path::Path, extra: serde_json::Value) -> Result<(), String> {
+    pub fn save_checkpoint(&self, dir: &std::path::Path, extra: serde_json::Value) -> Result<()> {
         let w = CheckpointWriter::begin(dir)?;
         w.module("actor", &self.actor)?;
         w.module("actor_target", &self.actor_target)?;
@@ -269,7 +270,7 @@ impl Td3Bc {
     }
 
     /// Restores a checkpoint; returns its `extra`.
-    pub fn load_checkpoint(&mut self, dir: &std::path::Path) -> Result<serde_json::Value, String> {
+    pub fn load_checkpoint(&mut self, dir: &std::path::Path) -> Result<serde_json::Value> {
         let r = CheckpointReader::open(dir)?;
         let state: serde_json::Value = r.state()?;
         self.actor = r.module("actor", self.actor.clone())?;
@@ -279,7 +280,8 @@ impl Td3Bc {
         let base = self.device.clone().inner();
         self.actor_optim = r.optim("actor_optim", &self.actor_optim, &base)?;
         self.critic_optim = r.optim("critic_optim", &self.critic_optim, &base)?;
-        self.step = state["step"].as_u64().ok_or("checkpoint state has no step")? as usize;
+        self.step =
+            state["step"].as_u64().ok_or_else(|| Error::file(dir, "checkpoint state has no step"))? as usize;
         self.last_actor = serde_json::from_value(state["last_actor"].clone()).unwrap_or_default();
         Ok(state["extra"].clone())
     }

@@ -12,6 +12,7 @@
 //! - `equal`: the oracle with a wider equivalence band δ (answers "equal" more often).
 
 use crate::data::{Dataset, labels::Segment};
+use crate::learn::{Error, Result};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -34,10 +35,12 @@ pub enum TeacherKind {
 }
 
 impl std::str::FromStr for TeacherKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
         serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| {
-            format!("unknown teacher {s:?}; one of oracle, stochastic, myopic, mistake, skip, equal")
+            Error::Invalid(format!(
+                "unknown teacher {s:?}; one of oracle, stochastic, myopic, mistake, skip, equal"
+            ))
         })
     }
 }
@@ -142,8 +145,10 @@ pub fn label(
 }
 
 /// The ground-truth rewards a teacher needs, or a message saying they are missing.
-pub fn rewards_of(ds: &Dataset) -> Result<&[f32], String> {
-    ds.rewards.as_deref().ok_or_else(|| "the dataset has no ground-truth rewards to teach from".into())
+pub fn rewards_of(ds: &Dataset) -> Result<&[f32]> {
+    ds.rewards
+        .as_deref()
+        .ok_or_else(|| Error::invalid("the dataset has no ground-truth rewards to teach from"))
 }
 
 #[cfg(test)]

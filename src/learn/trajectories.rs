@@ -8,6 +8,7 @@
 //! episode boundaries; `episodes` splits on the real terminals and timeouts, as QT does.
 
 use crate::data::Dataset;
+use crate::learn::{Error, Result};
 use rand::Rng;
 use rand::distr::{Distribution, weighted::WeightedIndex};
 use serde::{Deserialize, Serialize};
@@ -107,12 +108,15 @@ impl Trajectories {
         chunk_len: usize,
         action_clip: f32,
         action_scale: Option<ActionScale>,
-    ) -> Result<Trajectories, String> {
-        let rewards = ds.rewards.as_ref().ok_or("the dataset has no rewards: relabel it first")?;
+    ) -> Result<Trajectories> {
+        let rewards = ds
+            .rewards
+            .as_ref()
+            .ok_or_else(|| Error::invalid("the dataset has no rewards: relabel it first"))?;
         let view = ds.qlearning_view();
         let rows = view.raw_rows();
         if rows.is_empty() {
-            return Err("the dataset has no transitions".into());
+            return Err(Error::invalid("the dataset has no transitions"));
         }
         let (o, a) = (ds.obs_dim(), ds.act_dim());
         let mut t = Trajectories {
@@ -132,10 +136,10 @@ impl Trajectories {
         if let Some(sc) = &t.action_scale
             && (sc.low.len() != a || sc.high.len() != a)
         {
-            return Err(format!(
+            return Err(Error::Invalid(format!(
                 "the action bounds have {} dimensions, the dataset's actions {a}",
                 sc.low.len()
-            ));
+            )));
         }
         for &r in rows {
             t.observations.extend_from_slice(ds.observations.row(r));
@@ -150,16 +154,16 @@ impl Trajectories {
         match seg {
             Segmentation::Chunks => {
                 if chunk_len == 0 {
-                    return Err("chunk_len must be at least 1".into());
+                    return Err(Error::invalid("chunk_len must be at least 1"));
                 }
                 for c in 0..rows.len() / chunk_len {
                     t.paths.push(Path { start: c * chunk_len, len: chunk_len });
                 }
                 if t.paths.is_empty() {
-                    return Err(format!(
+                    return Err(Error::Invalid(format!(
                         "{} q-learning rows make no full chunk of {chunk_len}: use the episodes segmentation",
                         rows.len()
-                    ));
+                    )));
                 }
             }
             Segmentation::Episodes => {

@@ -3,6 +3,7 @@
 
 use super::trajectories::ActionScale;
 use crate::data::Dataset;
+use crate::learn::{Error, Result};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -72,12 +73,15 @@ impl Transitions {
         action_scale: Option<ActionScale>,
         eps: f32,
         clip: f32,
-    ) -> Result<Transitions, String> {
-        let rewards = ds.rewards.as_ref().ok_or("the dataset has no rewards: relabel it first")?;
+    ) -> Result<Transitions> {
+        let rewards = ds
+            .rewards
+            .as_ref()
+            .ok_or_else(|| Error::invalid("the dataset has no rewards: relabel it first"))?;
         let view = ds.qlearning_view();
         let rows = view.raw_rows();
         if rows.is_empty() {
-            return Err("the dataset has no transitions".into());
+            return Err(Error::invalid("the dataset has no transitions"));
         }
         let (o, a) = (ds.obs_dim(), ds.act_dim());
         let mut t = Transitions {

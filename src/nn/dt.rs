@@ -67,21 +67,24 @@ impl DtConfig {
     }
 
     /// Refuses shapes that cannot be built.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), super::Error> {
         if self.obs_dim == 0 || self.act_dim == 0 {
-            return Err("obs_dim and act_dim must be at least 1".into());
+            return Err(super::Error::invalid("obs_dim and act_dim must be at least 1"));
         }
         if self.embed_dim == 0 || self.n_head == 0 || self.n_layer == 0 || self.n_inner == 0 {
-            return Err("embed_dim, n_head, n_layer and n_inner must be at least 1".into());
+            return Err(super::Error::invalid("embed_dim, n_head, n_layer and n_inner must be at least 1"));
         }
         if !self.embed_dim.is_multiple_of(self.n_head) {
-            return Err(format!("embed_dim {} is not a multiple of n_head {}", self.embed_dim, self.n_head));
+            return Err(super::Error::Invalid(format!(
+                "embed_dim {} is not a multiple of n_head {}",
+                self.embed_dim, self.n_head
+            )));
         }
         if self.max_ep_len == 0 {
-            return Err("max_ep_len must be at least 1".into());
+            return Err(super::Error::invalid("max_ep_len must be at least 1"));
         }
         if !(0.0..1.0).contains(&self.dropout) {
-            return Err(format!("dropout {} is not in [0, 1)", self.dropout));
+            return Err(super::Error::Invalid(format!("dropout {} is not in [0, 1)", self.dropout)));
         }
         Ok(())
     }

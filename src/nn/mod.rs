@@ -42,6 +42,32 @@ pub fn materialize<M: burn::module::Module>(m: &M) {
     m.visit(&mut Touch);
 }
 
+/// What can go wrong building a network or its device.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Error {
+    /// A shape or setting no network can be built with; the message names it.
+    #[error("{0}")]
+    Invalid(String),
+    /// The device is not available in this build or on this machine.
+    #[error("device {name}: {problem}")]
+    Device {
+        /// The backend asked for.
+        name: String,
+        /// Why it is not available.
+        problem: String,
+    },
+}
+
+impl Error {
+    /// [`Error::Invalid`] from a message.
+    pub fn invalid(message: impl Into<String>) -> Error {
+        Error::Invalid(message.into())
+    }
+}
+
+/// Result of the network layer.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
 /// A compute backend.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -58,16 +84,18 @@ pub enum Backend {
 }
 
 impl std::str::FromStr for Backend {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        serde_json::from_value(serde_json::Value::String(s.into()))
-            .map_err(|_| format!("unknown device {s:?}; one of flex, ndarray, wgpu, cuda"))
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| Error::Device {
+            name: s.into(),
+            problem: "unknown; one of flex, ndarray, wgpu, cuda".into(),
+        })
     }
 }
 
 impl Backend {
     /// The device, or why this build cannot make it.
-    pub fn device(self) -> Result<Device, String> {
+    pub fn device(self) -> Result<Device> {
         match self {
             Backend::Flex => Ok(Device::flex()),
             // ndarray is deprecated in burn 0.22 but the project keeps it selectable, measured
@@ -77,11 +105,17 @@ impl Backend {
             #[cfg(feature = "wgpu")]
             Backend::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
             #[cfg(not(feature = "wgpu"))]
-            Backend::Wgpu => Err("this build has no wgpu backend: rebuild with `--features wgpu`".into()),
+            Backend::Wgpu => Err(Error::Device {
+                name: "wgpu".into(),
+                problem: "this build has no wgpu backend: rebuild with `--features wgpu`".into(),
+            }),
             #[cfg(feature = "cuda")]
             Backend::Cuda => Ok(Device::cuda(0)),
             #[cfg(not(feature = "cuda"))]
-            Backend::Cuda => Err("this build has no CUDA backend: rebuild with `--features cuda`".into()),
+            Backend::Cuda => Err(Error::Device {
+                name: "cuda".into(),
+                problem: "this build has no CUDA backend: rebuild with `--features cuda`".into(),
+            }),
         }
     }
 }

@@ -107,7 +107,7 @@ async fn run_defaults(
     RawQuery(q): RawQuery,
 ) -> Result<Json<Value>, HttpError> {
     let algo = query_param(q.as_deref(), "algo").unwrap_or_else(|| "dtr".into());
-    let algo: Algo = algo.parse().map_err(HttpError::bad_request)?;
+    let algo: Algo = algo.parse().map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()))?;
     let config = st.app.run_defaults(id, algo).await?;
     let docs: Map<String, Value> =
         crate::learn::pipeline::config_docs(algo).iter().map(|(f, d)| (f.to_string(), (*d).into())).collect();
@@ -287,7 +287,7 @@ async fn relabel_form(
     let normalization = field(&f, "normalization")
         .unwrap_or("ensemble")
         .parse()
-        .map_err(|e: String| HttpError::bad_request(e).page())?;
+        .map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()).page())?;
     let req = RelabelRequest { reward_version_id, normalization };
     st.app.request_relabel(id, &req).await.map_err(|e| HttpError::from(e).page())?;
     Ok(back(id))
@@ -303,8 +303,10 @@ async fn launch_form(
     Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
     let page = |e: crate::app::AppError| HttpError::from(e).page();
-    let algo: Algo =
-        field(&f, "algo").unwrap_or("dtr").parse().map_err(|e: String| HttpError::bad_request(e).page())?;
+    let algo: Algo = field(&f, "algo")
+        .unwrap_or("dtr")
+        .parse()
+        .map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()).page())?;
     let shown = st.app.run_defaults(id, algo).await.map_err(page)?;
     let mut config = Map::new();
     for (k, v) in &f {

@@ -3,6 +3,7 @@
 //! networks' horizons for short runs.
 
 use crate::learn::trajectories::Segmentation;
+use crate::learn::{Error, Result};
 use crate::nn::Backend;
 use crate::nn::critic::Activation;
 use crate::nn::dt::DtConfig;
@@ -249,7 +250,7 @@ impl DtrConfig {
     /// `cpu` (the default for the built-in environments on a CPU): `episodes` with a network
     /// sized for two cores (embed 64, 2 layers, 2 heads, K 10, batch 64, critics 128 wide),
     /// about 0.1 s a step where the paper's takes ~10 s, and 10k steps by default.
-    pub fn preset(name: &str, steps: usize, max_episode_steps: usize) -> Result<DtrConfig, String> {
+    pub fn preset(name: &str, steps: usize, max_episode_steps: usize) -> Result<DtrConfig> {
         let mut c = DtrConfig::default();
         match name {
             "d4rl-paper" => {}
@@ -264,7 +265,9 @@ impl DtrConfig {
                 c.rtg_decrement_steps = max_episode_steps.max(1);
                 c.floor_target_horizons();
             }
-            _ => return Err(format!("unknown preset {name:?}; one of {}", PRESETS.join(", "))),
+            _ => {
+                return Err(Error::Invalid(format!("unknown preset {name:?}; one of {}", PRESETS.join(", "))));
+            }
         }
         Ok(c)
     }
@@ -355,32 +358,34 @@ impl DtrConfig {
     }
 
     /// Refuses settings that cannot train.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<()> {
         self.dt_config(1, 1).validate()?;
         let positive = |x: f64| x > 0.0 && x.is_finite();
         if self.context_len == 0 || self.batch_size == 0 || self.steps == 0 {
-            return Err("context_len, batch_size and steps must be at least 1".into());
+            return Err(Error::invalid("context_len, batch_size and steps must be at least 1"));
         }
         if !positive(self.rtg_scale) || !positive(self.action_clip) {
-            return Err("rtg_scale and action_clip must be positive".into());
+            return Err(Error::invalid("rtg_scale and action_clip must be positive"));
         }
         if !positive(self.lr) || !positive(self.critic_lr) || !positive(self.grad_norm) {
-            return Err("lr, critic_lr and grad_norm must be positive".into());
+            return Err(Error::invalid("lr, critic_lr and grad_norm must be positive"));
         }
         if !(0.0..=1.0).contains(&self.discount) || !(0.0..=1.0).contains(&self.tau) {
-            return Err("discount and tau must be in [0, 1]".into());
+            return Err(Error::invalid("discount and tau must be in [0, 1]"));
         }
         if !(0.0..=1.0).contains(&self.ema_decay) || self.ema_every == 0 {
-            return Err("ema_decay must be in [0, 1] and ema_every at least 1".into());
+            return Err(Error::invalid("ema_decay must be in [0, 1] and ema_every at least 1"));
         }
         if self.rtg_multipliers.is_empty() || self.rtg_multipliers.iter().any(|m| !m.is_finite()) {
-            return Err("rtg_multipliers must hold at least one finite value".into());
+            return Err(Error::invalid("rtg_multipliers must hold at least one finite value"));
         }
         if self.copies_per_target == 0 || self.rtg_decrement_steps == 0 || self.lr_stages == 0 {
-            return Err("copies_per_target, rtg_decrement_steps and lr_stages must be at least 1".into());
+            return Err(Error::invalid(
+                "copies_per_target, rtg_decrement_steps and lr_stages must be at least 1",
+            ));
         }
         if !self.eta_max.is_finite() || !self.eta2.is_finite() || self.lr_min < 0.0 {
-            return Err("eta_max and eta2 must be finite, lr_min non-negative".into());
+            return Err(Error::invalid("eta_max and eta2 must be finite, lr_min non-negative"));
         }
         let what = format!(
             "this DTR config (embed_dim {}, n_layer {}, n_inner {}, context_len {}, batch_size {}, \

@@ -3,6 +3,7 @@
 //! checkpointed state.
 
 use super::config::*;
+use crate::learn::Result;
 use crate::learn::checkpoint::{CheckpointReader, CheckpointWriter};
 use crate::learn::optim::{Adam, AdamSettings, soft_update, tensor_values};
 use crate::learn::trajectories::{Batch, Trajectories};
@@ -86,7 +87,7 @@ pub fn q_head_first(seed: u64, step: usize) -> bool {
 
 impl DtrTrainer {
     /// Fresh networks for `data`.
-    pub fn new(config: DtrConfig, data: Trajectories) -> Result<DtrTrainer, String> {
+    pub fn new(config: DtrConfig, data: Trajectories) -> Result<DtrTrainer> {
         config.validate()?;
         let device = config.device.device()?.autodiff();
         let (actor, critic) = crate::nn::seeded_init(&device, config.seed, || {
@@ -346,12 +347,12 @@ pub struct CheckpointState {
 impl DtrTrainer {
     /// Replaces the four networks with the ones in `dir` (`actor`, `actor_target`, `critic`,
     /// `critic_target` `.safetensors`; the critics only when the run has them).
-    pub fn load_weights(&mut self, dir: &std::path::Path) -> Result<(), String> {
+    pub fn load_weights(&mut self, dir: &std::path::Path) -> Result<()> {
         let r = CheckpointReader { dir: dir.to_path_buf() };
         self.load_networks(&r)
     }
 
-    fn load_networks(&mut self, r: &CheckpointReader) -> Result<(), String> {
+    fn load_networks(&mut self, r: &CheckpointReader) -> Result<()> {
         self.actor = r.module("actor", self.actor.clone())?;
         self.actor_target = r.module("actor_target", self.actor_target.clone())?;
         if let (Some(c), Some(t)) = (self.critic.take(), self.critic_target.take()) {
@@ -362,7 +363,7 @@ impl DtrTrainer {
     }
 
     /// Writes everything a resume needs into `dir`, atomically ([`CheckpointWriter`]).
-    pub fn save_checkpoint(&self, dir: &std::path::Path, extra: serde_json::Value) -> Result<(), String> {
+    pub fn save_checkpoint(&self, dir: &std::path::Path, extra: serde_json::Value) -> Result<()> {
         let w = CheckpointWriter::begin(dir)?;
         w.module("actor", &self.actor)?;
         w.module("actor_target", &self.actor_target)?;
@@ -377,7 +378,7 @@ impl DtrTrainer {
 
     /// Restores a checkpoint written by [`DtrTrainer::save_checkpoint`] into this trainer
     /// (built from the same configuration and data); returns its state.
-    pub fn load_checkpoint(&mut self, dir: &std::path::Path) -> Result<CheckpointState, String> {
+    pub fn load_checkpoint(&mut self, dir: &std::path::Path) -> Result<CheckpointState> {
         let r = CheckpointReader::open(dir)?;
         let state: CheckpointState = r.state()?;
         self.load_networks(&r)?;
