@@ -10,9 +10,8 @@ use super::jobs::{JobCtx, JobError, JobPayload, TrainRewardPayload};
 use super::projects::parse_aggregation;
 use super::{App, AppError, AppResult};
 use crate::data::labels::{self, Label, Segment};
-use crate::learn::pipeline::{self, FineTuneSpec, RewardSpec};
+use crate::learn::reward::{self, RewardConfig, RewardEnsemble, TrainReport};
 use crate::store::{Job, NewRewardVersion, PairKind, ProjectRow, RewardVersionRow, StoreError};
-use std::collections::HashSet;
 
 /// Settings of retraining that are the app's, not the reward model's.
 #[derive(Debug, Clone, Copy)]
@@ -166,7 +165,8 @@ impl App {
         let dataset_id = project
             .dataset_id
             .ok_or_else(|| JobError::Failed(format!("project {} has no dataset", project.id)))?;
-        let dataset = self.data_path(&self.store.dataset(dataset_id).await?.path)?;
+        // The rows the app already holds: retraining reads no dataset file.
+        let ds = self.dataset(dataset_id).await?;
         let (set, label_count) = self.aggregated_labels(&project).await?;
         if set.is_empty() {
             return Err(JobError::Failed("no labels to train on (skips and practice do not count)".into()));
@@ -179,64 +179,61 @@ impl App {
         let settings = RetrainSettings::default();
         let ctx2 = ctx.clone();
         let outcome = self
-            .compute(move || -> Result<(pipeline::RewardOutcome, String, usize, Option<usize>), JobError> {
-                std::fs::create_dir_all(&dir)
-                    .map_err(|e| JobError::Failed(format!("{}: {e}", dir.display())))?;
+            .compute(move || -> Result<(TrainReport, String, usize, Option<usize>), JobError> {
+                let failed = |e: &dyn std::fmt::Display| JobError::Failed(e.to_string());
+                std::fs::create_dir_all(&dir).map_err(|e| failed(&format!("{}: {e}", dir.display())))?;
+                // The label set, for the audit trail and the next version's diff.
                 let all = dir.join("labels.jsonl");
-                labels::write_jsonl(&all, &set).map_err(|e| JobError::Failed(e.to_string()))?;
-                let sha = crate::data::sha256_file(&all).map_err(|e| JobError::Failed(e.to_string()))?;
-                let fine_tune = match &parent_dir {
-                    None => None,
+                labels::write_jsonl(&all, &set).map_err(|e| failed(&e))?;
+                let sha = crate::data::sha256_file(&all).map_err(|e| failed(&e))?;
+                let cfg = RewardConfig::default();
+                let mut progress = |r: reward::Progress| {
+                    ctx2.report(serde_json::json!({"stage": "training", "done": r.done, "total": r.total,
+                        "loss": r.loss, "accuracy": r.accuracy}))
+                };
+                let cancel = || ctx2.is_cancelled();
+                let (ensemble, report, steps) = match &parent_dir {
+                    None => {
+                        let (e, r) = reward::train(&cfg, &ds, &set, &mut progress, &cancel)?;
+                        (e, r, None)
+                    }
                     Some(pdir) => {
-                        // New = pairs the parent never saw, or saw with another target (a
-                        // pair that got one more label); replayed = the rest.
                         let seen = labels::read_jsonl(&pdir.with_file_name("labels.jsonl"))
-                            .map_err(|e| JobError::Failed(e.to_string()))?;
-                        let key = |l: &Label| (l.a, l.b, l.y.map(f64::to_bits));
-                        let seen: HashSet<_> = seen.iter().map(key).collect();
-                        let (old, new): (Vec<Label>, Vec<Label>) =
-                            set.iter().cloned().partition(|l| seen.contains(&key(l)));
+                            .map_err(|e| failed(&e))?;
+                        let (new, old) = reward::split_seen(&set, &seen);
                         if new.is_empty() {
                             return Err(JobError::Failed(
                                 "no new labels since the newest reward version".into(),
                             ));
                         }
-                        labels::write_jsonl(&dir.join("new.jsonl"), &new)
-                            .map_err(|e| JobError::Failed(e.to_string()))?;
-                        labels::write_jsonl(&dir.join("replay.jsonl"), &old)
-                            .map_err(|e| JobError::Failed(e.to_string()))?;
-                        Some(FineTuneSpec {
-                            init: pdir.clone(),
-                            steps: settings
-                                .steps(new.len(), crate::learn::reward::RewardConfig::default().batch_size),
+                        let prev = RewardEnsemble::load(pdir, None)?;
+                        let run = reward::Retrain {
+                            steps: settings.steps(new.len(), cfg.batch_size),
                             replay: settings.replay,
-                            replay_labels: (!old.is_empty()).then(|| dir.join("replay.jsonl")),
                             early_stop: settings.early_stop,
-                        })
+                        };
+                        let (e, r) = reward::fine_tune(
+                            &prev,
+                            cfg.seed,
+                            cfg.validation_fraction,
+                            &ds,
+                            &new,
+                            &old,
+                            run,
+                            &mut progress,
+                            &cancel,
+                        )?;
+                        (e, r, Some(run.steps))
                     }
                 };
-                let labels_file = if fine_tune.is_some() { dir.join("new.jsonl") } else { all };
-                let spec = RewardSpec {
-                    dataset,
-                    labels: labels_file,
-                    out: dir.join("model"),
-                    config: Default::default(),
-                    sets: Vec::new(),
-                    fine_tune,
-                };
-                let outcome = pipeline::fit_reward(
-                    &spec,
-                    &mut |r| {
-                        ctx2.report(serde_json::json!({"stage": "training", "done": r.done, "total": r.total,
-                            "loss": r.loss, "accuracy": r.accuracy}))
-                    },
-                    &|| ctx2.is_cancelled(),
-                )?;
-                let steps = spec.fine_tune.as_ref().map(|f| f.steps);
-                Ok((outcome, sha, set.len(), steps))
+                if cancel() {
+                    return Err(JobError::Cancelled);
+                }
+                ensemble.save(&dir.join("model"), Some(&report))?;
+                Ok((report, sha, set.len(), steps))
             })
             .await??;
-        let (outcome, sha, pair_count, fine_tune_steps) = outcome;
+        let (report, sha, pair_count, fine_tune_steps) = outcome;
         let v = self
             .store
             .add_reward_version(&NewRewardVersion {
@@ -249,10 +246,10 @@ impl App {
                 pair_count: pair_count as i64,
                 labels_sha256: sha,
                 aggregation: project.settings.aggregation.clone(),
-                heldout_accuracy: outcome.report.validation_accuracy,
-                heldout_pairs: outcome.report.validation_pairs as i64,
-                train_accuracy: outcome.report.train_accuracy,
-                seconds: outcome.report.seconds,
+                heldout_accuracy: report.validation_accuracy,
+                heldout_pairs: report.validation_pairs as i64,
+                train_accuracy: report.train_accuracy,
+                seconds: report.seconds,
             })
             .await
             .map_err(|e| match e {

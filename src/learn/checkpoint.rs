@@ -19,7 +19,7 @@ pub fn save_module<M: Module>(m: &M, path: &Path) -> Result<()> {
 /// Loads every tensor of `m` from `path`; a missing or an extra tensor is an error (another
 /// architecture).
 pub fn load_module<M: Module>(mut m: M, path: &Path) -> Result<M> {
-    let res = m.load_from(&mut SafetensorsStore::from_file(path)).map_err(|e| Error::file(&path, e))?;
+    let res = m.load_from(&mut SafetensorsStore::from_file(path)).map_err(|e| Error::file(path, e))?;
     if !res.missing.is_empty() || !res.unused.is_empty() {
         return Err(Error::Invalid(format!(
             "{}: does not fit this architecture (missing {:?}, unexpected {:?})",

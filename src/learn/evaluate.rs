@@ -128,7 +128,7 @@ pub fn evaluate(
     let width = episodes.min(PARALLEL);
     let mut env = VecEnv::make(env_name, width).map_err(|e| Error::Env(e.to_string()))?;
     if let Some(m) = &mcap {
-        std::fs::create_dir_all(m.dir).map_err(|e| Error::file(&m.dir, e))?;
+        std::fs::create_dir_all(m.dir).map_err(|e| Error::file(m.dir, e))?;
     }
     let t0 = std::time::Instant::now();
     let mut act_seconds = 0.0;

@@ -8,7 +8,7 @@ use super::dtr::{DtrConfig, DtrTrainer, PRESETS};
 use super::evaluate::{self, EvalReport, McapOptions};
 use super::iql::{Iql, IqlConfig};
 use super::relabel::{self, Normalization, RelabelReport};
-use super::reward::{self, RewardConfig, RewardEnsemble, RewardTrainer, TrainReport};
+use super::reward::{self, RewardConfig, RewardEnsemble, TrainReport};
 use super::run::{self, Learner, Lineage, RunEvent, RunOptions, RunSummary};
 use super::td3bc::{Td3Bc, Td3BcConfig};
 use super::trajectories::{ActionScale, Trajectories};
@@ -138,51 +138,27 @@ pub fn fit_reward(
     let (ensemble, report) = match &spec.fine_tune {
         None => reward::train(&cfg, &ds, &all, &mut |p| progress(&p), cancel)?,
         Some(ft) => {
-            let t0 = std::time::Instant::now();
             let prev = RewardEnsemble::load(&ft.init, None)?;
             let old = match &ft.replay_labels {
                 Some(p) => {
                     let l = labels::read_jsonl(p)?;
                     labels::check_against(&l, &ds, p)?;
-                    reward::pairs_of(&l)
+                    l
                 }
                 None => Vec::new(),
             };
-            let new = reward::pairs_of(&all);
-            let fraction = cfg.validation_fraction;
-            let (val_new, train_new) = reward::holdout(&new, fraction, prev.config.seed);
-            let (val_old, train_old) = reward::holdout(&old, fraction, prev.config.seed);
-            let mut trainer = RewardTrainer::from_ensemble(&prev, cfg.seed)?;
-            // A pass over the new pairs: the new share of each batch is what a step sees of them.
-            let new_per_batch = if train_old.is_empty() {
-                prev.config.batch_size
-            } else {
-                prev.config.batch_size
-                    - (prev.config.batch_size as f64 * ft.replay.clamp(0.0, 1.0)).round() as usize
-            };
-            let schedule = reward::FineTune {
-                steps: ft.steps,
-                replay: ft.replay,
-                stop_accuracy: ft.early_stop.then_some(prev.config.stop_accuracy),
-                check_every: train_new.len().div_ceil(new_per_batch.max(1)),
-            };
-            let (loss, acc, steps_run) =
-                trainer.fine_tune(&ds, &train_new, &train_old, schedule, &mut |p| progress(&p), cancel)?;
-            let e = trainer.ensemble()?;
-            let val: Vec<reward::Pair> = val_new.into_iter().chain(val_old).collect();
-            let validation_accuracy =
-                if val.is_empty() { None } else { Some(reward::accuracy(&e.predict(&ds, &val)?, &val)) };
-            let report = TrainReport {
-                epochs: steps_run,
-                stopped_early: steps_run < ft.steps,
-                train_accuracy: acc,
-                train_loss: loss,
-                validation_accuracy,
-                train_pairs: train_new.len() + train_old.len(),
-                validation_pairs: val.len(),
-                seconds: t0.elapsed().as_secs_f64(),
-            };
-            (e, report)
+            let run = reward::Retrain { steps: ft.steps, replay: ft.replay, early_stop: ft.early_stop };
+            reward::fine_tune(
+                &prev,
+                cfg.seed,
+                cfg.validation_fraction,
+                &ds,
+                &all,
+                &old,
+                run,
+                &mut |p| progress(&p),
+                cancel,
+            )?
         }
     };
     if cancel() {

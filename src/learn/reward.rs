@@ -527,8 +527,7 @@ impl RewardTrainer {
         let check_every = if check_every == 0 { 100 } else { check_every };
         let mut window = 0.0;
         let bs = self.config.batch_size;
-        let n_old = if old.is_empty() { 0 } else { ((bs as f64) * replay.clamp(0.0, 1.0)).round() as usize };
-        let n_new = bs - n_old.min(bs);
+        let (n_new, n_old) = replay_split(bs, replay, !old.is_empty());
         let (mut loss, mut acc) = (0.0, 0.0);
         use rand::Rng;
         for s in 0..steps {
@@ -693,9 +692,102 @@ pub fn train(
     Ok((ensemble, report))
 }
 
+/// Pairs per minibatch of `batch_size` in a fine-tune: `(new, replayed)`. A `replay` share
+/// of each batch comes from the labels the model already learned (none when there are none).
+pub fn replay_split(batch_size: usize, replay: f64, has_old: bool) -> (usize, usize) {
+    let old = if has_old { ((batch_size as f64) * replay.clamp(0.0, 1.0)).round() as usize } else { 0 };
+    (batch_size - old.min(batch_size), old.min(batch_size))
+}
+
+/// How an incremental retraining runs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Retrain {
+    /// Minibatch steps per member (the most, with `early_stop`).
+    pub steps: usize,
+    /// Share of each minibatch replayed from the labels the model already learned.
+    pub replay: f64,
+    /// Stop, as training from scratch does, once a pass over the new pairs has a mean
+    /// training accuracy above the model's `stop_accuracy`.
+    pub early_stop: bool,
+}
+
+/// The labels of `set` that a model trained on `seen` has not learned, and the rest:
+/// `(new, old)`. New are the pairs it never saw and those it saw with another target (a pair
+/// that got one more label since).
+pub fn split_seen(set: &[Label], seen: &[Label]) -> (Vec<Label>, Vec<Label>) {
+    let key = |l: &Label| (l.a, l.b, l.y.map(f64::to_bits));
+    let seen: std::collections::HashSet<_> = seen.iter().map(key).collect();
+    let (old, new): (Vec<Label>, Vec<Label>) = set.iter().cloned().partition(|l| seen.contains(&key(l)));
+    (new, old)
+}
+
+/// Incremental retraining (DTR's phase I as labels arrive): continues `prev` on the `new`
+/// labels, replaying `old` ones so they are not forgotten. Held-out pairs are chosen by
+/// [`holdout`] with `prev`'s seed, a split that depends only on each pair, so a fine-tune
+/// never trains on a pair an earlier version was scored on; the report's validation accuracy
+/// is over the held-out pairs of both sets. `seed` drives the minibatch draws and
+/// `validation_fraction` the held-out share.
+#[allow(clippy::too_many_arguments)]
+pub fn fine_tune(
+    prev: &RewardEnsemble,
+    seed: u64,
+    validation_fraction: f64,
+    ds: &Dataset,
+    new: &[Label],
+    old: &[Label],
+    run: Retrain,
+    progress: &mut dyn FnMut(Progress),
+    cancel: &dyn Fn() -> bool,
+) -> Result<(RewardEnsemble, TrainReport)> {
+    let t0 = std::time::Instant::now();
+    let (val_new, train_new) = holdout(&pairs_of(new), validation_fraction, prev.config.seed);
+    let (val_old, train_old) = holdout(&pairs_of(old), validation_fraction, prev.config.seed);
+    let mut trainer = RewardTrainer::from_ensemble(prev, seed)?;
+    // A pass over the new pairs: the new share of each batch is what a step sees of them.
+    let (new_per_batch, _) = replay_split(prev.config.batch_size, run.replay, !train_old.is_empty());
+    let schedule = FineTune {
+        steps: run.steps,
+        replay: run.replay,
+        stop_accuracy: run.early_stop.then_some(prev.config.stop_accuracy),
+        check_every: train_new.len().div_ceil(new_per_batch.max(1)),
+    };
+    let (loss, acc, steps_run) = trainer.fine_tune(ds, &train_new, &train_old, schedule, progress, cancel)?;
+    let ensemble = trainer.ensemble()?;
+    let val: Vec<Pair> = val_new.into_iter().chain(val_old).collect();
+    let validation_accuracy =
+        if val.is_empty() { None } else { Some(accuracy(&ensemble.predict(ds, &val)?, &val)) };
+    let report = TrainReport {
+        epochs: steps_run,
+        stopped_early: steps_run < run.steps,
+        train_accuracy: acc,
+        train_loss: loss,
+        validation_accuracy,
+        train_pairs: train_new.len() + train_old.len(),
+        validation_pairs: val.len(),
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    Ok((ensemble, report))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_fine_tune_learns_what_is_new_or_changed_and_replays_the_rest() {
+        let seg = |start| Segment { start, len: 5 };
+        let label = |a, b, y| Label::by_teacher(seg(a), seg(b), Some(y), "t");
+        let seen = vec![label(0, 10, 1.0), label(20, 30, 0.0), label(40, 50, 0.5)];
+        // One pair unchanged, one with a new target (one more label), one never seen.
+        let set = vec![label(0, 10, 1.0), label(20, 30, 0.25), label(60, 70, 1.0)];
+        let (new, old) = split_seen(&set, &seen);
+        assert_eq!(new, vec![set[1].clone(), set[2].clone()]);
+        assert_eq!(old, vec![set[0].clone()]);
+        // The batch split: half of 64 replayed, none without old labels, never past the batch.
+        assert_eq!(replay_split(64, 0.5, true), (32, 32));
+        assert_eq!(replay_split(64, 0.5, false), (64, 0));
+        assert_eq!(replay_split(64, 7.0, true), (0, 64));
+    }
 
     #[test]
     fn loss_matches_a_hand_computed_value() {

@@ -356,7 +356,7 @@ fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path)).map_err(|e| Error::file(&path, e))
+    std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path)).map_err(|e| Error::file(path, e))
 }
 
 /// The evaluation policy of a DTR trainer: the online actor, dropout off, and the target

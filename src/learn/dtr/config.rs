@@ -266,7 +266,10 @@ impl DtrConfig {
                 c.floor_target_horizons();
             }
             _ => {
-                return Err(Error::Invalid(format!("unknown preset {name:?}; one of {}", PRESETS.join(", "))));
+                return Err(Error::Invalid(format!(
+                    "unknown preset {name:?}; one of {}",
+                    PRESETS.join(", ")
+                )));
             }
         }
         Ok(c)
