@@ -21,7 +21,7 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 40, 2, |r| r.segment_len = 40).await;
     let token = random_token();
-    app.store.create_invite(pid, "browser", &token_hash(&token), 500).await.unwrap();
+    app.store().create_invite(pid, "browser", &token_hash(&token), 500).await.unwrap();
     let (mut server, started) = serve(&db, &[]);
     let url = started["url"].as_str().unwrap().to_string();
     let invite = format!("{url}/join/{token}?PROLIFIC_PID=browser-worker-1");
@@ -46,9 +46,9 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     assert!(answers.iter().filter(|a| a["how"] != "button" && a["choice"] != "skip").count() >= 3);
     assert_eq!(answers.iter().filter(|a| a["choice"] == "skip").count(), 1);
     // The annotator the invite made, found by the worker id it carried.
-    let labels = app.store.labels(pid).await.unwrap();
+    let labels = app.store().labels(pid).await.unwrap();
     assert_eq!(labels.len(), 12, "one label per answer; the undone one replaced");
-    let annotator = app.store.user(labels[0].annotator_id).await.unwrap();
+    let annotator = app.store().user(labels[0].annotator_id).await.unwrap();
     assert_eq!(annotator.external_id.as_deref(), Some("browser-worker-1"));
     let mut orders = std::collections::HashSet::new();
     for a in answers {
@@ -70,7 +70,7 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     let undone = report["undone"].as_i64().unwrap();
     let audit: i64 = sqlx::Row::get(
         &sqlx::query("SELECT COUNT(*) AS n FROM label_audit WHERE action = 'undo'")
-            .fetch_one(app.store.pool())
+            .fetch_one(app.store().pool())
             .await
             .unwrap(),
         "n",
@@ -86,14 +86,14 @@ async fn project_with_reward(
 ) -> (std::sync::Arc<preflab::app::App>, i64, std::process::Child, serde_json::Value, i64, i64) {
     let (app, pid) = app_with_project(db, 20, 1, |r| r.env = Some("point-maze-umaze-dense".into())).await;
     // Oracle labels, a reward version and a relabeled dataset, made by the server's worker.
-    let project = app.store.project(pid).await.unwrap();
+    let project = app.store().project(pid).await.unwrap();
     let ds = app.dataset(project.dataset_id.unwrap()).await.unwrap();
     let rewards = ds.rewards.clone().unwrap();
     let ret = |s: preflab::data::labels::Segment| {
         rewards[s.start..s.end()].iter().map(|r| f64::from(*r)).sum::<f64>()
     };
     let mut body = String::new();
-    for p in app.store.pairs(pid).await.unwrap() {
+    for p in app.store().pairs(pid).await.unwrap() {
         let seg = |(start, len): (i64, i64)| preflab::data::labels::Segment {
             start: start as usize,
             len: len as usize,
@@ -109,7 +109,7 @@ async fn project_with_reward(
         let l = preflab::data::labels::Label::by_teacher(a, b, Some(y), "oracle");
         body += &(serde_json::to_string(&l).unwrap() + "\n");
     }
-    let staff = app.store.create_user("staff", preflab::store::Role::Researcher, None).await.unwrap();
+    let staff = app.store().create_user("staff", preflab::store::Role::Researcher, None).await.unwrap();
     app.import_jsonl(pid, staff.id, body.as_bytes()).await.unwrap();
     let (server, started) = serve(db, &[]);
     let job = app.request_reward_version(pid, true, "test").await.unwrap();
@@ -123,7 +123,7 @@ async fn project_with_reward(
 /// Waits for job `id` to finish; panics if it fails.
 async fn wait_job(app: &preflab::app::App, id: i64) -> preflab::store::Job {
     for _ in 0..1500 {
-        let j = app.store.job(id).await.unwrap();
+        let j = app.store().job(id).await.unwrap();
         if j.status == preflab::store::JobStatus::Done {
             return j;
         }
@@ -159,7 +159,7 @@ async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
     assert_eq!(report["shownEmbed"], "64", "the form starts at the cpu preset's defaults");
     assert!(report["doc"].as_str().unwrap().contains("η_max"), "each field says what it is: {report}");
     // The run trained what the form said, and only the fields changed were overridden.
-    let run = app.store.runs(pid).await.unwrap().remove(0);
+    let run = app.store().runs(pid).await.unwrap().remove(0);
     let spec: serde_json::Value = serde_json::from_str(&run.spec_json).unwrap();
     assert_eq!(spec["config"]["embed_dim"], 16);
     assert_eq!(spec["steps"], 30);
@@ -213,7 +213,7 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     // A third run trains while the browser watches its page.
     let long = app.launch_run(pid, &launch("dtr", 20_000, tiny_dtr()), None).await.unwrap();
     for _ in 0..300 {
-        if app.store.job(long.job_id.unwrap()).await.unwrap().status == preflab::store::JobStatus::Running {
+        if app.store().job(long.job_id.unwrap()).await.unwrap().status == preflab::store::JobStatus::Running {
             break;
         }
         tokio::time::sleep(std::time::Duration::from_millis(100)).await;
@@ -260,7 +260,7 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     drop(server);
     // The pairs "label here" queued are the next annotator's work.
     let here: Vec<i64> = app
-        .store
+        .store()
         .pairs(pid)
         .await
         .unwrap()

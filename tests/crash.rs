@@ -85,7 +85,7 @@ async fn kill_dash_nine_loses_no_acknowledged_label() {
         for i in 0..50 {
             let u = annotator(&app, pid, &format!("w{i}")).await;
             let (token, csrf) = (random_token(), random_token());
-            app.store.create_session(&token_hash(&token), u.id, &csrf, 3_600_000).await.unwrap();
+            app.store().create_session(&token_hash(&token), u.id, &csrf, 3_600_000).await.unwrap();
             clients.push(Client { cookie: format!("preflab_session={token}"), csrf });
         }
         let (mut server, url) = start(&db);
@@ -128,7 +128,7 @@ async fn kill_dash_nine_loses_no_acknowledged_label() {
             assert!(r.status().is_success(), "retry after restart: {}", r.text().await.unwrap_or_default());
             retried_ok += 1;
         }
-        let stored = app.store.labels(pid).await.unwrap();
+        let stored = app.store().labels(pid).await.unwrap();
         let keys: HashMap<String, usize> = stored.iter().fold(HashMap::new(), |mut m, l| {
             *m.entry(l.idempotency_key.clone()).or_default() += 1;
             m

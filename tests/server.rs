@@ -21,7 +21,7 @@ struct Caller {
 
 async fn session(app: &App, user: &UserRow) -> Caller {
     let (token, csrf) = (random_token(), random_token());
-    app.store.create_session(&token_hash(&token), user.id, &csrf, 3_600_000).await.unwrap();
+    app.store().create_session(&token_hash(&token), user.id, &csrf, 3_600_000).await.unwrap();
     Caller { cookie: format!("preflab_session={token}"), csrf }
 }
 
@@ -62,7 +62,7 @@ fn fill(path: &str) -> String {
 /// annotator's invite exist already).
 async fn one_of_each(app: &App, pid: i64) {
     let v = app
-        .store
+        .store()
         .add_reward_version(&preflab::store::NewRewardVersion {
             project_id: pid,
             job_id: 1,
@@ -80,9 +80,9 @@ async fn one_of_each(app: &App, pid: i64) {
         })
         .await
         .unwrap();
-    let rl = app.store.add_relabel(pid, v.id, 1, "ensemble", "relabels/1.hdf5", 0, None).await.unwrap();
+    let rl = app.store().add_relabel(pid, v.id, 1, "ensemble", "relabels/1.hdf5", 0, None).await.unwrap();
     let run = app
-        .store
+        .store()
         .create_run(
             pid,
             Some(rl.id),
@@ -96,7 +96,7 @@ async fn one_of_each(app: &App, pid: i64) {
         .await
         .unwrap();
     let e = app
-        .store
+        .store()
         .create_evaluation(&run, 1, 0, false, |id| format!("evals/{id}"), |_| serde_json::json!({}), 3)
         .await
         .unwrap();
@@ -109,19 +109,19 @@ async fn every_route_against_every_role_and_membership() {
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
     assert_eq!(pid, 1);
-    let admin = app.store.create_user("root", Role::Admin, None).await.unwrap();
+    let admin = app.store().create_user("root", Role::Admin, None).await.unwrap();
     let worker = annotator(&app, pid, "w1").await;
     one_of_each(&app, pid).await;
     // An outsider: a researcher who owns another project, not this one.
-    let outsider = app.store.create_user("otto", Role::Researcher, None).await.unwrap();
+    let outsider = app.store().create_user("otto", Role::Researcher, None).await.unwrap();
     let other = preflab::app::projects::CreateProject::generated("other", "pendulum", 1000, 1);
     app.create_project(other, Some(outsider.id)).await.unwrap();
     let mut members = Vec::new();
     for (name, role) in
         [("vera", MemberRole::Viewer), ("ed", MemberRole::Editor), ("olga", MemberRole::Owner)]
     {
-        let u = app.store.create_user(name, Role::Researcher, None).await.unwrap();
-        app.store.set_member(pid, u.id, Some(role)).await.unwrap();
+        let u = app.store().create_user(name, Role::Researcher, None).await.unwrap();
+        app.store().set_member(pid, u.id, Some(role)).await.unwrap();
         members.push((u, role));
     }
     // (name, user, role in project 1)
@@ -184,8 +184,8 @@ async fn every_route_against_every_role_and_membership() {
 async fn a_member_removed_from_a_project_labels_nothing_more_and_gives_back_their_pairs() {
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
-    let ed = app.store.create_user("ed", Role::Researcher, None).await.unwrap();
-    app.store.set_member(pid, ed.id, Some(MemberRole::Editor)).await.unwrap();
+    let ed = app.store().create_user("ed", Role::Researcher, None).await.unwrap();
+    app.store().set_member(pid, ed.id, Some(MemberRole::Editor)).await.unwrap();
     let first = app.next_pair(&ed, pid, &[]).await.unwrap().pair.unwrap();
     let second = app.next_pair(&ed, pid, &[first.pair_id]).await.unwrap().pair.unwrap();
     let submit = |pair_id: i64, key: &str| preflab::app::work::SubmitRequest {
@@ -196,7 +196,7 @@ async fn a_member_removed_from_a_project_labels_nothing_more_and_gives_back_thei
         idempotency_key: key.into(),
     };
     let done = app.submit(&ed, &submit(first.pair_id, "k1")).await.unwrap();
-    app.store.set_member(pid, ed.id, None).await.unwrap();
+    app.store().set_member(pid, ed.id, None).await.unwrap();
     // The pair leased before the removal is not theirs to label any more, nor the label to undo.
     let c = session(&app, &ed).await;
     let body = serde_json::json!({"pair_id": second.pair_id, "choice": "left", "response_ms": 900,
@@ -209,11 +209,11 @@ async fn a_member_removed_from_a_project_labels_nothing_more_and_gives_back_thei
         send(&app, request(&Method::POST, &format!("/api/v1/labels/{}/undo", done.label_id), Some(&c), "{}"))
             .await;
     assert_eq!(status, StatusCode::FORBIDDEN, "{text}");
-    let labels = app.store.labels(pid).await.unwrap();
+    let labels = app.store().labels(pid).await.unwrap();
     assert_eq!(labels.iter().filter(|l| l.annotator_id == ed.id).count(), 1, "only the label made before");
     // Made a viewer: no labeling either. The pairs they held went back: another member gets
     // both of them at once.
-    app.store.set_member(pid, ed.id, Some(MemberRole::Viewer)).await.unwrap();
+    app.store().set_member(pid, ed.id, Some(MemberRole::Viewer)).await.unwrap();
     assert!(matches!(
         app.submit(&ed, &submit(second.pair_id, "k3")).await,
         Err(preflab::app::AppError::Forbidden(_))
@@ -253,7 +253,7 @@ async fn an_invite_link_makes_at_most_its_accounts() {
         send(&app, request(&Method::GET, &format!("/join/{token}?worker_id=w-8"), None, "")).await;
     assert_eq!(status, StatusCode::CONFLICT, "{text}");
     assert!(text.contains("ask the researcher for a new link"), "{text}");
-    assert_eq!(app.store.invite(made["invite"]["id"].as_i64().unwrap()).await.unwrap().joined, 3);
+    assert_eq!(app.store().invite(made["invite"]["id"].as_i64().unwrap()).await.unwrap().joined, 3);
     // A link made without a limit has the default.
     let (_, text) = send(&app, ask(r#"{"name": "plain"}"#)).await;
     let plain: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -265,7 +265,7 @@ async fn researchers_see_only_their_projects_and_owners_manage_members() {
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
     let olga = owner(&app, pid, "olga").await;
-    let otto = app.store.create_user("otto", Role::Researcher, None).await.unwrap();
+    let otto = app.store().create_user("otto", Role::Researcher, None).await.unwrap();
     let (co, ct) = (session(&app, &olga).await, session(&app, &otto).await);
     // A project a researcher creates is theirs; the list shows only the caller's.
     let (s, text) = send(
@@ -419,7 +419,7 @@ async fn unsafe_requests_need_the_sessions_csrf_token_but_api_tokens_do_not() {
     // API tokens: no cookie, no CSRF.
     let r = owner(&app, pid, "rita").await;
     let token = "pfl_test_token";
-    app.store.create_api_token(r.id, "t", &token_hash(token)).await.unwrap();
+    app.store().create_api_token(r.id, "t", &token_hash(token)).await.unwrap();
     let api = |m: &str, p: &str, body: &str| {
         Request::builder()
             .method(m)
@@ -600,7 +600,7 @@ async fn bad_input_gets_a_message_that_names_the_problem() {
     let (s, text) = send(&app, req).await;
     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
     assert!(text.contains("not HDF5"), "{text}");
-    assert_eq!(app.store.projects().await.unwrap().len(), 1);
+    assert_eq!(app.store().projects().await.unwrap().len(), 1);
 }
 
 #[tokio::test]
@@ -665,7 +665,7 @@ async fn exports_hold_the_labels_with_their_shown_order() {
 async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() {
     let db = TestDb::sqlite();
     let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
-    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let r = app.store().create_user("rita", Role::Researcher, None).await.unwrap();
     let cr = session(&app, &r).await;
     let cfg = preflab::data::generate::GenerateConfig {
         env: "pendulum".into(),
@@ -707,7 +707,7 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
     let (s, body) = send(&app, req).await;
     assert_eq!(s, StatusCode::SEE_OTHER, "{body}");
     let project = app
-        .store
+        .store()
         .projects()
         .await
         .unwrap()
@@ -721,7 +721,7 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
         tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "test-worker".into(), stop.clone()));
     let t0 = std::time::Instant::now();
     let ready = loop {
-        let p = app.store.project(project.id).await.unwrap();
+        let p = app.store().project(project.id).await.unwrap();
         if p.status != "preparing" || t0.elapsed() > std::time::Duration::from_secs(60) {
             break p;
         }
@@ -729,12 +729,12 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
     };
     stop.cancel();
     worker.await.unwrap();
-    assert_eq!(ready.status, "ready", "{:?}", app.store.project_job(project.id).await.unwrap());
-    let dsrow = app.store.dataset(ready.dataset_id.unwrap()).await.unwrap();
+    assert_eq!(ready.status, "ready", "{:?}", app.store().project_job(project.id).await.unwrap());
+    let dsrow = app.store().dataset(ready.dataset_id.unwrap()).await.unwrap();
     assert_eq!(dsrow.rows, 2000);
     assert_eq!(dsrow.sha256, preflab::data::sha256_file(&file).unwrap(), "the hash of the bytes sent");
     assert!(dsrow.path.starts_with("uploads/"), "{}", dsrow.path);
-    let job = app.store.project_job(project.id).await.unwrap().unwrap();
+    let job = app.store().project_job(project.id).await.unwrap().unwrap();
     assert_eq!(job.status, preflab::store::JobStatus::Done);
     // Its pairs draw: the pendulum frames come from the file's qpos/qvel.
     let w = annotator(&app, project.id, "u").await;
@@ -742,7 +742,7 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
     assert_eq!(next.pair.unwrap().left.frames.len(), 25);
     // A researcher's own gold answer.
     let gold = app
-        .store
+        .store()
         .pairs(project.id)
         .await
         .unwrap()
@@ -755,7 +755,7 @@ async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() 
     )
     .await;
     assert_eq!(s, StatusCode::OK, "{body}");
-    assert_eq!(app.store.pair(gold.id).await.unwrap().gold_y, Some(0.5));
+    assert_eq!(app.store().pair(gold.id).await.unwrap().gold_y, Some(0.5));
     let (s, _) = send(
         &app,
         request(&Method::POST, &format!("/api/v1/pairs/{}/gold", gold.id), Some(&cr), r#"{"y":0.7}"#),
@@ -804,7 +804,7 @@ async fn settings_change_after_creation_and_bad_ones_are_refused() {
     assert!(text.contains("labels per pair"), "{text}");
     let (s, text) = send(&app, request(&Method::POST, &path, Some(&cr), &body(2))).await;
     assert_eq!(s, StatusCode::OK, "{text}");
-    let p = app.store.project(pid).await.unwrap();
+    let p = app.store().project(pid).await.unwrap();
     assert_eq!(
         (p.settings.name.as_str(), p.settings.labels_per_pair, p.settings.lease_ms),
         ("renamed", 2, 60_000)
@@ -818,7 +818,7 @@ async fn settings_change_after_creation_and_bad_ones_are_refused() {
 async fn staff_sign_in_with_argon2_passwords_and_one_time_links() {
     let db = TestDb::sqlite();
     let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
-    let admin = app.store.create_user("root", Role::Admin, None).await.unwrap();
+    let admin = app.store().create_user("root", Role::Admin, None).await.unwrap();
     let ca = session(&app, &admin).await;
     let (s, body) = send(
         &app,
@@ -831,7 +831,7 @@ async fn staff_sign_in_with_argon2_passwords_and_one_time_links() {
     )
     .await;
     assert_eq!(s, StatusCode::OK, "{body}");
-    let stored = app.store.user_by_name("rita").await.unwrap().unwrap();
+    let stored = app.store().user_by_name("rita").await.unwrap().unwrap();
     assert!(stored.password_hash.as_deref().unwrap().starts_with("$argon2id$"), "argon2id PHC string");
     assert!(!body.contains("argon2"), "the hash never leaves the server: {body}");
     let (s, body) = send(
@@ -875,7 +875,7 @@ async fn staff_sign_in_with_argon2_passwords_and_one_time_links() {
     assert_eq!(r.clone().oneshot(page).await.unwrap().status(), StatusCode::OK);
     // Behind TLS the cookie is Secure; a one-time link works once.
     let token = random_token();
-    app.store.create_signin_link(&token_hash(&token), admin.id, 60_000).await.unwrap();
+    app.store().create_signin_link(&token_hash(&token), admin.id, 60_000).await.unwrap();
     let tls = router(AppState { app: app.clone(), secure_cookies: true });
     let link = |t: &str| Request::builder().uri(format!("/signin/{t}")).body(Body::empty()).unwrap();
     let first = tls.clone().oneshot(link(&token)).await.unwrap();
@@ -938,7 +938,7 @@ async fn every_answer_has_a_content_security_policy_and_pages_are_not_cached() {
 async fn a_client_cannot_name_a_server_file_and_errors_name_no_server_path() {
     let db = TestDb::sqlite();
     let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
-    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let r = app.store().create_user("rita", Role::Researcher, None).await.unwrap();
     let cr = session(&app, &r).await;
     let body = r#"{"name":"x","env":"pendulum","source":{"kind":"upload","path":"preflab.db","name":"x"}}"#;
     let (s, msg) = send(&app, request(&Method::POST, "/api/v1/projects", Some(&cr), body)).await;
@@ -977,7 +977,7 @@ async fn sign_in_backs_off_tells_no_names_apart_and_refuses_other_sites() {
     let db = TestDb::sqlite();
     let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
     let hash = preflab::server::auth::hash_password("correct horse battery").unwrap();
-    app.store.create_user("rita", Role::Researcher, Some(&hash)).await.unwrap();
+    app.store().create_user("rita", Role::Researcher, Some(&hash)).await.unwrap();
     let r = router(AppState { app: app.clone(), secure_cookies: false });
     let login = |name: &str, pw: &str, origin: Option<&str>| {
         let mut b = Request::builder()
@@ -1045,19 +1045,19 @@ async fn an_upload_whose_reading_killed_the_server_is_not_read_again() {
     let (p, job) = app.create_project(req, None).await.unwrap();
     // A worker claims the job and dies reading (its lease runs out, nothing is recorded).
     let claimed = loop {
-        let c = app.store.claim_job("died", 1).await.unwrap().expect("the upload's job is queued");
+        let c = app.store().claim_job("died", 1).await.unwrap().expect("the upload's job is queued");
         if c.id == job {
             break c;
         }
         // The fixture project's own prepare job, run by hand already.
-        app.store.finish_job(c.id, preflab::store::JobStatus::Done, None, None).await.unwrap();
+        app.store().finish_job(c.id, preflab::store::JobStatus::Done, None, None).await.unwrap();
     };
     tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     let stop = tokio_util::sync::CancellationToken::new();
     let worker = tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "next".into(), stop.clone()));
     let t0 = std::time::Instant::now();
     let j = loop {
-        let j = app.store.job(claimed.id).await.unwrap();
+        let j = app.store().job(claimed.id).await.unwrap();
         if j.status == preflab::store::JobStatus::Failed || t0.elapsed() > std::time::Duration::from_secs(30)
         {
             break j;
@@ -1068,7 +1068,7 @@ async fn an_upload_whose_reading_killed_the_server_is_not_read_again() {
     worker.await.unwrap();
     assert_eq!(j.status, preflab::store::JobStatus::Failed, "{j:?}");
     assert!(j.error.as_deref().unwrap().contains("the server stopped while reading this file"), "{j:?}");
-    assert_eq!(app.store.project(p.id).await.unwrap().status, "failed");
+    assert_eq!(app.store().project(p.id).await.unwrap().status, "failed");
     assert!(!uploads.join("u.hdf5").exists(), "a refused upload is deleted");
 }
 
@@ -1094,14 +1094,14 @@ async fn label_all(app: &App, pid: i64) {
 /// recorded but `progress`), finishing the fixture's own jobs by hand on the way.
 async fn claim_and_die(app: &preflab::app::App, job: i64, progress: Option<serde_json::Value>) {
     loop {
-        let c = app.store.claim_job("died", 1).await.unwrap().expect("the job is queued");
+        let c = app.store().claim_job("died", 1).await.unwrap().expect("the job is queued");
         if c.id == job {
             if let Some(p) = progress {
-                app.store.heartbeat_job(job, "died", 1, &p).await.unwrap();
+                app.store().heartbeat_job(job, "died", 1, &p).await.unwrap();
             }
             break;
         }
-        app.store.finish_job(c.id, preflab::store::JobStatus::Done, None, None).await.unwrap();
+        app.store().finish_job(c.id, preflab::store::JobStatus::Done, None, None).await.unwrap();
     }
     tokio::time::sleep(std::time::Duration::from_millis(20)).await;
 }
@@ -1113,7 +1113,7 @@ async fn work_until_ended(app: &std::sync::Arc<preflab::app::App>, job: i64) -> 
     let worker = tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "next".into(), stop.clone()));
     let t0 = std::time::Instant::now();
     let j = loop {
-        let j = app.store.job(job).await.unwrap();
+        let j = app.store().job(job).await.unwrap();
         if matches!(j.status, JobStatus::Done | JobStatus::Failed | JobStatus::Cancelled)
             || t0.elapsed() > std::time::Duration::from_secs(60)
         {
@@ -1148,14 +1148,14 @@ async fn a_job_whose_process_died_in_its_setup_is_not_run_into_the_same_crash() 
     claim_and_die(&app, job, Some(serde_json::json!({"stage": "dataset", "fraction": 0.0}))).await;
     let j = work_until_ended(&app, job).await;
     assert_eq!(j.status, JobStatus::Failed, "{j:?}");
-    assert_eq!(app.store.project(p.id).await.unwrap().status, "failed");
+    assert_eq!(app.store().project(p.id).await.unwrap().status, "failed");
     // One that died past its setup (it reported more done than at its start) is resumed.
     let (p, job) = app.create_project(req, None).await.unwrap();
     claim_and_die(&app, job, Some(serde_json::json!({"stage": "pairs", "fraction": 0.5, "advanced": true})))
         .await;
     let j = work_until_ended(&app, job).await;
     assert_eq!((j.status, j.attempts), (JobStatus::Done, 2), "{j:?}");
-    assert_eq!(app.store.project(p.id).await.unwrap().status, "ready");
+    assert_eq!(app.store().project(p.id).await.unwrap().status, "ready");
     // A job's own reports mark it: the first is where it starts, a larger one is progress.
     let job = app.request_reward_version(pid, true, "test").await.unwrap();
     let j = work_until_ended(&app, job.id).await;
@@ -1198,7 +1198,7 @@ async fn an_upload_that_can_never_be_drawn_is_refused_not_made_ready() {
             preflab::app::projects::Source::Upload { path: format!("uploads/{file}"), name: file.into() };
         let (p, job) = app.create_project(req, None).await.unwrap();
         let j = work_until_ended(&app, job).await;
-        let status = app.store.project(p.id).await.unwrap().status;
+        let status = app.store().project(p.id).await.unwrap().status;
         match want {
             Some(why) => {
                 assert_eq!((j.status, status.as_str()), (JobStatus::Failed, "failed"), "{file}: {j:?}");
@@ -1233,7 +1233,7 @@ async fn training_runs_of_two_projects_take_turns() {
         .unwrap();
     let mut cfg = preflab::app::AppConfig::new(db.dir.path());
     cfg.training_turn = std::time::Duration::from_millis(500);
-    let app = Arc::new(App::new(first.store.clone(), cfg));
+    let app = Arc::new(App::new(first.store().clone(), cfg));
     let launch: preflab::app::runs::LaunchRun = serde_json::from_value(serde_json::json!({
         "algo": "dtr", "reward": "ground-truth", "steps": 1_000_000, "eval_every": 0, "checkpoint_every": 20,
         "config": {"embed_dim": 16, "n_layer": 1, "n_head": 2, "n_inner": 32, "context_len": 4, "batch_size": 8,
@@ -1249,7 +1249,7 @@ async fn training_runs_of_two_projects_take_turns() {
     let t0 = std::time::Instant::now();
     let (mut a_gave_way, mut b_ran, mut a_back) = (false, false, false);
     while !(a_gave_way && b_ran && a_back) && t0.elapsed() < std::time::Duration::from_secs(120) {
-        let (x, y) = (app.store.job(ja).await.unwrap(), app.store.job(jb).await.unwrap());
+        let (x, y) = (app.store().job(ja).await.unwrap(), app.store().job(jb).await.unwrap());
         a_gave_way |= b_ran || (x.status == JobStatus::Queued && done(&x) > 0);
         b_ran |= y.status == JobStatus::Running && done(&y) > 0;
         a_back |= b_ran && x.status == JobStatus::Running && y.status == JobStatus::Queued;
@@ -1258,7 +1258,7 @@ async fn training_runs_of_two_projects_take_turns() {
     stop.cancel();
     worker.await.unwrap();
     assert!(a_gave_way && b_ran && a_back, "turns: a gave way {a_gave_way}, b ran {b_ran}, a back {a_back}");
-    let (x, y) = (app.store.job(ja).await.unwrap(), app.store.job(jb).await.unwrap());
+    let (x, y) = (app.store().job(ja).await.unwrap(), app.store().job(jb).await.unwrap());
     assert_eq!((x.attempts, y.attempts), (0, 0), "a turn given is not an attempt: {x:?} {y:?}");
     assert!(done(&x) > 20 && done(&y) > 0, "{x:?} {y:?}");
 }
@@ -1277,8 +1277,8 @@ async fn a_cancel_during_a_projects_reading_stops_it_when_the_read_returns() {
     let asked = || looks.fetch_add(1, std::sync::atomic::Ordering::SeqCst) > 0;
     let err = app.prepare_project_until(&payload, &|_, _| {}, &asked).await.unwrap_err().to_string();
     assert!(err.contains("preparation cancelled"), "{err}");
-    assert!(app.store.project(p.id).await.unwrap().dataset_id.is_some(), "the read finished");
-    assert!(app.store.pairs(p.id).await.unwrap().is_empty(), "no pair was built after the cancel");
+    assert!(app.store().project(p.id).await.unwrap().dataset_id.is_some(), "the read finished");
+    assert!(app.store().pairs(p.id).await.unwrap().is_empty(), "no pair was built after the cancel");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -1296,10 +1296,10 @@ async fn label_here_holds_the_projects_pair_cap() {
     // Two below it: two of the seven asked for, then refused again.
     let mut cfg = preflab::app::AppConfig::new(db.dir.path());
     cfg.max_query_pairs = 6;
-    let roomier = App::new(app.store.clone(), cfg);
+    let roomier = App::new(app.store().clone(), cfg);
     let (added, _) = roomier.label_here(v, 5, 7).await.unwrap();
     assert_eq!(added, 2);
-    assert_eq!(app.store.query_pair_count(pid).await.unwrap(), 6);
+    assert_eq!(app.store().query_pair_count(pid).await.unwrap(), 6);
     assert!(matches!(roomier.label_here(v, 5, 7).await, Err(preflab::app::AppError::Conflict(_))));
 }
 
@@ -1307,7 +1307,7 @@ async fn label_here_holds_the_projects_pair_cap() {
 async fn the_csrf_token_travels_in_bodies_only_and_a_cut_off_upload_leaves_no_file() {
     let db = TestDb::sqlite();
     let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
-    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let r = app.store().create_user("rita", Role::Researcher, None).await.unwrap();
     let cr = session(&app, &r).await;
     // In the URL it is refused (URLs land in logs and Referer headers).
     let in_url = Request::builder()
@@ -1374,7 +1374,7 @@ async fn an_upload_is_limited_by_idle_time_not_total_time_and_leaves_no_partial_
     config.request_timeout = std::time::Duration::from_millis(1000);
     config.upload_idle = std::time::Duration::from_millis(400);
     let app = Arc::new(App::new(store, config));
-    let r = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
+    let r = app.store().create_user("rita", Role::Researcher, None).await.unwrap();
     let c = session(&app, &r).await;
     // The form in 12 pieces, `gap` apart; `stall` more after the 6th.
     let upload = |name: &str, gap: u64, stall: u64| {
@@ -1461,8 +1461,8 @@ async fn a_researchers_uploads_stop_at_their_space_and_others_are_not_held_up() 
             .body(Body::from(body))
             .unwrap()
     };
-    let rita = app.store.create_user("rita", Role::Researcher, None).await.unwrap();
-    let sam = app.store.create_user("sam", Role::Researcher, None).await.unwrap();
+    let rita = app.store().create_user("rita", Role::Researcher, None).await.unwrap();
+    let sam = app.store().create_user("sam", Role::Researcher, None).await.unwrap();
     let (cr, cs) = (session(&app, &rita).await, session(&app, &sam).await);
     let (s, text) = send(&app, upload(&cr, "first")).await;
     assert_eq!(s, StatusCode::SEE_OTHER, "{text}");
@@ -1502,7 +1502,7 @@ async fn run_jobs_until(
         tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "test-worker".into(), stop.clone()));
     let t0 = std::time::Instant::now();
     let job = loop {
-        let j = app.store.job(job_id).await.unwrap();
+        let j = app.store().job(job_id).await.unwrap();
         if done(&j) || t0.elapsed() > std::time::Duration::from_secs(60) {
             break j;
         }
@@ -1519,7 +1519,7 @@ async fn a_label_import_is_a_job_counted_once_all_or_nothing_and_its_pairs_go_to
     let (app, pid) = app_with_project(&db, 40, 1, |_| {}).await;
     let rita = owner(&app, pid, "rita").await;
     let cr = session(&app, &rita).await;
-    let pairs = app.store.pairs(pid).await.unwrap();
+    let pairs = app.store().pairs(pid).await.unwrap();
     // 30 copies of 40 pairs: 1200 labels, three batches.
     let body = label_file(&pairs, 30, "");
     let import = |body: String| {
@@ -1537,7 +1537,7 @@ async fn a_label_import_is_a_job_counted_once_all_or_nothing_and_its_pairs_go_to
     assert_eq!(v["import"]["file_name"], "crowd.jsonl");
     assert!(v["import"].get("path").is_none(), "no server path in the answer: {v}");
     let job_id = v["job"]["id"].as_i64().unwrap();
-    assert_eq!(app.store.labels(pid).await.unwrap().len(), 0, "nothing counts before the job");
+    assert_eq!(app.store().labels(pid).await.unwrap().len(), 0, "nothing counts before the job");
     // The same file again, while the first is queued: refused, naming the first.
     let (s, text) = send(&app, import(body.clone())).await;
     assert_eq!(s, StatusCode::CONFLICT, "{text}");
@@ -1547,19 +1547,19 @@ async fn a_label_import_is_a_job_counted_once_all_or_nothing_and_its_pairs_go_to
     assert_eq!(job.status, preflab::store::JobStatus::Done, "{job:?}");
     assert_eq!(job.result.as_ref().unwrap()["labels"], 1200);
     assert_eq!(job.progress.as_ref().unwrap()["done"], 1200, "{:?}", job.progress);
-    assert_eq!(app.store.labels(pid).await.unwrap().len(), 1200);
-    assert_eq!(app.store.crowd_label_count(pid).await.unwrap(), 1200);
+    assert_eq!(app.store().labels(pid).await.unwrap().len(), 1200);
+    assert_eq!(app.store().crowd_label_count(pid).await.unwrap(), 1200);
     let imports = app.label_imports(pid).await.unwrap();
     assert_eq!(
         (imports[0].state.as_str(), imports[0].imported, imports[0].total),
         ("done", 1200, Some(1200))
     );
-    assert!(!app.config.data_dir.join(&imports[0].path).exists(), "the stored file goes once read");
+    assert!(!app.config().data_dir.join(&imports[0].path).exists(), "the stored file goes once read");
     // Imported twice: still 1200.
     let (s, text) = send(&app, import(body.clone())).await;
     assert_eq!(s, StatusCode::CONFLICT, "{text}");
     assert!(text.contains("1200 labels"), "{text}");
-    assert_eq!(app.store.labels(pid).await.unwrap().len(), 1200);
+    assert_eq!(app.store().labels(pid).await.unwrap().len(), 1200);
 
     // A file whose last line is wrong stores nothing, and says which line.
     let bad = label_file(
@@ -1574,9 +1574,9 @@ async fn a_label_import_is_a_job_counted_once_all_or_nothing_and_its_pairs_go_to
     assert_eq!(job.status, preflab::store::JobStatus::Failed);
     let err = job.error.unwrap();
     assert!(err.contains("line 801") && err.contains("outside [0, 1]"), "{err}");
-    assert!(!err.contains(&app.config.data_dir.display().to_string()), "no server path: {err}");
-    assert_eq!(app.store.labels(pid).await.unwrap().len(), 1200, "all or nothing");
-    assert_eq!(app.store.pairs(pid).await.unwrap().len(), 40 + 1200, "the failed import's pairs are gone");
+    assert!(!err.contains(&app.config().data_dir.display().to_string()), "no server path: {err}");
+    assert_eq!(app.store().labels(pid).await.unwrap().len(), 1200, "all or nothing");
+    assert_eq!(app.store().pairs(pid).await.unwrap().len(), 40 + 1200, "the failed import's pairs are gone");
 
     // The project's own pairs go to annotators; the imported ones (already labeled) do not.
     let w = annotator(&app, pid, "w").await;
@@ -1592,7 +1592,7 @@ async fn a_label_import_is_a_job_counted_once_all_or_nothing_and_its_pairs_go_to
             response_ms: 1,
             idempotency_key: format!("k{served}"),
         };
-        app.store.submit_label(&submit).await.unwrap();
+        app.store().submit_label(&submit).await.unwrap();
         served += 1;
         assert!(served <= 40);
     }

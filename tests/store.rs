@@ -69,7 +69,7 @@ async fn sixty_concurrent_annotators_never_exceed_k_nor_label_twice() {
         for t in tasks {
             acked.extend(t.await.unwrap());
         }
-        let labels = app.store.labels(pid).await.unwrap();
+        let labels = app.store().labels(pid).await.unwrap();
         assert_eq!(labels.len(), pairs * k as usize, "{}: every slot filled once", db.kind);
         assert_eq!(acked.len(), labels.len());
         let mut per_pair: HashMap<i64, usize> = HashMap::new();
@@ -97,7 +97,7 @@ async fn sixty_concurrent_annotators_never_exceed_k_nor_label_twice() {
         .bind(pid)
         .bind(l.pair_id)
         .bind(l.annotator_id)
-        .execute(app.store.pool())
+        .execute(app.store().pool())
         .await;
         assert!(dup.is_err(), "{}: UNIQUE (pair_id, annotator_id) holds", db.kind);
         let over = sqlx::query(
@@ -107,7 +107,7 @@ async fn sixty_concurrent_annotators_never_exceed_k_nor_label_twice() {
         .bind(l.pair_id)
         .bind(pid)
         .bind(l.annotator_id + 1000)
-        .execute(app.store.pool())
+        .execute(app.store().pool())
         .await;
         assert!(over.is_err(), "{}: UNIQUE (pair_id, slot) holds", db.kind);
     }
@@ -120,7 +120,7 @@ async fn a_late_label_is_kept_and_marked_even_when_its_slot_was_taken() {
         // Leases of 1 ms: expired as soon as they are handed out.
         sqlx::query("UPDATE projects SET lease_ms = 1 WHERE id = $1")
             .bind(pid)
-            .execute(app.store.pool())
+            .execute(app.store().pool())
             .await
             .unwrap();
         let (u1, u2) = (annotator(&app, pid, "a").await, annotator(&app, pid, "b").await);
@@ -139,7 +139,7 @@ async fn a_late_label_is_kept_and_marked_even_when_its_slot_was_taken() {
         assert!(late.late, "{}", db.kind);
         let l2 = app.submit(&u2, &submit(p2.pair_id, "k2")).await.unwrap();
         assert!(l2.late, "u2's 1 ms lease ran out too");
-        assert_eq!(app.store.labels(pid).await.unwrap().len(), 2, "human work is never thrown away");
+        assert_eq!(app.store().labels(pid).await.unwrap().len(), 2, "human work is never thrown away");
         // A label for a pair never shown is refused with a message that says so.
         let u3 = annotator(&app, pid, "c").await;
         let err = app.submit(&u3, &submit(p1.pair_id, "k3")).await.unwrap_err();
@@ -165,10 +165,10 @@ async fn undo_moves_the_label_to_the_audit_log_and_reopens_the_pair() {
         assert!(app.undo(&other, s.label_id).await.is_err(), "not someone else's label");
         let again = app.undo(&u, s.label_id).await.unwrap();
         assert_eq!(again.pair_id, p.pair_id);
-        assert!(app.store.labels(pid).await.unwrap().is_empty());
+        assert!(app.store().labels(pid).await.unwrap().is_empty());
         let audit = sqlx::query("SELECT action, before_json FROM label_audit WHERE label_id = $1")
             .bind(s.label_id)
-            .fetch_one(app.store.pool())
+            .fetch_one(app.store().pool())
             .await
             .unwrap();
         assert_eq!(audit.get::<String, _>("action"), "undo");
@@ -179,12 +179,12 @@ async fn undo_moves_the_label_to_the_audit_log_and_reopens_the_pair() {
         // Past the window: refused, label kept.
         sqlx::query("UPDATE labels SET created_ms = created_ms - 3600000 WHERE id = $1")
             .bind(s2.label_id)
-            .execute(app.store.pool())
+            .execute(app.store().pool())
             .await
             .unwrap();
         let err = app.undo(&u, s2.label_id).await.unwrap_err();
         assert!(err.to_string().contains("can no longer be undone"), "{err}");
-        assert_eq!(app.store.labels(pid).await.unwrap().len(), 1);
+        assert_eq!(app.store().labels(pid).await.unwrap().len(), 1);
     }
 }
 
@@ -198,14 +198,14 @@ async fn practice_gold_and_repeats_reach_each_annotator() {
             r.repeat_share = 0.3;
         })
         .await;
-        let pairs = app.store.pairs(pid).await.unwrap();
+        let pairs = app.store().pairs(pid).await.unwrap();
         let count = |k: PairKind| pairs.iter().filter(|p| p.kind == k).count();
         assert_eq!((count(PairKind::Practice), count(PairKind::Gold)), (2, 4));
         assert_eq!(count(PairKind::Repeat), 6, "ceil(20 * 0.3)");
         let u = annotator(&app, pid, "a").await;
         let mut kinds = Vec::new();
         while let Some(p) = app.next_pair(&u, pid, &[]).await.unwrap().pair {
-            let pair = app.store.pair(p.pair_id).await.unwrap();
+            let pair = app.store().pair(p.pair_id).await.unwrap();
             kinds.push(pair.kind);
             let req = SubmitRequest {
                 pair_id: p.pair_id,
@@ -226,7 +226,7 @@ async fn practice_gold_and_repeats_reach_each_annotator() {
             "every repeat after its original"
         );
         let stats = preflab::app::stats::project_stats(
-            &app.store.labels(pid).await.unwrap(),
+            &app.store().labels(pid).await.unwrap(),
             2,
             20,
             preflab::store::now_ms(),
@@ -275,12 +275,12 @@ async fn a_retried_key_for_another_pair_is_a_conflict_not_a_silent_drop() {
             response_ms: 1,
             idempotency_key: "same".into(),
         };
-        assert!(matches!(app.store.submit_label(&s).await.unwrap(), SubmitOutcome::Stored(_)));
-        let err = app.store.submit_label(&Submit { pair_id: b.pair_id, ..s.clone() }).await.unwrap_err();
+        assert!(matches!(app.store().submit_label(&s).await.unwrap(), SubmitOutcome::Stored(_)));
+        let err = app.store().submit_label(&Submit { pair_id: b.pair_id, ..s.clone() }).await.unwrap_err();
         assert!(err.to_string().contains("was used for pair"), "{err}");
         let skip =
             Submit { pair_id: b.pair_id, choice: Choice::Skip, idempotency_key: "s".into(), ..s.clone() };
-        assert!(app.store.submit_label(&skip).await.unwrap_err().to_string().contains("needs a reason"));
+        assert!(app.store().submit_label(&skip).await.unwrap_err().to_string().contains("needs a reason"));
     }
 }
 
@@ -288,7 +288,7 @@ async fn a_retried_key_for_another_pair_is_a_conflict_not_a_silent_drop() {
 async fn one_queued_retrain_per_project_cancel_and_hand_back() {
     for db in TestDb::both().await {
         let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
-        let store = &app.store;
+        let store = &app.store();
         // The prepare job of the project is done already (prepared in-process); clear it.
         while let Some(j) = store.claim_job("prep", 60_000).await.unwrap() {
             store.finish_job(j.id, JobStatus::Done, None, None).await.unwrap();
@@ -344,17 +344,17 @@ async fn reward_versions_number_per_project_and_a_rerun_job_finds_its_row() {
             train_accuracy: 1.0,
             seconds: 0.5,
         };
-        let a = app.store.add_reward_version(&v(101)).await.unwrap();
-        let b = app.store.add_reward_version(&v(102)).await.unwrap();
+        let a = app.store().add_reward_version(&v(101)).await.unwrap();
+        let b = app.store().add_reward_version(&v(102)).await.unwrap();
         assert_eq!((a.version, b.version), (1, 2), "{}", db.kind);
-        let again = app.store.add_reward_version(&v(102)).await.unwrap();
+        let again = app.store().add_reward_version(&v(102)).await.unwrap();
         assert_eq!(again.id, b.id, "the same job records its version once");
-        assert_eq!(app.store.latest_reward_version(pid).await.unwrap().unwrap().id, b.id);
-        assert_eq!(app.store.reward_version(a.id).await.unwrap().heldout_accuracy, Some(0.75));
-        let r1 = app.store.add_relabel(pid, b.id, 201, "ensemble", "x.hdf5", 100, Some(0.5)).await.unwrap();
-        let r2 = app.store.add_relabel(pid, b.id, 201, "ensemble", "x.hdf5", 100, Some(0.5)).await.unwrap();
+        assert_eq!(app.store().latest_reward_version(pid).await.unwrap().unwrap().id, b.id);
+        assert_eq!(app.store().reward_version(a.id).await.unwrap().heldout_accuracy, Some(0.75));
+        let r1 = app.store().add_relabel(pid, b.id, 201, "ensemble", "x.hdf5", 100, Some(0.5)).await.unwrap();
+        let r2 = app.store().add_relabel(pid, b.id, 201, "ensemble", "x.hdf5", 100, Some(0.5)).await.unwrap();
         assert_eq!(r1.id, r2.id);
-        assert_eq!(app.store.relabels(pid).await.unwrap().len(), 1);
+        assert_eq!(app.store().relabels(pid).await.unwrap().len(), 1);
     }
 }
 
@@ -363,7 +363,7 @@ async fn an_import_counts_only_once_done_restarts_clean_and_a_cancelled_one_free
     use preflab::store::{ImportedLabel, NewLabelImport};
     for db in TestDb::both().await {
         let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
-        let store = &app.store;
+        let store = &app.store();
         let rita = store.create_user("rita", preflab::store::Role::Researcher, None).await.unwrap();
         let new = NewLabelImport {
             project_id: pid,
@@ -433,7 +433,7 @@ async fn cleaning_up_a_failed_import_does_not_hold_annotators_up() {
     use preflab::store::{ImportedLabel, NewLabelImport};
     let db = TestDb::sqlite();
     let (app, pid) = app_with_project(&db, 300, 1, |_| {}).await;
-    let store = app.store.clone();
+    let store = app.store().clone();
     let rita = store.create_user("rita", preflab::store::Role::Researcher, None).await.unwrap();
     let new = NewLabelImport {
         project_id: pid,

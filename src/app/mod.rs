@@ -18,6 +18,7 @@ pub mod rewards;
 pub mod runs;
 pub mod signin;
 pub mod stats;
+pub mod uploads;
 pub mod work;
 
 use crate::data::Dataset;
@@ -144,10 +145,11 @@ impl AppConfig {
 
 /// The app: shared by every request and the job worker.
 pub struct App {
-    /// The database.
-    pub store: Store,
-    /// Settings.
-    pub config: AppConfig,
+    /// The database: only the app's methods reach it (tests, with the `test-support`
+    /// feature, read it through [`App::store`]).
+    store: Store,
+    /// Settings, fixed at start.
+    config: AppConfig,
     /// Loaded datasets (frames and samplers need the rows), bounded in bytes.
     datasets: Mutex<DatasetCache>,
     /// Serializes queue refills within this process.
@@ -208,6 +210,24 @@ impl App {
             live: live::Live::default(),
             shutdown: tokio_util::sync::CancellationToken::new(),
         }
+    }
+
+    /// The settings it runs with.
+    pub fn config(&self) -> &AppConfig {
+        &self.config
+    }
+
+    /// The database, for the crate's benches (which measure it under the app).
+    #[cfg(not(feature = "test-support"))]
+    pub(crate) fn store(&self) -> &Store {
+        &self.store
+    }
+
+    /// The database, for the crate's benches and the tests (`test-support`): they set up
+    /// states no request makes and check what was stored.
+    #[cfg(feature = "test-support")]
+    pub fn store(&self) -> &Store {
+        &self.store
     }
 
     /// The rows of a recorded dataset, loaded once (off the async runtime).
@@ -335,45 +355,6 @@ impl App {
         let token = random_token();
         self.store.create_session(&token_hash(&token), user_id, &random_token(), ttl_ms).await?;
         Ok(token)
-    }
-}
-
-impl App {
-    /// Where `user_id`'s uploads go, relative to the data dir: one folder per researcher, so
-    /// their space is the folder's size.
-    pub fn upload_dir(&self, user_id: i64) -> String {
-        format!("uploads/u{user_id}")
-    }
-
-    /// Deletes what uploads cut off by a crash left (`*.part` under `uploads/`); returns how
-    /// many. An upload streams into a `.part` file that is renamed once whole, so a `.part`
-    /// seen when the server starts belongs to no request.
-    pub fn sweep_partial_uploads(&self) -> usize {
-        let root = self.config.data_dir.join("uploads");
-        let Ok(users) = std::fs::read_dir(&root) else { return 0 };
-        let mut n = 0;
-        for dir in users.flatten().filter(|e| e.file_type().is_ok_and(|t| t.is_dir())) {
-            let Ok(files) = std::fs::read_dir(dir.path()) else { continue };
-            for f in files.flatten() {
-                if f.file_name().to_string_lossy().ends_with(".part")
-                    && std::fs::remove_file(f.path()).is_ok()
-                {
-                    n += 1;
-                }
-            }
-        }
-        n
-    }
-
-    /// Bytes `user_id`'s kept uploads take.
-    pub async fn upload_space_used(&self, user_id: i64) -> u64 {
-        let dir = self.config.data_dir.join(self.upload_dir(user_id));
-        let Ok(mut entries) = tokio::fs::read_dir(&dir).await else { return 0 };
-        let mut total = 0;
-        while let Ok(Some(e)) = entries.next_entry().await {
-            total += e.metadata().await.map_or(0, |m| m.len());
-        }
-        total
     }
 }
 

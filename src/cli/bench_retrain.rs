@@ -84,18 +84,18 @@ async fn one(n: usize) -> anyhow::Result<Vec<Row>> {
     let dir = tempfile::tempdir()?;
     let url = format!("sqlite://{}?mode=rwc", dir.path().join("preflab.db").display());
     let app = Arc::new(App::new(Store::connect(&url).await?, AppConfig::new(dir.path())));
-    let admin = app.store.create_user("bench", Role::Admin, None).await?;
+    let admin = app.store().create_user("bench", Role::Admin, None).await?;
     let mut req = CreateProject::generated("bench", "point-maze-umaze", 20_000, 0);
     (req.initial_pairs, req.gold_pairs, req.practice_pairs, req.repeat_share) = (10, 0, 0, 0.0);
     let (p, _) = app.create_project(req.clone(), None).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     app.prepare_project(&PreparePayload { project_id: p.id, request: req }, &|_, _| {})
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let project = app.store.project(p.id).await?;
+    let project = app.store().project(p.id).await?;
     let ds =
         app.dataset(project.dataset_id.context("prepared")?).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let dataset_path =
-        app.data_path(&app.store.dataset(project.dataset_id.context("prepared")?).await?.path)?;
+        app.data_path(&app.store().dataset(project.dataset_id.context("prepared")?).await?.path)?;
     let stop = tokio_util::sync::CancellationToken::new();
     let worker = tokio::spawn(crate::app::jobs::run_worker(app.clone(), "bench".into(), stop.clone()));
     // The prepare job the project queued is redundant here (prepared above); let it finish.
@@ -112,7 +112,7 @@ async fn one(n: usize) -> anyhow::Result<Vec<Row>> {
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let job = loop {
-            let j = app.store.job(job.id).await?;
+            let j = app.store().job(job.id).await?;
             match j.status {
                 JobStatus::Done => break j,
                 JobStatus::Failed | JobStatus::Cancelled => bail!("reward job failed: {:?}", j.error),
@@ -121,7 +121,7 @@ async fn one(n: usize) -> anyhow::Result<Vec<Row>> {
         };
         let app_seconds = t0.elapsed().as_secs_f64();
         let v = app
-            .store
+            .store()
             .reward_version(
                 job.result.as_ref().and_then(|r| r["reward_version_id"].as_i64()).context("version")?,
             )
@@ -129,7 +129,7 @@ async fn one(n: usize) -> anyhow::Result<Vec<Row>> {
         // The reference: the same training through the pipeline, on the files the job wrote.
         let folder = app.data_path(&v.path)?.parent().context("model folder")?.to_path_buf();
         let parent = match v.parent_id {
-            Some(id) => Some(app.data_path(&app.store.reward_version(id).await?.path)?),
+            Some(id) => Some(app.data_path(&app.store().reward_version(id).await?.path)?),
             None => None,
         };
         let out = tempfile::tempdir()?;

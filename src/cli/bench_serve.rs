@@ -244,7 +244,7 @@ async fn one(
     }
     let (mut child, url) = spawn_serve(&db.url, db.dir.path())?;
     let progress = |job: i64| {
-        let store = app.store.clone();
+        let store = app.store().clone();
         async move { store.job(job).await.ok().and_then(|j| j.progress?["done"].as_u64()) }
     };
     let import_job = match work {
@@ -355,14 +355,14 @@ async fn one(
     let mut import_labels_per_s = None;
     if let (Some(job), Some(l0)) = (import_job, imported_at_start) {
         let l1 = progress(job).await.unwrap_or(l0);
-        if app.store.job(job).await?.finished_ms.is_some() && l1 > l0 {
+        if app.store().job(job).await?.finished_ms.is_some() && l1 > l0 {
             eprintln!("  (the import ended during the load: use more --import-lines for a full overlap)");
         }
         import_labels_per_s = Some((l1 - l0) as f64 / load_seconds);
     }
     let _ = child.kill();
     let _ = child.wait();
-    let mut bare_ms = app.store.bare_label_inserts(n, run).await?;
+    let mut bare_ms = app.store().bare_label_inserts(n, run).await?;
     let bare = bare_ms.len() as f64 / seconds;
     let labels_per_s = labels as f64 / seconds;
     let row = Row {
@@ -387,7 +387,7 @@ async fn one(
         ratio_vs_bare: labels_per_s / bare,
         errors,
     };
-    app.store.pool().close().await;
+    app.store().pool().close().await;
     drop_db(db).await;
     Ok(row)
 }
@@ -395,10 +395,10 @@ async fn one(
 /// Posts a label file of `lines` labels (the project's pairs, repeated) through the API as the
 /// project's owner and waits until the server's worker is writing it; returns the job.
 async fn start_import(app: &App, project_id: i64, url: &str, lines: usize) -> anyhow::Result<i64> {
-    let user = app.store.create_user("importer", crate::store::Role::Researcher, None).await?;
-    app.store.set_member(project_id, user.id, Some(crate::store::MemberRole::Owner)).await?;
+    let user = app.store().create_user("importer", crate::store::Role::Researcher, None).await?;
+    app.store().set_member(project_id, user.id, Some(crate::store::MemberRole::Owner)).await?;
     let (token, _) = app.create_api_token(user.id, "bench").await.map_err(|e| anyhow::anyhow!("{e}"))?;
-    let pairs = app.store.pairs(project_id).await?;
+    let pairs = app.store().pairs(project_id).await?;
     let mut body = String::new();
     for (i, p) in pairs.iter().cycle().take(lines).enumerate() {
         let seg = |(start, len): (i64, i64)| crate::data::labels::Segment {
@@ -421,7 +421,7 @@ async fn start_import(app: &App, project_id: i64, url: &str, lines: usize) -> an
     let job = r.json::<serde_json::Value>().await?["job"]["id"].as_i64().context("job id")?;
     let t = Instant::now();
     loop {
-        let j = app.store.job(job).await?;
+        let j = app.store().job(job).await?;
         if j.progress.as_ref().and_then(|p| p["done"].as_u64()).unwrap_or(0) > 0 {
             return Ok(job);
         }

@@ -39,7 +39,7 @@ pub struct Args {
 async fn wait(app: &App, job: i64, limit: Duration) -> anyhow::Result<()> {
     let t0 = Instant::now();
     loop {
-        let j = app.store.job(job).await?;
+        let j = app.store().job(job).await?;
         match j.status {
             JobStatus::Done => return Ok(()),
             JobStatus::Failed | JobStatus::Cancelled => bail!("job {job}: {:?} {:?}", j.status, j.error),
@@ -69,8 +69,8 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
     app.prepare_project(&PreparePayload { project_id: p.id, request: req }, &|_, _| {})
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let user = app.store.create_user("bench", Role::Researcher, None).await?;
-    app.store.set_member(p.id, user.id, Some(crate::store::MemberRole::Owner)).await?;
+    let user = app.store().create_user("bench", Role::Researcher, None).await?;
+    app.store().set_member(p.id, user.id, Some(crate::store::MemberRole::Owner)).await?;
     let err = |e: crate::app::AppError| anyhow::anyhow!("{e}");
     let (token, _) = app.create_api_token(user.id, "bench").await.map_err(err)?;
     let signin = app.create_signin_link(user.id, 3_600_000).await.map_err(err)?;
@@ -129,7 +129,7 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
     train.checkpoint_every = Some(1_000_000);
     let r = app.launch_run(p.id, &train, None).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let t0 = Instant::now();
-    while app.store.job(r.job_id.context("job")?).await?.status != JobStatus::Running {
+    while app.store().job(r.job_id.context("job")?).await?.status != JobStatus::Running {
         if t0.elapsed() > Duration::from_secs(120) {
             bail!("the background run did not start");
         }

@@ -163,7 +163,7 @@ const UPLOAD_PATH: &str = "/projects/upload";
 
 /// The router with every layer.
 pub fn router(state: AppState) -> Router {
-    let max_upload = state.app.config.max_upload_bytes as usize;
+    let max_upload = state.app.config().max_upload_bytes as usize;
     let mut by_path: BTreeMap<&'static str, MethodRouter<AppState>> = BTreeMap::new();
     for (spec, handler) in route_table(max_upload) {
         let (access, template, st) = (spec.access, spec.path, state.clone());
@@ -177,7 +177,7 @@ pub fn router(state: AppState) -> Router {
         } else {
             guarded.layer(TimeoutLayer::with_status_code(
                 StatusCode::REQUEST_TIMEOUT,
-                state.app.config.request_timeout,
+                state.app.config().request_timeout,
             ))
         };
         let merged = match by_path.remove(spec.path) {

@@ -11,6 +11,7 @@ use crate::app::members::{MemberRole, MemberRow};
 use crate::app::projects::{CreateProject, Source};
 use crate::app::signin::SignIn;
 use crate::app::stats::ProjectStats;
+use crate::app::uploads::UploadForm;
 use crate::app::{
     InviteRow, Job, JobStatus, LabelImportRow, ProjectRow, RelabelRow, RewardVersionRow, Role, UserRow,
 };
@@ -20,7 +21,6 @@ use axum::extract::{Form, Multipart, Path, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Redirect, Response};
 use serde::Deserialize;
-use tokio::io::AsyncWriteExt;
 
 /// `/`: where each role starts.
 pub async fn home(MaybeAuth(auth): MaybeAuth) -> Redirect {
@@ -84,7 +84,7 @@ pub async fn login(
     headers: HeaderMap,
     Form(f): Form<LoginForm>,
 ) -> Result<Response, HttpError> {
-    if from_another_site(&headers, st.app.config.public_url.as_deref()) {
+    if from_another_site(&headers, st.app.config().public_url.as_deref()) {
         return Err(HttpError::forbidden("sign-in from another site is refused").page());
     }
     let user = match st.app.sign_in(&f.name, &f.password, addr).await? {
@@ -249,121 +249,52 @@ pub async fn upload(
     mut mp: Multipart,
 ) -> Result<Response, HttpError> {
     let bad = |m: String| HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, m).page();
-    let folder = st.app.upload_dir(auth.user.id);
-    let dir = st.app.config.data_dir.join(&folder);
-    tokio::fs::create_dir_all(&dir).await.map_err(|e| bad(e.to_string()))?;
-    let relative = format!("{folder}/{}.hdf5", crate::app::random_token());
-    // The file may take what the per-file limit and what is left of the researcher's space allow.
-    let used = st.app.upload_space_used(auth.user.id).await;
-    let space = st.app.config.max_upload_space_bytes;
-    let room = space.saturating_sub(used).min(st.app.config.max_upload_bytes);
-    let path = st.app.config.data_dir.join(&relative);
-    // The bytes go to a `.part` file, renamed once whole: a crash mid-upload leaves only a
-    // `.part`, which the next start deletes (`App::sweep_partial_uploads`).
-    let part = path.with_extension("hdf5.part");
-    // However the request ends short of a project (cut off, refused, invalid settings, the
-    // client gone and this future dropped), the files it was writing go.
-    let mut discard = DiscardOnDrop(vec![part.clone(), path.clone()]);
-    let idle = st.app.config.upload_idle;
+    let app_err = |e: crate::app::AppError| HttpError::from(e).page();
+    // However the request ends short of a project (cut off, refused, the client gone and this
+    // future dropped), dropping the upload deletes what it wrote.
+    let mut upload = st.app.begin_upload(auth.user.id).await.map_err(app_err)?;
+    let idle = st.app.config().upload_idle;
     let stalled =
         || bad(format!("the upload stalled: nothing arrived for {} s", idle.as_secs_f64().round() as u64));
-    let (mut name, mut env, mut len, mut k, mut wrote) = (String::new(), String::new(), 50usize, 3i64, 0u64);
-    let mut file_name = String::new();
-    let made = async {
-        while let Some(mut field) = tokio::time::timeout(idle, mp.next_field())
+    let mut form = UploadForm { segment_len: 50, labels_per_pair: 3, ..UploadForm::default() };
+    while let Some(mut field) = tokio::time::timeout(idle, mp.next_field())
+        .await
+        .map_err(|_| stalled())?
+        .map_err(|e| bad(format!("upload: {e}")))?
+    {
+        let field_name = field.name().unwrap_or("").to_string();
+        if field_name == "file" {
+            form.file_name = field.file_name().unwrap_or_default().to_string();
+            while let Some(chunk) = tokio::time::timeout(idle, field.chunk())
+                .await
+                .map_err(|_| stalled())?
+                .map_err(|e| bad(format!("upload interrupted: {e}")))?
+            {
+                upload.write(&chunk).await.map_err(app_err)?;
+            }
+            upload.finish().await.map_err(app_err)?;
+            continue;
+        }
+        let text = tokio::time::timeout(idle, field.text())
             .await
             .map_err(|_| stalled())?
-            .map_err(|e| bad(format!("upload: {e}")))?
-        {
-            let field_name = field.name().unwrap_or("").to_string();
-            match field_name.as_str() {
-                "file" => {
-                    file_name = field.file_name().unwrap_or_default().to_string();
-                    let mut f = tokio::fs::File::create(&part).await.map_err(|e| bad(e.to_string()))?;
-                    while let Some(chunk) = tokio::time::timeout(idle, field.chunk())
-                        .await
-                        .map_err(|_| stalled())?
-                        .map_err(|e| bad(format!("upload interrupted: {e}")))?
-                    {
-                        if wrote == 0 && !chunk.starts_with(b"\x89HDF\r\n\x1a\n") {
-                            return Err(bad(
-                                "the file is not HDF5 (D4RL .hdf5 or Minari main_data.hdf5 expected)".into(),
-                            ));
-                        }
-                        wrote += chunk.len() as u64;
-                        if wrote > room {
-                            return Err(bad(if room < st.app.config.max_upload_bytes {
-                                format!(
-                                    "your uploads take {} MiB of your {} MiB: delete a project's data or ask an admin for more space",
-                                    used >> 20,
-                                    space >> 20
-                                )
-                            } else {
-                                format!("the file is over the {} MiB limit", st.app.config.max_upload_bytes >> 20)
-                            }));
-                        }
-                        f.write_all(&chunk).await.map_err(|e| bad(e.to_string()))?;
-                    }
-                    f.sync_all().await.map_err(|e| bad(e.to_string()))?;
-                    tokio::fs::rename(&part, &path).await.map_err(|e| bad(e.to_string()))?;
-                }
-                other => {
-                    let text = tokio::time::timeout(idle, field.text())
-                        .await
-                        .map_err(|_| stalled())?
-                        .map_err(|e| bad(e.to_string()))?;
-                    match other {
-                        "name" => name = text,
-                        "env" => env = text,
-                        "segment_len" => {
-                            len = text
-                                .trim()
-                                .parse()
-                                .map_err(|_| bad(format!("segment_len {text:?} is not a number")))?
-                        }
-                        "labels_per_pair" => {
-                            k = text
-                                .trim()
-                                .parse()
-                                .map_err(|_| bad(format!("labels_per_pair {text:?} is not a number")))?
-                        }
-                        _ => {}
-                    }
-                }
+            .map_err(|e| bad(e.to_string()))?;
+        let number = |what: &str| format!("{what} {text:?} is not a number");
+        match field_name.as_str() {
+            "name" => form.name = text,
+            "env" => form.env = text,
+            "segment_len" => {
+                form.segment_len = text.trim().parse().map_err(|_| bad(number("segment_len")))?
             }
+            "labels_per_pair" => {
+                form.labels_per_pair = text.trim().parse().map_err(|_| bad(number("labels_per_pair")))?
+            }
+            _ => {}
         }
-        if wrote == 0 {
-            return Err(bad("no file was uploaded".into()));
-        }
-        let source = Source::Upload { path: relative.clone(), name: name.clone() };
-        // No environment chosen: the one the file's name (or the project's) suggests.
-        let env = match env.trim() {
-            "" => crate::envs::suggest(&file_name).or_else(|| crate::envs::suggest(&name)),
-            "none" => None,
-            e => Some(e.to_string()),
-        };
-        let env = env.as_deref();
-        let req =
-            CreateProject { segment_len: len, labels_per_pair: k, ..CreateProject::new(&name, env, source) };
-        let (p, _) = st.app.create_project(req, Some(auth.user.id)).await.map_err(|e| bad(e.to_string()))?;
-        Ok(p)
     }
-    .await;
-    let p = made?;
-    // The project's job owns the file now.
-    discard.0.clear();
+    let p =
+        st.app.create_uploaded_project(upload, form, auth.user.id).await.map_err(|e| bad(e.to_string()))?;
     Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response())
-}
-
-/// Deletes its files when dropped (cleared once they are kept).
-struct DiscardOnDrop(Vec<std::path::PathBuf>);
-
-impl Drop for DiscardOnDrop {
-    fn drop(&mut self) {
-        for p in &self.0 {
-            let _ = std::fs::remove_file(p);
-        }
-    }
 }
 
 #[derive(Template, WebTemplate)]

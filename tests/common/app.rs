@@ -100,8 +100,8 @@ pub async fn app_with_project(
 /// An annotator of `project_id` (through a fresh invite).
 pub async fn annotator(app: &App, project_id: i64, ext: &str) -> preflab::store::UserRow {
     let token = preflab::app::random_token();
-    app.store.create_invite(project_id, "t", &preflab::app::token_hash(&token), 500).await.unwrap();
-    app.store.join_invite(&preflab::app::token_hash(&token), Some(ext)).await.unwrap().unwrap()
+    app.store().create_invite(project_id, "t", &preflab::app::token_hash(&token), 500).await.unwrap();
+    app.store().join_invite(&preflab::app::token_hash(&token), Some(ext)).await.unwrap().unwrap()
 }
 
 /// A `preflab serve` child on `db` (port 0, no demo, `extra` flags added), and the JSON of
@@ -124,7 +124,7 @@ pub fn serve(db: &TestDb, extra: &[&str]) -> (std::process::Child, serde_json::V
 
 /// A researcher called `name` who owns `project_id`.
 pub async fn owner(app: &App, project_id: i64, name: &str) -> preflab::store::UserRow {
-    let u = app.store.create_user(name, preflab::store::Role::Researcher, None).await.unwrap();
-    app.store.set_member(project_id, u.id, Some(preflab::store::MemberRole::Owner)).await.unwrap();
+    let u = app.store().create_user(name, preflab::store::Role::Researcher, None).await.unwrap();
+    app.store().set_member(project_id, u.id, Some(preflab::store::MemberRole::Owner)).await.unwrap();
     u
 }
