@@ -90,7 +90,7 @@ import warnings
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
 
-# The built-in datasets of `preflab bench paper` (src/cli/bench_paper.rs: BUILTIN).
+# The built-in datasets of `preflab bench paper` (src/cli/bench/paper/tasks.rs: BUILTIN).
 DATASETS = {
     "maze-medium-replay": ("point-maze-medium-dense", "medium-replay", 100_000),
     "maze-large-replay": ("point-maze-large-dense", "medium-replay", 100_000),

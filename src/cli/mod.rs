@@ -2,20 +2,9 @@
 //! stdout (`--json`), progress bars and logs to stderr; errors exit non-zero with one message.
 
 mod bench;
-mod bench_dtr;
-mod bench_eval;
-mod bench_gym;
-mod bench_labels;
-mod bench_paper;
-mod bench_paper_d4rl;
-mod bench_retrain;
-mod bench_reward;
-mod bench_serve;
-mod bench_views;
 mod dataset;
 mod env;
 mod labels;
-mod results;
 mod reward;
 mod serve;
 mod train;

@@ -54,7 +54,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let out = rt.block_on(bench(&a))?;
     if a.json {
-        super::print_json(&out)?;
+        crate::cli::print_json(&out)?;
     }
     Ok(())
 }
@@ -74,7 +74,7 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
     let err = |e: crate::app::AppError| anyhow::anyhow!("{e}");
     let (token, _) = app.create_api_token(user.id, "bench").await.map_err(err)?;
     let signin = app.create_signin_link(user.id, 3_600_000).await.map_err(err)?;
-    let (mut child, base) = super::bench_serve::spawn_serve(&url, dir.path())?;
+    let (mut child, base) = super::serve::spawn_serve(&url, dir.path())?;
     let tiny = serde_json::json!({"embed_dim": 16, "n_layer": 1, "n_head": 2, "n_inner": 32, "context_len": 4,
         "batch_size": 8, "critic_hidden": 16, "critic_depth": 2});
     let launch = |algo: &str, steps: usize, config: &serde_json::Value| -> anyhow::Result<LaunchRun> {

@@ -11,10 +11,10 @@
 //! file (`--import-lines`, 150k by default, posted through the API): its p99 against the idle
 //! run's is what annotators feel of a big import.
 
-use super::print_json;
 use crate::app::projects::{CreateProject, PreparePayload};
 use crate::app::runs::LaunchRun;
 use crate::app::{App, AppConfig};
+use crate::cli::print_json;
 use crate::store::{Store, scratch};
 use anyhow::{Context, bail};
 use clap::Args as ClapArgs;

@@ -6,9 +6,9 @@
 //! same training run directly through the pipeline on the same label files; the ratio is
 //! what the app adds.
 
-use super::print_json;
 use crate::app::projects::{CreateProject, PreparePayload};
 use crate::app::{App, AppConfig};
+use crate::cli::print_json;
 use crate::data::labels::Label;
 use crate::learn::pipeline::{self, FineTuneSpec, RewardSpec};
 use crate::learn::samplers::{SamplerConfig, sample_pairs};

@@ -1,7 +1,7 @@
 //! `preflab bench labels`: how held-out accuracy grows with the number of oracle labels, and
 //! incremental retraining against training from scratch when new labels arrive (issue 3).
 
-use super::print_json;
+use crate::cli::print_json;
 use crate::data::Dataset;
 use crate::data::generate::{self, GenerateConfig, PolicyKind};
 use crate::data::labels::Label;

@@ -9,8 +9,8 @@
 //!   request and the projection), median of repeats on a warm worker, as the annotator page
 //!   asks for them.
 
-use super::bench::median;
-use super::bench::{Common, python_ref};
+use super::median;
+use super::{Common, python_ref};
 use crate::envs::Env;
 use crate::envs::gym::{GymBatch, GymEnv};
 use anyhow::Context;
@@ -127,7 +127,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "draw": {"segment": a.segment, "seconds": draw_s, "shapes": shapes},
     });
     if a.common.json {
-        return super::print_json(&out);
+        return crate::cli::print_json(&out);
     }
     println!(
         "gym:{} through preflab's worker vs the same envs stepped in Python alone ({} steps)",

@@ -9,8 +9,8 @@
 //! policies rarely end an episode early, so every episode runs to the step limit (the
 //! evaluation's worst case).
 
-use super::bench::median;
-use super::print_json;
+use super::median;
+use crate::cli::print_json;
 use crate::data::generate::{GenerateConfig, PolicyKind, generate};
 use crate::envs;
 use crate::learn::dtr::{DtrConfig, DtrTrainer, Selection};

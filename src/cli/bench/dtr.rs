@@ -4,8 +4,8 @@
 //! memory, FLOP/s against the cores' nominal peak; and inference latency per action (K-target
 //! candidates in one batched forward pass).
 
-use super::bench::median;
-use super::print_json;
+use super::median;
+use crate::cli::print_json;
 use crate::data::{Dataset, Matrix};
 use crate::learn::dtr::{DtrConfig, DtrTrainer, Selection};
 use crate::learn::run::trainer_policy;

@@ -2,7 +2,7 @@
 //! CPU backend, against the authors' model in PyTorch measured in the same run, with the FLOP/s
 //! reached next to a large matrix product's (the practical peak of these cores).
 
-use super::print_json;
+use crate::cli::print_json;
 use crate::data::labels::Segment;
 use crate::data::{Dataset, Matrix};
 use crate::learn::reward::{Pair, RewardConfig, RewardTrainer};

@@ -5,6 +5,18 @@
 //! The references run `scripts/bench_ref.py` with `--python` (default `python3`), which needs
 //! gymnasium, gymnasium-robotics and h5py.
 
+mod dtr;
+mod eval;
+mod gym;
+mod labels;
+mod paper;
+mod report;
+mod results;
+mod retrain;
+mod reward;
+mod serve;
+mod views;
+
 use super::print_json;
 use crate::data::generate::{self, GenerateConfig, PolicyKind};
 use crate::data::{self, d4rl};
@@ -38,7 +50,7 @@ pub enum BenchCommand {
     },
     /// The Gymnasium worker's cost per step against the same environments stepped in Python
     /// alone, for batches of environments per worker.
-    Gym(super::bench_gym::Args),
+    Gym(gym::Args),
     /// Generate, write and load a dataset of N transitions; load time vs h5py on the same file.
     Dataset {
         /// Environment to generate from.
@@ -59,27 +71,27 @@ pub enum BenchCommand {
     },
     /// One DTR training step (small and paper size) and inference latency, vs the same step in
     /// PyTorch (`scripts/dtr_torch.py --bench`, needs torch).
-    Dtr(super::bench_dtr::Args),
+    Dtr(dtr::Args),
     /// One evaluation's seconds for DTR and Pb-DT, the episodes side by side against one at
     /// a time, same episodes.
-    Eval(super::bench_eval::Args),
+    Eval(eval::Args),
     /// The paper's Table 1 on built-in datasets: Pb-IQL, Pb-TD3BC, Pb-DT, DTR and ablations
     /// over seeds, from oracle-teacher labels (resumable; `--quick` for a smoke test).
-    Paper(super::bench_paper::Args),
+    Paper(paper::Args),
     /// The results tables and learning-curve plots, built from the run records that `bench
     /// paper` writes into the results folder.
-    Report(super::results::ReportArgs),
+    Report(report::ReportArgs),
     /// Held-out accuracy vs number of oracle labels, and incremental vs from-scratch retraining.
-    Labels(super::bench_labels::Args),
+    Labels(labels::Args),
     /// Load run of the annotation server: N simulated annotators on SQLite and PostgreSQL,
     /// labels/s and p50/p99 latency, vs bare database inserts in the same run.
-    Serve(super::bench_serve::Args),
+    Serve(serve::Args),
     /// Time from the Nth label to a new reward version in the app (N = 100, 1000; fine-tune
     /// and from scratch), vs the same training through the pipeline alone.
-    Retrain(super::bench_retrain::Args),
+    Retrain(retrain::Args),
     /// The researcher's views: live-stream events per second to N open pages while a run
     /// trains, and replay frames per second and time to first frame in headless Chromium.
-    Views(super::bench_views::Args),
+    Views(views::Args),
     /// One reward-ensemble training epoch and relabeling N rows, per CPU backend, vs the
     /// authors' model in PyTorch (`scripts/bench_reward_torch.py`, needs torch).
     Reward {
@@ -127,17 +139,17 @@ pub struct Common {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
-        BenchCommand::Labels(a) => super::bench_labels::run(a),
-        BenchCommand::Serve(a) => super::bench_serve::run(a),
-        BenchCommand::Retrain(a) => super::bench_retrain::run(a),
-        BenchCommand::Views(a) => super::bench_views::run(a),
-        BenchCommand::Gym(a) => super::bench_gym::run(a),
-        BenchCommand::Dtr(a) => super::bench_dtr::run(a),
-        BenchCommand::Eval(a) => super::bench_eval::run(a),
-        BenchCommand::Paper(a) => super::bench_paper::run(a),
-        BenchCommand::Report(a) => super::results::report(a),
+        BenchCommand::Labels(a) => labels::run(a),
+        BenchCommand::Serve(a) => serve::run(a),
+        BenchCommand::Retrain(a) => retrain::run(a),
+        BenchCommand::Views(a) => views::run(a),
+        BenchCommand::Gym(a) => gym::run(a),
+        BenchCommand::Dtr(a) => dtr::run(a),
+        BenchCommand::Eval(a) => eval::run(a),
+        BenchCommand::Paper(a) => paper::run(a),
+        BenchCommand::Report(a) => report::report(a),
         BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {
-            super::bench_reward::run(&super::bench_reward::Args {
+            reward::run(&reward::Args {
                 pairs,
                 len,
                 rows,

@@ -1,0 +1,235 @@
+//! One method's run on one task and seed: its training command, the record that makes it
+//! skippable, and the final evaluation of its last policy on fresh episodes.
+
+use super::prepare::prepare;
+use super::tasks::{Budget, Method, Task};
+use super::{preflab, s};
+use crate::cli::bench::results::{self, CurvePoint, FinalEval, RunRecord, slug};
+use anyhow::{Context, bail};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+/// The final evaluation's first seed: past every seed an evaluation during training uses
+/// (`train --eval-seed` is 1 000 000, and an evaluation runs at most 1000 episodes).
+pub(super) const FINAL_SEED: u64 = 2_000_000;
+
+/// The evaluations of a finished run, from its metrics log.
+pub(super) fn curve(out: &Path) -> Vec<CurvePoint> {
+    std::fs::read_to_string(out.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["kind"] == "eval")
+        .filter_map(|v| {
+            Some(CurvePoint {
+                step: v["step"].as_u64()? as usize,
+                score: v["normalized_score_mean"].as_f64()?,
+                se: v["normalized_score_se"].as_f64(),
+            })
+        })
+        .collect()
+}
+
+/// A command with the paths under the task's folder reduced to their file names and `--out`
+/// left out, so that its hash does not depend on where the bench works.
+pub(super) fn portable(args: &[String], dir: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut it = args.iter();
+    while let Some(x) = it.next() {
+        if x == "--out" {
+            it.next();
+            continue;
+        }
+        let p = Path::new(x);
+        out.push(match (p.starts_with(dir), p.file_name()) {
+            (true, Some(name)) => name.to_string_lossy().into_owned(),
+            _ => x.clone(),
+        });
+    }
+    out
+}
+
+/// Where a bench writes and finds its run records.
+pub(super) struct Recorder<'a> {
+    pub(super) suite: &'a str,
+    pub(super) results: Option<PathBuf>,
+}
+
+/// Trains one method on one task and seed for `steps` into `dir/protocol/slug-seedN`, then
+/// evaluates its last policy on `final_episodes` fresh episodes, and records both. A run
+/// whose record exists (same inputs) is taken from it; a half-trained one resumes.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn run_method(
+    t: &Task,
+    prep: &Value,
+    method: &Method,
+    seed: u64,
+    b: &Budget,
+    protocol: &str,
+    steps: usize,
+    rec: &Recorder<'_>,
+) -> anyhow::Result<RunRecord> {
+    let (name, algo, reward, sets) = (method.name.as_str(), method.algo, method.reward, &method.sets);
+    let out = t.dir.join(protocol).join(format!("{}-seed{seed}", slug(name)));
+    let file = if reward == "relabeled-raw" { "relabeled-raw.hdf5" } else { "relabeled.hdf5" };
+    let dt_like = algo == "dt" || algo == "dtr";
+    let mut a = vec![
+        s("train"),
+        s("--algo"),
+        s(algo),
+        s("--dataset"),
+        t.dir.join(file).display().to_string(),
+        s("--env"),
+        t.env.clone(),
+    ];
+    a.extend([s("--steps"), s(steps), s("--seed"), s(seed), s("--out"), out.display().to_string()]);
+    a.extend([
+        s("--eval-every"),
+        s(b.eval_every(steps)),
+        s("--eval-episodes"),
+        s(b.episodes),
+        s("--log-every"),
+        s(50),
+        s("--json"),
+    ]);
+    if reward == "ground-truth" {
+        a.extend([s("--reward"), s("ground-truth")]);
+    }
+    if dt_like && let Some(preset) = b.preset {
+        a.extend([s("--preset"), s(preset)]);
+    }
+    // Later wins: the task's settings (Table D3), the budget's network (--quick's context
+    // over the task's), then the method's own (an ablation's η_max = 0 over the task's).
+    let mut all_sets: Vec<String> = Vec::new();
+    if dt_like {
+        all_sets.extend(t.dt_sets.iter().cloned());
+        all_sets.extend(b.dt_sets.iter().map(|x| x.to_string()));
+    } else {
+        if algo == "iql" {
+            all_sets.extend(t.iql_sets.iter().cloned());
+        }
+        all_sets.extend(b.mlp_sets.iter().map(|x| x.to_string()));
+    }
+    all_sets.extend(sets.iter().cloned());
+    for x in all_sets {
+        a.extend([s("--set"), x]);
+    }
+    // What decides the outcome, hashed: the record of a run with the same inputs is the run.
+    let mut print = a.clone();
+    print.push(s("--print-config"));
+    let config: Value = serde_json::from_str(preflab(&print)?.trim()).context("train --print-config")?;
+    let inputs = serde_json::json!({
+        "suite": rec.suite, "dataset": t.name, "preparation": prep, "method": name, "protocol": protocol,
+        "command": portable(&a, &t.dir), "config": config, "table_steps": b.steps,
+        "final_eval": {"episodes": b.final_episodes, "seed": FINAL_SEED},
+    });
+    let hash = results::hash_inputs(&results::identity(&inputs));
+    let record_path =
+        rec.results.as_ref().map(|r| results::record_path(r, rec.suite, &t.name, name, seed, &hash));
+    if let Some(root) = &rec.results
+        && let Some(r) = results::find_record(root, rec.suite, &t.name, name, seed, &inputs)?
+    {
+        return Ok(r);
+    }
+    prepare(t, b, prep).with_context(|| format!("preparing {}", t.name))?;
+    let finished = std::fs::read_to_string(out.join("run.json"))
+        .ok()
+        .and_then(|text| serde_json::from_str::<Value>(&text).ok())
+        .filter(|v| v["summary"].is_object())
+        .map(|v| v["summary"].clone());
+    // A finished run is reused only for the command that made it (on whichever device: the
+    // device is added after the record is taken).
+    let asked = serde_json::json!(a);
+    let command_file = out.join("bench-command.json");
+    let summary = match finished {
+        Some(done) => {
+            let before = std::fs::read_to_string(&command_file)
+                .ok()
+                .and_then(|t| serde_json::from_str::<Value>(&t).ok());
+            if before.as_ref() != Some(&asked) {
+                bail!(
+                    "{} was trained by another command than this bench's (its bench-command.json: {}): \
+                     give another --out, or remove that folder to train it again",
+                    out.display(),
+                    before.map_or("missing".into(), |v| v.to_string())
+                );
+            }
+            done
+        }
+        None => {
+            std::fs::create_dir_all(&out)?;
+            std::fs::write(&command_file, asked.to_string())?;
+            let mut a = a.clone();
+            if let Some(d) = &b.device {
+                a.extend([s("--device"), d.clone()]);
+            }
+            let text = preflab(&a)?;
+            serde_json::from_str(text.trim()).with_context(|| format!("train printed no JSON: {text}"))?
+        }
+    };
+    let final_eval = final_evaluation(t, &out, b)?;
+    let r = RunRecord {
+        suite: rec.suite.to_string(),
+        dataset: t.name.clone(),
+        method: name.to_string(),
+        seed,
+        steps,
+        protocol: protocol.to_string(),
+        config_hash: hash,
+        inputs,
+        commit: env!("PREFLAB_COMMIT").to_string(),
+        preflab_version: env!("CARGO_PKG_VERSION").to_string(),
+        curve: curve(&out),
+        final_eval,
+        train_seconds: summary["train_seconds"].as_f64().unwrap_or(f64::NAN),
+        eval_seconds: summary["eval_seconds"].as_f64().unwrap_or(f64::NAN),
+        machine: results::machine(),
+        finished_unix: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs()),
+    };
+    if let Some(path) = &record_path {
+        results::write_record(path, &r)?;
+    }
+    Ok(r)
+}
+
+/// The last policy of the run in `out` on `final_episodes` episodes from [`FINAL_SEED`]
+/// (kept in `out/final-eval.json`, reused when it was made with the same episodes).
+pub(super) fn final_evaluation(t: &Task, out: &Path, b: &Budget) -> anyhow::Result<FinalEval> {
+    let kept = out.join("final-eval.json");
+    let report: Value =
+        match std::fs::read_to_string(&kept).ok().and_then(|x| serde_json::from_str::<Value>(&x).ok()) {
+            Some(v) if v["episodes"] == b.final_episodes && v["seed"] == FINAL_SEED => v,
+            _ => {
+                let mut a = vec![
+                    s("eval"),
+                    s("--policy"),
+                    out.display().to_string(),
+                    s("--env"),
+                    t.env.clone(),
+                    s("--episodes"),
+                    s(b.final_episodes),
+                    s("--seed"),
+                    s(FINAL_SEED),
+                    s("--json"),
+                ];
+                if let Some(d) = &b.device {
+                    a.extend([s("--device"), d.clone()]);
+                }
+                let text = preflab(&a)?;
+                let v: Value = serde_json::from_str(text.trim())
+                    .with_context(|| format!("eval printed no JSON: {text}"))?;
+                std::fs::write(&kept, v.to_string())?;
+                v
+            }
+        };
+    Ok(FinalEval {
+        episodes: b.final_episodes,
+        seed: FINAL_SEED,
+        score: report["normalized_score_mean"].as_f64().unwrap_or(f64::NAN),
+        se: report["normalized_score_se"].as_f64(),
+        return_mean: report["return_mean"].as_f64().unwrap_or(f64::NAN),
+        seconds: report["seconds"].as_f64().unwrap_or(f64::NAN),
+    })
+}
