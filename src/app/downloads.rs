@@ -2,6 +2,8 @@
 //! bundle or an evaluation's rollouts, each as a tar with the card that says what made it.
 
 use super::{App, AppError, AppResult};
+use crate::learn::bundle::POLICY_FILE;
+use crate::learn::run::RunDir;
 use crate::store::ProjectRow;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
@@ -68,7 +70,7 @@ impl App {
                 c
             }
         };
-        let run_json: Value = tokio::fs::read_to_string(self.data_path(&run.path)?.join("run.json"))
+        let run_json: Value = tokio::fs::read_to_string(RunDir::new(self.data_path(&run.path)?).run_json())
             .await
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
@@ -123,8 +125,8 @@ impl App {
     pub async fn bundle_download(&self, run_id: i64, best: bool) -> AppResult<Download> {
         let run = self.store.run(run_id).await?;
         let folder = if best { "best-policy" } else { "policy" };
-        let dir = self.data_path(&run.path)?.join(folder);
-        if !dir.join("policy.json").exists() {
+        let dir = RunDir::new(self.data_path(&run.path)?).policy(best);
+        if !dir.join(POLICY_FILE).exists() {
             return Err(AppError::NotFound(format!("run {run_id} has no {folder} yet")));
         }
         let lineage = self.run_card(run_id).await?;

@@ -3,7 +3,9 @@
 
 use super::jobs::{EvaluatePayload, JobCtx, JobError, JobPayload};
 use super::{App, AppError, AppResult};
+use crate::learn::bundle::POLICY_FILE;
 use crate::learn::pipeline::{self, EvalSpec};
+use crate::learn::run::RunDir;
 use crate::store::EvaluationRow;
 use serde::Deserialize;
 use serde_json::{Value, json};
@@ -52,7 +54,7 @@ impl App {
             )));
         }
         let folder = if req.best { "best-policy" } else { "policy" };
-        if !self.data_path(&run.path)?.join(folder).join("policy.json").exists() {
+        if !RunDir::new(self.data_path(&run.path)?).policy(req.best).join(POLICY_FILE).exists() {
             return Err(AppError::Conflict(format!("run {run_id} has not written a {folder} yet")));
         }
         let (project_id, base) = (run.project_id, run.path.clone());

@@ -7,6 +7,7 @@
 //! and one whose id is unknown (an older feed, a restart) gets a fresh snapshot instead.
 
 use super::{App, AppResult};
+use crate::learn::run::RunDir;
 use crate::store::{Job, RewardVersionRow, RunRow};
 use serde_json::{Value, json};
 use std::collections::{HashMap, VecDeque};
@@ -189,7 +190,7 @@ impl App {
             }
             let Ok(path) = self.data_path(&run.path) else { continue };
             let cursor = seen.metrics.entry(run.id).or_default();
-            let (records, reset) = read_new_metrics(&path.join("metrics.jsonl"), cursor);
+            let (records, reset) = read_new_metrics(&RunDir::new(path).metrics(), cursor);
             if let Some(f) = feed
                 && (!records.is_empty() || reset)
             {
@@ -222,7 +223,7 @@ impl App {
                 Some(id) => format!("{:?}", self.store.job(id).await?.status),
                 None => String::new(),
             };
-            let path = self.data_path(&r.path)?.join("metrics.jsonl");
+            let path = RunDir::new(self.data_path(&r.path)?).metrics();
             let want_all = run == Some(r.id);
             let records = tokio::task::spawn_blocking(move || read_all_metrics(&path, !want_all))
                 .await

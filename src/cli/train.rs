@@ -3,6 +3,7 @@
 
 use super::{print_json, progress_bar};
 use crate::learn::pipeline::{self, Algo, EvalSpec, RewardSource, TrainSpec};
+use crate::learn::run::RunDir;
 use crate::learn::run::{EvalPoint, RunEvent};
 use crate::nn::Backend;
 use anyhow::Context;
@@ -205,7 +206,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         summary.steps_per_second,
         score_text(&summary.last),
         score_text(&summary.best),
-        args.out.join("policy").display()
+        RunDir::new(&args.out).policy(false).display()
     );
     Ok(())
 }

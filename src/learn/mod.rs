@@ -5,6 +5,7 @@
 //! through a callback, and knows no HTTP or SQL.
 
 pub mod bias_map;
+pub mod bundle;
 pub mod checkpoint;
 pub mod dtr;
 mod error;

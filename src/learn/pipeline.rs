@@ -607,7 +607,7 @@ pub fn evaluate(spec: &EvalSpec, cancel: &dyn Fn() -> bool) -> Result<EvalReport
     if !(1..=MAX_EVAL_EPISODES).contains(&spec.episodes) {
         return Err(Error::Invalid(format!("episodes {}: must be 1 to {MAX_EVAL_EPISODES}", spec.episodes)));
     }
-    let (mut policy, bundle) = run::load_policy(&spec.policy, spec.best, spec.device)?;
+    let (mut policy, bundle) = super::bundle::load_policy(&spec.policy, spec.best, spec.device)?;
     let s = envs::spec_of(&spec.env).map_err(|e| Error::Invalid(format!("env {}: {e}", spec.env)))?;
     if s.observation_space.dim() != bundle.obs_dim || s.action_space.dim() != bundle.act_dim {
         return Err(Error::Invalid(format!(

@@ -5,6 +5,7 @@ use super::prepare::prepare;
 use super::tasks::{Budget, Method, Task};
 use super::{preflab, s};
 use crate::cli::bench::results::{self, CurvePoint, FinalEval, RunRecord, slug};
+use crate::learn::run::RunDir;
 use anyhow::{Context, bail};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -15,7 +16,7 @@ pub(super) const FINAL_SEED: u64 = 2_000_000;
 
 /// The evaluations of a finished run, from its metrics log.
 pub(super) fn curve(out: &Path) -> Vec<CurvePoint> {
-    std::fs::read_to_string(out.join("metrics.jsonl"))
+    std::fs::read_to_string(RunDir::new(out).metrics())
         .unwrap_or_default()
         .lines()
         .filter_map(|l| serde_json::from_str::<Value>(l).ok())
@@ -132,7 +133,7 @@ pub(super) fn run_method(
         return Ok(r);
     }
     prepare(t, b, prep).with_context(|| format!("preparing {}", t.name))?;
-    let finished = std::fs::read_to_string(out.join("run.json"))
+    let finished = std::fs::read_to_string(RunDir::new(&out).run_json())
         .ok()
         .and_then(|text| serde_json::from_str::<Value>(&text).ok())
         .filter(|v| v["summary"].is_object())
