@@ -12,7 +12,7 @@ fn main() {
         ("src/learn/dtr/config.rs", "DtrConfig", "DTR_DOCS"),
         ("src/learn/td3bc.rs", "Td3BcConfig", "TD3BC_DOCS"),
         ("src/learn/iql.rs", "IqlConfig", "IQL_DOCS"),
-        ("src/learn/reward.rs", "RewardConfig", "REWARD_DOCS"),
+        ("src/learn/reward/mod.rs", "RewardConfig", "REWARD_DOCS"),
     ] {
         println!("cargo:rerun-if-changed={file}");
         let text = std::fs::read_to_string(file).unwrap_or_else(|e| panic!("{file}: {e}"));

@@ -10,7 +10,7 @@
 //!   rule of its own where MuJoCo's soft contacts are solver-dependent.
 //!
 //! Any Gymnasium MuJoCo environment runs through a Python worker as `gym:<id>`
-//! (`gym:Hopper-v4`; [`gym`]), drawn from its geoms ([`mujoco_draw`]).
+//! (`gym:Hopper-v4`; [`gym`]), drawn from its geoms ([`gym::Drawing`]).
 //!
 //! Actions are float32 values, as in Gymnasium's `Box(dtype=float32)` action spaces: `step`
 //! rounds each component to f32 before using it.
@@ -18,7 +18,6 @@
 mod frame;
 pub mod gym;
 mod mountain_car;
-pub mod mujoco_draw;
 pub mod np_random;
 mod pendulum;
 pub mod plane;

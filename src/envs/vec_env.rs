@@ -6,8 +6,8 @@
 //! to Python rather than N. Either way each copy keeps its own seed and step count: an
 //! episode's trajectory is the same whether it runs alone or beside others.
 
+use super::gym::Drawing;
 use super::gym::{self, GymBatch, MAX_BATCH};
-use super::mujoco_draw::Drawing;
 use super::{Env, EnvSpec, Error, Frame, Result, Step, check_action};
 
 /// The most copies one batch holds (a Gymnasium worker's limit; built-in environments are

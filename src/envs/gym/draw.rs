@@ -11,8 +11,10 @@
 //! capsule a capsule of the same radius; boxes, cylinders, ellipsoids and meshes (their
 //! bounding boxes) become the convex hulls of their projected outlines.
 
-use super::gym::{GeomInfo, GymBatch};
-use super::{Color, Frame, Result, Shape};
+use super::{GeomInfo, GymBatch, GymEnv, PREFIX};
+use crate::envs::{Color, Env, Frame, Result, Shape};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 
 /// `mjtGeom` values.
 const PLANE: u8 = 0;
@@ -341,6 +343,62 @@ fn shade(rgba: [f64; 4], k: f64) -> Color {
 fn nice_step(x: f64) -> f64 {
     let p = 10f64.powf(x.max(1e-6).log10().floor());
     [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * p).find(|v| *v >= x).unwrap_or(10.0 * p)
+}
+
+/// Workers kept for drawing, one per Gymnasium id, so the annotator page does not start
+/// Python for every segment. A worker that died is replaced once per request.
+#[derive(Debug, Default)]
+pub struct DrawPool {
+    workers: Mutex<HashMap<String, Arc<Mutex<GymEnv>>>>,
+}
+
+impl DrawPool {
+    /// An empty pool.
+    pub fn new() -> DrawPool {
+        DrawPool::default()
+    }
+
+    /// The process id of the pool's worker for `env`, if one runs.
+    pub fn worker_pid(&self, env: &str) -> Option<u32> {
+        let id = env.strip_prefix(PREFIX).unwrap_or(env);
+        let map = self.workers.lock().unwrap_or_else(|p| p.into_inner());
+        map.get(id).map(|w| w.lock().unwrap_or_else(|p| p.into_inner()).pid())
+    }
+
+    /// The frames of `states` (rows of `qpos ++ qvel`) of `env` (`gym:<id>`).
+    pub fn frames(&self, env: &str, states: &[Vec<f64>]) -> Result<Vec<Frame>> {
+        let id = env.strip_prefix(PREFIX).unwrap_or(env);
+        match self.draw_once(id, states)? {
+            // The worker died and left the pool: a fresh one tries once more.
+            (_, true) => self.draw_once(id, states)?.0,
+            (got, false) => got,
+        }
+    }
+
+    /// One try with the pool's worker for `id` (started if there is none): the answer, and
+    /// whether the worker died (it is then out of the pool).
+    fn draw_once(&self, id: &str, states: &[Vec<f64>]) -> Result<(Result<Vec<Frame>>, bool)> {
+        let worker = {
+            let mut map = self.workers.lock().unwrap_or_else(|p| p.into_inner());
+            match map.get(id) {
+                Some(w) => w.clone(),
+                None => {
+                    let w = Arc::new(Mutex::new(GymEnv::spawn(id)?));
+                    map.insert(id.to_string(), w.clone());
+                    w
+                }
+            }
+        };
+        let (got, dead) = {
+            let mut w = worker.lock().unwrap_or_else(|p| p.into_inner());
+            let got = w.frames_of(states);
+            (got, w.is_dead())
+        };
+        if dead {
+            self.workers.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
+        }
+        Ok((got, dead))
+    }
 }
 
 #[cfg(test)]
