@@ -452,7 +452,7 @@ async fn annotators_see_only_their_own_work() {
     req.segment_len = 20;
     let (p2row, _) = app.create_project(req.clone(), None).await.unwrap();
     app.prepare_project(
-        &preflab::app::projects::PreparePayload { project_id: p2row.id, request: req },
+        &preflab::app::jobs::PreparePayload { project_id: p2row.id, request: req },
         &|_, _| {},
     )
     .await
@@ -964,7 +964,7 @@ async fn a_client_cannot_name_a_server_file_and_errors_name_no_server_path() {
         name: "my-run.hdf5".into(),
     };
     let (p, _) = app.create_project(req.clone(), None).await.unwrap();
-    let payload = preflab::app::projects::PreparePayload { project_id: p.id, request: req };
+    let payload = preflab::app::jobs::PreparePayload { project_id: p.id, request: req };
     let err = app.prepare_project(&payload, &|_, _| {}).await.unwrap_err().to_string();
     let dir = db.dir.path().canonicalize().unwrap().display().to_string();
     assert!(!err.contains(&dir) && !err.contains(&db.dir.path().display().to_string()), "{err}");
@@ -1225,10 +1225,7 @@ async fn training_runs_of_two_projects_take_turns() {
     let req = preflab::app::projects::CreateProject::generated("b", "point-maze-umaze", 3000, 2);
     let (p, _) = first.create_project(req.clone(), None).await.unwrap();
     first
-        .prepare_project(
-            &preflab::app::projects::PreparePayload { project_id: p.id, request: req },
-            &|_, _| {},
-        )
+        .prepare_project(&preflab::app::jobs::PreparePayload { project_id: p.id, request: req }, &|_, _| {})
         .await
         .unwrap();
     let mut cfg = preflab::app::AppConfig::new(db.dir.path());
@@ -1271,7 +1268,7 @@ async fn a_cancel_during_a_projects_reading_stops_it_when_the_read_returns() {
     let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
     let req = preflab::app::projects::CreateProject::generated("c", "pendulum", 1000, 1);
     let (p, _) = app.create_project(req.clone(), None).await.unwrap();
-    let payload = preflab::app::projects::PreparePayload { project_id: p.id, request: req };
+    let payload = preflab::app::jobs::PreparePayload { project_id: p.id, request: req };
     // The cancel arrives while the dataset is made: the first look says go, every later one stop.
     let looks = std::sync::atomic::AtomicUsize::new(0);
     let asked = || looks.fetch_add(1, std::sync::atomic::Ordering::SeqCst) > 0;

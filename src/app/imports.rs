@@ -15,24 +15,14 @@
 //! writer for ~30 s, so annotators' `next` and submits waited behind it, and 650k ran into the
 //! request timeout.
 
-use super::jobs::{JobCtx, JobError, JobPayload};
+use super::jobs::{ImportLabelsPayload, JobCtx, JobError, JobPayload};
 use super::{App, AppError, AppResult};
 use crate::data::labels::Label;
 use crate::store::{ImportedLabel, Job, LabelImportRow, NewLabelImport};
-use serde::{Deserialize, Serialize};
 
 /// Labels written per transaction: small enough that an annotator's write waits a few tens of
 /// milliseconds behind one, large enough that the commits' fsyncs do not dominate.
 pub const BATCH: usize = 500;
-
-/// Input of a label import job.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ImportLabelsPayload {
-    /// The project.
-    pub project_id: i64,
-    /// The import (its row holds the file).
-    pub import_id: i64,
-}
 
 impl App {
     /// Stores a label file and queues its import job.

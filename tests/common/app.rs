@@ -2,7 +2,8 @@
 //! PostgreSQL database created and dropped per test on 127.0.0.1:5432), and a small project.
 #![allow(dead_code)]
 
-use preflab::app::projects::{CreateProject, PreparePayload};
+use preflab::app::jobs::PreparePayload;
+use preflab::app::projects::CreateProject;
 use preflab::app::{App, AppConfig};
 use preflab::store::Store;
 use std::sync::Arc;

@@ -6,7 +6,8 @@
 //! same training run directly through the pipeline on the same label files; the ratio is
 //! what the app adds.
 
-use crate::app::projects::{CreateProject, PreparePayload};
+use crate::app::jobs::PreparePayload;
+use crate::app::projects::CreateProject;
 use crate::app::{App, AppConfig};
 use crate::cli::print_json;
 use crate::data::labels::Label;

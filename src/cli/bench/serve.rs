@@ -11,7 +11,8 @@
 //! file (`--import-lines`, 150k by default, posted through the API): its p99 against the idle
 //! run's is what annotators feel of a big import.
 
-use crate::app::projects::{CreateProject, PreparePayload};
+use crate::app::jobs::PreparePayload;
+use crate::app::projects::CreateProject;
 use crate::app::runs::LaunchRun;
 use crate::app::{App, AppConfig};
 use crate::cli::print_json;

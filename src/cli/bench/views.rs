@@ -10,7 +10,8 @@
 //!   (the 60 fps target), and the time to the first frame (served by range requests, parsed,
 //!   drawn) against fetching the same file whole.
 
-use crate::app::projects::{CreateProject, PreparePayload};
+use crate::app::jobs::PreparePayload;
+use crate::app::projects::CreateProject;
 use crate::app::runs::{EvaluateRequest, LaunchRun};
 use crate::app::{App, AppConfig};
 use crate::store::{JobStatus, Role, Store};
