@@ -132,6 +132,13 @@ impl CheckpointReader {
         serde_json::from_str(&text).map_err(|e| Error::file(&p, e))
     }
 
+    /// The step a JSON state records (its `step` field).
+    pub fn step_of(&self, state: &serde_json::Value) -> Result<usize> {
+        let step =
+            state["step"].as_u64().ok_or_else(|| Error::file(&self.dir, "checkpoint state has no step"))?;
+        Ok(step as usize)
+    }
+
     /// Loads module `name` into `m`.
     pub fn module<M: Module>(&self, name: &str, m: M) -> Result<M> {
         load_module(m, &self.dir.join(format!("{name}.safetensors")))

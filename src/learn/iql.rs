@@ -387,8 +387,7 @@ impl Iql {
         self.value_optim = r.optim("value_optim", &self.value_optim, &base)?;
         self.critic_optim = r.optim("critic_optim", &self.critic_optim, &base)?;
         self.actor_optim = r.optim("actor_optim", &self.actor_optim, &base)?;
-        self.step =
-            state["step"].as_u64().ok_or_else(|| Error::file(dir, "checkpoint state has no step"))? as usize;
+        self.step = r.step_of(&state)?;
         Ok(state["extra"].clone())
     }
 }

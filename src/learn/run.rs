@@ -462,63 +462,39 @@ impl Learner for DtrTrainer {
     }
 }
 
-impl Learner for Td3Bc {
-    fn config_json(&self) -> serde_json::Value {
-        to_json(&self.config)
-    }
-    fn total_steps(&self) -> usize {
-        self.config.steps
-    }
-    fn steps_done(&self) -> usize {
-        self.step
-    }
-    fn step(&mut self) -> serde_json::Value {
-        to_json(&self.train_step())
-    }
-    fn policy(&self) -> Box<dyn Policy> {
-        Box::new(Td3Bc::policy(self))
-    }
-    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<()> {
-        Td3Bc::save_checkpoint(self, dir, extra)
-    }
-    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value> {
-        Td3Bc::load_checkpoint(self, dir)
-    }
-    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights)> {
-        mlp_weights(dir, &self.actor, &self.critic, &self.data, self.config.hidden, self.config.depth)
-    }
+/// The [`Learner`] of an MLP method (TD3+BC, IQL): the same calls on each; only the actor its
+/// bundle runs and the critic it reports Q with differ.
+macro_rules! mlp_learner {
+    ($t:ty, |$s:ident| ($actor:expr, $critic:expr)) => {
+        impl Learner for $t {
+            fn config_json(&self) -> serde_json::Value {
+                to_json(&self.config)
+            }
+            fn total_steps(&self) -> usize {
+                self.config.steps
+            }
+            fn steps_done(&self) -> usize {
+                self.step
+            }
+            fn step(&mut self) -> serde_json::Value {
+                to_json(&self.train_step())
+            }
+            fn policy(&self) -> Box<dyn Policy> {
+                Box::new(<$t>::policy(self))
+            }
+            fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<()> {
+                <$t>::save_checkpoint(self, dir, extra)
+            }
+            fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value> {
+                <$t>::load_checkpoint(self, dir)
+            }
+            fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights)> {
+                let $s = self;
+                mlp_weights(dir, $actor, $critic, &$s.data, $s.config.hidden, $s.config.depth)
+            }
+        }
+    };
 }
 
-impl Learner for Iql {
-    fn config_json(&self) -> serde_json::Value {
-        to_json(&self.config)
-    }
-    fn total_steps(&self) -> usize {
-        self.config.steps
-    }
-    fn steps_done(&self) -> usize {
-        self.step
-    }
-    fn step(&mut self) -> serde_json::Value {
-        to_json(&self.train_step())
-    }
-    fn policy(&self) -> Box<dyn Policy> {
-        Box::new(Iql::policy(self))
-    }
-    fn save_checkpoint(&self, dir: &Path, extra: serde_json::Value) -> Result<()> {
-        Iql::save_checkpoint(self, dir, extra)
-    }
-    fn load_checkpoint(&mut self, dir: &Path) -> Result<serde_json::Value> {
-        Iql::load_checkpoint(self, dir)
-    }
-    fn write_weights(&self, dir: &Path) -> Result<(PolicySpec, BundleWeights)> {
-        mlp_weights(
-            dir,
-            &self.actor.mean,
-            &self.critic_target,
-            &self.data,
-            self.config.hidden,
-            self.config.depth,
-        )
-    }
-}
+mlp_learner!(Td3Bc, |s| (&s.actor, &s.critic));
+mlp_learner!(Iql, |s| (&s.actor.mean, &s.critic_target));

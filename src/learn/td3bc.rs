@@ -280,8 +280,7 @@ impl Td3Bc {
         let base = self.device.clone().inner();
         self.actor_optim = r.optim("actor_optim", &self.actor_optim, &base)?;
         self.critic_optim = r.optim("critic_optim", &self.critic_optim, &base)?;
-        self.step =
-            state["step"].as_u64().ok_or_else(|| Error::file(dir, "checkpoint state has no step"))? as usize;
+        self.step = r.step_of(&state)?;
         self.last_actor = serde_json::from_value(state["last_actor"].clone()).unwrap_or_default();
         Ok(state["extra"].clone())
     }
