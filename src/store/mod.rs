@@ -8,6 +8,7 @@
 
 mod imports;
 mod jobs;
+mod labels;
 mod members;
 mod projects;
 mod runs;
@@ -17,11 +18,12 @@ mod work;
 
 pub use imports::{ImportedLabel, LabelImportRow, NewLabelImport};
 pub use jobs::{Job, JobStatus};
+pub use labels::{Choice, LabelRow, Shown, Submit, SubmitOutcome, UndoOutcome};
 pub use members::{MemberRole, MemberRow, Owned};
 pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRow, ProjectRow};
 pub use runs::{EvaluationRow, NewRewardVersion, RelabelRow, RewardVersionRow, RunRow};
 pub use users::{ApiTokenRow, InviteRow, Role, SessionRow, UserRow};
-pub use work::{Choice, LabelRow, LeaseRow, Shown, Submit, SubmitOutcome, UndoOutcome};
+pub use work::LeaseRow;
 
 use sqlx::ConnectOptions;
 use sqlx::any::{AnyConnectOptions, AnyPoolOptions, install_default_drivers};

@@ -430,7 +430,7 @@ impl Store {
         let r = sqlx::query(sqlx::AssertSqlSafe(format!(
             "SELECT COUNT(*) AS n FROM labels l JOIN pairs p ON p.id = l.pair_id \
                  WHERE l.project_id = $1 AND l.y IS NOT NULL AND p.kind <> 'practice' AND {}",
-            super::work::COUNTED
+            super::labels::COUNTED
         )))
         .bind(project_id)
         .fetch_one(&self.pool)
