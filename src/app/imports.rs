@@ -138,7 +138,7 @@ impl App {
             )));
         }
         use sha2::{Digest, Sha256};
-        let sha256: String = Sha256::digest(body).iter().map(|b| format!("{b:02x}")).collect();
+        let sha256 = hex::encode(Sha256::digest(body));
         let folder = self.upload_dir(actor_id);
         let relative = format!("{folder}/labels-{}.jsonl", super::random_token());
         let path = self.config.data_dir.join(&relative);

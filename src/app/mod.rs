@@ -361,7 +361,7 @@ impl App {
 /// A random secret, hex (sessions, tokens, links).
 pub fn random_token() -> String {
     let bytes: [u8; 24] = rand::random();
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    hex::encode(bytes)
 }
 
 /// The data folders of this process's apps, as configured and canonical.
@@ -394,7 +394,7 @@ pub fn redact_paths(msg: &str) -> String {
 /// SHA-256 of a secret, hex: what the store keeps.
 pub fn token_hash(token: &str) -> String {
     use sha2::{Digest, Sha256};
-    Sha256::digest(token.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+    hex::encode(Sha256::digest(token.as_bytes()))
 }
 
 #[cfg(test)]

@@ -276,7 +276,7 @@ pub fn export(labels: &[Label], ds: &Dataset, dir: &Path, domain: &str, env: &st
     for p in [&pv, &p1, &p2] {
         h.update(p);
     }
-    let uuid: String = h.finalize().iter().take(16).map(|b| format!("{b:02x}")).collect();
+    let uuid = hex::encode(&h.finalize()[..16]);
     let name = |kind: &str| {
         dir.join(format!("{kind}domain_{domain}_env_{env}_num_{}_len_{len}_{uuid}.pkl", v.len()))
     };

@@ -153,11 +153,7 @@ pub fn find_record(
 
 /// The SHA-256 (hex) of a JSON value's text, objects' keys sorted (serde_json's maps are).
 pub fn hash_inputs(inputs: &Value) -> String {
-    hex(&Sha256::digest(inputs.to_string().as_bytes()))
-}
-
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    hex::encode(Sha256::digest(inputs.to_string().as_bytes()))
 }
 
 /// A file name piece for a method (`DTR w/o EN` → `dtr-w-o-en`).
