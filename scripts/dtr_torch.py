@@ -1,22 +1,28 @@
 #!/usr/bin/env python3
-"""A PyTorch port of the authors' DTR training step and inference, written from
-shared/reference/dtr-spec.md (sections 8-11), to produce parity fixtures for preflab.
+"""A PyTorch port of the authors' DTR code (TU2021/DTR @ 5993fdc9, described in
+shared/reference/dtr-spec.md sections 7-11), to produce parity fixtures for preflab.
 
-It builds the authors' networks (Decision Transformer on kzl's GPT-2 with Conv1D layers,
-twin Mish critics) and, from the inputs preflab wrote (`cargo test --release --test
-dtr_parity write_parity_inputs -- --ignored` with PREFLAB_PARITY_DIR set), runs the training
-steps (critic update, actor update, EMA and Polyak targets, cosine LR, Adam with coupled L2,
-clip_grad_norm_) on preflab's batches with preflab's dropout masks (drawn here from the seeds
-preflab gives, by preflab's documented SplitMix64 rule), and the K-RTG inference on preflab's
-candidate tokens. It writes next to the inputs:
+Ported from the authors' files, not from preflab: the statistics and `get_batch` of
+`experiment.py` (state mean/std, max return, length-proportional path sampling, windows
+left-padded, returns-to-go by reverse cumulative sum), `ql_trainer.py`'s step (the k-reward
+targets laid out by each window's mask, Adam with coupled L2, `clip_grad_norm_`,
+`CosineAnnealingLR` stepped once per iteration, the linear eta coefficient, EMA and Polyak
+targets) and `get_action`'s candidates (targets repeated consecutively, noise on every row
+past the first `bs`, min(Q1', Q2'), the multinomial draw). The networks are the authors'
+(Decision Transformer on kzl's GPT-2 with Conv1D layers, twin Mish critics).
 
-  expected.json            per step: n-step targets y, critic/bc/q/actor losses, eta, lr
-  expected/*.safetensors   step 1 gradients (before clipping), weights after every step
-  inference_expected.json  per inference step: the noiseless targets, every candidate's
-                           min(Q1', Q2'), the argmax, and the chosen candidate's action
+What both sides share are the random draws, given by preflab (`cargo test --release --test
+dtr_parity write_parity_inputs -- --ignored` with PREFLAB_PARITY_DIR set): the initial
+weights, each sample's (trajectory, start) pair, the dropout masks (drawn here from the
+seeds preflab gives, by preflab's documented SplitMix64 rule), the Q-head coin
+(`q_head_first`, the code's `np.random.uniform() > 0.5`), and at inference the normals of
+the noisy rows and the uniform of the softmax draw. It writes next to the inputs:
 
-The random choice of Q head (u > 0.5 in the code) is preflab's documented hash
-`q_head_first(seed, step)`, so both sides make the same draw.
+  expected/batches.json    the port's batch of every step; expected/data.json its statistics
+  expected.json            per step: lr, eta, n-step targets y, the four losses, grad norms
+  expected/*.safetensors   step 1 gradients before and after clipping, weights after every step
+  inference_expected.json  per inference step: every candidate's return token, the targets,
+                           every min(Q1', Q2'), the chosen row and its action
 
 Usage: python scripts/dtr_torch.py --parity tests/fixtures/dtr_parity
        python scripts/dtr_torch.py --bench --embed 256 --layers 4 --k 20 --batch 256 --steps 5
@@ -234,34 +240,6 @@ def layout_grads(module, names_fn):
     return g
 
 
-def to_t(batch):
-    b, k, o, a = batch["batch"], batch["k"], batch["obs_dim"], batch["act_dim"]
-    f = lambda key, shape: torch.tensor(np.array(batch[key], np.float32).reshape(shape))
-    return dict(
-        s=f("states", (b, k, o)), a=f("actions", (b, k, a)), r=f("rewards", (b, k)),
-        d=f("dones", (b, k)), rtg=f("returns_to_go", (b, k + 1, 1)),
-        t=torch.tensor(np.array(batch["timesteps"], np.int64).reshape(b, k)), mask=f("mask", (b, k)),
-    )
-
-
-class Adam:
-    """torch.optim.Adam, kept explicit so the fixture states exactly what runs."""
-
-    def __init__(self, params, weight_decay):
-        self.opt = torch.optim.Adam(params, lr=1.0, weight_decay=weight_decay)
-
-    def step(self, lr):
-        for g in self.opt.param_groups:
-            g["lr"] = lr
-        self.opt.step()
-
-
-def cosine(base, lr_min, step, steps, stages):
-    """Cosine annealing in `stages` stages: stage k = floor(step * stages / steps) <= stages."""
-    k = min(step * stages // max(steps, 1), stages)
-    return lr_min + (base - lr_min) * (1 + math.cos(math.pi * k / stages)) / 2
-
-
 def load_named(names, path):
     """Copies a preflab safetensors file into the tensors `names` maps (views included)."""
     from safetensors.numpy import load_file
@@ -273,71 +251,114 @@ def load_named(names, path):
             view.copy_(torch.from_numpy(saved[n]).reshape(view.shape))
 
 
-def rtg_target(rule, c, r_max):
-    return c * r_max if rule == "multiple" else r_max + (c - 1.0) * abs(r_max)
+# --- The authors' batch sampler (DTR experiment.py: the statistics before get_batch, get_batch) ---
 
 
-def infer(actor, critic_t, case):
-    """preflab's DtrPolicy::act (dtr-spec section 11) on preflab's candidate tokens."""
-    st = case["settings"]
-    mean, std = np.array(st["state_mean"], np.float32), np.array(st["state_std"], np.float32)
-    K, scale, dec = st["context_len"], st["rtg_scale"], st["rtg_decrement_steps"]
-    mults = st["rtg_multipliers"]
-    copies = st["copies_per_target"] if st["selection"] == "softmax" else 1
-    n_t = len(mults)
-    rows = n_t * copies
-    r0 = [rtg_target(st["rtg_rule"], c, st["max_return"]) / scale for c in mults]
-    hist = [[np.float32(r)] for r in r0]
-    states, actions, out = [], [], []
-    for obs, dec_in in zip(case["observations"], case["decisions"]):
-        states.append((np.array(obs, np.float32) - mean) / std)
-        actions.append(np.zeros(actor.predict_action.out_features, np.float32))
-        t = len(states)
-        real = min(t, K)
-        pad = K - real
-        O, A = len(mean), actions[0].shape[0]
-        s = np.zeros((K, O), np.float32)
-        a = np.zeros((K, A), np.float32)
-        ts = np.zeros(K, np.int64)
-        mask = np.zeros(K, np.float32)
-        for j in range(real):
-            i = t - real + j
-            s[pad + j], a[pad + j] = states[i], actions[i]
-            ts[pad + j] = min(i, st["max_ep_len"] - 1)
-            mask[pad + j] = 1
-        rtg = np.zeros((rows, K), np.float32)
-        given = np.array(dec_in["candidate_rtgs"], np.float32)
-        for target in range(n_t):
-            for c in range(copies):
-                r = target * copies + c
-                for j in range(real):
-                    rtg[r, pad + j] = hist[target][len(hist[target]) - real + j]
-        targets = rtg[:n_t, K - 1].copy()
-        rtg[:, K - 1] = given  # the noise is preflab's draw
-        rep = lambda x: torch.from_numpy(np.repeat(x[None], rows, 0))
-        with torch.no_grad():
-            pred = actor(rep(s), rep(a), torch.from_numpy(rtg[:, :, None]), rep(ts), rep(mask))[:, K - 1]
-            cur = rep(states[-1])
-            sa = torch.cat([cur, pred], -1)
-            q = torch.min(critic_t.q1(sa), critic_t.q2(sa))[:, 0].numpy()
-        chosen = dec_in["chosen"]
-        unit = pred[chosen].numpy()
-        actions[-1] = unit
-        for target in range(n_t):
-            hist[target].append(np.float32(hist[target][-1] - np.float32(r0[target] / dec)))
-        out.append(dict(targets=targets.tolist(), scores=q.tolist(), argmax=int(np.argmax(q)), action=unit.tolist()))
+def reverse_cumsum(x):
+    """experiment.py's discount_cumsum with gamma 1: out[t] = x[t] + out[t + 1], in x's dtype."""
+    out = np.zeros_like(x)
+    out[-1] = x[-1]
+    for t in range(len(x) - 2, -1, -1):
+        out[t] = x[t] + out[t + 1]
     return out
+
+
+class Sampler:
+    """What experiment.py computes over the trajectory list before training, and its
+    get_batch. The random draws (a trajectory per sample, then `si`) are given: preflab's
+    (trajectory, start) pairs, so both sides build the same windows from one draw."""
+
+    def __init__(self, trajectories, K, scale, max_ep_len):
+        self.trajs = trajectories
+        self.K, self.scale, self.max_ep_len = K, scale, max_ep_len
+        states = np.concatenate([t["observations"] for t in trajectories], axis=0)
+        self.state_mean = np.mean(states, axis=0)
+        self.state_std = np.std(states, axis=0) + 1e-6
+        lens = np.array([len(t["observations"]) for t in trajectories])
+        returns = np.array([t["rewards"].sum() for t in trajectories])
+        self.max_return = float(np.max(returns))
+        # pct_traj = 1: every trajectory, sampled in proportion to its length (by sorted rank
+        # in the code; here mapped back to each trajectory's own index).
+        order = np.argsort(returns)
+        p_sorted = lens[order] / lens[order].sum()
+        self.p_sample = np.zeros(len(trajectories))
+        self.p_sample[order] = p_sorted
+
+    def get_batch(self, draws):
+        K, o = self.K, self.state_mean.shape[0]
+        out = {k: [] for k in ["s", "a", "r", "d", "rtg", "timesteps", "mask"]}
+        for idx, si in draws:
+            traj = self.trajs[idx]
+            s = traj["observations"][si:si + K]
+            tlen = s.shape[0]
+            a = traj["actions"][si:si + K]
+            r = traj["rewards"][si:si + K]
+            d = traj["terminals"][si:si + K].astype(np.float32)
+            ts = np.arange(si, si + tlen)
+            ts[ts >= self.max_ep_len] = self.max_ep_len - 1
+            rtg = reverse_cumsum(traj["rewards"][si:])[: tlen + 1]
+            if rtg.shape[0] <= tlen:
+                rtg = np.concatenate([rtg, np.zeros(1, rtg.dtype)])
+            pad = K - tlen
+            s = (np.concatenate([np.zeros((pad, o)), s]) - self.state_mean) / self.state_std
+            out["s"].append(s)
+            out["a"].append(np.concatenate([np.zeros((pad, a.shape[1])), a]))
+            out["r"].append(np.concatenate([np.zeros(pad), r]))
+            out["d"].append(np.concatenate([np.ones(pad), d]))
+            out["rtg"].append(np.concatenate([np.zeros(pad), rtg]) / self.scale)
+            out["timesteps"].append(np.concatenate([np.zeros(pad, np.int64), ts]))
+            out["mask"].append(np.concatenate([np.zeros(pad), np.ones(tlen)]))
+        f = lambda k: torch.tensor(np.stack(out[k]), dtype=torch.float32)
+        return dict(s=f("s"), a=f("a"), r=f("r"), d=f("d"), rtg=f("rtg")[..., None],
+                    t=torch.tensor(np.stack(out["timesteps"]), dtype=torch.int64), mask=f("mask"))
+
+
+def batch_json(x):
+    """A batch in preflab's `Batch` layout (row-major), for the comparison."""
+    b, k, o = x["s"].shape
+    flat = lambda v: v.reshape(-1).tolist()
+    return dict(batch=b, k=k, obs_dim=o, act_dim=x["a"].shape[2], states=flat(x["s"]), actions=flat(x["a"]),
+                rewards=flat(x["r"]), dones=flat(x["d"]), returns_to_go=flat(x["rtg"]),
+                timesteps=flat(x["t"]), mask=flat(x["mask"]))
+
+
+# --- The authors' training step (ql_trainer.py::Trainer.train_step, --k_rewards --use_discount) ---
+
+
+def k_reward_targets(rewards, dones, mask, q_next, gamma):
+    """The n-step targets as the code builds them: discounts laid out by each window's real
+    length L (mask.sum), the reversed cumulative sum, then the bootstrap term discounted by
+    gamma^(T-1-i) at real positions. rewards [B, T] (last already zeroed), q_next [B]."""
+    B, T = rewards.shape
+    L = mask.sum(dim=1).long()
+    f = lambda parts: torch.stack([torch.cat(p).float() for p in parts])
+    e1 = f([[l - 1 - torch.arange(l), torch.zeros(T - l)] for l in L])
+    k_rewards = torch.cumsum(rewards.flip(dims=[1]) * gamma ** e1, dim=1).flip(dims=[1])
+    e2 = f([[torch.zeros(T - l), torch.arange(l)] for l in L])
+    k_rewards = k_rewards / gamma ** e2
+    e3 = f([[torch.zeros(T - l), l - 1 - torch.arange(l)] for l in L])
+    not_done = 1 - dones[:, -1:]
+    return k_rewards + not_done * gamma ** e3 * q_next[:, None]
+
+
+def linear_decay_coefficient(step, max_steps, initial=0.0, final=1.0):
+    """ql_trainer.py's eta coefficient: initial − (initial − final)/max_steps · step."""
+    return initial - (initial - final) / max_steps * step
 
 
 def parity(d):
     """Writes the expected values for preflab's parity inputs in `d` (see the module doc)."""
     with open(os.path.join(d, "inputs.json")) as f:
         inputs = json.load(f)
-    with open(os.path.join(d, "batches.json")) as f:
-        batches = json.load(f)
+    with open(os.path.join(d, "trajectories.json")) as f:
+        trajectories = [
+            {k: np.array(v, np.float32) if k != "terminals" else np.array(v, bool) for k, v in t.items()}
+            for t in json.load(f)
+        ]
     cfg = inputs["config"]
-    B, K = batches[0]["batch"], batches[0]["k"]
-    O, A = batches[0]["obs_dim"], batches[0]["act_dim"]
+    K = cfg["context_len"]
+    sampler = Sampler(trajectories, K, cfg["rtg_scale"], cfg["max_ep_len"])
+    O, A = sampler.state_mean.shape[0], trajectories[0]["actions"].shape[1]
     mk = lambda: DecisionTransformer(O, A, cfg["embed_dim"], cfg["n_layer"], cfg["n_head"], cfg["n_inner"], cfg["max_ep_len"])
     actor, ema = mk(), mk()
     critic, critic_t = Critic(O + A, cfg["critic_hidden"], cfg["critic_depth"]), Critic(O + A, cfg["critic_hidden"], cfg["critic_depth"])
@@ -348,42 +369,49 @@ def parity(d):
     for m in [ema, critic_t]:
         for p in m.parameters():
             p.requires_grad_(False)
-    a_opt = Adam(actor.parameters(), cfg["weight_decay"])
-    c_opt = Adam(critic.parameters(), cfg["critic_weight_decay"])
+    # The optimizers and schedules of ql_trainer.py: Adam with coupled L2, CosineAnnealingLR
+    # over max_iters iterations, stepped once per iteration of num_steps_per_iter steps.
+    assert cfg["lr_decay"] and cfg["steps"] % cfg["lr_stages"] == 0
+    max_iters, per_iter = cfg["lr_stages"], cfg["steps"] // cfg["lr_stages"]
+    a_opt = torch.optim.Adam(actor.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    c_opt = torch.optim.Adam(critic.parameters(), lr=cfg["critic_lr"], weight_decay=cfg["critic_weight_decay"])
+    a_sched = torch.optim.lr_scheduler.CosineAnnealingLR(a_opt, T_max=max_iters, eta_min=cfg["lr_min"])
+    c_sched = torch.optim.lr_scheduler.CosineAnnealingLR(c_opt, T_max=max_iters, eta_min=cfg["lr_min"])
+    start = inputs["start_step"]
+    for _ in range(start // per_iter):
+        a_opt.step(), c_opt.step()  # no gradients: only silences the scheduler's order warning
+        a_sched.step(), c_sched.step()
     gamma, T, p_drop = cfg["discount"], K, cfg["dropout"]
     os.makedirs(os.path.join(d, "expected"), exist_ok=True)
-    expected = []
-    for n, (batch, meta) in enumerate(zip(batches, inputs["steps"])):
+    expected, batches = [], []
+    for n, meta in enumerate(inputs["steps"]):
         step = meta["step"]
-        x = to_t(batch)
-        lr = cosine(cfg["lr"], cfg["lr_min"], step, cfg["steps"], cfg["lr_stages"])
-        assert abs(lr - meta["lr"]) < 1e-12, (lr, meta["lr"])
+        assert step == start + n
+        if n > 0 and step % per_iter == 0:
+            a_sched.step(), c_sched.step()
+        x = sampler.get_batch(meta["starts"])
+        batches.append(batch_json(x))
+        lr, critic_lr = a_opt.param_groups[0]["lr"], c_opt.param_groups[0]["lr"]
         # 10.1 critic, bootstrapped by the EMA actor in train mode (dropout on, its own masks).
         sa = torch.cat([x["s"], x["a"]], -1)
         q1, q2 = critic.q1(sa)[..., 0], critic.q2(sa)[..., 0]
         with torch.no_grad():
             tdrop = PreflabDropout(p_drop, int(meta["dropout_target"])) if cfg["ema_dropout"] and p_drop > 0 else None
             a_boot = ema(x["s"], x["a"], x["rtg"][:, :T], x["t"], x["mask"], tdrop)[:, T - 1]
-            s_last = x["s"][:, T - 1]
-            sl = torch.cat([s_last, a_boot], -1)
+            sl = torch.cat([x["s"][:, T - 1], a_boot], -1)
             qn = torch.min(critic_t.q1(sl), critic_t.q2(sl))[:, 0]
-            nd = 1 - x["d"][:, T - 1]
             r = x["r"].clone()
             if cfg["drop_last_reward_on_terminal"]:
                 r[:, T - 1] = 0
-            y = torch.zeros(B, T)
-            for i in range(T):
-                acc = torch.zeros(B)
-                for j in range(i, T - 1):
-                    acc = acc + gamma ** (j - i) * r[:, j]
-                y[:, i] = acc + nd * gamma ** (T - 1 - i) * qn
+            y = k_reward_targets(r, x["d"], x["mask"], qn, gamma)
         cm = x["mask"][:, : T - 1] > 0
         critic_loss = F.mse_loss(q1[:, : T - 1][cm], y[:, : T - 1][cm]) + F.mse_loss(q2[:, : T - 1][cm], y[:, : T - 1][cm])
-        c_opt.opt.zero_grad()
+        c_opt.zero_grad()
         critic_loss.backward()
         critic_grads = layout_grads(critic, critic_names)
-        torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg["grad_norm"])
-        c_opt.step(cosine(cfg["critic_lr"], cfg["lr_min"], step, cfg["steps"], cfg["lr_stages"]))
+        critic_norm = float(torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg["grad_norm"]))
+        critic_clipped = layout_grads(critic, critic_names)
+        c_opt.step()
         # 10.2 actor, dropout on with preflab's masks of this step.
         adrop = PreflabDropout(p_drop, int(meta["dropout_actor"])) if p_drop > 0 else None
         pred = actor(x["s"], x["a"], x["rtg"][:, :T], x["t"], x["mask"], adrop)
@@ -391,19 +419,19 @@ def parity(d):
         bc = F.mse_loss(pred[m], x["a"][m])
         sp = torch.cat([x["s"], pred], -1)
         q1p, q2p = critic.q1(sp)[..., 0][m], critic.q2(sp)[..., 0][m]
-        assert q_head_first(cfg["seed"], step) == meta["head_first"]
         if meta["head_first"]:
             q_loss = -q1p.mean() / q2p.abs().mean().detach()
         else:
             q_loss = -q2p.mean() / q1p.abs().mean().detach()
-        eta = cfg["eta_max"] * step / cfg["steps"]
+        eta = cfg["eta_max"] * linear_decay_coefficient(step, max_iters * per_iter)
         actor_loss = cfg["eta2"] * bc + eta * q_loss
-        a_opt.opt.zero_grad()
+        a_opt.zero_grad()
         critic.zero_grad()
         actor_loss.backward()
         actor_grads = layout_grads(actor, dt_names)
-        torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg["grad_norm"])
-        a_opt.step(lr)
+        actor_norm = float(torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg["grad_norm"]))
+        actor_clipped = layout_grads(actor, dt_names)
+        a_opt.step()
         # 10.3 targets.
         with torch.no_grad():
             if step > cfg["ema_start"] and step % cfg["ema_every"] == 0:
@@ -412,28 +440,101 @@ def parity(d):
             for pt, pc in zip(critic_t.parameters(), critic.parameters()):
                 pt.mul_(1 - cfg["tau"]).add_(pc, alpha=cfg["tau"])
         expected.append(dict(
-            step=step, lr=lr, eta=eta, head_first=bool(meta["head_first"]),
+            step=step, lr=lr, critic_lr=critic_lr, eta=eta, head_first=bool(meta["head_first"]),
             y=y.reshape(-1).tolist(), critic=critic_loss.item(), bc=bc.item(), q=q_loss.item(), actor=actor_loss.item(),
+            actor_grad_norm=actor_norm, critic_grad_norm=critic_norm,
         ))
         tag = f"step{n + 1}"
         if n == 0:
             save_file(actor_grads, os.path.join(d, "expected/actor_grads.safetensors"))
             save_file(critic_grads, os.path.join(d, "expected/critic_grads.safetensors"))
+            save_file(actor_clipped, os.path.join(d, "expected/actor_grads_clipped.safetensors"))
+            save_file(critic_clipped, os.path.join(d, "expected/critic_grads_clipped.safetensors"))
         save_file(values(dt_names(actor)), os.path.join(d, f"expected/actor_{tag}.safetensors"))
         save_file(values(dt_names(ema)), os.path.join(d, f"expected/actor_target_{tag}.safetensors"))
         save_file(values(critic_names(critic)), os.path.join(d, f"expected/critic_{tag}.safetensors"))
         save_file(values(critic_names(critic_t)), os.path.join(d, f"expected/critic_target_{tag}.safetensors"))
     with open(os.path.join(d, "expected.json"), "w") as f:
-        json.dump(dict(torch=torch.__version__, steps=expected)["steps"], f, indent=1)
+        json.dump(expected, f, indent=1)
+    with open(os.path.join(d, "expected/batches.json"), "w") as f:
+        json.dump(batches, f)
+    with open(os.path.join(d, "expected/data.json"), "w") as f:
+        json.dump(dict(state_mean=sampler.state_mean.tolist(), state_std=sampler.state_std.tolist(),
+                       max_return=sampler.max_return, p_sample=sampler.p_sample.tolist(), torch=torch.__version__), f, indent=1)
     # Inference from the initial actor (dropout off) and the initial target critics.
     actor.load_state_dict(initial_actor)
     critic_t.load_state_dict(initial_critic_t)
     actor.eval()
     with open(os.path.join(d, "inference.json")) as f:
         cases = json.load(f)
-    result = [dict(name=c["name"], decisions=infer(actor, critic_t, c)) for c in cases]
+    result = [dict(name=c["name"], decisions=infer(actor, critic_t, sampler, c)) for c in cases]
     with open(os.path.join(d, "inference_expected.json"), "w") as f:
         json.dump(result, f, indent=1)
+
+
+# --- The authors' inference (evaluate_episodes.py::evaluate_episode_rtg, ql_DT.py::get_action) ---
+
+
+def rtg_target(rule, c, r_max):
+    """experiment.py's targets c * max_return ("multiple"); preflab's "signed" option keeps
+    them above a negative max_return."""
+    return c * r_max if rule == "multiple" else r_max + (c - 1.0) * abs(r_max)
+
+
+def infer(actor, critic_t, sampler, case):
+    """One episode of get_action calls on the case's observations. `bs` targets, each
+    repeated `copies` times consecutively (the code: 50 // bs), noise N(0, 1) * sigma on the
+    current return token of every row from `bs` on, min(Q1', Q2') of each candidate, then
+    argmax (the paper) or a draw from softmax(Q) (the code's multinomial): the shared draws
+    are the normals and one uniform u per step, the index the first whose cumulative
+    probability exceeds u. The targets fall by R0 / rtg_decrement_steps after each step."""
+    K, scale, dec = case["context_len"], case["rtg_scale"], case["rtg_decrement_steps"]
+    mean = torch.tensor(sampler.state_mean, dtype=torch.float32)
+    std = torch.tensor(sampler.state_std, dtype=torch.float32)
+    r_max = sampler.max_return if case["max_return"] is None else case["max_return"]
+    mults = case["rtg_multipliers"]
+    bs = len(mults)
+    copies = case["copies_per_target"] if case["selection"] == "softmax" else 1
+    rows = bs * copies
+    ep_return = torch.tensor([rtg_target(case["rtg_rule"], c, r_max) / scale for c in mults], dtype=torch.float32)[:, None]
+    target_return = ep_return.clone()  # (bs, t + 1)
+    A = actor.predict_action.out_features
+    states = torch.zeros((0, mean.shape[0]))
+    actions = [torch.zeros((1, A))]
+    timesteps = torch.zeros((1, 1), dtype=torch.long)
+    out = []
+    for t, (obs, draw) in enumerate(zip(case["observations"], case["draws"])):
+        cur = torch.tensor(obs, dtype=torch.float32)[None]
+        states = torch.cat([states, cur], 0)
+        s_hist = ((states - mean) / std).reshape(1, -1, mean.shape[0]).repeat_interleave(rows, 0)
+        a_hist = torch.cat(actions, 0).reshape(1, -1, A).repeat_interleave(rows, 0)
+        ts = timesteps.reshape(1, -1).repeat_interleave(rows, 0)
+        rtg = target_return.reshape(bs, -1, 1).repeat_interleave(copies, 0)
+        s_hist, a_hist, ts, rtg = s_hist[:, -K:], a_hist[:, -K:], ts[:, -K:], rtg[:, -K:]
+        pad = K - s_hist.shape[1]
+        mask = torch.cat([torch.zeros(pad), torch.ones(s_hist.shape[1])]).reshape(1, -1).repeat_interleave(rows, 0)
+        zpad = lambda x: torch.cat([torch.zeros((rows, pad) + x.shape[2:], dtype=x.dtype), x], 1)
+        s_hist, a_hist, ts, rtg = zpad(s_hist), zpad(a_hist), zpad(ts), zpad(rtg)
+        noise = torch.tensor(draw["noise"], dtype=torch.float32)
+        assert noise.shape[0] == rows - bs if copies > 1 else noise.shape[0] == 0
+        if copies > 1:
+            rtg[bs:, -1, 0] = rtg[bs:, -1, 0] + noise * case["rtg_noise"]
+        with torch.no_grad():
+            pred = actor(s_hist, a_hist, rtg, ts, mask)[:, -1]
+            sa = torch.cat([s_hist[:, -1], pred], -1)
+            q = torch.min(critic_t.q1(sa), critic_t.q2(sa))[:, 0]
+        if case["selection"] == "softmax":
+            cdf = torch.cumsum(F.softmax(q.double(), dim=-1), 0)
+            chosen = int(torch.searchsorted(cdf, torch.tensor([draw["u"]], dtype=torch.float64), right=True)[0].clamp(max=rows - 1))
+        else:
+            chosen = int(torch.argmax(q))
+        action = pred[chosen]
+        actions.insert(-1, action.reshape(1, A))
+        out.append(dict(candidate_rtgs=rtg[:, -1, 0].tolist(), targets=target_return[:, -1].tolist(),
+                        scores=q.tolist(), chosen=chosen, action=action.tolist()))
+        target_return = torch.cat([target_return, target_return[:, -1:] - ep_return / dec], 1)
+        timesteps = torch.cat([timesteps, torch.ones((1, 1), dtype=torch.long) * (t + 1)], 1)
+    return out
 
 
 def bench(args):

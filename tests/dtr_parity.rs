@@ -1,19 +1,23 @@
 //! Numerical parity of preflab's DTR with a PyTorch port of the authors' code
-//! (`scripts/dtr_torch.py`, written from dtr-spec.md §§8-11), on settings under which every
-//! part shows: LR 0.05 with coupled weight decay 0.01, dropout 0.1 (the port draws preflab's
-//! masks from the seeds it is given), global-norm clipping, an EMA step (β = 0.9) and Polyak
-//! τ = 0.1, four steps that take both Q-head branches, batches from the real sampler (short
-//! episodes: left padding with −μ/σ, terminals at a window's end).
+//! (`scripts/dtr_torch.py`, ported from TU2021/DTR's `experiment.py`, `ql_trainer.py` and
+//! `ql_DT.py`, not from preflab), on settings under which every part shows: LR 0.05 with
+//! coupled weight decay 0.01, dropout 0.1, global-norm clipping that bites (the fixture's
+//! norms are above the limit), an EMA step (β = 0.9) and Polyak τ = 0.1, four steps that take
+//! both Q-head branches, short episodes (left padding, terminals at a window's end).
 //!
 //! The fixtures are made in two halves. `write_parity_inputs` (ignored; run with
-//! `PREFLAB_PARITY_DIR=tests/fixtures/dtr_parity`) writes what preflab decides: the config,
-//! the initial weights, the batches, the dropout seeds, and an episode's observations with
-//! the candidates' return-to-go tokens for both selection rules (the noise is preflab's).
-//! `python scripts/dtr_torch.py --parity tests/fixtures/dtr_parity` then computes with
-//! PyTorch what the authors' step and inference give. The test checks preflab against that:
-//! n-step targets, losses, the first step's gradients, every step's weight *deltas* (so an
-//! optimizer that did nothing fails), the candidates' tokens, their Q scores and the chosen
-//! action. PyTorch is needed only to write the fixtures.
+//! `PREFLAB_PARITY_DIR=tests/fixtures/dtr_parity`) writes what the two sides share: the
+//! config, the initial weights, the trajectory list, and the random draws (each sample's
+//! (trajectory, start) pair, the dropout seeds, the Q-head coin, the candidates' normals and
+//! the softmax uniform). `python scripts/dtr_torch.py --parity tests/fixtures/dtr_parity` then
+//! computes with PyTorch what the authors' code makes of them. The test checks preflab against
+//! that: the batch statistics and every batch, the LR and η schedules, the n-step targets, the
+//! losses, the first step's gradients before and after clipping, every step's weight *deltas*
+//! (an optimizer that did nothing fails), every candidate's return token, Q score, the chosen
+//! row and its action. Every tensor is compared relative to its own scale.
+//! `the_checks_catch_the_bugs_they_are_for` runs the same checks on preflab made wrong (no
+//! clipping, a LayerNorm gradient 5% off, returns-to-go shifted by one step) and asserts that
+//! they fail. PyTorch is needed only to write the fixtures.
 
 use burn::module::Module;
 use preflab::data::{Dataset, Matrix};
@@ -21,9 +25,11 @@ use preflab::learn::checkpoint::save_module;
 use preflab::learn::dtr::{
     DtrConfig, DtrPolicy, DtrTrainer, InferenceSettings, Selection, dropout_seeds, dt_input, q_head_first,
 };
-use preflab::learn::optim::read_safetensors;
+use preflab::learn::optim::{RecordedGradients, read_safetensors};
 use preflab::learn::trajectories::{Batch, Segmentation, Trajectories};
 use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -139,6 +145,37 @@ fn observations() -> Vec<Vec<f32>> {
     (0..7).map(|i| ds.observations.row(i).to_vec()).collect()
 }
 
+/// Episode seed of the inference cases.
+const EPISODE_SEED: u64 = 3;
+
+/// preflab's randomness of one episode (`DtrPolicy`, documented here so the port can share
+/// it): a ChaCha8 stream from the episode seed; per step, one standard normal for every row
+/// past the first `n_targets` (row order), then, under softmax, one uniform for the draw.
+fn policy_draws(steps: usize, rows: usize, n_targets: usize, softmax: bool) -> Vec<Value> {
+    let mut rng = ChaCha8Rng::seed_from_u64(EPISODE_SEED);
+    (0..steps)
+        .map(|_| {
+            let noisy = rows.saturating_sub(n_targets);
+            let noise: Vec<f64> = (0..noisy).map(|_| rng.sample(StandardNormal)).collect();
+            let u = softmax.then(|| rng.random::<f64>());
+            json!({"noise": noise, "u": u})
+        })
+        .collect()
+}
+
+/// The rows of one path of `data`, as the authors' trajectory dicts hold them.
+fn path_json(data: &Trajectories, p: usize) -> Value {
+    let path = data.paths[p];
+    let (o, a) = (data.obs_dim, data.act_dim);
+    let rows = path.start..path.start + path.len;
+    json!({
+        "observations": rows.clone().map(|r| data.observations[r * o..(r + 1) * o].to_vec()).collect::<Vec<_>>(),
+        "actions": rows.clone().map(|r| data.actions[r * a..(r + 1) * a].to_vec()).collect::<Vec<_>>(),
+        "rewards": data.rewards[rows.clone()].to_vec(),
+        "terminals": data.terminals[rows].to_vec(),
+    })
+}
+
 /// Writes the inputs of the fixtures (see the module doc).
 #[test]
 #[ignore = "writes fixtures: PREFLAB_PARITY_DIR=tests/fixtures/dtr_parity"]
@@ -164,7 +201,7 @@ fn write_parity_inputs() {
         .map(|s| {
             let (actor, target) = dropout_seeds(c.seed, s);
             json!({"step": s, "dropout_actor": actor.to_string(), "dropout_target": target.to_string(),
-                "head_first": q_head_first(c.seed, s), "lr": c.lr_at(c.lr, s), "eta": c.eta_at(s)})
+                "head_first": q_head_first(c.seed, s), "starts": t.starts_for(s)})
         })
         .collect();
     std::fs::write(
@@ -172,49 +209,73 @@ fn write_parity_inputs() {
         serde_json::to_string_pretty(&json!({"config": c, "start_step": START, "steps": steps})).unwrap(),
     )
     .unwrap();
-    std::fs::write(dir.join("batches.json"), serde_json::to_string(&batches).unwrap()).unwrap();
-    // Inference: the initial actor with the target critics, run by preflab; the port is given
-    // the candidates' tokens (the noise is preflab's draw) and the chosen rows to follow.
-    let mut t = t;
-    t.load_weights(&weights).unwrap();
+    let paths: Vec<Value> = (0..t.data.paths.len()).map(|p| path_json(&t.data, p)).collect();
+    std::fs::write(dir.join("trajectories.json"), serde_json::to_string(&paths).unwrap()).unwrap();
     let mut out = Vec::new();
     for (name, selection, max_return) in cases(&t.data) {
-        let mut p = policy(&t, selection, max_return);
-        p.reset(3);
-        let decisions: Vec<Value> = observations()
-            .iter()
-            .map(|o| {
-                let d = p.act(o);
-                json!({"candidate_rtgs": d.candidate_rtgs, "chosen": d.chosen})
-            })
-            .collect();
-        out.push(json!({"name": name, "settings": p.settings(), "observations": observations(), "decisions": decisions}));
+        let p = policy(&t, selection, max_return);
+        let s = p.settings();
+        let softmax = selection == Selection::Softmax;
+        let rows = s.rtg_multipliers.len() * if softmax { s.copies_per_target } else { 1 };
+        out.push(json!({
+            "name": name, "selection": s.selection, "copies_per_target": s.copies_per_target,
+            "rtg_noise": s.rtg_noise, "rtg_rule": s.rtg_rule, "rtg_multipliers": s.rtg_multipliers,
+            "rtg_scale": s.rtg_scale, "rtg_decrement_steps": s.rtg_decrement_steps,
+            "context_len": s.context_len, "max_ep_len": s.max_ep_len,
+            // The port's own max return, but for the case that asks for a negative one.
+            "max_return": (max_return != t.data.max_return()).then_some(max_return),
+            "observations": observations(),
+            "draws": policy_draws(observations().len(), rows, s.rtg_multipliers.len(), softmax),
+        }));
     }
     std::fs::write(dir.join("inference.json"), serde_json::to_string_pretty(&out).unwrap()).unwrap();
 }
 
-/// |a − b| ≤ tol · (1 + |b|): absolute for small values, relative for large ones.
-fn close(what: &str, got: &[f32], want: &[f32], tol: f32) {
-    assert_eq!(got.len(), want.len(), "{what}: lengths");
-    let mut worst = (0.0f32, 0usize);
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        let err = (g - w).abs() / (1.0 + w.abs());
-        if err > worst.0 {
-            worst = (err, i);
-        }
+/// A failed check: what, and by how much.
+type Check = Result<(), String>;
+
+/// |a − b| ≤ tol · (1 + |b|), for scalars (losses, η, norms).
+fn close(what: &str, got: f64, want: f64, tol: f64) -> Check {
+    let err = (got - want).abs() / (1.0 + want.abs());
+    if err <= tol { Ok(()) } else { Err(format!("{what}: {got} vs {want} (scaled error {err:e})")) }
+}
+
+/// A tensor against the port's, relative to the port tensor's scale: max |a − b| ≤ rel ·
+/// max |b| (+ 1e-9 for a tensor of zeros). A 5% error anywhere near the largest element
+/// fails, however small the tensor's values.
+fn close_tensor(what: &str, got: &[f32], want: &[f32], rel: f32) -> Check {
+    if got.len() != want.len() {
+        return Err(format!("{what}: {} values vs {}", got.len(), want.len()));
     }
-    assert!(
-        worst.0 <= tol,
-        "{what}: element {} is {} vs {} (scaled error {})",
-        worst.1,
-        got[worst.1],
-        want[worst.1],
-        worst.0
-    );
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let (err, at) = got.iter().zip(want).enumerate().fold((0.0f32, 0), |(m, at), (i, (g, w))| {
+        if (g - w).abs() > m { ((g - w).abs(), i) } else { (m, at) }
+    });
+    if err <= rel * scale + 1e-9 {
+        Ok(())
+    } else {
+        Err(format!(
+            "{what}: element {at} is {} vs {} (error {err:e}, {:.2e} of the tensor's scale {scale:e})",
+            got[at],
+            want[at],
+            err / scale
+        ))
+    }
 }
 
 /// Named tensors of a safetensors file.
 type Tensors = BTreeMap<String, Vec<f32>>;
+
+/// Every tensor of a gradient map against the port's.
+fn close_tensors(what: &str, got: &Tensors, want: &Tensors, rel: f32) -> Check {
+    if got.keys().ne(want.keys()) {
+        return Err(format!("{what}: names differ"));
+    }
+    want.iter().try_for_each(|(name, w)| close_tensor(&format!("{what} {name}"), &got[name], w, rel))
+}
+
+/// Tolerance of the gradients, relative to each tensor's largest element.
+const GRAD_REL: f32 = 2e-3;
 
 /// Each tensor's step delta against the port's: the largest difference within 2% of the
 /// largest delta, and the delta not zero (an optimizer, EMA or Polyak update that did nothing
@@ -226,8 +287,10 @@ fn close_deltas(
     what: &str,
     (got_before, got_after): (&Tensors, &Tensors),
     (want_before, want_after): (&Tensors, &Tensors),
-) {
-    assert_eq!(got_after.keys().collect::<Vec<_>>(), want_after.keys().collect::<Vec<_>>(), "{what}: names");
+) -> Check {
+    if got_after.keys().ne(want_after.keys()) {
+        return Err(format!("{what}: names differ"));
+    }
     let mut moved = 0.0f32;
     for (name, want) in want_after {
         let keys = if name.ends_with("attn.c_attn.bias") { want.len() / 3..2 * want.len() / 3 } else { 0..0 };
@@ -236,26 +299,72 @@ fn close_deltas(
         };
         let dw = kept(want, &want_before[name]);
         let dg = kept(&got_after[name], &got_before[name]);
-        let scale = dw.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        let err = dg.iter().zip(&dw).fold(0.0f32, |m, (g, w)| m.max((g - w).abs()));
-        assert!(err <= 0.02 * scale + 1e-7, "{what} {name}: delta differs by {err}, deltas up to {scale}");
-        moved = moved.max(scale);
+        close_tensor(&format!("{what} {name} delta"), &dg, &dw, 0.02)?;
+        moved = moved.max(dw.iter().fold(0.0f32, |m, v| m.max(v.abs())));
     }
-    assert!(moved > 1e-4, "{what}: nothing moved ({moved})");
+    if moved > 1e-4 { Ok(()) } else { Err(format!("{what}: nothing moved ({moved})")) }
 }
 
-fn saved<M: burn::module::Module>(m: &M, dir: &Path, name: &str) -> BTreeMap<String, Vec<f32>> {
+/// preflab's batch against the port's `get_batch` on the same draws.
+fn check_batch(what: &str, got: &Batch, want: &Value) -> Check {
+    let want: Batch = serde_json::from_value(want.clone()).map_err(|e| format!("{what}: {e}"))?;
+    if (got.batch, got.k, got.obs_dim, got.act_dim) != (want.batch, want.k, want.obs_dim, want.act_dim) {
+        return Err(format!("{what}: shapes differ"));
+    }
+    if got.timesteps != want.timesteps || got.mask != want.mask || got.dones != want.dones {
+        return Err(format!("{what}: timesteps, mask or dones differ"));
+    }
+    close_tensor(&format!("{what} states"), &got.states, &want.states, 1e-5)?;
+    close_tensor(&format!("{what} actions"), &got.actions, &want.actions, 1e-6)?;
+    close_tensor(&format!("{what} rewards"), &got.rewards, &want.rewards, 1e-6)?;
+    close_tensor(&format!("{what} returns-to-go"), &got.returns_to_go, &want.returns_to_go, 1e-5)
+}
+
+fn saved<M: burn::module::Module>(m: &M, dir: &Path, name: &str) -> Tensors {
     let p = dir.join(name);
     save_module(m, &p).unwrap();
     read_safetensors(&p).unwrap().0
 }
 
-fn expected(name: &str) -> BTreeMap<String, Vec<f32>> {
+fn expected(name: &str) -> Tensors {
     read_safetensors(&fixture().join("expected").join(name)).unwrap().0
 }
 
 fn floats(v: &Value) -> Vec<f32> {
     v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+}
+
+fn num(v: &Value) -> f64 {
+    v.as_f64().unwrap()
+}
+
+/// The fixture's trainer at the first step, gradients recorded.
+fn fixture_trainer(c: &DtrConfig) -> DtrTrainer {
+    let data = Trajectories::build(&dataset(), Segmentation::Episodes, 0, 0.999, None).unwrap();
+    let mut t = DtrTrainer::new(c.clone(), data).unwrap();
+    t.load_weights(&fixture().join("weights")).unwrap();
+    t.step = START;
+    t.actor_optim.record_gradients();
+    t.critic_optim.record_gradients();
+    t
+}
+
+/// The first step's gradients (actor, critic) against the port's, before and after clipping.
+fn check_first_gradients(actor: &RecordedGradients, critic: &RecordedGradients) -> Check {
+    close_tensors("actor gradient", &actor.raw, &expected("actor_grads.safetensors"), GRAD_REL)?;
+    close_tensors("critic gradient", &critic.raw, &expected("critic_grads.safetensors"), GRAD_REL)?;
+    close_tensors(
+        "clipped actor gradient",
+        &actor.clipped,
+        &expected("actor_grads_clipped.safetensors"),
+        GRAD_REL,
+    )?;
+    close_tensors(
+        "clipped critic gradient",
+        &critic.clipped,
+        &expected("critic_grads_clipped.safetensors"),
+        GRAD_REL,
+    )
 }
 
 #[test]
@@ -264,13 +373,19 @@ fn dtr_steps_and_inference_match_the_pytorch_port() {
     let inputs = read_json(&dir, "inputs.json");
     let c: DtrConfig = serde_json::from_value(inputs["config"].clone()).unwrap();
     assert_eq!(c, config(), "the fixture was written for this config");
-    let batches: Vec<Batch> = serde_json::from_value(read_json(&dir, "batches.json")).unwrap();
     let expect = read_json(&dir, "expected.json");
-    let mut t = trainer(c.seed);
-    t.load_weights(&dir.join("weights")).unwrap();
-    t.step = START;
-    t.actor_optim.record_gradients();
-    t.critic_optim.record_gradients();
+    let want_batches = read_json(&dir, "expected/batches.json");
+    let stats = read_json(&dir, "expected/data.json");
+    let mut t = fixture_trainer(&c);
+
+    // experiment.py's statistics: state normalization, the largest return, p_sample.
+    close_tensor("state mean", &t.data.state_mean, &floats(&stats["state_mean"]), 1e-5).unwrap();
+    close_tensor("state std", &t.data.state_std, &floats(&stats["state_std"]), 1e-5).unwrap();
+    close("max return", t.data.max_return(), num(&stats["max_return"]), 1e-6).unwrap();
+    let total: usize = t.data.paths.iter().map(|p| p.len).sum();
+    let ours: Vec<f32> = t.data.paths.iter().map(|p| p.len as f32 / total as f32).collect();
+    close_tensor("sampling probabilities", &ours, &floats(&stats["p_sample"]), 1e-6).unwrap();
+
     let tmp = tempfile::tempdir().unwrap();
     let base = t.device().clone().inner();
     let weights = |t: &DtrTrainer| {
@@ -290,48 +405,47 @@ fn dtr_steps_and_inference_match_the_pytorch_port() {
     ];
     let mut got_before = weights(&t);
     let (mut heads, mut ema_steps) = (Vec::new(), 0);
-    for (n, batch) in batches.iter().enumerate() {
+    for n in 0..STEPS {
         let step = START + n;
-        assert_eq!(*batch, t.batch_for(step), "step {step}: the fixture's batch is the sampler's");
         let e = &expect[n];
+        let starts: Vec<(usize, usize)> =
+            serde_json::from_value(inputs["steps"][n]["starts"].clone()).unwrap();
+        assert_eq!(starts, t.starts_for(step), "step {step}: the fixture's draws are the sampler's");
+        let batch = t.batch_for(step);
+        check_batch(&format!("step {step} batch"), &batch, &want_batches[n]).unwrap();
         assert_eq!(q_head_first(c.seed, step), e["head_first"].as_bool().unwrap());
         heads.push(q_head_first(c.seed, step));
         ema_steps += usize::from(step > c.ema_start && step.is_multiple_of(c.ema_every));
-        assert!((c.lr_at(c.lr, step) - e["lr"].as_f64().unwrap()).abs() < 1e-12);
-        let y = t.nstep_targets(batch, &dt_input(batch, &base), t.critic_target.as_ref().unwrap());
-        close(&format!("step {step} n-step targets"), &y, &floats(&e["y"]), 1e-4);
-        let losses = t.train_step_on(batch);
-        for (what, got) in [
-            ("critic", losses.critic),
-            ("bc", losses.bc),
-            ("q", losses.q),
-            ("actor", losses.actor),
-            ("eta", losses.eta),
-        ] {
-            close(
-                &format!("step {step} {what} loss"),
-                &[got as f32],
-                &[e[what].as_f64().unwrap() as f32],
-                1e-4,
-            );
+        close(&format!("step {step} lr"), c.lr_at(c.lr, step), num(&e["lr"]), 1e-12).unwrap();
+        close(&format!("step {step} critic lr"), c.lr_at(c.critic_lr, step), num(&e["critic_lr"]), 1e-12)
+            .unwrap();
+        close(&format!("step {step} eta"), c.eta_at(step), num(&e["eta"]), 1e-12).unwrap();
+        // The targets where the critic's loss reads them (real rows, all but the last).
+        let y = t.nstep_targets(&batch, &dt_input(&batch, &base), t.critic_target.as_ref().unwrap());
+        let read_at = |v: &[f32]| -> Vec<f32> {
+            (0..v.len()).filter(|i| i % batch.k < batch.k - 1 && batch.mask[*i] > 0.0).map(|i| v[i]).collect()
+        };
+        close_tensor(&format!("step {step} n-step targets"), &read_at(&y), &read_at(&floats(&e["y"])), 1e-5)
+            .unwrap();
+        let losses = t.train_step_on(&batch);
+        for (what, got) in
+            [("critic", losses.critic), ("bc", losses.bc), ("q", losses.q), ("actor", losses.actor)]
+        {
+            close(&format!("step {step} {what} loss"), got, num(&e[what]), 1e-4).unwrap();
         }
+        let (ga, gc) =
+            (t.actor_optim.recorded_gradients().unwrap(), t.critic_optim.recorded_gradients().unwrap());
+        close(&format!("step {step} actor grad norm"), ga.norm, num(&e["actor_grad_norm"]), 1e-4).unwrap();
+        close(&format!("step {step} critic grad norm"), gc.norm, num(&e["critic_grad_norm"]), 1e-4).unwrap();
         if n == 0 {
-            let grads = |g: &BTreeMap<String, Vec<f32>>, w: &BTreeMap<String, Vec<f32>>, what: &str| {
-                assert_eq!(g.keys().collect::<Vec<_>>(), w.keys().collect::<Vec<_>>());
-                for (name, v) in w {
-                    close(&format!("{what} {name}"), &g[name], v, 1e-4);
-                }
-            };
-            grads(
-                t.actor_optim.recorded_gradients().unwrap(),
-                &expected("actor_grads.safetensors"),
-                "actor gradient",
+            assert!(
+                ga.norm > c.grad_norm && gc.norm > c.grad_norm,
+                "the clipping should bite at the first step: norms {} and {}, limit {}",
+                ga.norm,
+                gc.norm,
+                c.grad_norm
             );
-            grads(
-                t.critic_optim.recorded_gradients().unwrap(),
-                &expected("critic_grads.safetensors"),
-                "critic gradient",
-            );
+            check_first_gradients(ga, gc).unwrap();
         }
         let tag = format!("step{}", n + 1);
         let got_after = weights(&t);
@@ -347,7 +461,8 @@ fn dtr_steps_and_inference_match_the_pytorch_port() {
                 &format!("step {step} {what}"),
                 (&got_before[i], &got_after[i]),
                 (&want_before[i], &want_after[i]),
-            );
+            )
+            .unwrap();
         }
         got_before = got_after;
         want_before = want_after;
@@ -355,7 +470,7 @@ fn dtr_steps_and_inference_match_the_pytorch_port() {
     assert!(heads.contains(&true) && heads.contains(&false), "both Q-head branches: {heads:?}");
     assert!(ema_steps >= 1);
 
-    // Inference from the initial actor and target critics.
+    // Inference from the initial actor and target critics, on the shared draws.
     let mut t = trainer(c.seed);
     t.load_weights(&dir.join("weights")).unwrap();
     let inference = read_json(&dir, "inference.json");
@@ -365,25 +480,69 @@ fn dtr_steps_and_inference_match_the_pytorch_port() {
     {
         assert_eq!(case["name"], name);
         let mut p = policy(&t, selection, max_return);
-        p.reset(3);
-        let targets = p.settings().rtg_multipliers.len();
+        p.reset(EPISODE_SEED);
+        let mut chosen = Vec::new();
         for (i, o) in observations().iter().enumerate() {
             let d = p.act(o);
             let w = &want["decisions"][i];
             let what = format!("{name} step {i}");
-            // The noiseless rows are the rule's targets, decremented; the rest carry noise.
-            close(&format!("{what} targets"), &d.candidate_rtgs[..targets], &floats(&w["targets"]), 1e-5);
-            assert_eq!(
-                d.candidate_rtgs,
-                floats(&case["decisions"][i]["candidate_rtgs"]),
-                "{what}: same noise"
+            close_tensor(
+                &format!("{what} candidates' return tokens"),
+                &d.candidate_rtgs,
+                &floats(&w["candidate_rtgs"]),
+                1e-5,
+            )
+            .unwrap();
+            close_tensor(&format!("{what} Q scores"), &d.scores, &floats(&w["scores"]), 1e-4).unwrap();
+            assert_eq!(d.chosen, w["chosen"].as_u64().unwrap() as usize, "{what}: the chosen candidate");
+            close_tensor(&format!("{what} action"), &d.action, &floats(&w["action"]), 1e-4).unwrap();
+            chosen.push(d.chosen);
+        }
+        if selection == Selection::Softmax {
+            assert!(
+                chosen.iter().any(|c| *c >= p.settings().rtg_multipliers.len()),
+                "a noisy row chosen: {chosen:?}"
             );
-            close(&format!("{what} Q scores"), &d.scores, &floats(&w["scores"]), 1e-4);
-            assert_eq!(d.chosen, case["decisions"][i]["chosen"].as_u64().unwrap() as usize, "{what}: chosen");
-            if selection == Selection::Argmax {
-                assert_eq!(d.chosen, w["argmax"].as_u64().unwrap() as usize, "{what}: the max-Q candidate");
-            }
-            close(&format!("{what} action"), &d.action, &floats(&w["action"]), 1e-4);
         }
     }
+}
+
+/// The checks above fail on preflab made wrong in the ways they are meant to catch.
+#[test]
+fn the_checks_catch_the_bugs_they_are_for() {
+    let inputs = read_json(&fixture(), "inputs.json");
+    let c: DtrConfig = serde_json::from_value(inputs["config"].clone()).unwrap();
+    let want_batches = read_json(&fixture(), "expected/batches.json");
+    let first = |c: &DtrConfig| {
+        let mut t = fixture_trainer(c);
+        let batch = t.batch_for(START);
+        t.train_step_on(&batch);
+        let grads = |o: &preflab::learn::optim::Adam| o.recorded_gradients().unwrap().clone();
+        (batch, grads(&t.actor_optim), grads(&t.critic_optim))
+    };
+    let (batch, actor, critic) = first(&c);
+    check_batch("batch", &batch, &want_batches[0]).expect("the right batch passes");
+    check_first_gradients(&actor, &critic).expect("the right gradients pass");
+
+    // No clipping: the raw gradients still agree, the clipped ones do not.
+    let (_, a, cr) = first(&DtrConfig { grad_norm: 1e30, ..c.clone() });
+    let err = check_first_gradients(&a, &cr).expect_err("a step without clipping must fail");
+    assert!(err.starts_with("clipped"), "{err}");
+
+    // A LayerNorm gradient 5% off.
+    let mut wrong = actor.clone();
+    for g in wrong.raw.get_mut("blocks.0.ln_1.gamma").expect("a LayerNorm gain") {
+        *g *= 1.05;
+    }
+    let err = check_first_gradients(&wrong, &critic).expect_err("a 5% LayerNorm error must fail");
+    assert!(err.contains("ln_1.gamma"), "{err}");
+
+    // Returns-to-go shifted by one step within each window.
+    let mut shifted = batch.clone();
+    for w in shifted.returns_to_go.chunks_mut(batch.k + 1) {
+        w.rotate_left(1);
+        w[batch.k] = 0.0;
+    }
+    let err = check_batch("batch", &shifted, &want_batches[0]).expect_err("shifted returns-to-go must fail");
+    assert!(err.contains("returns-to-go"), "{err}");
 }

@@ -45,8 +45,19 @@ pub struct Adam {
     /// gradient every step, so one count is the same).
     steps: u64,
     moments: HashMap<String, (Tensor<1>, Tensor<1>)>,
-    /// When set, the next steps keep each parameter's raw gradient (parity tests).
-    recorded: Option<BTreeMap<String, Vec<f32>>>,
+    /// When set, the next steps keep each parameter's gradients (parity tests).
+    recorded: Option<RecordedGradients>,
+}
+
+/// The gradients of the last recorded step, by parameter name.
+#[derive(Debug, Clone, Default)]
+pub struct RecordedGradients {
+    /// As backpropagation gave them.
+    pub raw: BTreeMap<String, Vec<f32>>,
+    /// After the global-norm clipping (what the moments see, before the weight decay).
+    pub clipped: BTreeMap<String, Vec<f32>>,
+    /// The global L2 norm before clipping.
+    pub norm: f64,
 }
 
 /// What one step did.
@@ -62,13 +73,14 @@ impl Adam {
         Adam { settings, steps: 0, moments: HashMap::new(), recorded: None }
     }
 
-    /// Keep the raw gradients (before clipping and decay) of the following steps, by name.
+    /// Keep the gradients of the following steps (raw and clipped, by name; each step
+    /// replaces the last's).
     pub fn record_gradients(&mut self) {
-        self.recorded = Some(BTreeMap::new());
+        self.recorded = Some(RecordedGradients::default());
     }
 
-    /// The gradients kept since [`Adam::record_gradients`].
-    pub fn recorded_gradients(&self) -> Option<&BTreeMap<String, Vec<f32>>> {
+    /// The gradients of the last step since [`Adam::record_gradients`].
+    pub fn recorded_gradients(&self) -> Option<&RecordedGradients> {
         self.recorded.as_ref()
     }
 
@@ -104,6 +116,9 @@ impl Adam {
         self.steps += 1;
         let t = self.steps as i32;
         let s = self.settings;
+        if let Some(rec) = self.recorded.as_mut() {
+            *rec = RecordedGradients { norm: grad_norm, ..Default::default() };
+        }
         let mut mapper = AdamMapper {
             grads: &mut grads,
             moments: &mut self.moments,
@@ -228,7 +243,7 @@ impl ModuleVisitor for GradNorm<'_> {
 struct AdamMapper<'a> {
     grads: &'a mut GradientsParams,
     moments: &'a mut HashMap<String, (Tensor<1>, Tensor<1>)>,
-    recorded: Option<&'a mut BTreeMap<String, Vec<f32>>>,
+    recorded: Option<&'a mut RecordedGradients>,
     path: Vec<String>,
     scale: f64,
     lr: f64,
@@ -259,10 +274,13 @@ impl ModuleMapper for AdamMapper<'_> {
         let mut g = grad.reshape([-1]);
         let name = self.path.join(".");
         if let Some(rec) = self.recorded.as_deref_mut() {
-            rec.insert(name.clone(), tensor_values(&g));
+            rec.raw.insert(name.clone(), tensor_values(&g));
         }
         if self.scale != 1.0 {
             g = g.mul_scalar(self.scale);
+        }
+        if let Some(rec) = self.recorded.as_deref_mut() {
+            rec.clipped.insert(name.clone(), tensor_values(&g));
         }
         let flat = theta.clone().reshape([-1]);
         if s.weight_decay != 0.0 {

@@ -253,14 +253,20 @@ impl Trajectories {
         rtg_scale: f32,
         max_ep_len: usize,
     ) -> Batch {
+        let starts = self.draw_starts(rng, batch);
+        self.batch_at(&starts, k, rtg_scale, max_ep_len)
+    }
+
+    /// The random part of [`Trajectories::sample`]: `batch` (path, offset) pairs, the path
+    /// with probability ∝ its length (`p_sample`), the offset uniform in `[0, len)`.
+    pub fn draw_starts<R: Rng>(&self, rng: &mut R, batch: usize) -> Vec<(usize, usize)> {
         let weights = WeightedIndex::new(self.paths.iter().map(|p| p.len)).expect("paths are non-empty");
-        let starts: Vec<(usize, usize)> = (0..batch)
+        (0..batch)
             .map(|_| {
                 let p = weights.sample(rng);
                 (p, rng.random_range(0..self.paths[p].len))
             })
-            .collect();
-        self.batch_at(&starts, k, rtg_scale, max_ep_len)
+            .collect()
     }
 
     /// The batch of windows starting at (path, offset) pairs.

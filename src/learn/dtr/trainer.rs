@@ -144,6 +144,12 @@ impl DtrTrainer {
         self.data.sample(&mut rng, c.batch_size, c.context_len, c.rtg_scale as f32, c.max_ep_len)
     }
 
+    /// The (path, offset) draws behind [`DtrTrainer::batch_for`] at `step`.
+    pub fn starts_for(&self, step: usize) -> Vec<(usize, usize)> {
+        let c = &self.config;
+        self.data.draw_starts(&mut stream(c.seed, step, BATCH), c.batch_size)
+    }
+
     /// One training step on the batch of the current step.
     pub fn train_step(&mut self) -> StepLosses {
         let batch = self.batch_for(self.step);

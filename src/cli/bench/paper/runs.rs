@@ -104,6 +104,9 @@ pub(super) fn run_method(
     let mut all_sets: Vec<String> = Vec::new();
     if dt_like {
         all_sets.extend(t.dt_sets.iter().cloned());
+        if algo == "dtr" {
+            all_sets.extend(t.dtr_sets.iter().cloned());
+        }
         all_sets.extend(b.dt_sets.iter().map(|x| x.to_string()));
     } else {
         if algo == "iql" {

@@ -13,6 +13,9 @@ pub(super) struct DatasetSpec {
     pub(super) env: &'static str,
     pub(super) policy: &'static str,
     pub(super) steps: usize,
+    /// Settings of DTR's runs on this dataset (its η_max, as the paper's Table D3 sets one per
+    /// task), chosen from the 5k-step sweep in README "Where DTR stands".
+    pub(super) dtr_sets: &'static [&'static str],
 }
 
 /// One row of the table: where its data and labels come from and how its runs are set.
@@ -25,6 +28,8 @@ pub(super) struct Task {
     pub(super) data: TaskData,
     /// Settings of this row's DT-based runs (Table D3's H and η_max for d4rl).
     pub(super) dt_sets: Vec<String>,
+    /// Settings of this row's critic (DTR) runs only: Pb-DT reads none of them.
+    pub(super) dtr_sets: Vec<String>,
     /// Settings of this row's IQL runs (Clean-Offline-RLHF's per-task configs for d4rl).
     pub(super) iql_sets: Vec<String>,
     /// The paper's row, for d4rl.
@@ -56,27 +61,45 @@ pub(super) const BUILTIN: [DatasetSpec; 8] = [
         env: "point-maze-medium-dense",
         policy: "medium-replay",
         steps: 100_000,
+        dtr_sets: &[],
     },
     DatasetSpec {
         name: "maze-large-replay",
         env: "point-maze-large-dense",
         policy: "medium-replay",
         steps: 100_000,
+        dtr_sets: &[],
     },
     DatasetSpec {
         name: "maze-medium-expert",
         env: "point-maze-medium-dense",
         policy: "medium-expert",
         steps: 100_000,
+        dtr_sets: &[],
     },
     DatasetSpec {
         name: "umaze-replay",
         env: "point-maze-umaze-dense",
         policy: "medium-replay",
         steps: 30_000,
+        // Its replay data hold near-optimal paths: less Q weight, more copying (69.1 ± 1.6
+        // against 61.1 ± 1.5 with 1.0 at 5k steps, 2 seeds).
+        dtr_sets: &["eta_max=0.25"],
     },
-    DatasetSpec { name: "pendulum-replay", env: "pendulum", policy: "medium-replay", steps: 50_000 },
-    DatasetSpec { name: "mountain-car-replay", env: "mountain-car", policy: "medium-replay", steps: 50_000 },
+    DatasetSpec {
+        name: "pendulum-replay",
+        env: "pendulum",
+        policy: "medium-replay",
+        steps: 50_000,
+        dtr_sets: &[],
+    },
+    DatasetSpec {
+        name: "mountain-car-replay",
+        env: "mountain-car",
+        policy: "medium-replay",
+        steps: 50_000,
+        dtr_sets: &[],
+    },
     // D4RL maze2d's own generation: legs between random non-goal cells, so reaching the goal
     // needs stitching.
     DatasetSpec {
@@ -84,6 +107,7 @@ pub(super) const BUILTIN: [DatasetSpec; 8] = [
         env: "point-maze-medium-dense",
         policy: "waypoints",
         steps: 100_000,
+        dtr_sets: &[],
     },
     // Gymnasium's Hopper through the worker (needs the Python packages), from its ARS
     // controller's medium-replay mix.
@@ -92,6 +116,7 @@ pub(super) const BUILTIN: [DatasetSpec; 8] = [
         env: "gym:Hopper-v4",
         policy: "medium-replay",
         steps: 50_000,
+        dtr_sets: &[],
     },
 ];
 
@@ -400,6 +425,7 @@ pub(super) fn of(a: &Args, out_dir: &Path) -> anyhow::Result<Vec<Task>> {
                 dir: out_dir.join(d.name),
                 data: TaskData::Generate(d),
                 dt_sets: vec![],
+                dtr_sets: d.dtr_sets.iter().map(|x| x.to_string()).collect(),
                 iql_sets: vec![],
                 paper: None,
                 stand_in: false,
@@ -454,6 +480,7 @@ pub(super) fn of(a: &Args, out_dir: &Path) -> anyhow::Result<Vec<Task>> {
                 stand_in: is_stand_in(&file)?,
                 data: TaskData::D4rl { file, labels: folder },
                 dt_sets: t.dt_sets(),
+                dtr_sets: vec![],
                 iql_sets: t.iql_sets(),
                 paper: Some(t),
             }),
