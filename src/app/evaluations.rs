@@ -66,11 +66,7 @@ impl App {
                 req.seed as i64,
                 req.best,
                 |id| format!("{base}/eval-{id}"),
-                |evaluation_id| {
-                    serde_json::to_value(JobPayload::Evaluate(EvaluatePayload { project_id, evaluation_id }))
-                        .expect("payloads serialize")
-                },
-                super::jobs::MAX_ATTEMPTS,
+                |evaluation_id| JobPayload::Evaluate(EvaluatePayload { project_id, evaluation_id }).new_job(),
             )
             .await?)
     }

@@ -51,32 +51,48 @@ impl App {
         Ok(out)
     }
 
-    /// CSV with a header row.
+    /// CSV with a header row (the `csv` crate quotes; [`text_cell`] keeps formulas out).
     pub async fn export_csv(&self, project_id: i64) -> AppResult<String> {
-        let mut out = String::from(
-            "label_id,pair_id,kind,annotator,a_start,a_len,b_start,b_len,y,skip_reason,shown,response_ms,late,created_ms\n",
-        );
+        let mut w = csv::Writer::from_writer(Vec::new());
+        let failed = |e: csv::Error| AppError::Internal(format!("writing the CSV: {e}"));
+        w.write_record([
+            "label_id",
+            "pair_id",
+            "kind",
+            "annotator",
+            "a_start",
+            "a_len",
+            "b_start",
+            "b_len",
+            "y",
+            "skip_reason",
+            "shown",
+            "response_ms",
+            "late",
+            "created_ms",
+        ])
+        .map_err(failed)?;
         for (row, l) in self.export_labels(project_id).await? {
-            let reason = csv_cell(l.skip.as_deref().unwrap_or(""));
-            out.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-                row.id,
-                row.pair_id,
-                row.kind.as_str(),
-                csv_cell(l.annotator.as_deref().unwrap_or("")),
-                l.a.start,
-                l.a.len,
-                l.b.start,
-                l.b.len,
+            w.write_record([
+                row.id.to_string(),
+                row.pair_id.to_string(),
+                row.kind.as_str().to_string(),
+                text_cell(l.annotator.as_deref().unwrap_or("")),
+                l.a.start.to_string(),
+                l.a.len.to_string(),
+                l.b.start.to_string(),
+                l.b.len.to_string(),
                 l.y.map(|y| y.to_string()).unwrap_or_default(),
-                reason,
-                row.shown.as_str(),
-                row.response_ms,
-                row.late as u8,
-                row.created_ms
-            ));
+                text_cell(l.skip.as_deref().unwrap_or("")),
+                row.shown.as_str().to_string(),
+                row.response_ms.to_string(),
+                (row.late as u8).to_string(),
+                row.created_ms.to_string(),
+            ])
+            .map_err(failed)?;
         }
-        Ok(out)
+        let bytes = w.into_inner().map_err(|e| AppError::Internal(format!("writing the CSV: {e}")))?;
+        String::from_utf8(bytes).map_err(|e| AppError::Internal(e.to_string()))
     }
 
     /// The Uni-RLHF triple (`human_label`, `indices_1`, `indices_2` pickles) of the query
@@ -122,35 +138,41 @@ impl Drop for ExportDir {
     }
 }
 
-/// A text cell of the CSV export: quoted when it holds a comma, quote or line break, and
-/// neutralized when a spreadsheet would run it as a formula (OWASP's rule: a cell starting
-/// with `=`, `+`, `-`, `@`, tab or CR gets a leading `'`). Skip reasons and annotator ids are
-/// typed by annotators.
-pub fn csv_cell(s: &str) -> String {
-    let formula = s.starts_with(['=', '+', '-', '@', '\t', '\r']);
-    let text = if formula { format!("'{s}") } else { s.to_string() };
-    if text.contains([',', '"', '\n', '\r']) || formula {
-        format!("\"{}\"", text.replace('"', "\"\""))
-    } else {
-        text
-    }
+/// A text cell of the CSV export, neutralized when a spreadsheet would run it as a formula
+/// (OWASP's rule: a cell starting with `=`, `+`, `-`, `@`, tab or CR gets a leading `'`).
+/// Skip reasons and annotator ids are typed by annotators.
+pub fn text_cell(s: &str) -> String {
+    if s.starts_with(['=', '+', '-', '@', '\t', '\r']) { format!("'{s}") } else { s.to_string() }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::csv_cell;
+    use super::text_cell;
+
+    /// One CSV row of these cells, as the export writes it.
+    fn row(cells: &[&str]) -> String {
+        let mut w = csv::Writer::from_writer(Vec::new());
+        w.write_record(cells.iter().map(|c| text_cell(c))).unwrap();
+        String::from_utf8(w.into_inner().unwrap()).unwrap()
+    }
 
     #[test]
     fn csv_cells_never_start_a_formula_and_quote_what_needs_it() {
-        assert_eq!(csv_cell("too fast"), "too fast");
+        assert_eq!(row(&["too fast"]), "too fast\n");
         assert_eq!(
-            csv_cell(r#"=HYPERLINK("http://evil.example","x")"#),
-            r#""'=HYPERLINK(""http://evil.example"",""x"")""#
+            row(&[r#"=HYPERLINK("http://evil.example","x")"#]),
+            "\"'=HYPERLINK(\"\"http://evil.example\"\",\"\"x\"\")\"\n"
         );
         for bad in ["+1", "-1+2", "@SUM(A1)", "\tx", "\rx"] {
-            assert!(csv_cell(bad).starts_with("\"'"), "{bad:?} → {}", csv_cell(bad));
+            let cell = row(&[bad]);
+            assert!(cell.trim_start_matches('"').starts_with('\''), "{bad:?} → {cell}");
         }
-        assert_eq!(csv_cell("a,b"), "\"a,b\"");
-        assert_eq!(csv_cell("line\nbreak"), "\"line\nbreak\"");
+        assert_eq!(row(&["a,b", "c"]), "\"a,b\",c\n");
+        assert_eq!(row(&["line\nbreak"]), "\"line\nbreak\"\n");
+        // Read back, every cell is what was written (after the formula guard).
+        let text = row(&["a,b", "\"q\"", "=1"]);
+        let mut r = csv::ReaderBuilder::new().has_headers(false).from_reader(text.as_bytes());
+        let rec = r.records().next().unwrap().unwrap();
+        assert_eq!(rec.iter().collect::<Vec<_>>(), ["a,b", "\"q\"", "'=1"]);
     }
 }

@@ -99,7 +99,7 @@ impl App {
         if self.store.crowd_label_count(project_id).await? - seen < every {
             return Ok(());
         }
-        if self.store.has_pending_job(project_id, "train_reward").await? {
+        if self.store.has_pending_job(project_id, JobPayload::TRAIN_REWARD).await? {
             return Ok(());
         }
         match self.request_reward_version(project_id, false, &format!("every {every} labels")).await {

@@ -9,8 +9,8 @@ pub use super::relabels::RelabelRequest;
 use super::{App, AppError, AppResult};
 use crate::learn::pipeline::{self, Algo, RewardSource, TrainSpec};
 use crate::learn::run::{Lineage, RunEvent};
-use crate::store::ProjectRow;
 pub use crate::store::{EvaluationRow, Job, RelabelRow, RewardVersionRow, RunRow};
+use crate::store::{NewRun, ProjectRow};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
 use std::path::PathBuf;
@@ -196,21 +196,19 @@ impl App {
         let run = self
             .store
             .create_run(
-                project_id,
-                req.relabel_id,
-                req.algo.name(),
-                &name,
-                by,
+                &NewRun {
+                    project_id,
+                    relabel_id: req.relabel_id,
+                    algo: req.algo.name(),
+                    name: &name,
+                    created_by: by,
+                },
                 |id| {
                     let path = format!("projects/{project_id}/runs/run-{id}");
                     let spec = TrainSpec { out: PathBuf::from(&path), ..spec };
                     (serde_json::to_string(&spec).expect("specs serialize"), path)
                 },
-                |run_id| {
-                    serde_json::to_value(JobPayload::TrainPolicy(TrainPolicyPayload { project_id, run_id }))
-                        .expect("payloads serialize")
-                },
-                super::jobs::MAX_ATTEMPTS,
+                |run_id| JobPayload::TrainPolicy(TrainPolicyPayload { project_id, run_id }).new_job(),
             )
             .await?;
         Ok(run)

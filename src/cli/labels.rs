@@ -4,7 +4,7 @@ use super::print_json;
 use crate::data::labels::{self, Label, LabelCounts};
 use crate::data::{self, uni_rlhf};
 use crate::learn::samplers::{self, SamplerConfig, SamplerKind};
-use crate::learn::teachers::{self, TeacherConfig, TeacherKind};
+use crate::learn::teachers::{self, TeachSettings, TeacherKind};
 use anyhow::{Context, bail};
 use clap::{Subcommand, ValueEnum};
 use rand::SeedableRng;
@@ -169,28 +169,9 @@ pub fn run(cmd: LabelsCommand) -> anyhow::Result<()> {
             let model_ref = model.as_ref().map(|m| m as &dyn samplers::PreferenceModel);
             let pairs = samplers::sample_pairs(&ds, queries, &cfg, model_ref, &mut rng)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", dataset.display()))?;
-            let returns: Vec<f64> = pairs
-                .iter()
-                .flat_map(|(a, b)| [*a, *b])
-                .map(|s| teachers::segment_return(rewards, s, 1.0))
-                .collect();
-            let spread = returns.iter().copied().fold(f64::NEG_INFINITY, f64::max)
-                - returns.iter().copied().fold(f64::INFINITY, f64::min);
-            let mut tcfg = TeacherConfig::new(teacher, spread);
-            if let Some(d) = equal_threshold {
-                tcfg.equal_threshold = d;
-            }
-            tcfg.beta = beta;
-            tcfg.gamma = gamma;
-            tcfg.mistake_rate = mistake_rate;
-            let lowest = returns.iter().copied().fold(f64::INFINITY, f64::min);
-            tcfg.skip_threshold = skip_threshold.unwrap_or(lowest + 0.1 * spread);
-            let out_labels: Vec<Label> = pairs
-                .into_iter()
-                .map(|(a, b)| {
-                    Label::by_teacher(a, b, teachers::label(&tcfg, rewards, a, b, &mut rng), tcfg.name())
-                })
-                .collect();
+            let settings = TeachSettings { equal_threshold, beta, gamma, mistake_rate, skip_threshold };
+            let tcfg = teachers::teacher_for(teacher, rewards, &pairs, &settings);
+            let out_labels = teachers::teach(&tcfg, rewards, &pairs, &mut rng);
             labels::write_jsonl(&out, &out_labels)?;
             summary(&out, &out_labels, json)
         }

@@ -11,7 +11,10 @@
 //! - `skip`: the oracle, but skips when both returns are below a threshold.
 //! - `equal`: the oracle with a wider equivalence band δ (answers "equal" more often).
 
-use crate::data::{Dataset, labels::Segment};
+use crate::data::{
+    Dataset,
+    labels::{Label, Segment},
+};
 use crate::learn::{Error, Result};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -144,6 +147,69 @@ pub fn label(
     })
 }
 
+/// What a caller of [`teach`] may fix; the rest is set from the returns of the pairs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TeachSettings {
+    /// δ (default: 0; `equal`: 10% of the spread of the pairs' segment returns).
+    pub equal_threshold: Option<f64>,
+    /// β of the stochastic teacher.
+    pub beta: f64,
+    /// γ of the myopic teacher.
+    pub gamma: f64,
+    /// ε of the mistake teacher.
+    pub mistake_rate: f64,
+    /// The skip teacher's threshold (default: the lowest segment return of the pairs + 10%
+    /// of their spread).
+    pub skip_threshold: Option<f64>,
+}
+
+impl TeachSettings {
+    /// B-Pref's defaults, δ and the skip threshold from the pairs.
+    pub fn defaults() -> TeachSettings {
+        let d = TeacherConfig::new(TeacherKind::Oracle, 0.0);
+        TeachSettings {
+            equal_threshold: None,
+            beta: d.beta,
+            gamma: d.gamma,
+            mistake_rate: d.mistake_rate,
+            skip_threshold: None,
+        }
+    }
+}
+
+/// The teacher `kind` for labeling `pairs`: its thresholds scaled to the spread of the pairs'
+/// segment returns unless `settings` fixes them.
+pub fn teacher_for(
+    kind: TeacherKind,
+    rewards: &[f32],
+    pairs: &[(Segment, Segment)],
+    settings: &TeachSettings,
+) -> TeacherConfig {
+    let returns: Vec<f64> =
+        pairs.iter().flat_map(|(a, b)| [*a, *b]).map(|s| segment_return(rewards, s, 1.0)).collect();
+    let lowest = returns.iter().copied().fold(f64::INFINITY, f64::min);
+    let spread = returns.iter().copied().fold(f64::NEG_INFINITY, f64::max) - lowest;
+    let mut cfg = TeacherConfig::new(kind, spread);
+    if let Some(d) = settings.equal_threshold {
+        cfg.equal_threshold = d;
+    }
+    cfg.beta = settings.beta;
+    cfg.gamma = settings.gamma;
+    cfg.mistake_rate = settings.mistake_rate;
+    cfg.skip_threshold = settings.skip_threshold.unwrap_or(lowest + 0.1 * spread);
+    cfg
+}
+
+/// Labels every pair with `cfg`'s teacher (a skip is a label too, with no y).
+pub fn teach(
+    cfg: &TeacherConfig,
+    rewards: &[f32],
+    pairs: &[(Segment, Segment)],
+    rng: &mut impl Rng,
+) -> Vec<Label> {
+    pairs.iter().map(|&(a, b)| Label::by_teacher(a, b, label(cfg, rewards, a, b, rng), cfg.name())).collect()
+}
+
 /// The ground-truth rewards a teacher needs, or a message saying they are missing.
 pub fn rewards_of(ds: &Dataset) -> Result<&[f32]> {
     ds.rewards
@@ -183,5 +249,24 @@ mod tests {
         let ones = (0..n).filter(|_| label(&cfg, &r, a, b, &mut rng) == Some(1.0)).count();
         let p = ones as f64 / n as f64;
         assert!((p - 0.7109).abs() < 0.015, "{p}");
+    }
+
+    #[test]
+    fn a_teacher_for_pairs_takes_its_thresholds_from_their_returns() {
+        // Segment returns 3, 12 and 21 (spread 18, lowest 3).
+        let r: Vec<f32> = (0..9).map(|i| i as f32).collect();
+        let pairs = [(seg(0), seg(3)), (seg(6), seg(0))];
+        let d = TeachSettings::defaults();
+        let equal = teacher_for(TeacherKind::Equal, &r, &pairs, &d);
+        assert!((equal.equal_threshold - 1.8).abs() < 1e-12, "{}", equal.equal_threshold);
+        let skip = teacher_for(TeacherKind::Skip, &r, &pairs, &d);
+        assert!((skip.skip_threshold - 4.8).abs() < 1e-12, "{}", skip.skip_threshold);
+        let fixed = TeachSettings { equal_threshold: Some(9.0), skip_threshold: Some(15.0), ..d };
+        let skip = teacher_for(TeacherKind::Skip, &r, &pairs, &fixed);
+        assert_eq!((skip.equal_threshold, skip.skip_threshold), (9.0, 15.0));
+        // (3 vs 12) is below 15 on both sides: skipped; (21 vs 3) is not: a (y = 0).
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let labels = teach(&skip, &r, &pairs, &mut rng);
+        assert_eq!(labels.iter().map(|l| l.y).collect::<Vec<_>>(), [None, Some(0.0)]);
     }
 }

@@ -161,11 +161,10 @@ fn cookie_value(headers: &HeaderMap, name: &str) -> Option<String> {
         .get_all(header::COOKIE)
         .iter()
         .filter_map(|v| v.to_str().ok())
-        .flat_map(|v| v.split(';'))
-        .find_map(|kv| {
-            let (k, v) = kv.trim().split_once('=')?;
-            (k == name).then(|| v.to_string())
-        })
+        .flat_map(cookie::Cookie::split_parse)
+        .filter_map(Result::ok)
+        .find(|c| c.name() == name)
+        .map(|c| c.value().to_string())
 }
 
 /// Resolves the caller (bearer token first, then session cookie) into the request's
@@ -279,16 +278,18 @@ async fn check_csrf(req: Request, csrf: &str) -> Result<Request, HttpError> {
     }
     let content_type =
         req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
-    if let Some(boundary) = multipart_boundary(&content_type) {
+    if content_type.starts_with("multipart/form-data")
+        && let Ok(boundary) = multer::parse_boundary(&content_type)
+    {
         use futures_util::StreamExt;
         let (parts, body) = req.into_parts();
         let mut stream = body.into_data_stream();
         let mut head: Vec<u8> = Vec::new();
         let first = loop {
-            if let Some(field) = first_field(&head, &boundary) {
+            if let Some(field) = first_field(&head, &boundary).await {
                 break Some(field);
             }
-            if head.len() > 8192 {
+            if head.len() > MAX_FIRST_FIELD {
                 break None;
             }
             match stream.next().await {
@@ -321,29 +322,19 @@ async fn check_csrf(req: Request, csrf: &str) -> Result<Request, HttpError> {
     Err(HttpError::forbidden("missing or wrong CSRF token (reload the page and try again)"))
 }
 
-/// The boundary of a `multipart/form-data` content type.
-fn multipart_boundary(content_type: &str) -> Option<String> {
-    let rest = content_type.strip_prefix("multipart/form-data")?;
-    rest.split(';').find_map(|p| p.trim().strip_prefix("boundary=")).map(|b| b.trim_matches('"').to_string())
-}
+/// How much of a multipart body is read to find its first field.
+const MAX_FIRST_FIELD: usize = 8192;
 
-/// The first field of a multipart body, `(name, value)`, once `head` holds all of it.
-fn first_field(head: &[u8], boundary: &str) -> Option<(String, String)> {
-    let text = std::str::from_utf8(head).unwrap_or_else(|e| {
-        // The first part is text; what follows may not be (a file).
-        std::str::from_utf8(&head[..e.valid_up_to()]).expect("valid up to here")
-    });
-    let after = text.strip_prefix(&format!("--{boundary}\r\n"))?;
-    let (headers, rest) = after.split_once("\r\n\r\n")?;
-    let (value, _) = rest.split_once(&format!("\r\n--{boundary}"))?;
-    let name = headers
-        .lines()
-        .find(|l| l.to_ascii_lowercase().starts_with("content-disposition:"))?
-        .split(';')
-        .find_map(|p| p.trim().strip_prefix("name="))?
-        .trim_matches('"')
-        .to_string();
-    Some((name, value.to_string()))
+/// The first field of a multipart body, `(name, value)`, once `head` holds all of it (multer
+/// parses the bytes read so far; an incomplete field is `None` until more arrive).
+async fn first_field(head: &[u8], boundary: &str) -> Option<(String, String)> {
+    let bytes = axum::body::Bytes::copy_from_slice(head);
+    let stream = futures_util::stream::once(async move { Ok::<_, std::convert::Infallible>(bytes) });
+    let mut form = multer::Multipart::new(stream, boundary);
+    let field = form.next_field().await.ok()??;
+    let name = field.name()?.to_string();
+    let value = field.text().await.ok()?;
+    Some((name, value))
 }
 
 fn form_field(encoded: &str, name: &str) -> Option<String> {

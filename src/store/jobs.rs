@@ -97,6 +97,21 @@ fn job(r: &AnyRow) -> Result<Job> {
     })
 }
 
+/// The kind of the long jobs (training runs), which the queue schedules in a slot of their
+/// own and in turns between projects; `JobPayload::TrainPolicy`'s kind.
+pub const TRAINING_KIND: &str = "train_policy";
+
+/// A job to queue: its kind and payload (the app's `JobPayload` names both).
+#[derive(Debug, Clone)]
+pub struct NewJob {
+    /// The `kind` column.
+    pub kind: &'static str,
+    /// The payload.
+    pub payload: serde_json::Value,
+    /// Attempts before it is failed for good.
+    pub max_attempts: i64,
+}
+
 impl Store {
     /// Queues a job. A second queued reward retraining of a project is a
     /// [`StoreError::Conflict`] (the partial unique index `jobs_one_queued_retrain`).
@@ -133,8 +148,11 @@ impl Store {
         if j.status != JobStatus::Queued {
             return Ok(Vec::new());
         }
-        let same_slot =
-            if j.kind == "train_policy" { "kind = 'train_policy'" } else { "kind <> 'train_policy'" };
+        let same_slot = if j.kind == TRAINING_KIND {
+            format!("kind = '{TRAINING_KIND}'")
+        } else {
+            format!("kind <> '{TRAINING_KIND}'")
+        };
         let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
             "SELECT {JOB_COLS} FROM jobs WHERE {same_slot} AND (status = 'running' OR (status = 'queued' \
              AND (queued_ms < $2 OR (queued_ms = $2 AND id < $1)))) \
@@ -217,10 +235,11 @@ impl Store {
     /// Whether a training run of a project other than `project_id` waits in the queue.
     pub async fn other_project_run_waits(&self, project_id: i64) -> Result<bool> {
         let r = sqlx::query(
-            "SELECT COUNT(*) AS n FROM jobs WHERE status = 'queued' AND kind = 'train_policy' \
+            "SELECT COUNT(*) AS n FROM jobs WHERE status = 'queued' AND kind = $2 \
              AND (project_id IS NULL OR project_id <> $1)",
         )
         .bind(project_id)
+        .bind(TRAINING_KIND)
         .fetch_one(&self.pool)
         .await?;
         Ok(r.try_get::<i64, _>("n")? > 0)
@@ -259,7 +278,7 @@ impl Store {
     pub async fn claim_job_of(&self, worker: &str, lease_ms: i64, short_only: bool) -> Result<Option<Job>> {
         let now = now_ms();
         let lock = if self.kind == DbKind::Postgres { "FOR UPDATE SKIP LOCKED" } else { "" };
-        let kinds = if short_only { "AND kind <> 'train_policy'" } else { "" };
+        let kinds = if short_only { format!("AND kind <> '{TRAINING_KIND}'") } else { String::new() };
         let sql = format!(
             "UPDATE jobs SET status = 'running', worker_id = $1, lease_until_ms = $2, attempts = attempts + 1, \
              started_ms = $3 WHERE id = (SELECT id FROM jobs WHERE (status = 'queued' OR (status = 'running' \

@@ -17,11 +17,11 @@ mod users;
 mod work;
 
 pub use imports::{ImportedLabel, LabelImportRow, NewLabelImport};
-pub use jobs::{Job, JobStatus};
+pub use jobs::{Job, JobStatus, NewJob, TRAINING_KIND};
 pub use labels::{Choice, LabelRow, Shown, Submit, SubmitOutcome, UndoOutcome};
 pub use members::{MemberRole, MemberRow, Owned};
 pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRow, ProjectRow};
-pub use runs::{EvaluationRow, NewRewardVersion, RelabelRow, RewardVersionRow, RunRow};
+pub use runs::{EvaluationRow, NewRewardVersion, NewRun, RelabelRow, RewardVersionRow, RunRow};
 pub use users::{ApiTokenRow, InviteRow, Role, SessionRow, UserRow};
 pub use work::LeaseRow;
 

@@ -4,7 +4,7 @@
 //! UNIQUE: a job run again after a crash finds its row); runs and evaluations are written
 //! together with their job, so the page lists them while they are queued.
 
-use super::jobs::insert_job;
+use super::jobs::{NewJob, insert_job};
 use super::{Result, Store, StoreError, is_unique_violation, now_ms};
 use serde::Serialize;
 
@@ -149,6 +149,21 @@ pub struct EvaluationRow {
     pub report_json: Option<String>,
     /// Created.
     pub created_ms: i64,
+}
+
+/// A run to create: what names it.
+#[derive(Debug, Clone)]
+pub struct NewRun<'a> {
+    /// Project.
+    pub project_id: i64,
+    /// The relabeled dataset it trains on (`None`: ground truth).
+    pub relabel_id: Option<i64>,
+    /// Algorithm name.
+    pub algo: &'a str,
+    /// Display name.
+    pub name: &'a str,
+    /// Who launched it.
+    pub created_by: Option<i64>,
 }
 
 impl Store {
@@ -306,19 +321,13 @@ impl Store {
             .await?)
     }
 
-    /// Creates a run and its job in one transaction. `spec` and `payload` get the run's id
-    /// (its folder and the job's input name it).
-    #[allow(clippy::too_many_arguments)]
+    /// Creates a run and its job in one transaction. `spec` (the spec and the folder) and
+    /// `job` get the run's id.
     pub async fn create_run(
         &self,
-        project_id: i64,
-        relabel_id: Option<i64>,
-        algo: &str,
-        name: &str,
-        created_by: Option<i64>,
+        run: &NewRun<'_>,
         spec: impl FnOnce(i64) -> (String, String),
-        payload: impl FnOnce(i64) -> serde_json::Value,
-        max_attempts: i64,
+        job: impl FnOnce(i64) -> NewJob,
     ) -> Result<RunRow> {
         let mut tx = self.begin_write().await?;
         let r = sqlx::query(
@@ -326,24 +335,17 @@ impl Store {
              values ($1, $2, $3, $4, '', '', $5, $6)
              returning id",
         )
-        .bind(project_id)
-        .bind(relabel_id)
-        .bind(algo)
-        .bind(name)
-        .bind(created_by)
+        .bind(run.project_id)
+        .bind(run.relabel_id)
+        .bind(run.algo)
+        .bind(run.name)
+        .bind(run.created_by)
         .bind(now_ms())
         .fetch_one(&mut *tx)
         .await?;
         let id: i64 = sqlx::Row::try_get(&r, "id")?;
         let (spec_json, path) = spec(id);
-        let job_id =
-            insert_job(&mut tx, "train_policy", Some(project_id), &payload(id), max_attempts).await?;
-        sqlx::query("update runs set spec_json = $1, path = $2, job_id = $3 where id = $4")
-            .bind(spec_json)
-            .bind(path)
-            .bind(job_id)
-            .bind(id)
-            .execute(&mut *tx)
+        attach_job(&mut tx, "runs", id, run.project_id, job(id), [("spec_json", spec_json), ("path", path)])
             .await?;
         tx.commit().await?;
         self.run(id).await
@@ -367,8 +369,7 @@ impl Store {
         self.set_json("runs", "summary_json", id, summary).await
     }
 
-    /// Creates an evaluation and its job in one transaction; `path` and `payload` get its id.
-    #[allow(clippy::too_many_arguments)]
+    /// Creates an evaluation and its job in one transaction; `path` and `job` get its id.
     pub async fn create_evaluation(
         &self,
         run: &RunRow,
@@ -376,8 +377,7 @@ impl Store {
         seed: i64,
         best: bool,
         path: impl FnOnce(i64) -> String,
-        payload: impl FnOnce(i64) -> serde_json::Value,
-        max_attempts: i64,
+        job: impl FnOnce(i64) -> NewJob,
     ) -> Result<EvaluationRow> {
         let mut tx = self.begin_write().await?;
         let r = sqlx::query(
@@ -394,14 +394,7 @@ impl Store {
         .fetch_one(&mut *tx)
         .await?;
         let id: i64 = sqlx::Row::try_get(&r, "id")?;
-        let job_id =
-            insert_job(&mut tx, "evaluate", Some(run.project_id), &payload(id), max_attempts).await?;
-        sqlx::query("update evaluations set path = $1, job_id = $2 where id = $3")
-            .bind(path(id))
-            .bind(job_id)
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
+        attach_job(&mut tx, "evaluations", id, run.project_id, job(id), [("path", path(id))]).await?;
         tx.commit().await?;
         self.evaluation(id).await
     }
@@ -437,4 +430,26 @@ impl Store {
         .await?;
         Ok(sqlx::Row::try_get(&r, "n")?)
     }
+}
+
+/// The second half of creating a row that a job works on, in the row's transaction: the job,
+/// then the row's `job_id` and the columns that needed the row's id (its folder, its spec).
+async fn attach_job<const N: usize>(
+    tx: &mut sqlx::Transaction<'static, sqlx::Any>,
+    table: &'static str,
+    id: i64,
+    project_id: i64,
+    job: NewJob,
+    columns: [(&'static str, String); N],
+) -> Result<()> {
+    let job_id = insert_job(tx, job.kind, Some(project_id), &job.payload, job.max_attempts).await?;
+    let sets: Vec<String> =
+        columns.iter().enumerate().map(|(i, (c, _))| format!("{c} = ${}", i + 1)).collect();
+    let sql = format!("update {table} set {}, job_id = ${} where id = ${}", sets.join(", "), N + 1, N + 2);
+    let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+    for (_, v) in columns {
+        q = q.bind(v);
+    }
+    q.bind(job_id).bind(id).execute(&mut **tx).await?;
+    Ok(())
 }

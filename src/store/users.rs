@@ -3,8 +3,8 @@
 //! of the random value the user holds.
 
 use super::{DbKind, Result, Store, StoreError, is_unique_violation, now_ms};
-use sqlx::Row;
 use sqlx::any::AnyRow;
+use sqlx::{FromRow, Row};
 
 /// What a user may do. Ordered: a higher role may do everything a lower one may.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
@@ -39,14 +39,23 @@ impl Role {
     }
 }
 
+impl TryFrom<String> for Role {
+    type Error = String;
+
+    fn try_from(s: String) -> std::result::Result<Role, String> {
+        Role::parse(&s).ok_or_else(|| format!("stored role {s:?}"))
+    }
+}
+
 /// A user.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, FromRow)]
 pub struct UserRow {
     /// Id.
     pub id: i64,
     /// Unique name (annotators from invites get a generated one).
     pub name: String,
     /// Role.
+    #[sqlx(try_from = "String")]
     pub role: Role,
     /// The project an annotator belongs to.
     pub project_id: Option<i64>,
@@ -60,16 +69,7 @@ pub struct UserRow {
 }
 
 fn user(r: &AnyRow) -> Result<UserRow> {
-    let role: String = r.try_get("role")?;
-    Ok(UserRow {
-        id: r.try_get("id")?,
-        name: r.try_get("name")?,
-        role: Role::parse(&role).ok_or_else(|| StoreError::Invalid(format!("stored role {role:?}")))?,
-        project_id: r.try_get("project_id")?,
-        external_id: r.try_get("external_id")?,
-        created_ms: r.try_get("created_ms")?,
-        password_hash: r.try_get("password_hash")?,
-    })
+    Ok(UserRow::from_row(r)?)
 }
 
 const USER_COLS: &str = "id, name, role, project_id, external_id, created_ms, password_hash";
@@ -86,7 +86,7 @@ pub struct SessionRow {
 }
 
 /// An invite link's row.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, FromRow)]
 pub struct InviteRow {
     /// Id.
     pub id: i64,
@@ -105,7 +105,7 @@ pub struct InviteRow {
 }
 
 /// An API token's row (never the token).
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, FromRow)]
 pub struct ApiTokenRow {
     /// Id.
     pub id: i64,
@@ -451,23 +451,9 @@ const INVITE_SELECT_PROJECT: &str = "SELECT i.id, i.project_id, i.name, i.create
      (SELECT COUNT(*) FROM users u WHERE u.invite_id = i.id) AS joined FROM invites i WHERE i.project_id = $1 ORDER BY i.id";
 
 fn invite(r: &AnyRow) -> Result<InviteRow> {
-    Ok(InviteRow {
-        id: r.try_get("id")?,
-        project_id: r.try_get("project_id")?,
-        name: r.try_get("name")?,
-        created_ms: r.try_get("created_ms")?,
-        revoked_ms: r.try_get("revoked_ms")?,
-        joined: r.try_get("joined")?,
-        max_accounts: r.try_get("max_accounts")?,
-    })
+    Ok(InviteRow::from_row(r)?)
 }
 
 fn token(r: &AnyRow) -> Result<ApiTokenRow> {
-    Ok(ApiTokenRow {
-        id: r.try_get("id")?,
-        user_id: r.try_get("user_id")?,
-        name: r.try_get("name")?,
-        created_ms: r.try_get("created_ms")?,
-        revoked_ms: r.try_get("revoked_ms")?,
-    })
+    Ok(ApiTokenRow::from_row(r)?)
 }

@@ -68,15 +68,27 @@ pub struct EvaluatePayload {
 }
 
 impl JobPayload {
+    /// The kind of [`JobPayload::TrainReward`] (a project has at most one queued).
+    pub const TRAIN_REWARD: &'static str = "train_reward";
+
     /// The `kind` column.
     pub fn kind(&self) -> &'static str {
         match self {
             JobPayload::PrepareProject(_) => "prepare_project",
-            JobPayload::TrainReward(_) => "train_reward",
+            JobPayload::TrainReward(_) => Self::TRAIN_REWARD,
             JobPayload::Relabel(_) => "relabel",
-            JobPayload::TrainPolicy(_) => "train_policy",
+            JobPayload::TrainPolicy(_) => crate::store::TRAINING_KIND,
             JobPayload::Evaluate(_) => "evaluate",
             JobPayload::ImportLabels(_) => "import_labels",
+        }
+    }
+
+    /// The job to queue (its kind, its payload, the app's attempts).
+    pub fn new_job(&self) -> crate::store::NewJob {
+        crate::store::NewJob {
+            kind: self.kind(),
+            payload: serde_json::to_value(self).expect("payloads serialize"),
+            max_attempts: super::MAX_ATTEMPTS,
         }
     }
 

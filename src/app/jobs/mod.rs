@@ -137,8 +137,8 @@ impl JobCtx {
 impl App {
     /// Queues `payload` as a job of its project.
     pub async fn enqueue(&self, payload: &JobPayload, project_id: Option<i64>) -> AppResult<Job> {
-        let v = serde_json::to_value(payload).map_err(|e| AppError::Internal(e.to_string()))?;
-        Ok(self.store.enqueue_job(payload.kind(), project_id, &v, MAX_ATTEMPTS).await?)
+        let j = payload.new_job();
+        Ok(self.store.enqueue_job(j.kind, project_id, &j.payload, j.max_attempts).await?)
     }
 
     /// One job.

@@ -108,7 +108,7 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
                 // Turns: a training run that has had its turn gives the slot to another
                 // project's waiting run (checked every 5 beats).
                 beats += 1;
-                if let (Some(pid), true) = (ctx.job.project_id, ctx.job.kind == "train_policy")
+                if let (Some(pid), true) = (ctx.job.project_id, ctx.job.kind == crate::store::TRAINING_KIND)
                     && beats.is_multiple_of(5)
                     && started.elapsed() >= turn
                     && !ctx.yielded.load(Ordering::Relaxed)

@@ -47,11 +47,7 @@ fn oracle(ds: &Dataset, n: usize, len: usize, seed: u64) -> anyhow::Result<Vec<L
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let pairs = samplers::sample_pairs(ds, n, &SamplerConfig::uniform(len), None, &mut rng)?;
     let t = TeacherConfig::new(TeacherKind::Oracle, 0.0);
-    let r = teachers::rewards_of(ds)?;
-    Ok(pairs
-        .into_iter()
-        .map(|(a, b)| Label::by_teacher(a, b, teachers::label(&t, r, a, b, &mut rng), "oracle"))
-        .collect())
+    Ok(teachers::teach(&t, teachers::rewards_of(ds)?, &pairs, &mut rng))
 }
 
 /// Runs the benchmark.

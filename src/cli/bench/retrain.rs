@@ -13,7 +13,7 @@ use crate::cli::print_json;
 use crate::data::labels::Label;
 use crate::learn::pipeline::{self, FineTuneSpec, RewardSpec};
 use crate::learn::samplers::{SamplerConfig, sample_pairs};
-use crate::learn::teachers::{TeacherConfig, TeacherKind, label};
+use crate::learn::teachers::{TeacherConfig, TeacherKind, teach};
 use crate::store::{JobStatus, Role, Store};
 use anyhow::{Context, bail};
 use clap::Args as ClapArgs;
@@ -71,10 +71,10 @@ fn oracle_jsonl(ds: &crate::data::Dataset, n: usize, seed: u64) -> anyhow::Resul
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let rewards = ds.rewards.as_ref().context("the generated dataset has rewards")?;
     let teacher = TeacherConfig::new(TeacherKind::Oracle, 0.0);
+    let pairs = sample_pairs(ds, n, &SamplerConfig::uniform(50), None, &mut rng)?;
     let mut out = String::new();
-    for (a, b) in sample_pairs(ds, n, &SamplerConfig::uniform(50), None, &mut rng)? {
-        let y = label(&teacher, rewards, a, b, &mut rng);
-        let l = Label { annotator: Some("oracle".into()), ..Label::by_teacher(a, b, y, "oracle") };
+    for l in teach(&teacher, rewards, &pairs, &mut rng) {
+        let l = Label { annotator: Some("oracle".into()), ..l };
         out.push_str(&serde_json::to_string(&l)?);
         out.push('\n');
     }

@@ -1,0 +1,587 @@
+//! Every route against every role and membership, CSRF, annotators confined to their own
+//! work, bad input answered with a message, the security headers, no server path named.
+
+use super::*;
+
+/// A job no worker knows (the fixtures here never run it).
+fn noop_job() -> preflab::store::NewJob {
+    preflab::store::NewJob { kind: "noop", payload: serde_json::json!({}), max_attempts: 3 }
+}
+
+/// Rows with id 1 of every kind a route can name, all in project 1: a reward version, a
+/// relabel, a run and an evaluation (the project, its pairs, its prepare job and the
+/// annotator's invite exist already).
+async fn one_of_each(app: &App, pid: i64) {
+    let v = app
+        .store()
+        .add_reward_version(&preflab::store::NewRewardVersion {
+            project_id: pid,
+            job_id: 1,
+            parent_id: None,
+            mode: "scratch".into(),
+            path: "rewards/v1".into(),
+            label_count: 0,
+            pair_count: 0,
+            labels_sha256: String::new(),
+            aggregation: "mean".into(),
+            heldout_accuracy: None,
+            heldout_pairs: 0,
+            train_accuracy: 0.5,
+            seconds: 0.0,
+        })
+        .await
+        .unwrap();
+    let rl = app.store().add_relabel(pid, v.id, 1, "ensemble", "relabels/1.hdf5", 0, None).await.unwrap();
+    let run = app
+        .store()
+        .create_run(
+            &preflab::store::NewRun {
+                project_id: pid,
+                relabel_id: Some(rl.id),
+                algo: "dtr",
+                name: "r",
+                created_by: None,
+            },
+            |id| ("{}".into(), format!("runs/{id}")),
+            |_| noop_job(),
+        )
+        .await
+        .unwrap();
+    let e = app
+        .store()
+        .create_evaluation(&run, 1, 0, false, |id| format!("evals/{id}"), |_| noop_job())
+        .await
+        .unwrap();
+    assert_eq!((v.id, rl.id, run.id, e.id), (1, 1, 1, 1));
+}
+
+#[tokio::test]
+async fn every_route_against_every_role_and_membership() {
+    use preflab::store::MemberRole;
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    assert_eq!(pid, 1);
+    let admin = app.store().create_user("root", Role::Admin, None).await.unwrap();
+    let worker = annotator(&app, pid, "w1").await;
+    one_of_each(&app, pid).await;
+    // An outsider: a researcher who owns another project, not this one.
+    let outsider = app.store().create_user("otto", Role::Researcher, None).await.unwrap();
+    let other = preflab::app::projects::CreateProject::generated("other", "pendulum", 1000, 1);
+    app.create_project(other, Some(outsider.id)).await.unwrap();
+    let mut members = Vec::new();
+    for (name, role) in
+        [("vera", MemberRole::Viewer), ("ed", MemberRole::Editor), ("olga", MemberRole::Owner)]
+    {
+        let u = app.store().create_user(name, Role::Researcher, None).await.unwrap();
+        app.store().set_member(pid, u.id, Some(role)).await.unwrap();
+        members.push((u, role));
+    }
+    // (name, user, role in project 1)
+    let mut callers: Vec<(&str, Option<&UserRow>, Option<MemberRole>)> = vec![
+        ("nobody", None, None),
+        ("annotator", Some(&worker), None),
+        ("outsider", Some(&outsider), None),
+        ("admin", Some(&admin), None),
+    ];
+    for (u, role) in &members {
+        callers.push((u.name.as_str(), Some(u), Some(*role)));
+    }
+    let table = route_table(1 << 20);
+    assert!(table.len() >= 30, "the table is the whole API: {}", table.len());
+    let mut checked = 0;
+    for (spec, _) in &table {
+        if spec.access.need().is_some() {
+            assert!(
+                preflab::server::auth::scope_of(spec.path, &fill(spec.path)).is_some(),
+                "{} needs a project but its path names none",
+                spec.path
+            );
+        }
+        for (name, user, member) in &callers {
+            // A fresh session per request: /logout ends the one it is called with.
+            let caller = match user {
+                Some(u) => Some(session(&app, u).await),
+                None => None,
+            };
+            let (status, body) =
+                send(&app, request(&spec.method, &fill(spec.path), caller.as_ref(), "{}")).await;
+            let allowed = match (user, spec.access) {
+                (None, access) => access == Access::Public,
+                (Some(u), _) if u.role == Role::Admin => true,
+                (Some(u), Access::Member(need)) => {
+                    u.role >= Role::Researcher && member.is_some_and(|m| m >= need)
+                }
+                (Some(u), Access::Work(need)) => {
+                    u.role == Role::Annotator || member.is_some_and(|m| m >= need)
+                }
+                (Some(u), access) => access.allows(u.role),
+            };
+            let what =
+                format!("{} {} as {name}: {status} {}", spec.method, spec.path, &body[..body.len().min(160)]);
+            if allowed {
+                assert!(![StatusCode::UNAUTHORIZED, StatusCode::FORBIDDEN].contains(&status), "{what}");
+            } else if user.is_none() && spec.method == Method::GET && !spec.path.starts_with("/api/") {
+                assert_eq!(status, StatusCode::SEE_OTHER, "pages send strangers to sign in: {what}");
+            } else {
+                assert!([StatusCode::UNAUTHORIZED, StatusCode::FORBIDDEN].contains(&status), "{what}");
+            }
+            assert_ne!(status, StatusCode::INTERNAL_SERVER_ERROR, "{what}");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, table.len() * callers.len());
+}
+
+#[tokio::test]
+async fn researchers_see_only_their_projects_and_owners_manage_members() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let olga = owner(&app, pid, "olga").await;
+    let otto = app.store().create_user("otto", Role::Researcher, None).await.unwrap();
+    let (co, ct) = (session(&app, &olga).await, session(&app, &otto).await);
+    // A project a researcher creates is theirs; the list shows only the caller's.
+    let (s, text) = send(
+        &app,
+        request(&Method::POST, "/api/v1/projects", Some(&ct), r#"{"name": "otto's", "env": "pendulum", "source": {"kind": "generate", "policy": "medium-replay", "steps": 1000, "seed": 1}}"#),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{text}");
+    let theirs = serde_json::from_str::<serde_json::Value>(&text).unwrap()["project"]["id"].as_i64().unwrap();
+    let list = |c| {
+        let app = app.clone();
+        async move {
+            let (_, text) = send(&app, request(&Method::GET, "/api/v1/projects", Some(c), "")).await;
+            serde_json::from_str::<Vec<serde_json::Value>>(&text)
+                .unwrap()
+                .iter()
+                .map(|p| p["id"].as_i64().unwrap())
+                .collect::<Vec<_>>()
+        }
+    };
+    assert_eq!(list(&co).await, vec![pid]);
+    assert_eq!(list(&ct).await, vec![theirs]);
+    let (s, page) = send(&app, request(&Method::GET, "/projects", Some(&ct), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(page.contains("otto&#39;s"), "{page}");
+    assert!(!page.contains(&format!("/projects/{pid}\"")), "another's project is not listed: {page}");
+    // Otto cannot read or change olga's project; the message says why.
+    let (s, text) =
+        send(&app, request(&Method::GET, &format!("/api/v1/projects/{pid}/labels"), Some(&ct), "")).await;
+    assert_eq!(s, StatusCode::FORBIDDEN, "{text}");
+    assert!(text.contains("not a member of project"), "{text}");
+    // Olga makes him a viewer: he reads, and still cannot change.
+    let add = |role: &str| {
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/members"),
+            Some(&co),
+            &format!(r#"{{"name": "otto", "role": "{role}"}}"#),
+        )
+    };
+    let (s, text) = send(&app, add("viewer")).await;
+    assert_eq!(s, StatusCode::OK, "{text}");
+    assert!(text.contains("\"viewer\""), "{text}");
+    let (s, _) =
+        send(&app, request(&Method::GET, &format!("/api/v1/projects/{pid}/labels"), Some(&ct), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    let (s, text) = send(
+        &app,
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/settings"),
+            Some(&ct),
+            r#"{"name": "mine now"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::FORBIDDEN, "{text}");
+    assert!(text.contains("needs the editor role") && text.contains("you are a viewer"), "{text}");
+    // A viewer cannot manage members; an annotator cannot be one; the last owner stays.
+    let (s, _) = send(
+        &app,
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/members"),
+            Some(&ct),
+            r#"{"name": "otto", "role": "owner"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let w = annotator(&app, pid, "w").await;
+    let body = format!(r#"{{"name": "{}", "role": "viewer"}}"#, w.name);
+    let (s, text) =
+        send(&app, request(&Method::POST, &format!("/api/v1/projects/{pid}/members"), Some(&co), &body))
+            .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("is an annotator"), "{text}");
+    let (s, text) = send(
+        &app,
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/members"),
+            Some(&co),
+            r#"{"name": "nobody-here", "role": "viewer"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("no user called"), "{text}");
+    let (s, text) = send(
+        &app,
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/members"),
+            Some(&co),
+            r#"{"name": "olga", "role": "remove"}"#,
+        ),
+    )
+    .await;
+    assert_eq!(s, StatusCode::CONFLICT, "{text}");
+    assert!(text.contains("only owner"), "{text}");
+    let (s, text) = send(&app, add("sovereign")).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    // Removed, he is out again.
+    let (s, _) = send(&app, add("remove")).await;
+    assert_eq!(s, StatusCode::OK);
+    let (s, _) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&ct), "")).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    // The owner's page lists the members and has the form.
+    let (_, page) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&co), "")).await;
+    assert!(page.contains("id=\"members\"") && page.contains("/members\""), "{page}");
+}
+
+#[tokio::test]
+async fn unsafe_requests_need_the_sessions_csrf_token_but_api_tokens_do_not() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let worker = annotator(&app, pid, "w1").await;
+    let c = session(&app, &worker).await;
+    let path = format!("/api/v1/projects/{pid}/next");
+    let no_csrf = Request::builder()
+        .method("POST")
+        .uri(&path)
+        .header(header::COOKIE, &c.cookie)
+        .body(Body::empty())
+        .unwrap();
+    let (s, body) = send(&app, no_csrf).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(body.contains("CSRF"), "{body}");
+    let wrong = Caller { cookie: c.cookie.clone(), csrf: "nope".into() };
+    assert_eq!(send(&app, request(&Method::POST, &path, Some(&wrong), "")).await.0, StatusCode::FORBIDDEN);
+    let cross = Request::builder()
+        .method("POST")
+        .uri(&path)
+        .header(header::COOKIE, &c.cookie)
+        .header("x-csrf-token", &c.csrf)
+        .header("sec-fetch-site", "cross-site")
+        .body(Body::empty())
+        .unwrap();
+    assert_eq!(send(&app, cross).await.0, StatusCode::FORBIDDEN);
+    assert_eq!(send(&app, request(&Method::POST, &path, Some(&c), "")).await.0, StatusCode::OK);
+    // A form post carries it as a field.
+    let form = Request::builder()
+        .method("POST")
+        .uri("/logout")
+        .header(header::COOKIE, &c.cookie)
+        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+        .body(Body::from(format!("csrf={}", c.csrf)))
+        .unwrap();
+    assert_eq!(send(&app, form).await.0, StatusCode::SEE_OTHER);
+    // API tokens: no cookie, no CSRF.
+    let r = owner(&app, pid, "rita").await;
+    let token = "pfl_test_token";
+    app.store().create_api_token(r.id, "t", &token_hash(token)).await.unwrap();
+    let api = |m: &str, p: &str, body: &str| {
+        Request::builder()
+            .method(m)
+            .uri(p)
+            .header(header::AUTHORIZATION, format!("Bearer {token}"))
+            .header(header::CONTENT_TYPE, "application/json")
+            .body(Body::from(body.to_string()))
+            .unwrap()
+    };
+    let (s, body) =
+        send(&app, api("POST", &format!("/api/v1/projects/{pid}/invites"), r#"{"name":"batch"}"#)).await;
+    assert_eq!(s, StatusCode::OK, "{body}");
+    assert!(body.contains("/join/"));
+    let bad = Request::builder()
+        .uri("/api/v1/projects")
+        .header(header::AUTHORIZATION, "Bearer wrong")
+        .body(Body::empty())
+        .unwrap();
+    let (s, body) = send(&app, bad).await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED);
+    assert!(body.contains("unknown or revoked API token"));
+}
+
+#[tokio::test]
+async fn annotators_see_only_their_own_work() {
+    let db = TestDb::sqlite();
+    let (app, p1) = app_with_project(&db, 4, 2, |_| {}).await;
+    let mut req = preflab::app::projects::CreateProject::generated("other", "pendulum", 2000, 2);
+    req.initial_pairs = 3;
+    req.segment_len = 20;
+    let (p2row, _) = app.create_project(req.clone(), None).await.unwrap();
+    app.prepare_project(
+        &preflab::app::jobs::PreparePayload { project_id: p2row.id, request: req },
+        &|_, _| {},
+    )
+    .await
+    .unwrap();
+    let (a, b) = (annotator(&app, p1, "a").await, annotator(&app, p2row.id, "b").await);
+    let (ca, cb) = (session(&app, &a).await, session(&app, &b).await);
+    let (s, body) =
+        send(&app, request(&Method::POST, &format!("/api/v1/projects/{p1}/next"), Some(&ca), "")).await;
+    assert_eq!(s, StatusCode::OK, "{body}");
+    let next: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let pair_id = next["pair"]["pair_id"].as_i64().unwrap();
+    assert!(
+        next["pair"].get("a").is_none() && !body.contains("gold_y"),
+        "no a/b or answers leak to annotators"
+    );
+    // b (project 2) cannot see project 1, get its work, label its pairs.
+    for (m, p) in [
+        (Method::GET, format!("/api/v1/projects/{p1}")),
+        (Method::POST, format!("/api/v1/projects/{p1}/next")),
+    ] {
+        let (s, _) = send(&app, request(&m, &p, Some(&cb), "")).await;
+        assert_eq!(s, StatusCode::NOT_FOUND, "{m} {p}");
+    }
+    let submit = |key: &str| {
+        format!(r#"{{"pair_id":{pair_id},"choice":"left","response_ms":800,"idempotency_key":"{key}"}}"#)
+    };
+    let (s, _) = send(&app, request(&Method::POST, "/api/v1/labels", Some(&cb), &submit("b1"))).await;
+    assert_eq!(s, StatusCode::NOT_FOUND);
+    let (s, body) = send(&app, request(&Method::POST, "/api/v1/labels", Some(&ca), &submit("a1"))).await;
+    assert_eq!(s, StatusCode::OK, "{body}");
+    let label_id = serde_json::from_str::<serde_json::Value>(&body).unwrap()["label_id"].as_i64().unwrap();
+    let (s, _) =
+        send(&app, request(&Method::POST, &format!("/api/v1/labels/{label_id}/undo"), Some(&cb), "")).await;
+    assert_eq!(s, StatusCode::NOT_FOUND);
+    let (_, mine) = send(&app, request(&Method::GET, "/api/v1/me/labels", Some(&cb), "")).await;
+    assert_eq!(mine, "[]");
+    let (_, mine) = send(&app, request(&Method::GET, "/api/v1/me/labels", Some(&ca), "")).await;
+    let mine: serde_json::Value = serde_json::from_str(&mine).unwrap();
+    assert_eq!(mine[0]["id"], label_id);
+    assert_eq!(mine[0]["choice"], "left", "the answer as given");
+    // Nothing that tells a gold pair or a repeat from a query (with the undo an annotator
+    // could fix wrong gold answers).
+    for hidden in ["kind", "gold_y", "repeat_of", "a", "b", "y", "shown", "annotator_id"] {
+        assert!(mine[0].get(hidden).is_none(), "{hidden} leaks: {mine}");
+    }
+}
+
+#[tokio::test]
+async fn bad_input_gets_a_message_that_names_the_problem() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let r = owner(&app, pid, "rita").await;
+    let w = annotator(&app, pid, "a").await;
+    let (cr, cw) = (session(&app, &r).await, session(&app, &w).await);
+    let cases: Vec<(Method, String, &Caller, &str, StatusCode, &str)> = vec![
+        (Method::POST, "/api/v1/labels".into(), &cw, "{not json", StatusCode::BAD_REQUEST, "JSON"),
+        (
+            Method::POST,
+            "/api/v1/labels".into(),
+            &cw,
+            r#"{"pair_id":1,"choice":"up","response_ms":1,"idempotency_key":"k"}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "unknown variant",
+        ),
+        (
+            Method::POST,
+            "/api/v1/labels".into(),
+            &cw,
+            r#"{"pair_id":1,"choice":"left","response_ms":-5,"idempotency_key":"k"}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "response_ms",
+        ),
+        (
+            Method::POST,
+            "/api/v1/labels".into(),
+            &cw,
+            r#"{"pair_id":999,"choice":"left","response_ms":5,"idempotency_key":"k"}"#,
+            StatusCode::NOT_FOUND,
+            "pair 999",
+        ),
+        (
+            Method::POST,
+            "/api/v1/labels".into(),
+            &cw,
+            r#"{"pair_id":1,"choice":"left","response_ms":5,"idempotency_key":""}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "idempotency_key",
+        ),
+        (
+            Method::POST,
+            format!("/api/v1/projects/{pid}/next"),
+            &cw,
+            r#"{"exclude":"x"}"#,
+            StatusCode::BAD_REQUEST,
+            "expected a sequence",
+        ),
+        (
+            Method::POST,
+            "/api/v1/projects".into(),
+            &cr,
+            r#"{"name":"x","env":"mars","source":{"kind":"generate","policy":"medium","steps":5000,"seed":0}}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "unknown environment",
+        ),
+        (
+            Method::POST,
+            "/api/v1/projects".into(),
+            &cr,
+            r#"{"name":"x","env":"pendulum","source":{"kind":"generate","policy":"medium","steps":5000,"seed":0},"labels_per_pair":0}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "labels per pair",
+        ),
+        (Method::GET, "/api/v1/projects/abc".into(), &cr, "", StatusCode::BAD_REQUEST, "parse"),
+        (Method::GET, "/api/v1/projects/77".into(), &cr, "", StatusCode::NOT_FOUND, "project 77"),
+        (Method::GET, "/api/v1/nothing".into(), &cr, "", StatusCode::NOT_FOUND, "no such"),
+        (Method::GET, "/static/../Cargo.toml".into(), &cr, "", StatusCode::NOT_FOUND, ""),
+        (Method::GET, "/static/%2e%2e/Cargo.toml".into(), &cr, "", StatusCode::NOT_FOUND, ""),
+        (
+            Method::GET,
+            format!("/projects/{pid}/export/uni-rlhf/etc%2fpasswd"),
+            &cr,
+            "",
+            StatusCode::NOT_FOUND,
+            "one of",
+        ),
+    ];
+    for (m, p, c, body, want, says) in cases {
+        let (s, text) = send(&app, request(&m, &p, Some(c), body)).await;
+        assert_eq!(s, want, "{m} {p} {body}: {text}");
+        assert!(text.contains(says), "{m} {p}: {text:?} should mention {says:?}");
+    }
+    // An upload that is not HDF5 is refused before anything is stored.
+    let req = upload_request(
+        &cr,
+        &[
+            ("csrf", None, cr.csrf.as_bytes()),
+            ("name", None, b"bad"),
+            ("file", Some("x.hdf5"), b"not an hdf5 file"),
+        ],
+    );
+    let (s, text) = send(&app, req).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("not HDF5"), "{text}");
+    assert_eq!(app.store().projects().await.unwrap().len(), 1);
+}
+
+#[tokio::test]
+async fn settings_change_after_creation_and_bad_ones_are_refused() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 2, 1, |_| {}).await;
+    let w = annotator(&app, pid, "a").await;
+    let first = app.next_pair(&w, pid, &[]).await.unwrap().pair.unwrap();
+    let req = preflab::app::work::SubmitRequest {
+        pair_id: first.pair_id,
+        choice: preflab::store::Choice::Left,
+        skip_reason: None,
+        response_ms: 5,
+        idempotency_key: "k".into(),
+    };
+    app.submit(&w, &req).await.unwrap();
+    let second = app.next_pair(&w, pid, &[]).await.unwrap().pair.unwrap();
+    app.submit(
+        &w,
+        &preflab::app::work::SubmitRequest {
+            pair_id: second.pair_id,
+            idempotency_key: "k2".into(),
+            ..req.clone()
+        },
+    )
+    .await
+    .unwrap();
+    let w2 = annotator(&app, pid, "b").await;
+    assert!(app.next_pair(&w2, pid, &[]).await.unwrap().pair.is_none(), "k = 1 and both pairs labeled");
+    let r = owner(&app, pid, "rita").await;
+    let cr = session(&app, &r).await;
+    let path = format!("/api/v1/projects/{pid}/settings");
+    let body = |k: i64| {
+        format!(
+            r#"{{"name":"renamed","instructions":"Pick the one that reaches the goal.","labels_per_pair":{k},"gold_share":0.0,"repeat_share":0.0,"lease_seconds":60,"completion_code":"DONE-1"}}"#
+        )
+    };
+    let (s, text) = send(&app, request(&Method::POST, &path, Some(&cr), &body(0))).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{text}");
+    assert!(text.contains("labels per pair"), "{text}");
+    let (s, text) = send(&app, request(&Method::POST, &path, Some(&cr), &body(2))).await;
+    assert_eq!(s, StatusCode::OK, "{text}");
+    let p = app.store().project(pid).await.unwrap();
+    assert_eq!(
+        (p.settings.name.as_str(), p.settings.labels_per_pair, p.settings.lease_ms),
+        ("renamed", 2, 60_000)
+    );
+    assert!(app.next_pair(&w2, pid, &[]).await.unwrap().pair.is_some(), "raising k reopens the pairs");
+    let done = app.finished(&w, pid).await.unwrap();
+    assert_eq!(done.completion_code.as_deref(), Some("DONE-1"));
+}
+
+#[tokio::test]
+async fn every_answer_has_a_content_security_policy_and_pages_are_not_cached() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let r = owner(&app, pid, "rita").await;
+    let cr = session(&app, &r).await;
+    let router = router(AppState { app: app.clone(), secure_cookies: false });
+    let get = |path: String| {
+        let mut b = Request::builder().uri(path);
+        b = b.header(header::COOKIE, &cr.cookie);
+        b.body(Body::empty()).unwrap()
+    };
+    let page = router.clone().oneshot(get(format!("/projects/{pid}"))).await.unwrap();
+    assert_eq!(page.status(), StatusCode::OK);
+    let csp = page.headers()[header::CONTENT_SECURITY_POLICY].to_str().unwrap();
+    assert!(csp.contains("script-src 'self'") && !csp.contains("unsafe-eval"), "{csp}");
+    assert!(csp.contains("frame-ancestors 'none'"), "{csp}");
+    assert_eq!(page.headers()[header::CACHE_CONTROL], "no-store", "the page can show a one-time invite link");
+    let js = router.clone().oneshot(get("/static/annotate.js".into())).await.unwrap();
+    assert_eq!(js.status(), StatusCode::OK);
+    assert!(js.headers().contains_key(header::CONTENT_SECURITY_POLICY));
+    assert!(js.headers().get(header::CACHE_CONTROL).is_none(), "static files may be cached");
+    // No folder redirect under /static (it used to send `/static/.` to `/./`).
+    let dot = router.clone().oneshot(get("/static/.".into())).await.unwrap();
+    assert_eq!(dot.status(), StatusCode::NOT_FOUND);
+    assert!(dot.headers().get(header::LOCATION).is_none());
+}
+
+#[tokio::test]
+async fn a_client_cannot_name_a_server_file_and_errors_name_no_server_path() {
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let r = app.store().create_user("rita", Role::Researcher, None).await.unwrap();
+    let cr = session(&app, &r).await;
+    let body = r#"{"name":"x","env":"pendulum","source":{"kind":"upload","path":"preflab.db","name":"x"}}"#;
+    let (s, msg) = send(&app, request(&Method::POST, "/api/v1/projects", Some(&cr), body)).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST, "{msg}");
+    assert!(msg.contains("set by the server"), "{msg}");
+    // A file the reader refuses: the message names the researcher's file, not the server's path.
+    let cfg = preflab::data::generate::GenerateConfig {
+        env: "pendulum".into(),
+        policy: preflab::data::generate::PolicyKind::Medium,
+        steps: 500,
+        seed: 1,
+    };
+    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
+    let uploads = db.dir.path().join("uploads");
+    std::fs::create_dir_all(&uploads).unwrap();
+    let good = uploads.join("good.hdf5");
+    preflab::data::d4rl::write(&ds, &good, preflab::data::d4rl::Precision::F32).unwrap();
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(uploads.join("cut.hdf5"), &bytes[..bytes.len() / 3]).unwrap();
+    let mut req = preflab::app::projects::CreateProject::generated("cut", "pendulum", 500, 1);
+    req.source = preflab::app::projects::Source::Upload {
+        path: "uploads/cut.hdf5".into(),
+        name: "my-run.hdf5".into(),
+    };
+    let (p, _) = app.create_project(req.clone(), None).await.unwrap();
+    let payload = preflab::app::jobs::PreparePayload { project_id: p.id, request: req };
+    let err = app.prepare_project(&payload, &|_, _| {}).await.unwrap_err().to_string();
+    let dir = db.dir.path().canonicalize().unwrap().display().to_string();
+    assert!(!err.contains(&dir) && !err.contains(&db.dir.path().display().to_string()), "{err}");
+    assert!(err.contains("my-run.hdf5"), "the file as the researcher named it: {err}");
+}

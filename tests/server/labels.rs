@@ -1,0 +1,223 @@
+//! Labels through the HTTP layer: a removed member, exports with the side shown, the pair cap of
+//! "label here", label imports.
+
+use super::*;
+
+#[tokio::test]
+async fn a_member_removed_from_a_project_labels_nothing_more_and_gives_back_their_pairs() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let ed = app.store().create_user("ed", Role::Researcher, None).await.unwrap();
+    app.store().set_member(pid, ed.id, Some(MemberRole::Editor)).await.unwrap();
+    let first = app.next_pair(&ed, pid, &[]).await.unwrap().pair.unwrap();
+    let second = app.next_pair(&ed, pid, &[first.pair_id]).await.unwrap().pair.unwrap();
+    let submit = |pair_id: i64, key: &str| preflab::app::work::SubmitRequest {
+        pair_id,
+        choice: preflab::store::Choice::Left,
+        skip_reason: None,
+        response_ms: 900,
+        idempotency_key: key.into(),
+    };
+    let done = app.submit(&ed, &submit(first.pair_id, "k1")).await.unwrap();
+    app.store().set_member(pid, ed.id, None).await.unwrap();
+    // The pair leased before the removal is not theirs to label any more, nor the label to undo.
+    let c = session(&app, &ed).await;
+    let body = serde_json::json!({"pair_id": second.pair_id, "choice": "left", "response_ms": 900,
+        "idempotency_key": "k2"});
+    let (status, text) =
+        send(&app, request(&Method::POST, "/api/v1/labels", Some(&c), &body.to_string())).await;
+    assert_eq!(status, StatusCode::FORBIDDEN, "{text}");
+    assert!(text.contains("not a member of project"), "{text}");
+    let (status, text) =
+        send(&app, request(&Method::POST, &format!("/api/v1/labels/{}/undo", done.label_id), Some(&c), "{}"))
+            .await;
+    assert_eq!(status, StatusCode::FORBIDDEN, "{text}");
+    let labels = app.store().labels(pid).await.unwrap();
+    assert_eq!(labels.iter().filter(|l| l.annotator_id == ed.id).count(), 1, "only the label made before");
+    // Made a viewer: no labeling either. The pairs they held went back: another member gets
+    // both of them at once.
+    app.store().set_member(pid, ed.id, Some(MemberRole::Viewer)).await.unwrap();
+    assert!(matches!(
+        app.submit(&ed, &submit(second.pair_id, "k3")).await,
+        Err(preflab::app::AppError::Forbidden(_))
+    ));
+    let olga = owner(&app, pid, "olga").await;
+    let mut got = Vec::new();
+    while let Some(p) = app.next_pair(&olga, pid, &got).await.unwrap().pair {
+        got.push(p.pair_id);
+    }
+    assert!(got.contains(&second.pair_id), "the removed member's lease was kept: {got:?}");
+}
+
+#[tokio::test]
+async fn exports_hold_the_labels_with_their_shown_order() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let r = owner(&app, pid, "rita").await;
+    let w = annotator(&app, pid, "a").await;
+    let mut stored = Vec::new();
+    while let Some(p) = app.next_pair(&w, pid, &[]).await.unwrap().pair {
+        // One skip whose reason a spreadsheet would run as a formula.
+        let skip = stored.is_empty();
+        let req = preflab::app::work::SubmitRequest {
+            pair_id: p.pair_id,
+            choice: if skip { preflab::store::Choice::Skip } else { preflab::store::Choice::Right },
+            skip_reason: skip.then(|| r#"=HYPERLINK("http://evil.example","x")"#.to_string()),
+            response_ms: 1000,
+            idempotency_key: format!("k{}", p.pair_id),
+        };
+        stored.push(app.submit(&w, &req).await.unwrap());
+    }
+    let cr = session(&app, &r).await;
+    let (s, jsonl) =
+        send(&app, request(&Method::GET, &format!("/projects/{pid}/export/labels.jsonl"), Some(&cr), ""))
+            .await;
+    assert_eq!(s, StatusCode::OK);
+    let lines: Vec<serde_json::Value> = jsonl.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 4);
+    for l in lines.iter().filter(|l| l.get("skip").is_none_or(|s| s.is_null())) {
+        // "right" is b when a is on the left, a when b is.
+        let want = if l["shown"] == "a_left" { 1.0 } else { 0.0 };
+        assert_eq!(l["y"].as_f64().unwrap(), want, "{l}");
+        assert_eq!(l["response_ms"], 1000);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let labels = dir.path().join("labels.jsonl");
+    std::fs::write(&labels, &jsonl).unwrap();
+    let back = preflab::data::labels::read_jsonl(&labels).unwrap();
+    assert_eq!(back.len(), 4, "the export is preflab's own label file");
+    let (s, csv) =
+        send(&app, request(&Method::GET, &format!("/projects/{pid}/export/labels.csv"), Some(&cr), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(csv.lines().count(), 5);
+    assert!(!csv.contains(",=HYPERLINK") && !csv.contains(",\"=HYPERLINK"), "a formula cell: {csv}");
+    assert!(csv.contains(r#""'=HYPERLINK(""http://evil.example"",""x"")""#), "{csv}");
+    // A project that does not exist has no export (not an empty 200), and the page says so.
+    for part in ["labels.jsonl", "labels.csv", "uni-rlhf/human_label"] {
+        let (s, body) =
+            send(&app, request(&Method::GET, &format!("/projects/999/export/{part}"), Some(&cr), "")).await;
+        assert_eq!(s, StatusCode::NOT_FOUND, "{part}");
+        assert!(!body.starts_with('{'), "a page, not JSON: {body}");
+    }
+    let (s, _) = send(
+        &app,
+        request(&Method::GET, &format!("/projects/{pid}/export/uni-rlhf/human_label"), Some(&cr), ""),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn label_here_holds_the_projects_pair_cap() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    label_all(&app, pid).await;
+    let job = app.request_reward_version(pid, true, "test").await.unwrap();
+    let j = work_until_ended(&app, job.id).await;
+    let v = j.result.unwrap()["reward_version_id"].as_i64().unwrap();
+    // At the cap (the fixture's cap is its pair count): refused, naming it.
+    let err = app.label_here(v, 5, 7).await.unwrap_err();
+    assert!(matches!(err, preflab::app::AppError::Conflict(_)), "{err:?}");
+    assert!(err.to_string().contains("the most it may (4)"), "{err}");
+    // Two below it: two of the seven asked for, then refused again.
+    let mut cfg = preflab::app::AppConfig::new(db.dir.path());
+    cfg.max_query_pairs = 6;
+    let roomier = App::new(app.store().clone(), cfg);
+    let (added, _) = roomier.label_here(v, 5, 7).await.unwrap();
+    assert_eq!(added, 2);
+    assert_eq!(app.store().query_pair_count(pid).await.unwrap(), 6);
+    assert!(matches!(roomier.label_here(v, 5, 7).await, Err(preflab::app::AppError::Conflict(_))));
+}
+
+#[tokio::test]
+async fn a_label_import_is_a_job_counted_once_all_or_nothing_and_its_pairs_go_to_no_annotator() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 40, 1, |_| {}).await;
+    let rita = owner(&app, pid, "rita").await;
+    let cr = session(&app, &rita).await;
+    let pairs = app.store().pairs(pid).await.unwrap();
+    // 30 copies of 40 pairs: 1200 labels, three batches.
+    let body = label_file(&pairs, 30, "");
+    let import = |body: String| {
+        request(
+            &Method::POST,
+            &format!("/api/v1/projects/{pid}/labels/import?name=crowd.jsonl"),
+            Some(&cr),
+            &body,
+        )
+    };
+    let (s, text) = send(&app, import(body.clone())).await;
+    assert_eq!(s, StatusCode::ACCEPTED, "{text}");
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["import"]["state"], "queued");
+    assert_eq!(v["import"]["file_name"], "crowd.jsonl");
+    assert!(v["import"].get("path").is_none(), "no server path in the answer: {v}");
+    let job_id = v["job"]["id"].as_i64().unwrap();
+    assert_eq!(app.store().labels(pid).await.unwrap().len(), 0, "nothing counts before the job");
+    // The same file again, while the first is queued: refused, naming the first.
+    let (s, text) = send(&app, import(body.clone())).await;
+    assert_eq!(s, StatusCode::CONFLICT, "{text}");
+    assert!(text.contains("imported into this project already") && text.contains("crowd.jsonl"), "{text}");
+
+    let job = run_jobs_until(&app, |j| j.finished_ms.is_some(), job_id).await;
+    assert_eq!(job.status, preflab::store::JobStatus::Done, "{job:?}");
+    assert_eq!(job.result.as_ref().unwrap()["labels"], 1200);
+    assert_eq!(job.progress.as_ref().unwrap()["done"], 1200, "{:?}", job.progress);
+    assert_eq!(app.store().labels(pid).await.unwrap().len(), 1200);
+    assert_eq!(app.store().crowd_label_count(pid).await.unwrap(), 1200);
+    let imports = app.label_imports(pid).await.unwrap();
+    assert_eq!(
+        (imports[0].state.as_str(), imports[0].imported, imports[0].total),
+        ("done", 1200, Some(1200))
+    );
+    assert!(!app.config().data_dir.join(&imports[0].path).exists(), "the stored file goes once read");
+    // Imported twice: still 1200.
+    let (s, text) = send(&app, import(body.clone())).await;
+    assert_eq!(s, StatusCode::CONFLICT, "{text}");
+    assert!(text.contains("1200 labels"), "{text}");
+    assert_eq!(app.store().labels(pid).await.unwrap().len(), 1200);
+
+    // A file whose last line is wrong stores nothing, and says which line.
+    let bad = label_file(
+        &pairs,
+        20,
+        "{\"a\": {\"start\": 0, \"len\": 5}, \"b\": {\"start\": 9, \"len\": 5}, \"y\": 2}\n",
+    );
+    let (s, text) = send(&app, import(bad)).await;
+    assert_eq!(s, StatusCode::ACCEPTED, "{text}");
+    let job_id = serde_json::from_str::<serde_json::Value>(&text).unwrap()["job"]["id"].as_i64().unwrap();
+    let job = run_jobs_until(&app, |j| j.finished_ms.is_some(), job_id).await;
+    assert_eq!(job.status, preflab::store::JobStatus::Failed);
+    let err = job.error.unwrap();
+    assert!(err.contains("line 801") && err.contains("outside [0, 1]"), "{err}");
+    assert!(!err.contains(&app.config().data_dir.display().to_string()), "no server path: {err}");
+    assert_eq!(app.store().labels(pid).await.unwrap().len(), 1200, "all or nothing");
+    assert_eq!(app.store().pairs(pid).await.unwrap().len(), 40 + 1200, "the failed import's pairs are gone");
+
+    // The project's own pairs go to annotators; the imported ones (already labeled) do not.
+    let w = annotator(&app, pid, "w").await;
+    let own: std::collections::HashSet<i64> = pairs.iter().map(|p| p.id).collect();
+    let mut served = 0;
+    while let Some(p) = app.next_pair(&w, pid, &[]).await.unwrap().pair {
+        assert!(own.contains(&p.pair_id), "pair {} is an imported one", p.pair_id);
+        let submit = preflab::store::Submit {
+            pair_id: p.pair_id,
+            annotator_id: w.id,
+            choice: preflab::store::Choice::Left,
+            skip_reason: None,
+            response_ms: 1,
+            idempotency_key: format!("k{served}"),
+        };
+        app.store().submit_label(&submit).await.unwrap();
+        served += 1;
+        assert!(served <= 40);
+    }
+    assert_eq!(served, 40);
+    // The page lists the imports.
+    let (s, page) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&cr), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(
+        page.contains("crowd.jsonl") && page.contains("1200 / 1200") && page.contains("line 801"),
+        "{page}"
+    );
+}
