@@ -962,6 +962,9 @@ def main():
     p.add_argument("--threads", type=int, default=2, help="torch threads and RAYON_NUM_THREADS for preflab")
     p.add_argument("--out", default="authors-peer", help="working folder (resumable)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--results", help="also write each side's run as a record of the committed results table "
+                   "(DIR/peer/<dataset>/, read by `preflab bench report`); use --episodes 50 --eval-seed 2000000, "
+                   "the table's final evaluation")
     a = p.parse_args()
     check_packages()
 
@@ -1036,6 +1039,9 @@ def main():
     results = {"authors": [], "preflab": []}
     checks = []
     for seed in range(a.seeds):
+        if a.results and all(os.path.exists(record_path(a, settings, side, seed)) for side in PEER_METHODS):
+            say(f"seed {seed}: both sides are recorded in {a.results}; skipped")
+            continue
         d = os.path.join(adir, f"seed{seed}")
         os.makedirs(d, exist_ok=True)
         s = dict(base, **net, seed=seed, trajectories=traj, weights=os.path.join(d, "weights.pt"),
@@ -1055,6 +1061,8 @@ def main():
             run_stage("adapt", s, os.path.join(d, "adapt.log"))
         checks.append(read_json(s["check"]))
         ev = evaluate(pf, s["bundle"], a, os.path.join(d, "eval.json"))
+        if a.results:
+            write_record(a, pf, settings, "authors", seed, ev, t["seconds"])
         results["authors"].append(dict(seed=seed, eval=ev, seconds_per_step=t["seconds_per_step"],
                                        train_seconds=t["seconds"], final_losses=t["final_losses"],
                                        max_return=t["max_return"], trajectories=t["trajectories"],
@@ -1064,13 +1072,72 @@ def main():
         summary = preflab_train(pf, a, data, run, seed)
         ev = evaluate(pf, run, a, os.path.join(out, "preflab", f"eval-seed{seed}.json"))
         pol = read_json(os.path.join(run, "policy", "policy.json"))
+        if a.results:
+            write_record(a, pf, settings, "preflab", seed, ev, summary["seconds"])
         results["preflab"].append(dict(seed=seed, eval=ev, seconds_per_step=summary["seconds"] / max(summary["steps"], 1),
                                        train_seconds=summary["seconds"], final_losses=summary.get("final_losses"),
                                        max_return=pol["policy"]["inference"]["max_return"],
                                        busy_before=read_optional(os.path.join(run, "busy.json")).get("busy_before")))
     save_times()
+    if not results["authors"]:
+        say("every seed was recorded before: nothing to report here (`preflab bench report` reads the records)")
+        return
     diag = reward_diagnostics(data, pkl)
     report(a, results, checks, diag, times, reward_info)
+
+
+# The two sides as columns of the results table (`preflab bench report`, suite "peer").
+PEER_METHODS = {"authors": "DTR authors", "preflab": "DTR preflab"}
+
+
+def slug(name):
+    """results.rs's slug: lowercase ASCII letters and digits, everything else '-'."""
+    return "".join(c.lower() if c.isascii() and c.isalnum() else "-" for c in name)
+
+
+def record_inputs(a, settings, side, seed):
+    """What decides one side's run, and its SHA-256."""
+    inputs = dict(suite="peer", dataset=a.dataset, method=PEER_METHODS[side], side=side, seed=seed,
+                  settings=settings, final_eval=dict(episodes=a.episodes, seed=a.eval_seed),
+                  script="scripts/authors_peer.py")
+    text = json.dumps(inputs, separators=(",", ":"), sort_keys=True)
+    return inputs, hashlib.sha256(text.encode()).hexdigest()
+
+
+def record_path(a, settings, side, seed):
+    _, digest = record_inputs(a, settings, side, seed)
+    return os.path.join(a.results, "peer", slug(a.dataset), f"{slug(PEER_METHODS[side])}-seed{seed}-{digest[:12]}.json")
+
+
+def write_record(a, pf, settings, side, seed, ev, train_seconds):
+    """One side's run as a RunRecord (src/cli/bench/results.rs) under --results: the inputs
+    are the script's settings, the side and the final evaluation's protocol; a record whose
+    inputs are the same is the same run."""
+    method = PEER_METHODS[side]
+    inputs, digest = record_inputs(a, settings, side, seed)
+    path = record_path(a, settings, side, seed)
+    if os.path.exists(path):
+        return
+    n = ev["episodes"]
+    returns = ev.get("returns") or []
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    commit = subprocess.run(["git", "-C", repo, "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "-C", repo, "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                           text=True).stdout.strip()
+    version = subprocess.run([pf.binary, "--version"], capture_output=True, text=True).stdout.split()[-1:] or ["?"]
+    model = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
+    record = dict(
+        suite="peer", dataset=a.dataset, method=method, seed=seed, steps=a.steps, protocol="steps",
+        config_hash=digest, inputs=inputs, commit=commit + ("-dirty" if dirty else ""), preflab_version=version[0],
+        curve=[], final_eval=dict(episodes=n, seed=ev["seed"], score=ev["normalized_score_mean"], se=ev.get("normalized_score_se"),
+                                  return_mean=ev["return_mean"], seconds=ev.get("seconds") or 0.0),
+        train_seconds=train_seconds, eval_seconds=0.0, machine=f"{model}, {os.cpu_count()} cores",
+        finished_unix=int(time.time()),
+    )
+    assert len(returns) in (0, n)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    write_json(path, record)
+    say(f"record {path}")
 
 
 def preflab_train(pf, a, data, run, seed):
@@ -1098,7 +1165,7 @@ def evaluate(pf, policy, a, path):
             return ev
     ev = pf.json("eval", "--policy", policy, "--env", a.env, "--episodes", a.episodes, "--seed", a.eval_seed)
     ev = {k: ev.get(k) for k in ["episodes", "return_mean", "return_std", "normalized_score_mean",
-                                  "normalized_score_std", "returns"]}
+                                  "normalized_score_std", "normalized_score_se", "returns", "seconds"]}
     ev["seed"] = a.eval_seed
     write_json(path, ev)
     return ev
