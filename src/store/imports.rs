@@ -7,11 +7,11 @@
 
 use super::{Result, Store, StoreError, is_unique_violation, now_ms};
 use serde::Serialize;
-use sqlx::Row;
 use sqlx::any::AnyRow;
+use sqlx::{FromRow, Row};
 
 /// One row of `label_imports`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, FromRow)]
 pub struct LabelImportRow {
     /// Id.
     pub id: i64,
@@ -85,23 +85,7 @@ const IMPORT_COLS: &str = "id, project_id, actor_id, label_as, sha256, file_name
      total, imported, error, created_ms, finished_ms";
 
 fn import_row(r: &AnyRow) -> Result<LabelImportRow> {
-    Ok(LabelImportRow {
-        id: r.try_get("id")?,
-        project_id: r.try_get("project_id")?,
-        actor_id: r.try_get("actor_id")?,
-        label_as: r.try_get("label_as")?,
-        sha256: r.try_get("sha256")?,
-        file_name: r.try_get("file_name")?,
-        path: r.try_get("path")?,
-        bytes: r.try_get("bytes")?,
-        state: r.try_get("state")?,
-        job_id: r.try_get("job_id")?,
-        total: r.try_get("total")?,
-        imported: r.try_get("imported")?,
-        error: r.try_get("error")?,
-        created_ms: r.try_get("created_ms")?,
-        finished_ms: r.try_get("finished_ms")?,
-    })
+    Ok(LabelImportRow::from_row(r)?)
 }
 
 impl Store {

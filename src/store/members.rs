@@ -3,7 +3,7 @@
 
 use super::{Result, Store, StoreError, now_ms};
 use serde::Serialize;
-use sqlx::Row;
+use sqlx::{FromRow, Row};
 
 /// A researcher's role in one project. Ordered: a higher one may do everything a lower may.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, serde::Deserialize)]
@@ -38,14 +38,23 @@ impl MemberRole {
     }
 }
 
+impl TryFrom<String> for MemberRole {
+    type Error = String;
+
+    fn try_from(s: String) -> std::result::Result<MemberRole, String> {
+        MemberRole::parse(&s).ok_or_else(|| format!("stored member role {s:?}"))
+    }
+}
+
 /// One member of a project.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, FromRow)]
 pub struct MemberRow {
     /// The user.
     pub user_id: i64,
     /// Their name.
     pub name: String,
     /// Their role in the project.
+    #[sqlx(try_from = "String")]
     pub role: MemberRole,
     /// Added, epoch ms.
     pub added_ms: i64,
@@ -152,18 +161,7 @@ impl Store {
         .bind(project_id)
         .fetch_all(&self.pool)
         .await?;
-        rows.iter()
-            .map(|r| {
-                let role: String = r.try_get("role")?;
-                Ok(MemberRow {
-                    user_id: r.try_get("user_id")?,
-                    name: r.try_get("name")?,
-                    role: MemberRole::parse(&role)
-                        .ok_or_else(|| StoreError::Invalid(format!("stored member role {role:?}")))?,
-                    added_ms: r.try_get("added_ms")?,
-                })
-            })
-            .collect()
+        Ok(rows.iter().map(MemberRow::from_row).collect::<std::result::Result<_, _>>()?)
     }
 
     /// Adds a member or changes their role (`None` removes them). A project keeps at least one

@@ -1,8 +1,8 @@
 //! Projects, their datasets (files under the data dir, hash recorded) and segment pairs.
 
 use super::{Result, Store, StoreError, now_ms};
-use sqlx::Row;
 use sqlx::any::AnyRow;
+use sqlx::{FromRow, Row};
 
 /// A dataset file to record.
 #[derive(Debug, Clone)]
@@ -24,7 +24,7 @@ pub struct NewDataset {
 }
 
 /// A recorded dataset.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, FromRow)]
 pub struct DatasetRow {
     /// Id.
     pub id: i64,
@@ -39,13 +39,14 @@ pub struct DatasetRow {
     /// Drawing environment.
     pub env: Option<String>,
     /// Raw rows.
+    #[sqlx(rename = "rows_count")]
     pub rows: i64,
     /// Episodes.
     pub episodes: i64,
 }
 
 /// A project's settings at creation.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, FromRow)]
 pub struct NewProject {
     /// Name.
     pub name: String,
@@ -77,7 +78,7 @@ pub struct NewProject {
 }
 
 /// A stored project.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, FromRow)]
 pub struct ProjectRow {
     /// Id.
     pub id: i64,
@@ -87,6 +88,7 @@ pub struct ProjectRow {
     pub dataset_id: Option<i64>,
     /// Settings.
     #[serde(flatten)]
+    #[sqlx(flatten)]
     pub settings: NewProject,
     /// Created, epoch ms.
     pub created_ms: i64,
@@ -191,27 +193,7 @@ const PROJECT_COLS: &str = "id, status, dataset_id, name, env, instructions, seg
     retrain_every, aggregation";
 
 fn project(r: &AnyRow) -> Result<ProjectRow> {
-    Ok(ProjectRow {
-        id: r.try_get("id")?,
-        status: r.try_get("status")?,
-        dataset_id: r.try_get("dataset_id")?,
-        created_ms: r.try_get("created_ms")?,
-        settings: NewProject {
-            name: r.try_get("name")?,
-            env: r.try_get("env")?,
-            instructions: r.try_get("instructions")?,
-            segment_len: r.try_get("segment_len")?,
-            sampler: r.try_get("sampler")?,
-            labels_per_pair: r.try_get("labels_per_pair")?,
-            gold_share: r.try_get("gold_share")?,
-            repeat_share: r.try_get("repeat_share")?,
-            practice_pairs: r.try_get("practice_pairs")?,
-            lease_ms: r.try_get("lease_ms")?,
-            completion_code: r.try_get("completion_code")?,
-            retrain_every: r.try_get("retrain_every")?,
-            aggregation: r.try_get("aggregation")?,
-        },
-    })
+    Ok(ProjectRow::from_row(r)?)
 }
 
 impl Store {
@@ -243,16 +225,7 @@ impl Store {
         .fetch_optional(&self.pool)
         .await?
         .ok_or_else(|| StoreError::NotFound(format!("dataset {id}")))?;
-        Ok(DatasetRow {
-            id: r.try_get("id")?,
-            name: r.try_get("name")?,
-            path: r.try_get("path")?,
-            sha256: r.try_get("sha256")?,
-            format: r.try_get("format")?,
-            env: r.try_get("env")?,
-            rows: r.try_get("rows_count")?,
-            episodes: r.try_get("episodes")?,
-        })
+        Ok(DatasetRow::from_row(&r)?)
     }
 
     /// Creates a project in `preparing` state; its creator (if a user) is its owner.
