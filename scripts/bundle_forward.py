@@ -4,8 +4,10 @@ only, and replays an evaluation episode written by `preflab eval --mcap`: for ev
 step it rebuilds the policy's context from the logged observations and actions, computes the
 action the bundle's networks choose, and compares it with the action preflab took.
 
-Supports the bundles `preflab train` writes: `decision-transformer` (DTR / Pb-DT, argmax
-candidate selection, so that the choice is deterministic) and `mlp` (TD3+BC / IQL).
+Supports the bundles `preflab train` writes: `decision-transformer` (DTR / Pb-DT) and `mlp`
+(TD3+BC / IQL). Under argmax selection the script makes the choice itself; under softmax the
+draw is random, so it takes the logged step's return-to-go token (noise included) and Q, and
+checks the candidate of the target whose history with that token gives that Q.
 
 Usage: python scripts/bundle_forward.py --bundle RUN/policy --mcap DIR/episode-0000.mcap
 Prints one JSON line: {"steps": N, "max_abs_diff": D, "algo": ...}.
@@ -104,15 +106,14 @@ class DtPolicy:
         self.critic = spec["critic"]
         self.cw = load_file(os.path.join(bundle, "critic.safetensors")) if self.critic else None
         self.arch, self.inf = spec["architecture"], spec["inference"]
-        if self.critic and self.inf["selection"] != "argmax":
-            raise SystemExit("softmax selection is random: replay a bundle with selection argmax")
+        self.softmax = bool(self.critic) and self.inf["selection"] == "softmax"
         inf = self.inf
         self.mean, self.std = np.array(inf["state_mean"], np.float32), np.array(inf["state_std"], np.float32)
         self.states, self.actions = [], []
         self.r0 = [np.float32(c * inf["max_return"] / inf["rtg_scale"]) for c in inf["rtg_multipliers"]]
         self.rtgs = [[r] for r in self.r0]
 
-    def act(self, obs, taken=None):
+    def act(self, obs, taken=None, logged=None):
         inf, arch = self.inf, self.arch
         self.states.append((np.array(obs, np.float32) - self.mean) / self.std)
         self.actions.append(np.zeros(arch["act_dim"], np.float32))
@@ -133,10 +134,23 @@ class DtPolicy:
         rtg = np.zeros((n, k, 1), np.float32)
         for i, hist in enumerate(self.rtgs):
             rtg[i, pad:, 0] = hist[len(hist) - real:]
+        if self.softmax:
+            # The sampled row's current token, as logged (its unscaled target, noise included).
+            rtg[:, k - 1, 0] = np.float32(logged["rtg"] / inf["rtg_scale"])
         rep = lambda x: np.repeat(x[None], n, axis=0)
         cand = dt_forward(self.w, arch, rtg, rep(s), rep(ac), rep(ts), rep(mask))[:, k - 1]
         chosen = 0
-        if self.critic:
+        if self.softmax:
+            q = min_q(self.cw, self.critic, np.concatenate([rep(self.states[-1]), cand], 1))
+            gap = np.abs(q - logged["q"])
+            chosen = int(np.argmin(gap))
+            # Targets whose candidates score the logged Q within float32 noise (an untrained
+            # critic barely tells them apart): the one nearest the action preflab took.
+            tied = np.flatnonzero(gap <= 1e-5 * (1 + abs(logged["q"])))
+            if taken is not None and len(tied) > 1:
+                u = to_unit(inf["action_scale"], np.array(taken, np.float32))
+                chosen = int(tied[np.argmin(np.abs(cand[tied] - u).max(axis=1))])
+        elif self.critic:
             q = min_q(self.cw, self.critic, np.concatenate([rep(self.states[-1]), cand], 1))
             chosen = int(np.argmax(q))
             # Candidates whose Q ties the best within float32 noise may be chosen either way:
@@ -162,7 +176,7 @@ class MlpPolicy:
         self.w = load_file(os.path.join(bundle, "actor.safetensors"))
         self.spec = spec
 
-    def act(self, obs, taken=None):
+    def act(self, obs, taken=None, logged=None):
         n = self.spec["state_norm"]
         s = (np.array(obs, np.float32) - np.array(n["mean"], np.float32)) / np.array(n["std"], np.float32)
         a = self.spec["actor"]
@@ -186,7 +200,7 @@ def main():
     with open(args.mcap, "rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages(topics=["/rollout/step"]):
             step = json.loads(message.data)
-            ours = policy.act(step["observation"], step["action"])
+            ours = policy.act(step["observation"], step["action"], step)
             theirs = np.array(step["action"], np.float64)
             # preflab clips to the action box before stepping.
             worst = max(worst, float(np.abs(ours - theirs).max()))

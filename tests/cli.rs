@@ -260,3 +260,15 @@ fn dataset_bad_input_fails_clearly() {
         &["x.hdf5"],
     );
 }
+
+/// `dataset generate --help` names every behaviour policy it takes (issue 25: `waypoints` was
+/// missing from it).
+#[test]
+fn generate_help_names_every_policy() {
+    let out = preflab(&["dataset", "generate", "--help"]);
+    assert!(out.status.success());
+    let help = String::from_utf8_lossy(&out.stdout);
+    for p in preflab::data::generate::PolicyKind::ALL {
+        assert!(help.contains(p.name()), "--help does not name {}: {help}", p.name());
+    }
+}

@@ -413,7 +413,7 @@ with h5py.File({h:?}, "r") as f:
         lineage = f["metadata/preflab_lineage"][()]
     if isinstance(lineage, bytes):
         lineage = lineage.decode()
-    out = dict(steps=steps, rows=int(f["rewards"].shape[0]), gt="ground_truth_rewards" in f["infos"],
+    out = dict(steps=steps, rows=int(f["rewards"].shape[0]), gt=list(f["infos/ground_truth_rewards"].shape),
                lineage=json.loads(lineage))
 print(json.dumps(out))
 "#,
@@ -422,7 +422,8 @@ print(json.dumps(out))
         ));
         assert!(got["steps"].as_u64().unwrap() > 0, "{got}");
         assert_eq!(got["rows"].as_u64().unwrap() as usize, crowd.ds.len());
-        assert_eq!(got["gt"], true);
+        // The environment's reward beside the learned one, shaped as `rewards` is: (N,).
+        assert_eq!(got["gt"], serde_json::json!([crowd.ds.len()]), "{got}");
         assert_eq!(got["lineage"]["reward_version"]["version"], 2);
     }
 }

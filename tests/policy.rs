@@ -150,8 +150,10 @@ fn mcap_rollouts_and_bundles_read_in_python() {
     if !common::python_has(&needs, "mcap_rollouts_and_bundles_read_in_python") {
         return;
     }
-    for algo in ["dtr", "td3bc"] {
-        let run = dir.join(format!("run-{algo}"));
+    // DTR twice: the paper's argmax, which the NumPy replay decides itself, and the code's
+    // softmax draw, which it checks through the logged return-to-go token and Q.
+    for (algo, selection) in [("dtr", "argmax"), ("dtr", "softmax"), ("td3bc", "")] {
+        let run = dir.join(format!("run-{algo}{selection}"));
         let run_s = run.to_str().unwrap();
         let mut a = vec![
             "train",
@@ -170,13 +172,12 @@ fn mcap_rollouts_and_bundles_read_in_python() {
         ];
         if algo == "dtr" {
             a.extend(TINY);
-            // The paper's argmax, so that the NumPy replay can make the same choice.
-            a.extend(["--set", "selection=argmax"]);
+            a.extend(["--set", if selection == "argmax" { "selection=argmax" } else { "selection=softmax" }]);
         } else {
             a.extend(["--set", "hidden=32"]);
         }
         ok(&a);
-        let mcap = dir.join(format!("mcap-{algo}"));
+        let mcap = dir.join(format!("mcap-{algo}{selection}"));
         let out: Value = serde_json::from_str(&ok(&[
             "eval",
             "--policy",
@@ -255,7 +256,10 @@ print(json.dumps(dict(schemas=schemas, channels=channels, counts=counts, meta=me
         );
         let r: Value = serde_json::from_str(line.trim()).unwrap();
         assert!(r["steps"].as_u64().unwrap() > 10, "{r}");
-        assert!(r["max_abs_diff"].as_f64().unwrap() < 1e-5, "{algo}: NumPy and preflab disagree: {r}");
+        assert!(
+            r["max_abs_diff"].as_f64().unwrap() < 1e-5,
+            "{algo} {selection}: NumPy and preflab disagree: {r}"
+        );
     }
     std::fs::remove_dir_all(dir).ok();
 }

@@ -175,16 +175,44 @@ impl App {
     }
 }
 
-/// Writes `dir` (files, recursively) as a tar with `lineage.json` first into `out`.
+/// Writes `dir` (files, recursively) as a tar with `lineage.json` first into `out`. Entries
+/// keep their files' times (the lineage card takes the folder's), so an unpacked download
+/// says when its files were made.
 pub fn write_tar(dir: &Path, prefix: &str, lineage: &Value, out: impl std::io::Write) -> std::io::Result<()> {
     let mut tar = tar::Builder::new(out);
-    tar.mode(tar::HeaderMode::Deterministic);
+    tar.mode(tar::HeaderMode::Complete);
     let card = serde_json::to_vec_pretty(lineage).expect("cards serialize");
+    let made = std::fs::metadata(dir)?.modified()?;
     let mut header = tar::Header::new_gnu();
     header.set_size(card.len() as u64);
     header.set_mode(0o644);
+    header.set_mtime(made.duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()));
     header.set_cksum();
     tar.append_data(&mut header, format!("{prefix}/lineage.json"), card.as_slice())?;
     tar.append_dir_all(prefix, dir)?;
     tar.into_inner()?.flush()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::write_tar;
+
+    #[test]
+    fn a_downloads_entries_carry_their_files_times_not_1970() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("episode-0000.mcap"), b"x").unwrap();
+        let mut bytes = Vec::new();
+        write_tar(dir.path(), "evaluation-1", &serde_json::json!({"id": 1}), &mut bytes).unwrap();
+        let mut archive = tar::Archive::new(bytes.as_slice());
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs();
+        let mut names = Vec::new();
+        for e in archive.entries().unwrap() {
+            let e = e.unwrap();
+            let t = e.header().mtime().unwrap();
+            names.push(e.path().unwrap().display().to_string());
+            assert!(now - 3600 < t && t <= now + 60, "{:?} dated {t}", names.last());
+        }
+        assert_eq!(names[0], "evaluation-1/lineage.json");
+        assert!(names.iter().any(|n| n == "evaluation-1/episode-0000.mcap"), "{names:?}");
+    }
 }

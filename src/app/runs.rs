@@ -252,7 +252,9 @@ impl App {
             .map_err(|e| JobError::Failed(format!("run {}: spec: {e}", run.id)))?;
         spec.dataset = self.data_path(&spec.dataset.display().to_string())?;
         spec.out = self.data_path(&run.path)?;
-        let total = spec.steps.unwrap_or(50_000);
+        let total = spec
+            .steps
+            .unwrap_or_else(|| pipeline::default_steps(spec.algo, spec.preset.as_deref(), None, None));
         let ctx2 = ctx.clone();
         let summary = self
             .compute(move || {

@@ -18,7 +18,8 @@ pub enum DatasetCommand {
         /// Environment name (see `preflab env list`).
         #[arg(long)]
         env: String,
-        /// Behaviour policy: random, medium, expert, medium-replay or medium-expert.
+        /// Behaviour policy: random, medium, expert, medium-replay, medium-expert, or (mazes)
+        /// waypoints, D4RL maze2d's own generation (legs between random cells, for stitching).
         #[arg(long)]
         policy: PolicyKind,
         /// Number of transitions (raw rows).

@@ -57,7 +57,12 @@ pub enum Command {
 /// Parses the arguments, runs the command, and maps failures to an exit code.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_tracing();
+    // The server says what it does (requests, jobs); the one-shot commands only what went wrong.
+    init_tracing(if matches!(cli.command, Command::Serve(_)) {
+        "preflab=info,tower_http=info"
+    } else {
+        "warn"
+    });
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
@@ -93,9 +98,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-fn init_tracing() {
+/// Logs to stderr: `PREFLAB_LOG` (an `EnvFilter`: `debug`, `preflab=info`, ...) or `default`.
+fn init_tracing(default: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("PREFLAB_LOG")
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 

@@ -284,7 +284,12 @@ pub fn write(ds: &Dataset, path: &Path, precision: Precision) -> Result<()> {
     if !infos.is_empty() {
         let mut g = b.create_group("infos");
         for (name, m) in infos {
-            floats(g.create_dataset(name), &m.data, &mat(m));
+            // One value a row is (N,), as D4RL stores its per-row scalars (rewards).
+            if m.cols == 1 {
+                floats(g.create_dataset(name), &m.data, &[n]);
+            } else {
+                floats(g.create_dataset(name), &m.data, &mat(m));
+            }
         }
         b.add_group(g.finish());
     }

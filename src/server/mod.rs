@@ -25,7 +25,7 @@ use tower_http::compression::CompressionLayer;
 use tower_http::services::ServeDir;
 use tower_http::set_header::SetResponseHeaderLayer;
 use tower_http::timeout::TimeoutLayer;
-use tower_http::trace::TraceLayer;
+use tower_http::trace::{DefaultOnResponse, TraceLayer};
 
 /// What every handler gets.
 #[derive(Clone)]
@@ -220,8 +220,27 @@ pub fn router(state: AppState) -> Router {
             header::REFERRER_POLICY,
             HeaderValue::from_static("same-origin"),
         ))
-        .layer(TraceLayer::new_for_http())
+        // One line a request at info (method, path, status, latency): the server's access log.
+        // Secrets in paths (sign-in and invite links) and every query string stay out of it.
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(|req: &axum::http::Request<_>| {
+                    tracing::info_span!("request", method = %req.method(), path = %loggable_path(req.uri().path()))
+                })
+                .on_response(DefaultOnResponse::new().level(tracing::Level::INFO)),
+        )
         .with_state(state)
+}
+
+/// A request's path as the access log writes it: the token of a sign-in or invite link is
+/// replaced by `…` (whoever reads the log must not be able to use the link).
+fn loggable_path(path: &str) -> String {
+    for secret in ["/signin/", "/join/"] {
+        if path.starts_with(secret) {
+            return format!("{secret}…");
+        }
+    }
+    path.to_string()
 }
 
 /// Settings of `preflab serve`.
@@ -339,4 +358,21 @@ pub(crate) async fn multipart_files(
         files.push((name, body.to_vec()));
     }
     Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_access_log_never_writes_a_routes_token() {
+        for (spec, _) in route_table(1 << 20) {
+            if spec.path.contains("{token}") {
+                let path = spec.path.replace("{token}", "s3cr3t-t0ken");
+                let logged = loggable_path(&path);
+                assert!(!logged.contains("s3cr3t"), "{} is logged as {logged}", spec.path);
+            }
+        }
+        assert_eq!(loggable_path("/api/v1/projects/3"), "/api/v1/projects/3");
+    }
 }

@@ -183,6 +183,8 @@ struct ProjectPage {
 /// each with its doc comment.
 struct AlgoForm {
     algo: &'static str,
+    /// Its default gradient steps here (what an empty steps field gives).
+    steps: String,
     fields: Vec<(String, String, &'static str)>,
 }
 
@@ -205,7 +207,8 @@ async fn algo_forms(st: &AppState, project_id: i64) -> Result<Vec<AlgoForm>, Htt
                 (k.clone(), shown, doc)
             })
             .collect();
-        out.push(AlgoForm { algo: algo.name(), fields });
+        let steps = config.get("steps").map_or_else(|| "?".into(), serde_json::Value::to_string);
+        out.push(AlgoForm { algo: algo.name(), steps, fields });
     }
     Ok(out)
 }
