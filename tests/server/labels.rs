@@ -221,3 +221,34 @@ async fn a_label_import_is_a_job_counted_once_all_or_nothing_and_its_pairs_go_to
         "{page}"
     );
 }
+
+/// Issue 25: a held-out accuracy on a handful of pairs was shown to three decimals. The
+/// project page says how many pairs it rests on and its 95% interval.
+#[tokio::test]
+async fn a_held_out_accuracy_says_how_many_pairs_and_its_interval() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let r = owner(&app, pid, "rita").await;
+    let cr = session(&app, &r).await;
+    app.store()
+        .add_reward_version(&preflab::store::NewRewardVersion {
+            project_id: pid,
+            job_id: 1,
+            parent_id: None,
+            mode: "scratch".into(),
+            path: "rewards/v1".into(),
+            label_count: 40,
+            pair_count: 40,
+            labels_sha256: String::new(),
+            aggregation: "mean".into(),
+            heldout_accuracy: Some(0.5),
+            heldout_pairs: 10,
+            train_accuracy: 0.9,
+            seconds: 1.0,
+        })
+        .await
+        .unwrap();
+    let (s, page) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&cr), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(page.contains("5 of 10 (50%; 95% interval 24–76%)"), "{page}");
+}

@@ -199,6 +199,18 @@ pub fn accuracy(p_b: &[f64], pairs: &[Pair]) -> f64 {
     right as f64 / pairs.len().max(1) as f64
 }
 
+/// The 95% Wilson score interval of an accuracy measured on `n` pairs (Wilson 1927): what a
+/// held-out accuracy on a handful of pairs can and cannot say. `(0, 1)` when `n` is 0.
+pub fn accuracy_interval(accuracy: f64, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (z, n) = (1.959964, n as f64);
+    let centre = (accuracy + z * z / (2.0 * n)) / (1.0 + z * z / n);
+    let half = z / (1.0 + z * z / n) * (accuracy * (1.0 - accuracy) / n + z * z / (4.0 * n * n)).sqrt();
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
 /// Splits `pairs` into (held out, trained on): a pair is held out when a hash of its two
 /// segments (in either order) and `seed` falls below `fraction`. The split depends on each
 /// pair alone, not on which others are present, so as labels arrive a held-out pair stays held
@@ -369,6 +381,18 @@ pub(super) fn check_pairs(ds: &Dataset, pairs: &[Pair]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_accuracy_on_few_pairs_has_a_wide_interval() {
+        // Wilson's interval: 5 of 10 right is 23.7% to 76.3%; 9 of 9, 70.1% to 100%.
+        let (lo, hi) = accuracy_interval(0.5, 10);
+        assert!((lo - 0.2366).abs() < 1e-3 && (hi - 0.7634).abs() < 1e-3, "{lo} {hi}");
+        let (lo, hi) = accuracy_interval(1.0, 9);
+        assert!((lo - 0.7009).abs() < 1e-3 && hi == 1.0, "{lo} {hi}");
+        let (lo, hi) = accuracy_interval(0.9, 1000);
+        assert!(hi - lo < 0.04, "many pairs, a narrow interval: {lo} {hi}");
+        assert_eq!(accuracy_interval(0.0, 0), (0.0, 1.0));
+    }
 
     #[test]
     fn a_fine_tune_learns_what_is_new_or_changed_and_replays_the_rest() {

@@ -253,6 +253,19 @@ impl ProjectPage {
     fn bar_width(&self, v: &Option<f64>) -> String {
         format!("{:.0}", v.unwrap_or(0.0) * 200.0)
     }
+    /// A held-out accuracy as what it can say: right pairs of how many, and its 95% interval.
+    fn heldout(&self, accuracy: &Option<f64>, pairs: &i64) -> String {
+        let Some(a) = *accuracy else { return "n/a (no held-out pairs)".into() };
+        let n = (*pairs).max(0) as usize;
+        let (lo, hi) = crate::learn::reward::accuracy_interval(a, n);
+        format!(
+            "{} of {n} ({:.0}%; 95% interval {:.0}–{:.0}%)",
+            (a * n as f64).round() as usize,
+            100.0 * a,
+            100.0 * lo,
+            100.0 * hi
+        )
+    }
     fn fmt_opt(&self, v: &Option<f64>) -> String {
         v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into())
     }
