@@ -252,3 +252,45 @@ async fn a_held_out_accuracy_says_how_many_pairs_and_its_interval() {
     assert_eq!(s, StatusCode::OK);
     assert!(page.contains("5 of 10 (50%; 95% interval 24–76%)"), "{page}");
 }
+
+/// Issue 25: the runs table showed an in-training score and an evaluation's beside it with
+/// nothing to tell them apart. Each says what it is: in training (step, episodes) or an
+/// evaluation (episodes, seed), with its standard error.
+#[tokio::test]
+async fn a_runs_scores_say_which_evaluation_they_are() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let r = owner(&app, pid, "rita").await;
+    let cr = session(&app, &r).await;
+    let job = |_| preflab::store::NewJob { kind: "noop", payload: serde_json::json!({}), max_attempts: 1 };
+    let run = app
+        .store()
+        .create_run(
+            &preflab::store::NewRun {
+                project_id: pid,
+                relabel_id: None,
+                algo: "dtr",
+                name: "r",
+                created_by: None,
+            },
+            |id| ("{}".into(), format!("runs/{id}")),
+            job,
+        )
+        .await
+        .unwrap();
+    let point = serde_json::json!({"step": 10000, "return_mean": -3.0, "normalized_score_mean": -14.1,
+        "normalized_score_se": 3.2, "episodes": 10});
+    app.store().set_run_summary(run.id, &serde_json::json!({"last": point, "best": point})).await.unwrap();
+    let e = app.store().create_evaluation(&run, 5, 0, false, |id| format!("evals/{id}"), job).await.unwrap();
+    app.store()
+        .set_evaluation_report(
+            e.id,
+            &serde_json::json!({"normalized_score_mean": 1.9, "normalized_score_se": 2.0}),
+        )
+        .await
+        .unwrap();
+    let (s, page) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&cr), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(page.contains("-14.1 ± 3.2 (in training, step 10000, 10 episodes)"), "{page}");
+    assert!(page.contains(&format!("eval {}: 1.9 ± 2.0 (5 episodes, seed 0)", e.id)), "{page}");
+}

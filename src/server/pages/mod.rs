@@ -232,11 +232,34 @@ impl ProjectPage {
             }
         }
     }
+    /// An in-training evaluation of a run's summary (`last` or `best`), saying which one it
+    /// is: score ± its standard error, the step and the episodes.
     fn score(&self, summary: &Option<serde_json::Value>, which: &str) -> String {
-        summary
-            .as_ref()
-            .and_then(|s| s[which]["normalized_score_mean"].as_f64())
-            .map_or_else(|| "-".into(), |v| format!("{v:.1}"))
+        let Some(p) = summary.as_ref().map(|s| &s[which]) else { return "-".into() };
+        let Some(v) = p["normalized_score_mean"].as_f64() else { return "-".into() };
+        format!(
+            "{}{} (in training, step {}, {} episodes)",
+            format_args!("{v:.1}"),
+            p["normalized_score_se"].as_f64().map(|se| format!(" ± {se:.1}")).unwrap_or_default(),
+            p["step"],
+            p["episodes"]
+        )
+    }
+    /// An evaluation asked for after training: its score ± standard error, episodes and seed.
+    fn evaluation_score(&self, e: &crate::store::EvaluationRow) -> String {
+        let report: Option<serde_json::Value> =
+            e.report_json.as_deref().and_then(|r| serde_json::from_str(r).ok());
+        let Some(v) = report.as_ref().and_then(|r| r["normalized_score_mean"].as_f64()) else {
+            return String::new();
+        };
+        let se = report.as_ref().and_then(|r| r["normalized_score_se"].as_f64());
+        format!(
+            "{v:.1}{} ({} episodes, seed {}{})",
+            se.map(|se| format!(" ± {se:.1}")).unwrap_or_default(),
+            e.episodes,
+            e.seed,
+            if e.best != 0 { ", best policy" } else { "" }
+        )
     }
     fn losses(&self, j: &Option<Job>) -> String {
         let Some(p) = j.as_ref().and_then(|j| j.progress.as_ref()) else { return String::new() };
