@@ -294,6 +294,19 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
         .await;
     let done = api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(120)).await;
     let relabel_id = done["result"]["relabel_id"].as_i64().unwrap();
+    // The same reward and normalization again: refused, naming the file there is.
+    let (s, e) = api
+        .call(
+            reqwest::Method::POST,
+            &format!("/api/v1/projects/{pid}/relabels"),
+            Some(json!({"reward_version_id": v2["id"], "normalization": "ensemble"})),
+        )
+        .await;
+    assert_eq!(s, 409, "{e}");
+    assert!(
+        e["error"].as_str().unwrap().contains(&format!("relabeled dataset {relabel_id} already holds")),
+        "{e}"
+    );
 
     let mut cfg = tiny_dtr();
     cfg["embed_dimm"] = 3.into();

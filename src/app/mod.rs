@@ -230,6 +230,11 @@ impl App {
         &self.store
     }
 
+    /// What is recorded of a dataset (its name, rows and episodes; never shown: its path).
+    pub async fn dataset_row(&self, dataset_id: i64) -> AppResult<crate::store::DatasetRow> {
+        Ok(self.store.dataset(dataset_id).await?)
+    }
+
     /// The rows of a recorded dataset, loaded once (off the async runtime).
     pub async fn dataset(&self, dataset_id: i64) -> AppResult<Arc<Dataset>> {
         if let Some(ds) = self.datasets.lock().expect("dataset cache").get(dataset_id) {

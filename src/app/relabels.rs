@@ -2,7 +2,7 @@
 //! normalization, Eq. 10, or the others), as a job; the rows say where each file is.
 
 use super::jobs::{JobCtx, JobError, JobPayload, RelabelPayload};
-use super::{App, AppResult};
+use super::{App, AppError, AppResult};
 use crate::learn::pipeline::{self, RelabelSpec};
 use crate::learn::relabel::Normalization;
 use crate::store::{Job, RelabelRow};
@@ -27,6 +27,20 @@ impl App {
     /// Queues relabeling the project's dataset with one of its reward versions.
     pub async fn request_relabel(&self, project_id: i64, req: &RelabelRequest) -> AppResult<Job> {
         let v = self.reward_version_of(project_id, req.reward_version_id).await?;
+        // The same reward and normalization make the same file: point at the one there is.
+        let norm = serde_json::to_value(req.normalization).expect("serializes");
+        if let Some(r) = self
+            .store
+            .relabels(project_id)
+            .await?
+            .into_iter()
+            .find(|r| r.reward_version_id == v.id && norm.as_str() == Some(r.normalization.as_str()))
+        {
+            return Err(AppError::Conflict(format!(
+                "relabeled dataset {} already holds reward v{} with {} normalization",
+                r.id, v.version, r.normalization
+            )));
+        }
         let payload = JobPayload::Relabel(RelabelPayload {
             project_id,
             reward_version_id: v.id,

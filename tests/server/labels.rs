@@ -293,4 +293,19 @@ async fn a_runs_scores_say_which_evaluation_they_are() {
     assert_eq!(s, StatusCode::OK);
     assert!(page.contains("-14.1 ± 3.2 (in training, step 10000, 10 episodes)"), "{page}");
     assert!(page.contains(&format!("eval {}: 1.9 ± 2.0 (5 episodes, seed 0)", e.id)), "{page}");
+    // The dataset by its rows and episodes, not its id; no relabel offered without a reward.
+    let rows = regex_like_rows(&page);
+    assert!(rows, "the dataset's rows and episodes: {page}");
+    assert!(
+        page.contains("Train a reward version first.") && page.contains(r#"required disabled"#),
+        "{page}"
+    );
+}
+
+/// Whether the page says "<n> rows, <m> episodes" somewhere.
+fn regex_like_rows(page: &str) -> bool {
+    page.split(" rows, ").skip(1).any(|rest| {
+        let digits: String = rest.chars().take_while(char::is_ascii_digit).collect();
+        !digits.is_empty() && rest[digits.len()..].starts_with(" episodes")
+    })
 }

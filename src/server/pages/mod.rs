@@ -164,6 +164,8 @@ struct ProjectPage {
     user: UserRow,
     csrf: String,
     project: ProjectRow,
+    /// Its dataset's name, rows and episodes.
+    dataset: Option<crate::store::DatasetRow>,
     stats: ProjectStats,
     invites: Vec<InviteRow>,
     new_invite: Option<NewInvite>,
@@ -289,6 +291,12 @@ impl ProjectPage {
             100.0 * hi
         )
     }
+    /// A labels-per-hour bar's height: the busiest hour is 60 px, the others in proportion
+    /// (at least 1 px, so an empty hour still shows).
+    fn hour_bar(&self, n: &usize) -> usize {
+        let most = self.stats.per_hour.iter().map(|(_, n)| *n).max().unwrap_or(0).max(1);
+        1 + n * 59 / most
+    }
     fn fmt_opt(&self, v: &Option<f64>) -> String {
         v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into())
     }
@@ -310,7 +318,12 @@ async fn project_page(
     let members = st.app.members(id).await?;
     let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("localhost");
     let scheme = if is_secure(st, headers) { "https" } else { "http" };
+    let dataset = match project.dataset_id {
+        Some(d) => Some(st.app.dataset_row(d).await?),
+        None => None,
+    };
     Ok(ProjectPage {
+        dataset,
         user: auth.user.clone(),
         csrf: auth.csrf.clone().unwrap_or_default(),
         stats: st.app.stats(id).await?,
