@@ -39,6 +39,7 @@ fn worker(db: &TestDb) -> Proc {
     let child = Command::new(env!("CARGO_BIN_EXE_preflab"))
         .args(["worker", "--database-url", &db.url, "--data-dir"])
         .arg(db.dir.path())
+        .env("PREFLAB_LOG", "warn")
         .stderr(Stdio::inherit())
         .spawn()
         .unwrap();

@@ -57,12 +57,10 @@ pub enum Command {
 /// Parses the arguments, runs the command, and maps failures to an exit code.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
-    // The server says what it does (requests, jobs); the one-shot commands only what went wrong.
-    init_tracing(if matches!(cli.command, Command::Serve(_)) {
-        "preflab=info,tower_http=info"
-    } else {
-        "warn"
-    });
+    // The server and the worker say what they do (requests, jobs); the one-shot commands only
+    // what went wrong.
+    let service = matches!(cli.command, Command::Serve(_) | Command::Worker(_));
+    init_tracing(if service { "preflab=info,tower_http=info" } else { "warn" });
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
@@ -102,7 +100,13 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 fn init_tracing(default: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("PREFLAB_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    // Colours only on a terminal: a log file or a journal gets plain text.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(ansi)
+        .with_writer(std::io::stderr)
+        .try_init();
 }
 
 /// Writes one JSON value as a line on stdout.

@@ -113,6 +113,8 @@ pub fn serve(db: &TestDb, extra: &[&str]) -> (std::process::Child, serde_json::V
         .args(["serve", "--addr", "127.0.0.1:0", "--no-demo", "--database-url", &db.url, "--data-dir"])
         .arg(db.dir.path())
         .args(extra)
+        // Its warnings and errors reach the test's output; its access log does not.
+        .env("PREFLAB_LOG", "warn")
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::inherit())
         .spawn()
