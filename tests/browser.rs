@@ -229,13 +229,18 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
         cmd.env("SHOTS", dir);
     }
     let out = cmd.output().unwrap();
-    app.cancel_job(long.job_id.unwrap()).await.unwrap();
+    // The browser cancels it; a failed browser run leaves it to this.
+    let _ = app.cancel_job(long.job_id.unwrap()).await;
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "browser run failed:\n{stdout}\n{stderr}");
     let r: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     eprintln!("browser: {r}");
     assert_eq!(r["errors"], serde_json::json!([]), "no error on any page");
+    let cancel = &r["cancel"];
+    assert!(cancel["status"].as_str().unwrap().starts_with("cancelled"), "{cancel}");
+    assert!(!cancel["status"].as_str().unwrap().contains("eta"), "no ETA after a cancel: {cancel}");
+    assert_eq!(cancel["cancelForms"], 0, "no Cancel left on an ended run: {cancel}");
     let run = &r["run"];
     assert!(run["p2"].as_u64() > run["p1"].as_u64(), "the chart grows while the run trains: {run}");
     assert!(run["p3"].as_u64() >= run["p2"].as_u64(), "a reload draws the history again: {run}");

@@ -12,6 +12,7 @@ interface Job {
   status: string;
   progress: Record<string, unknown> | null;
   error: string | null;
+  cancel_requested?: boolean;
 }
 interface RunBrief {
   id: number;
@@ -75,11 +76,13 @@ function chart(target: HTMLElement, title: string, series: uPlot.Series[], data:
   return new uPlot(opts, data, target);
 }
 
+/** A job's state, its progress, and its ETA while (and only while) it runs on. */
 function jobText(j: Job): string {
   const p = j.progress ?? {};
-  let s = j.status.toLowerCase();
+  const running = j.status.toLowerCase() === "running";
+  let s = running && j.cancel_requested ? "cancelling" : j.status.toLowerCase();
   if (typeof p.done === "number" && typeof p.total === "number") s += ` · ${p.done}/${p.total}`;
-  if (typeof p.eta_s === "number") s += ` · eta ${Math.round(p.eta_s)} s`;
+  if (running && !j.cancel_requested && typeof p.eta_s === "number") s += ` · eta ${Math.round(p.eta_s)} s`;
   return s;
 }
 
@@ -217,6 +220,10 @@ export function projectPage(projectId: number) {
     err.className = j.error ? "error" : "";
     const runRow = document.querySelector(`#runs tr[data-job="${j.id}"] .run-status`);
     if (runRow) runRow.textContent = jobText(j);
+    // An ended run offers no Cancel.
+    if (!["queued", "running"].includes(j.status.toLowerCase())) {
+      runRow?.closest("tr")?.querySelector('form[action$="/cancel"]')?.remove();
+    }
     // A run that just finished offers its bundles without a reload (its summary is stored
     // before its job is marked done).
     const tr2 = runRow?.closest<HTMLTableRowElement>("tr");

@@ -114,6 +114,17 @@ try {
     curve: await num(page, "#label-curve", "data-points"),
   };
   if (shots) await page.locator("#view").screenshot({ path: `${shots}/project.png` });
+  // Cancel the training run from its row, then watch it end without a reload: the row says
+  // so, with no ETA and no Cancel left (issue 25).
+  const row = page.locator(`#runs tr[data-run="${trainingRun}"]`);
+  await row.locator('form[action$="/cancel"] button').click();
+  await page.waitForURL(`**/projects/${pid}*`);
+  await page.waitForLoadState("load");
+  const ended = await waitFor("the cancelled run's row", async () => {
+    const t = ((await row.locator(".run-status").textContent()) ?? "").trim();
+    return t.startsWith("cancelled") ? t : null;
+  }, 60000);
+  out.cancel = { status: ended, cancelForms: await row.locator('form[action$="/cancel"]').count() };
   out.errors = errors;
   console.log(JSON.stringify(out));
   await browser.close();

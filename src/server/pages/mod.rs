@@ -223,7 +223,11 @@ impl ProjectPage {
         match j {
             None => "-".into(),
             Some(j) => {
-                let s = format!("{:?}", j.status).to_lowercase();
+                let s = if j.status == JobStatus::Running && j.cancel_requested {
+                    "cancelling".to_string()
+                } else {
+                    format!("{:?}", j.status).to_lowercase()
+                };
                 match (&j.progress, j.status) {
                     (Some(p), JobStatus::Running) => match (p["done"].as_u64(), p["total"].as_u64()) {
                         (Some(d), Some(t)) => format!("{s} {d}/{t}"),
