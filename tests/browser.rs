@@ -40,7 +40,12 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     eprintln!("browser: {}", report);
     let answers = report["answers"].as_array().unwrap();
-    assert_eq!(report["progress"], "12 labeled", "the page counts every answer, the undo taken back");
+    // Every answer counted, the undo taken back, and the skip apart from the labels (issue 25:
+    // the page said "12 labeled" with a skip among them).
+    assert_eq!(
+        report["progress"], "11 labeled · 1 skipped",
+        "the page counts every answer, the undo taken back"
+    );
     assert_eq!(answers.len(), 12);
     assert_eq!(answers.iter().filter(|a| a["how"] == "button").count(), 1);
     assert!(answers.iter().filter(|a| a["how"] != "button" && a["choice"] != "skip").count() >= 3);

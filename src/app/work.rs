@@ -40,8 +40,10 @@ pub struct Next {
 /// An annotator's progress.
 #[derive(Debug, Clone, Serialize)]
 pub struct Progress {
-    /// Labels (and skips) given, practice excluded.
+    /// Answers given (labels and skips), practice excluded.
     pub done: usize,
+    /// Of `done`, the skips.
+    pub skipped: usize,
     /// Practice pairs answered.
     pub practice_done: usize,
     /// Practice pairs wanted.
@@ -227,9 +229,10 @@ impl App {
     }
 
     async fn progress(&self, project: &ProjectRow, user: &UserRow, finished: bool) -> AppResult<Progress> {
-        let (done, practice_done) = self.store.label_counts(project.id, user.id).await?;
+        let (done, practice_done, skipped) = self.store.label_counts(project.id, user.id).await?;
         Ok(Progress {
             done: done as usize,
+            skipped: skipped as usize,
             practice_done: practice_done as usize,
             practice_total: project.settings.practice_pairs,
             completion_code: finished.then(|| project.settings.completion_code.clone()),

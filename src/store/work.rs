@@ -92,9 +92,10 @@ impl Store {
 
     /// How many labels `annotator_id` gave in a project, practice ones apart:
     /// `(work, practice)`.
-    pub async fn label_counts(&self, project_id: i64, annotator_id: i64) -> Result<(i64, i64)> {
+    pub async fn label_counts(&self, project_id: i64, annotator_id: i64) -> Result<(i64, i64, i64)> {
         let r = sqlx::query(
-            "SELECT COUNT(*) AS n, COALESCE(SUM(CASE WHEN p.kind = 'practice' THEN 1 ELSE 0 END), 0) AS practice \
+            "SELECT COUNT(*) AS n, COALESCE(SUM(CASE WHEN p.kind = 'practice' THEN 1 ELSE 0 END), 0) AS practice, \
+             COALESCE(SUM(CASE WHEN p.kind <> 'practice' AND l.y IS NULL THEN 1 ELSE 0 END), 0) AS skipped \
              FROM labels l JOIN pairs p ON p.id = l.pair_id WHERE l.project_id = $1 AND l.annotator_id = $2",
         )
         .bind(project_id)
@@ -102,7 +103,7 @@ impl Store {
         .fetch_one(&self.pool)
         .await?;
         let practice: i64 = r.try_get("practice")?;
-        Ok((r.try_get::<i64, _>("n")? - practice, practice))
+        Ok((r.try_get::<i64, _>("n")? - practice, practice, r.try_get("skipped")?))
     }
 
     async fn count_labels_of_kind(

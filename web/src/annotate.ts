@@ -25,6 +25,7 @@ interface ShownPair {
 
 interface Progress {
   done: number;
+  skipped: number;
   practice_done: number;
   practice_total: number;
   completion_code: string | null;
@@ -69,7 +70,7 @@ let t = 0; // timeline position in steps
 let playing = true;
 let lastTick = 0;
 let busy = false;
-let lastLabel: { id: number; until: number; practice: boolean } | null = null;
+let lastLabel: { id: number; until: number; practice: boolean; skip: boolean } | null = null;
 
 function newKey(): string {
   if (typeof crypto !== "undefined" && "randomUUID" in crypto) return crypto.randomUUID();
@@ -152,7 +153,7 @@ function show(p: ShownPair | null, progress?: Progress) {
 }
 
 let lastProgress: Progress | null = null;
-const emptyProgress: Progress = { done: 0, practice_done: 0, practice_total: 0, completion_code: null };
+const emptyProgress: Progress = { done: 0, skipped: 0, practice_done: 0, practice_total: 0, completion_code: null };
 
 function showProgressExact(p: Progress) {
   lastProgress = null;
@@ -162,12 +163,17 @@ function showProgressExact(p: Progress) {
 // A prefetched pair's progress was computed before the answers given since; counts only grow
 // between undos, so the larger of the local and the server's count is the current one.
 function showProgress(p: Progress) {
-  if (lastProgress) {
-    p = { ...p, done: Math.max(p.done, lastProgress.done), practice_done: Math.max(p.practice_done, lastProgress.practice_done) };
+  if (lastProgress && p.done <= lastProgress.done) {
+    // An older count: keep the newer one whole (its skips with it).
+    p = { ...p, done: lastProgress.done, skipped: lastProgress.skipped, practice_done: Math.max(p.practice_done, lastProgress.practice_done) };
+  } else if (lastProgress) {
+    p = { ...p, practice_done: Math.max(p.practice_done, lastProgress.practice_done) };
   }
   lastProgress = p;
   const practice = p.practice_total > 0 ? ` · practice ${Math.min(p.practice_done, p.practice_total)}/${p.practice_total}` : "";
-  progressEl.textContent = `${p.done} labeled${practice}`;
+  // Labeled and skipped apart: a skip is an answer, not a label.
+  const skipped = p.skipped > 0 ? ` · ${p.skipped} skipped` : "";
+  progressEl.textContent = `${p.done - p.skipped} labeled${skipped}${practice}`;
 }
 
 async function advance() {
@@ -210,10 +216,12 @@ async function submit(choice: Choice, reason?: string) {
         await new Promise((r) => setTimeout(r, Math.min(8000, 250 * 2 ** attempt)));
       }
     }
-    lastLabel = { id: res.label_id, until: res.undo_until_ms, practice: current.practice };
+    const skip = choice === "skip";
+    lastLabel = { id: res.label_id, until: res.undo_until_ms, practice: current.practice, skip };
     if (lastProgress && !res.replayed) {
       const key = current.practice ? "practice_done" : "done";
-      showProgress({ ...lastProgress, [key]: lastProgress[key] + 1 });
+      const skipped = lastProgress.skipped + (skip && !current.practice ? 1 : 0);
+      showProgress({ ...lastProgress, [key]: lastProgress[key] + 1, skipped });
     }
     undoBtn.disabled = false;
     setTimeout(() => {
@@ -243,7 +251,8 @@ async function undo() {
     if (lastProgress) {
       const key = lastLabel.practice ? "practice_done" : "done";
       // Set, not merged: an undo is the one time a count goes down.
-      lastProgress = { ...lastProgress, [key]: Math.max(0, lastProgress[key] - 1) };
+      const skipped = lastProgress.skipped - (lastLabel.skip && !lastLabel.practice ? 1 : 0);
+      lastProgress = { ...lastProgress, [key]: Math.max(0, lastProgress[key] - 1), skipped: Math.max(0, skipped) };
       showProgressExact(lastProgress);
     }
     lastLabel = null;
