@@ -25,8 +25,8 @@ use crate::data::Dataset;
 // The rows and enums the app answers with, so callers (the HTTP layer) name the app, not the
 // store.
 pub use crate::store::{
-    ApiTokenRow, InviteRow, Job, JobStatus, LabelImportRow, LabelRow, PairRow, ProjectRow, RelabelRow,
-    RewardVersionRow, Role, UserRow,
+    ApiTokenRow, DatasetRow, InviteRow, Job, JobStatus, LabelImportRow, LabelRow, PairRow, ProjectRow,
+    RelabelRow, RewardVersionRow, Role, UserRow,
 };
 use crate::store::{Store, StoreError};
 use std::collections::HashMap;
@@ -231,7 +231,7 @@ impl App {
     }
 
     /// What is recorded of a dataset (its name, rows and episodes; never shown: its path).
-    pub async fn dataset_row(&self, dataset_id: i64) -> AppResult<crate::store::DatasetRow> {
+    pub async fn dataset_row(&self, dataset_id: i64) -> AppResult<DatasetRow> {
         Ok(self.store.dataset(dataset_id).await?)
     }
 

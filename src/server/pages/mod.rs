@@ -165,7 +165,7 @@ struct ProjectPage {
     csrf: String,
     project: ProjectRow,
     /// Its dataset's name, rows and episodes.
-    dataset: Option<crate::store::DatasetRow>,
+    dataset: Option<crate::app::DatasetRow>,
     stats: ProjectStats,
     invites: Vec<InviteRow>,
     new_invite: Option<NewInvite>,
@@ -252,7 +252,7 @@ impl ProjectPage {
         )
     }
     /// An evaluation asked for after training: its score ± standard error, episodes and seed.
-    fn evaluation_score(&self, e: &crate::store::EvaluationRow) -> String {
+    fn evaluation_score(&self, e: &crate::app::runs::EvaluationRow) -> String {
         let report: Option<serde_json::Value> =
             e.report_json.as_deref().and_then(|r| serde_json::from_str(r).ok());
         let Some(v) = report.as_ref().and_then(|r| r["normalized_score_mean"].as_f64()) else {
