@@ -9,9 +9,14 @@ use preflab::data::generate::{self, GenerateConfig, PolicyKind};
 use preflab::data::{Dataset, d4rl};
 use std::time::{SystemTime, UNIX_EPOCH};
 
+/// A new seed each run (from the clock), or `PREFLAB_CROSSCHECK_SEED` to replay a failure:
+/// the seed is printed either way.
 fn fresh_seed() -> u64 {
-    let s = SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() as u64 % 1_000_000;
-    eprintln!("fresh seed {s}");
+    let s = match std::env::var("PREFLAB_CROSSCHECK_SEED") {
+        Ok(v) => v.parse().expect("PREFLAB_CROSSCHECK_SEED: a whole number"),
+        Err(_) => SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() as u64 % 1_000_000,
+    };
+    eprintln!("fresh seed {s} (replay with PREFLAB_CROSSCHECK_SEED={s})");
     s
 }
 

@@ -13,8 +13,8 @@
 //!   v' = v + h (gear·u − d·v) / (m + h·d),   q' = q + h·v'.
 //! At walls MuJoCo's soft contact (margin 0.002) lets the ball sink ~3 mm and slide in a
 //! solver-dependent way; this port uses a deterministic rule instead: the ball's bounding square
-//! never overlaps a wall cell, moving along x then y and stopping (normal velocity zeroed) at the
-//! face it hits. Each step moves at most 0.05 (|v| ≤ 5 after the clip), far less than a cell, so
+//! never overlaps a wall cell. A step that ends clear of the walls is taken whole; one that
+//! does not moves along x then y, stopping (normal velocity zeroed) at the face it hits. Each step moves at most 0.05 (|v| ≤ 5 after the clip), far less than a cell, so
 //! the ball can never tunnel through a wall.
 //!
 //! Goal: always the map's `G` cell. D4RL registers `maze2d-medium-v1` with `reset_target=True`
@@ -334,9 +334,18 @@ impl Env for PointMaze {
             self.qvel[i] = v_next;
             dq[i] = DT * v_next;
         }
-        for (axis, d) in dq.into_iter().enumerate() {
-            if self.slide(axis, d) {
-                self.qvel[axis] = 0.0;
+        // A move that ends clear of every wall is taken whole: the ball is a disc, and moving
+        // x first could catch the bounding square on a corner the disc passes (seen in a fresh
+        // MuJoCo trace: moving past the corner of a wall cell diagonally, the x-first rule
+        // stopped the ball 3.8 mm short with its x velocity zeroed).
+        let whole = [self.qpos[0] + dq[0], self.qpos[1] + dq[1]];
+        if !self.layout.square_hits_wall(whole[0], whole[1]) {
+            self.qpos = whole;
+        } else {
+            for (axis, d) in dq.into_iter().enumerate() {
+                if self.slide(axis, d) {
+                    self.qvel[axis] = 0.0;
+                }
             }
         }
         self.elapsed += 1;
@@ -422,6 +431,20 @@ mod tests {
         assert!(y > 1.5 && y < 3.2, "slid along the wall, y = {y}");
         assert_eq!(env.qvel[0], 0.0, "normal velocity zeroed");
         assert!(env.qvel[1] > 1.0);
+    }
+
+    #[test]
+    fn ball_passing_a_wall_corner_diagonally_keeps_its_speed() {
+        // MuJoCo 3 (golden_traces.py, seed 855480, medium maze, case 0, step 39): the ball's
+        // square overlaps wall cell (3, 1) in x at its old y but not at its new y, so the disc
+        // passes the corner. Moving x first stopped it at x = 2.2 with vx = 0.
+        let mut env = PointMaze::new(MazeLayout::Medium, RewardKind::Dense);
+        env.reset_to(&[2.1833121199350978, 1.3994346178858348, 1.8159453618560386, 0.8561531092212664]).unwrap();
+        let got = env.step(&[1.0220822095870972, 1.2603182792663574]).unwrap().obs;
+        let want = [2.2038099627050434, 1.4103573969103151, 2.049784276994546, 1.0922779024480396];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-12, "{got:?} vs MuJoCo {want:?}");
+        }
     }
 
     #[test]
