@@ -91,13 +91,28 @@ async fn project_with_reward(
 ) -> (std::sync::Arc<preflab::app::App>, i64, std::process::Child, serde_json::Value, i64, i64) {
     let (app, pid) = app_with_project(db, 20, 1, |r| r.env = Some("point-maze-umaze-dense".into())).await;
     // Oracle labels, a reward version and a relabeled dataset, made by the server's worker.
+    let body = oracle_labels(&app, pid).await.join("");
+    let staff = app.store().create_user("staff", preflab::store::Role::Researcher, None).await.unwrap();
+    app.import_jsonl(pid, staff.id, body.as_bytes()).await.unwrap();
+    let (server, started) = serve(db, &[]);
+    let job = app.request_reward_version(pid, true, "test").await.unwrap();
+    let v = wait_job(&app, job.id).await.result.unwrap()["reward_version_id"].as_i64().unwrap();
+    let req = preflab::app::runs::RelabelRequest { reward_version_id: v, normalization: Default::default() };
+    let done = wait_job(&app, app.request_relabel(pid, &req).await.unwrap().id).await;
+    let relabel = done.result.unwrap()["relabel_id"].as_i64().unwrap();
+    (app, pid, server, started, v, relabel)
+}
+
+/// An oracle label (JSON Lines) for every pair of `pid`: the segment with the larger true
+/// return is preferred, equal returns tie.
+async fn oracle_labels(app: &preflab::app::App, pid: i64) -> Vec<String> {
     let project = app.store().project(pid).await.unwrap();
     let ds = app.dataset(project.dataset_id.unwrap()).await.unwrap();
     let rewards = ds.rewards.clone().unwrap();
     let ret = |s: preflab::data::labels::Segment| {
         rewards[s.start..s.end()].iter().map(|r| f64::from(*r)).sum::<f64>()
     };
-    let mut body = String::new();
+    let mut lines = Vec::new();
     for p in app.store().pairs(pid).await.unwrap() {
         let seg = |(start, len): (i64, i64)| preflab::data::labels::Segment {
             start: start as usize,
@@ -112,17 +127,9 @@ async fn project_with_reward(
             0.5
         };
         let l = preflab::data::labels::Label::by_teacher(a, b, Some(y), "oracle");
-        body += &(serde_json::to_string(&l).unwrap() + "\n");
+        lines.push(serde_json::to_string(&l).unwrap() + "\n");
     }
-    let staff = app.store().create_user("staff", preflab::store::Role::Researcher, None).await.unwrap();
-    app.import_jsonl(pid, staff.id, body.as_bytes()).await.unwrap();
-    let (server, started) = serve(db, &[]);
-    let job = app.request_reward_version(pid, true, "test").await.unwrap();
-    let v = wait_job(&app, job.id).await.result.unwrap()["reward_version_id"].as_i64().unwrap();
-    let req = preflab::app::runs::RelabelRequest { reward_version_id: v, normalization: Default::default() };
-    let done = wait_job(&app, app.request_relabel(pid, &req).await.unwrap().id).await;
-    let relabel = done.result.unwrap()["relabel_id"].as_i64().unwrap();
-    (app, pid, server, started, v, relabel)
+    lines
 }
 
 /// Waits for job `id` to finish; panics if it fails.
@@ -283,4 +290,92 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     let next = app.next_pair(&worker, pid, &[]).await.unwrap();
     let served = next.pair.expect("work for the annotator").pair_id;
     assert!(here.contains(&served), "pair {served} is not one of label-here's {here:?}");
+}
+
+/// Issue 25: the project page stays open through the whole loop, driven from outside, and
+/// shows every new count, row and link as it happens: no reload, no reordering.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_project_page_follows_the_whole_loop_without_a_reload() {
+    use preflab::app::runs::{EvaluateRequest, LaunchRun, RelabelRequest};
+    use std::io::{BufRead, BufReader, Write};
+    use std::process::Stdio;
+    let Some(chromium) = common::chromium() else { return };
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 20, 1, |r| r.env = Some("point-maze-umaze-dense".into())).await;
+    let labels = oracle_labels(&app, pid).await;
+    let staff = app.store().create_user("staff", preflab::store::Role::Researcher, None).await.unwrap();
+    struct Kill(std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let (server, started) = serve(&db, &[]);
+    let _server = Kill(server);
+    let mut cmd = Command::new("node");
+    cmd.arg("tests/live.mjs")
+        .arg(started["admin_link"].as_str().unwrap())
+        .arg(pid.to_string())
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+        .env("CHROMIUM", &chromium)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit());
+    if let Ok(dir) = std::env::var("PREFLAB_SCREENSHOTS") {
+        cmd.env("SHOTS", dir);
+    }
+    let mut node = Kill(cmd.spawn().unwrap());
+    let mut stdin = node.0.stdin.take().unwrap();
+    let mut stdout = BufReader::new(node.0.stdout.take().unwrap());
+    let mut read = move || {
+        let mut line = String::new();
+        tokio::task::block_in_place(|| stdout.read_line(&mut line)).unwrap();
+        serde_json::from_str::<serde_json::Value>(line.trim()).unwrap_or_else(|e| panic!("{e}: {line:?}"))
+    };
+    assert_eq!(read()["ready"], true);
+    let mut expect = |what: &str, arg: i64| {
+        writeln!(stdin, "expect {what} {arg}").unwrap();
+        let r = read();
+        eprintln!("page: {r}");
+        assert_eq!(r["ok"], true, "the page did not show {what} {arg} without a reload: {r}");
+        assert_eq!(r["sameDocument"], true, "{what}: the page was reloaded");
+        r
+    };
+
+    // Labels arrive in two batches.
+    app.import_jsonl(pid, staff.id, labels[..10].concat().as_bytes()).await.unwrap();
+    expect("labels", 10);
+    app.import_jsonl(pid, staff.id, labels[10..].concat().as_bytes()).await.unwrap();
+    expect("labels", 20);
+    // A reward version, a relabel, a run, an evaluation: each made by the server's worker.
+    let job = app.request_reward_version(pid, true, "test").await.unwrap();
+    let v = wait_job(&app, job.id).await.result.unwrap()["reward_version_id"].as_i64().unwrap();
+    expect("version", v);
+    let req = RelabelRequest { reward_version_id: v, normalization: Default::default() };
+    let done = wait_job(&app, app.request_relabel(pid, &req).await.unwrap().id).await;
+    let relabel = done.result.unwrap()["relabel_id"].as_i64().unwrap();
+    expect("relabel", relabel);
+    let launch: LaunchRun = serde_json::from_value(serde_json::json!({"algo": "dtr", "relabel_id": relabel,
+        "steps": 40, "eval_every": 20, "eval_episodes": 1, "config": tiny_dtr()}))
+    .unwrap();
+    let run = app.launch_run(pid, &launch, None).await.unwrap();
+    expect("run", run.id);
+    wait_job(&app, run.job_id.unwrap()).await;
+    expect("run-done", run.id);
+    let e =
+        app.request_evaluation(run.id, &EvaluateRequest { episodes: 2, seed: 3, best: false }).await.unwrap();
+    wait_job(&app, e.job_id.unwrap()).await;
+    let last = expect("evaluation", e.id);
+    assert!(last["parts"].as_u64().unwrap() >= 6, "the tables were re-rendered at each change: {last}");
+    assert!(last["jobs"].as_array().unwrap().len() >= 3, "the jobs appeared: {last}");
+
+    writeln!(stdin, "done").unwrap();
+    drop(stdin);
+    let summary = read();
+    eprintln!("summary: {summary}");
+    assert_eq!(summary["loads"], 0, "no reload: {summary}");
+    assert_eq!(summary["reordered"], serde_json::Value::Null, "the jobs table kept its order: {summary}");
+    assert_eq!(summary["errors"], serde_json::json!([]), "no error on the page: {summary}");
+    assert!(node.0.wait().unwrap().success());
 }

@@ -33,7 +33,7 @@ const READ_CHUNK: u64 = 1 << 20;
 pub struct LiveEvent {
     /// Sequence within the feed.
     pub seq: u64,
-    /// The SSE event name: `job`, `run`, `metrics`, `reward_version`.
+    /// The SSE event name: `job`, `run`, `metrics`, `reward_version`, `labels`.
     pub kind: &'static str,
     /// The JSON payload.
     pub data: String,
@@ -107,6 +107,7 @@ struct Seen {
     runs: HashMap<i64, String>,
     metrics: HashMap<i64, MetricsCursor>,
     versions: usize,
+    labels: (i64, i64),
 }
 
 /// Where a run's metrics log was read up to.
@@ -205,6 +206,14 @@ impl App {
                 }
             }
             seen.versions = versions.len();
+        }
+        // Labels arrive without a job: the pages' counts follow this signal.
+        let labels = self.store.label_signal(project_id).await?;
+        if labels != seen.labels {
+            seen.labels = labels;
+            if let Some(f) = feed {
+                f.send("labels", json!({"rows": labels.0, "last_id": labels.1}));
+            }
         }
         Ok(())
     }

@@ -439,7 +439,8 @@ mod tests {
         // square overlaps wall cell (3, 1) in x at its old y but not at its new y, so the disc
         // passes the corner. Moving x first stopped it at x = 2.2 with vx = 0.
         let mut env = PointMaze::new(MazeLayout::Medium, RewardKind::Dense);
-        env.reset_to(&[2.1833121199350978, 1.3994346178858348, 1.8159453618560386, 0.8561531092212664]).unwrap();
+        env.reset_to(&[2.1833121199350978, 1.3994346178858348, 1.8159453618560386, 0.8561531092212664])
+            .unwrap();
         let got = env.step(&[1.0220822095870972, 1.2603182792663574]).unwrap().obs;
         let want = [2.2038099627050434, 1.4103573969103151, 2.049784276994546, 1.0922779024480396];
         for (g, w) in got.iter().zip(want) {

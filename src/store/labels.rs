@@ -252,6 +252,18 @@ impl Store {
         rows.iter().map(label).collect()
     }
 
+    /// What changes whenever a label of the project is stored or taken back: the number of
+    /// its label rows and the newest id (a page that shows counts watches this, cheaply).
+    pub async fn label_signal(&self, project_id: i64) -> Result<(i64, i64)> {
+        let r = sqlx::query(
+            "SELECT COUNT(*) AS n, COALESCE(MAX(id), 0) AS last FROM labels WHERE project_id = $1",
+        )
+        .bind(project_id)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok((sqlx::Row::try_get(&r, "n")?, sqlx::Row::try_get(&r, "last")?))
+    }
+
     /// One annotator's labels, oldest first.
     pub async fn labels_of(&self, annotator_id: i64) -> Result<Vec<LabelRow>> {
         let rows = sqlx::query(sqlx::AssertSqlSafe(format!(

@@ -43,6 +43,7 @@ interface Handlers {
   run?(r: RunBrief): void;
   metrics?(m: { run_id: number; reset: boolean; records: Rec[] }): void;
   reward_version?(v: Version): void;
+  labels?(l: { rows: number; last_id: number }): void;
 }
 
 /** Opens the project's stream; every event goes to its handler. */
@@ -54,9 +55,14 @@ function subscribe(projectId: number, query: string, h: Handlers): EventSource {
       f?.(JSON.parse((ev as MessageEvent).data));
       document.body.dataset.events = String(Number(document.body.dataset.events ?? 0) + 1);
     });
-  for (const n of ["snapshot", "job", "run", "metrics", "reward_version"] as const) on(n);
-  es.addEventListener("open", () => (document.body.dataset.live = "open"));
-  es.addEventListener("error", () => (document.body.dataset.live = "reconnecting"));
+  for (const n of ["snapshot", "job", "run", "metrics", "reward_version", "labels"] as const) on(n);
+  const state = (s: string) => {
+    document.body.dataset.live = s;
+    const shown = document.getElementById("live-state");
+    if (shown) shown.textContent = s === "open" ? "connected" : "reconnecting";
+  };
+  es.addEventListener("open", () => state("open"));
+  es.addEventListener("error", () => state("reconnecting"));
   return es;
 }
 
@@ -204,39 +210,21 @@ export function projectPage(projectId: number) {
     ], data, "crowd labels");
     box.dataset.points = String(vs.length);
   };
+  // The tables and counts are the server's own rendering of the page (its `data-part`
+  // elements), fetched again whenever the feed says something they show has changed: one
+  // source for the first render and every update, rows kept in the server's order.
+  const parts = partsRefresher();
+  const statusOf = new Map<number, string>();
   const jobRow = (j: Job) => {
-    const body = document.querySelector("#jobs tbody");
-    if (!body) return;
-    let tr = body.querySelector<HTMLTableRowElement>(`tr[data-job="${j.id}"]`);
-    if (!tr) {
-      tr = el("tr");
-      tr.dataset.job = String(j.id);
-      tr.append(el("td", String(j.id)), el("td", j.kind), el("td", "", "job-status"), el("td"));
-      body.prepend(tr);
-    }
-    tr.querySelector(".job-status")!.textContent = jobText(j);
-    const err = tr.lastElementChild!;
-    err.textContent = j.error ?? "";
-    err.className = j.error ? "error" : "";
+    const before = statusOf.get(j.id);
+    statusOf.set(j.id, j.status);
+    // Progress ticks are drawn in place; a new job or a new state re-renders the tables.
+    if (before !== j.status) parts.soon();
+    const tr = document.querySelector(`#jobs tr[data-job="${j.id}"]`);
+    const cell = tr?.querySelector(".job-status");
+    if (cell) cell.textContent = jobText(j);
     const runRow = document.querySelector(`#runs tr[data-job="${j.id}"] .run-status`);
     if (runRow) runRow.textContent = jobText(j);
-    // An ended run offers no Cancel.
-    if (!["queued", "running"].includes(j.status.toLowerCase())) {
-      runRow?.closest("tr")?.querySelector('form[action$="/cancel"]')?.remove();
-    }
-    // A run that just finished offers its bundles without a reload (its summary is stored
-    // before its job is marked done).
-    const tr2 = runRow?.closest<HTMLTableRowElement>("tr");
-    if (tr2 && j.status === "done" && !tr2.querySelector('a[href$="/bundle"]')) {
-      const id = tr2.dataset.run;
-      const last = tr2.lastElementChild!;
-      const link = (href: string, text: string) => {
-        const a = el("a", text);
-        a.setAttribute("href", href);
-        return a;
-      };
-      last.append(link(`/api/v1/runs/${id}/bundle`, "bundle"), " · ", link(`/api/v1/runs/${id}/bundle?best=1`, "best"));
-    }
   };
   subscribe(projectId, "", {
     snapshot(s) {
@@ -244,7 +232,10 @@ export function projectPage(projectId: number) {
       for (const r of s.runs) runs.set(r.id, r);
       versions = s.reward_versions;
       relabels = new Map(s.relabels.map((r) => [r.id, r.reward_version_id]));
-      for (const j of [...s.jobs].reverse()) jobRow(j);
+      // Whatever happened between the page's render and this snapshot (or a reconnect).
+      statusOf.clear();
+      for (const j of s.jobs) statusOf.set(j.id, j.status);
+      parts.soon();
       drawCompare();
       drawCurve();
     },
@@ -252,7 +243,11 @@ export function projectPage(projectId: number) {
     run(r) {
       const old = runs.get(r.id);
       runs.set(r.id, { ...r, evals: old?.evals ?? [] });
+      parts.soon();
       drawCurve();
+    },
+    labels() {
+      parts.soon();
     },
     metrics(m) {
       const r = runs.get(m.run_id);
@@ -266,7 +261,65 @@ export function projectPage(projectId: number) {
     },
     reward_version(v) {
       versions = [...versions.filter((x) => x.id !== v.id), v];
+      parts.soon();
       drawCurve();
     },
   });
+}
+
+/** Re-renders the page's `data-part` elements from a fresh GET of the page: at most one
+ * request in flight and one a second, a part holding the keyboard focus (a field being
+ * typed in) left until it loses it, a select keeping its choice where the choice still
+ * exists. `body[data-parts]` counts the refreshes (the browser test reads it). */
+function partsRefresher() {
+  let timer: number | undefined;
+  let busy = false;
+  let again = false;
+  let last = 0;
+  const refresh = async () => {
+    timer = undefined;
+    if (busy) {
+      again = true;
+      return;
+    }
+    busy = true;
+    last = Date.now();
+    try {
+      const res = await fetch(location.pathname, { credentials: "same-origin", headers: { accept: "text/html" } });
+      if (!res.ok) throw new Error(`${res.status} reloading the page's tables`);
+      const fresh = new DOMParser().parseFromString(await res.text(), "text/html");
+      let deferred = false;
+      for (const el of fresh.querySelectorAll<HTMLElement>("[data-part]")) {
+        const here = document.querySelector<HTMLElement>(`[data-part="${el.dataset.part}"]`);
+        if (!here || here.innerHTML === el.innerHTML) continue;
+        if (here.contains(document.activeElement) && document.activeElement !== document.body) {
+          deferred = true;
+          continue;
+        }
+        const chosen = here instanceof HTMLSelectElement ? here.value : null;
+        here.innerHTML = el.innerHTML;
+        if (here instanceof HTMLSelectElement && chosen !== null && [...here.options].some((o) => o.value === chosen)) {
+          here.value = chosen;
+        }
+      }
+      document.body.dataset.parts = String(Number(document.body.dataset.parts ?? 0) + 1);
+      if (deferred) {
+        document.addEventListener("focusout", () => soon(), { once: true });
+      }
+    } catch (e) {
+      // The next event tries again.
+      console.warn(e);
+    } finally {
+      busy = false;
+      if (again) {
+        again = false;
+        soon();
+      }
+    }
+  };
+  const soon = () => {
+    if (timer !== undefined) return;
+    timer = window.setTimeout(refresh, Math.max(150, 1000 - (Date.now() - last)));
+  };
+  return { soon };
 }
