@@ -296,27 +296,42 @@ async fn relabel_form(
 /// The run form: the launch fields, and `cfg.NAME` for each config field. A config field
 /// whose value is still the default the form showed is left out, so defaults that follow
 /// other settings (the `episodes` preset scales schedules to `steps`) keep following them.
+/// `POST /projects/{id}/runs` (the form): launches and goes back to the dashboard; a refused
+/// form comes back on the dashboard with its message and every input as sent.
 async fn launch_form(
     State(st): State<AppState>,
     auth: Auth,
+    headers: axum::http::HeaderMap,
     Path(id): Path<i64>,
     Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
+    match launch_from_fields(&st, &auth, id, &f).await {
+        Ok(()) => Ok(back(id)),
+        // Not found and forbidden are not the form's fault: no form to show again.
+        Err(e) if e.status == StatusCode::NOT_FOUND || e.status == StatusCode::FORBIDDEN => Err(e.page()),
+        Err(e) => {
+            let values = f.into_iter().filter(|(k, _)| k != "csrf").collect();
+            super::pages::project_page_refusing_run(&st, &auth, &headers, id, e, values).await
+        }
+    }
+}
+
+async fn launch_from_fields(st: &AppState, auth: &Auth, id: i64, f: &Fields) -> Result<(), HttpError> {
     let page = |e: crate::app::AppError| HttpError::from(e).page();
-    let algo: Algo = field(&f, "algo")
+    let algo: Algo = field(f, "algo")
         .unwrap_or("dtr")
         .parse()
         .map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()).page())?;
     let shown = st.app.run_defaults(id, algo).await.map_err(page)?;
     let mut config = Map::new();
-    for (k, v) in &f {
+    for (k, v) in f {
         let Some(name) = k.strip_prefix(&format!("{}.", algo.name())) else { continue };
         let value = serde_json::from_str(v.trim()).unwrap_or_else(|_| Value::String(v.trim().to_string()));
         if shown.get(name) != Some(&value) {
             config.insert(name.to_string(), value);
         }
     }
-    let (relabel_id, reward) = match field(&f, "relabel_id") {
+    let (relabel_id, reward) = match field(f, "relabel_id") {
         Some("ground-truth") => (None, crate::learn::pipeline::RewardSource::GroundTruth),
         Some(v) => (
             Some(v.parse().map_err(|_| HttpError::bad_request(format!("relabel_id {v:?}")).page())?),
@@ -326,19 +341,19 @@ async fn launch_form(
     };
     let req = LaunchRun {
         algo,
-        name: field(&f, "name").unwrap_or("").to_string(),
+        name: field(f, "name").unwrap_or("").to_string(),
         relabel_id,
         reward,
-        steps: number(&f, "steps")?,
-        seed: number(&f, "seed")?.unwrap_or(0),
+        steps: number(f, "steps")?,
+        seed: number(f, "seed")?.unwrap_or(0),
         preset: None,
         config,
-        eval_every: number(&f, "eval_every")?,
-        eval_episodes: number(&f, "eval_episodes")?,
-        checkpoint_every: number(&f, "checkpoint_every")?,
+        eval_every: number(f, "eval_every")?,
+        eval_episodes: number(f, "eval_episodes")?,
+        checkpoint_every: number(f, "checkpoint_every")?,
     };
     st.app.launch_run(id, &req, Some(auth.user.id)).await.map_err(page)?;
-    Ok(back(id))
+    Ok(())
 }
 
 async fn cancel_run_form(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {

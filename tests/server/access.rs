@@ -585,3 +585,54 @@ async fn a_client_cannot_name_a_server_file_and_errors_name_no_server_path() {
     assert!(!err.contains(&dir) && !err.contains(&db.dir.path().display().to_string()), "{err}");
     assert!(err.contains("my-run.hdf5"), "the file as the researcher named it: {err}");
 }
+
+/// Issue 25: a run form the app refuses comes back on the dashboard with the reason inline
+/// and every input as it was typed (it answered a bare 422 page, and the form was lost).
+#[tokio::test]
+async fn a_refused_run_form_comes_back_with_its_message_and_inputs() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let r = owner(&app, pid, "rita").await;
+    let c = session(&app, &r).await;
+    let body = format!(
+        "csrf={}&algo=dtr&relabel_id=ground-truth&name=my+sweep&steps=1234&seed=7&eval_every=&eval_episodes=3\
+         &checkpoint_every=&dtr.selection=best&dtr.eta_max=0.3",
+        c.csrf
+    );
+    let req = Request::builder()
+        .method("POST")
+        .uri(format!("/projects/{pid}/runs"))
+        .header(header::COOKIE, &c.cookie)
+        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+        .body(Body::from(body))
+        .unwrap();
+    let (status, page) = send(&app, req).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{page}");
+    assert!(page.contains(r#"id="run-form-error""#), "the reason is on the form");
+    assert!(page.contains("selection"), "it names the field");
+    for kept in [
+        r#"name="name" placeholder="optional" value="my sweep""#,
+        r#"name="steps" type="number" min="1" value="1234""#,
+        r#"name="seed" type="number" min="0" value="7""#,
+        r#"max="1000" value="3""#,
+        r#"name="dtr.selection" value="best""#,
+        r#"name="dtr.eta_max" value="0.3""#,
+    ] {
+        assert!(page.contains(kept), "the input {kept} is kept");
+    }
+    assert!(
+        page.contains(r#"<details class="config" data-algo="dtr" open>"#),
+        "the learner's fields are open"
+    );
+    assert!(app.store().runs(pid).await.unwrap().is_empty(), "nothing was launched");
+    // A good form still launches and goes back to the dashboard.
+    let req = Request::builder()
+        .method("POST")
+        .uri(format!("/projects/{pid}/runs"))
+        .header(header::COOKIE, &c.cookie)
+        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+        .body(Body::from(format!("csrf={}&algo=td3bc&relabel_id=ground-truth&steps=5", c.csrf)))
+        .unwrap();
+    assert_eq!(send(&app, req).await.0, StatusCode::SEE_OTHER);
+    assert_eq!(app.store().runs(pid).await.unwrap().len(), 1);
+}

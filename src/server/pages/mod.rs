@@ -179,6 +179,16 @@ struct ProjectPage {
     members: Vec<MemberRow>,
     is_owner: bool,
     forms: Vec<AlgoForm>,
+    /// The run form as it was sent, with why it was refused: shown inline, inputs kept.
+    run_form: Option<RunFormEcho>,
+}
+
+/// A refused run form: the message and every field as the researcher typed it.
+pub(crate) struct RunFormEcho {
+    /// Why the launch was refused (names the field).
+    pub error: String,
+    /// The submitted fields by name (`steps`, `dtr.eta_max`, ...).
+    pub values: std::collections::HashMap<String, String>,
 }
 
 /// The run form's fields of one learner: the resolved defaults for the project's environment,
@@ -216,6 +226,17 @@ async fn algo_forms(st: &AppState, project_id: i64) -> Result<Vec<AlgoForm>, Htt
 }
 
 impl ProjectPage {
+    /// A run form field's value: as sent when the form comes back refused, else `default`.
+    fn run_value(&self, name: &str, default: &str) -> String {
+        self.run_form
+            .as_ref()
+            .and_then(|f| f.values.get(name).cloned())
+            .unwrap_or_else(|| default.to_string())
+    }
+    /// A learner's config field, as [`ProjectPage::run_value`].
+    fn config_value(&self, algo: &str, name: &str, default: &str) -> String {
+        self.run_value(&format!("{algo}.{name}"), default)
+    }
     fn fmt_f(&self, v: &f64) -> String {
         format!("{v:.3}")
     }
@@ -317,6 +338,35 @@ async fn project_page(
     id: i64,
     new_invite: Option<NewInvite>,
 ) -> Result<Response, HttpError> {
+    project_page_with(st, auth, headers, id, new_invite, None).await
+}
+
+/// The dashboard with a refused run form on it (its message inline, the inputs as sent),
+/// answered with the refusal's status.
+pub(crate) async fn project_page_refusing_run(
+    st: &AppState,
+    auth: &Auth,
+    headers: &HeaderMap,
+    id: i64,
+    refused: HttpError,
+    values: std::collections::HashMap<String, String>,
+) -> Result<Response, HttpError> {
+    let status = refused.status;
+    let mut page =
+        project_page_with(st, auth, headers, id, None, Some(RunFormEcho { error: refused.message, values }))
+            .await?;
+    *page.status_mut() = status;
+    Ok(page)
+}
+
+async fn project_page_with(
+    st: &AppState,
+    auth: &Auth,
+    headers: &HeaderMap,
+    id: i64,
+    new_invite: Option<NewInvite>,
+    run_form: Option<RunFormEcho>,
+) -> Result<Response, HttpError> {
     let project = st.app.project(id).await.map_err(|e| HttpError::from(e).page())?;
     let job = st.app.project_job(id).await?;
     let members = st.app.members(id).await?;
@@ -345,6 +395,7 @@ async fn project_page(
             || members.iter().any(|m| m.user_id == auth.user.id && m.role == MemberRole::Owner),
         members,
         forms: algo_forms(st, id).await?,
+        run_form,
     }
     .into_response())
 }
