@@ -35,11 +35,16 @@ impl App {
             .collect())
     }
 
-    /// JSON Lines: preflab's label file, plus `pair_id`, `kind`, `late` and `label_id`.
+    /// JSON Lines: preflab's label file, plus `pair_id`, `kind`, `late`, `label_id` and who
+    /// the annotator is (`annotator_external_id`, `annotator_invite`, where known).
     pub async fn export_jsonl(&self, project_id: i64) -> AppResult<String> {
+        let people = self.people(project_id).await?;
         let mut out = String::new();
         for (row, l) in self.export_labels(project_id).await? {
             let mut v = serde_json::to_value(&l).map_err(|e| AppError::Internal(e.to_string()))?;
+            let who = people.get(&row.annotator_id);
+            v["annotator_external_id"] = who.and_then(|p| p.external_id.clone()).into();
+            v["annotator_invite"] = who.and_then(|p| p.invite.clone()).into();
             v["pair_id"] = row.pair_id.into();
             v["kind"] = row.kind.as_str().into();
             v["late"] = row.late.into();
@@ -53,6 +58,7 @@ impl App {
 
     /// CSV with a header row (the `csv` crate quotes; [`text_cell`] keeps formulas out).
     pub async fn export_csv(&self, project_id: i64) -> AppResult<String> {
+        let people = self.people(project_id).await?;
         let mut w = csv::Writer::from_writer(Vec::new());
         let failed = |e: csv::Error| AppError::Internal(format!("writing the CSV: {e}"));
         w.write_record([
@@ -60,6 +66,8 @@ impl App {
             "pair_id",
             "kind",
             "annotator",
+            "annotator_external_id",
+            "annotator_invite",
             "a_start",
             "a_len",
             "b_start",
@@ -78,6 +86,8 @@ impl App {
                 row.pair_id.to_string(),
                 row.kind.as_str().to_string(),
                 text_cell(l.annotator.as_deref().unwrap_or("")),
+                text_cell(people.get(&row.annotator_id).and_then(|p| p.external_id.as_deref()).unwrap_or("")),
+                text_cell(people.get(&row.annotator_id).and_then(|p| p.invite.as_deref()).unwrap_or("")),
                 l.a.start.to_string(),
                 l.a.len.to_string(),
                 l.b.start.to_string(),
@@ -151,6 +161,7 @@ mod tests {
 
     /// One CSV row of these cells, as the export writes it.
     fn row(cells: &[&str]) -> String {
+        let people = self.people(project_id).await?;
         let mut w = csv::Writer::from_writer(Vec::new());
         w.write_record(cells.iter().map(|c| text_cell(c))).unwrap();
         String::from_utf8(w.into_inner().unwrap()).unwrap()

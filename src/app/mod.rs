@@ -25,8 +25,8 @@ use crate::data::Dataset;
 // The rows and enums the app answers with, so callers (the HTTP layer) name the app, not the
 // store.
 pub use crate::store::{
-    ApiTokenRow, DatasetRow, InviteRow, Job, JobStatus, LabelImportRow, LabelRow, PairRow, ProjectRow,
-    RelabelRow, RewardVersionRow, Role, UserRow,
+    ApiTokenRow, DatasetRow, InviteRow, Job, JobStatus, LabelImportRow, LabelRow, PairRow, Person,
+    ProjectRow, RelabelRow, RewardVersionRow, Role, UserRow,
 };
 use crate::store::{Store, StoreError};
 use std::collections::HashMap;

@@ -22,7 +22,7 @@ pub use labels::{Choice, LabelRow, Shown, Submit, SubmitOutcome, UndoOutcome};
 pub use members::{MemberRole, MemberRow, Owned};
 pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRow, ProjectRow};
 pub use runs::{EvaluationRow, NewRewardVersion, NewRun, RelabelRow, RewardVersionRow, RunRow};
-pub use users::{ApiTokenRow, InviteRow, Role, SessionRow, UserRow};
+pub use users::{ApiTokenRow, InviteRow, Person, Role, SessionRow, UserRow};
 pub use work::LeaseRow;
 
 use sqlx::ConnectOptions;

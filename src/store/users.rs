@@ -68,6 +68,32 @@ pub struct UserRow {
     pub password_hash: Option<String>,
 }
 
+/// Who an annotator is, as a researcher reads it: the generated name, the crowd platform's
+/// worker id (PROLIFIC_PID or worker_id) and the invite link they came through.
+#[derive(Debug, Clone, serde::Serialize, sqlx::FromRow)]
+pub struct Person {
+    /// User id.
+    pub id: i64,
+    /// Unique name (generated for invitees).
+    pub name: String,
+    /// The crowd platform's worker id, if the invite link carried one.
+    pub external_id: Option<String>,
+    /// The invite's name, for those who joined through one.
+    pub invite: Option<String>,
+}
+
+impl Person {
+    /// One line: the worker id and the invite where there are, else the name.
+    pub fn shown(&self) -> String {
+        match (&self.external_id, &self.invite) {
+            (Some(x), Some(i)) => format!("{x} ({i})"),
+            (Some(x), None) => x.clone(),
+            (None, Some(i)) => format!("{i} #{}", self.id),
+            (None, None) => self.name.clone(),
+        }
+    }
+}
+
 fn user(r: &AnyRow) -> Result<UserRow> {
     Ok(UserRow::from_row(r)?)
 }
@@ -157,6 +183,19 @@ impl Store {
             }
             other => other,
         }
+    }
+
+    /// Everyone who labeled in `project_id` or belongs to it, with their invite's name.
+    pub async fn people(&self, project_id: i64) -> Result<Vec<Person>> {
+        Ok(sqlx::query_as::<_, Person>(
+            "SELECT u.id, u.name, u.external_id, i.name AS invite FROM users u \
+             LEFT JOIN invites i ON i.id = u.invite_id \
+             WHERE u.project_id = $1 OR u.id IN (SELECT DISTINCT annotator_id FROM labels WHERE project_id = $1) \
+             ORDER BY u.id",
+        )
+        .bind(project_id)
+        .fetch_all(&self.pool)
+        .await?)
     }
 
     /// A user by id.

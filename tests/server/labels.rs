@@ -107,6 +107,47 @@ async fn exports_hold_the_labels_with_their_shown_order() {
     assert_eq!(s, StatusCode::OK);
 }
 
+/// Issue 25: annotators have names. The dashboard, both exports and the annotator's own
+/// header say who someone is by their crowd worker id and invite (they said ids, `u2` and a
+/// generated `i1-…`).
+#[tokio::test]
+async fn annotators_are_named_by_worker_id_and_invite_everywhere() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let r = owner(&app, pid, "rita").await;
+    let token = preflab::app::random_token();
+    app.store().create_invite(pid, "Prolific batch 1", &token_hash(&token), 10).await.unwrap();
+    let w = app.store().join_invite(&token_hash(&token), Some("5f3a9c0prolific")).await.unwrap().unwrap();
+    let p = app.next_pair(&w, pid, &[]).await.unwrap().pair.unwrap();
+    let req = preflab::app::work::SubmitRequest {
+        pair_id: p.pair_id,
+        choice: preflab::store::Choice::Left,
+        skip_reason: None,
+        response_ms: 900,
+        idempotency_key: "k".into(),
+    };
+    app.submit(&w, &req).await.unwrap();
+    let cr = session(&app, &r).await;
+    let (_, page) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&cr), "")).await;
+    assert!(page.contains("<td>5f3a9c0prolific (Prolific batch 1)</td>"), "the dashboard names them");
+    let (_, jsonl) =
+        send(&app, request(&Method::GET, &format!("/projects/{pid}/export/labels.jsonl"), Some(&cr), ""))
+            .await;
+    let l: serde_json::Value = serde_json::from_str(jsonl.lines().next().unwrap()).unwrap();
+    assert_eq!(l["annotator_external_id"], "5f3a9c0prolific", "{l}");
+    assert_eq!(l["annotator_invite"], "Prolific batch 1", "{l}");
+    let (_, csv) =
+        send(&app, request(&Method::GET, &format!("/projects/{pid}/export/labels.csv"), Some(&cr), "")).await;
+    let mut lines = csv.lines();
+    assert!(lines.next().unwrap().contains("annotator,annotator_external_id,annotator_invite,"), "{csv}");
+    assert!(lines.next().unwrap().contains(",5f3a9c0prolific,Prolific batch 1,"), "{csv}");
+    let cw = session(&app, &w).await;
+    let (_, own) =
+        send(&app, request(&Method::GET, &format!("/projects/{pid}/annotate"), Some(&cw), "")).await;
+    assert!(own.contains("5f3a9c0prolific (annotator)"), "the annotator's header shows their worker id");
+    assert!(!own.contains(&w.name), "not the generated name {}", w.name);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn label_here_holds_the_projects_pair_cap() {
     let db = TestDb::sqlite();

@@ -8,6 +8,7 @@ pub mod request;
 pub use request::{CreateProject, Source, UpdateSettings, parse_aggregation};
 
 use request::{check_crowd, check_name, check_retrain, default_instructions};
+use std::collections::HashMap;
 
 use super::jobs::{JobPayload, PreparePayload};
 use super::{App, AppError, AppResult};
@@ -54,6 +55,12 @@ impl App {
             pairs as usize,
             crate::store::now_ms(),
         ))
+    }
+
+    /// Who labeled in a project (or belongs to it), by user id.
+    pub async fn people(&self, id: i64) -> AppResult<HashMap<i64, super::Person>> {
+        self.store.project(id).await?;
+        Ok(self.store.people(id).await?.into_iter().map(|p| (p.id, p)).collect())
     }
 
     /// The researcher's own answer `y` for a gold or practice pair (replacing the oracle's).

@@ -181,6 +181,8 @@ struct ProjectPage {
     forms: Vec<AlgoForm>,
     /// The run form as it was sent, with why it was refused: shown inline, inputs kept.
     run_form: Option<RunFormEcho>,
+    /// Who each annotator is (worker id, invite), by user id.
+    people: std::collections::HashMap<i64, crate::app::Person>,
 }
 
 /// A refused run form: the message and every field as the researcher typed it.
@@ -226,6 +228,10 @@ async fn algo_forms(st: &AppState, project_id: i64) -> Result<Vec<AlgoForm>, Htt
 }
 
 impl ProjectPage {
+    /// An annotator as the researcher knows them: worker id and invite, else the name.
+    fn who(&self, id: &i64) -> String {
+        self.people.get(id).map_or_else(|| format!("user {id}"), crate::app::Person::shown)
+    }
     /// A run form field's value: as sent when the form comes back refused, else `default`.
     fn run_value(&self, name: &str, default: &str) -> String {
         self.run_form
@@ -396,6 +402,7 @@ async fn project_page_with(
         members,
         forms: algo_forms(st, id).await?,
         run_form,
+        people: st.app.people(id).await?,
     }
     .into_response())
 }
