@@ -258,6 +258,9 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     assert!(run["p3"].as_u64() >= run["p2"].as_u64(), "a reload draws the history again: {run}");
     assert!(run["p4"].as_u64() > run["p3"].as_u64(), "and goes on live: {run}");
     assert!(run["series"].as_u64().unwrap() >= 3, "DTR's losses (bc, q, critic, actor): {run}");
+    assert_eq!(run["charts"], run["series"], "one chart per loss, each on its own axis: {run}");
+    assert_eq!(run["xmax"], "20000", "x runs to the run's steps: {run}");
+    assert_eq!(run["smoothingRedraws"], true, "{run}");
     let replay = &r["replay"];
     assert_eq!(replay["twoShown"], true, "another run's episode from the same seed beside it: {replay}");
     assert_eq!(replay["changedWhilePlaying"], true, "{replay}");

@@ -94,33 +94,116 @@ function jobText(j: Job): string {
 
 // ---- the run page --------------------------------------------------------------------------
 
-/** The run page: losses and scores, from the snapshot (the run's metrics.jsonl) and live. */
-export function runPage(projectId: number, view: { id: number; job: Job | null; evaluations: any[] }) {
+/** Exponential moving average with weight `w` on the past (0: the raw values). */
+export function smooth(values: number[], w: number): number[] {
+  let m: number | null = null;
+  return values.map((v) => (m = m === null || w <= 0 ? v : w * m + (1 - w) * v));
+}
+
+/** The losses worth a chart: logged numbers but bookkeeping and schedules, and not a series
+ * that never changes (a loss the configuration switched off logs zeros). */
+export function lossKeys(train: Rec[]): string[] {
+  const skip = /^(step|line|kind)$|norm|lr|eta|lambda|seconds/;
+  const first = train[0] ?? {};
+  return Object.keys(first).filter(
+    (k) => !skip.test(k) && typeof first[k] === "number" && train.some((r) => r[k] !== first[k]),
+  );
+}
+
+/** The run page: one small chart per loss (each on its own axis: losses of scale 100 and 0.1
+ * do not share one), smoothed as chosen, x up to the run's steps; the score chart below. */
+export function runPage(projectId: number, view: { id: number; job: Job | null; evaluations: any[]; spec_json?: string }) {
   const runId = view.id;
   const jobId = view.job?.id;
+  let total: number | undefined;
+  try {
+    const steps = JSON.parse(view.spec_json ?? "null")?.steps;
+    if (typeof steps === "number" && steps > 0) total = steps;
+  } catch {
+    total = undefined;
+  }
   const records = new Map<number, Rec>();
-  let lossChart: uPlot | null = null;
+  const lossCharts = new Map<string, uPlot>();
   let scoreChart: uPlot | null = null;
-  let lossKeys: string[] = [];
+  let shownKeys: string[] = [];
+  const box = $("loss-chart");
+  const controls = el("div", "", "row");
+  const pick = el("select") as HTMLSelectElement;
+  pick.id = "smooth";
+  for (const [v, t] of [["0", "raw"], ["0.6", "smoothed 0.6"], ["0.9", "smoothed 0.9"], ["0.98", "smoothed 0.98"]]) {
+    const o = el("option", t) as HTMLOptionElement;
+    o.value = v;
+    pick.append(o);
+  }
+  pick.value = "0.6";
+  const label = el("label", "Losses: ");
+  label.append(pick);
+  controls.append(label);
+  box.before(controls);
+  // x from 0 to the run's steps (not past its end, not only to the last point logged).
+  const xScale: uPlot.Scale = { time: false, range: (_u, _lo, hi) => [0, total ?? Math.max(1, hi ?? 1)] };
+  const small = (target: HTMLElement, title: string, stroke: string, data: uPlot.AlignedData) =>
+    new uPlot(
+      {
+        title,
+        width: Math.max(240, (box.clientWidth || 480) / 2 - 8),
+        height: 160,
+        scales: { x: xScale },
+        axes: [{}, { size: 56 }],
+        legend: { show: false },
+        series: [{ label: "step" }, { label: title, stroke }],
+      },
+      data,
+      target,
+    );
   const draw = () => {
     const all = [...records.values()].sort((a, b) => a.line - b.line);
     const train = all.filter((r) => r.kind === "train");
     const evals = all.filter((r) => r.kind === "eval");
-    // Every logged number but the bookkeeping and the schedules: the learner's losses.
-    const skip = /^(step|line|kind)$|norm|lr|eta|lambda|seconds/;
-    const keys = Object.keys(train[0] ?? {}).filter((k) => !skip.test(k) && typeof train[0][k] === "number");
-    const lossData: uPlot.AlignedData = [train.map((r) => r.step + 1), ...keys.map((k) => train.map((r) => r[k] as number))];
-    if (!lossChart || keys.join() !== lossKeys.join()) {
-      lossKeys = keys;
-      lossChart = chart($("loss-chart"), "losses", keys.map((k, i) => ({ label: k, stroke: PALETTE[i % 8] })), lossData);
-    } else lossChart.setData(lossData);
+    const keys = lossKeys(train);
+    const w = Number(pick.value);
+    const xs = train.map((r) => r.step + 1);
+    if (keys.join() !== shownKeys.join()) {
+      shownKeys = keys;
+      for (const c of lossCharts.values()) c.destroy();
+      lossCharts.clear();
+      box.replaceChildren();
+      box.classList.add("multiples");
+      keys.forEach((k, i) => {
+        const cell = el("div");
+        cell.dataset.loss = k;
+        box.append(cell);
+        lossCharts.set(k, small(cell, k, PALETTE[i % 8], [xs, smooth(train.map((r) => r[k] as number), w)]));
+      });
+    } else {
+      for (const k of keys) lossCharts.get(k)!.setData([xs, smooth(train.map((r) => r[k] as number), w)]);
+    }
     const scoreData: uPlot.AlignedData = [evals.map((r) => r.step), evals.map(score)];
-    if (!scoreChart) scoreChart = chart($("score-chart"), "evaluation score", [{ label: "score", stroke: PALETTE[0] }], scoreData);
-    else scoreChart.setData(scoreData);
-    $("loss-chart").dataset.points = String(train.length);
-    $("loss-chart").dataset.series = String(keys.length);
+    if (!scoreChart) {
+      const target = $("score-chart");
+      target.replaceChildren();
+      scoreChart = new uPlot(
+        {
+          title: "evaluation score",
+          width: Math.max(320, target.clientWidth || 480),
+          height: 240,
+          scales: { x: xScale },
+          axes: [{ label: "step" }, {}],
+          series: [{ label: "step" }, { label: "score", stroke: PALETTE[0], points: { show: true } }],
+        },
+        scoreData,
+        target,
+      );
+    } else scoreChart.setData(scoreData);
+    box.dataset.points = String(train.length);
+    box.dataset.series = String(keys.length);
+    box.dataset.xmax = String(total ?? "");
     $("score-chart").dataset.points = String(evals.length);
   };
+  pick.addEventListener("change", () => {
+    shownKeys = [];
+    draw();
+  });
   const evalList = (evaluations: any[]) => {
     const box = $("evaluations");
     box.replaceChildren();
@@ -137,7 +220,9 @@ export function runPage(projectId: number, view: { id: number; job: Job | null; 
       } else p.textContent = `evaluation ${e.id}: running`;
       box.append(p);
     }
-    if (!evaluations.length) box.textContent = "No evaluation yet: use Evaluate on the project page once the run is done.";
+    if (!evaluations.length)
+      box.textContent =
+        "No evaluation asked for yet (the score chart shows those made during training): use Evaluate on the project page once the run is done.";
   };
   evalList(view.evaluations);
   subscribe(projectId, `?run=${runId}`, {

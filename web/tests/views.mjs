@@ -53,7 +53,21 @@ try {
   await page.reload();
   const p3 = await waitFor("the chart after a reload", async () => (await points()) || null);
   const p4 = await waitFor("the chart to grow after the reload", async () => ((await points()) > p3 ? points() : null));
-  out.run = { p1, p2, p3, p4, series: await num(page, "#loss-chart", "data-series"), state: await page.locator("#run-state").textContent() };
+  // One chart per loss, each on its own axis; smoothing changes the drawn line, not the data.
+  const lossPixels = () => page.locator("#loss-chart [data-loss] canvas").first().evaluate((c) => c.toDataURL());
+  const charts = await page.locator("#loss-chart [data-loss]").count();
+  await page.selectOption("#smooth", "0.98");
+  await page.waitForTimeout(200);
+  const smoothed = await lossPixels();
+  await page.selectOption("#smooth", "0");
+  await page.waitForTimeout(200);
+  const raw = await lossPixels();
+  out.run = {
+    p1, p2, p3, p4, series: await num(page, "#loss-chart", "data-series"), charts,
+    xmax: await page.locator("#loss-chart").getAttribute("data-xmax"),
+    smoothingRedraws: smoothed !== raw,
+    state: await page.locator("#run-state").textContent(),
+  };
   await shot(page, "run");
 
   // The replay page, two runs' episodes side by side.
