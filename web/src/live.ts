@@ -354,9 +354,12 @@ export function projectPage(projectId: number) {
 
 /** Re-renders the page's `data-part` elements from a fresh GET of the page: at most one
  * request in flight and one a second, a part holding the keyboard focus (a field being
- * typed in) left until it loses it, a select keeping its choice where the choice still
- * exists. `body[data-parts]` counts the refreshes (the browser test reads it). */
+ * typed in) left until it loses it, a select the researcher changed keeping its choice
+ * where the choice still exists. `body[data-parts]` counts the refreshes (the browser test reads it). */
 function partsRefresher() {
+  document.addEventListener("change", (e) => {
+    if (e.target instanceof HTMLSelectElement && e.target.dataset.part) e.target.dataset.touched = "1";
+  });
   let timer: number | undefined;
   let busy = false;
   let again = false;
@@ -381,7 +384,9 @@ function partsRefresher() {
           deferred = true;
           continue;
         }
-        const chosen = here instanceof HTMLSelectElement ? here.value : null;
+        // A choice the researcher made is kept; an untouched select follows the server's
+        // default (the newest relabel, say, once one exists).
+        const chosen = here instanceof HTMLSelectElement && here.dataset.touched ? here.value : null;
         here.innerHTML = el.innerHTML;
         if (here instanceof HTMLSelectElement && chosen !== null && [...here.options].some((o) => o.value === chosen)) {
           here.value = chosen;

@@ -8,7 +8,8 @@
 // What it checks, per command:
 // - `labels N`: "Labels (query)" says N;
 // - `version ID`: a row in the reward-versions table and an enabled relabel choice for ID;
-// - `relabel ID`: a row in the relabels table, and ID offered in the run form's data list;
+// - `relabel ID`: a row in the relabels table, and ID offered (and chosen) in the run form's
+//   data list;
 // - `run ID`: the run's row; `run-done ID`: its row offers the bundle;
 // - `evaluation ID`: the run's row links the evaluation's replay and its MCAP file.
 // And throughout: the page is the one first loaded (a marker set on `window` survives), and
@@ -76,7 +77,9 @@ try {
     relabel: async (id) => {
       const row = page.locator(`#relabels tbody tr`).filter({ has: page.locator(`td:first-child`, { hasText: new RegExp(`^${id}$`) }) });
       const opt = page.locator(`#run-form select[name="relabel_id"] option[value="${id}"]`);
-      return (await row.count()) && (await opt.count()) ? { option: await opt.textContent() } : null;
+      const chosen = await page.locator('#run-form select[name="relabel_id"]').inputValue();
+      // The new relabel is what the form now offers first (nobody chose another).
+      return (await row.count()) && (await opt.count()) && chosen === id ? { option: await opt.textContent(), chosen } : null;
     },
     run: async (id) => ((await page.locator(`#runs tr[data-run="${id}"]`).count()) ? { status: await text(`#runs tr[data-run="${id}"] .run-status`) } : null),
     "run-done": async (id) => {
