@@ -366,6 +366,14 @@ async fn the_project_page_follows_the_whole_loop_without_a_reload() {
     expect("run", run.id);
     wait_job(&app, run.job_id.unwrap()).await;
     expect("run-done", run.id);
+    let est = expect("estimate", run.id);
+    let typed = est["seen"]["typed"].as_str().unwrap();
+    assert!(
+        typed.starts_with("Time: about ") && typed.contains("for 10000 steps, at the pace of run"),
+        "{est}"
+    );
+    assert!(est["seen"]["other"].as_str().unwrap().contains("no td3bc run has finished"), "{est}");
+    assert_eq!(est["seen"]["dtrHidden"], true, "only the chosen learner's estimate shows: {est}");
     let e =
         app.request_evaluation(run.id, &EvaluateRequest { episodes: 2, seed: 3, best: false }).await.unwrap();
     wait_job(&app, e.job_id.unwrap()).await;

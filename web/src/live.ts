@@ -298,7 +298,11 @@ export function projectPage(projectId: number) {
   // The tables and counts are the server's own rendering of the page (its `data-part`
   // elements), fetched again whenever the feed says something they show has changed: one
   // source for the first render and every update, rows kept in the server's order.
-  const parts = partsRefresher();
+  const parts = partsRefresher(estimate);
+  const form = document.getElementById("run-form");
+  form?.addEventListener("input", estimate);
+  form?.addEventListener("change", estimate);
+  estimate();
   const statusOf = new Map<number, string>();
   const jobRow = (j: Job) => {
     const before = statusOf.get(j.id);
@@ -356,7 +360,7 @@ export function projectPage(projectId: number) {
  * request in flight and one a second, a part holding the keyboard focus (a field being
  * typed in) left until it loses it, a select the researcher changed keeping its choice
  * where the choice still exists. `body[data-parts]` counts the refreshes (the browser test reads it). */
-function partsRefresher() {
+function partsRefresher(after: () => void) {
   document.addEventListener("change", (e) => {
     if (e.target instanceof HTMLSelectElement && e.target.dataset.part) e.target.dataset.touched = "1";
   });
@@ -392,6 +396,7 @@ function partsRefresher() {
           here.value = chosen;
         }
       }
+      after();
       document.body.dataset.parts = String(Number(document.body.dataset.parts ?? 0) + 1);
       if (deferred) {
         document.addEventListener("focusout", () => soon(), { once: true });
@@ -412,4 +417,26 @@ function partsRefresher() {
     timer = window.setTimeout(refresh, Math.max(150, 1000 - (Date.now() - last)));
   };
   return { soon };
+}
+
+/** The run form's time estimate for the learner and steps chosen now, at the pace the server
+ * measured for that learner here (the newest finished run's seconds per step). */
+function estimate() {
+  const form = document.getElementById("run-form");
+  const algo = form?.querySelector<HTMLSelectElement>('select[name="algo"]')?.value;
+  const typed = Number(form?.querySelector<HTMLInputElement>('input[name="steps"]')?.value || NaN);
+  for (const span of document.querySelectorAll<HTMLElement>("#run-estimate [data-algo]")) {
+    span.hidden = span.dataset.algo !== algo;
+    if (span.hidden || span.dataset.pace === undefined) continue;
+    const steps = Number.isFinite(typed) && typed > 0 ? typed : Number(span.dataset.steps);
+    const pace = Number(span.dataset.pace);
+    span.textContent = `Time: about ${duration(pace * steps)} for ${steps} steps, at the pace of run ${span.dataset.run} here (${pace.toFixed(3)} s a step with its evaluations).`;
+  }
+}
+
+/** Seconds as a person reads them (as the server writes them). */
+function duration(s: number): string {
+  if (s < 90) return `${s.toFixed(0)} s`;
+  if (s < 5400) return `${(s / 60).toFixed(0)} min`;
+  return `${(s / 3600).toFixed(1)} h`;
 }

@@ -11,6 +11,7 @@
 // - `relabel ID`: a row in the relabels table, and ID offered (and chosen) in the run form's
 //   data list;
 // - `run ID`: the run's row; `run-done ID`: its row offers the bundle;
+// - `estimate ID`: the run form's time estimate uses finished run ID's pace;
 // - `evaluation ID`: the run's row links the evaluation's replay and its MCAP file.
 // And throughout: the page is the one first loaded (a marker set on `window` survives), and
 // the jobs table never reorders (every pair of job rows keeps its relative order).
@@ -87,6 +88,21 @@ try {
       const bundle = await row.locator('a[href$="/bundle"]').count();
       const status = await text(`#runs tr[data-run="${id}"] .run-status`);
       return bundle && status.startsWith("done") ? { status, bundle } : null;
+    },
+    // The form's time estimate: at the finished run's pace, for the steps typed; none for a
+    // learner that has not run here.
+    estimate: async (id) => {
+      const dtr = page.locator('#run-estimate span[data-algo="dtr"]');
+      if ((await dtr.getAttribute("data-run")) !== id) return null;
+      const form = page.locator("#run-form");
+      await form.locator('input[name="steps"]').fill("10000");
+      const typed = (await dtr.textContent()).trim();
+      await form.locator('input[name="steps"]').fill("");
+      await form.locator('select[name="algo"]').selectOption("td3bc");
+      const other = (await page.locator('#run-estimate span[data-algo="td3bc"]').textContent()).trim();
+      const dtrHidden = await dtr.isHidden();
+      await form.locator('select[name="algo"]').selectOption("dtr");
+      return { typed, other, dtrHidden };
     },
     evaluation: async (id) => {
       const replay = await page.locator(`#runs a[href="/evaluations/${id}/replay"]`).count();

@@ -200,12 +200,59 @@ struct AlgoForm {
     /// Its default gradient steps here (what an empty steps field gives).
     steps: String,
     fields: Vec<(String, String, &'static str)>,
+    /// The measured pace here: seconds per step, evaluations included, of the newest
+    /// finished run of this learner in the project, and that run's id.
+    pace: Option<(f64, i64)>,
+}
+
+impl AlgoForm {
+    /// What a launch with the default steps would take at the measured pace.
+    fn estimate(&self) -> String {
+        match (self.pace, self.steps.parse::<f64>()) {
+            (Some((pace, run)), Ok(steps)) => format!(
+                "about {} for {steps} steps, at the pace of run {run} here ({:.3} s a step with its evaluations)",
+                duration(pace * steps),
+                pace
+            ),
+            _ => format!("no {} run has finished in this project yet: no pace to estimate from", self.algo),
+        }
+    }
+}
+
+/// Seconds as a person reads them: "40 s", "12 min", "1.6 h".
+fn duration(s: f64) -> String {
+    if s < 90.0 {
+        format!("{s:.0} s")
+    } else if s < 5400.0 {
+        format!("{:.0} min", s / 60.0)
+    } else {
+        format!("{:.1} h", s / 3600.0)
+    }
+}
+
+/// Seconds per step (training and evaluations) of the newest finished run of each learner.
+fn paces(runs: &[crate::app::runs::RunView]) -> std::collections::HashMap<String, (f64, i64)> {
+    let mut out = std::collections::HashMap::new();
+    for r in runs {
+        let Some(s) = &r.summary else { continue };
+        let steps = s["steps"].as_f64().unwrap_or(0.0);
+        let secs = s["train_seconds"].as_f64().unwrap_or(0.0) + s["eval_seconds"].as_f64().unwrap_or(0.0);
+        if steps > 0.0 && secs > 0.0 && out.get(&r.run.algo).is_none_or(|(_, id)| *id < r.run.id) {
+            out.insert(r.run.algo.clone(), (secs / steps, r.run.id));
+        }
+    }
+    out
 }
 
 /// The run form's fields for every learner; the launch fields (steps, seed, device) are
 /// asked for once, above them.
-async fn algo_forms(st: &AppState, project_id: i64) -> Result<Vec<AlgoForm>, HttpError> {
+async fn algo_forms(
+    st: &AppState,
+    project_id: i64,
+    runs: &[crate::app::runs::RunView],
+) -> Result<Vec<AlgoForm>, HttpError> {
     use crate::learn::pipeline::{Algo, config_docs};
+    let paces = paces(runs);
     let mut out = Vec::new();
     for algo in Algo::ALL {
         let config = st.app.run_defaults(project_id, algo).await?;
@@ -222,7 +269,7 @@ async fn algo_forms(st: &AppState, project_id: i64) -> Result<Vec<AlgoForm>, Htt
             })
             .collect();
         let steps = config.get("steps").map_or_else(|| "?".into(), serde_json::Value::to_string);
-        out.push(AlgoForm { algo: algo.name(), steps, fields });
+        out.push(AlgoForm { algo: algo.name(), steps, fields, pace: paces.get(algo.name()).copied() });
     }
     Ok(out)
 }
@@ -382,6 +429,7 @@ async fn project_page_with(
         Some(d) => Some(st.app.dataset_row(d).await?),
         None => None,
     };
+    let runs = st.app.runs(id).await?;
     Ok(ProjectPage {
         dataset,
         user: auth.user.clone(),
@@ -394,13 +442,13 @@ async fn project_page_with(
         base: format!("{scheme}://{host}"),
         versions: st.app.reward_versions(id).await?,
         relabels: st.app.relabels(id).await?,
-        runs: st.app.runs(id).await?,
+        forms: algo_forms(st, id, &runs).await?,
+        runs,
         jobs: st.app.project_jobs(id).await?.into_iter().take(10).collect(),
         imports: st.app.label_imports(id).await?.into_iter().take(10).collect(),
         is_owner: auth.user.role == crate::app::Role::Admin
             || members.iter().any(|m| m.user_id == auth.user.id && m.role == MemberRole::Owner),
         members,
-        forms: algo_forms(st, id).await?,
         run_form,
         people: st.app.people(id).await?,
     }
