@@ -148,6 +148,29 @@ async fn annotators_are_named_by_worker_id_and_invite_everywhere() {
     assert!(!own.contains(&w.name), "not the generated name {}", w.name);
 }
 
+/// Issue 25: a version that took in several retraining thresholds says so (labels 61-158
+/// became one version with no notice).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_version_that_merged_thresholds_says_so() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 12, 1, |r| r.retrain_every = 5).await;
+    // The 5th label queues a retraining; nobody works it until all 12 are in.
+    label_all(&app, pid).await;
+    let jobs = app.project_jobs(pid).await.unwrap();
+    let queued: Vec<_> =
+        jobs.iter().filter(|j| j.kind == preflab::app::jobs::JobPayload::TRAIN_REWARD).collect();
+    assert_eq!(queued.len(), 1, "one automatic retraining waits: {jobs:?}");
+    work_until_ended(&app, queued[0].id).await;
+    let r = owner(&app, pid, "rita").await;
+    let c = session(&app, &r).await;
+    let (_, page) = send(&app, request(&Method::GET, &format!("/projects/{pid}"), Some(&c), "")).await;
+    assert!(
+        page.contains("labels 1–12: 2 thresholds of every 5 merged into one version"),
+        "{}",
+        &page[page.find("reward-versions").unwrap_or(0)..][..2000.min(page.len())]
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn label_here_holds_the_projects_pair_cap() {
     let db = TestDb::sqlite();

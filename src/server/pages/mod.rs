@@ -275,6 +275,27 @@ async fn algo_forms(
 }
 
 impl ProjectPage {
+    /// What version `i` (oldest first) covers when it took in more than one retraining
+    /// threshold: its new labels and how many of the every-N thresholds it merged (the
+    /// automatic retraining waits while one runs, so labels arriving meanwhile go into the
+    /// next version together). Empty otherwise.
+    fn merged(&self, i: &usize) -> String {
+        let every = self.project.settings.retrain_every;
+        let Some(v) = self.versions.get(*i) else { return String::new() };
+        let before = if *i == 0 { 0 } else { self.versions[*i - 1].label_count };
+        if every <= 0 || v.label_count <= before {
+            return String::new();
+        }
+        let crossed = v.label_count / every - before / every;
+        if crossed <= 1 {
+            return String::new();
+        }
+        format!(
+            " (labels {}–{}: {crossed} thresholds of every {every} merged into one version)",
+            before + 1,
+            v.label_count
+        )
+    }
     /// An annotator as the researcher knows them: worker id and invite, else the name.
     fn who(&self, id: &i64) -> String {
         self.people.get(id).map_or_else(|| format!("user {id}"), crate::app::Person::shown)
