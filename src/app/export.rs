@@ -161,7 +161,6 @@ mod tests {
 
     /// One CSV row of these cells, as the export writes it.
     fn row(cells: &[&str]) -> String {
-        let people = self.people(project_id).await?;
         let mut w = csv::Writer::from_writer(Vec::new());
         w.write_record(cells.iter().map(|c| text_cell(c))).unwrap();
         String::from_utf8(w.into_inner().unwrap()).unwrap()
