@@ -81,13 +81,14 @@ impl App {
         ])
         .map_err(failed)?;
         for (row, l) in self.export_labels(project_id).await? {
+            let who = people.get(&row.annotator_id);
             w.write_record([
                 row.id.to_string(),
                 row.pair_id.to_string(),
                 row.kind.as_str().to_string(),
                 text_cell(l.annotator.as_deref().unwrap_or("")),
-                text_cell(people.get(&row.annotator_id).and_then(|p| p.external_id.as_deref()).unwrap_or("")),
-                text_cell(people.get(&row.annotator_id).and_then(|p| p.invite.as_deref()).unwrap_or("")),
+                text_cell(who.and_then(|p| p.external_id.as_deref()).unwrap_or("")),
+                text_cell(who.and_then(|p| p.invite.as_deref()).unwrap_or("")),
                 l.a.start.to_string(),
                 l.a.len.to_string(),
                 l.b.start.to_string(),

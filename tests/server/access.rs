@@ -280,14 +280,10 @@ async fn unsafe_requests_need_the_sessions_csrf_token_but_api_tokens_do_not() {
     assert_eq!(send(&app, cross).await.0, StatusCode::FORBIDDEN);
     assert_eq!(send(&app, request(&Method::POST, &path, Some(&c), "")).await.0, StatusCode::OK);
     // A form post carries it as a field.
-    let form = Request::builder()
-        .method("POST")
-        .uri("/logout")
-        .header(header::COOKIE, &c.cookie)
-        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
-        .body(Body::from(format!("csrf={}", c.csrf)))
-        .unwrap();
-    assert_eq!(send(&app, form).await.0, StatusCode::SEE_OTHER);
+    assert_eq!(
+        send(&app, form_request("/logout", &c, format!("csrf={}", c.csrf))).await.0,
+        StatusCode::SEE_OTHER
+    );
     // API tokens: no cookie, no CSRF.
     let r = owner(&app, pid, "rita").await;
     let token = "pfl_test_token";
@@ -599,14 +595,7 @@ async fn a_refused_run_form_comes_back_with_its_message_and_inputs() {
          &checkpoint_every=&dtr.selection=best&dtr.eta_max=0.3",
         c.csrf
     );
-    let req = Request::builder()
-        .method("POST")
-        .uri(format!("/projects/{pid}/runs"))
-        .header(header::COOKIE, &c.cookie)
-        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
-        .body(Body::from(body))
-        .unwrap();
-    let (status, page) = send(&app, req).await;
+    let (status, page) = send(&app, form_request(&format!("/projects/{pid}/runs"), &c, body)).await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{page}");
     assert!(page.contains(r#"id="run-form-error""#), "the reason is on the form");
     assert!(page.contains("selection"), "it names the field");
@@ -626,13 +615,10 @@ async fn a_refused_run_form_comes_back_with_its_message_and_inputs() {
     );
     assert!(app.store().runs(pid).await.unwrap().is_empty(), "nothing was launched");
     // A good form still launches and goes back to the dashboard.
-    let req = Request::builder()
-        .method("POST")
-        .uri(format!("/projects/{pid}/runs"))
-        .header(header::COOKIE, &c.cookie)
-        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
-        .body(Body::from(format!("csrf={}&algo=td3bc&relabel_id=ground-truth&steps=5", c.csrf)))
-        .unwrap();
-    assert_eq!(send(&app, req).await.0, StatusCode::SEE_OTHER);
+    let good = format!("csrf={}&algo=td3bc&relabel_id=ground-truth&steps=5", c.csrf);
+    assert_eq!(
+        send(&app, form_request(&format!("/projects/{pid}/runs"), &c, good)).await.0,
+        StatusCode::SEE_OTHER
+    );
     assert_eq!(app.store().runs(pid).await.unwrap().len(), 1);
 }

@@ -49,6 +49,18 @@ async fn send(app: &Arc<App>, req: Request<Body>) -> (StatusCode, String) {
     (status, String::from_utf8_lossy(&body).into_owned())
 }
 
+/// A browser form post (`application/x-www-form-urlencoded`) with the caller's cookie; the
+/// body carries its own `csrf=` field, as a page's form does.
+fn form_request(path: &str, caller: &Caller, body: String) -> Request<Body> {
+    Request::builder()
+        .method("POST")
+        .uri(path)
+        .header(header::COOKIE, &caller.cookie)
+        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+        .body(Body::from(body))
+        .unwrap()
+}
+
 fn request(method: &Method, path: &str, caller: Option<&Caller>, body: &str) -> Request<Body> {
     let mut b =
         Request::builder().method(method.clone()).uri(path).header(header::CONTENT_TYPE, "application/json");

@@ -69,12 +69,19 @@ function subscribe(projectId: number, query: string, h: Handlers): EventSource {
 /** The score a point shows: the normalized score where the environment has references. */
 const score = (r: Rec) => (typeof r.normalized_score_mean === "number" ? r.normalized_score_mean : (r.return_mean as number));
 
-function chart(target: HTMLElement, title: string, series: uPlot.Series[], data: uPlot.AlignedData, xLabel = "step") {
+function chart(
+  target: HTMLElement,
+  title: string,
+  series: uPlot.Series[],
+  data: uPlot.AlignedData,
+  xLabel = "step",
+  x: uPlot.Scale = { time: false },
+) {
   const opts: uPlot.Options = {
     title,
     width: Math.max(320, target.clientWidth || 480),
     height: 240,
-    scales: { x: { time: false } },
+    scales: { x },
     axes: [{ label: xLabel }, {}],
     series: [{ label: xLabel }, ...series],
   };
@@ -180,20 +187,8 @@ export function runPage(projectId: number, view: { id: number; job: Job | null; 
     }
     const scoreData: uPlot.AlignedData = [evals.map((r) => r.step), evals.map(score)];
     if (!scoreChart) {
-      const target = $("score-chart");
-      target.replaceChildren();
-      scoreChart = new uPlot(
-        {
-          title: "evaluation score",
-          width: Math.max(320, target.clientWidth || 480),
-          height: 240,
-          scales: { x: xScale },
-          axes: [{ label: "step" }, {}],
-          series: [{ label: "step" }, { label: "score", stroke: PALETTE[0], points: { show: true } }],
-        },
-        scoreData,
-        target,
-      );
+      const series = [{ label: "score", stroke: PALETTE[0], points: { show: true } }];
+      scoreChart = chart($("score-chart"), "evaluation score", series, scoreData, "step", xScale);
     } else scoreChart.setData(scoreData);
     box.dataset.points = String(train.length);
     box.dataset.series = String(keys.length);
