@@ -234,7 +234,7 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     let mut cmd = Command::new("node");
     cmd.arg("tests/views.mjs")
         .arg(started["admin_link"].as_str().unwrap())
-        .args([pid, long.id, evals[0], evals[1], v].map(|x| x.to_string()))
+        .args([pid, long.id, evals[0], evals[1], v, dtr.id, td3bc.id].map(|x| x.to_string()))
         .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
         .env("CHROMIUM", &chromium);
     if let Some(dir) = &shots {
@@ -277,6 +277,25 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     assert!(r["stitching"]["paths"].as_u64().unwrap() >= 4, "two episodes per run: {}", r["stitching"]);
     assert_eq!(r["project"]["compared"].as_u64().unwrap(), 2, "both runs with evaluations: {}", r["project"]);
     assert_eq!(r["project"]["curve"], 1);
+    assert_eq!(r["project"]["curveAxes"], 2, "held-out accuracy on its own axis: {}", r["project"]);
+    // The finished run's home (issue 25): both in-training evaluations and the one asked for,
+    // then the one asked for from the page, its score filled in live.
+    let home = &r["home"];
+    assert_eq!(home["before"], serde_json::json!({"training": 2, "demand": 1}), "{home}");
+    let filled = home["filled"].as_str().unwrap();
+    // (one episode from seed 9: a score with no standard error, and its replay link)
+    assert!(filled.contains("on demand") && filled.contains("19") && filled.contains("replay"), "{home}");
+    assert_eq!(home["stayed"], true, "no reload: {home}");
+    assert!(home["settings"].as_u64().unwrap() >= 8, "{home}");
+    assert!(home["lineage"].as_str().unwrap().contains(&format!("relabel {relabel}")), "{home}");
+    assert_eq!(home["downloads"], 2, "last and best bundles: {home}");
+    let fields: Vec<&str> =
+        r["compare"]["fields"].as_array().unwrap().iter().map(|f| f.as_str().unwrap()).collect();
+    assert!(fields.contains(&"algo") && fields.contains(&"steps"), "dtr 40 vs td3bc 60: {fields:?}");
+    assert!(!fields.contains(&"eval_episodes"), "the same in both: {fields:?}");
+    assert_eq!(r["compare"]["results"], 3, "{}", r["compare"]);
+    assert!(r["labels"]["listed"].as_u64().unwrap() > 0, "{}", r["labels"]);
+    assert_eq!(r["labels"]["playing"], true, "the pair plays in place: {}", r["labels"]);
     drop(server);
     // The pairs "label here" queued are the next annotator's work.
     let here: Vec<i64> = app

@@ -384,6 +384,11 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
 
     let metrics = data_dir.join(format!("projects/{pid}/runs/run-{run_id}/metrics.jsonl"));
     views_answer(&api, &crowd, pid, run_id, ev_id, v2, &mcap_dir, &metrics).await;
+    let mut again = launch(tiny_dtr());
+    (again["seed"], again["name"]) = (2.into(), "seed two".into());
+    let second = api.post(&format!("/api/v1/projects/{pid}/runs"), again).await;
+    api.wait_done(second["job_id"].as_i64().unwrap(), Duration::from_secs(300)).await;
+    workspace_pages(&api, pid, empty, run_id, second["id"].as_i64().unwrap(), ev_id, relabel_id, v2).await;
 
     let (_, reward_tar) = api.bytes(&format!("/api/v1/reward-versions/{}/download", v2["id"])).await;
     untar(&reward_tar, out.path());
@@ -580,6 +585,131 @@ async fn views_answer(
         .call(reqwest::Method::GET, &format!("/api/v1/projects/{pid}/stitching?evaluations=x"), None)
         .await;
     assert_eq!(s, 400, "{e}");
+}
+
+/// The researcher's workspace pages (issue 25): the run's home, the comparison of two runs by
+/// what differs, and the label browser with its filters and player.
+#[allow(clippy::too_many_arguments)]
+async fn workspace_pages(
+    api: &Api,
+    pid: i64,
+    other: i64,
+    run_id: i64,
+    second: i64,
+    ev_id: i64,
+    relabel_id: i64,
+    v2: &Value,
+) {
+    let page = |path: String| async move {
+        let (s, v) = api.call(reqwest::Method::GET, &path, None).await;
+        (s, v.as_str().map(str::to_string).unwrap_or_else(|| v.to_string()))
+    };
+    // The run's home: lineage, settings, the learner's config, every evaluation with its seed,
+    // episodes and standard error, Evaluate and the downloads.
+    let (s, html) = page(format!("/runs/{run_id}")).await;
+    assert_eq!(s, 200, "{html}");
+    for want in [
+        format!("relabel {relabel_id} (ensemble normalization"),
+        format!("v{}: {} labels", v2["version"], v2["label_count"]),
+        "<th>eval_seed</th><td><code>1000000</code>".to_string(),
+        "<th><code>embed_dim</code></th><td><code>16</code>".to_string(),
+        format!("action=\"/runs/{run_id}/evaluations\""),
+        format!("/api/v1/runs/{run_id}/bundle?best=1"),
+        format!("/evaluations/{ev_id}/replay"),
+    ] {
+        assert!(html.contains(&want), "the run page shows {want:?}");
+    }
+    // Two in-training evaluations (steps 20, 40, one episode on the run's seed) and the one
+    // asked for (2 episodes from seed 5), each a row with its score ± standard error.
+    let rows: Vec<&str> = html.split("<tr").filter(|r| r.contains("<td>in training</td>")).collect();
+    assert_eq!(rows.len(), 2, "{html}");
+    assert!(rows[0].contains("<td>20</td>") && rows[0].contains("<td>1000000</td>"), "{}", rows[0]);
+    let asked = html.split("<tr").find(|r| r.contains(&format!("data-evaluation=\"{ev_id}\""))).unwrap();
+    assert!(asked.contains("<td>on demand</td>") && asked.contains("<td>2</td><td>5</td>"), "{asked}");
+    assert!(asked.contains(" ± "), "its standard error: {asked}");
+    // Evaluate from the run page comes back to the run page.
+    let r = api
+        .http
+        .post(format!("{}/runs/{run_id}/evaluations", api.url))
+        .bearer_auth(&api.token)
+        .form(&[("episodes", "1"), ("seed", "3"), ("best", "1"), ("next", "run")])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.url().path(), format!("/runs/{run_id}"), "back on the run's page");
+    let (s, html) = page("/runs/999999".into()).await;
+    assert_eq!(s, 404, "{html}");
+
+    // Two runs compared: only what differs (the seed), and both runs' scores.
+    let (s, html) = page(format!("/projects/{pid}/compare?run={run_id}&run={second}")).await;
+    assert_eq!(s, 200, "{html}");
+    assert!(html.contains("data-field=\"seed\""), "the seeds differ: {html}");
+    assert!(
+        !html.contains("data-field=\"algo\"") && !html.contains("data-field=\"config.embed_dim\""),
+        "{html}"
+    );
+    assert!(html.contains(&format!("/runs/{second}")) && html.contains("last (in training)"), "{html}");
+    for (q, code, says) in [
+        (format!("run={run_id}"), 422, "at least two runs"),
+        (format!("run={run_id}&run=x"), 400, "is not a run id"),
+        (format!("run={run_id}&seed=1"), 400, "unknown query field"),
+    ] {
+        let (s, html) = page(format!("/projects/{pid}/compare?{q}")).await;
+        assert_eq!(s, code, "{q}: {html}");
+        assert!(html.contains(says), "{q}: {html}");
+    }
+    let (s, _) = page(format!("/projects/{other}/compare?run={run_id}&run={second}")).await;
+    assert_eq!(s, 404, "runs of another project");
+
+    // The label browser: every labeled pair with its answers and the newest model's view.
+    let all = api.get(&format!("/api/v1/projects/{pid}/label-browser")).await;
+    let labeled = all["labeled"].as_u64().unwrap();
+    assert!(labeled >= 60, "{}", all["labeled"]);
+    assert_eq!(all["matched"], all["labeled"]);
+    assert_eq!(all["version"]["version"], v2["version"]);
+    let pairs = all["pairs"].as_array().unwrap();
+    assert_eq!(pairs.len(), 50, "a page of 50");
+    assert!(pairs.iter().all(|p| p["model"].is_array() && !p["answers"].as_array().unwrap().is_empty()));
+    // One annotator's pairs: each has an answer of theirs, and they are fewer than all.
+    let who = pairs[0]["answers"][0]["annotator_id"].as_i64().unwrap();
+    let theirs = api.get(&format!("/api/v1/projects/{pid}/label-browser?annotator={who}")).await;
+    assert!(theirs["matched"].as_u64().unwrap() < labeled, "{}", theirs["matched"]);
+    for p in theirs["pairs"].as_array().unwrap() {
+        assert!(p["answers"].as_array().unwrap().iter().any(|a| a["annotator_id"] == who), "{p}");
+    }
+    // The oracle crowd agrees with itself; the model's disagreements are exactly those rows.
+    let split = api.get(&format!("/api/v1/projects/{pid}/label-browser?agreement=split")).await;
+    assert_eq!(split["matched"], 0, "{split}");
+    let against = api.get(&format!("/api/v1/projects/{pid}/label-browser?model=disagrees")).await;
+    for p in against["pairs"].as_array().unwrap() {
+        let (y, m) = (p["crowd_y"].as_f64().unwrap(), p["model"][0].as_f64().unwrap());
+        assert!(y != 0.5 && (y > 0.5) != (m > 0.5), "{p}");
+    }
+    assert!(
+        against["matched"].as_u64().unwrap() < labeled / 2,
+        "v2 agrees with most: {}",
+        against["matched"]
+    );
+    let (s, e) = api
+        .call(reqwest::Method::GET, &format!("/api/v1/projects/{pid}/label-browser?kind=bogus"), None)
+        .await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("kind = \"bogus\""), "{e}");
+    let (s, html) = page(format!("/projects/{pid}/labels?agreement=unanimous")).await;
+    assert_eq!(s, 200, "{html}");
+    assert!(
+        html.contains("option value=\"unanimous\" selected") && html.contains("class=\"link play\""),
+        "{html}"
+    );
+    // The player's frames: A and B in stored order, one frame a row.
+    let pair = &pairs[0]["pair"];
+    let frames = api.get(&format!("/api/v1/projects/{pid}/pairs/{}/frames", pair["id"])).await;
+    assert_eq!(frames["a"]["frames"].as_array().unwrap().len() as i64, pair["a"][1].as_i64().unwrap());
+    assert_eq!(frames["b"]["frames"].as_array().unwrap().len() as i64, pair["b"][1].as_i64().unwrap());
+    let (s, _) = api
+        .call(reqwest::Method::GET, &format!("/api/v1/projects/{other}/pairs/{}/frames", pair["id"]), None)
+        .await;
+    assert_eq!(s, 404, "a pair of another project");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -161,7 +161,7 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
     assert_eq!(capsules, 4, "torso, thigh, leg, foot: {}", left["frames"][0]);
     assert!(left["views"].as_array().is_some_and(|v| v.len() == 10), "per-frame views: {left}");
 
-    // The annotator page draws it in Chromium: the clips play, the page keeps its frame rate.
+    // The annotator page draws it in Chromium: both clips play, robots and floor drawn.
     if let Some(chromium) = common::chromium() {
         let invite = api.post(&format!("/api/v1/projects/{pid}/invites"), json!({"name": "browser"})).await;
         let link = format!("{}{}?PROLIFIC_PID=hopper-1", api.url, invite["path"].as_str().unwrap());
@@ -184,8 +184,8 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
             "the clips play: {r}"
         );
         assert!(r["ink"].as_f64().unwrap() > 0.02, "a robot and a floor are drawn, not a blank canvas: {r}");
-        // Playing keeps at least half the page's idle frame rate.
-        assert!(r["playingFps"].as_f64().unwrap() >= 0.5 * r["pausedFps"].as_f64().unwrap(), "{r}");
+        // The frame rate while playing is measured by `preflab bench views` (robot), not
+        // asserted here: a timed check reads low whenever the machine is loaded.
     }
 
     // Reward from the crowd labels, relabel, DTR, evaluation on Gymnasium's hopper.

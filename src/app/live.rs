@@ -314,7 +314,7 @@ fn read_new_metrics(path: &Path, cursor: &mut MetricsCursor) -> (Vec<Value>, boo
 }
 
 /// Every record of a run's metrics log (only evaluations when `evals_only`).
-fn read_all_metrics(path: &Path, evals_only: bool) -> Vec<Value> {
+pub(super) fn read_all_metrics(path: &Path, evals_only: bool) -> Vec<Value> {
     let text = std::fs::read_to_string(path).unwrap_or_default();
     let complete = match text.rfind('\n') {
         Some(end) => &text[..=end],

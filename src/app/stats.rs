@@ -10,10 +10,17 @@ use std::collections::{BTreeMap, HashMap};
 /// A project's dashboard.
 #[derive(Debug, Clone, Serialize)]
 pub struct ProjectStats {
+    /// Crowd answers: labels with an answer on every pair but practice ones, the one count
+    /// that reward versions (`label_count`), automatic retraining and the exports use.
+    pub answers: usize,
+    /// Of `answers`, those on query pairs.
+    pub query_answers: usize,
     /// Labels and skips on query pairs.
     pub labels: usize,
-    /// Skips among them.
+    /// Skips on every pair but practice ones (not in `answers`).
     pub skips: usize,
+    /// Answers to practice pairs (not crowd data; not in `answers`).
+    pub practice: usize,
     /// Labels that came after their lease expired.
     pub late: usize,
     /// Query pairs.
@@ -146,8 +153,11 @@ pub fn project_stats(labels: &[LabelRow], k: usize, query_pairs: usize, now_ms: 
         })
         .collect();
     ProjectStats {
+        answers: work.iter().filter(|l| l.y.is_some()).count(),
+        query_answers: queries.iter().filter(|l| l.y.is_some()).count(),
         labels: queries.len(),
-        skips: queries.iter().filter(|l| l.y.is_none()).count(),
+        skips: work.iter().filter(|l| l.y.is_none()).count(),
+        practice: labels.iter().filter(|l| l.kind == PairKind::Practice && l.y.is_some()).count(),
         late: work.iter().filter(|l| l.late).count(),
         query_pairs,
         complete_pairs,
@@ -252,5 +262,41 @@ mod tests {
         let refs: Vec<&Vec<usize>> = items.iter().collect();
         let a = krippendorff_nominal(&refs).unwrap();
         assert!((a - (1.0 - 14.0 / 30.0)).abs() < 1e-12, "{a}");
+    }
+
+    #[test]
+    fn one_count_of_crowd_labels_with_skips_and_practice_apart() {
+        use crate::store::Shown;
+        let l = |id: i64, kind: PairKind, y: Option<f64>| LabelRow {
+            id,
+            project_id: 1,
+            pair_id: id,
+            kind,
+            annotator_id: 7,
+            y,
+            skip_reason: y.is_none().then(|| "unclear".into()),
+            shown: Shown::ALeft,
+            response_ms: 900,
+            idempotency_key: format!("k{id}"),
+            late: false,
+            created_ms: 0,
+            a: (0, 10),
+            b: (10, 10),
+            gold_y: None,
+            repeat_of: None,
+        };
+        let labels = [
+            l(1, PairKind::Query, Some(0.0)),
+            l(2, PairKind::Query, Some(1.0)),
+            l(3, PairKind::Query, None),
+            l(4, PairKind::Gold, Some(0.5)),
+            l(5, PairKind::Repeat, Some(1.0)),
+            l(6, PairKind::Gold, None),
+            l(7, PairKind::Practice, Some(0.0)),
+            l(8, PairKind::Practice, None),
+        ];
+        let s = project_stats(&labels, 1, 3, 0);
+        // What a reward version counts (answers on every pair but practice ones): 1, 2, 4, 5.
+        assert_eq!((s.answers, s.query_answers, s.skips, s.practice), (4, 2, 2, 1));
     }
 }

@@ -356,12 +356,25 @@ async fn launch_from_fields(st: &AppState, auth: &Auth, id: i64, f: &Fields) -> 
     Ok(())
 }
 
-async fn cancel_run_form(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
+async fn cancel_run_form(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+    Form(f): Form<Fields>,
+) -> Result<Response, HttpError> {
     let run = st.app.run(id).await.map_err(|e| HttpError::from(e).page())?;
     if let Some(job) = run.run.job_id {
         st.app.cancel_job(job).await.map_err(|e| HttpError::from(e).page())?;
     }
-    Ok(back(run.run.project_id))
+    Ok(back_from_run(&f, id, run.run.project_id))
+}
+
+/// Back to the page the form was on: the run's page when it says `next=run`, else the
+/// project's (no other target is taken: the field is not a URL, so it cannot redirect away).
+fn back_from_run(f: &Fields, run_id: i64, project_id: i64) -> Response {
+    match field(f, "next") {
+        Some("run") => Redirect::to(&format!("/runs/{run_id}#evaluations-card")).into_response(),
+        _ => back(project_id),
+    }
 }
 
 async fn evaluate_form(
@@ -375,5 +388,5 @@ async fn evaluate_form(
         best: field(&f, "best") == Some("1"),
     };
     let e = st.app.request_evaluation(id, &req).await.map_err(|e| HttpError::from(e).page())?;
-    Ok(back(e.project_id))
+    Ok(back_from_run(&f, id, e.project_id))
 }

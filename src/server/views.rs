@@ -27,7 +27,6 @@ pub fn routes() -> Vec<(RouteSpec, MethodRouter<AppState>)> {
     let r = super::route;
     vec![
         r(Method::GET, "/api/v1/projects/{id}/events", VIEW, get(events)),
-        r(Method::GET, "/runs/{id}", VIEW, get(run_page)),
         r(Method::GET, "/evaluations/{id}/replay", VIEW, get(replay_page)),
         // Any signed-in user reaches the handler, which answers 404 to all but researchers:
         // an annotator learns nothing about which evaluations exist.
@@ -122,18 +121,6 @@ fn page(auth: &Auth, view: &'static str, title: String, project_id: i64, data: V
         data: data.to_string(),
     }
     .into_response()
-}
-
-/// `GET /runs/{id}`: the run's charts (losses and scores, live), evaluations and replays.
-async fn run_page(
-    State(st): State<AppState>,
-    auth: Auth,
-    Path(id): Path<i64>,
-) -> Result<Response, HttpError> {
-    let run = st.app.run(id).await.map_err(|e| HttpError::from(e).page())?;
-    let title = format!("Run {}: {} ({})", run.run.id, run.run.name, run.run.algo);
-    let pid = run.run.project_id;
-    Ok(page(&auth, "run", title, pid, serde_json::to_value(&run).expect("runs serialize")))
 }
 
 /// `GET /evaluations/{id}/replay`: the replay player.

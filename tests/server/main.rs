@@ -87,6 +87,7 @@ fn fill(path: &str) -> String {
         .replace("{token}", "0000")
         .replace("{part}", "indices_1")
         .replace("{file}", "x.mcap")
+        .replace("{pair}", "1")
 }
 
 /// Labels every pair of the project (one annotator, "left" each time).

@@ -119,7 +119,7 @@ export function lossKeys(train: Rec[]): string[] {
 
 /** The run page: one small chart per loss (each on its own axis: losses of scale 100 and 0.1
  * do not share one), smoothed as chosen, x up to the run's steps; the score chart below. */
-export function runPage(projectId: number, view: { id: number; job: Job | null; evaluations: any[]; spec_json?: string }) {
+export function runPage(projectId: number, view: { id: number; job: Job | null; spec_json?: string }) {
   const runId = view.id;
   const jobId = view.job?.id;
   let total: number | undefined;
@@ -199,31 +199,16 @@ export function runPage(projectId: number, view: { id: number; job: Job | null; 
     shownKeys = [];
     draw();
   });
-  const evalList = (evaluations: any[]) => {
-    const box = $("evaluations");
-    box.replaceChildren();
-    for (const e of evaluations) {
-      const p = el("p");
-      if (e.report_json) {
-        const r = JSON.parse(e.report_json);
-        const a = el("a", `evaluation ${e.id}: ${e.episodes} episodes from seed ${e.seed}, return ${r.return_mean.toFixed(1)}`);
-        a.setAttribute("href", `/evaluations/${e.id}/replay`);
-        p.append(a, " · ");
-        const s = el("a", "paths on the environment");
-        s.setAttribute("href", `/projects/${projectId}/stitching?evaluations=${e.id}`);
-        p.append(s);
-      } else p.textContent = `evaluation ${e.id}: running`;
-      box.append(p);
-    }
-    if (!evaluations.length)
-      box.textContent =
-        "No evaluation asked for yet (the score chart shows those made during training): use Evaluate on the project page once the run is done.";
-  };
-  evalList(view.evaluations);
+  // The state line, the evaluations table and the actions are the server's rendering,
+  // fetched again when the run's job changes state, when it logs an evaluation, or when an
+  // evaluation's job ends; progress ticks are drawn in place.
+  const parts = partsRefresher(() => {});
+  const statuses = new Map<number, string>();
   subscribe(projectId, `?run=${runId}`, {
     snapshot(s) {
       records.clear();
       for (const r of s.metrics?.records ?? []) records.set(r.line, r);
+      for (const j of s.jobs) statuses.set(j.id, j.status);
       const job = s.jobs.find((j) => j.id === jobId);
       if (job) $("run-state").textContent = jobText(job);
       draw();
@@ -232,13 +217,17 @@ export function runPage(projectId: number, view: { id: number; job: Job | null; 
       if (m.run_id !== runId) return;
       if (m.reset) records.clear();
       for (const r of m.records) records.set(r.line, r);
+      if (m.records.some((r) => r.kind === "eval")) parts.soon();
       draw();
     },
     job(j) {
-      if (j.id === jobId) $("run-state").textContent = jobText(j);
+      const before = statuses.get(j.id);
+      statuses.set(j.id, j.status);
+      if (j.id === jobId && before === j.status) $("run-state").textContent = jobText(j);
+      else if (before !== j.status) parts.soon();
     },
     run(r) {
-      if (r.id === runId && r.status === "done") fetch(`/api/v1/runs/${runId}`).then((x) => x.json()).then((v) => evalList(v.evaluations));
+      if (r.id === runId) parts.soon();
     },
   });
 }
@@ -284,10 +273,30 @@ export function projectPage(projectId: number) {
       vs.map((v) => (v.heldout_accuracy === null ? null : 100 * v.heldout_accuracy)),
       vs.map((v) => best.get(v.id) ?? null),
     ];
-    chart(box, "do more labels still help?", [
-      { label: "held-out accuracy %", stroke: PALETTE[1], points: { show: true }, spanGaps: true },
-      { label: "policy score", stroke: PALETTE[0], points: { show: true }, spanGaps: true },
-    ], data, "crowd labels");
+    // Accuracy (a percentage of a few held-out pairs) and policy score (normalized points)
+    // are different quantities: each has its own axis, accuracy's on the right, 0-100.
+    box.replaceChildren();
+    new uPlot(
+      {
+        title: "do more labels still help?",
+        width: Math.max(320, box.clientWidth || 480),
+        height: 240,
+        scales: { x: { time: false }, acc: { range: [0, 100] }, score: {} },
+        axes: [
+          { label: "crowd labels" },
+          { scale: "score", label: "policy score" },
+          { scale: "acc", side: 1, label: "held-out accuracy %", grid: { show: false } },
+        ],
+        series: [
+          { label: "crowd labels" },
+          { label: "held-out accuracy %", scale: "acc", stroke: PALETTE[1], points: { show: true }, spanGaps: true },
+          { label: "policy score", scale: "score", stroke: PALETTE[0], points: { show: true }, spanGaps: true },
+        ],
+      },
+      data,
+      box,
+    );
+    box.dataset.axes = "2";
     box.dataset.points = String(vs.length);
   };
   // The tables and counts are the server's own rendering of the page (its `data-part`
@@ -386,7 +395,14 @@ function partsRefresher(after: () => void) {
         // A choice the researcher made is kept; an untouched select follows the server's
         // default (the newest relabel, say, once one exists).
         const chosen = here instanceof HTMLSelectElement && here.dataset.touched ? here.value : null;
+        // Boxes ticked (runs to compare) stay ticked.
+        const ticked = [...here.querySelectorAll<HTMLInputElement>("input[type=checkbox]:checked")].map(
+          (c) => `${c.name}=${c.value}`,
+        );
         here.innerHTML = el.innerHTML;
+        for (const c of here.querySelectorAll<HTMLInputElement>("input[type=checkbox]")) {
+          if (ticked.includes(`${c.name}=${c.value}`)) c.checked = true;
+        }
         if (here instanceof HTMLSelectElement && chosen !== null && [...here.options].some((o) => o.value === chosen)) {
           here.value = chosen;
         }

@@ -6,7 +6,7 @@
 // (`ok: false` and the page's text on a timeout). `done` prints the summary and exits.
 //
 // What it checks, per command:
-// - `labels N`: "Labels (query)" says N;
+// - `labels N`: "Crowd labels" says N;
 // - `version ID`: a row in the reward-versions table and an enabled relabel choice for ID;
 // - `relabel ID`: a row in the relabels table, and ID offered (and chosen) in the run form's
 //   data list;

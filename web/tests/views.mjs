@@ -8,13 +8,16 @@
 // - the reward-bias map: it draws, each layer and normalization redraws it, "label here"
 //   queues pairs;
 // - the stitching inspector with two evaluations; the project page's comparison chart and
-//   label-value curve.
+//   label-value curve (accuracy on its own axis);
+// - a finished run's home: its lineage, settings and evaluations; Evaluate from it, the new
+//   evaluation's row filling in live; the comparison of the two finished runs;
+// - the label browser: a pair plays in place.
 // With SHOTS set, a screenshot of each page goes there.
 //
-// usage: node tests/views.mjs SIGNIN_URL PROJECT_ID TRAINING_RUN EVAL_A EVAL_B VERSION
+// usage: node tests/views.mjs SIGNIN_URL PROJECT_ID TRAINING_RUN EVAL_A EVAL_B VERSION RUN_A RUN_B
 import { chromium } from "playwright-core";
 
-const [signin, pid, trainingRun, evalA, evalB, version] = process.argv.slice(2);
+const [signin, pid, trainingRun, evalA, evalB, version, runA, runB] = process.argv.slice(2);
 const shots = process.env.SHOTS;
 const browser = await chromium.launch({
   executablePath: process.env.CHROMIUM ?? "/usr/bin/chromium",
@@ -68,7 +71,53 @@ try {
     smoothingRedraws: smoothed !== raw,
     state: await page.locator("#run-state").textContent(),
   };
+  await shot(page, "run-training");
+
+  // A finished run's home: every evaluation in one table; Evaluate from the page, and the
+  // new row fills in without a reload once its job ends.
+  await page.goto(`${base}/runs/${runA}`);
+  const rowsOf = (when) => page.locator(`#evaluations tr`).filter({ hasText: when }).count();
+  const before = { training: await rowsOf("in training"), demand: await rowsOf("on demand") };
+  await page.fill('#evaluate-form input[name="episodes"]', "1");
+  await page.fill('#evaluate-form input[name="seed"]', "9");
+  await page.click("#evaluate-form button");
+  await page.waitForURL(`**/runs/${runA}*`);
+  await page.evaluate(() => (window.__stay = 1));
+  const filled = await waitFor("the new evaluation's score", async () => {
+    const rows = page.locator("#evaluations tr").filter({ hasText: "on demand" });
+    const n = await rows.count();
+    if (n <= before.demand) return null;
+    const t = (await rows.nth(n - 1).textContent()) ?? "";
+    return t.includes("running") ? null : t;
+  }, 60000);
+  out.home = {
+    before,
+    filled,
+    stayed: await page.evaluate(() => window.__stay === 1),
+    settings: await page.locator("#settings tr").count(),
+    lineage: (await page.locator("#lineage").textContent()) ?? "",
+    downloads: await page.locator("#downloads a").count(),
+  };
   await shot(page, "run");
+
+  // The two finished runs side by side: only what differs.
+  await page.goto(`${base}/projects/${pid}/compare?run=${runA}&run=${runB}`);
+  out.compare = {
+    fields: await page.locator("#compare tr[data-field]").evaluateAll((rows) => rows.map((r) => r.dataset.field)),
+    results: await page.locator("#compare tr.result").count(),
+  };
+  await shot(page, "compare");
+
+  // The label browser: a pair plays in place.
+  await page.goto(`${base}/projects/${pid}/labels`);
+  const listed = await page.locator("#label-table tr[data-pair]").count();
+  await page.locator("#label-table button.play").first().click();
+  const s1 = await waitFor("the pair to play", async () => (await page.locator("#pair-player").getAttribute("data-step")) ?? null);
+  const pa = await pixels(page, "play-a");
+  await page.waitForTimeout(400);
+  const s2 = await page.locator("#pair-player").getAttribute("data-step");
+  out.labels = { listed, playing: s1 !== s2 && (await pixels(page, "play-a")) !== pa, status: await page.locator("#play-status").textContent() };
+  await shot(page, "labels");
 
   // The replay page, two runs' episodes side by side.
   await page.goto(`${base}/evaluations/${evalA}/replay`);
@@ -126,6 +175,7 @@ try {
   out.project = {
     compared: await num(page, "#compare-chart", "data-runs"),
     curve: await num(page, "#label-curve", "data-points"),
+    curveAxes: await num(page, "#label-curve", "data-axes"),
   };
   if (shots) await page.locator("#view").screenshot({ path: `${shots}/project.png` });
   // Cancel the training run from its row, then watch it end without a reload: the row says

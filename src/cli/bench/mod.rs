@@ -7,6 +7,7 @@
 
 mod dtr;
 mod eval;
+mod finetune;
 mod gym;
 mod labels;
 mod paper;
@@ -86,6 +87,9 @@ pub enum BenchCommand {
     /// Load run of the annotation server: N simulated annotators on SQLite and PostgreSQL,
     /// labels/s and p50/p99 latency, vs bare database inserts in the same run.
     Serve(serve::Args),
+    /// Fine-tune against from-scratch retraining as labels arrive, as the app's reward job runs
+    /// them: seconds and accuracy on fresh pairs, per dataset and threshold.
+    Finetune(finetune::Args),
     /// Time from the Nth label to a new reward version in the app (N = 100, 1000; fine-tune
     /// and from scratch), vs the same training through the pipeline alone.
     Retrain(retrain::Args),
@@ -142,6 +146,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Labels(a) => labels::run(a),
         BenchCommand::Serve(a) => serve::run(a),
         BenchCommand::Retrain(a) => retrain::run(a),
+        BenchCommand::Finetune(a) => finetune::run(a),
         BenchCommand::Views(a) => views::run(a),
         BenchCommand::Gym(a) => gym::run(a),
         BenchCommand::Dtr(a) => dtr::run(a),

@@ -9,6 +9,11 @@
 //!   against the same browser's bare `requestAnimationFrame` rate measured in the same page
 //!   (the 60 fps target), and the time to the first frame (served by range requests, parsed,
 //!   drawn) against fetching the same file whole.
+//! - **Robot** (needs the above and Python with gymnasium and mujoco): the annotator's page on
+//!   a Hopper project (`web/tests/robot.mjs`), two MuJoCo segments playing side by side:
+//!   the page's frame rate while they play against the same page's rate paused (the
+//!   reference; 1.00 means drawing the robots costs no frames). A timed check, so a bench and
+//!   not a test: it reads low on a loaded machine.
 
 use crate::app::jobs::PreparePayload;
 use crate::app::projects::CreateProject;
@@ -125,6 +130,17 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
         );
     }
 
+    let mut robot = serde_json::Value::Null;
+    if !a.no_browser {
+        robot = robot_page(&app, dir.path(), &base).await?;
+        eprintln!(
+            "robot: the hopper pair plays at {:.1} fps, {:.2}x the same page paused ({:.1} fps)",
+            robot["playingFps"].as_f64().unwrap_or(0.0),
+            robot["playingFps"].as_f64().unwrap_or(0.0) / robot["pausedFps"].as_f64().unwrap_or(1.0),
+            robot["pausedFps"].as_f64().unwrap_or(0.0),
+        );
+    }
+
     // SSE: a run that logs every step trains while the pages listen.
     let mut train = launch("dtr", 1_000_000, &tiny)?;
     train.checkpoint_every = Some(1_000_000);
@@ -196,5 +212,48 @@ async fn bench(a: &Args) -> anyhow::Result<serde_json::Value> {
         per_page / a.seconds,
         min_ratio
     );
-    Ok(serde_json::json!({"sse": sse, "replay": replay}))
+    Ok(serde_json::json!({"sse": sse, "replay": replay, "robot": robot}))
+}
+
+/// The annotator's page on a Hopper project made from a file generated through Gymnasium:
+/// `robot.mjs`'s measurement (frames per second playing and paused, canvases changing).
+async fn robot_page(app: &App, dir: &std::path::Path, base: &str) -> anyhow::Result<serde_json::Value> {
+    use crate::app::projects::Source;
+    let file = "hopper-random-v2.hdf5";
+    let out = Command::new(std::env::current_exe()?)
+        .args(["dataset", "generate", "--env", "gym:Hopper-v4", "--policy", "random", "--steps", "2000"])
+        .args(["--seed", "3", "--out"])
+        .arg(dir.join(file))
+        .output()?;
+    if !out.status.success() {
+        bail!(
+            "generating the hopper file (the robot bench needs Python with gymnasium and mujoco; --no-browser skips it): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let mut req = CreateProject::new(
+        "robot",
+        Some("gym:Hopper-v4"),
+        Source::Upload { path: file.into(), name: file.into() },
+    );
+    (req.segment_len, req.initial_pairs, req.gold_pairs, req.practice_pairs) = (10, 20, 0, 0);
+    let err = |e: crate::app::AppError| anyhow::anyhow!("{e}");
+    let (p, _) = app.create_project(req.clone(), None).await.map_err(err)?;
+    app.prepare_project(&PreparePayload { project_id: p.id, request: req }, &|_, _| {}).await.map_err(err)?;
+    let (token, _) = app.create_invite(p.id, "bench", None).await.map_err(err)?;
+    let web = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("web");
+    let out = Command::new("node")
+        .arg("tests/robot.mjs")
+        .arg(format!("{base}/join/{token}?PROLIFIC_PID=bench-1"))
+        .current_dir(&web)
+        .output()
+        .context("node (the robot bench needs node, web/node_modules and Chromium)")?;
+    if !out.status.success() {
+        bail!("the robot bench failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    if r["errors"] != serde_json::json!([]) {
+        bail!("the annotator page logged errors: {r}");
+    }
+    Ok(r)
 }

@@ -1,8 +1,12 @@
 //! Pages for people (askama templates in `templates/`): sign-in, the researcher's projects
 //! and dashboard, and the annotator's labeling page (whose player is `web/annotate.ts`).
 
+mod label_browser;
+mod run;
 mod signin;
 
+pub use label_browser::{labels_json, labels_page, pair_frames};
+pub use run::{compare_page, run_page};
 pub use signin::*;
 
 use super::AppState;
