@@ -82,7 +82,8 @@ function chart(
     width: Math.max(320, target.clientWidth || 480),
     height: 240,
     scales: { x },
-    axes: [{ label: xLabel }, {}],
+    // A y axis wide enough for "-15.25" (the default cut the minus sign off).
+    axes: [{ label: xLabel }, { size: 64 }],
     series: [{ label: xLabel }, ...series],
   };
   target.replaceChildren();

@@ -48,9 +48,9 @@ try {
     if (status.startsWith("done") || status.startsWith("failed") || status.startsWith("cancelled")) break;
     await page.waitForTimeout(500);
   }
-  const name = (await row.locator("td").nth(1).textContent())?.trim();
+  const name = (await row.locator("td.run-name").textContent())?.trim();
   const bundle = await row.locator('a[href$="/bundle"]').count();
-  const last = (await row.locator("td").nth(5).textContent())?.trim();
+  const last = (await row.locator("td.run-losses").textContent())?.trim();
   console.log(JSON.stringify({ status, name, bundle, last, shownEmbed, doc }));
   await browser.close();
 } catch (e) {

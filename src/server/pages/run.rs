@@ -73,7 +73,7 @@ impl RunPage {
         };
         if let Some(sum) = &self.home.view.summary {
             if let (Some(train), Some(eval)) = (sum["train_seconds"].as_f64(), sum["eval_seconds"].as_f64()) {
-                s += &format!(" · {train:.0} s training, {eval:.0} s evaluating");
+                s += &format!(" · {train:.1} s training, {eval:.1} s evaluating");
             }
         }
         s
@@ -133,9 +133,10 @@ impl ComparePage {
         match newest {
             None => "-".into(),
             Some((e, r)) => format!(
-                "{} ({} episodes, seed {})",
+                "{} ({} episode{}, seed {})",
                 score_text(r["normalized_score_mean"].as_f64(), r["normalized_score_se"].as_f64()),
                 e.episodes,
+                if e.episodes == 1 { "" } else { "s" },
                 e.seed
             ),
         }
