@@ -261,9 +261,9 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
     let vs = versions(&api, &versions_path).await;
     let (v1, v2) = (&vs[0], &vs[1]);
     assert_eq!((v1["version"].as_i64(), v2["version"].as_i64()), (Some(1), Some(2)));
-    assert_eq!(v1["mode"], "scratch");
-    assert_eq!(v2["mode"], "fine-tune", "v2 continues v1: {v2}");
-    assert_eq!(v2["parent_id"], v1["id"]);
+    // Automatic retraining trains from scratch (faster, as accurate: `bench finetune`).
+    assert_eq!((v1["mode"].as_str(), v2["mode"].as_str()), (Some("scratch"), Some("scratch")), "{v2}");
+    assert_eq!(v2["parent_id"], Value::Null);
     for v in [v1, v2] {
         assert!(v["heldout_pairs"].as_i64().unwrap() > 0, "{v}");
         let acc = v["heldout_accuracy"].as_f64().unwrap();
@@ -274,6 +274,22 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
     // The oracle's labels are learnable: the newest version beats chance on held-out pairs.
     let newest = vs.last().unwrap();
     assert!(newest["heldout_accuracy"].as_f64().unwrap() >= 0.6, "{newest}");
+    // A fine-tune when asked for: the newest version continued on the labels since (asked
+    // once no retraining runs and some labels are new, short of the next threshold).
+    let base = loop {
+        api.settle(pid, Duration::from_secs(240)).await;
+        let latest = versions(&api, &versions_path).await.last().unwrap().clone();
+        let since = crowd.labeled as i64 - latest["label_count"].as_i64().unwrap();
+        if (1..59).contains(&since) {
+            break latest;
+        }
+        crowd.label_until(&api, &store, pid, crowd.labeled + 1).await;
+    };
+    let job = api.post(&versions_path, json!({"from_scratch": false})).await;
+    api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(240)).await;
+    let tuned = versions(&api, &versions_path).await.last().unwrap().clone();
+    assert_eq!(tuned["mode"], "fine-tune", "{tuned}");
+    assert_eq!(tuned["parent_id"], base["id"], "it continues the newest: {tuned}");
 
     // Bad input: another project's reward version, an unknown config field.
     let (s, e) = api
@@ -666,7 +682,11 @@ async fn workspace_pages(
     let labeled = all["labeled"].as_u64().unwrap();
     assert!(labeled >= 60, "{}", all["labeled"]);
     assert_eq!(all["matched"], all["labeled"]);
-    assert_eq!(all["version"]["version"], v2["version"]);
+    assert!(
+        all["version"]["version"].as_i64() > v2["version"].as_i64(),
+        "the newest version scores: {}",
+        all["version"]
+    );
     let pairs = all["pairs"].as_array().unwrap();
     assert_eq!(pairs.len(), 50, "a page of 50");
     assert!(pairs.iter().all(|p| p["model"].is_array() && !p["answers"].as_array().unwrap().is_empty()));

@@ -102,7 +102,10 @@ impl App {
         if self.store.has_pending_job(project_id, JobPayload::TRAIN_REWARD).await? {
             return Ok(());
         }
-        match self.request_reward_version(project_id, false, &format!("every {every} labels")).await {
+        // From scratch: `preflab bench finetune` (umaze, pendulum, mountain car, Hopper; 100
+        // new labels a retraining, 200-400 labels) measured a fine-tune at 2.2x the seconds of
+        // a version from scratch, held-out accuracy +0.005 (within the noise of 1000 pairs).
+        match self.request_reward_version(project_id, true, &format!("every {every} labels")).await {
             Ok(_) | Err(AppError::Conflict(_)) => Ok(()),
             Err(e) => Err(e),
         }

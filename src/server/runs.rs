@@ -51,12 +51,23 @@ pub fn routes() -> Vec<(RouteSpec, MethodRouter<AppState>)> {
 }
 
 /// Body of a reward training request.
-#[derive(Debug, Default, Deserialize)]
+#[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainRewardRequest {
-    /// Fresh weights instead of fine-tuning the newest version.
-    #[serde(default)]
+    /// Fresh weights (the default: faster than a fine-tune and as accurate, see
+    /// `App::maybe_retrain`); `false` fine-tunes the newest version on the labels since.
+    #[serde(default = "yes")]
     pub from_scratch: bool,
+}
+
+impl Default for TrainRewardRequest {
+    fn default() -> Self {
+        TrainRewardRequest { from_scratch: true }
+    }
+}
+
+fn yes() -> bool {
+    true
 }
 
 async fn reward_versions(
@@ -272,7 +283,7 @@ async fn train_reward_form(
     Path(id): Path<i64>,
     Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
-    let scratch = field(&f, "from_scratch") == Some("1");
+    let scratch = field(&f, "from_scratch") != Some("0");
     st.app.request_reward_version(id, scratch, "button").await.map_err(|e| HttpError::from(e).page())?;
     Ok(back(id))
 }
