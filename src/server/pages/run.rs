@@ -71,10 +71,10 @@ impl RunPage {
             Some((d, t)) => format!("{status} · {d}/{t} steps"),
             None => status,
         };
-        if let Some(sum) = &self.home.view.summary {
-            if let (Some(train), Some(eval)) = (sum["train_seconds"].as_f64(), sum["eval_seconds"].as_f64()) {
-                s += &format!(" · {train:.1} s training, {eval:.1} s evaluating");
-            }
+        if let Some(sum) = &self.home.view.summary
+            && let (Some(train), Some(eval)) = (sum["train_seconds"].as_f64(), sum["eval_seconds"].as_f64())
+        {
+            s += &format!(" · {train:.1} s training, {eval:.1} s evaluating");
         }
         s
     }
