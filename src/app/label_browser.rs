@@ -183,7 +183,7 @@ fn agreement_of(answers: &[Answer]) -> Option<Agreement> {
 
 impl BrowsedPair {
     /// The model's side differs from the crowd's (neither a tie).
-    fn model_disagrees(&self) -> bool {
+    pub fn model_disagrees(&self) -> bool {
         match (self.crowd_y, self.model) {
             (Some(y), Some((p, _))) if y != 0.5 && p != 0.5 => (y > 0.5) != (p > 0.5),
             _ => false,

@@ -11,14 +11,9 @@
 
 use crate::app::rewards::RetrainSettings;
 use crate::cli::print_json;
-use crate::data::Dataset;
 use crate::data::generate::{self, GenerateConfig, PolicyKind};
-use crate::data::labels::Label;
 use crate::learn::reward::{self, RewardConfig};
-use crate::learn::samplers::{self, SamplerConfig};
-use crate::learn::teachers::{self, TeacherConfig, TeacherKind};
 use anyhow::Context;
-use rand::SeedableRng;
 use std::time::Instant;
 
 /// `preflab bench finetune` arguments.
@@ -48,13 +43,6 @@ pub struct Args {
     json: bool,
 }
 
-fn oracle(ds: &Dataset, n: usize, len: usize, seed: u64) -> anyhow::Result<Vec<Label>> {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let pairs = samplers::sample_pairs(ds, n, &SamplerConfig::uniform(len), None, &mut rng)?;
-    let t = TeacherConfig::new(TeacherKind::Oracle, 0.0);
-    Ok(teachers::teach(&t, teachers::rewards_of(ds)?, &pairs, &mut rng))
-}
-
 #[derive(Debug, serde::Serialize)]
 struct Row {
     dataset: String,
@@ -82,8 +70,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let ds = generate::generate(&GenerateConfig { env: env.into(), policy, steps, seed: 0 }, &mut |_| {})
             .with_context(|| format!("generating {spec}"))?;
         let name = format!("{env} {}", policy.name());
-        let pool = oracle(&ds, a.every * (a.versions + 1), a.len, 1)?;
-        let test = reward::pairs_of(&oracle(&ds, a.test, a.len, 2)?);
+        let pool = super::labels::oracle(&ds, a.every * (a.versions + 1), a.len, 1)?;
+        let test = reward::pairs_of(&super::labels::oracle(&ds, a.test, a.len, 2)?);
         let score = |m: &reward::RewardEnsemble| -> anyhow::Result<f64> {
             Ok(reward::accuracy(&m.predict(&ds, &test)?, &test))
         };

@@ -43,7 +43,8 @@ pub struct Args {
     json: bool,
 }
 
-fn oracle(ds: &Dataset, n: usize, len: usize, seed: u64) -> anyhow::Result<Vec<Label>> {
+/// `n` oracle labels of uniform pairs of `len` rows.
+pub(super) fn oracle(ds: &Dataset, n: usize, len: usize, seed: u64) -> anyhow::Result<Vec<Label>> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let pairs = samplers::sample_pairs(ds, n, &SamplerConfig::uniform(len), None, &mut rng)?;
     let t = TeacherConfig::new(TeacherKind::Oracle, 0.0);

@@ -50,10 +50,7 @@ impl LabelsPage {
         }
     }
     fn disagrees(&self, p: &BrowsedPair) -> bool {
-        match (p.crowd_y, p.model) {
-            (Some(y), Some((m, _))) if y != 0.5 && m != 0.5 => (y > 0.5) != (m > 0.5),
-            _ => false,
-        }
+        p.model_disagrees()
     }
     /// The query of page `n` under the same filter.
     fn page_link(&self, n: usize) -> String {
