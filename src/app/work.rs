@@ -200,23 +200,32 @@ impl App {
         Ok(self.store.next_pair(project, user.id, exclude, roll, &shown).await?)
     }
 
-    async fn show(&self, project: &ProjectRow, l: &LeaseRow) -> AppResult<ShownPair> {
+    /// The frames of segments `a` and `b` of `project`'s dataset, drawn by its environment.
+    pub(super) async fn segment_views(
+        &self,
+        project: &ProjectRow,
+        a: (i64, i64),
+        b: (i64, i64),
+    ) -> AppResult<(SegmentView, SegmentView)> {
         let dataset_id =
             project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset".into()))?;
         let ds = self.dataset(dataset_id).await?;
         let env = project.settings.env.as_deref().ok_or_else(|| {
             AppError::Conflict("this project has no built-in environment to draw its segments".into())
         })?;
-        let (a, b) = (l.pair.a, l.pair.b);
         // A Gymnasium robot is drawn by a Python worker: off the async threads.
         let (pool, env) = (self.draw.clone(), env.to_string());
-        let (va, vb) = tokio::task::spawn_blocking(move || {
+        tokio::task::spawn_blocking(move || {
             let va = segment_view(&pool, &env, &ds, a.0 as usize, a.1 as usize)?;
             let vb = segment_view(&pool, &env, &ds, b.0 as usize, b.1 as usize)?;
             AppResult::Ok((va, vb))
         })
         .await
-        .map_err(|e| AppError::Internal(format!("drawing the segments: {e}")))??;
+        .map_err(|e| AppError::Internal(format!("drawing the segments: {e}")))?
+    }
+
+    async fn show(&self, project: &ProjectRow, l: &LeaseRow) -> AppResult<ShownPair> {
+        let (va, vb) = self.segment_views(project, l.pair.a, l.pair.b).await?;
         let (left, right) = if l.shown == Shown::BLeft { (vb, va) } else { (va, vb) };
         Ok(ShownPair {
             pair_id: l.pair.id,
