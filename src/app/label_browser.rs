@@ -3,7 +3,7 @@
 //! agrees with them (its members' mean P(B ≻ A) and their spread), a page at a time; and the
 //! frames of one pair in stored order (A, B) so the page can play it in place.
 
-use super::frames::{SegmentView, segment_view};
+use super::frames::SegmentView;
 use super::{App, AppError, AppResult};
 use crate::data::labels::{Choice, Segment, Shown};
 use crate::learn::reward::RewardEnsemble;
@@ -302,19 +302,6 @@ impl App {
         if pair.project_id != project_id {
             return Err(AppError::NotFound(format!("pair {pair_id} not found in project {project_id}")));
         }
-        let dataset_id =
-            project.dataset_id.ok_or_else(|| AppError::Conflict("project has no dataset".into()))?;
-        let ds = self.dataset(dataset_id).await?;
-        let env = project.settings.env.clone().ok_or_else(|| {
-            AppError::Conflict("this project has no environment to draw its segments".into())
-        })?;
-        let pool = self.draw.clone();
-        tokio::task::spawn_blocking(move || {
-            let a = segment_view(&pool, &env, &ds, pair.a.0 as usize, pair.a.1 as usize)?;
-            let b = segment_view(&pool, &env, &ds, pair.b.0 as usize, pair.b.1 as usize)?;
-            AppResult::Ok((a, b))
-        })
-        .await
-        .map_err(|e| AppError::Internal(format!("drawing the segments: {e}")))?
+        self.segment_views(&project, pair.a, pair.b).await
     }
 }
