@@ -280,13 +280,22 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
         api.settle(pid, Duration::from_secs(240)).await;
         let latest = versions(&api, &versions_path).await.last().unwrap().clone();
         let since = crowd.labeled as i64 - latest["label_count"].as_i64().unwrap();
-        if (1..59).contains(&since) {
+        if (1..40).contains(&since) {
             break latest;
         }
         crowd.label_until(&api, &store, pid, crowd.labeled + 1).await;
     };
-    let job = api.post(&versions_path, json!({"from_scratch": false})).await;
-    api.wait_done(job["id"].as_i64().unwrap(), Duration::from_secs(240)).await;
+    // (A label that leaves its pair's aggregated target as it was is nothing new to learn:
+    // label once more until a pair changed.)
+    for tries in 0.. {
+        let job = api.post(&versions_path, json!({"from_scratch": false})).await;
+        let done = api.wait_job(job["id"].as_i64().unwrap(), Duration::from_secs(240)).await;
+        if done["status"] == "done" {
+            break;
+        }
+        assert!(tries < 15 && done["error"].as_str().is_some_and(|e| e.contains("no new labels")), "{done}");
+        crowd.label_until(&api, &store, pid, crowd.labeled + 1).await;
+    }
     let tuned = versions(&api, &versions_path).await.last().unwrap().clone();
     assert_eq!(tuned["mode"], "fine-tune", "{tuned}");
     assert_eq!(tuned["parent_id"], base["id"], "it continues the newest: {tuned}");
