@@ -55,6 +55,15 @@ impl Shown {
     }
 }
 
+impl TryFrom<String> for Shown {
+    type Error = String;
+
+    /// A stored name back (`a_left`, `b_left`); anything else is named in the error.
+    fn try_from(s: String) -> Result<Shown, String> {
+        Shown::parse(&s).ok_or_else(|| format!("stored shown order {s:?}"))
+    }
+}
+
 /// What the annotator chose, in screen terms. The one place a screen answer becomes y and
 /// back (DESIGN.md's label convention: y = P(b preferred)).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

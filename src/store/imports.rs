@@ -7,8 +7,7 @@
 
 use super::{Result, Store, StoreError, is_unique_violation, now_ms};
 use serde::Serialize;
-use sqlx::any::AnyRow;
-use sqlx::{FromRow, Row};
+use sqlx::FromRow;
 
 /// One row of `label_imports`.
 #[derive(Debug, Clone, Serialize, FromRow)]
@@ -84,16 +83,12 @@ pub struct ImportedLabel {
 const IMPORT_COLS: &str = "id, project_id, actor_id, label_as, sha256, file_name, path, bytes, state, job_id, \
      total, imported, error, created_ms, finished_ms";
 
-fn import_row(r: &AnyRow) -> Result<LabelImportRow> {
-    Ok(LabelImportRow::from_row(r)?)
-}
-
 impl Store {
     /// Stores a queued import. The same file (SHA-256) in the same project is refused while
     /// an earlier import of it is queued, running or done: the conflict names that import.
     pub async fn create_label_import(&self, n: &NewLabelImport) -> Result<LabelImportRow> {
         self.fail_stale_label_imports(n.project_id).await?;
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
+        let r: sqlx::Result<LabelImportRow> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "INSERT INTO label_imports (project_id, actor_id, sha256, file_name, path, bytes, state, created_ms, label_as) \
              VALUES ($1, $2, $3, $4, $5, $6, 'queued', $7, $8) RETURNING {IMPORT_COLS}"
         )))
@@ -108,9 +103,9 @@ impl Store {
         .fetch_one(&self.writer)
         .await;
         match r {
-            Ok(r) => import_row(&r),
+            Ok(row) => Ok(row),
             Err(e) if is_unique_violation(&e) => {
-                let prev = sqlx::query(sqlx::AssertSqlSafe(format!(
+                let prev: LabelImportRow = sqlx::query_as(sqlx::AssertSqlSafe(format!(
                     "SELECT {IMPORT_COLS} FROM label_imports WHERE project_id = $1 AND sha256 = $2 \
                      AND state <> 'failed'"
                 )))
@@ -118,7 +113,6 @@ impl Store {
                 .bind(&n.sha256)
                 .fetch_one(&self.pool)
                 .await?;
-                let prev = import_row(&prev)?;
                 Err(StoreError::Conflict(format!(
                     "this file was imported into this project already (import {}, {:?}, {}): the same \
                      labels are not stored twice",
@@ -138,15 +132,15 @@ impl Store {
     /// queued, or out of attempts after crashes), deleting what they wrote, so their file can
     /// be imported again.
     async fn fail_stale_label_imports(&self, project_id: i64) -> Result<()> {
-        let stale = sqlx::query(
+        let stale: Vec<i64> = sqlx::query_scalar(
             "SELECT i.id FROM label_imports i JOIN jobs j ON j.id = i.job_id WHERE i.project_id = $1 \
              AND i.state IN ('queued', 'running') AND j.status IN ('failed', 'cancelled')",
         )
         .bind(project_id)
         .fetch_all(&self.pool)
         .await?;
-        for r in &stale {
-            self.finish_label_import(r.try_get("id")?, Some("its job ended before the import did")).await?;
+        for id in stale {
+            self.finish_label_import(id, Some("its job ended before the import did")).await?;
         }
         Ok(())
     }
@@ -163,25 +157,21 @@ impl Store {
 
     /// One import.
     pub async fn label_import(&self, id: i64) -> Result<LabelImportRow> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "SELECT {IMPORT_COLS} FROM label_imports WHERE id = $1"
-        )))
-        .bind(id)
-        .fetch_optional(&self.pool)
-        .await?
-        .ok_or_else(|| StoreError::NotFound(format!("label import {id}")))?;
-        import_row(&r)
+        sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {IMPORT_COLS} FROM label_imports WHERE id = $1")))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("label import {id}")))
     }
 
     /// A project's imports, newest first.
     pub async fn label_imports(&self, project_id: i64) -> Result<Vec<LabelImportRow>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {IMPORT_COLS} FROM label_imports WHERE project_id = $1 ORDER BY id DESC"
         )))
         .bind(project_id)
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(import_row).collect()
+        .await?)
     }
 
     /// Marks an import running with `total` labels to write, after deleting whatever an
@@ -233,15 +223,16 @@ impl Store {
         }
         q.execute(&mut *tx).await?;
         let mut pair_ids = vec![0i64; batch.len()];
-        for r in sqlx::query("SELECT id, import_line FROM pairs WHERE import_id = $1 AND import_line >= $2 AND import_line < $3")
-            .bind(import.id)
-            .bind(lo)
-            .bind(hi)
-            .fetch_all(&mut *tx)
-            .await?
-        {
-            let line: i64 = r.try_get("import_line")?;
-            pair_ids[(line - lo) as usize] = r.try_get("id")?;
+        let stored: Vec<(i64, i64)> = sqlx::query_as(
+            "SELECT id, import_line FROM pairs WHERE import_id = $1 AND import_line >= $2 AND import_line < $3",
+        )
+        .bind(import.id)
+        .bind(lo)
+        .bind(hi)
+        .fetch_all(&mut *tx)
+        .await?;
+        for (id, line) in stored {
+            pair_ids[(line - lo) as usize] = id;
         }
         let sql = format!(
             "INSERT INTO labels (project_id, pair_id, annotator_id, y, skip_reason, shown, response_ms, idempotency_key, late, created_ms) \
@@ -261,7 +252,7 @@ impl Store {
         }
         q.execute(&mut *tx).await?;
         let mut label_ids = std::collections::HashMap::with_capacity(batch.len());
-        for r in sqlx::query(
+        let stored: Vec<(i64, i64)> = sqlx::query_as(
             "SELECT l.id, l.pair_id FROM labels l JOIN pairs p ON p.id = l.pair_id \
              WHERE p.import_id = $1 AND p.import_line >= $2 AND p.import_line < $3",
         )
@@ -269,9 +260,9 @@ impl Store {
         .bind(lo)
         .bind(hi)
         .fetch_all(&mut *tx)
-        .await?
-        {
-            label_ids.insert(r.try_get::<i64, _>("pair_id")?, r.try_get::<i64, _>("id")?);
+        .await?;
+        for (label_id, pair_id) in stored {
+            label_ids.insert(pair_id, label_id);
         }
         let sql = format!(
             "INSERT INTO label_audit (label_id, project_id, actor_id, action, after_json, at_ms) VALUES {}",
@@ -318,14 +309,12 @@ impl Store {
         const BATCH: i64 = 500;
         loop {
             let mut tx = self.begin_write().await?;
-            let ids: Vec<i64> = sqlx::query("SELECT id FROM pairs WHERE import_id = $1 ORDER BY id LIMIT $2")
-                .bind(id)
-                .bind(BATCH)
-                .fetch_all(&mut *tx)
-                .await?
-                .iter()
-                .map(|r| r.try_get("id"))
-                .collect::<std::result::Result<_, _>>()?;
+            let ids: Vec<i64> =
+                sqlx::query_scalar("SELECT id FROM pairs WHERE import_id = $1 ORDER BY id LIMIT $2")
+                    .bind(id)
+                    .bind(BATCH)
+                    .fetch_all(&mut *tx)
+                    .await?;
             if ids.is_empty() {
                 tx.commit().await?;
                 return Ok(());

@@ -3,9 +3,8 @@
 //! whose worker died is claimed again after a restart (rust-stack.md §5.2). Cancelling sets a
 //! flag the running worker reads with its heartbeat; a queued job is cancelled at once.
 
+use super::columns::{Flag, JsonText};
 use super::{DbKind, Result, Store, StoreError, is_unique_violation, now_ms};
-use sqlx::Row;
-use sqlx::any::AnyRow;
 
 /// Where a job is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -23,29 +22,33 @@ pub enum JobStatus {
     Cancelled,
 }
 
-impl JobStatus {
-    fn parse(s: &str) -> Result<JobStatus> {
-        Ok(match s {
+impl TryFrom<String> for JobStatus {
+    type Error = String;
+
+    fn try_from(s: String) -> std::result::Result<JobStatus, String> {
+        Ok(match s.as_str() {
             "queued" => JobStatus::Queued,
             "running" => JobStatus::Running,
             "done" => JobStatus::Done,
             "failed" => JobStatus::Failed,
             "cancelled" => JobStatus::Cancelled,
-            _ => return Err(StoreError::Invalid(format!("stored job status {s:?}"))),
+            _ => return Err(format!("stored job status {s:?}")),
         })
     }
 }
 
 /// A job row.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, sqlx::FromRow)]
 pub struct Job {
     /// Id.
     pub id: i64,
     /// What to do (`prepare_project`, ...).
     pub kind: String,
     /// Its input, JSON.
+    #[sqlx(rename = "payload_json", try_from = "JsonText")]
     pub payload: serde_json::Value,
     /// Status.
+    #[sqlx(try_from = "String")]
     pub status: JobStatus,
     /// The project it belongs to.
     pub project_id: Option<i64>,
@@ -54,10 +57,13 @@ pub struct Job {
     /// Claims allowed.
     pub max_attempts: i64,
     /// A cancel was asked for while it ran.
+    #[sqlx(try_from = "Flag")]
     pub cancel_requested: bool,
     /// Latest progress, JSON (`{"done":..,"total":..,"stage":..}`).
+    #[sqlx(rename = "progress_json", try_from = "JsonText")]
     pub progress: Option<serde_json::Value>,
     /// Result, JSON.
+    #[sqlx(rename = "result_json", try_from = "JsonText")]
     pub result: Option<serde_json::Value>,
     /// Why it failed.
     pub error: Option<String>,
@@ -72,30 +78,6 @@ pub struct Job {
 
 const JOB_COLS: &str = "id, kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, queued_ms, \
     progress_json, result_json, error, created_ms, finished_ms";
-
-fn json(s: Option<String>) -> Option<serde_json::Value> {
-    s.and_then(|s| serde_json::from_str(&s).ok())
-}
-
-fn job(r: &AnyRow) -> Result<Job> {
-    let status: String = r.try_get("status")?;
-    Ok(Job {
-        id: r.try_get("id")?,
-        kind: r.try_get("kind")?,
-        payload: json(Some(r.try_get("payload_json")?)).unwrap_or(serde_json::Value::Null),
-        status: JobStatus::parse(&status)?,
-        project_id: r.try_get("project_id")?,
-        attempts: r.try_get("attempts")?,
-        max_attempts: r.try_get("max_attempts")?,
-        cancel_requested: r.try_get::<i64, _>("cancel_requested")? != 0,
-        progress: json(r.try_get("progress_json")?),
-        result: json(r.try_get("result_json")?),
-        error: r.try_get("error")?,
-        created_ms: r.try_get("created_ms")?,
-        queued_ms: r.try_get("queued_ms")?,
-        finished_ms: r.try_get("finished_ms")?,
-    })
-}
 
 /// The kind of the long jobs (training runs), which the queue schedules in a slot of their
 /// own and in turns between projects; `JobPayload::TrainPolicy`'s kind.
@@ -130,14 +112,13 @@ impl Store {
 
     /// A project's jobs, newest first (at most `limit`).
     pub async fn project_jobs(&self, project_id: i64, limit: i64) -> Result<Vec<Job>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {JOB_COLS} FROM jobs WHERE project_id = $1 ORDER BY id DESC LIMIT $2"
         )))
         .bind(project_id)
         .bind(limit)
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(job).collect()
+        .await?)
     }
 
     /// The jobs that run before queued job `id` in its slot (training runs wait for training
@@ -153,7 +134,7 @@ impl Store {
         } else {
             format!("kind <> '{TRAINING_KIND}'")
         };
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {JOB_COLS} FROM jobs WHERE {same_slot} AND (status = 'running' OR (status = 'queued' \
              AND (queued_ms < $2 OR (queued_ms = $2 AND id < $1)))) \
              ORDER BY CASE WHEN status = 'running' THEN 0 ELSE 1 END, queued_ms, id LIMIT 1000"
@@ -161,20 +142,19 @@ impl Store {
         .bind(id)
         .bind(j.queued_ms)
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(job).collect()
+        .await?)
     }
 
     /// Whether a job of `kind` is queued or running for the project.
     pub async fn has_pending_job(&self, project_id: i64, kind: &str) -> Result<bool> {
-        let r = sqlx::query(
-            "SELECT count(*) AS n FROM jobs WHERE project_id = $1 AND kind = $2 AND status IN ('queued', 'running')",
+        let n: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM jobs WHERE project_id = $1 AND kind = $2 AND status IN ('queued', 'running')",
         )
         .bind(project_id)
         .bind(kind)
         .fetch_one(&self.pool)
         .await?;
-        Ok(r.try_get::<i64, _>("n")? > 0)
+        Ok(n > 0)
     }
 
     /// Asks a job to stop: a queued one is cancelled at once, a running one is flagged (its
@@ -234,36 +214,34 @@ impl Store {
 
     /// Whether a training run of a project other than `project_id` waits in the queue.
     pub async fn other_project_run_waits(&self, project_id: i64) -> Result<bool> {
-        let r = sqlx::query(
-            "SELECT COUNT(*) AS n FROM jobs WHERE status = 'queued' AND kind = $2 \
+        let n: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM jobs WHERE status = 'queued' AND kind = $2 \
              AND (project_id IS NULL OR project_id <> $1)",
         )
         .bind(project_id)
         .bind(TRAINING_KIND)
         .fetch_one(&self.pool)
         .await?;
-        Ok(r.try_get::<i64, _>("n")? > 0)
+        Ok(n > 0)
     }
 
     /// One job.
     pub async fn job(&self, id: i64) -> Result<Job> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1")))
+        sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1")))
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
-            .ok_or_else(|| StoreError::NotFound(format!("job {id}")))?;
-        job(&r)
+            .ok_or_else(|| StoreError::NotFound(format!("job {id}")))
     }
 
     /// The newest job of a project, if any.
     pub async fn project_job(&self, project_id: i64) -> Result<Option<Job>> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {JOB_COLS} FROM jobs WHERE project_id = $1 ORDER BY id DESC LIMIT 1"
         )))
         .bind(project_id)
         .fetch_optional(&self.pool)
-        .await?;
-        r.as_ref().map(job).transpose()
+        .await?)
     }
 
     /// Claims the oldest queued job, or a running one whose lease ran out (its worker died),
@@ -286,7 +264,7 @@ impl Store {
              ORDER BY queued_ms, id LIMIT 1 {lock}) RETURNING id"
         );
         let mut tx = self.begin_write().await?;
-        let r = sqlx::query(sqlx::AssertSqlSafe(sql))
+        let claimed: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
             .bind(worker)
             .bind(now + lease_ms)
             .bind(now)
@@ -310,8 +288,8 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         tx.commit().await?;
-        match r {
-            Some(r) => Ok(Some(self.job(r.try_get("id")?).await?)),
+        match claimed {
+            Some(id) => Ok(Some(self.job(id).await?)),
             None => Ok(None),
         }
     }
@@ -325,7 +303,7 @@ impl Store {
         lease_ms: i64,
         progress: &serde_json::Value,
     ) -> Result<bool> {
-        let r = sqlx::query(
+        let cancel: Option<i64> = sqlx::query_scalar(
             "UPDATE jobs SET lease_until_ms = $1, progress_json = $2 WHERE id = $3 AND worker_id = $4 AND status = 'running' \
              RETURNING cancel_requested",
         )
@@ -335,9 +313,9 @@ impl Store {
         .bind(worker)
         .fetch_optional(&self.writer)
         .await?;
-        match r {
+        match cancel {
             None => Err(StoreError::Conflict(format!("job {id} is no longer held by {worker}"))),
-            Some(r) => Ok(r.try_get::<i64, _>("cancel_requested")? != 0),
+            Some(flag) => Ok(flag != 0),
         }
     }
 
@@ -377,7 +355,7 @@ pub(super) async fn insert_job(
     payload: &serde_json::Value,
     max_attempts: i64,
 ) -> Result<i64> {
-    let r = sqlx::query(
+    sqlx::query_scalar(
         "INSERT INTO jobs (kind, project_id, payload_json, status, attempts, max_attempts, cancel_requested, created_ms, queued_ms) \
          VALUES ($1, $5, $2, 'queued', 0, $3, 0, $4, $4) RETURNING id",
     )
@@ -394,6 +372,5 @@ pub(super) async fn insert_job(
         } else {
             e.into()
         }
-    })?;
-    Ok(r.try_get("id")?)
+    })
 }

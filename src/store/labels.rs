@@ -3,19 +3,13 @@
 //! The schema's `UNIQUE (pair_id, annotator_id)` and `UNIQUE (annotator_id, idempotency_key)`
 //! keep an annotator from labeling a pair twice and a retried submit from landing twice.
 
-use super::projects::pair;
-use super::work::LeaseRow;
+use super::columns::{Flag, parsed, segment};
+use super::work::{LEASE_SELECT, LeaseRow};
 use super::{PairKind, Result, Store, StoreError, now_ms};
-use sqlx::Row;
 use sqlx::any::AnyRow;
+use sqlx::{FromRow, Row};
 
 pub use crate::data::labels::{Choice, Shown};
-
-/// The `shown` column of a row.
-pub(super) fn shown_of(r: &AnyRow) -> Result<Shown> {
-    let s: String = r.try_get("shown")?;
-    Shown::parse(&s).ok_or_else(|| StoreError::Invalid(format!("stored shown order {s:?}")))
-}
 
 /// A label submission.
 #[derive(Debug, Clone)]
@@ -107,26 +101,28 @@ const LABEL_SELECT: &str = "SELECT l.id, l.project_id, l.pair_id, p.kind, l.anno
      l.response_ms, l.idempotency_key, l.late, l.created_ms, p.a_start, p.a_len, p.b_start, p.b_len, p.gold_y, p.repeat_of \
      FROM labels l JOIN pairs p ON p.id = l.pair_id";
 
-fn label(r: &AnyRow) -> Result<LabelRow> {
-    let kind = PairKind::parse(&r.try_get::<String, _>("kind")?)?;
-    Ok(LabelRow {
-        id: r.try_get("id")?,
-        project_id: r.try_get("project_id")?,
-        pair_id: r.try_get("pair_id")?,
-        kind,
-        annotator_id: r.try_get("annotator_id")?,
-        y: r.try_get("y")?,
-        skip_reason: r.try_get("skip_reason")?,
-        shown: shown_of(r)?,
-        response_ms: r.try_get("response_ms")?,
-        idempotency_key: r.try_get("idempotency_key")?,
-        late: r.try_get::<i64, _>("late")? != 0,
-        created_ms: r.try_get("created_ms")?,
-        a: (r.try_get("a_start")?, r.try_get("a_len")?),
-        b: (r.try_get("b_start")?, r.try_get("b_len")?),
-        gold_y: r.try_get("gold_y")?,
-        repeat_of: r.try_get("repeat_of")?,
-    })
+/// Written out, not derived: the segments are two columns each ([`LABEL_SELECT`]'s).
+impl<'r> FromRow<'r, AnyRow> for LabelRow {
+    fn from_row(r: &'r AnyRow) -> sqlx::Result<LabelRow> {
+        Ok(LabelRow {
+            id: r.try_get("id")?,
+            project_id: r.try_get("project_id")?,
+            pair_id: r.try_get("pair_id")?,
+            kind: parsed(r, "kind")?,
+            annotator_id: r.try_get("annotator_id")?,
+            y: r.try_get("y")?,
+            skip_reason: r.try_get("skip_reason")?,
+            shown: parsed(r, "shown")?,
+            response_ms: r.try_get("response_ms")?,
+            idempotency_key: r.try_get("idempotency_key")?,
+            late: r.try_get::<Flag, _>("late")?.into(),
+            created_ms: r.try_get("created_ms")?,
+            a: segment(r, "a")?,
+            b: segment(r, "b")?,
+            gold_y: r.try_get("gold_y")?,
+            repeat_of: r.try_get("repeat_of")?,
+        })
+    }
 }
 
 impl Store {
@@ -141,11 +137,9 @@ impl Store {
         // Read outside the write transaction (SQLite's one writer is the scarce resource):
         // what the lease says about this annotator and pair (shown order, expiry) is changed
         // only by this annotator's own undo, and the constraints below catch any race.
-        let lease = sqlx::query(
-            "SELECT s.id AS lease_id, s.shown, s.expires_ms, p.id, p.project_id, p.kind, p.a_start, p.a_len, p.b_start, \
-             p.b_len, p.gold_y, p.repeat_of, p.sampler FROM leases s JOIN pairs p ON p.id = s.pair_id \
-             WHERE s.pair_id = $1 AND s.annotator_id = $2",
-        )
+        let lease: Option<LeaseRow> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "{LEASE_SELECT} WHERE s.pair_id = $1 AND s.annotator_id = $2"
+        )))
         .bind(s.pair_id)
         .bind(s.annotator_id)
         .fetch_optional(&self.pool)
@@ -157,16 +151,14 @@ impl Store {
             }
             return Err(StoreError::Conflict(format!("pair {} was not shown to you", s.pair_id)));
         };
-        let p = pair(&lease)?;
-        let lease_id: i64 = lease.try_get("lease_id")?;
-        let shown = shown_of(&lease)?;
+        let LeaseRow { id: lease_id, pair: p, shown, expires_ms } = lease;
         // Late: the lease ran out (whether or not another annotator took its slot since).
-        let late = lease.try_get::<i64, _>("expires_ms")? <= now;
+        let late = expires_ms <= now;
         let y = s.choice.y(shown);
         let reason = if s.choice == Choice::Skip { s.skip_reason.clone() } else { None };
         let response_ms = s.response_ms.max(0);
         let mut tx = self.begin_write().await?;
-        let inserted = sqlx::query(
+        let inserted: Option<i64> = sqlx::query_scalar(
             "INSERT INTO labels (project_id, pair_id, annotator_id, y, skip_reason, shown, response_ms, \
              idempotency_key, late, created_ms) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
              ON CONFLICT DO NOTHING RETURNING id",
@@ -183,7 +175,7 @@ impl Store {
         .bind(now)
         .fetch_optional(&mut *tx)
         .await?;
-        let Some(row) = inserted else {
+        let Some(id) = inserted else {
             tx.rollback().await?;
             // A constraint stopped it: this key was stored before (a retry), or the pair was
             // labeled under another key.
@@ -192,7 +184,6 @@ impl Store {
             }
             return Err(StoreError::Conflict(format!("you already labeled pair {}", s.pair_id)));
         };
-        let id: i64 = row.try_get("id")?;
         // The lease keeps its slot as a labeled one (a late label whose slot was taken over
         // keeps a slot-less lease: the pair then has one label beyond k, human work kept).
         sqlx::query("UPDATE leases SET state = 'labeled' WHERE id = $1")
@@ -221,58 +212,51 @@ impl Store {
     }
 
     async fn label_by_key(&self, annotator_id: i64, key: &str) -> Result<Option<LabelRow>> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "{LABEL_SELECT} WHERE l.annotator_id = $1 AND l.idempotency_key = $2"
         )))
         .bind(annotator_id)
         .bind(key)
         .fetch_optional(&self.pool)
-        .await?;
-        r.as_ref().map(label).transpose()
+        .await?)
     }
 
     /// One label.
     pub async fn label(&self, id: i64) -> Result<LabelRow> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!("{LABEL_SELECT} WHERE l.id = $1")))
+        sqlx::query_as(sqlx::AssertSqlSafe(format!("{LABEL_SELECT} WHERE l.id = $1")))
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
-            .ok_or_else(|| StoreError::NotFound(format!("label {id}")))?;
-        label(&r)
+            .ok_or_else(|| StoreError::NotFound(format!("label {id}")))
     }
 
     /// A project's labels (all annotators) that count ([`COUNTED`]), oldest first.
     pub async fn labels(&self, project_id: i64) -> Result<Vec<LabelRow>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "{LABEL_SELECT} WHERE l.project_id = $1 AND {COUNTED} ORDER BY l.id"
         )))
         .bind(project_id)
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(label).collect()
+        .await?)
     }
 
     /// What changes whenever a label of the project is stored or taken back: the number of
     /// its label rows and the newest id (a page that shows counts watches this, cheaply).
     pub async fn label_signal(&self, project_id: i64) -> Result<(i64, i64)> {
-        let r = sqlx::query(
-            "SELECT COUNT(*) AS n, COALESCE(MAX(id), 0) AS last FROM labels WHERE project_id = $1",
-        )
-        .bind(project_id)
-        .fetch_one(&self.pool)
-        .await?;
-        Ok((sqlx::Row::try_get(&r, "n")?, sqlx::Row::try_get(&r, "last")?))
+        Ok(sqlx::query_as("SELECT COUNT(*), COALESCE(MAX(id), 0) FROM labels WHERE project_id = $1")
+            .bind(project_id)
+            .fetch_one(&self.pool)
+            .await?)
     }
 
     /// One annotator's labels, oldest first.
     pub async fn labels_of(&self, annotator_id: i64) -> Result<Vec<LabelRow>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "{LABEL_SELECT} WHERE l.annotator_id = $1 ORDER BY l.id"
         )))
         .bind(annotator_id)
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(label).collect()
+        .await?)
     }
 
     /// Takes back the annotator's own label within `window_ms` of storing it: the row moves
@@ -314,7 +298,7 @@ impl Store {
         .bind(now)
         .execute(&mut *tx)
         .await?;
-        let lease = sqlx::query(
+        let lease: i64 = sqlx::query_scalar(
             "UPDATE leases SET state = 'leased', expires_ms = $1 WHERE pair_id = $2 AND annotator_id = $3 RETURNING id",
         )
         .bind(now + lease_ms)
@@ -323,7 +307,7 @@ impl Store {
         .fetch_one(&mut *tx)
         .await?;
         tx.commit().await?;
-        let lease = self.lease(lease.try_get("id")?).await?;
+        let lease = self.lease(lease).await?;
         Ok(UndoOutcome { removed: l, lease })
     }
 }

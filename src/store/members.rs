@@ -3,7 +3,7 @@
 
 use super::{Result, Store, StoreError, now_ms};
 use serde::Serialize;
-use sqlx::{FromRow, Row};
+use sqlx::FromRow;
 
 /// A researcher's role in one project. Ordered: a higher one may do everything a lower may.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, serde::Deserialize)]
@@ -117,72 +117,58 @@ impl Store {
     pub async fn project_of(&self, what: Owned, id: i64) -> Result<Option<i64>> {
         let column = if what == Owned::Project { "id" } else { "project_id" };
         let sql = format!("SELECT {column} AS p FROM {} WHERE id = $1", what.table());
-        let r = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("{} {id}", what.noun())))?;
-        Ok(r.try_get("p")?)
+        let project: Option<Option<i64>> =
+            sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).bind(id).fetch_optional(&self.pool).await?;
+        project.ok_or_else(|| StoreError::NotFound(format!("{} {id}", what.noun())))
     }
 
     /// `user_id`'s role in a project, if a member.
     pub async fn member_role(&self, project_id: i64, user_id: i64) -> Result<Option<MemberRole>> {
-        let r = sqlx::query("SELECT role FROM project_members WHERE project_id = $1 AND user_id = $2")
-            .bind(project_id)
-            .bind(user_id)
-            .fetch_optional(&self.pool)
-            .await?;
-        match r {
-            None => Ok(None),
-            Some(r) => {
-                let s: String = r.try_get("role")?;
-                MemberRole::parse(&s)
-                    .map(Some)
-                    .ok_or_else(|| StoreError::Invalid(format!("stored member role {s:?}")))
-            }
-        }
+        let role: Option<String> =
+            sqlx::query_scalar("SELECT role FROM project_members WHERE project_id = $1 AND user_id = $2")
+                .bind(project_id)
+                .bind(user_id)
+                .fetch_optional(&self.pool)
+                .await?;
+        role.map(|s| MemberRole::try_from(s).map_err(StoreError::Invalid)).transpose()
     }
 
     /// The ids of the projects `user_id` is a member of.
     pub async fn member_projects(&self, user_id: i64) -> Result<Vec<i64>> {
-        let rows = sqlx::query("SELECT project_id FROM project_members WHERE user_id = $1")
+        Ok(sqlx::query_scalar("SELECT project_id FROM project_members WHERE user_id = $1")
             .bind(user_id)
             .fetch_all(&self.pool)
-            .await?;
-        rows.iter().map(|r| r.try_get("project_id").map_err(Into::into)).collect()
+            .await?)
     }
 
     /// A project's members, owners first.
     pub async fn members(&self, project_id: i64) -> Result<Vec<MemberRow>> {
-        let rows = sqlx::query(
+        Ok(sqlx::query_as(
             "SELECT m.user_id, u.name, m.role, m.added_ms FROM project_members m JOIN users u ON u.id = m.user_id \
              WHERE m.project_id = $1 ORDER BY m.role = 'owner' DESC, u.name",
         )
         .bind(project_id)
         .fetch_all(&self.pool)
-        .await?;
-        Ok(rows.iter().map(MemberRow::from_row).collect::<std::result::Result<_, _>>()?)
+        .await?)
     }
 
     /// Adds a member or changes their role (`None` removes them). A project keeps at least one
     /// owner once it has had one: the change that would leave none is refused.
     pub async fn set_member(&self, project_id: i64, user_id: i64, role: Option<MemberRole>) -> Result<()> {
         let mut tx = self.begin_write().await?;
-        let was = sqlx::query("SELECT role FROM project_members WHERE project_id = $1 AND user_id = $2")
-            .bind(project_id)
-            .bind(user_id)
-            .fetch_optional(&mut *tx)
-            .await?
-            .map(|r| r.try_get::<String, _>("role"))
-            .transpose()?;
+        let was: Option<String> =
+            sqlx::query_scalar("SELECT role FROM project_members WHERE project_id = $1 AND user_id = $2")
+                .bind(project_id)
+                .bind(user_id)
+                .fetch_optional(&mut *tx)
+                .await?;
         if was.as_deref() == Some("owner") && role != Some(MemberRole::Owner) {
-            let owners: i64 = sqlx::query(
-                "SELECT COUNT(*) AS n FROM project_members WHERE project_id = $1 AND role = 'owner'",
+            let owners: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM project_members WHERE project_id = $1 AND role = 'owner'",
             )
             .bind(project_id)
             .fetch_one(&mut *tx)
-            .await?
-            .try_get("n")?;
+            .await?;
             if owners <= 1 {
                 return Err(StoreError::Conflict(
                     "this is the project's only owner: make another member owner first".into(),

@@ -6,6 +6,7 @@
 //! WAL with `synchronous=FULL` (set on every connection in `after_connect`, checked by a test),
 //! so a commit survives a power loss; on PostgreSQL the default `synchronous_commit=on`.
 
+mod columns;
 mod imports;
 mod jobs;
 mod labels;

@@ -1,5 +1,6 @@
 //! Projects, their datasets (files under the data dir, hash recorded) and segment pairs.
 
+use super::columns::{parsed, segment};
 use super::{Result, Store, StoreError, now_ms};
 use sqlx::any::AnyRow;
 use sqlx::{FromRow, Row};
@@ -118,14 +119,18 @@ impl PairKind {
             PairKind::Repeat => "repeat",
         }
     }
+}
 
-    pub(super) fn parse(s: &str) -> Result<PairKind> {
-        Ok(match s {
+impl TryFrom<String> for PairKind {
+    type Error = String;
+
+    fn try_from(s: String) -> std::result::Result<PairKind, String> {
+        Ok(match s.as_str() {
             "query" => PairKind::Query,
             "gold" => PairKind::Gold,
             "practice" => PairKind::Practice,
             "repeat" => PairKind::Repeat,
-            _ => return Err(StoreError::Invalid(format!("stored pair kind {s:?}"))),
+            _ => return Err(format!("stored pair kind {s:?}")),
         })
     }
 }
@@ -172,18 +177,20 @@ pub struct PairRow {
     pub sampler: Option<String>,
 }
 
-pub(super) fn pair(r: &AnyRow) -> Result<PairRow> {
-    let kind: String = r.try_get("kind")?;
-    Ok(PairRow {
-        id: r.try_get("id")?,
-        project_id: r.try_get("project_id")?,
-        kind: PairKind::parse(&kind)?,
-        a: (r.try_get("a_start")?, r.try_get("a_len")?),
-        b: (r.try_get("b_start")?, r.try_get("b_len")?),
-        gold_y: r.try_get("gold_y")?,
-        repeat_of: r.try_get("repeat_of")?,
-        sampler: r.try_get("sampler")?,
-    })
+/// Written out, not derived: the segments are two columns each.
+impl<'r> FromRow<'r, AnyRow> for PairRow {
+    fn from_row(r: &'r AnyRow) -> sqlx::Result<PairRow> {
+        Ok(PairRow {
+            id: r.try_get("id")?,
+            project_id: r.try_get("project_id")?,
+            kind: parsed(r, "kind")?,
+            a: segment(r, "a")?,
+            b: segment(r, "b")?,
+            gold_y: r.try_get("gold_y")?,
+            repeat_of: r.try_get("repeat_of")?,
+            sampler: r.try_get("sampler")?,
+        })
+    }
 }
 
 pub(super) const PAIR_COLS: &str =
@@ -192,14 +199,10 @@ const PROJECT_COLS: &str = "id, status, dataset_id, name, env, instructions, seg
     labels_per_pair, gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_ms, \
     retrain_every, aggregation";
 
-fn project(r: &AnyRow) -> Result<ProjectRow> {
-    Ok(ProjectRow::from_row(r)?)
-}
-
 impl Store {
     /// Records a dataset file.
     pub async fn create_dataset(&self, d: &NewDataset) -> Result<DatasetRow> {
-        let r = sqlx::query(
+        let id: i64 = sqlx::query_scalar(
             "INSERT INTO datasets (name, path, sha256, format, env, rows_count, episodes, created_ms) \
              VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
         )
@@ -213,26 +216,25 @@ impl Store {
         .bind(now_ms())
         .fetch_one(&self.writer)
         .await?;
-        self.dataset(r.try_get("id")?).await
+        self.dataset(id).await
     }
 
     /// One dataset.
     pub async fn dataset(&self, id: i64) -> Result<DatasetRow> {
-        let r = sqlx::query(
+        sqlx::query_as(
             "SELECT id, name, path, sha256, format, env, rows_count, episodes FROM datasets WHERE id = $1",
         )
         .bind(id)
         .fetch_optional(&self.pool)
         .await?
-        .ok_or_else(|| StoreError::NotFound(format!("dataset {id}")))?;
-        Ok(DatasetRow::from_row(&r)?)
+        .ok_or_else(|| StoreError::NotFound(format!("dataset {id}")))
     }
 
     /// Creates a project in `preparing` state; its creator (if a user) is its owner.
     pub async fn create_project(&self, p: &NewProject, created_by: Option<i64>) -> Result<ProjectRow> {
         let mut tx = self.begin_write().await?;
         let now = now_ms();
-        let r = sqlx::query(
+        let id: i64 = sqlx::query_scalar(
             "INSERT INTO projects (name, status, env, instructions, segment_len, sampler, labels_per_pair, \
              gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_by, created_ms, retrain_every, aggregation) \
              VALUES ($1, 'preparing', $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15) RETURNING id",
@@ -254,7 +256,6 @@ impl Store {
         .bind(&p.aggregation)
         .fetch_one(&mut *tx)
         .await?;
-        let id: i64 = r.try_get("id")?;
         if let Some(user) = created_by {
             sqlx::query(
                 "INSERT INTO project_members (project_id, user_id, role, added_ms) VALUES ($1, $2, 'owner', $3)",
@@ -271,22 +272,20 @@ impl Store {
 
     /// One project.
     pub async fn project(&self, id: i64) -> Result<ProjectRow> {
-        let r =
-            sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects WHERE id = $1")))
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?
-                .ok_or_else(|| StoreError::NotFound(format!("project {id}")))?;
-        project(&r)
+        sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects WHERE id = $1")))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("project {id}")))
     }
 
     /// All projects, newest first.
     pub async fn projects(&self) -> Result<Vec<ProjectRow>> {
-        let rows =
-            sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects ORDER BY id DESC")))
-                .fetch_all(&self.pool)
-                .await?;
-        rows.iter().map(project).collect()
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "SELECT {PROJECT_COLS} FROM projects ORDER BY id DESC"
+        )))
+        .fetch_all(&self.pool)
+        .await?)
     }
 
     /// Marks a project ready (with its dataset) or failed.
@@ -329,7 +328,7 @@ impl Store {
         let now = now_ms();
         let mut ids = Vec::with_capacity(pairs.len());
         for p in pairs {
-            let r = sqlx::query(
+            let id: i64 = sqlx::query_scalar(
                 "INSERT INTO pairs (project_id, kind, a_start, a_len, b_start, b_len, gold_y, gold_source, repeat_of, created_ms, sampler, priority) \
                  VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12) RETURNING id",
             )
@@ -347,7 +346,7 @@ impl Store {
             .bind(p.priority)
             .fetch_one(&mut *tx)
             .await?;
-            ids.push(r.try_get("id")?);
+            ids.push(id);
         }
         tx.commit().await?;
         Ok(ids)
@@ -355,23 +354,21 @@ impl Store {
 
     /// One pair.
     pub async fn pair(&self, id: i64) -> Result<PairRow> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {PAIR_COLS} FROM pairs WHERE id = $1")))
+        sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {PAIR_COLS} FROM pairs WHERE id = $1")))
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
-            .ok_or_else(|| StoreError::NotFound(format!("pair {id}")))?;
-        pair(&r)
+            .ok_or_else(|| StoreError::NotFound(format!("pair {id}")))
     }
 
     /// A project's pairs, by id.
     pub async fn pairs(&self, project_id: i64) -> Result<Vec<PairRow>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {PAIR_COLS} FROM pairs WHERE project_id = $1 ORDER BY id"
         )))
         .bind(project_id)
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(pair).collect()
+        .await?)
     }
 
     /// Sets a gold answer (the researcher's, or the oracle's), turning a pair into gold.

@@ -172,7 +172,7 @@ impl Store {
     where
         T: for<'r> sqlx::FromRow<'r, sqlx::any::AnyRow> + Send + Unpin,
     {
-        sqlx::query_as(sqlx::AssertSqlSafe(format!("select * from {table} where id = $1")))
+        sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT * FROM {table} WHERE id = $1")))
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
@@ -187,7 +187,7 @@ impl Store {
         id: i64,
         v: &serde_json::Value,
     ) -> Result<()> {
-        sqlx::query(sqlx::AssertSqlSafe(format!("update {table} set {column} = $1 where id = $2")))
+        sqlx::query(sqlx::AssertSqlSafe(format!("UPDATE {table} SET {column} = $1 WHERE id = $2")))
             .bind(v.to_string())
             .bind(id)
             .execute(&self.writer)
@@ -204,12 +204,12 @@ impl Store {
         let mut tx = self.begin_write().await?;
         // The next number is read and written in one write transaction (BEGIN IMMEDIATE on
         // SQLite); on PostgreSQL two racing jobs meet UNIQUE (project_id, version) instead.
-        let r = sqlx::query(
-            "insert into reward_versions (project_id, version, job_id, parent_id, mode, path, label_count, pair_count,
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO reward_versions (project_id, version, job_id, parent_id, mode, path, label_count, pair_count,
                  labels_sha256, aggregation, heldout_accuracy, heldout_pairs, train_accuracy, seconds, created_ms)
-             select $1, coalesce(max(version), 0) + 1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14
-             from reward_versions where project_id = $1
-             returning id",
+             SELECT $1, COALESCE(MAX(version), 0) + 1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14
+             FROM reward_versions WHERE project_id = $1
+             RETURNING id",
         )
         .bind(v.project_id)
         .bind(v.job_id)
@@ -234,13 +234,12 @@ impl Store {
                 e.into()
             }
         })?;
-        let id: i64 = sqlx::Row::try_get(&r, "id")?;
         tx.commit().await?;
         self.reward_version(id).await
     }
 
     async fn reward_version_of_job(&self, job_id: i64) -> Result<Option<RewardVersionRow>> {
-        Ok(sqlx::query_as("select * from reward_versions where job_id = $1")
+        Ok(sqlx::query_as("SELECT * FROM reward_versions WHERE job_id = $1")
             .bind(job_id)
             .fetch_optional(&self.pool)
             .await?)
@@ -253,7 +252,7 @@ impl Store {
 
     /// A project's reward versions, oldest first.
     pub async fn reward_versions(&self, project_id: i64) -> Result<Vec<RewardVersionRow>> {
-        Ok(sqlx::query_as("select * from reward_versions where project_id = $1 order by version")
+        Ok(sqlx::query_as("SELECT * FROM reward_versions WHERE project_id = $1 ORDER BY version")
             .bind(project_id)
             .fetch_all(&self.pool)
             .await?)
@@ -262,7 +261,7 @@ impl Store {
     /// A project's newest reward version.
     pub async fn latest_reward_version(&self, project_id: i64) -> Result<Option<RewardVersionRow>> {
         Ok(sqlx::query_as(
-            "select * from reward_versions where project_id = $1 order by version desc limit 1",
+            "SELECT * FROM reward_versions WHERE project_id = $1 ORDER BY version DESC LIMIT 1",
         )
         .bind(project_id)
         .fetch_optional(&self.pool)
@@ -282,8 +281,8 @@ impl Store {
         pearson: Option<f64>,
     ) -> Result<RelabelRow> {
         let inserted = sqlx::query(
-            "insert into relabels (project_id, reward_version_id, job_id, normalization, path, rows_count, pearson, created_ms)
-             values ($1, $2, $3, $4, $5, $6, $7, $8)",
+            "INSERT INTO relabels (project_id, reward_version_id, job_id, normalization, path, rows_count, pearson, created_ms)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
         )
         .bind(project_id)
         .bind(reward_version_id)
@@ -301,7 +300,7 @@ impl Store {
             Err(e) if is_unique_violation(&e) => {}
             Err(e) => return Err(e.into()),
         }
-        sqlx::query_as("select * from relabels where job_id = $1")
+        sqlx::query_as("SELECT * FROM relabels WHERE job_id = $1")
             .bind(job_id)
             .fetch_optional(&self.pool)
             .await?
@@ -315,7 +314,7 @@ impl Store {
 
     /// A project's relabeled datasets, oldest first.
     pub async fn relabels(&self, project_id: i64) -> Result<Vec<RelabelRow>> {
-        Ok(sqlx::query_as("select * from relabels where project_id = $1 order by id")
+        Ok(sqlx::query_as("SELECT * FROM relabels WHERE project_id = $1 ORDER BY id")
             .bind(project_id)
             .fetch_all(&self.pool)
             .await?)
@@ -330,10 +329,10 @@ impl Store {
         job: impl FnOnce(i64) -> NewJob,
     ) -> Result<RunRow> {
         let mut tx = self.begin_write().await?;
-        let r = sqlx::query(
-            "insert into runs (project_id, relabel_id, algo, name, spec_json, path, created_by, created_ms)
-             values ($1, $2, $3, $4, '', '', $5, $6)
-             returning id",
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO runs (project_id, relabel_id, algo, name, spec_json, path, created_by, created_ms)
+             VALUES ($1, $2, $3, $4, '', '', $5, $6)
+             RETURNING id",
         )
         .bind(run.project_id)
         .bind(run.relabel_id)
@@ -343,7 +342,6 @@ impl Store {
         .bind(now_ms())
         .fetch_one(&mut *tx)
         .await?;
-        let id: i64 = sqlx::Row::try_get(&r, "id")?;
         let (spec_json, path) = spec(id);
         attach_job(&mut tx, "runs", id, run.project_id, job(id), [("spec_json", spec_json), ("path", path)])
             .await?;
@@ -358,7 +356,7 @@ impl Store {
 
     /// A project's runs, newest first.
     pub async fn runs(&self, project_id: i64) -> Result<Vec<RunRow>> {
-        Ok(sqlx::query_as("select * from runs where project_id = $1 order by id desc")
+        Ok(sqlx::query_as("SELECT * FROM runs WHERE project_id = $1 ORDER BY id DESC")
             .bind(project_id)
             .fetch_all(&self.pool)
             .await?)
@@ -380,10 +378,10 @@ impl Store {
         job: impl FnOnce(i64) -> NewJob,
     ) -> Result<EvaluationRow> {
         let mut tx = self.begin_write().await?;
-        let r = sqlx::query(
-            "insert into evaluations (run_id, project_id, episodes, seed, best, path, created_ms)
-             values ($1, $2, $3, $4, $5, '', $6)
-             returning id",
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO evaluations (run_id, project_id, episodes, seed, best, path, created_ms)
+             VALUES ($1, $2, $3, $4, $5, '', $6)
+             RETURNING id",
         )
         .bind(run.id)
         .bind(run.project_id)
@@ -393,7 +391,6 @@ impl Store {
         .bind(now_ms())
         .fetch_one(&mut *tx)
         .await?;
-        let id: i64 = sqlx::Row::try_get(&r, "id")?;
         attach_job(&mut tx, "evaluations", id, run.project_id, job(id), [("path", path(id))]).await?;
         tx.commit().await?;
         self.evaluation(id).await
@@ -406,7 +403,7 @@ impl Store {
 
     /// A run's evaluations, oldest first.
     pub async fn evaluations(&self, run_id: i64) -> Result<Vec<EvaluationRow>> {
-        Ok(sqlx::query_as("select * from evaluations where run_id = $1 order by id")
+        Ok(sqlx::query_as("SELECT * FROM evaluations WHERE run_id = $1 ORDER BY id")
             .bind(run_id)
             .fetch_all(&self.pool)
             .await?)
@@ -420,15 +417,14 @@ impl Store {
     /// Crowd labels of a project (query, gold and repeat pairs; skips and practice left out):
     /// what a reward version is trained on, counted to decide when to retrain.
     pub async fn crowd_label_count(&self, project_id: i64) -> Result<i64> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "SELECT COUNT(*) AS n FROM labels l JOIN pairs p ON p.id = l.pair_id \
-                 WHERE l.project_id = $1 AND l.y IS NOT NULL AND p.kind <> 'practice' AND {}",
+        Ok(sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            "SELECT COUNT(*) FROM labels l JOIN pairs p ON p.id = l.pair_id \
+             WHERE l.project_id = $1 AND l.y IS NOT NULL AND p.kind <> 'practice' AND {}",
             super::labels::COUNTED
         )))
         .bind(project_id)
         .fetch_one(&self.pool)
-        .await?;
-        Ok(sqlx::Row::try_get(&r, "n")?)
+        .await?)
     }
 }
 
@@ -445,7 +441,7 @@ async fn attach_job<const N: usize>(
     let job_id = insert_job(tx, job.kind, Some(project_id), &job.payload, job.max_attempts).await?;
     let sets: Vec<String> =
         columns.iter().enumerate().map(|(i, (c, _))| format!("{c} = ${}", i + 1)).collect();
-    let sql = format!("update {table} set {}, job_id = ${} where id = ${}", sets.join(", "), N + 1, N + 2);
+    let sql = format!("UPDATE {table} SET {}, job_id = ${} WHERE id = ${}", sets.join(", "), N + 1, N + 2);
     let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
     for (_, v) in columns {
         q = q.bind(v);

@@ -3,8 +3,7 @@
 //! of the random value the user holds.
 
 use super::{DbKind, Result, Store, StoreError, is_unique_violation, now_ms};
-use sqlx::any::AnyRow;
-use sqlx::{FromRow, Row};
+use sqlx::FromRow;
 
 /// What a user may do. Ordered: a higher role may do everything a lower one may.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
@@ -94,16 +93,13 @@ impl Person {
     }
 }
 
-fn user(r: &AnyRow) -> Result<UserRow> {
-    Ok(UserRow::from_row(r)?)
-}
-
 const USER_COLS: &str = "id, name, role, project_id, external_id, created_ms, password_hash";
 
 /// A live session.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, FromRow)]
 pub struct SessionRow {
     /// The signed-in user.
+    #[sqlx(flatten)]
     pub user: UserRow,
     /// The session's CSRF token, echoed by every form and page-made API call.
     pub csrf: String,
@@ -148,7 +144,7 @@ pub struct ApiTokenRow {
 impl Store {
     /// Creates a user; a taken name is a conflict.
     pub async fn create_user(&self, name: &str, role: Role, password_hash: Option<&str>) -> Result<UserRow> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!(
+        sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "INSERT INTO users (name, role, password_hash, created_ms) VALUES ($1, $2, $3, $4) RETURNING {USER_COLS}"
         )))
         .bind(name)
@@ -160,8 +156,7 @@ impl Store {
         .map_err(|e| match is_unique_violation(&e) {
             true => StoreError::Conflict(format!("a user named {name:?} exists")),
             false => e.into(),
-        })?;
-        user(&r)
+        })
     }
 
     /// The annotator account named `name` that labels from outside arrive as (`uni-rlhf`):
@@ -200,31 +195,28 @@ impl Store {
 
     /// A user by id.
     pub async fn user(&self, id: i64) -> Result<UserRow> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {USER_COLS} FROM users WHERE id = $1")))
+        sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {USER_COLS} FROM users WHERE id = $1")))
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
-            .ok_or_else(|| StoreError::NotFound(format!("user {id}")))?;
-        user(&r)
+            .ok_or_else(|| StoreError::NotFound(format!("user {id}")))
     }
 
     /// A user by name.
     pub async fn user_by_name(&self, name: &str) -> Result<Option<UserRow>> {
-        let r = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {USER_COLS} FROM users WHERE name = $1")))
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {USER_COLS} FROM users WHERE name = $1")))
             .bind(name)
             .fetch_optional(&self.pool)
-            .await?;
-        r.as_ref().map(user).transpose()
+            .await?)
     }
 
     /// All users with a role of at least researcher.
     pub async fn staff(&self) -> Result<Vec<UserRow>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {USER_COLS} FROM users WHERE role <> 'annotator' ORDER BY id"
         )))
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(user).collect()
+        .await?)
     }
 
     /// Stores a session.
@@ -251,20 +243,14 @@ impl Store {
 
     /// The unexpired session with this token hash (one query: it runs on every request).
     pub async fn session(&self, token_hash: &str) -> Result<Option<SessionRow>> {
-        let r = sqlx::query(
+        Ok(sqlx::query_as(
             "SELECT u.id, u.name, u.role, u.project_id, u.external_id, u.created_ms, u.password_hash, s.csrf, \
              s.expires_ms FROM sessions s JOIN users u ON u.id = s.user_id WHERE s.token_hash = $1 AND s.expires_ms > $2",
         )
         .bind(token_hash)
         .bind(now_ms())
         .fetch_optional(&self.pool)
-        .await?;
-        let Some(r) = r else { return Ok(None) };
-        Ok(Some(SessionRow {
-            user: user(&r)?,
-            csrf: r.try_get("csrf")?,
-            expires_ms: r.try_get("expires_ms")?,
-        }))
+        .await?)
     }
 
     /// Ends a session.
@@ -290,22 +276,22 @@ impl Store {
     /// Uses up a sign-in link: its user, once; `None` if unknown, used or expired.
     pub async fn consume_signin_link(&self, token_hash: &str) -> Result<Option<UserRow>> {
         let now = now_ms();
-        let r = sqlx::query(
+        let user: Option<i64> = sqlx::query_scalar(
             "UPDATE signin_links SET used_ms = $1 WHERE token_hash = $2 AND used_ms IS NULL AND expires_ms > $1 RETURNING user_id",
         )
         .bind(now)
         .bind(token_hash)
         .fetch_optional(&self.writer)
         .await?;
-        match r {
-            Some(r) => Ok(Some(self.user(r.try_get("user_id")?).await?)),
+        match user {
+            Some(id) => Ok(Some(self.user(id).await?)),
             None => Ok(None),
         }
     }
 
     /// Stores an API token.
     pub async fn create_api_token(&self, user_id: i64, name: &str, token_hash: &str) -> Result<ApiTokenRow> {
-        let r = sqlx::query(
+        Ok(sqlx::query_as(
             "INSERT INTO api_tokens (user_id, name, token_hash, created_ms) VALUES ($1, $2, $3, $4) \
              RETURNING id, user_id, name, created_ms, revoked_ms",
         )
@@ -314,18 +300,18 @@ impl Store {
         .bind(token_hash)
         .bind(now_ms())
         .fetch_one(&self.writer)
-        .await?;
-        token(&r)
+        .await?)
     }
 
     /// The owner of an unrevoked API token.
     pub async fn api_token_user(&self, token_hash: &str) -> Result<Option<UserRow>> {
-        let r = sqlx::query("SELECT user_id FROM api_tokens WHERE token_hash = $1 AND revoked_ms IS NULL")
-            .bind(token_hash)
-            .fetch_optional(&self.pool)
-            .await?;
-        match r {
-            Some(r) => Ok(Some(self.user(r.try_get("user_id")?).await?)),
+        let user: Option<i64> =
+            sqlx::query_scalar("SELECT user_id FROM api_tokens WHERE token_hash = $1 AND revoked_ms IS NULL")
+                .bind(token_hash)
+                .fetch_optional(&self.pool)
+                .await?;
+        match user {
+            Some(id) => Ok(Some(self.user(id).await?)),
             None => Ok(None),
         }
     }
@@ -354,7 +340,7 @@ impl Store {
         token_hash: &str,
         max_accounts: i64,
     ) -> Result<InviteRow> {
-        let r = sqlx::query(
+        let id: i64 = sqlx::query_scalar(
             "INSERT INTO invites (project_id, name, token_hash, created_ms, max_accounts) \
              VALUES ($1, $2, $3, $4, $5) RETURNING id",
         )
@@ -365,23 +351,21 @@ impl Store {
         .bind(max_accounts)
         .fetch_one(&self.writer)
         .await?;
-        self.invite(r.try_get("id")?).await
+        self.invite(id).await
     }
 
     /// One invite.
     pub async fn invite(&self, id: i64) -> Result<InviteRow> {
-        let r = sqlx::query(INVITE_SELECT_ONE)
+        sqlx::query_as(INVITE_SELECT_ONE)
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
-            .ok_or_else(|| StoreError::NotFound(format!("invite {id}")))?;
-        invite(&r)
+            .ok_or_else(|| StoreError::NotFound(format!("invite {id}")))
     }
 
     /// A project's invites.
     pub async fn invites(&self, project_id: i64) -> Result<Vec<InviteRow>> {
-        let rows = sqlx::query(INVITE_SELECT_PROJECT).bind(project_id).fetch_all(&self.pool).await?;
-        rows.iter().map(invite).collect()
+        Ok(sqlx::query_as(INVITE_SELECT_PROJECT).bind(project_id).fetch_all(&self.pool).await?)
     }
 
     /// Revokes an invite: its link stops working; annotators who joined keep their sessions'
@@ -407,21 +391,21 @@ impl Store {
     /// `external_id` (a returning Prolific worker), else a new one. `None` if the invite is
     /// unknown or revoked.
     pub async fn join_invite(&self, token_hash: &str, external_id: Option<&str>) -> Result<Option<UserRow>> {
-        let r =
-            sqlx::query("SELECT id, project_id FROM invites WHERE token_hash = $1 AND revoked_ms IS NULL")
+        let invite: Option<(i64, i64)> =
+            sqlx::query_as("SELECT id, project_id FROM invites WHERE token_hash = $1 AND revoked_ms IS NULL")
                 .bind(token_hash)
                 .fetch_optional(&self.pool)
                 .await?;
-        let Some(r) = r else { return Ok(None) };
-        let (invite_id, project_id): (i64, i64) = (r.try_get("id")?, r.try_get("project_id")?);
+        let Some((invite_id, project_id)) = invite else { return Ok(None) };
         if let Some(ext) = external_id {
-            let found = sqlx::query("SELECT id FROM users WHERE invite_id = $1 AND external_id = $2")
-                .bind(invite_id)
-                .bind(ext)
-                .fetch_optional(&self.pool)
-                .await?;
-            if let Some(f) = found {
-                return Ok(Some(self.user(f.try_get("id")?).await?));
+            let found: Option<i64> =
+                sqlx::query_scalar("SELECT id FROM users WHERE invite_id = $1 AND external_id = $2")
+                    .bind(invite_id)
+                    .bind(ext)
+                    .fetch_optional(&self.pool)
+                    .await?;
+            if let Some(id) = found {
+                return Ok(Some(self.user(id).await?));
             }
         }
         // A name nobody picks by hand: invite id plus a counter-free random tail.
@@ -431,25 +415,23 @@ impl Store {
             // The count and the insert in one write transaction (Postgres locks the invite's
             // row), so that racing joins cannot pass the limit together.
             let lock = if self.kind == DbKind::Postgres { "FOR UPDATE" } else { "" };
-            let max: i64 = sqlx::query(sqlx::AssertSqlSafe(format!(
+            let max: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
                 "SELECT max_accounts FROM invites WHERE id = $1 {lock}"
             )))
             .bind(invite_id)
             .fetch_one(&mut *tx)
-            .await?
-            .try_get("max_accounts")?;
-            let joined: i64 = sqlx::query("SELECT COUNT(*) AS n FROM users WHERE invite_id = $1")
+            .await?;
+            let joined: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM users WHERE invite_id = $1")
                 .bind(invite_id)
                 .fetch_one(&mut *tx)
-                .await?
-                .try_get("n")?;
+                .await?;
             if joined >= max {
                 return Err(StoreError::Conflict(format!(
                     "this invite link has made its {max} accounts, the most it may: ask the researcher \
                      for a new link"
                 )));
             }
-            let res = sqlx::query(sqlx::AssertSqlSafe(format!(
+            let res: sqlx::Result<UserRow> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
                 "INSERT INTO users (name, role, project_id, invite_id, external_id, created_ms) \
                  VALUES ($1, 'annotator', $2, $3, $4, $5) RETURNING {USER_COLS}"
             )))
@@ -461,20 +443,20 @@ impl Store {
             .fetch_one(&mut *tx)
             .await;
             match res {
-                Ok(r) => {
-                    let u = user(&r)?;
+                Ok(u) => {
                     tx.commit().await?;
                     return Ok(Some(u));
                 }
                 // Two tabs joining with the same worker id at once: the other one won.
                 Err(e) if is_unique_violation(&e) && external_id.is_some() => {
                     drop(tx);
-                    let f = sqlx::query("SELECT id FROM users WHERE invite_id = $1 AND external_id = $2")
-                        .bind(invite_id)
-                        .bind(external_id)
-                        .fetch_one(&self.pool)
-                        .await?;
-                    return Ok(Some(self.user(f.try_get("id")?).await?));
+                    let id: i64 =
+                        sqlx::query_scalar("SELECT id FROM users WHERE invite_id = $1 AND external_id = $2")
+                            .bind(invite_id)
+                            .bind(external_id)
+                            .fetch_one(&self.pool)
+                            .await?;
+                    return Ok(Some(self.user(id).await?));
                 }
                 Err(e) if is_unique_violation(&e) => continue,
                 Err(e) => return Err(e.into()),
@@ -488,11 +470,3 @@ const INVITE_SELECT_ONE: &str = "SELECT i.id, i.project_id, i.name, i.created_ms
      (SELECT COUNT(*) FROM users u WHERE u.invite_id = i.id) AS joined FROM invites i WHERE i.id = $1";
 const INVITE_SELECT_PROJECT: &str = "SELECT i.id, i.project_id, i.name, i.created_ms, i.revoked_ms, i.max_accounts, \
      (SELECT COUNT(*) FROM users u WHERE u.invite_id = i.id) AS joined FROM invites i WHERE i.project_id = $1 ORDER BY i.id";
-
-fn invite(r: &AnyRow) -> Result<InviteRow> {
-    Ok(InviteRow::from_row(r)?)
-}
-
-fn token(r: &AnyRow) -> Result<ApiTokenRow> {
-    Ok(ApiTokenRow::from_row(r)?)
-}

@@ -8,23 +8,29 @@
 //! makes a retried submit land once. The code below only picks candidates and retries when a
 //! constraint says another request won.
 
-use super::labels::{Shown, shown_of};
-use super::projects::{PAIR_COLS, pair};
+use super::labels::Shown;
+use super::projects::PAIR_COLS;
 use super::{PairRow, ProjectRow, Result, Store, StoreError, now_ms};
-use sqlx::Row;
 
-/// A pair reserved for one annotator.
-#[derive(Debug, Clone, serde::Serialize)]
+/// A pair reserved for one annotator ([`LEASE_SELECT`]'s columns).
+#[derive(Debug, Clone, serde::Serialize, sqlx::FromRow)]
 pub struct LeaseRow {
     /// Lease id.
+    #[sqlx(rename = "lease_id")]
     pub id: i64,
     /// The pair.
+    #[sqlx(flatten)]
     pub pair: PairRow,
     /// Which segment is on the left.
+    #[sqlx(try_from = "String")]
     pub shown: Shown,
     /// Reserved until, epoch ms.
     pub expires_ms: i64,
 }
+
+/// A lease with its pair, for a `WHERE` on `s` (leases) or `p` (pairs) to follow.
+pub(super) const LEASE_SELECT: &str = "SELECT s.id AS lease_id, s.shown, s.expires_ms, p.id, p.project_id, p.kind, \
+     p.a_start, p.a_len, p.b_start, p.b_len, p.gold_y, p.repeat_of, p.sampler FROM leases s JOIN pairs p ON p.id = s.pair_id";
 
 /// How many candidate pairs one "next" looks at before giving up on a crowded moment.
 const CANDIDATES: i64 = 24;
@@ -46,7 +52,7 @@ impl Store {
         let now = now_ms();
         let pid = project.id;
         // 1. An unexpired lease the client does not hold yet (a reload, a second tab).
-        let held = sqlx::query(
+        let held: Vec<(i64, i64)> = sqlx::query_as(
             "SELECT s.id, s.pair_id FROM leases s WHERE s.project_id = $1 AND s.annotator_id = $2 \
              AND s.state = 'leased' AND s.expires_ms > $3 ORDER BY s.id",
         )
@@ -55,10 +61,9 @@ impl Store {
         .bind(now)
         .fetch_all(&self.pool)
         .await?;
-        for r in &held {
-            let pair_id: i64 = r.try_get("pair_id")?;
+        for &(lease_id, pair_id) in &held {
             if !exclude.contains(&pair_id) {
-                return Ok(Some(self.lease(r.try_get("id")?).await?));
+                return Ok(Some(self.lease(lease_id).await?));
             }
         }
         // 2. Practice first, then gold / repeat by their shares, else crowd work; each falls
@@ -93,17 +98,16 @@ impl Store {
     /// How many labels `annotator_id` gave in a project, practice ones apart:
     /// `(work, practice)`.
     pub async fn label_counts(&self, project_id: i64, annotator_id: i64) -> Result<(i64, i64, i64)> {
-        let r = sqlx::query(
-            "SELECT COUNT(*) AS n, COALESCE(SUM(CASE WHEN p.kind = 'practice' THEN 1 ELSE 0 END), 0) AS practice, \
-             COALESCE(SUM(CASE WHEN p.kind <> 'practice' AND l.y IS NULL THEN 1 ELSE 0 END), 0) AS skipped \
+        let (n, practice, skipped): (i64, i64, i64) = sqlx::query_as(
+            "SELECT COUNT(*), COALESCE(SUM(CASE WHEN p.kind = 'practice' THEN 1 ELSE 0 END), 0), \
+             COALESCE(SUM(CASE WHEN p.kind <> 'practice' AND l.y IS NULL THEN 1 ELSE 0 END), 0) \
              FROM labels l JOIN pairs p ON p.id = l.pair_id WHERE l.project_id = $1 AND l.annotator_id = $2",
         )
         .bind(project_id)
         .bind(annotator_id)
         .fetch_one(&self.pool)
         .await?;
-        let practice: i64 = r.try_get("practice")?;
-        Ok((r.try_get::<i64, _>("n")? - practice, practice, r.try_get("skipped")?))
+        Ok((n - practice, practice, skipped))
     }
 
     async fn count_labels_of_kind(
@@ -112,16 +116,15 @@ impl Store {
         annotator_id: i64,
         kind: &'static str,
     ) -> Result<i64> {
-        let r = sqlx::query(
-            "SELECT COUNT(*) AS n FROM labels l JOIN pairs p ON p.id = l.pair_id \
+        Ok(sqlx::query_scalar(
+            "SELECT COUNT(*) FROM labels l JOIN pairs p ON p.id = l.pair_id \
              WHERE l.project_id = $1 AND l.annotator_id = $2 AND p.kind = $3",
         )
         .bind(project_id)
         .bind(annotator_id)
         .bind(kind)
         .fetch_one(&self.pool)
-        .await?;
-        Ok(r.try_get("n")?)
+        .await?)
     }
 
     async fn lease_of_kind(
@@ -177,7 +180,7 @@ impl Store {
         // wrapping once.
         for (sql, from, priority) in [(&asked, 0.0, 1), (&queue, rand::random::<f64>(), 0), (&queue, 0.0, 0)]
         {
-            let rows = sqlx::query(sqlx::AssertSqlSafe(sql.clone()))
+            let rows: Vec<PairRow> = sqlx::query_as(sqlx::AssertSqlSafe(sql.clone()))
                 .bind(project.id)
                 .bind(annotator_id)
                 .bind(now)
@@ -187,9 +190,7 @@ impl Store {
                 .bind(priority)
                 .fetch_all(&self.pool)
                 .await?;
-            for r in &rows {
-                cands.push(pair(r)?);
-            }
+            cands.extend(rows);
             if !cands.is_empty() {
                 break;
             }
@@ -228,7 +229,7 @@ impl Store {
         now: i64,
         expires: i64,
     ) -> Result<Option<i64>> {
-        let rows = sqlx::query(
+        let rows: Vec<(i64, i64, String, i64)> = sqlx::query_as(
             "SELECT id, slot, state, expires_ms FROM leases WHERE pair_id = $1 AND slot IS NOT NULL",
         )
         .bind(pair_id)
@@ -236,12 +237,9 @@ impl Store {
         .await?;
         let mut used = Vec::new();
         let mut expired = None;
-        for r in &rows {
-            let slot: i64 = r.try_get("slot")?;
-            let state: String = r.try_get("state")?;
-            let exp: i64 = r.try_get("expires_ms")?;
+        for (id, slot, state, exp) in rows {
             if state == "leased" && exp <= now && expired.is_none() {
-                expired = Some((r.try_get::<i64, _>("id")?, slot));
+                expired = Some((id, slot));
             } else {
                 used.push(slot);
             }
@@ -280,7 +278,7 @@ impl Store {
         now: i64,
         expires: i64,
     ) -> Result<Option<i64>> {
-        let r = sqlx::query(
+        Ok(sqlx::query_scalar(
             "INSERT INTO leases (pair_id, project_id, annotator_id, slot, state, shown, leased_ms, expires_ms) \
              VALUES ($1, $2, $3, $4, 'leased', $5, $6, $7) ON CONFLICT DO NOTHING RETURNING id",
         )
@@ -292,34 +290,23 @@ impl Store {
         .bind(now)
         .bind(expires)
         .fetch_optional(&self.writer)
-        .await?;
-        r.map(|r| r.try_get("id")).transpose().map_err(Into::into)
+        .await?)
     }
 
     /// One lease with its pair.
     pub async fn lease(&self, id: i64) -> Result<LeaseRow> {
-        let r = sqlx::query(
-            "SELECT s.id AS lease_id, s.shown, s.expires_ms, p.id, p.project_id, p.kind, p.a_start, p.a_len, p.b_start, \
-             p.b_len, p.gold_y, p.repeat_of, p.sampler FROM leases s JOIN pairs p ON p.id = s.pair_id WHERE s.id = $1",
-        )
-        .bind(id)
-        .fetch_optional(&self.pool)
-        .await?
-        .ok_or_else(|| StoreError::NotFound(format!("lease {id}")))?;
-        Ok(LeaseRow {
-            id: r.try_get("lease_id")?,
-            pair: pair(&r)?,
-            shown: shown_of(&r)?,
-            expires_ms: r.try_get("expires_ms")?,
-        })
+        sqlx::query_as(sqlx::AssertSqlSafe(format!("{LEASE_SELECT} WHERE s.id = $1")))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("lease {id}")))
     }
 
     /// How many query pairs a project has.
     pub async fn query_pair_count(&self, project_id: i64) -> Result<i64> {
-        let r = sqlx::query("SELECT COUNT(*) AS n FROM pairs WHERE project_id = $1 AND kind = 'query'")
+        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM pairs WHERE project_id = $1 AND kind = 'query'")
             .bind(project_id)
             .fetch_one(&self.pool)
-            .await?;
-        Ok(r.try_get("n")?)
+            .await?)
     }
 }

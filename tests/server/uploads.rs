@@ -3,22 +3,35 @@
 
 use super::*;
 
+/// A generated pendulum dataset written as a D4RL file at `path`; its bytes.
+fn pendulum_file(path: &std::path::Path, steps: usize, seed: u64) -> Vec<u8> {
+    let cfg = preflab::data::generate::GenerateConfig {
+        env: "pendulum".into(),
+        policy: preflab::data::generate::PolicyKind::Medium,
+        steps,
+        seed,
+    };
+    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
+    preflab::data::d4rl::write(&ds, path, preflab::data::d4rl::Precision::F32).unwrap();
+    std::fs::read(path).unwrap()
+}
+
+/// An app on `db` with its default settings changed by `set`.
+async fn app_configured(db: &TestDb, set: impl FnOnce(&mut preflab::app::AppConfig)) -> Arc<App> {
+    let store = preflab::store::Store::connect(&db.url).await.unwrap();
+    let mut config = preflab::app::AppConfig::new(db.dir.path());
+    set(&mut config);
+    Arc::new(App::new(store, config))
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_uploaded_d4rl_file_becomes_a_ready_project_through_the_job_worker() {
     let db = TestDb::sqlite();
     let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
     let r = app.store().create_user("rita", Role::Researcher, None).await.unwrap();
     let cr = session(&app, &r).await;
-    let cfg = preflab::data::generate::GenerateConfig {
-        env: "pendulum".into(),
-        policy: preflab::data::generate::PolicyKind::Medium,
-        steps: 2000,
-        seed: 5,
-    };
-    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
     let file = db.dir.path().join("upload-src.hdf5");
-    preflab::data::d4rl::write(&ds, &file, preflab::data::d4rl::Precision::F32).unwrap();
-    let bytes = std::fs::read(&file).unwrap();
+    let bytes = pendulum_file(&file, 2000, 5);
     let req = upload_request(
         &cr,
         &[
@@ -96,14 +109,7 @@ async fn an_upload_whose_reading_killed_the_server_is_not_read_again() {
     let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
     let uploads = db.dir.path().join("uploads");
     std::fs::create_dir_all(&uploads).unwrap();
-    let cfg = preflab::data::generate::GenerateConfig {
-        env: "pendulum".into(),
-        policy: preflab::data::generate::PolicyKind::Medium,
-        steps: 300,
-        seed: 2,
-    };
-    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
-    preflab::data::d4rl::write(&ds, &uploads.join("u.hdf5"), preflab::data::d4rl::Precision::F32).unwrap();
+    pendulum_file(&uploads.join("u.hdf5"), 300, 2);
     let mut req = preflab::app::projects::CreateProject::generated("crashy", "pendulum", 300, 1);
     req.source =
         preflab::app::projects::Source::Upload { path: "uploads/u.hdf5".into(), name: "u.hdf5".into() };
@@ -262,33 +268,22 @@ async fn the_csrf_token_travels_in_bodies_only_and_a_cut_off_upload_leaves_no_fi
 async fn an_upload_is_limited_by_idle_time_not_total_time_and_leaves_no_partial_file() {
     use futures_util::StreamExt;
     let db = TestDb::sqlite();
-    let cfg = preflab::data::generate::GenerateConfig {
-        env: "pendulum".into(),
-        policy: preflab::data::generate::PolicyKind::Medium,
-        steps: 2000,
-        seed: 4,
-    };
-    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
-    let file = db.dir.path().join("src.hdf5");
-    preflab::data::d4rl::write(&ds, &file, preflab::data::d4rl::Precision::F32).unwrap();
-    let bytes = std::fs::read(&file).unwrap();
-    let store = preflab::store::Store::connect(&db.url).await.unwrap();
-    let mut config = preflab::app::AppConfig::new(db.dir.path());
-    config.request_timeout = std::time::Duration::from_millis(1000);
-    config.upload_idle = std::time::Duration::from_millis(400);
-    let app = Arc::new(App::new(store, config));
+    let bytes = pendulum_file(&db.dir.path().join("src.hdf5"), 2000, 4);
+    let app = app_configured(&db, |config| {
+        config.request_timeout = std::time::Duration::from_millis(1000);
+        config.upload_idle = std::time::Duration::from_millis(400);
+    })
+    .await;
     let r = app.store().create_user("rita", Role::Researcher, None).await.unwrap();
     let c = session(&app, &r).await;
     // The form in 12 pieces, `gap` apart; `stall` more after the 6th.
     let upload = |name: &str, gap: u64, stall: u64| {
-        let b = "Zz";
-        let mut body = format!(
-            "--{b}\r\nContent-Disposition: form-data; name=\"csrf\"\r\n\r\n{}\r\n--{b}\r\nContent-Disposition: form-data; name=\"name\"\r\n\r\n{name}\r\n--{b}\r\nContent-Disposition: form-data; name=\"env\"\r\n\r\npendulum\r\n--{b}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"p.hdf5\"\r\n\r\n",
-            c.csrf
-        )
-        .into_bytes();
-        body.extend_from_slice(&bytes);
-        body.extend(format!("\r\n--{b}--\r\n").into_bytes());
+        let (content_type, body) = common::http::multipart(&[
+            ("csrf", None, c.csrf.as_bytes()),
+            ("name", None, name.as_bytes()),
+            ("env", None, b"pendulum"),
+            ("file", Some("p.hdf5"), &bytes),
+        ]);
         let piece = body.len().div_ceil(12);
         let pieces: Vec<Vec<u8>> = body.chunks(piece).map(<[u8]>::to_vec).collect();
         let stream =
@@ -301,7 +296,7 @@ async fn an_upload_is_limited_by_idle_time_not_total_time_and_leaves_no_partial_
             .method("POST")
             .uri("/projects/upload")
             .header(header::COOKIE, &c.cookie)
-            .header(header::CONTENT_TYPE, format!("multipart/form-data; boundary={b}"))
+            .header(header::CONTENT_TYPE, content_type)
             .body(Body::from_stream(stream))
             .unwrap()
     };
@@ -333,20 +328,8 @@ async fn an_upload_is_limited_by_idle_time_not_total_time_and_leaves_no_partial_
 #[tokio::test]
 async fn a_researchers_uploads_stop_at_their_space_and_others_are_not_held_up() {
     let db = TestDb::sqlite();
-    let cfg = preflab::data::generate::GenerateConfig {
-        env: "pendulum".into(),
-        policy: preflab::data::generate::PolicyKind::Medium,
-        steps: 2000,
-        seed: 4,
-    };
-    let ds = preflab::data::generate::generate(&cfg, &mut |_| {}).unwrap();
-    let file = db.dir.path().join("src.hdf5");
-    preflab::data::d4rl::write(&ds, &file, preflab::data::d4rl::Precision::F32).unwrap();
-    let bytes = std::fs::read(&file).unwrap();
-    let store = preflab::store::Store::connect(&db.url).await.unwrap();
-    let mut config = preflab::app::AppConfig::new(db.dir.path());
-    config.max_upload_space_bytes = bytes.len() as u64 * 3 / 2;
-    let app = Arc::new(App::new(store, config));
+    let bytes = pendulum_file(&db.dir.path().join("src.hdf5"), 2000, 4);
+    let app = app_configured(&db, |config| config.max_upload_space_bytes = bytes.len() as u64 * 3 / 2).await;
     let upload = |c: &Caller, name: &str| {
         upload_request(
             c,
