@@ -74,6 +74,41 @@ fn python_json(code: &str, args: &[&str], stdin: Option<String>) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// Each episode of an `eval --mcap` folder replayed in Gymnasium's own `env_id`: its steps and
+/// frames, the largest observation or reward difference, the shape kinds drawn, the capsule
+/// counts per frame, and whether every image shape is a PNG.
+fn replay_in_gymnasium(env_id: &str, dir: &str) -> Value {
+    let script = format!(
+        r#"
+import base64, json, warnings
+warnings.simplefilter("ignore")
+import numpy as np, gymnasium as gym
+from mcap.reader import make_reader
+env = gym.make({env_id:?})
+out = []
+for ep in json.load(open({dir:?} + "/index.json"))["episodes"]:
+    path = {dir:?} + "/" + ep["file"]
+    with open(path, "rb") as f:
+        steps = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/rollout/step"])]
+    with open(path, "rb") as f:
+        frames = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/rollout/frame"])]
+    obs, _ = env.reset(seed=ep["seed"])
+    err = 0.0
+    for s in steps:
+        err = max(err, float(np.max(np.abs(np.asarray(s["observation"]) - obs))))
+        obs, r, te, tr, _ = env.step(np.asarray(s["action"], np.float32))
+        err = max(err, abs(r - s["reward"]))
+    shapes = [sh for fr in frames for sh in fr["frame"]["shapes"]]
+    kinds = sorted({{sh["kind"] for sh in shapes}})
+    capsules = sorted({{sum(1 for sh in fr["frame"]["shapes"] if sh["kind"] == "capsule") for fr in frames}})
+    pngs = all(base64.b64decode(sh["png"].split(",", 1)[1])[:4] == b"\x89PNG" for sh in shapes if sh["kind"] == "image")
+    out.append(dict(steps=len(steps), frames=len(frames), err=err, kinds=kinds, capsules=capsules, pngs=pngs))
+print(json.dumps(out))
+"#
+    );
+    python_json(&script, &[], None)
+}
+
 fn floats(v: &Value) -> Vec<f64> {
     v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
 }
@@ -425,7 +460,7 @@ fn missing_python_packages_and_ids_are_named() {
     let err = GymEnv::spawn("Hopper-v4; rm -rf /").unwrap_err().to_string();
     assert!(err.contains("letters, digits"), "{err}");
     let err = GymEnv::spawn("CartPole-v1").unwrap_err().to_string();
-    assert!(err.contains("not a MuJoCo environment"), "{err}");
+    assert!(err.contains("has a Discrete action space") && err.contains("Pendulum-v1"), "{err}");
     std::fs::remove_dir_all(dir).ok();
 }
 
@@ -545,39 +580,153 @@ fn generate_train_and_evaluate_on_gym_hopper_through_the_cli() {
     ]))
     .unwrap();
     assert!(report["normalized_score_mean"].is_number(), "D4RL's hopper reference applies: {report}");
-    let replay = format!(
-        r#"
-import json, sys, warnings
-warnings.simplefilter("ignore")
-import numpy as np, gymnasium as gym
-from mcap.reader import make_reader
-env = gym.make("Hopper-v4")
-out = []
-for ep in json.load(open({index:?}))["episodes"]:
-    with open({dir:?} + "/" + ep["file"], "rb") as f:
-        r = make_reader(f)
-        steps = [json.loads(m.data) for _, _, m in r.iter_messages(topics=["/rollout/step"])]
-    with open({dir:?} + "/" + ep["file"], "rb") as f:
-        frames = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/rollout/frame"])]
-    obs, _ = env.reset(seed=ep["seed"])
-    err = 0.0
-    for s in steps:
-        err = max(err, float(np.max(np.abs(np.asarray(s["observation"]) - obs))))
-        obs, r, te, tr, _ = env.step(np.asarray(s["action"], np.float32))
-        err = max(err, abs(r - s["reward"]))
-    capsules = sorted({{sum(1 for sh in fr["frame"]["shapes"] if sh["kind"] == "capsule") for fr in frames}})
-    out.append(dict(steps=len(steps), frames=len(frames), err=err, capsules=capsules))
-print(json.dumps(out))
-"#,
-        index = p("mcap/index.json"),
-        dir = p("mcap"),
-    );
-    let got = python_json(&replay, &[], None);
+    let got = replay_in_gymnasium("Hopper-v4", &p("mcap"));
     for ep in got.as_array().unwrap() {
         assert!(ep["steps"].as_u64().unwrap() > 5, "{got}");
         assert_eq!(ep["frames"].as_u64().unwrap(), ep["steps"].as_u64().unwrap() + 1, "{got}");
         assert!(ep["err"].as_f64().unwrap() < 1e-6, "the rollout is Gymnasium's (float32 logs): {got}");
         assert_eq!(ep["capsules"], serde_json::json!([4]), "{got}");
+    }
+    std::fs::remove_dir_all(dir).ok();
+}
+
+/// Issue 25: `gym:Pendulum-v1` was refused ("not a MuJoCo environment"). An environment that is
+/// not a MuJoCo one steps as Gymnasium steps it, its state is its `state` array (settable, so
+/// stored rows can be drawn), and its frames are its own renderer's pictures: one PNG per
+/// frame, the size the worker described, different for different states and the same for the
+/// same state; through the CLI it generates a dataset, trains and evaluates, and its MCAP
+/// rollout replays in Gymnasium with a picture per step.
+#[test]
+fn an_environment_that_is_not_a_mujoco_one_steps_renders_and_evaluates_through_the_worker() {
+    if !common::python_has(
+        &["gymnasium", "numpy", "pygame", "mcap", "h5py"],
+        "an_environment_that_is_not_a_mujoco_one_steps_renders_and_evaluates_through_the_worker",
+    ) {
+        return;
+    }
+    let want = python_json(REFERENCE, &["Pendulum-v1", "0,7", "60"], None);
+    let mut env = GymEnv::spawn("Pendulum-v1").unwrap();
+    assert!(env.info().mujoco.is_none() && env.info().nq == 2 && env.info().nv == 0, "{:?}", env.info());
+    assert_eq!(env.spec().state_names, ["state0", "state1"]);
+    let mut worst = 0f64;
+    for case in want.as_array().unwrap() {
+        let obs = env.reset(case["seed"].as_u64().unwrap()).unwrap();
+        worst = worst.max(close(&obs, &floats(&case["reset"]), 1e-12));
+        for (t, a) in case["actions"].as_array().unwrap().iter().enumerate() {
+            let s = env.step(&floats(a)).unwrap();
+            worst = worst.max(close(&s.obs, &floats(&case["obs"][t]), 1e-12));
+            worst = worst.max((s.reward - case["reward"][t].as_f64().unwrap()).abs());
+        }
+    }
+    assert!(worst <= 1e-12, "Pendulum-v1 through the worker: {worst}");
+    // The state array is settable: the observation of angle 3, speed 1 is (cos 3, sin 3, 1).
+    let obs = env.reset_to(&[3.0, 1.0]).unwrap();
+    assert!(close(&obs, &[3f64.cos(), 3f64.sin(), 1.0], 1e-6) < 1e-6, "{obs:?}");
+    let [h, w] = env.info().render.expect("Pendulum renders rgb_array pictures");
+    assert!((50..=160).contains(&h) && (50..=160).contains(&w), "{h}x{w}");
+    let frames = env.frames_of(&[vec![0.0, 0.0], vec![2.0, 0.0], vec![0.0, 0.0]]).unwrap();
+    let png = |f: &preflab::envs::Frame| match &f.shapes[..] {
+        [Shape::Image { at, size, png }] => {
+            assert_eq!(
+                (*at, *size, f.view),
+                ([0.0, 0.0], [w as f64, h as f64], [0.0, 0.0, w as f64, h as f64])
+            );
+            png.clone()
+        }
+        other => panic!("one picture per frame, not {other:?}"),
+    };
+    let (up, side, again) = (png(&frames[0]), png(&frames[1]), png(&frames[2]));
+    assert_ne!(up, side, "another angle, another picture");
+    assert_eq!(up, again, "the same state, the same picture");
+    let decoded = python_json(
+        "import base64, json, struct, sys\nd = base64.b64decode(sys.stdin.read().split(',', 1)[1])\nprint(json.dumps([d[:8] == b'\\x89PNG\\r\\n\\x1a\\n', *struct.unpack('>II', d[16:24])]))",
+        &[],
+        Some(up),
+    );
+    assert_eq!(decoded, serde_json::json!([true, w, h]), "a PNG of the described size");
+    let live = env.frame().unwrap();
+    assert!(matches!(&live.shapes[..], [Shape::Image { .. }]), "{live:?}");
+    assert!(
+        env.frames_of(&[vec![0.0]]).unwrap_err().to_string().contains("2"),
+        "a state of the wrong size is named"
+    );
+
+    let dir = std::env::temp_dir().join(format!("preflab-gym-render-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = |name: &str| dir.join(name).to_str().unwrap().to_string();
+    let run = common::preflab_ok;
+    run(&[
+        "dataset",
+        "generate",
+        "--env",
+        "gym:Pendulum-v1",
+        "--policy",
+        "random",
+        "--steps",
+        "600",
+        "--seed",
+        "2",
+        "--out",
+        &p("pend.hdf5"),
+    ]);
+    let shapes = python_json(
+        "import h5py, json, sys; f = h5py.File(sys.argv[1]); print(json.dumps({k: list(f[k].shape) for k in ['observations', 'actions', 'infos/qpos', 'infos/qvel'] if k in f}))",
+        &[&p("pend.hdf5")],
+        None,
+    );
+    assert_eq!(shapes["observations"], serde_json::json!([600, 3]), "{shapes}");
+    assert_eq!(
+        shapes["infos/qpos"],
+        serde_json::json!([600, 2]),
+        "the state array, stored to draw rows: {shapes}"
+    );
+    // The annotator page's drawing of a stored segment: the renderer's pictures of its rows.
+    let ds = preflab::data::d4rl::read(std::path::Path::new(&p("pend.hdf5"))).unwrap();
+    let pool = preflab::envs::gym::DrawPool::new();
+    let seg = preflab::app::frames::segment_view(&pool, "gym:Pendulum-v1", &ds, 10, 5).unwrap();
+    assert_eq!(seg.frames.len(), 5);
+    assert!(seg.frames.iter().all(|f| matches!(&f[..], [Shape::Image { .. }])), "{:?}", seg.frames[0]);
+    run(&[
+        "train",
+        "--algo",
+        "td3bc",
+        "--dataset",
+        &p("pend.hdf5"),
+        "--env",
+        "gym:Pendulum-v1",
+        "--steps",
+        "50",
+        "--eval-every",
+        "50",
+        "--eval-episodes",
+        "1",
+        "--set",
+        "hidden=32",
+        "--out",
+        &p("run"),
+    ]);
+    run(&[
+        "eval",
+        "--policy",
+        &p("run"),
+        "--env",
+        "gym:Pendulum-v1",
+        "--episodes",
+        "2",
+        "--seed",
+        "40",
+        "--mcap",
+        &p("mcap"),
+        "--json",
+    ]);
+    let got = replay_in_gymnasium("Pendulum-v1", &p("mcap"));
+    for ep in got.as_array().unwrap() {
+        assert_eq!(ep["steps"], 200, "Pendulum-v1's time limit: {got}");
+        assert_eq!(ep["frames"].as_u64().unwrap(), 201, "a picture after the reset and each step: {got}");
+        assert!(ep["err"].as_f64().unwrap() < 1e-6, "the rollout is Gymnasium's (float32 logs): {got}");
+        assert_eq!(ep["kinds"], serde_json::json!(["image"]), "{got}");
+        assert_eq!(ep["pngs"], true, "{got}");
     }
     std::fs::remove_dir_all(dir).ok();
 }

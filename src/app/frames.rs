@@ -33,7 +33,9 @@ pub fn segment_view(
     start: usize,
     len: usize,
 ) -> AppResult<SegmentView> {
-    let (Some(qpos), Some(qvel)) = (&ds.qpos, &ds.qvel) else {
+    // An environment drawn by its renderer stores its whole state as `infos/qpos` (no qvel);
+    // a state of the wrong length for `env` is named by the drawing below.
+    let Some(qpos) = &ds.qpos else {
         return Err(AppError::Invalid(
             "this dataset has no infos/qpos and infos/qvel, so its segments cannot be drawn".into(),
         ));
@@ -42,7 +44,10 @@ pub fn segment_view(
         return Err(AppError::Invalid(format!("rows {start}..{} are outside the dataset", start + len)));
     }
     let states: Vec<Vec<f64>> = (start..start + len)
-        .map(|row| qpos.row(row).iter().chain(qvel.row(row)).map(|&v| f64::from(v)).collect())
+        .map(|row| {
+            let qvel = ds.qvel.as_ref().map(|q| q.row(row)).unwrap_or_default();
+            qpos.row(row).iter().chain(qvel).map(|&v| f64::from(v)).collect()
+        })
         .collect();
     let drawn = if env.starts_with(envs::gym::PREFIX) {
         pool.frames(env, &states)

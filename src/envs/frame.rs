@@ -1,6 +1,7 @@
 //! Drawable frames: a few vector shapes in world coordinates (y up) that the browser draws on a
 //! canvas, so segments play without video files. General enough for the built-in envs and for
-//! the capsules of planar MuJoCo robots.
+//! the capsules of planar MuJoCo robots; an environment with no vector drawing (a Gymnasium one
+//! that is not MuJoCo) sends its renderer's picture as one image shape.
 
 use serde::{Deserialize, Serialize};
 
@@ -58,6 +59,16 @@ pub enum Shape {
         width: f64,
         /// Colour.
         color: Color,
+    },
+    /// A picture (an environment's own rendering, where it has no vector drawing): a PNG as
+    /// a `data:` URL, its lower-left corner at `at`, `size` world units wide and high.
+    Image {
+        /// Lower-left corner.
+        at: [f64; 2],
+        /// Width and height.
+        size: [f64; 2],
+        /// `data:image/png;base64,...`
+        png: String,
     },
 }
 

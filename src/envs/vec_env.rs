@@ -146,6 +146,9 @@ impl VecEnv {
                 if which.is_empty() {
                     return Ok(Vec::new());
                 }
+                if batch.info().rendered() {
+                    return batch.snapshots(which);
+                }
                 if drawing.is_none() {
                     *drawing = Some(Drawing::new(batch)?);
                 }

@@ -47,7 +47,7 @@ const FRAME_SCHEMA: &str = r#"{
   "type": "object",
   "properties": {
     "t": {"type": "integer"},
-    "frame": {"type": "object", "description": "view box and shapes (lines, circles, capsules, polygons, polylines) in world units, y up"}
+    "frame": {"type": "object", "description": "view box and shapes (lines, circles, capsules, polygons, polylines, images: a renderer's PNG) in world units, y up"}
   },
   "required": ["t", "frame"]
 }"#;

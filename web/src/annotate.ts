@@ -3,7 +3,7 @@
 // fetched while this one plays; a submit is retried with the same idempotency key until the
 // server acknowledges it, so a flaky network never loses or duplicates a label.
 
-import { type Shape, drawScene } from "./draw";
+import { type Shape, drawScene, preload } from "./draw";
 import { $, HttpError, api } from "./util";
 
 interface SegmentView {
@@ -127,6 +127,7 @@ function setPlaying(p: boolean) {
 // ---- work ----------------------------------------------------------------------------------
 
 function show(p: ShownPair | null, progress?: Progress) {
+  if (p) for (const seg of [p.left, p.right]) preload([seg.background, ...seg.frames]);
   current = p;
   t = 0;
   shownAt = performance.now();

@@ -8,7 +8,30 @@ export type Shape =
   | { kind: "circle"; center: Vec2; radius: number; color: string }
   | { kind: "capsule"; from: Vec2; to: Vec2; radius: number; color: string }
   | { kind: "polygon"; points: Vec2[]; color: string }
-  | { kind: "polyline"; points: Vec2[]; width: number; color: string };
+  | { kind: "polyline"; points: Vec2[]; width: number; color: string }
+  | { kind: "image"; at: Vec2; size: Vec2; png: string };
+
+// Decoded pictures by data URL (an environment drawn by its own renderer sends one per
+// frame), kept while they are in use: at most this many.
+const PICTURES = 2048;
+const pictures = new Map<string, HTMLImageElement>();
+
+/** The decoded picture of `url` (decoding starts on first sight; `null` until it is done). */
+function picture(url: string): HTMLImageElement | null {
+  let img = pictures.get(url);
+  if (!img) {
+    img = new Image();
+    img.src = url;
+    pictures.set(url, img);
+    if (pictures.size > PICTURES) pictures.delete(pictures.keys().next().value as string);
+  }
+  return img.complete && img.naturalWidth > 0 ? img : null;
+}
+
+/** Starts decoding every picture among `frames`' shapes, so playback finds them ready. */
+export function preload(frames: Shape[][]) {
+  for (const f of frames) for (const s of f) if (s.kind === "image") picture(s.png);
+}
 
 /** The world-to-canvas transform of `view` ([x0, y0, x1, y1]) fitted into a w × h canvas. */
 export function fit(view: [number, number, number, number], w: number, h: number) {
@@ -47,8 +70,10 @@ export function drawScene(
 
 /** Draws one shape in the current transform. */
 export function shape(ctx: CanvasRenderingContext2D, s: Shape) {
-  ctx.fillStyle = s.color;
-  ctx.strokeStyle = s.color;
+  if (s.kind !== "image") {
+    ctx.fillStyle = s.color;
+    ctx.strokeStyle = s.color;
+  }
   ctx.lineCap = "round";
   ctx.lineJoin = "round";
   switch (s.kind) {
@@ -87,6 +112,17 @@ export function shape(ctx: CanvasRenderingContext2D, s: Shape) {
       for (const p of s.points.slice(1)) ctx.lineTo(...p);
       ctx.stroke();
       break;
+    case "image": {
+      const img = picture(s.png);
+      if (!img) break;
+      // The world's y points up, the picture's rows down.
+      ctx.save();
+      ctx.translate(s.at[0], s.at[1] + s.size[1]);
+      ctx.scale(1, -1);
+      ctx.drawImage(img, 0, 0, s.size[0], s.size[1]);
+      ctx.restore();
+      break;
+    }
   }
 }
 

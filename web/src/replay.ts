@@ -5,7 +5,7 @@
 import { McapIndexedReader } from "@mcap/core";
 import type { IReadable } from "@mcap/core";
 import * as fzstd from "fzstd";
-import { type Shape, drawScene } from "./draw";
+import { type Shape, drawScene, preload } from "./draw";
 import { $, PALETTE, el } from "./util";
 
 interface EpisodeEntry {
@@ -95,6 +95,7 @@ export async function loadEpisode(url: string): Promise<Episode> {
     if (topic === "/rollout/frame") ep.frames[v.t] = v.frame;
     else ep.steps[v.t] = v;
   }
+  preload(ep.frames.map((f) => f?.shapes ?? []));
   return ep;
 }
 

@@ -184,11 +184,15 @@ try {
   await row.locator('form[action$="/cancel"] button').click();
   await page.waitForURL(`**/projects/${pid}*`);
   await page.waitForLoadState("load");
-  const ended = await waitFor("the cancelled run's row", async () => {
+  // The status cell changes in place at the job event; the row's actions come with the
+  // tables' re-render a moment later (live.ts: `parts.soon()`), so both are waited for.
+  let cancelForms = -1;
+  const ended = await waitFor("the cancelled run's row without its Cancel", async () => {
     const t = ((await row.locator(".run-status").textContent()) ?? "").trim();
-    return t.startsWith("cancelled") ? t : null;
-  }, 60000);
-  out.cancel = { status: ended, cancelForms: await row.locator('form[action$="/cancel"]').count() };
+    cancelForms = await row.locator('form[action$="/cancel"]').count();
+    return t.startsWith("cancelled") && cancelForms === 0 ? t : null;
+  }, 60000).catch(async () => ((await row.locator(".run-status").textContent()) ?? "").trim());
+  out.cancel = { status: ended, cancelForms };
   out.errors = errors;
   console.log(JSON.stringify(out));
   await browser.close();

@@ -3,7 +3,7 @@
 use super::protocol::*;
 use super::worker::*;
 use super::*;
-use crate::envs::{EnvSpec, Error, Result, Step, check_action, check_state};
+use crate::envs::{EnvSpec, Error, Frame, Result, Shape, Step, check_action, check_state};
 use std::collections::VecDeque;
 use std::io::{BufReader, BufWriter, Read};
 use std::process::{Command, Stdio};
@@ -232,6 +232,59 @@ impl GymBatch {
         Ok(f64s(&self.call(&msg, 8 * m * g * 12)?))
     }
 
+    /// The renderer's pictures of stored states (rows of the `nq` state values) of an
+    /// environment that is not a MuJoCo one, as frames.
+    pub fn pictures(&mut self, states: &[Vec<f64>]) -> Result<Vec<Frame>> {
+        let [h, w] = self.picture_size()?;
+        if states.is_empty() || states.len() > MAX_DRAW_ROWS {
+            return Err(self.fail(format!("{} states are not 1 to {MAX_DRAW_ROWS}", states.len())));
+        }
+        let mut msg = vec![5u8];
+        msg.extend((states.len() as u32).to_le_bytes());
+        for s in states {
+            check_state(&self.spec, s)?;
+            s.iter().for_each(|v| msg.extend(v.to_le_bytes()));
+        }
+        let r = self.call(&msg, states.len() * h * w * 3)?;
+        r.chunks_exact(h * w * 3).map(|rgb| picture_frame(&self.spec.name, rgb, w, h)).collect()
+    }
+
+    /// The renderer's pictures of the running environments `which`, as they are now.
+    pub fn snapshots(&mut self, which: &[usize]) -> Result<Vec<Frame>> {
+        let [h, w] = self.picture_size()?;
+        let n = self.len();
+        let mut mask = vec![0u8; n];
+        for &i in which {
+            if i >= n {
+                return Err(self.fail(format!("environment {i} of {n}")));
+            }
+            mask[i] = 1;
+        }
+        let mut msg = vec![6u8];
+        msg.extend(&mask);
+        let picked: Vec<usize> = (0..n).filter(|&i| mask[i] == 1).collect();
+        let r = self.call(&msg, picked.len() * h * w * 3)?;
+        let frames: Vec<Frame> = r
+            .chunks_exact(h * w * 3)
+            .map(|rgb| picture_frame(&self.spec.name, rgb, w, h))
+            .collect::<Result<_>>()?;
+        // In the order asked (the worker answers in batch order, each once).
+        Ok(which
+            .iter()
+            .map(|i| frames[picked.iter().position(|p| p == i).expect("picked")].clone())
+            .collect())
+    }
+
+    fn picture_size(&self) -> Result<[usize; 2]> {
+        match (self.info.rendered(), self.info.render) {
+            (true, Some(size)) => Ok(size),
+            (true, None) => {
+                Err(self.fail("it cannot render rgb_array pictures, so it cannot be drawn".into()))
+            }
+            (false, _) => Err(self.fail("a MuJoCo environment is drawn from its geoms, not rendered".into())),
+        }
+    }
+
     fn fail(&self, problem: String) -> Error {
         self.worker.fail(problem)
     }
@@ -239,4 +292,29 @@ impl GymBatch {
     fn call(&mut self, msg: &[u8], want: usize) -> Result<Vec<u8>> {
         self.worker.call(msg, want)
     }
+}
+
+/// One picture of `env` (`w`×`h` RGB bytes, rows top to bottom) as a frame: the image filling a view
+/// of `w`×`h` world units, so the browser keeps its aspect.
+fn picture_frame(env: &str, rgb: &[u8], w: usize, h: usize) -> Result<Frame> {
+    use base64::Engine;
+    let mut png = Vec::with_capacity(rgb.len() / 4);
+    let encoded = (|| {
+        let mut e = png::Encoder::new(&mut png, w as u32, h as u32);
+        e.set_color(png::ColorType::Rgb);
+        e.set_depth(png::BitDepth::Eight);
+        let mut writer = e.write_header()?;
+        writer.write_image_data(rgb)?;
+        writer.finish()
+    })();
+    encoded.map_err(|e| Error::Gym {
+        env: env.to_string(),
+        problem: format!("a picture could not be encoded: {e}"),
+    })?;
+    let url = format!("data:image/png;base64,{}", base64::engine::general_purpose::STANDARD.encode(&png));
+    let (w, h) = (w as f64, h as f64);
+    Ok(Frame {
+        view: [0.0, 0.0, w, h],
+        shapes: vec![Shape::Image { at: [0.0, 0.0], size: [w, h], png: url }],
+    })
 }

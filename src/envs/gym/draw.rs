@@ -304,6 +304,7 @@ fn outline(s: &Shape) -> (Vec<[f64; 2]>, f64) {
         Shape::Capsule { from, to, radius, .. } => (vec![*from, *to], *radius),
         Shape::Line { from, to, width, .. } => (vec![*from, *to], width / 2.0),
         Shape::Polygon { points, .. } | Shape::Polyline { points, .. } => (points.clone(), 0.0),
+        Shape::Image { at, size, .. } => (vec![*at, [at[0] + size[0], at[1] + size[1]]], 0.0),
     }
 }
 

@@ -77,11 +77,18 @@ impl Env for GymEnv {
     }
 
     fn frame(&mut self) -> Result<Frame> {
+        if self.batch.info.rendered() {
+            // The live environment as its renderer sees it (its state may not be settable).
+            return Ok(self.batch.snapshots(&[0])?.remove(0));
+        }
         let now = self.state.clone();
         Ok(self.frames_of(std::slice::from_ref(&now))?.remove(0))
     }
 
     fn frames_of(&mut self, states: &[Vec<f64>]) -> Result<Vec<Frame>> {
+        if self.batch.info.rendered() {
+            return self.batch.pictures(states);
+        }
         let nq = self.batch.info.nq;
         let mut qpos = Vec::with_capacity(states.len() * nq);
         for s in states {

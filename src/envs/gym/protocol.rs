@@ -48,8 +48,9 @@ pub struct GymInfo {
     pub batch: usize,
     /// Gymnasium's version.
     pub gymnasium: String,
-    /// MuJoCo's version.
-    pub mujoco: String,
+    /// MuJoCo's version; `None` for an environment that is not a MuJoCo one (its state is
+    /// the unwrapped env's `state` array, `nq` values, and its renderer draws it).
+    pub mujoco: Option<String>,
     observation_space: RawBox,
     action_space: RawBox,
     /// The TimeLimit of the registration.
@@ -66,22 +67,35 @@ pub struct GymInfo {
     pub qpos0: Vec<f64>,
     /// Every geom of the model.
     pub geoms: Vec<GeomInfo>,
+    /// `[height, width]` of the renderer's pictures (environments that are not MuJoCo ones
+    /// and can render), pixels.
+    #[serde(default)]
+    pub render: Option<[usize; 2]>,
 }
+
+/// The largest picture side the worker sends (it block-averages down to 160).
+pub const MAX_PICTURE_SIDE: usize = 1024;
 
 impl GymInfo {
     /// The environment's description in preflab's terms.
     pub fn spec(&self) -> EnvSpec {
-        let names = (0..self.nq).map(|i| format!("qpos{i}")).chain((0..self.nv).map(|i| format!("qvel{i}")));
+        let (names, engine): (Vec<String>, String) = match &self.mujoco {
+            Some(v) => (
+                (0..self.nq)
+                    .map(|i| format!("qpos{i}"))
+                    .chain((0..self.nv).map(|i| format!("qvel{i}")))
+                    .collect(),
+                format!("MuJoCo {v}"),
+            ),
+            None => ((0..self.nq).map(|i| format!("state{i}")).collect(), "drawn by its own renderer".into()),
+        };
         EnvSpec {
             name: format!("{PREFIX}{}", self.id),
-            reference: format!(
-                "Gymnasium {} (gymnasium {}, MuJoCo {})",
-                self.id, self.gymnasium, self.mujoco
-            ),
+            reference: format!("Gymnasium {} (gymnasium {}, {engine})", self.id, self.gymnasium),
             observation_space: self.observation_space.to_box(),
             action_space: self.action_space.to_box(),
             max_episode_steps: self.max_episode_steps,
-            state_names: names.collect(),
+            state_names: names,
         }
     }
 
@@ -93,7 +107,19 @@ impl GymInfo {
         if self.qpos0.len() != self.nq || self.batch == 0 {
             return Err("the worker described a malformed model".into());
         }
+        if self.mujoco.is_none() && (self.nv != 0 || !self.geoms.is_empty()) {
+            return Err("the worker described a model with geoms but no MuJoCo".into());
+        }
+        if self.render.is_some_and(|[h, w]| h == 0 || w == 0 || h > MAX_PICTURE_SIDE || w > MAX_PICTURE_SIDE)
+        {
+            return Err(format!("the worker described pictures of {:?} pixels", self.render));
+        }
         Ok(())
+    }
+
+    /// Whether the environment is drawn by its own renderer (it is not a MuJoCo one).
+    pub fn rendered(&self) -> bool {
+        self.mujoco.is_none()
     }
 }
 
