@@ -1,10 +1,11 @@
-//! The loop on a MuJoCo task, through the app's HTTP interface: a Hopper file in D4RL's layout
-//! (generated through Gymnasium) is uploaded and gets `gym:Hopper-v4` from its name; oracle
-//! labels written as a Uni-RLHF triple are imported as the `uni-rlhf` annotator's; the annotator
-//! API serves hopper segments drawn from qpos; the project trains its reward from them,
-//! relabels, trains a DTR policy that is evaluated on `gym:Hopper-v4` (MCAP with the robot's
-//! frames). Bad triples are refused with the reason. Needs gymnasium and mujoco (CI fails
-//! without them).
+//! Projects on Gymnasium tasks, through the app's HTTP interface. The loop on a MuJoCo task: a
+//! Hopper file in D4RL's layout (generated through Gymnasium) is uploaded and gets
+//! `gym:Hopper-v4` from its name; oracle labels written as a Uni-RLHF triple are imported as the
+//! `uni-rlhf` annotator's; the annotator API serves hopper segments drawn from qpos; the project
+//! trains its reward from them, relabels, trains a DTR policy that is evaluated on
+//! `gym:Hopper-v4` (MCAP with the robot's frames). Bad triples are refused with the reason. A
+//! project on an environment drawn by its renderer (Pendulum) in Chromium. Needs gymnasium,
+//! mujoco and pygame (CI fails without them).
 
 mod common;
 
@@ -24,6 +25,43 @@ impl Drop for Proc {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
+}
+
+/// A server on `db` (killed when the first value drops), the line it printed at start, and an
+/// API client signed in as a researcher through a token.
+async fn server_and_researcher(db: &TestDb, store: &Store) -> (Proc, Value, Api) {
+    let (child, started) = common::app::serve(db, &[]);
+    let server = Proc(child);
+    let url = started["url"].as_str().unwrap().to_string();
+    let user = store.create_user("gym-researcher", Role::Researcher, None).await.unwrap();
+    let token = format!("pfl_{}", random_token());
+    store.create_api_token(user.id, "test", &token_hash(&token)).await.unwrap();
+    let http = reqwest::Client::builder().timeout(Duration::from_secs(120)).build().unwrap();
+    (server, started, Api { http, url, token })
+}
+
+/// An invite link into project `pid`, for the crowd worker `worker`.
+async fn invite_link(api: &Api, pid: i64, worker: &str) -> String {
+    let invite = api.post(&format!("/api/v1/projects/{pid}/invites"), json!({"name": "browser"})).await;
+    format!("{}{}?PROLIFIC_PID={worker}", api.url, invite["path"].as_str().unwrap())
+}
+
+/// `web/tests/robot.mjs` run with `args` in Chromium: what it saw, with no page error.
+fn robot(chromium: &str, args: &[&str]) -> Value {
+    let mut cmd = Command::new("node");
+    cmd.arg("tests/robot.mjs")
+        .args(args)
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+        .env("CHROMIUM", chromium);
+    if let Ok(dir) = std::env::var("PREFLAB_SCREENSHOTS") {
+        cmd.env("SHOTS", std::path::absolute(dir).unwrap());
+    }
+    let out = cmd.output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "browser: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let r: Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(r["errors"], json!([]), "no page, console or HTTP error: {r}");
+    r
 }
 
 fn triple(dir: &Path) -> Vec<(String, Vec<u8>)> {
@@ -96,14 +134,7 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
 
     let db = TestDb::sqlite();
     let store = Store::connect(&db.url).await.unwrap();
-    let (child, started) = common::app::serve(&db, &[]);
-    let _server = Proc(child);
-    let url = started["url"].as_str().unwrap().to_string();
-    let user = store.create_user("hopper-researcher", Role::Researcher, None).await.unwrap();
-    let token = format!("pfl_{}", random_token());
-    store.create_api_token(user.id, "test", &token_hash(&token)).await.unwrap();
-    let http = reqwest::Client::builder().timeout(Duration::from_secs(120)).build().unwrap();
-    let api = Api { http, url, token };
+    let (_server, _, api) = server_and_researcher(&db, &store).await;
 
     // Upload: no environment chosen, the file name suggests gym:Hopper-v4.
     let file = std::fs::read(w("hopper-random-v2.hdf5")).unwrap();
@@ -163,22 +194,9 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
 
     // The annotator page draws it in Chromium: both clips play, robots and floor drawn.
     if let Some(chromium) = common::chromium() {
-        let invite = api.post(&format!("/api/v1/projects/{pid}/invites"), json!({"name": "browser"})).await;
-        let link = format!("{}{}?PROLIFIC_PID=hopper-1", api.url, invite["path"].as_str().unwrap());
-        let mut cmd = Command::new("node");
-        cmd.arg("tests/robot.mjs")
-            .arg(&link)
-            .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
-            .env("CHROMIUM", &chromium);
-        if let Ok(dir) = std::env::var("PREFLAB_SCREENSHOTS") {
-            cmd.env("SHOTS", std::path::absolute(dir).unwrap());
-        }
-        let out = cmd.output().unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(out.status.success(), "browser: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-        let r: Value = serde_json::from_str(stdout.trim()).unwrap();
+        let link = invite_link(&api, pid, "hopper-1").await;
+        let r = robot(&chromium, &[&link, "hopper"]);
         eprintln!("hopper page: {r}");
-        assert_eq!(r["errors"], json!([]), "{r}");
         assert!(
             r["changes"].as_array().unwrap().iter().all(|c| c.as_u64() >= Some(2)),
             "the clips play: {r}"
@@ -237,4 +255,91 @@ async fn a_hopper_project_from_a_d4rl_file_and_uni_rlhf_labels_trains_and_evalua
         let height = start[1].as_f64().unwrap();
         assert!((height - 1.25).abs() < 0.01, "an episode starts standing (z = 1.25 ± reset noise): {e}");
     }
+}
+
+/// Issue 25: a project on a Gymnasium environment that has no vector drawing
+/// (`gym:Pendulum-v1`) is drawn from its renderer's pictures, in the annotator's page and in
+/// an evaluation's replay, in Chromium: the API serves one picture a frame, both clips play,
+/// the replay plays, and every canvas holds a drawing (not white). A DTR run on the file's own
+/// reward gives the evaluation.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pendulum_project_is_drawn_from_its_renderers_pictures_in_chromium() {
+    if !common::python_has(&["gymnasium", "pygame", "numpy"], "the picture-drawn project") {
+        return;
+    }
+    let Some(chromium) = common::chromium() else { return };
+    let work = tempfile::tempdir().unwrap();
+    let file = work.path().join("pendulum-v1-random.hdf5");
+    common::preflab_ok(&[
+        "dataset",
+        "generate",
+        "--env",
+        "gym:Pendulum-v1",
+        "--policy",
+        "random",
+        "--steps",
+        "1000",
+        "--seed",
+        "4",
+        "--out",
+        file.to_str().unwrap(),
+    ]);
+    let db = TestDb::sqlite();
+    let store = Store::connect(&db.url).await.unwrap();
+    let (_server, started, api) = server_and_researcher(&db, &store).await;
+    let bytes = std::fs::read(&file).unwrap();
+    let (s, at, page) = api
+        .form(
+            "/projects/upload",
+            &[
+                ("name", None, b"Pendulum pictures"),
+                ("env", None, b"gym:Pendulum-v1"),
+                ("segment_len", None, b"12"),
+                ("labels_per_pair", None, b"1"),
+                ("file", Some("pendulum-v1-random.hdf5"), &bytes),
+            ],
+        )
+        .await;
+    assert_eq!(s, 200, "{page}");
+    let pid: i64 = at.rsplit('/').next().unwrap().parse().unwrap_or_else(|_| panic!("{at}: {page}"));
+    api.settle(pid, Duration::from_secs(120)).await;
+    assert_eq!(api.get(&format!("/api/v1/projects/{pid}")).await["env"], "gym:Pendulum-v1");
+
+    // The API's segments: one PNG picture a frame.
+    let (s, next) = api.call(reqwest::Method::POST, &format!("/api/v1/projects/{pid}/next"), None).await;
+    assert_eq!(s, 200, "{next}");
+    let frames = next["pair"]["left"]["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 12, "{next}");
+    for f in frames {
+        let shapes = f.as_array().unwrap();
+        assert_eq!(shapes.len(), 1, "{f}");
+        assert_eq!(shapes[0]["kind"], "image", "{f}");
+        assert!(shapes[0]["png"].as_str().unwrap().starts_with("data:image/png;base64,"), "{f}");
+    }
+
+    // A finished run and an evaluation of it, for the replay page.
+    let tiny = json!({"embed_dim": 16, "n_layer": 1, "n_head": 2, "n_inner": 32, "context_len": 4, "batch_size": 8,
+        "critic_hidden": 16, "critic_depth": 2});
+    let run = api
+        .post(
+            &format!("/api/v1/projects/{pid}/runs"),
+            json!({"algo": "dtr", "reward": "ground-truth", "steps": 20, "seed": 1, "eval_every": 20,
+                "eval_episodes": 1, "config": tiny}),
+        )
+        .await;
+    api.wait_done(run["job_id"].as_i64().unwrap(), Duration::from_secs(300)).await;
+    let ev =
+        api.post(&format!("/api/v1/runs/{}/evaluations", run["id"]), json!({"episodes": 1, "seed": 5})).await;
+    api.wait_done(ev["job_id"].as_i64().unwrap(), Duration::from_secs(120)).await;
+
+    let link = invite_link(&api, pid, "pendulum-1").await;
+    let eval_id = ev["id"].to_string();
+    let signin = started["admin_link"].as_str().unwrap();
+    let r = robot(&chromium, &[&link, "pendulum", signin, &eval_id]);
+    eprintln!("pendulum pages: {r}");
+    assert!(r["changes"].as_array().unwrap().iter().all(|c| c.as_u64() >= Some(2)), "the clips play: {r}");
+    // The renderer's pendulum (a red rod on white, its axle) covers a few percent of a canvas.
+    assert!(r["ink"].as_f64().unwrap() > 0.01, "a picture is drawn, not a blank canvas: {r}");
+    assert!(r["replay"]["changes"].as_u64() >= Some(2), "the replay plays: {r}");
+    assert!(r["replay"]["ink"].as_f64().unwrap() > 0.01, "the replay draws its pictures: {r}");
 }

@@ -1,13 +1,16 @@
-// The annotator page on a MuJoCo project (Chromium, playwright-core): joins through an invite
-// link, waits for the pair, checks that both canvases change while the hopper segments play,
-// measures the page's frame rate while they play (requestAnimationFrame callbacks a second,
-// against the same page's rate with the clips paused), and saves a screenshot into $SHOTS.
+// The annotator page on a Gymnasium project (Chromium, playwright-core): joins through an
+// invite link, waits for the pair, checks that both canvases change while the segments play
+// and how much of them is drawn (a robot drawn in shapes, or a renderer's pictures), measures
+// the page's frame rate while they play (requestAnimationFrame callbacks a second, against
+// the same page's rate with the clips paused), and saves a screenshot `SHOT.png` into $SHOTS.
+// Given a sign-in link and an evaluation, it also plays that evaluation's replay page: how
+// often its canvas changed, how much is drawn, and a screenshot `SHOT-replay.png`.
 // Prints JSON.
 //
-// usage: node tests/robot.mjs INVITE_URL
+// usage: node tests/robot.mjs INVITE_URL SHOT [SIGNIN_URL EVALUATION_ID]
 import { chromium } from "playwright-core";
 
-const [invite] = process.argv.slice(2);
+const [invite, shotName, signin, evaluation] = process.argv.slice(2);
 const browser = await chromium.launch({
   executablePath: process.env.CHROMIUM ?? "/usr/bin/chromium",
   args: ["--no-sandbox", "--disable-dev-shm-usage"],
@@ -17,11 +20,14 @@ const errors = [];
 try {
   const page = await browser.newPage({ viewport: { width: 1200, height: 900 } });
   page.on("pageerror", (e) => errors.push(e.message));
+  page.on("console", (m) => m.type() === "error" && errors.push(m.text()));
+  page.on("response", (r) => r.status() >= 400 && errors.push(`${r.status()} ${r.url()}`));
   await page.goto(invite);
   await page.waitForFunction(() => document.body.dataset.pairId, null, { timeout: 30000 });
-  const sig = () =>
-    page.evaluate(() =>
-      ["left", "right"].map((id) => {
+  // Per canvas: a hash of its pixels and the fraction of pixels that are not white.
+  const sig = (ids) =>
+    page.evaluate((ids) =>
+      ids.map((id) => {
         const c = document.getElementById(id);
         const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
         let h = 0;
@@ -32,11 +38,11 @@ try {
         }
         return [h, ink / (d.length / 4)];
       }),
-    );
+    ids);
   const seen = [new Set(), new Set()];
   let ink = 1;
   for (let i = 0; i < 8; i++) {
-    const s = await sig();
+    const s = await sig(["left", "right"]);
     s.forEach(([h, k], j) => {
       seen[j].add(h);
       ink = Math.min(ink, k);
@@ -58,12 +64,29 @@ try {
         }),
     );
   const playingFps = await fps();
-  if (process.env.SHOTS) await page.screenshot({ path: `${process.env.SHOTS}/hopper.png` });
+  if (process.env.SHOTS) await page.screenshot({ path: `${process.env.SHOTS}/${shotName}.png` });
   await page.keyboard.press(" ");
   const pausedFps = await fps();
-  console.log(
-    JSON.stringify({ changes: seen.map((s) => s.size), ink, playingFps, pausedFps, errors }),
-  );
+  const out = { changes: seen.map((s) => s.size), ink, playingFps, pausedFps };
+  if (evaluation) {
+    await page.goto(signin);
+    await page.goto(`${new URL(signin).origin}/evaluations/${evaluation}/replay`);
+    await page.waitForFunction(() => document.body.dataset.firstFrameMs, null, { timeout: 30000 });
+    const frames = new Set();
+    let replayInk = 1;
+    for (let i = 0; i < 8; i++) {
+      const [[h, k]] = await sig(["replay-a"]);
+      frames.add(h);
+      replayInk = Math.min(replayInk, k);
+      await page.waitForTimeout(120);
+    }
+    out.replay = { changes: frames.size, ink: replayInk };
+    if (process.env.SHOTS) {
+      await page.screenshot({ path: `${process.env.SHOTS}/${shotName}-replay.png`, fullPage: true });
+    }
+  }
+  out.errors = errors;
+  console.log(JSON.stringify(out));
 } finally {
   await browser.close();
 }

@@ -233,20 +233,62 @@ pub struct UpdateSettings {
     pub aggregation: Option<String>,
 }
 
-/// What annotators read when a project does not say otherwise.
+/// What annotators read when a project does not say otherwise: the task's goal, from the
+/// environment's name (a Gymnasium id by its family: a pendulum is not told to run forward).
 pub(super) fn default_instructions(env: &str) -> String {
-    let goal = if env.starts_with("point-maze") {
+    let gym = env.strip_prefix(crate::envs::gym::PREFIX);
+    let id = gym.unwrap_or(env);
+    let goal = if id.starts_with("point-maze") || id.starts_with("PointMaze") {
         "The ball (blue) should reach the goal (green) as directly as possible."
-    } else if env == "pendulum" {
+    } else if id == "pendulum" || id.starts_with("Pendulum") {
         "The pendulum should swing up and stay upright, using little force."
-    } else if env.starts_with(crate::envs::gym::PREFIX) {
+    } else if id.starts_with("Inverted") {
+        "The pole should stay upright as long as possible."
+    } else if id == "mountain-car" || id.starts_with("MountainCar") {
+        "The car should reach the flag on the right hill."
+    } else if id.starts_with("AdroitHandDoor") {
+        "The hand should open the door."
+    } else if id.starts_with("AdroitHandHammer") {
+        "The hand should drive the nail in with the hammer."
+    } else if id.starts_with("AdroitHandPen") {
+        "The hand should turn the pen to the target orientation."
+    } else if id.starts_with("AdroitHandRelocate") {
+        "The hand should move the ball to the target."
+    } else if ["Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid", "Swimmer"]
+        .iter()
+        .any(|r| id.starts_with(r))
+    {
         "The robot should move forward (to the right) as fast as it can without falling."
     } else {
-        "The car should reach the flag on the right hill."
+        "The agent should do its task as well as it can."
     };
     format!(
         "Two clips of the same task play side by side. {goal} Pick the clip that does better, \
          or say they are equally good. If you cannot tell (for example both do nothing), skip \
          and say why."
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::default_instructions;
+
+    #[test]
+    fn each_task_family_is_told_its_own_goal() {
+        for (env, goal) in [
+            ("pendulum", "swing up"),
+            ("gym:Pendulum-v1", "swing up"),
+            ("gym:MountainCarContinuous-v0", "flag"),
+            ("mountain-car", "flag"),
+            ("point-maze-umaze", "ball"),
+            ("gym:Hopper-v4", "move forward"),
+            ("gym:AdroitHandDoor-v1", "open the door"),
+            ("gym:InvertedPendulum-v5", "pole"),
+            ("gym:Reacher-v5", "its task"),
+        ] {
+            let text = default_instructions(env);
+            assert!(text.contains(goal), "{env}: {text}");
+        }
+        assert!(!default_instructions("gym:Pendulum-v1").contains("forward"));
+    }
 }

@@ -245,6 +245,7 @@ async fn robot_page(app: &App, dir: &std::path::Path, base: &str) -> anyhow::Res
     let out = Command::new("node")
         .arg("tests/robot.mjs")
         .arg(format!("{base}/join/{token}?PROLIFIC_PID=bench-1"))
+        .arg("hopper")
         .current_dir(&web)
         .output()
         .context("node (the robot bench needs node, web/node_modules and Chromium)")?;
