@@ -331,6 +331,11 @@ async fn a_pendulum_project_is_drawn_from_its_renderers_pictures_in_chromium() {
     let ev =
         api.post(&format!("/api/v1/runs/{}/evaluations", run["id"]), json!({"episodes": 1, "seed": 5})).await;
     api.wait_done(ev["job_id"].as_i64().unwrap(), Duration::from_secs(120)).await;
+    // Pendulum-v1 has no reference scores: the runs table shows returns, and says so (it
+    // showed "-" for every run of such a project).
+    let (_, dashboard) = api.bytes(&format!("/projects/{pid}")).await;
+    let dashboard = String::from_utf8(dashboard).unwrap();
+    assert!(dashboard.contains("return -"), "the runs table's scores are returns: {dashboard}");
 
     let link = invite_link(&api, pid, "pendulum-1").await;
     let eval_id = ev["id"].to_string();

@@ -37,6 +37,8 @@ pub struct EvalLine {
     pub score: Option<f64>,
     /// That score's standard error.
     pub se: Option<f64>,
+    /// The score is the mean return (the environment has no reference scores to normalize by).
+    pub is_return: bool,
     /// The on-demand evaluation's id (its replay and MCAP); `None` for one made in training.
     pub evaluation_id: Option<i64>,
     /// An on-demand evaluation still running.
@@ -105,11 +107,43 @@ fn settings_of(spec: &TrainSpec) -> Vec<(String, String)> {
 }
 
 /// The score an evaluation report or record shows: normalized where the environment has
-/// references, else the mean return; with its standard error.
-fn score_of(r: &Value) -> (Option<f64>, Option<f64>) {
-    match r["normalized_score_mean"].as_f64() {
-        Some(s) => (Some(s), r["normalized_score_se"].as_f64()),
-        None => (r["return_mean"].as_f64(), r["return_se"].as_f64()),
+/// references, else the mean return (said so when shown); with its standard error.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Score {
+    /// Normalized score, or the mean return.
+    pub value: f64,
+    /// Its standard error over the episodes.
+    pub se: Option<f64>,
+    /// `value` is a return: the environment (a Gymnasium id without D4RL references, such as
+    /// `gym:Pendulum-v1`) has no scores to normalize by.
+    pub is_return: bool,
+}
+
+impl Score {
+    /// The score of a report, a metrics record or a summary point; `None` when it has none.
+    pub fn of(r: &Value) -> Option<Score> {
+        match r["normalized_score_mean"].as_f64() {
+            Some(value) => Some(Score { value, se: r["normalized_score_se"].as_f64(), is_return: false }),
+            None => Some(Score {
+                value: r["return_mean"].as_f64()?,
+                se: r["return_se"].as_f64(),
+                is_return: true,
+            }),
+        }
+    }
+}
+
+impl std::fmt::Display for Score {
+    /// `81.2 ± 3.1`, or `return -812.3 ± 40.1`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.is_return {
+            f.write_str("return ")?;
+        }
+        write!(f, "{:.1}", self.value)?;
+        match self.se {
+            Some(se) => write!(f, " ± {se:.1}"),
+            None => Ok(()),
+        }
     }
 }
 
@@ -177,15 +211,16 @@ impl App {
         let mut evaluations: Vec<EvalLine> = records
             .iter()
             .map(|r| {
-                let (score, se) = score_of(r);
+                let score = Score::of(r);
                 EvalLine {
                     when: "in training",
                     step: r["step"].as_u64(),
                     policy: "current",
                     episodes: r["episodes"].as_u64().unwrap_or(eval_episodes),
                     seed: eval_seed,
-                    score,
-                    se,
+                    score: score.map(|s| s.value),
+                    se: score.and_then(|s| s.se),
+                    is_return: score.is_some_and(|s| s.is_return),
                     evaluation_id: None,
                     pending: false,
                 }
@@ -194,7 +229,7 @@ impl App {
         let last_step = view.summary.as_ref().and_then(|s| s["steps"].as_u64());
         for e in &view.evaluations {
             let report: Option<Value> = e.report_json.as_deref().and_then(|r| serde_json::from_str(r).ok());
-            let (score, se) = report.as_ref().map_or((None, None), score_of);
+            let score = report.as_ref().and_then(Score::of);
             let best_step = view.summary.as_ref().and_then(|s| s["best"]["step"].as_u64());
             evaluations.push(EvalLine {
                 when: "on demand",
@@ -202,8 +237,9 @@ impl App {
                 policy: if e.best == 1 { "best" } else { "last" },
                 episodes: e.episodes as u64,
                 seed: e.seed as u64,
-                score,
-                se,
+                score: score.map(|s| s.value),
+                se: score.and_then(|s| s.se),
+                is_return: score.is_some_and(|s| s.is_return),
                 evaluation_id: Some(e.id),
                 pending: report.is_none(),
             });
@@ -256,5 +292,22 @@ impl App {
             }
         }
         Ok(Comparison { runs, differing, same })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Score;
+    use serde_json::json;
+
+    #[test]
+    fn a_score_is_normalized_where_it_can_be_and_a_return_says_so() {
+        let normalized = json!({"normalized_score_mean": 81.23, "normalized_score_se": 3.14, "return_mean": 4000.0});
+        assert_eq!(Score::of(&normalized).unwrap().to_string(), "81.2 ± 3.1");
+        // gym:Pendulum-v1 has no reference scores: its report's normalized score is null.
+        let pendulum = json!({"normalized_score_mean": null, "return_mean": -812.34, "return_se": 40.12});
+        assert_eq!(Score::of(&pendulum).unwrap().to_string(), "return -812.3 ± 40.1");
+        assert_eq!(Score::of(&json!({"return_mean": 5.0})).unwrap().to_string(), "return 5.0");
+        assert_eq!(Score::of(&json!(null)), None);
     }
 }

@@ -88,13 +88,17 @@ pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
             if json {
                 print_json(&summary)?;
             } else {
+                // An environment without reference scores has no normalized score: "n/a", as
+                // `train` and `eval` say it, not NaN.
+                let or_na =
+                    |v: Option<f64>, digits: usize| v.map_or("n/a".into(), |v| format!("{v:.digits$}"));
                 eprintln!(
-                    "wrote {} ({} transitions, {} episodes, mean return {:.2}, normalized {:.1}) in {:.2}s + {:.2}s",
+                    "wrote {} ({} transitions, {} episodes, mean return {}, normalized {}) in {:.2}s + {:.2}s",
                     out.display(),
                     info.transitions,
                     info.episodes,
-                    info.return_mean.unwrap_or(f64::NAN),
-                    normalized.unwrap_or(f64::NAN),
+                    or_na(info.return_mean, 2),
+                    or_na(normalized, 1),
                     gen_s,
                     write_s
                 );

@@ -7,6 +7,7 @@ use super::super::api::NewInvite;
 use super::super::auth::{Auth, is_secure};
 use super::super::error::HttpError;
 use crate::app::members::{MemberRole, MemberRow};
+use crate::app::run_home::Score;
 use crate::app::stats::ProjectStats;
 use crate::app::{
     InviteRow, Job, JobStatus, LabelImportRow, ProjectRow, RelabelRow, RewardVersionRow, UserRow,
@@ -196,26 +197,18 @@ impl ProjectPage {
     /// is: score ± its standard error, the step and the episodes.
     fn score(&self, summary: &Option<serde_json::Value>, which: &str) -> String {
         let Some(p) = summary.as_ref().map(|s| &s[which]) else { return "-".into() };
-        let Some(v) = p["normalized_score_mean"].as_f64() else { return "-".into() };
-        format!(
-            "{}{} (in training, step {}, {} episodes)",
-            format_args!("{v:.1}"),
-            p["normalized_score_se"].as_f64().map(|se| format!(" ± {se:.1}")).unwrap_or_default(),
-            p["step"],
-            p["episodes"]
-        )
+        let Some(score) = Score::of(p) else { return "-".into() };
+        format!("{score} (in training, step {}, {} episodes)", p["step"], p["episodes"])
     }
     /// An evaluation asked for after training: its score ± standard error, episodes and seed.
     fn evaluation_score(&self, e: &crate::app::runs::EvaluationRow) -> String {
         let report: Option<serde_json::Value> =
             e.report_json.as_deref().and_then(|r| serde_json::from_str(r).ok());
-        let Some(v) = report.as_ref().and_then(|r| r["normalized_score_mean"].as_f64()) else {
+        let Some(score) = report.as_ref().and_then(Score::of) else {
             return String::new();
         };
-        let se = report.as_ref().and_then(|r| r["normalized_score_se"].as_f64());
         format!(
-            "{v:.1}{} ({} episodes, seed {}{})",
-            se.map(|se| format!(" ± {se:.1}")).unwrap_or_default(),
+            "{score} ({} episodes, seed {}{})",
             e.episodes,
             e.seed,
             if e.best != 0 { ", best policy" } else { "" }

@@ -6,7 +6,7 @@ use super::super::AppState;
 use super::super::auth::Auth;
 use super::super::error::HttpError;
 use crate::app::UserRow;
-use crate::app::run_home::{Comparison, EvalLine, RunHome};
+use crate::app::run_home::{Comparison, EvalLine, RunHome, Score};
 use crate::app::{Job, JobStatus, RewardVersionRow};
 use askama::Template;
 use askama_web::WebTemplate;
@@ -42,11 +42,8 @@ pub(super) fn utc_minute(ms: i64) -> String {
 }
 
 /// A score with its standard error, as every table shows it.
-pub(super) fn score_text(score: Option<f64>, se: Option<f64>) -> String {
-    match score {
-        None => "-".into(),
-        Some(v) => format!("{v:.1}{}", se.map(|se| format!(" ± {se:.1}")).unwrap_or_default()),
-    }
+pub(super) fn score_text(score: Option<Score>) -> String {
+    score.map_or("-".into(), |s| s.to_string())
 }
 
 impl RunPage {
@@ -91,7 +88,7 @@ impl RunPage {
         v.map_or_else(|| "-".into(), |v| v.to_string())
     }
     fn score(&self, e: &EvalLine) -> String {
-        score_text(e.score, e.se)
+        score_text(e.score.map(|value| Score { value, se: e.se, is_return: e.is_return }))
     }
 }
 
@@ -121,8 +118,7 @@ struct ComparePage {
 impl ComparePage {
     fn summary_score(&self, i: &usize, which: &str) -> String {
         let p = self.cmp.runs[*i].summary.as_ref().map(|s| &s[which]);
-        let score = p.and_then(|p| p["normalized_score_mean"].as_f64());
-        score_text(score, p.and_then(|p| p["normalized_score_se"].as_f64()))
+        score_text(p.and_then(Score::of))
     }
     /// The newest finished on-demand evaluation of run `i`.
     fn evaluated(&self, i: &usize) -> String {
@@ -134,7 +130,7 @@ impl ComparePage {
             None => "-".into(),
             Some((e, r)) => format!(
                 "{} ({} episode{}, seed {})",
-                score_text(r["normalized_score_mean"].as_f64(), r["normalized_score_se"].as_f64()),
+                score_text(Score::of(&r)),
                 e.episodes,
                 if e.episodes == 1 { "" } else { "s" },
                 e.seed
