@@ -303,7 +303,7 @@ mod tests {
     #[test]
     fn a_score_is_normalized_where_it_can_be_and_a_return_says_so() {
         let normalized =
-            json!({"normalized_score_mean": 81.23, "normalized_score_se": 3.14, "return_mean": 4000.0});
+            json!({"normalized_score_mean": 81.23, "normalized_score_se": 3.06, "return_mean": 4000.0});
         assert_eq!(Score::of(&normalized).unwrap().to_string(), "81.2 ± 3.1");
         // gym:Pendulum-v1 has no reference scores: its report's normalized score is null.
         let pendulum = json!({"normalized_score_mean": null, "return_mean": -812.34, "return_se": 40.12});
