@@ -34,11 +34,7 @@ pub struct EvalLine {
     pub seed: u64,
     /// Normalized score (or return where the environment has no references) and its
     /// standard error over the episodes.
-    pub score: Option<f64>,
-    /// That score's standard error.
-    pub se: Option<f64>,
-    /// The score is the mean return (the environment has no reference scores to normalize by).
-    pub is_return: bool,
+    pub score: Option<Score>,
     /// The on-demand evaluation's id (its replay and MCAP); `None` for one made in training.
     pub evaluation_id: Option<i64>,
     /// An on-demand evaluation still running.
@@ -108,7 +104,7 @@ fn settings_of(spec: &TrainSpec) -> Vec<(String, String)> {
 
 /// The score an evaluation report or record shows: normalized where the environment has
 /// references, else the mean return (said so when shown); with its standard error.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Score {
     /// Normalized score, or the mean return.
     pub value: f64,
@@ -218,9 +214,7 @@ impl App {
                     policy: "current",
                     episodes: r["episodes"].as_u64().unwrap_or(eval_episodes),
                     seed: eval_seed,
-                    score: score.map(|s| s.value),
-                    se: score.and_then(|s| s.se),
-                    is_return: score.is_some_and(|s| s.is_return),
+                    score,
                     evaluation_id: None,
                     pending: false,
                 }
@@ -237,9 +231,7 @@ impl App {
                 policy: if e.best == 1 { "best" } else { "last" },
                 episodes: e.episodes as u64,
                 seed: e.seed as u64,
-                score: score.map(|s| s.value),
-                se: score.and_then(|s| s.se),
-                is_return: score.is_some_and(|s| s.is_return),
+                score,
                 evaluation_id: Some(e.id),
                 pending: report.is_none(),
             });

@@ -88,7 +88,7 @@ impl RunPage {
         v.map_or_else(|| "-".into(), |v| v.to_string())
     }
     fn score(&self, e: &EvalLine) -> String {
-        score_text(e.score.map(|value| Score { value, se: e.se, is_return: e.is_return }))
+        score_text(e.score)
     }
 }
 
