@@ -225,21 +225,40 @@ pub fn markdown(cells: &[Cell]) -> String {
             let _ = writeln!(out, "| {d} | {} |", row.join(" | "));
         }
         let _ = writeln!(out);
-        let mut lines = Vec::new();
-        for d in &datasets {
-            let Some(dtr) = find(d, "DTR") else { continue };
-            for base in ["Pb-DT", "Pb-TD3BC", "Pb-IQL"] {
-                if let Some(b) = find(d, base) {
-                    let (diff, se, verdict) = compare(dtr, b);
-                    let se = se.map_or(String::new(), |s| format!(" ± {s:.1}"));
-                    lines.push(format!("{d}: DTR − {base} = {diff:+.1}{se} ({verdict})"));
+        // Three comparisons, each only where both cells exist: DTR against the baselines,
+        // DTR against each of its ablations (what the removed part was worth), and preflab's
+        // DTR against the authors' code on the same inputs (suite `peer`).
+        let sections: [(&str, &str, &[&str]); 3] = [
+            ("DTR", "DTR against each baseline", &["Pb-DT", "Pb-TD3BC", "Pb-IQL"]),
+            (
+                "DTR",
+                "What each part of DTR is worth: DTR against each ablation, so a positive difference is what the part removed adds",
+                &["DTR eta=0", "DTR const eta", "DTR w/o EN", "DTR oracle r", "DTR softmax"],
+            ),
+            (
+                "DTR preflab",
+                "preflab's DTR against the authors' code, same data, labels and evaluator",
+                &["DTR authors"],
+            ),
+        ];
+        for (subject, title, others) in sections {
+            let mut lines = Vec::new();
+            for d in &datasets {
+                let Some(a) = find(d, subject) else { continue };
+                for other in others {
+                    if let Some(b) = find(d, other) {
+                        let (diff, se, verdict) = compare(a, b);
+                        let se = se.map_or(String::new(), |s| format!(" ± {s:.1}"));
+                        lines.push(format!("{d}: {subject} − {other} = {diff:+.1}{se} ({verdict})"));
+                    }
                 }
             }
-        }
-        if !lines.is_empty() {
+            if lines.is_empty() {
+                continue;
+            }
             let _ = writeln!(
                 out,
-                "DTR against each baseline (difference of means ± its standard error; \"above\" or \"below\" when more than two standard errors from zero):"
+                "{title} (difference of means ± its standard error; \"above\" or \"below\" when more than two standard errors from zero):"
             );
             let _ = writeln!(out);
             for l in lines {
@@ -434,6 +453,33 @@ mod tests {
         assert!(md.contains("| maze | 11.0 ± 1.0 (2) | 40.0 ± 10.0 (2) |"), "{md}");
         assert!(md.contains("maze: DTR − Pb-DT = +29.0 ± 10.0 (above)"), "{md}");
         assert!(md.contains("2 records of older configurations"), "{md}");
+        assert!(!md.contains("What each part of DTR is worth"), "no ablation, no section: {md}");
+    }
+
+    #[test]
+    fn ablations_are_compared_with_dtr_and_preflab_with_the_authors_code() {
+        let rs = vec![
+            record("maze", "DTR", 0, 30.0, "a", 1),
+            record("maze", "DTR", 1, 34.0, "a", 1),
+            record("maze", "DTR eta=0", 0, 10.0, "b", 1),
+            record("maze", "DTR eta=0", 1, 14.0, "b", 1),
+            record("maze", "DTR oracle r", 0, 40.0, "c", 1),
+        ];
+        let md = markdown(&cells(&rs));
+        assert!(md.contains("What each part of DTR is worth"), "{md}");
+        // (32 ± 2) − (12 ± 2): 20 ± 2.8, separated.
+        assert!(md.contains("maze: DTR − DTR eta=0 = +20.0 ± 2.8 (above)"), "{md}");
+        assert!(md.contains("maze: DTR − DTR oracle r = -8.0 (one seed)"), "{md}");
+        assert!(!md.contains("against each baseline"), "no baseline, no section: {md}");
+        let mut peer = vec![
+            record("maze", "DTR authors", 0, 11.0, "d", 1),
+            record("maze", "DTR preflab", 0, 12.0, "e", 1),
+        ];
+        for r in &mut peer {
+            r.suite = "peer".into();
+        }
+        let md = markdown(&cells(&peer));
+        assert!(md.contains("maze: DTR preflab − DTR authors = +1.0 (one seed)"), "{md}");
     }
 
     #[test]
