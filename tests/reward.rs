@@ -144,6 +144,41 @@ fn incremental_retraining_learns_the_new_labels() {
     assert!(stopped > before, "{before} -> {stopped}");
 }
 
+/// A fine-tune asked for after a few new labels can find every new pair in the held-out share
+/// (the split is per pair, so versions are scored on nested sets): it says so and trains
+/// nothing, and the same for new labels that are all skips.
+#[test]
+fn a_fine_tune_with_nothing_new_to_train_on_says_why() {
+    let ds = maze(20_000);
+    let old = oracle_labels(&ds, 100, 25, 5);
+    let config = RewardConfig { max_epochs: 5, ..small() };
+    let mut trainer = RewardTrainer::new(config.clone(), &ds).unwrap();
+    trainer.train_epochs(&ds, &reward::pairs_of(&old), &mut |_| {}, &|| false).unwrap();
+    let prev = trainer.ensemble().unwrap();
+    let run = reward::Retrain { steps: 20, replay: 0.5, early_stop: false };
+    let fine = |new: &[Label]| {
+        reward::fine_tune(&prev, 3, 0.2, &ds, new, &old, run, &mut |_| {}, &|| false).map(|_| ()).unwrap_err()
+    };
+    let candidates = oracle_labels(&ds, 200, 25, 6);
+    let held_out =
+        |l: &Label| !reward::holdout(&reward::pairs_of(&[l.clone()]), 0.2, config.seed).0.is_empty();
+    let held: Vec<Label> = candidates.iter().filter(|l| held_out(l)).take(2).cloned().collect();
+    assert_eq!(held.len(), 2, "a fifth of 200 pairs is held out");
+    let e = fine(&held[..1]).to_string();
+    assert!(e.contains("no new labels to train on: the 1 new pair is held out for validation"), "{e}");
+    let e = fine(&held).to_string();
+    assert!(e.contains("the 2 new pairs are held out") && e.contains("20%"), "{e}");
+    let skip = Label::by_teacher(held[0].a, held[0].b, None, "oracle");
+    let e = fine(&[skip]).to_string();
+    assert!(e.contains("no new labels to train on: the new ones are all skips"), "{e}");
+    // One more label on a pair that is trained on, and the fine-tune runs.
+    let trained = candidates.iter().find(|l| !held_out(l)).unwrap().clone();
+    let with_one = [held[0].clone(), trained];
+    let (_, report) =
+        reward::fine_tune(&prev, 3, 0.2, &ds, &with_one, &old, run, &mut |_| {}, &|| false).unwrap();
+    assert_eq!(report.epochs, 20, "{report:?}");
+}
+
 #[test]
 fn samplers_keep_to_episodes_and_use_the_ensemble() {
     let ds = maze(8_000);

@@ -318,7 +318,22 @@ pub fn fine_tune(
     cancel: &dyn Fn() -> bool,
 ) -> Result<(RewardEnsemble, TrainReport)> {
     let t0 = std::time::Instant::now();
-    let (val_new, train_new) = holdout(&pairs_of(new), validation_fraction, prev.config.seed);
+    let new_pairs = pairs_of(new);
+    if new_pairs.is_empty() {
+        return Err(Error::Invalid("no new labels to train on: the new ones are all skips".into()));
+    }
+    let (val_new, train_new) = holdout(&new_pairs, validation_fraction, prev.config.seed);
+    // The split is per pair, so a few new labels may all fall in the held-out share: then a
+    // fine-tune has nothing to learn from (and a model equal to its parent is no new version).
+    if train_new.is_empty() {
+        return Err(Error::Invalid(format!(
+            "no new labels to train on: the {} new pair{} held out for validation (a share of {:.0}% of \
+             pairs is); label a few more",
+            val_new.len(),
+            if val_new.len() == 1 { " is" } else { "s are" },
+            100.0 * validation_fraction
+        )));
+    }
     let (val_old, train_old) = holdout(&pairs_of(old), validation_fraction, prev.config.seed);
     let mut trainer = RewardTrainer::from_ensemble(prev, seed)?;
     // A pass over the new pairs: the new share of each batch is what a step sees of them.
