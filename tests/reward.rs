@@ -160,8 +160,9 @@ fn a_fine_tune_with_nothing_new_to_train_on_says_why() {
         reward::fine_tune(&prev, 3, 0.2, &ds, new, &old, run, &mut |_| {}, &|| false).map(|_| ()).unwrap_err()
     };
     let candidates = oracle_labels(&ds, 200, 25, 6);
-    let held_out =
-        |l: &Label| !reward::holdout(&reward::pairs_of(&[l.clone()]), 0.2, config.seed).0.is_empty();
+    let held_out = |l: &Label| {
+        !reward::holdout(&reward::pairs_of(std::slice::from_ref(l)), 0.2, config.seed).0.is_empty()
+    };
     let held: Vec<Label> = candidates.iter().filter(|l| held_out(l)).take(2).cloned().collect();
     assert_eq!(held.len(), 2, "a fifth of 200 pairs is held out");
     let e = fine(&held[..1]).to_string();
