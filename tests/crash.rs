@@ -197,9 +197,13 @@ async fn a_job_cut_off_by_kill_dash_nine_in_its_setup_is_failed_not_rerun_after_
     // off past its setup resumes: tests/loop.rs and tests/server.rs.)
     let mut second = serve(false);
     let t0 = Instant::now();
+    // The worker marks the project failed, then records the job's end: wait for both.
     let done = loop {
         let p = store.project(1).await.unwrap();
-        if p.status != "preparing" || t0.elapsed() > Duration::from_secs(60) {
+        let job = store.project_job(1).await.unwrap();
+        use preflab::store::JobStatus::{Queued, Running};
+        let job_ended = job.is_some_and(|j| !matches!(j.status, Queued | Running));
+        if (p.status != "preparing" && job_ended) || t0.elapsed() > Duration::from_secs(60) {
             break p;
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
