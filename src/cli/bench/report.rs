@@ -228,12 +228,14 @@ pub fn markdown(cells: &[Cell]) -> String {
         // Three comparisons, each only where both cells exist: DTR against the baselines,
         // DTR against each of its ablations (what the removed part was worth), and preflab's
         // DTR against the authors' code on the same inputs (suite `peer`).
+        // The ablations are the DTR variants of the table's known columns.
+        let ablations: Vec<&str> = METHOD_ORDER.iter().copied().filter(|m| m.starts_with("DTR ")).collect();
         let sections: [(&str, &str, &[&str]); 3] = [
             ("DTR", "DTR against each baseline", &["Pb-DT", "Pb-TD3BC", "Pb-IQL"]),
             (
                 "DTR",
                 "What each part of DTR is worth: DTR against each ablation, so a positive difference is what the part removed adds",
-                &["DTR eta=0", "DTR const eta", "DTR w/o EN", "DTR oracle r", "DTR softmax"],
+                &ablations,
             ),
             (
                 "DTR preflab",
