@@ -13,7 +13,7 @@ use std::time::Instant;
 /// `preflab dataset ...`
 #[derive(Debug, Subcommand)]
 pub enum DatasetCommand {
-    /// Generate a behaviour dataset for a built-in environment, written in the D4RL layout.
+    /// Generate a behaviour dataset for a built-in environment or `gym:<id>`, written in the D4RL layout.
     Generate {
         /// Environment name (see `preflab env list`).
         #[arg(long)]

@@ -45,7 +45,7 @@ pub enum Command {
     Reward(reward::RewardCommand),
     /// Write the dataset with the learned reward (ensemble-normalized by default).
     Relabel(reward::RelabelArgs),
-    /// Train a policy (DTR or Pb-DT) on a relabeled dataset; resumes an interrupted run.
+    /// Train a policy (DTR, Pb-DT, Pb-TD3BC or Pb-IQL) on a relabeled dataset; resumes an interrupted run.
     Train(train::TrainArgs),
     /// Evaluate a run or a policy bundle in an environment, optionally writing MCAP rollouts.
     Eval(train::EvalArgs),
