@@ -87,10 +87,13 @@ fn mean_se(x: &[f64]) -> (f64, Option<f64>) {
 }
 
 /// The configuration of a record with its seed left out (the seeds of one configuration are
-/// one cell): the hash of its inputs with the command's `--seed` value and the config's `seed`
-/// blanked.
+/// one cell): the hash of its inputs with the command's `--seed` value, the config's `seed`
+/// and a top-level `seed` (`scripts/authors_peer.py`'s records) blanked.
 pub fn config_key(r: &RunRecord) -> String {
     let mut inputs = identity(&r.inputs);
+    if let Some(top) = inputs.as_object_mut() {
+        top.remove("seed");
+    }
     if let Some(cmd) = inputs.get_mut("command").and_then(Value::as_array_mut) {
         for i in 1..cmd.len() {
             if cmd[i - 1] == "--seed" {
@@ -278,9 +281,10 @@ pub fn markdown(cells: &[Cell]) -> String {
         let _ = writeln!(out, "Mean training seconds per run (evaluations left out): {}.", cost.join(", "));
         let superseded: usize = here.iter().map(|c| c.superseded).sum();
         if superseded > 0 {
+            let (n, are) = if superseded == 1 { ("record", "is") } else { ("records", "are") };
             let _ = writeln!(
                 out,
-                "{superseded} records of older configurations of these cells are kept and not shown."
+                "{superseded} {n} of older configurations of these cells {are} kept and not shown."
             );
         }
         let _ = writeln!(out);
@@ -482,6 +486,25 @@ mod tests {
         }
         let md = markdown(&cells(&peer));
         assert!(md.contains("maze: DTR preflab − DTR authors = +1.0 (one seed)"), "{md}");
+        // The peer script's records name their seed at the top of their inputs: the seeds of
+        // one side are one cell, not a newer configuration hiding the older seeds.
+        let side = |method: &str, seed: u64, score: f64| {
+            let mut r = record("maze", method, seed, score, "p", 1 + seed);
+            r.suite = "peer".into();
+            r.inputs = serde_json::json!({"suite": "peer", "method": method, "seed": seed,
+                "settings": {"steps": 100}, "script": "scripts/authors_peer.py"});
+            r
+        };
+        let peer = vec![
+            side("DTR authors", 0, 12.0),
+            side("DTR authors", 1, 8.0),
+            side("DTR preflab", 0, 12.0),
+            side("DTR preflab", 1, 14.0),
+        ];
+        assert_eq!(config_key(&peer[0]), config_key(&peer[1]));
+        let md = markdown(&cells(&peer));
+        assert!(md.contains("| maze | 10.0 ± 2.0 (2) | 13.0 ± 1.0 (2) |"), "{md}");
+        assert!(!md.contains("older configurations"), "{md}");
     }
 
     #[test]
