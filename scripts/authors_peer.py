@@ -1184,7 +1184,8 @@ def report(a, results, checks, diag, times, reward_info):
     x, y = sums["authors"], sums["preflab"]
     # The seeds trained in this invocation: a seed recorded by an earlier one is skipped and
     # is not in `results` (`preflab bench report` reads every seed's record).
-    n = len(results["authors"])
+    seeds_run = [r["seed"] for r in results["authors"]]
+    n = len(seeds_run)
     if n > 1:
         se = math.sqrt((x["seed_std"] ** 2 + y["seed_std"] ** 2) / n)
         noise = "the seeds' standard error"
@@ -1192,8 +1193,7 @@ def report(a, results, checks, diag, times, reward_info):
         se = math.sqrt((x["episode_std"] ** 2 + y["episode_std"] ** 2) / a.episodes)
         noise = "the episodes' standard error (one seed: no seed noise measured)"
     delta = y["score_mean"] - x["score_mean"]
-    out = dict(dataset=a.dataset, env=a.env, policy=a.policy, steps=a.steps, seeds=[r["seed"] for r in results["authors"]],
-               episodes=a.episodes,
+    out = dict(dataset=a.dataset, env=a.env, policy=a.policy, steps=a.steps, seeds=seeds_run, episodes=a.episodes,
                network=dict(embed=a.embed, layers=a.layers, heads=a.heads, K=a.k, batch=a.batch),
                reward_source=a.reward_source, authors_reward_model=reward_info["reward_model"],
                preflab_preset=a.preflab_preset, threads=a.threads, sides=sums, results=results,
@@ -1206,7 +1206,7 @@ def report(a, results, checks, diag, times, reward_info):
     path = ("their reward learning on the exported Uni-RLHF labels" if a.reward_source == "authors"
             else "their DT on preflab's reward members (--reward-source preflab)")
     print(f"\n{a.dataset} ({a.env}, {a.policy}): {a.steps} steps, embed {a.embed} x {a.layers} layers, {a.heads} heads, "
-          f"K {a.k}, batch {a.batch}; seed(s) {', '.join(str(r['seed']) for r in results['authors'])} x {a.episodes} "
+          f"K {a.k}, batch {a.batch}; seed(s) {', '.join(map(str, seeds_run))} x {a.episodes} "
           f"episodes; {a.threads} threads" + (" (the other seeds were recorded before: `preflab bench report`)"
                                               if n < a.seeds else ""))
     print(f"authors' side: {path}; preflab: --preset {a.preflab_preset}")
@@ -1232,7 +1232,7 @@ def report(a, results, checks, diag, times, reward_info):
     print(f"max path return (EN units): authors {mr('authors')}; preflab {mr('preflab')}")
     fl = results["authors"][0]["final_losses"]
     pl = results["preflab"][0]["final_losses"] or {}
-    print(f"seed {results['authors'][0]['seed']} losses: authors (mean of the last iteration) bc {fl['BC Loss']:.4f} critic {fl['Critic Loss']:.4f}; "
+    print(f"seed {seeds_run[0]} losses: authors (mean of the last iteration) bc {fl['BC Loss']:.4f} critic {fl['Critic Loss']:.4f}; "
           f"preflab (last step) bc {pl.get('bc', float('nan')):.4f} critic {pl.get('critic', float('nan')):.4f}")
     print("stage seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
     busy = [r["busy_before"] for rs in results.values() for r in rs if r.get("busy_before") is not None]
