@@ -73,6 +73,7 @@ A smoke test of the whole chain in about a minute on an idle machine (not a meas
 import argparse
 import ast
 import contextlib
+import fcntl
 import hashlib
 import importlib.machinery
 import json
@@ -946,6 +947,9 @@ def main():
                    help="the authors' iterations (max_iters; the cosine LR steps once per iteration): steps/iters "
                         "steps each; preflab gets lr_stages=iters")
     p.add_argument("--seeds", type=int, default=1, help="training seeds 0..N-1 per side")
+    p.add_argument("--seed", type=int, action="append", metavar="N",
+                   help="train only seed N (repeatable; instead of --seeds' 0..N-1): two invocations with other "
+                        "--seed values can share one --out, one per core")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per trained policy")
     p.add_argument("--eval-seed", type=int, default=1_000_000, help="environment seed of the first episode")
     p.add_argument("--embed", type=int, default=128, help="embed_dim (n_inner = 4x, critic width = embed, as theirs)")
@@ -978,6 +982,9 @@ def main():
             p.error(f"--steps {a.steps} is not a multiple of --iters {a.iters}")
     if a.embed % a.heads:
         p.error("--embed must be a multiple of --heads")
+    if a.seed and any(x < 0 for x in a.seed):
+        p.error("--seed must be at least 0")
+    seeds = sorted(set(a.seed)) if a.seed else list(range(a.seeds))
     authors = os.path.abspath(a.authors)
     for f in ["experiment.py", "decision_transformer/models/ql_DT.py", "decision_transformer/training/ql_trainer.py",
               "reward_learning/rlhf/train_reward_model.py", "D4RL/create_dataset_pref.py"]:
@@ -997,6 +1004,10 @@ def main():
     if os.path.exists(sp) and read_json(sp) != settings:
         sys.exit(f"authors_peer.py: {out} holds a run with other settings ({sp}); choose a new --out")
     write_json(sp, settings)
+    # The shared inputs (dataset, labels, both rewards, trajectories) are made once per folder;
+    # an invocation training other seeds in the same folder waits here until they exist.
+    lock = open(os.path.join(out, "inputs.lock"), "w")
+    fcntl.flock(lock, fcntl.LOCK_EX)
     tp = os.path.join(out, "times.json")
     times = read_json(tp) if os.path.exists(tp) else {}
     save_times = lambda: write_json(tp, times)
@@ -1033,12 +1044,14 @@ def main():
         times["authors trajectories"] = time.perf_counter() - t0
         save_times()
     reward_info = read_json(reward_done)
+    fcntl.flock(lock, fcntl.LOCK_UN)
+    lock.close()
 
     net = dict(embed=a.embed, layers=a.layers, heads=a.heads, K=a.k, batch=a.batch, steps=a.steps, iters=a.iters,
                eta=a.eta)
     results = {"authors": [], "preflab": []}
     checks = []
-    for seed in range(a.seeds):
+    for seed in seeds:
         if a.results and all(os.path.exists(record_path(a, settings, side, seed)) for side in PEER_METHODS):
             say(f"seed {seed}: both sides are recorded in {a.results}; skipped")
             continue
@@ -1208,7 +1221,7 @@ def report(a, results, checks, diag, times, reward_info):
     print(f"\n{a.dataset} ({a.env}, {a.policy}): {a.steps} steps, embed {a.embed} x {a.layers} layers, {a.heads} heads, "
           f"K {a.k}, batch {a.batch}; seed(s) {', '.join(map(str, seeds_run))} x {a.episodes} "
           f"episodes; {a.threads} threads" + (" (the other seeds were recorded before: `preflab bench report`)"
-                                              if n < a.seeds else ""))
+                                              if n < len(seeds) else ""))
     print(f"authors' side: {path}; preflab: --preset {a.preflab_preset}")
     print(f"\n{'side':<9} | {'normalized score':>24} | {'return':>9} | {'s/step':>7} | {'train s':>8} | {'side total s':>12}")
     for side in ["authors", "preflab"]:
