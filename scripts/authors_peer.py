@@ -1096,7 +1096,7 @@ def main():
         say("every seed was recorded before: nothing to report here (`preflab bench report` reads the records)")
         return
     diag = reward_diagnostics(data, pkl)
-    report(a, results, checks, diag, times, reward_info)
+    report(a, seeds, results, checks, diag, times, reward_info)
 
 
 # The two sides as columns of the results table (`preflab bench report`, suite "peer").
@@ -1184,7 +1184,7 @@ def evaluate(pf, policy, a, path):
     return ev
 
 
-def report(a, results, checks, diag, times, reward_info):
+def report(a, seeds, results, checks, diag, times, reward_info):
     sums = {side: summarize(rs) for side, rs in results.items()}
     side_time = {
         "authors": times.get("authors reward train + relabel", 0) + times.get("authors trajectories", 0)
@@ -1195,8 +1195,9 @@ def report(a, results, checks, diag, times, reward_info):
     worst = {k: max(c.get(k, 0.0) for c in checks) for k in ["port_max_abs_diff", "file_max_abs_diff", "preflab_max_abs_diff",
                                                      "same_choice_max_abs_diff", "preflab_other_choice_max_q_gap"]}
     x, y = sums["authors"], sums["preflab"]
-    # The seeds trained in this invocation: a seed recorded by an earlier one is skipped and
-    # is not in `results` (`preflab bench report` reads every seed's record).
+    # `seeds` are those this invocation was asked for; `seeds_run` those it trained: a seed
+    # recorded by an earlier one is skipped and is not in `results` (`preflab bench report`
+    # reads every seed's record).
     seeds_run = [r["seed"] for r in results["authors"]]
     n = len(seeds_run)
     if n > 1:
