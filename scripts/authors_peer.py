@@ -1052,34 +1052,20 @@ def main():
     results = {"authors": [], "preflab": []}
     checks = []
     for seed in seeds:
-        if a.results and all(os.path.exists(record_path(a, settings, side, seed)) for side in PEER_METHODS):
+        # A side recorded by an earlier invocation (on this machine or another) is not trained
+        # again: its record is the result, and the other side still runs.
+        recorded = {side: bool(a.results) and os.path.exists(record_path(a, settings, side, seed)) for side in PEER_METHODS}
+        if all(recorded.values()):
             say(f"seed {seed}: both sides are recorded in {a.results}; skipped")
             continue
-        d = os.path.join(adir, f"seed{seed}")
-        os.makedirs(d, exist_ok=True)
-        s = dict(base, **net, seed=seed, trajectories=traj, weights=os.path.join(d, "weights.pt"),
-                 done=os.path.join(d, "train.json"))
-        if not os.path.exists(s["done"]):
-            say(f"[3/4] authors' DTR, seed {seed}: {a.steps} steps (embed {a.embed}, {a.layers} layers, K {a.k}, "
-                f"batch {a.batch})")
-            busy = busy_share()
-            run_stage("train", s, os.path.join(d, "train.log"))
-            write_json(s["done"], dict(read_json(s["done"]), busy_before=busy))
-        t = read_json(s["done"])
-        s = dict(s, train=s["done"], bundle=os.path.join(d, "bundle"), bundle_argmax=os.path.join(d, "bundle-argmax"),
-                 check=os.path.join(d, "adapter-check.json"), tol=a.adapter_tol, eval_seed=a.eval_seed,
-                 action_scale=action_scale, labels_sha256=sha256(os.path.join(labels_dir, label_file)),
-                 reward_model=reward_info["reward_model"])
-        if not os.path.exists(s["check"]):
-            run_stage("adapt", s, os.path.join(d, "adapt.log"))
-        checks.append(read_json(s["check"]))
-        ev = evaluate(pf, s["bundle"], a, os.path.join(d, "eval.json"))
-        if a.results:
-            write_record(a, pf, settings, "authors", seed, ev, t["seconds"])
-        results["authors"].append(dict(seed=seed, eval=ev, seconds_per_step=t["seconds_per_step"],
-                                       train_seconds=t["seconds"], final_losses=t["final_losses"],
-                                       max_return=t["max_return"], trajectories=t["trajectories"],
-                                       busy_before=t.get("busy_before")))
+        if recorded["authors"]:
+            say(f"seed {seed}: the authors' side is recorded in {a.results}; only preflab's is trained")
+        else:
+            train_authors(a, pf, settings, seed, adir, base, net, traj, action_scale, labels_dir, label_file,
+                          reward_info, results, checks)
+        if recorded["preflab"]:
+            say(f"seed {seed}: preflab's side is recorded in {a.results}; not trained again")
+            continue
 
         run = os.path.join(out, "preflab", f"seed{seed}")
         summary = preflab_train(pf, a, data, run, seed)
@@ -1092,11 +1078,45 @@ def main():
                                        max_return=pol["policy"]["inference"]["max_return"],
                                        busy_before=read_optional(os.path.join(run, "busy.json")).get("busy_before")))
     save_times()
-    if not results["authors"]:
+    if not results["authors"] and not results["preflab"]:
         say("every seed was recorded before: nothing to report here (`preflab bench report` reads the records)")
+        return
+    if [r["seed"] for r in results["authors"]] != [r["seed"] for r in results["preflab"]]:
+        say("one side of some seed was recorded before: no paired report here (`preflab bench report` pairs the records)")
         return
     diag = reward_diagnostics(data, pkl)
     report(a, seeds, results, checks, diag, times, reward_info)
+
+
+def train_authors(a, pf, settings, seed, adir, base, net, traj, action_scale, labels_dir, label_file, reward_info,
+                  results, checks):
+    """The authors' side of one seed: their DTR trained, its weights adapted into a preflab
+    bundle (checked against their forward pass), evaluated by preflab's evaluator, recorded."""
+    d = os.path.join(adir, f"seed{seed}")
+    os.makedirs(d, exist_ok=True)
+    s = dict(base, **net, seed=seed, trajectories=traj, weights=os.path.join(d, "weights.pt"),
+             done=os.path.join(d, "train.json"))
+    if not os.path.exists(s["done"]):
+        say(f"[3/4] authors' DTR, seed {seed}: {a.steps} steps (embed {a.embed}, {a.layers} layers, K {a.k}, "
+            f"batch {a.batch})")
+        busy = busy_share()
+        run_stage("train", s, os.path.join(d, "train.log"))
+        write_json(s["done"], dict(read_json(s["done"]), busy_before=busy))
+    t = read_json(s["done"])
+    s = dict(s, train=s["done"], bundle=os.path.join(d, "bundle"), bundle_argmax=os.path.join(d, "bundle-argmax"),
+             check=os.path.join(d, "adapter-check.json"), tol=a.adapter_tol, eval_seed=a.eval_seed,
+             action_scale=action_scale, labels_sha256=sha256(os.path.join(labels_dir, label_file)),
+             reward_model=reward_info["reward_model"])
+    if not os.path.exists(s["check"]):
+        run_stage("adapt", s, os.path.join(d, "adapt.log"))
+    checks.append(read_json(s["check"]))
+    ev = evaluate(pf, s["bundle"], a, os.path.join(d, "eval.json"))
+    if a.results:
+        write_record(a, pf, settings, "authors", seed, ev, t["seconds"])
+    results["authors"].append(dict(seed=seed, eval=ev, seconds_per_step=t["seconds_per_step"],
+                                   train_seconds=t["seconds"], final_losses=t["final_losses"],
+                                   max_return=t["max_return"], trajectories=t["trajectories"],
+                                   busy_before=t.get("busy_before")))
 
 
 # The two sides as columns of the results table (`preflab bench report`, suite "peer").
