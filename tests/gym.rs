@@ -730,3 +730,52 @@ fn an_environment_that_is_not_a_mujoco_one_steps_renders_and_evaluates_through_t
     }
     std::fs::remove_dir_all(dir).ok();
 }
+
+/// Issue 37: the worker once ran `python -c` in the temp folder, so a `ctypes.py` planted
+/// there ran as the server's user on every worker start. Modules named like the ones the
+/// worker imports (`ctypes`, `json`, `numpy`, `gymnasium`) are planted in the temp folder, the
+/// current folder and a `PYTHONPATH` folder of a `preflab env step` that starts a Hopper
+/// worker; none may be imported, and the worker must still work.
+#[test]
+fn a_module_planted_in_the_temp_or_current_folder_is_never_imported() {
+    if !common::python_has(&NEEDS, "a_module_planted_in_the_temp_or_current_folder_is_never_imported") {
+        return;
+    }
+    let root = tempfile::tempdir().unwrap();
+    let marks = root.path().join("marks");
+    std::fs::create_dir_all(&marks).unwrap();
+    let (tmp, cwd, path) = (root.path().join("tmp"), root.path().join("cwd"), root.path().join("pypath"));
+    for dir in [&tmp, &cwd, &path] {
+        std::fs::create_dir_all(dir).unwrap();
+        for module in ["ctypes", "json", "numpy", "gymnasium", "sitecustomize", "usercustomize"] {
+            let mark = marks.join(format!("{module}-{}", dir.file_name().unwrap().to_string_lossy()));
+            std::fs::write(
+                dir.join(format!("{module}.py")),
+                format!("open({:?}, 'w').close()\n", mark.display()),
+            )
+            .unwrap();
+        }
+    }
+    std::fs::write(root.path().join("actions.json"), "[[0.1, -0.2, 0.3]]").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_preflab"))
+        .args(["env", "rollout", "--env", "gym:Hopper-v4", "--seed", "0", "--actions"])
+        .arg(root.path().join("actions.json"))
+        .current_dir(&cwd)
+        .env("TMPDIR", &tmp)
+        .env("PYTHONPATH", &path)
+        .env("PYTHONSTARTUP", path.join("ctypes.py"))
+        .output()
+        .unwrap();
+    let planted: Vec<String> = std::fs::read_dir(&marks)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(planted.is_empty(), "the worker imported planted modules: {planted:?}");
+    assert!(out.status.success(), "the isolated worker failed: {}", String::from_utf8_lossy(&out.stderr));
+    let first: Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().next().unwrap()).unwrap();
+    assert_eq!(first["obs"].as_array().map(Vec::len), Some(11), "{first}");
+    // The worker's own folder is gone once it exits.
+    let left: Vec<_> = std::fs::read_dir(&tmp).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(left.iter().all(|n| !n.to_string_lossy().starts_with("preflab-gym-")), "left behind: {left:?}");
+}

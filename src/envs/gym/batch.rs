@@ -23,6 +23,46 @@ impl std::fmt::Debug for GymBatch {
     }
 }
 
+/// Starts the worker's interpreter so that nothing but the standard library and the
+/// interpreter's own site-packages can be imported: `-I` (isolated: no script folder or current
+/// folder on `sys.path`, no user site, every `PYTHON*` variable ignored), those variables also
+/// removed from its environment, its code written to a file in a folder of its own (created
+/// 0700 by this process, so no other user can put a module beside it or swap the file) which
+/// is also its working folder. A module planted in the temp folder or the server's folder is
+/// never imported (test `a_module_planted_in_the_temp_or_current_folder_is_never_imported`).
+fn start_isolated(
+    py: &str,
+    id: &str,
+    n: usize,
+) -> std::result::Result<(std::process::Child, tempfile::TempDir), String> {
+    let home = tempfile::Builder::new()
+        .prefix("preflab-gym-")
+        .tempdir()
+        .map_err(|e| format!("cannot make the worker's folder: {e}"))?;
+    let script = home.path().join("worker.py");
+    std::fs::write(&script, WORKER_SOURCE).map_err(|e| format!("cannot write the worker's code: {e}"))?;
+    let mut cmd = Command::new(py);
+    cmd.arg("-I").arg("-W").arg("ignore").arg(&script).arg(id).arg(n.to_string());
+    for (key, _) in std::env::vars_os() {
+        if key.to_string_lossy().starts_with("PYTHON") {
+            cmd.env_remove(&key);
+        }
+    }
+    let child = cmd
+        .current_dir(home.path())
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| {
+            format!(
+                "cannot start Python ({py:?}: {e}); install Python 3 with `pip install -r \
+                 scripts/requirements.txt`, or set PREFLAB_PYTHON to an interpreter that has gymnasium and mujoco"
+            )
+        })?;
+    Ok((child, home))
+}
+
 impl GymBatch {
     /// Starts a worker with `n` environments `id` (without the `gym:` prefix).
     pub fn spawn(id: &str, n: usize) -> Result<GymBatch> {
@@ -36,30 +76,10 @@ impl GymBatch {
         if !(1..=MAX_BATCH).contains(&n) {
             return Err(fail(format!("a worker runs 1 to {MAX_BATCH} environments, not {n}")));
         }
-        if id.is_empty()
-            || id.len() > 200
-            || !id.chars().all(|c| c.is_ascii_alphanumeric() || "-_/:.".contains(c))
-        {
+        if !is_valid_id(id) {
             return Err(fail("a Gymnasium id is letters, digits and -_/:. (e.g. gym:Hopper-v4)".into()));
         }
-        let mut child = Command::new(py)
-            .arg("-c")
-            .arg(WORKER_SOURCE)
-            .arg(id)
-            .arg(n.to_string())
-            .env("PYTHONWARNINGS", "ignore")
-            // The worker reads no relative path; a library's stray files land in the temp dir.
-            .current_dir(std::env::temp_dir())
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .map_err(|e| {
-                fail(format!(
-                    "cannot start Python ({py:?}: {e}); install Python 3 with `pip install -r \
-                     scripts/requirements.txt`, or set PREFLAB_PYTHON to an interpreter that has gymnasium and mujoco"
-                ))
-            })?;
+        let (mut child, home) = start_isolated(py, id, n).map_err(fail)?;
         let stderr = Arc::new(Mutex::new(VecDeque::with_capacity(STDERR_TAIL)));
         if let Some(mut err) = child.stderr.take() {
             let tail = stderr.clone();
@@ -88,6 +108,7 @@ impl GymBatch {
             stderr,
             dead: None,
             timeout: reply_timeout(),
+            _home: home,
         };
         worker.arm();
         let hello = worker.reply(None)?;

@@ -45,6 +45,12 @@ pub const MAX_DRAW_ROWS: usize = 20_000;
 /// How much of the worker's stderr is kept for error messages.
 pub(super) const STDERR_TAIL: usize = 4096;
 
+/// Whether `id` has the form of a Gymnasium id: 1 to 200 letters, digits and `-_/:.` (what a
+/// worker is started with; a newline, a space or a path never reaches Python).
+pub fn is_valid_id(id: &str) -> bool {
+    !id.is_empty() && id.len() <= 200 && id.chars().all(|c| c.is_ascii_alphanumeric() || "-_/:.".contains(c))
+}
+
 /// The Python interpreter that runs workers: `PREFLAB_PYTHON`, else `python3`.
 pub fn python() -> String {
     std::env::var("PREFLAB_PYTHON").unwrap_or_else(|_| "python3".into())

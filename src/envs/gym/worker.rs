@@ -23,6 +23,8 @@ pub(super) struct Worker {
     /// How long one request and its reply may take before the worker counts as hung
     /// (`None`: for ever).
     pub(super) timeout: Option<Duration>,
+    /// The worker's own folder (its code and working folder), removed after it exits.
+    pub(super) _home: tempfile::TempDir,
 }
 
 /// How long a worker may take to answer (`PREFLAB_WORKER_TIMEOUT`, seconds, `0` or `off` for no
