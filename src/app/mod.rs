@@ -53,6 +53,9 @@ pub enum AppError {
     /// Our fault; logged, shown as a generic message.
     #[error("internal error: {0}")]
     Internal(String),
+    /// The server cannot store anything now (its disk is full); nothing was saved.
+    #[error("{0}")]
+    Unavailable(String),
 }
 
 impl From<StoreError> for AppError {
@@ -61,6 +64,13 @@ impl From<StoreError> for AppError {
             StoreError::NotFound(m) => AppError::NotFound(format!("{m} not found")),
             StoreError::Conflict(m) => AppError::Conflict(m),
             StoreError::Invalid(m) => AppError::Invalid(m),
+            StoreError::Db(e) if crate::store::is_storage_full(&e) => {
+                tracing::error!("the database cannot write: {e}");
+                AppError::Unavailable(
+                    "the server cannot store anything now (its disk is full), so nothing was saved: try again later"
+                        .into(),
+                )
+            }
             other => AppError::Internal(other.to_string()),
         }
     }
@@ -172,6 +182,10 @@ pub struct App {
     /// Cancelled when the process shuts down: the worker's job stops at its next step and
     /// the pages' live streams end (so a graceful shutdown does not wait on them).
     pub shutdown: tokio_util::sync::CancellationToken,
+    /// Tests (`test-support`) hold its write half to stop a reward job between reading its
+    /// labels and training on them, so that labels can arrive while it runs.
+    #[cfg(feature = "test-support")]
+    pub reward_job_gate: tokio::sync::RwLock<()>,
 }
 
 impl App {
@@ -211,6 +225,8 @@ impl App {
             signin: signin::SignInLimits::default(),
             live: live::Live::default(),
             shutdown: tokio_util::sync::CancellationToken::new(),
+            #[cfg(feature = "test-support")]
+            reward_job_gate: tokio::sync::RwLock::new(()),
         }
     }
 

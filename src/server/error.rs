@@ -54,6 +54,7 @@ impl From<AppError> for HttpError {
             AppError::Forbidden(_) => StatusCode::FORBIDDEN,
             AppError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
             AppError::Conflict(_) => StatusCode::CONFLICT,
+            AppError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             AppError::Internal(m) => {
                 tracing::error!("internal error: {m}");
                 return HttpError::new(
@@ -105,6 +106,18 @@ impl<T: serde::Serialize> IntoResponse for Json<T> {
 impl From<axum::extract::rejection::JsonRejection> for HttpError {
     fn from(r: axum::extract::rejection::JsonRejection) -> Self {
         HttpError::new(r.status(), r.body_text())
+    }
+}
+
+/// Query-string extractor whose rejections are JSON [`HttpError`]s (axum's own answers plain
+/// text: `?grid=-1` or a repeated `grid` got a bare 400).
+#[derive(Debug, Clone, Copy, Default, axum::extract::FromRequestParts)]
+#[from_request(via(axum::extract::Query), rejection(HttpError))]
+pub struct Query<T>(pub T);
+
+impl From<axum::extract::rejection::QueryRejection> for HttpError {
+    fn from(r: axum::extract::rejection::QueryRejection) -> Self {
+        HttpError::new(r.status(), format!("the query string: {}", r.body_text()))
     }
 }
 

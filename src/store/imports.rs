@@ -100,8 +100,9 @@ impl Store {
         .bind(n.bytes)
         .bind(now_ms())
         .bind(n.label_as)
-        .fetch_one(&self.writer)
-        .await;
+        .fetch_all(&self.writer)
+        .await
+        .and_then(super::one);
         match r {
             Ok(row) => Ok(row),
             Err(e) if is_unique_violation(&e) => {

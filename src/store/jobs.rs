@@ -145,13 +145,21 @@ impl Store {
         .await?)
     }
 
-    /// Whether a job of `kind` is queued or running for the project.
-    pub async fn has_pending_job(&self, project_id: i64, kind: &str) -> Result<bool> {
+    /// Whether a job of `kind` other than `except` (a job that asks as it ends) is queued or
+    /// running for the project.
+    pub async fn has_pending_job_except(
+        &self,
+        project_id: i64,
+        kind: &str,
+        except: Option<i64>,
+    ) -> Result<bool> {
         let n: i64 = sqlx::query_scalar(
-            "SELECT COUNT(*) FROM jobs WHERE project_id = $1 AND kind = $2 AND status IN ('queued', 'running')",
+            "SELECT COUNT(*) FROM jobs WHERE project_id = $1 AND kind = $2 AND status IN ('queued', 'running') \
+             AND id <> $3",
         )
         .bind(project_id)
         .bind(kind)
+        .bind(except.unwrap_or(-1))
         .fetch_one(&self.pool)
         .await?;
         Ok(n > 0)
@@ -311,8 +319,11 @@ impl Store {
         .bind(progress.to_string())
         .bind(id)
         .bind(worker)
-        .fetch_optional(&self.writer)
-        .await?;
+        // Read to the end: the autocommit's failure surfaces ([`super::one`]).
+        .fetch_all(&self.writer)
+        .await?
+        .into_iter()
+        .next();
         match cancel {
             None => Err(StoreError::Conflict(format!("job {id} is no longer held by {worker}"))),
             Some(flag) => Ok(flag != 0),

@@ -76,6 +76,28 @@ pub struct Store {
     kind: DbKind,
 }
 
+/// The one row of an autocommit write's `RETURNING`, read with `fetch_all`. On SQLite an
+/// autocommit statement commits when it runs to its end; `fetch_one` and `fetch_optional` stop
+/// after the first row, and a commit that then fails (a full disk) is never reported, so a
+/// write was acknowledged that was never stored (issue 37: `next` served leases the database
+/// did not hold). Every autocommit `INSERT/UPDATE … RETURNING` reads all its rows.
+pub(crate) fn one<T>(rows: Vec<T>) -> std::result::Result<T, sqlx::Error> {
+    rows.into_iter().next().ok_or(sqlx::Error::RowNotFound)
+}
+
+/// Whether a database error says the storage is full: SQLite's `SQLITE_FULL` (13, "database
+/// or disk is full") or PostgreSQL's `disk_full` (53100), or an I/O error of a full disk.
+pub fn is_storage_full(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Database(d) => {
+            let code = d.code();
+            matches!(code.as_deref(), Some("13") | Some("53100")) || d.message().contains("disk is full")
+        }
+        sqlx::Error::Io(io) => io.raw_os_error() == Some(28),
+        _ => false,
+    }
+}
+
 /// Milliseconds since the Unix epoch.
 pub fn now_ms() -> i64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)

@@ -214,8 +214,9 @@ impl Store {
         .bind(d.rows)
         .bind(d.episodes)
         .bind(now_ms())
-        .fetch_one(&self.writer)
-        .await?;
+        .fetch_all(&self.writer)
+        .await
+        .and_then(super::one)?;
         self.dataset(id).await
     }
 

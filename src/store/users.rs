@@ -151,8 +151,9 @@ impl Store {
         .bind(role.as_str())
         .bind(password_hash)
         .bind(now_ms())
-        .fetch_one(&self.writer)
+        .fetch_all(&self.writer)
         .await
+        .and_then(super::one)
         .map_err(|e| match is_unique_violation(&e) {
             true => StoreError::Conflict(format!("a user named {name:?} exists")),
             false => e.into(),
@@ -281,8 +282,11 @@ impl Store {
         )
         .bind(now)
         .bind(token_hash)
-        .fetch_optional(&self.writer)
-        .await?;
+        // Read to the end: the autocommit's failure surfaces ([`super::one`]).
+        .fetch_all(&self.writer)
+        .await?
+        .into_iter()
+        .next();
         match user {
             Some(id) => Ok(Some(self.user(id).await?)),
             None => Ok(None),
@@ -299,8 +303,9 @@ impl Store {
         .bind(name)
         .bind(token_hash)
         .bind(now_ms())
-        .fetch_one(&self.writer)
-        .await?)
+        .fetch_all(&self.writer)
+        .await
+        .and_then(super::one)?)
     }
 
     /// The owner of an unrevoked API token.
@@ -349,8 +354,9 @@ impl Store {
         .bind(token_hash)
         .bind(now_ms())
         .bind(max_accounts)
-        .fetch_one(&self.writer)
-        .await?;
+        .fetch_all(&self.writer)
+        .await
+        .and_then(super::one)?;
         self.invite(id).await
     }
 

@@ -289,8 +289,11 @@ impl Store {
         .bind(shown)
         .bind(now)
         .bind(expires)
-        .fetch_optional(&self.writer)
-        .await?)
+        // Read to the end: the autocommit's failure surfaces ([`super::one`]).
+        .fetch_all(&self.writer)
+        .await?
+        .into_iter()
+        .next())
     }
 
     /// One lease with its pair.

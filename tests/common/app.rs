@@ -27,7 +27,11 @@ pub struct TestDb {
 impl TestDb {
     /// A fresh SQLite file.
     pub fn sqlite() -> TestDb {
-        let dir = tempfile::tempdir().unwrap();
+        TestDb::sqlite_in(tempfile::tempdir().unwrap())
+    }
+
+    /// A fresh SQLite file in `dir` (a folder on a filesystem the test chose).
+    pub fn sqlite_in(dir: tempfile::TempDir) -> TestDb {
         let url = format!("sqlite://{}?mode=rwc", dir.path().join("preflab.db").display());
         TestDb { url, kind: "sqlite", dir, pg_name: None }
     }

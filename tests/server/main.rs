@@ -1,13 +1,14 @@
 //! The HTTP layer through the router itself (tower `oneshot`, no socket), one module per
 //! feature: `access` (every route against every role, CSRF, bad input), `auth` (sign-in,
-//! invites), `uploads`, `jobs` (the worker), `labels` (imports, exports, the pair cap). One
-//! test binary: the helpers below are shared.
+//! invites), `uploads`, `jobs` (the worker), `labels` (imports, exports, the pair cap), `disk`
+//! (a full data folder). One test binary: the helpers below are shared.
 
 #[path = "../common/mod.rs"]
 mod common;
 
 mod access;
 mod auth;
+mod disk;
 mod jobs;
 mod labels;
 mod uploads;
