@@ -65,9 +65,22 @@ impl App {
         if project.status != "ready" {
             return Err(AppError::Conflict(format!("project {project_id} is {}, not ready", project.status)));
         }
-        if self.store.crowd_label_count(project_id).await? == 0 {
+        let labels = self.store.crowd_label_count(project_id).await?;
+        if labels == 0 {
             return Err(AppError::Invalid(format!(
                 "project {project_id} has no labels yet (skips and practice do not count): label some pairs first"
+            )));
+        }
+        // A fine-tune learns from the labels its parent has not seen: with none, refuse the
+        // click instead of queueing a job that can only fail.
+        if !from_scratch
+            && let Some(v) = self.store.latest_reward_version(project_id).await?
+            && v.label_count >= labels
+        {
+            return Err(AppError::Conflict(format!(
+                "no new labels since reward version v{} ({labels} labels): a fine-tune needs labels it has not seen; \
+                 retrain from scratch to learn the same labels again",
+                v.version
             )));
         }
         let payload =
@@ -81,15 +94,17 @@ impl App {
     }
 
     /// After a label: queues a retraining once `retrain_every` crowd labels have arrived since
-    /// the newest version, unless one is queued or running (it will see them, or the next
-    /// label after it will). Never fails the submit it follows.
+    /// the newest version, unless one is queued or running (a queued one will see them; a
+    /// retraining that ends looks again). Never fails the submit it follows.
     pub async fn after_label(&self, project_id: i64) {
-        if let Err(e) = self.maybe_retrain(project_id).await {
+        if let Err(e) = self.maybe_retrain_except(project_id, None).await {
             tracing::warn!(project = project_id, "automatic reward retraining: {e}");
         }
     }
 
-    async fn maybe_retrain(&self, project_id: i64) -> AppResult<()> {
+    /// Queues a retraining when `retrain_every` crowd labels arrived since the newest version
+    /// and no retraining but `ending` (the job that calls this as it ends) is queued or running.
+    async fn maybe_retrain_except(&self, project_id: i64, ending: Option<i64>) -> AppResult<()> {
         let project = self.store.project(project_id).await?;
         let every = project.settings.retrain_every;
         if every <= 0 {
@@ -99,7 +114,7 @@ impl App {
         if self.store.crowd_label_count(project_id).await? - seen < every {
             return Ok(());
         }
-        if self.store.has_pending_job(project_id, JobPayload::TRAIN_REWARD).await? {
+        if self.store.has_pending_job_except(project_id, JobPayload::TRAIN_REWARD, ending).await? {
             return Ok(());
         }
         // From scratch: `preflab bench finetune` (umaze, pendulum, mountain car, Hopper; 100
@@ -171,6 +186,9 @@ impl App {
         // The rows the app already holds: retraining reads no dataset file.
         let ds = self.dataset(dataset_id).await?;
         let (set, label_count) = self.aggregated_labels(&project).await?;
+        ctx.report(serde_json::json!({"stage": "labels read", "labels": label_count}));
+        #[cfg(feature = "test-support")]
+        drop(self.reward_job_gate.read().await);
         if set.is_empty() {
             return Err(JobError::Failed("no labels to train on (skips and practice do not count)".into()));
         }
@@ -259,6 +277,16 @@ impl App {
                 StoreError::Conflict(m) => JobError::Failed(m),
                 other => other.into(),
             })?;
+        // Labels that arrived while this version trained found it running and queued nothing:
+        // if they crossed the threshold, the next version is queued now (issue 37), so an
+        // annotator's last labels reach a version even when nobody labels after them.
+        if let Err(e) = self.maybe_retrain_except(project.id, Some(ctx.job.id)).await {
+            tracing::warn!(
+                project = project.id,
+                "automatic reward retraining after version {}: {e}",
+                v.version
+            );
+        }
         Ok(
             serde_json::json!({"reward_version_id": v.id, "version": v.version, "heldout_accuracy": v.heldout_accuracy,
             "label_count": v.label_count, "mode": v.mode, "fine_tune_steps": fine_tune_steps}),

@@ -373,3 +373,68 @@ fn regex_like_rows(page: &str) -> bool {
         !digits.is_empty() && rest[digits.len()..].starts_with(" episodes")
     })
 }
+
+/// Issue 37: labels that arrived while a retraining ran found it running and queued nothing,
+/// so with nobody labeling after them they never reached a version. The job is held after it
+/// has read its labels (5 of them) while 7 more arrive; when it ends it queues the next.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn labels_that_arrive_during_a_retraining_get_the_next_version() {
+    use preflab::app::jobs::JobPayload;
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 12, 1, |r| r.retrain_every = 5).await;
+    let w = annotator(&app, pid, "steady").await;
+    let label = |n: usize| {
+        let (app, w) = (app.clone(), w.clone());
+        async move {
+            let p = app.next_pair(&w, pid, &[]).await.unwrap().pair.expect("a pair");
+            let req = preflab::app::work::SubmitRequest {
+                pair_id: p.pair_id,
+                choice: preflab::store::Choice::Left,
+                skip_reason: None,
+                response_ms: 900,
+                idempotency_key: format!("during-{n}"),
+            };
+            app.submit(&w, &req).await.unwrap();
+        }
+    };
+    for n in 0..5 {
+        label(n).await;
+    }
+    let retrains = |jobs: Vec<preflab::store::Job>| -> Vec<preflab::store::Job> {
+        jobs.into_iter().filter(|j| j.kind == JobPayload::TRAIN_REWARD).collect()
+    };
+    let first = retrains(app.project_jobs(pid).await.unwrap());
+    assert_eq!(first.len(), 1, "the 5th label queues a retraining: {first:?}");
+    let gate = app.reward_job_gate.write().await;
+    let stop = tokio_util::sync::CancellationToken::new();
+    let worker = tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "w".into(), stop.clone()));
+    // Wait until the job has read its 5 labels (its progress says so), then 7 more arrive.
+    let t0 = std::time::Instant::now();
+    loop {
+        let j = app.store().job(first[0].id).await.unwrap();
+        if j.progress.as_ref().is_some_and(|p| p["stage"] == "labels read") {
+            assert_eq!(j.progress.as_ref().unwrap()["labels"], 5, "{j:?}");
+            break;
+        }
+        assert!(t0.elapsed().as_secs() < 30, "the retraining never read its labels: {j:?}");
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    for n in 5..12 {
+        label(n).await;
+    }
+    assert_eq!(retrains(app.project_jobs(pid).await.unwrap()).len(), 1, "one retraining runs, none queued");
+    drop(gate);
+    // The first version holds 5 labels; the job that made it queued the next, which holds 12.
+    let t0 = std::time::Instant::now();
+    let versions = loop {
+        let v = app.reward_versions(pid).await.unwrap();
+        if v.len() >= 2 || t0.elapsed().as_secs() > 60 {
+            break v;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    };
+    stop.cancel();
+    worker.await.unwrap();
+    let counts: Vec<i64> = versions.iter().map(|v| v.label_count).collect();
+    assert_eq!(counts, vec![5, 12], "every label reaches a version with nobody labeling after them");
+}
