@@ -41,7 +41,23 @@ pub struct Column {
 
 /// Looks up `key`; `Ok(None)` when absent.
 pub fn column(file: &File, path: &Path, key: &str) -> Result<Option<Column>> {
-    let ds = match file.dataset(key) {
+    described(file.dataset(key), path, key)
+}
+
+/// Looks up member `name` of `group` (`key`: its path in the file, for messages); `Ok(None)`
+/// when absent. A lookup from the root walks the root's links, which a file of many episode
+/// groups makes a linear scan; from the episode's own group it is a few links.
+pub fn member(group: &hdf5_pure::Group, path: &Path, key: &str, name: &str) -> Result<Option<Column>> {
+    described(group.dataset(name), path, key)
+}
+
+fn described(
+    found: std::result::Result<Dataset, hdf5_pure::Error>,
+    path: &Path,
+    key: &str,
+) -> Result<Option<Column>> {
+    check_cancelled(path)?;
+    let ds = match found {
         Ok(ds) => ds,
         Err(hdf5_pure::Error::Format(hdf5_pure::FormatError::PathNotFound(_))) => return Ok(None),
         Err(e) => return Err(hdf5_err(path, Some(key), e)),
@@ -85,6 +101,33 @@ pub fn with_total_budget<T>(bytes: u64, read: impl FnOnce() -> T) -> T {
     }
     let _reset = Reset;
     read()
+}
+
+thread_local! {
+    /// This thread's current load's stop flag ([`with_stop`]).
+    static STOP: std::cell::RefCell<Option<std::sync::Arc<std::sync::atomic::AtomicBool>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `read` (a whole load on this thread) so that it stops, with [`Error::Cancelled`], at
+/// the next array it looks up (or the next 64 episodes of a Minari file) once `stop` is set.
+pub fn with_stop<T>(stop: std::sync::Arc<std::sync::atomic::AtomicBool>, read: impl FnOnce() -> T) -> T {
+    STOP.with(|s| *s.borrow_mut() = Some(stop));
+    struct Reset;
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            STOP.with(|s| *s.borrow_mut() = None);
+        }
+    }
+    let _reset = Reset;
+    read()
+}
+
+/// `Err(Cancelled)` once the current load's stop flag is set.
+pub fn check_cancelled(path: &Path) -> Result<()> {
+    let stopped =
+        STOP.with(|s| s.borrow().as_ref().is_some_and(|f| f.load(std::sync::atomic::Ordering::Relaxed)));
+    if stopped { Err(Error::Cancelled { path: path.into() }) } else { Ok(()) }
 }
 
 /// Charges `bytes` to the current load's budget.

@@ -8,7 +8,7 @@
 //! apart in the flat layout. Dict observation spaces (one array per key) are flattened in
 //! sorted key order, as Gymnasium's `flatten` does; `metadata["observation_keys"]` lists them.
 
-use super::hdf5_read::{self, column, fmt_shape};
+use super::hdf5_read::{self, fmt_shape, member};
 use super::{Dataset, Error, Matrix, MetaValue, Result, SourceFormat};
 use hdf5_pure::AttrValue;
 use std::collections::BTreeMap;
@@ -63,13 +63,18 @@ pub fn read(path: &Path) -> Result<Dataset> {
 
     let file = hdf5_read::open(&h5)?;
     let h5p = h5.as_path();
-    let names = file.root().groups().map_err(|e| hdf5_read::hdf5_err(h5p, None, e))?;
-    // Group listing is in name order (episode_10 before episode_2): sort by the number.
-    let mut episodes: Vec<(u64, String)> = names
+    // Every episode group in one walk of the root's links, each with its handle: looking each
+    // up by name walks those links again, which made a read quadratic in episodes (issue 37:
+    // 2000 one-step episodes took 50 s). Listing is in name order (episode_10 before
+    // episode_2): sort by the number.
+    let groups = file.root().iter_groups().map_err(|e| hdf5_read::hdf5_err(h5p, None, e))?;
+    let mut episodes: Vec<(u64, String, hdf5_pure::Group)> = groups
         .into_iter()
-        .filter_map(|g| g.strip_prefix("episode_").and_then(|s| s.parse().ok()).map(|id| (id, g)))
+        .filter_map(|(g, group)| {
+            g.strip_prefix("episode_").and_then(|s| s.parse().ok()).map(|id| (id, g.clone(), group))
+        })
         .collect();
-    episodes.sort();
+    episodes.sort_by_key(|e| e.0);
     if episodes.is_empty() {
         return Err(Error::Invalid { path: h5.clone(), problem: "no episode_* groups".into() });
     }
@@ -82,12 +87,15 @@ pub fn read(path: &Path) -> Result<Dataset> {
     let mut trunc = Vec::new();
     // Widths of the first episode; every later one must match.
     let mut widths: Option<(usize, usize)> = None;
-    let dict_keys = dict_observation_keys(&file, h5p, &episodes[0].1)?;
-    for (_, g) in &episodes {
+    let dict_keys = dict_observation_keys(&episodes[0].2, h5p, &episodes[0].1)?;
+    for (n, (_, g, group)) in episodes.iter().enumerate() {
+        if n % 64 == 0 {
+            hdf5_read::check_cancelled(h5p)?;
+        }
         let req = |k: &str| {
             let key = format!("{g}/{k}");
-            column(&file, h5p, &key)?.ok_or_else(|| {
-                let nested = file.group(&key).is_ok();
+            member(group, h5p, &key, k)?.ok_or_else(|| {
+                let nested = group.group(k).is_ok();
                 Error::MissingKey {
                     path: h5.clone(),
                     key: key.clone(),
@@ -101,7 +109,7 @@ pub fn read(path: &Path) -> Result<Dataset> {
         if ad == 0 {
             return Err(bad(a.key.clone(), format!("has zero width: shape {}", fmt_shape(&a.shape))));
         }
-        let (ov, od) = read_observations(&file, h5p, g, t)?;
+        let (ov, od) = read_observations(group, h5p, g, t)?;
         match widths {
             None => widths = Some((od, ad)),
             Some(w) if w != (od, ad) => {
@@ -136,7 +144,7 @@ pub fn read(path: &Path) -> Result<Dataset> {
         term.extend(te);
         trunc.extend(tr);
         // Episode attributes: keep the seed of the first episode as a hint only.
-        if let Ok(attrs) = file.group(g).and_then(|gr| gr.attrs())
+        if let Ok(attrs) = group.attrs()
             && let Some(AttrValue::I64(seed)) = attrs.get("seed")
             && !metadata.contains_key("first_episode_seed")
         {
@@ -168,9 +176,9 @@ pub fn read(path: &Path) -> Result<Dataset> {
 /// For Dict observation spaces (a group of arrays per episode, e.g. Minari's
 /// `D4RL/pointmaze`): the member names in the order they are concatenated, which is
 /// Gymnasium's `flatten` order (a `Dict` space sorts its keys). `None` for plain arrays.
-fn dict_observation_keys(file: &hdf5_pure::File, path: &Path, episode: &str) -> Result<Option<String>> {
+fn dict_observation_keys(group: &hdf5_pure::Group, path: &Path, episode: &str) -> Result<Option<String>> {
     let key = format!("{episode}/observations");
-    match file.group(&key) {
+    match group.group("observations") {
         Ok(g) => {
             let mut names = g.datasets().map_err(|e| hdf5_read::hdf5_err(path, Some(&key), e))?;
             names.sort(); // hdf5-pure lists links in storage order, not necessarily sorted
@@ -183,7 +191,7 @@ fn dict_observation_keys(file: &hdf5_pure::File, path: &Path, episode: &str) -> 
 /// An episode's observations as `(values, width)` with `t + 1` rows: the array itself, or the
 /// members of a Dict space concatenated column-wise in sorted key order.
 fn read_observations(
-    file: &hdf5_pure::File,
+    episode_group: &hdf5_pure::Group,
     path: &Path,
     episode: &str,
     t: usize,
@@ -200,8 +208,8 @@ fn read_observations(
         }
         Ok(cols)
     };
-    let Ok(group) = file.group(&key) else {
-        let c = column(file, path, &key)?.ok_or_else(|| Error::MissingKey {
+    let Ok(group) = episode_group.group("observations") else {
+        let c = member(episode_group, path, &key, "observations")?.ok_or_else(|| Error::MissingKey {
             path: path.into(),
             key: key.clone(),
             hint: None,
@@ -216,8 +224,8 @@ fn read_observations(
     names.sort();
     let mut parts = Vec::new();
     for name in names {
-        let member = format!("{key}/{name}");
-        let c = column(file, path, &member)?.ok_or_else(|| bad(&member, "unreadable".into()))?;
+        let full = format!("{key}/{name}");
+        let c = member(&group, path, &full, &name)?.ok_or_else(|| bad(&full, "unreadable".into()))?;
         let cols = check_rows(&c)?;
         parts.push((c.read_f32(path)?, cols));
     }

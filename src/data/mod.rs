@@ -70,6 +70,12 @@ pub enum Error {
     /// An environment could not be made or stepped (unknown name, bad state).
     #[error(transparent)]
     Env(#[from] crate::envs::Error),
+    /// The read was stopped (a cancel or a shutdown) before it finished.
+    #[error("dataset {path}: the read was stopped before it finished")]
+    Cancelled {
+        /// The file.
+        path: PathBuf,
+    },
     /// A generation or loading option is out of range.
     #[error("{0}")]
     Config(String),
@@ -127,6 +133,16 @@ pub fn load_within(path: &Path, max_bytes: u64) -> Result<Dataset> {
         Layout::D4rl => d4rl::read(path),
         Layout::Minari => minari::read(path),
     })
+}
+
+/// [`load_within`] that stops, with [`Error::Cancelled`], within an array's read of `stop`
+/// being set (a cancelled job, a shutdown).
+pub fn load_until(
+    path: &Path,
+    max_bytes: u64,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> Result<Dataset> {
+    hdf5_read::with_stop(stop, || load_within(path, max_bytes))
 }
 
 /// SHA-256 of a file, hex (dataset hashes in lineage and in the app's dataset rows).

@@ -167,7 +167,7 @@ impl App {
             Some(id) => id,
             None => {
                 progress("dataset", 0.0);
-                let id = self.record_dataset(&project, req).await?;
+                let id = self.record_dataset(&project, req, cancelled).await?;
                 self.store.set_project_status(project.id, "preparing", Some(id)).await?;
                 id
             }
@@ -225,7 +225,12 @@ impl App {
         Ok(serde_json::json!({"project_id": project.id, "dataset_id": dataset_id, "rows": ds.len()}))
     }
 
-    async fn record_dataset(&self, project: &ProjectRow, req: &CreateProject) -> AppResult<i64> {
+    async fn record_dataset(
+        &self,
+        project: &ProjectRow,
+        req: &CreateProject,
+        cancelled: &(dyn Fn() -> bool + Sync),
+    ) -> AppResult<i64> {
         let dir = self.config.data_dir.join("datasets");
         std::fs::create_dir_all(&dir).map_err(|e| AppError::Internal(format!("{}: {e}", dir.display())))?;
         let (relative, name, format) = match &req.source {
@@ -273,14 +278,25 @@ impl App {
             other => other,
         };
         let max = self.config.max_dataset_bytes;
-        let (ds, sha) = tokio::task::spawn_blocking(move || -> AppResult<(Dataset, String)> {
-            let ds = crate::data::load_within(&full, max)?;
+        // The read checks a flag at every array (and every 64 Minari episodes); this side sets
+        // it within 100 ms of a cancel or a shutdown (issue 37: a 50 s read ignored both).
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let mut read = tokio::task::spawn_blocking(move || -> AppResult<(Dataset, String)> {
+            let ds = crate::data::load_until(&full, max, flag)?;
             ds.validate(&full)?;
             Ok((ds, crate::data::sha256_file(&full).map_err(|e| AppError::Internal(e.to_string()))?))
-        })
-        .await
-        .map_err(|e| AppError::Internal(e.to_string()))?
-        .map_err(public)?;
+        });
+        let (ds, sha) = loop {
+            tokio::select! {
+                done = &mut read => break done.map_err(|e| AppError::Internal(e.to_string()))?.map_err(public)?,
+                _ = tokio::time::sleep(std::time::Duration::from_millis(100)) => {
+                    if cancelled() {
+                        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                    }
+                }
+            }
+        };
         let row = self
             .store
             .create_dataset(&NewDataset {

@@ -150,7 +150,7 @@ impl CreateProject {
             && !crate::envs::is_env_name(env)
         {
             return bad(format!(
-                "unknown environment {env:?}; one of {}, or gym:<Gymnasium id>",
+                "unknown environment {env:?}; one of {}, or gym:<Gymnasium id> (1 to 200 letters, digits and -_/:.)",
                 crate::envs::ENV_NAMES.join(", ")
             ));
         }

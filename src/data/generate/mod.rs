@@ -20,6 +20,10 @@
 //!
 //! Other Gymnasium environments have no controller: only `random` generates their data.
 
+/// Revision of the generator's shared code (episode layout, noise, mixing), for the results'
+/// records; each behaviour has its own as well ([`PolicyKind::revision`]).
+pub const REVISION: u32 = 1;
+
 mod collect;
 mod hopper;
 mod waypoints;
