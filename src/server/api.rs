@@ -3,13 +3,13 @@
 
 use super::AppState;
 use super::auth::{Auth, hash_password};
-use super::error::{HttpError, Json};
+use super::error::{HttpError, Json, Query};
 use crate::app::members::{MemberRole, MemberRow};
 use crate::app::projects::CreateProject;
 use crate::app::stats::ProjectStats;
 use crate::app::work::{Next, ShownPair, SubmitRequest, Submitted};
 use crate::app::{ApiTokenRow, InviteRow, Job, LabelImportRow, LabelRow, PairRow, ProjectRow, Role, UserRow};
-use axum::extract::{Path, Query, State};
+use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use serde::{Deserialize, Serialize};
 

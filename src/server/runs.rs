@@ -271,9 +271,16 @@ fn field<'a>(f: &'a Fields, name: &str) -> Option<&'a str> {
 fn number<T: std::str::FromStr>(f: &Fields, name: &str) -> Result<Option<T>, HttpError> {
     field(f, name)
         .map(|v| {
-            v.trim()
-                .parse::<T>()
-                .map_err(|_| HttpError::bad_request(format!("{name} = {v:?} is not a number")).page())
+            v.trim().parse::<T>().map_err(|_| {
+                // Say what is wrong with a number that is one (`steps=-5` is not "not a number").
+                let why = match v.trim().parse::<f64>() {
+                    Ok(x) if x < 0.0 => "must not be negative",
+                    Ok(x) if x.fract() != 0.0 => "must be a whole number",
+                    Ok(_) => "is out of range",
+                    Err(_) => "is not a number",
+                };
+                HttpError::bad_request(format!("{name} = {v:?} {why}")).page()
+            })
         })
         .transpose()
 }

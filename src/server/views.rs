@@ -4,13 +4,13 @@
 //! template (`view.html`) whose data the browser code (`web/src/research.ts`) draws.
 
 use super::auth::{Auth, EDIT, VIEW};
-use super::error::{HttpError, Json};
+use super::error::{HttpError, Json, Query};
 use super::{AppState, RouteSpec};
 use crate::app::UserRow;
 use crate::learn::bias_map::DEFAULT_GRID;
 use askama::Template;
 use askama_web::WebTemplate;
-use axum::extract::{Path, Query, Request, State};
+use axum::extract::{Path, Request, State};
 use axum::http::{HeaderMap, HeaderValue, Method, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};

@@ -375,6 +375,10 @@ async fn bad_input_gets_a_message_that_names_the_problem() {
     let r = owner(&app, pid, "rita").await;
     let w = annotator(&app, pid, "a").await;
     let (cr, cw) = (session(&app, &r).await, session(&app, &w).await);
+    let long_env = format!(
+        r#"{{"name":"x","env":"gym:{}","source":{{"kind":"generate","policy":"medium","steps":5000,"seed":0}}}}"#,
+        "H".repeat(300)
+    );
     let cases: Vec<(Method, String, &Caller, &str, StatusCode, &str)> = vec![
         (Method::POST, "/api/v1/labels".into(), &cw, "{not json", StatusCode::BAD_REQUEST, "JSON"),
         (
@@ -432,6 +436,41 @@ async fn bad_input_gets_a_message_that_names_the_problem() {
             r#"{"name":"x","env":"pendulum","source":{"kind":"generate","policy":"medium","steps":5000,"seed":0},"labels_per_pair":0}"#,
             StatusCode::UNPROCESSABLE_ENTITY,
             "labels per pair",
+        ),
+        // Issue 37: an environment id that could never start is refused at creation (a
+        // newline, 300 characters), not later by the preparation job.
+        (
+            Method::POST,
+            "/api/v1/projects".into(),
+            &cr,
+            r#"{"name":"x","env":"gym:Hopper-v4\nimport os","source":{"kind":"generate","policy":"medium","steps":5000,"seed":0}}"#,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "1 to 200 letters",
+        ),
+        (
+            Method::POST,
+            "/api/v1/projects".into(),
+            &cr,
+            &long_env,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "unknown environment",
+        ),
+        // A query string that does not parse is a JSON error too (axum's is plain text).
+        (
+            Method::GET,
+            "/api/v1/reward-versions/1/map?grid=-1".into(),
+            &cr,
+            "",
+            StatusCode::BAD_REQUEST,
+            "\"error\":\"the query string",
+        ),
+        (
+            Method::GET,
+            "/api/v1/reward-versions/1/map?grid=4&grid=5".into(),
+            &cr,
+            "",
+            StatusCode::BAD_REQUEST,
+            "\"error\"",
         ),
         (Method::GET, "/api/v1/projects/abc".into(), &cr, "", StatusCode::BAD_REQUEST, "parse"),
         (Method::GET, "/api/v1/projects/77".into(), &cr, "", StatusCode::NOT_FOUND, "project 77"),
