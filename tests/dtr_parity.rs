@@ -25,6 +25,7 @@ use preflab::learn::checkpoint::save_module;
 use preflab::learn::dtr::{
     DtrConfig, DtrPolicy, DtrTrainer, InferenceSettings, Selection, dropout_seeds, dt_input, q_head_first,
 };
+use preflab::learn::mutations::{self, Mutation};
 use preflab::learn::optim::{RecordedGradients, read_safetensors};
 use preflab::learn::trajectories::{Batch, Segmentation, Trajectories};
 use rand::{Rng, SeedableRng};
@@ -33,6 +34,9 @@ use rand_distr::StandardNormal;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+
+/// The tests of this file one at a time: the mutations switch preflab wrong process-wide.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// The first step (η = 3 · 1500/2000, an EMA step) and how many follow.
 const START: usize = 1500;
@@ -367,26 +371,39 @@ fn check_first_gradients(actor: &RecordedGradients, critic: &RecordedGradients) 
     )
 }
 
+/// Fails unless `cond`, with `what`.
+fn ensure(cond: bool, what: impl FnOnce() -> String) -> Check {
+    if cond { Ok(()) } else { Err(what()) }
+}
+
 #[test]
 fn dtr_steps_and_inference_match_the_pytorch_port() {
+    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let c: DtrConfig = serde_json::from_value(read_json(&fixture(), "inputs.json")["config"].clone())?;
+    assert_eq!(c, config(), "the fixture was written for this config");
+    parity(&c)?;
+}
+
+/// Every check of preflab's steps and inference on config `c` against the fixture, the first
+/// that fails as the error.
+fn parity(c: &DtrConfig) -> Check {
+    let c = c.clone();
     let dir = fixture();
     let inputs = read_json(&dir, "inputs.json");
-    let c: DtrConfig = serde_json::from_value(inputs["config"].clone()).unwrap();
-    assert_eq!(c, config(), "the fixture was written for this config");
     let expect = read_json(&dir, "expected.json");
     let want_batches = read_json(&dir, "expected/batches.json");
     let stats = read_json(&dir, "expected/data.json");
     let mut t = fixture_trainer(&c);
 
     // experiment.py's statistics: state normalization, the largest return, p_sample.
-    close_tensor("state mean", &t.data.state_mean, &floats(&stats["state_mean"]), 1e-5).unwrap();
-    close_tensor("state std", &t.data.state_std, &floats(&stats["state_std"]), 1e-5).unwrap();
-    close("max return", t.data.max_return(), num(&stats["max_return"]), 1e-6).unwrap();
+    close_tensor("state mean", &t.data.state_mean, &floats(&stats["state_mean"]), 1e-5)?;
+    close_tensor("state std", &t.data.state_std, &floats(&stats["state_std"]), 1e-5)?;
+    close("max return", t.data.max_return(), num(&stats["max_return"]), 1e-6)?;
     let total: usize = t.data.paths.iter().map(|p| p.len).sum();
     let ours: Vec<f32> = t.data.paths.iter().map(|p| p.len as f32 / total as f32).collect();
-    close_tensor("sampling probabilities", &ours, &floats(&stats["p_sample"]), 1e-6).unwrap();
+    close_tensor("sampling probabilities", &ours, &floats(&stats["p_sample"]), 1e-6)?;
 
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = tempfile::tempdir()?;
     let base = t.device().clone().inner();
     let weights = |t: &DtrTrainer| {
         [
@@ -410,42 +427,43 @@ fn dtr_steps_and_inference_match_the_pytorch_port() {
         let e = &expect[n];
         let starts: Vec<(usize, usize)> =
             serde_json::from_value(inputs["steps"][n]["starts"].clone()).unwrap();
-        assert_eq!(starts, t.starts_for(step), "step {step}: the fixture's draws are the sampler's");
+        ensure(starts == t.starts_for(step), || {
+            format!("step {step}: the fixture's draws are not the sampler's")
+        })?;
         let batch = t.batch_for(step);
-        check_batch(&format!("step {step} batch"), &batch, &want_batches[n]).unwrap();
-        assert_eq!(q_head_first(c.seed, step), e["head_first"].as_bool().unwrap());
+        check_batch(&format!("step {step} batch"), &batch, &want_batches[n])?;
+        ensure(q_head_first(c.seed, step) == e["head_first"].as_bool().unwrap(), || {
+            format!("step {step}: Q-head coin")
+        })?;
         heads.push(q_head_first(c.seed, step));
         ema_steps += usize::from(step > c.ema_start && step.is_multiple_of(c.ema_every));
-        close(&format!("step {step} lr"), c.lr_at(c.lr, step), num(&e["lr"]), 1e-12).unwrap();
-        close(&format!("step {step} critic lr"), c.lr_at(c.critic_lr, step), num(&e["critic_lr"]), 1e-12)
-            .unwrap();
-        close(&format!("step {step} eta"), c.eta_at(step), num(&e["eta"]), 1e-12).unwrap();
+        close(&format!("step {step} lr"), c.lr_at(c.lr, step), num(&e["lr"]), 1e-12)?;
+        close(&format!("step {step} critic lr"), c.lr_at(c.critic_lr, step), num(&e["critic_lr"]), 1e-12)?;
+        close(&format!("step {step} eta"), c.eta_at(step), num(&e["eta"]), 1e-12)?;
         // The targets where the critic's loss reads them (real rows, all but the last).
         let y = t.nstep_targets(&batch, &dt_input(&batch, &base), t.critic_target.as_ref().unwrap());
         let read_at = |v: &[f32]| -> Vec<f32> {
             (0..v.len()).filter(|i| i % batch.k < batch.k - 1 && batch.mask[*i] > 0.0).map(|i| v[i]).collect()
         };
-        close_tensor(&format!("step {step} n-step targets"), &read_at(&y), &read_at(&floats(&e["y"])), 1e-5)
-            .unwrap();
+        close_tensor(&format!("step {step} n-step targets"), &read_at(&y), &read_at(&floats(&e["y"])), 1e-5)?;
         let losses = t.train_step_on(&batch);
         for (what, got) in
             [("critic", losses.critic), ("bc", losses.bc), ("q", losses.q), ("actor", losses.actor)]
         {
-            close(&format!("step {step} {what} loss"), got, num(&e[what]), 1e-4).unwrap();
+            close(&format!("step {step} {what} loss"), got, num(&e[what]), 1e-4)?;
         }
         let (ga, gc) =
             (t.actor_optim.recorded_gradients().unwrap(), t.critic_optim.recorded_gradients().unwrap());
-        close(&format!("step {step} actor grad norm"), ga.norm, num(&e["actor_grad_norm"]), 1e-4).unwrap();
-        close(&format!("step {step} critic grad norm"), gc.norm, num(&e["critic_grad_norm"]), 1e-4).unwrap();
+        close(&format!("step {step} actor grad norm"), ga.norm, num(&e["actor_grad_norm"]), 1e-4)?;
+        close(&format!("step {step} critic grad norm"), gc.norm, num(&e["critic_grad_norm"]), 1e-4)?;
         if n == 0 {
-            assert!(
-                ga.norm > c.grad_norm && gc.norm > c.grad_norm,
-                "the clipping should bite at the first step: norms {} and {}, limit {}",
-                ga.norm,
-                gc.norm,
-                c.grad_norm
-            );
-            check_first_gradients(ga, gc).unwrap();
+            ensure(ga.norm > c.grad_norm && gc.norm > c.grad_norm, || {
+                format!(
+                    "the clipping should bite at the first step: norms {} and {}, limit {}",
+                    ga.norm, gc.norm, c.grad_norm
+                )
+            })?;
+            check_first_gradients(ga, gc)?;
         }
         let tag = format!("step{}", n + 1);
         let got_after = weights(&t);
@@ -454,21 +472,22 @@ fn dtr_steps_and_inference_match_the_pytorch_port() {
         for (i, what) in ["actor", "actor target", "critic", "critic target"].iter().enumerate() {
             // The EMA actor moves on EMA steps only.
             if i == 1 && !(step > c.ema_start && step.is_multiple_of(c.ema_every)) {
-                assert_eq!(got_after[1], got_before[1], "step {step}: no EMA step, the target stays");
+                ensure(got_after[1] == got_before[1], || {
+                    format!("step {step}: no EMA step, the target must stay")
+                })?;
                 continue;
             }
             close_deltas(
                 &format!("step {step} {what}"),
                 (&got_before[i], &got_after[i]),
                 (&want_before[i], &want_after[i]),
-            )
-            .unwrap();
+            )?;
         }
         got_before = got_after;
         want_before = want_after;
     }
-    assert!(heads.contains(&true) && heads.contains(&false), "both Q-head branches: {heads:?}");
-    assert!(ema_steps >= 1);
+    ensure(heads.contains(&true) && heads.contains(&false), || format!("both Q-head branches: {heads:?}"))?;
+    ensure(ema_steps >= 1, || "no EMA step".into())?;
 
     // Inference from the initial actor and target critics, on the shared draws.
     let mut t = trainer(c.seed);
@@ -478,7 +497,7 @@ fn dtr_steps_and_inference_match_the_pytorch_port() {
     for ((name, selection, max_return), (case, want)) in
         cases(&t.data).into_iter().zip(inference.as_array().unwrap().iter().zip(want.as_array().unwrap()))
     {
-        assert_eq!(case["name"], name);
+        ensure(case["name"] == name, || format!("inference case {name}"))?;
         let mut p = policy(&t, selection, max_return);
         p.reset(EPISODE_SEED);
         let mut chosen = Vec::new();
@@ -491,25 +510,132 @@ fn dtr_steps_and_inference_match_the_pytorch_port() {
                 &d.candidate_rtgs,
                 &floats(&w["candidate_rtgs"]),
                 1e-5,
-            )
-            .unwrap();
-            close_tensor(&format!("{what} Q scores"), &d.scores, &floats(&w["scores"]), 1e-4).unwrap();
-            assert_eq!(d.chosen, w["chosen"].as_u64().unwrap() as usize, "{what}: the chosen candidate");
-            close_tensor(&format!("{what} action"), &d.action, &floats(&w["action"]), 1e-4).unwrap();
+            )?;
+            close_tensor(&format!("{what} Q scores"), &d.scores, &floats(&w["scores"]), 1e-4)?;
+            ensure(d.chosen == w["chosen"].as_u64().unwrap() as usize, || {
+                format!("{what}: the chosen candidate {} against {}", d.chosen, w["chosen"])
+            })?;
+            close_tensor(&format!("{what} action"), &d.action, &floats(&w["action"]), 1e-4)?;
             chosen.push(d.chosen);
         }
         if selection == Selection::Softmax {
-            assert!(
-                chosen.iter().any(|c| *c >= p.settings().rtg_multipliers.len()),
-                "a noisy row chosen: {chosen:?}"
-            );
+            ensure(chosen.iter().any(|c| *c >= p.settings().rtg_multipliers.len()), || {
+                format!("no noisy row chosen: {chosen:?}")
+            })?;
         }
     }
+    Ok(())
+}
+
+/// Switches a mutation off when dropped (a failing check must not leave preflab wrong).
+struct Mutated;
+
+impl Mutated {
+    fn on(m: Option<Mutation>) -> Mutated {
+        mutations::set(m);
+        Mutated
+    }
+}
+
+impl Drop for Mutated {
+    fn drop(&mut self) {
+        mutations::set(None);
+    }
+}
+
+/// Issue 36: preflab itself made wrong, at the one place each bug would live (through
+/// `preflab::learn::mutations` or its config), must fail the whole parity check; each failure
+/// is printed with the check that caught it.
+#[test]
+fn every_mutation_of_preflab_fails_the_parity_checks() {
+    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let c: DtrConfig =
+        serde_json::from_value(read_json(&fixture(), "inputs.json")["config"].clone()).unwrap();
+    let cases: [(&str, Option<Mutation>, DtrConfig); 7] = [
+        ("no clipping", None, DtrConfig { grad_norm: 1e30, ..c.clone() }),
+        ("Adam ε 1e-5", Some(Mutation::AdamEpsilon), c.clone()),
+        ("EMA decay 0.99", None, DtrConfig { ema_decay: 0.99, ..c.clone() }),
+        ("Q-loss weight × 2", Some(Mutation::DoubleQWeight), c.clone()),
+        ("returns-to-go shifted by one step", Some(Mutation::ShiftedReturnsToGo), c.clone()),
+        ("LayerNorm ε × 100", Some(Mutation::LayerNormEpsilon), c.clone()),
+        ("softmax draw at temperature 2", Some(Mutation::SoftmaxTemperature), c.clone()),
+    ];
+    for (name, m, config) in cases {
+        let _m = Mutated::on(m);
+        match parity(&config) {
+            Ok(()) => panic!("preflab with {name} passes every parity check"),
+            Err(caught) => eprintln!("{name}: caught by {caught}"),
+        }
+    }
+    parity(&c).expect("and unmutated it passes");
+}
+
+/// Issue 36: `DtrConfig`'s defaults are the authors' code's, as `dtr-spec.md` §13.1 states
+/// them (the spec is read, not copied: a changed default or a changed spec fails).
+#[test]
+fn dtr_config_defaults_are_the_authors_in_dtr_spec() {
+    let shared = std::env::var("PREFLAB_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));
+    let spec = std::fs::read_to_string(shared.join("reference/dtr-spec.md"))
+        .expect("dtr-spec.md in the shared folder");
+    // Table 13.1's rows: | item | value | source |.
+    let row = |item: &str| -> String {
+        spec.lines()
+            .find_map(|l| {
+                let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+                (cells.len() > 3 && cells[1] == item).then(|| cells[2].to_string())
+            })
+            .unwrap_or_else(|| panic!("dtr-spec.md §13.1 has no row {item:?}"))
+    };
+    let numbers = |item: &str| -> Vec<f64> {
+        row(item)
+            .split(|ch: char| !(ch.is_ascii_digit() || ch == '.' || ch == 'e' || ch == '-'))
+            .filter_map(|t| t.trim_matches(|ch: char| ch == '.' || ch == 'e' || ch == '-').parse().ok())
+            .collect()
+    };
+    let d = DtrConfig::default();
+    let cases: [(&str, Vec<f64>); 12] = [
+        ("batch size", vec![d.batch_size as f64]),
+        ("embed dim / layers / heads", vec![d.embed_dim as f64, d.n_layer as f64, d.n_head as f64]),
+        ("MLP inner dim, activation", vec![d.n_inner as f64]),
+        ("dropout (resid, attn, embd)", vec![d.dropout]),
+        ("actor lr / weight decay", vec![d.lr, d.weight_decay]),
+        ("critic lr / weight decay", vec![d.critic_lr, d.critic_weight_decay]),
+        ("grad clip (both)", vec![d.grad_norm]),
+        ("γ", vec![d.discount]),
+        ("critic Polyak τ", vec![d.tau]),
+        ("EMA actor", vec![d.ema_decay, d.ema_every as f64, d.ema_start as f64]),
+        ("RTG targets", d.rtg_multipliers.clone()),
+        ("η2 (BC weight)", vec![d.eta2]),
+    ];
+    for (item, ours) in cases {
+        let spec_numbers = numbers(item);
+        assert!(
+            spec_numbers.len() >= ours.len()
+                && spec_numbers.iter().zip(&ours).all(|(a, b)| (a - b).abs() <= 1e-12 * a.abs().max(1.0)),
+            "{item}: DtrConfig::default() has {ours:?}, dtr-spec.md says {:?}",
+            row(item)
+        );
+    }
+    // The candidates: 10 per target, σ = 0.1 on the noisy ones, softmax(Q) sampling.
+    let inference = row("inference candidates");
+    assert!(
+        inference.contains("10 per target") && inference.contains("σ = 0.1") && inference.contains("softmax"),
+        "{inference}"
+    );
+    assert_eq!((d.copies_per_target, d.rtg_noise, d.selection), (10, 0.1, Selection::Softmax));
+    // η_max: Table D3 (§13.2) sets it per task; the default is hopper-medium-v2's.
+    let hopper =
+        spec.lines().find(|l| l.starts_with("| hopper-medium-v2 |")).expect("§13.2's hopper-medium-v2 row");
+    let eta: f64 = hopper.split('|').map(str::trim).nth(3).unwrap().parse().unwrap();
+    assert_eq!(d.eta_max, eta, "η_max default against Table D3's hopper-medium-v2");
 }
 
 /// The checks above fail on preflab made wrong in the ways they are meant to catch.
 #[test]
 fn the_checks_catch_the_bugs_they_are_for() {
+    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let inputs = read_json(&fixture(), "inputs.json");
     let c: DtrConfig = serde_json::from_value(inputs["config"].clone()).unwrap();
     let want_batches = read_json(&fixture(), "expected/batches.json");

@@ -198,6 +198,28 @@ fn remember_spec(spec: &EnvSpec) {
     }
 }
 
+/// The revision of environment `name`'s dynamics, for the results' records: a built-in
+/// port's own `REVISION`, or for `gym:<id>` the Gymnasium, MuJoCo and gymnasium-robotics
+/// versions that `scripts/requirements.txt` pins (the worker runs what is installed; the
+/// tests hold it to those pins). `None` for an unknown name.
+pub fn dynamics_revision(name: &str) -> Option<String> {
+    if name.starts_with(gym::PREFIX) {
+        let pins: Vec<&str> = include_str!("../../scripts/requirements.txt")
+            .lines()
+            .map(str::trim)
+            .filter(|l| ["gymnasium==", "gymnasium-robotics==", "mujoco=="].iter().any(|p| l.starts_with(p)))
+            .collect();
+        return Some(pins.join(","));
+    }
+    let rev = match name {
+        "pendulum" => pendulum::REVISION,
+        "mountain-car" => mountain_car::REVISION,
+        n if n.starts_with("point-maze-") => point_maze::REVISION,
+        _ => return None,
+    };
+    Some(format!("{name}@{rev}"))
+}
+
 /// The description of environment `name` (a Gymnasium one's from its first worker: later
 /// calls start none).
 pub fn spec_of(name: &str) -> Result<EnvSpec> {
@@ -214,7 +236,7 @@ pub fn spec_of(name: &str) -> Result<EnvSpec> {
 /// Whether `name` is a built-in environment or has the form of a Gymnasium one (`gym:<id>`;
 /// whether Gymnasium knows the id is learnt by starting it).
 pub fn is_env_name(name: &str) -> bool {
-    ENV_NAMES.contains(&name) || name.strip_prefix(gym::PREFIX).is_some_and(|id| !id.is_empty())
+    ENV_NAMES.contains(&name) || name.strip_prefix(gym::PREFIX).is_some_and(gym::is_valid_id)
 }
 
 /// Gymnasium environments offered beside the built-in ones (any other `gym:<id>` works too):

@@ -9,6 +9,9 @@
 
 use super::{BoxSpace, Color, Env, EnvSpec, Frame, Shape, Step, check_state, np_random::NpRandom, np_square};
 
+/// Revision of these dynamics, for the results' records: raise it when a step's output changes.
+pub const REVISION: u32 = 1;
+
 const MIN_POSITION: f64 = -1.2;
 const MAX_POSITION: f64 = 0.6;
 const MAX_SPEED: f64 = 0.07;

@@ -10,6 +10,9 @@ use super::{
 };
 use std::f64::consts::PI;
 
+/// Revision of these dynamics, for the results' records: raise it when a step's output changes.
+pub const REVISION: u32 = 1;
+
 const MAX_SPEED: f64 = 8.0;
 const MAX_TORQUE: f32 = 2.0;
 const DT: f64 = 0.05;

@@ -24,6 +24,11 @@
 
 use super::{BoxSpace, Color, Env, EnvSpec, Frame, Shape, Step, check_state, np_random::NpRandom};
 
+/// Revision of these dynamics, for the results' records (`bench paper`): raise it when a
+/// change alters what a step returns. 2: a step that ends clear of the walls is taken whole
+/// (commit 0b7d3eb; 1 moved x then y on every step).
+pub const REVISION: u32 = 2;
+
 const RADIUS: f64 = 0.1;
 const DT: f64 = 0.01;
 const GEAR: f64 = 100.0;

@@ -20,6 +20,10 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
 
+/// Revision of the evaluator, for the results' records: raise it when a change alters an
+/// episode's seeds, its score or its normalization.
+pub const REVISION: u32 = 1;
+
 /// The most episodes stepped side by side; more run in waves of this many.
 pub const PARALLEL: usize = 64;
 

@@ -26,6 +26,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+/// Revision of Pb-IQL, for the results' records: raise it when a change alters what a run learns.
+pub const REVISION: u32 = 1;
+
 /// IQL's hyperparameters; defaults: CORL `iql.py` (MuJoCo locomotion).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

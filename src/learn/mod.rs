@@ -11,6 +11,7 @@ pub mod dtr;
 mod error;
 pub mod evaluate;
 pub mod iql;
+pub mod mutations;
 pub mod optim;
 pub mod pipeline;
 pub mod relabel;

@@ -294,7 +294,12 @@ impl ModuleMapper for AdamMapper<'_> {
             None => (g.clone().mul_scalar(1.0 - s.beta1), g.square().mul_scalar(1.0 - s.beta2)),
         };
         // θ ← θ − lr · m̂ / (√v̂ + ε), m̂ = m/(1 − β₁ᵗ), v̂ = v/(1 − β₂ᵗ) (PyTorch's order).
-        let denom = v.clone().div_scalar(self.bias2).sqrt().add_scalar(s.eps);
+        let eps = if crate::learn::mutations::active(crate::learn::mutations::Mutation::AdamEpsilon) {
+            1e-5
+        } else {
+            s.eps
+        };
+        let denom = v.clone().div_scalar(self.bias2).sqrt().add_scalar(eps);
         let update = m.clone().div_scalar(self.bias1).div(denom).mul_scalar(self.lr);
         let new = (flat - update).reshape(shape);
         self.moments.insert(name, (m, v));

@@ -22,6 +22,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
+/// Revision of Pb-TD3BC, for the results' records: raise it when a change alters what a run
+/// learns.
+pub const REVISION: u32 = 1;
+
 /// TD3+BC's hyperparameters; defaults: CORL `td3_bc.py`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -19,6 +19,10 @@ use crate::learn::{Error, Result};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+/// Revision of the teachers, for the results' records (`bench paper`): raise it when a change
+/// alters which pairs are drawn or how they are answered.
+pub const REVISION: u32 = 1;
+
 /// Which teacher.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]

@@ -310,9 +310,12 @@ impl Trajectories {
                 out.mask[dst] = 1.0;
             }
             // tlen + 1 return-to-go values; the one past the path end is 0.
+            let late = usize::from(crate::learn::mutations::active(
+                crate::learn::mutations::Mutation::ShiftedReturnsToGo,
+            ));
             for j in 0..=tlen {
-                let row = path.start + si + j;
-                let v = if si + j < path.len { self.returns_to_go[row] } else { 0.0 };
+                let at = si + j + late;
+                let v = if at < path.len { self.returns_to_go[path.start + at] } else { 0.0 };
                 out.returns_to_go[bi * (k + 1) + pad + j] = v / rtg_scale;
             }
         }

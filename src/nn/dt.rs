@@ -94,7 +94,12 @@ impl DtConfig {
     pub fn init(&self, device: &Device) -> DecisionTransformer {
         let d = self.embed_dim;
         let gpt = |i: usize, o: usize| gpt_linear(i, o, device);
-        let ln = || LayerNormConfig::new(d).with_epsilon(self.layer_norm_eps).init(device);
+        let eps = if crate::learn::mutations::active(crate::learn::mutations::Mutation::LayerNormEpsilon) {
+            self.layer_norm_eps * 100.0
+        } else {
+            self.layer_norm_eps
+        };
+        let ln = || LayerNormConfig::new(d).with_epsilon(eps).init(device);
         let blocks = (0..self.n_layer)
             .map(|_| Block {
                 ln_1: ln(),

@@ -16,6 +16,7 @@ mod results;
 mod retrain;
 mod reward;
 mod serve;
+mod stats;
 mod views;
 
 use super::print_json;
@@ -82,6 +83,9 @@ pub enum BenchCommand {
     /// The results tables and learning-curve plots, built from the run records that `bench
     /// paper` writes into the results folder.
     Report(report::ReportArgs),
+    /// The results' stale records (an uncommitted tree, a revision of the code that made them
+    /// since changed, or the protocol before revisions), by cell; `--rerun` makes them again.
+    Stale(report::StaleArgs),
     /// Held-out accuracy vs number of oracle labels, and incremental vs from-scratch retraining.
     Labels(labels::Args),
     /// Load run of the annotation server: N simulated annotators on SQLite and PostgreSQL,
@@ -153,6 +157,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Eval(a) => eval::run(a),
         BenchCommand::Paper(a) => paper::run(a),
         BenchCommand::Report(a) => report::report(a),
+        BenchCommand::Stale(a) => report::stale(a),
         BenchCommand::Reward { pairs, len, rows, obs_dim, act_dim, backends, torch_python, common } => {
             reward::run(&reward::Args {
                 pairs,

@@ -3,7 +3,8 @@
 //! dataset, method) with the newest configuration's seeds, mean and standard error; DTR is
 //! compared with each baseline by the difference of means and its standard error.
 
-use super::results::{RunRecord, hash_inputs, identity, load_all, slug};
+use super::results::{RunRecord, hash_inputs, identity, load_all, slug, staleness};
+use super::stats;
 use crate::cli::print_json;
 use anyhow::{Context, bail};
 use serde::Serialize;
@@ -28,6 +29,10 @@ pub struct ReportArgs {
     /// Print one JSON object instead of Markdown.
     #[arg(long)]
     json: bool,
+    /// Count stale records in the cells too (to look at the tables they made; the README's
+    /// block never does).
+    #[arg(long)]
+    include_stale: bool,
 }
 
 /// The records of one cell of a table: same suite, protocol, steps, dataset and method, one
@@ -36,6 +41,8 @@ pub struct ReportArgs {
 pub struct Cell {
     /// Table's suite.
     pub suite: String,
+    /// `test` (the table) or `validation` (the tuning sweep).
+    pub split: String,
     /// `steps` or `wallclock`.
     pub protocol: String,
     /// Steps of the table's DTR runs (the table's budget).
@@ -64,6 +71,10 @@ pub struct Cell {
     pub superseded: usize,
     /// Mean curve over seeds: (step, score).
     pub curve: Vec<(usize, f64)>,
+    /// The setting the validation split chose for it (`eta_max=0.25`), if any.
+    pub tuned: Option<String>,
+    /// The mean's 95% bootstrap interval over seeds ([`stats::mean_interval`]).
+    pub interval: Option<stats::Interval>,
 }
 
 /// The order of the table's columns.
@@ -113,19 +124,27 @@ pub fn cells(records: &[RunRecord]) -> Vec<Cell> {
     // A table's budget is its DTR-family steps; baselines may train longer (--baseline-steps),
     // so the table key of a record is the `table_steps` its inputs name, else its own steps.
     let table_steps = |r: &RunRecord| r.inputs["table_steps"].as_u64().map_or(r.steps, |s| s as usize);
-    // (suite, protocol, table steps, dataset, method) -> config hash -> its records.
-    type Key = (String, String, usize, String, String);
+    // (suite, split, protocol, table steps, dataset, method) -> config hash -> its records.
+    type Key = (String, String, String, usize, String, String);
+    let split = |r: &RunRecord| r.inputs["split"].as_str().unwrap_or("test").to_string();
     let mut groups: BTreeMap<Key, BTreeMap<String, Vec<&RunRecord>>> = BTreeMap::new();
     for r in records {
         groups
-            .entry((r.suite.clone(), r.protocol.clone(), table_steps(r), r.dataset.clone(), r.method.clone()))
+            .entry((
+                r.suite.clone(),
+                split(r),
+                r.protocol.clone(),
+                table_steps(r),
+                r.dataset.clone(),
+                r.method.clone(),
+            ))
             .or_default()
             .entry(config_key(r))
             .or_default()
             .push(r);
     }
     let mut out = Vec::new();
-    for ((suite, protocol, steps, dataset, method), by_hash) in groups {
+    for ((suite, split, protocol, steps, dataset, method), by_hash) in groups {
         let newest = |rs: &Vec<&RunRecord>| rs.iter().map(|r| r.finished_unix).max().unwrap_or(0);
         let Some((hash, rs)) = by_hash.iter().max_by_key(|(_, rs)| newest(rs)) else { continue };
         let mut rs: Vec<&RunRecord> = rs.clone();
@@ -141,8 +160,11 @@ pub fn cells(records: &[RunRecord]) -> Vec<Cell> {
                 (rs[0].curve[i].step, rs.iter().map(|r| r.curve[i].score).sum::<f64>() / rs.len() as f64)
             })
             .collect();
+        let tuned = rs.first().and_then(|r| r.inputs["tuned"].as_str()).map(String::from);
+        let interval = stats::mean_interval(&scores, 0);
         out.push(Cell {
             suite,
+            split,
             protocol,
             steps,
             dataset,
@@ -157,49 +179,193 @@ pub fn cells(records: &[RunRecord]) -> Vec<Cell> {
             train_seconds: rs.iter().map(|r| r.train_seconds).sum::<f64>() / rs.len().max(1) as f64,
             superseded: by_hash.iter().filter(|(h, _)| *h != hash).map(|(_, v)| v.len()).sum(),
             curve,
+            tuned,
+            interval,
         });
     }
     out
 }
 
 fn fmt_cell(c: Option<&Cell>) -> String {
-    match c {
-        None => "—".into(),
-        Some(c) => match c.se {
-            Some(se) => format!("{:.1} ± {:.1} ({})", c.mean, se, c.seeds.len()),
-            None => format!("{:.1} ({})", c.mean, c.seeds.len()),
-        },
+    let Some(c) = c else { return "—".into() };
+    let tuned = c.tuned.as_ref().map_or(String::new(), |t| format!(" · {t}"));
+    match (c.se, c.interval) {
+        (Some(se), Some(i)) => {
+            format!("{:.1} ± {:.1} [{:.1}, {:.1}] ({}){tuned}", c.mean, se, i.lo, i.hi, c.seeds.len())
+        }
+        (Some(se), None) => format!("{:.1} ± {:.1} ({}){tuned}", c.mean, se, c.seeds.len()),
+        _ => format!("{:.1} ({}){tuned}", c.mean, c.seeds.len()),
     }
 }
 
-/// The verdict of `a` against `b`: the difference of their means over seeds with its
-/// standard error, and whether it is more than two of them from zero.
-pub fn compare(a: &Cell, b: &Cell) -> (f64, Option<f64>, &'static str) {
-    let d = a.mean - b.mean;
-    let se = match (a.se, b.se) {
-        (Some(x), Some(y)) => Some((x * x + y * y).sqrt()),
-        _ => None,
+/// The table across its datasets, rliable's way: each method's IQM and DTR against it.
+#[derive(Debug, Clone, Serialize)]
+pub struct Aggregate {
+    /// The datasets every method below has a cell on.
+    pub datasets: Vec<String>,
+    /// Runs per cell taken (the fewest any cell holds; the lowest seeds of each).
+    pub runs: usize,
+    /// (method, its IQM with interval, DTR − it in IQM, P(DTR > it)); DTR's own row has no
+    /// comparison.
+    pub methods: Vec<(String, stats::Interval, Option<stats::Interval>, Option<stats::Interval>)>,
+    /// The score matrices the numbers come from: method → per dataset its runs.
+    pub scores: BTreeMap<String, Vec<Vec<f64>>>,
+}
+
+/// The baselines every aggregate holds beside DTR.
+const AGGREGATE_CORE: [&str; 4] = ["DTR", "Pb-DT", "Pb-IQL", "Pb-TD3BC"];
+
+/// The aggregate of one table's cells: over the datasets where DTR and the three baselines
+/// all have cells, every method with a cell on each of them, `runs` the fewest seeds of those
+/// cells. `None` without such a dataset.
+pub fn aggregate(here: &[&Cell]) -> Option<Aggregate> {
+    let has = |d: &str, m: &str| here.iter().any(|c| c.dataset == d && c.method == m);
+    let mut datasets: Vec<String> = here.iter().map(|c| c.dataset.clone()).collect();
+    datasets.sort();
+    datasets.dedup();
+    datasets.retain(|d| AGGREGATE_CORE.iter().all(|m| has(d, m)));
+    if datasets.is_empty() {
+        return None;
+    }
+    let mut methods: Vec<String> = here.iter().map(|c| c.method.clone()).collect();
+    methods.sort_by_key(|m| (METHOD_ORDER.iter().position(|x| x == m).unwrap_or(usize::MAX), m.clone()));
+    methods.dedup();
+    methods.retain(|m| datasets.iter().all(|d| has(d, m)));
+    let cell = |d: &str, m: &str| here.iter().find(|c| c.dataset == d && c.method == m).expect("checked");
+    let runs = datasets.iter().flat_map(|d| methods.iter().map(|m| cell(d, m).scores.len())).min()?;
+    let scores: BTreeMap<String, Vec<Vec<f64>>> = methods
+        .iter()
+        .map(|m| (m.clone(), datasets.iter().map(|d| cell(d, m).scores[..runs].to_vec()).collect()))
+        .collect();
+    let dtr = &scores["DTR"];
+    let rows = methods
+        .iter()
+        .filter_map(|m| {
+            let own = stats::iqm_interval(&scores[m], 0)?;
+            let vs = (m != "DTR").then(|| {
+                (
+                    stats::iqm_difference_interval(dtr, &scores[m], 1),
+                    stats::probability_of_improvement_interval(dtr, &scores[m], 2),
+                )
+            });
+            let (diff, p) = vs.unwrap_or((None, None));
+            Some((m.clone(), own, diff, p))
+        })
+        .collect();
+    Some(Aggregate { datasets, runs, methods: rows, scores })
+}
+
+fn aggregate_text(a: &Aggregate) -> String {
+    let mut out = String::new();
+    let f = |i: &stats::Interval, digits: usize| {
+        format!("{:.*} [{:.*}, {:.*}]", digits, i.point, digits, i.lo, digits, i.hi)
     };
-    let verdict = match se {
-        Some(s) if d > 2.0 * s => "above",
-        Some(s) if d < -2.0 * s => "below",
-        Some(_) => "not separated",
-        None => "one seed",
-    };
-    (d, se, verdict)
+    let _ = writeln!(
+        out,
+        "Across the {} datasets where DTR, Pb-DT, Pb-IQL and Pb-TD3BC all have cells ({}; the first {} seeds of each \
+         cell): the interquartile mean of every run's score, DTR's IQM minus each method's, and the probability that a \
+         DTR run beats a run of that method on the same dataset, each with its 95% stratified bootstrap interval \
+         (rliable's estimators, {} replicates):",
+        a.datasets.len(),
+        a.datasets.join(", "),
+        a.runs,
+        stats::REPS
+    );
+    let _ = writeln!(out);
+    let _ = writeln!(out, "| method | IQM | DTR − method (IQM) | P(DTR > method) |");
+    let _ = writeln!(out, "|---|---|---|---|");
+    for (m, iqm, diff, p) in &a.methods {
+        let (diff, p) = (diff.map_or("—".into(), |d| f(&d, 1)), p.map_or("—".into(), |p| f(&p, 2)));
+        let _ = writeln!(out, "| {m} | {} | {diff} | {p} |", f(iqm, 1));
+    }
+    let _ = writeln!(out);
+    out
+}
+
+/// `a` − `b` on one dataset: the difference of means over seeds, its standard error, Welch's
+/// test, and the verdict within its family ([`comparisons`]).
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    /// Row.
+    pub dataset: String,
+    /// Minuend's column.
+    pub a: String,
+    /// Subtrahend's column.
+    pub b: String,
+    /// mean(a) − mean(b).
+    pub diff: f64,
+    /// Its standard error (√(se_a² + se_b²)), `None` with one seed on a side.
+    pub se: Option<f64>,
+    /// Welch's test, `None` with one seed on a side.
+    pub welch: Option<stats::Welch>,
+    /// `above` / `below` (p < 0.05 after Holm's correction over the family), `above before
+    /// Holm` / `below before Holm` (only the uncorrected p is), `not separated`, `one seed`.
+    pub verdict: String,
+}
+
+/// `subject` against each of `others` on every dataset where both cells exist, one family:
+/// Welch's two-sided p of each, Holm's step-down correction at 5% over all of them.
+pub fn comparisons(
+    find: &dyn Fn(&str, &str) -> Option<Cell>,
+    datasets: &[&str],
+    subject: &str,
+    others: &[&str],
+) -> Vec<Comparison> {
+    let mut out = Vec::new();
+    for d in datasets {
+        let Some(a) = find(d, subject) else { continue };
+        for other in others {
+            let Some(b) = find(d, other) else { continue };
+            let se = match (a.se, b.se) {
+                (Some(x), Some(y)) => Some((x * x + y * y).sqrt()),
+                _ => None,
+            };
+            out.push(Comparison {
+                dataset: d.to_string(),
+                a: subject.to_string(),
+                b: other.to_string(),
+                diff: a.mean - b.mean,
+                se,
+                welch: stats::welch(&a.scores, &b.scores),
+                verdict: String::new(),
+            });
+        }
+    }
+    let tested: Vec<usize> = (0..out.len()).filter(|&i| out[i].welch.is_some()).collect();
+    let p: Vec<f64> = tested.iter().map(|&i| out[i].welch.map_or(1.0, |w| w.p)).collect();
+    let holds = stats::holm(&p, 0.05);
+    for c in out.iter_mut() {
+        c.verdict = "one seed".into();
+    }
+    for (k, &i) in tested.iter().enumerate() {
+        let c = &mut out[i];
+        let side = if c.diff > 0.0 { "above" } else { "below" };
+        c.verdict = if holds[k] {
+            side.to_string()
+        } else if p[k] < 0.05 {
+            format!("{side} before Holm")
+        } else {
+            "not separated".into()
+        };
+    }
+    out
 }
 
 /// The Markdown tables of the cells.
 pub fn markdown(cells: &[Cell]) -> String {
     let mut out = String::new();
-    let mut tables: Vec<(String, String, usize)> =
-        cells.iter().map(|c| (c.suite.clone(), c.protocol.clone(), c.steps)).collect();
+    let mut tables: Vec<(String, String, String, usize)> =
+        cells.iter().map(|c| (c.suite.clone(), c.split.clone(), c.protocol.clone(), c.steps)).collect();
     tables.dedup();
     tables.sort();
     tables.dedup();
-    for (suite, protocol, steps) in tables {
-        let here: Vec<&Cell> =
-            cells.iter().filter(|c| c.suite == suite && c.protocol == protocol && c.steps == steps).collect();
+    // The table (test split) first, then the tuning sweep that chose its settings.
+    tables.sort_by_key(|t| (t.1 != "test", t.clone()));
+    for (suite, split, protocol, steps) in tables {
+        let here: Vec<&Cell> = cells
+            .iter()
+            .filter(|c| c.suite == suite && c.split == split && c.protocol == protocol && c.steps == steps)
+            .collect();
         // The known methods in table order, then variants (`DTR+tau=0.005`) by name.
         let mut methods: Vec<&str> =
             METHOD_ORDER.iter().copied().filter(|m| here.iter().any(|c| c.method == *m)).collect();
@@ -214,10 +380,17 @@ pub fn markdown(cells: &[Cell]) -> String {
         let episodes: Vec<usize> = here.iter().map(|c| c.episodes).collect();
         let (lo, hi) = (episodes.iter().min().unwrap_or(&0), episodes.iter().max().unwrap_or(&0));
         let eps = if lo == hi { format!("{lo}") } else { format!("{lo}-{hi}") };
+        let what = if split == "validation" {
+            " The validation split (its own pipeline seeds and episodes), each learner over its grid: \
+             the test split's runs take the value with the best mean here."
+        } else {
+            " Each seed is the whole pipeline's (dataset, labels, reward and policy); a setting after · \
+             is the one the validation split chose for that dataset."
+        };
         let _ = writeln!(
             out,
-            "**{suite}, {protocol} protocol, {steps} steps.** Final normalized score of the last policy on {eps} fresh \
-             episodes: mean ± standard error over seeds (seeds)."
+            "**{suite}, {split} split, {protocol} protocol, {steps} steps.** Final normalized score of the last policy \
+             on {eps} fresh episodes: mean ± standard error over seeds [95% bootstrap interval over seeds] (seeds).{what}"
         );
         let _ = writeln!(out);
         let _ = writeln!(out, "| dataset | {} |", methods.join(" | "));
@@ -246,24 +419,28 @@ pub fn markdown(cells: &[Cell]) -> String {
                 &["DTR authors"],
             ),
         ];
+        if let Some(a) = aggregate(&here) {
+            out.push_str(&aggregate_text(&a));
+        }
+        let find_owned = |d: &str, m: &str| find(d, m).cloned();
         for (subject, title, others) in sections {
-            let mut lines = Vec::new();
-            for d in &datasets {
-                let Some(a) = find(d, subject) else { continue };
-                for other in others {
-                    if let Some(b) = find(d, other) {
-                        let (diff, se, verdict) = compare(a, b);
-                        let se = se.map_or(String::new(), |s| format!(" ± {s:.1}"));
-                        lines.push(format!("{d}: {subject} − {other} = {diff:+.1}{se} ({verdict})"));
-                    }
-                }
-            }
+            let family = comparisons(&find_owned, &datasets, subject, others);
+            let lines: Vec<String> = family
+                .iter()
+                .map(|c| {
+                    let se = c.se.map_or(String::new(), |s| format!(" ± {s:.1}"));
+                    let p = c.welch.map_or(String::new(), |w| format!("Welch p = {:.3}; ", w.p));
+                    format!("{}: {} − {} = {:+.1}{se} ({p}{})", c.dataset, c.a, c.b, c.diff, c.verdict)
+                })
+                .collect();
             if lines.is_empty() {
                 continue;
             }
             let _ = writeln!(
                 out,
-                "{title} (difference of means ± its standard error; \"above\" or \"below\" when more than two standard errors from zero):"
+                "{title} (difference of means ± its standard error, Welch's two-sided test; \"above\" or \"below\" when \
+                 p < 0.05 after Holm's correction over the {} comparisons of this list):",
+                lines.len()
             );
             let _ = writeln!(out);
             for l in lines {
@@ -295,8 +472,11 @@ pub fn markdown(cells: &[Cell]) -> String {
 /// One SVG per (suite, protocol, steps, dataset): every method's mean learning curve.
 pub fn plots(cells: &[Cell], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).with_context(|| dir.display().to_string())?;
-    let mut keys: Vec<(String, String, usize, String)> =
-        cells.iter().map(|c| (c.suite.clone(), c.protocol.clone(), c.steps, c.dataset.clone())).collect();
+    let mut keys: Vec<(String, String, usize, String)> = cells
+        .iter()
+        .filter(|c| c.split == "test")
+        .map(|c| (c.suite.clone(), c.protocol.clone(), c.steps, c.dataset.clone()))
+        .collect();
     keys.sort();
     keys.dedup();
     let colors =
@@ -306,7 +486,11 @@ pub fn plots(cells: &[Cell], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         let here: Vec<&Cell> = cells
             .iter()
             .filter(|c| {
-                c.suite == suite && c.protocol == protocol && c.steps == steps && c.dataset == dataset
+                c.suite == suite
+                    && c.split == "test"
+                    && c.protocol == protocol
+                    && c.steps == steps
+                    && c.dataset == dataset
             })
             .filter(|c| !c.curve.is_empty())
             .collect();
@@ -372,14 +556,142 @@ pub fn plots(cells: &[Cell], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(written)
 }
 
+/// The records that count toward no cell ([`staleness`]), grouped by reason and then by cell:
+/// (reason, [(suite, split, table steps, dataset, method, seeds)]).
+pub fn stale_cells(
+    records: &[RunRecord],
+) -> Vec<(String, Vec<(String, String, usize, String, String, Vec<u64>)>)> {
+    let mut by_reason: BTreeMap<String, BTreeMap<(String, String, usize, String, String), Vec<u64>>> =
+        BTreeMap::new();
+    for r in records {
+        let Some(why) = staleness(r) else { continue };
+        let split = r.inputs["split"].as_str().unwrap_or("test").to_string();
+        let steps = r.inputs["table_steps"].as_u64().map_or(r.steps, |s| s as usize);
+        by_reason
+            .entry(why)
+            .or_default()
+            .entry((r.suite.clone(), split, steps, r.dataset.clone(), r.method.clone()))
+            .or_default()
+            .push(r.seed);
+    }
+    by_reason
+        .into_iter()
+        .map(|(why, cells)| {
+            let cells = cells
+                .into_iter()
+                .map(|((suite, split, steps, d, m), mut seeds)| {
+                    seeds.sort();
+                    seeds.dedup();
+                    (suite, split, steps, d, m, seeds)
+                })
+                .collect();
+            (why, cells)
+        })
+        .collect()
+}
+
+/// The stale records in words, for the report (kept, listed, in no cell).
+fn stale_text(records: &[RunRecord]) -> String {
+    let groups = stale_cells(records);
+    let total: usize = groups.iter().flat_map(|(_, c)| c.iter().map(|x| x.5.len())).sum();
+    if total == 0 {
+        return String::new();
+    }
+    let mut out = format!(
+        "**Stale records** ({total}, kept and in no cell; `preflab bench stale` lists them by cell and `--rerun` \
+         makes their cells again under today's code):\n\n"
+    );
+    for (why, cells) in &groups {
+        let n: usize = cells.iter().map(|c| c.5.len()).sum();
+        let mut suites: Vec<&str> = cells.iter().map(|c| c.0.as_str()).collect();
+        suites.dedup();
+        let _ = writeln!(out, "- {n} {why} ({} cells of {})", cells.len(), suites.join(", "));
+    }
+    out.push('\n');
+    out
+}
+
+/// Arguments of `preflab bench stale`.
+#[derive(Debug, clap::Args)]
+pub struct StaleArgs {
+    /// The results folder.
+    #[arg(long, default_value = "results")]
+    results: PathBuf,
+    /// Make the stale cells of the builtin suite again with `bench paper` under today's code
+    /// and protocol (the records stay; new ones are written beside them).
+    #[arg(long)]
+    rerun: bool,
+    /// `bench paper`'s working folder for the reruns.
+    #[arg(long, default_value = "bench-paper-builtin")]
+    out: PathBuf,
+}
+
+/// `preflab bench stale`: the cells whose records are stale, why, and (`--rerun`) their runs
+/// made again. A rerun is one `bench paper` per (split, steps, dataset) with the stale cells'
+/// methods and as many seeds as the protocol asks for.
+pub fn stale(a: StaleArgs) -> anyhow::Result<()> {
+    let records = load_all(&a.results)?;
+    let groups = stale_cells(&records);
+    let mut reruns: BTreeMap<(String, usize, String), Vec<String>> = BTreeMap::new();
+    for (why, cells) in &groups {
+        println!("{why}:");
+        for (suite, split, steps, d, m, seeds) in cells {
+            let seeds: Vec<String> = seeds.iter().map(u64::to_string).collect();
+            println!("  {suite} {split} {steps} steps  {d}  {m}  seeds {}", seeds.join(","));
+            if suite == "builtin" {
+                reruns.entry((split.clone(), *steps, d.clone())).or_default().push(m.clone());
+            }
+        }
+    }
+    if groups.is_empty() {
+        println!("no stale records in {}", a.results.display());
+    }
+    if !a.rerun {
+        return Ok(());
+    }
+    let exe = std::env::current_exe().context("locating the preflab binary")?;
+    for ((split, steps, d), mut methods) in reruns {
+        methods.sort();
+        methods.dedup();
+        let args = [
+            "bench".to_string(),
+            "paper".into(),
+            "--split".into(),
+            split,
+            "--datasets".into(),
+            d,
+            "--methods".into(),
+            methods.join(","),
+            "--steps".into(),
+            steps.to_string(),
+            "--protocol".into(),
+            "steps".into(),
+            "--results".into(),
+            a.results.display().to_string(),
+            "--out".into(),
+            a.out.display().to_string(),
+        ];
+        eprintln!("preflab {}", args.join(" "));
+        let status = std::process::Command::new(&exe).args(&args).status()?;
+        if !status.success() {
+            bail!("preflab {} failed ({status})", args.join(" "));
+        }
+    }
+    Ok(())
+}
+
 const BEGIN: &str = "<!-- results:begin -->";
 const END: &str = "<!-- results:end -->";
 
 /// `preflab bench report`
 pub fn report(a: ReportArgs) -> anyhow::Result<()> {
     let records = load_all(&a.results)?;
-    let cells = cells(&records);
+    // Only current records make cells; the stale ones are listed under the tables.
+    let current: Vec<RunRecord> =
+        records.iter().filter(|r| a.include_stale || staleness(r).is_none()).cloned().collect();
+    let cells = cells(&current);
     let mut text = markdown(&cells);
+    text.push_str(&stale_text(&records));
     if let Some(dir) = &a.plots {
         let files = plots(&cells, dir)?;
         if !files.is_empty() {
@@ -416,7 +728,38 @@ pub fn report(a: ReportArgs) -> anyhow::Result<()> {
         std::fs::write(readme, new).with_context(|| readme.display().to_string())?;
     }
     if a.json {
-        return print_json(&serde_json::json!({ "records": records.len(), "cells": cells }));
+        let mut tables: Vec<(&str, &str, &str, usize)> = cells
+            .iter()
+            .map(|c| (c.suite.as_str(), c.split.as_str(), c.protocol.as_str(), c.steps))
+            .collect();
+        tables.sort();
+        tables.dedup();
+        let aggregates: Vec<serde_json::Value> = tables
+            .into_iter()
+            .filter_map(|(suite, split, protocol, steps)| {
+                let here: Vec<&Cell> = cells
+                    .iter()
+                    .filter(|c| {
+                        c.suite == suite && c.split == split && c.protocol == protocol && c.steps == steps
+                    })
+                    .collect();
+                let agg = aggregate(&here)?;
+                let find = |d: &str, m: &str| {
+                    here.iter().find(|c| c.dataset == d && c.method == m).map(|c| (*c).clone())
+                };
+                let datasets: Vec<&str> = agg.datasets.iter().map(String::as_str).collect();
+                let versus = comparisons(&find, &datasets, "DTR", &AGGREGATE_CORE[1..]);
+                Some(serde_json::json!({"suite": suite, "split": split, "protocol": protocol, "steps": steps,
+                    "aggregate": agg, "comparisons": versus}))
+            })
+            .collect();
+        let stale: Vec<serde_json::Value> = stale_cells(&records)
+            .into_iter()
+            .map(|(why, cells)| serde_json::json!({"why": why, "cells": cells}))
+            .collect();
+        return print_json(
+            &serde_json::json!({ "records": records.len(), "cells": cells, "aggregates": aggregates, "stale": stale }),
+        );
     }
     print!("{text}");
     Ok(())

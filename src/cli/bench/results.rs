@@ -97,6 +97,10 @@ pub struct RunRecord {
     pub eval_seconds: f64,
     /// The machine it ran on.
     pub machine: String,
+    /// How the validation split chose its tuned setting (the setting itself is in `inputs`):
+    /// each grid value's mean validation score.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tuning: Option<Value>,
     /// When it finished (Unix seconds).
     pub finished_unix: u64,
 }
@@ -116,6 +120,65 @@ pub fn identity(inputs: &Value) -> Value {
         }
     }
     inputs
+}
+
+/// The revisions of everything that decides the outcome of the run these inputs describe:
+/// the environment's dynamics, the dataset generator and the teacher (generated datasets),
+/// the reward learner, the policy learner and the evaluator, each the `REVISION` its module
+/// declares. `None` for inputs that do not name a learner and an environment (`peer` records).
+pub fn revisions(inputs: &Value) -> Option<Value> {
+    use crate::learn::{dtr, evaluate, iql, reward, td3bc, teachers};
+    let command = inputs["command"].as_array()?;
+    let flag = |name: &str| command.windows(2).find(|w| w[0] == name).and_then(|w| w[1].as_str());
+    let (algo, env) = (flag("--algo")?, flag("--env")?);
+    let learner = match algo {
+        "dt" | "dtr" => dtr::REVISION,
+        "iql" => iql::REVISION,
+        "td3bc" => td3bc::REVISION,
+        _ => return None,
+    };
+    let mut out = serde_json::Map::new();
+    out.insert("env".into(), crate::envs::dynamics_revision(env)?.into());
+    out.insert("learner".into(), format!("{algo}@{learner}").into());
+    out.insert("reward".into(), reward::REVISION.into());
+    out.insert("evaluation".into(), evaluate::REVISION.into());
+    if let Some(policy) = inputs["preparation"]["policy"].as_str() {
+        let kind: crate::data::generate::PolicyKind = policy.parse().ok()?;
+        let generator = format!("{}/{policy}@{}", crate::data::generate::REVISION, kind.revision());
+        out.insert("generator".into(), generator.into());
+        out.insert("teacher".into(), teachers::REVISION.into());
+    }
+    Some(Value::Object(out))
+}
+
+/// Why a record counts toward no cell, or `None` when it is current: made by a committed tree
+/// under the whole-pipeline protocol, with the revisions today's code declares. A stale record
+/// is kept (never edited or deleted) and listed by `bench report` and `bench stale`.
+pub fn staleness(r: &RunRecord) -> Option<String> {
+    if r.commit.ends_with("-dirty") || r.commit == "unknown" {
+        return Some(format!("made from an uncommitted tree ({})", r.commit));
+    }
+    let Some(recorded) = r.inputs.get("revisions") else {
+        return Some(
+            "made before records carried revisions (one dataset, label set and reward for every seed)".into(),
+        );
+    };
+    let Some(now) = revisions(&r.inputs) else {
+        return Some("names no learner and environment of today's code".into());
+    };
+    if recorded == &now {
+        return None;
+    }
+    let changed: Vec<String> = now
+        .as_object()
+        .into_iter()
+        .flatten()
+        .filter(|(k, v)| recorded.get(k.as_str()) != Some(*v))
+        .map(|(k, v)| {
+            format!("{k} {} → {v}", recorded.get(k.as_str()).map_or("none".into(), |x| x.to_string()))
+        })
+        .collect();
+    Some(format!("revisions changed since: {}", changed.join(", ")))
 }
 
 /// The record of a run with these inputs' [`identity`] under `root`: at its own path, or an
@@ -281,6 +344,7 @@ pub(super) mod tests {
             train_seconds: 10.0,
             eval_seconds: 1.0,
             machine: "m".into(),
+            tuning: None,
             finished_unix: finished,
         }
     }

@@ -19,6 +19,11 @@
 //!   R0/max_timestep per step; the candidates' actions are scored by the target critic and the
 //!   best taken (argmax, the paper) or sampled from softmax(Q) over 50 noisy copies (the code).
 
+/// Revision of DTR and Pb-DT, for the results' records: raise it when a change alters what a
+/// run learns (the parity checks moving beyond their tolerances, a new default, a fixed bug).
+/// A change within float rounding (a faster kernel that keeps every parity check) keeps it.
+pub const REVISION: u32 = 1;
+
 mod config;
 mod policy;
 mod trainer;

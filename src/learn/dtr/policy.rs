@@ -327,7 +327,13 @@ fn argmax(q: &[f32]) -> usize {
 
 fn sample_softmax<R: Rng>(q: &[f32], rng: &mut R) -> usize {
     let max = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let w: Vec<f64> = q.iter().map(|v| f64::from(v - max).exp()).collect();
+    let temperature =
+        if crate::learn::mutations::active(crate::learn::mutations::Mutation::SoftmaxTemperature) {
+            2.0
+        } else {
+            1.0
+        };
+    let w: Vec<f64> = q.iter().map(|v| (f64::from(v - max) / temperature).exp()).collect();
     let total: f64 = w.iter().sum();
     let mut u = rng.random::<f64>() * total;
     for (i, x) in w.iter().enumerate() {

@@ -249,7 +249,13 @@ impl DtrTrainer {
             };
             let q_loss = mean(qx).neg() / denom.max(1e-12);
             out.q = scalar(&q_loss);
-            loss = loss + q_loss.mul_scalar(out.eta);
+            let weight = if crate::learn::mutations::active(crate::learn::mutations::Mutation::DoubleQWeight)
+            {
+                2.0 * out.eta
+            } else {
+                out.eta
+            };
+            loss = loss + q_loss.mul_scalar(weight);
         }
         out.actor = scalar(&loss);
         let actor = self.actor.clone();

@@ -13,6 +13,10 @@
 //! Dimension letters: `B` pairs in a batch, `L` steps per segment (the longest in the batch;
 //! shorter segments are masked), `I` = obs + action width, `M` members.
 
+/// Revision of the reward learner and relabeling, for the results' records: raise it when a
+/// change alters the trained ensemble or the rewards it writes (beyond float rounding).
+pub const REVISION: u32 = 1;
+
 mod ensemble;
 mod trainer;
 

@@ -15,6 +15,12 @@
 //! every method the wall time the DTR run took under `steps` on the same dataset and seed, as
 //! steps at the method's own measured pace there (so it runs after `steps`).
 //!
+//! Two splits (`--split`): `test` makes the table's runs (pipeline seeds 0.., final episodes
+//! from 2 000 000), `validation` the tuning sweep's (pipeline seeds 100.., final episodes from
+//! 3 000 000, in-training ones from 4 000 000): each learner over its named grid
+//! ([`tasks::GRIDS`]), and a test run takes the value its dataset's validation records chose
+//! ([`runs::tuned_setting`]). A seed is the whole pipeline ([`prepare::Pipeline`]).
+//!
 //! Every step is a `preflab` subcommand run as a child process into a folder under `--out`, and
 //! a step whose output exists is skipped, so an interrupted bench resumes where it stopped (a
 //! half-trained run resumes from its checkpoint).
@@ -27,13 +33,13 @@ mod tasks;
 use crate::cli::print_json;
 use anyhow::{Context, bail};
 use d4rl::PAPER_METHODS;
-use prepare::preparation;
-use runs::{Recorder, run_method};
+use prepare::{Pipeline, preparation};
+use runs::{Recorder, run_method, tuned_setting};
 use serde_json::Value;
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
-use tasks::{Budget, METHODS, Method, Task};
+use tasks::{Budget, GRIDS, METHODS, Method, Split, Task};
 
 /// Arguments of `preflab bench paper`.
 #[derive(Debug, clap::Args)]
@@ -54,9 +60,20 @@ pub struct Args {
     /// end to end without the downloads, not a measurement. Default datasets: hopper-medium-replay-v2.
     #[arg(long)]
     generate: bool,
-    /// Seeds per method (default: 3; d4rl: the paper's 5; --quick: 1 on d4rl).
+    /// Seeds per method (default: 5; the validation split 1 per grid value; --quick: 3, 1 on
+    /// d4rl). Seed i is the whole pipeline's: dataset, labels, reward and policy.
     #[arg(long)]
     seeds: Option<u64>,
+    /// `test` (the table's runs: pipeline seeds from 0, final episodes from seed 2 000 000) or
+    /// `validation` (the tuning sweep: each method over its grid, pipeline seeds from 100,
+    /// final episodes from 3 000 000). Test runs take the setting validation chose.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Parts of the pipeline held at the split's first seed instead of drawn from the run's
+    /// seed: any of data, labels, reward (e.g. `--fix data,labels`: only the reward and the
+    /// policy vary). Records say what varied.
+    #[arg(long, value_delimiter = ',')]
+    fix: Vec<String>,
     /// A run of minutes: smaller datasets, networks and budgets (a smoke test of the whole
     /// pipeline, not a measurement).
     #[arg(long)]
@@ -64,7 +81,8 @@ pub struct Args {
     /// Only these datasets (names as in the table; default: all).
     #[arg(long, value_delimiter = ',')]
     datasets: Vec<String>,
-    /// Only these methods (names as in the table, e.g. `DTR,Pb-DT`; default: all).
+    /// Only these methods (names as in the table, e.g. `DTR,Pb-DT`; `DTR default` is DTR
+    /// without its tuned setting; default: all, or the four tuned ones under validation).
     #[arg(long, value_delimiter = ',')]
     methods: Vec<String>,
     /// `steps` (equal gradient steps), `wallclock` (equal time, after `steps`), or both
@@ -151,7 +169,7 @@ pub(super) fn stats(x: &[f64]) -> (f64, f64, f64) {
 /// Runs the benchmark.
 pub fn run(a: Args) -> anyhow::Result<()> {
     let t0 = Instant::now();
-    let b = Budget::new(&a);
+    let b = Budget::new(&a)?;
     if b.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
@@ -168,7 +186,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // d4rl defaults to the methods the paper reports.
     let default_methods: &[&str] = if a.suite == "d4rl" { &PAPER_METHODS[..4] } else { &[] };
     // Table order: the known methods first, then the variants as asked.
-    let methods: Vec<Method> = if asked_methods.is_empty() {
+    let mut methods: Vec<Method> = if asked_methods.is_empty() && b.split == Split::Validation {
+        GRIDS.iter().filter_map(|g| METHODS.iter().find(|m| m.0 == g.1)).map(Method::of).collect()
+    } else if asked_methods.is_empty() {
         METHODS
             .iter()
             .filter(|m| default_methods.is_empty() || default_methods.contains(&m.0))
@@ -176,8 +196,26 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .collect()
     } else {
         let known = METHODS.iter().filter(|m| a.methods.iter().any(|x| x == m.0)).map(Method::of);
-        known.chain(asked_methods.into_iter().filter(|m| m.name.contains('+'))).collect()
+        let others = asked_methods.into_iter().filter(|m| m.name.contains('+') || m.untuned);
+        known.chain(others).collect()
     };
+    if b.split == Split::Validation {
+        // The sweep: every grid value of each asked learner, as a `+NAME=VALUE` column.
+        let mut sweep = Vec::new();
+        for m in &methods {
+            let Some((base, param, values)) = tasks::grid(m.algo).filter(|g| g.0 == m.name) else {
+                bail!(
+                    "--split validation tunes {} over their grids; {} has none",
+                    GRIDS.iter().map(|g| g.1).collect::<Vec<_>>().join(", "),
+                    m.name
+                );
+            };
+            for v in values {
+                sweep.push(Method::parse(&format!("{base}+{param}={v}"))?);
+            }
+        }
+        methods = sweep;
+    }
     let dtr = Method::of(METHODS.iter().find(|m| m.0 == "DTR").expect("DTR is a method"));
     let dtr = &dtr;
     let steps_of = |m: &Method| if m.is_baseline() { b.baseline_steps } else { b.steps };
@@ -198,24 +236,37 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let rec = Recorder { suite: &a.suite, results };
     for protocol in protocols.iter().copied() {
         for t in &tasks {
-            let prep = preparation(t, &b)?;
             for m in &methods {
+                // An untuned column where validation chose the default is the tuned column.
+                if m.untuned
+                    && let Some((_, why)) =
+                        tuned_setting(t, &Method { untuned: false, ..m.clone() }, &b, &rec)?
+                    && why["setting"] == why["default"]
+                {
+                    eprintln!(
+                        "{}: {} chose the default ({}): no separate column",
+                        t.name, m.name, why["default"]
+                    );
+                    continue;
+                }
                 let (mut last, mut last_se, mut best, mut curves) =
                     (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-                for seed in 0..b.seeds {
+                for seed in (0..b.seeds).map(|i| b.split.first_seed() + i) {
+                    let pipe = Pipeline::of(t, &b, seed);
+                    let prep = preparation(t, &b, &pipe)?;
                     let budget = if protocol == "steps" {
                         steps_of(m)
                     } else {
                         // DTR's training time under `steps`, at this method's own training
                         // pace under `steps` (evaluations left out of both).
-                        let reference = run_method(t, &prep, dtr, seed, &b, "steps", b.steps, &rec)?;
-                        let own = run_method(t, &prep, m, seed, &b, "steps", steps_of(m), &rec)?;
+                        let reference = run_method(t, &pipe, &prep, dtr, seed, &b, "steps", b.steps, &rec)?;
+                        let own = run_method(t, &pipe, &prep, m, seed, &b, "steps", steps_of(m), &rec)?;
                         let pace = own.steps as f64 / own.train_seconds;
                         ((reference.train_seconds * pace).round() as usize).clamp(10, 1_000_000)
                     };
                     // DTR under `wallclock` is its own `steps` run.
                     let as_run = if m.name == dtr.name { "steps" } else { protocol };
-                    let r = run_method(t, &prep, m, seed, &b, as_run, budget, &rec)
+                    let r = run_method(t, &pipe, &prep, m, seed, &b, as_run, budget, &rec)
                         .with_context(|| format!("{} on {} seed {seed} ({protocol})", m.name, t.name))?;
                     let best_in_training = r.curve.iter().map(|p| p.score).fold(f64::NAN, f64::max);
                     last.push(r.final_eval.score);
@@ -322,12 +373,14 @@ fn print_tables(tasks: &[Task], methods: &[Method], cells: &[Value], protocols: 
             for t in tasks {
                 print!("{:<28}", t.name);
                 for (j, m) in methods.iter().enumerate() {
-                    let cell = cells
-                        .iter()
-                        .find(|c| {
-                            c["protocol"] == protocol && c["dataset"] == t.name && c["method"] == m.name
-                        })
-                        .expect("every cell ran");
+                    let width = if with_paper { 35 } else { 27 };
+                    // An untuned column is not run where validation chose the default.
+                    let Some(cell) = cells.iter().find(|c| {
+                        c["protocol"] == protocol && c["dataset"] == t.name && c["method"] == m.name
+                    }) else {
+                        print!(" | {:^width$}", "(= tuned)");
+                        continue;
+                    };
                     let xs: Vec<f64> =
                         cell[which].as_array().unwrap().iter().filter_map(Value::as_f64).collect();
                     let (mean, sd, hw) = stats(&xs);

@@ -1,5 +1,10 @@
-//! A task's data made once per bench folder: the dataset, its labels, the reward ensemble and
+//! A task's data made once per pipeline seed: the dataset, its labels, the reward ensemble and
 //! the relabeled files, each step skipped when its output exists and was made the same way.
+//!
+//! A run's seed is the whole pipeline's ([`Pipeline`]): seed i generates its own dataset, asks
+//! its own queries of the teacher and initializes its own reward ensemble, so the spread over
+//! seeds holds the reward's bias as well as the policy's. `--fix` holds parts at the split's
+//! first seed. A D4RL task's dataset and crowd labels are files: only its reward varies.
 
 use super::tasks::{Budget, Task, TaskData};
 use super::{preflab, s};
@@ -7,11 +12,50 @@ use anyhow::{Context, bail};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
-/// What a task's folder was prepared from: for d4rl the SHA-256 of the dataset file and of
-/// the task's label triple, for built-in datasets what was generated; and the labels' and the
-/// reward's sizes.
-pub(super) fn preparation(t: &Task, b: &Budget) -> anyhow::Result<Value> {
+/// The seeds of one pipeline of a task and the folder its data are made in.
+pub(super) struct Pipeline {
+    /// Seed of the generated dataset (`dataset generate --seed`).
+    pub(super) data: u64,
+    /// Seed of the teacher's queries and answers (`labels teach --seed`).
+    pub(super) labels: u64,
+    /// Seed of the reward ensemble's initialization and batches.
+    pub(super) reward: u64,
+    /// Where its dataset, labels, reward and relabeled files are made.
+    pub(super) dir: PathBuf,
+}
+
+impl Pipeline {
+    /// The pipeline of run seed `seed`: every part drawn from it but those `--fix` holds.
+    pub(super) fn of(t: &Task, b: &Budget, seed: u64) -> Pipeline {
+        let base = b.split.first_seed();
+        let generated = matches!(t.data, TaskData::Generate(_));
+        let pick = |part: &str| {
+            let files = !generated && part != "reward";
+            if files || b.fix.iter().any(|f| f == part) { base } else { seed }
+        };
+        let (data, labels, reward) = (pick("data"), pick("labels"), pick("reward"));
+        let dir = t.dir.join(format!("pipeline-d{data}-l{labels}-r{reward}"));
+        Pipeline { data, labels, reward, dir }
+    }
+
+    /// The unlabeled dataset.
+    pub(super) fn dataset(&self, t: &Task) -> PathBuf {
+        match &t.data {
+            TaskData::Generate(_) => self.dir.join("dataset.hdf5"),
+            TaskData::D4rl { file, .. } => file.clone(),
+        }
+    }
+}
+
+/// What a task's pipeline was prepared from: for d4rl the SHA-256 of the dataset file and of
+/// the task's label triple, for built-in datasets what was generated; the labels' and the
+/// reward's sizes; and the pipeline's seeds.
+pub(super) fn preparation(t: &Task, b: &Budget, pipe: &Pipeline) -> anyhow::Result<Value> {
     let mut record = serde_json::Map::new();
+    record.insert(
+        "pipeline".into(),
+        serde_json::json!({"data_seed": pipe.data, "labels_seed": pipe.labels, "reward_seed": pipe.reward}),
+    );
     match &t.data {
         TaskData::Generate(ds) => {
             record.insert("env".into(), s(ds.env).into());
@@ -66,13 +110,13 @@ pub(super) fn check_prepared(dir: &Path, now: &Value) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Labels, reward and relabeled datasets of one task (each skipped when it exists).
-pub(super) fn prepare(t: &Task, b: &Budget, prep: &Value) -> anyhow::Result<()> {
-    let dir = &t.dir;
+/// Dataset, labels, reward and relabeled datasets of one pipeline (each skipped when it exists).
+pub(super) fn prepare(t: &Task, b: &Budget, pipe: &Pipeline, prep: &Value) -> anyhow::Result<()> {
+    let dir = &pipe.dir;
     std::fs::create_dir_all(dir)?;
     check_prepared(dir, prep)?;
     let p = |f: &str| dir.join(f).display().to_string();
-    let dataset = t.dataset().display().to_string();
+    let dataset = pipe.dataset(t).display().to_string();
     match &t.data {
         TaskData::Generate(ds) => {
             if !dir.join("dataset.hdf5").exists() {
@@ -87,7 +131,7 @@ pub(super) fn prepare(t: &Task, b: &Budget, prep: &Value) -> anyhow::Result<()> 
                     s("--steps"),
                     s(steps),
                     s("--seed"),
-                    s(0),
+                    s(pipe.data),
                     s("--out"),
                     p("dataset.hdf5"),
                 ])?;
@@ -104,6 +148,8 @@ pub(super) fn prepare(t: &Task, b: &Budget, prep: &Value) -> anyhow::Result<()> 
                     s(b.queries),
                     s("--len"),
                     s(b.segment),
+                    s("--seed"),
+                    s(pipe.labels),
                     s("--out"),
                     p("labels.jsonl"),
                 ])?;
@@ -138,6 +184,8 @@ pub(super) fn prepare(t: &Task, b: &Budget, prep: &Value) -> anyhow::Result<()> 
             p("labels.jsonl"),
             s("--out"),
             p("reward"),
+            s("--set"),
+            format!("seed={}", pipe.reward),
         ];
         if let Some(epochs) = b.reward_epochs {
             a.extend([s("--set"), format!("max_epochs={epochs}")]);

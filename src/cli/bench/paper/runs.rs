@@ -1,18 +1,14 @@
 //! One method's run on one task and seed: its training command, the record that makes it
 //! skippable, and the final evaluation of its last policy on fresh episodes.
 
-use super::prepare::prepare;
-use super::tasks::{Budget, Method, Task};
+use super::prepare::{Pipeline, prepare};
+use super::tasks::{Budget, Method, Split, Task, grid};
 use super::{preflab, s};
 use crate::cli::bench::results::{self, CurvePoint, FinalEval, RunRecord, slug};
 use crate::learn::run::RunDir;
 use anyhow::{Context, bail};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-
-/// The final evaluation's first seed: past every seed an evaluation during training uses
-/// (`train --eval-seed` is 1 000 000, and an evaluation runs at most 1000 episodes).
-pub(super) const FINAL_SEED: u64 = 2_000_000;
 
 /// The evaluations of a finished run, from its metrics log.
 pub(super) fn curve(out: &Path) -> Vec<CurvePoint> {
@@ -56,12 +52,74 @@ pub(super) struct Recorder<'a> {
     pub(super) results: Option<PathBuf>,
 }
 
+/// The setting a test run of `method` on task `t` takes from the validation split: the grid
+/// value of its learner ([`grid`]) whose current validation records of this dataset and budget
+/// have the best mean final score (the default on a tie), as `NAME=VALUE`, with the means
+/// that chose it. `None` for a learner without a grid, an untuned column, or the validation
+/// split itself. Refused when a grid value has no current validation record.
+pub(super) fn tuned_setting(
+    t: &Task,
+    method: &Method,
+    b: &Budget,
+    rec: &Recorder<'_>,
+) -> anyhow::Result<Option<(String, Value)>> {
+    let Some((base, param, values)) = grid(method.algo) else { return Ok(None) };
+    if b.split == Split::Validation || method.untuned {
+        return Ok(None);
+    }
+    let Some(root) = &rec.results else {
+        bail!(
+            "{} on {}: the test split takes its {param} from validation records, and this bench keeps none (give --results)",
+            method.name,
+            t.name
+        );
+    };
+    let records = results::load_all(root)?;
+    let mut means = serde_json::Map::new();
+    let mut best: Option<(f64, &str)> = None;
+    for value in values {
+        let name = format!("{base}+{param}={value}");
+        let scores: Vec<f64> = records
+            .iter()
+            .filter(|r| r.suite == rec.suite && r.dataset == t.name && r.method == name)
+            .filter(|r| r.inputs["split"] == "validation" && r.inputs["table_steps"] == b.steps)
+            .filter(|r| results::staleness(r).is_none())
+            .map(|r| r.final_eval.score)
+            .filter(|x| x.is_finite())
+            .collect();
+        if scores.is_empty() {
+            bail!(
+                "{} on {}: no current validation record of {name} at {} steps; run the sweep first: \
+                 preflab bench paper --split validation --datasets {} --methods {base} --steps {}",
+                method.name,
+                t.name,
+                b.steps,
+                t.name,
+                b.steps
+            );
+        }
+        let mean = scores.iter().sum::<f64>() / scores.len() as f64;
+        means.insert(value.to_string(), serde_json::json!({"mean": mean, "seeds": scores.len()}));
+        // Strictly better: the default (the grid's first value) wins a tie.
+        if best.is_none_or(|(m, _)| mean > m) {
+            best = Some((mean, value));
+        }
+    }
+    let (_, value) = best.expect("a grid has values");
+    let chosen = format!("{param}={value}");
+    Ok(Some((
+        chosen.clone(),
+        serde_json::json!({"setting": chosen, "default": format!("{param}={}", values[0]), "validation": means}),
+    )))
+}
+
 /// Trains one method on one task and seed for `steps` into `dir/protocol/slug-seedN`, then
 /// evaluates its last policy on `final_episodes` fresh episodes, and records both. A run
 /// whose record exists (same inputs) is taken from it; a half-trained one resumes.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn run_method(
     t: &Task,
+    pipe: &Pipeline,
     prep: &Value,
     method: &Method,
     seed: u64,
@@ -71,15 +129,16 @@ pub(super) fn run_method(
     rec: &Recorder<'_>,
 ) -> anyhow::Result<RunRecord> {
     let (name, algo, reward, sets) = (method.name.as_str(), method.algo, method.reward, &method.sets);
-    let out = t.dir.join(protocol).join(format!("{}-seed{seed}", slug(name)));
+    let out = t.dir.join(b.split.name()).join(protocol).join(format!("{}-seed{seed}", slug(name)));
     let file = if reward == "relabeled-raw" { "relabeled-raw.hdf5" } else { "relabeled.hdf5" };
+    let tuned = tuned_setting(t, method, b, rec)?;
     let dt_like = algo == "dt" || algo == "dtr";
     let mut a = vec![
         s("train"),
         s("--algo"),
         s(algo),
         s("--dataset"),
-        t.dir.join(file).display().to_string(),
+        pipe.dir.join(file).display().to_string(),
         s("--env"),
         t.env.clone(),
     ];
@@ -93,6 +152,9 @@ pub(super) fn run_method(
         s(50),
         s("--json"),
     ]);
+    if b.split != Split::Test {
+        a.extend([s("--eval-seed"), s(b.split.eval_seed())]);
+    }
     if reward == "ground-truth" {
         a.extend([s("--reward"), s("ground-truth")]);
     }
@@ -114,6 +176,8 @@ pub(super) fn run_method(
         }
         all_sets.extend(b.mlp_sets.iter().map(|x| x.to_string()));
     }
+    // The validation split's choice, then the method's own (an ablation's η_max = 0 wins).
+    all_sets.extend(tuned.iter().map(|(set, _)| set.clone()));
     all_sets.extend(sets.iter().cloned());
     for x in all_sets {
         a.extend([s("--set"), x]);
@@ -122,11 +186,16 @@ pub(super) fn run_method(
     let mut print = a.clone();
     print.push(s("--print-config"));
     let config: Value = serde_json::from_str(preflab(&print)?.trim()).context("train --print-config")?;
-    let inputs = serde_json::json!({
+    let mut inputs = serde_json::json!({
         "suite": rec.suite, "dataset": t.name, "preparation": prep, "method": name, "protocol": protocol,
         "command": portable(&a, &t.dir), "config": config, "table_steps": b.steps,
-        "final_eval": {"episodes": b.final_episodes, "seed": FINAL_SEED},
+        "final_eval": {"episodes": b.final_episodes, "seed": b.split.final_seed()},
+        "split": b.split.name(),
     });
+    if let Some((setting, _)) = &tuned {
+        inputs["tuned"] = Value::String(setting.clone());
+    }
+    inputs["revisions"] = results::revisions(&inputs).context("the revisions of a bench run")?;
     let hash = results::hash_inputs(&results::identity(&inputs));
     let record_path =
         rec.results.as_ref().map(|r| results::record_path(r, rec.suite, &t.name, name, seed, &hash));
@@ -135,7 +204,7 @@ pub(super) fn run_method(
     {
         return Ok(r);
     }
-    prepare(t, b, prep).with_context(|| format!("preparing {}", t.name))?;
+    prepare(t, b, pipe, prep).with_context(|| format!("preparing {}", t.name))?;
     let finished = std::fs::read_to_string(RunDir::new(&out).run_json())
         .ok()
         .and_then(|text| serde_json::from_str::<Value>(&text).ok())
@@ -188,6 +257,7 @@ pub(super) fn run_method(
         train_seconds: summary["train_seconds"].as_f64().unwrap_or(f64::NAN),
         eval_seconds: summary["eval_seconds"].as_f64().unwrap_or(f64::NAN),
         machine: results::machine(),
+        tuning: tuned.map(|(_, why)| why),
         finished_unix: std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_secs()),
@@ -198,13 +268,13 @@ pub(super) fn run_method(
     Ok(r)
 }
 
-/// The last policy of the run in `out` on `final_episodes` episodes from [`FINAL_SEED`]
+/// The last policy of the run in `out` on `final_episodes` episodes from the split's final seed
 /// (kept in `out/final-eval.json`, reused when it was made with the same episodes).
 pub(super) fn final_evaluation(t: &Task, out: &Path, b: &Budget) -> anyhow::Result<FinalEval> {
     let kept = out.join("final-eval.json");
     let report: Value =
         match std::fs::read_to_string(&kept).ok().and_then(|x| serde_json::from_str::<Value>(&x).ok()) {
-            Some(v) if v["episodes"] == b.final_episodes && v["seed"] == FINAL_SEED => v,
+            Some(v) if v["episodes"] == b.final_episodes && v["seed"] == b.split.final_seed() => v,
             _ => {
                 let mut a = vec![
                     s("eval"),
@@ -215,7 +285,7 @@ pub(super) fn final_evaluation(t: &Task, out: &Path, b: &Budget) -> anyhow::Resu
                     s("--episodes"),
                     s(b.final_episodes),
                     s("--seed"),
-                    s(FINAL_SEED),
+                    s(b.split.final_seed()),
                     s("--json"),
                 ];
                 if let Some(d) = &b.device {
@@ -230,7 +300,7 @@ pub(super) fn final_evaluation(t: &Task, out: &Path, b: &Budget) -> anyhow::Resu
         };
     Ok(FinalEval {
         episodes: b.final_episodes,
-        seed: FINAL_SEED,
+        seed: b.split.final_seed(),
         score: report["normalized_score_mean"].as_f64().unwrap_or(f64::NAN),
         se: report["normalized_score_se"].as_f64(),
         return_mean: report["return_mean"].as_f64().unwrap_or(f64::NAN),

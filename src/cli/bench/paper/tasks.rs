@@ -13,8 +13,8 @@ pub(super) struct DatasetSpec {
     pub(super) env: &'static str,
     pub(super) policy: &'static str,
     pub(super) steps: usize,
-    /// Settings of DTR's runs on this dataset (its η_max, as the paper's Table D3 sets one per
-    /// task), chosen from the 5k-step sweep in README "Where DTR stands".
+    /// Fixed settings of DTR's runs on this dataset (none today: η_max is tuned per dataset on
+    /// the validation split, [`GRIDS`]).
     pub(super) dtr_sets: &'static [&'static str],
 }
 
@@ -45,16 +45,6 @@ pub(super) enum TaskData {
     D4rl { file: PathBuf, labels: PathBuf },
 }
 
-impl Task {
-    /// The unlabeled dataset.
-    pub(super) fn dataset(&self) -> PathBuf {
-        match &self.data {
-            TaskData::Generate(_) => self.dir.join("dataset.hdf5"),
-            TaskData::D4rl { file, .. } => file.clone(),
-        }
-    }
-}
-
 pub(super) const BUILTIN: [DatasetSpec; 8] = [
     DatasetSpec {
         name: "maze-medium-replay",
@@ -82,9 +72,7 @@ pub(super) const BUILTIN: [DatasetSpec; 8] = [
         env: "point-maze-umaze-dense",
         policy: "medium-replay",
         steps: 30_000,
-        // Its replay data hold near-optimal paths: less Q weight, more copying (69.1 ± 1.6
-        // against 61.1 ± 1.5 with 1.0 at 5k steps, 2 seeds).
-        dtr_sets: &["eta_max=0.25"],
+        dtr_sets: &[],
     },
     DatasetSpec {
         name: "pendulum-replay",
@@ -148,24 +136,42 @@ pub(super) struct Method {
     pub(super) algo: &'static str,
     pub(super) reward: &'static str,
     pub(super) sets: Vec<String>,
+    /// `<name> default`: the method with its defaults where the test split would take the
+    /// setting chosen on validation (the table shows both where they differ).
+    pub(super) untuned: bool,
 }
 
 impl Method {
     pub(super) fn of(m: &(&'static str, &'static str, &'static str, &'static [&'static str])) -> Method {
-        Method { name: m.0.into(), algo: m.1, reward: m.2, sets: m.3.iter().map(|x| x.to_string()).collect() }
+        Method {
+            name: m.0.into(),
+            algo: m.1,
+            reward: m.2,
+            sets: m.3.iter().map(|x| x.to_string()).collect(),
+            untuned: false,
+        }
     }
 
-    /// A `--methods` entry: a method's name, optionally followed by `+NAME=VALUE` settings.
+    /// A `--methods` entry: a method's name, optionally followed by `+NAME=VALUE` settings, or
+    /// `<name> default` (the method untuned).
     pub(super) fn parse(text: &str) -> anyhow::Result<Method> {
-        let mut parts = text.split('+');
+        let (text_base, untuned) = match text.strip_suffix(" default") {
+            Some(base) if !base.contains('+') => (base, true),
+            _ => (text, false),
+        };
+        let mut parts = text_base.split('+');
         let base = parts.next().unwrap_or_default();
         let Some(m) = METHODS.iter().find(|x| x.0 == base) else {
             bail!(
-                "--methods {text}: one of {} (optionally with +NAME=VALUE settings)",
+                "--methods {text}: one of {} (optionally with +NAME=VALUE settings, or ` default` after the name)",
                 METHODS.iter().map(|x| x.0).collect::<Vec<_>>().join(", ")
             );
         };
+        if untuned && grid(m.1).is_none() {
+            bail!("--methods {text}: {base} has no tuned setting, so no default column");
+        }
         let mut method = Method::of(m);
+        method.untuned = untuned;
         for set in parts {
             if !set.contains('=') || set.starts_with('=') {
                 bail!("--methods {text}: {set:?} is not NAME=VALUE");
@@ -181,6 +187,81 @@ impl Method {
         self.algo == "iql" || self.algo == "td3bc"
     }
 }
+
+/// Each learner's tuned setting and its grid, the values the validation split tries (the same
+/// budget for every method: two values, the first its default). A test run takes the value
+/// with the best mean final score on the validation runs of its dataset; ablations and `… EN`
+/// columns take their learner's. DTR: η_max, the Q term's weight (the paper's Table D3 sets one
+/// per task). Pb-DT: its return target as a multiple of the dataset's best return (the DT
+/// setting the literature finds most sensitive). Pb-IQL: the AWR temperature β (IQL uses 3 on
+/// locomotion, 10 on AntMaze). Pb-TD3BC: α, the Q term's weight (2.5 in TD3+BC's paper).
+pub(super) const GRIDS: [(&str, &str, &str, [&str; 2]); 4] = [
+    ("iql", "Pb-IQL", "beta", ["3.0", "10.0"]),
+    ("td3bc", "Pb-TD3BC", "alpha", ["2.5", "10.0"]),
+    ("dt", "Pb-DT", "rtg_multipliers", ["[1.0]", "[1.5]"]),
+    ("dtr", "DTR", "eta_max", ["1.0", "0.25"]),
+];
+
+/// The grid of a learner: (the method whose validation runs tune it, its setting, values).
+pub(super) fn grid(algo: &str) -> Option<(&'static str, &'static str, [&'static str; 2])> {
+    GRIDS.iter().find(|g| g.0 == algo).map(|g| (g.1, g.2, g.3))
+}
+
+/// Which runs a bench makes: the table's (`test`) or the tuning sweep's (`validation`). Their
+/// pipeline seeds and their evaluation episodes are disjoint, and each record says which.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Split {
+    Test,
+    Validation,
+}
+
+impl Split {
+    pub(super) fn parse(text: &str) -> anyhow::Result<Split> {
+        match text {
+            "test" => Ok(Split::Test),
+            "validation" => Ok(Split::Validation),
+            _ => bail!("--split {text}: test or validation"),
+        }
+    }
+
+    pub(super) fn name(self) -> &'static str {
+        match self {
+            Split::Test => "test",
+            Split::Validation => "validation",
+        }
+    }
+
+    /// The first pipeline seed (data, labels, reward and policy of seed i are drawn from
+    /// `first_seed + i`).
+    pub(super) fn first_seed(self) -> u64 {
+        match self {
+            Split::Test => 0,
+            Split::Validation => 100,
+        }
+    }
+
+    /// Episode 0's seed of the final evaluation, the number a record reports: past every seed
+    /// an evaluation during training uses (an evaluation runs at most 1000 episodes).
+    pub(super) fn final_seed(self) -> u64 {
+        match self {
+            Split::Test => 2_000_000,
+            Split::Validation => 3_000_000,
+        }
+    }
+
+    /// Episode 0's seed of the evaluations during training (`train --eval-seed`; the test
+    /// split keeps train's default).
+    pub(super) fn eval_seed(self) -> u64 {
+        match self {
+            Split::Test => 1_000_000,
+            Split::Validation => 4_000_000,
+        }
+    }
+}
+
+/// The parts of the pipeline a run's seed draws (`--fix` holds some at the split's first
+/// seed, for an ablation of what varies).
+pub(super) const PARTS: [&str; 3] = ["data", "labels", "reward"];
 
 /// Sizes of one bench: datasets, labels, training and evaluation.
 pub(super) struct Budget {
@@ -204,6 +285,10 @@ pub(super) struct Budget {
     pub(super) mlp_sets: Vec<&'static str>,
     /// Device of every run, as the commands spell it.
     pub(super) device: Option<String>,
+    /// The table's runs or the tuning sweep's.
+    pub(super) split: Split,
+    /// Parts of the pipeline held at the split's first seed ([`PARTS`]).
+    pub(super) fix: Vec<String>,
 }
 
 pub(super) const TINY_DT: [&str; 7] = [
@@ -217,7 +302,7 @@ pub(super) const TINY_DT: [&str; 7] = [
 ];
 
 impl Budget {
-    pub(super) fn new(a: &Args) -> Budget {
+    pub(super) fn new(a: &Args) -> anyhow::Result<Budget> {
         let d4rl = a.suite == "d4rl";
         let quick = Budget {
             dataset_scale: 0.2,
@@ -235,6 +320,8 @@ impl Budget {
             dt_sets: TINY_DT.to_vec(),
             mlp_sets: vec!["hidden=64"],
             device: None,
+            split: Split::Test,
+            fix: vec![],
         };
         let mut b = match (d4rl, a.quick) {
             (false, true) => quick,
@@ -249,7 +336,7 @@ impl Budget {
                 evals: 10,
                 episodes: 10,
                 final_episodes: 50,
-                seeds: 3,
+                seeds: 5,
                 preset: None,
                 dt_sets: vec![
                     "embed_dim=128",
@@ -262,6 +349,8 @@ impl Budget {
                 ],
                 mlp_sets: vec![],
                 device: None,
+                split: Split::Test,
+                fix: vec![],
             },
             // Stand-ins (--generate) of 20 000 rows, 200 oracle queries of 25 steps; one seed,
             // and the CPU preset (the paper's schedules need 50k steps).
@@ -285,6 +374,8 @@ impl Budget {
                 dt_sets: vec![],
                 mlp_sets: vec![],
                 device: None,
+                split: Split::Test,
+                fix: vec![],
             },
         };
         if let Some(steps) = a.steps {
@@ -295,11 +386,20 @@ impl Budget {
         b.eval_every = a.eval_every.or(b.eval_every);
         b.episodes = a.episodes.unwrap_or(b.episodes);
         b.final_episodes = a.final_episodes.unwrap_or(b.final_episodes);
-        b.seeds = a.seeds.unwrap_or(b.seeds);
+        b.split = Split::parse(&a.split)?;
+        // The sweep: one pipeline seed per grid value unless asked (README "Results" says why).
+        let split_seeds = if b.split == Split::Validation { 1 } else { b.seeds };
+        b.seeds = a.seeds.unwrap_or(split_seeds);
+        for part in &a.fix {
+            if !PARTS.contains(&part.as_str()) {
+                bail!("--fix {part}: any of {}", PARTS.join(", "));
+            }
+        }
+        b.fix = a.fix.clone();
         b.device = a.device.map(|d| {
             serde_json::to_value(d).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
         });
-        b
+        Ok(b)
     }
 
     /// The rows generated for built-in dataset `ds`.
