@@ -2,7 +2,7 @@
 
 Reads `preflab bench report --json` on stdin; prints, for each aggregate, rliable's IQM of
 every method, IQM(DTR) - IQM(X) and P(DTR > X) (point and 95% percentile interval, 50 000
-stratified bootstrap replicates), every cell's mean interval, and scipy's Welch test with
+stratified bootstrap replicates unless `--reps N`), every cell's mean interval, and scipy's Welch test with
 Holm's correction of DTR against the baselines. tests/rliable_crosscheck.rs compares them.
 Needs rliable 1.2.0 (with arch 7.2.0, pandas 2.3.3; scripts/requirements.txt).
 """
@@ -13,7 +13,9 @@ import numpy as np
 from rliable import library, metrics
 from scipy import stats
 
-REPS = 50_000
+# rliable's default is 50 000; `--reps N` takes fewer (its P(improvement) calls scipy's
+# Mann-Whitney per task and replicate: 50 000 take about 8 minutes here, 4000 about 40 s).
+REPS = int(sys.argv[sys.argv.index("--reps") + 1]) if "--reps" in sys.argv else 50_000
 
 
 def interval(point, ci):

@@ -24,6 +24,7 @@ use preflab::data::{Dataset, Matrix};
 use preflab::learn::checkpoint::save_module;
 use preflab::learn::dtr::{
     DtrConfig, DtrPolicy, DtrTrainer, InferenceSettings, Selection, dropout_seeds, dt_input, q_head_first,
+    softmax,
 };
 use preflab::learn::mutations::{self, Mutation};
 use preflab::learn::optim::{RecordedGradients, read_safetensors};
@@ -379,9 +380,10 @@ fn ensure(cond: bool, what: impl FnOnce() -> String) -> Check {
 #[test]
 fn dtr_steps_and_inference_match_the_pytorch_port() {
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    let c: DtrConfig = serde_json::from_value(read_json(&fixture(), "inputs.json")["config"].clone())?;
+    let c: DtrConfig =
+        serde_json::from_value(read_json(&fixture(), "inputs.json")["config"].clone()).unwrap();
     assert_eq!(c, config(), "the fixture was written for this config");
-    parity(&c)?;
+    parity(&c).unwrap();
 }
 
 /// Every check of preflab's steps and inference on config `c` against the fixture, the first
@@ -403,7 +405,7 @@ fn parity(c: &DtrConfig) -> Check {
     let ours: Vec<f32> = t.data.paths.iter().map(|p| p.len as f32 / total as f32).collect();
     close_tensor("sampling probabilities", &ours, &floats(&stats["p_sample"]), 1e-6)?;
 
-    let tmp = tempfile::tempdir()?;
+    let tmp = tempfile::tempdir().unwrap();
     let base = t.device().clone().inner();
     let weights = |t: &DtrTrainer| {
         [
@@ -512,6 +514,33 @@ fn parity(c: &DtrConfig) -> Check {
                 1e-5,
             )?;
             close_tensor(&format!("{what} Q scores"), &d.scores, &floats(&w["scores"]), 1e-4)?;
+            if selection == Selection::Softmax {
+                // The draw's distribution: softmax over the reference's Q scores (the code's
+                // `F.softmax(q_value)`), each probability to 1e-4 of the largest.
+                let reference = |q: &[f32]| -> Vec<f32> {
+                    let max = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let e: Vec<f64> = q.iter().map(|v| f64::from(v - max).exp()).collect();
+                    let total: f64 = e.iter().sum();
+                    e.iter().map(|x| (x / total) as f32).collect()
+                };
+                let q = floats(&w["scores"]);
+                let got: Vec<f32> = d.probabilities.iter().map(|p| *p as f32).collect();
+                close_tensor(&format!("{what} softmax probabilities"), &got, &reference(&q), 1e-4)?;
+                // The fixture's untrained critics score every candidate alike (a spread of
+                // ~1e-5), where any temperature gives the same draw: the same rule on those
+                // scores stretched to a spread of 4.
+                let (lo, hi) = q.iter().fold((f32::MAX, f32::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+                if hi > lo {
+                    let wide: Vec<f32> = q.iter().map(|v| (v - lo) / (hi - lo) * 4.0).collect();
+                    let got: Vec<f32> = softmax(&wide).iter().map(|p| *p as f32).collect();
+                    close_tensor(
+                        &format!("{what} softmax of stretched scores"),
+                        &got,
+                        &reference(&wide),
+                        1e-4,
+                    )?;
+                }
+            }
             ensure(d.chosen == w["chosen"].as_u64().unwrap() as usize, || {
                 format!("{what}: the chosen candidate {} against {}", d.chosen, w["chosen"])
             })?;

@@ -2,10 +2,12 @@
 //! the committed records (stale ones included: the estimators, not the records, are checked):
 //! each method's IQM over the datasets, IQM(DTR) − IQM(X) and P(DTR > X) with their 95%
 //! stratified bootstrap intervals, DTR's per-cell intervals, Welch's p of DTR against each
-//! baseline and which verdicts survive Holm's correction. Points agree to 1e-9; interval
-//! ends, drawn by different random streams, within 3% of the interval's width (the Monte
-//! Carlo error of 50 000 replicates is about 0.3%) plus 0.01. Under `CI=true` a missing
-//! rliable fails the test.
+//! baseline and which verdicts survive Holm's correction. Points agree to 1e-9. Interval ends
+//! come from different random streams, preflab's of 50 000 replicates and rliable's of 4000
+//! (its P(improvement) runs scipy's Mann-Whitney per replicate: 50 000 take 8 minutes), whose
+//! Monte Carlo error is about 1.3% of an interval's width: they agree within 6% of the width
+//! plus 0.01 (0.02 for a probability, whose replicates move in steps of 1/54 here). Under
+//! `CI=true` a missing rliable fails the test.
 
 mod common;
 
@@ -13,7 +15,7 @@ use serde_json::Value;
 use std::io::Write;
 use std::process::{Command, Stdio};
 
-fn close(what: &str, ours: &Value, theirs: &Value, width_tol: f64) {
+fn close(what: &str, ours: &Value, theirs: &Value, width_tol: f64, floor: f64) {
     let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{what}: no {k} in {v}"));
     let (p, q) = (f(ours, "point"), f(theirs, "point"));
     assert!((p - q).abs() < 1e-9, "{what}: point {p} against rliable's {q}");
@@ -50,6 +52,7 @@ fn the_reports_statistics_are_rliables_on_the_committed_records() {
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/rliable_check.py");
     let mut child = Command::new(common::python())
         .arg(&script)
+        .args(["--reps", "4000"])
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -64,10 +67,10 @@ fn the_reports_statistics_are_rliables_on_the_committed_records() {
         let steps = &a["steps"];
         for row in a["aggregate"]["methods"].as_array().unwrap() {
             let m = row[0].as_str().unwrap();
-            close(&format!("{steps} steps: IQM of {m}"), &row[1], &t["iqm"][m], 0.03);
+            close(&format!("{steps} steps: IQM of {m}"), &row[1], &t["iqm"][m], 0.06, 0.01);
             if m != "DTR" {
-                close(&format!("{steps} steps: IQM(DTR) − IQM({m})"), &row[2], &t["diff"][m], 0.03);
-                close(&format!("{steps} steps: P(DTR > {m})"), &row[3], &t["p_improvement"][m], 0.03);
+                close(&format!("{steps} steps: IQM(DTR) − IQM({m})"), &row[2], &t["diff"][m], 0.06, 0.01);
+                close(&format!("{steps} steps: P(DTR > {m})"), &row[3], &t["p_improvement"][m], 0.06, 0.02);
             }
             checked += 1;
         }
@@ -91,7 +94,7 @@ fn the_reports_statistics_are_rliables_on_the_committed_records() {
         let runs: Vec<f64> = c["scores"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
         let spread =
             runs.iter().cloned().fold(f64::MIN, f64::max) - runs.iter().cloned().fold(f64::MAX, f64::min);
-        // A few seeds' bootstrap means are few values: allow 3% of the runs' spread.
+        // A few seeds' bootstrap means are few values: allow 6% of the runs' spread.
         let (ci, rl) = (&c["interval"], &t["interval"]);
         for end in ["lo", "hi"] {
             let (a, b) = (ci[end].as_f64().unwrap(), rl[end].as_f64().unwrap());

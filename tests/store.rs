@@ -297,7 +297,7 @@ async fn one_queued_retrain_per_project_cancel_and_hand_back() {
         let first = store.enqueue_job("train_reward", Some(pid), &payload, 3).await.unwrap();
         let again = store.enqueue_job("train_reward", Some(pid), &payload, 3).await.unwrap_err();
         assert!(matches!(again, StoreError::Conflict(_)), "{}: {again}", db.kind);
-        assert!(store.has_pending_job(pid, "train_reward").await.unwrap());
+        assert!(store.has_pending_job_except(pid, "train_reward", None).await.unwrap());
         // Claimed, it no longer blocks the next one.
         let claimed = store.claim_job("w1", 60_000).await.unwrap().expect("claimed");
         assert_eq!(claimed.id, first.id);

@@ -340,6 +340,7 @@ impl Policy for MlpPolicy {
                     candidate_rtgs: Vec::new(),
                     scores: q.into_iter().collect(),
                     chosen: 0,
+                    probabilities: Vec::new(),
                 }
             })
             .collect()

@@ -458,19 +458,11 @@ async fn bad_input_gets_a_message_that_names_the_problem() {
         // A query string that does not parse is a JSON error too (axum's is plain text).
         (
             Method::GET,
-            "/api/v1/reward-versions/1/map?grid=-1".into(),
+            format!("/api/v1/projects/{pid}/stitching?evaluations=1&evaluations=2"),
             &cr,
             "",
             StatusCode::BAD_REQUEST,
             "\"error\":\"the query string",
-        ),
-        (
-            Method::GET,
-            "/api/v1/reward-versions/1/map?grid=4&grid=5".into(),
-            &cr,
-            "",
-            StatusCode::BAD_REQUEST,
-            "\"error\"",
         ),
         (Method::GET, "/api/v1/projects/abc".into(), &cr, "", StatusCode::BAD_REQUEST, "parse"),
         (Method::GET, "/api/v1/projects/77".into(), &cr, "", StatusCode::NOT_FOUND, "project 77"),

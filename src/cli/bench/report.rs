@@ -605,7 +605,8 @@ fn stale_text(records: &[RunRecord]) -> String {
         let n: usize = cells.iter().map(|c| c.5.len()).sum();
         let mut suites: Vec<&str> = cells.iter().map(|c| c.0.as_str()).collect();
         suites.dedup();
-        let _ = writeln!(out, "- {n} {why} ({} cells of {})", cells.len(), suites.join(", "));
+        let (k, noun) = (cells.len(), if cells.len() == 1 { "cell" } else { "cells" });
+        let _ = writeln!(out, "- {n} {why} ({k} {noun} of {})", suites.join(", "));
     }
     out.push('\n');
     out
@@ -793,14 +794,22 @@ mod tests {
         assert_eq!(dtr.mean, 40.0);
         assert_eq!(dtr.se, Some(10.0)); // sd of (30, 50) is 14.14; / √2 = 10
         assert_eq!(dtr.curve, vec![(50, 20.0), (100, 40.0)]);
-        let dt = cs.iter().find(|c| c.method == "Pb-DT").unwrap();
-        let (d, se, verdict) = compare(dtr, dt);
-        assert_eq!(d, 29.0);
-        assert!((se.unwrap() - (100.0f64 + 1.0).sqrt()).abs() < 1e-12);
-        assert_eq!(verdict, "above");
+        let find = |d: &str, m: &str| cs.iter().find(|c| c.dataset == d && c.method == m).cloned();
+        let family = comparisons(&find, &["maze"], "DTR", &["Pb-DT"]);
+        let c = &family[0];
+        assert_eq!(c.diff, 29.0);
+        assert!((c.se.unwrap() - (100.0f64 + 1.0).sqrt()).abs() < 1e-12);
+        // Two seeds a side: t = 29/√101 = 2.89 on ≈1 degree of freedom, p ≈ 0.21. Two standard
+        // errors would have called it "above".
+        let w = c.welch.unwrap();
+        assert!((w.t - 29.0 / 101f64.sqrt()).abs() < 1e-12 && w.p > 0.15 && w.p < 0.3, "{w:?}");
+        assert_eq!(c.verdict, "not separated");
         let md = markdown(&cs);
-        assert!(md.contains("| maze | 11.0 ± 1.0 (2) | 40.0 ± 10.0 (2) |"), "{md}");
-        assert!(md.contains("maze: DTR − Pb-DT = +29.0 ± 10.0 (above)"), "{md}");
+        assert!(md.contains("| maze | 11.0 ± 1.0 [10.0, 12.0] (2) | 40.0 ± 10.0 [30.0, 50.0] (2) |"), "{md}");
+        assert!(
+            md.contains(&format!("maze: DTR − Pb-DT = +29.0 ± 10.0 (Welch p = {:.3}; not separated)", w.p)),
+            "{md}"
+        );
         assert!(md.contains("2 records of older configurations"), "{md}");
         assert!(!md.contains("What each part of DTR is worth"), "no ablation, no section: {md}");
     }
@@ -816,8 +825,9 @@ mod tests {
         ];
         let md = markdown(&cells(&rs));
         assert!(md.contains("What each part of DTR is worth"), "{md}");
-        // (32 ± 2) − (12 ± 2): 20 ± 2.8, separated.
-        assert!(md.contains("maze: DTR − DTR eta=0 = +20.0 ± 2.8 (above)"), "{md}");
+        // (32 ± 2) − (12 ± 2): 20 ± 2.8, t = 7.07 on 2 degrees of freedom: p = 0.019, one
+        // comparison with a test in this family, so Holm keeps it.
+        assert!(md.contains("maze: DTR − DTR eta=0 = +20.0 ± 2.8 (Welch p = 0.019; above)"), "{md}");
         assert!(md.contains("maze: DTR − DTR oracle r = -8.0 (one seed)"), "{md}");
         assert!(!md.contains("against each baseline"), "no baseline, no section: {md}");
         let mut peer = vec![
@@ -846,7 +856,7 @@ mod tests {
         ];
         assert_eq!(config_key(&peer[0]), config_key(&peer[1]));
         let md = markdown(&cells(&peer));
-        assert!(md.contains("| maze | 10.0 ± 2.0 (2) | 13.0 ± 1.0 (2) |"), "{md}");
+        assert!(md.contains("| maze | 10.0 ± 2.0 [8.0, 12.0] (2) | 13.0 ± 1.0 [12.0, 14.0] (2) |"), "{md}");
         assert!(!md.contains("older configurations"), "{md}");
     }
 
@@ -874,12 +884,13 @@ mod tests {
         assert!(format!("{e:#}").contains("junk.json: not a run record"), "{e:#}");
         std::fs::remove_file(dir.join("results/builtin/junk.json")).unwrap();
         let readme = dir.join("README.md");
-        std::fs::write(&readme, format!("intro `{BEGIN}`\n{BEGIN}\nstale\n{END}\noutro\n")).unwrap();
+        std::fs::write(&readme, format!("intro `{BEGIN}`\n{BEGIN}\nthe old block\n{END}\noutro\n")).unwrap();
         report(ReportArgs {
             results: dir.join("results"),
             plots: Some(dir.join("plots")),
             readme: Some(readme.clone()),
             json: true,
+            include_stale: true,
         })
         .unwrap();
         let text = std::fs::read_to_string(&readme).unwrap();
@@ -888,9 +899,73 @@ mod tests {
                 && text.ends_with(&format!("{END}\noutro\n")),
             "{text}"
         );
-        assert!(text.contains("| maze stitch | 5.0 (1) |") && !text.contains("stale"), "{text}");
+        assert!(text.contains("| maze stitch | 5.0 (1) |") && !text.contains("the old block"), "{text}");
         let svg = std::fs::read_to_string(dir.join("plots/builtin-steps-100-maze-stitch.svg")).unwrap();
         assert!(svg.contains("<polyline") && svg.contains("DTR w/o EN (1)"), "{svg}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A record of the protocol's shape: a command naming its learner and environment, a
+    /// generated dataset, today's revisions, a committed tree.
+    fn current(method: &str, seed: u64, score: f64) -> RunRecord {
+        let mut r = record("pendulum-replay", method, seed, score, "h", 1);
+        r.inputs = serde_json::json!({"table_steps": 100, "split": "test",
+            "command": ["train", "--algo", "dtr", "--env", "pendulum", "--seed", seed.to_string()],
+            "preparation": {"env": "pendulum", "policy": "medium-replay"}, "config": {"seed": seed}});
+        r.inputs["revisions"] = crate::cli::bench::results::revisions(&r.inputs).unwrap();
+        r.commit = "0123abc".into();
+        r
+    }
+
+    /// Issue 36: a record counts toward a cell only while the code that made it is today's and
+    /// was committed; the others are kept, listed with why, and never mixed into a cell.
+    #[test]
+    fn a_record_counts_only_while_its_revisions_are_todays_and_its_tree_was_committed() {
+        let ok = current("DTR", 0, 40.0);
+        assert_eq!(staleness(&ok), None);
+        let mut learner = current("DTR", 1, 90.0);
+        learner.inputs["revisions"]["learner"] = "dtr@0".into();
+        let mut dirty = current("DTR", 2, 90.0);
+        dirty.commit = "0123abc-dirty".into();
+        let mut env = current("DTR", 3, 90.0);
+        env.inputs["revisions"]["env"] = "pendulum@0".into();
+        let old = record("pendulum-replay", "DTR", 4, 90.0, "h", 1);
+        assert!(
+            staleness(&learner).unwrap().contains("learner \"dtr@0\" → \"dtr@1\""),
+            "{:?}",
+            staleness(&learner)
+        );
+        assert!(staleness(&dirty).unwrap().contains("uncommitted tree"));
+        assert!(staleness(&env).unwrap().contains("env \"pendulum@0\" → \"pendulum@1\""));
+        assert!(staleness(&old).unwrap().contains("before records carried revisions"));
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("results");
+        for r in [&ok, &learner, &dirty, &env, &old] {
+            write_record(
+                &record_path(&root, "builtin", &r.dataset, &r.method, r.seed, &format!("{:0>12}", r.seed)),
+                r,
+            )
+            .unwrap();
+        }
+        let readme = dir.path().join("README.md");
+        std::fs::write(&readme, format!("{BEGIN}\n{END}\n")).unwrap();
+        let args = |readme: Option<PathBuf>| ReportArgs {
+            results: root.clone(),
+            plots: None,
+            readme,
+            json: false,
+            include_stale: false,
+        };
+        report(args(Some(readme.clone()))).unwrap();
+        let text = std::fs::read_to_string(&readme).unwrap();
+        // Only seed 0's 40.0 is the cell; the four stale records (each 90.0) are listed.
+        assert!(text.contains("| pendulum-replay | 40.0 (1) |"), "{text}");
+        assert!(text.contains("**Stale records** (4,"), "{text}");
+        for why in ["uncommitted tree", "before records carried revisions", "learner", "env"] {
+            assert!(text.contains(why), "{why}: {text}");
+        }
+        let groups = stale_cells(&load_all(&root).unwrap());
+        let seeds: Vec<u64> = groups.iter().flat_map(|(_, c)| c.iter().flat_map(|x| x.5.clone())).collect();
+        assert_eq!(seeds.len(), 4, "{groups:?}");
     }
 }

@@ -94,6 +94,9 @@ pub struct Decision {
     pub scores: Vec<f32>,
     /// The chosen candidate.
     pub chosen: usize,
+    /// Under `softmax`, each candidate's probability of being drawn, softmax(Q) (empty
+    /// otherwise).
+    pub probabilities: Vec<f64>,
 }
 
 /// The most candidate rows one forward pass of [`DtrPolicy::act_batch`] scores; more
@@ -284,6 +287,10 @@ impl DtrPolicy {
         for (i, &e) in episodes.iter().enumerate() {
             let ep = &mut self.episodes[e];
             let scores = q_all.as_ref().map(|q| q[i * rows..(i + 1) * rows].to_vec()).unwrap_or_default();
+            let probabilities = match (&q_all, s.selection) {
+                (Some(_), Selection::Softmax) => softmax(&scores),
+                _ => Vec::new(),
+            };
             let chosen = match (&q_all, s.selection) {
                 (None, _) => 0,
                 (Some(_), Selection::Argmax) => argmax(&scores),
@@ -312,6 +319,7 @@ impl DtrPolicy {
                 candidate_rtgs,
                 scores,
                 chosen,
+                probabilities,
             });
         }
         out
@@ -325,7 +333,9 @@ fn argmax(q: &[f32]) -> usize {
         .0
 }
 
-fn sample_softmax<R: Rng>(q: &[f32], rng: &mut R) -> usize {
+/// exp(Q − max Q) of each candidate: softmax(Q) before it is normalized
+/// (`ql_DT.py::get_action`'s `F.softmax(q_value)`).
+fn softmax_weights(q: &[f32]) -> Vec<f64> {
     let max = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let temperature =
         if crate::learn::mutations::active(crate::learn::mutations::Mutation::SoftmaxTemperature) {
@@ -333,7 +343,19 @@ fn sample_softmax<R: Rng>(q: &[f32], rng: &mut R) -> usize {
         } else {
             1.0
         };
-    let w: Vec<f64> = q.iter().map(|v| (f64::from(v - max) / temperature).exp()).collect();
+    q.iter().map(|v| (f64::from(v - max) / temperature).exp()).collect()
+}
+
+/// softmax(Q): each candidate's probability of being drawn under `softmax` selection.
+pub fn softmax(q: &[f32]) -> Vec<f64> {
+    let w = softmax_weights(q);
+    let total: f64 = w.iter().sum();
+    w.into_iter().map(|x| x / total).collect()
+}
+
+/// A candidate drawn from softmax(Q) with one uniform (inverse CDF over the weights).
+fn sample_softmax<R: Rng>(q: &[f32], rng: &mut R) -> usize {
+    let w = softmax_weights(q);
     let total: f64 = w.iter().sum();
     let mut u = rng.random::<f64>() * total;
     for (i, x) in w.iter().enumerate() {
