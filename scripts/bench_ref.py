@@ -83,6 +83,37 @@ def bench_h5py(path, repeat):
     return {"load_s": best, "datasets": len(arrays)}
 
 
+def write_minari(folder, episodes, steps):
+    """A Minari dataset as Minari writes one (h5py, one group per episode), `episodes`
+    episodes of `steps` steps (obs 3, act 1), and h5py's own time to read every episode back."""
+    import os
+    import h5py
+    import numpy as np
+    data = os.path.join(folder, "data")
+    os.makedirs(data, exist_ok=True)
+    path = os.path.join(data, "main_data.hdf5")
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as f:
+        for e in range(episodes):
+            g = f.create_group(f"episode_{e}")
+            g.create_dataset("observations", data=rng.standard_normal((steps + 1, 3)).astype(np.float32))
+            g.create_dataset("actions", data=rng.uniform(-1, 1, (steps, 1)).astype(np.float32))
+            g.create_dataset("rewards", data=rng.standard_normal(steps))
+            g.create_dataset("terminations", data=np.zeros(steps, dtype=bool))
+            g.create_dataset("truncations", data=np.arange(steps) == steps - 1)
+    with open(os.path.join(data, "metadata.json"), "w") as f:
+        json.dump({"dataset_id": f"bench/minari-{episodes}-v0", "total_episodes": episodes}, f)
+    t0 = time.perf_counter()
+    rows = 0
+    with h5py.File(path, "r") as f:
+        for e in range(episodes):
+            g = f[f"episode_{e}"]
+            rows += len(g["actions"][()])
+            for k in ("observations", "rewards", "terminations", "truncations"):
+                g[k][()]
+    return {"path": folder, "episodes": episodes, "rows": rows, "h5py_read_s": time.perf_counter() - t0}
+
+
 def main():
     warnings.simplefilter("ignore")
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -93,6 +124,10 @@ def main():
     g.add_argument("--id", required=True)
     g.add_argument("--steps", type=int, default=5000)
     g.add_argument("--batch", type=int, default=1)
+    m = sub.add_parser("minari")
+    m.add_argument("folder")
+    m.add_argument("--episodes", type=int, required=True)
+    m.add_argument("--steps", type=int, default=1)
     h = sub.add_parser("h5py")
     h.add_argument("file")
     h.add_argument("--repeat", type=int, default=3)
@@ -101,6 +136,8 @@ def main():
         res = bench_envs(args.steps)
     elif args.cmd == "gym":
         res = bench_gym(args.id, args.steps, args.batch)
+    elif args.cmd == "minari":
+        res = write_minari(args.folder, args.episodes, args.steps)
     else:
         res = bench_h5py(args.file, args.repeat)
     print(json.dumps(res))

@@ -348,3 +348,32 @@ with h5py.File(out + "/many.hdf5", "w") as f:
     assert!(t.elapsed() < std::time::Duration::from_secs(10), "{:?}", t.elapsed());
     assert!(e.contains("infos") && e.contains("holds 5000 datasets, more than the 256"), "{e}");
 }
+
+/// Issue 37: a cancel or a shutdown during a read was acknowledged and ignored until the
+/// read ended (50 s on a 2000-episode Minari file). A load whose stop flag is set stops at its
+/// next array with a named error; the same load unstopped reads every episode.
+#[test]
+fn a_stopped_load_ends_with_a_named_error_and_an_unstopped_one_reads_all() {
+    use std::sync::Arc;
+    use std::sync::atomic::AtomicBool;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("many/data");
+    std::fs::create_dir_all(&data).unwrap();
+    let mut b = FileBuilder::new();
+    for e in 0..200 {
+        let mut g = b.create_group(&format!("episode_{e}"));
+        g.create_dataset("observations").with_f64_data(&[0.5; 2 * 3]).with_shape(&[2, 3]);
+        g.create_dataset("actions").with_f32_data(&[0.1; 2]).with_shape(&[1, 2]);
+        g.create_dataset("rewards").with_f64_data(&[1.0]).with_shape(&[1]);
+        g.create_dataset("terminations").with_f64_data(&[0.0]).with_shape(&[1]);
+        g.create_dataset("truncations").with_f64_data(&[1.0]).with_shape(&[1]);
+        b.add_group(g.finish());
+    }
+    b.write(data.join("main_data.hdf5")).unwrap();
+    let dir = tmp.path().join("many");
+    let stopped = data::load_until(&dir, data::MAX_TOTAL_BYTES, Arc::new(AtomicBool::new(true)));
+    let e = stopped.expect_err("a set stop flag stops the read").to_string();
+    assert!(e.contains("main_data.hdf5") && e.contains("stopped before it finished"), "{e}");
+    let ds = data::load_until(&dir, data::MAX_TOTAL_BYTES, Arc::new(AtomicBool::new(false))).unwrap();
+    assert_eq!((ds.len(), ds.episodes().len()), (200, 200));
+}

@@ -198,8 +198,11 @@ impl App {
             Ok(Written::All(n)) => Ok(serde_json::json!({"import_id": import.id, "labels": n})),
             // A shutdown hands the job back; a cancel ends it as cancelled (the import failed).
             Ok(Written::Stopped) => Err(JobError::Cancelled),
-            Err(_) if ctx.is_cancelled() => Err(JobError::Cancelled),
-            Err(e) => Err(e.into()),
+            Err(e) => {
+                let cancelled =
+                    ctx.is_cancelled() || self.store.cancel_requested(ctx.job.id).await.unwrap_or(false);
+                Err(if cancelled { JobError::Cancelled } else { e.into() })
+            }
         }
     }
 
@@ -215,10 +218,25 @@ impl App {
             let _ = tokio::fs::remove_file(file).await;
         }
         match &r {
-            Ok(_) => {
-                self.store.finish_label_import(import.id, None).await?;
+            Ok(Written::All(n)) => {
+                self.import_boundary(n.div_ceil(BATCH)).await;
+                // Counts only if no cancel landed first (the cancel's answer depends on it).
+                let counted = match job {
+                    Some(ctx) => self.store.finish_label_import_of_job(import.id, ctx.job.id).await?,
+                    None => {
+                        self.store.finish_label_import(import.id, None).await?;
+                        true
+                    }
+                };
+                if !counted {
+                    let why = format!("cancelled after all {n} labels were written, before they counted");
+                    self.store.finish_label_import(import.id, Some(&why)).await?;
+                    return Err(AppError::Conflict(why));
+                }
+                self.import_boundary(n.div_ceil(BATCH) + 1).await;
                 self.after_label(import.project_id).await;
             }
+            Ok(Written::Stopped) => {}
             Err(e) => self.store.finish_label_import(import.id, Some(&e.to_string())).await?,
         }
         r
@@ -254,11 +272,19 @@ impl App {
         self.store.start_label_import(import.id, total as i64).await?;
         report(0, total);
         for (b, chunk) in labels.chunks(BATCH).enumerate() {
-            if let Some(ctx) = job.filter(|c| c.is_cancelled()) {
+            self.import_boundary(b).await;
+            if let Some(ctx) = job {
                 if ctx.is_shutting_down() {
                     return Ok(Written::Stopped);
                 }
-                return Err(AppError::Conflict(format!("cancelled after {} of {total} labels", b * BATCH)));
+                // The database's flag, not the heartbeat's copy of it (a second late: a whole
+                // import can be written in that time).
+                if ctx.is_cancelled() || self.store.cancel_requested(ctx.job.id).await? {
+                    return Err(AppError::Conflict(format!(
+                        "cancelled after {} of {total} labels",
+                        b * BATCH
+                    )));
+                }
             }
             let rows: Vec<ImportedLabel> = chunk
                 .iter()
@@ -276,6 +302,43 @@ impl App {
             tokio::task::yield_now().await;
         }
         Ok(Written::All(total))
+    }
+}
+
+/// A test's hold on label imports' batch boundaries ([`App::import_stepper`]).
+#[cfg(feature = "test-support")]
+#[derive(Default)]
+pub struct Stepper {
+    /// (where the import is, the test's go-aheads).
+    #[allow(clippy::type_complexity)]
+    pub channels: std::sync::Mutex<
+        Option<(
+            tokio::sync::mpsc::UnboundedSender<usize>,
+            std::sync::Arc<tokio::sync::Mutex<tokio::sync::mpsc::UnboundedReceiver<()>>>,
+        )>,
+    >,
+}
+
+#[cfg(feature = "test-support")]
+impl std::fmt::Debug for Stepper {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Stepper")
+    }
+}
+
+impl App {
+    /// At batch boundary `at` of an import: a test holding [`App::import_stepper`] is told
+    /// and lets it go on; otherwise nothing.
+    async fn import_boundary(&self, at: usize) {
+        #[cfg(feature = "test-support")]
+        {
+            let channels = self.import_stepper.channels.lock().unwrap_or_else(|p| p.into_inner()).clone();
+            if let Some((at_tx, go)) = channels {
+                let _ = at_tx.send(at);
+                let _ = go.lock().await.recv().await;
+            }
+        }
+        let _ = at;
     }
 }
 

@@ -186,6 +186,11 @@ pub struct App {
     /// labels and training on them, so that labels can arrive while it runs.
     #[cfg(feature = "test-support")]
     pub reward_job_gate: tokio::sync::RwLock<()>,
+    /// Tests (`test-support`) step a label import through its batch boundaries with it: at
+    /// each the import sends the boundary's number (batch b before it is written; the number
+    /// of batches before the import is marked done, one more after) and waits for a go.
+    #[cfg(feature = "test-support")]
+    pub import_stepper: imports::Stepper,
 }
 
 impl App {
@@ -227,6 +232,8 @@ impl App {
             shutdown: tokio_util::sync::CancellationToken::new(),
             #[cfg(feature = "test-support")]
             reward_job_gate: tokio::sync::RwLock::new(()),
+            #[cfg(feature = "test-support")]
+            import_stepper: imports::Stepper::default(),
         }
     }
 

@@ -5,7 +5,7 @@
 //! Its labels are left out of [`Store::labels`] until the import is `done`, so a reward trained
 //! meanwhile never sees half a file; a failed import's rows are deleted, batch by batch.
 
-use super::{Result, Store, StoreError, is_unique_violation, now_ms};
+use super::{DbKind, Result, Store, StoreError, is_unique_violation, now_ms};
 use serde::Serialize;
 use sqlx::FromRow;
 
@@ -285,6 +285,32 @@ impl Store {
             .await?;
         tx.commit().await?;
         Ok(())
+    }
+
+    /// Marks import `id` done, the moment its labels count, unless its job `job` was asked to
+    /// cancel: read in the same write transaction (the job's row locked on PostgreSQL, as
+    /// [`Store::request_cancel`] locks it), so a cancel either lands before, and the import
+    /// does not count (`false`), or after, and is told it came too late.
+    pub async fn finish_label_import_of_job(&self, id: i64, job: i64) -> Result<bool> {
+        let mut tx = self.begin_write().await?;
+        let lock = if self.kind == DbKind::Postgres { "FOR UPDATE" } else { "" };
+        let flag: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            "SELECT cancel_requested FROM jobs WHERE id = $1 {lock}"
+        )))
+        .bind(job)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if flag.unwrap_or(0) != 0 {
+            tx.rollback().await?;
+            return Ok(false);
+        }
+        sqlx::query("UPDATE label_imports SET state = 'done', error = NULL, finished_ms = $1 WHERE id = $2")
+            .bind(now_ms())
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(true)
     }
 
     /// Ends an import: `done` makes its labels count (one row changes, so they appear at

@@ -171,6 +171,34 @@ impl Store {
     pub async fn request_cancel(&self, id: i64) -> Result<Job> {
         let mut tx = self.begin_write().await?;
         let now = now_ms();
+        // A label import's work counts once its import is marked done, in a transaction that
+        // reads this flag (`finish_label_import`): after that commit a cancel is too late and
+        // says so, rather than being acknowledged and then ignored (issue 37). The job's row is
+        // locked first on PostgreSQL, as that commit locks it (SQLite has one writer).
+        let lock = if self.kind == DbKind::Postgres { "FOR UPDATE" } else { "" };
+        let row: Option<(String, String, String)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "SELECT kind, status, payload_json FROM jobs WHERE id = $1 {lock}"
+        )))
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if let Some((kind, status, payload)) = &row
+            && kind == "import_labels"
+            && status == "running"
+            && let Some(import) =
+                serde_json::from_str::<serde_json::Value>(payload).ok().and_then(|p| p["import_id"].as_i64())
+        {
+            let state: Option<String> = sqlx::query_scalar("SELECT state FROM label_imports WHERE id = $1")
+                .bind(import)
+                .fetch_optional(&mut *tx)
+                .await?;
+            if state.as_deref() == Some("done") {
+                tx.rollback().await?;
+                return Err(StoreError::Conflict(format!(
+                    "job {id}: too late to cancel: import {import} had finished and its labels count"
+                )));
+            }
+        }
         sqlx::query(
             "UPDATE jobs SET status = 'cancelled', error = 'cancelled before it started', finished_ms = $1 \
              WHERE id = $2 AND status = 'queued'",
@@ -189,6 +217,16 @@ impl Store {
             return Err(StoreError::Conflict(format!("job {id} has already ended ({:?})", j.status)));
         }
         Ok(j)
+    }
+
+    /// Whether a cancel of job `id` was asked for (read from the database, not a worker's
+    /// heartbeat: a short job checks it between its steps).
+    pub async fn cancel_requested(&self, id: i64) -> Result<bool> {
+        let flag: Option<i64> = sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&self.writer)
+            .await?;
+        Ok(flag.unwrap_or(0) != 0)
     }
 
     /// Gives a claimed job back (its worker is shutting down): queued again, the claim not

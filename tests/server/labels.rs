@@ -438,3 +438,68 @@ async fn labels_that_arrive_during_a_retraining_get_the_next_version() {
     let counts: Vec<i64> = versions.iter().map(|v| v.label_count).collect();
     assert_eq!(counts, vec![5, 12], "every label reaches a version with nobody labeling after them");
 }
+
+/// Issue 37: a cancel answered `cancel_requested: true` and the import still ended done with
+/// every label (the job saw the flag only at its next heartbeat). Stepped through every
+/// boundary of a 3-batch import (before each batch, before it is marked done, after): a
+/// cancel before the import counts is acknowledged and leaves nothing; after, it is refused
+/// as too late and every label counts.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_import_cancelled_at_any_batch_boundary_leaves_nothing_or_says_it_was_too_late() {
+    use preflab::store::JobStatus;
+    let batches = 3;
+    for at in 0..=batches + 1 {
+        let db = TestDb::sqlite();
+        let (app, pid) = app_with_project(&db, 40, 1, |_| {}).await;
+        let rita = owner(&app, pid, "rita").await;
+        let pairs = app.store().pairs(pid).await.unwrap();
+        // 37 copies of the 40 pairs: 1480 labels, batches of 500, 500 and 480.
+        let body = label_file(&pairs, 37, "");
+        let (_, job) = app.queue_label_import(pid, rita.id, "crowd.jsonl", body.as_bytes()).await.unwrap();
+        let (at_tx, mut at_rx) = tokio::sync::mpsc::unbounded_channel();
+        let (go_tx, go_rx) = tokio::sync::mpsc::unbounded_channel();
+        *app.import_stepper.channels.lock().unwrap() =
+            Some((at_tx, std::sync::Arc::new(tokio::sync::Mutex::new(go_rx))));
+        let stop = tokio_util::sync::CancellationToken::new();
+        let worker = tokio::spawn(preflab::app::jobs::run_worker(app.clone(), "w".into(), stop.clone()));
+        let mut answer = None;
+        let t0 = std::time::Instant::now();
+        let j = loop {
+            match tokio::time::timeout(std::time::Duration::from_millis(100), at_rx.recv()).await {
+                Ok(Some(b)) => {
+                    if b == at {
+                        answer = Some(app.cancel_job(job.id).await);
+                    }
+                    go_tx.send(()).unwrap();
+                }
+                _ => {
+                    let j = app.store().job(job.id).await.unwrap();
+                    if j.finished_ms.is_some() || t0.elapsed().as_secs() > 60 {
+                        break j;
+                    }
+                }
+            }
+        };
+        stop.cancel();
+        worker.await.unwrap();
+        let answer = answer.unwrap_or_else(|| panic!("boundary {at} was never reached"));
+        let counted = app.store().crowd_label_count(pid).await.unwrap();
+        let state = app.label_imports(pid).await.unwrap()[0].state.clone();
+        if at <= batches {
+            let acked = answer.unwrap_or_else(|e| panic!("boundary {at}: the cancel was refused: {e}"));
+            assert!(acked.cancel_requested || acked.status == JobStatus::Cancelled, "{acked:?}");
+            assert_eq!(
+                j.status,
+                JobStatus::Cancelled,
+                "boundary {at}: an acknowledged cancel cancels: {j:?}"
+            );
+            assert_eq!((counted, state.as_str()), (0, "failed"), "boundary {at}: nothing is left");
+            assert_eq!(app.store().labels(pid).await.unwrap().len(), 0, "boundary {at}");
+        } else {
+            let e = answer.expect_err("a cancel after the import counted is refused");
+            assert!(e.to_string().contains("too late"), "{e}");
+            assert_eq!(j.status, JobStatus::Done, "{j:?}");
+            assert_eq!((counted, state.as_str()), (1480, "done"));
+        }
+    }
+}

@@ -127,7 +127,10 @@ async fn run_one(app: &Arc<App>, worker_id: &str, job: Job, shutdown: &Cancellat
     drop(stop_beat);
     let p = ctx.progress.lock().expect("progress lock").clone();
     let _ = app.store.heartbeat_job(job.id, worker_id, LEASE_MS, &p).await;
-    let user_cancel = ctx.cancel.load(Ordering::Relaxed);
+    // The database's flag too: a cancel asked for since the last heartbeat is a cancel, not a
+    // shutdown (the job would go back to the queue and run again).
+    let user_cancel =
+        ctx.cancel.load(Ordering::Relaxed) || app.store.cancel_requested(job.id).await.unwrap_or(false);
     let recorded = match &result {
         Ok(v) => app.store.finish_job(job.id, JobStatus::Done, Some(v), None).await,
         Err(JobError::Cancelled)

@@ -71,6 +71,19 @@ pub enum BenchCommand {
         #[command(flatten)]
         common: Common,
     },
+    /// Reading a Minari dataset of N one-step episodes (h5py-written, as Minari writes them)
+    /// for growing N, against h5py reading the same episodes: the time per episode must not
+    /// grow with N (issue 37: it did, 3.3 s at 500 episodes and 50 s at 2000).
+    Minari {
+        /// Episode counts, ascending.
+        #[arg(long, value_delimiter = ',', default_value = "500,1000,2000,5000,10000,20000")]
+        episodes: Vec<usize>,
+        /// Steps per episode.
+        #[arg(long, default_value_t = 1)]
+        steps: usize,
+        #[command(flatten)]
+        common: Common,
+    },
     /// One DTR training step (small and paper size) and inference latency, vs the same step in
     /// PyTorch (`scripts/dtr_torch.py --bench`, needs torch).
     Dtr(dtr::Args),
@@ -171,6 +184,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
                 json: common.json,
             })
         }
+        BenchCommand::Minari { episodes, steps, common } => bench_minari(&episodes, steps, &common),
         BenchCommand::Dataset { env, steps, repeat, hopper_shaped, common } => {
             bench_dataset(&env, steps, repeat, &common)?;
             if hopper_shaped {
@@ -179,6 +193,53 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// `bench minari`: preflab's read of each file against h5py's, and the time per episode.
+fn bench_minari(episodes: &[usize], steps: usize, common: &Common) -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let mut rows = Vec::new();
+    for &n in episodes {
+        if n == 0 || n > 1_000_000 {
+            bail!("--episodes {n}: 1 to 1000000");
+        }
+        let folder = dir.path().join(format!("minari-{n}"));
+        let folder_s = folder.display().to_string();
+        let made = python_ref(
+            common,
+            &["minari", &folder_s, "--episodes", &n.to_string(), "--steps", &steps.to_string()],
+        )?;
+        let t0 = Instant::now();
+        let ds = data::load(&folder)?;
+        let ours = t0.elapsed().as_secs_f64();
+        if ds.episodes().len() != n {
+            bail!("read {} episodes of {n}", ds.episodes().len());
+        }
+        let theirs = made["h5py_read_s"].as_f64().unwrap_or(f64::NAN);
+        rows.push(serde_json::json!({"episodes": n, "rows": ds.len(), "preflab_s": ours, "h5py_s": theirs,
+            "preflab_us_per_episode": ours / n as f64 * 1e6, "ratio": ours / theirs}));
+    }
+    if common.json {
+        return print_json(&serde_json::json!({"steps_per_episode": steps, "reads": rows}));
+    }
+    println!(
+        "Minari read, {steps}-step episodes (h5py-written); preflab against h5py reading the same episodes"
+    );
+    println!(
+        "{:>9} {:>11} {:>10} {:>16} {:>15}",
+        "episodes", "preflab s", "h5py s", "preflab µs/ep", "preflab/h5py"
+    );
+    for r in &rows {
+        println!(
+            "{:>9} {:>11.3} {:>10.3} {:>16.1} {:>15.2}",
+            r["episodes"].as_u64().unwrap_or(0),
+            r["preflab_s"].as_f64().unwrap_or(f64::NAN),
+            r["h5py_s"].as_f64().unwrap_or(f64::NAN),
+            r["preflab_us_per_episode"].as_f64().unwrap_or(f64::NAN),
+            r["ratio"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    Ok(())
 }
 
 pub(crate) fn python_ref(common: &Common, args: &[&str]) -> anyhow::Result<serde_json::Value> {
