@@ -580,8 +580,8 @@ pub fn stale_cells(
             let cells = cells
                 .into_iter()
                 .map(|((suite, split, steps, d, m), mut seeds)| {
+                    // One entry a record: a seed twice is two configurations of its cell.
                     seeds.sort();
-                    seeds.dedup();
                     (suite, split, steps, d, m, seeds)
                 })
                 .collect();

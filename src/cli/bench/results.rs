@@ -156,7 +156,7 @@ pub fn revisions(inputs: &Value) -> Option<Value> {
 /// is kept (never edited or deleted) and listed by `bench report` and `bench stale`.
 pub fn staleness(r: &RunRecord) -> Option<String> {
     if r.commit.ends_with("-dirty") || r.commit == "unknown" {
-        return Some(format!("made from an uncommitted tree ({})", r.commit));
+        return Some("made from an uncommitted tree (its `commit` ends in -dirty)".into());
     }
     let Some(recorded) = r.inputs.get("revisions") else {
         return Some(
