@@ -23,7 +23,7 @@ fn close(what: &str, ours: &Value, theirs: &Value, width_tol: f64, floor: f64) {
     for end in ["lo", "hi"] {
         let (a, b) = (f(ours, end), f(theirs, end));
         assert!(
-            (a - b).abs() <= width_tol * width + 0.01,
+            (a - b).abs() <= width_tol * width + floor,
             "{what}: {end} {a} against rliable's {b} (width {width})"
         );
     }

@@ -93,6 +93,8 @@ pub struct ProjectRow {
     pub settings: NewProject,
     /// Created, epoch ms.
     pub created_ms: i64,
+    /// Raised by every settings save ([`Store::update_project_settings`]).
+    pub settings_version: i64,
 }
 
 /// What a pair is for.
@@ -197,7 +199,7 @@ pub(super) const PAIR_COLS: &str =
     "id, project_id, kind, a_start, a_len, b_start, b_len, gold_y, repeat_of, sampler";
 const PROJECT_COLS: &str = "id, status, dataset_id, name, env, instructions, segment_len, sampler, \
     labels_per_pair, gold_share, repeat_share, practice_pairs, lease_ms, completion_code, created_ms, \
-    retrain_every, aggregation";
+    retrain_every, aggregation, settings_version";
 
 impl Store {
     /// Records a dataset file.
@@ -301,11 +303,19 @@ impl Store {
     }
 
     /// Updates the settings a researcher may change after creation.
-    pub async fn update_project_settings(&self, id: i64, p: &NewProject) -> Result<()> {
-        sqlx::query(
+    /// Saves a project's settings if they are still at `version` (what the form was made
+    /// from; `None`: whatever they are), raising it; `false` when another save came first.
+    pub async fn update_project_settings(
+        &self,
+        id: i64,
+        p: &NewProject,
+        version: Option<i64>,
+    ) -> Result<bool> {
+        let done = sqlx::query(
             "UPDATE projects SET name = $1, instructions = $2, labels_per_pair = $3, gold_share = $4, \
              repeat_share = $5, lease_ms = $6, completion_code = $7, sampler = $8, retrain_every = $9, \
-             aggregation = $10 WHERE id = $11",
+             aggregation = $10, settings_version = settings_version + 1 \
+             WHERE id = $11 AND ($12 < 0 OR settings_version = $12)",
         )
         .bind(&p.name)
         .bind(&p.instructions)
@@ -318,9 +328,10 @@ impl Store {
         .bind(p.retrain_every)
         .bind(&p.aggregation)
         .bind(id)
+        .bind(version.unwrap_or(-1))
         .execute(&self.writer)
         .await?;
-        Ok(())
+        Ok(done.rows_affected() == 1)
     }
 
     /// Inserts pairs in one transaction; returns their ids in order.

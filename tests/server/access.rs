@@ -546,6 +546,33 @@ async fn settings_change_after_creation_and_bad_ones_are_refused() {
     assert!(app.next_pair(&w2, pid, &[]).await.unwrap().pair.is_some(), "raising k reopens the pairs");
     let done = app.finished(&w, pid).await.unwrap();
     assert_eq!(done.completion_code.as_deref(), Some("DONE-1"));
+
+    // Issue 37: two tabs' forms, both made from the current version. Tab Y sets k = 3; tab X,
+    // older, renames and sends its k = 2: refused, naming what changed, and Y's k stays.
+    let version = app.store().project(pid).await.unwrap().settings_version;
+    let form = |name: &str, k: i64| {
+        format!(
+            "csrf={}&version={version}&name={name}&instructions=x&labels_per_pair={k}&gold_share=0&repeat_share=0\
+             &lease_seconds=60&completion_code=DONE-1&sampler=uniform&retrain_every=0&aggregation=mean",
+            cr.csrf
+        )
+    };
+    let settings = format!("/projects/{pid}/settings");
+    let (s, text) = send(&app, form_request(&settings, &cr, form("renamed", 3))).await;
+    assert_eq!(s, StatusCode::SEE_OTHER, "{text}");
+    let (s, page) =
+        send(&app, request(&Method::GET, &format!("/projects/{pid}?saved=settings"), Some(&cr), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(page.contains(&format!("Saved: version {}", version + 1)), "a save says so");
+    let (s, text) = send(&app, form_request(&settings, &cr, form("tab-x", 2))).await;
+    assert_eq!(s, StatusCode::CONFLICT, "{text}");
+    assert!(
+        text.contains("changed since this form was loaded") && text.contains("k is 3 (this form: 2)"),
+        "{text}"
+    );
+    let p = app.store().project(pid).await.unwrap();
+    assert_eq!((p.settings.name.as_str(), p.settings.labels_per_pair), ("renamed", 3), "nothing reverted");
+    assert_eq!(p.settings_version, version + 1);
 }
 
 #[tokio::test]

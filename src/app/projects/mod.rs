@@ -131,7 +131,10 @@ impl App {
             parse_aggregation(a)?;
             s.aggregation = a.to_string();
         }
-        self.store.update_project_settings(project_id, &s).await?;
+        if !self.store.update_project_settings(project_id, &s, u.version).await? {
+            let now = self.store.project(project_id).await?;
+            return Err(AppError::Conflict(settings_conflict(&now, u)));
+        }
         Ok(self.store.project(project_id).await?)
     }
 
@@ -418,4 +421,46 @@ fn build_pairs(ds: &Dataset, req: &CreateProject, seed: u64) -> AppResult<Vec<Ne
         }
     }
     Ok(out)
+}
+
+/// Why a settings save was refused: the version it was made from, today's, and each setting
+/// whose stored value is not the one the form sent (another tab's change, or this form's own).
+fn settings_conflict(now: &ProjectRow, u: &UpdateSettings) -> String {
+    let s = &now.settings;
+    let mut differ = Vec::new();
+    if s.instructions != u.instructions {
+        differ.push("the instructions differ".to_string());
+    }
+    let mut check = |what: &str, stored: String, sent: String| {
+        if stored != sent {
+            differ.push(format!("{what} is {stored} (this form: {sent})"));
+        }
+    };
+    check("the name", format!("{:?}", s.name), format!("{:?}", u.name.trim()));
+    check("k", s.labels_per_pair.to_string(), u.labels_per_pair.to_string());
+    check("the gold share", s.gold_share.to_string(), u.gold_share.to_string());
+    check("the repeat share", s.repeat_share.to_string(), u.repeat_share.to_string());
+    check("the lease", format!("{} s", s.lease_ms / 1000), format!("{} s", u.lease_seconds));
+    check(
+        "the completion code",
+        format!("{:?}", s.completion_code),
+        format!("{:?}", u.completion_code.trim()),
+    );
+    for (what, stored, sent) in
+        [("the sampler", &s.sampler, &u.sampler), ("the aggregation", &s.aggregation, &u.aggregation)]
+    {
+        if let Some(sent) = sent.as_deref().filter(|x| !x.is_empty()) {
+            check(what, stored.clone(), sent.to_string());
+        }
+    }
+    if let Some(n) = u.retrain_every {
+        check("retrain every", s.retrain_every.to_string(), n.to_string());
+    }
+    format!(
+        "not saved: the settings were changed since this form was loaded (its version {}, now {}){}; reload them \
+         and make your change again",
+        u.version.unwrap_or(0),
+        now.settings_version,
+        if differ.is_empty() { String::new() } else { format!(": now {}", differ.join(", ")) }
+    )
 }

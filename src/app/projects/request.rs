@@ -231,6 +231,10 @@ pub struct UpdateSettings {
     /// Label aggregation; absent: unchanged.
     #[serde(default)]
     pub aggregation: Option<String>,
+    /// The settings version this change was made from (the form's hidden field): a save
+    /// against a newer one is refused with what changed; absent: no check.
+    #[serde(default)]
+    pub version: Option<i64>,
 }
 
 /// What annotators read when a project does not say otherwise: the task's goal, from the

@@ -556,13 +556,15 @@ pub fn plots(cells: &[Cell], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(written)
 }
 
-/// The records that count toward no cell ([`staleness`]), grouped by reason and then by cell:
-/// (reason, [(suite, split, table steps, dataset, method, seeds)]).
-pub fn stale_cells(
-    records: &[RunRecord],
-) -> Vec<(String, Vec<(String, String, usize, String, String, Vec<u64>)>)> {
-    let mut by_reason: BTreeMap<String, BTreeMap<(String, String, usize, String, String), Vec<u64>>> =
-        BTreeMap::new();
+/// A cell's key: (suite, split, table steps, dataset, method).
+type CellKey = (String, String, usize, String, String);
+
+/// A cell's stale records: its key's parts and the seed of each record.
+pub type StaleCell = (String, String, usize, String, String, Vec<u64>);
+
+/// The records that count toward no cell ([`staleness`]), grouped by reason and then by cell.
+pub fn stale_cells(records: &[RunRecord]) -> Vec<(String, Vec<StaleCell>)> {
+    let mut by_reason: BTreeMap<String, BTreeMap<CellKey, Vec<u64>>> = BTreeMap::new();
     for r in records {
         let Some(why) = staleness(r) else { continue };
         let split = r.inputs["split"].as_str().unwrap_or("test").to_string();

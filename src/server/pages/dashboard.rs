@@ -43,6 +43,8 @@ struct ProjectPage {
     run_form: Option<RunFormEcho>,
     /// Who each annotator is (worker id, invite), by user id.
     people: std::collections::HashMap<i64, crate::app::Person>,
+    /// The settings were just saved (`?saved=settings`, where a save redirects).
+    saved: bool,
 }
 
 /// A refused run form: the message and every field as the researcher typed it.
@@ -264,7 +266,7 @@ pub(super) async fn project_page(
     id: i64,
     new_invite: Option<NewInvite>,
 ) -> Result<Response, HttpError> {
-    project_page_with(st, auth, headers, id, new_invite, None).await
+    project_page_with(st, auth, headers, id, new_invite, None, false).await
 }
 
 /// The dashboard with a refused run form on it (its message inline, the inputs as sent),
@@ -278,9 +280,16 @@ pub(crate) async fn project_page_refusing_run(
     values: std::collections::HashMap<String, String>,
 ) -> Result<Response, HttpError> {
     let status = refused.status;
-    let mut page =
-        project_page_with(st, auth, headers, id, None, Some(RunFormEcho { error: refused.message, values }))
-            .await?;
+    let mut page = project_page_with(
+        st,
+        auth,
+        headers,
+        id,
+        None,
+        Some(RunFormEcho { error: refused.message, values }),
+        false,
+    )
+    .await?;
     *page.status_mut() = status;
     Ok(page)
 }
@@ -292,6 +301,7 @@ async fn project_page_with(
     id: i64,
     new_invite: Option<NewInvite>,
     run_form: Option<RunFormEcho>,
+    saved: bool,
 ) -> Result<Response, HttpError> {
     let project = st.app.project(id).await.map_err(|e| HttpError::from(e).page())?;
     let job = st.app.project_job(id).await?;
@@ -324,6 +334,7 @@ async fn project_page_with(
         members,
         run_form,
         people: st.app.people(id).await?,
+        saved,
     }
     .into_response())
 }
@@ -334,6 +345,8 @@ pub async fn project(
     auth: Auth,
     headers: HeaderMap,
     Path(id): Path<i64>,
+    uri: axum::http::Uri,
 ) -> Result<Response, HttpError> {
-    project_page(&st, &auth, &headers, id, None).await
+    let saved = uri.query().is_some_and(|q| q.split('&').any(|kv| kv == "saved=settings"));
+    project_page_with(&st, &auth, &headers, id, None, None, saved).await
 }

@@ -169,7 +169,7 @@ pub async fn update_settings(
     Form(u): Form<crate::app::projects::UpdateSettings>,
 ) -> Result<Response, HttpError> {
     st.app.update_settings(id, &u).await.map_err(|e| HttpError::from(e).page())?;
-    Ok(Redirect::to(&format!("/projects/{id}")).into_response())
+    Ok(Redirect::to(&format!("/projects/{id}?saved=settings#settings")).into_response())
 }
 
 /// The invite form.
