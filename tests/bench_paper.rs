@@ -59,9 +59,10 @@ fn d4rl_suite_quick_runs_end_to_end_on_stand_ins_and_resumes() {
         );
     }
     // The labels went through the Uni-RLHF importer into the reward.
-    let imported = std::fs::read_to_string(out.join("hopper-medium-replay-v2/labels.jsonl")).unwrap();
+    let imported =
+        std::fs::read_to_string(out.join("hopper-medium-replay-v2/pipeline-d0-l0-r0/labels.jsonl")).unwrap();
     assert_eq!(imported.lines().count(), 200);
-    assert!(out.join("hopper-medium-replay-v2/reward/config.json").is_file());
+    assert!(out.join("hopper-medium-replay-v2/pipeline-d0-l0-r0/reward/config.json").is_file());
 
     // The four methods the paper reports, evaluated on gym:Hopper-v4, beside its numbers.
     let cells = v["cells"].as_array().unwrap();
@@ -83,7 +84,7 @@ fn d4rl_suite_quick_runs_end_to_end_on_stand_ins_and_resumes() {
     assert_eq!(v["paper"][0]["scores"]["DTR"], 92.5);
     assert_eq!(v["paper"][0]["scores"]["Pb-IQL"], 87.1);
     let run: Value = serde_json::from_str(
-        &std::fs::read_to_string(out.join("hopper-medium-replay-v2/steps/dtr-seed0/run.json")).unwrap(),
+        &std::fs::read_to_string(out.join("hopper-medium-replay-v2/test/steps/dtr-seed0/run.json")).unwrap(),
     )
     .unwrap();
     // Table D3's settings for hopper-medium-replay (η_max 3), under the quick network.
@@ -105,7 +106,8 @@ fn d4rl_suite_quick_runs_end_to_end_on_stand_ins_and_resumes() {
     ablation.extend(["--methods", "DTR eta=0"]);
     common::preflab_ok(&ablation);
     let run: Value = serde_json::from_str(
-        &std::fs::read_to_string(out.join("hopper-medium-replay-v2/steps/dtr-eta-0-seed0/run.json")).unwrap(),
+        &std::fs::read_to_string(out.join("hopper-medium-replay-v2/test/steps/dtr-eta-0-seed0/run.json"))
+            .unwrap(),
     )
     .unwrap();
     assert_eq!(run["config"]["eta_max"], 0.0);

@@ -46,13 +46,15 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
         report["progress"], "11 labeled · 1 skipped",
         "the page counts every answer, the undo taken back"
     );
-    assert_eq!(answers.len(), 12);
+    // 12 in this tab, one in a second tab of the same worker (issue 37: this tab then moved on).
+    assert_eq!(answers.len(), 13);
+    assert!(report["moved"].as_str().is_some_and(|m| m.contains("already labeled")), "{report}");
     assert_eq!(answers.iter().filter(|a| a["how"] == "button").count(), 1);
     assert!(answers.iter().filter(|a| a["how"] != "button" && a["choice"] != "skip").count() >= 3);
     assert_eq!(answers.iter().filter(|a| a["choice"] == "skip").count(), 1);
     // The annotator the invite made, found by the worker id it carried.
     let labels = app.store().labels(pid).await.unwrap();
-    assert_eq!(labels.len(), 12, "one label per answer; the undone one replaced");
+    assert_eq!(labels.len(), 13, "one label per answer; the undone one replaced");
     let annotator = app.store().user(labels[0].annotator_id).await.unwrap();
     assert_eq!(annotator.external_id.as_deref(), Some("browser-worker-1"));
     let mut orders = std::collections::HashSet::new();

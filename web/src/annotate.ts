@@ -238,7 +238,19 @@ async function submit(choice: Choice, reason?: string) {
     }
     await advance();
   } catch (e) {
-    statusEl.textContent = `Not saved: ${(e as Error).message}`;
+    if (e instanceof HttpError && e.status === 409) {
+      // The pair is no longer this page's to answer (labeled in another tab, its lease gone):
+      // say why and move on, rather than answering every key with the same refusal.
+      queued = null;
+      try {
+        await advance();
+        statusEl.textContent = `Not saved: ${e.message}. Here is the next pair.`;
+      } catch (e2) {
+        statusEl.textContent = `Not saved: ${e.message}; the next pair did not load: ${(e2 as Error).message}`;
+      }
+    } else {
+      statusEl.textContent = `Not saved: ${(e as Error).message}`;
+    }
   } finally {
     busy = false;
   }

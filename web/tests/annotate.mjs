@@ -20,7 +20,9 @@ const fail = async (msg) => {
   process.exit(1);
 };
 try {
-  const page = await browser.newPage({ viewport: { width: 1200, height: 1000 } });
+  // One context (one cookie jar): a second tab later is the same worker.
+  const context = await browser.newContext({ viewport: { width: 1200, height: 1000 } });
+  const page = await context.newPage();
   page.on("pageerror", (e) => console.error(`page error: ${e.message}`));
   await page.goto(invite);
   const pairId = () => page.evaluate(() => document.body.dataset.pairId ?? "");
@@ -86,7 +88,23 @@ try {
   }
   while (answers.length < total) await answer(answers.length % 2 ? "ArrowLeft" : "ArrowRight", answers.length % 2 ? "left" : "right");
   const progress = await page.textContent("#progress");
-  console.log(JSON.stringify({ answers, undone, playing, paused, progress }));
+  // Issue 37: the same worker in a second tab labels the pair this tab shows; a key here
+  // must then move on to the next pair, saying why, not answer every key with the refusal.
+  const second = await context.newPage();
+  await second.goto(page.url());
+  await second.waitForFunction(() => document.body.dataset.pairId, null, { timeout: 15000 });
+  const shared = await pairId();
+  const other = await second.evaluate(() => document.body.dataset.pairId);
+  if (other !== shared) await fail(`the second tab shows pair ${other}, this one ${shared}: one worker's open pair`);
+  await second.keyboard.press("ArrowLeft");
+  await second.waitForFunction((b) => document.body.dataset.pairId !== b, shared, { timeout: 15000 });
+  answers.push({ pair_id: Number(shared), choice: "left", how: "second tab" });
+  await page.keyboard.press("ArrowRight");
+  await page.waitForFunction((b) => document.body.dataset.pairId !== b, shared, { timeout: 15000 });
+  const moved = await page.textContent("#status");
+  if (!/already labeled/.test(moved ?? "")) await fail(`the first tab moved on without saying why: ${moved}`);
+  await second.close();
+  console.log(JSON.stringify({ answers, undone, playing, paused, progress, moved }));
   await browser.close();
 } catch (e) {
   await fail(e.stack ?? String(e));

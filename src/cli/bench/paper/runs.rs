@@ -55,8 +55,10 @@ pub(super) struct Recorder<'a> {
 /// The setting a test run of `method` on task `t` takes from the validation split: the grid
 /// value of its learner ([`grid`]) whose current validation records of this dataset and budget
 /// have the best mean final score (the default on a tie), as `NAME=VALUE`, with the means
-/// that chose it. `None` for a learner without a grid, an untuned column, or the validation
-/// split itself. Refused when a grid value has no current validation record.
+/// that chose it. `None` for a learner without a grid, an untuned column, the validation split
+/// itself, the `d4rl` suite (the paper's per-task settings, Table D3 and Clean-Offline-RLHF's
+/// configs, are its protocol) and a `--quick` smoke test that keeps no records. Refused when a
+/// grid value has no current validation record.
 pub(super) fn tuned_setting(
     t: &Task,
     method: &Method,
@@ -64,16 +66,10 @@ pub(super) fn tuned_setting(
     rec: &Recorder<'_>,
 ) -> anyhow::Result<Option<(String, Value)>> {
     let Some((base, param, values)) = grid(method.algo) else { return Ok(None) };
-    if b.split == Split::Validation || method.untuned {
+    if b.split == Split::Validation || method.untuned || rec.suite != "builtin" {
         return Ok(None);
     }
-    let Some(root) = &rec.results else {
-        bail!(
-            "{} on {}: the test split takes its {param} from validation records, and this bench keeps none (give --results)",
-            method.name,
-            t.name
-        );
-    };
+    let Some(root) = &rec.results else { return Ok(None) };
     let records = results::load_all(root)?;
     let mut means = serde_json::Map::new();
     let mut best: Option<(f64, &str)> = None;
