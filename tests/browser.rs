@@ -225,7 +225,9 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
         evals.push(e.id);
     }
     // A third run trains while the browser watches its page.
-    let long = app.launch_run(pid, &launch("dtr", 20_000, tiny_dtr()), None).await.unwrap();
+    // Long enough to outlast the browser's whole walk on a quiet machine (at 20k steps it
+    // once finished first, and the walk's Cancel had no button left to press); it is cancelled.
+    let long = app.launch_run(pid, &launch("dtr", 200_000, tiny_dtr()), None).await.unwrap();
     for _ in 0..300 {
         if app.store().job(long.job_id.unwrap()).await.unwrap().status == preflab::store::JobStatus::Running {
             break;
@@ -261,7 +263,7 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     assert!(run["p4"].as_u64() > run["p3"].as_u64(), "and goes on live: {run}");
     assert!(run["series"].as_u64().unwrap() >= 3, "DTR's losses (bc, q, critic, actor): {run}");
     assert_eq!(run["charts"], run["series"], "one chart per loss, each on its own axis: {run}");
-    assert_eq!(run["xmax"], "20000", "x runs to the run's steps: {run}");
+    assert_eq!(run["xmax"], "200000", "x runs to the run's steps: {run}");
     assert_eq!(run["smoothingRedraws"], true, "{run}");
     let replay = &r["replay"];
     assert_eq!(replay["twoShown"], true, "another run's episode from the same seed beside it: {replay}");
