@@ -271,9 +271,13 @@ async fn whole_loop(db: TestDb, separate_worker: bool) {
         assert!(v["label_count"].as_i64().unwrap() >= 60, "{v}");
     }
     assert!(v2["label_count"].as_i64() > v1["label_count"].as_i64());
-    // The oracle's labels are learnable: the newest version beats chance on held-out pairs.
+    // The oracle's labels are learnable: the newest version fits them and is no worse than
+    // chance on its held-out pairs. (About 12 pairs here: at a true accuracy of 0.8, 7 of 12 or
+    // fewer happens 7% of the time, so a bar of 0.6 failed runs at random; 5 of 12 or fewer,
+    // under this bar, happens 0.4% of the time.)
     let newest = vs.last().unwrap();
-    assert!(newest["heldout_accuracy"].as_f64().unwrap() >= 0.6, "{newest}");
+    assert!(newest["train_accuracy"].as_f64().unwrap() >= 0.9, "{newest}");
+    assert!(newest["heldout_accuracy"].as_f64().unwrap() >= 0.5, "{newest}");
     // A fine-tune when asked for: the newest version continued on the labels since (asked
     // once no retraining runs and some labels are new, short of the next threshold).
     let base = loop {
