@@ -104,9 +104,14 @@ pub fn iqm_interval(tasks: &[Vec<f64>], seed: u64) -> Option<Interval> {
     Some(interval(iqm(tasks), reps))
 }
 
-/// IQM(X) − IQM(Y) with its interval (X's and Y's runs resampled independently within each
-/// task, as rliable compares two aggregates).
-pub fn iqm_difference_interval(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> Option<Interval> {
+/// `stat(X, Y)` with its interval, X's and Y's runs resampled independently within each task
+/// (rliable's `StratifiedIndependentBootstrap`, how it compares two methods).
+fn paired_interval(
+    x: &[Vec<f64>],
+    y: &[Vec<f64>],
+    seed: u64,
+    stat: impl Fn(&[Vec<f64>], &[Vec<f64>]) -> f64,
+) -> Option<Interval> {
     if x.is_empty() || y.is_empty() || x.iter().chain(y).any(Vec::is_empty) {
         return None;
     }
@@ -120,10 +125,15 @@ pub fn iqm_difference_interval(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> Opt
             for (t, out) in y.iter().zip(by.iter_mut()) {
                 resample(t, &mut rng, out);
             }
-            iqm(&bx) - iqm(&by)
+            stat(&bx, &by)
         })
         .collect();
-    Some(interval(iqm(x) - iqm(y), reps))
+    Some(interval(stat(x, y), reps))
+}
+
+/// IQM(X) − IQM(Y) with its interval ([`paired_interval`]).
+pub fn iqm_difference_interval(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> Option<Interval> {
+    paired_interval(x, y, seed, |a, b| iqm(a) - iqm(b))
 }
 
 /// P(X > Y) of one task: the Mann-Whitney U of `x` over `y` / (n_x n_y), ties ½; exactly ½
@@ -153,26 +163,13 @@ pub fn probability_of_improvement(x: &[Vec<f64>], y: &[Vec<f64>]) -> f64 {
     mean(&x.iter().zip(y).map(|(a, b)| task_improvement(a, b)).collect::<Vec<_>>())
 }
 
-/// [`probability_of_improvement`] with its interval (X's and Y's runs resampled independently
-/// within each task).
+/// [`probability_of_improvement`] with its interval ([`paired_interval`]; the two over the
+/// same tasks).
 pub fn probability_of_improvement_interval(x: &[Vec<f64>], y: &[Vec<f64>], seed: u64) -> Option<Interval> {
-    if x.is_empty() || x.len() != y.len() || x.iter().chain(y).any(Vec::is_empty) {
+    if x.len() != y.len() {
         return None;
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (mut bx, mut by): (Vec<Vec<f64>>, Vec<Vec<f64>>) = (x.to_vec(), y.to_vec());
-    let reps = (0..REPS)
-        .map(|_| {
-            for (t, out) in x.iter().zip(bx.iter_mut()) {
-                resample(t, &mut rng, out);
-            }
-            for (t, out) in y.iter().zip(by.iter_mut()) {
-                resample(t, &mut rng, out);
-            }
-            probability_of_improvement(&bx, &by)
-        })
-        .collect();
-    Some(interval(probability_of_improvement(x, y), reps))
+    paired_interval(x, y, seed, probability_of_improvement)
 }
 
 /// Welch's unequal-variances t-test of mean(a) − mean(b).
