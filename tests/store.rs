@@ -225,12 +225,7 @@ async fn practice_gold_and_repeats_reach_each_annotator() {
             6,
             "every repeat after its original"
         );
-        let stats = preflab::app::stats::project_stats(
-            &app.store().labels(pid).await.unwrap(),
-            2,
-            20,
-            preflab::store::now_ms(),
-        );
+        let stats = app.stats(pid).await.unwrap();
         let me = &stats.annotators[0];
         assert_eq!(me.gold.0, 4);
         assert_eq!(me.repeats.0, 6);
@@ -494,4 +489,237 @@ async fn cleaning_up_a_failed_import_does_not_hold_annotators_up() {
     eprintln!("cleanup of {N} imported pairs: {took:?}; {n} labels meanwhile, slowest next+submit {worst:?}");
     assert!(worst < std::time::Duration::from_secs(1), "an annotator waited {worst:?} behind the cleanup");
     assert!(took < std::time::Duration::from_secs(60), "the cleanup took {took:?}");
+}
+
+/// The tallies as the labels say they should be: every label row (counted or not) recounted
+/// with plain GROUP BYs, against what the triggers kept.
+async fn assert_tallies_match(store: &Store, pid: i64, kind: &str) {
+    type Pair = (i64, i64, i64, i64, i64);
+    let kept: Vec<Pair> = sqlx::query_as(
+        "SELECT pair_id, n_a, n_b, n_eq, n_skip FROM pair_tallies WHERE project_id = $1 ORDER BY pair_id",
+    )
+    .bind(pid)
+    .fetch_all(store.pool())
+    .await
+    .unwrap();
+    let counted: Vec<Pair> = sqlx::query_as(
+        "SELECT pair_id, SUM(CASE WHEN y < 0.5 THEN 1 ELSE 0 END), SUM(CASE WHEN y > 0.5 THEN 1 ELSE 0 END), \
+         SUM(CASE WHEN y = 0.5 THEN 1 ELSE 0 END), SUM(CASE WHEN y IS NULL THEN 1 ELSE 0 END) \
+         FROM labels WHERE project_id = $1 GROUP BY pair_id ORDER BY pair_id",
+    )
+    .bind(pid)
+    .fetch_all(store.pool())
+    .await
+    .unwrap();
+    assert_eq!(kept, counted, "{kind}: pair tallies");
+    type Who = (i64, String, i64, i64, i64, i64, i64, i64);
+    let kept: Vec<Who> = sqlx::query_as(
+        "SELECT annotator_id, kind, import_key, labels, skips, late, decided, left_picks FROM annotator_tallies \
+         WHERE project_id = $1 ORDER BY annotator_id, kind, import_key",
+    )
+    .bind(pid)
+    .fetch_all(store.pool())
+    .await
+    .unwrap();
+    let counted: Vec<Who> = sqlx::query_as(
+        "SELECT l.annotator_id, p.kind, COALESCE(p.import_id, 0), COUNT(*), SUM(CASE WHEN l.y IS NULL THEN 1 ELSE 0 END), \
+         CAST(SUM(l.late) AS BIGINT), SUM(CASE WHEN l.y = 0 OR l.y = 1 THEN 1 ELSE 0 END), \
+         SUM(CASE WHEN (l.y = 0 AND l.shown = 'a_left') OR (l.y = 1 AND l.shown = 'b_left') THEN 1 ELSE 0 END) \
+         FROM labels l JOIN pairs p ON p.id = l.pair_id WHERE l.project_id = $1 \
+         GROUP BY l.annotator_id, p.kind, p.import_id ORDER BY l.annotator_id, p.kind, COALESCE(p.import_id, 0)",
+    )
+    .bind(pid)
+    .fetch_all(store.pool())
+    .await
+    .unwrap();
+    assert_eq!(kept, counted, "{kind}: annotator tallies");
+    type Votes = (String, i64, i64, i64, i64, i64, i64, i64, i64, i64, i64, i64);
+    let kept: Vec<Votes> = sqlx::query_as(
+        "SELECT kind || ':' || CAST(import_key AS TEXT), m, items, unanimous, sa, sb, se, saa, sbb, see, sab, sbe FROM vote_tallies \
+         WHERE project_id = $1 AND items > 0 ORDER BY kind, import_key, m",
+    )
+    .bind(pid)
+    .fetch_all(store.pool())
+    .await
+    .unwrap();
+    let counted: Vec<Votes> = sqlx::query_as(
+        "SELECT kind || ':' || CAST(ik AS TEXT), a + b + e, COUNT(*), \
+         SUM(CASE WHEN a + b + e >= 2 AND (a = a + b + e OR b = a + b + e OR e = a + b + e) THEN 1 ELSE 0 END), \
+         CAST(SUM(a) AS BIGINT), CAST(SUM(b) AS BIGINT), CAST(SUM(e) AS BIGINT), CAST(SUM(a * a) AS BIGINT), \
+         CAST(SUM(b * b) AS BIGINT), CAST(SUM(e * e) AS BIGINT), CAST(SUM(a * b) AS BIGINT), CAST(SUM(b * e) AS BIGINT) \
+         FROM (SELECT p.kind AS kind, COALESCE(p.import_id, 0) AS ik, SUM(CASE WHEN l.y < 0.5 THEN 1 ELSE 0 END) AS a, \
+               SUM(CASE WHEN l.y > 0.5 THEN 1 ELSE 0 END) AS b, SUM(CASE WHEN l.y = 0.5 THEN 1 ELSE 0 END) AS e \
+               FROM labels l JOIN pairs p ON p.id = l.pair_id WHERE l.project_id = $1 \
+               GROUP BY l.pair_id, p.kind, p.import_id) per_pair \
+         GROUP BY kind, ik, a + b + e ORDER BY kind, ik, a + b + e",
+    )
+    .bind(pid)
+    .fetch_all(store.pool())
+    .await
+    .unwrap();
+    assert_eq!(kept, counted, "{kind}: vote tallies");
+    let kept: i64 = sqlx::query_scalar(
+        "SELECT COALESCE(CAST(SUM(labels) AS BIGINT), 0) FROM hour_tallies WHERE project_id = $1",
+    )
+    .bind(pid)
+    .fetch_one(store.pool())
+    .await
+    .unwrap();
+    let counted: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM labels WHERE project_id = $1")
+        .bind(pid)
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
+    assert_eq!(kept, counted, "{kind}: hour tallies");
+}
+
+/// Issue 37: the views read tallies kept by triggers instead of every label. After every
+/// kind of write (answers of all three kinds and skips on query, gold, repeat and practice
+/// pairs; undos; an import done, one failed and deleted, one still running) the tallies are
+/// what the labels say, and the dashboard and the browser count what the labels count.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_tallies_are_what_the_labels_say_after_every_kind_of_write() {
+    use preflab::app::label_browser::{Agreement, LabelFilter};
+    use preflab::store::{ImportedLabel, NewLabelImport};
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 16, 3, |r| {
+            r.gold_share = 0.2;
+            r.repeat_share = 0.25;
+            r.practice_pairs = 2;
+            r.gold_pairs = 3;
+        })
+        .await;
+        let store = app.store().clone();
+        let mut stored = Vec::new();
+        for w in 0..5 {
+            let u = annotator(&app, pid, &format!("t{w}")).await;
+            for i in 0..40usize {
+                let next = app.next_pair(&u, pid, &[]).await.unwrap();
+                let Some(p) = next.pair else { break };
+                let pick = (w * 7 + i * 3 + p.pair_id as usize) % 7;
+                let req = SubmitRequest {
+                    pair_id: p.pair_id,
+                    choice: [
+                        Choice::Left,
+                        Choice::Left,
+                        Choice::Right,
+                        Choice::Right,
+                        Choice::Left,
+                        Choice::Equal,
+                        Choice::Skip,
+                    ][pick],
+                    skip_reason: (pick == 6).then(|| "unclear".to_string()),
+                    response_ms: 500 + 37 * (i as i64 % 11),
+                    idempotency_key: format!("{}-{}", u.id, p.pair_id),
+                };
+                stored.push((u.clone(), app.submit(&u, &req).await.unwrap().label_id));
+            }
+        }
+        assert!(stored.len() > 60, "{}: {} labels", db.kind, stored.len());
+        // Two undos: the rows leave, their tallies with them.
+        for (u, id) in [stored[3].clone(), stored[stored.len() - 1].clone()] {
+            app.undo(&u, id).await.unwrap();
+        }
+        assert_tallies_match(&store, pid, db.kind).await;
+        // Imports: one done, one failed (its rows deleted), one running (kept, not counted).
+        let rita = store.create_user("rita", preflab::store::Role::Researcher, None).await.unwrap();
+        let batch = |y: f64| -> Vec<ImportedLabel> {
+            (0..10)
+                .map(|i| ImportedLabel {
+                    a: (i, 5),
+                    b: (i + 20, 5),
+                    y: Some(y),
+                    skip: None,
+                    source: "x".into(),
+                })
+                .collect()
+        };
+        for (n, (sha, end)) in
+            [("ab", Some(None)), ("cd", Some(Some("line 3: bad"))), ("ef", None)].into_iter().enumerate()
+        {
+            let import = store
+                .create_label_import(&NewLabelImport {
+                    project_id: pid,
+                    actor_id: rita.id,
+                    sha256: sha.repeat(32),
+                    file_name: "f.jsonl".into(),
+                    path: format!("uploads/u1/f{n}.jsonl"),
+                    bytes: 10,
+                    label_as: None,
+                })
+                .await
+                .unwrap();
+            store.start_label_import(import.id, 10).await.unwrap();
+            store.write_label_import_batch(&import, 0, &batch(n as f64 / 2.0)).await.unwrap();
+            if let Some(error) = end {
+                store.finish_label_import(import.id, error).await.unwrap();
+            }
+        }
+        assert_tallies_match(&store, pid, db.kind).await;
+        // What the views say is what the counted labels say.
+        let labels = store.labels(pid).await.unwrap();
+        let work: Vec<_> = labels.iter().filter(|l| l.kind != PairKind::Practice).collect();
+        let s = app.stats(pid).await.unwrap();
+        assert_eq!(s.answers, work.iter().filter(|l| l.y.is_some()).count(), "{}", db.kind);
+        assert_eq!(s.skips, work.iter().filter(|l| l.y.is_none()).count());
+        assert_eq!(s.labels, labels.iter().filter(|l| l.kind == PairKind::Query).count());
+        assert_eq!(
+            s.per_hour.iter().map(|h| h.1).sum::<usize>(),
+            s.labels,
+            "every query label is this hour's"
+        );
+        for a in &s.annotators {
+            let mine: Vec<_> = work.iter().filter(|l| l.annotator_id == a.annotator_id).collect();
+            assert_eq!(a.labels, mine.len());
+            let mut rts: Vec<i64> = mine.iter().map(|l| l.response_ms).collect();
+            rts.sort_unstable();
+            assert_eq!(a.median_response_ms, rts.get(rts.len() / 2).copied(), "{}: median", db.kind);
+        }
+        // Votes per query pair (skips are not votes), for agreement and the browser.
+        let mut votes: HashMap<i64, Vec<usize>> = HashMap::new();
+        let mut labeled = HashSet::new();
+        for l in &labels {
+            labeled.insert(l.pair_id);
+            if let (Some(y), PairKind::Query) = (l.y, l.kind) {
+                votes.entry(l.pair_id).or_default().push(if y < 0.5 {
+                    0
+                } else if y > 0.5 {
+                    1
+                } else {
+                    2
+                });
+            }
+        }
+        let multi: Vec<&Vec<usize>> = votes.values().filter(|v| v.len() >= 2).collect();
+        let alpha = preflab::app::stats::krippendorff_nominal(&multi);
+        assert!(
+            matches!((s.krippendorff_alpha, alpha), (Some(a), Some(b)) if (a - b).abs() < 1e-12),
+            "{}: {:?} against {alpha:?}",
+            db.kind,
+            s.krippendorff_alpha
+        );
+        assert_eq!(s.complete_pairs, votes.values().filter(|v| v.len() >= 3).count());
+        let page = |f: LabelFilter| {
+            let app = app.clone();
+            async move { app.label_browser(pid, &f).await.unwrap() }
+        };
+        let all = page(LabelFilter { page: 1, ..Default::default() }).await;
+        assert_eq!((all.labeled, all.matched), (labeled.len(), labeled.len()), "{}", db.kind);
+        let split = page(LabelFilter {
+            page: 1,
+            agreement: Some(Agreement::Split),
+            kind: Some(PairKind::Query),
+            ..Default::default()
+        })
+        .await;
+        let want = votes.values().filter(|v| v.len() >= 2 && v.iter().any(|&c| c != v[0])).count();
+        assert_eq!(split.matched, want, "{}: split query pairs", db.kind);
+        assert!(split.pairs.iter().all(|p| p.agreement == Some(Agreement::Split)));
+        // Newest first, each with its answers.
+        let ids: Vec<i64> = all.pairs.iter().map(|p| p.pair.id).collect();
+        assert!(ids.windows(2).all(|w| w[0] > w[1]));
+        for p in &all.pairs {
+            assert_eq!(p.answers.len(), labels.iter().filter(|l| l.pair_id == p.pair.id).count());
+        }
+    }
 }

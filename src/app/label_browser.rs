@@ -2,42 +2,24 @@
 //! by annotator, pair kind, how far the annotators agree and whether the newest reward model
 //! agrees with them (its members' mean P(B ≻ A) and their spread), a page at a time; and the
 //! frames of one pair in stored order (A, B) so the page can play it in place.
+//!
+//! The cost of a page does not grow with the project (issue 37): filters, sort and paging run
+//! in SQL on the label tallies, only the page's answers are read, and the model's scores are
+//! the ones its job stored. Pairs labeled after the newest version are scored here, a page at
+//! a time, and filtered by the model only once a version has scored them.
 
 use super::frames::SegmentView;
 use super::{App, AppError, AppResult};
 use crate::data::labels::{Choice, Segment, Shown};
 use crate::learn::reward::RewardEnsemble;
-use crate::store::{LabelRow, PairKind, PairRow, RewardVersionRow};
+use crate::store::{BrowseFilter, LabelRow, PairKind, PairRow, PairTally, RewardVersionRow};
 use serde::Serialize;
 use std::collections::BTreeMap;
 
+pub use crate::store::{Agreement, ModelFilter};
+
 /// Pairs on one page of the browser.
 pub const PAGE_PAIRS: usize = 50;
-/// The most labeled pairs the reward model scores for one request (a filter on the model
-/// reads every labeled pair; beyond this the oldest are left out and the page says so).
-pub const MAX_SCORED_PAIRS: usize = 20_000;
-
-/// How far a pair's annotators agree.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Agreement {
-    /// One answer (skips left out).
-    Single,
-    /// Two or more answers, all the same.
-    Unanimous,
-    /// Two or more answers that differ.
-    Split,
-}
-
-/// What the model says of a pair against the crowd.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ModelFilter {
-    /// The model's preferred side is not the crowd's (ties and skips left out).
-    Disagrees,
-    /// The model's members disagree among themselves (spread of P at least 0.15).
-    Uncertain,
-}
 
 /// The browser's query (`?annotator=&kind=&agreement=&model=&page=`); an empty field (a
 /// select left on "any") filters nothing.
@@ -155,7 +137,8 @@ pub struct LabelBrowser {
     pub pages: usize,
     /// The reward version that scored the pairs.
     pub version: Option<RewardVersionRow>,
-    /// Labeled pairs the model did not score (over [`MAX_SCORED_PAIRS`]).
+    /// Labeled pairs the newest version has no stored score for (labeled after it): the
+    /// model filters leave them out until the next version scores them.
     pub unscored: usize,
     /// The annotators who answered, for the filter (id, as shown).
     pub annotators: Vec<(i64, String)>,
@@ -171,16 +154,6 @@ fn answer_of(l: &LabelRow) -> &'static str {
     }
 }
 
-fn agreement_of(answers: &[Answer]) -> Option<Agreement> {
-    let given: Vec<&str> = answers.iter().map(|a| a.answer).filter(|a| *a != "skip").collect();
-    match given.as_slice() {
-        [] => None,
-        [_] => Some(Agreement::Single),
-        [first, rest @ ..] if rest.iter().all(|a| a == first) => Some(Agreement::Unanimous),
-        _ => Some(Agreement::Split),
-    }
-}
-
 impl BrowsedPair {
     /// The model's side differs from the crowd's (neither a tie).
     pub fn model_disagrees(&self) -> bool {
@@ -189,21 +162,49 @@ impl BrowsedPair {
             _ => false,
         }
     }
+
+    fn of(t: PairTally, answers: Vec<Answer>) -> BrowsedPair {
+        let votes = t.n_a + t.n_b + t.n_eq;
+        let agreement = match votes {
+            0 => None,
+            1 => Some(Agreement::Single),
+            m if t.n_a == m || t.n_b == m || t.n_eq == m => Some(Agreement::Unanimous),
+            _ => Some(Agreement::Split),
+        };
+        // The crowd's mean y: A counts 0, B 1, equal 0.5.
+        let crowd_y = (votes > 0).then(|| (t.n_b as f64 + 0.5 * t.n_eq as f64) / votes as f64);
+        BrowsedPair { pair: t.pair, answers, agreement, crowd_y, model: t.score }
+    }
 }
 
 impl App {
     /// One page of project `project_id`'s labeled pairs under `f`.
     pub async fn label_browser(&self, project_id: i64, f: &LabelFilter) -> AppResult<LabelBrowser> {
         let project = self.store.project(project_id).await?;
-        let kind = f.kind;
+        let version = self.store.latest_reward_version(project_id).await?;
+        let per_page = PAGE_PAIRS;
+        let page = f.page.max(1);
+        let filter = BrowseFilter {
+            annotator: f.annotator,
+            kind: f.kind,
+            agreement: f.agreement,
+            model: f.model,
+            version: version.as_ref().map(|v| v.id),
+        };
+        let (tallies, matched) = self
+            .store
+            .browse_pairs(project_id, &filter, ((page - 1) * per_page) as i64, per_page as i64)
+            .await?;
+        let labeled = self.store.labeled_pair_count(project_id).await? as usize;
+        let unscored = match &version {
+            Some(v) => labeled.saturating_sub(self.store.scored_pair_count(v.id).await? as usize),
+            None => 0,
+        };
         let people = self.people(project_id).await?;
         let who = |id: i64| people.get(&id).map_or_else(|| format!("user {id}"), |p| p.shown());
-        let pairs: BTreeMap<i64, PairRow> =
-            self.store.pairs(project_id).await?.into_iter().map(|p| (p.id, p)).collect();
+        let ids: Vec<i64> = tallies.iter().map(|t| t.pair.id).collect();
         let mut by_pair: BTreeMap<i64, Vec<Answer>> = BTreeMap::new();
-        let mut annotators: BTreeMap<i64, String> = BTreeMap::new();
-        for l in self.store.labels(project_id).await? {
-            annotators.entry(l.annotator_id).or_insert_with(|| who(l.annotator_id));
+        for l in self.store.labels_of_pairs(&ids).await? {
             by_pair.entry(l.pair_id).or_default().push(Answer {
                 who: who(l.annotator_id),
                 annotator_id: l.annotator_id,
@@ -213,85 +214,47 @@ impl App {
                 late: l.late,
             });
         }
-        let labeled = by_pair.len();
-        // Newest pairs first.
-        let mut rows: Vec<BrowsedPair> = by_pair
+        let mut pairs: Vec<BrowsedPair> = tallies
             .into_iter()
-            .rev()
-            .filter_map(|(id, answers)| {
-                let pair = pairs.get(&id)?.clone();
-                let given: Vec<f64> = answers
-                    .iter()
-                    .filter_map(|a| match a.answer {
-                        "A" => Some(0.0),
-                        "B" => Some(1.0),
-                        "equal" => Some(0.5),
-                        _ => None,
-                    })
-                    .collect();
-                let crowd_y = (!given.is_empty()).then(|| given.iter().sum::<f64>() / given.len() as f64);
-                Some(BrowsedPair { agreement: agreement_of(&answers), pair, answers, crowd_y, model: None })
+            .map(|t| {
+                let answers = by_pair.remove(&t.pair.id).unwrap_or_default();
+                BrowsedPair::of(t, answers)
             })
-            .filter(|p| f.annotator.is_none_or(|a| p.answers.iter().any(|x| x.annotator_id == a)))
-            .filter(|p| kind.is_none_or(|k| p.pair.kind == k))
-            .filter(|p| f.agreement.is_none_or(|a| p.agreement == Some(a)))
             .collect();
-        let version = self.store.reward_versions(project_id).await?.into_iter().last();
-        let per_page = PAGE_PAIRS;
-        let page = f.page.max(1);
-        // The model scores every matched pair when it filters, else only this page's.
-        let mut unscored = 0;
+        // This page's pairs that the newest version has not scored (labeled after it): scored
+        // now, a page at most, and not stored (the next version stores its own).
         if let (Some(v), Some(dataset_id)) = (&version, project.dataset_id) {
-            let scored: Vec<usize> = if f.model.is_some() {
-                unscored = rows.len().saturating_sub(MAX_SCORED_PAIRS);
-                (0..rows.len().min(MAX_SCORED_PAIRS)).collect()
-            } else {
-                ((page - 1) * per_page..(page * per_page).min(rows.len())).collect()
-            };
-            let segs: Vec<(Segment, Segment)> = scored
-                .iter()
-                .map(|&i| {
-                    let p = &rows[i].pair;
-                    let seg =
-                        |(s, l): (i64, i64)| Segment { start: s.max(0) as usize, len: l.max(0) as usize };
-                    (seg(p.a), seg(p.b))
+            let missing: Vec<usize> = (0..pairs.len()).filter(|&i| pairs[i].model.is_none()).collect();
+            if !missing.is_empty() {
+                let seg = |(s, l): (i64, i64)| Segment { start: s.max(0) as usize, len: l.max(0) as usize };
+                let segs: Vec<(Segment, Segment)> =
+                    missing.iter().map(|&i| (seg(pairs[i].pair.a), seg(pairs[i].pair.b))).collect();
+                let ds = self.dataset(dataset_id).await?;
+                let dir = self.data_path(&v.path)?;
+                let probs = tokio::task::spawn_blocking(move || {
+                    let model =
+                        RewardEnsemble::load(&dir, None).map_err(|e| AppError::Invalid(e.to_string()))?;
+                    model.member_probabilities(&ds, &segs).map_err(|e| AppError::Invalid(e.to_string()))
                 })
-                .collect();
-            let ds = self.dataset(dataset_id).await?;
-            let dir = self.data_path(&v.path)?;
-            let probs = tokio::task::spawn_blocking(move || {
-                let model = RewardEnsemble::load(&dir, None).map_err(|e| AppError::Invalid(e.to_string()))?;
-                model.member_probabilities(&ds, &segs).map_err(|e| AppError::Invalid(e.to_string()))
-            })
-            .await
-            .map_err(|e| AppError::Internal(e.to_string()))??;
-            for (i, members) in scored.into_iter().zip(probs) {
-                let n = members.len().max(1) as f64;
-                let mean = members.iter().sum::<f64>() / n;
-                let sd = (members.iter().map(|p| (p - mean).powi(2)).sum::<f64>() / n).sqrt();
-                rows[i].model = Some((mean, sd));
+                .await
+                .map_err(|e| AppError::Internal(e.to_string()))??;
+                for (i, members) in missing.into_iter().zip(probs) {
+                    pairs[i].model = Some(mean_sd(&members));
+                }
             }
         }
-        match f.model {
-            Some(ModelFilter::Disagrees) => rows.retain(BrowsedPair::model_disagrees),
-            Some(ModelFilter::Uncertain) => {
-                rows.retain(|p| p.model.is_some_and(|(_, sd)| sd >= 0.15));
-                rows.sort_by(|a, b| b.model.map(|m| m.1).partial_cmp(&a.model.map(|m| m.1)).expect("finite"));
-            }
-            None => {}
-        }
-        let matched = rows.len();
-        let pages = matched.div_ceil(per_page).max(1);
-        let pairs = rows.into_iter().skip((page - 1) * per_page).take(per_page).collect();
+        let annotators =
+            self.store.tallied_annotators(project_id).await?.into_iter().map(|id| (id, who(id))).collect();
+        let matched = matched as usize;
         Ok(LabelBrowser {
             pairs,
             matched,
             labeled,
             page,
-            pages,
+            pages: matched.div_ceil(per_page).max(1),
             version,
             unscored,
-            annotators: annotators.into_iter().collect(),
+            annotators,
         })
     }
 
@@ -304,4 +267,12 @@ impl App {
         }
         self.segment_views(&project, pair.a, pair.b).await
     }
+}
+
+/// The members' mean P(B ≻ A) and their (population) standard deviation.
+pub fn mean_sd(members: &[f64]) -> (f64, f64) {
+    let n = members.len().max(1) as f64;
+    let mean = members.iter().sum::<f64>() / n;
+    let sd = (members.iter().map(|p| (p - mean).powi(2)).sum::<f64>() / n).sqrt();
+    (mean, sd)
 }

@@ -212,7 +212,7 @@ impl App {
         if labels != seen.labels {
             seen.labels = labels;
             if let Some(f) = feed {
-                f.send("labels", json!({"rows": labels.0, "last_id": labels.1}));
+                f.send("labels", json!({"rows": labels.0, "last_ms": labels.1}));
             }
         }
         Ok(())

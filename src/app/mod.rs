@@ -21,6 +21,7 @@ pub mod runs;
 pub mod signin;
 pub mod stats;
 pub mod uploads;
+pub mod view_limits;
 pub mod work;
 
 use crate::data::Dataset;
@@ -175,6 +176,8 @@ pub struct App {
     short_pool: Arc<rayon::ThreadPool>,
     /// Sign-in backoff per account and address.
     pub signin: signin::SignInLimits,
+    /// Concurrent project views, per viewer and for all.
+    pub views: view_limits::ViewLimits,
     /// The live feeds of watched projects (the pages' SSE streams).
     pub live: live::Live,
     /// Python workers that draw Gymnasium robots, one per environment id.
@@ -228,6 +231,7 @@ impl App {
             compute_pool: Arc::new(compute_pool),
             short_pool: Arc::new(short_pool),
             signin: signin::SignInLimits::default(),
+            views: view_limits::ViewLimits::new(cores),
             live: live::Live::default(),
             shutdown: tokio_util::sync::CancellationToken::new(),
             #[cfg(feature = "test-support")]

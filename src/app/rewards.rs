@@ -186,6 +186,9 @@ impl App {
         // The rows the app already holds: retraining reads no dataset file.
         let ds = self.dataset(dataset_id).await?;
         let (set, label_count) = self.aggregated_labels(&project).await?;
+        // The pairs this version learns from, for it to score once (the label browser's model
+        // filters read the stored scores instead of running the model per request).
+        let to_score = self.store.labeled_pair_segments(project.id).await?;
         ctx.report(serde_json::json!({"stage": "labels read", "labels": label_count}));
         #[cfg(feature = "test-support")]
         drop(self.reward_job_gate.read().await);
@@ -200,7 +203,7 @@ impl App {
         let settings = RetrainSettings::default();
         let ctx2 = ctx.clone();
         let outcome = self
-            .compute(move || -> Result<(TrainReport, String, usize, Option<usize>), JobError> {
+            .compute(move || -> Result<Trained, JobError> {
                 let failed = |e: &dyn std::fmt::Display| JobError::Failed(e.to_string());
                 std::fs::create_dir_all(&dir).map_err(|e| failed(&format!("{}: {e}", dir.display())))?;
                 // The label set, for the audit trail and the next version's diff.
@@ -251,10 +254,26 @@ impl App {
                     return Err(JobError::Cancelled);
                 }
                 ensemble.save(&dir.join("model"), Some(&report))?;
-                Ok((report, sha, set.len(), steps))
+                // Every labeled pair's model answer, once per version, for the label browser's
+                // model filters (issue 37: scored per request, they cost a view seconds).
+                let mut scores = Vec::with_capacity(to_score.len());
+                let seg = |(s, l): (i64, i64)| Segment { start: s.max(0) as usize, len: l.max(0) as usize };
+                for chunk in to_score.chunks(4096) {
+                    ctx2.report(serde_json::json!({"stage": "scoring", "done": scores.len(), "total": to_score.len()}));
+                    if cancel() {
+                        return Err(JobError::Cancelled);
+                    }
+                    let segs: Vec<(Segment, Segment)> = chunk.iter().map(|&(_, a, b)| (seg(a), seg(b))).collect();
+                    let probs = ensemble.member_probabilities(&ds, &segs).map_err(|e| failed(&e))?;
+                    for (&(id, _, _), members) in chunk.iter().zip(probs) {
+                        let (mean, sd) = super::label_browser::mean_sd(&members);
+                        scores.push((id, mean, sd));
+                    }
+                }
+                Ok(Trained { report, sha, pair_count: set.len(), fine_tune_steps: steps, scores })
             })
             .await??;
-        let (report, sha, pair_count, fine_tune_steps) = outcome;
+        let Trained { report, sha, pair_count, fine_tune_steps, scores } = outcome;
         let v = self
             .store
             .add_reward_version(&NewRewardVersion {
@@ -277,6 +296,7 @@ impl App {
                 StoreError::Conflict(m) => JobError::Failed(m),
                 other => other.into(),
             })?;
+        self.store.add_pair_scores(v.id, &scores).await?;
         // Labels that arrived while this version trained found it running and queued nothing:
         // if they crossed the threshold, the next version is queued now (issue 37), so an
         // annotator's last labels reach a version even when nobody labels after them.
@@ -292,4 +312,15 @@ impl App {
             "label_count": v.label_count, "mode": v.mode, "fine_tune_steps": fine_tune_steps}),
         )
     }
+}
+
+/// What a reward-version job's training thread hands back.
+struct Trained {
+    report: TrainReport,
+    /// SHA-256 of the label set's file.
+    sha: String,
+    pair_count: usize,
+    fine_tune_steps: Option<usize>,
+    /// Each labeled pair's (id, mean, sd) of the members' P(B better).
+    scores: Vec<(i64, f64, f64)>,
 }

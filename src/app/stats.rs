@@ -1,11 +1,13 @@
 //! The researcher's dashboard numbers: throughput, coverage, per-annotator quality (gold
 //! accuracy, consistency on repeats, position bias), and agreement between annotators
 //! (Fleiss' kappa on pairs with exactly k labels, Krippendorff's alpha on all pairs with two
-//! or more). Computed from the stored labels; labels are few enough (thousands) for that.
+//! or more). Computed from the store's tallies (a few rows per annotator, kind, vote count and
+//! hour, kept as labels arrive), so a dashboard costs the same at 100 labels and at 100k. A
+//! vote's category is its side in stored order (A, B or equal), as the label browser shows it.
 
-use crate::store::{LabelRow, PairKind};
+use crate::store::{AnnotatorTally, DashboardTallies, PairKind, VoteTally};
 use serde::Serialize;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 
 /// A project's dashboard.
 #[derive(Debug, Clone, Serialize)]
@@ -62,103 +64,68 @@ pub struct AnnotatorStats {
     pub left_share: Option<f64>,
 }
 
-fn picked_left(l: &LabelRow) -> Option<bool> {
-    match l.y {
-        Some(y) if y == 0.0 || y == 1.0 => {
-            Some(crate::store::Choice::of(l.y, l.shown) == crate::store::Choice::Left)
-        }
-        _ => None,
-    }
-}
-
-fn category(y: f64) -> usize {
-    if y < 0.25 {
-        0
-    } else if y > 0.75 {
-        2
-    } else {
-        1
-    }
-}
-
-/// Computes the dashboard of one project from its labels; `k` is its labels per pair and
+/// Computes the dashboard of one project from its tallies; `k` is its labels per pair,
 /// `query_pairs` its number of query pairs.
-pub fn project_stats(labels: &[LabelRow], k: usize, query_pairs: usize, now_ms: i64) -> ProjectStats {
-    let work: Vec<&LabelRow> = labels.iter().filter(|l| l.kind != PairKind::Practice).collect();
-    let queries: Vec<&LabelRow> = work.iter().copied().filter(|l| l.kind == PairKind::Query).collect();
+pub fn project_stats(t: &DashboardTallies, k: usize, query_pairs: usize, now_ms: i64) -> ProjectStats {
     let hour = 3_600_000;
-    let start = (now_ms / hour - 23) * hour;
-    let mut per_hour: Vec<(i64, usize)> = (0..24).map(|i| (start + i * hour, 0)).collect();
-    for l in &queries {
-        if l.created_ms >= start {
-            let i = ((l.created_ms - start) / hour) as usize;
-            if let Some(b) = per_hour.get_mut(i) {
-                b.1 += 1;
-            }
+    let first_hour = now_ms / hour - 23;
+    let mut per_hour: Vec<(i64, usize)> = (0..24).map(|i| ((first_hour + i) * hour, 0)).collect();
+    for &(h, n) in &t.hours {
+        if let Some(b) = per_hour.get_mut((h - first_hour) as usize) {
+            b.1 += n as usize;
         }
     }
-    // Categories per query pair (skips are not votes).
-    let mut votes: BTreeMap<i64, Vec<usize>> = BTreeMap::new();
-    for l in &queries {
-        if let Some(y) = l.y {
-            votes.entry(l.pair_id).or_default().push(category(y));
-        }
+    let sum = |keep: &dyn Fn(&AnnotatorTally) -> bool, of: &dyn Fn(&AnnotatorTally) -> i64| -> usize {
+        t.annotators.iter().filter(|a| keep(a)).map(of).sum::<i64>() as usize
+    };
+    let work = |a: &AnnotatorTally| a.kind != PairKind::Practice;
+    let query = |a: &AnnotatorTally| a.kind == PairKind::Query;
+    let answered = |a: &AnnotatorTally| a.labels - a.skips;
+    // Agreement over query pairs, from the sums per vote count.
+    let k64 = k as i64;
+    let complete_pairs = t.votes.iter().filter(|v| v.m >= k64.max(1)).map(|v| v.items).sum::<i64>() as usize;
+    let fleiss_kappa = match t.votes.iter().find(|v| v.m == k64) {
+        Some(v) if k >= 2 && v.items >= 2 => fleiss_from_sums(v),
+        _ => None,
+    };
+    let multi: Vec<&VoteTally> = t.votes.iter().filter(|v| v.m >= 2 && v.items > 0).collect();
+    let krippendorff_alpha = krippendorff_from_sums(&multi);
+    let decided = sum(&query, &|a| a.decided);
+    let (left_share, left_z) = share_z(sum(&query, &|a| a.left_picks), decided);
+    // Per annotator, over every pair but practice ones.
+    let mut by: BTreeMap<i64, Vec<&AnnotatorTally>> = BTreeMap::new();
+    for a in t.annotators.iter().filter(|a| work(a)) {
+        by.entry(a.annotator_id).or_default().push(a);
     }
-    let complete_pairs = votes.values().filter(|v| v.len() >= k).count();
-    let exact: Vec<&Vec<usize>> = votes.values().filter(|v| v.len() == k).collect();
-    let fleiss_kappa = if k >= 2 && exact.len() >= 2 { fleiss(&exact, k) } else { None };
-    let multi: Vec<&Vec<usize>> = votes.values().filter(|v| v.len() >= 2).collect();
-    let krippendorff_alpha = krippendorff_nominal(&multi);
-    let decided: Vec<bool> = queries.iter().filter_map(|l| picked_left(l)).collect();
-    let (left_share, left_z) = share_z(&decided);
-    // Per annotator.
-    let mut by: BTreeMap<i64, Vec<&LabelRow>> = BTreeMap::new();
-    for l in &work {
-        by.entry(l.annotator_id).or_default().push(l);
-    }
-    let first_label: HashMap<(i64, i64), f64> =
-        labels.iter().filter_map(|l| l.y.map(|y| ((l.annotator_id, l.pair_id), y))).collect();
+    let find = |rows: &[(i64, i64, i64)], id: i64| {
+        rows.iter().find(|r| r.0 == id).map_or((0, 0), |r| (r.1 as usize, r.2 as usize))
+    };
     let annotators = by
         .into_iter()
-        .map(|(id, ls)| {
-            let mut rts: Vec<i64> = ls.iter().map(|l| l.response_ms).collect();
-            rts.sort_unstable();
-            let span = ls.iter().map(|l| l.created_ms).max().unwrap_or(0)
-                - ls.iter().map(|l| l.created_ms).min().unwrap_or(0);
-            let gold: Vec<bool> = ls
-                .iter()
-                .filter(|l| l.kind == PairKind::Gold)
-                .filter_map(|l| Some(l.y? == l.gold_y?))
-                .collect();
-            let repeats: Vec<bool> = ls
-                .iter()
-                .filter(|l| l.kind == PairKind::Repeat)
-                .filter_map(|l| {
-                    let orig = first_label.get(&(id, l.repeat_of?))?;
-                    // A repeat shows the segments swapped: consistent means y' = 1 - y.
-                    Some((l.y? - (1.0 - orig)).abs() < 1e-9)
-                })
-                .collect();
-            let left: Vec<bool> = ls.iter().filter_map(|l| picked_left(l)).collect();
+        .map(|(id, rows)| {
+            let labels = rows.iter().map(|a| a.labels).sum::<i64>() as usize;
+            let span = rows.iter().map(|a| a.last_ms).max().unwrap_or(0)
+                - rows.iter().map(|a| a.first_ms).min().unwrap_or(0);
+            let decided = rows.iter().map(|a| a.decided).sum::<i64>() as usize;
             AnnotatorStats {
                 annotator_id: id,
-                labels: ls.len(),
-                skips: ls.iter().filter(|l| l.y.is_none()).count(),
-                median_response_ms: rts.get(rts.len() / 2).copied(),
-                per_hour: (span > 60_000).then(|| ls.len() as f64 / (span as f64 / hour as f64)),
-                gold: (gold.len(), gold.iter().filter(|&&c| c).count()),
-                repeats: (repeats.len(), repeats.iter().filter(|&&c| c).count()),
-                left_share: share_z(&left).0,
+                labels,
+                skips: rows.iter().map(|a| a.skips).sum::<i64>() as usize,
+                median_response_ms: t.median_response_ms.iter().find(|m| m.0 == id).map(|m| m.1),
+                per_hour: (span > 60_000).then(|| labels as f64 / (span as f64 / hour as f64)),
+                gold: find(&t.gold, id),
+                repeats: find(&t.repeats, id),
+                left_share: share_z(rows.iter().map(|a| a.left_picks).sum::<i64>() as usize, decided).0,
             }
         })
         .collect();
     ProjectStats {
-        answers: work.iter().filter(|l| l.y.is_some()).count(),
-        query_answers: queries.iter().filter(|l| l.y.is_some()).count(),
-        labels: queries.len(),
-        skips: work.iter().filter(|l| l.y.is_none()).count(),
-        practice: labels.iter().filter(|l| l.kind == PairKind::Practice && l.y.is_some()).count(),
-        late: work.iter().filter(|l| l.late).count(),
+        answers: sum(&work, &answered),
+        query_answers: sum(&query, &answered),
+        labels: sum(&query, &|a| a.labels),
+        skips: sum(&work, &|a| a.skips),
+        practice: sum(&|a| a.kind == PairKind::Practice, &answered),
+        late: sum(&work, &|a| a.late),
         query_pairs,
         complete_pairs,
         per_hour,
@@ -170,13 +137,66 @@ pub fn project_stats(labels: &[LabelRow], k: usize, query_pairs: usize, now_ms: 
     }
 }
 
-fn share_z(xs: &[bool]) -> (Option<f64>, Option<f64>) {
-    if xs.is_empty() {
+/// The share `hits / n` and its z against 0.5.
+fn share_z(hits: usize, n: usize) -> (Option<f64>, Option<f64>) {
+    if n == 0 {
         return (None, None);
     }
-    let n = xs.len() as f64;
-    let p = xs.iter().filter(|&&b| b).count() as f64 / n;
+    let n = n as f64;
+    let p = hits as f64 / n;
     (Some(p), Some((p - 0.5) / (0.25 / n).sqrt()))
+}
+
+/// Fleiss' kappa from one vote count's sums (every item rated by `v.m` raters into A, B and
+/// equal): P̄ = (Σ_i Σ_j c_ij² − N·n) / (N·n·(n − 1)), P_e = Σ_j (Σ_i c_ij / (N·n))².
+pub fn fleiss_from_sums(v: &VoteTally) -> Option<f64> {
+    let (items, n) = (v.items as f64, v.m as f64);
+    if items < 1.0 || n < 2.0 {
+        return None;
+    }
+    let total = items * n;
+    let p_bar = ((v.saa + v.sbb + v.see) as f64 - total) / (total * (n - 1.0));
+    let p_e: f64 = [v.sa, v.sb, v.se].iter().map(|&s| (s as f64 / total).powi(2)).sum();
+    if (1.0 - p_e).abs() < 1e-12 {
+        return None;
+    }
+    Some((p_bar - p_e) / (1.0 - p_e))
+}
+
+/// Krippendorff's nominal alpha from the sums per vote count m ≥ 2: the coincidence matrix is
+/// o_cc = Σ c(c − 1) / (m − 1) and o_ck = Σ c·k / (m − 1), summed over the counts.
+pub fn krippendorff_from_sums(votes: &[&VoteTally]) -> Option<f64> {
+    let mut o = [[0.0f64; 3]; 3];
+    for v in votes {
+        let d = (v.m - 1) as f64;
+        if d < 1.0 {
+            continue;
+        }
+        let (s, sq) = ([v.sa, v.sb, v.se], [v.saa, v.sbb, v.see]);
+        for c in 0..3 {
+            o[c][c] += (sq[c] - s[c]) as f64 / d;
+        }
+        for (i, j, x) in [(0, 1, v.sab), (0, 2, v.sae), (1, 2, v.sbe)] {
+            o[i][j] += x as f64 / d;
+            o[j][i] += x as f64 / d;
+        }
+    }
+    alpha_of(&o)
+}
+
+fn alpha_of(o: &[[f64; 3]; 3]) -> Option<f64> {
+    let n_c: Vec<f64> = (0..3).map(|c| o[c].iter().sum()).collect();
+    let n: f64 = n_c.iter().sum();
+    if n <= 1.0 {
+        return None;
+    }
+    let off = || (0..3).flat_map(|c| (0..3).map(move |k| (c, k))).filter(|(c, k)| c != k);
+    let d_o: f64 = off().map(|(c, k)| o[c][k]).sum();
+    let d_e: f64 = off().map(|(c, k)| n_c[c] * n_c[k]).sum::<f64>() / (n - 1.0);
+    if d_e.abs() < 1e-12 {
+        return None;
+    }
+    Some(1.0 - d_o / d_e)
 }
 
 /// Fleiss' kappa: items each rated by exactly `n` raters into 3 categories.
@@ -218,23 +238,7 @@ pub fn krippendorff_nominal(items: &[&Vec<usize>]) -> Option<f64> {
             }
         }
     }
-    let n_c: Vec<f64> = (0..3).map(|c| o[c].iter().sum()).collect();
-    let n: f64 = n_c.iter().sum();
-    if n <= 1.0 {
-        return None;
-    }
-    let d_o: f64 =
-        (0..3).flat_map(|c| (0..3).map(move |k| (c, k))).filter(|(c, k)| c != k).map(|(c, k)| o[c][k]).sum();
-    let d_e: f64 = (0..3)
-        .flat_map(|c| (0..3).map(move |k| (c, k)))
-        .filter(|(c, k)| c != k)
-        .map(|(c, k)| n_c[c] * n_c[k])
-        .sum::<f64>()
-        / (n - 1.0);
-    if d_e.abs() < 1e-12 {
-        return None;
-    }
-    Some(1.0 - d_o / d_e)
+    alpha_of(&o)
 }
 
 #[cfg(test)]
@@ -264,39 +268,83 @@ mod tests {
         assert!((a - (1.0 - 14.0 / 30.0)).abs() < 1e-12, "{a}");
     }
 
+    /// The sums per vote count the store keeps, built from items.
+    fn tallies(items: &[Vec<usize>]) -> Vec<VoteTally> {
+        let mut by: BTreeMap<usize, VoteTally> = BTreeMap::new();
+        for it in items {
+            let c = |k| it.iter().filter(|&&v| v == k).count() as i64;
+            let (a, b, e) = (c(0), c(1), c(2));
+            let v =
+                by.entry(it.len()).or_insert_with(|| VoteTally { m: it.len() as i64, ..Default::default() });
+            v.items += 1;
+            v.unanimous += (it.len() >= 2 && [a, b, e].contains(&(it.len() as i64))) as i64;
+            (v.sa, v.sb, v.se) = (v.sa + a, v.sb + b, v.se + e);
+            (v.saa, v.sbb, v.see) = (v.saa + a * a, v.sbb + b * b, v.see + e * e);
+            (v.sab, v.sae, v.sbe) = (v.sab + a * b, v.sae + a * e, v.sbe + b * e);
+        }
+        by.into_values().collect()
+    }
+
+    #[test]
+    fn agreement_from_the_tallies_equals_agreement_from_the_items() {
+        // Items of 2 to 5 votes drawn from a fixed generator: each item has a better side
+        // (A or B) that a vote names 3 times in 5, the other side and "equal" once each.
+        let mut x: u64 = 7;
+        let mut next = |n: u64| {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (x >> 33) % n
+        };
+        let items: Vec<Vec<usize>> = (0..400)
+            .map(|_| {
+                let m = 2 + next(4) as usize;
+                let better = next(2) as usize;
+                (0..m).map(|_| [better, better, better, 1 - better, 2][next(5) as usize]).collect()
+            })
+            .collect();
+        let t = tallies(&items);
+        for m in 2..=5 {
+            let exact: Vec<&Vec<usize>> = items.iter().filter(|i| i.len() == m).collect();
+            let v = t.iter().find(|v| v.m == m as i64).unwrap();
+            let (a, b) = (fleiss_from_sums(v).unwrap(), fleiss(&exact, m).unwrap());
+            assert!((a - b).abs() < 1e-12, "m {m}: {a} against {b}");
+        }
+        let all: Vec<&Vec<usize>> = items.iter().collect();
+        let (a, b) = (
+            krippendorff_from_sums(&t.iter().collect::<Vec<_>>()).unwrap(),
+            krippendorff_nominal(&all).unwrap(),
+        );
+        assert!((a - b).abs() < 1e-12, "{a} against {b}");
+        // Real agreement on this data: above chance, far from perfect.
+        assert!(a > 0.0 && a < 0.5, "{a}");
+    }
+
     #[test]
     fn one_count_of_crowd_labels_with_skips_and_practice_apart() {
-        use crate::store::Shown;
-        let l = |id: i64, kind: PairKind, y: Option<f64>| LabelRow {
-            id,
-            project_id: 1,
-            pair_id: id,
-            kind,
+        let row = |kind: PairKind, labels: i64, skips: i64| AnnotatorTally {
             annotator_id: 7,
-            y,
-            skip_reason: y.is_none().then(|| "unclear".into()),
-            shown: Shown::ALeft,
-            response_ms: 900,
-            idempotency_key: format!("k{id}"),
-            late: false,
-            created_ms: 0,
-            a: (0, 10),
-            b: (10, 10),
-            gold_y: None,
-            repeat_of: None,
+            kind,
+            labels,
+            skips,
+            late: 0,
+            decided: labels - skips,
+            left_picks: 0,
+            first_ms: 0,
+            last_ms: 0,
         };
-        let labels = [
-            l(1, PairKind::Query, Some(0.0)),
-            l(2, PairKind::Query, Some(1.0)),
-            l(3, PairKind::Query, None),
-            l(4, PairKind::Gold, Some(0.5)),
-            l(5, PairKind::Repeat, Some(1.0)),
-            l(6, PairKind::Gold, None),
-            l(7, PairKind::Practice, Some(0.0)),
-            l(8, PairKind::Practice, None),
-        ];
-        let s = project_stats(&labels, 1, 3, 0);
-        // What a reward version counts (answers on every pair but practice ones): 1, 2, 4, 5.
-        assert_eq!((s.answers, s.query_answers, s.skips, s.practice), (4, 2, 2, 1));
+        // Query: 2 answers and a skip; gold: an answer and a skip; a repeat; practice: an
+        // answer and a skip.
+        let t = DashboardTallies {
+            annotators: vec![
+                row(PairKind::Query, 3, 1),
+                row(PairKind::Gold, 2, 1),
+                row(PairKind::Repeat, 1, 0),
+                row(PairKind::Practice, 2, 1),
+            ],
+            ..Default::default()
+        };
+        let s = project_stats(&t, 1, 3, 0);
+        // What a reward version counts (answers on every pair but practice ones): 4.
+        assert_eq!((s.answers, s.query_answers, s.skips, s.practice, s.labels), (4, 2, 2, 1, 3));
+        assert_eq!(s.annotators[0].labels, 6);
     }
 }

@@ -265,6 +265,19 @@ pub async fn guard(
         },
         _ => req,
     };
+    if super::HEAVY_VIEWS.contains(&template) && !unsafe_method {
+        let Some(_turn) = st.app.views.enter(auth.user.id).await else {
+            return err(HttpError::new(
+                axum::http::StatusCode::TOO_MANY_REQUESTS,
+                format!(
+                    "you have {} views of projects running and {} waiting: wait for them before asking for more",
+                    crate::app::view_limits::PER_VIEWER,
+                    crate::app::view_limits::MAX_WAITING
+                ),
+            ));
+        };
+        return next.run(req).await;
+    }
     next.run(req).await
 }
 

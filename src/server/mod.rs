@@ -11,6 +11,7 @@ pub mod runs;
 pub mod views;
 
 use crate::app::{App, AppConfig, random_token};
+use crate::store::Lane;
 use auth::{Access, EDIT, OWN, VIEW};
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
@@ -205,6 +206,8 @@ pub fn router(state: AppState) -> Router {
     r.nest_service("/static", ServeDir::new(static_dir()).append_index_html_on_directories(false))
         .fallback(|| async { error::HttpError::new(StatusCode::NOT_FOUND, "no such page or API route") })
         .layer(axum::middleware::from_fn_with_state(state.clone(), auth::authenticate))
+        // Outside authentication, which reads the database too.
+        .layer(axum::middleware::from_fn(lanes))
         .layer(DefaultBodyLimit::max(1 << 20))
         .layer(CompressionLayer::new())
         .layer(SetResponseHeaderLayer::if_not_present(
@@ -236,6 +239,45 @@ pub fn router(state: AppState) -> Router {
         )
         .with_state(state)
 }
+
+/// The paths annotators work through, and the health check: their queries run on the
+/// annotators' own connections ([`Lane::Annotators`]), which no researcher's view can hold.
+pub fn annotator_lane(path: &str) -> bool {
+    let s: Vec<&str> = path.trim_end_matches('/').split('/').collect();
+    matches!(
+        s.as_slice(),
+        ["", "healthz"]
+            | ["", "api", "v1", "labels"]
+            | ["", "api", "v1", "labels", _, "undo"]
+            | ["", "api", "v1", "projects", _, "next"]
+            | ["", "projects", _, "annotate"]
+            | ["", "join", _]
+            | ["", "signin", _]
+            | ["", "api", "v1", "me"]
+            | ["", "api", "v1", "me", "labels"]
+    )
+}
+
+async fn lanes(req: axum::extract::Request, next: axum::middleware::Next) -> axum::response::Response {
+    let lane = if annotator_lane(req.uri().path()) { Lane::Annotators } else { Lane::Main };
+    crate::store::in_lane(lane, next.run(req)).await
+}
+
+/// The views whose cost grows with a project (pages of labels, statistics, exports): each
+/// viewer runs at most two at once, and all together one per core
+/// ([`crate::app::view_limits`]).
+pub const HEAVY_VIEWS: &[&str] = &[
+    "/projects/{id}",
+    "/projects/{id}/compare",
+    "/projects/{id}/labels",
+    "/api/v1/projects/{id}/label-browser",
+    "/api/v1/projects/{id}/stats",
+    "/api/v1/projects/{id}/labels",
+    "/api/v1/projects/{id}/pairs",
+    "/projects/{id}/export/labels.jsonl",
+    "/projects/{id}/export/labels.csv",
+    "/projects/{id}/export/uni-rlhf/{part}",
+];
 
 /// A request's path as the access log writes it: the token of a sign-in or invite link is
 /// replaced by `…` (whoever reads the log must not be able to use the link).

@@ -100,7 +100,7 @@ impl Store {
         .bind(n.bytes)
         .bind(now_ms())
         .bind(n.label_as)
-        .fetch_all(&self.writer)
+        .fetch_all(self.write_pool())
         .await
         .and_then(super::one);
         match r {
@@ -112,7 +112,7 @@ impl Store {
                 )))
                 .bind(n.project_id)
                 .bind(&n.sha256)
-                .fetch_one(&self.pool)
+                .fetch_one(self.reader())
                 .await?;
                 Err(StoreError::Conflict(format!(
                     "this file was imported into this project already (import {}, {:?}, {}): the same \
@@ -138,7 +138,7 @@ impl Store {
              AND i.state IN ('queued', 'running') AND j.status IN ('failed', 'cancelled')",
         )
         .bind(project_id)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?;
         for id in stale {
             self.finish_label_import(id, Some("its job ended before the import did")).await?;
@@ -151,7 +151,7 @@ impl Store {
         sqlx::query("UPDATE label_imports SET job_id = $1 WHERE id = $2")
             .bind(job_id)
             .bind(id)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
         Ok(())
     }
@@ -160,7 +160,7 @@ impl Store {
     pub async fn label_import(&self, id: i64) -> Result<LabelImportRow> {
         sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {IMPORT_COLS} FROM label_imports WHERE id = $1")))
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("label import {id}")))
     }
@@ -171,7 +171,7 @@ impl Store {
             "SELECT {IMPORT_COLS} FROM label_imports WHERE project_id = $1 ORDER BY id DESC"
         )))
         .bind(project_id)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 
@@ -182,7 +182,7 @@ impl Store {
         sqlx::query("UPDATE label_imports SET state = 'running', total = $1, imported = 0, error = NULL WHERE id = $2")
             .bind(total)
             .bind(id)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
         Ok(())
     }
@@ -324,7 +324,7 @@ impl Store {
             .bind(error)
             .bind(now_ms())
             .bind(id)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
         Ok(())
     }

@@ -117,7 +117,7 @@ impl Store {
         )))
         .bind(project_id)
         .bind(limit)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 
@@ -141,7 +141,7 @@ impl Store {
         )))
         .bind(id)
         .bind(j.queued_ms)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 
@@ -160,7 +160,7 @@ impl Store {
         .bind(project_id)
         .bind(kind)
         .bind(except.unwrap_or(-1))
-        .fetch_one(&self.pool)
+        .fetch_one(self.reader())
         .await?;
         Ok(n > 0)
     }
@@ -224,7 +224,7 @@ impl Store {
     pub async fn cancel_requested(&self, id: i64) -> Result<bool> {
         let flag: Option<i64> = sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = $1")
             .bind(id)
-            .fetch_optional(&self.writer)
+            .fetch_optional(self.write_pool())
             .await?;
         Ok(flag.unwrap_or(0) != 0)
     }
@@ -238,7 +238,7 @@ impl Store {
         )
         .bind(id)
         .bind(worker)
-        .execute(&self.writer)
+        .execute(self.write_pool())
         .await?;
         Ok(())
     }
@@ -253,7 +253,7 @@ impl Store {
         .bind(id)
         .bind(worker)
         .bind(now_ms())
-        .execute(&self.writer)
+        .execute(self.write_pool())
         .await?;
         Ok(())
     }
@@ -266,7 +266,7 @@ impl Store {
         )
         .bind(project_id)
         .bind(TRAINING_KIND)
-        .fetch_one(&self.pool)
+        .fetch_one(self.reader())
         .await?;
         Ok(n > 0)
     }
@@ -275,7 +275,7 @@ impl Store {
     pub async fn job(&self, id: i64) -> Result<Job> {
         sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1")))
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("job {id}")))
     }
@@ -286,7 +286,7 @@ impl Store {
             "SELECT {JOB_COLS} FROM jobs WHERE project_id = $1 ORDER BY id DESC LIMIT 1"
         )))
         .bind(project_id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(self.reader())
         .await?)
     }
 
@@ -358,7 +358,7 @@ impl Store {
         .bind(id)
         .bind(worker)
         // Read to the end: the autocommit's failure surfaces ([`super::one`]).
-        .fetch_all(&self.writer)
+        .fetch_all(self.write_pool())
         .await?
         .into_iter()
         .next();
@@ -390,7 +390,7 @@ impl Store {
         .bind(error)
         .bind(now_ms())
         .bind(id)
-        .execute(&self.writer)
+        .execute(self.write_pool())
         .await?;
         Ok(())
     }

@@ -142,7 +142,7 @@ impl Store {
         )))
         .bind(s.pair_id)
         .bind(s.annotator_id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(self.reader())
         .await?;
         let Some(lease) = lease else {
             // A retry of a submit whose pair went through an undo and back is still a replay.
@@ -217,7 +217,7 @@ impl Store {
         )))
         .bind(annotator_id)
         .bind(key)
-        .fetch_optional(&self.pool)
+        .fetch_optional(self.reader())
         .await?)
     }
 
@@ -225,7 +225,7 @@ impl Store {
     pub async fn label(&self, id: i64) -> Result<LabelRow> {
         sqlx::query_as(sqlx::AssertSqlSafe(format!("{LABEL_SELECT} WHERE l.id = $1")))
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("label {id}")))
     }
@@ -236,17 +236,24 @@ impl Store {
             "{LABEL_SELECT} WHERE l.project_id = $1 AND {COUNTED} ORDER BY l.id"
         )))
         .bind(project_id)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 
-    /// What changes whenever a label of the project is stored or taken back: the number of
-    /// its label rows and the newest id (a page that shows counts watches this, cheaply).
-    pub async fn label_signal(&self, project_id: i64) -> Result<(i64, i64)> {
-        Ok(sqlx::query_as("SELECT COUNT(*), COALESCE(MAX(id), 0) FROM labels WHERE project_id = $1")
-            .bind(project_id)
-            .fetch_one(&self.pool)
-            .await?)
+    /// The labels of pairs `pair_ids` (at most a page's), oldest first.
+    pub async fn labels_of_pairs(&self, pair_ids: &[i64]) -> Result<Vec<LabelRow>> {
+        if pair_ids.is_empty() {
+            return Ok(Vec::new());
+        }
+        let marks: Vec<String> = (1..=pair_ids.len()).map(|i| format!("${i}")).collect();
+        let mut q = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "{LABEL_SELECT} WHERE l.pair_id IN ({}) ORDER BY l.id",
+            marks.join(", ")
+        )));
+        for id in pair_ids {
+            q = q.bind(*id);
+        }
+        Ok(q.fetch_all(self.reader()).await?)
     }
 
     /// One annotator's labels, oldest first.
@@ -255,7 +262,7 @@ impl Store {
             "{LABEL_SELECT} WHERE l.annotator_id = $1 ORDER BY l.id"
         )))
         .bind(annotator_id)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 

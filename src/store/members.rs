@@ -118,7 +118,7 @@ impl Store {
         let column = if what == Owned::Project { "id" } else { "project_id" };
         let sql = format!("SELECT {column} AS p FROM {} WHERE id = $1", what.table());
         let project: Option<Option<i64>> =
-            sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).bind(id).fetch_optional(&self.pool).await?;
+            sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).bind(id).fetch_optional(self.reader()).await?;
         project.ok_or_else(|| StoreError::NotFound(format!("{} {id}", what.noun())))
     }
 
@@ -128,7 +128,7 @@ impl Store {
             sqlx::query_scalar("SELECT role FROM project_members WHERE project_id = $1 AND user_id = $2")
                 .bind(project_id)
                 .bind(user_id)
-                .fetch_optional(&self.pool)
+                .fetch_optional(self.reader())
                 .await?;
         role.map(|s| MemberRole::try_from(s).map_err(StoreError::Invalid)).transpose()
     }
@@ -137,7 +137,7 @@ impl Store {
     pub async fn member_projects(&self, user_id: i64) -> Result<Vec<i64>> {
         Ok(sqlx::query_scalar("SELECT project_id FROM project_members WHERE user_id = $1")
             .bind(user_id)
-            .fetch_all(&self.pool)
+            .fetch_all(self.reader())
             .await?)
     }
 
@@ -148,7 +148,7 @@ impl Store {
              WHERE m.project_id = $1 ORDER BY m.role = 'owner' DESC, u.name",
         )
         .bind(project_id)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 

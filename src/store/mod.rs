@@ -14,6 +14,7 @@ mod members;
 mod projects;
 mod runs;
 pub mod scratch;
+mod tallies;
 mod users;
 mod work;
 
@@ -23,6 +24,10 @@ pub use labels::{Choice, LabelRow, Shown, Submit, SubmitOutcome, UndoOutcome};
 pub use members::{MemberRole, MemberRow, Owned};
 pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRow, ProjectRow};
 pub use runs::{EvaluationRow, NewRewardVersion, NewRun, RelabelRow, RewardVersionRow, RunRow};
+pub use tallies::{
+    Agreement, AnnotatorTally, BrowseFilter, DashboardTallies, ModelFilter, PairTally, UNCERTAIN_SD,
+    VoteTally,
+};
 pub use users::{ApiTokenRow, InviteRow, Person, Role, SessionRow, UserRow};
 pub use work::LeaseRow;
 
@@ -64,11 +69,37 @@ pub enum DbKind {
     Postgres,
 }
 
+/// Which connections a task's queries use. The annotators' routes run in their own lane, so
+/// that no researcher's view, however heavy or many, holds the connections an annotator's
+/// `next` or submit waits for (issue 37).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lane {
+    /// Researchers' pages, the API, jobs: the main pools.
+    Main,
+    /// Annotators' routes and health checks: connections of their own.
+    Annotators,
+}
+
+tokio::task_local! {
+    static LANE: Lane;
+}
+
+/// Runs `f` with its queries in `lane`.
+pub async fn in_lane<F: std::future::Future>(lane: Lane, f: F) -> F::Output {
+    LANE.scope(lane, f).await
+}
+
+fn lane() -> Lane {
+    LANE.try_with(|l| *l).unwrap_or(Lane::Main)
+}
+
 /// A connection pool plus the knowledge of which database it is.
 #[derive(Debug, Clone)]
 pub struct Store {
     /// Reads (and everything on PostgreSQL).
     pool: AnyPool,
+    /// The annotators' lane: reads (and on PostgreSQL writes) of their routes.
+    annotators: AnyPool,
     /// Writes. On SQLite one connection: writers queue in the pool (FIFO, async) instead of
     /// meeting in SQLite's busy handler, whose sleep-and-retry backoff (1 ms up to 100 ms)
     /// turned lock contention into tail latency. On PostgreSQL the same pool as `pool`.
@@ -143,6 +174,8 @@ impl Store {
             .log_slow_statements(log::LevelFilter::Warn, Duration::from_secs(5));
         // SQLite: readers run beside the one writer (WAL).
         let pool = options(if kind == DbKind::Sqlite { 6 } else { 16 }).connect_with(connect.clone()).await?;
+        let annotators =
+            options(if kind == DbKind::Sqlite { 3 } else { 8 }).connect_with(connect.clone()).await?;
         let writer = match kind {
             DbKind::Sqlite => options(1).connect_with(connect).await?,
             DbKind::Postgres => pool.clone(),
@@ -153,7 +186,24 @@ impl Store {
         };
         m.set_ignore_missing(true);
         m.run(&writer).await?;
-        Ok(Store { pool, writer, kind })
+        Ok(Store { pool, annotators, writer, kind })
+    }
+
+    /// The pool reads of the current task's [`Lane`] use.
+    fn reader(&self) -> &AnyPool {
+        match lane() {
+            Lane::Main => &self.pool,
+            Lane::Annotators => &self.annotators,
+        }
+    }
+
+    /// The pool writes use: SQLite's one writer whatever the lane (views never hold it); on
+    /// PostgreSQL the lane's pool.
+    fn write_pool(&self) -> &AnyPool {
+        match (self.kind, lane()) {
+            (DbKind::Postgres, Lane::Annotators) => &self.annotators,
+            _ => &self.writer,
+        }
     }
 
     /// Which database this is.
@@ -163,12 +213,12 @@ impl Store {
 
     /// The pool (for health checks and tests).
     pub fn pool(&self) -> &AnyPool {
-        &self.pool
+        self.reader()
     }
 
     /// Answers when the database does (`/healthz`).
     pub async fn ping(&self) -> Result<()> {
-        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        sqlx::query("SELECT 1").execute(self.reader()).await?;
         Ok(())
     }
 
@@ -184,7 +234,7 @@ impl Store {
             }
             DbKind::Postgres => &[("synchronous_commit", "SHOW synchronous_commit"), ("fsync", "SHOW fsync")],
         };
-        let mut conn = self.pool.acquire().await?;
+        let mut conn = self.reader().acquire().await?;
         for (name, q) in queries {
             let row = sqlx::query(*q).fetch_one(&mut *conn).await?;
             let value =
@@ -198,8 +248,8 @@ impl Store {
     /// read-then-write logic never fails on a lock upgrade (rust-stack.md §4.5).
     pub(crate) async fn begin_write(&self) -> Result<sqlx::Transaction<'static, sqlx::Any>> {
         Ok(match self.kind {
-            DbKind::Sqlite => self.writer.begin_with("BEGIN IMMEDIATE").await?,
-            DbKind::Postgres => self.writer.begin().await?,
+            DbKind::Sqlite => self.write_pool().begin_with("BEGIN IMMEDIATE").await?,
+            DbKind::Postgres => self.write_pool().begin().await?,
         })
     }
 }

@@ -216,7 +216,7 @@ impl Store {
         .bind(d.rows)
         .bind(d.episodes)
         .bind(now_ms())
-        .fetch_all(&self.writer)
+        .fetch_all(self.write_pool())
         .await
         .and_then(super::one)?;
         self.dataset(id).await
@@ -228,7 +228,7 @@ impl Store {
             "SELECT id, name, path, sha256, format, env, rows_count, episodes FROM datasets WHERE id = $1",
         )
         .bind(id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(self.reader())
         .await?
         .ok_or_else(|| StoreError::NotFound(format!("dataset {id}")))
     }
@@ -277,7 +277,7 @@ impl Store {
     pub async fn project(&self, id: i64) -> Result<ProjectRow> {
         sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {PROJECT_COLS} FROM projects WHERE id = $1")))
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("project {id}")))
     }
@@ -287,7 +287,7 @@ impl Store {
         Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {PROJECT_COLS} FROM projects ORDER BY id DESC"
         )))
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 
@@ -297,7 +297,7 @@ impl Store {
             .bind(status)
             .bind(dataset_id)
             .bind(id)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
         Ok(())
     }
@@ -329,7 +329,7 @@ impl Store {
         .bind(&p.aggregation)
         .bind(id)
         .bind(version.unwrap_or(-1))
-        .execute(&self.writer)
+        .execute(self.write_pool())
         .await?;
         Ok(done.rows_affected() == 1)
     }
@@ -368,7 +368,7 @@ impl Store {
     pub async fn pair(&self, id: i64) -> Result<PairRow> {
         sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {PAIR_COLS} FROM pairs WHERE id = $1")))
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("pair {id}")))
     }
@@ -379,7 +379,7 @@ impl Store {
             "SELECT {PAIR_COLS} FROM pairs WHERE project_id = $1 ORDER BY id"
         )))
         .bind(project_id)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 
@@ -391,7 +391,7 @@ impl Store {
         .bind(y)
         .bind(source)
         .bind(pair_id)
-        .execute(&self.writer)
+        .execute(self.write_pool())
         .await?;
         match done.rows_affected() {
             0 => Err(StoreError::NotFound(format!("gold or practice pair {pair_id}"))),

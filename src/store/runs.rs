@@ -174,7 +174,7 @@ impl Store {
     {
         sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT * FROM {table} WHERE id = $1")))
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("{what} {id}")))
     }
@@ -190,7 +190,7 @@ impl Store {
         sqlx::query(sqlx::AssertSqlSafe(format!("UPDATE {table} SET {column} = $1 WHERE id = $2")))
             .bind(v.to_string())
             .bind(id)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
         Ok(())
     }
@@ -241,7 +241,7 @@ impl Store {
     async fn reward_version_of_job(&self, job_id: i64) -> Result<Option<RewardVersionRow>> {
         Ok(sqlx::query_as("SELECT * FROM reward_versions WHERE job_id = $1")
             .bind(job_id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?)
     }
 
@@ -254,7 +254,7 @@ impl Store {
     pub async fn reward_versions(&self, project_id: i64) -> Result<Vec<RewardVersionRow>> {
         Ok(sqlx::query_as("SELECT * FROM reward_versions WHERE project_id = $1 ORDER BY version")
             .bind(project_id)
-            .fetch_all(&self.pool)
+            .fetch_all(self.reader())
             .await?)
     }
 
@@ -264,7 +264,7 @@ impl Store {
             "SELECT * FROM reward_versions WHERE project_id = $1 ORDER BY version DESC LIMIT 1",
         )
         .bind(project_id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(self.reader())
         .await?)
     }
 
@@ -292,7 +292,7 @@ impl Store {
         .bind(rows)
         .bind(pearson)
         .bind(now_ms())
-        .execute(&self.writer)
+        .execute(self.write_pool())
         .await;
         match inserted {
             Ok(_) => {}
@@ -302,7 +302,7 @@ impl Store {
         }
         sqlx::query_as("SELECT * FROM relabels WHERE job_id = $1")
             .bind(job_id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("relabel of job {job_id}")))
     }
@@ -316,7 +316,7 @@ impl Store {
     pub async fn relabels(&self, project_id: i64) -> Result<Vec<RelabelRow>> {
         Ok(sqlx::query_as("SELECT * FROM relabels WHERE project_id = $1 ORDER BY id")
             .bind(project_id)
-            .fetch_all(&self.pool)
+            .fetch_all(self.reader())
             .await?)
     }
 
@@ -358,7 +358,7 @@ impl Store {
     pub async fn runs(&self, project_id: i64) -> Result<Vec<RunRow>> {
         Ok(sqlx::query_as("SELECT * FROM runs WHERE project_id = $1 ORDER BY id DESC")
             .bind(project_id)
-            .fetch_all(&self.pool)
+            .fetch_all(self.reader())
             .await?)
     }
 
@@ -405,7 +405,7 @@ impl Store {
     pub async fn evaluations(&self, run_id: i64) -> Result<Vec<EvaluationRow>> {
         Ok(sqlx::query_as("SELECT * FROM evaluations WHERE run_id = $1 ORDER BY id")
             .bind(run_id)
-            .fetch_all(&self.pool)
+            .fetch_all(self.reader())
             .await?)
     }
 
@@ -423,7 +423,7 @@ impl Store {
             super::labels::COUNTED
         )))
         .bind(project_id)
-        .fetch_one(&self.pool)
+        .fetch_one(self.reader())
         .await?)
     }
 }

@@ -42,7 +42,7 @@ impl Store {
              y DOUBLE PRECISION, shown TEXT NOT NULL, response_ms BIGINT NOT NULL, idempotency_key TEXT NOT NULL, \
              created_ms BIGINT NOT NULL, UNIQUE (pair_id, annotator_id), UNIQUE (annotator_id, idempotency_key))",
         )
-        .execute(&self.writer)
+        .execute(self.write_pool())
         .await?;
         let store = Arc::new(self.clone());
         let t0 = Instant::now();

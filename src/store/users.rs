@@ -151,7 +151,7 @@ impl Store {
         .bind(role.as_str())
         .bind(password_hash)
         .bind(now_ms())
-        .fetch_all(&self.writer)
+        .fetch_all(self.write_pool())
         .await
         .and_then(super::one)
         .map_err(|e| match is_unique_violation(&e) {
@@ -190,7 +190,7 @@ impl Store {
              ORDER BY u.id",
         )
         .bind(project_id)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 
@@ -198,7 +198,7 @@ impl Store {
     pub async fn user(&self, id: i64) -> Result<UserRow> {
         sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {USER_COLS} FROM users WHERE id = $1")))
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("user {id}")))
     }
@@ -207,7 +207,7 @@ impl Store {
     pub async fn user_by_name(&self, name: &str) -> Result<Option<UserRow>> {
         Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!("SELECT {USER_COLS} FROM users WHERE name = $1")))
             .bind(name)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?)
     }
 
@@ -216,7 +216,7 @@ impl Store {
         Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {USER_COLS} FROM users WHERE role <> 'annotator' ORDER BY id"
         )))
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?)
     }
 
@@ -237,7 +237,7 @@ impl Store {
         .bind(csrf)
         .bind(now)
         .bind(now + ttl_ms)
-        .execute(&self.writer)
+        .execute(self.write_pool())
         .await?;
         Ok(())
     }
@@ -250,7 +250,7 @@ impl Store {
         )
         .bind(token_hash)
         .bind(now_ms())
-        .fetch_optional(&self.pool)
+        .fetch_optional(self.reader())
         .await?)
     }
 
@@ -258,7 +258,7 @@ impl Store {
     pub async fn delete_session(&self, token_hash: &str) -> Result<()> {
         sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
             .bind(token_hash)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
         Ok(())
     }
@@ -269,7 +269,7 @@ impl Store {
             .bind(token_hash)
             .bind(user_id)
             .bind(now_ms() + ttl_ms)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
         Ok(())
     }
@@ -283,7 +283,7 @@ impl Store {
         .bind(now)
         .bind(token_hash)
         // Read to the end: the autocommit's failure surfaces ([`super::one`]).
-        .fetch_all(&self.writer)
+        .fetch_all(self.write_pool())
         .await?
         .into_iter()
         .next();
@@ -303,7 +303,7 @@ impl Store {
         .bind(name)
         .bind(token_hash)
         .bind(now_ms())
-        .fetch_all(&self.writer)
+        .fetch_all(self.write_pool())
         .await
         .and_then(super::one)?)
     }
@@ -313,7 +313,7 @@ impl Store {
         let user: Option<i64> =
             sqlx::query_scalar("SELECT user_id FROM api_tokens WHERE token_hash = $1 AND revoked_ms IS NULL")
                 .bind(token_hash)
-                .fetch_optional(&self.pool)
+                .fetch_optional(self.reader())
                 .await?;
         match user {
             Some(id) => Ok(Some(self.user(id).await?)),
@@ -329,7 +329,7 @@ impl Store {
         .bind(now_ms())
         .bind(id)
         .bind(user_id)
-        .execute(&self.writer)
+        .execute(self.write_pool())
         .await?;
         match done.rows_affected() {
             0 => Err(StoreError::NotFound(format!("active API token {id}"))),
@@ -354,7 +354,7 @@ impl Store {
         .bind(token_hash)
         .bind(now_ms())
         .bind(max_accounts)
-        .fetch_all(&self.writer)
+        .fetch_all(self.write_pool())
         .await
         .and_then(super::one)?;
         self.invite(id).await
@@ -364,14 +364,14 @@ impl Store {
     pub async fn invite(&self, id: i64) -> Result<InviteRow> {
         sqlx::query_as(INVITE_SELECT_ONE)
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("invite {id}")))
     }
 
     /// A project's invites.
     pub async fn invites(&self, project_id: i64) -> Result<Vec<InviteRow>> {
-        Ok(sqlx::query_as(INVITE_SELECT_PROJECT).bind(project_id).fetch_all(&self.pool).await?)
+        Ok(sqlx::query_as(INVITE_SELECT_PROJECT).bind(project_id).fetch_all(self.reader()).await?)
     }
 
     /// Revokes an invite: its link stops working; annotators who joined keep their sessions'
@@ -380,7 +380,7 @@ impl Store {
         let done = sqlx::query("UPDATE invites SET revoked_ms = $1 WHERE id = $2 AND revoked_ms IS NULL")
             .bind(now_ms())
             .bind(id)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
         if done.rows_affected() == 0 {
             return Err(StoreError::NotFound(format!("active invite {id}")));
@@ -388,7 +388,7 @@ impl Store {
         // Sessions of its annotators end too, so a leaked link is shut at once.
         sqlx::query("DELETE FROM sessions WHERE user_id IN (SELECT id FROM users WHERE invite_id = $1)")
             .bind(id)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
         Ok(())
     }
@@ -400,7 +400,7 @@ impl Store {
         let invite: Option<(i64, i64)> =
             sqlx::query_as("SELECT id, project_id FROM invites WHERE token_hash = $1 AND revoked_ms IS NULL")
                 .bind(token_hash)
-                .fetch_optional(&self.pool)
+                .fetch_optional(self.reader())
                 .await?;
         let Some((invite_id, project_id)) = invite else { return Ok(None) };
         if let Some(ext) = external_id {
@@ -408,7 +408,7 @@ impl Store {
                 sqlx::query_scalar("SELECT id FROM users WHERE invite_id = $1 AND external_id = $2")
                     .bind(invite_id)
                     .bind(ext)
-                    .fetch_optional(&self.pool)
+                    .fetch_optional(self.reader())
                     .await?;
             if let Some(id) = found {
                 return Ok(Some(self.user(id).await?));
@@ -460,7 +460,7 @@ impl Store {
                         sqlx::query_scalar("SELECT id FROM users WHERE invite_id = $1 AND external_id = $2")
                             .bind(invite_id)
                             .bind(external_id)
-                            .fetch_one(&self.pool)
+                            .fetch_one(self.reader())
                             .await?;
                     return Ok(Some(self.user(id).await?));
                 }

@@ -59,7 +59,7 @@ impl Store {
         .bind(pid)
         .bind(annotator_id)
         .bind(now)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?;
         for &(lease_id, pair_id) in &held {
             if !exclude.contains(&pair_id) {
@@ -105,7 +105,7 @@ impl Store {
         )
         .bind(project_id)
         .bind(annotator_id)
-        .fetch_one(&self.pool)
+        .fetch_one(self.reader())
         .await?;
         Ok((n - practice, practice, skipped))
     }
@@ -123,7 +123,7 @@ impl Store {
         .bind(project_id)
         .bind(annotator_id)
         .bind(kind)
-        .fetch_one(&self.pool)
+        .fetch_one(self.reader())
         .await?)
     }
 
@@ -188,7 +188,7 @@ impl Store {
                 .bind(kind)
                 .bind(from)
                 .bind(priority)
-                .fetch_all(&self.pool)
+                .fetch_all(self.reader())
                 .await?;
             cands.extend(rows);
             if !cands.is_empty() {
@@ -233,7 +233,7 @@ impl Store {
             "SELECT id, slot, state, expires_ms FROM leases WHERE pair_id = $1 AND slot IS NOT NULL",
         )
         .bind(pair_id)
-        .fetch_all(&self.pool)
+        .fetch_all(self.reader())
         .await?;
         let mut used = Vec::new();
         let mut expired = None;
@@ -254,7 +254,7 @@ impl Store {
             .bind(lease_id)
             .bind(now)
             .bind(slot)
-            .execute(&self.writer)
+            .execute(self.write_pool())
             .await?;
             if released.rows_affected() == 1 {
                 return self
@@ -290,7 +290,7 @@ impl Store {
         .bind(now)
         .bind(expires)
         // Read to the end: the autocommit's failure surfaces ([`super::one`]).
-        .fetch_all(&self.writer)
+        .fetch_all(self.write_pool())
         .await?
         .into_iter()
         .next())
@@ -300,7 +300,7 @@ impl Store {
     pub async fn lease(&self, id: i64) -> Result<LeaseRow> {
         sqlx::query_as(sqlx::AssertSqlSafe(format!("{LEASE_SELECT} WHERE s.id = $1")))
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.reader())
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("lease {id}")))
     }
@@ -309,7 +309,7 @@ impl Store {
     pub async fn query_pair_count(&self, project_id: i64) -> Result<i64> {
         Ok(sqlx::query_scalar("SELECT COUNT(*) FROM pairs WHERE project_id = $1 AND kind = 'query'")
             .bind(project_id)
-            .fetch_one(&self.pool)
+            .fetch_one(self.reader())
             .await?)
     }
 }

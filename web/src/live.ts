@@ -43,7 +43,7 @@ interface Handlers {
   run?(r: RunBrief): void;
   metrics?(m: { run_id: number; reset: boolean; records: Rec[] }): void;
   reward_version?(v: Version): void;
-  labels?(l: { rows: number; last_id: number }): void;
+  labels?(l: { rows: number; last_ms: number }): void;
 }
 
 /** Opens the project's stream; every event goes to its handler. */

@@ -113,6 +113,10 @@ impl JobCtx {
             }
         }
         let mut current = self.progress.lock().expect("progress lock");
+        // Once past its setup, always past it: a later stage counts from 0 again.
+        if current["advanced"] == true && progress.is_object() {
+            progress["advanced"] = true.into();
+        }
         let first_advance = progress["advanced"] == true && current["advanced"] != true;
         *current = progress;
         drop(current);

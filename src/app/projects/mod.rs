@@ -47,14 +47,10 @@ impl App {
     /// The dashboard numbers of a project.
     pub async fn stats(&self, id: i64) -> AppResult<super::stats::ProjectStats> {
         let p = self.store.project(id).await?;
-        let labels = self.store.labels(id).await?;
+        let now = crate::store::now_ms();
+        let tallies = self.store.dashboard_tallies(id, now / 3_600_000 - 23).await?;
         let pairs = self.store.query_pair_count(id).await?;
-        Ok(super::stats::project_stats(
-            &labels,
-            p.settings.labels_per_pair as usize,
-            pairs as usize,
-            crate::store::now_ms(),
-        ))
+        Ok(super::stats::project_stats(&tallies, p.settings.labels_per_pair as usize, pairs as usize, now))
     }
 
     /// Who labeled in a project (or belongs to it), by user id.

@@ -5,6 +5,7 @@
 //! The references run `scripts/bench_ref.py` with `--python` (default `python3`), which needs
 //! gymnasium, gymnasium-robotics and h5py.
 
+mod crowd;
 mod dtr;
 mod eval;
 mod finetune;
@@ -101,6 +102,9 @@ pub enum BenchCommand {
     Stale(report::StaleArgs),
     /// Held-out accuracy vs number of oracle labels, and incremental vs from-scratch retraining.
     Labels(labels::Args),
+    /// Annotators' latency while researchers load the label browser and the dashboard numbers
+    /// on a project of 100k labels, against the same annotators with no viewers (same run).
+    Crowd(crowd::Args),
     /// Load run of the annotation server: N simulated annotators on SQLite and PostgreSQL,
     /// labels/s and p50/p99 latency, vs bare database inserts in the same run.
     Serve(serve::Args),
@@ -162,6 +166,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Envs { steps, python_steps, common } => bench_envs(steps, python_steps, &common),
         BenchCommand::Labels(a) => labels::run(a),
         BenchCommand::Serve(a) => serve::run(a),
+        BenchCommand::Crowd(a) => crowd::run(a),
         BenchCommand::Retrain(a) => retrain::run(a),
         BenchCommand::Finetune(a) => finetune::run(a),
         BenchCommand::Views(a) => views::run(a),

@@ -75,7 +75,7 @@ struct Row {
     errors: usize,
 }
 
-fn pct(v: &mut [f64], p: f64) -> f64 {
+pub(super) fn pct(v: &mut [f64], p: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
@@ -153,13 +153,13 @@ enum Background {
     Import(usize),
 }
 
-struct Db {
-    url: String,
-    dir: tempfile::TempDir,
+pub(super) struct Db {
+    pub(super) url: String,
+    pub(super) dir: tempfile::TempDir,
     pg: Option<(String, String)>,
 }
 
-async fn make_db(kind: &str, pg_url: &str) -> anyhow::Result<Db> {
+pub(super) async fn make_db(kind: &str, pg_url: &str) -> anyhow::Result<Db> {
     let dir = tempfile::tempdir()?;
     match kind {
         "sqlite" => Ok(Db {
@@ -177,7 +177,7 @@ async fn make_db(kind: &str, pg_url: &str) -> anyhow::Result<Db> {
     }
 }
 
-async fn drop_db(db: Db) {
+pub(super) async fn drop_db(db: Db) {
     if let Some((admin, name)) = db.pg {
         let _ = scratch::drop_pg_database(&admin, &name).await;
     }
@@ -275,69 +275,7 @@ async fn one(
     let mut tasks = Vec::new();
     for (i, (cookie, csrf)) in creds.into_iter().enumerate() {
         let (http, url, pid) = (http.clone(), url.clone(), p.id);
-        tasks.push(tokio::spawn(async move {
-            use rand::{Rng, SeedableRng};
-            let (mut next_ms, mut submit_ms, mut labels, mut errors) =
-                (Vec::new(), Vec::new(), 0usize, 0usize);
-            let mut k = 0;
-            // Annotators work independently: each starts at its own point of a think period
-            // and thinks 0.5 to 1.5 times `think_ms` (the mean) per pair. (All starting at
-            // once and thinking exactly as long made them arrive in waves of N requests.)
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
-            let think = move |rng: &mut rand_chacha::ChaCha8Rng| {
-                Duration::from_secs_f64(think_ms as f64 / 1e3 * rng.random_range(0.5..1.5))
-            };
-            if think_ms > 0 {
-                tokio::time::sleep(Duration::from_secs_f64(think_ms as f64 / 1e3 * rng.random::<f64>()))
-                    .await;
-            }
-            while t0.elapsed() < warm + run {
-                let measured = t0.elapsed() >= warm;
-                let s = Instant::now();
-                let r = http
-                    .post(format!("{url}/api/v1/projects/{pid}/next"))
-                    .header("cookie", &cookie)
-                    .header("x-csrf-token", &csrf)
-                    .send()
-                    .await;
-                let v = match r {
-                    Ok(r) if r.status().is_success() => r.json::<serde_json::Value>().await.ok(),
-                    _ => None,
-                };
-                let Some(pair_id) = v.as_ref().and_then(|v| v["pair"]["pair_id"].as_i64()) else {
-                    errors += 1;
-                    continue;
-                };
-                if measured {
-                    next_ms.push(s.elapsed().as_secs_f64() * 1e3);
-                }
-                k += 1;
-                if think_ms > 0 {
-                    tokio::time::sleep(think(&mut rng)).await;
-                }
-                let choice = ["left", "right", "equal"][(i + k) % 3];
-                let body = serde_json::json!({"pair_id": pair_id, "choice": choice,
-                    "response_ms": 1000, "idempotency_key": format!("{i}-{k}")});
-                let s = Instant::now();
-                let r = http
-                    .post(format!("{url}/api/v1/labels"))
-                    .header("cookie", &cookie)
-                    .header("x-csrf-token", &csrf)
-                    .json(&body)
-                    .send()
-                    .await;
-                match r {
-                    Ok(r) if r.status().is_success() => {
-                        if measured {
-                            submit_ms.push(s.elapsed().as_secs_f64() * 1e3);
-                            labels += 1;
-                        }
-                    }
-                    _ => errors += 1,
-                }
-            }
-            (next_ms, submit_ms, labels, errors)
-        }));
+        tasks.push(tokio::spawn(annotate(http, url, pid, cookie, csrf, i, think_ms, t0, warm + run, warm)));
     }
     let (mut next_ms, mut submit_ms, mut labels, mut errors) = (Vec::new(), Vec::new(), 0, 0);
     for t in tasks {
@@ -434,4 +372,84 @@ async fn start_import(app: &App, project_id: i64, url: &str, lines: usize) -> an
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+}
+
+/// What one simulated annotator measured: `next` and submit latencies (ms), labels stored and
+/// requests that failed, between `warm` and `until` after `t0`.
+pub(super) type Measured = (Vec<f64>, Vec<f64>, usize, usize);
+
+/// One simulated annotator (`i`): asks for the next pair, thinks, submits, again, until
+/// `until` after `t0`; what it measures after `warm`.
+#[allow(clippy::too_many_arguments)]
+pub(super) async fn annotate(
+    http: reqwest::Client,
+    url: String,
+    pid: i64,
+    cookie: String,
+    csrf: String,
+    i: usize,
+    think_ms: u64,
+    t0: Instant,
+    until: Duration,
+    warm: Duration,
+) -> Measured {
+    use rand::{Rng, SeedableRng};
+    let (mut next_ms, mut submit_ms, mut labels, mut errors) = (Vec::new(), Vec::new(), 0usize, 0usize);
+    let mut k = 0;
+    // Annotators work independently: each starts at its own point of a think period
+    // and thinks 0.5 to 1.5 times `think_ms` (the mean) per pair. (All starting at
+    // once and thinking exactly as long made them arrive in waves of N requests.)
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
+    let think = move |rng: &mut rand_chacha::ChaCha8Rng| {
+        Duration::from_secs_f64(think_ms as f64 / 1e3 * rng.random_range(0.5..1.5))
+    };
+    if think_ms > 0 {
+        tokio::time::sleep(Duration::from_secs_f64(think_ms as f64 / 1e3 * rng.random::<f64>())).await;
+    }
+    while t0.elapsed() < until {
+        let measured = t0.elapsed() >= warm;
+        let s = Instant::now();
+        let r = http
+            .post(format!("{url}/api/v1/projects/{pid}/next"))
+            .header("cookie", &cookie)
+            .header("x-csrf-token", &csrf)
+            .send()
+            .await;
+        let v = match r {
+            Ok(r) if r.status().is_success() => r.json::<serde_json::Value>().await.ok(),
+            _ => None,
+        };
+        let Some(pair_id) = v.as_ref().and_then(|v| v["pair"]["pair_id"].as_i64()) else {
+            errors += 1;
+            continue;
+        };
+        if measured {
+            next_ms.push(s.elapsed().as_secs_f64() * 1e3);
+        }
+        k += 1;
+        if think_ms > 0 {
+            tokio::time::sleep(think(&mut rng)).await;
+        }
+        let choice = ["left", "right", "equal"][(i + k) % 3];
+        let body = serde_json::json!({"pair_id": pair_id, "choice": choice,
+            "response_ms": 1000, "idempotency_key": format!("{i}-{k}")});
+        let s = Instant::now();
+        let r = http
+            .post(format!("{url}/api/v1/labels"))
+            .header("cookie", &cookie)
+            .header("x-csrf-token", &csrf)
+            .json(&body)
+            .send()
+            .await;
+        match r {
+            Ok(r) if r.status().is_success() => {
+                if measured {
+                    submit_ms.push(s.elapsed().as_secs_f64() * 1e3);
+                    labels += 1;
+                }
+            }
+            _ => errors += 1,
+        }
+    }
+    (next_ms, submit_ms, labels, errors)
 }

@@ -24,9 +24,6 @@ struct LabelsPage {
 }
 
 impl LabelsPage {
-    fn max_scored(&self) -> usize {
-        crate::app::label_browser::MAX_SCORED_PAIRS
-    }
     fn selected(&self, field: &str, value: &str) -> &'static str {
         let chosen = match field {
             "annotator" => self.filter.annotator.map(|a| a.to_string()),
