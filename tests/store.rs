@@ -535,8 +535,12 @@ async fn assert_tallies_match(store: &Store, pid: i64, kind: &str) {
     assert_eq!(kept, counted, "{kind}: annotator tallies");
     type Votes = (String, i64, i64, i64, i64, i64, i64, i64, i64, i64, i64, i64);
     let kept: Vec<Votes> = sqlx::query_as(
-        "SELECT kind || ':' || CAST(import_key AS TEXT), m, items, unanimous, sa, sb, se, saa, sbb, see, sab, sbe FROM vote_tallies \
-         WHERE project_id = $1 AND items > 0 ORDER BY kind, import_key, m",
+        // Summed over PostgreSQL's shards, as every reader sums them.
+        "SELECT kind || ':' || CAST(import_key AS TEXT), m, CAST(SUM(items) AS BIGINT), CAST(SUM(unanimous) AS BIGINT), \
+         CAST(SUM(sa) AS BIGINT), CAST(SUM(sb) AS BIGINT), CAST(SUM(se) AS BIGINT), CAST(SUM(saa) AS BIGINT), \
+         CAST(SUM(sbb) AS BIGINT), CAST(SUM(see) AS BIGINT), CAST(SUM(sab) AS BIGINT), CAST(SUM(sbe) AS BIGINT) \
+         FROM vote_tallies WHERE project_id = $1 GROUP BY kind, import_key, m HAVING SUM(items) > 0 \
+         ORDER BY kind, import_key, m",
     )
     .bind(pid)
     .fetch_all(store.pool())
@@ -671,7 +675,9 @@ async fn the_tallies_are_what_the_labels_say_after_every_kind_of_write() {
         for a in &s.annotators {
             let mine: Vec<_> = work.iter().filter(|l| l.annotator_id == a.annotator_id).collect();
             assert_eq!(a.labels, mine.len());
-            let mut rts: Vec<i64> = mine.iter().map(|l| l.response_ms).collect();
+            // Over the crowd's labels: rita's are imported and have no response time.
+            let mut rts: Vec<i64> =
+                mine.iter().filter(|_| a.annotator_id != rita.id).map(|l| l.response_ms).collect();
             rts.sort_unstable();
             assert_eq!(a.median_response_ms, rts.get(rts.len() / 2).copied(), "{}: median", db.kind);
         }
@@ -715,6 +721,61 @@ async fn the_tallies_are_what_the_labels_say_after_every_kind_of_write() {
         let want = votes.values().filter(|v| v.len() >= 2 && v.iter().any(|&c| c != v[0])).count();
         assert_eq!(split.matched, want, "{}: split query pairs", db.kind);
         assert!(split.pairs.iter().all(|p| p.agreement == Some(Agreement::Split)));
+        for (agreement, want) in [
+            (Agreement::Single, votes.values().filter(|v| v.len() == 1).count()),
+            (
+                Agreement::Unanimous,
+                votes.values().filter(|v| v.len() >= 2 && v.iter().all(|&c| c == v[0])).count(),
+            ),
+        ] {
+            let got = page(LabelFilter {
+                page: 1,
+                agreement: Some(agreement),
+                kind: Some(PairKind::Query),
+                ..Default::default()
+            })
+            .await;
+            assert_eq!(got.matched, want, "{}: {agreement:?} query pairs", db.kind);
+        }
+        // One annotator's pairs: all of them, of a kind, and their split query pairs.
+        for a in &s.annotators {
+            let mine = |k: Option<PairKind>| -> HashSet<i64> {
+                labels
+                    .iter()
+                    .filter(|l| l.annotator_id == a.annotator_id && k.is_none_or(|k| l.kind == k))
+                    .map(|l| l.pair_id)
+                    .collect()
+            };
+            for kind in [None, Some(PairKind::Query)] {
+                let got = page(LabelFilter {
+                    page: 1,
+                    annotator: Some(a.annotator_id),
+                    kind,
+                    ..Default::default()
+                })
+                .await;
+                assert_eq!(
+                    got.matched,
+                    mine(kind).len(),
+                    "{}: annotator {} {kind:?}",
+                    db.kind,
+                    a.annotator_id
+                );
+            }
+            let got = page(LabelFilter {
+                page: 1,
+                annotator: Some(a.annotator_id),
+                agreement: Some(Agreement::Split),
+                kind: Some(PairKind::Query),
+                ..Default::default()
+            })
+            .await;
+            let want = mine(Some(PairKind::Query))
+                .iter()
+                .filter(|id| votes.get(id).is_some_and(|v| v.len() >= 2 && v.iter().any(|&c| c != v[0])))
+                .count();
+            assert_eq!(got.matched, want, "{}: annotator {} split query pairs", db.kind, a.annotator_id);
+        }
         // Newest first, each with its answers.
         let ids: Vec<i64> = all.pairs.iter().map(|p| p.pair.id).collect();
         assert!(ids.windows(2).all(|w| w[0] > w[1]));

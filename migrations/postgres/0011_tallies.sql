@@ -22,6 +22,12 @@ CREATE TABLE pair_tallies (
 CREATE INDEX pair_tallies_browse ON pair_tallies (project_id, pair_id);
 CREATE INDEX pair_tallies_kind ON pair_tallies (project_id, kind, pair_id);
 
+-- vote_tallies and hour_tallies are each a handful of rows that every crowd label changes.
+-- On PostgreSQL, where submits commit in parallel, one row per count would make every submit
+-- wait for the one before it to commit (its row lock is held until then), so each connection
+-- writes its own shard (`pg_backend_pid() % 16`, deltas of either sign) and readers sum the
+-- shards. SQLite has one writer, so it keeps one row (no shard column).
+
 -- Sums over the pairs of one kind that hold m votes (skips are not votes): what Fleiss'
 -- kappa (pairs with exactly k votes), Krippendorff's alpha (m >= 2), complete pairs (m >= k)
 -- and the browser's agreement counts need, without visiting a pair.
@@ -41,7 +47,8 @@ CREATE TABLE vote_tallies (
     sab BIGINT NOT NULL,
     sae BIGINT NOT NULL,
     sbe BIGINT NOT NULL,
-    PRIMARY KEY (project_id, kind, import_key, m)
+    shard BIGINT NOT NULL DEFAULT 0,
+    PRIMARY KEY (project_id, kind, import_key, m, shard)
 );
 
 -- Per annotator and kind: labels (skips included), skips, late ones, decided ones (y 0 or 1)
@@ -69,7 +76,8 @@ CREATE TABLE hour_tallies (
     import_key BIGINT NOT NULL,
     hour BIGINT NOT NULL,
     labels BIGINT NOT NULL,
-    PRIMARY KEY (project_id, kind, import_key, hour)
+    shard BIGINT NOT NULL DEFAULT 0,
+    PRIMARY KEY (project_id, kind, import_key, hour, shard)
 );
 
 -- A reward version's members' mean P(B > A) and its spread on each pair labeled when it was
@@ -145,9 +153,6 @@ BEGIN
             skips = t.skips + EXCLUDED.skips, late = t.late + EXCLUDED.late, decided = t.decided + EXCLUDED.decided,
             left_picks = t.left_picks + EXCLUDED.left_picks, first_ms = LEAST(t.first_ms, EXCLUDED.first_ms),
             last_ms = GREATEST(t.last_ms, EXCLUDED.last_ms);
-        INSERT INTO hour_tallies AS t (project_id, kind, import_key, hour, labels)
-        VALUES (r.project_id, k, ik, r.created_ms / 3600000, 1)
-        ON CONFLICT (project_id, kind, import_key, hour) DO UPDATE SET labels = t.labels + 1;
     ELSE
         UPDATE pair_tallies SET n_a = n_a - is_a, n_b = n_b - is_b, n_eq = n_eq - is_eq, n_skip = n_skip - is_skip
         WHERE pair_id = r.pair_id;
@@ -157,41 +162,47 @@ BEGIN
         WHERE project_id = r.project_id AND annotator_id = r.annotator_id AND kind = k AND import_key = ik;
         DELETE FROM annotator_tallies WHERE project_id = r.project_id AND annotator_id = r.annotator_id
             AND kind = k AND import_key = ik AND labels = 0;
-        UPDATE hour_tallies SET labels = labels - 1
-        WHERE project_id = r.project_id AND kind = k AND import_key = ik AND hour = r.created_ms / 3600000;
-        DELETE FROM hour_tallies WHERE project_id = r.project_id AND kind = k AND import_key = ik
-            AND hour = r.created_ms / 3600000 AND labels = 0;
     END IF;
+    INSERT INTO hour_tallies AS t (project_id, kind, import_key, hour, labels, shard)
+    VALUES (r.project_id, k, ik, r.created_ms / 3600000, s, pg_backend_pid() % 16)
+    ON CONFLICT (project_id, kind, import_key, hour, shard) DO UPDATE SET labels = t.labels + EXCLUDED.labels;
     RETURN NULL;
 END $$;
 CREATE TRIGGER labels_tally AFTER INSERT OR DELETE ON labels FOR EACH ROW EXECUTE FUNCTION labels_tally();
 
--- A pair's contribution to its vote count's sums, moved when its tally changes (an update is
--- the old row leaving and the new one arriving).
-CREATE FUNCTION pair_tallies_votes() RETURNS trigger LANGUAGE plpgsql AS $$
+-- A pair's contribution to its vote count's sums, added (sign 1) or taken away (-1), in this
+-- connection's shard.
+CREATE FUNCTION vote_tally_add(p BIGINT, kd TEXT, ik BIGINT, sign BIGINT, a BIGINT, b BIGINT, e BIGINT)
+RETURNS void LANGUAGE plpgsql AS $$
 DECLARE
-    votes BIGINT;
+    votes BIGINT := a + b + e;
 BEGIN
+    INSERT INTO vote_tallies AS v (project_id, kind, import_key, m, items, unanimous, sa, sb, se, saa, sbb, see, sab, sae, sbe, shard)
+    VALUES (p, kd, ik, votes, sign,
+            sign * (CASE WHEN votes >= 2 AND (b + e = 0 OR a + e = 0 OR a + b = 0) THEN 1 ELSE 0 END),
+            sign * a, sign * b, sign * e, sign * a * a, sign * b * b, sign * e * e,
+            sign * a * b, sign * a * e, sign * b * e, pg_backend_pid() % 16)
+    ON CONFLICT (project_id, kind, import_key, m, shard) DO UPDATE SET items = v.items + EXCLUDED.items,
+        unanimous = v.unanimous + EXCLUDED.unanimous, sa = v.sa + EXCLUDED.sa, sb = v.sb + EXCLUDED.sb,
+        se = v.se + EXCLUDED.se, saa = v.saa + EXCLUDED.saa, sbb = v.sbb + EXCLUDED.sbb, see = v.see + EXCLUDED.see,
+        sab = v.sab + EXCLUDED.sab, sae = v.sae + EXCLUDED.sae, sbe = v.sbe + EXCLUDED.sbe;
+END $$;
+
+-- A pair's tally moved: its old row leaves its vote count, the new one arrives. The row of
+-- the smaller count is written first, so a submit (m to m + 1) and an undo (m + 1 to m) on one
+-- shard lock rows in the same order and cannot deadlock.
+CREATE FUNCTION pair_tallies_votes() RETURNS trigger LANGUAGE plpgsql AS $$
+BEGIN
+    IF TG_OP = 'UPDATE' AND NEW.n_a + NEW.n_b + NEW.n_eq < OLD.n_a + OLD.n_b + OLD.n_eq THEN
+        PERFORM vote_tally_add(NEW.project_id, NEW.kind, NEW.import_key, 1, NEW.n_a, NEW.n_b, NEW.n_eq);
+        PERFORM vote_tally_add(OLD.project_id, OLD.kind, OLD.import_key, -1, OLD.n_a, OLD.n_b, OLD.n_eq);
+        RETURN NULL;
+    END IF;
     IF TG_OP IN ('UPDATE', 'DELETE') THEN
-        votes := OLD.n_a + OLD.n_b + OLD.n_eq;
-        UPDATE vote_tallies v SET items = v.items - 1,
-            unanimous = v.unanimous - (CASE WHEN votes >= 2 AND (OLD.n_b + OLD.n_eq = 0 OR OLD.n_a + OLD.n_eq = 0 OR OLD.n_a + OLD.n_b = 0) THEN 1 ELSE 0 END),
-            sa = v.sa - OLD.n_a, sb = v.sb - OLD.n_b, se = v.se - OLD.n_eq, saa = v.saa - OLD.n_a * OLD.n_a,
-            sbb = v.sbb - OLD.n_b * OLD.n_b, see = v.see - OLD.n_eq * OLD.n_eq, sab = v.sab - OLD.n_a * OLD.n_b,
-            sae = v.sae - OLD.n_a * OLD.n_eq, sbe = v.sbe - OLD.n_b * OLD.n_eq
-        WHERE v.project_id = OLD.project_id AND v.kind = OLD.kind AND v.import_key = OLD.import_key AND v.m = votes;
+        PERFORM vote_tally_add(OLD.project_id, OLD.kind, OLD.import_key, -1, OLD.n_a, OLD.n_b, OLD.n_eq);
     END IF;
     IF TG_OP IN ('UPDATE', 'INSERT') THEN
-        votes := NEW.n_a + NEW.n_b + NEW.n_eq;
-        INSERT INTO vote_tallies AS v (project_id, kind, import_key, m, items, unanimous, sa, sb, se, saa, sbb, see, sab, sae, sbe)
-        VALUES (NEW.project_id, NEW.kind, NEW.import_key, votes, 1,
-                CASE WHEN votes >= 2 AND (NEW.n_b + NEW.n_eq = 0 OR NEW.n_a + NEW.n_eq = 0 OR NEW.n_a + NEW.n_b = 0) THEN 1 ELSE 0 END,
-                NEW.n_a, NEW.n_b, NEW.n_eq, NEW.n_a * NEW.n_a, NEW.n_b * NEW.n_b, NEW.n_eq * NEW.n_eq,
-                NEW.n_a * NEW.n_b, NEW.n_a * NEW.n_eq, NEW.n_b * NEW.n_eq)
-        ON CONFLICT (project_id, kind, import_key, m) DO UPDATE SET items = v.items + 1,
-            unanimous = v.unanimous + EXCLUDED.unanimous, sa = v.sa + EXCLUDED.sa, sb = v.sb + EXCLUDED.sb,
-            se = v.se + EXCLUDED.se, saa = v.saa + EXCLUDED.saa, sbb = v.sbb + EXCLUDED.sbb, see = v.see + EXCLUDED.see,
-            sab = v.sab + EXCLUDED.sab, sae = v.sae + EXCLUDED.sae, sbe = v.sbe + EXCLUDED.sbe;
+        PERFORM vote_tally_add(NEW.project_id, NEW.kind, NEW.import_key, 1, NEW.n_a, NEW.n_b, NEW.n_eq);
     END IF;
     RETURN NULL;
 END $$;

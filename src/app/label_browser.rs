@@ -6,7 +6,7 @@
 //! The cost of a page does not grow with the project (issue 37): filters, sort and paging run
 //! in SQL on the label tallies, only the page's answers are read, and the model's scores are
 //! the ones its job stored. Pairs labeled after the newest version are scored here, a page at
-//! a time, and filtered by the model only once a version has scored them.
+//! a time, and stored as that version's scores; the model filters see a pair once it is scored.
 
 use super::frames::SegmentView;
 use super::{App, AppError, AppResult};
@@ -137,8 +137,8 @@ pub struct LabelBrowser {
     pub pages: usize,
     /// The reward version that scored the pairs.
     pub version: Option<RewardVersionRow>,
-    /// Labeled pairs the newest version has no stored score for (labeled after it): the
-    /// model filters leave them out until the next version scores them.
+    /// Labeled pairs the newest version has no stored score for (labeled after it, on no page
+    /// viewed since): the model filters leave them out until they are scored.
     pub unscored: usize,
     /// The annotators who answered, for the filter (id, as shown).
     pub annotators: Vec<(i64, String)>,
@@ -222,7 +222,7 @@ impl App {
             })
             .collect();
         // This page's pairs that the newest version has not scored (labeled after it): scored
-        // now, a page at most, and not stored (the next version stores its own).
+        // now, a page at most, and stored as that version's, so each is scored once.
         if let (Some(v), Some(dataset_id)) = (&version, project.dataset_id) {
             let missing: Vec<usize> = (0..pairs.len()).filter(|&i| pairs[i].model.is_none()).collect();
             if !missing.is_empty() {
@@ -238,8 +238,19 @@ impl App {
                 })
                 .await
                 .map_err(|e| AppError::Internal(e.to_string()))??;
+                let mut scores = Vec::with_capacity(missing.len());
                 for (i, members) in missing.into_iter().zip(probs) {
-                    pairs[i].model = Some(mean_sd(&members));
+                    let (mean, sd) = mean_sd(&members);
+                    pairs[i].model = Some((mean, sd));
+                    scores.push((pairs[i].pair.id, mean, sd));
+                }
+                // A view that cannot store them still shows them (the next load scores again).
+                if let Err(e) = self.store.add_pair_scores(v.id, &scores).await {
+                    tracing::warn!(
+                        "label browser: storing version {}'s scores of {} pairs: {e}",
+                        v.id,
+                        scores.len()
+                    );
                 }
             }
         }

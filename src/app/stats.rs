@@ -52,7 +52,7 @@ pub struct AnnotatorStats {
     pub labels: usize,
     /// Skips.
     pub skips: usize,
-    /// Median response time.
+    /// Median response time of their labels as the crowd (imported labels have none).
     pub median_response_ms: Option<i64>,
     /// Labels per hour between their first and last label.
     pub per_hour: Option<f64>,

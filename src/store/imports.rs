@@ -310,7 +310,21 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         tx.commit().await?;
+        self.analyze_after_bulk_write().await;
         Ok(true)
+    }
+
+    /// Refreshes PostgreSQL's planner statistics of the tables an import fills: right after
+    /// 100k rows arrive (before autovacuum's next look) it plans the label browser's queries
+    /// for a few hundred rows and runs them as nested loops, 3x slower (issue 37). SQLite
+    /// plans without row statistics here. Best effort: a failure leaves autovacuum to do it.
+    async fn analyze_after_bulk_write(&self) {
+        if self.kind == DbKind::Postgres {
+            let sql = "ANALYZE labels, pairs, pair_tallies, annotator_tallies";
+            if let Err(e) = sqlx::query(sql).execute(self.write_pool()).await {
+                tracing::warn!("{sql}: {e}");
+            }
+        }
     }
 
     /// Ends an import: `done` makes its labels count (one row changes, so they appear at
@@ -326,6 +340,9 @@ impl Store {
             .bind(id)
             .execute(self.write_pool())
             .await?;
+        if error.is_none() {
+            self.analyze_after_bulk_write().await;
+        }
         Ok(())
     }
 

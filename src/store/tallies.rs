@@ -171,7 +171,7 @@ pub struct DashboardTallies {
     pub gold: Vec<(i64, i64, i64)>,
     /// Per annotator: repeats answered where the original was, and the consistent ones.
     pub repeats: Vec<(i64, i64, i64)>,
-    /// Per annotator: the median response time of their labels on pairs but practice ones.
+    /// Per annotator: the median response time of their crowd labels on pairs but practice ones.
     pub median_response_ms: Vec<(i64, i64)>,
 }
 
@@ -192,7 +192,7 @@ impl Store {
         offset: i64,
         limit: i64,
     ) -> Result<(Vec<PairTally>, i64)> {
-        let mut binds = vec![Bind::Int(project_id), Bind::Int(f.version.unwrap_or(-1))];
+        let mut binds = vec![Bind::Int(project_id)];
         let mut cond = format!("t.project_id = $1 AND {COUNTED_KEY}");
         if let Some(a) = f.annotator {
             binds.push(Bind::Int(a));
@@ -212,6 +212,10 @@ impl Store {
             Some(Agreement::Unanimous) => cond += &format!(" AND t.n_a + t.n_b + t.n_eq >= 2 AND {one_side}"),
             Some(Agreement::Split) => cond += &format!(" AND t.n_a + t.n_b + t.n_eq >= 2 AND NOT {one_side}"),
         }
+        // The version's scores, joined for the answers (and for the count only where filtered).
+        binds.push(Bind::Int(f.version.unwrap_or(-1)));
+        let scores =
+            format!("LEFT JOIN pair_scores s ON s.version_id = ${} AND s.pair_id = t.pair_id", binds.len());
         let mut order = "t.pair_id DESC";
         match f.model {
             None => {}
@@ -225,11 +229,9 @@ impl Store {
                 order = "s.p_sd DESC, t.pair_id DESC";
             }
         }
-        let from = "FROM pair_tallies t JOIN pairs p ON p.id = t.pair_id \
-                    LEFT JOIN pair_scores s ON s.version_id = $2 AND s.pair_id = t.pair_id";
-        let bind_all = |sql: String| {
+        let bind = |sql: String, binds: &[Bind]| {
             let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
-            for b in &binds {
+            for b in binds {
                 q = match b {
                     Bind::Int(v) => q.bind(*v),
                     Bind::Text(s) => q.bind(*s),
@@ -237,18 +239,53 @@ impl Store {
             }
             q
         };
-        // $2 (the version) is always bound and used by the join.
-        let matched: i64 = bind_all(format!("SELECT COUNT(*) {from} WHERE {cond}"))
-            .fetch_one(self.reader())
-            .await?
-            .try_get(0)?;
-        let rows = bind_all(format!(
-            "SELECT p.id, p.project_id, p.kind, p.a_start, p.a_len, p.b_start, p.b_len, p.gold_y, p.repeat_of, \
-             p.sampler, t.n_a, t.n_b, t.n_eq, t.n_skip, s.p_mean, s.p_sd {from} WHERE {cond} \
-             ORDER BY {order} LIMIT {} OFFSET {}",
-            limit.max(0),
-            offset.max(0)
-        ))
+        let matched: i64 = if f.annotator.is_none() && f.model.is_none() {
+            // Read off the vote-count sums: a few rows, however many pairs match.
+            let (sum, m) = match f.agreement {
+                None => ("t.items", ""),
+                Some(Agreement::Single) => ("t.items", " AND t.m = 1"),
+                Some(Agreement::Unanimous) => ("t.unanimous", " AND t.m >= 2"),
+                Some(Agreement::Split) => ("t.items - t.unanimous", " AND t.m >= 2"),
+            };
+            let kind = if f.kind.is_some() { " AND t.kind = $2" } else { "" };
+            let sql = format!(
+                "SELECT COALESCE(CAST(SUM({sum}) AS BIGINT), 0) FROM vote_tallies t \
+                 WHERE t.project_id = $1 AND {COUNTED_KEY}{kind}{m}"
+            );
+            // The project, and the kind where filtered (binds[1] then).
+            bind(sql, &binds[..1 + f.kind.is_some() as usize]).fetch_one(self.reader()).await?.try_get(0)?
+        } else if f.model.is_none() && f.agreement.is_none() {
+            // One annotator's pairs (of a kind): their labels, since a person labels a pair
+            // once (the labels' unique key), read off their tallies.
+            let kind = if f.kind.is_some() { " AND t.kind = $3" } else { "" };
+            let sql = format!(
+                "SELECT COALESCE(CAST(SUM(t.labels) AS BIGINT), 0) FROM annotator_tallies t \
+                 WHERE t.project_id = $1 AND t.annotator_id = $2 AND {COUNTED_KEY}{kind}"
+            );
+            bind(sql, &binds[..binds.len() - 1]).fetch_one(self.reader()).await?.try_get(0)?
+        } else if f.model.is_some() {
+            bind(format!("SELECT COUNT(*) FROM pair_tallies t {scores} WHERE {cond}"), &binds)
+                .fetch_one(self.reader())
+                .await?
+                .try_get(0)?
+        } else {
+            // No scores needed: the version's bind (the last) is left out.
+            bind(format!("SELECT COUNT(*) FROM pair_tallies t WHERE {cond}"), &binds[..binds.len() - 1])
+                .fetch_one(self.reader())
+                .await?
+                .try_get(0)?
+        };
+        let rows = bind(
+            format!(
+                "SELECT p.id, p.project_id, p.kind, p.a_start, p.a_len, p.b_start, p.b_len, p.gold_y, p.repeat_of, \
+                 p.sampler, t.n_a, t.n_b, t.n_eq, t.n_skip, s.p_mean, s.p_sd \
+                 FROM pair_tallies t JOIN pairs p ON p.id = t.pair_id {scores} WHERE {cond} \
+                 ORDER BY {order} LIMIT {} OFFSET {}",
+                limit.max(0),
+                offset.max(0)
+            ),
+            &binds,
+        )
         .fetch_all(self.reader())
         .await?;
         let pairs = rows.iter().map(PairTally::from_row).collect::<sqlx::Result<Vec<_>>>()?;
@@ -336,19 +373,24 @@ impl Store {
         .bind(project_id)
         .fetch_all(self.reader())
         .await?;
-        // The median walks the (project, annotator, response time) index to its middle.
-        let mut work: std::collections::BTreeMap<i64, i64> = Default::default();
-        for a in annotators.iter().filter(|a| a.kind != PairKind::Practice) {
-            *work.entry(a.annotator_id).or_default() += a.labels;
-        }
+        // The median walks the (project, annotator, response time) index to its middle, over
+        // the crowd's labels only: an imported label has no response time (it is stored as 0),
+        // and an importer's walk would be as long as their file.
+        let work: Vec<(i64, i64)> = sqlx::query_as(
+            "SELECT t.annotator_id, CAST(SUM(t.labels) AS BIGINT) FROM annotator_tallies t \
+             WHERE t.project_id = $1 AND t.import_key = 0 AND t.kind <> 'practice' \
+             GROUP BY t.annotator_id ORDER BY t.annotator_id",
+        )
+        .bind(project_id)
+        .fetch_all(self.reader())
+        .await?;
         let mut median_response_ms = Vec::with_capacity(work.len());
         for (id, n) in work {
-            let m: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            let m: Option<i64> = sqlx::query_scalar(
                 "SELECT l.response_ms FROM labels l JOIN pairs p ON p.id = l.pair_id \
-                 WHERE l.project_id = $1 AND l.annotator_id = $2 AND p.kind <> 'practice' AND {} \
+                 WHERE l.project_id = $1 AND l.annotator_id = $2 AND p.kind <> 'practice' AND p.import_id IS NULL \
                  ORDER BY l.response_ms LIMIT 1 OFFSET $3",
-                super::labels::COUNTED
-            )))
+            )
             .bind(project_id)
             .bind(id)
             .bind(n / 2)

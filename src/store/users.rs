@@ -181,12 +181,13 @@ impl Store {
         }
     }
 
-    /// Everyone who labeled in `project_id` or belongs to it, with their invite's name.
+    /// Everyone who labeled in `project_id` or belongs to it, with their invite's name (who
+    /// labeled is read off the tallies: a few rows per person, not one per label).
     pub async fn people(&self, project_id: i64) -> Result<Vec<Person>> {
         Ok(sqlx::query_as::<_, Person>(
             "SELECT u.id, u.name, u.external_id, i.name AS invite FROM users u \
              LEFT JOIN invites i ON i.id = u.invite_id \
-             WHERE u.project_id = $1 OR u.id IN (SELECT DISTINCT annotator_id FROM labels WHERE project_id = $1) \
+             WHERE u.project_id = $1 OR u.id IN (SELECT t.annotator_id FROM annotator_tallies t WHERE t.project_id = $1) \
              ORDER BY u.id",
         )
         .bind(project_id)

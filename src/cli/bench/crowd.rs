@@ -49,6 +49,10 @@ pub struct Args {
     /// PostgreSQL server to create the bench databases on.
     #[arg(long, default_value = "postgres://postgres@127.0.0.1:5432/test")]
     pg_url: String,
+    /// Keep the bench's database and data folder, and print where they are (to look into its
+    /// queries afterwards).
+    #[arg(long)]
+    keep: bool,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -173,7 +177,7 @@ async fn one(kind: &str, a: &Args) -> anyhow::Result<Vec<Row>> {
             return Ok(());
         }
         let t = Instant::now();
-        let body = label_file(n, &rewards, 50, seed);
+        let body = label_file(n, &ds, &rewards, 50, seed)?;
         let got = app.import_jsonl(p.id, owner.id, body.as_bytes()).await.map_err(err)?;
         imported += got;
         eprintln!("{kind}: imported {got} labels in {:.1} s", t.elapsed().as_secs_f64());
@@ -337,22 +341,40 @@ async fn one(kind: &str, a: &Args) -> anyhow::Result<Vec<Row>> {
     let _ = child.kill();
     let _ = child.wait();
     app.store().pool().close().await;
-    drop_db(db).await;
+    if a.keep {
+        eprintln!("{kind}: kept {} (data folder {})", db.url, db.dir.keep().display());
+    } else {
+        drop_db(db).await;
+    }
     Ok(out)
 }
 
 /// Labels the reward version is trained on (the rest are imported after it).
 const REWARD_LABELS: usize = 2000;
 
-/// `n` oracle labels as `labels teach` writes them: segments of `len` rows drawn from a fixed
-/// generator (`seed`), y by which segment has the higher true return.
-fn label_file(n: usize, rewards: &[f32], len: usize, seed: u64) -> String {
+/// `n` oracle labels as `labels teach` writes them: segments of `len` rows inside episodes
+/// of the dataset, drawn from a fixed generator (`seed`), y by which segment has the higher
+/// true return.
+fn label_file(
+    n: usize,
+    ds: &crate::data::Dataset,
+    rewards: &[f32],
+    len: usize,
+    seed: u64,
+) -> anyhow::Result<String> {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let rows = rewards.len();
-    let seg = |rng: &mut rand_chacha::ChaCha8Rng| crate::data::labels::Segment {
-        start: rng.random_range(0..rows - len),
-        len,
+    // A segment holds neither a timeout row nor the dataset's final row (neither has a
+    // successor), so an episode offers its rows before those.
+    let usable = |e: &crate::data::Episode| (e.len - e.timeout as usize).min(ds.len() - 1 - e.start);
+    let episodes: Vec<(usize, usize)> =
+        ds.episodes().iter().map(|e| (e.start, usable(e))).filter(|&(_, l)| l >= len).collect();
+    if episodes.is_empty() {
+        bail!("no episode of the dataset holds {len} rows");
+    }
+    let seg = |rng: &mut rand_chacha::ChaCha8Rng| {
+        let (start, usable) = episodes[rng.random_range(0..episodes.len())];
+        crate::data::labels::Segment { start: start + rng.random_range(0..=usable - len), len }
     };
     let ret = |s: &crate::data::labels::Segment| {
         rewards[s.start..s.start + s.len].iter().map(|&r| r as f64).sum::<f64>()
@@ -366,5 +388,5 @@ fn label_file(n: usize, rewards: &[f32], len: usize, seed: u64) -> String {
         out.push_str(&serde_json::to_string(&l).expect("a label serializes"));
         out.push('\n');
     }
-    out
+    Ok(out)
 }
