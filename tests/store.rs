@@ -784,3 +784,45 @@ async fn the_tallies_are_what_the_labels_say_after_every_kind_of_write() {
         }
     }
 }
+
+/// Issue 37: eight label-browser loads held every connection and an annotator's `next` waited
+/// 33 s. With every connection of the main pools held (as views would hold them), an
+/// annotator's lane still draws a pair and stores a label at once, on both databases.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn no_view_holds_the_connections_annotators_need() {
+    use preflab::store::{Lane, in_lane};
+    use std::time::Duration;
+    for db in TestDb::both().await {
+        let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+        let u = annotator(&app, pid, "w").await;
+        let store = app.store().clone();
+        let mut held = Vec::new();
+        for _ in 0..store.pool().options().get_max_connections() {
+            held.push(store.pool().acquire().await.unwrap());
+        }
+        // The main lane is exhausted: its queries wait.
+        assert!(
+            tokio::time::timeout(Duration::from_millis(300), store.project(pid)).await.is_err(),
+            "{}: the main pool is held",
+            db.kind
+        );
+        let work = async {
+            let next = app.next_pair(&u, pid, &[]).await.expect("next");
+            let p = next.pair.expect("a pair");
+            let req = SubmitRequest {
+                pair_id: p.pair_id,
+                choice: Choice::Left,
+                skip_reason: None,
+                response_ms: 900,
+                idempotency_key: "k".into(),
+            };
+            app.submit(&u, &req).await.expect("submit")
+        };
+        let stored = tokio::time::timeout(Duration::from_secs(5), in_lane(Lane::Annotators, work))
+            .await
+            .unwrap_or_else(|_| panic!("{}: the annotator waited on the views' connections", db.kind));
+        assert!(!stored.replayed);
+        drop(held);
+        assert_eq!(store.labels(pid).await.unwrap().len(), 1, "{}", db.kind);
+    }
+}
