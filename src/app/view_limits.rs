@@ -2,7 +2,7 @@
 //! project views at once (the rest wait their turn, and past [`MAX_WAITING`] waiting are
 //! refused), and all viewers together at most one per core, so that however many researchers
 //! open the label browser or the dashboard at once, the annotators' routes keep a core and
-//! their own connections ([`crate::store::Lane`]).
+//! their own connections ([`for_annotators`]).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -65,6 +65,12 @@ impl ViewLimits {
         let all = self.all.clone().acquire_owned().await.ok()?;
         Some(ViewPermit { _all: all, _own: own, _queued: queued })
     }
+}
+
+/// Runs `f` (an annotator's request, or the health check) on the annotators' own database
+/// connections, which no researcher's view can hold.
+pub async fn for_annotators<F: std::future::Future>(f: F) -> F::Output {
+    crate::store::in_lane(crate::store::Lane::Annotators, f).await
 }
 
 #[cfg(test)]

@@ -11,7 +11,6 @@ pub mod runs;
 pub mod views;
 
 use crate::app::{App, AppConfig, random_token};
-use crate::store::Lane;
 use auth::{Access, EDIT, OWN, VIEW};
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
@@ -241,7 +240,8 @@ pub fn router(state: AppState) -> Router {
 }
 
 /// The paths annotators work through, and the health check: their queries run on the
-/// annotators' own connections ([`Lane::Annotators`]), which no researcher's view can hold.
+/// annotators' own connections ([`crate::app::view_limits::for_annotators`]), which no
+/// researcher's view can hold.
 pub fn annotator_lane(path: &str) -> bool {
     let s: Vec<&str> = path.trim_end_matches('/').split('/').collect();
     matches!(
@@ -259,8 +259,11 @@ pub fn annotator_lane(path: &str) -> bool {
 }
 
 async fn lanes(req: axum::extract::Request, next: axum::middleware::Next) -> axum::response::Response {
-    let lane = if annotator_lane(req.uri().path()) { Lane::Annotators } else { Lane::Main };
-    crate::store::in_lane(lane, next.run(req)).await
+    if annotator_lane(req.uri().path()) {
+        crate::app::view_limits::for_annotators(next.run(req)).await
+    } else {
+        next.run(req).await
+    }
 }
 
 /// The views whose cost grows with a project (pages of labels, statistics, exports): each
