@@ -413,3 +413,109 @@ async fn the_project_page_follows_the_whole_loop_without_a_reload() {
     assert_eq!(summary["errors"], serde_json::json!([]), "no error on the page: {summary}");
     assert!(node.0.wait().unwrap().success());
 }
+
+/// Issue 38: every action of the workspace and of the run page happens in place: invite and
+/// revoke, import, retrain and fine-tune, relabel, a refused launch (the data chosen, the
+/// inputs and the message kept, in view) and a launch, cancel, evaluate, a refused fine-tune, a refused and an
+/// accepted settings save, a member's role. No step navigates: the URL stays the section's,
+/// a marker set on `window` survives, and no page load fires.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_action_of_the_workspace_happens_in_place_in_chromium() {
+    let Some(chromium) = common::chromium() else { return };
+    let db = TestDb::sqlite();
+    let (app, pid, mut server, started, _v, first_relabel) = project_with_reward(&db).await;
+    // A label file to import from the page: a few of the oracle's labels again.
+    let file = db.dir.path().join("more-labels.jsonl");
+    std::fs::write(&file, oracle_labels(&app, pid).await[..5].concat()).unwrap();
+    let out = Command::new("node")
+        .arg("tests/workspace.mjs")
+        .arg(started["admin_link"].as_str().unwrap())
+        .arg(pid.to_string())
+        .arg(&file)
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+        .env("CHROMIUM", &chromium)
+        .output()
+        .unwrap();
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "browser run failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    eprintln!("browser: {report}");
+    let steps = report["steps"].as_array().unwrap();
+    let step =
+        |name: &str| steps.iter().find(|s| s["name"] == name).unwrap_or_else(|| panic!("no step {name}"));
+    let section = |name: &str| match name {
+        "invite" | "revoke" | "import" => format!("/projects/{pid}/crowd"),
+        "retrain" | "refused fine-tune" | "relabel" => format!("/projects/{pid}/reward"),
+        "settings" | "refused settings" | "member" => format!("/projects/{pid}/settings"),
+        "evaluate on the run page" => format!("/runs/{}", step("launch")["row"].as_str().unwrap()),
+        _ => format!("/projects/{pid}/runs"),
+    };
+    assert_eq!(steps.len(), 15, "{report}");
+    for s in steps {
+        let name = s["name"].as_str().unwrap();
+        assert_eq!(s["url"], section(name), "{name}: the address is the section's: {s}");
+        assert_eq!(s["marker"], "set when the page was opened", "{name}: the page was replaced: {s}");
+        assert_eq!(s["loads"], 0, "{name}: a page load: {s}");
+        assert_eq!(s["resultInView"], true, "{name}: the answer is shown beside its button: {s}");
+        let class = s["resultClass"].as_str().unwrap_or("");
+        let refused = name.starts_with("refused");
+        assert!(class.contains(if refused { "error" } else { "ok" }), "{name}: {s}");
+    }
+    assert!(step("invite")["link"].as_str().unwrap().contains("/join/"), "the link is shown once: {report}");
+    assert!(step("revoke")["revoked"].as_u64().unwrap() >= 1);
+    assert!(step("import")["row"].as_u64().unwrap() >= 1);
+    assert!(step("retrain")["rows"].as_u64().unwrap() >= 2);
+    let refused = step("refused fine-tune")["result"].as_str().unwrap().to_string();
+    assert!(refused.starts_with("no new labels since reward version"), "{refused}");
+    assert!(step("relabel")["rows"].as_u64().unwrap() >= 2);
+    // The refused launch changed nothing that was chosen, and said why where it was seen.
+    let r = step("refused launch");
+    assert_eq!(r["dataChosen"], r["olderData"], "the data chosen stays chosen: {r}");
+    assert_eq!(r["olderData"], first_relabel.to_string(), "{r}");
+    assert_eq!(
+        (r["steps"].as_str(), r["typedName"].as_str()),
+        (Some("99999999"), Some("refused first")),
+        "{r}"
+    );
+    assert!(r["error"].as_str().unwrap().starts_with("Not launched: steps 99999999"), "{r}");
+    assert!(r["fieldError"].as_str().unwrap().starts_with("steps 99999999"), "beside its field: {r}");
+    assert_eq!(r["stepsInvalid"], "true", "{r}");
+    assert_eq!((r["errorInView"].as_bool(), r["dataInView"].as_bool()), (Some(true), Some(true)), "{r}");
+    assert_eq!(step("launch")["errorHidden"], true, "an accepted launch clears the refusal");
+    let cancel = step("cancel")["status"].as_str().unwrap_or("").to_string();
+    assert!(cancel.starts_with("cancel"), "{cancel}");
+    assert!(step("evaluate")["replay"].as_u64().unwrap() >= 1, "{report}");
+    let refused = step("refused settings");
+    assert_eq!(refused["code"], 120, "what was typed is kept: {refused}");
+    assert!(refused["fieldError"].as_str().unwrap().contains("completion code"), "{refused}");
+    assert!(step("settings")["rule"].as_str().unwrap().contains("every 7 new labels"), "{report}");
+    assert!(step("member")["row"].as_u64().unwrap() >= 1);
+    assert_eq!(report["sections"]["reloaded"], true, "a section's address loads as itself: {report}");
+    assert_eq!(report["sections"]["runsHidden"], true);
+    assert!(step("evaluate on the run page")["rows"].as_u64().unwrap() >= 2);
+    assert_eq!(report["errors"], serde_json::json!([]), "no error on the page: {report}");
+    assert_eq!(
+        report["refusals"],
+        serde_json::json!([
+            format!("POST 409 /projects/{pid}/reward-versions"),
+            format!("POST 422 /projects/{pid}/runs"),
+            format!("POST 422 /projects/{pid}/settings")
+        ]),
+        "the only answers refused are the three refusals asked for: {report}"
+    );
+    // What the server did: the run trained on the data that was chosen before the refusal.
+    let runs = app.store().runs(pid).await.unwrap();
+    let run = runs.iter().find(|r| r.name == "from the workspace").unwrap();
+    assert_eq!(run.relabel_id, Some(first_relabel), "the launch used the data chosen");
+    let p = app.store().project(pid).await.unwrap();
+    assert_eq!((p.settings.retrain_every, p.settings.completion_code.as_str()), (7, "DONE42"));
+    assert!(
+        app.invites(pid)
+            .await
+            .unwrap()
+            .iter()
+            .any(|i| i.name == "batch from the browser" && i.revoked_ms.is_some())
+    );
+}

@@ -616,12 +616,20 @@ async fn the_tallies_are_what_the_labels_say_after_every_kind_of_write() {
                     response_ms: 500 + 37 * (i as i64 % 11),
                     idempotency_key: format!("{}-{}", u.id, p.pair_id),
                 };
-                stored.push((u.clone(), app.submit(&u, &req).await.unwrap().label_id));
+                let skip = req.choice == Choice::Skip;
+                stored.push((u.clone(), app.submit(&u, &req).await.unwrap().label_id, skip));
             }
         }
         assert!(stored.len() > 60, "{}: {} labels", db.kind, stored.len());
-        // Two undos: the rows leave, their tallies with them.
-        for (u, id) in [stored[3].clone(), stored[stored.len() - 1].clone()] {
+        // Three undos, one of a skip: the rows leave, their tallies with them.
+        let last = stored.len() - 1;
+        let skipped = stored
+            .iter()
+            .enumerate()
+            .find(|(i, s)| s.2 && *i != 3 && *i != last)
+            .map(|(_, s)| s.clone())
+            .expect("a skip among the answers");
+        for (u, id, _) in [stored[3].clone(), stored[last].clone(), skipped] {
             app.undo(&u, id).await.unwrap();
         }
         assert_tallies_match(&store, pid, db.kind).await;
@@ -667,14 +675,30 @@ async fn the_tallies_are_what_the_labels_say_after_every_kind_of_write() {
         assert_eq!(s.answers, work.iter().filter(|l| l.y.is_some()).count(), "{}", db.kind);
         assert_eq!(s.skips, work.iter().filter(|l| l.y.is_none()).count());
         assert_eq!(s.labels, labels.iter().filter(|l| l.kind == PairKind::Query).count());
+        // Issue 38: the hours sum to "Crowd labels" (skips and practice left out), and a
+        // practice skip is counted somewhere.
         assert_eq!(
             s.per_hour.iter().map(|h| h.1).sum::<usize>(),
-            s.labels,
-            "every query label is this hour's"
+            s.answers,
+            "{}: every crowd label is this hour's",
+            db.kind
         );
+        let practice: Vec<_> = labels.iter().filter(|l| l.kind == PairKind::Practice).collect();
+        assert_eq!(
+            (s.practice, s.practice_skips),
+            (
+                practice.iter().filter(|l| l.y.is_some()).count(),
+                practice.iter().filter(|l| l.y.is_none()).count()
+            )
+        );
+        // The labels that count, as the API and the exports give them: no practice answer.
+        let counted = app.project_labels(pid).await.unwrap();
+        assert_eq!(counted.len(), work.len(), "{}", db.kind);
+        assert!(counted.iter().all(|l| l.kind != PairKind::Practice));
         for a in &s.annotators {
             let mine: Vec<_> = work.iter().filter(|l| l.annotator_id == a.annotator_id).collect();
-            assert_eq!(a.labels, mine.len());
+            assert_eq!(a.labels, mine.iter().filter(|l| l.y.is_some()).count(), "answers, skips apart");
+            assert_eq!(a.skips, mine.iter().filter(|l| l.y.is_none()).count());
             // Over the crowd's labels: rita's are imported and have no response time.
             let mut rts: Vec<i64> =
                 mine.iter().filter(|_| a.annotator_id != rita.id).map(|l| l.response_ms).collect();

@@ -4,7 +4,7 @@
 
 use super::{App, AppError, AppResult};
 use crate::data::labels::{Label, Segment};
-use crate::store::{LabelRow, PairKind};
+use crate::store::LabelRow;
 
 fn to_label(l: &LabelRow) -> Label {
     Label {
@@ -22,12 +22,10 @@ fn to_label(l: &LabelRow) -> Label {
 impl App {
     /// A project's crowd labels (query, gold and repeat pairs) as [`Label`]s.
     pub async fn export_labels(&self, project_id: i64) -> AppResult<Vec<(LabelRow, Label)>> {
-        // A project that does not exist is a 404, not an empty file.
-        self.store.project(project_id).await?;
-        let rows = self.store.labels(project_id).await?;
+        // The labels that count, as the API answers them (a missing project is a 404).
+        let rows = self.project_labels(project_id).await?;
         Ok(rows
             .into_iter()
-            .filter(|l| l.kind != PairKind::Practice)
             .map(|l| {
                 let label = to_label(&l);
                 (l, label)

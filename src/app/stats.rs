@@ -23,13 +23,16 @@ pub struct ProjectStats {
     pub skips: usize,
     /// Answers to practice pairs (not crowd data; not in `answers`).
     pub practice: usize,
+    /// Skips on practice pairs (in neither `skips` nor `practice`).
+    pub practice_skips: usize,
     /// Labels that came after their lease expired.
     pub late: usize,
     /// Query pairs.
     pub query_pairs: usize,
     /// Query pairs with at least k labels (skips excluded).
     pub complete_pairs: usize,
-    /// Labels per hour over the last 24 hours, oldest first: `(hour start ms, count)`.
+    /// Crowd labels (as `answers` counts them) per hour over the last 24 hours, oldest first:
+    /// `(hour start ms, count)`; they sum to `answers` when every label is that recent.
     pub per_hour: Vec<(i64, usize)>,
     /// Per annotator.
     pub annotators: Vec<AnnotatorStats>,
@@ -48,9 +51,9 @@ pub struct ProjectStats {
 pub struct AnnotatorStats {
     /// User id.
     pub annotator_id: i64,
-    /// Labels and skips, practice excluded.
+    /// Answers, practice and skips excluded (what `ProjectStats::answers` counts of theirs).
     pub labels: usize,
-    /// Skips.
+    /// Skips, practice excluded.
     pub skips: usize,
     /// Median response time of their labels as the crowd (imported labels have none).
     pub median_response_ms: Option<i64>,
@@ -103,7 +106,7 @@ pub fn project_stats(t: &DashboardTallies, k: usize, query_pairs: usize, now_ms:
     let annotators = by
         .into_iter()
         .map(|(id, rows)| {
-            let labels = rows.iter().map(|a| a.labels).sum::<i64>() as usize;
+            let labels = rows.iter().map(|a| answered(a)).sum::<i64>() as usize;
             let span = rows.iter().map(|a| a.last_ms).max().unwrap_or(0)
                 - rows.iter().map(|a| a.first_ms).min().unwrap_or(0);
             let decided = rows.iter().map(|a| a.decided).sum::<i64>() as usize;
@@ -125,6 +128,7 @@ pub fn project_stats(t: &DashboardTallies, k: usize, query_pairs: usize, now_ms:
         labels: sum(&query, &|a| a.labels),
         skips: sum(&work, &|a| a.skips),
         practice: sum(&|a| a.kind == PairKind::Practice, &answered),
+        practice_skips: sum(&|a| a.kind == PairKind::Practice, &|a| a.skips),
         late: sum(&work, &|a| a.late),
         query_pairs,
         complete_pairs,

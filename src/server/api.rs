@@ -137,7 +137,7 @@ pub async fn my_labels(
     Ok(Json(st.app.my_labels(&auth.user).await?))
 }
 
-/// `GET /api/v1/projects/{id}/labels`: every label of a project.
+/// `GET /api/v1/projects/{id}/labels`: the labels that count (practice answers left out).
 pub async fn labels(
     State(st): State<AppState>,
     Path(id): Path<i64>,

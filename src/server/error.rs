@@ -14,12 +14,14 @@ pub struct HttpError {
     pub message: String,
     /// Render as JSON (API) or HTML (pages).
     pub json: bool,
+    /// The request field the error is about (a form's input), where one is.
+    pub field: Option<String>,
 }
 
 impl HttpError {
     /// An error with a status and message, JSON-rendered.
     pub fn new(status: StatusCode, message: impl Into<String>) -> HttpError {
-        HttpError { status, message: message.into(), json: true }
+        HttpError { status, message: message.into(), json: true, field: None }
     }
 
     /// 401.
@@ -38,6 +40,12 @@ impl HttpError {
     /// 400.
     pub fn bad_request(m: impl Into<String>) -> HttpError {
         HttpError::new(StatusCode::BAD_REQUEST, m)
+    }
+
+    /// The same error, about request field `name`.
+    pub fn on(mut self, name: &str) -> HttpError {
+        self.field = Some(name.to_string());
+        self
     }
 
     /// The same error rendered as a page.
@@ -70,7 +78,11 @@ impl From<AppError> for HttpError {
 impl IntoResponse for HttpError {
     fn into_response(self) -> Response {
         if self.json {
-            (self.status, axum::Json(serde_json::json!({"error": self.message}))).into_response()
+            let mut body = serde_json::json!({"error": self.message});
+            if let Some(f) = self.field {
+                body["field"] = f.into();
+            }
+            (self.status, axum::Json(body)).into_response()
         } else {
             let body = format!(
                 "<!doctype html><meta charset=utf-8><title>{code}</title><link rel=stylesheet href=/static/app.css>\

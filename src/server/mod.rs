@@ -5,6 +5,7 @@
 pub mod api;
 pub mod auth;
 pub mod error;
+pub mod forms;
 pub mod listen;
 pub mod pages;
 pub mod runs;
@@ -61,6 +62,7 @@ pub(crate) fn route(
 pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)> {
     use crate::app::members::MemberRole;
     use Access::*;
+    use pages::Section;
     let r = route;
     vec![
         r(Method::GET, "/healthz", Public, get(api::healthz)),
@@ -78,7 +80,17 @@ pub fn route_table(max_upload: usize) -> Vec<(RouteSpec, MethodRouter<AppState>)
             Researcher,
             post(pages::upload).layer(DefaultBodyLimit::max(max_upload)),
         ),
-        r(Method::GET, "/projects/{id}", VIEW, get(pages::project)),
+        // The workspace: one address per section, and the forms' addresses asked for with GET.
+        r(Method::GET, "/projects/{id}", VIEW, pages::section_route(Section::Overview)),
+        r(Method::GET, "/projects/{id}/crowd", VIEW, pages::section_route(Section::Crowd)),
+        r(Method::GET, "/projects/{id}/reward", VIEW, pages::section_route(Section::Reward)),
+        r(Method::GET, "/projects/{id}/runs", VIEW, pages::section_route(Section::Runs)),
+        r(Method::GET, "/projects/{id}/settings", VIEW, pages::section_route(Section::Settings)),
+        r(Method::GET, "/projects/{id}/invites", VIEW, pages::to_section(Section::Crowd)),
+        r(Method::GET, "/projects/{id}/import", VIEW, pages::to_section(Section::Crowd)),
+        r(Method::GET, "/projects/{id}/import/uni-rlhf", VIEW, pages::to_section(Section::Crowd)),
+        r(Method::GET, "/projects/{id}/members", VIEW, pages::to_section(Section::Settings)),
+        r(Method::GET, "/invites/{id}/revoke", EDIT, get(pages::revoke_invite_page)),
         r(Method::GET, "/projects/{id}/compare", VIEW, get(pages::compare_page)),
         r(Method::GET, "/projects/{id}/labels", VIEW, get(pages::labels_page)),
         r(Method::GET, "/api/v1/projects/{id}/label-browser", VIEW, get(pages::labels_json)),

@@ -1,10 +1,12 @@
 //! The loop's routes: reward versions, relabeled datasets, policy runs, evaluations, jobs and
-//! the downloads (JSON API under `/api/v1`, and the project page's forms, which redirect back
-//! to the page). Downloads stream: a folder is written as a tar on a blocking thread into a
+//! the downloads (JSON API under `/api/v1`, and the workspace's forms, answered as
+//! `super::forms` says: JSON to the page's script, pages without one). Downloads stream: a folder is written as a tar on a blocking thread into a
 //! pipe that the response body reads.
 
 use super::auth::{Auth, EDIT, VIEW};
 use super::error::{HttpError, Json};
+use super::forms::{Fields, FormName, Reply, field, number};
+use super::pages::{Section, to_section};
 use super::{AppState, RouteSpec};
 use crate::app::runs::{
     Download, DownloadBody, EvaluateRequest, EvaluationRow, Job, LaunchRun, RelabelRequest, RelabelRow,
@@ -47,6 +49,11 @@ pub fn routes() -> Vec<(RouteSpec, MethodRouter<AppState>)> {
         r(Method::POST, "/projects/{id}/runs", EDIT, post(launch_form)),
         r(Method::POST, "/runs/{id}/cancel", EDIT, post(cancel_run_form)),
         r(Method::POST, "/runs/{id}/evaluations", EDIT, post(evaluate_form)),
+        // The forms' addresses asked for with GET (a refused form's page reloaded): their page.
+        r(Method::GET, "/projects/{id}/reward-versions", VIEW, to_section(Section::Reward)),
+        r(Method::GET, "/projects/{id}/relabels", VIEW, to_section(Section::Reward)),
+        r(Method::GET, "/runs/{id}/cancel", VIEW, get(to_run)),
+        r(Method::GET, "/runs/{id}/evaluations", VIEW, get(to_run)),
     ]
 }
 
@@ -257,90 +264,96 @@ fn query_param(q: Option<&str>, name: &str) -> Option<String> {
     url::form_urlencoded::parse(q?.as_bytes()).find(|(k, _)| k == name).map(|(_, v)| v.into_owned())
 }
 
-fn back(project_id: i64) -> Response {
-    Redirect::to(&format!("/projects/{project_id}#loop")).into_response()
-}
-
-/// Form fields as pairs (repeated names allowed).
-type Fields = Vec<(String, String)>;
-
-fn field<'a>(f: &'a Fields, name: &str) -> Option<&'a str> {
-    f.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str()).filter(|v| !v.trim().is_empty())
-}
-
-fn number<T: std::str::FromStr>(f: &Fields, name: &str) -> Result<Option<T>, HttpError> {
-    field(f, name)
-        .map(|v| {
-            v.trim().parse::<T>().map_err(|_| {
-                // Say what is wrong with a number that is one (`steps=-5` is not "not a number").
-                let why = match v.trim().parse::<f64>() {
-                    Ok(x) if x < 0.0 => "must not be negative",
-                    Ok(x) if x.fract() != 0.0 => "must be a whole number",
-                    Ok(_) => "is out of range",
-                    Err(_) => "is not a number",
-                };
-                HttpError::bad_request(format!("{name} = {v:?} {why}")).page()
-            })
-        })
-        .transpose()
+/// `GET /runs/{id}/cancel` and `/evaluations`: the run's page.
+async fn to_run(Path(id): Path<i64>) -> Redirect {
+    Redirect::to(&format!("/runs/{id}"))
 }
 
 async fn train_reward_form(
     State(st): State<AppState>,
+    auth: Auth,
+    headers: axum::http::HeaderMap,
+    reply: Reply,
     Path(id): Path<i64>,
     Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
     let scratch = field(&f, "from_scratch") != Some("0");
-    st.app.request_reward_version(id, scratch, "button").await.map_err(|e| HttpError::from(e).page())?;
-    Ok(back(id))
+    match st.app.request_reward_version(id, scratch, "button").await {
+        Ok(job) => Ok(reply.done(
+            format!(
+                "{} queued (job {}): the new version appears in the table when it is trained.",
+                if scratch { "Retraining" } else { "A fine-tune" },
+                job.id
+            ),
+            json!({"job_id": job.id}),
+            &Section::Reward.path(id),
+        )),
+        Err(e) => reply.refuse(&st, &auth, &headers, id, FormName::Retrain, e, &f).await,
+    }
 }
 
 async fn relabel_form(
     State(st): State<AppState>,
+    auth: Auth,
+    headers: axum::http::HeaderMap,
+    reply: Reply,
     Path(id): Path<i64>,
     Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
-    let reward_version_id = number(&f, "reward_version_id")?
-        .ok_or_else(|| HttpError::bad_request("choose a reward version").page())?;
-    let normalization = field(&f, "normalization")
-        .unwrap_or("ensemble")
-        .parse()
-        .map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()).page())?;
-    let req = RelabelRequest { reward_version_id, normalization };
-    st.app.request_relabel(id, &req).await.map_err(|e| HttpError::from(e).page())?;
-    Ok(back(id))
+    let queued = async {
+        let reward_version_id = number(&f, "reward_version_id")?.ok_or_else(|| {
+            HttpError::bad_request("reward_version_id: choose a reward version").on("reward_version_id")
+        })?;
+        let normalization = field(&f, "normalization")
+            .unwrap_or("ensemble")
+            .parse()
+            .map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()).on("normalization"))?;
+        let req = RelabelRequest { reward_version_id, normalization };
+        st.app.request_relabel(id, &req).await.map_err(HttpError::from)
+    };
+    match queued.await {
+        Ok(job) => Ok(reply.done(
+            format!(
+                "Relabel queued (job {}): the data appears in the table and the run form when it is done.",
+                job.id
+            ),
+            json!({"job_id": job.id}),
+            &Section::Reward.path(id),
+        )),
+        Err(e) => reply.refuse(&st, &auth, &headers, id, FormName::Relabel, e, &f).await,
+    }
 }
 
-/// The run form: the launch fields, and `cfg.NAME` for each config field. A config field
+/// The run form: the launch fields, and `algo.NAME` for each config field. A config field
 /// whose value is still the default the form showed is left out, so defaults that follow
 /// other settings (the `episodes` preset scales schedules to `steps`) keep following them.
-/// `POST /projects/{id}/runs` (the form): launches and goes back to the dashboard; a refused
-/// form comes back on the dashboard with its message and every input as sent.
+/// `POST /projects/{id}/runs`: launches; a refused form is answered with its message and the
+/// field it names (the script keeps the inputs), or, without a script, on the Runs section
+/// with every input as sent.
 async fn launch_form(
     State(st): State<AppState>,
     auth: Auth,
     headers: axum::http::HeaderMap,
+    reply: Reply,
     Path(id): Path<i64>,
     Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
     match launch_from_fields(&st, &auth, id, &f).await {
-        Ok(()) => Ok(back(id)),
-        // Not found and forbidden are not the form's fault: no form to show again.
-        Err(e) if e.status == StatusCode::NOT_FOUND || e.status == StatusCode::FORBIDDEN => Err(e.page()),
-        Err(e) => {
-            let values = f.into_iter().filter(|(k, _)| k != "csrf").collect();
-            super::pages::project_page_refusing_run(&st, &auth, &headers, id, e, values).await
-        }
+        Ok(run) => Ok(reply.done(
+            format!("Run {} launched ({:?}): its row is in the table below.", run.id, run.name),
+            json!({"run_id": run.id}),
+            &format!("{}#runs", Section::Runs.path(id)),
+        )),
+        Err(e) => reply.refuse(&st, &auth, &headers, id, FormName::Launch, e, &f).await,
     }
 }
 
-async fn launch_from_fields(st: &AppState, auth: &Auth, id: i64, f: &Fields) -> Result<(), HttpError> {
-    let page = |e: crate::app::AppError| HttpError::from(e).page();
+async fn launch_from_fields(st: &AppState, auth: &Auth, id: i64, f: &Fields) -> Result<RunRow, HttpError> {
     let algo: Algo = field(f, "algo")
         .unwrap_or("dtr")
         .parse()
-        .map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()).page())?;
-    let shown = st.app.run_defaults(id, algo).await.map_err(page)?;
+        .map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()).on("algo"))?;
+    let shown = st.app.run_defaults(id, algo).await?;
     let mut config = Map::new();
     for (k, v) in f {
         let Some(name) = k.strip_prefix(&format!("{}.", algo.name())) else { continue };
@@ -352,7 +365,10 @@ async fn launch_from_fields(st: &AppState, auth: &Auth, id: i64, f: &Fields) -> 
     let (relabel_id, reward) = match field(f, "relabel_id") {
         Some("ground-truth") => (None, crate::learn::pipeline::RewardSource::GroundTruth),
         Some(v) => (
-            Some(v.parse().map_err(|_| HttpError::bad_request(format!("relabel_id {v:?}")).page())?),
+            Some(
+                v.parse()
+                    .map_err(|_| HttpError::bad_request(format!("relabel_id {v:?}")).on("relabel_id"))?,
+            ),
             crate::learn::pipeline::RewardSource::Dataset,
         ),
         None => (None, crate::learn::pipeline::RewardSource::Dataset),
@@ -370,41 +386,54 @@ async fn launch_from_fields(st: &AppState, auth: &Auth, id: i64, f: &Fields) -> 
         eval_episodes: number(f, "eval_episodes")?,
         checkpoint_every: number(f, "checkpoint_every")?,
     };
-    st.app.launch_run(id, &req, Some(auth.user.id)).await.map_err(page)?;
-    Ok(())
+    Ok(st.app.launch_run(id, &req, Some(auth.user.id)).await?)
 }
 
 async fn cancel_run_form(
     State(st): State<AppState>,
+    reply: Reply,
     Path(id): Path<i64>,
     Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
-    let run = st.app.run(id).await.map_err(|e| HttpError::from(e).page())?;
-    if let Some(job) = run.run.job_id {
-        st.app.cancel_job(job).await.map_err(|e| HttpError::from(e).page())?;
-    }
-    Ok(back_from_run(&f, id, run.run.project_id))
+    let run = st.app.run(id).await.map_err(|e| reply.error(e))?;
+    let said = match run.run.job_id {
+        Some(job) => {
+            st.app.cancel_job(job).await.map_err(|e| reply.error(e))?;
+            format!("Cancel asked for: run {id} stops at its next step and keeps its last checkpoint.")
+        }
+        None => format!("Run {id} has no job to cancel."),
+    };
+    Ok(reply.done(said, json!({}), &back_from_run(&f, id, run.run.project_id)))
 }
 
 /// Back to the page the form was on: the run's page when it says `next=run`, else the
-/// project's (no other target is taken: the field is not a URL, so it cannot redirect away).
-fn back_from_run(f: &Fields, run_id: i64, project_id: i64) -> Response {
+/// project's Runs section (no other target is taken: the field is not a URL, so it cannot
+/// redirect away).
+fn back_from_run(f: &Fields, run_id: i64, project_id: i64) -> String {
     match field(f, "next") {
-        Some("run") => Redirect::to(&format!("/runs/{run_id}#evaluations-card")).into_response(),
-        _ => back(project_id),
+        Some("run") => format!("/runs/{run_id}#evaluations-card"),
+        _ => format!("{}#runs", Section::Runs.path(project_id)),
     }
 }
 
 async fn evaluate_form(
     State(st): State<AppState>,
+    reply: Reply,
     Path(id): Path<i64>,
     Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
-    let req = EvaluateRequest {
-        episodes: number(&f, "episodes")?.unwrap_or(10),
-        seed: number(&f, "seed")?.unwrap_or(0),
-        best: field(&f, "best") == Some("1"),
+    let asked = async {
+        let req = EvaluateRequest {
+            episodes: number(&f, "episodes")?.unwrap_or(10),
+            seed: number(&f, "seed")?.unwrap_or(0),
+            best: field(&f, "best") == Some("1"),
+        };
+        st.app.request_evaluation(id, &req).await.map_err(HttpError::from)
     };
-    let e = st.app.request_evaluation(id, &req).await.map_err(|e| HttpError::from(e).page())?;
-    Ok(back_from_run(&f, id, e.project_id))
+    let e = asked.await.map_err(|e| reply.error(e))?;
+    Ok(reply.done(
+        format!("Evaluation {} queued: {} episodes, seed {}.", e.id, e.episodes, e.seed),
+        json!({"evaluation_id": e.id}),
+        &back_from_run(&f, id, e.project_id),
+    ))
 }

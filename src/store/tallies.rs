@@ -165,7 +165,8 @@ pub struct DashboardTallies {
     pub annotators: Vec<AnnotatorTally>,
     /// Query pairs by vote count.
     pub votes: Vec<VoteTally>,
-    /// Query labels per hour since the asked hour: `(hour, labels)`, hour = epoch ms / 3.6e6.
+    /// Crowd labels (answers on every pair but practice ones, skips left out) per hour since
+    /// the asked hour: `(hour, labels)`, hour = epoch ms / 3.6e6.
     pub hours: Vec<(i64, i64)>,
     /// Per annotator: gold answers with a known answer, and the right ones.
     pub gold: Vec<(i64, i64, i64)>,
@@ -345,7 +346,7 @@ impl Store {
         .fetch_all(self.reader())
         .await?;
         let hours: Vec<(i64, i64)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
-            "SELECT t.hour, CAST(SUM(t.labels) AS BIGINT) FROM hour_tallies t WHERE t.project_id = $1 AND t.kind = 'query' \
+            "SELECT t.hour, CAST(SUM(t.labels - t.skips) AS BIGINT) FROM hour_tallies t WHERE t.project_id = $1 AND t.kind <> 'practice' \
              AND t.hour >= $2 AND {COUNTED_KEY} GROUP BY t.hour ORDER BY t.hour"
         )))
         .bind(project_id)

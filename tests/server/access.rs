@@ -672,11 +672,142 @@ async fn a_refused_run_form_comes_back_with_its_message_and_inputs() {
         "the learner's fields are open"
     );
     assert!(app.store().runs(pid).await.unwrap().is_empty(), "nothing was launched");
-    // A good form still launches and goes back to the dashboard.
-    let good = format!("csrf={}&algo=td3bc&relabel_id=ground-truth&steps=5", c.csrf);
-    assert_eq!(
-        send(&app, form_request(&format!("/projects/{pid}/runs"), &c, good)).await.0,
-        StatusCode::SEE_OTHER
+    // Issue 38: the data chosen stays chosen (the select came back on the newest relabel), and
+    // the live feed may not move it; the message is at the top, the Runs section shown.
+    assert!(page.contains(r#"<option value="ground-truth" selected>"#), "the data chosen is kept");
+    assert!(page.contains(r#"data-part="run-data" data-touched="1""#), "{page}");
+    assert!(page.contains(r#"id="refused" role="alert">Not launched: "#), "the message is at the top");
+    assert!(
+        page.contains(r#"<div data-pane="runs">"#) && page.contains(r#"<div data-pane="overview" hidden>"#)
     );
-    assert_eq!(app.store().runs(pid).await.unwrap().len(), 1);
+    // The address the refused form left loads (it answered 405), as the Runs section.
+    let (s, runs) = send(&app, request(&Method::GET, &format!("/projects/{pid}/runs"), Some(&c), "")).await;
+    assert_eq!(s, StatusCode::OK, "{runs}");
+    assert!(runs.contains(r#"<div data-pane="runs">"#) && !runs.contains(r#"id="refused""#));
+    // The page's script asks for JSON: the refusal names its field, nothing navigates.
+    let json_form = |body: String| {
+        let mut r = form_request(&format!("/projects/{pid}/runs"), &c, body);
+        r.headers_mut().insert(header::ACCEPT, "application/json".parse().unwrap());
+        r
+    };
+    let too_many = format!("csrf={}&algo=td3bc&relabel_id=ground-truth&steps=99999999", c.csrf);
+    let (s, answer) = send(&app, json_form(too_many)).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{answer}");
+    let answer: serde_json::Value = serde_json::from_str(&answer).unwrap();
+    assert_eq!(answer["field"], "steps", "{answer}");
+    assert!(answer["error"].as_str().unwrap().starts_with("steps 99999999: must be 1 to"), "{answer}");
+    let not_a_number = format!("csrf={}&algo=td3bc&relabel_id=ground-truth&steps=5&seed=x", c.csrf);
+    let (s, answer) = send(&app, json_form(not_a_number)).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST, "{answer}");
+    assert!(answer.contains(r#""field":"seed""#), "{answer}");
+    assert!(app.store().runs(pid).await.unwrap().is_empty(), "nothing was launched");
+    let good = format!("csrf={}&algo=td3bc&relabel_id=ground-truth&steps=5", c.csrf);
+    let (s, answer) = send(&app, json_form(good.clone())).await;
+    assert_eq!(s, StatusCode::OK, "{answer}");
+    let answer: serde_json::Value = serde_json::from_str(&answer).unwrap();
+    assert_eq!(answer["ok"], true);
+    assert!(answer["message"].as_str().unwrap().starts_with(&format!("Run {} launched", answer["run_id"])));
+    // Without a script a good form still launches, and goes back to the Runs section.
+    let router = router(AppState { app: app.clone(), secure_cookies: false });
+    let res = router.clone().oneshot(form_request(&format!("/projects/{pid}/runs"), &c, good)).await.unwrap();
+    assert_eq!(res.status(), StatusCode::SEE_OTHER);
+    assert_eq!(res.headers()[header::LOCATION], format!("/projects/{pid}/runs#runs").as_str());
+    assert_eq!(app.store().runs(pid).await.unwrap().len(), 2);
+    // Every form's address answers GET with its section.
+    for (path, to) in [
+        ("invites", "crowd"),
+        ("import", "crowd"),
+        ("import/uni-rlhf", "crowd"),
+        ("members", "settings"),
+        ("reward-versions", "reward"),
+        ("relabels", "reward"),
+    ] {
+        let mut req = request(&Method::GET, &format!("/projects/{pid}/{path}"), Some(&c), "");
+        *req.method_mut() = Method::GET;
+        let res = router.clone().oneshot(req).await.unwrap();
+        assert_eq!(res.status(), StatusCode::SEE_OTHER, "{path}");
+        assert_eq!(res.headers()[header::LOCATION], format!("/projects/{pid}/{to}").as_str(), "{path}");
+    }
+    for section in ["crowd", "reward", "runs", "settings"] {
+        let (s, page) =
+            send(&app, request(&Method::GET, &format!("/projects/{pid}/{section}"), Some(&c), "")).await;
+        assert_eq!(s, StatusCode::OK, "{section}");
+        assert!(page.contains(&format!(r#"<div data-pane="{section}">"#)), "{section} is the pane shown");
+        assert!(page.contains(&format!(r#"data-tab="{section}" aria-current="page""#)), "{section}");
+    }
+}
+
+/// Issue 38: each form of the workspace answers the page's script in JSON (what was done, or a
+/// refusal naming the field) and a browser without one with a page on the form's section.
+#[tokio::test]
+async fn the_workspace_forms_answer_json_to_the_script_and_pages_without_one() {
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 4, 1, |_| {}).await;
+    let r = owner(&app, pid, "rita").await;
+    let c = session(&app, &r).await;
+    let post = |path: &str, body: String, json: bool| {
+        let mut req = form_request(path, &c, body);
+        if json {
+            req.headers_mut().insert(header::ACCEPT, "application/json".parse().unwrap());
+        }
+        req
+    };
+    let invites = format!("/projects/{pid}/invites");
+    let (s, answer) =
+        send(&app, post(&invites, format!("csrf={}&name=batch+1&max_accounts=", c.csrf), true)).await;
+    assert_eq!(s, StatusCode::OK, "{answer}");
+    let answer: serde_json::Value = serde_json::from_str(&answer).unwrap();
+    assert!(answer["link"].as_str().unwrap().contains("/join/"), "the link, shown once: {answer}");
+    let (s, answer) =
+        send(&app, post(&invites, format!("csrf={}&name=b2&max_accounts=x", c.csrf), true)).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    assert!(answer.contains(r#""field":"max_accounts""#), "{answer}");
+    // Without a script: the Crowd section with the message beside the form and the name kept.
+    let (s, page) =
+        send(&app, post(&invites, format!("csrf={}&name=b2&max_accounts=x", c.csrf), false)).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    assert!(page.contains(r#"<div data-pane="crowd">"#), "{page}");
+    assert!(
+        page.contains(r#"value="b2""#)
+            && page.contains(r#"<output class="result error" role="alert">max_accounts"#)
+    );
+    // Settings: a refusal names the field in words ("completion code ..."), a save its version.
+    let settings = format!("/projects/{pid}/settings");
+    let version = app.store().project(pid).await.unwrap().settings_version;
+    let form = |code: &str| {
+        format!(
+            "csrf={}&version={version}&name=p&instructions=x&labels_per_pair=2&gold_share=0&repeat_share=0\
+             &lease_seconds=60&completion_code={code}&sampler=uniform&retrain_every=7&aggregation=mean",
+            c.csrf
+        )
+    };
+    let (s, answer) = send(&app, post(&settings, form(&"x".repeat(120)), true)).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{answer}");
+    assert!(answer.contains(r#""field":"completion_code""#), "{answer}");
+    let (s, page) = send(&app, post(&settings, form(&"x".repeat(120)), false)).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(
+        page.contains(r#"<div data-pane="settings">"#) && page.contains(&"x".repeat(120)),
+        "kept as typed"
+    );
+    let (s, answer) = send(&app, post(&settings, form("DONE"), true)).await;
+    assert_eq!(s, StatusCode::OK, "{answer}");
+    assert!(answer.contains(&format!(r#""settings_version":{}"#, version + 1)), "{answer}");
+    assert_eq!(app.store().project(pid).await.unwrap().settings.retrain_every, 7);
+    // Retrain with no labels, relabel with no version: refused, in words, on the Reward section.
+    let (s, answer) =
+        send(&app, post(&format!("/projects/{pid}/relabels"), format!("csrf={}", c.csrf), true)).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST, "{answer}");
+    assert!(answer.contains(r#""field":"reward_version_id""#), "{answer}");
+    let (s, page) =
+        send(&app, post(&format!("/projects/{pid}/relabels"), format!("csrf={}", c.csrf), false)).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    assert!(page.contains(r#"<div data-pane="reward">"#), "{page}");
+    // A member: said in words; an unknown role refused naming it.
+    let members = format!("/projects/{pid}/members");
+    let (s, answer) = send(&app, post(&members, format!("csrf={}&name=rita&role=boss", c.csrf), true)).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{answer}");
+    let answer: serde_json::Value = serde_json::from_str(&answer).unwrap();
+    assert!(answer["error"].as_str().unwrap().starts_with("role \"boss\""), "{answer}");
+    assert_eq!(answer["field"], "role");
 }

@@ -3,6 +3,7 @@
 // was missed), drawn with uPlot: a run's losses and scores on its page, every run's score
 // against steps and the label-value curve on the project's page.
 import uPlot from "uplot";
+import { inPlaceForms, sectionTabs } from "./inplace";
 import { $, PALETTE, el } from "./util";
 
 type Rec = Record<string, number | string | null> & { line: number; kind: string; step: number };
@@ -204,14 +205,18 @@ export function runPage(projectId: number, view: { id: number; job: Job | null; 
   // fetched again when the run's job changes state, when it logs an evaluation, or when an
   // evaluation's job ends; progress ticks are drawn in place.
   const parts = partsRefresher(() => {});
+  inPlaceForms(parts.soon);
   const statuses = new Map<number, string>();
+  // The state line is the server's while the job is over ("done · 122.7 s training, 33.7 s
+  // evaluating"); only a live job's progress is drawn here.
+  const live = (j: Job) => ["queued", "running"].includes(j.status.toLowerCase());
   subscribe(projectId, `?run=${runId}`, {
     snapshot(s) {
       records.clear();
       for (const r of s.metrics?.records ?? []) records.set(r.line, r);
       for (const j of s.jobs) statuses.set(j.id, j.status);
       const job = s.jobs.find((j) => j.id === jobId);
-      if (job) $("run-state").textContent = jobText(job);
+      if (job && live(job)) $("run-state").textContent = jobText(job);
       draw();
     },
     metrics(m) {
@@ -224,7 +229,7 @@ export function runPage(projectId: number, view: { id: number; job: Job | null; 
     job(j) {
       const before = statuses.get(j.id);
       statuses.set(j.id, j.status);
-      if (j.id === jobId && before === j.status) $("run-state").textContent = jobText(j);
+      if (j.id === jobId && before === j.status && live(j)) $("run-state").textContent = jobText(j);
       else if (before !== j.status) parts.soon();
     },
     run(r) {
@@ -304,6 +309,8 @@ export function projectPage(projectId: number) {
   // elements), fetched again whenever the feed says something they show has changed: one
   // source for the first render and every update, rows kept in the server's order.
   const parts = partsRefresher(estimate);
+  inPlaceForms(parts.soon);
+  sectionTabs();
   const form = document.getElementById("run-form");
   form?.addEventListener("input", estimate);
   form?.addEventListener("change", estimate);
@@ -317,8 +324,9 @@ export function projectPage(projectId: number) {
     const tr = document.querySelector(`#jobs tr[data-job="${j.id}"]`);
     const cell = tr?.querySelector(".job-status");
     if (cell) cell.textContent = jobText(j);
+    // A queued run's cell is the server's ("queued · 2 jobs ahead; ..."), re-rendered above.
     const runRow = document.querySelector(`#runs tr[data-job="${j.id}"] .run-status`);
-    if (runRow) runRow.textContent = jobText(j);
+    if (runRow && j.status.toLowerCase() !== "queued") runRow.textContent = jobText(j);
   };
   subscribe(projectId, "", {
     snapshot(s) {
@@ -400,7 +408,16 @@ function partsRefresher(after: () => void) {
         const ticked = [...here.querySelectorAll<HTMLInputElement>("input[type=checkbox]:checked")].map(
           (c) => `${c.name}=${c.value}`,
         );
+        // A form's answer shown beside its button (a row's Evaluate, say) outlives the
+        // re-render while the form is still there.
+        const answers = [...here.querySelectorAll<HTMLElement>("form output.result")].map(
+          (o) => [o.closest("form")?.getAttribute("action"), o] as const,
+        );
         here.innerHTML = el.innerHTML;
+        for (const [action, o] of answers) {
+          const f = action ? here.querySelector(`form[action="${CSS.escape(action)}"]`) : null;
+          f?.append(o);
+        }
         for (const c of here.querySelectorAll<HTMLInputElement>("input[type=checkbox]")) {
           if (ticked.includes(`${c.name}=${c.value}`)) c.checked = true;
         }
@@ -437,6 +454,8 @@ function estimate() {
   const form = document.getElementById("run-form");
   const algo = form?.querySelector<HTMLSelectElement>('select[name="algo"]')?.value;
   const typed = Number(form?.querySelector<HTMLInputElement>('input[name="steps"]')?.value || NaN);
+  // Only the chosen learner's config fields are shown (without a script, all of them are).
+  for (const d of form?.querySelectorAll<HTMLElement>("details.config[data-algo]") ?? []) d.hidden = d.dataset.algo !== algo;
   for (const span of document.querySelectorAll<HTMLElement>("#run-estimate [data-algo]")) {
     span.hidden = span.dataset.algo !== algo;
     if (span.hidden || span.dataset.pace === undefined) continue;

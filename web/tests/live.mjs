@@ -94,6 +94,8 @@ try {
     estimate: async (id) => {
       const dtr = page.locator('#run-estimate span[data-algo="dtr"]');
       if ((await dtr.getAttribute("data-run")) !== id) return null;
+      // The run form is on the Runs section: its tab shows it without a load.
+      await page.locator('nav.tabs a[data-tab="runs"]').click();
       const form = page.locator("#run-form");
       await form.locator('input[name="steps"]').fill("10000");
       const typed = (await dtr.textContent()).trim();

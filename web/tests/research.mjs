@@ -1,5 +1,5 @@
 // Drives the researcher's side of the loop in Chromium (playwright-core, Debian's chromium):
-// signs in with the one-time link, opens the project page, fills the run form (learner, data,
+// signs in with the one-time link, opens the project's Runs section, fills the run form (learner, data,
 // steps, and a few of the DTR config fields, which start at the preset's defaults), launches,
 // and reloads the page until the run's row says it is done, then prints what it saw as JSON.
 //
@@ -22,7 +22,7 @@ try {
   page.on("pageerror", (e) => console.error(`page error: ${e.message}`));
   await page.goto(signin);
   const base = new URL(signin).origin;
-  await page.goto(`${base}/projects/${projectId}`);
+  await page.goto(`${base}/projects/${projectId}/runs`);
   const form = page.locator("#run-form");
   // The form shows the preset's defaults for this environment.
   const shownEmbed = await form.locator('input[name="dtr.embed_dim"]').inputValue();
@@ -38,7 +38,8 @@ try {
   }
   const doc = await form.locator('input[name="dtr.eta_max"]').locator("xpath=..").getAttribute("title");
   await form.locator('button[type="submit"]').click();
-  await page.waitForURL(`**/projects/${projectId}*`);
+  // Launched in place: the answer appears beside the button.
+  await form.locator("output.result.ok").waitFor();
   const row = page.locator("#runs tbody tr").first();
   const t0 = Date.now();
   let status = "";

@@ -180,10 +180,9 @@ try {
   if (shots) await page.locator("#view").screenshot({ path: `${shots}/project.png` });
   // Cancel the training run from its row, then watch it end without a reload: the row says
   // so, with no ETA and no Cancel left (issue 25).
+  await page.locator('nav.tabs a[data-tab="runs"]').click();
   const row = page.locator(`#runs tr[data-run="${trainingRun}"]`);
   await row.locator('form[action$="/cancel"] button').click();
-  await page.waitForURL(`**/projects/${pid}*`);
-  await page.waitForLoadState("load");
   // The status cell changes in place at the job event; the row's actions come with the
   // tables' re-render a moment later (live.ts: `parts.soon()`), so both are waited for.
   let cancelForms = -1;

@@ -32,10 +32,12 @@ impl App {
         Ok(self.store.project_job(id).await?)
     }
 
-    /// Every label of a project.
+    /// The labels that count: every answer and skip on every pair but practice ones (practice
+    /// trains nobody). The exports write these and `GET /api/v1/projects/{id}/labels` answers them.
     pub async fn project_labels(&self, id: i64) -> AppResult<Vec<crate::store::LabelRow>> {
         self.store.project(id).await?;
-        Ok(self.store.labels(id).await?)
+        let rows = self.store.labels(id).await?;
+        Ok(rows.into_iter().filter(|l| l.kind != crate::store::PairKind::Practice).collect())
     }
 
     /// A project's pairs with segments and gold answers.

@@ -1,11 +1,16 @@
-//! The project's dashboard (`GET /projects/{id}`): progress, annotators, invites, labels and
-//! settings, reward versions, relabels, jobs and runs, and the run form with every learner's
-//! defaults for the project's environment, its time estimate and a refused form's echo.
+//! The project's workspace: one page of five sections, each with its own address
+//! (`/projects/{id}` the overview: progress, annotators, charts, jobs; `/crowd`: invites,
+//! exports and imports; `/reward`: reward versions and relabels; `/runs`: the run form and the
+//! runs; `/settings`: settings and members). Every address renders the whole workspace with its
+//! section shown, so the page's script switches sections without a load and its live feed
+//! keeps the hidden ones current. A refused form comes back on its section with its message
+//! beside the form and its inputs as sent.
 
 use super::super::AppState;
 use super::super::api::NewInvite;
 use super::super::auth::{Auth, is_secure};
 use super::super::error::HttpError;
+use super::super::forms::FormName;
 use crate::app::members::{MemberRole, MemberRow};
 use crate::app::run_home::Score;
 use crate::app::stats::ProjectStats;
@@ -15,12 +20,66 @@ use crate::app::{
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::{Path, State};
-use axum::http::{HeaderMap, header};
-use axum::response::{IntoResponse, Response};
+use axum::http::{HeaderMap, Uri, header};
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::{MethodRouter, get};
+
+/// A section of the workspace.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Section {
+    /// Progress, annotators, the charts and the jobs.
+    Overview,
+    /// Invites, label exports and imports.
+    Crowd,
+    /// Reward versions and relabels.
+    Reward,
+    /// The run form and the runs.
+    Runs,
+    /// Settings and members.
+    Settings,
+}
+
+impl Section {
+    /// Every section, in the tabs' order.
+    pub const ALL: [Section; 5] =
+        [Section::Overview, Section::Crowd, Section::Reward, Section::Runs, Section::Settings];
+
+    /// Its name (the pane's `data-pane`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Section::Overview => "overview",
+            Section::Crowd => "crowd",
+            Section::Reward => "reward",
+            Section::Runs => "runs",
+            Section::Settings => "settings",
+        }
+    }
+
+    /// Its tab's title.
+    pub fn title(self) -> &'static str {
+        match self {
+            Section::Overview => "Overview",
+            Section::Crowd => "Crowd",
+            Section::Reward => "Reward",
+            Section::Runs => "Runs",
+            Section::Settings => "Settings",
+        }
+    }
+
+    /// Its address in project `id`.
+    pub fn path(self, id: i64) -> String {
+        match self {
+            Section::Overview => format!("/projects/{id}"),
+            s => format!("/projects/{id}/{}", s.name()),
+        }
+    }
+}
 
 #[derive(Template, WebTemplate)]
-#[template(path = "project.html")]
+#[template(path = "workspace.html")]
 struct ProjectPage {
+    /// The section shown (the others are in the page, hidden).
+    section: &'static str,
     user: UserRow,
     csrf: String,
     project: ProjectRow,
@@ -39,20 +98,46 @@ struct ProjectPage {
     members: Vec<MemberRow>,
     is_owner: bool,
     forms: Vec<AlgoForm>,
-    /// The run form as it was sent, with why it was refused: shown inline, inputs kept.
-    run_form: Option<RunFormEcho>,
+    /// A form as it was sent, with why it was refused: shown beside it, inputs kept.
+    refused: Option<Refused>,
+    /// Where each queued job stands (jobs ahead, the running one's ETA), by job id.
+    queue: std::collections::HashMap<i64, crate::app::jobs::QueuePlace>,
     /// Who each annotator is (worker id, invite), by user id.
     people: std::collections::HashMap<i64, crate::app::Person>,
     /// The settings were just saved (`?saved=settings`, where a save redirects).
     saved: bool,
 }
 
-/// A refused run form: the message and every field as the researcher typed it.
-pub(crate) struct RunFormEcho {
-    /// Why the launch was refused (names the field).
+/// A refused form: which, why, the field it is about and every field as the researcher sent it.
+pub struct Refused {
+    /// The form.
+    pub form: FormName,
+    /// Why it was refused (names the problem).
     pub error: String,
+    /// The field the refusal is about, where one is.
+    pub field: Option<String>,
     /// The submitted fields by name (`steps`, `dtr.eta_max`, ...).
     pub values: std::collections::HashMap<String, String>,
+}
+
+impl Refused {
+    /// What the message at the top of the page starts with.
+    fn prefix(&self) -> &'static str {
+        if self.form == FormName::Launch { "Not launched: " } else { "Not done: " }
+    }
+    /// The id of the form's element (the top message links to it).
+    fn form_id(&self) -> &'static str {
+        match self.form {
+            FormName::Invite | FormName::Revoke => "invites",
+            FormName::Import => "import-form",
+            FormName::UniRlhf => "uni-rlhf-form",
+            FormName::Member => "member-form",
+            FormName::Settings => "settings",
+            FormName::Retrain => "retrain-form",
+            FormName::Relabel => "relabel-form",
+            FormName::Launch => "run-form",
+        }
+    }
 }
 
 /// The run form's fields of one learner: the resolved defaults for the project's environment,
@@ -61,7 +146,7 @@ struct AlgoForm {
     algo: &'static str,
     /// Its default gradient steps here (what an empty steps field gives).
     steps: String,
-    fields: Vec<(String, String, &'static str)>,
+    fields: Vec<(String, String, String)>,
     /// The measured pace here: seconds per step, evaluations included, of the newest
     /// finished run of this learner in the project, and that run's id.
     pace: Option<(f64, i64)>,
@@ -79,6 +164,37 @@ impl AlgoForm {
             _ => format!("no {} run has finished in this project yet: no pace to estimate from", self.algo),
         }
     }
+}
+
+/// A config field's doc comment as help text in plain words: rustdoc's links
+/// ("[`DtrConfig::floor_target_horizons`]") become the name they point at, code marks go.
+fn plain_doc(doc: &str) -> String {
+    let mut out = String::with_capacity(doc.len());
+    let mut rest = doc;
+    while let Some(i) = rest.find("[`") {
+        out.push_str(&rest[..i]);
+        let after = &rest[i + 2..];
+        match after.find("`]") {
+            Some(j) => {
+                let target = &after[..j];
+                let name = target.rsplit("::").next().unwrap_or(target).trim_end_matches("()");
+                out.push_str(name);
+                rest = &after[j + 2..];
+                // A link with its target spelled out after it: "[`x`](path)".
+                if rest.starts_with('(')
+                    && let Some(k) = rest.find(')')
+                {
+                    rest = &rest[k + 1..];
+                }
+            }
+            None => {
+                out.push_str("[`");
+                rest = after;
+            }
+        }
+    }
+    out.push_str(rest);
+    out.replace('`', "")
 }
 
 /// Seconds as a person reads them: "40 s", "12 min", "1.6 h".
@@ -126,7 +242,7 @@ async fn algo_forms(
             .filter(|(k, _)| !["steps", "seed", "device"].contains(&k.as_str()))
             .map(|(k, v)| {
                 let shown = v.as_str().map_or_else(|| v.to_string(), str::to_string);
-                let doc = docs.iter().find(|(f, _)| f == k).map_or("", |(_, d)| *d);
+                let doc = docs.iter().find(|(f, _)| f == k).map_or(String::new(), |(_, d)| plain_doc(d));
                 (k.clone(), shown, doc)
             })
             .collect();
@@ -162,16 +278,47 @@ impl ProjectPage {
     fn who(&self, id: &i64) -> String {
         self.people.get(id).map_or_else(|| format!("user {id}"), crate::app::Person::shown)
     }
-    /// A run form field's value: as sent when the form comes back refused, else `default`.
-    fn run_value(&self, name: &str, default: &str) -> String {
-        self.run_form
+    /// A field of form `form`: as sent when that form comes back refused, else `default`.
+    fn sent(&self, form: &str, name: &str, default: impl std::fmt::Display) -> String {
+        self.refused
             .as_ref()
-            .and_then(|f| f.values.get(name).cloned())
+            .filter(|r| r.form.as_str() == form)
+            .and_then(|r| r.values.get(name).cloned())
             .unwrap_or_else(|| default.to_string())
     }
-    /// A learner's config field, as [`ProjectPage::run_value`].
+    /// A learner's config field, as [`ProjectPage::sent`] in the run form.
     fn config_value(&self, algo: &str, name: &str, default: &str) -> String {
-        self.run_value(&format!("{algo}.{name}"), default)
+        self.sent("launch", &format!("{algo}.{name}"), default)
+    }
+    /// Why form `form` was refused, when it was.
+    fn refusal(&self, form: &str) -> Option<&str> {
+        self.refused.as_ref().filter(|r| r.form.as_str() == form).map(|r| r.error.as_str())
+    }
+    /// The refusal shown inside form `form` (HTML, escaped), or nothing.
+    fn refusal_note(&self, form: &str) -> String {
+        match self.refusal(form) {
+            Some(e) => format!(
+                "<output class=\"result error\" role=\"alert\">{}</output>",
+                super::super::error::html_escape(e)
+            ),
+            None => String::new(),
+        }
+    }
+    /// Whether relabel `id` is the run form's data: only when a refused launch sent it (else
+    /// the first option, the newest relabel, is the browser's default).
+    fn data_chosen(&self, id: &i64) -> bool {
+        self.refusal("launch").is_some() && self.sent("launch", "relabel_id", "") == id.to_string()
+    }
+    /// The tabs: name, title, address, and whether it is the one shown.
+    fn tabs(&self) -> Vec<(&'static str, &'static str, String, bool)> {
+        Section::ALL
+            .iter()
+            .map(|s| (s.name(), s.title(), s.path(self.project.id), s.name() == self.section))
+            .collect()
+    }
+    /// The shown section's title.
+    fn section_title(&self) -> &'static str {
+        Section::ALL.iter().find(|s| s.name() == self.section).map_or("Overview", |s| s.title())
     }
     fn fmt_f(&self, v: &f64) -> String {
         format!("{v:.3}")
@@ -189,6 +336,16 @@ impl ProjectPage {
                     (Some(p), JobStatus::Running) => match (p["done"].as_u64(), p["total"].as_u64()) {
                         (Some(d), Some(t)) => format!("{s} {d}/{t}"),
                         _ => s,
+                    },
+                    (_, JobStatus::Queued) => match self.queue.get(&j.id) {
+                        Some(q) => {
+                            let eta = q
+                                .running_eta_s
+                                .map(|e| format!("; the running one ends in about {}", duration(e)))
+                                .unwrap_or_default();
+                            format!("{s} · {} job{} ahead{eta}", q.ahead, if q.ahead == 1 { "" } else { "s" })
+                        }
+                        None => s,
                     },
                     _ => s,
                 }
@@ -259,48 +416,40 @@ impl ProjectPage {
     }
 }
 
+/// The workspace at `section`, with a new invite link to show once (no-script invite form).
 pub(super) async fn project_page(
     st: &AppState,
     auth: &Auth,
     headers: &HeaderMap,
     id: i64,
+    section: Section,
     new_invite: Option<NewInvite>,
 ) -> Result<Response, HttpError> {
-    project_page_with(st, auth, headers, id, new_invite, None, false).await
+    project_page_with(st, auth, headers, id, section, new_invite, None, false).await
 }
 
-/// The dashboard with a refused run form on it (its message inline, the inputs as sent),
-/// answered with the refusal's status.
-pub(crate) async fn project_page_refusing_run(
+/// The workspace with a refused form on its section (its message beside it, the inputs as
+/// sent); the caller sets the refusal's status.
+pub(crate) async fn project_page_refusing(
     st: &AppState,
     auth: &Auth,
     headers: &HeaderMap,
     id: i64,
-    refused: HttpError,
-    values: std::collections::HashMap<String, String>,
+    refused: Refused,
 ) -> Result<Response, HttpError> {
-    let status = refused.status;
-    let mut page = project_page_with(
-        st,
-        auth,
-        headers,
-        id,
-        None,
-        Some(RunFormEcho { error: refused.message, values }),
-        false,
-    )
-    .await?;
-    *page.status_mut() = status;
-    Ok(page)
+    let section = refused.form.section();
+    project_page_with(st, auth, headers, id, section, None, Some(refused), false).await
 }
 
+#[allow(clippy::too_many_arguments)]
 async fn project_page_with(
     st: &AppState,
     auth: &Auth,
     headers: &HeaderMap,
     id: i64,
+    section: Section,
     new_invite: Option<NewInvite>,
-    run_form: Option<RunFormEcho>,
+    refused: Option<Refused>,
     saved: bool,
 ) -> Result<Response, HttpError> {
     let project = st.app.project(id).await.map_err(|e| HttpError::from(e).page())?;
@@ -313,7 +462,15 @@ async fn project_page_with(
         None => None,
     };
     let runs = st.app.runs(id).await?;
+    let mut queue = std::collections::HashMap::new();
+    for j in runs.iter().filter_map(|r| r.job.as_ref()).filter(|j| j.status == JobStatus::Queued) {
+        if let Some(q) = st.app.queue_place(j.id).await? {
+            queue.insert(j.id, q);
+        }
+    }
     Ok(ProjectPage {
+        queue,
+        section: section.name(),
         dataset,
         user: auth.user.clone(),
         csrf: auth.csrf.clone().unwrap_or_default(),
@@ -332,21 +489,51 @@ async fn project_page_with(
         is_owner: auth.user.role == crate::app::Role::Admin
             || members.iter().any(|m| m.user_id == auth.user.id && m.role == MemberRole::Owner),
         members,
-        run_form,
+        refused,
         people: st.app.people(id).await?,
         saved,
     }
     .into_response())
 }
 
-/// `GET /projects/{id}`: the dashboard.
-pub async fn project(
-    State(st): State<AppState>,
-    auth: Auth,
-    headers: HeaderMap,
-    Path(id): Path<i64>,
-    uri: axum::http::Uri,
+/// `GET /projects/{id}` and each section's address: the workspace at that section.
+pub async fn section_page(
+    st: &AppState,
+    auth: &Auth,
+    headers: &HeaderMap,
+    id: i64,
+    section: Section,
+    uri: &axum::http::Uri,
 ) -> Result<Response, HttpError> {
     let saved = uri.query().is_some_and(|q| q.split('&').any(|kv| kv == "saved=settings"));
-    project_page_with(&st, &auth, &headers, id, None, None, saved).await
+    project_page_with(st, auth, headers, id, section, None, None, saved).await
+}
+
+/// A handler that shows `section` (one per section's address in the route table).
+pub fn section_route(section: Section) -> MethodRouter<AppState> {
+    get(
+        move |State(st): State<AppState>, auth: Auth, headers: HeaderMap, Path(id): Path<i64>, uri: Uri| async move {
+            section_page(&st, &auth, &headers, id, section, &uri).await
+        },
+    )
+}
+
+/// A form's address, asked for with GET (a refused form's page reloaded, say): its section.
+pub fn to_section(section: Section) -> MethodRouter<AppState> {
+    get(move |Path(id): Path<i64>| async move { Redirect::to(&section.path(id)) })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::plain_doc;
+
+    #[test]
+    fn help_text_has_no_rustdoc_links() {
+        assert_eq!(
+            plain_doc("floored by [`DtrConfig::floor_target_horizons`] to `steps / 10`"),
+            "floored by floor_target_horizons to steps / 10"
+        );
+        assert_eq!(plain_doc("see [`ema`](crate::nn) and [`f()`]"), "see ema and f");
+        assert_eq!(plain_doc("a [`broken link"), "a [broken link");
+    }
 }

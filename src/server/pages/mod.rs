@@ -6,9 +6,9 @@ mod label_browser;
 mod run;
 mod signin;
 
-pub use dashboard::project;
 use dashboard::project_page;
-pub(crate) use dashboard::project_page_refusing_run;
+pub(crate) use dashboard::project_page_refusing;
+pub use dashboard::{Refused, Section, section_route, to_section};
 pub use label_browser::{labels_json, labels_page, pair_frames};
 pub use run::{compare_page, run_page};
 pub use signin::*;
@@ -17,6 +17,7 @@ use super::AppState;
 use super::api::{UserRequest, make_invite, make_token, make_user};
 use super::auth::Auth;
 use super::error::HttpError;
+use super::forms::{Fields, FormName, Reply, field, number};
 use crate::app::projects::{CreateProject, Source};
 use crate::app::uploads::UploadForm;
 use crate::app::{ProjectRow, UserRow};
@@ -162,48 +163,109 @@ pub async fn upload(
     Ok(Redirect::to(&format!("/projects/{}", p.id)).into_response())
 }
 
-/// `POST /projects/{id}/settings` (the dashboard's settings form).
+/// `POST /projects/{id}/settings` (the settings form). A number that is not one is refused
+/// naming its field; the form's hidden `version` makes a save against newer settings a
+/// conflict that says what changed.
 pub async fn update_settings(
     State(st): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    reply: Reply,
     Path(id): Path<i64>,
-    Form(u): Form<crate::app::projects::UpdateSettings>,
+    Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
-    st.app.update_settings(id, &u).await.map_err(|e| HttpError::from(e).page())?;
-    Ok(Redirect::to(&format!("/projects/{id}?saved=settings#settings")).into_response())
+    let parsed = settings_of(&f);
+    let result = match parsed {
+        Ok(u) => st.app.update_settings(id, &u).await.map_err(HttpError::from),
+        Err(e) => Err(e),
+    };
+    match result {
+        Ok(p) => Ok(reply.done(
+            format!("Saved: version {}.", p.settings_version),
+            serde_json::json!({"settings_version": p.settings_version}),
+            &format!("/projects/{id}/settings?saved=settings"),
+        )),
+        Err(e) => reply.refuse(&st, &auth, &headers, id, FormName::Settings, e, &f).await,
+    }
 }
 
-/// The invite form.
-#[derive(Deserialize)]
-pub struct InviteForm {
-    name: String,
-    /// Empty: the default.
-    #[serde(default)]
-    max_accounts: String,
+/// The settings form's fields as the app's request.
+fn settings_of(f: &Fields) -> Result<crate::app::projects::UpdateSettings, HttpError> {
+    let text = |name: &str| f.iter().find(|(k, _)| k == name).map(|(_, v)| v.clone()).unwrap_or_default();
+    let need = |name: &'static str, v: Option<i64>| {
+        v.ok_or_else(|| HttpError::bad_request(format!("{name} is empty")).on(name))
+    };
+    Ok(crate::app::projects::UpdateSettings {
+        name: text("name"),
+        instructions: text("instructions"),
+        labels_per_pair: need("labels_per_pair", number(f, "labels_per_pair")?)?,
+        gold_share: number(f, "gold_share")?.unwrap_or(0.0),
+        repeat_share: number(f, "repeat_share")?.unwrap_or(0.0),
+        lease_seconds: need("lease_seconds", number(f, "lease_seconds")?)?,
+        completion_code: text("completion_code"),
+        sampler: field(f, "sampler").map(str::to_string),
+        retrain_every: number(f, "retrain_every")?,
+        aggregation: field(f, "aggregation").map(str::to_string),
+        version: number(f, "version")?,
+    })
 }
 
-/// `POST /projects/{id}/invites`: shows the new link once.
+/// `POST /projects/{id}/invites`: a new link, shown once (beside the button, or on the Crowd
+/// section without a script).
 pub async fn create_invite(
     State(st): State<AppState>,
     auth: Auth,
     headers: HeaderMap,
+    reply: Reply,
     Path(id): Path<i64>,
-    Form(f): Form<InviteForm>,
+    Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
-    let max = match f.max_accounts.trim() {
-        "" => None,
-        m => Some(m.parse::<i64>().map_err(|_| {
-            HttpError::bad_request(format!("the most accounts must be a whole number, not {m:?}")).page()
-        })?),
+    let made = async {
+        let max = number::<i64>(&f, "max_accounts")?;
+        make_invite(&st, id, field(&f, "name").unwrap_or(""), max).await
     };
-    let inv = make_invite(&st, id, &f.name, max).await.map_err(HttpError::page)?;
-    project_page(&st, &auth, &headers, id, Some(inv)).await
+    match made.await {
+        Ok(inv) if reply.json => {
+            let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("localhost");
+            let scheme = if super::auth::is_secure(&st, &headers) { "https" } else { "http" };
+            let link = format!("{scheme}://{host}{}", inv.path);
+            Ok(reply.done(
+                "Invite link (shown once; add ?PROLIFIC_PID={{%PROLIFIC_PID%}} for Prolific):",
+                serde_json::json!({"link": link}),
+                "",
+            ))
+        }
+        Ok(inv) => project_page(&st, &auth, &headers, id, Section::Crowd, Some(inv)).await,
+        Err(e) => reply.refuse(&st, &auth, &headers, id, FormName::Invite, e, &f).await,
+    }
 }
 
 /// `POST /invites/{id}/revoke`.
-pub async fn revoke_invite(State(st): State<AppState>, Path(id): Path<i64>) -> Result<Response, HttpError> {
+pub async fn revoke_invite(
+    State(st): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    reply: Reply,
+    Path(id): Path<i64>,
+) -> Result<Response, HttpError> {
+    let inv = st.app.invite(id).await.map_err(|e| reply.error(e))?;
+    match st.app.revoke_invite(id).await {
+        Ok(_) => Ok(reply.done(
+            format!("Revoked {:?}: its link makes no more accounts.", inv.name),
+            serde_json::json!({}),
+            &Section::Crowd.path(inv.project_id),
+        )),
+        Err(e) => reply.refuse(&st, &auth, &headers, inv.project_id, FormName::Revoke, e, &vec![]).await,
+    }
+}
+
+/// `GET /invites/{id}/revoke` (the address a refused revoke leaves): the invite's section.
+pub async fn revoke_invite_page(
+    State(st): State<AppState>,
+    Path(id): Path<i64>,
+) -> Result<Response, HttpError> {
     let inv = st.app.invite(id).await.map_err(|e| HttpError::from(e).page())?;
-    st.app.revoke_invite(id).await.map_err(|e| HttpError::from(e).page())?;
-    Ok(Redirect::to(&format!("/projects/{}", inv.project_id)).into_response())
+    Ok(Redirect::to(&Section::Crowd.path(inv.project_id)).into_response())
 }
 
 /// The token form.
@@ -271,54 +333,86 @@ pub async fn annotate(
     .into_response())
 }
 
-/// The member form: a user's name and a role (`owner`, `editor`, `viewer`, or `remove`).
-#[derive(Deserialize)]
-pub struct MemberForm {
-    name: String,
-    role: String,
-}
-
-/// `POST /projects/{id}/members`: adds a member, changes their role or removes them.
+/// `POST /projects/{id}/members` (`name`, `role`: `owner`, `editor`, `viewer` or `remove`):
+/// adds a member, changes their role or removes them.
 pub async fn set_member(
     State(st): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    reply: Reply,
     Path(id): Path<i64>,
-    Form(f): Form<MemberForm>,
+    Form(f): Form<Fields>,
 ) -> Result<Response, HttpError> {
-    let role = crate::server::api::member_role(&f.role).map_err(HttpError::page)?;
-    st.app.set_member(id, f.name.trim(), role).await.map_err(|e| HttpError::from(e).page())?;
-    Ok(Redirect::to(&format!("/projects/{id}")).into_response())
+    let name = field(&f, "name").unwrap_or("").trim().to_string();
+    let done = async {
+        let role = crate::server::api::member_role(field(&f, "role").unwrap_or(""))?;
+        st.app.set_member(id, &name, role).await.map_err(HttpError::from)?;
+        Ok::<_, HttpError>(role)
+    };
+    match done.await {
+        Ok(role) => {
+            let said = match role {
+                Some(r) => format!("{name} is now {}.", r.as_str()),
+                None => format!("{name} is no longer a member."),
+            };
+            Ok(reply.done(said, serde_json::json!({}), &Section::Settings.path(id)))
+        }
+        Err(e) => reply.refuse(&st, &auth, &headers, id, FormName::Member, e, &f).await,
+    }
 }
 
-/// `POST /projects/{id}/import` (multipart `file`): a label file from the dashboard.
+/// `POST /projects/{id}/import` (multipart `file`): a label file from the Crowd section.
 pub async fn import_labels(
     State(st): State<AppState>,
     auth: Auth,
+    headers: HeaderMap,
+    reply: Reply,
     Path(id): Path<i64>,
     mut mp: Multipart,
 ) -> Result<Response, HttpError> {
-    let bad = |m: String| HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, m).page();
-    let (mut body, mut name) = (Vec::new(), String::new());
-    while let Some(field) = mp.next_field().await.map_err(|e| bad(format!("upload: {e}")))? {
-        if field.name() == Some("file") {
-            name = field.file_name().unwrap_or("labels.jsonl").to_string();
-            body = field.bytes().await.map_err(|e| bad(format!("upload: {e}")))?.to_vec();
+    let bad = |m: String| HttpError::new(StatusCode::UNPROCESSABLE_ENTITY, m);
+    let read = async {
+        let (mut body, mut name) = (Vec::new(), String::new());
+        while let Some(field) = mp.next_field().await.map_err(|e| bad(format!("upload: {e}")))? {
+            if field.name() == Some("file") {
+                name = field.file_name().unwrap_or("labels.jsonl").to_string();
+                body = field.bytes().await.map_err(|e| bad(format!("upload: {e}")))?.to_vec();
+            }
         }
+        st.app.queue_label_import(id, auth.user.id, &name, &body).await.map_err(HttpError::from)
+    };
+    match read.await {
+        Ok((i, _job)) => Ok(reply.done(
+            format!("Import {} of {:?} queued: its labels count once it is done.", i.id, i.file_name),
+            serde_json::json!({"import_id": i.id}),
+            &Section::Crowd.path(id),
+        )),
+        Err(e) => reply.refuse(&st, &auth, &headers, id, FormName::Import, e, &vec![]).await,
     }
-    st.app.queue_label_import(id, auth.user.id, &name, &body).await.map_err(|e| HttpError::from(e).page())?;
-    Ok(Redirect::to(&format!("/projects/{id}")).into_response())
 }
 
 /// `POST /projects/{id}/import/uni-rlhf` (multipart `files`: the triple): crowd labels from
-/// the dashboard.
+/// the Crowd section.
 pub async fn import_uni_rlhf(
     State(st): State<AppState>,
     auth: Auth,
+    headers: HeaderMap,
+    reply: Reply,
     Path(id): Path<i64>,
     mp: Multipart,
 ) -> Result<Response, HttpError> {
-    let files = super::multipart_files(mp).await.map_err(HttpError::page)?;
-    st.app.queue_uni_rlhf_import(id, auth.user.id, files).await.map_err(|e| HttpError::from(e).page())?;
-    Ok(Redirect::to(&format!("/projects/{id}")).into_response())
+    let read = async {
+        let files = super::multipart_files(mp).await?;
+        st.app.queue_uni_rlhf_import(id, auth.user.id, files).await.map_err(HttpError::from)
+    };
+    match read.await {
+        Ok((i, _job)) => Ok(reply.done(
+            format!("Import {} of {:?} queued: its labels count once it is done.", i.id, i.file_name),
+            serde_json::json!({"import_id": i.id}),
+            &Section::Crowd.path(id),
+        )),
+        Err(e) => reply.refuse(&st, &auth, &headers, id, FormName::UniRlhf, e, &vec![]).await,
+    }
 }
 
 fn download(name: &str, mime: &'static str, body: Vec<u8>) -> Response {
