@@ -188,9 +188,24 @@ class MlpPolicy:
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--bundle", required=True)
-    ap.add_argument("--mcap", required=True)
+    ap = argparse.ArgumentParser(
+        description="Replay a preflab evaluation episode through a policy bundle with NumPy only, "
+        "and print how far the bundle's actions are from the ones preflab took.",
+        epilog='Prints one JSON line: {"steps": N, "max_abs_diff": D, "algo": ...}.',
+    )
+    ap.add_argument(
+        "--bundle",
+        required=True,
+        help="the bundle's folder: a downloaded bundle .tar unpacked, or a run's policy/ folder "
+        "(it holds policy.json and the .safetensors weights)",
+    )
+    ap.add_argument(
+        "--mcap",
+        required=True,
+        help="one episode of an evaluation of that policy: an episode-NNNN.mcap file from "
+        "`preflab eval --mcap DIR` or from the evaluation's MCAP download (its observations, "
+        "actions, return-to-go tokens and Q are replayed step by step)",
+    )
     args = ap.parse_args()
     with open(os.path.join(args.bundle, "policy.json")) as f:
         bundle = json.load(f)

@@ -486,6 +486,8 @@ async fn every_action_of_the_workspace_happens_in_place_in_chromium() {
     assert_eq!(step("launch")["errorHidden"], true, "an accepted launch clears the refusal");
     let cancel = step("cancel")["status"].as_str().unwrap_or("").to_string();
     assert!(cancel.starts_with("cancel"), "{cancel}");
+    let last = step("cancel")["last"].as_str().unwrap_or("").to_string();
+    assert!(last.contains("(in training, step"), "a cancelled run's last score: {last}");
     assert!(step("evaluate")["replay"].as_u64().unwrap() >= 1, "{report}");
     let refused = step("refused settings");
     assert_eq!(refused["code"], 120, "what was typed is kept: {refused}");

@@ -723,6 +723,17 @@ async fn workspace_pages(
         "v2 agrees with most: {}",
         against["matched"]
     );
+    // Issue 38: "members disagree (most first)" is every scored pair, the largest spread first
+    // (it kept only spreads of 0.15 and more, and answered 0 of 72 pairs).
+    let spread = api.get(&format!("/api/v1/projects/{pid}/label-browser?model=uncertain")).await;
+    assert!(spread["matched"].as_u64().unwrap() >= 50, "{}", spread["matched"]);
+    let sds: Vec<f64> =
+        spread["pairs"].as_array().unwrap().iter().map(|p| p["model"][1].as_f64().unwrap()).collect();
+    assert!(sds.windows(2).all(|w| w[0] >= w[1]), "most first: {sds:?}");
+    // A page past the last is the last ("page 99 of 4" was answered).
+    let past = api.get(&format!("/api/v1/projects/{pid}/label-browser?page=99")).await;
+    assert_eq!(past["page"], past["pages"], "{}", past["page"]);
+    assert!(!past["pairs"].as_array().unwrap().is_empty());
     let (s, e) = api
         .call(reqwest::Method::GET, &format!("/api/v1/projects/{pid}/label-browser?kind=bogus"), None)
         .await;

@@ -183,7 +183,7 @@ impl App {
         let project = self.store.project(project_id).await?;
         let version = self.store.latest_reward_version(project_id).await?;
         let per_page = PAGE_PAIRS;
-        let page = f.page.max(1);
+        let mut page = f.page.max(1);
         let filter = BrowseFilter {
             annotator: f.annotator,
             kind: f.kind,
@@ -191,10 +191,16 @@ impl App {
             model: f.model,
             version: version.as_ref().map(|v| v.id),
         };
-        let (tallies, matched) = self
-            .store
-            .browse_pairs(project_id, &filter, ((page - 1) * per_page) as i64, per_page as i64)
-            .await?;
+        let browse = |page: usize| {
+            self.store.browse_pairs(project_id, &filter, ((page - 1) * per_page) as i64, per_page as i64)
+        };
+        let (mut tallies, matched) = browse(page).await?;
+        // A page past the last (an old link, a filter that now matches fewer) is the last.
+        let last = (matched as usize).div_ceil(per_page).max(1);
+        if page > last {
+            page = last;
+            tallies = browse(page).await?.0;
+        }
         let labeled = self.store.labeled_pair_count(project_id).await? as usize;
         let unscored = match &version {
             Some(v) => labeled.saturating_sub(self.store.scored_pair_count(v.id).await? as usize),

@@ -273,7 +273,8 @@ fn run_brief(run: &RunRow, status: &str) -> Value {
 /// A reward version as a point of the label-value curve.
 fn version_point(v: &RewardVersionRow) -> Value {
     json!({"id": v.id, "version": v.version, "labels": v.label_count, "pairs": v.pair_count,
-        "heldout_accuracy": v.heldout_accuracy, "train_accuracy": v.train_accuracy, "mode": v.mode,
+        "heldout_accuracy": v.heldout_accuracy, "heldout_pairs": v.heldout_pairs,
+        "train_accuracy": v.train_accuracy, "mode": v.mode,
         "created_ms": v.created_ms})
 }
 

@@ -182,6 +182,22 @@ impl App {
         Ok((Some(spec), settings, config))
     }
 
+    /// The in-training evaluations of a run that ended without a summary (cancelled or
+    /// failed), as a summary holds them: `{"last": point, "best": point}`, the best by score;
+    /// `None` when it logged no evaluation. (The runs table showed "-" for such a run.)
+    pub async fn scores_so_far(&self, view: &RunView) -> AppResult<Option<Value>> {
+        let metrics = RunDir::new(self.data_path(&view.run.path)?).metrics();
+        let evals = tokio::task::spawn_blocking(move || super::live::read_all_metrics(&metrics, true))
+            .await
+            .map_err(|e| AppError::Internal(e.to_string()))?;
+        let value = |r: &Value| Score::of(r).map_or(f64::NEG_INFINITY, |s| s.value);
+        let best = evals.iter().max_by(|a, b| value(a).total_cmp(&value(b)));
+        Ok(match (evals.last(), best) {
+            (Some(last), Some(best)) => Some(serde_json::json!({"last": last, "best": best})),
+            _ => None,
+        })
+    }
+
     /// Everything the run page shows.
     pub async fn run_home(&self, id: i64) -> AppResult<RunHome> {
         let view = self.run(id).await?;

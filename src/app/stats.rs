@@ -349,6 +349,9 @@ mod tests {
         let s = project_stats(&t, 1, 3, 0);
         // What a reward version counts (answers on every pair but practice ones): 4.
         assert_eq!((s.answers, s.query_answers, s.skips, s.practice, s.labels), (4, 2, 2, 1, 3));
-        assert_eq!(s.annotators[0].labels, 6);
+        // Issue 38: a practice skip is counted, and the annotator's labels are the 4 answers
+        // (their skips apart), not the 6 labels and skips.
+        assert_eq!(s.practice_skips, 1);
+        assert_eq!((s.annotators[0].labels, s.annotators[0].skips), (4, 2));
     }
 }

@@ -228,13 +228,19 @@ pub async fn guard(
         return err(HttpError::unauthenticated());
     };
     if !access.allows(auth.user.role) {
+        // An annotator is named as the page header names them (their crowd worker id), not
+        // by the account name an invite made up ("i1-59871138").
+        let who = match (&auth.user.external_id, auth.user.role) {
+            (Some(x), _) => x.clone(),
+            (None, crate::app::Role::Annotator) => format!("annotator {}", auth.user.id),
+            (None, _) => auth.user.name.clone(),
+        };
         return err(HttpError::forbidden(format!(
-            "this needs the {} role; you are signed in as {} ({})",
+            "this needs the {} role; you are signed in as {who} ({})",
             match access {
                 Access::Admin => "admin",
                 _ => "researcher",
             },
-            auth.user.name,
             auth.user.role.as_str()
         )));
     }

@@ -25,8 +25,7 @@ pub use members::{MemberRole, MemberRow, Owned};
 pub use projects::{DatasetRow, NewDataset, NewPair, NewProject, PairKind, PairRow, ProjectRow};
 pub use runs::{EvaluationRow, NewRewardVersion, NewRun, RelabelRow, RewardVersionRow, RunRow};
 pub use tallies::{
-    Agreement, AnnotatorTally, BrowseFilter, DashboardTallies, ModelFilter, PairTally, UNCERTAIN_SD,
-    VoteTally,
+    Agreement, AnnotatorTally, BrowseFilter, DashboardTallies, ModelFilter, PairTally, VoteTally,
 };
 pub use users::{ApiTokenRow, InviteRow, Person, Role, SessionRow, UserRow};
 pub use work::LeaseRow;

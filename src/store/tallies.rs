@@ -35,12 +35,11 @@ pub enum Agreement {
 pub enum ModelFilter {
     /// The model's preferred side is not the crowd's (ties left out).
     Disagrees,
-    /// The members disagree among themselves (spread of P at least [`UNCERTAIN_SD`]).
+    /// Every pair the model scored, the members' largest disagreement (spread of P) first.
+    /// (It kept only spreads of 0.15 and more: a well-trained ensemble has none, so "members
+    /// disagree (most first)" answered 0 of 72 pairs, issue 38.)
     Uncertain,
 }
-
-/// The members' spread of P(B ≻ A) from which the browser calls the model uncertain.
-pub const UNCERTAIN_SD: f64 = 0.15;
 
 /// The browser's filter, as the store applies it.
 #[derive(Debug, Clone, Default)]
@@ -226,7 +225,7 @@ impl Store {
                 cond += " AND s.p_mean IS NOT NULL AND ((s.p_mean > 0.5 AND t.n_a > t.n_b) OR (s.p_mean < 0.5 AND t.n_b > t.n_a))"
             }
             Some(ModelFilter::Uncertain) => {
-                cond += &format!(" AND s.p_sd >= {UNCERTAIN_SD}");
+                cond += " AND s.p_sd IS NOT NULL";
                 order = "s.p_sd DESC, t.pair_id DESC";
             }
         }

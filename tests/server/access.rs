@@ -811,3 +811,17 @@ async fn the_workspace_forms_answer_json_to_the_script_and_pages_without_one() {
     assert!(answer["error"].as_str().unwrap().starts_with("role \"boss\""), "{answer}");
     assert_eq!(answer["field"], "role");
 }
+
+/// Issue 38: a refused annotator is named as their page names them, not by the account name
+/// an invite made up for them.
+#[tokio::test]
+async fn the_403_page_names_an_annotator_as_their_header_does() {
+    let db = TestDb::sqlite();
+    let (app, _) = app_with_project(&db, 2, 1, |_| {}).await;
+    let a = app.store().create_user("i1-59871138", Role::Annotator, None).await.unwrap();
+    let c = session(&app, &a).await;
+    let (s, page) = send(&app, request(&Method::GET, "/projects", Some(&c), "")).await;
+    assert_eq!(s, StatusCode::FORBIDDEN, "{page}");
+    assert!(page.contains(&format!("signed in as annotator {} (annotator)", a.id)), "{page}");
+    assert!(!page.contains("i1-59871138"), "{page}");
+}

@@ -29,7 +29,12 @@ interface Version {
   version: number;
   labels: number;
   heldout_accuracy: number | null;
+  heldout_pairs?: number;
 }
+
+/** Fewer held-out pairs than this say nothing about accuracy ("0 of 1" is not 0%): such a
+ * version's accuracy is left off the curve. */
+const MIN_HELDOUT = 5;
 interface Snapshot {
   jobs: Job[];
   runs: RunBrief[];
@@ -276,7 +281,7 @@ export function projectPage(projectId: number) {
     }
     const data: uPlot.AlignedData = [
       vs.map((v) => v.labels),
-      vs.map((v) => (v.heldout_accuracy === null ? null : 100 * v.heldout_accuracy)),
+      vs.map((v) => (v.heldout_accuracy === null || (v.heldout_pairs ?? 0) < MIN_HELDOUT ? null : 100 * v.heldout_accuracy)),
       vs.map((v) => best.get(v.id) ?? null),
     ];
     // Accuracy (a percentage of a few held-out pairs) and policy score (normalized points)
@@ -303,6 +308,8 @@ export function projectPage(projectId: number) {
       box,
     );
     box.dataset.axes = "2";
+    const few = vs.filter((v) => v.heldout_accuracy !== null && (v.heldout_pairs ?? 0) < MIN_HELDOUT).length;
+    if (few) box.append(el("p", `${few} version${few > 1 ? "s" : ""} with fewer than ${MIN_HELDOUT} held-out pairs: accuracy not plotted (see the Reward section's table).`, "muted"));
     box.dataset.points = String(vs.length);
   };
   // The tables and counts are the server's own rendering of the page (its `data-part`
@@ -311,6 +318,20 @@ export function projectPage(projectId: number) {
   const parts = partsRefresher(estimate);
   inPlaceForms(parts.soon);
   sectionTabs();
+  // Compare needs two runs: with fewer ticked the button says so where it is (it opened a
+  // bare 422 page).
+  document.getElementById("compare-form")?.addEventListener("submit", (ev) => {
+    const form = ev.currentTarget as HTMLFormElement;
+    const ticked = [...form.elements].filter((e) => e instanceof HTMLInputElement && e.name === "run" && e.checked).length;
+    if (ticked >= 2) return;
+    ev.preventDefault();
+    let out = form.querySelector<HTMLElement>("output.result");
+    if (!out) {
+      out = el("output", "", "result error");
+      form.querySelector("button")?.after(out);
+    }
+    out.textContent = `Tick two or more runs to compare (${ticked} ticked).`;
+  });
   const form = document.getElementById("run-form");
   form?.addEventListener("input", estimate);
   form?.addEventListener("change", estimate);

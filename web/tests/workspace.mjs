@@ -158,12 +158,21 @@ try {
   await form.locator('input[name="steps"]').fill("5000");
   await act("launch long", form, form.locator('button[type="submit"]'));
   const longRow = page.locator("#runs tbody tr", { hasText: "to cancel" });
-  await waitFor(() => longRow.locator('form[action$="/cancel"] button').count());
+  // Cancelled once it has evaluated (every 15 steps), so its row has a score to show.
+  await waitFor(async () => {
+    const m = ((await longRow.locator(".run-status").textContent()) ?? "").match(/(\d+)\/5000/);
+    return m && Number(m[1]) >= 30 && (await longRow.locator('form[action$="/cancel"] button').count());
+  }, 120000);
   const cancelForm = longRow.locator('form[action$="/cancel"]');
   await act("cancel", cancelForm, cancelForm.locator("button"), async () => ({
     status: await waitFor(async () => {
       const s = (await longRow.locator(".run-status").textContent()).trim();
       return /^(cancel|cancelled)/.test(s) ? s : null;
+    }),
+    // Once cancelled, its row shows the evaluations it made in training (it showed "-").
+    last: await waitFor(async () => {
+      const t = ((await longRow.locator("td").nth(6).textContent()) ?? "").trim();
+      return t.includes("in training, step") ? t : null;
     }),
   }));
   // An evaluation from the finished run's row.

@@ -100,6 +100,8 @@ struct ProjectPage {
     forms: Vec<AlgoForm>,
     /// A form as it was sent, with why it was refused: shown beside it, inputs kept.
     refused: Option<Refused>,
+    /// The in-training scores of runs that ended without a summary, by run id.
+    so_far: std::collections::HashMap<i64, serde_json::Value>,
     /// Where each queued job stands (jobs ahead, the running one's ETA), by job id.
     queue: std::collections::HashMap<i64, crate::app::jobs::QueuePlace>,
     /// Who each annotator is (worker id, invite), by user id.
@@ -354,10 +356,14 @@ impl ProjectPage {
     }
     /// An in-training evaluation of a run's summary (`last` or `best`), saying which one it
     /// is: score ± its standard error, the step and the episodes.
-    fn score(&self, summary: &Option<serde_json::Value>, which: &str) -> String {
-        let Some(p) = summary.as_ref().map(|s| &s[which]) else { return "-".into() };
+    fn score(&self, run: &crate::app::runs::RunView, which: &str) -> String {
+        let summary = run.summary.as_ref().or_else(|| self.so_far.get(&run.run.id));
+        let Some(p) = summary.map(|s| &s[which]) else { return "-".into() };
         let Some(score) = Score::of(p) else { return "-".into() };
-        format!("{score} (in training, step {}, {} episodes)", p["step"], p["episodes"])
+        match p["episodes"].as_u64() {
+            Some(n) => format!("{score} (in training, step {}, {n} episodes)", p["step"]),
+            None => format!("{score} (in training, step {})", p["step"]),
+        }
     }
     /// An evaluation asked for after training: its score ± standard error, episodes and seed.
     fn evaluation_score(&self, e: &crate::app::runs::EvaluationRow) -> String {
@@ -462,6 +468,15 @@ async fn project_page_with(
         None => None,
     };
     let runs = st.app.runs(id).await?;
+    // A run that ended without a summary shows the evaluations it made in training.
+    let mut so_far = std::collections::HashMap::new();
+    for r in runs.iter().filter(|r| r.summary.is_none()) {
+        if r.job.as_ref().is_some_and(|j| matches!(j.status, JobStatus::Cancelled | JobStatus::Failed))
+            && let Some(v) = st.app.scores_so_far(r).await?
+        {
+            so_far.insert(r.run.id, v);
+        }
+    }
     let mut queue = std::collections::HashMap::new();
     for j in runs.iter().filter_map(|r| r.job.as_ref()).filter(|j| j.status == JobStatus::Queued) {
         if let Some(q) = st.app.queue_place(j.id).await? {
@@ -470,6 +485,7 @@ async fn project_page_with(
     }
     Ok(ProjectPage {
         queue,
+        so_far,
         section: section.name(),
         dataset,
         user: auth.user.clone(),
