@@ -494,6 +494,17 @@ async fn every_action_of_the_workspace_happens_in_place_in_chromium() {
     assert!(refused["fieldError"].as_str().unwrap().contains("completion code"), "{refused}");
     assert!(step("settings")["rule"].as_str().unwrap().contains("every 7 new labels"), "{report}");
     assert!(step("member")["row"].as_u64().unwrap() >= 1);
+    // The form's defaults are those of the steps typed (it showed the authors' constants while
+    // a 400-step run trained with floored ones), to 4 significant digits.
+    let eff = &report["effective"];
+    assert_eq!(eff["atDefault"], "0.995", "{eff}");
+    let floored: f64 = eff["floored"].as_str().unwrap().parse().unwrap();
+    assert!(floored < 0.995 && eff["floored"].as_str().unwrap().len() <= 6, "{eff}");
+    let at_400 = app.run_defaults(pid, preflab::learn::pipeline::Algo::Dtr, Some(400)).await.unwrap();
+    assert!((at_400["ema_decay"].as_f64().unwrap() - floored).abs() < 1e-4, "{eff} against {at_400}");
+    assert_eq!(eff["start"].as_str().unwrap(), at_400["ema_start"].to_string(), "{eff}");
+    assert!(eff["note"].as_str().unwrap().starts_with("for 400 steps:"), "{eff}");
+    assert_eq!((eff["typed"].as_str(), eff["otherHidden"].as_bool()), (Some(""), Some(true)), "{eff}");
     assert_eq!(report["sections"]["reloaded"], true, "a section's address loads as itself: {report}");
     assert_eq!(report["sections"]["runsHidden"], true);
     assert!(step("evaluate on the run page")["rows"].as_u64().unwrap() >= 2);
@@ -511,6 +522,9 @@ async fn every_action_of_the_workspace_happens_in_place_in_chromium() {
     let runs = app.store().runs(pid).await.unwrap();
     let run = runs.iter().find(|r| r.name == "from the workspace").unwrap();
     assert_eq!(run.relabel_id, Some(first_relabel), "the launch used the data chosen");
+    let spec: serde_json::Value = serde_json::from_str(&run.spec_json).unwrap();
+    assert!(spec["config"].get("ema_decay").is_none(), "an empty field follows the steps: {spec}");
+    assert_eq!(spec["config"]["embed_dim"], 16, "a typed one is sent: {spec}");
     let p = app.store().project(pid).await.unwrap();
     assert_eq!((p.settings.retrain_every, p.settings.completion_code.as_str()), (7, "DONE42"));
     assert!(

@@ -165,11 +165,22 @@ impl App {
         Ok(spec)
     }
 
-    /// The resolved config a launch would train with (the form's defaults).
-    pub async fn run_defaults(&self, project_id: i64, algo: Algo) -> AppResult<Value> {
+    /// The resolved config a launch of `steps` (`None`: the learner's default here) would
+    /// train with: the form's defaults. Some follow the steps (the `episodes` preset scales
+    /// schedules to them and floors the target constants of short runs).
+    pub async fn run_defaults(&self, project_id: i64, algo: Algo, steps: Option<usize>) -> AppResult<Value> {
         let project = self.store.project(project_id).await?;
         let spec = TrainSpec::new(algo, PathBuf::new(), PathBuf::new());
-        let steps = pipeline::default_steps(algo, None, project.settings.env.as_deref(), None);
+        let max = self.config.max_run_steps;
+        if let Some(s) = steps
+            && !(1..=max).contains(&s)
+        {
+            return Err(AppError::Invalid(format!(
+                "steps {s}: must be 1 to {max} (this server's most steps per run)"
+            )));
+        }
+        let steps = steps
+            .unwrap_or_else(|| pipeline::default_steps(algo, None, project.settings.env.as_deref(), None));
         pipeline::resolve_config(&TrainSpec { steps: Some(steps), ..spec }, project.settings.env.as_deref())
             .map_err(|e| AppError::Invalid(e.to_string()))
     }

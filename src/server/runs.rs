@@ -126,7 +126,13 @@ async fn run_defaults(
 ) -> Result<Json<Value>, HttpError> {
     let algo = query_param(q.as_deref(), "algo").unwrap_or_else(|| "dtr".into());
     let algo: Algo = algo.parse().map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()))?;
-    let config = st.app.run_defaults(id, algo).await?;
+    let steps = match query_param(q.as_deref(), "steps").filter(|s| !s.trim().is_empty()) {
+        Some(s) => Some(s.trim().parse().map_err(|_| {
+            HttpError::bad_request(format!("steps = {s:?} is not a whole number")).on("steps")
+        })?),
+        None => None,
+    };
+    let config = st.app.run_defaults(id, algo, steps).await?;
     let docs: Map<String, Value> =
         crate::learn::pipeline::config_docs(algo).iter().map(|(f, d)| (f.to_string(), (*d).into())).collect();
     Ok(Json(json!({"algo": algo, "config": config, "docs": docs})))
@@ -353,10 +359,16 @@ async fn launch_from_fields(st: &AppState, auth: &Auth, id: i64, f: &Fields) -> 
         .unwrap_or("dtr")
         .parse()
         .map_err(|e: crate::learn::Error| HttpError::bad_request(e.to_string()).on("algo"))?;
-    let shown = st.app.run_defaults(id, algo).await?;
+    // A config field left empty, or holding the default for these steps, is left out: it
+    // follows the steps as the learner resolves them.
+    let steps = number(f, "steps")?;
+    let shown = st.app.run_defaults(id, algo, steps.filter(|s| *s >= 1)).await.unwrap_or(Value::Null);
     let mut config = Map::new();
     for (k, v) in f {
         let Some(name) = k.strip_prefix(&format!("{}.", algo.name())) else { continue };
+        if v.trim().is_empty() {
+            continue;
+        }
         let value = serde_json::from_str(v.trim()).unwrap_or_else(|_| Value::String(v.trim().to_string()));
         if shown.get(name) != Some(&value) {
             config.insert(name.to_string(), value);
@@ -378,7 +390,7 @@ async fn launch_from_fields(st: &AppState, auth: &Auth, id: i64, f: &Fields) -> 
         name: field(f, "name").unwrap_or("").to_string(),
         relabel_id,
         reward,
-        steps: number(f, "steps")?,
+        steps,
         seed: number(f, "seed")?.unwrap_or(0),
         preset: None,
         config,

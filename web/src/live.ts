@@ -336,6 +336,12 @@ export function projectPage(projectId: number) {
   form?.addEventListener("input", estimate);
   form?.addEventListener("change", estimate);
   estimate();
+  const effective = effectiveDefaults(projectId);
+  form?.addEventListener("input", (e) => {
+    const name = (e.target as HTMLInputElement).name;
+    if (name === "steps" || name === "algo") effective();
+  });
+  form?.addEventListener("change", effective);
   const statusOf = new Map<number, string>();
   const jobRow = (j: Job) => {
     const before = statusOf.get(j.id);
@@ -467,6 +473,53 @@ function partsRefresher(after: () => void) {
     timer = window.setTimeout(refresh, Math.max(150, 1000 - (Date.now() - last)));
   };
   return { soon };
+}
+
+/** Keeps the run form's config defaults those of the learner and steps chosen now: some
+ * follow the steps (the `episodes` preset scales schedules to them and floors the target
+ * constants of short runs: EMA 0.995 from step 1000 becomes 0.9898 from step 8 at 400 steps).
+ * The placeholders (what an empty field trains with) are refetched from the server, shown to
+ * 4 significant digits, and a field whose default moved says so beside it. */
+function effectiveDefaults(projectId: number) {
+  let timer: number | undefined;
+  let asked = "";
+  const round = (v: unknown) => {
+    if (typeof v !== "number" || Number.isInteger(v)) return typeof v === "string" ? v : JSON.stringify(v);
+    return String(Number(v.toPrecision(4)));
+  };
+  const update = async () => {
+    const form = document.getElementById("run-form");
+    const algo = form?.querySelector<HTMLSelectElement>('select[name="algo"]')?.value;
+    const steps = form?.querySelector<HTMLInputElement>('input[name="steps"]')?.value.trim() ?? "";
+    const box = form?.querySelector<HTMLElement>(`details.config[data-algo="${algo}"]`);
+    if (!algo || !box || `${algo}/${steps}` === asked) return;
+    asked = `${algo}/${steps}`;
+    const res = await fetch(`/api/v1/projects/${projectId}/run-defaults?algo=${algo}&steps=${encodeURIComponent(steps)}`, {
+      credentials: "same-origin",
+    });
+    if (!res.ok) return; // the steps are refused at launch, with the reason
+    const { config } = (await res.json()) as { config: Record<string, unknown> };
+    for (const label of box.querySelectorAll<HTMLElement>("label[data-field]")) {
+      const name = label.dataset.field!;
+      if (!(name in config)) continue;
+      const now = round(config[name]);
+      const input = label.querySelector<HTMLInputElement>("input");
+      const option = label.querySelector<HTMLOptionElement>("option[data-default]");
+      const first = (label.dataset.first ??= input?.placeholder ?? option?.textContent ?? "");
+      if (input) input.placeholder = now;
+      if (option) option.textContent = `default (${now})`;
+      const note = label.querySelector<HTMLElement>("small.effective")!;
+      const moved = (input ? first : first.replace(/^default \((.*)\)$/, "$1")) !== now;
+      note.hidden = !moved;
+      note.textContent = moved ? `for ${steps || "the default"} steps: ${now} (${first} at the default steps)` : "";
+      label.classList.toggle("derived", moved);
+    }
+    box.dataset.steps = steps;
+  };
+  return () => {
+    window.clearTimeout(timer);
+    timer = window.setTimeout(() => void update().catch(console.warn), 250);
+  };
 }
 
 /** The run form's time estimate for the learner and steps chosen now, at the pace the server

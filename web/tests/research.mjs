@@ -25,7 +25,8 @@ try {
   await page.goto(`${base}/projects/${projectId}/runs`);
   const form = page.locator("#run-form");
   // The form shows the preset's defaults for this environment.
-  const shownEmbed = await form.locator('input[name="dtr.embed_dim"]').inputValue();
+  // (an empty field takes the default its placeholder shows)
+  const shownEmbed = await form.locator('input[name="dtr.embed_dim"]').getAttribute("placeholder");
   await form.locator('select[name="algo"]').selectOption("dtr");
   await form.locator('input[name="steps"]').fill("30");
   await form.locator('input[name="eval_every"]').fill("15");

@@ -26,6 +26,7 @@ const waitFor = async (f, ms = 60000) => {
     await new Promise((r) => setTimeout(r, 100));
   }
 };
+let effective = null;
 try {
   const page = await browser.newPage({ viewport: { width: 1280, height: 900 } });
   page.on("pageerror", (e) => errors.push(e.message));
@@ -123,6 +124,23 @@ try {
   await waitFor(async () => (await data.locator("option").count()) >= 3);
   const options = await data.locator("option").evaluateAll((os) => os.map((o) => o.value));
   const olderData = options[1]; // the second newest relabel: not the default
+  // The config defaults follow the steps typed: a 400-step run floors the target constants.
+  await form.locator('details[data-algo="dtr"] summary').click();
+  const decay = form.locator('input[name="dtr.ema_decay"]');
+  const atDefault = await decay.getAttribute("placeholder");
+  await form.locator('input[name="steps"]').fill("400");
+  const floored = await waitFor(async () => {
+    const p = await decay.getAttribute("placeholder");
+    return p !== atDefault ? p : null;
+  }, 10000);
+  effective = {
+    atDefault,
+    floored,
+    start: await form.locator('input[name="dtr.ema_start"]').getAttribute("placeholder"),
+    note: ((await decay.locator("xpath=..").locator("small.effective").textContent()) ?? "").trim(),
+    typed: await decay.inputValue(),
+    otherHidden: await form.locator('details[data-algo="td3bc"]').isHidden(),
+  };
   await data.selectOption(olderData);
   await form.locator('input[name="name"]').fill("refused first");
   // More steps than the server allows (the browser's own checks let it through).
@@ -143,7 +161,6 @@ try {
   await form.locator('input[name="steps"]').fill("30");
   await form.locator('input[name="eval_every"]').fill("15");
   await form.locator('input[name="eval_episodes"]').fill("1");
-  await form.locator('details[data-algo="dtr"] summary').click();
   const tiny = { embed_dim: 16, n_layer: 1, n_head: 2, n_inner: 32, context_len: 4, batch_size: 8, critic_hidden: 16, critic_depth: 2 };
   for (const [k, v] of Object.entries(tiny)) await form.locator(`input[name="dtr.${k}"]`).fill(String(v));
   const launched = await act("launch", form, form.locator('button[type="submit"]'), async () => ({
@@ -222,7 +239,7 @@ try {
       return n >= 2 ? n : null;
     }, 120000),
   }));
-  console.log(JSON.stringify({ steps, sections, errors, refusals }));
+  console.log(JSON.stringify({ steps, sections, errors, refusals, effective }));
   await browser.close();
 } catch (e) {
   console.error(`browser test: ${e.stack ?? e}\nsteps: ${JSON.stringify(steps)}\nerrors: ${errors.join("\n")}`);

@@ -168,6 +168,24 @@ impl AlgoForm {
     }
 }
 
+/// A default as the form shows it: strings bare, numbers to 4 significant digits (the
+/// `episodes` preset's floored EMA decay is 0.989821971266221: "0.9898" says what matters).
+pub(crate) fn shown_value(v: &serde_json::Value) -> String {
+    match v {
+        serde_json::Value::String(s) => s.clone(),
+        serde_json::Value::Number(n) if n.is_f64() => {
+            let x = n.as_f64().unwrap_or(0.0);
+            if x == 0.0 || !x.is_finite() {
+                return x.to_string();
+            }
+            let digits = (4 - 1 - x.abs().log10().floor() as i32).max(0) as usize;
+            let s = format!("{x:.digits$}");
+            if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.').to_string() } else { s }
+        }
+        other => other.to_string(),
+    }
+}
+
 /// A config field's doc comment as help text in plain words: rustdoc's links
 /// ("[`DtrConfig::floor_target_horizons`]") become the name they point at, code marks go.
 fn plain_doc(doc: &str) -> String {
@@ -235,7 +253,7 @@ async fn algo_forms(
     let paces = paces(runs);
     let mut out = Vec::new();
     for algo in Algo::ALL {
-        let config = st.app.run_defaults(project_id, algo).await?;
+        let config = st.app.run_defaults(project_id, algo, None).await?;
         let docs = config_docs(algo);
         let fields = config
             .as_object()
@@ -243,7 +261,7 @@ async fn algo_forms(
             .flatten()
             .filter(|(k, _)| !["steps", "seed", "device"].contains(&k.as_str()))
             .map(|(k, v)| {
-                let shown = v.as_str().map_or_else(|| v.to_string(), str::to_string);
+                let shown = shown_value(v);
                 let doc = docs.iter().find(|(f, _)| f == k).map_or(String::new(), |(_, d)| plain_doc(d));
                 (k.clone(), shown, doc)
             })
@@ -542,6 +560,21 @@ pub fn to_section(section: Section) -> MethodRouter<AppState> {
 #[cfg(test)]
 mod tests {
     use super::plain_doc;
+
+    #[test]
+    fn defaults_are_shown_to_four_significant_digits() {
+        use super::shown_value;
+        use serde_json::json;
+        assert_eq!(shown_value(&json!(0.989821971266221)), "0.9898");
+        assert_eq!(shown_value(&json!(0.00995)), "0.00995");
+        assert_eq!(shown_value(&json!(0.995)), "0.995");
+        assert_eq!(shown_value(&json!(3.0e-4)), "0.0003");
+        assert_eq!(shown_value(&json!(1234.5678)), "1235");
+        assert_eq!(shown_value(&json!(1000)), "1000");
+        assert_eq!(shown_value(&json!(true)), "true");
+        assert_eq!(shown_value(&json!("best")), "best");
+        assert_eq!(shown_value(&json!([0.5, 1.0])), "[0.5,1.0]");
+    }
 
     #[test]
     fn help_text_has_no_rustdoc_links() {
