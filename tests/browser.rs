@@ -272,6 +272,11 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     assert_eq!(replay["playingAfterSpace"], "false", "{replay}");
     assert_eq!(replay["stillWhenPaused"], true, "{replay}");
     assert_eq!(replay["stepKeyMovesCursor"], true, "{replay}");
+    // Issue 38: the timeline says its values: each series' value at the cursor and its range.
+    let readout = replay["readout"].as_str().unwrap_or("");
+    for series in ["reward ", "return-to-go ", "B reward "] {
+        assert!(readout.contains(series) && readout.contains(" to "), "{series} in {readout:?}");
+    }
     for (k, changed) in r["map"]["layers"].as_object().unwrap() {
         assert_eq!(changed, true, "layer {k} redraws the map: {}", r["map"]);
     }
@@ -300,6 +305,7 @@ async fn the_researchers_views_chart_replay_map_and_stitch_in_chromium() {
     assert_eq!(r["compare"]["results"], 3, "{}", r["compare"]);
     assert!(r["labels"]["listed"].as_u64().unwrap() > 0, "{}", r["labels"]);
     assert_eq!(r["labels"]["playing"], true, "the pair plays in place: {}", r["labels"]);
+    assert_eq!(r["labels"]["lastInView"], true, "the player is in view of the last row: {}", r["labels"]);
     drop(server);
     // The pairs "label here" queued are the next annotator's work.
     let here: Vec<i64> = app
@@ -534,4 +540,44 @@ async fn every_action_of_the_workspace_happens_in_place_in_chromium() {
             .iter()
             .any(|i| i.name == "batch from the browser" && i.revoked_ms.is_some())
     );
+}
+
+/// Issue 38: practice pairs answered by keyboard as fast as the page allows: the next pair
+/// comes at once (the feedback waited 0.9 s and the keys pressed meanwhile were lost), the
+/// feedback stays over it, and every press is a stored answer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn practice_feedback_does_not_hold_up_the_next_pair() {
+    let Some(chromium) = common::chromium() else { return };
+    let db = TestDb::sqlite();
+    let (app, pid) = app_with_project(&db, 20, 1, |r| r.practice_pairs = 3).await;
+    let token = random_token();
+    app.store().create_invite(pid, "practice", &token_hash(&token), 500).await.unwrap();
+    let (mut server, started) = serve(&db, &[]);
+    let url = started["url"].as_str().unwrap().to_string();
+    let out = Command::new("node")
+        .arg("tests/practice.mjs")
+        .arg(format!("{url}/join/{token}?PROLIFIC_PID=quick-worker"))
+        .arg("5")
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+        .env("CHROMIUM", &chromium)
+        .output()
+        .unwrap();
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "browser run failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    eprintln!("browser: {report}");
+    let presses = report["presses"].as_array().unwrap();
+    for (i, p) in presses.iter().take(3).enumerate() {
+        assert!(p["ms"].as_u64().unwrap() < 800, "practice pair {i}: the next pair took {p}");
+        assert!(
+            p["feedback"].as_str().is_some_and(|f| f.starts_with("Practice pair you just answered")),
+            "{p}"
+        );
+    }
+    let labels = app.store().labels(pid).await.unwrap();
+    assert_eq!(labels.len(), 5, "every press is an answer: {report}");
+    assert_eq!(labels.iter().filter(|l| l.kind == preflab::store::PairKind::Practice).count(), 3);
+    assert_eq!(report["errors"], serde_json::json!([]));
 }

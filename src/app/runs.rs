@@ -236,6 +236,25 @@ impl App {
         Ok(RunView { run, job, summary, evaluations })
     }
 
+    /// The names each enum field of `algo`'s config takes here (the run form's selects).
+    pub async fn run_field_choices(
+        &self,
+        project_id: i64,
+        algo: Algo,
+    ) -> AppResult<Vec<(String, Vec<String>)>> {
+        let project = self.store.project(project_id).await?;
+        let spec = TrainSpec::new(algo, PathBuf::new(), PathBuf::new());
+        Ok(pipeline::config_choices(&spec, project.settings.env.as_deref()))
+    }
+
+    /// The newest finished run of `algo` on this server, any project's.
+    pub async fn newest_finished_run(&self, algo: Algo) -> AppResult<Option<RunView>> {
+        match self.store.newest_finished_run(algo.name()).await? {
+            Some(r) => Ok(Some(self.run_view(r).await?)),
+            None => Ok(None),
+        }
+    }
+
     /// A project's runs, newest first.
     pub async fn runs(&self, project_id: i64) -> AppResult<Vec<RunView>> {
         self.store.project(project_id).await?;

@@ -362,6 +362,17 @@ impl Store {
             .await?)
     }
 
+    /// The newest finished run (one with a summary) of learner `algo` in any project: the
+    /// pace a run form estimates from before its project has finished one.
+    pub async fn newest_finished_run(&self, algo: &str) -> Result<Option<RunRow>> {
+        Ok(sqlx::query_as(
+            "SELECT * FROM runs WHERE algo = $1 AND summary_json IS NOT NULL ORDER BY id DESC LIMIT 1",
+        )
+        .bind(algo)
+        .fetch_optional(self.reader())
+        .await?)
+    }
+
     /// Stores a finished run's summary.
     pub async fn set_run_summary(&self, id: i64, summary: &serde_json::Value) -> Result<()> {
         self.set_json("runs", "summary_json", id, summary).await

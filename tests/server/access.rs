@@ -662,7 +662,8 @@ async fn a_refused_run_form_comes_back_with_its_message_and_inputs() {
         r#"name="steps" type="number" min="1" value="1234""#,
         r#"name="seed" type="number" min="0" value="7""#,
         r#"max="1000" value="3""#,
-        r#"name="dtr.selection" value="best""#,
+        // An enum field is a select; the refused name stays chosen in it.
+        r#"<option>softmax</option><option selected>best</option></select>"#,
         r#"name="dtr.eta_max" value="0.3""#,
     ] {
         assert!(page.contains(kept), "the input {kept} is kept");
@@ -824,4 +825,46 @@ async fn the_403_page_names_an_annotator_as_their_header_does() {
     assert_eq!(s, StatusCode::FORBIDDEN, "{page}");
     assert!(page.contains(&format!("signed in as annotator {} (annotator)", a.id)), "{page}");
     assert!(!page.contains("i1-59871138"), "{page}");
+}
+
+/// Issue 38: a project with no finished run of a learner yet still estimates a run's time,
+/// from the newest finished run of that learner on the server (it said "no pace").
+#[tokio::test]
+async fn a_new_project_estimates_from_another_projects_finished_run() {
+    use preflab::app::runs::LaunchRun;
+    use preflab::learn::pipeline::{Algo, RewardSource};
+    let db = TestDb::sqlite();
+    let (app, first) = app_with_project(&db, 4, 1, |_| {}).await;
+    let mut req = preflab::app::projects::CreateProject::generated("second", "point-maze-umaze", 3000, 1);
+    (req.initial_pairs, req.practice_pairs, req.gold_pairs, req.segment_len) = (4, 0, 0, 20);
+    let (second, _) = app.create_project(req.clone(), None).await.unwrap();
+    let payload = preflab::app::jobs::PreparePayload { project_id: second.id, request: req };
+    app.prepare_project(&payload, &|_, _| {}).await.unwrap();
+    let launch = LaunchRun {
+        algo: Algo::Td3bc,
+        name: String::new(),
+        relabel_id: None,
+        reward: RewardSource::GroundTruth,
+        steps: Some(100),
+        seed: 0,
+        preset: None,
+        config: serde_json::Map::new(),
+        eval_every: None,
+        eval_episodes: None,
+        checkpoint_every: None,
+    };
+    let run = app.launch_run(first, &launch, None).await.unwrap();
+    let summary = serde_json::json!({"steps": 100, "train_seconds": 10.0, "eval_seconds": 2.0});
+    app.store().set_run_summary(run.id, &summary).await.unwrap();
+    let r = owner(&app, second.id, "rita").await;
+    let c = session(&app, &r).await;
+    let (s, page) =
+        send(&app, request(&Method::GET, &format!("/projects/{}/runs", second.id), Some(&c), "")).await;
+    assert_eq!(s, StatusCode::OK);
+    let said = format!(
+        "at the pace of run {} of project {first} on this server, with its own config (0.120 s a step",
+        run.id
+    );
+    assert!(page.contains(&said), "{said} in {page}");
+    assert!(page.contains("no dtr run has finished on this server yet"), "{page}");
 }

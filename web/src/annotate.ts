@@ -71,6 +71,8 @@ let playing = true;
 let lastTick = 0;
 let busy = false;
 let lastLabel: { id: number; until: number; practice: boolean; skip: boolean } | null = null;
+/** Counts the practice feedbacks shown: a timer hides only its own. */
+let feedbackShown = 0;
 
 function newKey(): string {
   if (typeof crypto !== "undefined" && "randomUUID" in crypto) return crypto.randomUUID();
@@ -228,12 +230,18 @@ async function submit(choice: Choice, reason?: string) {
     setTimeout(() => {
       if (lastLabel && Date.now() >= lastLabel.until) undoBtn.disabled = true;
     }, Math.max(0, res.undo_until_ms - Date.now()) + 50);
+    // A practice pair's feedback stays a few seconds over the next pair, which comes at once:
+    // waiting on it (0.9 s, busy) swallowed the keys pressed meanwhile (issue 38: 2 of 5).
     if (res.feedback) {
       const word = { left: "left better", right: "right better", equal: "equally good" }[res.feedback.expected];
       feedbackEl.hidden = false;
-      feedbackEl.textContent = res.feedback.correct ? "Correct!" : `Expected: ${word}.`;
+      feedbackEl.textContent = `Practice pair you just answered: ${res.feedback.correct ? "correct!" : `expected ${word}.`}`;
       feedbackEl.dataset.correct = String(res.feedback.correct);
-      await new Promise((r) => setTimeout(r, 900));
+      const mine = ++feedbackShown;
+      setTimeout(() => {
+        if (feedbackShown === mine) feedbackEl.hidden = true;
+      }, 4000);
+    } else {
       feedbackEl.hidden = true;
     }
     await advance();

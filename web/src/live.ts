@@ -535,7 +535,7 @@ function estimate() {
     if (span.hidden || span.dataset.pace === undefined) continue;
     const steps = Number.isFinite(typed) && typed > 0 ? typed : Number(span.dataset.steps);
     const pace = Number(span.dataset.pace);
-    span.textContent = `Time: about ${duration(pace * steps)} for ${steps} steps, at the pace of run ${span.dataset.run} here (${pace.toFixed(3)} s a step with its evaluations).`;
+    span.textContent = `Time: about ${duration(pace * steps)} for ${steps} steps, at the pace of run ${span.dataset.run} ${span.dataset.where ?? "here"} (${pace.toFixed(3)} s a step with its evaluations).`;
   }
 }
 

@@ -159,17 +159,44 @@ export async function replayPage(data: { evaluation_id: number; evaluations: Eva
     ctx.fillStyle = "#fff";
     ctx.fillRect(0, 0, w, h);
     const n = Math.max(1, length() - 1);
+    // Each series on its own scale (reward, Q and return-to-go differ by orders of magnitude):
+    // the step axis below, and each series' range and value at the cursor in the legend.
+    const bottom = 18;
     const x = (i: number) => (i / n) * (w - 20) + 10;
-    const series: [keyof Step, string][] = [["reward", PALETTE[1]], ["q", PALETTE[4]], ["rtg", PALETTE[2]]];
+    const series: [keyof Step, string, string][] = [
+      ["reward", PALETTE[1], "reward"],
+      ["q", PALETTE[4], "Q"],
+      ["rtg", PALETTE[2], "return-to-go"],
+    ];
+    ctx.font = "11px system-ui, sans-serif";
+    ctx.fillStyle = "#667085";
+    ctx.strokeStyle = "#d8dde6";
+    ctx.lineWidth = 1;
+    ctx.beginPath();
+    ctx.moveTo(10, h - bottom);
+    ctx.lineTo(w - 10, h - bottom);
+    ctx.stroke();
+    for (let q = 0; q <= 4; q++) {
+      const i = Math.round((q / 4) * n);
+      ctx.textAlign = q === 0 ? "left" : q === 4 ? "right" : "center";
+      ctx.fillText(`step ${i}`, x(i), h - 4);
+    }
+    const legend: string[] = [];
     episodes.forEach((ep, k) => {
       if (!ep) return;
-      for (const [key, color] of series) {
+      for (const [key, color, shown] of series) {
         const v = ep.steps.map((s) => (s ? (s[key] as number | null) : null));
         const vals = v.filter((y): y is number => typeof y === "number");
         if (!vals.length) continue;
         const lo = Math.min(...vals);
         const hi = Math.max(...vals);
-        const y = (val: number) => h - 10 - ((val - lo) / (hi - lo || 1)) * (h - 20);
+        const y = (val: number) => h - bottom - 6 - ((val - lo) / (hi - lo || 1)) * (h - bottom - 20);
+        const at = v[Math.min(step, v.length - 1)];
+        const text = `${k === 1 ? "B " : ""}${shown} ${typeof at === "number" ? at.toFixed(2) : "-"} (${lo.toFixed(2)} to ${hi.toFixed(2)})`;
+        ctx.fillStyle = color;
+        ctx.textAlign = "left";
+        ctx.fillText(text, 12 + (legend.length % 3) * Math.floor((w - 24) / 3), 12 + Math.floor(legend.length / 3) * 13);
+        legend.push(text);
         ctx.strokeStyle = color;
         ctx.lineWidth = 1.5;
         ctx.setLineDash(k === 1 ? [4, 3] : []);
@@ -191,6 +218,7 @@ export async function replayPage(data: { evaluation_id: number; evaluations: Eva
     ctx.lineTo(cx, h);
     ctx.stroke();
     timeline.dataset.cursorX = cx.toFixed(1);
+    timeline.dataset.readout = legend.join("; ");
   };
 
   const render = () => {

@@ -116,7 +116,14 @@ try {
   const pa = await pixels(page, "play-a");
   await page.waitForTimeout(400);
   const s2 = await page.locator("#pair-player").getAttribute("data-step");
-  out.labels = { listed, playing: s1 !== s2 && (await pixels(page, "play-a")) !== pa, status: await page.locator("#play-status").textContent() };
+  // "play" on the last row: the player is in view there too (it sat at the top of the page,
+  // out of sight of a lower row, issue 38).
+  await page.locator("#label-table button.play").last().scrollIntoViewIfNeeded();
+  await page.locator("#label-table button.play").last().click();
+  await page.waitForTimeout(300);
+  const player = await page.locator("#pair-player").boundingBox();
+  const lastInView = !!player && player.y >= 0 && player.y + 100 <= page.viewportSize().height;
+  out.labels = { listed, playing: s1 !== s2 && (await pixels(page, "play-a")) !== pa, status: await page.locator("#play-status").textContent(), lastInView };
   await shot(page, "labels");
 
   // The replay page, two runs' episodes side by side.
@@ -145,6 +152,7 @@ try {
     firstFrameMs, twoShown, fps,
     changedWhilePlaying: a1 !== a2, cursorMoved: c2 !== c1,
     playingAfterSpace: playing, stillWhenPaused: a3 === a4 && c3 === c4, stepKeyMovesCursor: c5 > c4,
+    readout: await page.locator("#timeline").getAttribute("data-readout"),
   };
   await shot(page, "replay");
 

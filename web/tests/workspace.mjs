@@ -33,7 +33,12 @@ try {
   // A refused form's answer is a 4xx the browser logs; those are listed apart, by address.
   page.on("console", (m) => m.type() === "error" && !m.text().startsWith("Failed to load resource") && errors.push(m.text()));
   const refusals = [];
-  page.on("response", (r) => r.status() >= 400 && refusals.push(`${r.request().method()} ${r.status()} ${new URL(r.url()).pathname}`));
+  // (The form's own refetch of its defaults is refused too while steps exceed the server's
+  // most: it keeps the last defaults, and the launch says why.)
+  page.on("response", (r) => {
+    if (r.status() < 400 || new URL(r.url()).pathname.endsWith("/run-defaults")) return;
+    refusals.push(`${r.request().method()} ${r.status()} ${new URL(r.url()).pathname}`);
+  });
   let loads = 0;
   page.on("load", () => loads++);
   await page.goto(signin);

@@ -9,8 +9,8 @@ mod train;
 
 pub use eval::{EvalSpec, MAX_EVAL_EPISODES, evaluate};
 pub use train::{
-    Algo, RewardSource, TrainSpec, default_preset, default_steps, resolve_config, resolved_config,
-    train_policy,
+    Algo, RewardSource, TrainSpec, config_choices, default_preset, default_steps, resolve_config,
+    resolved_config, train_policy,
 };
 
 use super::relabel::{self, Normalization, RelabelReport};
@@ -235,6 +235,22 @@ pub fn reward_config_docs() -> &'static [(&'static str, &'static str)] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_enum_fields_name_their_choices_and_free_text_ones_none() {
+        let spec = TrainSpec::new(Algo::Dtr, "d.hdf5".into(), "out".into());
+        let choices: std::collections::BTreeMap<String, Vec<String>> =
+            config_choices(&spec, Some("pendulum")).into_iter().collect();
+        assert_eq!(choices["selection"], ["argmax", "softmax"]);
+        assert_eq!(choices["eta_schedule"], ["linear", "constant"]);
+        assert_eq!(choices["device"], ["flex", "ndarray", "wgpu", "cuda"]);
+        assert!(choices.contains_key("actor_target") && choices.contains_key("rtg_rule"), "{choices:?}");
+        assert!(!choices.contains_key("embed_dim") && !choices.contains_key("eta_max"), "{choices:?}");
+        let td3bc = TrainSpec::new(Algo::Td3bc, "d.hdf5".into(), "out".into());
+        let choices: Vec<String> =
+            config_choices(&td3bc, Some("pendulum")).into_iter().map(|c| c.0).collect();
+        assert_eq!(choices, ["device"]);
+    }
 
     #[test]
     fn overlay_applies_fields_then_sets_and_names_unknown_fields() {

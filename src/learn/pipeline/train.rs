@@ -165,6 +165,30 @@ pub fn resolve_config(spec: &TrainSpec, env: Option<&str>) -> Result<Value> {
     Ok(v.expect("configs serialize"))
 }
 
+/// The choices of each config field that takes one of a few names (an enum: `selection`,
+/// `eta_schedule`, `device`, ...), found by asking the config itself: a field set to a name
+/// no variant has is refused by serde with the list (`unknown variant ..., expected `argmax`
+/// or `softmax``), so the list cannot drift from the enums. Free-text fields are left out.
+pub fn config_choices(spec: &TrainSpec, env: Option<&str>) -> Vec<(String, Vec<String>)> {
+    let Ok(Value::Object(defaults)) = resolve_config(spec, env) else { return Vec::new() };
+    let mut out = Vec::new();
+    for (name, value) in &defaults {
+        if !value.is_string() {
+            continue;
+        }
+        let mut probe = spec.clone();
+        probe.config.insert(name.clone(), Value::String("\u{1}".into()));
+        let Err(e) = resolve_config(&probe, env) else { continue };
+        let message = e.to_string();
+        let Some((_, expected)) = message.split_once("expected ") else { continue };
+        let names: Vec<String> = expected.split('`').skip(1).step_by(2).map(str::to_string).collect();
+        if !names.is_empty() {
+            out.push((name.clone(), names));
+        }
+    }
+    out
+}
+
 /// What [`train_policy`] would train `spec` with, as `run.json` records it (the dataset is
 /// read only when the environment must come from its task; a named environment is not made,
 /// so this needs neither the dataset nor Python).

@@ -149,9 +149,14 @@ struct AlgoForm {
     /// Its default gradient steps here (what an empty steps field gives).
     steps: String,
     fields: Vec<(String, String, String)>,
+    /// The names each enum field takes (shown as a select).
+    choices: std::collections::HashMap<String, Vec<String>>,
     /// The measured pace here: seconds per step, evaluations included, of the newest
     /// finished run of this learner in the project, and that run's id.
     pace: Option<(f64, i64)>,
+    /// The project of the run the pace comes from when it is another's (this project has no
+    /// finished run of the learner yet; its config may differ).
+    pace_from: Option<i64>,
 }
 
 impl AlgoForm {
@@ -159,11 +164,31 @@ impl AlgoForm {
     fn estimate(&self) -> String {
         match (self.pace, self.steps.parse::<f64>()) {
             (Some((pace, run)), Ok(steps)) => format!(
-                "about {} for {steps} steps, at the pace of run {run} here ({:.3} s a step with its evaluations)",
+                "about {} for {steps} steps, at the pace of run {run} {} ({:.3} s a step with its evaluations)",
                 duration(pace * steps),
+                self.pace_where(),
                 pace
             ),
-            _ => format!("no {} run has finished in this project yet: no pace to estimate from", self.algo),
+            _ => format!("no {} run has finished on this server yet: no pace to estimate from", self.algo),
+        }
+    }
+
+    /// The names field `name` takes, when it is an enum (empty otherwise).
+    fn choices_of(&self, name: &str) -> &[String] {
+        self.choices.get(name).map_or(&[], Vec::as_slice)
+    }
+
+    /// A sent value of enum field `name` that is none of its names (a refused form's echo:
+    /// kept chosen, so what was sent is seen).
+    fn not_a_choice(&self, name: &str, value: &str) -> bool {
+        !value.is_empty() && !self.choices_of(name).iter().any(|c| c == value)
+    }
+
+    /// Where the pace was measured, in words.
+    fn pace_where(&self) -> String {
+        match self.pace_from {
+            Some(p) => format!("of project {p} on this server, with its own config"),
+            None => "here".into(),
         }
     }
 }
@@ -250,7 +275,7 @@ async fn algo_forms(
     runs: &[crate::app::runs::RunView],
 ) -> Result<Vec<AlgoForm>, HttpError> {
     use crate::learn::pipeline::{Algo, config_docs};
-    let paces = paces(runs);
+    let here = paces(runs);
     let mut out = Vec::new();
     for algo in Algo::ALL {
         let config = st.app.run_defaults(project_id, algo, None).await?;
@@ -267,7 +292,19 @@ async fn algo_forms(
             })
             .collect();
         let steps = config.get("steps").map_or_else(|| "?".into(), serde_json::Value::to_string);
-        out.push(AlgoForm { algo: algo.name(), steps, fields, pace: paces.get(algo.name()).copied() });
+        // Before this project has finished a run of the learner, the newest anywhere here.
+        let (pace, pace_from) = match here.get(algo.name()) {
+            Some(p) => (Some(*p), None),
+            None => match st.app.newest_finished_run(algo).await? {
+                Some(r) => {
+                    let p = paces(std::slice::from_ref(&r)).get(algo.name()).copied();
+                    (p, p.map(|_| r.run.project_id))
+                }
+                None => (None, None),
+            },
+        };
+        let choices = st.app.run_field_choices(project_id, algo).await?.into_iter().collect();
+        out.push(AlgoForm { algo: algo.name(), steps, fields, choices, pace, pace_from });
     }
     Ok(out)
 }
