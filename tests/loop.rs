@@ -739,6 +739,16 @@ async fn workspace_pages(
         .await;
     assert_eq!(s, 422, "{e}");
     assert!(e["error"].as_str().unwrap().contains("kind = \"bogus\""), "{e}");
+    // Issue 39: the Overview says whether more labels still pay, from the versions' held-out
+    // accuracies (the newest against one at least 50 labels before it).
+    let (s, overview) = page(format!("/projects/{pid}")).await;
+    assert_eq!(s, 200);
+    let said = overview.split(r#"id="label-slope" data-part="label-slope">"#).nth(1).unwrap_or("");
+    assert!(
+        said.starts_with("The last ") && said.contains("points per 100 labels: "),
+        "{}",
+        &said[..said.len().min(300)]
+    );
     let (s, html) = page(format!("/projects/{pid}/labels?agreement=unanimous")).await;
     assert_eq!(s, 200, "{html}");
     assert!(

@@ -11,6 +11,7 @@ pub mod imports;
 pub mod inspect;
 pub mod jobs;
 pub mod label_browser;
+pub mod label_value;
 pub mod live;
 pub mod members;
 pub mod projects;

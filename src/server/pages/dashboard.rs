@@ -373,6 +373,16 @@ impl ProjectPage {
             .map(|s| (s.name(), s.title(), s.path(self.project.id), s.name() == self.section))
             .collect()
     }
+    /// Whether more labels are still paying, in words (the label-value curve's verdict).
+    fn label_slope(&self) -> String {
+        match crate::app::label_value::label_slope(&self.versions) {
+            Some(s) => s.said(),
+            None => format!(
+                "Whether more labels still pay shows once two reward versions {} labels apart have held-out pairs.",
+                crate::app::label_value::MIN_SPAN
+            ),
+        }
+    }
     /// The shown section's title.
     fn section_title(&self) -> &'static str {
         Section::ALL.iter().find(|s| s.name() == self.section).map_or("Overview", |s| s.title())
