@@ -85,6 +85,15 @@ async fn an_annotator_labels_pairs_in_chromium_and_the_database_has_them() {
     assert_eq!(audit, 1, "the undo of pair {undone} is in the audit log");
 }
 
+/// What a browser script printed (one JSON object), after checking that it succeeded.
+fn browser_report(out: &std::process::Output) -> serde_json::Value {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "browser run failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    eprintln!("browser: {report}");
+    report
+}
+
 /// A dense point-maze project with oracle labels on every pair, its first reward version and
 /// a relabeled dataset, made by a `preflab serve` child's worker: (app, project, server,
 /// its start line, reward version id, relabel id).
@@ -163,10 +172,7 @@ async fn a_researcher_launches_a_run_from_the_form_and_sees_it_finish() {
         .unwrap();
     server.kill().unwrap();
     server.wait().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "browser run failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
-    eprintln!("browser: {report}");
+    let report = browser_report(&out);
     assert!(report["status"].as_str().unwrap().starts_with("done"), "{report}");
     assert_eq!(report["name"], "from the browser");
     assert_eq!(report["bundle"], 1, "the finished run offers its bundle");
@@ -444,10 +450,7 @@ async fn every_action_of_the_workspace_happens_in_place_in_chromium() {
         .unwrap();
     server.kill().unwrap();
     server.wait().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "browser run failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
-    eprintln!("browser: {report}");
+    let report = browser_report(&out);
     let steps = report["steps"].as_array().unwrap();
     let step =
         |name: &str| steps.iter().find(|s| s["name"] == name).unwrap_or_else(|| panic!("no step {name}"));
@@ -564,10 +567,7 @@ async fn practice_feedback_does_not_hold_up_the_next_pair() {
         .unwrap();
     server.kill().unwrap();
     server.wait().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "browser run failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
-    eprintln!("browser: {report}");
+    let report = browser_report(&out);
     let presses = report["presses"].as_array().unwrap();
     for (i, p) in presses.iter().take(3).enumerate() {
         assert!(p["ms"].as_u64().unwrap() < 800, "practice pair {i}: the next pair took {p}");

@@ -487,6 +487,13 @@ impl ProjectPage {
     }
 }
 
+/// This server's address as the browser reached it (`https://host`): invite links start with it.
+pub(super) fn base_url(st: &AppState, headers: &HeaderMap) -> String {
+    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("localhost");
+    let scheme = if is_secure(st, headers) { "https" } else { "http" };
+    format!("{scheme}://{host}")
+}
+
 /// The workspace at `section`, with a new invite link to show once (no-script invite form).
 pub(super) async fn project_page(
     st: &AppState,
@@ -526,8 +533,6 @@ async fn project_page_with(
     let project = st.app.project(id).await.map_err(|e| HttpError::from(e).page())?;
     let job = st.app.project_job(id).await?;
     let members = st.app.members(id).await?;
-    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("localhost");
-    let scheme = if is_secure(st, headers) { "https" } else { "http" };
     let dataset = match project.dataset_id {
         Some(d) => Some(st.app.dataset_row(d).await?),
         None => None,
@@ -560,7 +565,7 @@ async fn project_page_with(
         project,
         new_invite,
         job,
-        base: format!("{scheme}://{host}"),
+        base: base_url(st, headers),
         versions: st.app.reward_versions(id).await?,
         relabels: st.app.relabels(id).await?,
         forms: algo_forms(st, id, &runs).await?,

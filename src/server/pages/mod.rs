@@ -226,9 +226,7 @@ pub async fn create_invite(
     };
     match made.await {
         Ok(inv) if reply.json => {
-            let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("localhost");
-            let scheme = if super::auth::is_secure(&st, &headers) { "https" } else { "http" };
-            let link = format!("{scheme}://{host}{}", inv.path);
+            let link = format!("{}{}", dashboard::base_url(&st, &headers), inv.path);
             Ok(reply.done(
                 "Invite link (shown once; add ?PROLIFIC_PID={{%PROLIFIC_PID%}} for Prolific):",
                 serde_json::json!({"link": link}),
